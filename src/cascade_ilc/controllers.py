@@ -1,0 +1,438 @@
+"""Step-by-step controllers: the integrated law (33), its three-loop form (35)-(41), Solution 1.
+
+Every controller is used as on a machine, one sample at a time, in the causal order of
+method.md::
+
+    ctrl.start_batch()
+    for t in range(T + 1):
+        u = ctrl.step(y0)        # y0(t, k) measured -> u(t, k)
+        ctrl.observe_inner(y1)   # u(t, k) applied  -> y1(t, k) measured
+    ctrl.end_batch()
+
+A controller keeps only what the law needs: the current batch and the previous one
+(plus, for the three-loop form, the outer ILC's reference ``y_r0``), ``O(T N)`` numbers
+whatever the number of batches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .design import BaselineDesign, CascadeDesign
+from .exceptions import CallOrderError, DesignError, SimulationError
+from .prediction import BandedPredictor, _frozen
+
+__all__ = [
+    "BaselineController",
+    "BatchController",
+    "BatchRecord",
+    "IntegratedController",
+    "ThreeLoopController",
+    "as_reference",
+]
+
+
+def as_reference(reference: Any) -> np.ndarray:
+    """Validate a reference trajectory ``y_r(0..T)`` and return it read-only.
+
+    Parameters
+    ----------
+    reference : array_like
+        ``T + 1`` finite values, ``T >= 1``.
+
+    Returns
+    -------
+    numpy.ndarray
+        The reference as a read-only float array.
+    """
+    try:
+        arr = np.array(reference, dtype=float)
+    except (TypeError, ValueError):
+        raise SimulationError(f"reference must be a sequence of numbers, got {reference!r}") from None
+    if arr.ndim != 1 or arr.size < 2:
+        raise SimulationError(
+            f"reference must hold y_r(0..T) with T >= 1 (at least 2 values), got shape {arr.shape}"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise SimulationError("reference must be finite, got a NaN or an infinity")
+    return _frozen(arr)
+
+
+def _signal(name: str, value: Any, length: int) -> np.ndarray:
+    arr = np.array(value, dtype=float)
+    if arr.shape != (length,):
+        raise SimulationError(f"{name} must have shape ({length},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise SimulationError(f"{name} must be finite, got a NaN or an infinity")
+    return _frozen(arr)
+
+
+@dataclass(frozen=True, eq=False)
+class BatchRecord:
+    """One batch's signals ``y0, y1, u`` over ``t = 0..T`` (read-only arrays).
+
+    Parameters
+    ----------
+    y0, y1, u : array_like
+        Outer output, intermediate variable and input, each of length ``T + 1``.
+    """
+
+    y0: np.ndarray
+    y1: np.ndarray
+    u: np.ndarray
+
+    def __post_init__(self) -> None:
+        y0 = np.asarray(self.y0, dtype=float)
+        if y0.ndim != 1:
+            raise SimulationError(f"y0 must be one-dimensional, got shape {y0.shape}")
+        for name in ("y0", "y1", "u"):
+            object.__setattr__(self, name, _signal(name, getattr(self, name), y0.size))
+
+    @property
+    def T(self) -> int:
+        """Last sample index."""
+        return self.y0.size - 1
+
+
+def _scalar(name: str, value: Any, t: int, k: int) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise SimulationError(f"{name}(t={t}, k={k}) must be a number, got {value!r}") from None
+    if not np.isfinite(x):
+        raise SimulationError(
+            f"{name}(t={t}, k={k}) is {x}: a measurement must be finite; the controller's "
+            "memory is unchanged"
+        )
+    return x
+
+
+class BatchController:
+    """Common bookkeeping of a step-by-step batch controller.
+
+    Subclasses implement :meth:`_law`, which returns ``u(t, k)`` once ``y0(t, k)`` is
+    stored. Signals before ``t = 0`` are zero in every batch; the previous batch's
+    ``y0`` and the reference are held at their ``t = T`` value beyond ``T``
+    (method.md, "Signals and time").
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        The design to run.
+    reference : array_like
+        ``y_r(0..T)``.
+    initial_batch : BatchRecord, optional
+        Recorded data used as batch 0; all zeros when omitted.
+    """
+
+    needs_inner: ClassVar[bool] = True
+
+    def __init__(self, design: Any, reference: Any, initial_batch: BatchRecord | None = None):
+        self.design = design
+        self.reference = as_reference(reference)
+        self.T = self.reference.size - 1
+        N = design.N
+        self._yr_ext = np.concatenate([self.reference, np.full(N, self.reference[-1])])
+        self._pad = self._max_lag() + 2
+        size = self._pad + self.T + 1
+        self._cur = {name: np.zeros(size) for name in ("y0", "y1", "u")}
+        self._prev = {name: np.zeros(size) for name in ("y0", "y1", "u")}
+        if initial_batch is not None:
+            if not isinstance(initial_batch, BatchRecord) or initial_batch.T != self.T:
+                raise SimulationError(
+                    f"initial_batch must be a BatchRecord with T = {self.T}, got {initial_batch!r}"
+                )
+            for name in ("y0", "y1", "u"):
+                self._prev[name][self._pad :] = getattr(initial_batch, name)
+        self._y0p_ext = self._held(self._prev["y0"])
+        self.k = 1
+        self._t = -1
+        self._phase = "idle"
+
+    # -- hooks ------------------------------------------------------------------------
+    def _max_lag(self) -> int:
+        raise NotImplementedError
+
+    def _law(self, t: int) -> float:
+        raise NotImplementedError
+
+    def _on_end_batch(self) -> None:
+        """Roll any extra memory over to the next batch."""
+
+    # -- windows ----------------------------------------------------------------------
+    def _held(self, padded: np.ndarray) -> np.ndarray:
+        sig = padded[self._pad :]
+        return np.concatenate([sig, np.full(self.design.N, sig[-1])])
+
+    def _win(self, sig: np.ndarray, last: int, count: int) -> np.ndarray:
+        """``sig(last-count+1 .. last)``, oldest first."""
+        stop = self._pad + last + 1
+        return sig[stop - count : stop]
+
+    def _dk(self, name: str, last: int, count: int) -> np.ndarray:
+        """Batch increment ``Δk f(last-count+1 .. last)``."""
+        return self._win(self._cur[name], last, count) - self._win(self._prev[name], last, count)
+
+    def _dkdt_u(self, last: int, count: int) -> np.ndarray:
+        """``ΔkΔt u(last-count+1 .. last)``."""
+        return np.diff(self._dk("u", last, count + 1))
+
+    @staticmethod
+    def _past(pred: BandedPredictor, t: int) -> tuple[tuple[int, int], tuple[int, int]]:
+        """(last, count) of the past w and x blocks of a predictor at time ``t``."""
+        return (t + pred.shift - 1, pred.n_w_past), (t - 1, pred.n_x_past)
+
+    def _future(self, sig_ext: np.ndarray, t: int) -> np.ndarray:
+        """``f(t+1 .. t+N)`` of a signal extended by holding beyond ``T``."""
+        return sig_ext[t + 1 : t + 1 + self.design.N]
+
+    # -- the step-by-step interface ---------------------------------------------------
+    @property
+    def t(self) -> int:
+        """Index of the last sample whose ``y0`` was given (``-1`` before the first)."""
+        return self._t
+
+    @property
+    def memory(self) -> BatchRecord:
+        """The previous batch, from which the current batch learns."""
+        p = self._pad
+        return BatchRecord(self._prev["y0"][p:], self._prev["y1"][p:], self._prev["u"][p:])
+
+    def start_batch(self) -> None:
+        """Begin batch ``k``: every signal of the new batch starts from rest."""
+        if self._phase != "idle":
+            raise CallOrderError(f"batch {self.k} is in progress: call end_batch() first")
+        for sig in self._cur.values():
+            sig[:] = 0.0
+        self._t = -1
+        self._phase = "y0"
+
+    def step(self, y0: float) -> float:
+        """Take ``y0(t, k)`` and return the input ``u(t, k)`` to apply.
+
+        Parameters
+        ----------
+        y0 : float
+            Outer output measured at the current sample.
+
+        Returns
+        -------
+        float
+            ``u(t, k)``.
+        """
+        if self._phase == "idle":
+            raise CallOrderError("call start_batch() before step()")
+        if self._phase == "y1" and self.needs_inner:
+            raise CallOrderError(
+                f"observe_inner(y1) for t={self._t} must be called before the next step()"
+            )
+        t = self._t + 1
+        if t > self.T:
+            raise CallOrderError(f"batch {self.k} has T + 1 = {self.T + 1} samples: call end_batch()")
+        value = _scalar("y0", y0, t, self.k)
+        self._t = t
+        self._cur["y0"][self._pad + t] = value
+        u = float(self._law(t))
+        self._cur["u"][self._pad + t] = u
+        self._phase = "y1"
+        return u
+
+    def observe_inner(self, y1: float) -> None:
+        """Take ``y1(t, k)``, measured after ``u(t, k)`` was applied.
+
+        Parameters
+        ----------
+        y1 : float
+            Intermediate variable at the current sample.
+        """
+        if self._phase != "y1":
+            raise CallOrderError("observe_inner() must follow step() within a sample")
+        self._cur["y1"][self._pad + self._t] = _scalar("y1", y1, self._t, self.k)
+        self._phase = "y0"
+
+    def end_batch(self) -> BatchRecord:
+        """Close batch ``k`` and make it the memory of batch ``k + 1``.
+
+        Returns
+        -------
+        BatchRecord
+            The batch just closed.
+        """
+        complete = self._t == self.T and not (self._phase == "y1" and self.needs_inner)
+        if self._phase == "idle" or not complete:
+            raise CallOrderError(
+                f"batch {self.k} is incomplete: {self._t + 1} of {self.T + 1} samples given"
+            )
+        self._prev, self._cur = self._cur, self._prev
+        self._y0p_ext = self._held(self._prev["y0"])
+        self._on_end_batch()
+        self.k += 1
+        self._phase = "idle"
+        return self.memory
+
+
+def _require(design: Any, kind: type, form: str) -> None:
+    if not isinstance(design, kind):
+        raise DesignError(f"{form} needs a {kind.__name__}, got {type(design).__name__}")
+
+
+class IntegratedController(BatchController):
+    """Solution 2 as the integrated law (33), applied through (34).
+
+    ``ΔkΔt u(t,k) = K1 [G0'Q (y_r - F0 - H0) - (G0'QG0 + R) F1]`` and
+    ``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``.
+
+    Parameters
+    ----------
+    design : CascadeDesign
+        From :func:`cascade_ilc.design.design_cascade`.
+    reference : array_like
+        ``y_r(0..T)``.
+    initial_batch : BatchRecord, optional
+        Recorded batch 0; zeros when omitted.
+    """
+
+    def __init__(self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None):
+        _require(design, CascadeDesign, "the integrated law (33)")
+        super().__init__(design, reference, initial_batch)
+
+    def _max_lag(self) -> int:
+        d = self.design
+        return max(d.outer.n_w_past, d.outer.n_x_past, d.inner.n_w_past, d.inner.n_x_past) + 1
+
+    def _law(self, t: int) -> float:
+        d = self.design
+        (wl, wc), (xl, xc) = self._past(d.outer, t)
+        # F0 + H0, (21)-(22): y0(t+1..t+N, k-1) + K01 Δk y1 + K02 Δk y0
+        f0h0 = self._future(self._y0p_ext, t) + d.K01 @ self._dk("y1", xl, xc) + d.K02 @ self._dk(
+            "y0", wl, wc
+        )
+        (wl, wc), (xl, xc) = self._past(d.inner, t)
+        f1 = d.K11 @ self._dkdt_u(xl, xc) + d.K12 @ self._dk("y1", wl, wc)  # (24)
+        v = d.Gamma @ (self._future(self._yr_ext, t) - f0h0) - d.K10 @ f1  # (33)
+        p = self._pad + t
+        cur, prev = self._cur["u"], self._prev["u"]
+        return cur[p - 1] + prev[p] - prev[p - 1] + v  # (34)
+
+
+class ThreeLoopController(BatchController):
+    """Solution 2 as three cascaded loops: outer ILC (41), outer feedback (40), inner (38).
+
+    - (41) ``y_r0(t,k) = y_r0(t,k-1) + e(t+1..t+N, k-1)``
+    - (40) ``y_r1(t,k) = L [y_r0(t,k) - K01 y1(t-m0+1..t-1,k) - K02 y0(t-n0+1..t,k)]``
+    - (38) ``Δt u(t,k) = K10 [y_r1(t,k) - K11 Δt u(t-m1..t-1,k) - K12 y1(t-n1-1..t-1,k)]``
+
+    With batch 0 zero and ``y_r0(., 0) = 0`` this gives the same ``u`` as the
+    integrated law (method.md). When a recorded batch 0 is handed in, a fixed
+    feed-forward ``c(t)`` (what (38) cannot explain of batch 0's ``Δt u``) is added to
+    (38), which keeps the equality exact: it is batch-invariant, so ``Δk`` removes it.
+
+    Parameters
+    ----------
+    design : CascadeDesign
+        From :func:`cascade_ilc.design.design_cascade`; ``G0'QG0 + R`` must be
+        non-singular.
+    reference : array_like
+        ``y_r(0..T)``.
+    initial_batch : BatchRecord, optional
+        Recorded batch 0; zeros when omitted.
+    """
+
+    def __init__(self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None):
+        _require(design, CascadeDesign, "the three-loop form (35)-(41)")
+        if design.L is None:
+            raise DesignError(
+                "the three-loop form (35)-(41) needs G0'QG0 + R to be non-singular; it is "
+                "singular for these weights (use beta > 0, or the integrated law)"
+            )
+        super().__init__(design, reference, initial_batch)
+        N = design.N
+        self._yr0_prev = np.zeros((self.T + 1, N))
+        self._yr0_cur = np.zeros((self.T + 1, N))
+        self._c = np.zeros(self.T + 1)
+        if initial_batch is not None:
+            # Evaluate (38) on batch 0 with y_r0(., 0) = 0 over the batch-0 signals.
+            self._prev, self._cur = self._cur, self._prev
+            self._c = np.array(
+                [
+                    self._dt("u", t, 1)[0] - self._inner_fb(t, self._outer_fb(t, np.zeros(N)))
+                    for t in range(self.T + 1)
+                ]
+            )
+            self._prev, self._cur = self._cur, self._prev
+
+    def _max_lag(self) -> int:
+        d = self.design
+        return max(d.outer.n_w_past, d.outer.n_x_past, d.inner.n_w_past, d.inner.n_x_past) + 1
+
+    def _dt(self, name: str, last: int, count: int) -> np.ndarray:
+        """``Δt f(last-count+1 .. last)`` in the current batch."""
+        return np.diff(self._win(self._cur[name], last, count + 1))
+
+    def _outer_fb(self, t: int, yr0: np.ndarray) -> np.ndarray:
+        d = self.design
+        (wl, wc), (xl, xc) = self._past(d.outer, t)
+        y1 = self._win(self._cur["y1"], xl, xc)
+        y0 = self._win(self._cur["y0"], wl, wc)
+        return d.L @ (yr0 - d.K01 @ y1 - d.K02 @ y0)  # (40)
+
+    def _inner_fb(self, t: int, yr1: np.ndarray) -> float:
+        d = self.design
+        (wl, wc), (xl, xc) = self._past(d.inner, t)
+        return float(d.K10 @ (yr1 - d.K11 @ self._dt("u", xl, xc) - d.K12 @ self._win(self._cur["y1"], wl, wc)))  # (38)
+
+    def _law(self, t: int) -> float:
+        e_prev = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
+        yr0 = self._yr0_prev[t] + e_prev  # (41)
+        self._yr0_cur[t] = yr0
+        dtu = self._inner_fb(t, self._outer_fb(t, yr0)) + self._c[t]
+        return self._cur["u"][self._pad + t - 1] + dtu
+
+    def _on_end_batch(self) -> None:
+        self._yr0_prev, self._yr0_cur = self._yr0_cur, self._yr0_prev
+
+    @property
+    def outer_ilc_reference(self) -> np.ndarray:
+        """``y_r0(t, k-1)`` for every ``t``, shape ``(T + 1, N)`` (a read-only copy)."""
+        return _frozen(self._yr0_prev.copy())
+
+
+class BaselineController(BatchController):
+    """Solution 1: the non-cascade 2D-GPILC of ref. [11] (method.md).
+
+    ``Δk ŷ0(t+1..t+N) = G ΔkΔt u + F`` from ``Δt A Δk y0 = B ΔkΔt u``, the first move
+    of the minimizer of (49), and ``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u``.
+    It measures only ``y0``; :meth:`observe_inner` is optional.
+
+    Parameters
+    ----------
+    design : BaselineDesign
+        From :func:`cascade_ilc.design.design_baseline`.
+    reference : array_like
+        ``y_r(0..T)``.
+    initial_batch : BatchRecord, optional
+        Recorded batch 0; zeros when omitted.
+    """
+
+    needs_inner: ClassVar[bool] = False
+
+    def __init__(self, design: BaselineDesign, reference: Any, initial_batch: BatchRecord | None = None):
+        _require(design, BaselineDesign, "Solution 1")
+        super().__init__(design, reference, initial_batch)
+
+    def _max_lag(self) -> int:
+        pred = self.design.predictor
+        return max(pred.n_w_past, pred.n_x_past) + 1
+
+    def _law(self, t: int) -> float:
+        d = self.design
+        pred = d.predictor
+        (wl, wc), (xl, xc) = self._past(pred, t)
+        free = pred.free_response(self._dk("y0", wl, wc), self._dkdt_u(xl, xc))
+        v = d.K1 @ (self._future(self._yr_ext, t) - self._future(self._y0p_ext, t) - free)
+        p = self._pad + t
+        cur, prev = self._cur["u"], self._prev["u"]
+        return cur[p - 1] + prev[p] - prev[p - 1] + v

@@ -1,0 +1,367 @@
+"""Designs: the cascade law (Solution 2, sections 3-4) and the non-cascade baseline (Solution 1).
+
+A design is computed once from a model, horizons and weights, and holds every matrix
+the control law needs; running batches never recomputes any of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from .exceptions import DesignError
+from .models import Cascade, SubProcess
+from .prediction import BandedPredictor, _frozen, banded_predictor, delta_t
+
+__all__ = [
+    "BaselineDesign",
+    "CascadeDesign",
+    "Weights",
+    "design_baseline",
+    "design_cascade",
+]
+
+
+def _horizons(N: Any, M: Any) -> tuple[int, int]:
+    for name, value in (("N", N), ("M", M)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise DesignError(f"{name} must be an integer horizon, got {value!r}")
+    if N < 1:
+        raise DesignError(f"N must be at least 1 (prediction horizon), got {N}")
+    if not 1 <= M <= N:
+        raise DesignError(f"M must satisfy 1 <= M <= N = {N} (control horizon, (27)), got {M}")
+    return int(N), int(M)
+
+
+def _weight(name: str, value: Any, length: int, *, positive: bool) -> np.ndarray:
+    arr = np.array(value, dtype=float) if not isinstance(value, str) else None
+    if arr is None or arr.ndim > 1:
+        raise DesignError(f"{name} must be a number or a sequence of {length} numbers, got {value!r}")
+    if arr.ndim == 0:
+        arr = np.full(length, float(arr))
+    if arr.size != length:
+        raise DesignError(f"{name} must have {length} entries, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise DesignError(f"{name} must be finite, got {arr.tolist()}")
+    if positive and not np.all(arr > 0):
+        raise DesignError(f"{name} must be > 0 (the paper requires γ_i > 0, (7)), got {arr.tolist()}")
+    if not np.all(arr >= 0):
+        raise DesignError(f"{name} must be >= 0 ((7)), got {arr.tolist()}")
+    return _frozen(arr)
+
+
+@dataclass(frozen=True, eq=False)
+class Weights:
+    """Weights of the 2D cost (7): ``α_1..α_N``, ``β_0..β_{N-1}``, ``γ_0..γ_{M-1}``.
+
+    Parameters
+    ----------
+    N, M : int
+        Prediction and control horizons, ``1 <= M <= N``.
+    alpha : float or array_like
+        Tracking-error weights (29), ``>= 0``, not all zero.
+    beta : float or array_like
+        Weights on the batch increment of the intermediate variable (30), ``>= 0``.
+        Ignored by the baseline.
+    gamma : float or array_like
+        Weights on the 2D input increment (31), ``> 0``.
+    """
+
+    N: int
+    M: int
+    alpha: np.ndarray
+    beta: np.ndarray
+    gamma: np.ndarray
+
+    def __post_init__(self) -> None:
+        N, M = _horizons(self.N, self.M)
+        alpha = _weight("alpha", self.alpha, N, positive=False)
+        if not np.any(alpha > 0):
+            raise DesignError("alpha must have a positive entry: the cost (7) would not track y_r")
+        object.__setattr__(self, "N", N)
+        object.__setattr__(self, "M", M)
+        object.__setattr__(self, "alpha", alpha)
+        object.__setattr__(self, "beta", _weight("beta", self.beta, N, positive=False))
+        object.__setattr__(self, "gamma", _weight("gamma", self.gamma, M, positive=True))
+
+    @property
+    def Q(self) -> np.ndarray:
+        """``diag(α)``, (29)."""
+        return np.diag(self.alpha)
+
+    @property
+    def R(self) -> np.ndarray:
+        """``diag(β)``, (30)."""
+        return np.diag(self.beta)
+
+    @property
+    def S(self) -> np.ndarray:
+        """``diag(γ)``, (31)."""
+        return np.diag(self.gamma)
+
+
+def _solve_spd(H: np.ndarray, rhs: np.ndarray, what: str) -> np.ndarray:
+    try:
+        factor = scipy.linalg.cho_factor(H)
+    except np.linalg.LinAlgError:
+        raise DesignError(f"{what} is not positive definite; check the weights") from None
+    return scipy.linalg.cho_solve(factor, rhs)
+
+
+def _check_reaches(GM: np.ndarray, N: int) -> None:
+    if not np.any(GM != 0.0):
+        raise DesignError(
+            f"the input has no effect on the predicted outputs within N = {N} samples "
+            "(the model's delay is at least the horizon): increase N"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class CascadeDesign:
+    """The integrated cascade 2D predictive ILC (Solution 2), sections 3.1-4.
+
+    Build it with :func:`design_cascade`. All arrays are read-only.
+
+    Attributes
+    ----------
+    model : Cascade
+        The design model (two stages).
+    weights : Weights
+        Horizons and weights.
+    outer, inner : BandedPredictor
+        Stacked equations (12) with (14)-(15), and (13) with (16)-(17).
+    G0, G1 : numpy.ndarray
+        ``A01^-1 B01`` (20) and ``A11^-1 B11`` (23), both ``N x N``.
+    G1M : numpy.ndarray
+        First ``M`` columns of ``G1``, (27).
+    K : numpy.ndarray
+        ``(G1M' G0' Q G0 G1M + G1M' R G1M + S)^-1 G1M'``, ``M x N``, (32).
+    K1 : numpy.ndarray
+        First row of ``K``, (33).
+    P : numpy.ndarray
+        ``G0' Q G0 + R``, ``N x N``.
+    Gamma : numpy.ndarray
+        ``K1 G0' Q``: the row that multiplies ``y_r - F0 - H0`` in (33).
+    K10 : numpy.ndarray
+        ``K1 P``, the inner feedback gain of (38).
+    L : numpy.ndarray or None
+        ``P^-1 G0' Q`` (39)-(40); ``None`` when ``P`` is singular, in which case the
+        three-loop form does not exist (the integrated law still does).
+    K01, K02, K11, K12 : numpy.ndarray
+        ``A01^-1 B00``, ``-A01^-1 A00``, ``A11^-1 B10``, ``-A11^-1 A10``, section 4.
+    """
+
+    model: Cascade
+    weights: Weights
+    outer: BandedPredictor
+    inner: BandedPredictor
+    G0: np.ndarray
+    G1: np.ndarray
+    G1M: np.ndarray
+    K: np.ndarray
+    K1: np.ndarray
+    P: np.ndarray
+    Gamma: np.ndarray
+    K10: np.ndarray
+    L: np.ndarray | None
+
+    @property
+    def N(self) -> int:
+        """Prediction horizon."""
+        return self.weights.N
+
+    @property
+    def M(self) -> int:
+        """Control horizon."""
+        return self.weights.M
+
+    @property
+    def K01(self) -> np.ndarray:
+        """``A01^-1 B00``, multiplies ``Δk y1(t-m0+1..t-1)`` in (21) and (39)-(40)."""
+        return self.outer.Fx
+
+    @property
+    def K02(self) -> np.ndarray:
+        """``-A01^-1 A00``, multiplies ``y0(t-n0+1..t)`` in (21) and (39)-(40)."""
+        return self.outer.Fw
+
+    @property
+    def K11(self) -> np.ndarray:
+        """``A11^-1 B10``, multiplies ``Δt u(t-m1..t-1)`` in (37)-(38)."""
+        return self.inner.Fx
+
+    @property
+    def K12(self) -> np.ndarray:
+        """``-A11^-1 A10``, multiplies ``y1(t-n1-1..t-1)`` in (37)-(38)."""
+        return self.inner.Fw
+
+
+def design_cascade(
+    model: Cascade,
+    N: int,
+    M: int,
+    alpha: Any = 1.0,
+    beta: Any = 1.0,
+    gamma: Any = 1.0,
+) -> CascadeDesign:
+    """Design Solution 2, the cascade 2D model predictive ILC, (12)-(41).
+
+    Minimizes, at every ``t`` of every batch ``k``, the 2D cost (7)/(28)
+
+    .. math::
+
+        J = \\tfrac12 \\hat e^T Q \\hat e + \\tfrac12 Δ_k \\hat y_1^T R Δ_k \\hat y_1
+            + \\tfrac12 Δ_kΔ_t u^T S Δ_kΔ_t u
+
+    with the predictors (25) and (27).
+
+    Parameters
+    ----------
+    model : Cascade
+        Two-stage design model, outer (1) then inner (2).
+    N, M : int
+        Prediction horizon and control horizon, ``1 <= M <= N``.
+    alpha, beta, gamma : float or array_like
+        Weights of (29)-(31); scalars are repeated.
+
+    Returns
+    -------
+    CascadeDesign
+        Every matrix of the law, computed once.
+
+    Raises
+    ------
+    DesignError
+        On bad horizons or weights, a model with other than two stages, or a horizon
+        too short for the input to act within it.
+    """
+    if not isinstance(model, Cascade):
+        raise DesignError(f"model must be a Cascade, got {type(model).__name__}")
+    if len(model.stages) != 2:
+        raise DesignError(f"design_cascade handles 2 stages, got {len(model.stages)}")
+    w = Weights(N, M, alpha, beta, gamma)
+    outer = banded_predictor(model.outer.A, model.outer.B, w.N, shift=1)  # (12), (14)-(15)
+    inner = banded_predictor(delta_t(model.inner.A), model.inner.B, w.N, shift=0)  # (13), (16)-(17)
+    G0, G1 = outer.G, inner.G  # (20), (23)
+    G1M = G1[:, : w.M]  # (27)
+    _check_reaches(G0 @ G1M, w.N)
+    Q, R, S = w.Q, w.R, w.S
+    P = G0.T @ Q @ G0 + R
+    H = G1M.T @ P @ G1M + S  # G1'G0'QG0G1 + G1'RG1 + S, (32)
+    K = _solve_spd(H, G1M.T, "G1'G0'QG0G1 + G1'RG1 + S")  # (32)
+    K1 = K[0]  # (33)
+    try:
+        L = scipy.linalg.solve(P, G0.T @ Q, assume_a="sym")  # (39)
+        L = _frozen(L) if np.all(np.isfinite(L)) and np.linalg.cond(P) < 1e12 else None
+    except (np.linalg.LinAlgError, scipy.linalg.LinAlgWarning):
+        L = None
+    return CascadeDesign(
+        model=model,
+        weights=w,
+        outer=outer,
+        inner=inner,
+        G0=G0,
+        G1=G1,
+        G1M=_frozen(G1M),
+        K=_frozen(K),
+        K1=_frozen(K1),
+        P=_frozen(P),
+        Gamma=_frozen(K1 @ G0.T @ Q),
+        K10=_frozen(K1 @ P),  # (38)
+        L=L,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class BaselineDesign:
+    """The non-cascade 2D generalized predictive ILC (Solution 1, ref. [11]).
+
+    Designed from the series model (48) in 2D CARIMA form
+    ``Δt A Δk y0 = B ΔkΔt u`` with the cost (49). Build it with
+    :func:`design_baseline`.
+
+    Attributes
+    ----------
+    model : SubProcess
+        The series input-output model.
+    weights : Weights
+        Horizons and weights (``beta`` unused).
+    predictor : BandedPredictor
+        Stacked equations of ``Δt A`` and ``B``; ``G`` is its dynamic matrix.
+    GM : numpy.ndarray
+        First ``M`` columns of ``G``.
+    K : numpy.ndarray
+        ``(GM' Q GM + S)^-1 GM' Q``, ``M x N``.
+    K1 : numpy.ndarray
+        First row of ``K``.
+    """
+
+    model: SubProcess
+    weights: Weights
+    predictor: BandedPredictor
+    GM: np.ndarray
+    K: np.ndarray
+    K1: np.ndarray
+
+    @property
+    def N(self) -> int:
+        """Prediction horizon."""
+        return self.weights.N
+
+    @property
+    def M(self) -> int:
+        """Control horizon."""
+        return self.weights.M
+
+
+def design_baseline(
+    model: Cascade | SubProcess,
+    N: int,
+    M: int,
+    alpha: Any = 1.0,
+    gamma: Any = 1.0,
+) -> BaselineDesign:
+    """Design Solution 1, the non-cascade 2D-GPILC, with cost (49).
+
+    Parameters
+    ----------
+    model : Cascade or SubProcess
+        A cascade, whose series product (48) is used, or a strictly proper
+        input-output model from ``u`` to ``y0``.
+    N, M : int
+        Prediction and control horizons, ``1 <= M <= N``.
+    alpha, gamma : float or array_like
+        Weights of (49).
+
+    Returns
+    -------
+    BaselineDesign
+        The baseline's matrices, computed once.
+
+    Raises
+    ------
+    DesignError
+        On bad horizons or weights, a model that is not strictly proper, or a horizon
+        too short for the input to act within it.
+    """
+    if isinstance(model, Cascade):
+        model = model.series()  # (48)
+    if not isinstance(model, SubProcess):
+        raise DesignError(f"model must be a Cascade or SubProcess, got {type(model).__name__}")
+    if not model.strictly_proper:
+        raise DesignError(
+            f"the baseline's model must be strictly proper (y0 is measured before u is "
+            f"applied): its lag-0 coefficient is {model.B[0]:g}, expected 0"
+        )
+    w = Weights(N, M, alpha, 0.0, gamma)
+    pred = banded_predictor(delta_t(model.A), model.B, w.N, shift=1)
+    GM = pred.G[:, : w.M]
+    _check_reaches(GM, w.N)
+    Q = w.Q
+    K = _solve_spd(GM.T @ Q @ GM + w.S, GM.T @ Q, "G'QG + S")
+    return BaselineDesign(
+        model=model, weights=w, predictor=pred, GM=_frozen(GM), K=_frozen(K), K1=_frozen(K[0])
+    )

@@ -1,0 +1,41 @@
+"""The library's own exceptions.
+
+Every error the library raises on bad input is one of these. They subclass the
+built-in exceptions, so ``except ValueError`` keeps working, and their messages name
+the argument, the value, and what was expected.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "CallOrderError",
+    "CascadeILCError",
+    "DesignError",
+    "ModelError",
+    "ScenarioError",
+    "SimulationError",
+]
+
+
+class CascadeILCError(Exception):
+    """Base class of every exception raised by :mod:`cascade_ilc`."""
+
+
+class ModelError(CascadeILCError, ValueError):
+    """A polynomial model breaks an assumption of the paper (section 2.1)."""
+
+
+class DesignError(CascadeILCError, ValueError):
+    """Design parameters (horizons, weights) break an assumption of section 3."""
+
+
+class CallOrderError(CascadeILCError, RuntimeError):
+    """A step-by-step controller was called out of the causal order of a sample."""
+
+
+class SimulationError(CascadeILCError, ValueError):
+    """Simulation inputs (reference, disturbances, plant) are inconsistent."""
+
+
+class ScenarioError(CascadeILCError, ValueError):
+    """A scenario file or dictionary is malformed; the message names the key."""

@@ -1,0 +1,263 @@
+"""CARMA sub-processes and their cascade, section 2.1 of the paper.
+
+A sub-process is ``A(q^-1) y(t) = B(q^-1) x(t) + d(t)`` with coefficients indexed by
+lag: ``A = [1, a_1, ..., a_n]`` (monic, (3), (5)) and ``B = [b_0, b_1, ..., b_m]``
+((4), (6)). A cascade chains sub-processes in series, outermost first: the input of
+stage ``i`` is the output of stage ``i + 1`` and the innermost stage is driven by the
+manipulated input ``u``. Every stage but the innermost is strictly proper
+(``b_0 = 0``, (4)), so its output at ``t`` depends on its input up to ``t - 1`` only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .exceptions import ModelError
+
+__all__ = ["Cascade", "SubProcess", "as_coefficients"]
+
+
+def as_coefficients(name: str, value: Any, *, error: type[Exception] = ModelError) -> np.ndarray:
+    """Return ``value`` as a read-only, finite, non-empty 1-D float array.
+
+    Parameters
+    ----------
+    name : str
+        Name of the argument, used in error messages.
+    value : array_like
+        Coefficients indexed by lag.
+    error : type of Exception, optional
+        Exception class raised on bad input.
+
+    Returns
+    -------
+    numpy.ndarray
+        A copy of ``value`` that cannot be written.
+    """
+    if isinstance(value, str | bytes) or value is None:
+        raise error(f"{name} must be a sequence of numbers, got {value!r}")
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise error(f"{name} must be a sequence of numbers, got {value!r}") from None
+    if arr.ndim != 1:
+        raise error(f"{name} must be one-dimensional (coefficients by lag), got shape {arr.shape}")
+    if arr.size == 0:
+        raise error(f"{name} must have at least one coefficient, got none")
+    if not np.all(np.isfinite(arr)):
+        raise error(f"{name} must have finite coefficients, got {arr.tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class SubProcess:
+    """One CARMA sub-process ``A(q^-1) y(t) = B(q^-1) x(t) + d(t)``, (1)-(6).
+
+    Parameters
+    ----------
+    A : array_like
+        Output polynomial by lag, ``[1, a_1, ..., a_n]``; must be monic.
+    B : array_like
+        Input polynomial by lag, ``[b_0, b_1, ..., b_m]``; not all zero.
+    name : str, optional
+        Label used in messages and figures.
+
+    Raises
+    ------
+    ModelError
+        If ``A`` is not monic, a coefficient is not finite, or ``B`` is all zero.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    name: str = "sub-process"
+
+    def __post_init__(self) -> None:
+        a = as_coefficients(f"{self.name}: A", self.A)
+        b = as_coefficients(f"{self.name}: B", self.B)
+        if a[0] != 1.0:
+            raise ModelError(
+                f"{self.name}: A must be monic: its lag-0 coefficient is {a[0]:g}, expected 1"
+            )
+        if not np.any(b != 0.0):
+            raise ModelError(
+                f"{self.name}: B must have a non-zero coefficient, got {b.tolist()}: "
+                "the output would not depend on the input"
+            )
+        object.__setattr__(self, "A", a)
+        object.__setattr__(self, "B", b)
+
+    @property
+    def n(self) -> int:
+        """Order of ``A`` (number of lags)."""
+        return self.A.size - 1
+
+    @property
+    def m(self) -> int:
+        """Order of ``B`` (largest lag)."""
+        return self.B.size - 1
+
+    @property
+    def strictly_proper(self) -> bool:
+        """Whether ``b_0 = 0``, so that ``y(t)`` depends on ``x`` up to ``t - 1`` only."""
+        return self.B[0] == 0.0
+
+    def output(self, y_past: np.ndarray, x_recent: np.ndarray, d: float = 0.0) -> float:
+        """One sample of the difference equation, solved for ``y(t)``.
+
+        Parameters
+        ----------
+        y_past : numpy.ndarray
+            ``[y(t-1), y(t-2), ..., y(t-n)]``, newest first (length ``n``).
+        x_recent : numpy.ndarray
+            ``[x(t), x(t-1), ..., x(t-m)]``, newest first (length ``m + 1``). For a
+            strictly proper sub-process ``x(t)`` is multiplied by 0 and may be anything
+            finite.
+        d : float, optional
+            Equation error ``d(t)``.
+
+        Returns
+        -------
+        float
+            ``y(t) = -sum_j a_j y(t-j) + sum_j b_j x(t-j) + d(t)``.
+        """
+        return float(-self.A[1:] @ y_past + self.B @ x_recent + d)
+
+    def steady_state_gain(self) -> float:
+        """Return ``B(1) / A(1)``, or ``inf`` when ``A`` has a root at 1."""
+        a1 = float(self.A.sum())
+        return float(self.B.sum()) / a1 if a1 != 0.0 else float("inf")
+
+    def to_transfer_function(self, dt: float | bool = True) -> Any:
+        """Convert to a discrete ``control.TransferFunction`` (needs python-control).
+
+        Parameters
+        ----------
+        dt : float or True, optional
+            Sampling time handed to python-control (``True``: unspecified).
+
+        Returns
+        -------
+        control.TransferFunction
+            ``B(z^-1) / A(z^-1)`` written in positive powers of ``z``.
+        """
+        control = _import_control()
+        length = max(self.A.size, self.B.size)
+        num = np.zeros(length)
+        den = np.zeros(length)
+        num[: self.B.size] = self.B
+        den[: self.A.size] = self.A
+        return control.tf(num, den, dt)
+
+    @classmethod
+    def from_transfer_function(cls, tf: Any, name: str = "sub-process") -> SubProcess:
+        """Build a sub-process from a discrete SISO ``control.TransferFunction``.
+
+        Parameters
+        ----------
+        tf : control.TransferFunction
+            Discrete, single-input single-output, proper.
+        name : str, optional
+            Label of the new sub-process.
+
+        Returns
+        -------
+        SubProcess
+            The same model with coefficients by lag, ``A`` normalized to be monic.
+
+        Raises
+        ------
+        ModelError
+            If ``tf`` is continuous, not SISO, or improper.
+        """
+        _import_control()
+        if getattr(tf, "ninputs", 1) != 1 or getattr(tf, "noutputs", 1) != 1:
+            raise ModelError(f"{name}: transfer function must be SISO, got {tf.noutputs}x{tf.ninputs}")
+        if not tf.isdtime(strict=True):
+            raise ModelError(f"{name}: transfer function must be discrete-time, got dt={tf.dt!r}")
+        num = np.trim_zeros(np.atleast_1d(np.asarray(tf.num[0][0], dtype=float)), "f")
+        den = np.trim_zeros(np.atleast_1d(np.asarray(tf.den[0][0], dtype=float)), "f")
+        if num.size > den.size:
+            raise ModelError(
+                f"{name}: transfer function must be proper: numerator degree {num.size - 1} "
+                f"exceeds denominator degree {den.size - 1}"
+            )
+        # Dividing by z^deg(den) turns descending powers of z into ascending lags.
+        b = np.concatenate([np.zeros(den.size - num.size), num]) / den[0]
+        return cls(A=den / den[0], B=b if b.size else np.zeros(1), name=name)
+
+
+def _import_control() -> Any:
+    try:
+        import control
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "python-control is needed for transfer-function conversion: "
+            "pip install 'cascade-ilc[control]'"
+        ) from exc
+    return control
+
+
+@dataclass(frozen=True)
+class Cascade:
+    """Sub-processes in series, outermost first, (1)-(2).
+
+    ``stages[0]`` is the outer sub-process (output ``y0``, e.g. cavity pressure),
+    ``stages[-1]`` the inner one, driven by the input ``u`` (e.g. valve opening).
+
+    Parameters
+    ----------
+    stages : sequence of SubProcess
+        At least two; every stage but the innermost must be strictly proper (4).
+
+    Raises
+    ------
+    ModelError
+        If there are fewer than two stages or an outer stage is not strictly proper.
+    """
+
+    stages: tuple[SubProcess, ...]
+
+    def __post_init__(self) -> None:
+        stages = tuple(self.stages) if isinstance(self.stages, Sequence) else self.stages
+        if not isinstance(stages, tuple) or not all(isinstance(s, SubProcess) for s in stages):
+            raise ModelError(f"stages must be a sequence of SubProcess, got {self.stages!r}")
+        if len(stages) < 2:
+            raise ModelError(f"a cascade needs at least 2 stages, got {len(stages)}")
+        for i, stage in enumerate(stages[:-1]):
+            if not stage.strictly_proper:
+                raise ModelError(
+                    f"B{i} ({stage.name}) must be strictly proper: its lag-0 coefficient is "
+                    f"{stage.B[0]:g}, expected 0 (an outer sub-process responds to its input "
+                    "one sample late, (4))"
+                )
+        object.__setattr__(self, "stages", stages)
+
+    @classmethod
+    def of(cls, outer: SubProcess, inner: SubProcess) -> Cascade:
+        """Two-stage cascade, the paper's case: outer (1) driven by inner (2)."""
+        return cls((outer, inner))
+
+    @property
+    def outer(self) -> SubProcess:
+        """The outermost sub-process (output ``y0``)."""
+        return self.stages[0]
+
+    @property
+    def inner(self) -> SubProcess:
+        """The innermost sub-process (input ``u``)."""
+        return self.stages[-1]
+
+    def series(self) -> SubProcess:
+        """The input-output model of the whole chain, (48): ``A = prod A_i``, ``B = prod B_i``."""
+        a = np.ones(1)
+        b = np.ones(1)
+        for stage in self.stages:
+            a = np.convolve(a, stage.A)
+            b = np.convolve(b, stage.B)
+        return SubProcess(A=a, B=b, name="series model")

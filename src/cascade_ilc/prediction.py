@@ -1,0 +1,147 @@
+"""Banded prediction matrices, (12)-(27) of the paper.
+
+Every predictor of the paper is the same construction applied to one difference
+equation ``A(q^-1) w(t) = B(q^-1) x(t)`` stacked over ``N`` rows:
+
+``(A_past | A_fut) [w_past; w_fut] = (B_past | B_fut) [x_past; x_fut]``
+
+- outer stage, (8) and (12): ``w = Δk y0``, ``x = Δk y1``, ``A = A0``, ``B = B0``
+  strictly proper; row ``i`` is the equation at ``t + i``;
+- inner stage, (9) and (13): ``w = Δk y1``, ``x = ΔkΔt u``, ``A = A'1 = Δt A1`` (10),
+  ``B = B1``; row ``i`` is the equation at ``t + i - 1``;
+- non-cascade baseline: ``w = Δk y0``, ``x = ΔkΔt u``, ``A = Δt A0 A1``, ``B = B0 B1``.
+
+With ``s = 1`` for a strictly proper ``B`` and ``s = 0`` otherwise, the blocks are
+(method.md, "Where the paper's printed sizes slip"):
+
+- ``w_fut = w(t+s .. t+s+N-1)``, ``x_fut = x(t .. t+N-1)``;
+- ``w_past = w(t+s-n .. t+s-1)`` (``n`` values);
+- ``x_past = x(t+s-m .. t-1)`` (``m - s`` values).
+
+Solving for the future gives ``w_fut = G x_fut + Fw w_past + Fx x_past`` with
+``G = A_fut^-1 B_fut`` ((20), (23)), ``Fx = A_fut^-1 B_past`` and
+``Fw = -A_fut^-1 A_past`` ((21), (24); these are K01, K02, K11, K12 of section 4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import solve_triangular
+
+__all__ = ["BandedPredictor", "banded_predictor", "delta_t"]
+
+
+def delta_t(a: np.ndarray) -> np.ndarray:
+    """Multiply a polynomial by ``Δt = 1 - q^-1``: ``A' = Δt A``, (10)."""
+    return np.convolve(a, [1.0, -1.0])
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr = np.ascontiguousarray(arr, dtype=float)
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class BandedPredictor:
+    """The stacked difference equation of one stage over a horizon, and its solution.
+
+    Attributes
+    ----------
+    N : int
+        Number of rows (prediction horizon).
+    shift : int
+        ``s``: 1 when ``B`` is strictly proper (rows at ``t + i``), 0 otherwise
+        (rows at ``t + i - 1``).
+    A_past, A_fut : numpy.ndarray
+        ``(A_00 | A_01)`` of (14) or ``(A_10 | A_11)`` of (16); shapes ``N x n`` and
+        ``N x N``.
+    B_past, B_fut : numpy.ndarray
+        ``(B_00 | B_01)`` of (15) or ``(B_10 | B_11)`` of (17); shapes ``N x (m - s)``
+        and ``N x N``.
+    G : numpy.ndarray
+        ``A_fut^-1 B_fut``, (20) or (23).
+    Fx : numpy.ndarray
+        ``A_fut^-1 B_past`` (K01 or K11 of section 4).
+    Fw : numpy.ndarray
+        ``-A_fut^-1 A_past`` (K02 or K12 of section 4).
+    """
+
+    N: int
+    shift: int
+    A_past: np.ndarray
+    A_fut: np.ndarray
+    B_past: np.ndarray
+    B_fut: np.ndarray
+    G: np.ndarray
+    Fx: np.ndarray
+    Fw: np.ndarray
+
+    @property
+    def n_w_past(self) -> int:
+        """Number of past ``w`` values the predictor reads."""
+        return self.A_past.shape[1]
+
+    @property
+    def n_x_past(self) -> int:
+        """Number of past ``x`` values the predictor reads."""
+        return self.B_past.shape[1]
+
+    def free_response(self, w_past: np.ndarray, x_past: np.ndarray) -> np.ndarray:
+        """``Fx x_past + Fw w_past``: the future ``w`` if every future ``x`` were 0."""
+        return self.Fx @ x_past + self.Fw @ w_past
+
+
+def banded_predictor(a: np.ndarray, b: np.ndarray, N: int, *, shift: int) -> BandedPredictor:
+    """Build the stacked equations of ``A w = B x`` over ``N`` rows, (14)-(17).
+
+    Parameters
+    ----------
+    a : numpy.ndarray
+        Monic polynomial by lag, ``[1, a_1, ..., a_n]``.
+    b : numpy.ndarray
+        Polynomial by lag, ``[b_0, ..., b_m]``.
+    N : int
+        Horizon, at least 1.
+    shift : {0, 1}
+        1 for the row timing of (12), which needs ``b_0 = 0``; 0 for that of (13).
+
+    Returns
+    -------
+    BandedPredictor
+        Matrices and the solved predictor.
+    """
+    n = a.size - 1
+    m = b.size - 1
+    s = shift
+    if s not in (0, 1) or (s == 1 and b[0] != 0.0):
+        raise ValueError(f"shift must be 0, or 1 with b_0 = 0; got shift={shift}, b_0={b[0]}")
+
+    def coef(poly: np.ndarray, lag: np.ndarray) -> np.ndarray:
+        inside = (lag >= 0) & (lag < poly.size)
+        return np.where(inside, poly[np.clip(lag, 0, poly.size - 1)], 0.0)
+
+    rows = np.arange(N)[:, None]  # i - 1
+    fut = np.arange(N)[None, :]  # l - 1
+    # Row i, future column l: A_fut[i, l] = a_{i-l}, B_fut[i, l] = b_{i-l+s}.
+    A_fut = coef(a, rows - fut)
+    B_fut = coef(b, rows - fut + s)
+    # Past column p (1-based) holds w(t+s-n+p-1): lag i + n - p; x(t+s-m+p-1): lag i + m - p.
+    A_past = coef(a, rows + n - np.arange(n)[None, :])
+    B_past = coef(b, rows + m - np.arange(m - s)[None, :])
+    G = solve_triangular(A_fut, B_fut, lower=True, unit_diagonal=True)
+    Fx = solve_triangular(A_fut, B_past, lower=True, unit_diagonal=True)
+    Fw = -solve_triangular(A_fut, A_past, lower=True, unit_diagonal=True)
+    return BandedPredictor(
+        N=N,
+        shift=s,
+        A_past=_frozen(A_past),
+        A_fut=_frozen(A_fut),
+        B_past=_frozen(B_past),
+        B_fut=_frozen(B_fut),
+        G=_frozen(G),
+        Fx=_frozen(Fx.reshape(N, m - s)),
+        Fw=_frozen(Fw.reshape(N, n)),
+    )

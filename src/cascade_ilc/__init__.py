@@ -1,1 +1,78 @@
-"""cascade-ilc: cascade 2D model predictive iterative learning control for batch processes."""
+"""cascade-ilc: cascade 2D model predictive iterative learning control for batch processes.
+
+Implements "A New Design Method of a Cascade Iterative Learning Control (ILC) for the
+Batch/Repetitive Processes": CARMA models (:mod:`~cascade_ilc.models`), the banded
+predictors (:mod:`~cascade_ilc.prediction`), the integrated design and the
+non-cascade baseline (:mod:`~cascade_ilc.design`), step-by-step controllers
+(:mod:`~cascade_ilc.controllers`), batch simulation (:mod:`~cascade_ilc.simulation`),
+performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
+(:mod:`~cascade_ilc.scenarios`).
+"""
+
+from .controllers import (
+    BaselineController,
+    BatchController,
+    BatchRecord,
+    IntegratedController,
+    ThreeLoopController,
+)
+from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
+from .exceptions import (
+    CallOrderError,
+    CascadeILCError,
+    DesignError,
+    ModelError,
+    ScenarioError,
+    SimulationError,
+)
+from .metrics import iae, rmse, sae
+from .models import Cascade, SubProcess
+from .scenarios import Scenario, load_scenario, paper_scenario, run_scenario
+from .simulation import (
+    BatchPlant,
+    CascadePlant,
+    Disturbances,
+    EnsembleResult,
+    SignalSpec,
+    SimulationResult,
+    simulate,
+    simulate_ensemble,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BaselineController",
+    "BaselineDesign",
+    "BatchController",
+    "BatchPlant",
+    "BatchRecord",
+    "CallOrderError",
+    "Cascade",
+    "CascadeDesign",
+    "CascadeILCError",
+    "CascadePlant",
+    "DesignError",
+    "Disturbances",
+    "EnsembleResult",
+    "IntegratedController",
+    "ModelError",
+    "Scenario",
+    "ScenarioError",
+    "SignalSpec",
+    "SimulationError",
+    "SimulationResult",
+    "ThreeLoopController",
+    "Weights",
+    "__version__",
+    "design_baseline",
+    "design_cascade",
+    "iae",
+    "load_scenario",
+    "paper_scenario",
+    "rmse",
+    "run_scenario",
+    "sae",
+    "simulate",
+    "simulate_ensemble",
+]

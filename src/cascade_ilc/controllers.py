@@ -51,7 +51,9 @@ def as_reference(reference: Any) -> np.ndarray:
     try:
         arr = np.array(reference, dtype=float)
     except (TypeError, ValueError):
-        raise SimulationError(f"reference must be a sequence of numbers, got {reference!r}") from None
+        raise SimulationError(
+            f"reference must be a sequence of numbers, got {reference!r}"
+        ) from None
     if arr.ndim != 1 or arr.size < 2:
         raise SimulationError(
             f"reference must hold y_r(0..T) with T >= 1 (at least 2 values), got shape {arr.shape}"
@@ -231,7 +233,9 @@ class BatchController:
             )
         t = self._t + 1
         if t > self.T:
-            raise CallOrderError(f"batch {self.k} has T + 1 = {self.T + 1} samples: call end_batch()")
+            raise CallOrderError(
+                f"batch {self.k} has T + 1 = {self.T + 1} samples: call end_batch()"
+            )
         value = _scalar("y0", y0, t, self.k)
         self._t = t
         self._cur["y0"][self._pad + t] = value
@@ -295,7 +299,9 @@ class IntegratedController(BatchController):
         Recorded batch 0; zeros when omitted.
     """
 
-    def __init__(self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None):
+    def __init__(
+        self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None
+    ):
         _require(design, CascadeDesign, "the integrated law (33)")
         super().__init__(design, reference, initial_batch)
 
@@ -307,8 +313,10 @@ class IntegratedController(BatchController):
         d = self.design
         (wl, wc), (xl, xc) = self._past(d.outer, t)
         # F0 + H0, (21)-(22): y0(t+1..t+N, k-1) + K01 Δk y1 + K02 Δk y0
-        f0h0 = self._future(self._y0p_ext, t) + d.K01 @ self._dk("y1", xl, xc) + d.K02 @ self._dk(
-            "y0", wl, wc
+        f0h0 = (
+            self._future(self._y0p_ext, t)
+            + d.K01 @ self._dk("y1", xl, xc)
+            + d.K02 @ self._dk("y0", wl, wc)
         )
         (wl, wc), (xl, xc) = self._past(d.inner, t)
         f1 = d.K11 @ self._dkdt_u(xl, xc) + d.K12 @ self._dk("y1", wl, wc)  # (24)
@@ -341,7 +349,9 @@ class ThreeLoopController(BatchController):
         Recorded batch 0; zeros when omitted.
     """
 
-    def __init__(self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None):
+    def __init__(
+        self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None
+    ):
         _require(design, CascadeDesign, "the three-loop form (35)-(41)")
         if design.L is None:
             raise DesignError(
@@ -382,7 +392,10 @@ class ThreeLoopController(BatchController):
     def _inner_fb(self, t: int, yr1: np.ndarray) -> float:
         d = self.design
         (wl, wc), (xl, xc) = self._past(d.inner, t)
-        return float(d.K10 @ (yr1 - d.K11 @ self._dt("u", xl, xc) - d.K12 @ self._win(self._cur["y1"], wl, wc)))  # (38)
+        return float(
+            d.K10
+            @ (yr1 - d.K11 @ self._dt("u", xl, xc) - d.K12 @ self._win(self._cur["y1"], wl, wc))
+        )  # (38)
 
     def _law(self, t: int) -> float:
         e_prev = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
@@ -419,7 +432,9 @@ class BaselineController(BatchController):
 
     needs_inner: ClassVar[bool] = False
 
-    def __init__(self, design: BaselineDesign, reference: Any, initial_batch: BatchRecord | None = None):
+    def __init__(
+        self, design: BaselineDesign, reference: Any, initial_batch: BatchRecord | None = None
+    ):
         _require(design, BaselineDesign, "Solution 1")
         super().__init__(design, reference, initial_batch)
 

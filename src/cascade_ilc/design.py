@@ -39,7 +39,9 @@ def _horizons(N: Any, M: Any) -> tuple[int, int]:
 def _weight(name: str, value: Any, length: int, *, positive: bool) -> np.ndarray:
     arr = np.array(value, dtype=float) if not isinstance(value, str) else None
     if arr is None or arr.ndim > 1:
-        raise DesignError(f"{name} must be a number or a sequence of {length} numbers, got {value!r}")
+        raise DesignError(
+            f"{name} must be a number or a sequence of {length} numbers, got {value!r}"
+        )
     if arr.ndim == 0:
         arr = np.full(length, float(arr))
     if arr.size != length:
@@ -47,7 +49,9 @@ def _weight(name: str, value: Any, length: int, *, positive: bool) -> np.ndarray
     if not np.all(np.isfinite(arr)):
         raise DesignError(f"{name} must be finite, got {arr.tolist()}")
     if positive and not np.all(arr > 0):
-        raise DesignError(f"{name} must be > 0 (the paper requires γ_i > 0, (7)), got {arr.tolist()}")
+        raise DesignError(
+            f"{name} must be > 0 (the paper requires γ_i > 0, (7)), got {arr.tolist()}"
+        )
     if not np.all(arr >= 0):
         raise DesignError(f"{name} must be >= 0 ((7)), got {arr.tolist()}")
     return _frozen(arr)

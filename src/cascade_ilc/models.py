@@ -177,7 +177,9 @@ class SubProcess:
         """
         _import_control()
         if getattr(tf, "ninputs", 1) != 1 or getattr(tf, "noutputs", 1) != 1:
-            raise ModelError(f"{name}: transfer function must be SISO, got {tf.noutputs}x{tf.ninputs}")
+            raise ModelError(
+                f"{name}: transfer function must be SISO, got {tf.noutputs}x{tf.ninputs}"
+            )
         if not tf.isdtime(strict=True):
             raise ModelError(f"{name}: transfer function must be discrete-time, got dt={tf.dt!r}")
         num = np.trim_zeros(np.atleast_1d(np.asarray(tf.num[0][0], dtype=float)), "f")

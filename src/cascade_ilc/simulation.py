@@ -290,9 +290,13 @@ class SimulationResult:
         shape = self.y0.shape
         for name in ("y1", "u", "d0", "d1"):
             if getattr(self, name).shape != shape:
-                raise SimulationError(f"{name} has shape {getattr(self, name).shape}, expected {shape}")
+                raise SimulationError(
+                    f"{name} has shape {getattr(self, name).shape}, expected {shape}"
+                )
         if self.reference.shape != shape[-1:]:
-            raise SimulationError(f"reference has shape {self.reference.shape}, expected {shape[-1:]}")
+            raise SimulationError(
+                f"reference has shape {self.reference.shape}, expected {shape[-1:]}"
+            )
         for name in ("reference", "y0", "y1", "u", "d0", "d1"):
             object.__setattr__(self, name, _frozen(getattr(self, name)))
         error = self.reference - self.y0
@@ -341,13 +345,17 @@ def simulate(
         Every signal of every batch.
     """
     if not isinstance(controller, BatchController):
-        raise SimulationError(f"controller must be a BatchController, got {type(controller).__name__}")
+        raise SimulationError(
+            f"controller must be a BatchController, got {type(controller).__name__}"
+        )
     if not isinstance(plant, BatchPlant):
         raise SimulationError(
             f"plant must have start_batch(), measure(d0) and apply(u, d1), got {type(plant).__name__}"
         )
     if not isinstance(disturbances, Disturbances):
-        raise SimulationError(f"disturbances must be Disturbances, got {type(disturbances).__name__}")
+        raise SimulationError(
+            f"disturbances must be Disturbances, got {type(disturbances).__name__}"
+        )
     T = controller.T
     if disturbances.T != T:
         raise SimulationError(

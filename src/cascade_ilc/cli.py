@@ -1,0 +1,204 @@
+"""The ``cascade-ilc`` command: reproduce the paper's study, or run a scenario file.
+
+``cascade-ilc reproduce --out DIR [--batches K] [--seed S]``
+    Both solutions on the paper's scenario (section 5).
+``cascade-ilc run SCENARIO.toml --out DIR [--batches K] [--seed S]``
+    The same for a scenario file (format: :mod:`cascade_ilc.scenarios`).
+
+Each writes ``DIR/results.json`` and figures, and prints a table of SAE (50) per batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from .exceptions import CascadeILCError
+from .plotting import plot_outputs, plot_sae, plot_sae_comparison, save_figure
+from .scenarios import SOLUTIONS, Scenario, load_scenario, paper_scenario, run_scenario
+from .simulation import SimulationResult
+
+__all__ = ["main"]
+
+#: Figure file names of ``reproduce``, after the paper's figures.
+PAPER_FIGURES = {
+    ("solution1", "sae"): ("fig4_solution1_sae.png", "cf. the paper's Fig. 4"),
+    ("solution2", "outputs"): ("fig5_solution2_outputs.png", "cf. the paper's Fig. 5"),
+    ("solution2", "sae"): ("fig6_solution2_sae.png", "cf. the paper's Fig. 6"),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cascade-ilc",
+        description="Cascade 2D model predictive iterative learning control for batch processes.",
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(cmd: argparse.ArgumentParser) -> None:
+        cmd.add_argument("--out", required=True, type=Path, help="directory for results and figures")
+        cmd.add_argument("--batches", type=_positive, help="number of batches K")
+        cmd.add_argument("--seed", type=_seed, help="seed of the non-repeatable noise")
+
+    rep = sub.add_parser("reproduce", help="run both solutions on the paper's scenario (section 5)")
+    common(rep)
+    run = sub.add_parser("run", help="run the solutions of a scenario TOML file")
+    run.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
+    common(run)
+    return p
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Arguments without the program name; ``sys.argv[1:]`` when omitted.
+
+    Returns
+    -------
+    int
+        0 on success, 2 on bad arguments or a bad scenario.
+    """
+    args = _parser().parse_args(argv)
+    try:
+        scenario = paper_scenario() if args.command == "reproduce" else load_scenario(args.scenario)
+        return _execute(scenario, args, paper=args.command == "reproduce")
+    except CascadeILCError as exc:
+        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> int:
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        print(f"cascade-ilc: error: --out {out} exists and is not a directory", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    batches = scenario.batches if args.batches is None else args.batches
+    seed = scenario.seed if args.seed is None else args.seed
+    for note in scenario.notes:
+        print(f"note: {note}")
+    results = run_scenario(scenario, batches=batches, seed=seed, progress=sys.stderr.isatty())
+    print(_table(results))
+    for key, res in results.items():
+        if res.diverged_at is not None:
+            k, t = res.diverged_at
+            print(f"{SOLUTIONS[key]}: diverged at batch {k}, t = {t} (stopped; later SAE is inf)")
+    figures = _figures(results, out, paper=paper)
+    report = _report(scenario, results, batches=batches, seed=seed, figures=figures)
+    path = out / "results.json"
+    path.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    print(f"wrote {path}")
+    for name in figures:
+        print(f"wrote {out / name}")
+    return 0
+
+
+def _table(results: dict[str, SimulationResult]) -> str:
+    keys = list(results)
+    width = 14
+    head = "batch " + "".join(f"{k:>{width}}" for k in keys)
+    lines = ["SAE(k) = sum_{t=1..T} |y_r(t) - y0(t, k)|, (50)", head]
+    for j in range(next(iter(results.values())).batches):
+        row = "".join(f"{_fmt(results[k].sae[j]):>{width}}" for k in keys)
+        lines.append(f"{j + 1:>5} {row}")
+    return "\n".join(lines)
+
+
+def _fmt(x: float) -> str:
+    if not math.isfinite(x):
+        return "diverged"
+    return f"{x:.4g}" if abs(x) >= 1e6 else f"{x:.2f}"
+
+
+def _figures(results: dict[str, SimulationResult], out: Path, *, paper: bool) -> list[str]:
+    names = []
+    for key, res in results.items():
+        for kind, plot in (("sae", plot_sae), ("outputs", plot_outputs)):
+            name, cite = PAPER_FIGURES.get((key, kind), (f"{key}_{kind}.png", ""))
+            if not paper:
+                name, cite = f"{key}_{kind}.png", ""
+            title = f"{res.label}: {'SAE per batch' if kind == 'sae' else 'outputs'}"
+            save_figure(plot(res, title=f"{title} ({cite})" if cite else title), out / name)
+            names.append(name)
+    if len(results) > 1:
+        save_figure(plot_sae_comparison(results), out / "sae_comparison.png")
+        names.append("sae_comparison.png")
+    return names
+
+
+def _finite_list(values: Any) -> list[float | None]:
+    return [float(v) if math.isfinite(v) else None for v in values]
+
+
+def _report(
+    scenario: Scenario,
+    results: dict[str, SimulationResult],
+    *,
+    batches: int,
+    seed: int,
+    figures: list[str],
+) -> dict[str, Any]:
+    settings = scenario.to_dict()
+    settings.update(batches=batches, seed=seed)
+    solutions = {}
+    for key, res in results.items():
+        w = scenario.baseline if key == "solution1" else scenario.design
+        solutions[key] = {
+            "name": res.label,
+            "design": {
+                "N": w.N,
+                "M": w.M,
+                "alpha": w.alpha.tolist(),
+                "beta": w.beta.tolist() if key != "solution1" else None,
+                "gamma": w.gamma.tolist(),
+            },
+            "sae": _finite_list(res.sae),
+            "rmse": _finite_list(res.rmse),
+            "iae": _finite_list(res.iae),
+            "diverged_at": None
+            if res.diverged_at is None
+            else {"batch": res.diverged_at[0], "t": res.diverged_at[1]},
+        }
+    return {
+        "scenario": scenario.name,
+        "description": scenario.description,
+        "notes": list(scenario.notes),
+        "sae_definition": "SAE(k) = sum_{t=1..T} |y_r(t) - y0(t, k)|, (50); null where diverged",
+        "settings": settings,
+        "solutions": solutions,
+        "figures": figures,
+    }
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,419 @@
+"""Figures of a simulation: SAE per batch (Figs. 4 and 6) and output responses (Fig. 5).
+
+Every function draws on a :class:`matplotlib.figure.Figure` built directly, never
+through :mod:`matplotlib.pyplot`: nothing here selects a backend, registers a figure
+with pyplot or calls ``show()``, so an interactive session is left as it was, and the
+figures are rendered by Agg (PNG) or the SVG writer when saved. Each plot function
+returns the figure; given ``ax``, it draws into that axes and returns ``ax.figure``.
+Show a figure in a notebook by leaving it as the cell's value, or save it with
+:func:`save_figure`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.colors import to_hex
+from matplotlib.figure import Figure, SubFigure
+from matplotlib.lines import Line2D
+from matplotlib.ticker import MaxNLocator
+
+from .exceptions import CascadeILCError
+from .simulation import SimulationResult
+
+__all__ = [
+    "PlottingError",
+    "plot_outputs",
+    "plot_sae",
+    "plot_sae_comparison",
+    "save_figure",
+]
+
+#: Size of a one-panel figure, inches.
+FIGSIZE = (7.0, 4.0)
+#: Auto log scale when the finite positive SAE values span more than this ratio.
+LOG_RANGE = 1e3
+#: Resolution of saved PNG files.
+DPI = 150
+_SUFFIXES = (".png", ".svg")
+_DIVERGED_COLOR = "tab:red"
+
+
+class PlottingError(CascadeILCError, ValueError):
+    """A plotting argument (batch numbers, axes, file name) is out of range."""
+
+
+# --- input checks ----------------------------------------------------------------
+
+
+def _check_result(name: str, result: Any) -> SimulationResult:
+    if not isinstance(result, SimulationResult):
+        raise TypeError(f"{name} must be a SimulationResult, got {type(result).__name__}")
+    if result.sae.ndim != 1:
+        raise PlottingError(
+            f"{name} must hold one run, SAE of shape (K,), got shape {result.sae.shape}"
+        )
+    return result
+
+
+def _check_batches(batches: Any, K: int) -> list[int]:
+    """Batch numbers ``1..K``, in the order given, without repeats."""
+    if batches is None:
+        return sorted({k for k in (1, 2, 3, K) if k <= K})
+    if isinstance(batches, (int, np.integer)) and not isinstance(batches, bool):
+        batches = [batches]
+    try:
+        items = list(batches)
+    except TypeError:
+        raise PlottingError(
+            f"batches must be a batch number or a sequence of them, got {batches!r}"
+        ) from None
+    if not items:
+        raise PlottingError("batches must name at least one batch, got an empty sequence")
+    out: list[int] = []
+    for k in items:
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+            raise PlottingError(f"batches must be integers 1..{K}, got {k!r}")
+        if not 1 <= k <= K:
+            raise PlottingError(f"batches must be in 1..{K} (the run has K = {K}), got {int(k)}")
+        if int(k) not in out:
+            out.append(int(k))
+    return out
+
+
+def _new_axes(ax: Axes | None, nrows: int = 1) -> tuple[Figure | SubFigure, list[Axes]]:
+    """Make a figure with ``nrows`` stacked axes sharing x, or check the caller's axes."""
+    if ax is None:
+        fig = Figure(
+            figsize=(FIGSIZE[0], FIGSIZE[1] * (1 + 0.5 * (nrows - 1))), layout="constrained"
+        )
+        axes = fig.subplots(nrows, 1, sharex=True, squeeze=False)[:, 0]
+        return fig, list(axes)
+    given = [ax] if isinstance(ax, Axes) else list(ax) if isinstance(ax, Sequence) else [ax]
+    if not all(isinstance(a, Axes) for a in given):
+        raise TypeError(f"ax must be a matplotlib Axes, got {type(ax).__name__}")
+    if len(given) != nrows:
+        what = "one Axes" if nrows == 1 else f"a sequence of {nrows} Axes"
+        raise PlottingError(f"ax must be {what} for this plot, got {len(given)}")
+    return given[0].figure, given
+
+
+# --- SAE per batch: Figs. 4 and 6 --------------------------------------------------
+
+
+def _finite(values: np.ndarray) -> np.ndarray:
+    """``values`` with every non-finite entry as NaN (a gap in the curve)."""
+    return np.where(np.isfinite(values), values, np.nan)
+
+
+def _wants_log(sae: np.ndarray) -> bool:
+    """Log scale for a run that left the finite range or spans over three decades."""
+    if not np.all(np.isfinite(sae)):
+        return True
+    positive = sae[sae > 0]
+    return positive.size > 1 and positive.max() > LOG_RANGE * positive.min()
+
+
+def _first_bad_batch(result: SimulationResult) -> tuple[int, str] | None:
+    """Batch number and description of where a run stopped being finite."""
+    if result.diverged_at is not None:
+        k, t = result.diverged_at
+        return int(k), f"diverged at batch {k}, t={t}"
+    bad = np.flatnonzero(~np.isfinite(result.sae))
+    if bad.size:
+        k = int(bad[0]) + 1
+        return k, f"non-finite SAE from batch {k}"
+    return None
+
+
+def _mark_divergence(
+    ax: Axes, result: SimulationResult, *, label: str, color: str, row: int, shade: bool
+) -> None:
+    """Shade the unfinished batches and write where the run diverged."""
+    where = _first_bad_batch(result)
+    if where is None:
+        return
+    k, text = where
+    K = result.batches
+    if shade:
+        ax.axvspan(k - 0.5, K + 0.5, color=_DIVERGED_COLOR, alpha=0.08, linewidth=0)
+    right = k > (K + 1) / 2
+    ax.annotate(
+        f"{label}: {text}" if label else text,
+        xy=(k, 0.95 - 0.08 * row),
+        xycoords=ax.get_xaxis_transform(),  # x in batches, y in axes fraction
+        xytext=(-4 if right else 4, 0),
+        textcoords="offset points",
+        ha="right" if right else "left",
+        va="top",
+        color=color,
+        fontsize="small",
+    )
+    ax.scatter(
+        [k], [0.95 - 0.08 * row], marker="x", color=color, transform=ax.get_xaxis_transform()
+    )
+
+
+def _draw_sae(ax: Axes, result: SimulationResult, label: str, color: str | None = None) -> str:
+    """One SAE curve over batches ``1..K``; returns the colour used."""
+    k = np.arange(1, result.batches + 1)
+    (line,) = ax.plot(
+        k, _finite(result.sae), marker="o", markersize=4, label=label or None, color=color
+    )
+    return to_hex(line.get_color())
+
+
+def _style_sae_axes(ax: Axes, K: int, log: bool, title: str) -> None:
+    ax.set_xlim(0.5, K + 0.5)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel("batch k")
+    ax.set_ylabel("SAE(k)")
+    ax.grid(True, which="major", alpha=0.4)
+    if log:
+        ax.grid(True, which="minor", alpha=0.15)
+    if title:
+        ax.set_title(title)
+
+
+def plot_sae(
+    result: SimulationResult,
+    *,
+    ax: Axes | None = None,
+    log: bool | None = None,
+    title: str | None = None,
+) -> Figure | SubFigure:
+    """Plot the SAE (50) of every batch against the batch number, as Figs. 4 and 6.
+
+    ``SAE(k) = sum_{t=1..T} |y_r(t) - y0(t, k)|`` is drawn for ``k = 1..K`` with
+    markers. Fig. 4 of the paper shows it growing without bound for Solution 1,
+    Fig. 6 falling along the batches for Solution 2. Batches whose SAE is not finite
+    (after a divergence) are left out, shaded, and the point of divergence is written
+    on the axes.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        One run.
+    ax : matplotlib.axes.Axes, optional
+        Axes to draw into; a new ``(7, 4)`` figure when omitted.
+    log : bool, optional
+        Logarithmic SAE axis. By default it is chosen automatically: log when the run
+        diverged or its finite SAE values span more than three decades.
+    title : str, optional
+        Axes title; by default ``"<label>: SAE per batch"``. ``""`` for none.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure drawn into (``ax.figure`` when ``ax`` is given).
+    """
+    result = _check_result("result", result)
+    fig, (axes,) = _new_axes(ax)
+    if log is None:
+        log = _wants_log(result.sae)
+    _draw_sae(axes, result, result.label)
+    _style_sae_axes(axes, result.batches, bool(log), _title(title, result.label, "SAE per batch"))
+    _mark_divergence(axes, result, label="", color=_DIVERGED_COLOR, row=0, shade=True)
+    if result.label:
+        axes.legend(loc="best")
+    return fig
+
+
+def _labelled(results: Any) -> list[tuple[str, SimulationResult]]:
+    if isinstance(results, SimulationResult):
+        results = [results]
+    if isinstance(results, Mapping):
+        pairs = [(str(name), r) for name, r in results.items()]
+    elif isinstance(results, Iterable) and not isinstance(results, (str, bytes)):
+        pairs = [(r.label if isinstance(r, SimulationResult) else "", r) for r in results]
+    else:
+        kind = type(results).__name__
+        raise TypeError(f"results must be a mapping or sequence of SimulationResult, got {kind}")
+    if not pairs:
+        raise PlottingError("results must hold at least one SimulationResult, got none")
+    out = []
+    for i, (name, r) in enumerate(pairs):
+        _check_result(f"results[{name!r}]" if name else f"results[{i}]", r)
+        out.append((name or f"run {i + 1}", r))
+    return out
+
+
+def plot_sae_comparison(
+    results: Mapping[str, SimulationResult] | Sequence[SimulationResult],
+    *,
+    ax: Axes | None = None,
+    log: bool = True,
+    title: str | None = None,
+) -> Figure | SubFigure:
+    """Plot the SAE (50) curves of several runs on one axes, e.g. Figs. 4 and 6 together.
+
+    The paper shows Solution 1 (Fig. 4) and Solution 2 (Fig. 6) on separate axes
+    because their SAE differ by orders of magnitude; on one logarithmic axis the two
+    can be compared directly. Divergent runs are marked as in :func:`plot_sae`.
+
+    Parameters
+    ----------
+    results : mapping of str to SimulationResult, or sequence of SimulationResult
+        The runs; a mapping's keys are the legend labels, otherwise each run's
+        ``label`` (``"run i"`` when empty).
+    ax : matplotlib.axes.Axes, optional
+        Axes to draw into; a new ``(7, 4)`` figure when omitted.
+    log : bool, optional
+        Logarithmic SAE axis (the default).
+    title : str, optional
+        Axes title; by default ``"SAE per batch"``. ``""`` for none.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure drawn into (``ax.figure`` when ``ax`` is given).
+    """
+    pairs = _labelled(results)
+    fig, (axes,) = _new_axes(ax)
+    colors = [_draw_sae(axes, r, name) for name, r in pairs]
+    K = max(r.batches for _, r in pairs)
+    _style_sae_axes(axes, K, log, "SAE per batch" if title is None else title)
+    row = 0
+    for (name, r), color in zip(pairs, colors, strict=True):
+        if _first_bad_batch(r) is not None:
+            _mark_divergence(axes, r, label=name, color=color, row=row, shade=False)
+            row += 1
+    axes.legend(loc="best")
+    return fig
+
+
+# --- output responses: Fig. 5 ------------------------------------------------------
+
+
+def _title(title: str | None, label: str, what: str) -> str:
+    if title is not None:
+        return title
+    return f"{label}: {what}" if label else what
+
+
+def plot_outputs(
+    result: SimulationResult,
+    batches: int | Iterable[int] | None = None,
+    *,
+    ax: Axes | Sequence[Axes] | None = None,
+    title: str | None = None,
+    show_inner: bool = False,
+) -> Figure | SubFigure:
+    """Plot the outer output ``y0(t, k)`` of a few batches against ``y_r(t)``, as Fig. 5.
+
+    Fig. 5 of the paper shows Solution 2 tracking the set point almost perfectly
+    after two batches. One line is drawn per requested batch, plus the reference
+    (dashed black). With ``show_inner`` a second panel below shows the intermediate
+    variable ``y1`` (solid) and the input ``u`` (dashed) of the same batches, in the
+    same colours. Samples after a divergence are NaN and leave a gap.
+
+    Parameters
+    ----------
+    result : SimulationResult
+        One run.
+    batches : int or iterable of int, optional
+        Batch numbers ``1..K`` to draw; by default 1, 2, 3 and the last ``K``.
+    ax : matplotlib.axes.Axes or sequence of two Axes, optional
+        Axes to draw into (two, top and bottom, with ``show_inner``); a new figure
+        when omitted.
+    title : str, optional
+        Title of the top axes; by default ``"<label>: output responses"``. ``""``
+        for none.
+    show_inner : bool, optional
+        Add the panel of ``y1`` and ``u``.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure drawn into (``ax.figure`` when ``ax`` is given).
+
+    Raises
+    ------
+    PlottingError
+        If a batch number is outside ``1..K`` or ``ax`` has the wrong length.
+    """
+    result = _check_result("result", result)
+    ks = _check_batches(batches, result.batches)
+    fig, axes = _new_axes(ax, 2 if show_inner else 1)
+    t = np.arange(result.T + 1)
+    top = axes[0]
+    top.plot(
+        t, result.reference, color="black", linestyle="--", linewidth=1.5, label="y_r (reference)"
+    )
+    colors = []
+    for k in ks:
+        (line,) = top.plot(t, _finite(result.y0[k - 1]), label=f"batch {k}")
+        colors.append(line.get_color())
+    top.set_ylabel("y0 (outer output)")
+    if _title(title, result.label, "output responses"):
+        top.set_title(_title(title, result.label, "output responses"))
+    top.legend(loc="best")
+    if show_inner:
+        bottom = axes[1]
+        for k, color in zip(ks, colors, strict=True):
+            bottom.plot(t, _finite(result.y1[k - 1]), color=color)
+            bottom.plot(t, _finite(result.u[k - 1]), color=color, linestyle="--")
+        proxies = [
+            Line2D([], [], color="gray", label="y1 (inner output)"),
+            Line2D([], [], color="gray", linestyle="--", label="u (input)"),
+        ]
+        bottom.legend(handles=proxies, loc="best")
+        bottom.set_ylabel("y1, u")
+    for a in axes:
+        a.grid(True, alpha=0.4)
+        a.set_xlim(0, result.T)
+    axes[-1].set_xlabel("t (samples)")
+    return fig
+
+
+# --- files --------------------------------------------------------------------------
+
+
+def save_figure(fig: Figure | SubFigure, path: str | Path, *, dpi: float = DPI) -> Path:
+    """Write a figure to a PNG or SVG file, chosen by the suffix of ``path``.
+
+    Parent directories are created. The figure is left open and no other figure is
+    touched. SVG files carry no date, so the same figure gives the same file.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        A figure returned by a plot function (a sub-figure saves its parent).
+    path : str or pathlib.Path
+        Target file, ending in ``.png`` or ``.svg`` (any case).
+    dpi : float, optional
+        Resolution of a PNG, dots per inch.
+
+    Returns
+    -------
+    pathlib.Path
+        The path written.
+
+    Raises
+    ------
+    PlottingError
+        If the suffix is neither ``.png`` nor ``.svg``, or ``dpi`` is not positive.
+    """
+    if isinstance(fig, SubFigure):
+        fig = fig.figure
+    if not isinstance(fig, Figure):
+        raise TypeError(f"fig must be a matplotlib Figure, got {type(fig).__name__}")
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in _SUFFIXES:
+        raise PlottingError(
+            f"path must end in .png or .svg, got {path.name!r} (suffix {path.suffix!r})"
+        )
+    if not (np.isfinite(dpi) and dpi > 0):
+        raise PlottingError(f"dpi must be a positive number, got {dpi!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fmt = suffix[1:]
+    metadata = {"Date": None} if fmt == "svg" else None
+    fig.savefig(path, format=fmt, dpi=dpi, metadata=metadata)
+    return path

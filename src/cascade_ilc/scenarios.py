@@ -1,0 +1,568 @@
+"""Scenarios: a true process, a design model, settings, a reference and disturbances.
+
+The paper's numerical illustration (section 5) is :func:`paper_scenario`. Users write
+their own as TOML files, read by :func:`load_scenario`; ``examples/paper.toml`` is the
+paper's scenario in that format. The format (every key is checked; unknown keys are
+errors)::
+
+    name = "my process"          # optional
+    description = "..."          # optional
+    notes = ["..."]              # optional, printed with the results
+    T = 200                      # last sample index, batches have T + 1 samples
+    batches = 20                 # K
+    seed = 0                     # seed of the non-repeatable noise
+    solutions = ["solution1", "solution2"]   # also "solution2-loops"
+
+    [[plant.stages]]             # the true process, outermost stage first
+    name = "cavity pressure"     # optional
+    A = [1, -1.607, 0.6086]      # coefficients by lag, monic
+    B = [0, 1.239, -0.9282]      # outer stages strictly proper
+    [[plant.stages]]
+    A = [1, -0.85]
+    B = [1]
+
+    [[model.stages]]             # the design model, same layout
+    ...
+
+    [design]                     # Solution 2, Table 1
+    N = 5
+    M = 2
+    alpha = 1                    # a number, or a list of N numbers
+    beta = 10                    # a number, or a list of N numbers
+    gamma = 100                  # a number, or a list of M numbers
+
+    [baseline]                   # optional: Solution 1's N, M, alpha, gamma
+                                 # (each defaults to [design]'s)
+
+    [reference]                  # either values = [T + 1 numbers], or
+    initial = 200                # a start value, then steps and ramps in time order
+    steps = [{ at = 100, value = 300 }]
+    ramps = [{ start = 150, stop = 180, to = 250 }]
+
+    [disturbance.d0]             # equation error of the outer stage
+    offset = 0
+    sinusoids = [{ amplitude = 5, frequency = 0.05, phase = 0 }]
+    noise = 0                    # amplitude of non-repeatable noise
+    noise_kind = "uniform"       # or "gaussian"
+    [disturbance.d1]             # equation error of the inner stage
+    noise = 2
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .controllers import BaselineController, IntegratedController, ThreeLoopController, as_reference
+from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
+from .exceptions import CascadeILCError, ScenarioError
+from .models import Cascade, SubProcess
+from .simulation import CascadePlant, Disturbances, SignalSpec, SimulationResult, simulate
+
+__all__ = [
+    "PAPER_NOTES",
+    "SOLUTIONS",
+    "Scenario",
+    "load_scenario",
+    "paper_scenario",
+    "run_scenario",
+    "scenario_from_dict",
+]
+
+#: Solution keys and their labels.
+SOLUTIONS = {
+    "solution1": "Solution 1 (non-cascade 2D-GPILC)",
+    "solution2": "Solution 2 (cascade 2D-MPC ILC)",
+    "solution2-loops": "Solution 2, three-loop form (35)-(41)",
+}
+
+#: What the paper does not give, and what this project uses instead (method.md).
+PAPER_NOTES = (
+    "The paper gives neither T nor the reference y_r. This scenario uses T = 200 and "
+    "y_r(t) = 200 for t < 100, 300 from t = 100 on (the step profile of this research "
+    "group's injection molding studies), as fixed in the project's method notes.",
+    "The noise n(t, k) of (45) is drawn from a seeded generator: numbers depend on the seed.",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """Everything needed to run the solutions on one process.
+
+    Attributes
+    ----------
+    name, description : str
+        Labels.
+    plant, model : Cascade
+        True process and design model.
+    design : Weights
+        Horizons and weights of Solution 2 (Table 1).
+    baseline : Weights
+        Horizons and weights of Solution 1 (``beta`` unused).
+    reference : numpy.ndarray
+        ``y_r(0..T)``.
+    d0, d1 : SignalSpec
+        Disturbances (equation errors) of the outer and inner stages.
+    batches : int
+        Number of batches ``K``.
+    seed : int
+        Seed of the non-repeatable noise.
+    solutions : tuple of str
+        Keys of :data:`SOLUTIONS` to run.
+    notes : tuple of str
+        Assumptions worth printing with the results.
+    """
+
+    name: str
+    plant: Cascade
+    model: Cascade
+    design: Weights
+    baseline: Weights
+    reference: np.ndarray
+    d0: SignalSpec
+    d1: SignalSpec
+    batches: int
+    seed: int
+    solutions: tuple[str, ...] = ("solution1", "solution2")
+    description: str = ""
+    notes: tuple[str, ...] = ()
+
+    @property
+    def T(self) -> int:
+        """Last sample index."""
+        return self.reference.size - 1
+
+    def to_dict(self) -> dict[str, Any]:
+        """The scenario in the layout of the TOML format (plain lists and numbers)."""
+
+        def stages(c: Cascade) -> list[dict[str, Any]]:
+            return [{"name": s.name, "A": s.A.tolist(), "B": s.B.tolist()} for s in c.stages]
+
+        def signal(s: SignalSpec) -> dict[str, Any]:
+            return {
+                "offset": s.offset,
+                "sinusoids": [
+                    {"amplitude": a, "frequency": f, "phase": p} for a, f, p in s.sinusoids
+                ],
+                "noise": s.noise,
+                "noise_kind": s.noise_kind,
+            }
+
+        w, b = self.design, self.baseline
+        return {
+            "name": self.name,
+            "description": self.description,
+            "notes": list(self.notes),
+            "T": self.T,
+            "batches": self.batches,
+            "seed": self.seed,
+            "solutions": list(self.solutions),
+            "plant": {"stages": stages(self.plant)},
+            "model": {"stages": stages(self.model)},
+            "design": {
+                "N": w.N,
+                "M": w.M,
+                "alpha": w.alpha.tolist(),
+                "beta": w.beta.tolist(),
+                "gamma": w.gamma.tolist(),
+            },
+            "baseline": {"N": b.N, "M": b.M, "alpha": b.alpha.tolist(), "gamma": b.gamma.tolist()},
+            "reference": {"values": self.reference.tolist()},
+            "disturbance": {"d0": signal(self.d0), "d1": signal(self.d1)},
+        }
+
+
+def paper_scenario() -> Scenario:
+    """The injection-molding packing-pressure study of section 5.
+
+    Plant (42)-(43), design models (46)-(47), disturbances (44)-(45), the settings of
+    Table 1, 20 batches, and the reference of method.md (``T = 200``,
+    ``y_r = 200`` then ``300`` from ``t = 100``), which the paper does not give.
+
+    Returns
+    -------
+    Scenario
+        The paper's scenario with seed 0.
+    """
+    T = 200
+    plant = Cascade.of(
+        SubProcess([1, -1.607, 0.6086], [0, 1.239, -0.9282], "cavity pressure (42)"),
+        SubProcess([1, -0.85], [1], "hydraulic pressure (43)"),
+    )
+    model = Cascade.of(
+        SubProcess([1, -0.995], [0, 0, 1], "cavity pressure model (46)"),
+        SubProcess([1, -0.8], [1], "hydraulic pressure model (47)"),
+    )
+    return Scenario(
+        name="paper",
+        description="Packing pressure of injection molding, section 5 of the paper",
+        plant=plant,
+        model=model,
+        design=Weights(N=5, M=2, alpha=1.0, beta=10.0, gamma=100.0),  # Table 1
+        baseline=Weights(N=5, M=2, alpha=1.0, beta=0.0, gamma=100.0),  # Table 1
+        reference=as_reference(np.where(np.arange(T + 1) < 100, 200.0, 300.0)),
+        d0=SignalSpec(sinusoids=((5.0, 0.05, 0.0),)),  # (44)
+        d1=SignalSpec(noise=2.0),  # (45)
+        batches=20,
+        seed=0,
+        notes=PAPER_NOTES,
+    )
+
+
+def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDesign:
+    """Design one solution of a scenario from its model and settings.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Where the model and the weights come from.
+    solution : str
+        A key of :data:`SOLUTIONS`.
+
+    Returns
+    -------
+    CascadeDesign or BaselineDesign
+        The design.
+    """
+    if solution == "solution1":
+        b = scenario.baseline
+        return design_baseline(scenario.model, b.N, b.M, b.alpha, b.gamma)
+    w = scenario.design
+    return design_cascade(scenario.model, w.N, w.M, w.alpha, w.beta, w.gamma)
+
+
+def run_scenario(
+    scenario: Scenario,
+    *,
+    batches: int | None = None,
+    seed: int | None = None,
+    progress: bool = False,
+) -> dict[str, SimulationResult]:
+    """Run every solution of a scenario on the same disturbance realization.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        What to run.
+    batches : int, optional
+        Overrides ``scenario.batches``.
+    seed : int, optional
+        Overrides ``scenario.seed``.
+    progress : bool, optional
+        Show progress bars.
+
+    Returns
+    -------
+    dict of str to SimulationResult
+        Keyed by solution, in the scenario's order.
+    """
+    K = scenario.batches if batches is None else _positive_int("batches", batches)
+    s = scenario.seed if seed is None else _seed(seed)
+    dist = Disturbances.draw(scenario.d0, scenario.d1, K, scenario.T, s)
+    controllers = {
+        "solution1": BaselineController,
+        "solution2": IntegratedController,
+        "solution2-loops": ThreeLoopController,
+    }
+    results = {}
+    for key in scenario.solutions:
+        ctrl = controllers[key](make_design(scenario, key), scenario.reference)
+        plant = CascadePlant(scenario.plant)
+        results[key] = simulate(ctrl, plant, dist, label=SOLUTIONS[key], progress=progress)
+    return results
+
+
+# -- reading scenario files -------------------------------------------------------------
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read a scenario TOML file (format in the module docstring).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The file.
+
+    Returns
+    -------
+    Scenario
+        The validated scenario.
+
+    Raises
+    ------
+    ScenarioError
+        If the file is missing, empty, not TOML, or a key is missing, unknown, or has a
+        bad value; the message names the file and the key.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read the scenario file ({exc.strerror})") from None
+    if not text.strip():
+        raise ScenarioError(f"{path}: the scenario file is empty")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return scenario_from_dict(data)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{path}: {exc}") from None
+
+
+_TOP = {
+    "name", "description", "notes", "T", "batches", "seed", "solutions",
+    "plant", "model", "design", "baseline", "reference", "disturbance",
+}  # fmt: skip
+
+
+def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
+    """Build a scenario from a dictionary in the layout of the TOML format.
+
+    Parameters
+    ----------
+    data : mapping
+        As read from a scenario file.
+
+    Returns
+    -------
+    Scenario
+        The validated scenario.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the key that is missing, unknown or bad.
+    """
+    table = _Table(data, "", _TOP, required={"T", "plant", "model", "design", "reference"})
+    T = table.integer("T", minimum=1)
+    solutions = tuple(table.get("solutions", ["solution1", "solution2"], list))
+    for i, key in enumerate(solutions):
+        if key not in SOLUTIONS:
+            raise ScenarioError(
+                f"solutions[{i}] must be one of {', '.join(map(repr, SOLUTIONS))}, got {key!r}"
+            )
+    if not solutions:
+        raise ScenarioError("solutions must name at least one solution")
+    design_t = table.table("design", {"N", "M", "alpha", "beta", "gamma"}, required={"N", "M"})
+    design = _weights(design_t, "design", defaults={})
+    base_keys = {"N", "M", "alpha", "gamma"}
+    base_t = table.table("baseline", base_keys, optional=True)
+    defaults = {
+        "N": design.N,
+        "M": design.M,
+        "alpha": _uniform(design.alpha),
+        "gamma": _uniform(design.gamma),
+    }
+    baseline = _weights(base_t, "baseline", defaults=defaults)
+    dist = table.table("disturbance", {"d0", "d1"}, optional=True)
+    notes = table.get("notes", [], list)
+    if not all(isinstance(n, str) for n in notes):
+        raise ScenarioError("notes must be a list of strings")
+    return Scenario(
+        name=table.get("name", "scenario", str),
+        description=table.get("description", "", str),
+        notes=tuple(notes),
+        plant=_cascade(table, "plant"),
+        model=_cascade(table, "model"),
+        design=design,
+        baseline=baseline,
+        reference=_reference(table.table("reference", {"values", "initial", "steps", "ramps"}), T),
+        d0=_signal(dist, "d0"),
+        d1=_signal(dist, "d1"),
+        batches=table.integer("batches", minimum=1, default=20),
+        seed=_seed(table.get("seed", 0, int)),
+        solutions=solutions,
+    )
+
+
+class _Table:
+    """A TOML table with its dotted path, for messages that name the key."""
+
+    def __init__(
+        self,
+        data: Any,
+        path: str,
+        allowed: set[str],
+        required: set[str] = frozenset(),
+    ):
+        if not isinstance(data, Mapping):
+            raise ScenarioError(f"{path or 'the scenario'} must be a table, got {_kind(data)}")
+        self.data = data
+        self.path = path
+        unknown = sorted(set(data) - allowed)
+        if unknown:
+            raise ScenarioError(
+                f"unknown key {self.key(unknown[0])!r}; expected one of: {', '.join(sorted(allowed))}"
+            )
+        missing = sorted(required - set(data))
+        if missing:
+            raise ScenarioError(f"missing key {self.key(missing[0])!r}")
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def get(self, name: str, default: Any, kind: type) -> Any:
+        value = self.data.get(name, default)
+        ok = isinstance(value, kind) and not (kind is int and isinstance(value, bool))
+        if not ok:
+            raise ScenarioError(f"{self.key(name)} must be {_TYPE_NAMES[kind]}, got {_kind(value)}")
+        return value
+
+    def integer(self, name: str, *, minimum: int, default: int | None = None) -> int:
+        value = self.get(name, default, int)
+        if value < minimum:
+            raise ScenarioError(f"{self.key(name)} must be an integer >= {minimum}, got {value}")
+        return value
+
+    def number(self, name: str, default: float | None = None) -> float:
+        value = self.data.get(name, default)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ScenarioError(f"{self.key(name)} must be a number, got {_kind(value)}")
+        if not np.isfinite(value):
+            raise ScenarioError(f"{self.key(name)} must be finite, got {value}")
+        return float(value)
+
+    def table(
+        self, name: str, allowed: set[str], required: set[str] = frozenset(), optional: bool = False
+    ) -> _Table:
+        if name not in self.data and optional:
+            return _Table({}, self.key(name), allowed)
+        if name not in self.data:
+            raise ScenarioError(f"missing key {self.key(name)!r}")
+        return _Table(self.data[name], self.key(name), allowed, required)
+
+
+_TYPE_NAMES = {int: "an integer", str: "a string", list: "a list", float: "a number"}
+
+
+def _kind(value: Any) -> str:
+    if value is None:
+        return "nothing"
+    return f"{value!r} ({type(value).__name__})"
+
+
+def _uniform(w: np.ndarray) -> float | list[float]:
+    """A weight vector as one number when all its entries are equal."""
+    return float(w[0]) if np.all(w == w[0]) else w.tolist()
+
+
+def _positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ScenarioError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _seed(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+        raise ScenarioError(f"seed must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
+def _numbers(key: str, value: Any) -> list[float]:
+    if not isinstance(value, list) or not value:
+        raise ScenarioError(f"{key} must be a non-empty list of numbers, got {_kind(value)}")
+    for i, x in enumerate(value):
+        if isinstance(x, bool) or not isinstance(x, int | float) or not np.isfinite(x):
+            raise ScenarioError(f"{key}[{i}] must be a finite number, got {_kind(x)}")
+    return [float(x) for x in value]
+
+
+def _cascade(table: _Table, name: str) -> Cascade:
+    t = table.table(name, {"stages"}, required={"stages"})
+    stages = t.data["stages"]
+    if not isinstance(stages, list) or len(stages) < 2:
+        raise ScenarioError(
+            f"{t.key('stages')} must list at least 2 stages ([[{t.key('stages')}]] tables, "
+            f"outermost first), got {_kind(stages)}"
+        )
+    out = []
+    for i, raw in enumerate(stages):
+        st = _Table(raw, f"{t.key('stages')}[{i}]", {"name", "A", "B"}, required={"A", "B"})
+        label = st.get("name", f"{name} stage {i}", str)
+        A = _numbers(st.key("A"), st.data["A"])
+        B = _numbers(st.key("B"), st.data["B"])
+        out.append(_wrap(st.key("stages"), lambda: SubProcess(A, B, label)))
+    return _wrap(t.key("stages"), lambda: Cascade(tuple(out)))
+
+
+def _wrap(key: str, build: Any) -> Any:
+    """Call ``build`` and re-raise the library's validation errors with the key."""
+    try:
+        return build()
+    except CascadeILCError as exc:
+        raise ScenarioError(f"{key}: {exc}") from None
+
+
+def _weights(t: _Table, name: str, defaults: Mapping[str, Any]) -> Weights:
+    def value(key: str, default: Any) -> Any:
+        if key not in t.data:
+            return default
+        v = t.data[key]
+        return _numbers(t.key(key), v) if isinstance(v, list) else t.number(key)
+
+    N = t.integer("N", minimum=1, default=defaults.get("N"))
+    M = t.integer("M", minimum=1, default=defaults.get("M"))
+    alpha = value("alpha", defaults.get("alpha", 1.0))
+    beta = value("beta", 0.0) if name == "baseline" else value("beta", 1.0)
+    gamma = value("gamma", defaults.get("gamma", 1.0))
+    return _wrap(t.path, lambda: Weights(N, M, alpha, beta, gamma))
+
+
+def _reference(t: _Table, T: int) -> np.ndarray:
+    if "values" in t.data:
+        extra = sorted(set(t.data) - {"values"})
+        if extra:
+            raise ScenarioError(
+                f"{t.key('values')} excludes {t.key(extra[0])}: give one or the other"
+            )
+        values = _numbers(t.key("values"), t.data["values"])
+        if len(values) != T + 1:
+            raise ScenarioError(
+                f"{t.key('values')} must have T + 1 = {T + 1} values, got {len(values)}"
+            )
+        return as_reference(values)
+    if "initial" not in t.data:
+        raise ScenarioError(f"{t.path} needs 'values', or 'initial' with optional steps and ramps")
+    y = np.full(T + 1, t.number("initial"))
+    events = []
+    for kind, keys in (("steps", {"at", "value"}), ("ramps", {"start", "stop", "to"})):
+        items = t.get(kind, [], list)
+        for i, raw in enumerate(items):
+            ev = _Table(raw, f"{t.key(kind)}[{i}]", keys, required=keys)
+            start = ev.integer("at" if kind == "steps" else "start", minimum=0)
+            stop = start if kind == "steps" else ev.integer("stop", minimum=start + 1)
+            if stop > T:
+                raise ScenarioError(f"{ev.path} ends at t = {stop}, beyond T = {T}")
+            target = ev.number("value" if kind == "steps" else "to")
+            events.append((start, stop, target))
+    for start, stop, target in sorted(events):
+        y[start : stop + 1] = (
+            np.linspace(y[start], target, stop - start + 1) if stop > start else target
+        )
+        y[stop:] = target
+    return as_reference(y)
+
+
+def _signal(dist: _Table, name: str) -> SignalSpec:
+    t = dist.table(name, {"offset", "sinusoids", "noise", "noise_kind"}, optional=True)
+    sins = []
+    for i, raw in enumerate(t.get("sinusoids", [], list)):
+        keys = {"amplitude", "frequency", "phase"}
+        s = _Table(raw, f"{t.key('sinusoids')}[{i}]", keys, required={"amplitude", "frequency"})
+        sins.append((s.number("amplitude"), s.number("frequency"), s.number("phase", 0.0)))
+    noise = t.number("noise", 0.0)
+    if noise < 0:
+        raise ScenarioError(f"{t.key('noise')} must be >= 0 (an amplitude), got {noise}")
+    kind = t.get("noise_kind", "uniform", str)
+    if kind not in ("uniform", "gaussian"):
+        raise ScenarioError(f"{t.key('noise_kind')} must be 'uniform' or 'gaussian', got {kind!r}")
+    return SignalSpec(
+        offset=t.number("offset", 0.0), sinusoids=tuple(sins), noise=noise, noise_kind=kind
+    )

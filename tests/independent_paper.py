@@ -290,13 +290,9 @@ class _Solution2:
         y0_past_prev = np.array([_past(prev_y0, s) for s in range(t - n0 + 1, t + 1)])
         y0_fut_prev = np.array([_held(prev_y0, s) for s in range(t + 1, t + N + 1)])
         # (12): Δk y1(t-m0+1 .. t-1)
-        dy1_past0 = np.array(
-            [_past(y1, s) - _past(prev_y1, s) for s in range(t - m0 + 1, t)]
-        )
+        dy1_past0 = np.array([_past(y1, s) - _past(prev_y1, s) for s in range(t - m0 + 1, t)])
         # (13): Δk y1(t-n1-1 .. t-1) and ΔkΔt u(t-m1 .. t-1)
-        dy1_past1 = np.array(
-            [_past(y1, s) - _past(prev_y1, s) for s in range(t - n1 - 1, t)]
-        )
+        dy1_past1 = np.array([_past(y1, s) - _past(prev_y1, s) for s in range(t - n1 - 1, t)])
         ddu_past = np.array([_ddu(u, prev_u, s) for s in range(t - m1, t)])
 
         inv_A01 = np.linalg.inv(m["A01"])

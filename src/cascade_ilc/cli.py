@@ -18,6 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from . import __version__
 from .exceptions import CascadeILCError
 from .plotting import plot_outputs, plot_sae, plot_sae_comparison, save_figure
@@ -43,7 +45,9 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def common(cmd: argparse.ArgumentParser) -> None:
-        cmd.add_argument("--out", required=True, type=Path, help="directory for results and figures")
+        cmd.add_argument(
+            "--out", required=True, type=Path, help="directory for results and figures"
+        )
         cmd.add_argument("--batches", type=_positive, help="number of batches K")
         cmd.add_argument("--seed", type=_seed, help="seed of the non-repeatable noise")
 
@@ -143,17 +147,26 @@ def _fmt(x: float) -> str:
 def _figures(results: dict[str, SimulationResult], out: Path, *, paper: bool) -> list[str]:
     names = []
     for key, res in results.items():
-        for kind, plot in (("sae", plot_sae), ("outputs", plot_outputs)):
+        for kind in ("sae", "outputs"):
             name, cite = PAPER_FIGURES.get((key, kind), (f"{key}_{kind}.png", ""))
             if not paper:
                 name, cite = f"{key}_{kind}.png", ""
             title = f"{res.label}: {'SAE per batch' if kind == 'sae' else 'outputs'}"
-            save_figure(plot(res, title=f"{title} ({cite})" if cite else title), out / name)
-            names.append(name)
+            title += f" ({cite})" if cite else ""
+            if kind == "sae":
+                fig = plot_sae(res, title=title, log=_exploded(res))
+            else:
+                fig = plot_outputs(res, title=title)
+            names.append(save_figure(fig, out / name).name)
     if len(results) > 1:
-        save_figure(plot_sae_comparison(results), out / "sae_comparison.png")
-        names.append("sae_comparison.png")
+        fig = plot_sae_comparison(list(results.values()))
+        names.append(save_figure(fig, out / "sae_comparison.png").name)
     return names
+
+
+def _exploded(res: SimulationResult) -> bool | None:
+    """Log scale for an SAE that exploded (over 1e6); otherwise let the plot decide."""
+    return True if np.nanmax(res.sae) > 1e6 else None
 
 
 def _finite_list(values: Any) -> list[float | None]:

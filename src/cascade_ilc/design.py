@@ -13,7 +13,7 @@ import numpy as np
 import scipy.linalg
 
 from .exceptions import DesignError
-from .models import Cascade, SubProcess
+from .models import Cascade, SubProcess, fmt_number
 from .prediction import BandedPredictor, _frozen, banded_predictor, delta_t
 
 __all__ = [
@@ -37,7 +37,11 @@ def _horizons(N: Any, M: Any) -> tuple[int, int]:
 
 
 def _weight(name: str, value: Any, length: int, *, positive: bool) -> np.ndarray:
-    arr = np.array(value, dtype=float) if not isinstance(value, str) else None
+    try:
+        raw = np.asarray(value)
+        arr = np.array(raw, dtype=float) if raw.dtype.kind in "iuf" else None
+    except (TypeError, ValueError):
+        arr = None
     if arr is None or arr.ndim > 1:
         raise DesignError(
             f"{name} must be a number or a sequence of {length} numbers, got {value!r}"
@@ -211,14 +215,14 @@ def design_cascade(
     beta: Any = 1.0,
     gamma: Any = 1.0,
 ) -> CascadeDesign:
-    """Design Solution 2, the cascade 2D model predictive ILC, (12)-(41).
+    r"""Design Solution 2, the cascade 2D model predictive ILC, (12)-(41).
 
     Minimizes, at every ``t`` of every batch ``k``, the 2D cost (7)/(28)
 
     .. math::
 
-        J = \\tfrac12 \\hat e^T Q \\hat e + \\tfrac12 Δ_k \\hat y_1^T R Δ_k \\hat y_1
-            + \\tfrac12 Δ_kΔ_t u^T S Δ_kΔ_t u
+        J = \tfrac12 \hat e^T Q \hat e + \tfrac12 Δ_k \hat y_1^T R Δ_k \hat y_1
+            + \tfrac12 Δ_kΔ_t u^T S Δ_kΔ_t u
 
     with the predictors (25) and (27).
 
@@ -257,11 +261,10 @@ def design_cascade(
     H = G1M.T @ P @ G1M + S  # G1'G0'QG0G1 + G1'RG1 + S, (32)
     K = _solve_spd(H, G1M.T, "G1'G0'QG0G1 + G1'RG1 + S")  # (32)
     K1 = K[0]  # (33)
-    try:
-        L = scipy.linalg.solve(P, G0.T @ Q, assume_a="sym")  # (39)
-        L = _frozen(L) if np.all(np.isfinite(L)) and np.linalg.cond(P) < 1e12 else None
-    except (np.linalg.LinAlgError, scipy.linalg.LinAlgWarning):
-        L = None
+    # L (39) exists only when P is non-singular; judge by its singular values, not by a
+    # solver's warning.
+    sv = np.linalg.svd(P, compute_uv=False)
+    L = _frozen(np.linalg.solve(P, G0.T @ Q)) if sv[-1] > 1e-12 * sv[0] else None
     return CascadeDesign(
         model=model,
         weights=w,
@@ -358,7 +361,7 @@ def design_baseline(
     if not model.strictly_proper:
         raise DesignError(
             f"the baseline's model must be strictly proper (y0 is measured before u is "
-            f"applied): its lag-0 coefficient is {model.B[0]:g}, expected 0"
+            f"applied): its lag-0 coefficient is {fmt_number(model.B[0])}, expected 0"
         )
     w = Weights(N, M, alpha, 0.0, gamma)
     pred = banded_predictor(delta_t(model.A), model.B, w.N, shift=1)

@@ -12,6 +12,7 @@ __all__ = [
     "CascadeILCError",
     "DesignError",
     "ModelError",
+    "PlottingError",
     "ScenarioError",
     "SimulationError",
 ]
@@ -39,3 +40,7 @@ class SimulationError(CascadeILCError, ValueError):
 
 class ScenarioError(CascadeILCError, ValueError):
     """A scenario file or dictionary is malformed; the message names the key."""
+
+
+class PlottingError(CascadeILCError, ValueError):
+    """A plotting argument (batch numbers, axes, file name) is out of range."""

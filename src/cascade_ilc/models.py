@@ -18,7 +18,12 @@ import numpy as np
 
 from .exceptions import ModelError
 
-__all__ = ["Cascade", "SubProcess", "as_coefficients"]
+__all__ = ["Cascade", "SubProcess", "as_coefficients", "fmt_number"]
+
+
+def fmt_number(x: float) -> str:
+    """Shortest exact decimal form of ``x`` for messages: ``2``, ``0.3``, ``1.000000001``."""
+    return np.format_float_positional(float(x), trim="-")
 
 
 def as_coefficients(name: str, value: Any, *, error: type[Exception] = ModelError) -> np.ndarray:
@@ -38,10 +43,11 @@ def as_coefficients(name: str, value: Any, *, error: type[Exception] = ModelErro
     numpy.ndarray
         A copy of ``value`` that cannot be written.
     """
-    if isinstance(value, str | bytes) or value is None:
-        raise error(f"{name} must be a sequence of numbers, got {value!r}")
     try:
-        arr = np.array(value, dtype=float)
+        raw = np.asarray(value)
+        if raw.dtype.kind not in "iuf":
+            raise TypeError
+        arr = np.array(raw, dtype=float)
     except (TypeError, ValueError):
         raise error(f"{name} must be a sequence of numbers, got {value!r}") from None
     if arr.ndim != 1:
@@ -54,7 +60,7 @@ def as_coefficients(name: str, value: Any, *, error: type[Exception] = ModelErro
     return arr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SubProcess:
     """One CARMA sub-process ``A(q^-1) y(t) = B(q^-1) x(t) + d(t)``, (1)-(6).
 
@@ -82,7 +88,7 @@ class SubProcess:
         b = as_coefficients(f"{self.name}: B", self.B)
         if a[0] != 1.0:
             raise ModelError(
-                f"{self.name}: A must be monic: its lag-0 coefficient is {a[0]:g}, expected 1"
+                f"{self.name}: A must be monic: its lag-0 coefficient is {fmt_number(a[0])}, expected 1"
             )
         if not np.any(b != 0.0):
             raise ModelError(
@@ -91,6 +97,18 @@ class SubProcess:
             )
         object.__setattr__(self, "A", a)
         object.__setattr__(self, "B", b)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SubProcess):
+            return NotImplemented
+        return (self.A.tolist(), self.B.tolist(), self.name) == (
+            other.A.tolist(),
+            other.B.tolist(),
+            other.name,
+        )
+
+    def __hash__(self) -> int:
+        return hash((tuple(self.A.tolist()), tuple(self.B.tolist()), self.name))
 
     @property
     def n(self) -> int:
@@ -126,6 +144,11 @@ class SubProcess:
         float
             ``y(t) = -sum_j a_j y(t-j) + sum_j b_j x(t-j) + d(t)``.
         """
+        if len(y_past) != self.n or len(x_recent) != self.m + 1:
+            raise ModelError(
+                f"{self.name}: output() needs {self.n} past outputs and {self.m + 1} recent "
+                f"inputs, got {len(y_past)} and {len(x_recent)}"
+            )
         return float(-self.A[1:] @ y_past + self.B @ x_recent + d)
 
     def steady_state_gain(self) -> float:
@@ -175,7 +198,11 @@ class SubProcess:
         ModelError
             If ``tf`` is continuous, not SISO, or improper.
         """
-        _import_control()
+        control = _import_control()
+        if not isinstance(tf, control.TransferFunction):
+            raise ModelError(
+                f"{name}: tf must be a control.TransferFunction, got {type(tf).__name__}"
+            )
         if getattr(tf, "ninputs", 1) != 1 or getattr(tf, "noutputs", 1) != 1:
             raise ModelError(
                 f"{name}: transfer function must be SISO, got {tf.noutputs}x{tf.ninputs}"
@@ -189,9 +216,11 @@ class SubProcess:
                 f"{name}: transfer function must be proper: numerator degree {num.size - 1} "
                 f"exceeds denominator degree {den.size - 1}"
             )
-        # Dividing by z^deg(den) turns descending powers of z into ascending lags.
+        # Dividing by z^deg(den) turns descending powers of z into ascending lags; zero
+        # coefficients at the highest lags carry no dynamics and are dropped.
         b = np.concatenate([np.zeros(den.size - num.size), num]) / den[0]
-        return cls(A=den / den[0], B=b if b.size else np.zeros(1), name=name)
+        a = np.trim_zeros(den / den[0], "b")
+        return cls(A=a, B=np.trim_zeros(b, "b") if np.any(b) else np.zeros(1), name=name)
 
 
 def _import_control() -> Any:
@@ -235,8 +264,8 @@ class Cascade:
             if not stage.strictly_proper:
                 raise ModelError(
                     f"B{i} ({stage.name}) must be strictly proper: its lag-0 coefficient is "
-                    f"{stage.B[0]:g}, expected 0 (an outer sub-process responds to its input "
-                    "one sample late, (4))"
+                    f"{fmt_number(stage.B[0])}, expected 0 (an outer sub-process responds to "
+                    "its input one sample late, (4))"
                 )
         object.__setattr__(self, "stages", stages)
 

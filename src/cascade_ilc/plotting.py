@@ -16,13 +16,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib import rc_context
 from matplotlib.axes import Axes
 from matplotlib.colors import to_hex
 from matplotlib.figure import Figure, SubFigure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import MaxNLocator
 
-from .exceptions import CascadeILCError
+from .exceptions import PlottingError
 from .simulation import SimulationResult
 
 __all__ = [
@@ -41,10 +42,6 @@ LOG_RANGE = 1e3
 DPI = 150
 _SUFFIXES = (".png", ".svg")
 _DIVERGED_COLOR = "tab:red"
-
-
-class PlottingError(CascadeILCError, ValueError):
-    """A plotting argument (batch numbers, axes, file name) is out of range."""
 
 
 # --- input checks ----------------------------------------------------------------
@@ -85,7 +82,9 @@ def _check_batches(batches: Any, K: int) -> list[int]:
     return out
 
 
-def _new_axes(ax: Axes | None, nrows: int = 1) -> tuple[Figure | SubFigure, list[Axes]]:
+def _new_axes(
+    ax: Axes | Sequence[Axes] | None, nrows: int = 1
+) -> tuple[Figure | SubFigure, list[Axes]]:
     """Make a figure with ``nrows`` stacked axes sharing x, or check the caller's axes."""
     if ax is None:
         fig = Figure(
@@ -131,31 +130,26 @@ def _first_bad_batch(result: SimulationResult) -> tuple[int, str] | None:
 
 
 def _mark_divergence(
-    ax: Axes, result: SimulationResult, *, label: str, color: str, row: int, shade: bool
+    ax: Axes, k: int, K: int, *, color: str, text: str | None = None, shade: bool = False
 ) -> None:
-    """Shade the unfinished batches and write where the run diverged."""
-    where = _first_bad_batch(result)
-    if where is None:
-        return
-    k, text = where
-    K = result.batches
+    """Put a cross at the top of batch ``k``; optionally shade ``k..K`` and write ``text``."""
+    top = ax.get_xaxis_transform()  # x in batches, y in axes fraction
     if shade:
         ax.axvspan(k - 0.5, K + 0.5, color=_DIVERGED_COLOR, alpha=0.08, linewidth=0)
-    right = k > (K + 1) / 2
-    ax.annotate(
-        f"{label}: {text}" if label else text,
-        xy=(k, 0.95 - 0.08 * row),
-        xycoords=ax.get_xaxis_transform(),  # x in batches, y in axes fraction
-        xytext=(-4 if right else 4, 0),
-        textcoords="offset points",
-        ha="right" if right else "left",
-        va="top",
-        color=color,
-        fontsize="small",
-    )
-    ax.scatter(
-        [k], [0.95 - 0.08 * row], marker="x", color=color, transform=ax.get_xaxis_transform()
-    )
+    ax.scatter([k], [0.96], marker="x", color=color, transform=top, zorder=3)
+    if text:
+        right = K - k < 0.3 * K  # too little room after k: write to the left
+        ax.annotate(
+            text,
+            xy=(k, 0.96),
+            xycoords=top,
+            xytext=(-7 if right else 7, 0),
+            textcoords="offset points",
+            ha="right" if right else "left",
+            va="center",
+            color=color,
+            fontsize="small",
+        )
 
 
 def _draw_sae(ax: Axes, result: SimulationResult, label: str, color: str | None = None) -> str:
@@ -171,6 +165,8 @@ def _style_sae_axes(ax: Axes, K: int, log: bool, title: str) -> None:
     ax.set_xlim(0.5, K + 0.5)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     if log:
+        if not any(np.any(np.asarray(line.get_ydata()) > 0) for line in ax.get_lines()):
+            ax.set_ylim(1.0, 10.0)  # nothing to scale a log axis by (a run diverged at once)
         ax.set_yscale("log")
     ax.set_xlabel("batch k")
     ax.set_ylabel("SAE(k)")
@@ -219,7 +215,10 @@ def plot_sae(
         log = _wants_log(result.sae)
     _draw_sae(axes, result, result.label)
     _style_sae_axes(axes, result.batches, bool(log), _title(title, result.label, "SAE per batch"))
-    _mark_divergence(axes, result, label="", color=_DIVERGED_COLOR, row=0, shade=True)
+    where = _first_bad_batch(result)
+    if where is not None:
+        k, text = where
+        _mark_divergence(axes, k, result.batches, color=_DIVERGED_COLOR, text=text, shade=True)
     if result.label:
         axes.legend(loc="best")
     return fig
@@ -276,14 +275,17 @@ def plot_sae_comparison(
     """
     pairs = _labelled(results)
     fig, (axes,) = _new_axes(ax)
-    colors = [_draw_sae(axes, r, name) for name, r in pairs]
     K = max(r.batches for _, r in pairs)
+    marks = []
+    for name, r in pairs:
+        where = _first_bad_batch(r)
+        label = name if where is None else f"{name} ({where[1]})"
+        color = _draw_sae(axes, r, label)
+        if where is not None:
+            marks.append((where[0], color))
     _style_sae_axes(axes, K, log, "SAE per batch" if title is None else title)
-    row = 0
-    for (name, r), color in zip(pairs, colors, strict=True):
-        if _first_bad_batch(r) is not None:
-            _mark_divergence(axes, r, label=name, color=color, row=row, shade=False)
-            row += 1
+    for k, color in marks:
+        _mark_divergence(axes, k, K, color=color)
     axes.legend(loc="best")
     return fig
 
@@ -379,7 +381,8 @@ def save_figure(fig: Figure | SubFigure, path: str | Path, *, dpi: float = DPI) 
     """Write a figure to a PNG or SVG file, chosen by the suffix of ``path``.
 
     Parent directories are created. The figure is left open and no other figure is
-    touched. SVG files carry no date, so the same figure gives the same file.
+    touched. An SVG carries no date and fixed element ids, so a figure drawn the same way
+    gives the same file.
 
     Parameters
     ----------
@@ -415,5 +418,6 @@ def save_figure(fig: Figure | SubFigure, path: str | Path, *, dpi: float = DPI) 
     path.parent.mkdir(parents=True, exist_ok=True)
     fmt = suffix[1:]
     metadata = {"Date": None} if fmt == "svg" else None
-    fig.savefig(path, format=fmt, dpi=dpi, metadata=metadata)
+    with rc_context({"svg.hashsalt": "cascade-ilc"}):  # fixed element ids in an SVG
+        fig.savefig(path, format=fmt, dpi=dpi, metadata=metadata)
     return path

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_triangular
 
+from .exceptions import DesignError, ModelError
+
 __all__ = ["BandedPredictor", "banded_predictor", "delta_t"]
 
 
@@ -115,9 +117,13 @@ def banded_predictor(a: np.ndarray, b: np.ndarray, N: int, *, shift: int) -> Ban
     """
     n = a.size - 1
     m = b.size - 1
+    if isinstance(N, bool) or not isinstance(N, int | np.integer) or N < 1:
+        raise DesignError(f"N must be at least 1 (prediction horizon), got {N!r}")
+    if a.ndim != 1 or a.size == 0 or a[0] != 1.0:
+        raise ModelError(f"a must be a monic polynomial by lag, [1, a_1, ...], got {a.tolist()}")
     s = shift
-    if s not in (0, 1) or (s == 1 and b[0] != 0.0):
-        raise ValueError(f"shift must be 0, or 1 with b_0 = 0; got shift={shift}, b_0={b[0]}")
+    if isinstance(s, bool) or s not in (0, 1) or (s == 1 and b[0] != 0.0):
+        raise DesignError(f"shift must be 0, or 1 with b_0 = 0; got shift={shift!r}, b_0={b[0]}")
 
     def coef(poly: np.ndarray, lag: np.ndarray) -> np.ndarray:
         inside = (lag >= 0) & (lag < poly.size)

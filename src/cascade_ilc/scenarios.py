@@ -399,7 +399,8 @@ class _Table:
         unknown = sorted(set(data) - allowed)
         if unknown:
             raise ScenarioError(
-                f"unknown key {self.key(unknown[0])!r}; expected one of: {', '.join(sorted(allowed))}"
+                f"unknown key {self.key(unknown[0])!r}; expected one of: "
+                + ", ".join(sorted(allowed))
             )
         missing = sorted(required - set(data))
         if missing:
@@ -488,7 +489,7 @@ def _cascade(table: _Table, name: str) -> Cascade:
         label = st.get("name", f"{name} stage {i}", str)
         A = _numbers(st.key("A"), st.data["A"])
         B = _numbers(st.key("B"), st.data["B"])
-        out.append(_wrap(st.key("stages"), lambda: SubProcess(A, B, label)))
+        out.append(_wrap(st.path, lambda A=A, B=B, label=label: SubProcess(A, B, label)))
     return _wrap(t.key("stages"), lambda: Cascade(tuple(out)))
 
 

@@ -204,7 +204,8 @@ class Disturbances:
         arrays = [np.broadcast_to(a, (K, a.shape[-1])) if a.ndim == 1 else a for a in arrays]
         if arrays[0].shape != arrays[1].shape or arrays[0].shape[0] != K:
             raise SimulationError(
-                f"d0 and d1 must both have shape ({K}, T+1), got {arrays[0].shape} and {arrays[1].shape}"
+                f"d0 and d1 must both have shape ({K}, T+1), "
+                f"got {arrays[0].shape} and {arrays[1].shape}"
             )
         object.__setattr__(self, "d0", _frozen(arrays[0]))
         object.__setattr__(self, "d1", _frozen(arrays[1]))
@@ -350,7 +351,8 @@ def simulate(
         )
     if not isinstance(plant, BatchPlant):
         raise SimulationError(
-            f"plant must have start_batch(), measure(d0) and apply(u, d1), got {type(plant).__name__}"
+            "plant must have start_batch(), measure(d0) and apply(u, d1), "
+            f"got {type(plant).__name__}"
         )
     if not isinstance(disturbances, Disturbances):
         raise SimulationError(

@@ -1,0 +1,132 @@
+"""Tests of cascade_ilc.cli: ``cascade-ilc reproduce`` and ``cascade-ilc run``."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cascade_ilc.cli import main
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "paper.toml"
+PAPER_FIGS = [
+    "fig4_solution1_sae.png",
+    "fig5_solution2_outputs.png",
+    "fig6_solution2_sae.png",
+    "sae_comparison.png",
+]
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    return out, main(["reproduce", "--out", str(out), "--batches", "3", "--seed", "1"])
+
+
+class TestReproduce:
+    def test_exit_status_and_files(self, reproduced):
+        out, status = reproduced
+        assert status == 0
+        for name in ["results.json", *PAPER_FIGS]:
+            f = out / name
+            assert f.stat().st_size > 1000, name
+        assert (out / "fig4_solution1_sae.png").read_bytes()[:4] == b"\x89PNG"
+
+    def test_results_json(self, reproduced):
+        out, _ = reproduced
+        report = json.loads((out / "results.json").read_text())
+        assert set(report["solutions"]) == {"solution1", "solution2"}
+        s1, s2 = report["solutions"]["solution1"], report["solutions"]["solution2"]
+        assert s1["name"].startswith("Solution 1") and s2["name"].startswith("Solution 2")
+        assert len(s1["sae"]) == len(s2["sae"]) == 3
+        assert s1["sae"][0] > 1e6  # Solution 1 explodes in the first batch (section 5)
+        assert s2["design"] == {"N": 5, "M": 2, "alpha": [1.0] * 5, "beta": [10.0] * 5,
+                                "gamma": [100.0, 100.0]}  # Table 1  # fmt: skip
+        assert report["settings"]["batches"] == 3 and report["settings"]["seed"] == 1
+        assert report["settings"]["T"] == 200
+        assert "neither T nor the reference" in report["notes"][0]
+
+    def test_prints_table(self, tmp_path, capsys):
+        assert main(["reproduce", "--out", str(tmp_path), "--batches", "2"]) == 0
+        text = capsys.readouterr().out
+        assert "note: The paper gives neither T nor the reference" in text
+        assert "SAE(k)" in text and "solution1" in text and "solution2" in text
+        lines = [ln.split() for ln in text.splitlines() if ln.strip()[:1].isdigit()]
+        assert [row[0] for row in lines[:2]] == ["1", "2"]
+
+
+class TestRun:
+    def test_example_equals_reproduce(self, reproduced, tmp_path):
+        out, _ = reproduced
+        status = main(
+            ["run", str(EXAMPLE), "--out", str(tmp_path), "--batches", "3", "--seed", "1"]
+        )
+        assert status == 0
+        a = json.loads((out / "results.json").read_text())["solutions"]
+        b = json.loads((tmp_path / "results.json").read_text())["solutions"]
+        assert a == b
+        for name in ["solution1_sae.png", "solution2_outputs.png", "sae_comparison.png"]:
+            assert (tmp_path / name).exists()
+
+    def test_bad_scenario(self, tmp_path, capsys):
+        f = tmp_path / "bad.toml"
+        f.write_text(
+            EXAMPLE.read_text().replace("gamma = 100\n\n[baseline]", "gamma = 0\n\n[baseline]")
+        )
+        assert main(["run", str(f), "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("cascade-ilc: error: ")
+        assert "bad.toml: design: gamma must be > 0" in err
+
+    def test_missing_scenario(self, tmp_path, capsys):
+        assert main(["run", str(tmp_path / "none.toml"), "--out", str(tmp_path)]) == 2
+        assert "cannot read the scenario file" in capsys.readouterr().err
+
+    def test_out_is_a_file(self, tmp_path, capsys):
+        f = tmp_path / "file"
+        f.write_text("x")
+        assert main(["reproduce", "--out", str(f), "--batches", "1"]) == 2
+        assert "exists and is not a directory" in capsys.readouterr().err
+
+    def test_divergence_is_reported(self, tmp_path, capsys):
+        # A true inner stage with a gain of the wrong sign and 3 times the size: the loop
+        # blows up and the run is stopped; JSON holds null, not NaN.
+        text = EXAMPLE.read_text().replace(
+            'name = "hydraulic pressure (43)"\nA = [1, -0.85]\nB = [1]',
+            'name = "hydraulic pressure (43)"\nA = [1, -0.8]\nB = [-3]',
+        )
+        f = tmp_path / "diverging.toml"
+        f.write_text(
+            text.replace('solutions = ["solution1", "solution2"]', 'solutions = ["solution2"]')
+        )
+        assert main(["run", str(f), "--out", str(tmp_path), "--batches", "2"]) == 0
+        assert "diverged at batch 1" in capsys.readouterr().out
+        report = json.loads((tmp_path / "results.json").read_text())["solutions"]["solution2"]
+        assert report["sae"] == [None, None]
+        assert report["diverged_at"]["batch"] == 1
+
+
+class TestArguments:
+    @pytest.mark.parametrize(
+        ("argv", "match"),
+        [
+            (["reproduce"], "--out"),
+            (["reproduce", "--out", "x", "--batches", "0"], "integer >= 1"),
+            (["reproduce", "--out", "x", "--seed", "-1"], "integer >= 0"),
+            (["reproduce", "--out", "x", "--batches", "many"], "integer >= 1"),
+            (["fly"], "invalid choice"),
+            ([], "required"),
+        ],
+    )
+    def test_bad_arguments(self, argv, match, capsys):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert match in capsys.readouterr().err
+
+    def test_console_entry_point(self):
+        proc = subprocess.run(
+            [sys.executable, "-m", "cascade_ilc.cli", "--version"], capture_output=True, text=True
+        )
+        assert proc.returncode == 0 and "cascade-ilc 0.1.0" in proc.stdout

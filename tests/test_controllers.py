@@ -1,0 +1,305 @@
+"""Tests of cascade_ilc.controllers: the two realizations of Solution 2 and Solution 1."""
+
+import numpy as np
+import pytest
+
+from cascade_ilc.controllers import (
+    BaselineController,
+    BatchRecord,
+    IntegratedController,
+    ThreeLoopController,
+    as_reference,
+)
+from cascade_ilc.design import design_baseline, design_cascade
+from cascade_ilc.exceptions import CallOrderError, DesignError, SimulationError
+from cascade_ilc.models import Cascade, SubProcess
+from cascade_ilc.scenarios import paper_scenario
+from cascade_ilc.simulation import CascadePlant, Disturbances, SignalSpec, simulate
+
+PAPER = paper_scenario()
+
+
+def stable(rng, n, *, scale=0.8):
+    """A monic polynomial with n real roots drawn in (-scale, scale)."""
+    return np.poly(rng.uniform(-scale, scale, size=n)) if n else np.ones(1)
+
+
+def random_cascade(rng, n0, m0, n1, m1):
+    """A random stable cascade: outer B strictly proper, inner b_{1,0} != 0."""
+    b0 = np.concatenate([[0.0], rng.uniform(0.2, 1.0, size=m0)])
+    b1 = rng.uniform(0.2, 1.0, size=m1 + 1)
+    return Cascade.of(SubProcess(stable(rng, n0), b0), SubProcess(stable(rng, n1), b1))
+
+
+def perturbed(cascade, rng, p=0.05):
+    """The same orders with coefficients perturbed by up to p (relative): a mismatched plant."""
+    stages = []
+    for s in cascade.stages:
+        a = s.A * (1 + rng.uniform(-p, p, s.A.size))
+        a[0] = 1.0
+        b = s.B * (1 + rng.uniform(-p, p, s.B.size))
+        stages.append(SubProcess(a, b))
+    return Cascade(tuple(stages))
+
+
+def relative_gap(a, b):
+    return np.max(np.abs(a - b)) / np.max(np.abs(b))
+
+
+# (n0, m0, n1, m1, N, M, beta): several orders, M < N and M = N, N = 1.
+IDENTITY_CASES = [
+    (1, 2, 1, 0, 5, 2, 10.0),
+    (2, 3, 2, 1, 6, 6, 1.0),
+    (3, 1, 1, 2, 4, 1, 0.5),
+    (1, 1, 0, 0, 1, 1, 2.0),
+    (2, 2, 3, 2, 8, 3, 5.0),
+]
+
+
+class TestThreeLoopEqualsIntegrated:
+    """(35)-(41) are an exact rewriting of (33) (section 4, method.md)."""
+
+    @pytest.mark.parametrize(("n0", "m0", "n1", "m1", "N", "M", "beta"), IDENTITY_CASES)
+    def test_closed_loop_with_mismatch_and_noise(self, n0, m0, n1, m1, N, M, beta):
+        rng = np.random.default_rng(100 + 7 * n0 + m0 + 11 * n1 + m1)
+        model = random_cascade(rng, n0, m0, n1, m1)
+        plant = perturbed(model, rng)
+        design = design_cascade(model, N, M, alpha=1.0, beta=beta, gamma=rng.uniform(0.5, 5.0))
+        T, K = 60, 6
+        ref = np.where(np.arange(T + 1) < 30, 1.0, 2.0)
+        dist = Disturbances.draw(
+            SignalSpec(sinusoids=((0.1, 0.2, 0.0),)), SignalSpec(noise=0.05), K, T, seed=3
+        )
+        a = simulate(IntegratedController(design, ref), CascadePlant(plant), dist)
+        b = simulate(ThreeLoopController(design, ref), CascadePlant(plant), dist)
+        assert a.diverged_at is None
+        assert relative_gap(b.u, a.u) < 1e-9  # method.md: agree to about 1e-12
+        assert relative_gap(b.y0, a.y0) < 1e-9
+
+    def test_paper_scenario(self):
+        sc = PAPER
+        w = sc.design
+        design = design_cascade(sc.model, w.N, w.M, w.alpha, w.beta, w.gamma)
+        dist = Disturbances.draw(sc.d0, sc.d1, 10, sc.T, seed=1)
+        a = simulate(IntegratedController(design, sc.reference), CascadePlant(sc.plant), dist)
+        b = simulate(ThreeLoopController(design, sc.reference), CascadePlant(sc.plant), dist)
+        assert relative_gap(b.u, a.u) < 1e-12
+
+    def test_per_index_weights(self):
+        rng = np.random.default_rng(5)
+        model = random_cascade(rng, 2, 2, 1, 1)
+        N, M = 5, 3
+        design = design_cascade(
+            model, N, M, alpha=rng.uniform(0.1, 2, N), beta=rng.uniform(0.1, 2, N),
+            gamma=rng.uniform(0.5, 3, M),
+        )  # fmt: skip
+        ref = np.linspace(0, 3, 41)
+        dist = Disturbances.draw(SignalSpec(), SignalSpec(noise=0.1), 5, 40, seed=2)
+        plant = CascadePlant(perturbed(model, np.random.default_rng(9)))
+        a = simulate(IntegratedController(design, ref), plant, dist)
+        b = simulate(ThreeLoopController(design, ref), plant, dist)
+        assert relative_gap(b.u, a.u) < 1e-9
+
+    def test_recorded_initial_batch(self):
+        # With a recorded batch 0 the three-loop form carries a fixed feed-forward c(t),
+        # which keeps it equal to the integrated law (see ThreeLoopController).
+        rng = np.random.default_rng(11)
+        model = random_cascade(rng, 2, 2, 1, 1)
+        design = design_cascade(model, 4, 2, 1.0, 2.0, 3.0)
+        T = 30
+        batch0 = BatchRecord(rng.normal(size=T + 1), rng.normal(size=T + 1), rng.normal(size=T + 1))
+        ref = np.ones(T + 1)
+        dist = Disturbances.zeros(4, T)
+        a = simulate(IntegratedController(design, ref, batch0), CascadePlant(model), dist)
+        b = simulate(ThreeLoopController(design, ref, batch0), CascadePlant(model), dist)
+        assert relative_gap(b.u, a.u) < 1e-9
+
+    def test_needs_nonsingular_p(self):
+        # beta = 0 with b_{0,1} = 0 (model (46): B0 = q^-2) makes G0'QG0 + R singular.
+        design = design_cascade(PAPER.model, 5, 2, 1.0, 0.0, 100.0)
+        assert design.L is None
+        with pytest.raises(DesignError, match=r"three-loop form .* non-singular"):
+            ThreeLoopController(design, PAPER.reference)
+        IntegratedController(design, PAPER.reference)  # the integrated law still exists
+
+
+class TestIntegratedLaw:
+    def test_hand_computed_first_input(self):
+        # Paper's model (46)-(47), N = 2, M = 1, alpha = 1, beta = 0, gamma = 1.
+        d = design_cascade(PAPER.model, 2, 1, alpha=1.0, beta=0.0, gamma=1.0)
+        # (14)-(15): A01 = [[1, 0], [-0.995, 1]], B01 = [[b01, 0], [b02, b01]] = [[0, 0], [1, 0]],
+        # so G0 = A01^-1 B01 = [[0, 0], [1, 0]] (20).
+        np.testing.assert_allclose(d.G0, [[0, 0], [1, 0]])
+        # (10): A'1 = (1 - q^-1)(1 - 0.8 q^-1) = 1 - 1.8 q^-1 + 0.8 q^-2; (16)-(17):
+        # A11 = [[1, 0], [-1.8, 1]], B11 = I, so G1 = A11^-1 = [[1, 0], [1.8, 1]] (23);
+        # M = 1 keeps its first column (27).
+        np.testing.assert_allclose(d.G1M[:, 0], [1, 1.8])
+        # (32): H = (G0 G1M)'(G0 G1M) + 0 + 1 = 1 + 1 = 2 since G0 G1M = [0, 1]';
+        # K = H^-1 G1M' = [0.5, 0.9].
+        np.testing.assert_allclose(d.K, [[0.5, 0.9]])
+        # (33) at t = 0 of batch 1, all signals zero: v = K1 G0'Q y_r(1..2) = [0, 0.5] y_r(1..2).
+        np.testing.assert_allclose(d.Gamma, [0.0, 0.5])
+        ctrl = IntegratedController(d, np.full(11, 3.0))
+        ctrl.start_batch()
+        assert ctrl.step(0.0) == pytest.approx(0.5 * 3.0)  # u(0, 1) = v(0, 1) = 1.5
+
+    def test_applied_input_2d_integration(self):
+        # (34): with a zero law increment the input repeats the previous batch's Δt u.
+        # Zero reference, zero measurements: v = 0 and u stays 0.
+        d = design_cascade(PAPER.model, 5, 2, 1, 10, 100)
+        ctrl = IntegratedController(d, np.zeros(6))
+        ctrl.start_batch()
+        for _ in range(6):
+            assert ctrl.step(0.0) == 0.0
+            ctrl.observe_inner(0.0)
+        ctrl.end_batch()
+
+
+class TestBaseline:
+    def test_explodes_on_paper_scenario_first_batch(self):
+        # Section 5: "the control system is totally unstable" (Fig. 4); method.md:
+        # "its SAE explodes, already within the first batch".
+        sc = PAPER
+        b = sc.baseline
+        design = design_baseline(sc.model, b.N, b.M, b.alpha, b.gamma)
+        dist = Disturbances.draw(sc.d0, sc.d1, 1, sc.T, seed=0)
+        res = simulate(BaselineController(design, sc.reference), CascadePlant(sc.plant), dist)
+        assert res.sae[0] > 1e6
+
+    def test_tracks_exact_model(self):
+        # With plant = series model and no disturbance the baseline is a sound GPC.
+        sc = PAPER
+        design = design_baseline(sc.model, 5, 2, 1.0, 100.0)
+        res = simulate(
+            BaselineController(design, sc.reference),
+            CascadePlant(sc.model),
+            Disturbances.zeros(10, sc.T),
+        )
+        assert res.sae[-1] < res.sae[0]
+
+    def test_observe_inner_is_optional(self):
+        d = design_baseline(PAPER.model, 5, 2, 1.0, 100.0)
+        ctrl = BaselineController(d, np.ones(4))
+        ctrl.start_batch()
+        for _ in range(4):
+            ctrl.step(0.0)
+        ctrl.end_batch()
+        assert ctrl.k == 2
+
+
+def paper_design():
+    w = PAPER.design
+    return design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma)
+
+
+@pytest.mark.parametrize("cls", [IntegratedController, ThreeLoopController])
+class TestStepInterface:
+    def test_call_order(self, cls):
+        ctrl = cls(paper_design(), np.ones(3))
+        with pytest.raises(CallOrderError, match="start_batch"):
+            ctrl.step(0.0)
+        with pytest.raises(CallOrderError, match="must follow step"):
+            ctrl.observe_inner(0.0)
+        ctrl.start_batch()
+        with pytest.raises(CallOrderError, match="in progress"):
+            ctrl.start_batch()
+        ctrl.step(0.0)
+        with pytest.raises(CallOrderError, match=r"observe_inner\(y1\) for t=0"):
+            ctrl.step(0.0)
+        ctrl.observe_inner(0.0)
+        with pytest.raises(CallOrderError, match="incomplete: 1 of 3 samples"):
+            ctrl.end_batch()
+        for _ in range(2):
+            ctrl.step(0.0)
+            ctrl.observe_inner(0.0)
+        with pytest.raises(CallOrderError, match="T \\+ 1 = 3 samples"):
+            ctrl.step(0.0)
+        ctrl.end_batch()
+        assert ctrl.k == 2
+
+    @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, "x", None])
+    def test_bad_measurement_leaves_memory_intact(self, cls, bad):
+        ref = PAPER.reference[:21]
+        clean, faulty = cls(paper_design(), ref), cls(paper_design(), ref)
+        for ctrl in (clean, faulty):
+            ctrl.start_batch()
+        us = []
+        for t in range(21):
+            y0 = 10.0 * np.sin(0.3 * t)
+            if t == 7:
+                with pytest.raises(SimulationError, match=r"y0\(t=7, k=1\)"):
+                    faulty.step(bad)
+            u_clean, u_faulty = clean.step(y0), faulty.step(y0)
+            assert u_faulty == u_clean
+            if t == 9:
+                with pytest.raises(SimulationError, match=r"y1\(t=9, k=1\)"):
+                    faulty.observe_inner(bad)
+            clean.observe_inner(0.5 * y0)
+            faulty.observe_inner(0.5 * y0)
+            us.append(u_clean)
+        assert np.all(np.isfinite(us))
+
+    def test_memory_is_bounded(self, cls):
+        # A controller keeps the previous batch, not the history: its arrays do not grow.
+        ctrl = cls(paper_design(), PAPER.reference[:11])
+
+        def nbytes():
+            return sum(v.nbytes for v in vars(ctrl).values() if isinstance(v, np.ndarray)) + sum(
+                a.nbytes for d in (ctrl._cur, ctrl._prev) for a in d.values()
+            )
+
+        sizes = []
+        for _ in range(30):
+            ctrl.start_batch()
+            for t in range(11):
+                ctrl.step(float(t))
+                ctrl.observe_inner(0.0)
+            ctrl.end_batch()
+            sizes.append(nbytes())
+        assert len(set(sizes)) == 1
+
+    def test_memory_is_last_batch(self, cls):
+        ctrl = cls(paper_design(), np.ones(4))
+        ctrl.start_batch()
+        us = []
+        for t in range(4):
+            us.append(ctrl.step(float(t)))
+            ctrl.observe_inner(2.0 * t)
+        record = ctrl.end_batch()
+        np.testing.assert_array_equal(record.y0, [0, 1, 2, 3])
+        np.testing.assert_array_equal(record.y1, [0, 2, 4, 6])
+        np.testing.assert_array_equal(record.u, us)
+        assert not record.u.flags.writeable
+
+
+class TestValidation:
+    def test_wrong_design_kind(self):
+        base = design_baseline(PAPER.model, 5, 2, 1.0, 100.0)
+        with pytest.raises(DesignError, match="needs a CascadeDesign, got BaselineDesign"):
+            IntegratedController(base, np.ones(5))
+        with pytest.raises(DesignError, match="needs a BaselineDesign, got CascadeDesign"):
+            BaselineController(paper_design(), np.ones(5))
+
+    @pytest.mark.parametrize(
+        ("ref", "match"),
+        [
+            ([1.0], "at least 2 values"),
+            ([[1.0, 2.0]], "at least 2 values"),
+            ([1.0, np.nan], "finite"),
+            ("abc", "sequence of numbers"),
+        ],
+    )
+    def test_reference(self, ref, match):
+        with pytest.raises(SimulationError, match=match):
+            as_reference(ref)
+
+    def test_initial_batch_length(self):
+        rec = BatchRecord(np.zeros(5), np.zeros(5), np.zeros(5))
+        with pytest.raises(SimulationError, match="initial_batch must be a BatchRecord with T = 9"):
+            IntegratedController(paper_design(), np.ones(10), rec)
+
+    def test_batch_record(self):
+        with pytest.raises(SimulationError, match=r"y1 must have shape \(3,\)"):
+            BatchRecord(np.zeros(3), np.zeros(4), np.zeros(3))
+        with pytest.raises(SimulationError, match="u must be finite"):
+            BatchRecord(np.zeros(3), np.zeros(3), [0, np.nan, 0])

@@ -1,0 +1,437 @@
+"""Tests of cascade_ilc.design: the weights (29)-(31), the cascade law (32)-(41), the baseline."""
+
+from __future__ import annotations
+
+import re
+import warnings
+
+import numpy as np
+import pytest
+
+from cascade_ilc.design import (
+    BaselineDesign,
+    CascadeDesign,
+    Weights,
+    design_baseline,
+    design_cascade,
+)
+from cascade_ilc.exceptions import DesignError
+from cascade_ilc.models import Cascade, SubProcess
+from cascade_ilc.prediction import banded_predictor, delta_t
+
+# Paper's design models (46)-(47) and plant (42)-(43).
+MODEL = Cascade.of(SubProcess([1.0, -0.995], [0.0, 0.0, 1.0]), SubProcess([1.0, -0.8], [1.0]))
+PLANT = Cascade.of(
+    SubProcess([1.0, -1.607, 0.6086], [0.0, 1.239, -0.9282]), SubProcess([1.0, -0.85], [1.0])
+)
+# A small cascade with b_{0,1} != 0, so G0 is non-singular.
+SMALL = Cascade.of(
+    SubProcess([1.0, -0.5, 0.1], [0.0, 1.0, 0.5, 0.25]), SubProcess([1.0, -0.5], [2.0, 1.0])
+)
+# Table 1, Solution 2.
+TABLE1 = {"N": 5, "M": 2, "alpha": 1.0, "beta": 10.0, "gamma": 100.0}
+
+
+def _toeplitz(first_column):
+    n = len(first_column)
+    return np.array([[first_column[i - j] if i >= j else 0.0 for j in range(n)] for i in range(n)])
+
+
+def _cascade_minimizer(d: CascadeDesign, e0: np.ndarray, F1: np.ndarray) -> np.ndarray:
+    """Minimize the cost (28) over v = ΔkΔt u(t .. t+M-1) by a stacked least-squares solve.
+
+    With (25) and (27): Δk ŷ1 = G1M v + F1 and ê = e0 - G0 Δk ŷ1, e0 = y_r - F0 - H0, so
+    2J = |√Q (e0 - G0 F1 - G0 G1M v)|² + |√R (F1 + G1M v)|² + |√S v|².
+    """
+    sq, sr, ss = (np.diag(np.sqrt(x)) for x in (d.weights.alpha, d.weights.beta, d.weights.gamma))
+    lhs = np.vstack([sq @ d.G0 @ d.G1M, sr @ d.G1M, ss])
+    rhs = np.concatenate([sq @ (e0 - d.G0 @ F1), -sr @ F1, np.zeros(d.M)])
+    return np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+
+
+def _cascade_cost(d: CascadeDesign, v: np.ndarray, e0: np.ndarray, F1: np.ndarray) -> float:
+    """The cost (28) written out directly."""
+    dy1 = d.G1M @ v + F1  # (27)
+    e = e0 - d.G0 @ dy1  # (25)
+    w = d.weights
+    return 0.5 * (e @ w.Q @ e + dy1 @ w.R @ dy1 + v @ w.S @ v)
+
+
+class TestWeights:
+    def test_scalars_are_repeated(self):
+        w = Weights(5, 2, 1.0, 10.0, 100.0)  # Table 1
+        np.testing.assert_array_equal(w.alpha, np.ones(5))  # α_1..α_N
+        np.testing.assert_array_equal(w.beta, np.full(5, 10.0))  # β_0..β_{N-1}
+        np.testing.assert_array_equal(w.gamma, np.full(2, 100.0))  # γ_0..γ_{M-1}
+
+    def test_diagonal_matrices_29_31(self):
+        w = Weights(3, 2, [1.0, 2.0, 3.0], [0.0, 0.5, 1.0], [4.0, 5.0])
+        np.testing.assert_array_equal(w.Q, np.diag([1.0, 2.0, 3.0]))  # (29)
+        np.testing.assert_array_equal(w.R, np.diag([0.0, 0.5, 1.0]))  # (30)
+        np.testing.assert_array_equal(w.S, np.diag([4.0, 5.0]))  # (31)
+
+    def test_numpy_integers_are_accepted(self):
+        w = Weights(np.int64(4), np.int32(2), 1, 1, 1)
+        assert (w.N, w.M) == (4, 2)
+        assert type(w.N) is int
+        assert type(w.M) is int
+
+    def test_m_equal_to_n_is_allowed(self):
+        assert Weights(3, 3, 1, 1, 1).gamma.size == 3
+
+    def test_zero_entries_of_alpha_and_beta_are_allowed(self):
+        # (7): α_i >= 0 and β_i >= 0; only some α must be positive.
+        w = Weights(3, 1, [0.0, 0.0, 1.0], 0.0, 1.0)
+        np.testing.assert_array_equal(w.beta, np.zeros(3))
+
+    def test_arrays_are_read_only(self):
+        w = Weights(3, 2, 1, 1, 1)
+        for arr in (w.alpha, w.beta, w.gamma):
+            with pytest.raises(ValueError, match="read-only"):
+                arr[0] = 2.0
+
+    def test_inputs_are_copied(self):
+        alpha = np.ones(3)
+        w = Weights(3, 2, alpha, 1, 1)
+        alpha[0] = 7.0
+        assert w.alpha[0] == 1.0  # value at construction
+
+    @pytest.mark.parametrize(
+        ("kwargs", "message"),
+        [
+            # Horizons.
+            ({"N": 0}, "N must be at least 1 (prediction horizon), got 0"),
+            ({"N": -2}, "N must be at least 1 (prediction horizon), got -2"),
+            ({"M": 4}, "M must satisfy 1 <= M <= N = 3 (control horizon, (27)), got 4"),
+            ({"M": 0}, "M must satisfy 1 <= M <= N = 3 (control horizon, (27)), got 0"),
+            ({"M": -1}, "M must satisfy 1 <= M <= N = 3 (control horizon, (27)), got -1"),
+            ({"N": 3.0}, "N must be an integer horizon, got 3.0"),
+            ({"M": 1.5}, "M must be an integer horizon, got 1.5"),
+            ({"N": True}, "N must be an integer horizon, got True"),
+            ({"M": False}, "M must be an integer horizon, got False"),
+            ({"N": "3"}, "N must be an integer horizon, got '3'"),
+            ({"N": None}, "N must be an integer horizon, got None"),
+            # Lengths: alpha and beta have N entries, gamma has M.
+            ({"alpha": [1.0, 1.0]}, "alpha must have 3 entries, got 2"),
+            ({"beta": [1.0] * 4}, "beta must have 3 entries, got 4"),
+            ({"gamma": [1.0, 1.0, 1.0]}, "gamma must have 2 entries, got 3"),
+            ({"gamma": []}, "gamma must have 2 entries, got 0"),
+            (
+                {"alpha": [[1.0, 1.0, 1.0]]},
+                "alpha must be a number or a sequence of 3 numbers, got [[1.0, 1.0, 1.0]]",
+            ),
+            ({"alpha": "1"}, "alpha must be a number or a sequence of 3 numbers, got '1'"),
+            # Signs, (7).
+            ({"alpha": -1.0}, "alpha must be >= 0 ((7)), got [-1.0, -1.0, -1.0]"),
+            ({"beta": [1.0, -0.5, 1.0]}, "beta must be >= 0 ((7)), got [1.0, -0.5, 1.0]"),
+            ({"gamma": 0.0}, "gamma must be > 0 (the paper requires γ_i > 0, (7)), got [0.0, 0.0]"),
+            ({"gamma": [1.0, -1.0]}, "gamma must be > 0 (the paper requires γ_i > 0, (7))"),
+            # Non-finite.
+            ({"alpha": np.nan}, "alpha must be finite, got [nan, nan, nan]"),
+            ({"beta": [1.0, np.inf, 1.0]}, "beta must be finite, got [1.0, inf, 1.0]"),
+            ({"gamma": [1.0, np.nan]}, "gamma must be finite, got [1.0, nan]"),
+            # All-zero alpha: nothing to track.
+            ({"alpha": 0.0}, "alpha must have a positive entry: the cost (7) would not track y_r"),
+            ({"alpha": [0.0, 0.0, 0.0]}, "alpha must have a positive entry"),
+        ],
+    )
+    def test_rejects(self, kwargs, message):
+        args = {"N": 3, "M": 2, "alpha": 1.0, "beta": 1.0, "gamma": 1.0} | kwargs
+        with pytest.raises(DesignError, match=re.escape(message)):
+            Weights(**args)
+
+    def test_design_error_is_a_value_error(self):
+        # exceptions.py: DesignError subclasses ValueError.
+        with pytest.raises(ValueError, match="N must be at least 1"):
+            Weights(0, 1, 1, 1, 1)
+
+    @pytest.mark.parametrize("alpha", [[1.0, "a", 1.0], {"a": 1.0}, object(), None])
+    def test_rejects_non_numeric_weights(self, alpha):
+        with pytest.raises(DesignError, match="alpha must be a number or a sequence of 3 numbers"):
+            Weights(3, 2, alpha, 1.0, 1.0)
+
+
+class TestDesignCascade:
+    def test_returns_a_cascade_design(self):
+        d = design_cascade(MODEL, **TABLE1)
+        assert isinstance(d, CascadeDesign)
+        assert d.model is MODEL
+        assert (d.N, d.M) == (5, 2)  # Table 1
+
+    @pytest.mark.parametrize(("N", "M"), [(5, 2), (5, 5), (3, 1), (7, 4)])
+    def test_shapes(self, N, M):
+        d = design_cascade(MODEL, N, M, 1.0, 10.0, 100.0)
+        assert d.K.shape == (M, N)  # method.md: K is M x N
+        assert d.K1.shape == (N,)
+        assert d.G0.shape == d.G1.shape == d.P.shape == (N, N)
+        assert d.G1M.shape == (N, M)
+        assert d.Gamma.shape == d.K10.shape == (N,)
+        assert d.L.shape == (N, N)
+
+    def test_paper_G0_G1_by_hand(self):
+        d = design_cascade(MODEL, **TABLE1)
+        # (20) with (46): impulse response of q^-1 / (1 - 0.995 q^-1) after the one-sample
+        # shift of (12): 0, 1, 0.995, 0.995^2, 0.995^3.
+        np.testing.assert_allclose(d.G0, _toeplitz([0.0, 1.0, 0.995, 0.995**2, 0.995**3]))
+        # (23) with (47): step response of 1 / (1 - 0.8 q^-1): 1, 1.8, 2.44, 2.952, 3.3616.
+        np.testing.assert_allclose(d.G1, _toeplitz([1.0, 1.8, 2.44, 2.952, 3.3616]), rtol=1e-14)
+
+    def test_paper_K_from_hand_matrices(self):
+        # (32) evaluated from the hand-written G0, G1 of test_paper_G0_G1_by_hand, Table 1.
+        d = design_cascade(MODEL, **TABLE1)
+        G0 = _toeplitz([0.0, 1.0, 0.995, 0.995**2, 0.995**3])
+        G1M = _toeplitz([1.0, 1.8, 2.44, 2.952, 3.3616])[:, :2]
+        Q, R, S = np.eye(5), 10.0 * np.eye(5), 100.0 * np.eye(2)
+        K = np.linalg.solve(G1M.T @ G0.T @ Q @ G0 @ G1M + G1M.T @ R @ G1M + S, G1M.T)
+        np.testing.assert_allclose(d.K, K, rtol=1e-12)
+        np.testing.assert_allclose(d.P, G0.T @ Q @ G0 + R, rtol=1e-14)
+
+    def test_predictors_are_the_stage_predictors(self):
+        d = design_cascade(SMALL, 4, 2)
+        outer = banded_predictor(SMALL.outer.A, SMALL.outer.B, 4, shift=1)  # (12)
+        inner = banded_predictor(delta_t(SMALL.inner.A), SMALL.inner.B, 4, shift=0)  # (13)
+        np.testing.assert_array_equal(d.G0, outer.G)  # (20)
+        np.testing.assert_array_equal(d.G1, inner.G)  # (23)
+        np.testing.assert_array_equal(d.K01, outer.Fx)  # A01^-1 B00
+        np.testing.assert_array_equal(d.K02, outer.Fw)  # -A01^-1 A00
+        np.testing.assert_array_equal(d.K11, inner.Fx)  # A11^-1 B10
+        np.testing.assert_array_equal(d.K12, inner.Fw)  # -A11^-1 A10
+
+    @pytest.mark.parametrize(("N", "M"), [(3, 3), (5, 2), (6, 1)])
+    def test_truncation_27(self, N, M):
+        # (27): with M < N only the first M columns of G1 are kept.
+        d = design_cascade(SMALL, N, M)
+        np.testing.assert_array_equal(d.G1M, d.G1[:, :M])
+
+    def test_k1_is_first_row(self):
+        d = design_cascade(PLANT, 6, 3, 1.0, 2.0, 5.0)
+        np.testing.assert_array_equal(d.K1, d.K[0])  # (33)
+
+    @pytest.mark.parametrize(
+        ("model", "N", "M", "seed"),
+        [(MODEL, 5, 2, 0), (PLANT, 6, 3, 1), (SMALL, 4, 4, 2), (SMALL, 5, 1, 3)],
+    )
+    def test_law_32_minimizes_cost_28(self, model, N, M, seed):
+        # K [G0'Q (y_r - F0 - H0) - P F1] is the minimizer of (28): compare with an
+        # explicit stacked least-squares solve, on random weights and predictions.
+        rng = np.random.default_rng(seed)
+        alpha = rng.uniform(0.5, 2.0, N)
+        beta = rng.uniform(0.0, 3.0, N)
+        gamma = rng.uniform(0.5, 5.0, M)
+        d = design_cascade(model, N, M, alpha, beta, gamma)
+        e0 = rng.normal(size=N)  # y_r - F0 - H0
+        F1 = rng.normal(size=N)
+        v = d.K @ (d.G0.T @ d.weights.Q @ e0 - d.P @ F1)  # (32)
+        np.testing.assert_allclose(v, _cascade_minimizer(d, e0, F1), rtol=1e-9, atol=1e-12)
+        # And no nearby v does better.
+        best = _cascade_cost(d, v, e0, F1)
+        for _ in range(5):
+            assert _cascade_cost(d, v + 1e-3 * rng.normal(size=M), e0, F1) > best
+
+    @pytest.mark.parametrize(("model", "N", "M"), [(MODEL, 5, 2), (SMALL, 4, 3)])
+    def test_k_satisfies_normal_equations(self, model, N, M):
+        # (G1M' P G1M + S) K = G1M', (32).
+        d = design_cascade(model, N, M, 1.0, 10.0, 100.0)
+        lhs = (d.G1M.T @ d.P @ d.G1M + d.weights.S) @ d.K
+        np.testing.assert_allclose(lhs, d.G1M.T, rtol=1e-10, atol=1e-13)
+
+    def test_gamma_and_k10(self):
+        d = design_cascade(PLANT, 5, 2, [1.0, 2.0, 1.0, 0.5, 1.0], 3.0, [10.0, 20.0])
+        Q = d.weights.Q
+        np.testing.assert_allclose(d.P, d.G0.T @ Q @ d.G0 + d.weights.R, rtol=1e-14)
+        np.testing.assert_allclose(d.Gamma, d.K1 @ d.G0.T @ Q, rtol=1e-13)  # (33)
+        np.testing.assert_allclose(d.K10, d.K1 @ d.P, rtol=1e-13)  # (38)
+
+    @pytest.mark.parametrize("model", [MODEL, PLANT, SMALL])
+    def test_l_and_the_three_loop_identity(self, model):
+        # L = P^-1 G0'Q (39); K10 L = K1 P P^-1 G0'Q = K1 G0'Q = Gamma: the identity that
+        # makes (35)-(41) an exact rewriting of (33).
+        d = design_cascade(model, **TABLE1)
+        assert d.L is not None
+        np.testing.assert_allclose(d.P @ d.L, d.G0.T @ d.weights.Q, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(d.K10 @ d.L, d.Gamma, rtol=1e-9, atol=1e-14)
+
+    def test_l_is_none_when_p_is_singular(self):
+        # (46) has b_{0,1} = 0: G0 has a zero last column, so with β = 0
+        # P = G0'QG0 is singular and the three-loop form (39)-(40) does not exist.
+        d = design_cascade(MODEL, 5, 2, 1.0, 0.0, 100.0)
+        np.testing.assert_array_equal(d.G0[:, -1], np.zeros(5))
+        assert d.L is None
+        # The integrated law (32) still exists.
+        assert np.all(np.isfinite(d.K))
+        np.testing.assert_allclose(d.Gamma, d.K1 @ d.G0.T, rtol=1e-13)
+
+    def test_l_is_none_with_one_zero_beta_on_the_dead_column(self):
+        d = design_cascade(MODEL, 5, 2, 1.0, [1.0, 1.0, 1.0, 1.0, 0.0], 100.0)
+        assert d.L is None
+
+    def test_l_exists_with_beta_and_delay(self):
+        d = design_cascade(MODEL, **TABLE1)  # β = 10 makes P non-singular
+        assert d.L is not None
+
+    def test_near_singular_p_does_not_warn(self):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            d = design_cascade(MODEL, 5, 2, 1.0, 1e-17, 100.0)
+        assert d.L is None
+        assert [str(w.message) for w in caught] == []
+
+    def test_near_singular_p_under_error_filter(self):
+        # pytest runs with filterwarnings = error: the same design gives L = None.
+        assert design_cascade(MODEL, 5, 2, 1.0, 1e-17, 100.0).L is None
+
+    def test_arrays_are_read_only(self):
+        d = design_cascade(MODEL, **TABLE1)
+        arrays = (d.G0, d.G1, d.G1M, d.K, d.P, d.L, d.K01, d.K02, d.K11, d.K12)
+        for arr in arrays:
+            with pytest.raises(ValueError, match="read-only"):
+                arr[0, 0] = 1.0
+        for vec in (d.K1, d.Gamma, d.K10):
+            with pytest.raises(ValueError, match="read-only"):
+                vec[0] = 1.0
+
+    def test_design_is_frozen(self):
+        d = design_cascade(MODEL, **TABLE1)
+        with pytest.raises(AttributeError):
+            d.K = np.zeros((2, 5))
+
+    @pytest.mark.parametrize(
+        ("model", "N", "message"),
+        [
+            # (46): B0 = q^-2, so with N = 1 y0(t+1) does not depend on u(t).
+            (MODEL, 1, "the input has no effect on the predicted outputs within N = 1 samples"),
+            (
+                Cascade.of(SubProcess([1.0], [0.0, 0.0, 0.0, 1.0]), SubProcess([1.0], [1.0])),
+                2,
+                "no effect on the predicted outputs within N = 2",
+            ),
+        ],
+    )
+    def test_rejects_horizon_shorter_than_delay(self, model, N, message):
+        with pytest.raises(DesignError, match=re.escape(message)):
+            design_cascade(model, N, 1)
+
+    def test_horizon_just_past_the_delay_is_accepted(self):
+        # (46) with N = 2: y0(t+2) responds to u(t).
+        assert design_cascade(MODEL, 2, 1).K.shape == (1, 2)
+
+    @pytest.mark.parametrize(
+        ("model", "message"),
+        [
+            (MODEL.outer, "model must be a Cascade, got SubProcess"),
+            (None, "model must be a Cascade, got NoneType"),
+            ((MODEL.outer, MODEL.inner), "model must be a Cascade, got tuple"),
+        ],
+    )
+    def test_rejects_non_cascade(self, model, message):
+        with pytest.raises(DesignError, match=message):
+            design_cascade(model, 5, 2)
+
+    def test_rejects_three_stages(self):
+        model = Cascade(
+            (SubProcess([1.0], [0.0, 1.0]), SubProcess([1.0], [0.0, 1.0]), SubProcess([1.0], [1.0]))
+        )
+        with pytest.raises(DesignError, match="design_cascade handles 2 stages, got 3"):
+            design_cascade(model, 5, 2)
+
+    def test_rejects_bad_weights(self):
+        with pytest.raises(DesignError, match=re.escape("M must satisfy 1 <= M <= N = 2")):
+            design_cascade(MODEL, 2, 3)
+
+
+class TestDesignBaseline:
+    def test_uses_series_model_48(self):
+        d = design_baseline(MODEL, 5, 2, 1.0, 100.0)
+        assert isinstance(d, BaselineDesign)
+        # (48): 1 - 1.795 q^-1 + 0.796 q^-2 and q^-2 (see test_models.TestSeries).
+        np.testing.assert_allclose(d.model.A, [1.0, -1.795, 0.796], rtol=1e-14)
+        np.testing.assert_array_equal(d.model.B, [0.0, 0.0, 1.0])
+        assert (d.N, d.M) == (5, 2)  # Table 1, Solution 1
+        np.testing.assert_array_equal(d.weights.beta, np.zeros(5))  # (49): no β term
+
+    def test_cascade_and_its_series_give_the_same_design(self):
+        a = design_baseline(PLANT, 5, 2, 1.0, 100.0)
+        b = design_baseline(PLANT.series(), 5, 2, 1.0, 100.0)
+        np.testing.assert_array_equal(a.K, b.K)
+
+    def test_dynamic_matrix_by_hand(self):
+        # Δt A = (1 - q^-1)(1 - 1.795 q^-1 + 0.796 q^-2) = 1 - 2.795 q^-1 + 2.591 q^-2
+        # - 0.796 q^-3; with B = q^-2 and rows at t + i, G is the Toeplitz matrix of the
+        # impulse response of q^-1 / Δt A: g0 = 0, g1 = 1, g2 = 2.795,
+        # g3 = 2.795^2 - 2.591 = 5.221025 (= step response of (48): 1, 1 + 1.795, ...).
+        d = design_baseline(MODEL, 4, 2)
+        np.testing.assert_allclose(
+            d.predictor.A_fut[:, 0], [1.0, -2.795, 2.591, -0.796], rtol=1e-14
+        )
+        np.testing.assert_allclose(
+            d.predictor.G, _toeplitz([0.0, 1.0, 2.795, 5.221025]), rtol=1e-13
+        )
+
+    def test_gain_formula(self):
+        # K = (G'QG + S)^-1 G'Q on the first M columns of G, with the hand G above.
+        d = design_baseline(MODEL, 4, 2, [1.0, 2.0, 1.0, 0.5], [100.0, 50.0])
+        G = _toeplitz([0.0, 1.0, 2.795, 5.221025])[:, :2]
+        Q, S = np.diag([1.0, 2.0, 1.0, 0.5]), np.diag([100.0, 50.0])
+        np.testing.assert_allclose(d.GM, G, rtol=1e-13)
+        np.testing.assert_allclose(d.K, np.linalg.solve(G.T @ Q @ G + S, G.T @ Q), rtol=1e-11)
+        np.testing.assert_array_equal(d.K1, d.K[0])
+        assert d.K.shape == (2, 4)
+
+    def test_law_minimizes_cost_49(self):
+        # v = K e_free minimizes ½|√Q (e_free - GM v)|² + ½|√S v|², (49).
+        rng = np.random.default_rng(11)
+        d = design_baseline(PLANT, 6, 3, rng.uniform(0.5, 2.0, 6), rng.uniform(1.0, 10.0, 3))
+        e_free = rng.normal(size=6)
+        sq, ss = np.diag(np.sqrt(d.weights.alpha)), np.diag(np.sqrt(d.weights.gamma))
+        lhs = np.vstack([sq @ d.GM, ss])
+        rhs = np.concatenate([sq @ e_free, np.zeros(3)])
+        expected = np.linalg.lstsq(lhs, rhs, rcond=None)[0]
+        np.testing.assert_allclose(d.K @ e_free, expected, rtol=1e-9, atol=1e-12)
+
+    def test_accepts_a_three_stage_cascade(self):
+        model = Cascade(
+            (
+                SubProcess([1.0, -0.5], [0.0, 1.0]),
+                SubProcess([1.0], [0.0, 2.0]),
+                SubProcess([1.0], [3.0]),
+            )
+        )
+        d = design_baseline(model, 4, 2)
+        np.testing.assert_allclose(d.model.B, [0.0, 0.0, 6.0])  # q^-1 * 2 q^-1 * 3
+
+    def test_rejects_non_strictly_proper_sub_process(self):
+        message = (
+            "the baseline's model must be strictly proper (y0 is measured before u is "
+            "applied): its lag-0 coefficient is 1, expected 0"
+        )
+        with pytest.raises(DesignError, match=re.escape(message)):
+            design_baseline(MODEL.inner, 5, 2)  # (47): b_{1,0} = 1
+
+    @pytest.mark.parametrize(
+        ("model", "message"),
+        [
+            ("model", "model must be a Cascade or SubProcess, got str"),
+            (None, "model must be a Cascade or SubProcess, got NoneType"),
+        ],
+    )
+    def test_rejects_non_model(self, model, message):
+        with pytest.raises(DesignError, match=message):
+            design_baseline(model, 5, 2)
+
+    def test_rejects_horizon_shorter_than_delay(self):
+        # (48): B = q^-2, so y0(t+1) does not depend on u(t).
+        message = "the input has no effect on the predicted outputs within N = 1 samples"
+        with pytest.raises(DesignError, match=re.escape(message)):
+            design_baseline(MODEL, 1, 1)
+
+    def test_rejects_bad_weights(self):
+        with pytest.raises(DesignError, match=re.escape("gamma must be > 0")):
+            design_baseline(MODEL, 5, 2, 1.0, 0.0)
+
+    def test_arrays_are_read_only(self):
+        d = design_baseline(MODEL, 5, 2, 1.0, 100.0)
+        for arr in (d.GM, d.K, d.predictor.G, d.predictor.Fw, d.predictor.Fx):
+            with pytest.raises(ValueError, match="read-only"):
+                arr[0, 0] = 1.0
+        with pytest.raises(ValueError, match="read-only"):
+            d.K1[0] = 1.0

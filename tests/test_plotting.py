@@ -1,0 +1,358 @@
+"""Tests of cascade_ilc.plotting: the SAE plots (Figs. 4, 6), the outputs (Fig. 5), files."""
+
+from __future__ import annotations
+
+import inspect
+import re
+import subprocess
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display in the tests; plotting itself never touches pyplot
+
+import numpy as np
+import pytest
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.image import imread
+
+from cascade_ilc import plotting
+from cascade_ilc.controllers import IntegratedController
+from cascade_ilc.design import design_cascade
+from cascade_ilc.models import Cascade, SubProcess
+from cascade_ilc.plotting import (
+    PlottingError,
+    plot_outputs,
+    plot_sae,
+    plot_sae_comparison,
+    save_figure,
+)
+from cascade_ilc.simulation import CascadePlant, Disturbances, SimulationResult, simulate
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+K, T = 5, 40
+
+
+@pytest.fixture(scope="module")
+def converging() -> SimulationResult:
+    """Solution 2 on its own design model (46)-(47), parameters of Table 1, 5 batches."""
+    model = Cascade.of(SubProcess([1, -0.995], [0, 0, 1]), SubProcess([1, -0.8], [1]))
+    d2 = design_cascade(model, N=5, M=2, alpha=1, beta=10, gamma=100)
+    yr = np.where(np.arange(T + 1) < 20, 200.0, 300.0)
+    return simulate(
+        IntegratedController(d2, yr),
+        CascadePlant(model),
+        Disturbances.zeros(K, T),
+        label="Solution 2",
+    )
+
+
+def _synthetic(label: str, y0: np.ndarray, diverged_at: tuple[int, int] | None) -> SimulationResult:
+    ref = np.full(y0.shape[1], 100.0)
+    z = np.zeros_like(y0)
+    return SimulationResult(
+        label=label, reference=ref, y0=y0, y1=z, u=z, d0=z, d1=z, diverged_at=diverged_at
+    )
+
+
+@pytest.fixture
+def diverged() -> SimulationResult:
+    """Stopped at batch 3, t = 7, the way simulate() leaves it: NaN afterwards, SAE inf."""
+    y0 = np.full((K, T + 1), np.nan)
+    y0[0] = 90.0
+    y0[1] = -1e40
+    y0[2, :7] = 1e90
+    return _synthetic("Solution 1", y0, (3, 7))
+
+
+@pytest.fixture
+def diverged_at_once() -> SimulationResult:
+    """Stopped in the first sample of batch 1: no finite SAE at all."""
+    return _synthetic("at once", np.full((K, T + 1), np.nan), (1, 0))
+
+
+def _data_lines(ax: Axes) -> list:
+    return list(ax.get_lines())
+
+
+class TestPlotSae:
+    def test_returns_a_figure_with_one_curve_over_batches(self, converging):
+        fig = plot_sae(converging)
+        assert isinstance(fig, Figure)
+        (ax,) = fig.axes
+        (line,) = _data_lines(ax)
+        np.testing.assert_array_equal(line.get_xdata(), np.arange(1, K + 1))
+        np.testing.assert_allclose(line.get_ydata(), converging.sae)
+        assert line.get_marker() == "o"
+        assert ax.get_xlabel() == "batch k"
+        assert ax.get_ylabel() == "SAE(k)"
+        assert ax.get_title() == "Solution 2: SAE per batch"
+        assert [t.get_text() for t in ax.get_legend().get_texts()] == ["Solution 2"]
+        assert tuple(fig.get_size_inches()) == pytest.approx((7, 4))
+
+    def test_linear_scale_for_a_narrow_range(self):
+        # SAE from 10 to 4000: under three decades
+        y0 = 100.0 - np.array([10.0, 100.0, 4000.0])[:, None] / T * np.ones((3, T + 1))
+        fig = plot_sae(_synthetic("narrow", y0, None))
+        assert fig.axes[0].get_yscale() == "linear"
+
+    def test_log_scale_for_a_wide_range(self):
+        # SAE from 1 to 1e5: five decades
+        y0 = 100.0 - np.array([1e5, 1e2, 1.0])[:, None] / T * np.ones((3, T + 1))
+        fig = plot_sae(_synthetic("wide", y0, None))
+        assert fig.axes[0].get_yscale() == "log"
+
+    def test_log_scale_chosen_for_a_divergent_run(self, diverged):
+        assert np.isinf(diverged.sae[2:]).all()  # the fixture is what simulate() produces
+        fig = plot_sae(diverged)
+        ax = fig.axes[0]
+        assert ax.get_yscale() == "log"
+        (line,) = _data_lines(ax)
+        assert np.isnan(line.get_ydata()[2:]).all()  # unfinished batches are gaps
+        texts = [t.get_text() for t in ax.texts]
+        assert "diverged at batch 3, t=7" in texts
+        assert ax.get_xlim() == (0.5, K + 0.5)  # the unfinished batches stay on the axis
+
+    @pytest.mark.parametrize("log", [True, False])
+    def test_explicit_log_overrides_the_choice(self, diverged, converging, log):
+        for result in (diverged, converging):
+            scale = plot_sae(result, log=log).axes[0].get_yscale()
+            assert scale == ("log" if log else "linear")
+
+    def test_divergence_in_the_first_sample_does_not_raise(self, diverged_at_once, tmp_path):
+        fig = plot_sae(diverged_at_once)
+        assert "diverged at batch 1, t=0" in [t.get_text() for t in fig.axes[0].texts]
+        assert save_figure(fig, tmp_path / "once.png").stat().st_size > 0
+
+    def test_infinite_sae_without_diverged_at_is_marked(self):
+        y0 = np.full((3, T + 1), 100.0)
+        y0[1, 4] = np.inf
+        fig = plot_sae(_synthetic("inf", y0, None))
+        assert fig.axes[0].get_yscale() == "log"
+        assert "non-finite SAE from batch 2" in [t.get_text() for t in fig.axes[0].texts]
+
+    @pytest.mark.parametrize("log", [None, True])
+    def test_zero_sae_on_a_log_axis(self, tmp_path, log):
+        # perfect tracking gives SAE 0, which a log axis leaves out without a warning
+        y0 = np.ones((3, T + 1)) * (100.0 - np.array([0.0, 1.0, 1e4])[:, None])
+        fig = plot_sae(_synthetic("zero", y0, None), log=log)
+        assert fig.axes[0].get_yscale() == "log"
+        save_figure(fig, tmp_path / "zero.png")
+
+    def test_only_zero_sae_on_a_log_axis(self, tmp_path):
+        fig = plot_sae_comparison([_synthetic("zero", np.full((3, T + 1), 100.0), None)])
+        save_figure(fig, tmp_path / "zero.png")
+
+    def test_draws_into_given_axes(self, converging):
+        fig = Figure()
+        ax = fig.subplots()
+        assert plot_sae(converging, ax=ax, title="Fig. 6") is fig
+        assert len(_data_lines(ax)) == 1
+        assert ax.get_title() == "Fig. 6"
+
+    def test_empty_title_and_label(self, converging):
+        y0 = np.full((2, T + 1), 90.0)
+        ax = plot_sae(_synthetic("", y0, None), title="").axes[0]
+        assert ax.get_title() == ""
+        assert ax.get_legend() is None
+
+    def test_rejects_a_non_result(self):
+        with pytest.raises(TypeError, match="result must be a SimulationResult"):
+            plot_sae(np.ones(3))
+
+    def test_rejects_a_non_axes(self, converging):
+        with pytest.raises(TypeError, match="ax must be a matplotlib Axes"):
+            plot_sae(converging, ax="left")
+
+
+class TestPlotOutputs:
+    def test_default_batches_are_first_three_and_last(self, converging):
+        fig = plot_outputs(converging)
+        (ax,) = fig.axes
+        lines = _data_lines(ax)
+        assert len(lines) == 1 + 4  # reference and batches 1, 2, 3, K = 5
+        labels = [line.get_label() for line in lines]
+        assert labels == ["y_r (reference)", "batch 1", "batch 2", "batch 3", "batch 5"]
+        np.testing.assert_array_equal(lines[0].get_xdata(), np.arange(T + 1))
+        np.testing.assert_array_equal(lines[0].get_ydata(), converging.reference)
+        np.testing.assert_array_equal(lines[-1].get_ydata(), converging.y0[K - 1])
+        assert ax.get_xlabel() == "t (samples)"
+        assert ax.get_ylabel() == "y0 (outer output)"
+        assert ax.get_legend() is not None
+
+    @pytest.mark.parametrize(
+        ("batches", "expected"),
+        [([2, 4], [2, 4]), (3, [3]), ((5, 1, 5), [5, 1]), (np.array([1, 2]), [1, 2])],
+    )
+    def test_asked_batches_are_drawn(self, converging, batches, expected):
+        lines = _data_lines(plot_outputs(converging, batches).axes[0])
+        assert [line.get_label() for line in lines[1:]] == [f"batch {k}" for k in expected]
+
+    def test_few_batches_default(self):
+        y0 = np.full((2, T + 1), 90.0)
+        lines = _data_lines(plot_outputs(_synthetic("two", y0, None)).axes[0])
+        assert [line.get_label() for line in lines[1:]] == ["batch 1", "batch 2"]
+
+    def test_inner_panel(self, converging):
+        fig = plot_outputs(converging, [1, 5], show_inner=True)
+        top, bottom = fig.axes
+        assert len(_data_lines(top)) == 1 + 2
+        inner = _data_lines(bottom)
+        assert len(inner) == 2 * 2  # y1 and u of each batch
+        np.testing.assert_array_equal(inner[0].get_ydata(), converging.y1[0])
+        np.testing.assert_array_equal(inner[1].get_ydata(), converging.u[0])
+        assert inner[0].get_color() == _data_lines(top)[1].get_color()  # colour = batch
+        assert bottom.get_xlabel() == "t (samples)"
+        assert [t.get_text() for t in bottom.get_legend().get_texts()] == [
+            "y1 (inner output)",
+            "u (input)",
+        ]
+
+    def test_draws_into_given_axes(self, converging):
+        fig = Figure()
+        ax = fig.subplots()
+        assert plot_outputs(converging, [1], ax=ax) is fig
+        assert len(_data_lines(ax)) == 2
+        pair = Figure().subplots(2, 1)
+        assert plot_outputs(converging, ax=list(pair), show_inner=True) is pair[0].figure
+
+    def test_inner_panel_needs_two_axes(self, converging):
+        ax = Figure().subplots()
+        with pytest.raises(ValueError, match="ax must be a sequence of 2 Axes"):
+            plot_outputs(converging, ax=ax, show_inner=True)
+
+    @pytest.mark.parametrize("bad", [0, K + 1, -1, [1, 6], [2, 0]])
+    def test_out_of_range_batches(self, converging, bad):
+        with pytest.raises(ValueError, match=rf"batches must be in 1\.\.{K}"):
+            plot_outputs(converging, bad)
+
+    @pytest.mark.parametrize("bad", [[1.5], [True], ["1"], 2.0, []])
+    def test_malformed_batches(self, converging, bad):
+        with pytest.raises(PlottingError, match="batches"):
+            plot_outputs(converging, bad)
+
+    def test_divergent_run_does_not_raise(self, diverged, tmp_path):
+        fig = plot_outputs(diverged, show_inner=True)  # batch 5 is all NaN
+        assert len(_data_lines(fig.axes[0])) == 1 + 4
+        assert save_figure(fig, tmp_path / "diverged.svg").stat().st_size > 0
+
+
+class TestPlotSaeComparison:
+    def test_mapping_keys_are_labels(self, converging, diverged):
+        fig = plot_sae_comparison({"Fig. 6": converging, "Fig. 4": diverged})
+        ax = fig.axes[0]
+        assert ax.get_yscale() == "log"
+        lines = _data_lines(ax)
+        assert len(lines) == 2
+        assert lines[0].get_label() == "Fig. 6"
+        assert lines[1].get_label() == "Fig. 4 (diverged at batch 3, t=7)"
+        legend = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert legend == [line.get_label() for line in lines]
+
+    def test_sequence_uses_result_labels(self, converging, diverged_at_once):
+        unnamed = _synthetic("", np.full((3, T + 1), 99.0), None)
+        lines = _data_lines(plot_sae_comparison([converging, unnamed, diverged_at_once]).axes[0])
+        assert [line.get_label() for line in lines] == [
+            "Solution 2",
+            "run 2",
+            "at once (diverged at batch 1, t=0)",
+        ]
+
+    def test_single_result_and_given_axes(self, converging):
+        fig = Figure()
+        ax = fig.subplots()
+        assert plot_sae_comparison(converging, ax=ax, log=False) is fig
+        assert ax.get_yscale() == "linear"
+        assert len(_data_lines(ax)) == 1
+
+    def test_different_batch_counts(self, converging):
+        longer = _synthetic("long", np.full((8, T + 1), 99.0), None)
+        ax = plot_sae_comparison([converging, longer]).axes[0]
+        assert ax.get_xlim() == (0.5, 8.5)
+
+    def test_empty(self):
+        with pytest.raises(ValueError, match="results must hold at least one"):
+            plot_sae_comparison({})
+
+    def test_wrong_members(self, converging):
+        with pytest.raises(TypeError, match=r"results\[1\] must be a SimulationResult"):
+            plot_sae_comparison([converging, "Solution 1"])
+        with pytest.raises(TypeError, match=r"results\['b'\] must be a SimulationResult"):
+            plot_sae_comparison({"a": converging, "b": None})
+        with pytest.raises(TypeError, match="results must be a mapping or sequence"):
+            plot_sae_comparison(3)
+
+
+class TestSaveFigure:
+    def test_png(self, converging, tmp_path):
+        path = save_figure(plot_sae(converging), tmp_path / "new" / "dir" / "fig6.png")
+        assert path == tmp_path / "new" / "dir" / "fig6.png"
+        data = path.read_bytes()
+        assert data.startswith(PNG_MAGIC)
+        assert imread(path).shape[:2] == (4 * 150, 7 * 150)  # (7, 4) inches at 150 dpi
+
+    def test_svg_is_reproducible(self, converging, tmp_path):
+        # the same figure drawn twice gives the same file: no date, fixed element ids
+        first = save_figure(plot_outputs(converging), str(tmp_path / "fig5.svg")).read_bytes()
+        assert b"<svg" in first[:500]
+        second = save_figure(plot_outputs(converging), tmp_path / "again.SVG").read_bytes()
+        assert first == second
+
+    def test_dpi(self, converging, tmp_path):
+        path = save_figure(plot_sae(converging), tmp_path / "small.png", dpi=50)
+        assert imread(path).shape[:2] == (200, 350)
+
+    @pytest.mark.parametrize("name", ["fig.pdf", "fig", "fig.png.txt"])
+    def test_unknown_suffix(self, converging, tmp_path, name):
+        with pytest.raises(ValueError, match=r"path must end in \.png or \.svg"):
+            save_figure(plot_sae(converging), tmp_path / name)
+        assert not (tmp_path / name).exists()
+
+    @pytest.mark.parametrize("dpi", [0, -10, float("nan")])
+    def test_bad_dpi(self, converging, tmp_path, dpi):
+        with pytest.raises(ValueError, match="dpi must be a positive number"):
+            save_figure(plot_sae(converging), tmp_path / "x.png", dpi=dpi)
+
+    def test_rejects_a_non_figure(self, tmp_path):
+        with pytest.raises(TypeError, match="fig must be a matplotlib Figure"):
+            save_figure(Figure().subplots(), tmp_path / "x.png")
+
+    def test_figure_stays_usable(self, converging, tmp_path):
+        fig = plot_sae(converging)
+        save_figure(fig, tmp_path / "a.png")
+        plot_sae(converging, ax=fig.axes[0])  # draw more after saving
+        assert len(fig.axes[0].get_lines()) == 2
+
+
+def test_pyplot_is_never_imported(tmp_path):
+    """Plotting leaves an interactive session alone: no pyplot, no backend switch."""
+    code = f"""
+import sys, numpy as np
+from cascade_ilc.plotting import plot_sae, plot_outputs, save_figure
+from cascade_ilc.simulation import SimulationResult
+z = np.zeros((3, 11))
+r = SimulationResult(label="r", reference=np.ones(11), y0=z, y1=z, u=z, d0=z, d1=z)
+save_figure(plot_sae(r), {str(tmp_path / "a.png")!r})
+save_figure(plot_outputs(r, show_inner=True), {str(tmp_path / "b.svg")!r})
+assert "matplotlib.pyplot" not in sys.modules, "pyplot was imported"
+"""
+    run = subprocess.run(
+        [sys.executable, "-W", "error", "-c", code], capture_output=True, text=True, check=False
+    )
+    assert run.returncode == 0, run.stderr
+    assert (tmp_path / "a.png").read_bytes().startswith(PNG_MAGIC)
+
+
+@pytest.mark.parametrize("name", plotting.__all__)
+def test_public_docstrings_name_every_argument(name):
+    obj = getattr(plotting, name)
+    doc = inspect.getdoc(obj)
+    assert doc, f"{name} has no docstring"
+    if inspect.isfunction(obj):
+        documented = set(re.findall(r"^(\w+)(?:, (\w+))* :", doc, flags=re.MULTILINE))
+        names = {n for group in documented for n in group if n}
+        missing = set(inspect.signature(obj).parameters) - names
+        assert not missing, f"{name} does not document {sorted(missing)}"
+        assert "Fig." in doc or name == "save_figure", f"{name} should cite the paper's figure"

@@ -88,7 +88,8 @@ class SubProcess:
         b = as_coefficients(f"{self.name}: B", self.B)
         if a[0] != 1.0:
             raise ModelError(
-                f"{self.name}: A must be monic: its lag-0 coefficient is {fmt_number(a[0])}, expected 1"
+                f"{self.name}: A must be monic: its lag-0 coefficient is "
+                f"{fmt_number(a[0])}, expected 1"
             )
         if not np.any(b != 0.0):
             raise ModelError(

@@ -21,7 +21,7 @@ from matplotlib.axes import Axes
 from matplotlib.colors import to_hex
 from matplotlib.figure import Figure, SubFigure
 from matplotlib.lines import Line2D
-from matplotlib.ticker import MaxNLocator
+from matplotlib.ticker import MaxNLocator, SymmetricalLogLocator
 
 from .exceptions import PlottingError
 from .simulation import SimulationResult
@@ -353,6 +353,7 @@ def plot_outputs(
         (line,) = top.plot(t, _finite(result.y0[k - 1]), label=f"batch {k}")
         colors.append(line.get_color())
     top.set_ylabel("y0 (outer output)")
+    _symlog_if_exploded(top, result.reference, result.y0[[k - 1 for k in ks]])
     if _title(title, result.label, "output responses"):
         top.set_title(_title(title, result.label, "output responses"))
     top.legend(loc="best")
@@ -372,6 +373,17 @@ def plot_outputs(
         a.set_xlim(0, result.T)
     axes[-1].set_xlabel("t (samples)")
     return fig
+
+
+def _symlog_if_exploded(ax: Axes, reference: np.ndarray, y: np.ndarray) -> None:
+    """Symmetric log scale when outputs exceed the reference's scale a hundredfold."""
+    scale = max(float(np.max(np.abs(reference))), 1.0)
+    peak = _finite(y)
+    peak = float(np.nanmax(np.abs(peak))) if np.any(np.isfinite(peak)) else 0.0
+    if peak > 100 * scale:
+        ax.set_yscale("symlog", linthresh=scale, linscale=4)
+        ax.yaxis.set_major_locator(SymmetricalLogLocator(base=10, linthresh=scale, subs=[1.0]))
+        ax.yaxis.get_major_locator().set_params(numticks=9)
 
 
 # --- files --------------------------------------------------------------------------

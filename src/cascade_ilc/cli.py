@@ -156,7 +156,7 @@ def _figures(results: dict[str, SimulationResult], out: Path, *, paper: bool) ->
             if kind == "sae":
                 fig = plot_sae(res, title=title, log=_exploded(res))
             else:
-                fig = plot_outputs(res, title=title)
+                fig = plot_outputs(res, title=title, show_inner=True)
             names.append(save_figure(fig, out / name).name)
     if len(results) > 1:
         fig = plot_sae_comparison(list(results.values()))

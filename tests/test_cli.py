@@ -47,6 +47,17 @@ class TestReproduce:
         assert report["settings"]["T"] == 200
         assert "neither T nor the reference" in report["notes"][0]
 
+    def test_signals_npz(self, reproduced):
+        import numpy as np
+
+        out, _ = reproduced
+        report = json.loads((out / "results.json").read_text())
+        with np.load(out / "signals.npz") as sig:
+            assert sig["solution2_y0"].shape == (3, 201) and sig["reference"].shape == (201,)
+            # SAE (50) recomputed from the saved signals equals the reported one
+            sae = np.abs(sig["reference"][1:] - sig["solution2_y0"][:, 1:]).sum(axis=1)
+            np.testing.assert_allclose(sae, report["solutions"]["solution2"]["sae"], rtol=1e-12)
+
     def test_prints_table(self, tmp_path, capsys):
         assert main(["reproduce", "--out", str(tmp_path), "--batches", "2"]) == 0
         text = capsys.readouterr().out

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cascade_ilc.exceptions import ScenarioError
+from cascade_ilc.exceptions import ScenarioError, SimulationError
 from cascade_ilc.scenarios import (
     PAPER_NOTES,
     load_scenario,
@@ -250,3 +250,54 @@ class TestBadScenarios:
     def test_run_overrides(self, kw, match):
         with pytest.raises(ScenarioError, match=match):
             run_scenario(paper_scenario(), **kw)
+
+
+class TestExplicitDisturbances:
+    def test_inline_values(self):
+        d = example_dict()
+        d["T"] = 3
+        d["reference"] = {"values": [1, 1, 1, 1]}
+        d["disturbance"] = {
+            "d0": {"values": [0, 1, 2, 3]},
+            "d1": {"values": [[1, 1, 1, 1], [2, 2, 2, 2]]},
+        }
+        res = run_scenario(scenario_from_dict(d), batches=2)["solution2"]
+        np.testing.assert_array_equal(res.d0, [[0, 1, 2, 3], [0, 1, 2, 3]])
+        np.testing.assert_array_equal(res.d1, [[1, 1, 1, 1], [2, 2, 2, 2]])
+        with pytest.raises(SimulationError, match=r"values has shape \(2, 4\).*K >= 3"):
+            run_scenario(scenario_from_dict(d), batches=3)
+
+    def test_file_relative_to_scenario(self, tmp_path):
+        rng = np.random.default_rng(0)
+        table = rng.normal(size=(2, 201))
+        np.savetxt(tmp_path / "d1.csv", table, delimiter=",")
+        np.save(tmp_path / "d0.npy", table[0])
+        text = (
+            EXAMPLE.read_text()
+            .replace('noise = 2\nnoise_kind = "uniform"', 'file = "d1.csv"')
+            .replace("[disturbance.d0]\n", '[disturbance.d0]\nfile = "d0.npy"\n')
+        )
+        (tmp_path / "s.toml").write_text(text)
+        sc = load_scenario(tmp_path / "s.toml")
+        res = run_scenario(sc, batches=2)["solution2"]
+        sinus = 5 * np.sin(0.05 * np.arange(201))  # (44) is kept and the file is added
+        np.testing.assert_allclose(res.d0, np.broadcast_to(sinus + table[0], (2, 201)))
+        np.testing.assert_allclose(res.d1, table)
+        assert (
+            load_scenario(tmp_path / "s.toml").to_dict()
+            == scenario_from_dict(sc.to_dict()).to_dict()
+        )
+
+    @pytest.mark.parametrize(
+        ("d1", "match"),
+        [
+            ({"values": [1, 2]}, "need T \\+ 1 = 201 samples per batch, got 2"),
+            ({"values": [[1] * 201, [1] * 200]}, "rows must all have the same length"),
+            ({"values": [1, "a"]}, r"values\[0\]\[1\] must be a finite number"),
+            ({"values": [1] * 201, "file": "x.csv"}, "excludes"),
+            ({"file": "missing.csv"}, "disturbance.d1.file: cannot read"),
+        ],
+    )
+    def test_bad(self, d1, match):
+        with pytest.raises(ScenarioError, match=match):
+            scenario_from_dict(mutate(("disturbance", "d1"), d1))

@@ -5,7 +5,10 @@
 ``cascade-ilc run SCENARIO.toml --out DIR [--batches K] [--seed S]``
     The same for a scenario file (format: :mod:`cascade_ilc.scenarios`).
 
-Each writes ``DIR/results.json`` and figures, and prints a table of SAE (50) per batch.
+Each writes ``DIR/results.json`` (SAE per batch and the settings), ``DIR/signals.npz``
+(``y0``, ``y1``, ``u``, ``d0``, ``d1`` of every solution as batch x time arrays, keyed
+``<solution>_<signal>``, and the ``reference``) and figures, and prints a table of SAE (50)
+per batch.
 """
 
 from __future__ import annotations
@@ -119,10 +122,16 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
             print(f"{SOLUTIONS[key]}: diverged at batch {k}, t = {t} (stopped; later SAE is inf)")
     figures = _figures(results, out, paper=paper)
     report = _report(scenario, results, batches=batches, seed=seed, figures=figures)
+    signals = {
+        f"{key}_{name}": getattr(res, name)
+        for key, res in results.items()
+        for name in ("y0", "y1", "u", "d0", "d1")
+    }
+    np.savez_compressed(out / "signals.npz", reference=scenario.reference, **signals)
     path = out / "results.json"
     path.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     print(f"wrote {path}")
-    for name in figures:
+    for name in ["signals.npz", *figures]:
         print(f"wrote {out / name}")
     return 0
 

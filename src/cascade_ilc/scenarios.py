@@ -44,6 +44,9 @@ errors)::
     sinusoids = [{ amplitude = 5, frequency = 0.05, phase = 0 }]
     noise = 0                    # amplitude of non-repeatable noise
     noise_kind = "uniform"       # or "gaussian"
+    # values = [T + 1 numbers], or [[T + 1 numbers], ...] one row per batch, or
+    # file = "d0.csv" (also .txt, .npy; relative to the scenario file): explicit
+    # samples added to the above, e.g. to replay measured disturbances
     [disturbance.d1]             # equation error of the inner stage
     noise = 2
 """
@@ -151,6 +154,11 @@ class Scenario:
                 ],
                 "noise": s.noise,
                 "noise_kind": s.noise_kind,
+                **(
+                    {"values": [list(r) if isinstance(r, tuple) else r for r in s.values]}
+                    if s.values
+                    else {}
+                ),
             }
 
         w, b = self.design, self.baseline
@@ -311,7 +319,7 @@ def load_scenario(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     try:
-        return scenario_from_dict(data)
+        return scenario_from_dict(data, base_dir=path.parent)
     except ScenarioError as exc:
         raise ScenarioError(f"{path}: {exc}") from None
 
@@ -322,13 +330,16 @@ _TOP = {
 }  # fmt: skip
 
 
-def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
+def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = None) -> Scenario:
     """Build a scenario from a dictionary in the layout of the TOML format.
 
     Parameters
     ----------
     data : mapping
         As read from a scenario file.
+    base_dir : str or pathlib.Path, optional
+        Where relative ``disturbance.*.file`` paths are looked up (the scenario file's
+        folder when read by :func:`load_scenario`; the working directory otherwise).
 
     Returns
     -------
@@ -365,6 +376,15 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     notes = table.get("notes", [], list)
     if not all(isinstance(n, str) for n in notes):
         raise ScenarioError("notes must be a list of strings")
+    d0 = _signal(dist, "d0", Path(base_dir or "."))
+    d1 = _signal(dist, "d1", Path(base_dir or "."))
+    for key, spec in (("d0", d0), ("d1", d1)):
+        width = np.shape(spec.values)[-1] if spec.values else T + 1
+        if width != T + 1:
+            raise ScenarioError(
+                f"disturbance.{key}: explicit values need T + 1 = {T + 1} samples per batch, "
+                f"got {width}"
+            )
     return Scenario(
         name=table.get("name", "scenario", str),
         description=table.get("description", "", str),
@@ -374,8 +394,8 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         design=design,
         baseline=baseline,
         reference=_reference(table.table("reference", {"values", "initial", "steps", "ramps"}), T),
-        d0=_signal(dist, "d0"),
-        d1=_signal(dist, "d1"),
+        d0=d0,
+        d1=d1,
         batches=table.integer("batches", minimum=1, default=20),
         seed=_seed(table.get("seed", 0, int)),
         solutions=solutions,
@@ -551,8 +571,9 @@ def _reference(t: _Table, T: int) -> np.ndarray:
     return as_reference(y)
 
 
-def _signal(dist: _Table, name: str) -> SignalSpec:
-    t = dist.table(name, {"offset", "sinusoids", "noise", "noise_kind"}, optional=True)
+def _signal(dist: _Table, name: str, base_dir: Path) -> SignalSpec:
+    keys = {"offset", "sinusoids", "noise", "noise_kind", "values", "file"}
+    t = dist.table(name, keys, optional=True)
     sins = []
     for i, raw in enumerate(t.get("sinusoids", [], list)):
         keys = {"amplitude", "frequency", "phase"}
@@ -564,6 +585,43 @@ def _signal(dist: _Table, name: str) -> SignalSpec:
     kind = t.get("noise_kind", "uniform", str)
     if kind not in ("uniform", "gaussian"):
         raise ScenarioError(f"{t.key('noise_kind')} must be 'uniform' or 'gaussian', got {kind!r}")
-    return SignalSpec(
-        offset=t.number("offset", 0.0), sinusoids=tuple(sins), noise=noise, noise_kind=kind
+    return _wrap(
+        t.path,
+        lambda: SignalSpec(
+            offset=t.number("offset", 0.0),
+            sinusoids=tuple(sins),
+            noise=noise,
+            noise_kind=kind,
+            values=_table_values(t, base_dir),
+        ),
     )
+
+
+def _table_values(t: _Table, base_dir: Path) -> tuple:
+    """Explicit disturbance samples: ``values`` inline, or ``file`` (.csv, .txt or .npy)."""
+    if "values" in t.data and "file" in t.data:
+        raise ScenarioError(f"{t.key('values')} excludes {t.key('file')}: give one or the other")
+    if "values" in t.data:
+        raw = t.data["values"]
+        rows = raw if raw and all(isinstance(r, list) for r in raw) else [raw]
+        table = [_numbers(f"{t.key('values')}[{i}]", r) for i, r in enumerate(rows)]
+        if len({len(r) for r in table}) != 1:
+            raise ScenarioError(f"{t.key('values')} rows must all have the same length")
+        return tuple(map(tuple, table)) if rows is raw else tuple(table[0])
+    if "file" not in t.data:
+        return ()
+    path = base_dir / t.get("file", "", str)
+    try:
+        if path.suffix == ".npy":
+            arr = np.load(path, allow_pickle=False)
+        else:
+            arr = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=1)
+    except (OSError, ValueError) as exc:
+        raise ScenarioError(f"{t.key('file')}: cannot read {path}: {exc}") from None
+    arr = np.asarray(arr, dtype=float)
+    if arr.ndim not in (1, 2) or not np.all(np.isfinite(arr)):
+        raise ScenarioError(
+            f"{t.key('file')}: {path} must hold finite numbers, one row per batch "
+            f"(or one row for all), got shape {arr.shape}"
+        )
+    return tuple(map(tuple, arr.tolist())) if arr.ndim == 2 else tuple(arr.tolist())

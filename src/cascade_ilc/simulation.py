@@ -108,9 +108,9 @@ class CascadePlant:
 class SignalSpec:
     """A disturbance signal: a repeatable part and a non-repeatable noise.
 
-    ``d(t, k) = offset + sum_i a_i sin(w_i t + phi_i) + noise * n(t, k)``, with
-    ``n`` uniform on ``[-1, 1]`` (or standard normal), drawn afresh for every ``t``
-    and ``k``. The paper's (44) is ``SignalSpec(sinusoids=((5, 0.05, 0),))`` and
+    ``d(t, k) = offset + sum_i a_i sin(w_i t + phi_i) + values(t, k) + noise * n(t, k)``,
+    with ``n`` uniform on ``[-1, 1]`` (or standard normal), drawn afresh for every
+    ``t`` and ``k``. The paper's (44) is ``SignalSpec(sinusoids=((5, 0.05, 0),))`` and
     (45) is ``SignalSpec(noise=2)``.
 
     Parameters
@@ -123,12 +123,17 @@ class SignalSpec:
         Amplitude of the non-repeatable part, ``>= 0``.
     noise_kind : {"uniform", "gaussian"}, optional
         Distribution of ``n(t, k)``.
+    values : array_like, optional
+        Explicit samples added to the rest: ``T + 1`` values repeated in every batch,
+        or a ``K x (T + 1)`` table, one row per batch (at least as many rows as batches
+        are run).
     """
 
     offset: float = 0.0
     sinusoids: tuple[tuple[float, float, float], ...] = ()
     noise: float = 0.0
     noise_kind: str = "uniform"
+    values: tuple = ()
 
     def __post_init__(self) -> None:
         try:
@@ -151,6 +156,12 @@ class SignalSpec:
                 f"noise_kind must be 'uniform' or 'gaussian', got {self.noise_kind!r}"
             )
         object.__setattr__(self, "sinusoids", sins)
+        table = np.array(self.values, dtype=float) if len(self.values) else np.zeros(0)
+        if table.ndim not in (1, 2) or not np.all(np.isfinite(table)):
+            raise SimulationError(
+                f"values must be finite, of shape (T+1,) or (K, T+1), got shape {table.shape}"
+            )
+        object.__setattr__(self, "values", _as_tuples(table))
 
     def repeatable(self, T: int) -> np.ndarray:
         """The repeatable part over ``t = 0..T``."""
@@ -166,7 +177,22 @@ class SignalSpec:
             n = rng.uniform(-1.0, 1.0, size=(batches, T + 1))
         else:
             n = rng.standard_normal(size=(batches, T + 1))
-        return self.repeatable(T)[None, :] + self.noise * n
+        d = self.repeatable(T)[None, :] + self.noise * n
+        if self.values:
+            table = np.array(self.values)
+            rows = table.shape[0] if table.ndim == 2 else batches
+            if table.shape[-1] != T + 1 or rows < batches:
+                raise SimulationError(
+                    f"values has shape {table.shape}: expected ({T + 1},) or (K, {T + 1}) with "
+                    f"K >= {batches} batches"
+                )
+            d += table[:batches] if table.ndim == 2 else table[None, :]
+        return d
+
+
+def _as_tuples(table: np.ndarray) -> tuple:
+    """A 1-D or 2-D array as nested tuples (hashable, comparable)."""
+    return tuple(tuple(row) for row in table.tolist()) if table.ndim == 2 else tuple(table.tolist())
 
 
 @dataclass(frozen=True, eq=False)

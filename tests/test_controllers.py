@@ -1,5 +1,7 @@
 """Tests of cascade_ilc.controllers: the two realizations of Solution 2 and Solution 1."""
 
+import pickle
+
 import numpy as np
 import pytest
 
@@ -143,15 +145,20 @@ class TestIntegratedLaw:
         ctrl.start_batch()
         assert ctrl.step(0.0) == pytest.approx(0.5 * 3.0)  # u(0, 1) = v(0, 1) = 1.5
 
-    def test_applied_input_2d_integration(self):
-        # (34): with a zero law increment the input repeats the previous batch's Δt u.
-        # Zero reference, zero measurements: v = 0 and u stays 0.
-        d = design_cascade(PAPER.model, 5, 2, 1, 10, 100)
-        ctrl = IntegratedController(d, np.zeros(6))
+    @pytest.mark.parametrize("cls", [IntegratedController, ThreeLoopController])
+    def test_zero_previous_error_repeats_the_previous_input(self, cls):
+        # (34) integrates along both directions: u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + v.
+        # If batch k-1 tracked its reference exactly and batch k sees the same measurements,
+        # every Δk term and e(., k-1) vanish, so v = 0 at every t and u(., k) = u(., k-1).
+        rng = np.random.default_rng(3)
+        T = 25
+        y0, y1, u = rng.normal(size=(3, T + 1))
+        batch0 = BatchRecord(y0, y1, u)
+        ctrl = cls(paper_design(), y0, initial_batch=batch0)  # reference = batch 0's y0
         ctrl.start_batch()
-        for _ in range(6):
-            assert ctrl.step(0.0) == 0.0
-            ctrl.observe_inner(0.0)
+        for t in range(T + 1):
+            assert ctrl.step(y0[t]) == pytest.approx(u[t], abs=1e-9 * np.max(np.abs(u)))
+            ctrl.observe_inner(y1[t])
         ctrl.end_batch()
 
 
@@ -240,13 +247,12 @@ class TestStepInterface:
         assert np.all(np.isfinite(us))
 
     def test_memory_is_bounded(self, cls):
-        # A controller keeps the previous batch, not the history: its arrays do not grow.
+        # A controller keeps the previous batch, not the history: everything it holds
+        # (as pickle serializes it, lists and dicts included) keeps the same size.
         ctrl = cls(paper_design(), PAPER.reference[:11])
 
         def nbytes():
-            return sum(v.nbytes for v in vars(ctrl).values() if isinstance(v, np.ndarray)) + sum(
-                a.nbytes for d in (ctrl._cur, ctrl._prev) for a in d.values()
-            )
+            return len(pickle.dumps(ctrl))
 
         sizes = []
         for _ in range(30):
@@ -257,6 +263,29 @@ class TestStepInterface:
             ctrl.end_batch()
             sizes.append(nbytes())
         assert len(set(sizes)) == 1
+
+    def test_overflowing_input_is_refused(self, cls):
+        # Finite but huge measurements (±1.7e308) make the law overflow within a few
+        # samples: the step is refused and the memory is as before it.
+        ref = PAPER.reference[:6]
+        clean, faulty = cls(paper_design(), ref), cls(paper_design(), ref)
+        clean.start_batch()
+        faulty.start_batch()
+        huge = [1.7e308, -1.7e308, 1.7e308, -1.7e308]
+        for t, y in enumerate(huge):
+            try:
+                u = faulty.step(y)
+            except SimulationError as exc:
+                assert f"u(t={t}, k=1)" in str(exc) and "overflow" in str(exc)
+                break
+            assert u == clean.step(y)
+            clean.observe_inner(y)
+            faulty.observe_inner(y)
+        else:
+            pytest.fail("the law did not overflow")
+        assert faulty.t == t - 1
+        # Everything the controller holds equals what a controller never given y(t) holds.
+        assert pickle.dumps(faulty) == pickle.dumps(clean)
 
     def test_memory_is_last_batch(self, cls):
         ctrl = cls(paper_design(), np.ones(4))
@@ -297,6 +326,14 @@ class TestValidation:
         rec = BatchRecord(np.zeros(5), np.zeros(5), np.zeros(5))
         with pytest.raises(SimulationError, match="initial_batch must be a BatchRecord with T = 9"):
             IntegratedController(paper_design(), np.ones(10), rec)
+
+    def test_batch_record_types(self):
+        with pytest.raises(SimulationError, match="y0 must be a sequence of numbers"):
+            BatchRecord("ab", np.zeros(2), np.zeros(2))
+        with pytest.raises(
+            SimulationError, match=r"y0 must be one-dimensional, got shape \(1, 2\)"
+        ):
+            BatchRecord([[0.0, 1.0]], np.zeros(2), np.zeros(2))
 
     def test_batch_record(self):
         with pytest.raises(SimulationError, match=r"y1 must have shape \(3,\)"):

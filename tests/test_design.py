@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
+from scipy.signal import lfilter
 
 from cascade_ilc.design import (
     BaselineDesign,
@@ -199,13 +200,18 @@ class TestDesignCascade:
 
     @pytest.mark.parametrize(("N", "M"), [(3, 3), (5, 2), (6, 1)])
     def test_truncation_27(self, N, M):
-        # (27): with M < N only the first M columns of G1 are kept.
+        # (27): column j of G1M is the response of Δk y1(t..t+N-1) to a unit 2D move at
+        # t + j alone, i.e. the impulse response of B1 / A'1 (9) delayed by j; moves
+        # beyond M are not decision variables.
         d = design_cascade(SMALL, N, M)
-        np.testing.assert_array_equal(d.G1M, d.G1[:, :M])
-
-    def test_k1_is_first_row(self):
-        d = design_cascade(PLANT, 6, 3, 1.0, 2.0, 5.0)
-        np.testing.assert_array_equal(d.K1, d.K[0])  # (33)
+        a1p = np.convolve(SMALL.inner.A, [1.0, -1.0])  # (10)
+        assert d.G1M.shape == (N, M)
+        for j in range(M):
+            impulse = np.zeros(N)
+            impulse[j] = 1.0
+            np.testing.assert_allclose(
+                d.G1M[:, j], lfilter(SMALL.inner.B, a1p, impulse), atol=1e-14
+            )
 
     @pytest.mark.parametrize(
         ("model", "N", "M", "seed"),
@@ -235,12 +241,15 @@ class TestDesignCascade:
         lhs = (d.G1M.T @ d.P @ d.G1M + d.weights.S) @ d.K
         np.testing.assert_allclose(lhs, d.G1M.T, rtol=1e-10, atol=1e-13)
 
-    def test_gamma_and_k10(self):
+    def test_gamma_and_k10_split_law_33(self):
+        # The controllers apply (33) as Gamma (y_r - F0 - H0) - K10 F1; that must equal the
+        # first row of (32), K [G0'Q (y_r - F0 - H0) - (G0'QG0 + R) F1], built here from Q, R.
         d = design_cascade(PLANT, 5, 2, [1.0, 2.0, 1.0, 0.5, 1.0], 3.0, [10.0, 20.0])
-        Q = d.weights.Q
-        np.testing.assert_allclose(d.P, d.G0.T @ Q @ d.G0 + d.weights.R, rtol=1e-14)
-        np.testing.assert_allclose(d.Gamma, d.K1 @ d.G0.T @ Q, rtol=1e-13)  # (33)
-        np.testing.assert_allclose(d.K10, d.K1 @ d.P, rtol=1e-13)  # (38)
+        Q, R = np.diag([1.0, 2.0, 1.0, 0.5, 1.0]), 3.0 * np.eye(5)
+        rng = np.random.default_rng(4)
+        e0, F1 = rng.normal(size=(2, 5))
+        full = d.K @ (d.G0.T @ Q @ e0 - (d.G0.T @ Q @ d.G0 + R) @ F1)  # (32)
+        assert d.Gamma @ e0 - d.K10 @ F1 == pytest.approx(full[0], rel=1e-12)
 
     @pytest.mark.parametrize("model", [MODEL, PLANT, SMALL])
     def test_l_and_the_three_loop_identity(self, model):

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from cascade_ilc.exceptions import SimulationError
 from cascade_ilc.metrics import iae, rmse, sae
 
 
@@ -32,3 +33,22 @@ class TestIae:
         e = np.array([0.0, 1.0, -1.0])
         assert iae(e) == sae(e) == 2.0
         assert iae(e, sample_time=0.01) == pytest.approx(0.02)
+
+
+class TestValidation:
+    @pytest.mark.parametrize("fn", [sae, rmse, iae])
+    def test_needs_one_sample_after_t0(self, fn):
+        with pytest.raises(SimulationError, match=r"T >= 1, got shape \(2, 1\)"):
+            fn(np.zeros((2, 1)))
+
+    def test_lists_are_accepted(self):
+        assert sae([0.0, 1.0, -2.0]) == 3.0
+
+    def test_strings_are_refused(self):
+        with pytest.raises(SimulationError, match="error must be an array of numbers"):
+            rmse(["a", "b"])
+
+    @pytest.mark.parametrize("dt", [0.0, -1.0, np.nan, True])
+    def test_sample_time(self, dt):
+        with pytest.raises(SimulationError, match="sample_time must be a positive number"):
+            iae(np.zeros(3), dt)

@@ -176,7 +176,7 @@ BAD = [
     (("solutions",), [], "at least one solution"),
     (("solutions",), "solution1", "solutions must be a list"),
     (("plant",), KeyError, "missing key 'plant'"),
-    (("plant", "stages"), [{"A": [1], "B": [1]}], "plant.stages must list at least 2 stages"),
+    (("plant", "stages"), [{"A": [1], "B": [1]}], "plant.stages must list 2 stages, outer"),
     (("plant", "stages", 0, "C"), [1], r"unknown key 'plant.stages\[0\].C'"),
     (("plant", "stages", 0, "A"), KeyError, r"missing key 'plant.stages\[0\].A'"),
     (("plant", "stages", 0, "A"), [2, 1], r"plant.stages\[0\].*A must be monic.*is 2, expected 1"),
@@ -200,7 +200,7 @@ BAD = [
     (("reference", "ramps"), [{"start": 5, "stop": 5, "to": 1}], r"stop must be an integer >= 6"),
     (("reference", "values"), [1.0] * 201, "reference.values excludes reference.initial"),
     (("disturbance", "d2"), {}, "unknown key 'disturbance.d2'"),
-    (("disturbance", "d1", "noise"), -2, "disturbance.d1.noise must be >= 0"),
+    (("disturbance", "d1", "noise"), -2, "disturbance.d1: noise must be >= 0"),
     (("disturbance", "d1", "noise_kind"), "pink", "noise_kind must be 'uniform' or 'gaussian'"),
     (("disturbance", "d0", "sinusoids"), [{"amplitude": 1}], "missing key.*frequency"),
     (
@@ -301,3 +301,78 @@ class TestExplicitDisturbances:
     def test_bad(self, d1, match):
         with pytest.raises(ScenarioError, match=match):
             scenario_from_dict(mutate(("disturbance", "d1"), d1))
+
+
+class TestScenarioConsistency:
+    """Checks that need several keys at once; the message still names the table."""
+
+    def test_baseline_cannot_inherit_a_vector_of_another_length(self):
+        d = example_dict()
+        d["design"].update(N=6, alpha=[1, 2, 3, 1, 2, 3])
+        d["baseline"] = {"N": 4, "M": 2}
+        with pytest.raises(
+            ScenarioError, match=r"baseline.alpha must be given: design.alpha has 6"
+        ):
+            scenario_from_dict(d)
+        d["baseline"]["alpha"] = 1.0
+        assert scenario_from_dict(d).baseline.N == 4
+
+    def test_design_errors_name_the_table(self):
+        d = example_dict()
+        d["baseline"] = {"N": 1, "M": 1}  # the series model (48) has a delay of 2
+        with pytest.raises(ScenarioError, match=r"baseline: the input has no effect .* N = 1"):
+            scenario_from_dict(d)
+
+    def test_three_loop_form_needs_nonsingular_p(self):
+        d = example_dict()
+        d["design"]["beta"] = 0  # with B0 = q^-2, G0'QG0 + R is singular
+        d["solutions"] = ["solution2-loops"]
+        with pytest.raises(
+            ScenarioError, match=r"three-loop form .* needs G0'QG0 \+ R non-singular"
+        ):
+            scenario_from_dict(d)
+        d["solutions"] = ["solution2"]
+        scenario_from_dict(d)  # the integrated law exists
+
+    def test_duplicate_solution(self):
+        with pytest.raises(ScenarioError, match=r"solutions\[1\] repeats 'solution2'"):
+            scenario_from_dict(mutate(("solutions",), ["solution2", "solution2"]))
+
+    @pytest.mark.parametrize(
+        "reference",
+        [
+            {
+                "initial": 0,
+                "ramps": [{"start": 2, "stop": 60, "to": 8}],
+                "steps": [{"at": 5, "value": 1}],
+            },
+            {"initial": 0, "steps": [{"at": 5, "value": 1}, {"at": 5, "value": 2}]},
+        ],
+    )
+    def test_overlapping_reference_events(self, reference):
+        with pytest.raises(ScenarioError, match="overlaps"):
+            scenario_from_dict(mutate(("reference",), reference))
+
+    def test_step_at_the_end_of_a_ramp(self):
+        d = mutate(
+            ("reference",),
+            {
+                "initial": 0,
+                "ramps": [{"start": 0, "stop": 2, "to": 2}],
+                "steps": [{"at": 2, "value": 5}],
+            },
+        )
+        d["T"] = 3
+        np.testing.assert_allclose(scenario_from_dict(d).reference, [0, 1, 5, 5])
+
+    def test_three_stages_refused_for_now(self):
+        stages = example_dict()["plant"]["stages"]
+        with pytest.raises(
+            ScenarioError, match=r"plant.stages must list 2 stages, outer then inner.*got 3"
+        ):
+            scenario_from_dict(mutate(("plant", "stages"), [stages[0], stages[0], stages[1]]))
+
+    def test_disturbance_rows_name_the_signal(self):
+        d = mutate(("disturbance", "d1", "values"), [[0.0] * 201])
+        with pytest.raises(SimulationError, match=r"d1: values has shape \(1, 201\)"):
+            run_scenario(scenario_from_dict(d), batches=2)

@@ -64,7 +64,7 @@ class TestCascadePlant:
         assert plant.measure(0.0) == 0.0
 
     def test_rejects_non_cascade(self):
-        with pytest.raises(SimulationError, match="two-stage Cascade"):
+        with pytest.raises(SimulationError, match="cascade must be a Cascade, got SubProcess"):
             CascadePlant(PAPER.plant.outer)
 
     def test_is_a_batch_plant(self):
@@ -132,6 +132,56 @@ class TestDisturbances:
         with pytest.raises(SimulationError, match=match):
             SignalSpec(**kwargs)
 
+    @pytest.mark.parametrize(
+        ("kwargs", "match"),
+        [
+            ({"offset": "a"}, "offset must be a number"),
+            ({"noise": None}, "noise must be a number"),
+            ({"noise": [1, 2]}, "noise must be a finite number"),
+            ({"values": [[1, 2], [3]]}, "values must be a table of numbers"),
+            ({"values": "abc"}, "values must be a table of numbers"),
+            ({"values": 5}, r"values must be finite, of shape \(T\+1,\) or \(K, T\+1\)"),
+            ({"values": [1, np.nan]}, "values must be finite"),
+        ],
+    )
+    def test_signal_spec_types(self, kwargs, match):
+        with pytest.raises(SimulationError, match=match):
+            SignalSpec(**kwargs)
+
+    def test_signal_spec_values_equality(self):
+        assert SignalSpec(values=[1.0, 2.0]) == SignalSpec(values=np.array([1, 2]))
+        assert SignalSpec(values=[1.0, 2.0]) != SignalSpec(values=[1.0, 3.0])
+        assert hash(SignalSpec(noise=2)) == hash(SignalSpec(noise=2.0))
+
+    @pytest.mark.parametrize(
+        ("kwargs", "match"),
+        [
+            ({"batches": -1}, "batches must be an integer >= 1, got -1"),
+            ({"batches": 2.5}, "batches must be an integer >= 1, got 2.5"),
+            ({"batches": True}, "batches must be an integer >= 1"),
+            ({"T": 0}, "T must be an integer >= 1, got 0"),
+            ({"seed": -1}, "seed must be an integer >= 0, got -1"),
+            ({"seed": None}, "seed must be an integer >= 0, got None"),
+            ({"d0": None}, "d0 must be a SignalSpec, got NoneType"),
+        ],
+    )
+    def test_draw_validation(self, kwargs, match):
+        args = {"d0": SignalSpec(), "d1": SignalSpec(noise=1), "batches": 2, "T": 10, "seed": 0}
+        args.update(kwargs)
+        with pytest.raises(SimulationError, match=match):
+            Disturbances.draw(**args)
+
+    def test_zeros_validation(self):
+        with pytest.raises(SimulationError, match="T must be an integer >= 1, got -1"):
+            Disturbances.zeros(2, -1)
+        with pytest.raises(SimulationError, match="batches must be an integer >= 1, got 0"):
+            Disturbances.zeros(0, 5)
+
+    def test_does_not_freeze_the_callers_array(self):
+        d0 = np.zeros((2, 5))
+        Disturbances(d0, d0)
+        d0[0, 0] = 1.0  # still writable
+
 
 class TestSimulationResult:
     def test_indices_by_hand(self):
@@ -144,6 +194,13 @@ class TestSimulationResult:
         np.testing.assert_array_equal(res.sae, [3.0, 0.0])
         np.testing.assert_allclose(res.rmse, [np.sqrt(2.5), 0.0])
         np.testing.assert_array_equal(res.iae, res.sae)
+
+    def test_types_checked(self):
+        z = np.zeros((2, 3))
+        with pytest.raises(SimulationError, match=r"y0 must have shape \(K, T\+1\), got \(3,\)"):
+            SimulationResult("x", np.zeros(3), np.zeros(3), z, z, z, z)
+        with pytest.raises(SimulationError, match="u must be numbers"):
+            SimulationResult("x", np.zeros(3), z, z, [["a"] * 3] * 2, z, z)
 
     def test_shapes_checked(self):
         z = np.zeros((2, 3))
@@ -276,6 +333,19 @@ class TestEnsemble:
             dists,
         )
         assert ens.sae.shape == (4, 2)
+
+    def test_factory_must_be_callable(self):
+        with pytest.raises(SimulationError, match="make_controller must be a callable"):
+            simulate_ensemble(None, CascadePlant(PAPER.model), Disturbances.zeros(2, 10))
+
+    def test_members_share_shapes(self):
+        dists = [Disturbances.zeros(2, 10), Disturbances.zeros(3, 10)]
+        with pytest.raises(SimulationError, match="members must share K and T"):
+            simulate_ensemble(
+                lambda: IntegratedController(paper_design(), np.ones(11)),
+                CascadePlant(PAPER.model),
+                dists,
+            )
 
     def test_member_counts(self):
         dists = [Disturbances.zeros(2, 10)] * 3

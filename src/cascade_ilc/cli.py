@@ -102,6 +102,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CascadeILCError as exc:
         print(f"cascade-ilc: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"cascade-ilc: error: cannot write to --out {args.out}: {exc}", file=sys.stderr)
+        return 2
 
 
 def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> int:

@@ -21,9 +21,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ._arrays import frozen, to_float_array
 from .design import BaselineDesign, CascadeDesign
 from .exceptions import CallOrderError, DesignError, SimulationError
-from .prediction import BandedPredictor, _frozen
+from .prediction import BandedPredictor
 
 __all__ = [
     "BaselineController",
@@ -48,28 +49,26 @@ def as_reference(reference: Any) -> np.ndarray:
     numpy.ndarray
         The reference as a read-only float array.
     """
-    try:
-        arr = np.array(reference, dtype=float)
-    except (TypeError, ValueError):
-        raise SimulationError(
-            f"reference must be a sequence of numbers, got {reference!r}"
-        ) from None
+    arr = to_float_array("reference", reference, SimulationError, "a sequence of numbers")
     if arr.ndim != 1 or arr.size < 2:
         raise SimulationError(
             f"reference must hold y_r(0..T) with T >= 1 (at least 2 values), got shape {arr.shape}"
         )
     if not np.all(np.isfinite(arr)):
         raise SimulationError("reference must be finite, got a NaN or an infinity")
-    return _frozen(arr)
+    return frozen(arr)
 
 
-def _signal(name: str, value: Any, length: int) -> np.ndarray:
-    arr = np.array(value, dtype=float)
+def _signal(name: str, value: Any, length: int | None) -> np.ndarray:
+    arr = to_float_array(name, value, SimulationError, "a sequence of numbers")
+    if length is None and arr.ndim != 1:
+        raise SimulationError(f"{name} must be one-dimensional, got shape {arr.shape}")
+    length = arr.size if length is None else length
     if arr.shape != (length,):
         raise SimulationError(f"{name} must have shape ({length},), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise SimulationError(f"{name} must be finite, got a NaN or an infinity")
-    return _frozen(arr)
+    return frozen(arr)
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,9 +86,7 @@ class BatchRecord:
     u: np.ndarray
 
     def __post_init__(self) -> None:
-        y0 = np.asarray(self.y0, dtype=float)
-        if y0.ndim != 1:
-            raise SimulationError(f"y0 must be one-dimensional, got shape {y0.shape}")
+        y0 = _signal("y0", self.y0, None)
         for name in ("y0", "y1", "u"):
             object.__setattr__(self, name, _signal(name, getattr(self, name), y0.size))
 
@@ -131,14 +128,20 @@ class BatchController:
     """
 
     needs_inner: ClassVar[bool] = True
+    design_kind: ClassVar[type] = object
+    form: ClassVar[str] = "a batch controller"
 
     def __init__(self, design: Any, reference: Any, initial_batch: BatchRecord | None = None):
+        if not isinstance(design, self.design_kind):
+            raise DesignError(
+                f"{self.form} needs a {self.design_kind.__name__}, got {type(design).__name__}"
+            )
         self.design = design
         self.reference = as_reference(reference)
-        self.T = self.reference.size - 1
         N = design.N
         self._yr_ext = np.concatenate([self.reference, np.full(N, self.reference[-1])])
-        self._pad = self._max_lag() + 2
+        # Longest past window any predictor reads, plus one for a Δt.
+        self._pad = max(max(p.n_w_past, p.n_x_past) for p in design.predictors) + 3
         size = self._pad + self.T + 1
         self._cur = {name: np.zeros(size) for name in ("y0", "y1", "u")}
         self._prev = {name: np.zeros(size) for name in ("y0", "y1", "u")}
@@ -154,15 +157,26 @@ class BatchController:
         self._t = -1
         self._phase = "idle"
 
-    # -- hooks ------------------------------------------------------------------------
-    def _max_lag(self) -> int:
-        raise NotImplementedError
+    @property
+    def T(self) -> int:
+        """Last sample index of a batch."""
+        return self.reference.size - 1
 
+    # -- hooks ------------------------------------------------------------------------
     def _law(self, t: int) -> float:
         raise NotImplementedError
 
     def _on_end_batch(self) -> None:
         """Roll any extra memory over to the next batch."""
+
+    def _commit(self, t: int) -> None:
+        """Store what the law needs to remember of sample ``t`` once ``u(t)`` is accepted."""
+
+    def _integrate(self, t: int, v: float) -> float:
+        """``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``, (34)."""
+        p = self._pad + t
+        cur, prev = self._cur["u"], self._prev["u"]
+        return cur[p - 1] + prev[p] - prev[p - 1] + v
 
     # -- windows ----------------------------------------------------------------------
     def _held(self, padded: np.ndarray) -> np.ndarray:
@@ -237,10 +251,18 @@ class BatchController:
                 f"batch {self.k} has T + 1 = {self.T + 1} samples: call end_batch()"
             )
         value = _scalar("y0", y0, t, self.k)
-        self._t = t
         self._cur["y0"][self._pad + t] = value
-        u = float(self._law(t))
+        with np.errstate(over="ignore", invalid="ignore"):
+            u = float(self._law(t))
+        if not np.isfinite(u):
+            self._cur["y0"][self._pad + t] = 0.0  # as if this step had not been called
+            raise SimulationError(
+                f"u(t={t}, k={self.k}) is {u}: the measurements are too large for the law "
+                "(overflow); the controller's memory is unchanged"
+            )
+        self._t = t
         self._cur["u"][self._pad + t] = u
+        self._commit(t)
         self._phase = "y1"
         return u
 
@@ -278,11 +300,6 @@ class BatchController:
         return self.memory
 
 
-def _require(design: Any, kind: type, form: str) -> None:
-    if not isinstance(design, kind):
-        raise DesignError(f"{form} needs a {kind.__name__}, got {type(design).__name__}")
-
-
 class IntegratedController(BatchController):
     """Solution 2 as the integrated law (33), applied through (34).
 
@@ -299,15 +316,8 @@ class IntegratedController(BatchController):
         Recorded batch 0; zeros when omitted.
     """
 
-    def __init__(
-        self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None
-    ):
-        _require(design, CascadeDesign, "the integrated law (33)")
-        super().__init__(design, reference, initial_batch)
-
-    def _max_lag(self) -> int:
-        d = self.design
-        return max(d.outer.n_w_past, d.outer.n_x_past, d.inner.n_w_past, d.inner.n_x_past) + 1
+    design_kind: ClassVar[type] = CascadeDesign
+    form: ClassVar[str] = "the integrated law (33)"
 
     def _law(self, t: int) -> float:
         d = self.design
@@ -321,9 +331,7 @@ class IntegratedController(BatchController):
         (wl, wc), (xl, xc) = self._past(d.inner, t)
         f1 = d.K11 @ self._dkdt_u(xl, xc) + d.K12 @ self._dk("y1", wl, wc)  # (24)
         v = d.Gamma @ (self._future(self._yr_ext, t) - f0h0) - d.K10 @ f1  # (33)
-        p = self._pad + t
-        cur, prev = self._cur["u"], self._prev["u"]
-        return cur[p - 1] + prev[p] - prev[p - 1] + v  # (34)
+        return self._integrate(t, v)  # (34)
 
 
 class ThreeLoopController(BatchController):
@@ -349,11 +357,13 @@ class ThreeLoopController(BatchController):
         Recorded batch 0; zeros when omitted.
     """
 
+    design_kind: ClassVar[type] = CascadeDesign
+    form: ClassVar[str] = "the three-loop form (35)-(41)"
+
     def __init__(
         self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None
     ):
-        _require(design, CascadeDesign, "the three-loop form (35)-(41)")
-        if design.L is None:
+        if isinstance(design, CascadeDesign) and design.L is None:
             raise DesignError(
                 "the three-loop form (35)-(41) needs G0'QG0 + R to be non-singular; it is "
                 "singular for these weights (use beta > 0, or the integrated law)"
@@ -374,10 +384,6 @@ class ThreeLoopController(BatchController):
             )
             self._prev, self._cur = self._cur, self._prev
 
-    def _max_lag(self) -> int:
-        d = self.design
-        return max(d.outer.n_w_past, d.outer.n_x_past, d.inner.n_w_past, d.inner.n_x_past) + 1
-
     def _dt(self, name: str, last: int, count: int) -> np.ndarray:
         """``Δt f(last-count+1 .. last)`` in the current batch."""
         return np.diff(self._win(self._cur[name], last, count + 1))
@@ -397,12 +403,16 @@ class ThreeLoopController(BatchController):
             @ (yr1 - d.K11 @ self._dt("u", xl, xc) - d.K12 @ self._win(self._cur["y1"], wl, wc))
         )  # (38)
 
-    def _law(self, t: int) -> float:
+    def _outer_ilc(self, t: int) -> np.ndarray:
         e_prev = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
-        yr0 = self._yr0_prev[t] + e_prev  # (41)
-        self._yr0_cur[t] = yr0
-        dtu = self._inner_fb(t, self._outer_fb(t, yr0)) + self._c[t]
+        return self._yr0_prev[t] + e_prev  # (41)
+
+    def _law(self, t: int) -> float:
+        dtu = self._inner_fb(t, self._outer_fb(t, self._outer_ilc(t))) + self._c[t]
         return self._cur["u"][self._pad + t - 1] + dtu
+
+    def _commit(self, t: int) -> None:
+        self._yr0_cur[t] = self._outer_ilc(t)
 
     def _on_end_batch(self) -> None:
         self._yr0_prev, self._yr0_cur = self._yr0_cur, self._yr0_prev
@@ -410,7 +420,7 @@ class ThreeLoopController(BatchController):
     @property
     def outer_ilc_reference(self) -> np.ndarray:
         """``y_r0(t, k-1)`` for every ``t``, shape ``(T + 1, N)`` (a read-only copy)."""
-        return _frozen(self._yr0_prev.copy())
+        return frozen(self._yr0_prev.copy())
 
 
 class BaselineController(BatchController):
@@ -432,22 +442,15 @@ class BaselineController(BatchController):
 
     needs_inner: ClassVar[bool] = False
 
-    def __init__(
-        self, design: BaselineDesign, reference: Any, initial_batch: BatchRecord | None = None
-    ):
-        _require(design, BaselineDesign, "Solution 1")
-        super().__init__(design, reference, initial_batch)
-
-    def _max_lag(self) -> int:
-        pred = self.design.predictor
-        return max(pred.n_w_past, pred.n_x_past) + 1
+    design_kind: ClassVar[type] = BaselineDesign
+    form: ClassVar[str] = "Solution 1"
 
     def _law(self, t: int) -> float:
         d = self.design
         pred = d.predictor
         (wl, wc), (xl, xc) = self._past(pred, t)
+        # Δk ŷ0(t+1..t+N) = G v + F, F the free response of Δt A Δk y0 = B ΔkΔt u (method.md)
         free = pred.free_response(self._dk("y0", wl, wc), self._dkdt_u(xl, xc))
+        # first move of the minimizer of (49): ŷ0 = y0(., k-1) + Δk ŷ0
         v = d.K1 @ (self._future(self._yr_ext, t) - self._future(self._y0p_ext, t) - free)
-        p = self._pad + t
-        cur, prev = self._cur["u"], self._prev["u"]
-        return cur[p - 1] + prev[p] - prev[p - 1] + v
+        return self._integrate(t, v)  # (34)

@@ -12,9 +12,10 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from ._arrays import frozen, to_float_array
 from .exceptions import DesignError
 from .models import Cascade, SubProcess, fmt_number
-from .prediction import BandedPredictor, _frozen, banded_predictor, delta_t
+from .prediction import BandedPredictor, banded_predictor, delta_t
 
 __all__ = [
     "BaselineDesign",
@@ -37,15 +38,10 @@ def _horizons(N: Any, M: Any) -> tuple[int, int]:
 
 
 def _weight(name: str, value: Any, length: int, *, positive: bool) -> np.ndarray:
-    try:
-        raw = np.asarray(value)
-        arr = np.array(raw, dtype=float) if raw.dtype.kind in "iuf" else None
-    except (TypeError, ValueError):
-        arr = None
-    if arr is None or arr.ndim > 1:
-        raise DesignError(
-            f"{name} must be a number or a sequence of {length} numbers, got {value!r}"
-        )
+    what = f"a number or a sequence of {length} numbers"
+    arr = to_float_array(name, value, DesignError, what)
+    if arr.ndim > 1:
+        raise DesignError(f"{name} must be {what}, got {arr.tolist()}")
     if arr.ndim == 0:
         arr = np.full(length, float(arr))
     if arr.size != length:
@@ -58,7 +54,7 @@ def _weight(name: str, value: Any, length: int, *, positive: bool) -> np.ndarray
         )
     if not np.all(arr >= 0):
         raise DesignError(f"{name} must be >= 0 ((7)), got {arr.tolist()}")
-    return _frozen(arr)
+    return frozen(arr)
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,12 +115,28 @@ def _solve_spd(H: np.ndarray, rhs: np.ndarray, what: str) -> np.ndarray:
     return scipy.linalg.cho_solve(factor, rhs)
 
 
-def _check_reaches(GM: np.ndarray, N: int) -> None:
+def _check_reaches(alpha: np.ndarray, GM: np.ndarray, N: int) -> None:
+    """Refuse a design whose moves cannot reach any sample that ``alpha`` weights."""
     if not np.any(GM != 0.0):
         raise DesignError(
             f"the input has no effect on the predicted outputs within N = {N} samples "
             "(the model's delay is at least the horizon): increase N"
         )
+    if not np.any(alpha[:, None] * GM != 0.0):
+        raise DesignError(
+            f"alpha = {alpha.tolist()} weights only samples of the horizon that the input "
+            "cannot reach (the model's delay): the law would never move; weight later samples"
+        )
+
+
+def _finite_design(what: str, **arrays: np.ndarray) -> None:
+    """Refuse a design whose matrices overflowed (coefficients or weights too large)."""
+    for name, arr in arrays.items():
+        if not np.all(np.isfinite(arr)):
+            raise DesignError(
+                f"{what}: {name} is not finite: the model's coefficients or the weights are "
+                "too large (or the model too unstable over the horizon) to design with"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,14 +153,8 @@ class CascadeDesign:
         Horizons and weights.
     outer, inner : BandedPredictor
         Stacked equations (12) with (14)-(15), and (13) with (16)-(17).
-    G0, G1 : numpy.ndarray
-        ``A01^-1 B01`` (20) and ``A11^-1 B11`` (23), both ``N x N``.
-    G1M : numpy.ndarray
-        First ``M`` columns of ``G1``, (27).
     K : numpy.ndarray
         ``(G1M' G0' Q G0 G1M + G1M' R G1M + S)^-1 G1M'``, ``M x N``, (32).
-    K1 : numpy.ndarray
-        First row of ``K``, (33).
     P : numpy.ndarray
         ``G0' Q G0 + R``, ``N x N``.
     Gamma : numpy.ndarray
@@ -158,19 +164,15 @@ class CascadeDesign:
     L : numpy.ndarray or None
         ``P^-1 G0' Q`` (39)-(40); ``None`` when ``P`` is singular, in which case the
         three-loop form does not exist (the integrated law still does).
-    K01, K02, K11, K12 : numpy.ndarray
-        ``A01^-1 B00``, ``-A01^-1 A00``, ``A11^-1 B10``, ``-A11^-1 A10``, section 4.
+    G0, G1, G1M, K1, K01, K02, K11, K12 : numpy.ndarray
+        Properties, see below.
     """
 
     model: Cascade
     weights: Weights
     outer: BandedPredictor
     inner: BandedPredictor
-    G0: np.ndarray
-    G1: np.ndarray
-    G1M: np.ndarray
     K: np.ndarray
-    K1: np.ndarray
     P: np.ndarray
     Gamma: np.ndarray
     K10: np.ndarray
@@ -185,6 +187,31 @@ class CascadeDesign:
     def M(self) -> int:
         """Control horizon."""
         return self.weights.M
+
+    @property
+    def predictors(self) -> tuple[BandedPredictor, ...]:
+        """The stages' stacked equations, outermost first."""
+        return (self.outer, self.inner)
+
+    @property
+    def G0(self) -> np.ndarray:
+        """``A01^-1 B01``, (20), ``N x N``."""
+        return self.outer.G
+
+    @property
+    def G1(self) -> np.ndarray:
+        """``A11^-1 B11``, (23), ``N x N``."""
+        return self.inner.G
+
+    @property
+    def G1M(self) -> np.ndarray:
+        """First ``M`` columns of ``G1``: moves beyond ``M`` are zero, (27)."""
+        return self.inner.G[:, : self.M]
+
+    @property
+    def K1(self) -> np.ndarray:
+        """First row of ``K``, (33)."""
+        return self.K[0]
 
     @property
     def K01(self) -> np.ndarray:
@@ -255,29 +282,31 @@ def design_cascade(
     inner = banded_predictor(delta_t(model.inner.A), model.inner.B, w.N, shift=0)  # (13), (16)-(17)
     G0, G1 = outer.G, inner.G  # (20), (23)
     G1M = G1[:, : w.M]  # (27)
-    _check_reaches(G0 @ G1M, w.N)
     Q, R, S = w.Q, w.R, w.S
-    P = G0.T @ Q @ G0 + R
-    H = G1M.T @ P @ G1M + S  # G1'G0'QG0G1 + G1'RG1 + S, (32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        P = G0.T @ Q @ G0 + R
+        H = G1M.T @ P @ G1M + S  # G1'G0'QG0G1 + G1'RG1 + S, (32)
+    _finite_design("design_cascade", G0=G0, G1=G1, P=P, H=H)
+    _check_reaches(w.alpha, G0 @ G1M, w.N)
     K = _solve_spd(H, G1M.T, "G1'G0'QG0G1 + G1'RG1 + S")  # (32)
     K1 = K[0]  # (33)
+    with np.errstate(over="ignore", invalid="ignore"):
+        Gamma = K1 @ G0.T @ Q  # (33)
+        K10 = K1 @ P  # (38)
+    _finite_design("design_cascade", K=K, Gamma=Gamma, K10=K10)
     # L (39) exists only when P is non-singular; judge by its singular values, not by a
     # solver's warning.
     sv = np.linalg.svd(P, compute_uv=False)
-    L = _frozen(np.linalg.solve(P, G0.T @ Q)) if sv[-1] > 1e-12 * sv[0] else None
+    L = frozen(np.linalg.solve(P, G0.T @ Q)) if sv[-1] > 1e-12 * sv[0] else None
     return CascadeDesign(
         model=model,
         weights=w,
         outer=outer,
         inner=inner,
-        G0=G0,
-        G1=G1,
-        G1M=_frozen(G1M),
-        K=_frozen(K),
-        K1=_frozen(K1),
-        P=_frozen(P),
-        Gamma=_frozen(K1 @ G0.T @ Q),
-        K10=_frozen(K1 @ P),  # (38)
+        K=frozen(K),
+        P=frozen(P),
+        Gamma=frozen(Gamma),
+        K10=frozen(K10),
         L=L,
     )
 
@@ -297,21 +326,33 @@ class BaselineDesign:
     weights : Weights
         Horizons and weights (``beta`` unused).
     predictor : BandedPredictor
-        Stacked equations of ``Δt A`` and ``B``; ``G`` is its dynamic matrix.
-    GM : numpy.ndarray
-        First ``M`` columns of ``G``.
+        Stacked equations of ``Δt A`` and ``B`` (method.md); ``G`` is its dynamic
+        matrix.
     K : numpy.ndarray
-        ``(GM' Q GM + S)^-1 GM' Q``, ``M x N``.
-    K1 : numpy.ndarray
-        First row of ``K``.
+        ``(GM' Q GM + S)^-1 GM' Q``, ``M x N``: the minimizer of (49).
+    GM, K1 : numpy.ndarray
+        Properties, see below.
     """
 
     model: SubProcess
     weights: Weights
     predictor: BandedPredictor
-    GM: np.ndarray
     K: np.ndarray
-    K1: np.ndarray
+
+    @property
+    def predictors(self) -> tuple[BandedPredictor, ...]:
+        """The stacked equations the law reads (one, of the series model)."""
+        return (self.predictor,)
+
+    @property
+    def GM(self) -> np.ndarray:
+        """First ``M`` columns of ``G`` (moves beyond ``M`` are zero)."""
+        return self.predictor.G[:, : self.M]
+
+    @property
+    def K1(self) -> np.ndarray:
+        """First row of ``K``: the move applied at ``t``."""
+        return self.K[0]
 
     @property
     def N(self) -> int:
@@ -364,11 +405,13 @@ def design_baseline(
             f"applied): its lag-0 coefficient is {fmt_number(model.B[0])}, expected 0"
         )
     w = Weights(N, M, alpha, 0.0, gamma)
+    # 2D CARIMA form of (48): Δt A Δk y0 = B ΔkΔt u, stacked as (12) (method.md)
     pred = banded_predictor(delta_t(model.A), model.B, w.N, shift=1)
     GM = pred.G[:, : w.M]
-    _check_reaches(GM, w.N)
     Q = w.Q
-    K = _solve_spd(GM.T @ Q @ GM + w.S, GM.T @ Q, "G'QG + S")
-    return BaselineDesign(
-        model=model, weights=w, predictor=pred, GM=_frozen(GM), K=_frozen(K), K1=_frozen(K[0])
-    )
+    with np.errstate(over="ignore", invalid="ignore"):
+        H = GM.T @ Q @ GM + w.S  # Hessian of (49)
+    _finite_design("design_baseline", G=pred.G, H=H)
+    _check_reaches(w.alpha, GM, w.N)
+    K = _solve_spd(H, GM.T @ Q, "G'QG + S")
+    return BaselineDesign(model=model, weights=w, predictor=pred, K=frozen(K))

@@ -2,9 +2,24 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
+from ._arrays import to_float_array
+from .exceptions import SimulationError
+
 __all__ = ["iae", "rmse", "sae"]
+
+
+def _errors(error: Any) -> np.ndarray:
+    """``error`` as a float array with at least one sample after ``t = 0``."""
+    e = to_float_array("error", error, SimulationError, "an array of numbers")
+    if e.ndim == 0 or e.shape[-1] < 2:
+        raise SimulationError(
+            f"error must have time on its last axis with t = 0..T, T >= 1, got shape {e.shape}"
+        )
+    return e
 
 
 def sae(error: np.ndarray) -> np.ndarray:
@@ -12,7 +27,7 @@ def sae(error: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    error : numpy.ndarray
+    error : array_like
         ``y_r - y0`` with time on the last axis (``t = 0..T``); ``t = 0`` is not counted.
 
     Returns
@@ -20,7 +35,7 @@ def sae(error: np.ndarray) -> np.ndarray:
     numpy.ndarray
         One value per batch (the last axis summed away).
     """
-    return np.sum(np.abs(error[..., 1:]), axis=-1)
+    return np.sum(np.abs(_errors(error)[..., 1:]), axis=-1)
 
 
 def rmse(error: np.ndarray) -> np.ndarray:
@@ -28,7 +43,7 @@ def rmse(error: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    error : numpy.ndarray
+    error : array_like
         ``y_r - y0`` with time on the last axis.
 
     Returns
@@ -36,7 +51,7 @@ def rmse(error: np.ndarray) -> np.ndarray:
     numpy.ndarray
         One value per batch.
     """
-    return np.sqrt(np.mean(np.square(error[..., 1:]), axis=-1))
+    return np.sqrt(np.mean(np.square(_errors(error)[..., 1:]), axis=-1))
 
 
 def iae(error: np.ndarray, sample_time: float = 1.0) -> np.ndarray:
@@ -44,7 +59,7 @@ def iae(error: np.ndarray, sample_time: float = 1.0) -> np.ndarray:
 
     Parameters
     ----------
-    error : numpy.ndarray
+    error : array_like
         ``y_r - y0`` with time on the last axis.
     sample_time : float, optional
         Sampling period; with the default 1 the IAE equals the SAE (50).
@@ -54,4 +69,6 @@ def iae(error: np.ndarray, sample_time: float = 1.0) -> np.ndarray:
     numpy.ndarray
         One value per batch.
     """
+    if isinstance(sample_time, bool) or not np.isfinite(sample_time) or not sample_time > 0:
+        raise SimulationError(f"sample_time must be a positive number, got {sample_time!r}")
     return sample_time * sae(error)

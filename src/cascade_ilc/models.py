@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ._arrays import frozen, to_float_array
 from .exceptions import ModelError
 
 __all__ = ["Cascade", "SubProcess", "as_coefficients", "fmt_number"]
@@ -43,21 +44,14 @@ def as_coefficients(name: str, value: Any, *, error: type[Exception] = ModelErro
     numpy.ndarray
         A copy of ``value`` that cannot be written.
     """
-    try:
-        raw = np.asarray(value)
-        if raw.dtype.kind not in "iuf":
-            raise TypeError
-        arr = np.array(raw, dtype=float)
-    except (TypeError, ValueError):
-        raise error(f"{name} must be a sequence of numbers, got {value!r}") from None
+    arr = to_float_array(name, value, error, "a sequence of numbers")
     if arr.ndim != 1:
         raise error(f"{name} must be one-dimensional (coefficients by lag), got shape {arr.shape}")
     if arr.size == 0:
         raise error(f"{name} must have at least one coefficient, got none")
     if not np.all(np.isfinite(arr)):
         raise error(f"{name} must have finite coefficients, got {arr.tolist()}")
-    arr.setflags(write=False)
-    return arr
+    return frozen(arr)
 
 
 @dataclass(frozen=True, eq=False)

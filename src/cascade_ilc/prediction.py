@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_triangular
 
+from ._arrays import frozen
 from .exceptions import DesignError, ModelError
 
 __all__ = ["BandedPredictor", "banded_predictor", "delta_t"]
@@ -38,12 +39,6 @@ __all__ = ["BandedPredictor", "banded_predictor", "delta_t"]
 def delta_t(a: np.ndarray) -> np.ndarray:
     """Multiply a polynomial by ``Δt = 1 - q^-1``: ``A' = Δt A``, (10)."""
     return np.convolve(a, [1.0, -1.0])
-
-
-def _frozen(arr: np.ndarray) -> np.ndarray:
-    arr = np.ascontiguousarray(arr, dtype=float)
-    arr.setflags(write=False)
-    return arr
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,11 +138,11 @@ def banded_predictor(a: np.ndarray, b: np.ndarray, N: int, *, shift: int) -> Ban
     return BandedPredictor(
         N=N,
         shift=s,
-        A_past=_frozen(A_past),
-        A_fut=_frozen(A_fut),
-        B_past=_frozen(B_past),
-        B_fut=_frozen(B_fut),
-        G=_frozen(G),
-        Fx=_frozen(Fx.reshape(N, m - s)),
-        Fw=_frozen(Fw.reshape(N, n)),
+        A_past=frozen(A_past),
+        A_fut=frozen(A_fut),
+        B_past=frozen(B_past),
+        B_fut=frozen(B_fut),
+        G=frozen(G),
+        Fx=frozen(Fx.reshape(N, m - s)),
+        Fw=frozen(Fw.reshape(N, n)),
     )

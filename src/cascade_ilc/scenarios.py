@@ -53,6 +53,7 @@ errors)::
 
 from __future__ import annotations
 
+import itertools
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -154,11 +155,7 @@ class Scenario:
                 ],
                 "noise": s.noise,
                 "noise_kind": s.noise_kind,
-                **(
-                    {"values": [list(r) if isinstance(r, tuple) else r for r in s.values]}
-                    if s.values
-                    else {}
-                ),
+                **({} if s.values is None else {"values": s.values.tolist()}),
             }
 
         w, b = self.design, self.baseline
@@ -355,6 +352,8 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
     T = table.integer("T", minimum=1)
     solutions = tuple(table.get("solutions", ["solution1", "solution2"], list))
     for i, key in enumerate(solutions):
+        if key in solutions[:i]:
+            raise ScenarioError(f"solutions[{i}] repeats {key!r}")
         if key not in SOLUTIONS:
             raise ScenarioError(
                 f"solutions[{i}] must be one of {', '.join(map(repr, SOLUTIONS))}, got {key!r}"
@@ -365,11 +364,13 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
     design = _weights(design_t, "design", defaults={})
     base_keys = {"N", "M", "alpha", "gamma"}
     base_t = table.table("baseline", base_keys, optional=True)
+    base_N = base_t.integer("N", minimum=1, default=design.N)
+    base_M = base_t.integer("M", minimum=1, default=design.M)
     defaults = {
-        "N": design.N,
-        "M": design.M,
-        "alpha": _uniform(design.alpha),
-        "gamma": _uniform(design.gamma),
+        "N": base_N,
+        "M": base_M,
+        "alpha": _inherited(design.alpha, base_N, "alpha", base_t),
+        "gamma": _inherited(design.gamma, base_M, "gamma", base_t),
     }
     baseline = _weights(base_t, "baseline", defaults=defaults)
     dist = table.table("disturbance", {"d0", "d1"}, optional=True)
@@ -379,13 +380,13 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
     d0 = _signal(dist, "d0", Path(base_dir or "."))
     d1 = _signal(dist, "d1", Path(base_dir or "."))
     for key, spec in (("d0", d0), ("d1", d1)):
-        width = np.shape(spec.values)[-1] if spec.values else T + 1
+        width = T + 1 if spec.values is None else spec.values.shape[-1]
         if width != T + 1:
             raise ScenarioError(
                 f"disturbance.{key}: explicit values need T + 1 = {T + 1} samples per batch, "
                 f"got {width}"
             )
-    return Scenario(
+    scenario = Scenario(
         name=table.get("name", "scenario", str),
         description=table.get("description", "", str),
         notes=tuple(notes),
@@ -400,6 +401,16 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         seed=_seed(table.get("seed", 0, int)),
         solutions=solutions,
     )
+    for key in solutions:  # design now, so that a bad setting is reported with its table
+        design = _wrap(
+            "baseline" if key == "solution1" else "design", lambda k=key: make_design(scenario, k)
+        )
+        if key == "solution2-loops" and design.L is None:
+            raise ScenarioError(
+                "design: the three-loop form (solution2-loops) needs G0'QG0 + R non-singular; "
+                "use beta > 0 or the solution2 key"
+            )
+    return scenario
 
 
 class _Table:
@@ -469,9 +480,16 @@ def _kind(value: Any) -> str:
     return f"{value!r} ({type(value).__name__})"
 
 
-def _uniform(w: np.ndarray) -> float | list[float]:
-    """A weight vector as one number when all its entries are equal."""
-    return float(w[0]) if np.all(w == w[0]) else w.tolist()
+def _inherited(w: np.ndarray, length: int, name: str, table: _Table) -> Any:
+    """``[design]``'s weight as the default of ``[baseline]``: as is, or as one number."""
+    if w.size == length or np.all(w == w[0]):
+        return w.tolist() if w.size == length else float(w[0])
+    if name in table.data:
+        return None  # given explicitly; the default is not used
+    raise ScenarioError(
+        f"{table.key(name)} must be given: design.{name} has {w.size} different entries and "
+        f"cannot be reused for a horizon of {length}"
+    )
 
 
 def _positive_int(name: str, value: Any) -> int:
@@ -498,10 +516,10 @@ def _numbers(key: str, value: Any) -> list[float]:
 def _cascade(table: _Table, name: str) -> Cascade:
     t = table.table(name, {"stages"}, required={"stages"})
     stages = t.data["stages"]
-    if not isinstance(stages, list) or len(stages) < 2:
+    if not isinstance(stages, list) or len(stages) != 2:
         raise ScenarioError(
-            f"{t.key('stages')} must list at least 2 stages ([[{t.key('stages')}]] tables, "
-            f"outermost first), got {_kind(stages)}"
+            f"{t.key('stages')} must list 2 stages, outer then inner ([[{t.key('stages')}]] "
+            f"tables), got {_kind(stages) if not isinstance(stages, list) else len(stages)}"
         )
     out = []
     for i, raw in enumerate(stages):
@@ -562,8 +580,14 @@ def _reference(t: _Table, T: int) -> np.ndarray:
             if stop > T:
                 raise ScenarioError(f"{ev.path} ends at t = {stop}, beyond T = {T}")
             target = ev.number("value" if kind == "steps" else "to")
-            events.append((start, stop, target))
-    for start, stop, target in sorted(events):
+            events.append((start, stop, target, ev.path))
+    events.sort()
+    for (s0, e0, _, p0), (s1, _, _, p1) in itertools.pairwise(events):
+        if s1 <= e0 and not (s1 == e0 and s0 < e0):
+            raise ScenarioError(
+                f"{p1} (from t = {s1}) overlaps {p0} (t = {s0}..{e0}): events must not overlap"
+            )
+    for start, stop, target, _ in events:
         y[start : stop + 1] = (
             np.linspace(y[start], target, stop - start + 1) if stop > start else target
         )
@@ -580,11 +604,7 @@ def _signal(dist: _Table, name: str, base_dir: Path) -> SignalSpec:
         s = _Table(raw, f"{t.key('sinusoids')}[{i}]", keys, required={"amplitude", "frequency"})
         sins.append((s.number("amplitude"), s.number("frequency"), s.number("phase", 0.0)))
     noise = t.number("noise", 0.0)
-    if noise < 0:
-        raise ScenarioError(f"{t.key('noise')} must be >= 0 (an amplitude), got {noise}")
     kind = t.get("noise_kind", "uniform", str)
-    if kind not in ("uniform", "gaussian"):
-        raise ScenarioError(f"{t.key('noise_kind')} must be 'uniform' or 'gaussian', got {kind!r}")
     return _wrap(
         t.path,
         lambda: SignalSpec(
@@ -597,7 +617,7 @@ def _signal(dist: _Table, name: str, base_dir: Path) -> SignalSpec:
     )
 
 
-def _table_values(t: _Table, base_dir: Path) -> tuple:
+def _table_values(t: _Table, base_dir: Path) -> np.ndarray | None:
     """Explicit disturbance samples: ``values`` inline, or ``file`` (.csv, .txt or .npy)."""
     if "values" in t.data and "file" in t.data:
         raise ScenarioError(f"{t.key('values')} excludes {t.key('file')}: give one or the other")
@@ -607,21 +627,21 @@ def _table_values(t: _Table, base_dir: Path) -> tuple:
         table = [_numbers(f"{t.key('values')}[{i}]", r) for i, r in enumerate(rows)]
         if len({len(r) for r in table}) != 1:
             raise ScenarioError(f"{t.key('values')} rows must all have the same length")
-        return tuple(map(tuple, table)) if rows is raw else tuple(table[0])
+        return np.array(table if rows is raw else table[0])
     if "file" not in t.data:
-        return ()
+        return None
     path = base_dir / t.get("file", "", str)
     try:
         if path.suffix == ".npy":
             arr = np.load(path, allow_pickle=False)
         else:
             arr = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=1)
-    except (OSError, ValueError) as exc:
+        arr = np.asarray(arr, dtype=float)
+    except (OSError, ValueError, TypeError) as exc:
         raise ScenarioError(f"{t.key('file')}: cannot read {path}: {exc}") from None
-    arr = np.asarray(arr, dtype=float)
-    if arr.ndim not in (1, 2) or not np.all(np.isfinite(arr)):
+    if arr.ndim not in (1, 2) or arr.size == 0 or not np.all(np.isfinite(arr)):
         raise ScenarioError(
             f"{t.key('file')}: {path} must hold finite numbers, one row per batch "
             f"(or one row for all), got shape {arr.shape}"
         )
-    return tuple(map(tuple, arr.tolist())) if arr.ndim == 2 else tuple(arr.tolist())
+    return arr

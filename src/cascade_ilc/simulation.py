@@ -15,11 +15,11 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from tqdm.auto import tqdm
 
+from ._arrays import frozen, to_float_array
 from .controllers import BatchController
 from .exceptions import SimulationError
 from .metrics import iae, rmse, sae
 from .models import Cascade
-from .prediction import _frozen
 
 __all__ = [
     "BatchPlant",
@@ -68,8 +68,12 @@ class CascadePlant:
     """
 
     def __init__(self, cascade: Cascade):
-        if not isinstance(cascade, Cascade) or len(cascade.stages) != 2:
-            raise SimulationError(f"cascade must be a two-stage Cascade, got {cascade!r}")
+        if not isinstance(cascade, Cascade):
+            raise SimulationError(f"cascade must be a Cascade, got {type(cascade).__name__}")
+        if len(cascade.stages) != 2:
+            raise SimulationError(
+                f"CascadePlant simulates two stages (the paper's case), got {len(cascade.stages)}"
+            )
         self.cascade = cascade
         outer, inner = cascade.outer, cascade.inner
         self._y0 = np.zeros(outer.n)  # y0(t-1), ..., y0(t-n0)
@@ -104,7 +108,7 @@ class CascadePlant:
         return y1
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SignalSpec:
     """A disturbance signal: a repeatable part and a non-repeatable noise.
 
@@ -117,7 +121,7 @@ class SignalSpec:
     ----------
     offset : float, optional
         Constant part.
-    sinusoids : tuple of (amplitude, frequency, phase), optional
+    sinusoids : sequence of (amplitude, frequency, phase), optional
         Repeatable sinusoids; frequency in radians per sample.
     noise : float, optional
         Amplitude of the non-repeatable part, ``>= 0``.
@@ -126,60 +130,105 @@ class SignalSpec:
     values : array_like, optional
         Explicit samples added to the rest: ``T + 1`` values repeated in every batch,
         or a ``K x (T + 1)`` table, one row per batch (at least as many rows as batches
-        are run).
+        are run). Stored as a read-only array (``None`` when not given).
     """
 
     offset: float = 0.0
     sinusoids: tuple[tuple[float, float, float], ...] = ()
     noise: float = 0.0
     noise_kind: str = "uniform"
-    values: tuple = ()
+    values: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        try:
-            sins = tuple(tuple(float(x) for x in s) for s in self.sinusoids)
-        except (TypeError, ValueError):
-            raise SimulationError(
-                f"sinusoids must be (amplitude, frequency, phase) triples, got {self.sinusoids!r}"
-            ) from None
-        if any(len(s) != 3 for s in sins):
-            raise SimulationError(
-                f"sinusoids must be (amplitude, frequency, phase) triples, got {self.sinusoids!r}"
-            )
-        values = [float(self.offset), float(self.noise), *(x for s in sins for x in s)]
-        if not all(np.isfinite(values)):
-            raise SimulationError(f"disturbance parameters must be finite, got {self!r}")
-        if self.noise < 0:
+        triples = "a sequence of (amplitude, frequency, phase) triples"
+        sins = to_float_array("sinusoids", list(self.sinusoids), SimulationError, triples)
+        if sins.size and (sins.ndim != 2 or sins.shape[1] != 3):
+            raise SimulationError(f"sinusoids must be {triples}, got {self.sinusoids!r}")
+        scalars = {}
+        for name in ("offset", "noise"):
+            x = to_float_array(name, getattr(self, name), SimulationError, "a number")
+            if x.ndim != 0 or not np.isfinite(x):
+                raise SimulationError(
+                    f"{name} must be a finite number, got {getattr(self, name)!r}"
+                )
+            scalars[name] = float(x)
+        if not np.all(np.isfinite(sins)):
+            raise SimulationError(f"sinusoids must be finite, got {sins.tolist()}")
+        if scalars["noise"] < 0:
             raise SimulationError(f"noise must be >= 0 (an amplitude), got {self.noise}")
         if self.noise_kind not in ("uniform", "gaussian"):
             raise SimulationError(
                 f"noise_kind must be 'uniform' or 'gaussian', got {self.noise_kind!r}"
             )
-        object.__setattr__(self, "sinusoids", sins)
-        table = np.array(self.values, dtype=float) if len(self.values) else np.zeros(0)
-        if table.ndim not in (1, 2) or not np.all(np.isfinite(table)):
-            raise SimulationError(
-                f"values must be finite, of shape (T+1,) or (K, T+1), got shape {table.shape}"
-            )
-        object.__setattr__(self, "values", _as_tuples(table))
+        table = None
+        if self.values is not None:
+            table = to_float_array("values", self.values, SimulationError, "a table of numbers")
+            if table.ndim not in (1, 2) or table.size == 0 or not np.all(np.isfinite(table)):
+                raise SimulationError(
+                    f"values must be finite, of shape (T+1,) or (K, T+1), got shape {table.shape}"
+                )
+            table = frozen(table)
+        object.__setattr__(self, "sinusoids", tuple(map(tuple, sins.reshape(-1, 3).tolist())))
+        object.__setattr__(self, "offset", scalars["offset"])
+        object.__setattr__(self, "noise", scalars["noise"])
+        object.__setattr__(self, "values", table)
+
+    def _key(self) -> tuple:
+        table = None if self.values is None else (self.values.shape, self.values.tobytes())
+        return (self.offset, self.sinusoids, self.noise, self.noise_kind, table)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SignalSpec):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
 
     def repeatable(self, T: int) -> np.ndarray:
-        """The repeatable part over ``t = 0..T``."""
+        """The offset and sinusoids over ``t = 0..T``.
+
+        Parameters
+        ----------
+        T : int
+            Last sample index.
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape ``(T + 1,)``.
+        """
         t = np.arange(T + 1, dtype=float)
-        d = np.full(T + 1, float(self.offset))
+        d = np.full(T + 1, self.offset)
         for amp, freq, phase in self.sinusoids:
             d += amp * np.sin(freq * t + phase)
         return d
 
     def realize(self, batches: int, T: int, rng: np.random.Generator) -> np.ndarray:
-        """Draw ``d(t, k)`` for ``batches`` batches; shape ``(batches, T + 1)``."""
+        """Draw ``d(t, k)`` for ``batches`` batches.
+
+        Parameters
+        ----------
+        batches : int
+            Number of batches ``K``.
+        T : int
+            Last sample index.
+        rng : numpy.random.Generator
+            Source of the non-repeatable noise (drawn even when ``noise = 0``, so that
+            a stream does not depend on the amplitude).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape ``(batches, T + 1)``.
+        """
         if self.noise_kind == "uniform":
             n = rng.uniform(-1.0, 1.0, size=(batches, T + 1))
         else:
             n = rng.standard_normal(size=(batches, T + 1))
         d = self.repeatable(T)[None, :] + self.noise * n
-        if self.values:
-            table = np.array(self.values)
+        if self.values is not None:
+            table = self.values
             rows = table.shape[0] if table.ndim == 2 else batches
             if table.shape[-1] != T + 1 or rows < batches:
                 raise SimulationError(
@@ -190,9 +239,11 @@ class SignalSpec:
         return d
 
 
-def _as_tuples(table: np.ndarray) -> tuple:
-    """A 1-D or 2-D array as nested tuples (hashable, comparable)."""
-    return tuple(tuple(row) for row in table.tolist()) if table.ndim == 2 else tuple(table.tolist())
+def _count(name: str, value: Any, minimum: int) -> int:
+    """An integer argument ``>= minimum``, or a SimulationError naming it."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise SimulationError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,7 +254,7 @@ class Disturbances:
     ----------
     d0, d1 : array_like
         Shape ``(K, T + 1)``, or ``(T + 1,)`` for a disturbance repeated in every
-        batch (broadcast to ``batches``).
+        batch (broadcast to ``batches``); ``T >= 1``.
     batches : int, optional
         ``K``; needed only when both arrays are one-dimensional.
     """
@@ -215,27 +266,30 @@ class Disturbances:
     def __post_init__(self) -> None:
         arrays = []
         for name in ("d0", "d1"):
-            arr = np.array(getattr(self, name), dtype=float)
-            if arr.ndim not in (1, 2):
-                raise SimulationError(f"{name} must have shape (K, T+1) or (T+1,), got {arr.shape}")
+            arr = to_float_array(name, getattr(self, name), SimulationError)
+            if arr.ndim not in (1, 2) or arr.shape[-1] < 2:
+                raise SimulationError(
+                    f"{name} must have shape (K, T+1) or (T+1,) with T >= 1, got {arr.shape}"
+                )
             if not np.all(np.isfinite(arr)):
                 raise SimulationError(f"{name} must be finite, got a NaN or an infinity")
             arrays.append(arr)
-        K = self.batches
-        if K is None:
+        if self.batches is None:
             Ks = {a.shape[0] for a in arrays if a.ndim == 2}
             if len(Ks) != 1:
                 raise SimulationError("give batches=K, or d0/d1 of shape (K, T+1) with one K")
             K = Ks.pop()
+        else:
+            K = _count("batches", self.batches, 1)
         arrays = [np.broadcast_to(a, (K, a.shape[-1])) if a.ndim == 1 else a for a in arrays]
         if arrays[0].shape != arrays[1].shape or arrays[0].shape[0] != K:
             raise SimulationError(
                 f"d0 and d1 must both have shape ({K}, T+1), "
                 f"got {arrays[0].shape} and {arrays[1].shape}"
             )
-        object.__setattr__(self, "d0", _frozen(arrays[0]))
-        object.__setattr__(self, "d1", _frozen(arrays[1]))
-        object.__setattr__(self, "batches", int(K))
+        object.__setattr__(self, "d0", frozen(arrays[0]))
+        object.__setattr__(self, "d1", frozen(arrays[1]))
+        object.__setattr__(self, "batches", K)
 
     @property
     def T(self) -> int:
@@ -244,14 +298,25 @@ class Disturbances:
 
     @classmethod
     def zeros(cls, batches: int, T: int) -> Disturbances:
-        """No disturbance."""
-        z = np.zeros(T + 1)
+        """No disturbance.
+
+        Parameters
+        ----------
+        batches : int
+            Number of batches ``K >= 1``.
+        T : int
+            Last sample index, ``>= 1``.
+
+        Returns
+        -------
+        Disturbances
+            Zeros of shape ``(batches, T + 1)``.
+        """
+        z = np.zeros(_count("T", T, 1) + 1)
         return cls(z, z, batches)
 
     @classmethod
-    def draw(
-        cls, d0: SignalSpec, d1: SignalSpec, batches: int, T: int, seed: int | None
-    ) -> Disturbances:
+    def draw(cls, d0: SignalSpec, d1: SignalSpec, batches: int, T: int, seed: int) -> Disturbances:
         """Realize two signal specifications with a seeded generator.
 
         ``d0`` and ``d1`` draw from independent streams spawned from ``seed``, so the
@@ -264,16 +329,27 @@ class Disturbances:
             Outer and inner disturbances.
         batches, T : int
             Number of batches and last sample index.
-        seed : int or None
-            Seed of :func:`numpy.random.default_rng`.
+        seed : int
+            Seed (``>= 0``) of the generators: required, so that every run can be
+            repeated.
 
         Returns
         -------
         Disturbances
             Arrays of shape ``(batches, T + 1)``.
         """
-        g0, g1 = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
-        return cls(d0.realize(batches, T, g0), d1.realize(batches, T, g1), batches)
+        for name, spec in (("d0", d0), ("d1", d1)):
+            if not isinstance(spec, SignalSpec):
+                raise SimulationError(f"{name} must be a SignalSpec, got {type(spec).__name__}")
+        batches, T = _count("batches", batches, 1), _count("T", T, 1)
+        streams = np.random.SeedSequence(_count("seed", seed, 0)).spawn(2)
+        out = []
+        for name, spec, stream in (("d0", d0, streams[0]), ("d1", d1, streams[1])):
+            try:
+                out.append(spec.realize(batches, T, np.random.default_rng(stream)))
+            except SimulationError as exc:
+                raise SimulationError(f"{name}: {exc}") from None
+        return cls(out[0], out[1], batches)
 
 
 @dataclass(frozen=True, eq=False)
@@ -314,23 +390,27 @@ class SimulationResult:
     iae: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
-        shape = self.y0.shape
+        arrays = {
+            name: to_float_array(name, getattr(self, name), SimulationError)
+            for name in ("reference", "y0", "y1", "u", "d0", "d1")
+        }
+        shape = arrays["y0"].shape
+        if len(shape) != 2:
+            raise SimulationError(f"y0 must have shape (K, T+1), got {shape}")
         for name in ("y1", "u", "d0", "d1"):
-            if getattr(self, name).shape != shape:
-                raise SimulationError(
-                    f"{name} has shape {getattr(self, name).shape}, expected {shape}"
-                )
-        if self.reference.shape != shape[-1:]:
+            if arrays[name].shape != shape:
+                raise SimulationError(f"{name} has shape {arrays[name].shape}, expected {shape}")
+        if arrays["reference"].shape != shape[-1:]:
             raise SimulationError(
-                f"reference has shape {self.reference.shape}, expected {shape[-1:]}"
+                f"reference has shape {arrays['reference'].shape}, expected {shape[-1:]}"
             )
-        for name in ("reference", "y0", "y1", "u", "d0", "d1"):
-            object.__setattr__(self, name, _frozen(getattr(self, name)))
+        for name, arr in arrays.items():
+            object.__setattr__(self, name, frozen(arr))
         error = self.reference - self.y0
         values = {"error": error, "sae": sae(error), "rmse": rmse(error), "iae": iae(error)}
         for name, value in values.items():
             value = np.where(np.isnan(value), np.inf, value) if name != "error" else value
-            object.__setattr__(self, name, _frozen(value))
+            object.__setattr__(self, name, frozen(value))
 
     @property
     def batches(self) -> int:
@@ -457,7 +537,7 @@ class EnsembleResult:
         return self.runs[i]
 
     def _stack(self, name: str) -> np.ndarray:
-        return _frozen(np.stack([getattr(r, name) for r in self.runs]))
+        return frozen(np.stack([getattr(r, name) for r in self.runs]))
 
     @property
     def y0(self) -> np.ndarray:
@@ -513,6 +593,11 @@ def simulate_ensemble(
     EnsembleResult
         The runs, with a leading ensemble axis.
     """
+    if not callable(make_controller):
+        raise SimulationError(
+            f"make_controller must be a callable returning a fresh controller, "
+            f"got {type(make_controller).__name__}"
+        )
     plant_list = _members("plants", plants, BatchPlant)
     dist_list = _members("disturbances", disturbances, Disturbances)
     E = max(len(plant_list), len(dist_list))
@@ -524,11 +609,19 @@ def simulate_ensemble(
         plant = plant_list[e if len(plant_list) > 1 else 0]
         dist = dist_list[e if len(dist_list) > 1 else 0]
         runs.append(simulate(make_controller(), plant, dist, label=label))
+    shapes = {r.y0.shape for r in runs}
+    if len(shapes) != 1:
+        raise SimulationError(f"ensemble members must share K and T, got shapes {sorted(shapes)}")
     return EnsembleResult(tuple(runs))
 
 
 def _members(name: str, value: Any, kind: type) -> list[Any]:
-    items = [value] if isinstance(value, kind) else list(value)
+    if isinstance(value, kind):
+        return [value]
+    try:
+        items = list(value)
+    except TypeError:
+        items = []
     if not items or not all(isinstance(v, kind) for v in items):
         raise SimulationError(f"{name} must be a {kind.__name__} or a non-empty sequence of them")
     return items

@@ -20,9 +20,9 @@ from matplotlib.image import imread
 from cascade_ilc import plotting
 from cascade_ilc.controllers import IntegratedController
 from cascade_ilc.design import design_cascade
+from cascade_ilc.exceptions import PlottingError
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.plotting import (
-    PlottingError,
     plot_outputs,
     plot_sae,
     plot_sae_comparison,

@@ -51,8 +51,8 @@ def _parser() -> argparse.ArgumentParser:
         cmd.add_argument(
             "--out", required=True, type=Path, help="directory for results and figures"
         )
-        cmd.add_argument("--batches", type=_positive, help="number of batches K")
-        cmd.add_argument("--seed", type=_seed, help="seed of the non-repeatable noise")
+        cmd.add_argument("--batches", type=_at_least(1), help="number of batches K")
+        cmd.add_argument("--seed", type=_at_least(0), help="seed of the non-repeatable noise")
 
     rep = sub.add_parser("reproduce", help="run both solutions on the paper's scenario (section 5)")
     common(rep)
@@ -62,24 +62,19 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
+def _at_least(minimum: int):
+    """An argparse type: an integer ``>= minimum``."""
 
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return value
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
+    return parse
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -21,13 +21,12 @@ from matplotlib.axes import Axes
 from matplotlib.colors import to_hex
 from matplotlib.figure import Figure, SubFigure
 from matplotlib.lines import Line2D
-from matplotlib.ticker import MaxNLocator, SymmetricalLogLocator
+from matplotlib.ticker import FixedLocator, MaxNLocator, NullLocator
 
 from .exceptions import PlottingError
 from .simulation import SimulationResult
 
 __all__ = [
-    "PlottingError",
     "plot_outputs",
     "plot_sae",
     "plot_sae_comparison",
@@ -353,7 +352,7 @@ def plot_outputs(
         (line,) = top.plot(t, _finite(result.y0[k - 1]), label=f"batch {k}")
         colors.append(line.get_color())
     top.set_ylabel("y0 (outer output)")
-    _symlog_if_exploded(top, result.reference, result.y0[[k - 1 for k in ks]])
+    _symlog_if_exploded(top, np.max(np.abs(result.reference)), result.y0[[k - 1 for k in ks]])
     if _title(title, result.label, "output responses"):
         top.set_title(_title(title, result.label, "output responses"))
     top.legend(loc="best")
@@ -367,6 +366,10 @@ def plot_outputs(
             Line2D([], [], color="gray", linestyle="--", label="u (input)"),
         ]
         bottom.legend(handles=proxies, loc="best")
+        inner = np.concatenate([result.y1[[k - 1 for k in ks]], result.u[[k - 1 for k in ks]]])
+        early = _finite(inner[:, : max(2, (result.T + 1) // 10)])  # scale of the first tenth
+        scale = float(np.nanmax(np.abs(early))) if np.any(np.isfinite(early)) else 1.0
+        _symlog_if_exploded(bottom, scale, inner)
         bottom.set_ylabel("y1, u")
     for a in axes:
         a.grid(True, alpha=0.4)
@@ -375,15 +378,19 @@ def plot_outputs(
     return fig
 
 
-def _symlog_if_exploded(ax: Axes, reference: np.ndarray, y: np.ndarray) -> None:
-    """Symmetric log scale when outputs exceed the reference's scale a hundredfold."""
-    scale = max(float(np.max(np.abs(reference))), 1.0)
+def _symlog_if_exploded(ax: Axes, scale: float, y: np.ndarray) -> None:
+    """Symmetric log scale when ``y`` exceeds its expected ``scale`` a hundredfold."""
+    scale = max(float(scale), 1.0)
     peak = _finite(y)
     peak = float(np.nanmax(np.abs(peak))) if np.any(np.isfinite(peak)) else 0.0
     if peak > 100 * scale:
         ax.set_yscale("symlog", linthresh=scale, linscale=4)
-        ax.yaxis.set_major_locator(SymmetricalLogLocator(base=10, linthresh=scale, subs=[1.0]))
-        ax.yaxis.get_major_locator().set_params(numticks=9)
+        # Ticks at 0 and at ±10^d beyond the linear band, at most four decades a side.
+        low, high = int(np.ceil(np.log10(scale))) + 1, int(np.ceil(np.log10(peak)))
+        decades = np.arange(low, high + 1, max(1, int(np.ceil((high - low + 1) / 4))))
+        ticks = [-(10.0**d) for d in decades[::-1]] + [0.0] + [10.0**d for d in decades]
+        ax.yaxis.set_major_locator(FixedLocator(ticks))
+        ax.yaxis.set_minor_locator(NullLocator())
 
 
 # --- files --------------------------------------------------------------------------

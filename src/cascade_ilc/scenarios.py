@@ -73,6 +73,7 @@ __all__ = [
     "SOLUTIONS",
     "Scenario",
     "load_scenario",
+    "make_design",
     "paper_scenario",
     "run_scenario",
     "scenario_from_dict",

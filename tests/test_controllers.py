@@ -4,6 +4,8 @@ import pickle
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cascade_ilc.controllers import (
     BaselineController,
@@ -340,3 +342,41 @@ class TestValidation:
             BatchRecord(np.zeros(3), np.zeros(4), np.zeros(3))
         with pytest.raises(SimulationError, match="u must be finite"):
             BatchRecord(np.zeros(3), np.zeros(3), [0, np.nan, 0])
+
+
+class TestIdentityProperty:
+    """The three-loop form equals the integrated law for any model, weights and data."""
+
+    @settings(max_examples=60, deadline=None)
+    @given(
+        n0=st.integers(0, 3),
+        m0=st.integers(1, 3),
+        n1=st.integers(0, 2),
+        m1=st.integers(0, 2),
+        N=st.integers(1, 6),
+        data=st.data(),
+    )
+    def test_any_measurements(self, n0, m0, n1, m1, N, data):
+        seed = data.draw(st.integers(0, 2**32 - 1))
+        rng = np.random.default_rng(seed)
+        M = data.draw(st.integers(1, N))
+        model = random_cascade(rng, n0, m0, n1, m1)
+        design = design_cascade(
+            model, N, M, alpha=rng.uniform(0.1, 2, N), beta=rng.uniform(0.1, 2, N),
+            gamma=rng.uniform(0.1, 5, M),
+        )  # fmt: skip
+        T = int(rng.integers(1, 15))
+        ref = rng.normal(size=T + 1)
+        a, b = IntegratedController(design, ref), ThreeLoopController(design, ref)
+        # Measurements need not come from a plant: the identity is algebraic (section 4).
+        for _ in range(3):
+            a.start_batch()
+            b.start_batch()
+            for _ in range(T + 1):
+                y0, y1 = rng.normal(size=2)
+                ua, ub = a.step(y0), b.step(y0)
+                assert ub == pytest.approx(ua, rel=1e-9, abs=1e-9 * (1 + abs(ua)))
+                a.observe_inner(y1)
+                b.observe_inner(y1)
+            a.end_batch()
+            b.end_batch()

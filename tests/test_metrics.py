@@ -48,7 +48,7 @@ class TestValidation:
         with pytest.raises(SimulationError, match="error must be an array of numbers"):
             rmse(["a", "b"])
 
-    @pytest.mark.parametrize("dt", [0.0, -1.0, np.nan, True])
+    @pytest.mark.parametrize("dt", [0.0, -1.0, np.nan, True, "x", [1.0]])
     def test_sample_time(self, dt):
         with pytest.raises(SimulationError, match="sample_time must be a positive number"):
             iae(np.zeros(3), dt)

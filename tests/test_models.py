@@ -230,6 +230,13 @@ class TestSteadyStateGain:
     def test_integrator_has_infinite_gain(self):
         # A = 1 - q^-1 has a root at 1: A(1) = 0.
         assert SubProcess([1.0, -1.0], [0.0, 1.0]).steady_state_gain() == float("inf")
+        # The sign follows B(1): B = -q^-1 gives -inf.
+        assert SubProcess([1.0, -1.0], [0.0, -1.0]).steady_state_gain() == float("-inf")
+
+    def test_zero_over_zero_gain_is_refused(self):
+        # A = 1 - q^-1 and B = q^-1 - q^-2 both vanish at q = 1.
+        with pytest.raises(ModelError, match="A\\(1\\) = B\\(1\\) = 0"):
+            SubProcess([1.0, -1.0], [0.0, 1.0, -1.0]).steady_state_gain()
 
     def test_series_gain_is_the_product(self):
         # (48): 200 * 5 = 1000 (gains of (46) and (47)).

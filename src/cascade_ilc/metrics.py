@@ -69,6 +69,7 @@ def iae(error: np.ndarray, sample_time: float = 1.0) -> np.ndarray:
     numpy.ndarray
         One value per batch.
     """
-    if isinstance(sample_time, bool) or not np.isfinite(sample_time) or not sample_time > 0:
+    dt = None if isinstance(sample_time, bool | str) else np.asarray(sample_time)
+    if dt is None or dt.dtype.kind not in "iuf" or dt.ndim or not (np.isfinite(dt) and dt > 0):
         raise SimulationError(f"sample_time must be a positive number, got {sample_time!r}")
-    return sample_time * sae(error)
+    return float(dt) * sae(error)

@@ -23,7 +23,19 @@ __all__ = ["Cascade", "SubProcess", "as_coefficients", "fmt_number"]
 
 
 def fmt_number(x: float) -> str:
-    """Shortest exact decimal form of ``x`` for messages: ``2``, ``0.3``, ``1.000000001``."""
+    """Shortest exact decimal form of ``x`` for messages: ``2``, ``0.3``, ``1.000000001``.
+
+    Parameters
+    ----------
+    x : float
+        The number to write (anything ``float()`` accepts).
+
+    Returns
+    -------
+    str
+        Positional notation with no trailing zeros or point, as short as possible while
+        still reading back as ``float(x)`` exactly.
+    """
     return np.format_float_positional(float(x), trim="-")
 
 
@@ -147,9 +159,26 @@ class SubProcess:
         return float(-self.A[1:] @ y_past + self.B @ x_recent + d)
 
     def steady_state_gain(self) -> float:
-        """Return ``B(1) / A(1)``, or ``inf`` when ``A`` has a root at 1."""
-        a1 = float(self.A.sum())
-        return float(self.B.sum()) / a1 if a1 != 0.0 else float("inf")
+        """Return ``B(1) / A(1)``, signed ``inf`` when ``A`` has a root at 1.
+
+        Returns
+        -------
+        float
+            ``sum_j b_j / sum_j a_j``: the ratio ``y / x`` at a steady state of the
+            difference equation with ``d = 0``; ``+inf`` or ``-inf`` (the sign of
+            ``B(1)``) when ``sum_j a_j = 0`` (an integrator).
+
+        Raises
+        ------
+        ModelError
+            When ``A`` and ``B`` both have a root at 1 (the ratio is 0 / 0).
+        """
+        a1, b1 = float(self.A.sum()), float(self.B.sum())
+        if a1 != 0.0:
+            return b1 / a1
+        if b1 == 0.0:
+            raise ModelError(f"{self.name}: A(1) = B(1) = 0, the steady-state gain is 0 / 0")
+        return float(np.copysign(np.inf, b1))
 
     def to_transfer_function(self, dt: float | bool = True) -> Any:
         """Convert to a discrete ``control.TransferFunction`` (needs python-control).
@@ -266,7 +295,26 @@ class Cascade:
 
     @classmethod
     def of(cls, outer: SubProcess, inner: SubProcess) -> Cascade:
-        """Two-stage cascade, the paper's case: outer (1) driven by inner (2)."""
+        """Two-stage cascade, the paper's case: outer (1) driven by inner (2).
+
+        Parameters
+        ----------
+        outer : SubProcess
+            Outer sub-process (1), output ``y0`` driven by ``y1``; must be strictly
+            proper (4).
+        inner : SubProcess
+            Inner sub-process (2), output ``y1`` driven by the input ``u``.
+
+        Returns
+        -------
+        Cascade
+            ``Cascade((outer, inner))``.
+
+        Raises
+        ------
+        ModelError
+            If ``outer`` is not strictly proper or a stage is not a :class:`SubProcess`.
+        """
         return cls((outer, inner))
 
     @property
@@ -280,7 +328,15 @@ class Cascade:
         return self.stages[-1]
 
     def series(self) -> SubProcess:
-        """The input-output model of the whole chain, (48): ``A = prod A_i``, ``B = prod B_i``."""
+        """The input-output model of the whole chain, (48): ``A = prod A_i``, ``B = prod B_i``.
+
+        Returns
+        -------
+        SubProcess
+            The model from ``u`` to ``y0`` named ``"series model"``, with ``A`` and ``B``
+            the products of the stages' polynomials (disturbances left out); for the
+            design models (46)-(47) it is (48).
+        """
         a = np.ones(1)
         b = np.ones(1)
         for stage in self.stages:

@@ -37,7 +37,19 @@ __all__ = ["BandedPredictor", "banded_predictor", "delta_t"]
 
 
 def delta_t(a: np.ndarray) -> np.ndarray:
-    """Multiply a polynomial by ``Δt = 1 - q^-1``: ``A' = Δt A``, (10)."""
+    """Multiply a polynomial by ``Δt = 1 - q^-1``: ``A' = Δt A``, (10).
+
+    Parameters
+    ----------
+    a : array_like
+        Polynomial by lag, ``[a_0, a_1, ..., a_n]``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``[a_0, a_1 - a_0, ..., a_n - a_{n-1}, -a_n]`` (length ``n + 2``): ``A'_1`` of
+        (10) for ``a = A1``, and ``Δt A`` of the baseline's 2D CARIMA form of (48).
+    """
     return np.convolve(a, [1.0, -1.0])
 
 
@@ -87,7 +99,23 @@ class BandedPredictor:
         return self.B_past.shape[1]
 
     def free_response(self, w_past: np.ndarray, x_past: np.ndarray) -> np.ndarray:
-        """``Fx x_past + Fw w_past``: the future ``w`` if every future ``x`` were 0."""
+        """``Fx x_past + Fw w_past``: the future ``w`` if every future ``x`` were 0.
+
+        Parameters
+        ----------
+        w_past : numpy.ndarray
+            ``w(t+s-n .. t+s-1)``, oldest first (length :attr:`n_w_past`).
+        x_past : numpy.ndarray
+            ``x(t+s-m .. t-1)``, oldest first (length :attr:`n_x_past`).
+
+        Returns
+        -------
+        numpy.ndarray
+            ``w(t+s .. t+s+N-1)`` when ``x(t .. t+N-1) = 0`` (length ``N``). For the
+            inner stage (``w = Δk y1``, ``x = ΔkΔt u``) this is ``F1`` of (24); for the
+            outer stage (``w = Δk y0``, ``x = Δk y1``) it is
+            ``F0 + H0 - y0(t+1..t+N, k-1)`` of (21)-(22).
+        """
         return self.Fx @ x_past + self.Fw @ w_past
 
 

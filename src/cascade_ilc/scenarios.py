@@ -143,7 +143,15 @@ class Scenario:
         return self.reference.size - 1
 
     def to_dict(self) -> dict[str, Any]:
-        """The scenario in the layout of the TOML format (plain lists and numbers)."""
+        """The scenario in the layout of the TOML format (plain lists and numbers).
+
+        Returns
+        -------
+        dict of str to Any
+            Every setting, with the reference as explicit ``values`` and the
+            disturbances as their specifications (not a realization);
+            :func:`scenario_from_dict` rebuilds the same scenario from it.
+        """
 
         def stages(c: Cascade) -> list[dict[str, Any]]:
             return [{"name": s.name, "A": s.A.tolist(), "B": s.B.tolist()} for s in c.stages]

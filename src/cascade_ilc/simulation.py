@@ -52,10 +52,36 @@ class BatchPlant(Protocol):
         """Return to rest: every signal is 0 for ``t < 0``."""
 
     def measure(self, d0: float) -> float:
-        """Advance the outer process to the new sample and return ``y0(t)``."""
+        """Advance the outer process to the new sample and return ``y0(t)``.
+
+        Parameters
+        ----------
+        d0 : float
+            Outer disturbance ``d0(t, k)`` of this sample (the equation error of (1)
+            for a CARMA plant); a plant may ignore it.
+
+        Returns
+        -------
+        float
+            ``y0(t, k)``, which may depend on ``y1`` up to ``t - 1`` only.
+        """
 
     def apply(self, u: float, d1: float) -> float:
-        """Apply ``u(t)`` to the inner process and return ``y1(t)``."""
+        """Apply ``u(t)`` to the inner process and return ``y1(t)``.
+
+        Parameters
+        ----------
+        u : float
+            Input ``u(t, k)`` computed by the controller.
+        d1 : float
+            Inner disturbance ``d1(t, k)`` of this sample (the equation error of (2)
+            for a CARMA plant); a plant may ignore it.
+
+        Returns
+        -------
+        float
+            ``y1(t, k)``, the intermediate variable once ``u(t, k)`` is applied.
+        """
 
 
 class CascadePlant:
@@ -93,14 +119,38 @@ class CascadePlant:
             buf[:] = 0.0
 
     def measure(self, d0: float) -> float:
-        """``y0(t)`` from (1); ``b_{0,0} = 0``, so ``y1(t)`` is not needed yet."""
+        """``y0(t)`` from (1); ``b_{0,0} = 0``, so ``y1(t)`` is not needed yet.
+
+        Parameters
+        ----------
+        d0 : float
+            Equation error ``d0(t, k)`` of (1).
+
+        Returns
+        -------
+        float
+            ``y0(t) = -sum_j a_{0,j} y0(t-j) + sum_{j>=1} b_{0,j} y1(t-j) + d0(t)``, (1).
+        """
         self._push(self._x0, 0.0)  # slot for y1(t), filled by apply()
         y0 = self.cascade.outer.output(self._y0, self._x0, d0)
         self._push(self._y0, y0)
         return y0
 
     def apply(self, u: float, d1: float) -> float:
-        """``y1(t)`` from (2) once ``u(t)`` is applied."""
+        """``y1(t)`` from (2) once ``u(t)`` is applied.
+
+        Parameters
+        ----------
+        u : float
+            Input ``u(t, k)``.
+        d1 : float
+            Equation error ``d1(t, k)`` of (2).
+
+        Returns
+        -------
+        float
+            ``y1(t) = -sum_j a_{1,j} y1(t-j) + sum_j b_{1,j} u(t-j) + d1(t)``, (2).
+        """
         self._push(self._x1, u)
         y1 = self.cascade.inner.output(self._y1, self._x1, d1)
         self._push(self._y1, y1)

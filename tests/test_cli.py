@@ -80,6 +80,15 @@ class TestRun:
         for name in ["solution1_sae.png", "solution2_outputs.png", "sae_comparison.png"]:
             assert (tmp_path / name).exists()
 
+    def test_every_example_runs(self, tmp_path):
+        for example in sorted(EXAMPLE.parent.glob("*.toml")):
+            assert (
+                main(["run", str(example), "--out", str(tmp_path / example.stem), "--batches", "2"])
+                == 0
+            )
+            report = json.loads((tmp_path / example.stem / "results.json").read_text())
+            assert all(len(s["sae"]) == 2 for s in report["solutions"].values())
+
     def test_bad_scenario(self, tmp_path, capsys):
         f = tmp_path / "bad.toml"
         f.write_text(
@@ -98,7 +107,12 @@ class TestRun:
         f = tmp_path / "file"
         f.write_text("x")
         assert main(["reproduce", "--out", str(f), "--batches", "1"]) == 2
-        assert "exists and is not a directory" in capsys.readouterr().err
+        assert f"cannot create --out {f}" in capsys.readouterr().err
+
+    def test_out_cannot_be_created(self, capsys):
+        # /proc does not allow new directories: a clear message, not a traceback.
+        assert main(["reproduce", "--out", "/proc/cascade-ilc-test", "--batches", "1"]) == 2
+        assert "cannot create --out /proc/cascade-ilc-test" in capsys.readouterr().err
 
     def test_divergence_is_reported(self, tmp_path, capsys):
         # A true inner stage with a gain of the wrong sign and 3 times the size: the loop

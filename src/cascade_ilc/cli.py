@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -88,7 +89,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns
     -------
     int
-        0 on success, 2 on bad arguments or a bad scenario.
+        0 on success, 2 on bad arguments, a bad scenario or an output that cannot be
+        written.
     """
     args = _parser().parse_args(argv)
     try:
@@ -97,19 +99,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CascadeILCError as exc:
         print(f"cascade-ilc: error: {exc}", file=sys.stderr)
         return 2
-    except OSError as exc:
-        print(f"cascade-ilc: error: cannot write to --out {args.out}: {exc}", file=sys.stderr)
-        return 2
+    except BrokenPipeError:  # e.g. piped into `head`: stop quietly
+        sys.stdout = open(os.devnull, "w")  # stays open until the process exits
+        return 1
 
 
 def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> int:
     out: Path = args.out
-    if out.exists() and not out.is_dir():
-        print(f"cascade-ilc: error: --out {out} exists and is not a directory", file=sys.stderr)
-        return 2
-    out.mkdir(parents=True, exist_ok=True)
     batches = scenario.batches if args.batches is None else args.batches
     seed = scenario.seed if args.seed is None else args.seed
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"cascade-ilc: error: cannot create --out {out}: {exc}", file=sys.stderr)
+        return 2
     for note in scenario.notes:
         print(f"note: {note}")
     results = run_scenario(scenario, batches=batches, seed=seed, progress=sys.stderr.isatty())
@@ -118,25 +121,43 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
         if res.diverged_at is not None:
             k, t = res.diverged_at
             print(f"{SOLUTIONS[key]}: diverged at batch {k}, t = {t} (stopped; later SAE is inf)")
+    try:
+        written = _write(scenario, results, out, batches=batches, seed=seed, paper=paper)
+    except OSError as exc:
+        print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)
+        return 2
+    for name in written:
+        print(f"wrote {out / name}")
+    return 0
+
+
+def _write(
+    scenario: Scenario,
+    results: dict[str, SimulationResult],
+    out: Path,
+    *,
+    batches: int,
+    seed: int,
+    paper: bool,
+) -> list[str]:
+    """Write the report, the signals and the figures; return the file names."""
     figures = _figures(results, out, paper=paper)
     report = _report(scenario, results, batches=batches, seed=seed, figures=figures)
+    (out / "results.json").write_text(
+        json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
+    )
     signals = {
         f"{key}_{name}": getattr(res, name)
         for key, res in results.items()
         for name in ("y0", "y1", "u", "d0", "d1")
     }
     np.savez_compressed(out / "signals.npz", reference=scenario.reference, **signals)
-    path = out / "results.json"
-    path.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
-    print(f"wrote {path}")
-    for name in ["signals.npz", *figures]:
-        print(f"wrote {out / name}")
-    return 0
+    return ["results.json", "signals.npz", *figures]
 
 
 def _table(results: dict[str, SimulationResult]) -> str:
     keys = list(results)
-    width = 14
+    width = max(14, *(len(k) + 2 for k in keys))
     head = "batch " + "".join(f"{k:>{width}}" for k in keys)
     lines = ["SAE(k) = sum_{t=1..T} |y_r(t) - y0(t, k)|, (50)", head]
     for j in range(next(iter(results.values())).batches):

@@ -1,6 +1,7 @@
 """Tests of cascade_ilc.scenarios: the paper's scenario, scenario files, running them."""
 
 import copy
+import dataclasses
 import json
 import tomllib
 from pathlib import Path
@@ -376,3 +377,16 @@ class TestScenarioConsistency:
         d = mutate(("disturbance", "d1", "values"), [[0.0] * 201])
         with pytest.raises(SimulationError, match=r"d1: values has shape \(1, 201\)"):
             run_scenario(scenario_from_dict(d), batches=2)
+
+
+class TestScenarioObject:
+    def test_constructor_checks_its_parts(self):
+        sc = paper_scenario()
+        with pytest.raises(ScenarioError, match="plant must be a Cascade, got SubProcess"):
+            dataclasses.replace(sc, plant=sc.plant.outer)
+        with pytest.raises(ScenarioError, match="batches must be an integer >= 1"):
+            dataclasses.replace(sc, batches=0)
+        with pytest.raises(ScenarioError, match="solutions must be distinct keys"):
+            dataclasses.replace(sc, solutions=("solution2", "solution2"))
+        with pytest.raises(ScenarioError, match="reference: reference must be finite"):
+            dataclasses.replace(sc, reference=[0.0, np.nan])

@@ -136,8 +136,8 @@ class BatchController:
             raise DesignError(
                 f"{self.form} needs a {self.design_kind.__name__}, got {type(design).__name__}"
             )
-        self.design = design
-        self.reference = as_reference(reference)
+        self._design = design
+        self._reference = as_reference(reference)
         N = design.N
         self._yr_ext = np.concatenate([self.reference, np.full(N, self.reference[-1])])
         # Longest past window any predictor reads, plus one for a Δt.
@@ -153,9 +153,24 @@ class BatchController:
             for name in ("y0", "y1", "u"):
                 self._prev[name][self._pad :] = getattr(initial_batch, name)
         self._y0p_ext = self._held(self._prev["y0"])
-        self.k = 1
+        self._k = 1
         self._t = -1
         self._phase = "idle"
+
+    @property
+    def design(self) -> Any:
+        """The design this controller runs (read-only)."""
+        return self._design
+
+    @property
+    def reference(self) -> np.ndarray:
+        """``y_r(0..T)`` (read-only)."""
+        return self._reference
+
+    @property
+    def k(self) -> int:
+        """Index of the current batch (or of the next one, between batches)."""
+        return self._k
 
     @property
     def T(self) -> int:
@@ -295,7 +310,7 @@ class BatchController:
         self._prev, self._cur = self._cur, self._prev
         self._y0p_ext = self._held(self._prev["y0"])
         self._on_end_batch()
-        self.k += 1
+        self._k += 1
         self._phase = "idle"
         return self.memory
 

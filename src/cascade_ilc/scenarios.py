@@ -137,6 +137,29 @@ class Scenario:
     description: str = ""
     notes: tuple[str, ...] = ()
 
+    def __post_init__(self) -> None:
+        kinds = {"plant": Cascade, "model": Cascade, "design": Weights, "baseline": Weights,
+                 "d0": SignalSpec, "d1": SignalSpec}  # fmt: skip
+        for name, kind in kinds.items():
+            if not isinstance(getattr(self, name), kind):
+                raise ScenarioError(
+                    f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}"
+                )
+        object.__setattr__(
+            self, "reference", _wrap("reference", lambda: as_reference(self.reference))
+        )
+        object.__setattr__(self, "batches", _positive_int("batches", self.batches))
+        object.__setattr__(self, "seed", _seed(self.seed))
+        solutions = tuple(self.solutions)
+        unknown = [s for s in solutions if s not in SOLUTIONS]
+        if not solutions or unknown or len(set(solutions)) != len(solutions):
+            raise ScenarioError(
+                f"solutions must be distinct keys among {', '.join(map(repr, SOLUTIONS))}, "
+                f"got {self.solutions!r}"
+            )
+        object.__setattr__(self, "solutions", solutions)
+        object.__setattr__(self, "notes", tuple(str(n) for n in self.notes))
+
     @property
     def T(self) -> int:
         """Last sample index."""

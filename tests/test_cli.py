@@ -132,6 +132,40 @@ class TestRun:
         assert report["diverged_at"]["batch"] == 1
 
 
+class TestRobustness:
+    def test_closed_stdout_still_writes_results(self, tmp_path):
+        # `cascade-ilc ... | head -1`: stdout closes early; the results are written anyway.
+        out = tmp_path / "o"
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "cascade_ilc.cli",
+                "reproduce",
+                "--out",
+                str(out),
+                "--batches",
+                "2",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        proc.stdout.close()
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err
+        assert (out / "results.json").exists() and (out / "sae_comparison.png").exists()
+
+    def test_out_of_memory(self, tmp_path, capsys, monkeypatch):
+        import cascade_ilc.cli as cli
+
+        def huge(*args, **kwargs):
+            raise MemoryError
+
+        monkeypatch.setattr(cli, "run_scenario", huge)
+        assert main(["reproduce", "--out", str(tmp_path), "--batches", "100000000000"]) == 2
+        assert "not enough memory for this run" in capsys.readouterr().err
+
+
 class TestArguments:
     @pytest.mark.parametrize(
         ("argv", "match"),
@@ -140,6 +174,7 @@ class TestArguments:
             (["reproduce", "--out", "x", "--batches", "0"], "integer >= 1"),
             (["reproduce", "--out", "x", "--seed", "-1"], "integer >= 0"),
             (["reproduce", "--out", "x", "--batches", "many"], "integer >= 1"),
+            (["reproduce", "--out", ""], "empty path"),
             (["fly"], "invalid choice"),
             ([], "required"),
         ],

@@ -226,7 +226,7 @@ class TestStepInterface:
         ctrl.end_batch()
         assert ctrl.k == 2
 
-    @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, "x", None])
+    @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, "x", "1.0", None, [1.0]])
     def test_bad_measurement_leaves_memory_intact(self, cls, bad):
         ref = PAPER.reference[:21]
         clean, faulty = cls(paper_design(), ref), cls(paper_design(), ref)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cascade_ilc.exceptions import ScenarioError, SimulationError
+from cascade_ilc.exceptions import ScenarioError
 from cascade_ilc.scenarios import (
     PAPER_NOTES,
     load_scenario,
@@ -231,6 +231,17 @@ class TestBadScenarios:
         with pytest.raises(ScenarioError, match=r"empty\.toml: the scenario file is empty"):
             load_scenario(f)
 
+    def test_not_utf8(self, tmp_path):
+        f = tmp_path / "latin1.toml"
+        f.write_bytes(EXAMPLE.read_bytes().replace(b'name = "paper"', b'name = "caf\xe9"'))
+        with pytest.raises(ScenarioError, match=r"latin1\.toml: the scenario file must be UTF-8"):
+            load_scenario(f)
+
+    @pytest.mark.parametrize("key", ["alpha", "beta", "gamma"])
+    def test_design_weights_are_required(self, key):
+        with pytest.raises(ScenarioError, match=f"missing key 'design.{key}'"):
+            scenario_from_dict(mutate(("design", key), KeyError))
+
     def test_not_toml(self, tmp_path):
         f = tmp_path / "bad.toml"
         f.write_text("T = = 3\n")
@@ -265,7 +276,7 @@ class TestExplicitDisturbances:
         res = run_scenario(scenario_from_dict(d), batches=2)["solution2"]
         np.testing.assert_array_equal(res.d0, [[0, 1, 2, 3], [0, 1, 2, 3]])
         np.testing.assert_array_equal(res.d1, [[1, 1, 1, 1], [2, 2, 2, 2]])
-        with pytest.raises(SimulationError, match=r"values has shape \(2, 4\).*K >= 3"):
+        with pytest.raises(ScenarioError, match=r"disturbance\.d1: .* 2 rows .* fewer than the 3"):
             run_scenario(scenario_from_dict(d), batches=3)
 
     def test_file_relative_to_scenario(self, tmp_path):
@@ -375,7 +386,9 @@ class TestScenarioConsistency:
 
     def test_disturbance_rows_name_the_signal(self):
         d = mutate(("disturbance", "d1", "values"), [[0.0] * 201])
-        with pytest.raises(SimulationError, match=r"d1: values has shape \(1, 201\)"):
+        with pytest.raises(
+            ScenarioError, match=r"disturbance\.d1: the explicit values have 1 rows"
+        ):
             run_scenario(scenario_from_dict(d), batches=2)
 
 

@@ -50,7 +50,7 @@ def _parser() -> argparse.ArgumentParser:
 
     def common(cmd: argparse.ArgumentParser) -> None:
         cmd.add_argument(
-            "--out", required=True, type=Path, help="directory for results and figures"
+            "--out", required=True, type=_directory, help="directory for results and figures"
         )
         cmd.add_argument("--batches", type=_at_least(1), help="number of batches K")
         cmd.add_argument("--seed", type=_at_least(0), help="seed of the non-repeatable noise")
@@ -61,6 +61,13 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
     common(run)
     return p
+
+
+def _directory(text: str) -> Path:
+    """An argparse type: a non-empty path."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a directory, got an empty path")
+    return Path(text)
 
 
 def _at_least(minimum: int):
@@ -99,9 +106,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CascadeILCError as exc:
         print(f"cascade-ilc: error: {exc}", file=sys.stderr)
         return 2
-    except BrokenPipeError:  # e.g. piped into `head`: stop quietly
-        sys.stdout = open(os.devnull, "w")  # stays open until the process exits
-        return 1
+    except MemoryError:
+        print(
+            "cascade-ilc: error: not enough memory for this run (batches x (T + 1) samples "
+            "of every signal are kept): reduce --batches or T",
+            file=sys.stderr,
+        )
+        return 2
+
+
+def _say(text: str) -> None:
+    """Print to stdout; if it was closed (e.g. piped into ``head``), keep working silently."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        sys.stdout = open(os.devnull, "w")
 
 
 def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> int:
@@ -113,21 +132,21 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     except OSError as exc:
         print(f"cascade-ilc: error: cannot create --out {out}: {exc}", file=sys.stderr)
         return 2
-    for note in scenario.notes:
-        print(f"note: {note}")
     results = run_scenario(scenario, batches=batches, seed=seed, progress=sys.stderr.isatty())
-    print(_table(results))
-    for key, res in results.items():
-        if res.diverged_at is not None:
-            k, t = res.diverged_at
-            print(f"{SOLUTIONS[key]}: diverged at batch {k}, t = {t} (stopped; later SAE is inf)")
     try:
         written = _write(scenario, results, out, batches=batches, seed=seed, paper=paper)
     except OSError as exc:
         print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)
         return 2
+    for note in scenario.notes:
+        _say(f"note: {note}")
+    _say(_table(results))
+    for key, res in results.items():
+        if res.diverged_at is not None:
+            k, t = res.diverged_at
+            _say(f"{SOLUTIONS[key]}: diverged at batch {k}, t = {t} (stopped; later SAE is inf)")
     for name in written:
-        print(f"wrote {out / name}")
+        _say(f"wrote {out / name}")
     return 0
 
 
@@ -141,7 +160,7 @@ def _write(
     paper: bool,
 ) -> list[str]:
     """Write the report, the signals and the figures; return the file names."""
-    figures = _figures(results, out, paper=paper)
+    figures = _figures(results, out, paper=paper, name=scenario.name)
     report = _report(scenario, results, batches=batches, seed=seed, figures=figures)
     (out / "results.json").write_text(
         json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
@@ -172,24 +191,25 @@ def _fmt(x: float) -> str:
     return f"{x:.4g}" if abs(x) >= 1e6 else f"{x:.2f}"
 
 
-def _figures(results: dict[str, SimulationResult], out: Path, *, paper: bool) -> list[str]:
-    names = []
+def _figures(
+    results: dict[str, SimulationResult], out: Path, *, paper: bool, name: str
+) -> list[str]:
+    """Draw and save every figure, titled with the scenario (and the paper's figure)."""
+    files = []
     for key, res in results.items():
         for kind in ("sae", "outputs"):
-            name, cite = PAPER_FIGURES.get((key, kind), (f"{key}_{kind}.png", ""))
-            if not paper:
-                name, cite = f"{key}_{kind}.png", ""
-            title = f"{res.label}: {'SAE per batch' if kind == 'sae' else 'outputs'}"
-            title += f" ({cite})" if cite else ""
+            file, cite = PAPER_FIGURES.get((key, kind), ("", "")) if paper else ("", "")
+            what = "SAE per batch" if kind == "sae" else "outputs"
+            title = f"{name}: {res.label}, {what}" + (f" ({cite})" if cite else "")
             if kind == "sae":
                 fig = plot_sae(res, title=title, log=_exploded(res))
             else:
                 fig = plot_outputs(res, title=title, show_inner=True)
-            names.append(save_figure(fig, out / name).name)
+            files.append(save_figure(fig, out / (file or f"{key}_{kind}.png")).name)
     if len(results) > 1:
-        fig = plot_sae_comparison(list(results.values()))
-        names.append(save_figure(fig, out / "sae_comparison.png").name)
-    return names
+        fig = plot_sae_comparison(list(results.values()), title=f"{name}: SAE per batch")
+        files.append(save_figure(fig, out / "sae_comparison.png").name)
+    return files
 
 
 def _exploded(res: SimulationResult) -> bool | None:

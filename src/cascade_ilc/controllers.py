@@ -98,6 +98,8 @@ class BatchRecord:
 
 def _scalar(name: str, value: Any, t: int, k: int) -> float:
     try:
+        if isinstance(value, str | bytes):
+            raise TypeError
         x = float(value)
     except (TypeError, ValueError):
         raise SimulationError(f"{name}(t={t}, k={k}) must be a number, got {value!r}") from None
@@ -443,7 +445,8 @@ class BaselineController(BatchController):
 
     ``Δk ŷ0(t+1..t+N) = G ΔkΔt u + F`` from ``Δt A Δk y0 = B ΔkΔt u``, the first move
     of the minimizer of (49), and ``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u``.
-    It measures only ``y0``; :meth:`observe_inner` is optional.
+    It measures only ``y0``: :meth:`observe_inner` is optional, and a ``y1`` given to
+    it is checked and kept in the batch record but does not enter the law.
 
     Parameters
     ----------

@@ -151,11 +151,25 @@ def _mark_divergence(
         )
 
 
-def _draw_sae(ax: Axes, result: SimulationResult, label: str, color: str | None = None) -> str:
+#: Marker and line style of the i-th curve of a comparison, so that curves that coincide
+#: (e.g. the two realizations of Solution 2) stay visible on top of each other.
+_STYLES = (("o", "-", 4), ("x", "--", 7), ("s", ":", 3), ("^", "-.", 5))
+
+
+def _draw_sae(
+    ax: Axes, result: SimulationResult, label: str, color: str | None = None, style: int = 0
+) -> str:
     """One SAE curve over batches ``1..K``; returns the colour used."""
     k = np.arange(1, result.batches + 1)
+    marker, linestyle, size = _STYLES[style % len(_STYLES)]
     (line,) = ax.plot(
-        k, _finite(result.sae), marker="o", markersize=4, label=label or None, color=color
+        k,
+        _finite(result.sae),
+        marker=marker,
+        linestyle=linestyle,
+        markersize=size,
+        label=label or None,
+        color=color,
     )
     return to_hex(line.get_color())
 
@@ -276,10 +290,10 @@ def plot_sae_comparison(
     fig, (axes,) = _new_axes(ax)
     K = max(r.batches for _, r in pairs)
     marks = []
-    for name, r in pairs:
+    for i, (name, r) in enumerate(pairs):
         where = _first_bad_batch(r)
         label = name if where is None else f"{name} ({where[1]})"
-        color = _draw_sae(axes, r, label)
+        color = _draw_sae(axes, r, label, style=i)
         if where is not None:
             marks.append((where[0], color))
     _style_sae_axes(axes, K, log, "SAE per batch" if title is None else title)

@@ -24,7 +24,7 @@ errors)::
     [[model.stages]]             # the design model, same layout
     ...
 
-    [design]                     # Solution 2, Table 1
+    [design]                     # Solution 2, Table 1 (every key required)
     N = 5
     M = 2
     alpha = 1                    # a number, or a list of N numbers
@@ -35,7 +35,7 @@ errors)::
                                  # (each defaults to [design]'s)
 
     [reference]                  # either values = [T + 1 numbers], or
-    initial = 200                # a start value, then steps and ramps in time order
+    initial = 200                # a start value, then steps and ramps (which must not overlap)
     steps = [{ at = 100, value = 300 }]
     ramps = [{ start = 150, stop = 180, to = 250 }]
 
@@ -300,6 +300,13 @@ def run_scenario(
     """
     K = scenario.batches if batches is None else _positive_int("batches", batches)
     s = scenario.seed if seed is None else _seed(seed)
+    for name in ("d0", "d1"):
+        values = getattr(scenario, name).values
+        if values is not None and values.ndim == 2 and values.shape[0] < K:
+            raise ScenarioError(
+                f"disturbance.{name}: the explicit values have {values.shape[0]} rows (one per "
+                f"batch), fewer than the {K} batches to run: give more rows or fewer batches"
+            )
     dist = Disturbances.draw(scenario.d0, scenario.d1, K, scenario.T, s)
     controllers = {
         "solution1": BaselineController,
@@ -341,6 +348,10 @@ def load_scenario(path: str | Path) -> Scenario:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read the scenario file ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(
+            f"{path}: the scenario file must be UTF-8 text (TOML); byte {exc.start} is not"
+        ) from None
     if not text.strip():
         raise ScenarioError(f"{path}: the scenario file is empty")
     try:
@@ -392,7 +403,8 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
             )
     if not solutions:
         raise ScenarioError("solutions must name at least one solution")
-    design_t = table.table("design", {"N", "M", "alpha", "beta", "gamma"}, required={"N", "M"})
+    weights = {"N", "M", "alpha", "beta", "gamma"}
+    design_t = table.table("design", weights, required=weights)
     design = _weights(design_t, "design", defaults={})
     base_keys = {"N", "M", "alpha", "gamma"}
     base_t = table.table("baseline", base_keys, optional=True)

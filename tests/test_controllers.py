@@ -118,6 +118,21 @@ class TestThreeLoopEqualsIntegrated:
         b = simulate(ThreeLoopController(design, ref, batch0), CascadePlant(model), dist)
         assert relative_gap(b.u, a.u) < 1e-9
 
+    def test_outer_ilc_reference_41(self):
+        # (41) with y_r0(., 0) = 0 and batch 0 zero: y_r0(t, 1) = e(t+1..t+N, 0) = y_r(t+1..t+N),
+        # held at y_r(T) beyond T.
+        ref = np.arange(8.0)
+        ctrl = ThreeLoopController(paper_design(), ref)
+        ctrl.start_batch()
+        for _ in range(8):
+            ctrl.step(0.0)
+            ctrl.observe_inner(0.0)
+        ctrl.end_batch()
+        yr0 = ctrl.outer_ilc_reference
+        assert yr0.shape == (8, 5)
+        np.testing.assert_array_equal(yr0[0], [1, 2, 3, 4, 5])
+        np.testing.assert_array_equal(yr0[5], [6, 7, 7, 7, 7])
+
     def test_needs_nonsingular_p(self):
         # beta = 0 with b_{0,1} = 0 (model (46): B0 = q^-2) makes G0'QG0 + R singular.
         design = design_cascade(PAPER.model, 5, 2, 1.0, 0.0, 100.0)

@@ -444,3 +444,37 @@ class TestDesignBaseline:
                 arr[0, 0] = 1.0
         with pytest.raises(ValueError, match="read-only"):
             d.K1[0] = 1.0
+
+
+class TestDesignGuards:
+    def test_alpha_only_on_unreachable_samples(self):
+        # Model (46)-(47): B0 = q^-2, so y0(t+1) does not depend on any move made at t or
+        # later; with alpha = [1, 0, 0, 0, 0] the cost sees only y0(t+1) and the law is zero.
+        with pytest.raises(DesignError, match=r"alpha = \[1.0, 0.0, 0.0, 0.0, 0.0\] weights only"):
+            design_cascade(MODEL, 5, 2, [1, 0, 0, 0, 0], 10.0, 100.0)
+        with pytest.raises(DesignError, match="weights only samples of the horizon"):
+            design_baseline(MODEL, 5, 2, [1, 0, 0, 0, 0], 100.0)
+
+    @pytest.mark.parametrize(
+        ("make", "match"),
+        [
+            (lambda: design_cascade(MODEL, 5, 2, 1e308, 10.0, 100.0), "P is not finite"),
+            (
+                lambda: design_cascade(
+                    Cascade.of(SubProcess([1, -1e300], [0, 0, 1]), SubProcess([1, -0.8], [1])),
+                    5, 2, 1.0, 10.0, 100.0,
+                ),
+                "G0 is not finite",
+            ),
+            (
+                lambda: design_baseline(
+                    Cascade.of(SubProcess([1, -1e300], [0, 0, 1]), SubProcess([1, -0.8], [1])),
+                    5, 2, 1.0, 100.0,
+                ),
+                "G is not finite",
+            ),
+        ],
+    )  # fmt: skip
+    def test_overflow_is_refused(self, make, match):
+        with pytest.raises(DesignError, match=match):
+            make()

@@ -448,3 +448,12 @@ class TestSeries:
         np.testing.assert_allclose(series.A, [1.0, -0.3, -0.1], rtol=1e-14)
         # B = q^-1 * 2 q^-1 * (3 + q^-1) = 6 q^-2 + 2 q^-3
         np.testing.assert_allclose(series.B, [0.0, 0.0, 6.0, 2.0], rtol=1e-14)
+
+
+class TestOutputWindows:
+    def test_wrong_window_lengths(self):
+        sp = SubProcess([1.0, -0.5], [0.0, 1.0], name="cavity")
+        with pytest.raises(
+            ModelError, match="cavity: output\\(\\) needs 1 past outputs and 2 recent"
+        ):
+            sp.output(np.zeros(2), np.zeros(2))

@@ -210,6 +210,7 @@ BAD = [
         "amplitude must be a number",
     ),
     (("notes",), [1], "notes must be a list of strings"),
+    (("design", "beta"), float("inf"), "design.beta must be finite, got inf"),
 ]
 
 
@@ -308,11 +309,13 @@ class TestExplicitDisturbances:
             ({"values": [1, "a"]}, r"values\[0\]\[1\] must be a finite number"),
             ({"values": [1] * 201, "file": "x.csv"}, "excludes"),
             ({"file": "missing.csv"}, "disturbance.d1.file: cannot read"),
+            ({"file": "nan.csv"}, "nan.csv must hold finite numbers"),
         ],
     )
-    def test_bad(self, d1, match):
+    def test_bad(self, d1, match, tmp_path):
+        (tmp_path / "nan.csv").write_text("1, nan, 2\n")
         with pytest.raises(ScenarioError, match=match):
-            scenario_from_dict(mutate(("disturbance", "d1"), d1))
+            scenario_from_dict(mutate(("disturbance", "d1"), d1), base_dir=tmp_path)
 
 
 class TestScenarioConsistency:

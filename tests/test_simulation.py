@@ -63,6 +63,11 @@ class TestCascadePlant:
         plant.start_batch()
         assert plant.measure(0.0) == 0.0
 
+    def test_rejects_three_stages(self):
+        three = Cascade((PAPER.plant.outer, PAPER.plant.outer, PAPER.plant.inner))
+        with pytest.raises(SimulationError, match=r"simulates two stages .* got 3"):
+            CascadePlant(three)
+
     def test_rejects_non_cascade(self):
         with pytest.raises(SimulationError, match="cascade must be a Cascade, got SubProcess"):
             CascadePlant(PAPER.plant.outer)
@@ -142,6 +147,7 @@ class TestDisturbances:
             ({"values": "abc"}, "values must be a table of numbers"),
             ({"values": 5}, r"values must be finite, of shape \(T\+1,\) or \(K, T\+1\)"),
             ({"values": [1, np.nan]}, "values must be finite"),
+            ({"sinusoids": ((1.0, np.inf, 0.0),)}, "sinusoids must be finite"),
         ],
     )
     def test_signal_spec_types(self, kwargs, match):
@@ -170,6 +176,15 @@ class TestDisturbances:
         args.update(kwargs)
         with pytest.raises(SimulationError, match=match):
             Disturbances.draw(**args)
+
+    def test_values_must_cover_the_run(self):
+        spec = SignalSpec(values=np.zeros((2, 11)))
+        with pytest.raises(SimulationError, match=r"d1: values has shape \(2, 11\).*K >= 3"):
+            Disturbances.draw(SignalSpec(), spec, 3, 10, seed=0)
+        with pytest.raises(
+            SimulationError, match=r"d0: values has shape \(2, 11\): expected \(13,\)"
+        ):
+            Disturbances.draw(spec, SignalSpec(), 2, 12, seed=0)
 
     def test_zeros_validation(self):
         with pytest.raises(SimulationError, match="T must be an integer >= 1, got -1"):
@@ -318,6 +333,8 @@ class TestEnsemble:
         ens = simulate_ensemble(lambda: IntegratedController(paper_design(), ref), plants, dists)
         assert len(ens) == 3
         assert ens.y0.shape == (3, K, T + 1) and ens.sae.shape == (3, K)
+        for name in ("y1", "u", "error"):
+            np.testing.assert_array_equal(getattr(ens, name)[1], getattr(ens[1], name))
         for e in range(3):
             single = simulate(IntegratedController(paper_design(), ref), plants[e], dists[e])
             np.testing.assert_array_equal(ens[e].u, single.u)
@@ -356,3 +373,5 @@ class TestEnsemble:
             )
         with pytest.raises(SimulationError, match="non-empty sequence"):
             simulate_ensemble(lambda: None, [], dists)
+        with pytest.raises(SimulationError, match="plants must be a BatchPlant or a non-empty"):
+            simulate_ensemble(lambda: None, 3, dists)

@@ -340,13 +340,12 @@ class IntegratedController(BatchController):
         d = self.design
         (wl, wc), (xl, xc) = self._past(d.outer, t)
         # F0 + H0, (21)-(22): y0(t+1..t+N, k-1) + K01 Δk y1 + K02 Δk y0
-        f0h0 = (
-            self._future(self._y0p_ext, t)
-            + d.K01 @ self._dk("y1", xl, xc)
-            + d.K02 @ self._dk("y0", wl, wc)
+        f0h0 = self._future(self._y0p_ext, t) + d.outer.free_response(
+            self._dk("y0", wl, wc), self._dk("y1", xl, xc)
         )
         (wl, wc), (xl, xc) = self._past(d.inner, t)
-        f1 = d.K11 @ self._dkdt_u(xl, xc) + d.K12 @ self._dk("y1", wl, wc)  # (24)
+        # F1, (24): K11 ΔkΔt u + K12 Δk y1
+        f1 = d.inner.free_response(self._dk("y1", wl, wc), self._dkdt_u(xl, xc))
         v = d.Gamma @ (self._future(self._yr_ext, t) - f0h0) - d.K10 @ f1  # (33)
         return self._integrate(t, v)  # (34)
 
@@ -391,41 +390,40 @@ class ThreeLoopController(BatchController):
         self._yr0_cur = np.zeros((self.T + 1, N))
         self._c = np.zeros(self.T + 1)
         if initial_batch is not None:
-            # Evaluate (38) on batch 0 with y_r0(., 0) = 0 over the batch-0 signals.
-            self._prev, self._cur = self._cur, self._prev
+            # Evaluate (38) on batch 0's signals with y_r0(., 0) = 0.
+            batch0, zero = self._prev, np.zeros(N)
             self._c = np.array(
                 [
-                    self._dt("u", t, 1)[0] - self._inner_fb(t, self._outer_fb(t, np.zeros(N)))
+                    self._dt(batch0["u"], t, 1)[0]
+                    - self._inner_fb(t, self._outer_fb(t, zero, batch0), batch0)
                     for t in range(self.T + 1)
                 ]
             )
-            self._prev, self._cur = self._cur, self._prev
 
-    def _dt(self, name: str, last: int, count: int) -> np.ndarray:
-        """``Δt f(last-count+1 .. last)`` in the current batch."""
-        return np.diff(self._win(self._cur[name], last, count + 1))
+    def _dt(self, sig: np.ndarray, last: int, count: int) -> np.ndarray:
+        """``Δt f(last-count+1 .. last)`` of one padded signal."""
+        return np.diff(self._win(sig, last, count + 1))
 
-    def _outer_fb(self, t: int, yr0: np.ndarray) -> np.ndarray:
+    def _outer_fb(self, t: int, yr0: np.ndarray, batch: dict[str, np.ndarray]) -> np.ndarray:
         d = self.design
         (wl, wc), (xl, xc) = self._past(d.outer, t)
-        y1 = self._win(self._cur["y1"], xl, xc)
-        y0 = self._win(self._cur["y0"], wl, wc)
+        y1 = self._win(batch["y1"], xl, xc)
+        y0 = self._win(batch["y0"], wl, wc)
         return d.L @ (yr0 - d.K01 @ y1 - d.K02 @ y0)  # (40)
 
-    def _inner_fb(self, t: int, yr1: np.ndarray) -> float:
+    def _inner_fb(self, t: int, yr1: np.ndarray, batch: dict[str, np.ndarray]) -> float:
         d = self.design
         (wl, wc), (xl, xc) = self._past(d.inner, t)
-        return float(
-            d.K10
-            @ (yr1 - d.K11 @ self._dt("u", xl, xc) - d.K12 @ self._win(self._cur["y1"], wl, wc))
-        )  # (38)
+        dtu = self._dt(batch["u"], xl, xc)
+        return float(d.K10 @ (yr1 - d.K11 @ dtu - d.K12 @ self._win(batch["y1"], wl, wc)))  # (38)
 
     def _outer_ilc(self, t: int) -> np.ndarray:
         e_prev = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
         return self._yr0_prev[t] + e_prev  # (41)
 
     def _law(self, t: int) -> float:
-        dtu = self._inner_fb(t, self._outer_fb(t, self._outer_ilc(t))) + self._c[t]
+        cur = self._cur
+        dtu = self._inner_fb(t, self._outer_fb(t, self._outer_ilc(t), cur), cur) + self._c[t]
         return self._cur["u"][self._pad + t - 1] + dtu
 
     def _commit(self, t: int) -> None:
@@ -437,7 +435,7 @@ class ThreeLoopController(BatchController):
     @property
     def outer_ilc_reference(self) -> np.ndarray:
         """``y_r0(t, k-1)`` for every ``t``, shape ``(T + 1, N)`` (a read-only copy)."""
-        return frozen(self._yr0_prev.copy())
+        return frozen(self._yr0_prev)
 
 
 class BaselineController(BatchController):

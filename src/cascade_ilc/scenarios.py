@@ -405,7 +405,7 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         raise ScenarioError("solutions must name at least one solution")
     weights = {"N", "M", "alpha", "beta", "gamma"}
     design_t = table.table("design", weights, required=weights)
-    design = _weights(design_t, "design", defaults={})
+    design = _weights(design_t, defaults={})  # every key is required
     base_keys = {"N", "M", "alpha", "gamma"}
     base_t = table.table("baseline", base_keys, optional=True)
     base_N = base_t.integer("N", minimum=1, default=design.N)
@@ -414,9 +414,10 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         "N": base_N,
         "M": base_M,
         "alpha": _inherited(design.alpha, base_N, "alpha", base_t),
+        "beta": 0.0,  # no intermediate variable in (49)
         "gamma": _inherited(design.gamma, base_M, "gamma", base_t),
     }
-    baseline = _weights(base_t, "baseline", defaults=defaults)
+    baseline = _weights(base_t, defaults=defaults)
     dist = table.table("disturbance", {"d0", "d1"}, optional=True)
     notes = table.get("notes", [], list)
     if not all(isinstance(n, str) for n in notes):
@@ -583,19 +584,18 @@ def _wrap(key: str, build: Any) -> Any:
         raise ScenarioError(f"{key}: {exc}") from None
 
 
-def _weights(t: _Table, name: str, defaults: Mapping[str, Any]) -> Weights:
-    def value(key: str, default: Any) -> Any:
+def _weights(t: _Table, defaults: Mapping[str, Any]) -> Weights:
+    """Horizons and weights of a ``[design]`` or ``[baseline]`` table."""
+
+    def value(key: str) -> Any:
         if key not in t.data:
-            return default
+            return defaults[key]
         v = t.data[key]
         return _numbers(t.key(key), v) if isinstance(v, list) else t.number(key)
 
     N = t.integer("N", minimum=1, default=defaults.get("N"))
     M = t.integer("M", minimum=1, default=defaults.get("M"))
-    alpha = value("alpha", defaults.get("alpha", 1.0))
-    beta = value("beta", 0.0) if name == "baseline" else value("beta", 1.0)
-    gamma = value("gamma", defaults.get("gamma", 1.0))
-    return _wrap(t.path, lambda: Weights(N, M, alpha, beta, gamma))
+    return _wrap(t.path, lambda: Weights(N, M, value("alpha"), value("beta"), value("gamma")))
 
 
 def _reference(t: _Table, T: int) -> np.ndarray:

@@ -14,6 +14,7 @@ from .controllers import (
     BatchController,
     BatchRecord,
     IntegratedController,
+    LoopController,
     ThreeLoopController,
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
@@ -26,9 +27,10 @@ from .exceptions import (
     ScenarioError,
     SimulationError,
 )
+from .law import CollapsedLaw
 from .metrics import iae, rmse, sae
 from .models import Cascade, SubProcess
-from .scenarios import Scenario, load_scenario, paper_scenario, run_scenario
+from .scenarios import Scenario, load_scenario, make_controller, paper_scenario, run_scenario
 from .simulation import (
     BatchPlant,
     CascadePlant,
@@ -53,10 +55,12 @@ __all__ = [
     "CascadeDesign",
     "CascadeILCError",
     "CascadePlant",
+    "CollapsedLaw",
     "DesignError",
     "Disturbances",
     "EnsembleResult",
     "IntegratedController",
+    "LoopController",
     "ModelError",
     "PlottingError",
     "Scenario",
@@ -72,6 +76,7 @@ __all__ = [
     "design_cascade",
     "iae",
     "load_scenario",
+    "make_controller",
     "paper_scenario",
     "rmse",
     "run_scenario",

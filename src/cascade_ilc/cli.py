@@ -6,7 +6,7 @@
     The same for a scenario file (format: :mod:`cascade_ilc.scenarios`).
 
 Each writes ``DIR/results.json`` (SAE per batch and the settings), ``DIR/signals.npz``
-(``y0``, ``y1``, ``u``, ``d0``, ``d1`` of every solution as batch x time arrays, keyed
+(``y0``, ``y1``, ..., ``u``, ``d0``, ``d1``, ... of every solution as batch x time arrays, keyed
 ``<solution>_<signal>``, and the ``reference``) and figures, and prints a table of SAE (50)
 per batch.
 """
@@ -165,11 +165,12 @@ def _write(
     (out / "results.json").write_text(
         json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
     )
-    signals = {
-        f"{key}_{name}": getattr(res, name)
-        for key, res in results.items()
-        for name in ("y0", "y1", "u", "d0", "d1")
-    }
+    signals = {}
+    for key, res in results.items():
+        signals[f"{key}_u"] = res.u
+        for i in range(res.stages):
+            signals[f"{key}_y{i}"] = res.y[i]
+            signals[f"{key}_d{i}"] = res.d[i]
     np.savez_compressed(out / "signals.npz", reference=scenario.reference, **signals)
     return ["results.json", "signals.npz", *figures]
 

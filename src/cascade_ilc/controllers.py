@@ -31,6 +31,7 @@ __all__ = [
     "BatchController",
     "BatchRecord",
     "IntegratedController",
+    "LoopController",
     "ThreeLoopController",
     "as_reference",
 ]
@@ -73,27 +74,68 @@ def _signal(name: str, value: Any, length: int | None) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class BatchRecord:
-    """One batch's signals ``y0, y1, u`` over ``t = 0..T`` (read-only arrays).
+    """One batch's signals over ``t = 0..T`` (read-only arrays).
 
     Parameters
     ----------
-    y0, y1, u : array_like
-        Outer output, intermediate variable and input, each of length ``T + 1``.
+    y : array_like
+        Outputs of every stage, outermost first, shape ``(S, T + 1)``, ``S >= 2``:
+        ``y[0]`` is ``y0``, ``y[1]`` the intermediate variable ``y1`` (the inner output
+        of a two-stage cascade).
+    u : array_like
+        Input, length ``T + 1``.
     """
 
-    y0: np.ndarray
-    y1: np.ndarray
+    y: np.ndarray
     u: np.ndarray
 
     def __post_init__(self) -> None:
-        y0 = _signal("y0", self.y0, None)
-        for name in ("y0", "y1", "u"):
-            object.__setattr__(self, name, _signal(name, getattr(self, name), y0.size))
+        y = to_float_array("y", self.y, SimulationError, "a table of numbers, one row per stage")
+        if y.ndim != 2 or y.shape[0] < 2 or y.shape[1] < 2:
+            raise SimulationError(
+                f"y must have shape (S, T+1) with S >= 2 stages and T >= 1, got {y.shape}"
+            )
+        if not np.all(np.isfinite(y)):
+            raise SimulationError("y must be finite, got a NaN or an infinity")
+        object.__setattr__(self, "y", frozen(y))
+        object.__setattr__(self, "u", _signal("u", self.u, y.shape[1]))
+
+    @classmethod
+    def of(cls, y0: Any, y1: Any, u: Any) -> BatchRecord:
+        """A two-stage record from its three signals.
+
+        Parameters
+        ----------
+        y0, y1, u : array_like
+            Outer output, intermediate variable and input, each of length ``T + 1``.
+
+        Returns
+        -------
+        BatchRecord
+            ``BatchRecord(y=[y0, y1], u=u)``.
+        """
+        y0 = _signal("y0", y0, None)
+        return cls(np.stack([y0, _signal("y1", y1, y0.size)]), u)
 
     @property
     def T(self) -> int:
         """Last sample index."""
-        return self.y0.size - 1
+        return self.y.shape[1] - 1
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return self.y.shape[0]
+
+    @property
+    def y0(self) -> np.ndarray:
+        """Outermost output."""
+        return self.y[0]
+
+    @property
+    def y1(self) -> np.ndarray:
+        """Output of stage 1 (the inner output of a two-stage cascade)."""
+        return self.y[1]
 
 
 def _scalar(name: str, value: Any, t: int, k: int) -> float:
@@ -114,10 +156,13 @@ def _scalar(name: str, value: Any, t: int, k: int) -> float:
 class BatchController:
     """Common bookkeeping of a step-by-step batch controller.
 
-    Subclasses implement :meth:`_law`, which returns ``u(t, k)`` once ``y0(t, k)`` is
-    stored. Signals before ``t = 0`` are zero in every batch; the previous batch's
-    ``y0`` and the reference are held at their ``t = T`` value beyond ``T``
-    (method.md, "Signals and time").
+    Subclasses implement :meth:`_law`, which returns ``u(t, k)`` once the outputs
+    measured at ``t`` are stored. Signals before ``t = 0`` are zero in every batch; the
+    previous batch's ``y0`` and the reference are held at their ``t = T`` value beyond
+    ``T`` (method.md, "Signals and time").
+
+    Signals are kept as rows of one array: row ``i < S`` is ``y_i`` (outermost first),
+    row ``S`` is ``u``.
 
     Parameters
     ----------
@@ -145,16 +190,22 @@ class BatchController:
         # Longest past window any predictor reads, plus one for a Δt.
         self._pad = max(max(p.n_w_past, p.n_x_past) for p in design.predictors) + 3
         size = self._pad + self.T + 1
-        self._cur = {name: np.zeros(size) for name in ("y0", "y1", "u")}
-        self._prev = {name: np.zeros(size) for name in ("y0", "y1", "u")}
+        S = self.stages
+        self._cur = np.zeros((S + 1, size))
+        self._prev = np.zeros((S + 1, size))
         if initial_batch is not None:
-            if not isinstance(initial_batch, BatchRecord) or initial_batch.T != self.T:
+            if (
+                not isinstance(initial_batch, BatchRecord)
+                or initial_batch.T != self.T
+                or initial_batch.stages != S
+            ):
                 raise SimulationError(
-                    f"initial_batch must be a BatchRecord with T = {self.T}, got {initial_batch!r}"
+                    f"initial_batch must be a BatchRecord with {S} stages and T = {self.T}, "
+                    f"got {initial_batch!r}"
                 )
-            for name in ("y0", "y1", "u"):
-                self._prev[name][self._pad :] = getattr(initial_batch, name)
-        self._y0p_ext = self._held(self._prev["y0"])
+            self._prev[:S, self._pad :] = initial_batch.y
+            self._prev[S, self._pad :] = initial_batch.u
+        self._y0p_ext = self._held(self._prev[0])
         self._k = 1
         self._t = -1
         self._phase = "idle"
@@ -163,6 +214,11 @@ class BatchController:
     def design(self) -> Any:
         """The design this controller runs (read-only)."""
         return self._design
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S`` whose outputs are recorded."""
+        return self.design.stages
 
     @property
     def reference(self) -> np.ndarray:
@@ -191,8 +247,8 @@ class BatchController:
 
     def _integrate(self, t: int, v: float) -> float:
         """``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``, (34)."""
-        p = self._pad + t
-        cur, prev = self._cur["u"], self._prev["u"]
+        p, S = self._pad + t, self.stages
+        cur, prev = self._cur[S], self._prev[S]
         return cur[p - 1] + prev[p] - prev[p - 1] + v
 
     # -- windows ----------------------------------------------------------------------
@@ -205,18 +261,37 @@ class BatchController:
         stop = self._pad + last + 1
         return sig[stop - count : stop]
 
-    def _dk(self, name: str, last: int, count: int) -> np.ndarray:
-        """Batch increment ``Δk f(last-count+1 .. last)``."""
-        return self._win(self._cur[name], last, count) - self._win(self._prev[name], last, count)
+    def _dk(self, row: int, last: int, count: int) -> np.ndarray:
+        """Batch increment ``Δk f(last-count+1 .. last)`` of signal row ``row``."""
+        return self._win(self._cur[row], last, count) - self._win(self._prev[row], last, count)
 
     def _dkdt_u(self, last: int, count: int) -> np.ndarray:
         """``ΔkΔt u(last-count+1 .. last)``."""
-        return np.diff(self._dk("u", last, count + 1))
+        return np.diff(self._dk(self.stages, last, count + 1))
 
     @staticmethod
     def _past(pred: BandedPredictor, t: int) -> tuple[tuple[int, int], tuple[int, int]]:
         """(last, count) of the past w and x blocks of a predictor at time ``t``."""
-        return (t + pred.shift - 1, pred.n_w_past), (t - 1, pred.n_x_past)
+        return (t + pred.shift - 1, pred.n_w_past), (t + pred.x_shift - 1, pred.n_x_past)
+
+    def _free(self, j: int, t: int, batch: np.ndarray | None) -> np.ndarray:
+        """Free response of stage ``j``'s predictor at ``t``.
+
+        With ``batch=None`` it reads batch increments (``F_j`` of (21), (24)); given a
+        batch's signal rows it reads that batch's own signals, as the loops (38)-(40)
+        do (for the innermost stage, ``x = Δt u``).
+        """
+        pred = self.design.predictors[j]
+        (wl, wc), (xl, xc) = self._past(pred, t)
+        last_stage = j == len(self.design.predictors) - 1
+        if batch is None:
+            w = self._dk(j, wl, wc)
+            x = self._dkdt_u(xl, xc) if last_stage else self._dk(j + 1, xl, xc)
+        else:
+            w = self._win(batch[j], wl, wc)
+            x = np.diff(self._win(batch[j + 1], xl, xc + 1)) if last_stage else None
+            x = self._win(batch[j + 1], xl, xc) if x is None else x
+        return pred.free_response(w, x)
 
     def _future(self, sig_ext: np.ndarray, t: int) -> np.ndarray:
         """``f(t+1 .. t+N)`` of a signal extended by holding beyond ``T``."""
@@ -225,31 +300,46 @@ class BatchController:
     # -- the step-by-step interface ---------------------------------------------------
     @property
     def t(self) -> int:
-        """Index of the last sample whose ``y0`` was given (``-1`` before the first)."""
+        """Index of the last sample whose outputs were given (``-1`` before the first)."""
         return self._t
 
     @property
     def memory(self) -> BatchRecord:
         """The previous batch, from which the current batch learns."""
-        p = self._pad
-        return BatchRecord(self._prev["y0"][p:], self._prev["y1"][p:], self._prev["u"][p:])
+        p, S = self._pad, self.stages
+        return BatchRecord(self._prev[:S, p:], self._prev[S, p:])
 
     def start_batch(self) -> None:
         """Begin batch ``k``: every signal of the new batch starts from rest."""
         if self._phase != "idle":
             raise CallOrderError(f"batch {self.k} is in progress: call end_batch() first")
-        for sig in self._cur.values():
-            sig[:] = 0.0
+        self._cur[:] = 0.0
         self._t = -1
         self._phase = "y0"
 
-    def step(self, y0: float) -> float:
-        """Take ``y0(t, k)`` and return the input ``u(t, k)`` to apply.
+    def _measured(self, y: Any, t: int) -> list[float]:
+        """The outputs measured before ``u(t)``: ``y_0..y_{S-2}``, checked."""
+        count = self.stages - 1
+        values = [y] if count == 1 and np.ndim(y) == 0 else y
+        try:
+            values = list(values)
+        except TypeError:
+            values = []
+        if len(values) != count:
+            raise SimulationError(
+                f"step() takes the {count} output(s) measured before u(t) (y0..y{count - 1}), "
+                f"got {y!r}"
+            )
+        return [_scalar(f"y{i}", v, t, self.k) for i, v in enumerate(values)]
+
+    def step(self, y: Any) -> float:
+        """Take the outputs measured at the current sample and return ``u(t, k)``.
 
         Parameters
         ----------
-        y0 : float
-            Outer output measured at the current sample.
+        y : float or sequence of float
+            ``y0(t, k)``; for a chain of ``S > 2`` stages, ``y_0(t)..y_{S-2}(t)``
+            (every stage but the innermost, which responds to ``u(t)``).
 
         Returns
         -------
@@ -260,40 +350,42 @@ class BatchController:
             raise CallOrderError("call start_batch() before step()")
         if self._phase == "y1" and self.needs_inner:
             raise CallOrderError(
-                f"observe_inner(y1) for t={self._t} must be called before the next step()"
+                f"observe_inner() for t={self._t} must be called before the next step()"
             )
         t = self._t + 1
         if t > self.T:
             raise CallOrderError(
                 f"batch {self.k} has T + 1 = {self.T + 1} samples: call end_batch()"
             )
-        value = _scalar("y0", y0, t, self.k)
-        self._cur["y0"][self._pad + t] = value
+        values = self._measured(y, t)
+        col = self._pad + t
+        self._cur[: len(values), col] = values
         with np.errstate(over="ignore", invalid="ignore"):
             u = float(self._law(t))
         if not np.isfinite(u):
-            self._cur["y0"][self._pad + t] = 0.0  # as if this step had not been called
+            self._cur[: len(values), col] = 0.0  # as if this step had not been called
             raise SimulationError(
                 f"u(t={t}, k={self.k}) is {u}: the measurements are too large for the law "
                 "(overflow); the controller's memory is unchanged"
             )
         self._t = t
-        self._cur["u"][self._pad + t] = u
+        self._cur[self.stages, col] = u
         self._commit(t)
         self._phase = "y1"
         return u
 
-    def observe_inner(self, y1: float) -> None:
-        """Take ``y1(t, k)``, measured after ``u(t, k)`` was applied.
+    def observe_inner(self, y: float) -> None:
+        """Take the innermost output ``y_{S-1}(t, k)``, measured after ``u(t, k)``.
 
         Parameters
         ----------
-        y1 : float
-            Intermediate variable at the current sample.
+        y : float
+            Innermost output at the current sample (``y1`` of a two-stage cascade).
         """
         if self._phase != "y1":
             raise CallOrderError("observe_inner() must follow step() within a sample")
-        self._cur["y1"][self._pad + self._t] = _scalar("y1", y1, self._t, self.k)
+        S = self.stages
+        self._cur[S - 1, self._pad + self._t] = _scalar(f"y{S - 1}", y, self._t, self.k)
         self._phase = "y0"
 
     def end_batch(self) -> BatchRecord:
@@ -310,7 +402,7 @@ class BatchController:
                 f"batch {self.k} is incomplete: {self._t + 1} of {self.T + 1} samples given"
             )
         self._prev, self._cur = self._cur, self._prev
-        self._y0p_ext = self._held(self._prev["y0"])
+        self._y0p_ext = self._held(self._prev[0])
         self._on_end_batch()
         self._k += 1
         self._phase = "idle"
@@ -321,7 +413,9 @@ class IntegratedController(BatchController):
     """Solution 2 as the integrated law (33), applied through (34).
 
     ``ΔkΔt u(t,k) = K1 [G0'Q (y_r - F0 - H0) - (G0'QG0 + R) F1]`` and
-    ``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``.
+    ``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``. For a chain of ``S``
+    stages the bracket is ``Π_0'Q (y_r - y0(., k-1)) - sum_j Π_j' P_j F_j``
+    (docs/multistage.md), of which (33) is the case ``S = 2``.
 
     Parameters
     ----------
@@ -338,24 +432,24 @@ class IntegratedController(BatchController):
 
     def _law(self, t: int) -> float:
         d = self.design
-        (wl, wc), (xl, xc) = self._past(d.outer, t)
-        # F0 + H0, (21)-(22): y0(t+1..t+N, k-1) + K01 Δk y1 + K02 Δk y0
-        f0h0 = self._future(self._y0p_ext, t) + d.outer.free_response(
-            self._dk("y0", wl, wc), self._dk("y1", xl, xc)
-        )
-        (wl, wc), (xl, xc) = self._past(d.inner, t)
-        # F1, (24): K11 ΔkΔt u + K12 Δk y1
-        f1 = d.inner.free_response(self._dk("y1", wl, wc), self._dkdt_u(xl, xc))
-        v = d.Gamma @ (self._future(self._yr_ext, t) - f0h0) - d.K10 @ f1  # (33)
+        e = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
+        # (33): Gamma (y_r - F0 - H0) - K10 F1, F0 + H0 = y0(t+1..t+N, k-1) + outer free response
+        v = d.Gamma @ e
+        for j, row in enumerate(d.C):
+            v -= row @ self._free(j, t, None)
         return self._integrate(t, v)  # (34)
 
 
-class ThreeLoopController(BatchController):
-    """Solution 2 as three cascaded loops: outer ILC (41), outer feedback (40), inner (38).
+class LoopController(BatchController):
+    """Solution 2 as cascaded loops: outer ILC (41), outer feedback (40), inner (38).
 
     - (41) ``y_r0(t,k) = y_r0(t,k-1) + e(t+1..t+N, k-1)``
     - (40) ``y_r1(t,k) = L [y_r0(t,k) - K01 y1(t-m0+1..t-1,k) - K02 y0(t-n0+1..t,k)]``
     - (38) ``Δt u(t,k) = K10 [y_r1(t,k) - K11 Δt u(t-m1..t-1,k) - K12 y1(t-n1-1..t-1,k)]``
+
+    For a chain of ``S`` stages there is one feedback loop per stage,
+    ``y_r,j = L_j (y_r,j-1 - F_{j-1})``, and (38) closes the innermost: ``S + 1`` loops
+    with the outer ILC (docs/multistage.md).
 
     With batch 0 zero and ``y_r0(., 0) = 0`` this gives the same ``u`` as the
     integrated law (method.md). When a recorded batch 0 is handed in, a fixed
@@ -365,8 +459,8 @@ class ThreeLoopController(BatchController):
     Parameters
     ----------
     design : CascadeDesign
-        From :func:`cascade_ilc.design.design_cascade`; ``G0'QG0 + R`` must be
-        non-singular.
+        From :func:`cascade_ilc.design.design_cascade`; every ``P_j`` (``G0'QG0 + R``
+        for two stages) must be non-singular.
     reference : array_like
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
@@ -374,15 +468,15 @@ class ThreeLoopController(BatchController):
     """
 
     design_kind: ClassVar[type] = CascadeDesign
-    form: ClassVar[str] = "the three-loop form (35)-(41)"
+    form: ClassVar[str] = "the loop form (35)-(41)"
 
     def __init__(
         self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None
     ):
         if isinstance(design, CascadeDesign) and design.L is None:
             raise DesignError(
-                "the three-loop form (35)-(41) needs G0'QG0 + R to be non-singular; it is "
-                "singular for these weights (use beta > 0, or the integrated law)"
+                "the loop form (35)-(41) needs G0'QG0 + R (every P_j) to be non-singular; it "
+                "is singular for these weights (use beta > 0, or the integrated law)"
             )
         super().__init__(design, reference, initial_batch)
         N = design.N
@@ -391,40 +485,29 @@ class ThreeLoopController(BatchController):
         self._c = np.zeros(self.T + 1)
         if initial_batch is not None:
             # Evaluate (38) on batch 0's signals with y_r0(., 0) = 0.
-            batch0, zero = self._prev, np.zeros(N)
+            batch0, zero, S = self._prev, np.zeros(N), self.stages
             self._c = np.array(
                 [
-                    self._dt(batch0["u"], t, 1)[0]
-                    - self._inner_fb(t, self._outer_fb(t, zero, batch0), batch0)
+                    np.diff(self._win(batch0[S], t, 2))[0] - self._loops(t, zero, batch0)
                     for t in range(self.T + 1)
                 ]
             )
 
-    def _dt(self, sig: np.ndarray, last: int, count: int) -> np.ndarray:
-        """``Δt f(last-count+1 .. last)`` of one padded signal."""
-        return np.diff(self._win(sig, last, count + 1))
-
-    def _outer_fb(self, t: int, yr0: np.ndarray, batch: dict[str, np.ndarray]) -> np.ndarray:
+    def _loops(self, t: int, yr0: np.ndarray, batch: np.ndarray) -> float:
+        """``Δt u(t)`` from the feedback loops, given the outer ILC's ``y_r0(t)``."""
         d = self.design
-        (wl, wc), (xl, xc) = self._past(d.outer, t)
-        y1 = self._win(batch["y1"], xl, xc)
-        y0 = self._win(batch["y0"], wl, wc)
-        return d.L @ (yr0 - d.K01 @ y1 - d.K02 @ y0)  # (40)
-
-    def _inner_fb(self, t: int, yr1: np.ndarray, batch: dict[str, np.ndarray]) -> float:
-        d = self.design
-        (wl, wc), (xl, xc) = self._past(d.inner, t)
-        dtu = self._dt(batch["u"], xl, xc)
-        return float(d.K10 @ (yr1 - d.K11 @ dtu - d.K12 @ self._win(batch["y1"], wl, wc)))  # (38)
+        r = yr0
+        for j, L in enumerate(d.L):
+            r = L @ (r - self._free(j, t, batch))  # (40), one loop per stage
+        return float(d.K10 @ (r - self._free(len(d.L), t, batch)))  # (38)
 
     def _outer_ilc(self, t: int) -> np.ndarray:
         e_prev = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
         return self._yr0_prev[t] + e_prev  # (41)
 
     def _law(self, t: int) -> float:
-        cur = self._cur
-        dtu = self._inner_fb(t, self._outer_fb(t, self._outer_ilc(t), cur), cur) + self._c[t]
-        return self._cur["u"][self._pad + t - 1] + dtu
+        dtu = self._loops(t, self._outer_ilc(t), self._cur) + self._c[t]
+        return self._cur[self.stages, self._pad + t - 1] + dtu
 
     def _commit(self, t: int) -> None:
         self._yr0_cur[t] = self._outer_ilc(t)
@@ -438,13 +521,17 @@ class ThreeLoopController(BatchController):
         return frozen(self._yr0_prev)
 
 
+#: The paper's name for :class:`LoopController` on a two-stage cascade.
+ThreeLoopController = LoopController
+
+
 class BaselineController(BatchController):
     """Solution 1: the non-cascade 2D-GPILC of ref. [11] (method.md).
 
     ``Δk ŷ0(t+1..t+N) = G ΔkΔt u + F`` from ``Δt A Δk y0 = B ΔkΔt u``, the first move
     of the minimizer of (49), and ``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u``.
-    It measures only ``y0``: :meth:`observe_inner` is optional, and a ``y1`` given to
-    it is checked and kept in the batch record but does not enter the law.
+    It reads only ``y0``: :meth:`observe_inner` is optional, and other outputs given to
+    it are checked and kept in the batch record but do not enter the law.
 
     Parameters
     ----------
@@ -454,6 +541,8 @@ class BaselineController(BatchController):
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded batch 0; zeros when omitted.
+    stages : int, optional
+        Number of stages of the process, whose outputs are recorded (default 2).
     """
 
     needs_inner: ClassVar[bool] = False
@@ -461,12 +550,30 @@ class BaselineController(BatchController):
     design_kind: ClassVar[type] = BaselineDesign
     form: ClassVar[str] = "Solution 1"
 
+    def __init__(
+        self,
+        design: BaselineDesign,
+        reference: Any,
+        initial_batch: BatchRecord | None = None,
+        *,
+        stages: int = 2,
+    ):
+        if isinstance(stages, bool) or not isinstance(stages, int | np.integer) or stages < 2:
+            raise SimulationError(f"stages must be an integer >= 2, got {stages!r}")
+        self._stages = int(stages)
+        super().__init__(design, reference, initial_batch)
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S`` whose outputs are recorded."""
+        return self._stages
+
     def _law(self, t: int) -> float:
         d = self.design
         pred = d.predictor
         (wl, wc), (xl, xc) = self._past(pred, t)
         # Δk ŷ0(t+1..t+N) = G v + F, F the free response of Δt A Δk y0 = B ΔkΔt u (method.md)
-        free = pred.free_response(self._dk("y0", wl, wc), self._dkdt_u(xl, xc))
+        free = pred.free_response(self._dk(0, wl, wc), self._dkdt_u(xl, xc))
         # first move of the minimizer of (49): ŷ0 = y0(., k-1) + Δk ŷ0
         v = d.K1 @ (self._future(self._yr_ext, t) - self._future(self._y0p_ext, t) - free)
         return self._integrate(t, v)  # (34)

@@ -14,6 +14,7 @@ import scipy.linalg
 
 from ._arrays import frozen, to_float_array
 from .exceptions import DesignError
+from .law import CollapsedLaw, collapse
 from .models import Cascade, SubProcess, fmt_number
 from .prediction import BandedPredictor, banded_predictor, delta_t
 
@@ -23,6 +24,7 @@ __all__ = [
     "Weights",
     "design_baseline",
     "design_cascade",
+    "stage_predictors",
 ]
 
 
@@ -68,8 +70,10 @@ class Weights:
     alpha : float or array_like
         Tracking-error weights (29), ``>= 0``, not all zero.
     beta : float or array_like
-        Weights on the batch increment of the intermediate variable (30), ``>= 0``.
-        Ignored by the baseline.
+        Weights on the batch increment of the intermediate variable (30), ``>= 0``:
+        a number or ``N`` numbers (every stage below the outermost), or, for a chain
+        of ``S`` stages, a table of ``S - 1`` rows (stages ``1..S-1``) of ``1`` or ``N``
+        numbers (docs/multistage.md). Ignored by the baseline.
     gamma : float or array_like
         Weights on the 2D input increment (31), ``> 0``.
     """
@@ -88,8 +92,31 @@ class Weights:
         object.__setattr__(self, "N", N)
         object.__setattr__(self, "M", M)
         object.__setattr__(self, "alpha", alpha)
-        object.__setattr__(self, "beta", _weight("beta", self.beta, N, positive=False))
+        object.__setattr__(self, "beta", _beta(self.beta, N))
         object.__setattr__(self, "gamma", _weight("gamma", self.gamma, M, positive=True))
+
+    def betas(self, count: int) -> np.ndarray:
+        """``β`` of each of ``count`` penalized stages, shape ``(count, N)``.
+
+        Parameters
+        ----------
+        count : int
+            Number of stages below the outermost (``S - 1``).
+
+        Returns
+        -------
+        numpy.ndarray
+            One row per stage ``1..S-1``; a one-row ``beta`` is repeated.
+        """
+        rows = np.atleast_2d(self.beta)
+        if rows.shape[0] == count:
+            return rows
+        if self.beta.ndim == 1:
+            return np.broadcast_to(self.beta, (count, self.N))
+        raise DesignError(
+            f"beta has {rows.shape[0]} rows, expected {count} (one per stage below the "
+            "outermost), or a single number or row for all of them"
+        )
 
     @property
     def Q(self) -> np.ndarray:
@@ -98,13 +125,30 @@ class Weights:
 
     @property
     def R(self) -> np.ndarray:
-        """``diag(β)``, (30)."""
+        """``diag(β)``, (30) (the two-stage case: ``beta`` of one row)."""
+        if self.beta.ndim != 1:
+            raise DesignError("beta has one row per stage: use betas(count) instead of R")
         return np.diag(self.beta)
 
     @property
     def S(self) -> np.ndarray:
         """``diag(γ)``, (31)."""
         return np.diag(self.gamma)
+
+
+def _beta(value: Any, N: int) -> np.ndarray:
+    """``beta`` as ``(N,)``, or ``(rows, N)`` when given per stage."""
+    what = "a number, N numbers, or one row of 1 or N numbers per stage below the outermost"
+    arr = to_float_array("beta", value, DesignError, what)
+    if arr.ndim < 2:
+        return _weight("beta", arr, N, positive=False)
+    if arr.ndim > 2 or arr.shape[0] == 0 or arr.shape[1] not in (1, N):
+        raise DesignError(f"beta must be {what} (N = {N}), got shape {arr.shape}")
+    rows = [
+        _weight(f"beta[{i}]", row if row.size > 1 else row[0], N, positive=False)
+        for i, row in enumerate(arr)
+    ]
+    return frozen(np.stack(rows))
 
 
 def _solve_spd(H: np.ndarray, rhs: np.ndarray, what: str) -> np.ndarray:
@@ -143,40 +187,55 @@ def _finite_design(what: str, **arrays: np.ndarray) -> None:
 class CascadeDesign:
     """The integrated cascade 2D predictive ILC (Solution 2), sections 3.1-4.
 
-    Build it with :func:`design_cascade`. All arrays are read-only.
+    Build it with :func:`design_cascade`. For a chain of ``S`` stages the names follow
+    docs/multistage.md; for ``S = 2`` they are the paper's. All arrays are read-only.
 
     Attributes
     ----------
     model : Cascade
-        The design model (two stages).
+        The design model, outermost stage first.
     weights : Weights
         Horizons and weights.
-    outer, inner : BandedPredictor
-        Stacked equations (12) with (14)-(15), and (13) with (16)-(17).
+    predictors : tuple of BandedPredictor
+        Stacked equations of each stage, outermost first: (12) with (14)-(15), ...,
+        (13) with (16)-(17).
     K : numpy.ndarray
-        ``(G1M' G0' Q G0 G1M + G1M' R G1M + S)^-1 G1M'``, ``M x N``, (32).
-    P : numpy.ndarray
-        ``G0' Q G0 + R``, ``N x N``.
+        ``H^-1 G_{S-1,M}'``, ``M x N``; for two stages
+        ``(G1M' G0' Q G0 G1M + G1M' R G1M + S)^-1 G1M'`` of (32).
+    H : numpy.ndarray
+        Hessian of the cost in the moves, ``M x M``.
+    P : tuple of numpy.ndarray
+        ``P_1..P_{S-1}`` with ``P_0 = Q``, ``P_j = G_{j-1}' P_{j-1} G_{j-1} + R_j``;
+        for two stages ``(P_1,) = (G0' Q G0 + R,)``.
+    C : tuple of numpy.ndarray
+        ``K1 Π_j' P_j`` for ``j = 0..S-1``, the rows that multiply each stage's free
+        response in the law; ``C[0] = Gamma``, ``C[-1] = K10``.
     Gamma : numpy.ndarray
-        ``K1 G0' Q``: the row that multiplies ``y_r - F0 - H0`` in (33).
+        ``K1 Π_0' Q``, for two stages ``K1 G0' Q``: the row that multiplies
+        ``y_r - F0 - H0`` in (33).
     K10 : numpy.ndarray
-        ``K1 P``, the inner feedback gain of (38).
-    L : numpy.ndarray or None
-        ``P^-1 G0' Q`` (39)-(40); ``None`` when ``P`` is singular, in which case the
-        three-loop form does not exist (the integrated law still does).
-    G0, G1, G1M, K1, K01, K02, K11, K12 : numpy.ndarray
+        ``K1 P_{S-1}``, the inner feedback gain of (38).
+    L : tuple of numpy.ndarray or None
+        ``L_j = P_j^-1 G_{j-1}' P_{j-1}``, ``j = 1..S-1``; for two stages
+        ``(P^-1 G0' Q,)`` of (39)-(40). ``None`` when a ``P_j`` is singular, in which
+        case the loop form does not exist (the integrated law still does).
+    law : CollapsedLaw
+        The law's coefficients over its regressors, computed once.
+    G0, G1, G1M, K1, K01, K02, K11, K12, Pi : numpy.ndarray
         Properties, see below.
     """
 
     model: Cascade
     weights: Weights
-    outer: BandedPredictor
-    inner: BandedPredictor
+    predictors: tuple[BandedPredictor, ...]
     K: np.ndarray
-    P: np.ndarray
+    H: np.ndarray
+    P: tuple[np.ndarray, ...]
+    C: tuple[np.ndarray, ...]
     Gamma: np.ndarray
     K10: np.ndarray
-    L: np.ndarray | None
+    L: tuple[np.ndarray, ...] | None
+    law: CollapsedLaw
 
     @property
     def N(self) -> int:
@@ -189,18 +248,36 @@ class CascadeDesign:
         return self.weights.M
 
     @property
-    def predictors(self) -> tuple[BandedPredictor, ...]:
-        """The stages' stacked equations, outermost first."""
-        return (self.outer, self.inner)
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return len(self.predictors)
+
+    @property
+    def outer(self) -> BandedPredictor:
+        """Stacked equations of the outermost stage, (12)."""
+        return self.predictors[0]
+
+    @property
+    def inner(self) -> BandedPredictor:
+        """Stacked equations of the innermost stage, (13)."""
+        return self.predictors[-1]
+
+    @property
+    def Pi(self) -> tuple[np.ndarray, ...]:
+        """``Π_j = G_j ... G_{S-2}``, ``Π_{S-1} = I``: stage ``j``'s response to ``Δk y_{S-1}``."""
+        out = [np.eye(self.N)]
+        for pred in reversed(self.predictors[:-1]):
+            out.append(pred.G @ out[-1])
+        return tuple(frozen(x) for x in reversed(out))
 
     @property
     def G0(self) -> np.ndarray:
-        """``A01^-1 B01``, (20), ``N x N``."""
+        """``A01^-1 B01``, (20), ``N x N`` (outermost stage)."""
         return self.outer.G
 
     @property
     def G1(self) -> np.ndarray:
-        """``A11^-1 B11``, (23), ``N x N``."""
+        """``A11^-1 B11``, (23), ``N x N`` (innermost stage)."""
         return self.inner.G
 
     @property
@@ -234,6 +311,35 @@ class CascadeDesign:
         return self.inner.Fw
 
 
+def stage_predictors(model: Cascade, N: int) -> tuple[BandedPredictor, ...]:
+    """Stacked equations of every stage of a cascade, outermost first.
+
+    Stage ``j < S-1`` (strictly proper) is (12) with ``w = Δk y_j``, ``x = Δk y_{j+1}``;
+    when ``y_{j+1}`` is itself measured before ``u(t)`` (``j < S-2``), ``x(t)`` is known
+    and the future ``x`` starts at ``t + 1`` (docs/multistage.md). The innermost stage
+    is (13) with ``A'`` of (10).
+
+    Parameters
+    ----------
+    model : Cascade
+        The design model.
+    N : int
+        Prediction horizon.
+
+    Returns
+    -------
+    tuple of BandedPredictor
+        One per stage.
+    """
+    S = len(model.stages)
+    preds = [
+        banded_predictor(st.A, st.B, N, shift=1, x_shift=int(j < S - 2))  # (12), (14)-(15)
+        for j, st in enumerate(model.stages[:-1])
+    ]
+    preds.append(banded_predictor(delta_t(model.inner.A), model.inner.B, N, shift=0))  # (13)
+    return tuple(preds)
+
+
 def design_cascade(
     model: Cascade,
     N: int,
@@ -251,16 +357,19 @@ def design_cascade(
         J = \tfrac12 \hat e^T Q \hat e + \tfrac12 Δ_k \hat y_1^T R Δ_k \hat y_1
             + \tfrac12 Δ_kΔ_t u^T S Δ_kΔ_t u
 
-    with the predictors (25) and (27).
+    with the predictors (25) and (27). For a chain of ``S > 2`` stages the cost has one
+    ``β`` term per stage below the outermost and the predictors are chained
+    (docs/multistage.md); ``S = 2`` is the paper's design.
 
     Parameters
     ----------
     model : Cascade
-        Two-stage design model, outer (1) then inner (2).
+        Design model, outermost stage (1) first, innermost (2) last.
     N, M : int
         Prediction horizon and control horizon, ``1 <= M <= N``.
     alpha, beta, gamma : float or array_like
-        Weights of (29)-(31); scalars are repeated.
+        Weights of (29)-(31); scalars are repeated. ``beta`` may give one row per
+        stage below the outermost (see :class:`Weights`).
 
     Returns
     -------
@@ -270,45 +379,62 @@ def design_cascade(
     Raises
     ------
     DesignError
-        On bad horizons or weights, a model with other than two stages, or a horizon
-        too short for the input to act within it.
+        On bad horizons or weights, or a horizon too short for the input to act
+        within it.
     """
     if not isinstance(model, Cascade):
         raise DesignError(f"model must be a Cascade, got {type(model).__name__}")
-    if len(model.stages) != 2:
-        raise DesignError(f"design_cascade handles 2 stages, got {len(model.stages)}")
     w = Weights(N, M, alpha, beta, gamma)
-    outer = banded_predictor(model.outer.A, model.outer.B, w.N, shift=1)  # (12), (14)-(15)
-    inner = banded_predictor(delta_t(model.inner.A), model.inner.B, w.N, shift=0)  # (13), (16)-(17)
-    G0, G1 = outer.G, inner.G  # (20), (23)
-    G1M = G1[:, : w.M]  # (27)
-    Q, R, S = w.Q, w.R, w.S
+    S = len(model.stages)
+    R = [np.diag(b) for b in w.betas(S - 1)]  # (30), one per stage below the outermost
+    preds = stage_predictors(model, w.N)
+    GM = preds[-1].G[:, : w.M]  # (27)
     with np.errstate(over="ignore", invalid="ignore"):
-        P = G0.T @ Q @ G0 + R
-        H = G1M.T @ P @ G1M + S  # G1'G0'QG0G1 + G1'RG1 + S, (32)
-    _finite_design("design_cascade", G0=G0, G1=G1, P=P, H=H)
-    _check_reaches(w.alpha, G0 @ G1M, w.N)
-    K = _solve_spd(H, G1M.T, "G1'G0'QG0G1 + G1'RG1 + S")  # (32)
-    K1 = K[0]  # (33)
+        P = [w.Q]  # P_0 = Q; P_j = G_{j-1}' P_{j-1} G_{j-1} + R_j (docs/multistage.md)
+        for j in range(1, S):
+            P.append(preds[j - 1].G.T @ P[-1] @ preds[j - 1].G + R[j - 1])
+        H = GM.T @ P[-1] @ GM + w.S  # G1'G0'QG0G1 + G1'RG1 + S, (32)
+    _finite_design(
+        "design_cascade", P=np.stack(P), H=H, **{f"G{j}": p.G for j, p in enumerate(preds)}
+    )
+    Pi = [np.eye(w.N)]  # Π_{S-1} = I, Π_j = G_j Π_{j+1}
+    for pred in reversed(preds[:-1]):
+        Pi.insert(0, pred.G @ Pi[0])
+    _check_reaches(w.alpha, Pi[0] @ GM, w.N)
+    K = _solve_spd(H, GM.T, "the Hessian G1'G0'QG0G1 + G1'RG1 + S")  # (32)
     with np.errstate(over="ignore", invalid="ignore"):
-        Gamma = K1 @ G0.T @ Q  # (33)
-        K10 = K1 @ P  # (38)
-    _finite_design("design_cascade", K=K, Gamma=Gamma, K10=K10)
-    # L (39) exists only when P is non-singular; judge by its singular values, not by a
-    # solver's warning.
-    sv = np.linalg.svd(P, compute_uv=False)
-    L = frozen(np.linalg.solve(P, G0.T @ Q)) if sv[-1] > 1e-12 * sv[0] else None
+        W = [Pi[j].T @ P[j] for j in range(S)]  # bracket: Π_0'Q e - sum_j Π_j' P_j F_j
+        C = [K[0] @ Wj for Wj in W]  # (33): C_0 = K1 G0'Q = Gamma, C_{S-1} = K1 P = K10
+        law = collapse(K, preds, tuple(W), W[0], H)
+    _finite_design("design_cascade", K=K, C=np.stack(C), E=law.error)
+    C = [frozen(x) for x in C]
     return CascadeDesign(
         model=model,
         weights=w,
-        outer=outer,
-        inner=inner,
+        predictors=preds,
         K=frozen(K),
-        P=frozen(P),
-        Gamma=frozen(Gamma),
-        K10=frozen(K10),
-        L=L,
+        H=frozen(H),
+        P=tuple(frozen(x) for x in P[1:]),
+        C=tuple(frozen(x) for x in C),
+        Gamma=C[0],
+        K10=C[-1],
+        L=_loop_gains(preds, P),
+        law=law,
     )
+
+
+def _loop_gains(preds: tuple[BandedPredictor, ...], P: list[np.ndarray]) -> tuple | None:
+    """``L_j = P_j^-1 G_{j-1}' P_{j-1}`` (39), or ``None`` if some ``P_j`` is singular.
+
+    Judged by singular values, not by a solver's warning.
+    """
+    gains = []
+    for j in range(1, len(P)):
+        sv = np.linalg.svd(P[j], compute_uv=False)
+        if not sv[-1] > 1e-12 * sv[0]:
+            return None
+        gains.append(frozen(np.linalg.solve(P[j], preds[j - 1].G.T @ P[j - 1])))
+    return tuple(gains)
 
 
 @dataclass(frozen=True, eq=False)
@@ -330,6 +456,8 @@ class BaselineDesign:
         matrix.
     K : numpy.ndarray
         ``(GM' Q GM + S)^-1 GM' Q``, ``M x N``: the minimizer of (49).
+    law : CollapsedLaw
+        The law's coefficients over its regressors (it reads ``y0`` only).
     GM, K1 : numpy.ndarray
         Properties, see below.
     """
@@ -338,6 +466,7 @@ class BaselineDesign:
     weights: Weights
     predictor: BandedPredictor
     K: np.ndarray
+    law: CollapsedLaw
 
     @property
     def predictors(self) -> tuple[BandedPredictor, ...]:
@@ -413,5 +542,7 @@ def design_baseline(
         H = GM.T @ Q @ GM + w.S  # Hessian of (49)
     _finite_design("design_baseline", G=pred.G, H=H)
     _check_reaches(w.alpha, GM, w.N)
-    K = _solve_spd(H, GM.T @ Q, "G'QG + S")
-    return BaselineDesign(model=model, weights=w, predictor=pred, K=frozen(K))
+    KG = _solve_spd(H, GM.T, "G'QG + S")
+    K = KG @ Q
+    law = collapse(KG, (pred,), (Q,), Q, H)
+    return BaselineDesign(model=model, weights=w, predictor=pred, K=frozen(K), law=law)

@@ -372,19 +372,27 @@ def plot_outputs(
     top.legend(loc="best")
     if show_inner:
         bottom = axes[1]
+        styles = ["-", "-.", ":", (0, (5, 1, 1, 1, 1, 1))]
+        S = result.stages
         for k, color in zip(ks, colors, strict=True):
-            bottom.plot(t, _finite(result.y1[k - 1]), color=color)
+            for i in range(1, S):
+                bottom.plot(
+                    t, _finite(result.y[i, k - 1]), color=color, linestyle=styles[(i - 1) % 4]
+                )
             bottom.plot(t, _finite(result.u[k - 1]), color=color, linestyle="--")
         proxies = [
-            Line2D([], [], color="gray", label="y1 (inner output)"),
-            Line2D([], [], color="gray", linestyle="--", label="u (input)"),
-        ]
+            Line2D([], [], color="gray", linestyle=styles[(i - 1) % 4],
+                   label=f"y{i} ({'inner' if i == S - 1 else 'intermediate'} output)")
+            for i in range(1, S)
+        ]  # fmt: skip
+        proxies.append(Line2D([], [], color="gray", linestyle="--", label="u (input)"))
         bottom.legend(handles=proxies, loc="best")
-        inner = np.concatenate([result.y1[[k - 1 for k in ks]], result.u[[k - 1 for k in ks]]])
+        idx = [k - 1 for k in ks]
+        inner = np.concatenate([*(result.y[i, idx] for i in range(1, S)), result.u[idx]])
         early = _finite(inner[:, : max(2, (result.T + 1) // 10)])  # scale of the first tenth
         scale = float(np.nanmax(np.abs(early))) if np.any(np.isfinite(early)) else 1.0
         _symlog_if_exploded(bottom, scale, inner)
-        bottom.set_ylabel("y1, u")
+        bottom.set_ylabel(", ".join(f"y{i}" for i in range(1, S)) + ", u")
     for a in axes:
         a.grid(True, alpha=0.4)
         a.set_xlim(0, result.T)

@@ -9,14 +9,17 @@ equation ``A(q^-1) w(t) = B(q^-1) x(t)`` stacked over ``N`` rows:
   strictly proper; row ``i`` is the equation at ``t + i``;
 - inner stage, (9) and (13): ``w = Δk y1``, ``x = ΔkΔt u``, ``A = A'1 = Δt A1`` (10),
   ``B = B1``; row ``i`` is the equation at ``t + i - 1``;
-- non-cascade baseline: ``w = Δk y0``, ``x = ΔkΔt u``, ``A = Δt A0 A1``, ``B = B0 B1``.
+- non-cascade baseline: ``w = Δk y0``, ``x = ΔkΔt u``, ``A = Δt A0 A1``, ``B = B0 B1``;
+- a stage of a longer chain driven by a measured stage (docs/multistage.md):
+  ``w = Δk y_j``, ``x = Δk y_{j+1}``, with ``x(t)`` already measured (``r = 1``).
 
-With ``s = 1`` for a strictly proper ``B`` and ``s = 0`` otherwise, the blocks are
-(method.md, "Where the paper's printed sizes slip"):
+With ``s = 1`` for a strictly proper ``B`` and ``s = 0`` otherwise, and ``r = 1``
+when ``x(t)`` is known at time ``t`` (``r = 0`` otherwise, the paper's case), the
+blocks are (method.md, "Where the paper's printed sizes slip"):
 
-- ``w_fut = w(t+s .. t+s+N-1)``, ``x_fut = x(t .. t+N-1)``;
+- ``w_fut = w(t+s .. t+s+N-1)``, ``x_fut = x(t+r .. t+r+N-1)``;
 - ``w_past = w(t+s-n .. t+s-1)`` (``n`` values);
-- ``x_past = x(t+s-m .. t-1)`` (``m - s`` values).
+- ``x_past = x(t+s-m .. t+r-1)`` (``m - s + r`` values).
 
 Solving for the future gives ``w_fut = G x_fut + Fw w_past + Fx x_past`` with
 ``G = A_fut^-1 B_fut`` ((20), (23)), ``Fx = A_fut^-1 B_past`` and
@@ -64,6 +67,10 @@ class BandedPredictor:
     shift : int
         ``s``: 1 when ``B`` is strictly proper (rows at ``t + i``), 0 otherwise
         (rows at ``t + i - 1``).
+    x_shift : int
+        ``r``: 1 when ``x(t)`` is measured at time ``t`` (a stage driven by a
+        strictly proper stage of a longer chain), else 0; ``x_fut`` starts at
+        ``t + r``.
     A_past, A_fut : numpy.ndarray
         ``(A_00 | A_01)`` of (14) or ``(A_10 | A_11)`` of (16); shapes ``N x n`` and
         ``N x N``.
@@ -80,6 +87,7 @@ class BandedPredictor:
 
     N: int
     shift: int
+    x_shift: int
     A_past: np.ndarray
     A_fut: np.ndarray
     B_past: np.ndarray
@@ -106,7 +114,7 @@ class BandedPredictor:
         w_past : numpy.ndarray
             ``w(t+s-n .. t+s-1)``, oldest first (length :attr:`n_w_past`).
         x_past : numpy.ndarray
-            ``x(t+s-m .. t-1)``, oldest first (length :attr:`n_x_past`).
+            ``x(t+s-m .. t+r-1)``, oldest first (length :attr:`n_x_past`).
 
         Returns
         -------
@@ -119,7 +127,9 @@ class BandedPredictor:
         return self.Fx @ x_past + self.Fw @ w_past
 
 
-def banded_predictor(a: np.ndarray, b: np.ndarray, N: int, *, shift: int) -> BandedPredictor:
+def banded_predictor(
+    a: np.ndarray, b: np.ndarray, N: int, *, shift: int, x_shift: int = 0
+) -> BandedPredictor:
     """Build the stacked equations of ``A w = B x`` over ``N`` rows, (14)-(17).
 
     Parameters
@@ -132,6 +142,9 @@ def banded_predictor(a: np.ndarray, b: np.ndarray, N: int, *, shift: int) -> Ban
         Horizon, at least 1.
     shift : {0, 1}
         1 for the row timing of (12), which needs ``b_0 = 0``; 0 for that of (13).
+    x_shift : {0, 1}, optional
+        1 when ``x(t)`` is already measured at ``t`` (needs ``shift = 1``); 0, the
+        paper's case, otherwise.
 
     Returns
     -------
@@ -147,6 +160,9 @@ def banded_predictor(a: np.ndarray, b: np.ndarray, N: int, *, shift: int) -> Ban
     s = shift
     if isinstance(s, bool) or s not in (0, 1) or (s == 1 and b[0] != 0.0):
         raise DesignError(f"shift must be 0, or 1 with b_0 = 0; got shift={shift!r}, b_0={b[0]}")
+    r = x_shift
+    if isinstance(r, bool) or r not in (0, 1) or r > s:
+        raise DesignError(f"x_shift must be 0, or 1 with shift = 1; got {x_shift!r}")
 
     def coef(poly: np.ndarray, lag: np.ndarray) -> np.ndarray:
         inside = (lag >= 0) & (lag < poly.size)
@@ -154,23 +170,24 @@ def banded_predictor(a: np.ndarray, b: np.ndarray, N: int, *, shift: int) -> Ban
 
     rows = np.arange(N)[:, None]  # i - 1
     fut = np.arange(N)[None, :]  # l - 1
-    # Row i, future column l: A_fut[i, l] = a_{i-l}, B_fut[i, l] = b_{i-l+s}.
+    # Row i, future column l: A_fut[i, l] = a_{i-l}, B_fut[i, l] = b_{i-l+s-r}.
     A_fut = coef(a, rows - fut)
-    B_fut = coef(b, rows - fut + s)
+    B_fut = coef(b, rows - fut + s - r)
     # Past column p (1-based) holds w(t+s-n+p-1): lag i + n - p; x(t+s-m+p-1): lag i + m - p.
     A_past = coef(a, rows + n - np.arange(n)[None, :])
-    B_past = coef(b, rows + m - np.arange(m - s)[None, :])
+    B_past = coef(b, rows + m - np.arange(m - s + r)[None, :])
     G = solve_triangular(A_fut, B_fut, lower=True, unit_diagonal=True)
     Fx = solve_triangular(A_fut, B_past, lower=True, unit_diagonal=True)
     Fw = -solve_triangular(A_fut, A_past, lower=True, unit_diagonal=True)
     return BandedPredictor(
         N=N,
         shift=s,
+        x_shift=r,
         A_past=frozen(A_past),
         A_fut=frozen(A_fut),
         B_past=frozen(B_past),
         B_fut=frozen(B_fut),
         G=frozen(G),
-        Fx=frozen(Fx.reshape(N, m - s)),
+        Fx=frozen(Fx.reshape(N, m - s + r)),
         Fw=frozen(Fw.reshape(N, n)),
     )

@@ -13,7 +13,7 @@ errors)::
     seed = 0                     # seed of the non-repeatable noise
     solutions = ["solution1", "solution2"]   # also "solution2-loops"
 
-    [[plant.stages]]             # the true process, outermost stage first
+    [[plant.stages]]             # the true process, outermost stage first (2 or more)
     name = "cavity pressure"     # optional
     A = [1, -1.607, 0.6086]      # coefficients by lag, monic
     B = [0, 1.239, -0.9282]      # outer stages strictly proper
@@ -21,14 +21,16 @@ errors)::
     A = [1, -0.85]
     B = [1]
 
-    [[model.stages]]             # the design model, same layout
+    [[model.stages]]             # the design model, same layout and number of stages
     ...
 
     [design]                     # Solution 2, Table 1 (every key required)
     N = 5
     M = 2
     alpha = 1                    # a number, or a list of N numbers
-    beta = 10                    # a number, or a list of N numbers
+    beta = 10                    # a number, or a list of N numbers; for S > 2 stages
+                                 # also one row per stage below the outermost:
+                                 # [[10], [5]] or [[N numbers], [N numbers]]
     gamma = 100                  # a number, or a list of M numbers
 
     [baseline]                   # optional: Solution 1's N, M, alpha, gamma
@@ -47,8 +49,9 @@ errors)::
     # values = [T + 1 numbers], or [[T + 1 numbers], ...] one row per batch, or
     # file = "d0.csv" (also .txt, .npy; relative to the scenario file): explicit
     # samples added to the above, e.g. to replay measured disturbances
-    [disturbance.d1]             # equation error of the inner stage
+    [disturbance.d1]             # equation error of stage 1 (the inner stage of two)
     noise = 2
+                                 # [disturbance.d2], ... for longer chains
 """
 
 from __future__ import annotations
@@ -62,7 +65,13 @@ from typing import Any
 
 import numpy as np
 
-from .controllers import BaselineController, IntegratedController, ThreeLoopController, as_reference
+from .controllers import (
+    BaselineController,
+    BatchController,
+    IntegratedController,
+    LoopController,
+    as_reference,
+)
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
 from .exceptions import CascadeILCError, ScenarioError
 from .models import Cascade, SubProcess
@@ -73,6 +82,7 @@ __all__ = [
     "SOLUTIONS",
     "Scenario",
     "load_scenario",
+    "make_controller",
     "make_design",
     "paper_scenario",
     "run_scenario",
@@ -83,7 +93,7 @@ __all__ = [
 SOLUTIONS = {
     "solution1": "Solution 1 (non-cascade 2D-GPILC)",
     "solution2": "Solution 2 (cascade 2D-MPC ILC)",
-    "solution2-loops": "Solution 2, three-loop form (35)-(41)",
+    "solution2-loops": "Solution 2, loop form (35)-(41)",
 }
 
 #: What the paper does not give, and what this project uses instead (method.md).
@@ -111,8 +121,9 @@ class Scenario:
         Horizons and weights of Solution 1 (``beta`` unused).
     reference : numpy.ndarray
         ``y_r(0..T)``.
-    d0, d1 : SignalSpec
-        Disturbances (equation errors) of the outer and inner stages.
+    disturbances : tuple of SignalSpec
+        Disturbances (equation errors) of every stage of the plant, outermost first
+        (``d0``, ``d1``, ...).
     batches : int
         Number of batches ``K``.
     seed : int
@@ -129,8 +140,7 @@ class Scenario:
     design: Weights
     baseline: Weights
     reference: np.ndarray
-    d0: SignalSpec
-    d1: SignalSpec
+    disturbances: tuple[SignalSpec, ...]
     batches: int
     seed: int
     solutions: tuple[str, ...] = ("solution1", "solution2")
@@ -138,13 +148,25 @@ class Scenario:
     notes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        kinds = {"plant": Cascade, "model": Cascade, "design": Weights, "baseline": Weights,
-                 "d0": SignalSpec, "d1": SignalSpec}  # fmt: skip
+        kinds = {"plant": Cascade, "model": Cascade, "design": Weights, "baseline": Weights}
         for name, kind in kinds.items():
             if not isinstance(getattr(self, name), kind):
                 raise ScenarioError(
                     f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}"
                 )
+        S = len(self.plant.stages)
+        if len(self.model.stages) != S:
+            raise ScenarioError(
+                f"model has {len(self.model.stages)} stages, the plant {S}: the controller "
+                "measures every stage's output, so they must match"
+            )
+        dist = tuple(self.disturbances) if isinstance(self.disturbances, tuple | list) else ()
+        if len(dist) != S or not all(isinstance(d, SignalSpec) for d in dist):
+            raise ScenarioError(
+                f"disturbances must be {S} SignalSpec (one per stage), got {self.disturbances!r}"
+            )
+        object.__setattr__(self, "disturbances", dist)
+        _wrap("design", lambda: self.design.betas(S - 1))
         object.__setattr__(
             self, "reference", _wrap("reference", lambda: as_reference(self.reference))
         )
@@ -164,6 +186,21 @@ class Scenario:
     def T(self) -> int:
         """Last sample index."""
         return self.reference.size - 1
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return len(self.plant.stages)
+
+    @property
+    def d0(self) -> SignalSpec:
+        """Disturbance of the outermost stage."""
+        return self.disturbances[0]
+
+    @property
+    def d1(self) -> SignalSpec:
+        """Disturbance of stage 1."""
+        return self.disturbances[1]
 
     def to_dict(self) -> dict[str, Any]:
         """The scenario in the layout of the TOML format (plain lists and numbers).
@@ -210,7 +247,7 @@ class Scenario:
             },
             "baseline": {"N": b.N, "M": b.M, "alpha": b.alpha.tolist(), "gamma": b.gamma.tolist()},
             "reference": {"values": self.reference.tolist()},
-            "disturbance": {"d0": signal(self.d0), "d1": signal(self.d1)},
+            "disturbance": {f"d{i}": signal(d) for i, d in enumerate(self.disturbances)},
         }
 
 
@@ -243,12 +280,36 @@ def paper_scenario() -> Scenario:
         design=Weights(N=5, M=2, alpha=1.0, beta=10.0, gamma=100.0),  # Table 1
         baseline=Weights(N=5, M=2, alpha=1.0, beta=0.0, gamma=100.0),  # Table 1
         reference=as_reference(np.where(np.arange(T + 1) < 100, 200.0, 300.0)),
-        d0=SignalSpec(sinusoids=((5.0, 0.05, 0.0),)),  # (44)
-        d1=SignalSpec(noise=2.0),  # (45)
+        disturbances=(
+            SignalSpec(sinusoids=((5.0, 0.05, 0.0),)),
+            SignalSpec(noise=2.0),
+        ),  # (44)-(45)
         batches=20,
         seed=0,
         notes=PAPER_NOTES,
     )
+
+
+def make_controller(scenario: Scenario, solution: str) -> BatchController:
+    """A fresh step-by-step controller of one solution of a scenario.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Where the model, weights and reference come from.
+    solution : str
+        A key of :data:`SOLUTIONS`.
+
+    Returns
+    -------
+    BatchController
+        Solution 1, the integrated law (33), or its loop form (35)-(41).
+    """
+    design = make_design(scenario, solution)
+    if solution == "solution1":
+        return BaselineController(design, scenario.reference, stages=scenario.stages)
+    kind = IntegratedController if solution == "solution2" else LoopController
+    return kind(design, scenario.reference)
 
 
 def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDesign:
@@ -300,22 +361,17 @@ def run_scenario(
     """
     K = scenario.batches if batches is None else _positive_int("batches", batches)
     s = scenario.seed if seed is None else _seed(seed)
-    for name in ("d0", "d1"):
-        values = getattr(scenario, name).values
+    for i, spec in enumerate(scenario.disturbances):
+        values = spec.values
         if values is not None and values.ndim == 2 and values.shape[0] < K:
             raise ScenarioError(
-                f"disturbance.{name}: the explicit values have {values.shape[0]} rows (one per "
+                f"disturbance.d{i}: the explicit values have {values.shape[0]} rows (one per "
                 f"batch), fewer than the {K} batches to run: give more rows or fewer batches"
             )
-    dist = Disturbances.draw(scenario.d0, scenario.d1, K, scenario.T, s)
-    controllers = {
-        "solution1": BaselineController,
-        "solution2": IntegratedController,
-        "solution2-loops": ThreeLoopController,
-    }
+    dist = Disturbances.draw(scenario.disturbances, K, scenario.T, s)
     results = {}
     for key in scenario.solutions:
-        ctrl = controllers[key](make_design(scenario, key), scenario.reference)
+        ctrl = make_controller(scenario, key)
         plant = CascadePlant(scenario.plant)
         results[key] = simulate(ctrl, plant, dist, label=SOLUTIONS[key], progress=progress)
     return results
@@ -418,13 +474,20 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         "gamma": _inherited(design.gamma, base_M, "gamma", base_t),
     }
     baseline = _weights(base_t, defaults=defaults)
-    dist = table.table("disturbance", {"d0", "d1"}, optional=True)
+    plant = _cascade(table, "plant")
+    model = _cascade(table, "model")
+    if len(model.stages) != len(plant.stages):
+        raise ScenarioError(
+            f"model.stages lists {len(model.stages)} stages, plant.stages {len(plant.stages)}: "
+            "they must match (the controller measures every stage)"
+        )
+    keys = [f"d{i}" for i in range(len(plant.stages))]
+    dist = table.table("disturbance", set(keys), optional=True)
     notes = table.get("notes", [], list)
     if not all(isinstance(n, str) for n in notes):
         raise ScenarioError("notes must be a list of strings")
-    d0 = _signal(dist, "d0", Path(base_dir or "."))
-    d1 = _signal(dist, "d1", Path(base_dir or "."))
-    for key, spec in (("d0", d0), ("d1", d1)):
+    specs = tuple(_signal(dist, key, Path(base_dir or ".")) for key in keys)
+    for key, spec in zip(keys, specs, strict=True):
         width = T + 1 if spec.values is None else spec.values.shape[-1]
         if width != T + 1:
             raise ScenarioError(
@@ -435,13 +498,12 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         name=table.get("name", "scenario", str),
         description=table.get("description", "", str),
         notes=tuple(notes),
-        plant=_cascade(table, "plant"),
-        model=_cascade(table, "model"),
+        plant=plant,
+        model=model,
         design=design,
         baseline=baseline,
         reference=_reference(table.table("reference", {"values", "initial", "steps", "ramps"}), T),
-        d0=d0,
-        d1=d1,
+        disturbances=specs,
         batches=table.integer("batches", minimum=1, default=20),
         seed=_seed(table.get("seed", 0, int)),
         solutions=solutions,
@@ -452,8 +514,8 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         )
         if key == "solution2-loops" and design.L is None:
             raise ScenarioError(
-                "design: the three-loop form (solution2-loops) needs G0'QG0 + R non-singular; "
-                "use beta > 0 or the solution2 key"
+                "design: the loop form (solution2-loops) needs G0'QG0 + R (every P_j) "
+                "non-singular; use beta > 0 or the solution2 key"
             )
     return scenario
 
@@ -561,10 +623,11 @@ def _numbers(key: str, value: Any) -> list[float]:
 def _cascade(table: _Table, name: str) -> Cascade:
     t = table.table(name, {"stages"}, required={"stages"})
     stages = t.data["stages"]
-    if not isinstance(stages, list) or len(stages) != 2:
+    if not isinstance(stages, list) or len(stages) < 2:
         raise ScenarioError(
-            f"{t.key('stages')} must list 2 stages, outer then inner ([[{t.key('stages')}]] "
-            f"tables), got {_kind(stages) if not isinstance(stages, list) else len(stages)}"
+            f"{t.key('stages')} must list at least 2 stages, outermost first "
+            f"([[{t.key('stages')}]] tables), "
+            f"got {_kind(stages) if not isinstance(stages, list) else len(stages)}"
         )
     out = []
     for i, raw in enumerate(stages):
@@ -591,6 +654,8 @@ def _weights(t: _Table, defaults: Mapping[str, Any]) -> Weights:
         if key not in t.data:
             return defaults[key]
         v = t.data[key]
+        if key == "beta" and isinstance(v, list) and v and all(isinstance(r, list) for r in v):
+            return [_numbers(f"{t.key(key)}[{i}]", r) for i, r in enumerate(v)]  # per stage
         return _numbers(t.key(key), v) if isinstance(v, list) else t.number(key)
 
     N = t.integer("N", minimum=1, default=defaults.get("N"))

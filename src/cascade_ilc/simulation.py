@@ -38,74 +38,74 @@ DIVERGENCE_LIMIT = 1e100
 
 @runtime_checkable
 class BatchPlant(Protocol):
-    """Step interface of a true process, in the causal order of method.md.
+    """Step interface of a true process of ``S`` stages, in the causal order of method.md.
 
     Per batch the simulator calls ``start_batch()`` once, then for ``t = 0..T``:
-    ``y0 = measure(d0)`` (the outer output, which may depend on ``y1`` up to
-    ``t - 1`` only), then ``y1 = apply(u, d1)`` (the inner output after ``u(t)`` is
-    applied). ``d0`` and ``d1`` are the disturbances of that sample; a plant may use
-    them as equation errors or ignore them. Any nonlinear plant with these three
-    methods can be simulated.
+    ``y = measure(d)`` (the outputs ``y_0..y_{S-2}``, which depend on their inputs up
+    to ``t - 1`` only), then ``y_inner = apply(u, d)`` (the innermost output after
+    ``u(t)`` is applied). ``d`` holds the disturbances of that sample, one per stage; a
+    plant may use them as equation errors or ignore them. Any nonlinear plant with
+    ``stages`` and these three methods can be simulated.
     """
+
+    stages: int
 
     def start_batch(self) -> None:
         """Return to rest: every signal is 0 for ``t < 0``."""
 
-    def measure(self, d0: float) -> float:
-        """Advance the outer process to the new sample and return ``y0(t)``.
+    def measure(self, d: np.ndarray) -> Any:
+        """Advance the outer stages to the new sample and return their outputs.
 
         Parameters
         ----------
-        d0 : float
-            Outer disturbance ``d0(t, k)`` of this sample (the equation error of (1)
-            for a CARMA plant); a plant may ignore it.
+        d : numpy.ndarray
+            Disturbances ``d_0..d_{S-1}`` of this sample (equation errors for a CARMA
+            plant); a plant may ignore them.
 
         Returns
         -------
-        float
-            ``y0(t, k)``, which may depend on ``y1`` up to ``t - 1`` only.
+        float or sequence of float
+            ``y0(t, k)`` for two stages; ``y_0(t)..y_{S-2}(t)`` for ``S`` stages.
         """
 
-    def apply(self, u: float, d1: float) -> float:
-        """Apply ``u(t)`` to the inner process and return ``y1(t)``.
+    def apply(self, u: float, d: np.ndarray) -> float:
+        """Apply ``u(t)`` to the innermost stage and return its output.
 
         Parameters
         ----------
         u : float
             Input ``u(t, k)`` computed by the controller.
-        d1 : float
-            Inner disturbance ``d1(t, k)`` of this sample (the equation error of (2)
-            for a CARMA plant); a plant may ignore it.
+        d : numpy.ndarray
+            Disturbances of this sample, as given to :meth:`measure`.
 
         Returns
         -------
         float
-            ``y1(t, k)``, the intermediate variable once ``u(t, k)`` is applied.
+            ``y_{S-1}(t, k)`` (``y1`` of a two-stage cascade) once ``u(t, k)`` is
+            applied.
         """
 
 
 class CascadePlant:
-    """A two-stage CARMA cascade as a true process, (1)-(2).
+    """A CARMA cascade as a true process, (1)-(2): ``A_i y_i = B_i y_{i+1} + d_i``.
+
+    The innermost stage is driven by ``u``. Any number of stages and any orders (they
+    may differ from the design model).
 
     Parameters
     ----------
     cascade : Cascade
-        The true process (any orders; it may differ from the design model).
+        The true process.
     """
 
     def __init__(self, cascade: Cascade):
         if not isinstance(cascade, Cascade):
             raise SimulationError(f"cascade must be a Cascade, got {type(cascade).__name__}")
-        if len(cascade.stages) != 2:
-            raise SimulationError(
-                f"CascadePlant simulates two stages (the paper's case), got {len(cascade.stages)}"
-            )
         self.cascade = cascade
-        outer, inner = cascade.outer, cascade.inner
-        self._y0 = np.zeros(outer.n)  # y0(t-1), ..., y0(t-n0)
-        self._x0 = np.zeros(outer.m + 1)  # y1(t), y1(t-1), ..., y1(t-m0)
-        self._y1 = np.zeros(inner.n)  # y1(t-1), ..., y1(t-n1)
-        self._x1 = np.zeros(inner.m + 1)  # u(t), ..., u(t-m1)
+        self.stages = len(cascade.stages)
+        # per stage: y_i(t-1), ..., y_i(t-n_i) and its input x_i(t), ..., x_i(t-m_i)
+        self._y = [np.zeros(st.n) for st in cascade.stages]
+        self._x = [np.zeros(st.m + 1) for st in cascade.stages]
 
     @staticmethod
     def _push(buf: np.ndarray, value: float) -> None:
@@ -115,47 +115,56 @@ class CascadePlant:
 
     def start_batch(self) -> None:
         """Return to rest."""
-        for buf in (self._y0, self._x0, self._y1, self._x1):
+        for buf in (*self._y, *self._x):
             buf[:] = 0.0
 
-    def measure(self, d0: float) -> float:
-        """``y0(t)`` from (1); ``b_{0,0} = 0``, so ``y1(t)`` is not needed yet.
+    def _advance(self, i: int, x: float, d: float) -> float:
+        self._push(self._x[i], x)
+        y = self.cascade.stages[i].output(self._y[i], self._x[i], d)
+        self._push(self._y[i], y)
+        return y
+
+    def measure(self, d: np.ndarray) -> float | list[float]:
+        """Outputs of the strictly proper stages at ``t``, from (1).
 
         Parameters
         ----------
-        d0 : float
-            Equation error ``d0(t, k)`` of (1).
+        d : numpy.ndarray
+            Equation errors ``d_i(t, k)``, one per stage.
 
         Returns
         -------
-        float
-            ``y0(t) = -sum_j a_{0,j} y0(t-j) + sum_{j>=1} b_{0,j} y1(t-j) + d0(t)``, (1).
+        float or list of float
+            ``y_i(t) = -sum_j a_{i,j} y_i(t-j) + sum_{j>=1} b_{i,j} y_{i+1}(t-j) + d_i(t)``
+            for ``i = 0..S-2``, innermost first computed (a float for two stages).
         """
-        self._push(self._x0, 0.0)  # slot for y1(t), filled by apply()
-        y0 = self.cascade.outer.output(self._y0, self._x0, d0)
-        self._push(self._y0, y0)
-        return y0
+        S = self.stages
+        ys = [0.0] * (S - 1)
+        for i in range(S - 2, -1, -1):
+            # slot for y_{i+1}(t): b_{i,0} = 0, so it is filled (for the record) later
+            x_now = ys[i + 1] if i + 1 < S - 1 else 0.0
+            ys[i] = self._advance(i, x_now, float(d[i]))
+        return ys[0] if S == 2 else ys
 
-    def apply(self, u: float, d1: float) -> float:
-        """``y1(t)`` from (2) once ``u(t)`` is applied.
+    def apply(self, u: float, d: np.ndarray) -> float:
+        """Innermost output ``y_{S-1}(t)`` from (2) once ``u(t)`` is applied.
 
         Parameters
         ----------
         u : float
             Input ``u(t, k)``.
-        d1 : float
-            Equation error ``d1(t, k)`` of (2).
+        d : numpy.ndarray
+            Equation errors, one per stage; the innermost's is used.
 
         Returns
         -------
         float
-            ``y1(t) = -sum_j a_{1,j} y1(t-j) + sum_j b_{1,j} u(t-j) + d1(t)``, (2).
+            ``y(t) = -sum_j a_j y(t-j) + sum_j b_j u(t-j) + d(t)``, (2).
         """
-        self._push(self._x1, u)
-        y1 = self.cascade.inner.output(self._y1, self._x1, d1)
-        self._push(self._y1, y1)
-        self._x0[0] = y1
-        return y1
+        S = self.stages
+        y = self._advance(S - 1, u, float(d[S - 1]))
+        self._x[S - 2][0] = y
+        return y
 
 
 @dataclass(frozen=True, eq=False)
@@ -298,25 +307,35 @@ def _count(name: str, value: Any, minimum: int) -> int:
 
 @dataclass(frozen=True, eq=False)
 class Disturbances:
-    """Equation errors ``d0[k, t]`` and ``d1[k, t]`` for every batch and sample.
+    """Equation errors ``d[i, k, t]`` of every stage, batch and sample.
 
     Parameters
     ----------
-    d0, d1 : array_like
-        Shape ``(K, T + 1)``, or ``(T + 1,)`` for a disturbance repeated in every
-        batch (broadcast to ``batches``); ``T >= 1``.
+    d : sequence of array_like
+        One entry per stage, outermost first (``d0``, ``d1``, ...): shape ``(K, T + 1)``,
+        or ``(T + 1,)`` for a disturbance repeated in every batch (broadcast to
+        ``batches``); ``T >= 1``. Stored as one read-only array ``(S, K, T + 1)``.
     batches : int, optional
-        ``K``; needed only when both arrays are one-dimensional.
+        ``K``; needed only when every entry is one-dimensional.
     """
 
-    d0: np.ndarray
-    d1: np.ndarray
+    d: np.ndarray
     batches: int | None = None
 
     def __post_init__(self) -> None:
+        try:
+            entries = list(self.d)
+        except TypeError:
+            entries = []
+        if len(entries) < 2:
+            raise SimulationError(
+                "d must hold one disturbance per stage (at least 2: d0, d1), "
+                f"got {type(self.d).__name__}"
+            )
         arrays = []
-        for name in ("d0", "d1"):
-            arr = to_float_array(name, getattr(self, name), SimulationError)
+        for i, entry in enumerate(entries):
+            name = f"d{i}"
+            arr = to_float_array(name, entry, SimulationError)
             if arr.ndim not in (1, 2) or arr.shape[-1] < 2:
                 raise SimulationError(
                     f"{name} must have shape (K, T+1) or (T+1,) with T >= 1, got {arr.shape}"
@@ -327,27 +346,43 @@ class Disturbances:
         if self.batches is None:
             Ks = {a.shape[0] for a in arrays if a.ndim == 2}
             if len(Ks) != 1:
-                raise SimulationError("give batches=K, or d0/d1 of shape (K, T+1) with one K")
+                raise SimulationError(
+                    "give batches=K, or disturbances of shape (K, T+1) with one K"
+                )
             K = Ks.pop()
         else:
             K = _count("batches", self.batches, 1)
         arrays = [np.broadcast_to(a, (K, a.shape[-1])) if a.ndim == 1 else a for a in arrays]
-        if arrays[0].shape != arrays[1].shape or arrays[0].shape[0] != K:
+        shapes = [a.shape for a in arrays]
+        if len(set(shapes)) != 1 or shapes[0][0] != K:
             raise SimulationError(
-                f"d0 and d1 must both have shape ({K}, T+1), "
-                f"got {arrays[0].shape} and {arrays[1].shape}"
+                f"every stage's disturbance must have shape ({K}, T+1), got {shapes}"
             )
-        object.__setattr__(self, "d0", frozen(arrays[0]))
-        object.__setattr__(self, "d1", frozen(arrays[1]))
+        object.__setattr__(self, "d", frozen(np.stack(arrays)))
         object.__setattr__(self, "batches", K)
 
     @property
     def T(self) -> int:
         """Last sample index."""
-        return self.d0.shape[1] - 1
+        return self.d.shape[2] - 1
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return self.d.shape[0]
+
+    @property
+    def d0(self) -> np.ndarray:
+        """Outermost stage's equation error, ``(K, T + 1)``."""
+        return self.d[0]
+
+    @property
+    def d1(self) -> np.ndarray:
+        """Stage 1's equation error (the inner stage of a two-stage cascade)."""
+        return self.d[1]
 
     @classmethod
-    def zeros(cls, batches: int, T: int) -> Disturbances:
+    def zeros(cls, batches: int, T: int, stages: int = 2) -> Disturbances:
         """No disturbance.
 
         Parameters
@@ -356,27 +391,29 @@ class Disturbances:
             Number of batches ``K >= 1``.
         T : int
             Last sample index, ``>= 1``.
+        stages : int, optional
+            Number of stages ``S >= 2``.
 
         Returns
         -------
         Disturbances
-            Zeros of shape ``(batches, T + 1)``.
+            Zeros of shape ``(stages, batches, T + 1)``.
         """
         z = np.zeros(_count("T", T, 1) + 1)
-        return cls(z, z, batches)
+        return cls([z] * _count("stages", stages, 2), batches)
 
     @classmethod
-    def draw(cls, d0: SignalSpec, d1: SignalSpec, batches: int, T: int, seed: int) -> Disturbances:
-        """Realize two signal specifications with a seeded generator.
+    def draw(cls, specs: Sequence[SignalSpec], batches: int, T: int, seed: int) -> Disturbances:
+        """Realize one signal specification per stage with a seeded generator.
 
-        ``d0`` and ``d1`` draw from independent streams spawned from ``seed``, so the
-        noise of one does not change when the other's amplitude does; the same seed
-        gives the same numbers.
+        Each stage draws from its own stream spawned from ``seed``, so the noise of one
+        does not change when another's amplitude does (or when stages are added); the
+        same seed gives the same numbers.
 
         Parameters
         ----------
-        d0, d1 : SignalSpec
-            Outer and inner disturbances.
+        specs : sequence of SignalSpec
+            ``d0``, ``d1``, ...: one per stage, outermost first.
         batches, T : int
             Number of batches and last sample index.
         seed : int
@@ -386,29 +423,33 @@ class Disturbances:
         Returns
         -------
         Disturbances
-            Arrays of shape ``(batches, T + 1)``.
+            Arrays of shape ``(S, batches, T + 1)``.
         """
-        for name, spec in (("d0", d0), ("d1", d1)):
+        specs = list(specs) if isinstance(specs, Sequence) else []
+        if len(specs) < 2:
+            raise SimulationError("specs must be a sequence of SignalSpec, one per stage (>= 2)")
+        for i, spec in enumerate(specs):
             if not isinstance(spec, SignalSpec):
-                raise SimulationError(f"{name} must be a SignalSpec, got {type(spec).__name__}")
+                raise SimulationError(f"d{i} must be a SignalSpec, got {type(spec).__name__}")
         batches, T = _count("batches", batches, 1), _count("T", T, 1)
-        streams = np.random.SeedSequence(_count("seed", seed, 0)).spawn(2)
+        streams = np.random.SeedSequence(_count("seed", seed, 0)).spawn(len(specs))
         out = []
-        for name, spec, stream in (("d0", d0, streams[0]), ("d1", d1, streams[1])):
+        for i, (spec, stream) in enumerate(zip(specs, streams, strict=True)):
             try:
                 out.append(spec.realize(batches, T, np.random.default_rng(stream)))
             except SimulationError as exc:
-                raise SimulationError(f"{name}: {exc}") from None
-        return cls(out[0], out[1], batches)
+                raise SimulationError(f"d{i}: {exc}") from None
+        return cls(out, batches)
 
 
 @dataclass(frozen=True, eq=False)
 class SimulationResult:
-    """Signals of ``K`` closed-loop batches, each ``(K, T + 1)`` (batch x time).
+    """Signals of ``K`` closed-loop batches (batch x time, per stage).
 
-    Row ``j`` is batch ``k = j + 1``. When a run diverged, ``diverged_at`` holds
-    ``(k, t)`` of the first sample beyond :data:`DIVERGENCE_LIMIT`, later samples are
-    NaN and the SAE of the unfinished batches is ``inf``.
+    Row ``j`` of every ``(K, T + 1)`` array is batch ``k = j + 1``. When a run
+    diverged, ``diverged_at`` holds ``(k, t)`` of the first sample beyond
+    :data:`DIVERGENCE_LIMIT`, later samples are NaN and the SAE of the unfinished
+    batches is ``inf``.
 
     Attributes
     ----------
@@ -416,23 +457,25 @@ class SimulationResult:
         Which controller produced it.
     reference : numpy.ndarray
         ``y_r(0..T)``.
-    y0, y1, u : numpy.ndarray
-        Outer output, intermediate variable, input.
-    d0, d1 : numpy.ndarray
-        The disturbances the run used.
+    y : numpy.ndarray
+        Outputs of every stage, ``(S, K, T + 1)``, outermost first.
+    u : numpy.ndarray
+        Input, ``(K, T + 1)``.
+    d : numpy.ndarray
+        The disturbances the run used, ``(S, K, T + 1)``.
     diverged_at : tuple of int or None
         ``(k, t)`` where the run was stopped, if it was.
     error, sae, rmse, iae : numpy.ndarray
         ``y_r - y0`` and the per-batch indices (50).
+    y0, y1, d0, d1 : numpy.ndarray
+        Properties: stages 0 and 1.
     """
 
     label: str
     reference: np.ndarray
-    y0: np.ndarray
-    y1: np.ndarray
+    y: np.ndarray
     u: np.ndarray
-    d0: np.ndarray
-    d1: np.ndarray
+    d: np.ndarray
     diverged_at: tuple[int, int] | None = None
     error: np.ndarray = field(init=False)
     sae: np.ndarray = field(init=False)
@@ -442,35 +485,62 @@ class SimulationResult:
     def __post_init__(self) -> None:
         arrays = {
             name: to_float_array(name, getattr(self, name), SimulationError)
-            for name in ("reference", "y0", "y1", "u", "d0", "d1")
+            for name in ("reference", "y", "u", "d")
         }
-        shape = arrays["y0"].shape
+        shape = arrays["u"].shape
         if len(shape) != 2:
-            raise SimulationError(f"y0 must have shape (K, T+1), got {shape}")
-        for name in ("y1", "u", "d0", "d1"):
-            if arrays[name].shape != shape:
-                raise SimulationError(f"{name} has shape {arrays[name].shape}, expected {shape}")
+            raise SimulationError(f"u must have shape (K, T+1), got {shape}")
+        y = arrays["y"]
+        if y.ndim != 3 or y.shape[0] < 2 or y.shape[1:] != shape:
+            raise SimulationError(f"y has shape {y.shape}, expected (S, {shape[0]}, {shape[1]})")
+        if arrays["d"].shape != y.shape:
+            raise SimulationError(f"d has shape {arrays['d'].shape}, expected {y.shape}")
         if arrays["reference"].shape != shape[-1:]:
             raise SimulationError(
                 f"reference has shape {arrays['reference'].shape}, expected {shape[-1:]}"
             )
         for name, arr in arrays.items():
             object.__setattr__(self, name, frozen(arr))
-        error = self.reference - self.y0
+        error = self.reference - self.y[0]
         values = {"error": error, "sae": sae(error), "rmse": rmse(error), "iae": iae(error)}
         for name, value in values.items():
             value = np.where(np.isnan(value), np.inf, value) if name != "error" else value
             object.__setattr__(self, name, frozen(value))
 
     @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return self.y.shape[0]
+
+    @property
+    def y0(self) -> np.ndarray:
+        """Outermost output, ``(K, T + 1)``."""
+        return self.y[0]
+
+    @property
+    def y1(self) -> np.ndarray:
+        """Output of stage 1 (the intermediate variable), ``(K, T + 1)``."""
+        return self.y[1]
+
+    @property
+    def d0(self) -> np.ndarray:
+        """Outermost stage's disturbance, ``(K, T + 1)``."""
+        return self.d[0]
+
+    @property
+    def d1(self) -> np.ndarray:
+        """Stage 1's disturbance, ``(K, T + 1)``."""
+        return self.d[1]
+
+    @property
     def batches(self) -> int:
         """Number of batches ``K``."""
-        return self.y0.shape[-2]
+        return self.u.shape[-2]
 
     @property
     def T(self) -> int:
         """Last sample index."""
-        return self.y0.shape[-1] - 1
+        return self.u.shape[-1] - 1
 
 
 def simulate(
@@ -519,47 +589,65 @@ def simulate(
         raise SimulationError(
             f"disturbances cover t = 0..{disturbances.T}, the reference t = 0..{T}"
         )
+    S = _plant_stages(plant)
+    for name, count in (("controller", controller.stages), ("disturbances", disturbances.stages)):
+        if count != S:
+            raise SimulationError(f"the plant has {S} stages, the {name} {count}")
     K = disturbances.batches
-    out = {name: np.full((K, T + 1), np.nan) for name in ("y0", "y1", "u")}
+    y = np.full((S, K, T + 1), np.nan)
+    u = np.full((K, T + 1), np.nan)
     diverged = None
     for j in tqdm(range(K), disable=not progress, desc=label or "batches", unit="batch"):
-        diverged = _run_batch(controller, plant, disturbances, j, out)
+        diverged = _run_batch(controller, plant, disturbances.d[:, j], y[:, j], u[j])
         if diverged is not None:
             break
     return SimulationResult(
         label=label,
         reference=controller.reference,
-        y0=out["y0"],
-        y1=out["y1"],
-        u=out["u"],
-        d0=disturbances.d0,
-        d1=disturbances.d1,
+        y=y,
+        u=u,
+        d=disturbances.d,
         diverged_at=diverged,
     )
+
+
+def _plant_stages(plant: BatchPlant) -> int:
+    S = getattr(plant, "stages", None)
+    if isinstance(S, bool) or not isinstance(S, int | np.integer) or S < 2:
+        raise SimulationError(f"plant.stages must be an integer >= 2, got {S!r}")
+    return int(S)
 
 
 def _run_batch(
     controller: BatchController,
     plant: BatchPlant,
-    dist: Disturbances,
-    j: int,
-    out: dict[str, np.ndarray],
+    d: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
 ) -> tuple[int, int] | None:
-    """One batch in the causal order of method.md; ``(k, t)`` if it diverged."""
+    """One batch in the causal order of method.md; ``(k, t)`` if it diverged.
+
+    ``d`` is ``(S, T + 1)``; ``y`` (``(S, T + 1)``) and ``u`` are filled in place.
+    """
     controller.start_batch()
     plant.start_batch()
-    y0s, y1s, us = out["y0"][j], out["y1"][j], out["u"][j]
-    d0, d1 = dist.d0[j], dist.d1[j]
+    S = y.shape[0]
     for t in range(controller.T + 1):
-        y0 = float(plant.measure(float(d0[t])))  # 1. y0(t, k) is measured
-        if not abs(y0) < DIVERGENCE_LIMIT:
+        dt = d[:, t]
+        measured = plant.measure(dt)  # 1. y_0..y_{S-2}(t, k) are measured
+        outer = np.atleast_1d(np.asarray(measured, dtype=float))
+        if outer.shape != (S - 1,):
+            raise SimulationError(
+                f"plant.measure() must return {S - 1} output(s), got {measured!r}"
+            )
+        y[: S - 1, t] = outer
+        if not np.all(np.abs(outer) < DIVERGENCE_LIMIT):
             return controller.k, t
-        u = controller.step(y0)  # 2. u(t, k) from the law
-        y1 = float(plant.apply(u, float(d1[t])))  # 3. u applied, y1(t, k) follows
-        y0s[t], us[t], y1s[t] = y0, u, y1
-        if not (abs(u) < DIVERGENCE_LIMIT and abs(y1) < DIVERGENCE_LIMIT):
+        u[t] = controller.step(outer[0] if S == 2 else outer)  # 2. u(t, k) from the law
+        y[S - 1, t] = float(plant.apply(u[t], dt))  # 3. u applied, y_{S-1}(t, k) follows
+        if not (abs(u[t]) < DIVERGENCE_LIMIT and abs(y[S - 1, t]) < DIVERGENCE_LIMIT):
             return controller.k, t
-        controller.observe_inner(y1)
+        controller.observe_inner(y[S - 1, t])
     controller.end_batch()
     return None
 

@@ -72,7 +72,7 @@ class TestThreeLoopEqualsIntegrated:
         T, K = 60, 6
         ref = np.where(np.arange(T + 1) < 30, 1.0, 2.0)
         dist = Disturbances.draw(
-            SignalSpec(sinusoids=((0.1, 0.2, 0.0),)), SignalSpec(noise=0.05), K, T, seed=3
+            [SignalSpec(sinusoids=((0.1, 0.2, 0.0),)), SignalSpec(noise=0.05)], K, T, seed=3
         )
         a = simulate(IntegratedController(design, ref), CascadePlant(plant), dist)
         b = simulate(ThreeLoopController(design, ref), CascadePlant(plant), dist)
@@ -84,7 +84,7 @@ class TestThreeLoopEqualsIntegrated:
         sc = PAPER
         w = sc.design
         design = design_cascade(sc.model, w.N, w.M, w.alpha, w.beta, w.gamma)
-        dist = Disturbances.draw(sc.d0, sc.d1, 10, sc.T, seed=1)
+        dist = Disturbances.draw([sc.d0, sc.d1], 10, sc.T, seed=1)
         a = simulate(IntegratedController(design, sc.reference), CascadePlant(sc.plant), dist)
         b = simulate(ThreeLoopController(design, sc.reference), CascadePlant(sc.plant), dist)
         assert relative_gap(b.u, a.u) < 1e-12
@@ -98,7 +98,7 @@ class TestThreeLoopEqualsIntegrated:
             gamma=rng.uniform(0.5, 3, M),
         )  # fmt: skip
         ref = np.linspace(0, 3, 41)
-        dist = Disturbances.draw(SignalSpec(), SignalSpec(noise=0.1), 5, 40, seed=2)
+        dist = Disturbances.draw([SignalSpec(), SignalSpec(noise=0.1)], 5, 40, seed=2)
         plant = CascadePlant(perturbed(model, np.random.default_rng(9)))
         a = simulate(IntegratedController(design, ref), plant, dist)
         b = simulate(ThreeLoopController(design, ref), plant, dist)
@@ -111,7 +111,9 @@ class TestThreeLoopEqualsIntegrated:
         model = random_cascade(rng, 2, 2, 1, 1)
         design = design_cascade(model, 4, 2, 1.0, 2.0, 3.0)
         T = 30
-        batch0 = BatchRecord(rng.normal(size=T + 1), rng.normal(size=T + 1), rng.normal(size=T + 1))
+        batch0 = BatchRecord.of(
+            rng.normal(size=T + 1), rng.normal(size=T + 1), rng.normal(size=T + 1)
+        )
         ref = np.ones(T + 1)
         dist = Disturbances.zeros(4, T)
         a = simulate(IntegratedController(design, ref, batch0), CascadePlant(model), dist)
@@ -137,7 +139,7 @@ class TestThreeLoopEqualsIntegrated:
         # beta = 0 with b_{0,1} = 0 (model (46): B0 = q^-2) makes G0'QG0 + R singular.
         design = design_cascade(PAPER.model, 5, 2, 1.0, 0.0, 100.0)
         assert design.L is None
-        with pytest.raises(DesignError, match=r"three-loop form .* non-singular"):
+        with pytest.raises(DesignError, match=r"loop form .* non-singular"):
             ThreeLoopController(design, PAPER.reference)
         IntegratedController(design, PAPER.reference)  # the integrated law still exists
 
@@ -170,7 +172,7 @@ class TestIntegratedLaw:
         rng = np.random.default_rng(3)
         T = 25
         y0, y1, u = rng.normal(size=(3, T + 1))
-        batch0 = BatchRecord(y0, y1, u)
+        batch0 = BatchRecord.of(y0, y1, u)
         ctrl = cls(paper_design(), y0, initial_batch=batch0)  # reference = batch 0's y0
         ctrl.start_batch()
         for t in range(T + 1):
@@ -186,7 +188,7 @@ class TestBaseline:
         sc = PAPER
         b = sc.baseline
         design = design_baseline(sc.model, b.N, b.M, b.alpha, b.gamma)
-        dist = Disturbances.draw(sc.d0, sc.d1, 1, sc.T, seed=0)
+        dist = Disturbances.draw([sc.d0, sc.d1], 1, sc.T, seed=0)
         res = simulate(BaselineController(design, sc.reference), CascadePlant(sc.plant), dist)
         assert res.sae[0] > 1e6
 
@@ -228,7 +230,7 @@ class TestStepInterface:
         with pytest.raises(CallOrderError, match="in progress"):
             ctrl.start_batch()
         ctrl.step(0.0)
-        with pytest.raises(CallOrderError, match=r"observe_inner\(y1\) for t=0"):
+        with pytest.raises(CallOrderError, match=r"observe_inner\(\) for t=0"):
             ctrl.step(0.0)
         ctrl.observe_inner(0.0)
         with pytest.raises(CallOrderError, match="incomplete: 1 of 3 samples"):
@@ -340,23 +342,25 @@ class TestValidation:
             as_reference(ref)
 
     def test_initial_batch_length(self):
-        rec = BatchRecord(np.zeros(5), np.zeros(5), np.zeros(5))
-        with pytest.raises(SimulationError, match="initial_batch must be a BatchRecord with T = 9"):
+        rec = BatchRecord.of(np.zeros(5), np.zeros(5), np.zeros(5))
+        with pytest.raises(
+            SimulationError, match="initial_batch must be a BatchRecord with 2 stages and T = 9"
+        ):
             IntegratedController(paper_design(), np.ones(10), rec)
 
     def test_batch_record_types(self):
         with pytest.raises(SimulationError, match="y0 must be a sequence of numbers"):
-            BatchRecord("ab", np.zeros(2), np.zeros(2))
+            BatchRecord.of("ab", np.zeros(2), np.zeros(2))
         with pytest.raises(
             SimulationError, match=r"y0 must be one-dimensional, got shape \(1, 2\)"
         ):
-            BatchRecord([[0.0, 1.0]], np.zeros(2), np.zeros(2))
+            BatchRecord.of([[0.0, 1.0]], np.zeros(2), np.zeros(2))
 
     def test_batch_record(self):
         with pytest.raises(SimulationError, match=r"y1 must have shape \(3,\)"):
-            BatchRecord(np.zeros(3), np.zeros(4), np.zeros(3))
+            BatchRecord.of(np.zeros(3), np.zeros(4), np.zeros(3))
         with pytest.raises(SimulationError, match="u must be finite"):
-            BatchRecord(np.zeros(3), np.zeros(3), [0, np.nan, 0])
+            BatchRecord.of(np.zeros(3), np.zeros(3), [0, np.nan, 0])
 
 
 class TestIdentityProperty:

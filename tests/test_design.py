@@ -152,6 +152,98 @@ class TestWeights:
             Weights(3, 2, alpha, 1.0, 1.0)
 
 
+# A three-stage chain (docs/multistage.md): y2 driven by u (b_{2,0} != 0), y1 by y2, y0 by y1.
+CHAIN3 = Cascade(
+    (
+        SubProcess([1.0, -0.9], [0.0, 0.5, 0.2]),
+        SubProcess([1.0, -0.7, 0.1], [0.0, 0.8]),
+        SubProcess([1.0, -0.5], [1.0, 0.3]),
+    )
+)
+CHAIN4 = Cascade((*CHAIN3.stages[:2], SubProcess([1.0, -0.6], [0.0, 1.0, 0.4]), CHAIN3.inner))
+
+
+class TestChains:
+    """Chains of S > 2 stages: the cost and law of docs/multistage.md."""
+
+    @staticmethod
+    def _minimizer(d: CascadeDesign, e0, F, betas):
+        # Δk ŷ_{S-1} = G_{S-1,M} v + F_{S-1}; Δk ŷ_j = G_j Δk ŷ_{j+1} + F_j; ê = e0 - Δk ŷ_0.
+        # 2J = |√Q ê|² + sum_{j>=1} |√R_j Δk ŷ_j|² + |√S v|², minimized by least squares.
+        S, M = d.stages, d.M
+        A = [None] * S  # Δk ŷ_j = A_j v + c_j
+        c = [None] * S
+        A[-1], c[-1] = d.G1M, F[-1]
+        for j in range(S - 2, -1, -1):
+            A[j], c[j] = d.predictors[j].G @ A[j + 1], d.predictors[j].G @ c[j + 1] + F[j]
+        sq = np.diag(np.sqrt(d.weights.alpha))
+        rows, rhs = [sq @ A[0]], [sq @ (e0 - c[0])]
+        for j in range(1, S):
+            sr = np.diag(np.sqrt(betas[j - 1]))
+            rows.append(sr @ A[j])
+            rhs.append(-sr @ c[j])
+        rows.append(np.diag(np.sqrt(d.weights.gamma)))
+        rhs.append(np.zeros(M))
+        return np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+
+    @pytest.mark.parametrize(
+        ("model", "N", "M", "seed"),
+        [(CHAIN3, 5, 2, 0), (CHAIN3, 4, 4, 1), (CHAIN4, 6, 3, 2), (CHAIN4, 3, 1, 3)],
+    )
+    def test_law_minimizes_the_chain_cost(self, model, N, M, seed):
+        rng = np.random.default_rng(seed)
+        S = len(model.stages)
+        betas = rng.uniform(0.0, 3.0, (S - 1, N))
+        d = design_cascade(model, N, M, rng.uniform(0.5, 2, N), betas, rng.uniform(0.5, 5, M))
+        e0 = rng.normal(size=N)
+        F = rng.normal(size=(S, N))
+        # bracket Π_0'Q e0 - sum_j Π_j' P_j F_j, P_0 = Q (docs/multistage.md)
+        P = (d.weights.Q, *d.P)
+        bracket = d.Pi[0].T @ d.weights.Q @ e0 - sum(d.Pi[j].T @ P[j] @ F[j] for j in range(S))
+        v = d.K @ bracket
+        np.testing.assert_allclose(v, self._minimizer(d, e0, F, betas), rtol=1e-9, atol=1e-12)
+        # the rows the controllers use: v_0 = C_0 e0 - sum_j C_j F_j
+        v0 = d.C[0] @ e0 - sum(d.C[j] @ F[j] for j in range(S))
+        assert v0 == pytest.approx(v[0], rel=1e-12)
+
+    @pytest.mark.parametrize("model", [CHAIN3, CHAIN4])
+    def test_loop_gains_chain_back_to_gamma(self, model):
+        # C_j L_j = K1 Π_j' G_{j-1}' P_{j-1} = C_{j-1}: the identity behind the S + 1 loops.
+        d = design_cascade(model, 5, 2, 1.0, [[10.0], [5.0], [2.0]][: len(model.stages) - 1], 50.0)
+        assert len(d.L) == d.stages - 1
+        for j in range(1, d.stages):
+            np.testing.assert_allclose(d.C[j] @ d.L[j - 1], d.C[j - 1], rtol=1e-9, atol=1e-14)
+        np.testing.assert_array_equal(d.C[0], d.Gamma)
+        np.testing.assert_array_equal(d.C[-1], d.K10)
+
+    def test_p_recursion(self):
+        d = design_cascade(CHAIN3, 4, 2, 1.0, [[2.0], [3.0]], 10.0)
+        G0, G1 = d.predictors[0].G, d.predictors[1].G
+        P1 = G0.T @ G0 + 2.0 * np.eye(4)  # P_1 = G0' Q G0 + R_1, Q = I
+        np.testing.assert_allclose(d.P[0], P1, rtol=1e-14)
+        np.testing.assert_allclose(d.P[1], G1.T @ P1 @ G1 + 3.0 * np.eye(4), rtol=1e-14)
+        np.testing.assert_allclose(d.H, d.G1M.T @ d.P[1] @ d.G1M + 10.0 * np.eye(2), rtol=1e-14)
+
+    def test_two_stage_is_the_special_case(self):
+        # S = 2: Π_0 = G0, P = (G0'QG0 + R,), C = (K1 G0'Q, K1 P): the paper's (32)-(33).
+        d = design_cascade(MODEL, **TABLE1)
+        np.testing.assert_array_equal(d.Pi[0], d.G0)
+        np.testing.assert_allclose(d.C[0], d.K1 @ d.G0.T, rtol=1e-14)  # Q = I
+        np.testing.assert_allclose(d.C[1], d.K1 @ d.P[0], rtol=1e-14)
+
+    def test_intermediate_stage_reads_its_measured_input(self):
+        # y1 is measured before u(t) in a three-stage chain, so the outermost stage's
+        # future input starts at t + 1 (x_shift = 1); the stage above the innermost keeps
+        # the paper's timing (12).
+        d = design_cascade(CHAIN3, 4, 2)
+        assert [(p.shift, p.x_shift) for p in d.predictors] == [(1, 1), (1, 0), (0, 0)]
+        assert d.law.output_last == (0, 0, -1)
+
+    def test_beta_rows_must_match_the_stages(self):
+        with pytest.raises(DesignError, match="beta has 3 rows, expected 2"):
+            design_cascade(CHAIN3, 4, 2, 1.0, [[1.0], [2.0], [3.0]], 1.0)
+
+
 class TestDesignCascade:
     def test_returns_a_cascade_design(self):
         d = design_cascade(MODEL, **TABLE1)
@@ -164,10 +256,10 @@ class TestDesignCascade:
         d = design_cascade(MODEL, N, M, 1.0, 10.0, 100.0)
         assert d.K.shape == (M, N)  # method.md: K is M x N
         assert d.K1.shape == (N,)
-        assert d.G0.shape == d.G1.shape == d.P.shape == (N, N)
+        assert d.G0.shape == d.G1.shape == d.P[-1].shape == (N, N)
         assert d.G1M.shape == (N, M)
         assert d.Gamma.shape == d.K10.shape == (N,)
-        assert d.L.shape == (N, N)
+        assert d.L[0].shape == (N, N)
 
     def test_paper_G0_G1_by_hand(self):
         d = design_cascade(MODEL, **TABLE1)
@@ -185,7 +277,7 @@ class TestDesignCascade:
         Q, R, S = np.eye(5), 10.0 * np.eye(5), 100.0 * np.eye(2)
         K = np.linalg.solve(G1M.T @ G0.T @ Q @ G0 @ G1M + G1M.T @ R @ G1M + S, G1M.T)
         np.testing.assert_allclose(d.K, K, rtol=1e-12)
-        np.testing.assert_allclose(d.P, G0.T @ Q @ G0 + R, rtol=1e-14)
+        np.testing.assert_allclose(d.P[-1], G0.T @ Q @ G0 + R, rtol=1e-14)
 
     def test_predictors_are_the_stage_predictors(self):
         d = design_cascade(SMALL, 4, 2)
@@ -227,7 +319,7 @@ class TestDesignCascade:
         d = design_cascade(model, N, M, alpha, beta, gamma)
         e0 = rng.normal(size=N)  # y_r - F0 - H0
         F1 = rng.normal(size=N)
-        v = d.K @ (d.G0.T @ d.weights.Q @ e0 - d.P @ F1)  # (32)
+        v = d.K @ (d.G0.T @ d.weights.Q @ e0 - d.P[-1] @ F1)  # (32)
         np.testing.assert_allclose(v, _cascade_minimizer(d, e0, F1), rtol=1e-9, atol=1e-12)
         # And no nearby v does better.
         best = _cascade_cost(d, v, e0, F1)
@@ -238,7 +330,7 @@ class TestDesignCascade:
     def test_k_satisfies_normal_equations(self, model, N, M):
         # (G1M' P G1M + S) K = G1M', (32).
         d = design_cascade(model, N, M, 1.0, 10.0, 100.0)
-        lhs = (d.G1M.T @ d.P @ d.G1M + d.weights.S) @ d.K
+        lhs = (d.G1M.T @ d.P[-1] @ d.G1M + d.weights.S) @ d.K
         np.testing.assert_allclose(lhs, d.G1M.T, rtol=1e-10, atol=1e-13)
 
     def test_gamma_and_k10_split_law_33(self):
@@ -257,8 +349,8 @@ class TestDesignCascade:
         # makes (35)-(41) an exact rewriting of (33).
         d = design_cascade(model, **TABLE1)
         assert d.L is not None
-        np.testing.assert_allclose(d.P @ d.L, d.G0.T @ d.weights.Q, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(d.K10 @ d.L, d.Gamma, rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(d.P[-1] @ d.L[0], d.G0.T @ d.weights.Q, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(d.K10 @ d.L[0], d.Gamma, rtol=1e-9, atol=1e-14)
 
     def test_l_is_none_when_p_is_singular(self):
         # (46) has b_{0,1} = 0: G0 has a zero last column, so with β = 0
@@ -291,7 +383,7 @@ class TestDesignCascade:
 
     def test_arrays_are_read_only(self):
         d = design_cascade(MODEL, **TABLE1)
-        arrays = (d.G0, d.G1, d.G1M, d.K, d.P, d.L, d.K01, d.K02, d.K11, d.K12)
+        arrays = (d.G0, d.G1, d.G1M, d.K, d.P[-1], d.L[0], d.K01, d.K02, d.K11, d.K12)
         for arr in arrays:
             with pytest.raises(ValueError, match="read-only"):
                 arr[0, 0] = 1.0
@@ -334,13 +426,6 @@ class TestDesignCascade:
     )
     def test_rejects_non_cascade(self, model, message):
         with pytest.raises(DesignError, match=message):
-            design_cascade(model, 5, 2)
-
-    def test_rejects_three_stages(self):
-        model = Cascade(
-            (SubProcess([1.0], [0.0, 1.0]), SubProcess([1.0], [0.0, 1.0]), SubProcess([1.0], [1.0]))
-        )
-        with pytest.raises(DesignError, match="design_cascade handles 2 stages, got 3"):
             design_cascade(model, 5, 2)
 
     def test_rejects_bad_weights(self):

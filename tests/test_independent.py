@@ -49,7 +49,7 @@ def _paper_signals(K, seed=20240601):
 
 
 def _run_library(solution, plant, model, N, M, alpha, beta, gamma, yr, d0, d1, three_loop=False):
-    dist = Disturbances(np.array(d0), np.array(d1))
+    dist = Disturbances([np.array(d0), np.array(d1)])
     if solution == "solution2":
         design = design_cascade(_cascade(model), N=N, M=M, alpha=alpha, beta=beta, gamma=gamma)
         ctrl_cls = ThreeLoopController if three_loop else IntegratedController

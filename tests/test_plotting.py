@@ -53,7 +53,12 @@ def _synthetic(label: str, y0: np.ndarray, diverged_at: tuple[int, int] | None) 
     ref = np.full(y0.shape[1], 100.0)
     z = np.zeros_like(y0)
     return SimulationResult(
-        label=label, reference=ref, y0=y0, y1=z, u=z, d0=z, d1=z, diverged_at=diverged_at
+        label=label,
+        reference=ref,
+        y=np.stack([y0, z]),
+        u=z,
+        d=np.stack([z, z]),
+        diverged_at=diverged_at,
     )
 
 
@@ -333,7 +338,8 @@ import sys, numpy as np
 from cascade_ilc.plotting import plot_sae, plot_outputs, save_figure
 from cascade_ilc.simulation import SimulationResult
 z = np.zeros((3, 11))
-r = SimulationResult(label="r", reference=np.ones(11), y0=z, y1=z, u=z, d0=z, d1=z)
+zz = np.zeros((2, 3, 11))
+r = SimulationResult(label="r", reference=np.ones(11), y=zz, u=z, d=zz)
 save_figure(plot_sae(r), {str(tmp_path / "a.png")!r})
 save_figure(plot_outputs(r, show_inner=True), {str(tmp_path / "b.svg")!r})
 assert "matplotlib.pyplot" not in sys.modules, "pyplot was imported"

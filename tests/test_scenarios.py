@@ -177,7 +177,11 @@ BAD = [
     (("solutions",), [], "at least one solution"),
     (("solutions",), "solution1", "solutions must be a list"),
     (("plant",), KeyError, "missing key 'plant'"),
-    (("plant", "stages"), [{"A": [1], "B": [1]}], "plant.stages must list 2 stages, outer"),
+    (
+        ("plant", "stages"),
+        [{"A": [1], "B": [1]}],
+        "plant.stages must list at least 2 stages, outermost",
+    ),
     (("plant", "stages", 0, "C"), [1], r"unknown key 'plant.stages\[0\].C'"),
     (("plant", "stages", 0, "A"), KeyError, r"missing key 'plant.stages\[0\].A'"),
     (("plant", "stages", 0, "A"), [2, 1], r"plant.stages\[0\].*A must be monic.*is 2, expected 1"),
@@ -343,7 +347,7 @@ class TestScenarioConsistency:
         d["design"]["beta"] = 0  # with B0 = q^-2, G0'QG0 + R is singular
         d["solutions"] = ["solution2-loops"]
         with pytest.raises(
-            ScenarioError, match=r"three-loop form .* needs G0'QG0 \+ R non-singular"
+            ScenarioError, match=r"loop form .* needs G0'QG0 \+ R \(every P_j\) non-singular"
         ):
             scenario_from_dict(d)
         d["solutions"] = ["solution2"]
@@ -380,12 +384,35 @@ class TestScenarioConsistency:
         d["T"] = 3
         np.testing.assert_allclose(scenario_from_dict(d).reference, [0, 1, 5, 5])
 
-    def test_three_stages_refused_for_now(self):
-        stages = example_dict()["plant"]["stages"]
-        with pytest.raises(
-            ScenarioError, match=r"plant.stages must list 2 stages, outer then inner.*got 3"
-        ):
-            scenario_from_dict(mutate(("plant", "stages"), [stages[0], stages[0], stages[1]]))
+    def test_three_stages(self):
+        d = example_dict()
+        stages = d["plant"]["stages"]
+        mid = {"A": [1, -0.5], "B": [0, 0.8]}
+        d["plant"]["stages"] = d["model"]["stages"] = [stages[0], mid, stages[1]]
+        d["design"]["beta"] = [[10], [5]]  # one row per stage below the outermost
+        d["disturbance"]["d2"] = {"noise": 1}
+        sc = scenario_from_dict(d)
+        assert sc.stages == 3 and len(sc.disturbances) == 3
+        assert sc.disturbances[2] == SignalSpec(noise=1.0)
+        np.testing.assert_array_equal(sc.design.betas(2), [[10.0] * 5, [5.0] * 5])
+        res = run_scenario(sc, batches=2)
+        assert res["solution2"].y.shape == (3, 2, 201)
+        assert scenario_from_dict(sc.to_dict()).to_dict() == sc.to_dict()
+
+    def test_stage_counts_must_match(self):
+        d = example_dict()
+        stages = d["plant"]["stages"]
+        d["plant"]["stages"] = [stages[0], stages[0], stages[1]]
+        with pytest.raises(ScenarioError, match=r"model\.stages lists 2 stages, plant\.stages 3"):
+            scenario_from_dict(d)
+
+    def test_disturbance_beyond_the_stages(self):
+        with pytest.raises(ScenarioError, match=r"unknown key 'disturbance.d2'"):
+            scenario_from_dict(mutate(("disturbance", "d2"), {"noise": 1}))
+
+    def test_beta_rows_must_match_the_stages(self):
+        with pytest.raises(ScenarioError, match="design: beta has 3 rows, expected 1"):
+            scenario_from_dict(mutate(("design", "beta"), [[1], [2], [3]]))
 
     def test_disturbance_rows_name_the_signal(self):
         d = mutate(("disturbance", "d1", "values"), [[0.0] * 201])

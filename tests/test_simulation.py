@@ -38,8 +38,8 @@ class TestCascadePlant:
         y0 = np.empty(50)
         y1 = np.empty(50)
         for t in range(50):
-            y0[t] = plant.measure(d0[t])
-            y1[t] = plant.apply(u[t], d1[t])
+            y0[t] = plant.measure(np.array([d0[t], d1[t]]))
+            y1[t] = plant.apply(u[t], np.array([d0[t], d1[t]]))
         outer, inner = PAPER.plant.outer, PAPER.plant.inner
         y1_ref = lfilter(inner.B, inner.A, u) + lfilter([1.0], inner.A, d1)
         y0_ref = lfilter(outer.B, outer.A, y1_ref) + lfilter([1.0], outer.A, d0)
@@ -50,23 +50,43 @@ class TestCascadePlant:
         # y0(t) is measured before u(t) is chosen: it cannot depend on u(t) (method.md).
         plant = CascadePlant(PAPER.plant)
         plant.start_batch()
-        assert plant.measure(0.0) == 0.0
-        assert plant.apply(1.0, 0.0) == 1.0  # (43): y1(0) = u(0), b_{1,0} = 1
+        zero = np.zeros(2)
+        assert plant.measure(zero) == 0.0
+        assert plant.apply(1.0, zero) == 1.0  # (43): y1(0) = u(0), b_{1,0} = 1
         # (42): y0(1) = 1.239 y1(0) (only lag 1 of B0 reaches back to t = 0).
-        assert plant.measure(0.0) == pytest.approx(1.239)
+        assert plant.measure(zero) == pytest.approx(1.239)
 
     def test_start_batch_returns_to_rest(self):
         plant = CascadePlant(PAPER.plant)
         plant.start_batch()
-        plant.measure(1.0)
-        plant.apply(1.0, 1.0)
+        plant.measure(np.ones(2))
+        plant.apply(1.0, np.ones(2))
         plant.start_batch()
-        assert plant.measure(0.0) == 0.0
+        assert plant.measure(np.zeros(2)) == 0.0
 
-    def test_rejects_three_stages(self):
-        three = Cascade((PAPER.plant.outer, PAPER.plant.outer, PAPER.plant.inner))
-        with pytest.raises(SimulationError, match=r"simulates two stages .* got 3"):
-            CascadePlant(three)
+    def test_three_stages_match_lfilter(self):
+        # A_i y_i = B_i y_{i+1} + d_i down the chain (method.md's equation errors per stage).
+        rng = np.random.default_rng(1)
+        chain = Cascade(
+            (
+                SubProcess([1.0, -0.9], [0.0, 0.5, 0.2]),
+                SubProcess([1.0, -0.7, 0.1], [0.0, 0.8]),
+                SubProcess([1.0, -0.5], [1.0, 0.3]),
+            )
+        )
+        plant = CascadePlant(chain)
+        assert plant.stages == 3
+        u, d = rng.normal(size=40), rng.normal(size=(3, 40))
+        plant.start_batch()
+        y = np.empty((3, 40))
+        for t in range(40):
+            y[:2, t] = plant.measure(d[:, t])  # y0(t), y1(t) before u(t)
+            y[2, t] = plant.apply(u[t], d[:, t])
+        x = u
+        for i in (2, 1, 0):
+            st = chain.stages[i]
+            x = lfilter(st.B, st.A, x) + lfilter([1.0], st.A, d[i])
+            np.testing.assert_allclose(y[i], x, rtol=1e-12, atol=1e-12)
 
     def test_rejects_non_cascade(self):
         with pytest.raises(SimulationError, match="cascade must be a Cascade, got SubProcess"):
@@ -79,32 +99,34 @@ class TestCascadePlant:
 class TestDisturbances:
     def test_paper_disturbances(self):
         # (44) d0 = 5 sin(0.05 t); (45) d1 = 2 n(t, k), n uniform on [-1, 1].
-        dist = Disturbances.draw(PAPER.d0, PAPER.d1, 4, 200, seed=1)
+        dist = Disturbances.draw([PAPER.d0, PAPER.d1], 4, 200, seed=1)
         np.testing.assert_allclose(dist.d0[2], 5 * np.sin(0.05 * np.arange(201)))
         assert np.all(np.abs(dist.d1) <= 2.0)
         assert np.std(dist.d1) == pytest.approx(2 / np.sqrt(3), rel=0.05)  # std of U[-2, 2]
         assert not np.array_equal(dist.d1[0], dist.d1[1])  # drawn afresh per batch
 
     def test_seeds(self):
-        a = Disturbances.draw(SignalSpec(noise=1.0), SignalSpec(noise=2.0), 3, 20, seed=7)
-        b = Disturbances.draw(SignalSpec(noise=1.0), SignalSpec(noise=2.0), 3, 20, seed=7)
-        c = Disturbances.draw(SignalSpec(noise=1.0), SignalSpec(noise=2.0), 3, 20, seed=8)
+        a = Disturbances.draw([SignalSpec(noise=1.0), SignalSpec(noise=2.0)], 3, 20, seed=7)
+        b = Disturbances.draw([SignalSpec(noise=1.0), SignalSpec(noise=2.0)], 3, 20, seed=7)
+        c = Disturbances.draw([SignalSpec(noise=1.0), SignalSpec(noise=2.0)], 3, 20, seed=8)
         np.testing.assert_array_equal(a.d0, b.d0)
         np.testing.assert_array_equal(a.d1, b.d1)
         assert not np.array_equal(a.d1, c.d1)
 
     def test_streams_are_independent(self):
         # d1's noise does not change when d0's noise is switched off.
-        a = Disturbances.draw(SignalSpec(noise=1.0), SignalSpec(noise=2.0), 3, 20, seed=7)
-        b = Disturbances.draw(SignalSpec(), SignalSpec(noise=2.0), 3, 20, seed=7)
+        a = Disturbances.draw([SignalSpec(noise=1.0), SignalSpec(noise=2.0)], 3, 20, seed=7)
+        b = Disturbances.draw([SignalSpec(), SignalSpec(noise=2.0)], 3, 20, seed=7)
         np.testing.assert_array_equal(a.d1, b.d1)
 
     def test_gaussian(self):
-        d = Disturbances.draw(SignalSpec(noise=3.0, noise_kind="gaussian"), SignalSpec(), 50, 99, 0)
+        d = Disturbances.draw(
+            [SignalSpec(noise=3.0, noise_kind="gaussian"), SignalSpec()], 50, 99, 0
+        )
         assert np.std(d.d0) == pytest.approx(3.0, rel=0.05)
 
     def test_broadcast_repeatable(self):
-        d = Disturbances(np.arange(5.0), np.zeros((3, 5)))
+        d = Disturbances([np.arange(5.0), np.zeros((3, 5))])
         assert d.d0.shape == (3, 5)
         np.testing.assert_array_equal(d.d0[2], np.arange(5.0))
         assert d.batches == 3 and d.T == 4
@@ -114,14 +136,14 @@ class TestDisturbances:
         [
             (np.zeros(5), np.zeros(5), None, "give batches=K"),
             (np.zeros((2, 5)), np.zeros((3, 5)), None, "give batches=K"),
-            (np.zeros((2, 5)), np.zeros((2, 6)), None, "must both have shape"),
+            (np.zeros((2, 5)), np.zeros((2, 6)), None, "every stage's disturbance must have"),
             (np.zeros((2, 2, 5)), np.zeros(5), 2, "shape"),
             (np.full(5, np.nan), np.zeros(5), 2, "d0 must be finite"),
         ],
     )
     def test_validation(self, d0, d1, batches, match):
         with pytest.raises(SimulationError, match=match):
-            Disturbances(d0, d1, batches)
+            Disturbances([d0, d1], batches)
 
     @pytest.mark.parametrize(
         ("kwargs", "match"),
@@ -168,11 +190,13 @@ class TestDisturbances:
             ({"T": 0}, "T must be an integer >= 1, got 0"),
             ({"seed": -1}, "seed must be an integer >= 0, got -1"),
             ({"seed": None}, "seed must be an integer >= 0, got None"),
-            ({"d0": None}, "d0 must be a SignalSpec, got NoneType"),
+            ({"specs": [None, SignalSpec()]}, "d0 must be a SignalSpec, got NoneType"),
+            ({"specs": [SignalSpec()]}, "one per stage"),
+            ({"specs": SignalSpec()}, "one per stage"),
         ],
     )
     def test_draw_validation(self, kwargs, match):
-        args = {"d0": SignalSpec(), "d1": SignalSpec(noise=1), "batches": 2, "T": 10, "seed": 0}
+        args = {"specs": [SignalSpec(), SignalSpec(noise=1)], "batches": 2, "T": 10, "seed": 0}
         args.update(kwargs)
         with pytest.raises(SimulationError, match=match):
             Disturbances.draw(**args)
@@ -180,11 +204,11 @@ class TestDisturbances:
     def test_values_must_cover_the_run(self):
         spec = SignalSpec(values=np.zeros((2, 11)))
         with pytest.raises(SimulationError, match=r"d1: values has shape \(2, 11\).*K >= 3"):
-            Disturbances.draw(SignalSpec(), spec, 3, 10, seed=0)
+            Disturbances.draw([SignalSpec(), spec], 3, 10, seed=0)
         with pytest.raises(
             SimulationError, match=r"d0: values has shape \(2, 11\): expected \(13,\)"
         ):
-            Disturbances.draw(spec, SignalSpec(), 2, 12, seed=0)
+            Disturbances.draw([spec, SignalSpec()], 2, 12, seed=0)
 
     def test_zeros_validation(self):
         with pytest.raises(SimulationError, match="T must be an integer >= 1, got -1"):
@@ -194,7 +218,7 @@ class TestDisturbances:
 
     def test_does_not_freeze_the_callers_array(self):
         d0 = np.zeros((2, 5))
-        Disturbances(d0, d0)
+        Disturbances([d0, d0])
         d0[0, 0] = 1.0  # still writable
 
 
@@ -203,7 +227,7 @@ class TestSimulationResult:
         ref = np.array([5.0, 5.0, 5.0])
         y0 = np.array([[0.0, 4.0, 7.0], [9.0, 5.0, 5.0]])
         z = np.zeros_like(y0)
-        res = SimulationResult("x", ref, y0, z, z, z, z)
+        res = SimulationResult("x", ref, np.stack([y0, z]), z, np.stack([z, z]))
         np.testing.assert_array_equal(res.error, [[5, 1, -2], [-4, 0, 0]])
         # (50) skips t = 0: SAE(1) = |1| + |-2| = 3, SAE(2) = 0.
         np.testing.assert_array_equal(res.sae, [3.0, 0.0])
@@ -211,22 +235,29 @@ class TestSimulationResult:
         np.testing.assert_array_equal(res.iae, res.sae)
 
     def test_types_checked(self):
-        z = np.zeros((2, 3))
-        with pytest.raises(SimulationError, match=r"y0 must have shape \(K, T\+1\), got \(3,\)"):
-            SimulationResult("x", np.zeros(3), np.zeros(3), z, z, z, z)
+        zz = np.zeros((2, 2, 3))
+        with pytest.raises(SimulationError, match=r"u must have shape \(K, T\+1\), got \(3,\)"):
+            SimulationResult("x", np.zeros(3), zz, np.zeros(3), zz)
         with pytest.raises(SimulationError, match="u must be numbers"):
-            SimulationResult("x", np.zeros(3), z, z, [["a"] * 3] * 2, z, z)
+            SimulationResult("x", np.zeros(3), zz, [["a"] * 3] * 2, zz)
 
     def test_shapes_checked(self):
         z = np.zeros((2, 3))
-        with pytest.raises(SimulationError, match=r"y1 has shape \(2, 2\), expected \(2, 3\)"):
-            SimulationResult("x", np.zeros(3), z, np.zeros((2, 2)), z, z, z)
+        zz = np.zeros((2, 2, 3))
+        with pytest.raises(SimulationError, match=r"y has shape \(2, 2, 2\), expected \(S, 2, 3\)"):
+            SimulationResult("x", np.zeros(3), np.zeros((2, 2, 2)), z, zz)
+        with pytest.raises(SimulationError, match=r"y has shape \(1, 2, 3\)"):
+            SimulationResult("x", np.zeros(3), np.zeros((1, 2, 3)), z, np.zeros((1, 2, 3)))
+        with pytest.raises(SimulationError, match=r"d has shape \(3, 2, 3\)"):
+            SimulationResult("x", np.zeros(3), zz, z, np.zeros((3, 2, 3)))
         with pytest.raises(SimulationError, match="reference has shape"):
-            SimulationResult("x", np.zeros(4), z, z, z, z, z)
+            SimulationResult("x", np.zeros(4), zz, z, zz)
 
 
 class QuadraticValvePlant:
     """A user-supplied nonlinear plant: the inner stage responds to u + 0.01 u^2."""
+
+    stages = 2
 
     def __init__(self):
         self.start_batch()
@@ -235,13 +266,13 @@ class QuadraticValvePlant:
         self.y0 = [0.0, 0.0]
         self.y1 = 0.0
 
-    def measure(self, d0):
-        y = 0.9 * self.y0[0] + 0.1 * self.y1 + d0
+    def measure(self, d):
+        y = 0.9 * self.y0[0] + 0.1 * self.y1 + d[0]
         self.y0 = [y, self.y0[0]]
         return y
 
-    def apply(self, u, d1):
-        self.y1 = 0.5 * self.y1 + u + 0.01 * u * u + d1
+    def apply(self, u, d):
+        self.y1 = 0.5 * self.y1 + u + 0.01 * u * u + d[1]
         return self.y1
 
 
@@ -265,16 +296,16 @@ class TestSimulate:
         # simulate() is the documented loop of the step interface, nothing more.
         T = 30
         ref = PAPER.reference[: T + 1]
-        dist = Disturbances.draw(PAPER.d0, PAPER.d1, 2, T, seed=4)
+        dist = Disturbances.draw([PAPER.d0, PAPER.d1], 2, T, seed=4)
         res = simulate(IntegratedController(paper_design(), ref), CascadePlant(PAPER.plant), dist)
         ctrl, plant = IntegratedController(paper_design(), ref), CascadePlant(PAPER.plant)
         for j in range(2):
             ctrl.start_batch()
             plant.start_batch()
             for t in range(T + 1):
-                u = ctrl.step(plant.measure(dist.d0[j, t]))
+                u = ctrl.step(plant.measure(dist.d[:, j, t]))
                 assert u == res.u[j, t]
-                ctrl.observe_inner(plant.apply(u, dist.d1[j, t]))
+                ctrl.observe_inner(plant.apply(u, dist.d[:, j, t]))
             ctrl.end_batch()
 
     def test_nonlinear_user_plant(self):
@@ -305,7 +336,7 @@ class TestSimulate:
         ("kwargs", "match"),
         [
             ({"controller": object()}, "controller must be a BatchController"),
-            ({"plant": object()}, "plant must have start_batch"),
+            ({"plant": object()}, "plant must have stages, start_batch"),
             ({"disturbances": np.zeros((2, 11))}, "disturbances must be Disturbances"),
             (
                 {"disturbances": Disturbances.zeros(2, 12)},
@@ -328,7 +359,7 @@ class TestEnsemble:
     def test_seeds_and_plants(self):
         T, K = 20, 3
         ref = PAPER.reference[: T + 1]
-        dists = [Disturbances.draw(PAPER.d0, PAPER.d1, K, T, seed=s) for s in range(3)]
+        dists = [Disturbances.draw([PAPER.d0, PAPER.d1], K, T, seed=s) for s in range(3)]
         plants = [CascadePlant(PAPER.plant), CascadePlant(PAPER.model), CascadePlant(PAPER.plant)]
         ens = simulate_ensemble(lambda: IntegratedController(paper_design(), ref), plants, dists)
         assert len(ens) == 3
@@ -342,7 +373,7 @@ class TestEnsemble:
 
     def test_broadcast_one_plant(self):
         dists = [
-            Disturbances.draw(SignalSpec(), SignalSpec(noise=1), 2, 10, seed=s) for s in range(4)
+            Disturbances.draw([SignalSpec(), SignalSpec(noise=1)], 2, 10, seed=s) for s in range(4)
         ]
         ens = simulate_ensemble(
             lambda: IntegratedController(paper_design(), np.ones(11)),

@@ -320,9 +320,10 @@ class BatchController:
     def _measured(self, y: Any, t: int) -> list[float]:
         """The outputs measured before ``u(t)``: ``y_0..y_{S-2}``, checked."""
         count = self.stages - 1
-        values = [y] if count == 1 and np.ndim(y) == 0 else y
+        if count == 1:
+            return [_scalar("y0", y, t, self.k)]
         try:
-            values = list(values)
+            values = [] if isinstance(y, str | bytes) else list(y)
         except TypeError:
             values = []
         if len(values) != count:

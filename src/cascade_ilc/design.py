@@ -395,7 +395,7 @@ def design_cascade(
             P.append(preds[j - 1].G.T @ P[-1] @ preds[j - 1].G + R[j - 1])
         H = GM.T @ P[-1] @ GM + w.S  # G1'G0'QG0G1 + G1'RG1 + S, (32)
     _finite_design(
-        "design_cascade", P=np.stack(P), H=H, **{f"G{j}": p.G for j, p in enumerate(preds)}
+        "design_cascade", **{f"G{j}": p.G for j, p in enumerate(preds)}, P=np.stack(P), H=H
     )
     Pi = [np.eye(w.N)]  # Π_{S-1} = I, Π_j = G_j Π_{j+1}
     for pred in reversed(preds[:-1]):

@@ -577,7 +577,7 @@ def simulate(
         )
     if not isinstance(plant, BatchPlant):
         raise SimulationError(
-            "plant must have start_batch(), measure(d0) and apply(u, d1), "
+            "plant must have stages, start_batch(), measure(d) and apply(u, d), "
             f"got {type(plant).__name__}"
         )
     if not isinstance(disturbances, Disturbances):

@@ -16,6 +16,8 @@ whatever the number of batches.
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -138,6 +140,23 @@ class BatchRecord:
         return self.y[1]
 
 
+def _observed_rows(observed: Any, count: int) -> tuple[int, ...]:
+    """Validate ``observed`` against a design of ``count`` stages."""
+    if observed is None:
+        return tuple(range(max(count, 2)))  # the baseline's one predictor reads y0 of 2+
+    try:
+        rows = tuple(int(i) for i in observed) if not isinstance(observed, str | bytes) else ()
+    except (TypeError, ValueError):
+        rows = ()
+    ok = len(rows) == count >= 2 and rows[0] == 0
+    if not ok or any(b <= a for a, b in itertools.pairwise(rows)):
+        raise DesignError(
+            f"observed must give the process stage of each of the design's {count} stages, "
+            f"increasing from 0 (the outermost), got {observed!r}"
+        )
+    return rows
+
+
 def _scalar(name: str, value: Any, t: int, k: int) -> float:
     try:
         if isinstance(value, str | bytes):
@@ -172,17 +191,30 @@ class BatchController:
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded data used as batch 0; all zeros when omitted.
+    observed : sequence of int, optional
+        For a cascade design with fewer stages than the process: the process stage
+        whose output each design stage reads, increasing from 0 to ``S - 1`` (e.g.
+        ``(0, 2)`` for a two-stage design on a three-stage chain, designed on
+        ``Cascade.observed((0, 2))``). Every stage by default.
     """
 
     needs_inner: ClassVar[bool] = True
     design_kind: ClassVar[type] = object
     form: ClassVar[str] = "a batch controller"
 
-    def __init__(self, design: Any, reference: Any, initial_batch: BatchRecord | None = None):
+    def __init__(
+        self,
+        design: Any,
+        reference: Any,
+        initial_batch: BatchRecord | None = None,
+        *,
+        observed: Sequence[int] | None = None,
+    ):
         if not isinstance(design, self.design_kind):
             raise DesignError(
                 f"{self.form} needs a {self.design_kind.__name__}, got {type(design).__name__}"
             )
+        self._rows = _observed_rows(observed, len(design.predictors))
         self._design = design
         self._reference = as_reference(reference)
         N = design.N
@@ -217,8 +249,13 @@ class BatchController:
 
     @property
     def stages(self) -> int:
-        """Number of stages ``S`` whose outputs are recorded."""
-        return self.design.stages
+        """Number of stages ``S`` of the process, whose outputs are recorded."""
+        return self._rows[-1] + 1
+
+    @property
+    def observed(self) -> tuple[int, ...]:
+        """The process stage each design stage reads."""
+        return self._rows
 
     @property
     def reference(self) -> np.ndarray:
@@ -284,13 +321,15 @@ class BatchController:
         pred = self.design.predictors[j]
         (wl, wc), (xl, xc) = self._past(pred, t)
         last_stage = j == len(self.design.predictors) - 1
+        w_row = self._rows[j]
+        x_row = self.stages if last_stage else self._rows[j + 1]  # u drives the innermost
         if batch is None:
-            w = self._dk(j, wl, wc)
-            x = self._dkdt_u(xl, xc) if last_stage else self._dk(j + 1, xl, xc)
+            w = self._dk(w_row, wl, wc)
+            x = self._dkdt_u(xl, xc) if last_stage else self._dk(x_row, xl, xc)
         else:
-            w = self._win(batch[j], wl, wc)
-            x = np.diff(self._win(batch[j + 1], xl, xc + 1)) if last_stage else None
-            x = self._win(batch[j + 1], xl, xc) if x is None else x
+            w = self._win(batch[w_row], wl, wc)
+            x = self._win(batch[x_row], xl, xc + last_stage)
+            x = np.diff(x) if last_stage else x
         return pred.free_response(w, x)
 
     def _future(self, sig_ext: np.ndarray, t: int) -> np.ndarray:
@@ -426,6 +465,8 @@ class IntegratedController(BatchController):
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded batch 0; zeros when omitted.
+    observed : sequence of int, optional
+        The process stage each design stage reads (see :class:`BatchController`).
     """
 
     design_kind: ClassVar[type] = CascadeDesign
@@ -466,20 +507,27 @@ class LoopController(BatchController):
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded batch 0; zeros when omitted.
+    observed : sequence of int, optional
+        The process stage each design stage reads (see :class:`BatchController`).
     """
 
     design_kind: ClassVar[type] = CascadeDesign
     form: ClassVar[str] = "the loop form (35)-(41)"
 
     def __init__(
-        self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None
+        self,
+        design: CascadeDesign,
+        reference: Any,
+        initial_batch: BatchRecord | None = None,
+        *,
+        observed: Sequence[int] | None = None,
     ):
         if isinstance(design, CascadeDesign) and design.L is None:
             raise DesignError(
                 "the loop form (35)-(41) needs G0'QG0 + R (every P_j) to be non-singular; it "
                 "is singular for these weights (use beta > 0, or the integrated law)"
             )
-        super().__init__(design, reference, initial_batch)
+        super().__init__(design, reference, initial_batch, observed=observed)
         N = design.N
         self._yr0_prev = np.zeros((self.T + 1, N))
         self._yr0_cur = np.zeros((self.T + 1, N))

@@ -10,6 +10,7 @@ manipulated input ``u``. Every stage but the innermost is strictly proper
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -337,9 +338,58 @@ class Cascade:
             the products of the stages' polynomials (disturbances left out); for the
             design models (46)-(47) it is (48).
         """
-        a = np.ones(1)
-        b = np.ones(1)
-        for stage in self.stages:
-            a = np.convolve(a, stage.A)
-            b = np.convolve(b, stage.B)
-        return SubProcess(A=a, B=b, name="series model")
+        return _product(self.stages, "series model")
+
+    def observed(self, keep: Sequence[int]) -> Cascade:
+        """The chain as seen when only the outputs of the stages ``keep`` are measured.
+
+        Unmeasured stages merge with the measured stage above them, by the series
+        product of (48): for ``keep = (0, S-1)`` of a three-stage chain, the outer
+        stage of the result is stage 0 times stage 1, its inner stage is stage 2.
+
+        Parameters
+        ----------
+        keep : sequence of int
+            Increasing stage indices, starting with 0 and ending with ``S - 1``, at least
+            two of them.
+
+        Returns
+        -------
+        Cascade
+            ``len(keep)`` stages; ``self`` when every stage is kept.
+
+        Raises
+        ------
+        ModelError
+            If ``keep`` is not such a sequence.
+        """
+        S = len(self.stages)
+        try:
+            idx = [int(i) for i in keep] if not isinstance(keep, str | bytes) else []
+        except (TypeError, ValueError):
+            idx = []
+        ok = len(idx) >= 2 and idx[0] == 0 and idx[-1] == S - 1
+        if not ok or any(b <= a for a, b in itertools.pairwise(idx)):
+            raise ModelError(
+                f"keep must list increasing stage indices from 0 to {S - 1} (at least two), "
+                f"got {keep!r}"
+            )
+        if len(idx) == S:
+            return self
+        bounds = [*idx[:-1], S - 1, S]
+        groups = [self.stages[bounds[i] : bounds[i + 1]] for i in range(len(idx))]
+        return Cascade(
+            tuple(
+                g[0] if len(g) == 1 else _product(g, " * ".join(s.name for s in g)) for g in groups
+            )
+        )
+
+
+def _product(stages: Sequence[SubProcess], name: str) -> SubProcess:
+    """Series product of stages, (48): ``A = prod A_i``, ``B = prod B_i``."""
+    a = np.ones(1)
+    b = np.ones(1)
+    for stage in stages:
+        a = np.convolve(a, stage.A)
+        b = np.convolve(b, stage.B)
+    return SubProcess(A=a, B=b, name=name)

@@ -237,6 +237,7 @@ class BatchController:
                 )
             self._prev[:S, self._pad :] = initial_batch.y
             self._prev[S, self._pad :] = initial_batch.u
+            self._filter_memory()
         self._y0p_ext = self._held(self._prev[0])
         self._k = 1
         self._t = -1
@@ -278,6 +279,12 @@ class BatchController:
 
     def _on_end_batch(self) -> None:
         """Roll any extra memory over to the next batch."""
+
+    def _filter_memory(self) -> None:
+        """Apply the design's learning filter to the whole stored record (docs/analysis.md)."""
+        q = getattr(self.design, "filter", None)
+        if q is not None:
+            self._prev[:, self._pad :] = q.apply(self._prev[:, self._pad :], axis=1)
 
     def _commit(self, t: int) -> None:
         """Store what the law needs to remember of sample ``t`` once ``u(t)`` is accepted."""
@@ -431,10 +438,13 @@ class BatchController:
     def end_batch(self) -> BatchRecord:
         """Close batch ``k`` and make it the memory of batch ``k + 1``.
 
+        With a learning filter in the design (``CascadeDesign.filter``), the memory is
+        the filtered record: every stored signal ``f`` is replaced by ``Q f``.
+
         Returns
         -------
         BatchRecord
-            The batch just closed.
+            The batch just closed, as measured (before any filter).
         """
         complete = self._t == self.T and not (self._phase == "y1" and self.needs_inner)
         if self._phase == "idle" or not complete:
@@ -442,11 +452,13 @@ class BatchController:
                 f"batch {self.k} is incomplete: {self._t + 1} of {self.T + 1} samples given"
             )
         self._prev, self._cur = self._cur, self._prev
+        closed = self.memory
+        self._filter_memory()
         self._y0p_ext = self._held(self._prev[0])
         self._on_end_batch()
         self._k += 1
         self._phase = "idle"
-        return self.memory
+        return closed
 
 
 class IntegratedController(BatchController):
@@ -533,14 +545,22 @@ class LoopController(BatchController):
         self._yr0_cur = np.zeros((self.T + 1, N))
         self._c = np.zeros(self.T + 1)
         if initial_batch is not None:
-            # Evaluate (38) on batch 0's signals with y_r0(., 0) = 0.
-            batch0, zero, S = self._prev, np.zeros(N), self.stages
-            self._c = np.array(
-                [
-                    np.diff(self._win(batch0[S], t, 2))[0] - self._loops(t, zero, batch0)
-                    for t in range(self.T + 1)
-                ]
-            )
+            self._c = self._feedforward(self._yr0_prev)  # (38) on batch 0, y_r0(., 0) = 0
+
+    def _feedforward(self, yr0: np.ndarray) -> np.ndarray:
+        """``c(t)``: what (38) with ``y_r0`` cannot explain of the stored record's ``Δt u``.
+
+        A record the loops did not produce (a recorded batch 0, or a batch after the
+        learning filter) is thereby made consistent with them: ``c`` is added to (38) in
+        the next batch, so that the loop form stays equal to the integrated law.
+        """
+        batch, S = self._prev, self.stages
+        return np.array(
+            [
+                np.diff(self._win(batch[S], t, 2))[0] - self._loops(t, yr0[t], batch)
+                for t in range(self.T + 1)
+            ]
+        )
 
     def _loops(self, t: int, yr0: np.ndarray, batch: np.ndarray) -> float:
         """``Δt u(t)`` from the feedback loops, given the outer ILC's ``y_r0(t)``."""
@@ -563,6 +583,10 @@ class LoopController(BatchController):
 
     def _on_end_batch(self) -> None:
         self._yr0_prev, self._yr0_cur = self._yr0_cur, self._yr0_prev
+        q = self.design.filter
+        if q is not None:  # the outer ILC's memory (41) is filtered like the record
+            self._yr0_prev[:] = q.apply(self._yr0_prev, axis=0)
+            self._c = self._feedforward(self._yr0_prev)
 
     @property
     def outer_ilc_reference(self) -> np.ndarray:

@@ -15,6 +15,7 @@ import scipy.linalg
 from ._arrays import frozen, to_float_array
 from .exceptions import DesignError
 from .law import CollapsedLaw, collapse
+from .learning_filter import LearningFilter
 from .models import Cascade, SubProcess, fmt_number
 from .prediction import BandedPredictor, banded_predictor, delta_t
 
@@ -221,6 +222,12 @@ class CascadeDesign:
         case the loop form does not exist (the integrated law still does).
     law : CollapsedLaw
         The law's coefficients over its regressors, computed once.
+    filter : LearningFilter or None
+        Optional learning filter (Q-filter): at the end of every batch the whole stored
+        record (every stage's output and the input) is replaced by its zero-phase
+        low-pass ``Q f`` before the next batch learns from it (docs/analysis.md).
+        ``None`` (the paper's law) by default; set it with ``design_cascade(...,
+        filter=...)`` or ``dataclasses.replace(design, filter=...)``.
     G0, G1, G1M, K1, K01, K02, K11, K12, Pi : numpy.ndarray
         Properties, see below.
     """
@@ -236,6 +243,13 @@ class CascadeDesign:
     K10: np.ndarray
     L: tuple[np.ndarray, ...] | None
     law: CollapsedLaw
+    filter: LearningFilter | None = None
+
+    def __post_init__(self) -> None:
+        if self.filter is not None and not isinstance(self.filter, LearningFilter):
+            raise DesignError(
+                f"filter must be a LearningFilter or None, got {type(self.filter).__name__}"
+            )
 
     @property
     def N(self) -> int:
@@ -347,6 +361,7 @@ def design_cascade(
     alpha: Any = 1.0,
     beta: Any = 1.0,
     gamma: Any = 1.0,
+    filter: LearningFilter | None = None,
 ) -> CascadeDesign:
     r"""Design Solution 2, the cascade 2D model predictive ILC, (12)-(41).
 
@@ -370,6 +385,9 @@ def design_cascade(
     alpha, beta, gamma : float or array_like
         Weights of (29)-(31); scalars are repeated. ``beta`` may give one row per
         stage below the outermost (see :class:`Weights`).
+    filter : LearningFilter, optional
+        A learning filter applied to the stored record between batches (not in the
+        paper; see :class:`CascadeDesign`).
 
     Returns
     -------
@@ -420,6 +438,7 @@ def design_cascade(
         K10=C[-1],
         L=_loop_gains(preds, P),
         law=law,
+        filter=filter,
     )
 
 

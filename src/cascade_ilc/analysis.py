@@ -1,0 +1,2081 @@
+"""Will it converge? The closed loop as a 2D system, within a batch and across batches.
+
+Once designed, both solutions are linear laws over known regressors
+(:class:`~cascade_ilc.law.CollapsedLaw`). Against a linear true plant (a
+:class:`~cascade_ilc.models.Cascade` of any orders, which may differ from the model),
+one batch of the closed loop is then an affine map of the previous batch's signals::
+
+    X_k = Φ X_{k-1} + c_k,    X = [y_0(0..T), ..., y_{S-1}(0..T), u(0..T)]
+
+(the controller's whole memory: :class:`~cascade_ilc.controllers.BatchRecord`). In
+lifted form, with lower-triangular Toeplitz matrices ``P_i`` (the true plant from ``u`` to
+``y_i``), ``Y_i`` and ``U`` (the law's feedback on ``Δk y_i`` and on past moves), ``D_t``
+(``1 - q^-1``) and the banded matrix ``E`` that reads the previous error over the horizon
+(held beyond ``T``), the law (33)/(34) reads::
+
+    Λ u_k = (I - U) D_t ũ_{k-1} - sum_i Y_i ỹ_{i,k-1} + E (y_r - ỹ_{0,k-1}) + sum_i Y_i y^d_i
+    Λ = (I - U) D_t - sum_i Y_i P_i                    (the within-batch loop, LTI in t)
+
+where ``ỹ``, ``ũ`` are the stored signals after the learning filter ``Q`` (identity
+without one) and ``y^d`` the plant's response to this batch's disturbances. Hence
+``Φ = Γ Ψ`` with ``Γ = [P_0; ...; P_{S-1}; I]`` (the plant) and ``Ψ`` (the law). Without a
+filter the input map is ``Φ_u = Ψ Γ = I - Λ^-1 E P_0`` and the error obeys
+``e_k = (I - P_0 Λ^-1 E) e_{k-1}`` for repeatable disturbances: the classic ILC form
+with the learning operator ``Λ^-1 E``. docs/analysis.md has the derivation, the
+meaning of every figure and how the verdict is decided.
+
+- Time direction (:func:`time_direction`): the roots of the characteristic polynomial
+  of ``Λ`` (times the plant's ``A``).
+- Batch direction (:func:`analyze`): the spectrum and norms of ``Φ`` on the part of the
+  state that reaches the measured error and that the law learns from, the modes that do
+  not (reported apart), the exact transient ``max_k ||Φ^k||``, the predicted SAE of every
+  batch and its limit, and the long-batch learning gain (:func:`learning_gain`).
+- :func:`verdict`, :func:`robustness`, :func:`largest_perturbation`,
+  :func:`choose_filter` and :func:`tuning_map` build on them.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+import scipy.sparse
+import scipy.sparse.linalg
+
+from ._arrays import frozen, to_float_array
+from .controllers import as_reference
+from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
+from .exceptions import CascadeILCError, DesignError, ModelError, SimulationError
+from .learning_filter import LearningFilter
+from .metrics import sae
+from .models import Cascade, SubProcess
+from .simulation import SignalSpec
+
+__all__ = [
+    "FILTER_PLACEMENTS",
+    "VERDICTS",
+    "Analysis",
+    "BatchDirection",
+    "FilterChoice",
+    "LearningGain",
+    "LiftedMap",
+    "Robustness",
+    "TimeDirection",
+    "TuningMap",
+    "Verdict",
+    "analyze",
+    "analyze_scenario",
+    "choose_filter",
+    "largest_perturbation",
+    "learning_gain",
+    "lifted_map",
+    "perturbed_plants",
+    "robustness",
+    "time_direction",
+    "tuning_map",
+    "verdict",
+]
+
+#: The four verdicts, in the order they are decided.
+VERDICTS = ("diverges in time", "marginal", "diverges across batches", "converges")
+
+#: What the learning filter may act on: the whole stored record (the consistent
+#: choice the controllers implement), only the stored input, only the stored outputs
+#: (the error and the Δk y regressors), or only the error term of the law.
+FILTER_PLACEMENTS = ("record", "input", "outputs", "error")
+
+#: |pole| within this distance of 1 is on the unit circle (marginal in time).
+TIME_TOL = 1e-9
+#: Spectral radius within this distance of 1 (beyond its error estimate) is marginal.
+BATCH_TOL = 1e-6
+#: Singular values of the learning operator below this (relative) are unlearned directions.
+UNLEARNED_TOL = 1e-10
+#: Norms beyond this are reported as infinite (the powers would overflow).
+HUGE = 1e200
+_EPS = np.finfo(float).eps
+#: Up to this size the norms of the powers are computed by a full SVD each.
+_DENSE_NORM = 800
+
+
+# --- the law and the plant as polynomials -----------------------------------------------
+
+
+def _lag_poly(coefs: np.ndarray, lags: Sequence[int]) -> np.ndarray:
+    """``sum_l coefs[l] q^-lags[l]`` as a polynomial by lag."""
+    out = np.zeros(max([0, *lags]) + 1)
+    for c, lag in zip(coefs, lags, strict=True):
+        out[lag] += c
+    return out
+
+
+def _padd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.zeros(max(a.size, b.size))
+    out[: a.size] += a
+    out[: b.size] += b
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _LawTerms:
+    """The first move of a design's law as polynomials (plant-independent)."""
+
+    E0: np.ndarray  # weights on e(t+1..t+N)
+    Y: tuple[tuple[int, np.ndarray], ...]  # (process stage, polynomial by lag) of Δk y_i
+    U: np.ndarray  # polynomial by lag (lag 0 is 0) of ΔkΔt u
+    stages: int  # S of the process
+    filter: LearningFilter | None
+
+    @property
+    def N(self) -> int:
+        return self.E0.size
+
+
+def _law_terms(design: Any, observed: Sequence[int] | None, stages: int) -> _LawTerms:
+    """Read the collapsed law: ``v0 = E0 e + sum Y_i Δk y_i + U ΔkΔt u`` (first rows)."""
+    if not isinstance(design, CascadeDesign | BaselineDesign):
+        raise DesignError(
+            f"design must be a CascadeDesign or a BaselineDesign, got {type(design).__name__}"
+        )
+    law = design.law
+    count = len(law.outputs)
+    if observed is None:
+        rows = tuple(range(count)) if isinstance(design, CascadeDesign) else (0,)
+        if isinstance(design, CascadeDesign) and count != stages:
+            raise DesignError(
+                f"the design has {count} stages and the plant {stages}: give observed= (the "
+                "process stage each design stage reads)"
+            )
+    else:
+        try:
+            rows = tuple(int(i) for i in observed)
+        except (TypeError, ValueError):
+            rows = ()
+        ok = len(rows) == count and rows[0] == 0 and rows[-1] <= stages - 1
+        if not ok or any(b <= a for a, b in itertools.pairwise(rows)):
+            raise DesignError(
+                f"observed must give the process stage of each of the law's {count} stages, "
+                f"increasing from 0, got {observed!r}"
+            )
+        if isinstance(design, CascadeDesign) and rows[-1] != stages - 1:
+            raise DesignError(
+                f"observed must end with the innermost process stage {stages - 1}, got {rows!r}"
+            )
+    Y = []
+    for coef, last, row in zip(law.outputs, law.output_last, rows, strict=True):
+        p = coef.shape[1]
+        # column l multiplies Δk y(t + o - p + 1 + l): lag p - 1 - l - o
+        Y.append((row, _lag_poly(coef[0], [p - 1 - col - last for col in range(p)])))
+    q = law.moves.shape[1]
+    U = _lag_poly(law.moves[0], [q - col for col in range(q)]) if q else np.zeros(1)
+    filt = getattr(design, "filter", None)
+    return _LawTerms(E0=law.error[0].copy(), Y=tuple(Y), U=U, stages=stages, filter=filt)
+
+
+def _check_plant(plant: Any) -> Cascade:
+    if not isinstance(plant, Cascade):
+        raise ModelError(f"plant must be a Cascade (the true process), got {type(plant).__name__}")
+    return plant
+
+
+@dataclass(frozen=True, eq=False)
+class _PlantTerms:
+    """The true plant from ``u`` to each ``y_i``, and the within-batch characteristic."""
+
+    num: tuple[np.ndarray, ...]  # u -> y_i numerators (by lag)
+    den: tuple[np.ndarray, ...]
+    char: np.ndarray  # χ: Λ = Π A^-1 χ as polynomials by lag
+    prod_a: np.ndarray  # Π A_i
+    delay: int  # first non-zero Markov parameter of u -> y0
+
+
+def _plant_terms(law: _LawTerms, plant: Cascade) -> _PlantTerms:
+    S = len(plant.stages)
+    num, den = [None] * S, [None] * S
+    n, d = np.ones(1), np.ones(1)
+    for i in range(S - 1, -1, -1):
+        n = np.convolve(n, plant.stages[i].B)
+        d = np.convolve(d, plant.stages[i].A)
+        num[i], den[i] = n, d
+    prod_a = d
+    # χ = (1 - q^-1)(1 - U) Π A - sum_i Y_i B_i..B_{S-1} A_0..A_{i-1}   (Λ Π A = χ)
+    char = np.convolve(np.convolve([1.0, -1.0], _padd(np.ones(1), -law.U)), prod_a)
+    for row, poly in law.Y:
+        above = np.ones(1)
+        for st in plant.stages[:row]:
+            above = np.convolve(above, st.A)
+        char = _padd(char, -np.convolve(poly, np.convolve(num[row], above)))
+    nz = np.flatnonzero(num[0])
+    return _PlantTerms(num=tuple(num), den=tuple(den), char=char, prod_a=prod_a, delay=int(nz[0]))
+
+
+def _markov(pt: _PlantTerms, i: int, n: int) -> np.ndarray:
+    """First ``n`` Markov parameters of the plant from ``u`` to ``y_i``."""
+    imp = np.zeros(n)
+    imp[0] = 1.0
+    return scipy.signal.lfilter(pt.num[i], pt.den[i], imp)
+
+
+def _lower_toeplitz(h: np.ndarray) -> np.ndarray:
+    return scipy.linalg.toeplitz(h, np.zeros(h.size))
+
+
+def _causal(b: np.ndarray, a: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``(b/a)(q^-1)`` applied to every column of ``M`` (a lower-triangular Toeplitz product)."""
+    with np.errstate(all="ignore"):
+        return scipy.signal.lfilter(b, a, M, axis=0)
+
+
+def _window(E0: np.ndarray, T: int) -> scipy.sparse.csr_matrix:
+    """``E``: row ``t`` is ``sum_j E0[j] e(min(t + 1 + j, T))`` (held beyond ``T``)."""
+    n = T + 1
+    rows = np.repeat(np.arange(n), E0.size)
+    cols = np.minimum(rows + 1 + np.tile(np.arange(E0.size), n), T)
+    vals = np.tile(E0, n)
+    return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(n, n))
+
+
+def _disturbance_response(plant: Cascade, d: np.ndarray) -> np.ndarray:
+    """Outputs of every stage for equation errors ``d`` (``(S, T+1)``) with ``u = 0``."""
+    S = len(plant.stages)
+    out = np.zeros_like(d)
+    x = np.zeros(d.shape[1])
+    for i in range(S - 1, -1, -1):
+        st = plant.stages[i]
+        out[i] = scipy.signal.lfilter([1.0], st.A, scipy.signal.lfilter(st.B, [1.0], x) + d[i])
+        x = out[i]
+    return out
+
+
+def _placement(law: _LawTerms, filter_on: str) -> tuple[bool, bool, bool]:
+    """Whether the stored input, the stored outputs (Δk y terms) and the error are filtered."""
+    if filter_on not in FILTER_PLACEMENTS:
+        raise DesignError(
+            f"filter_on must be one of {', '.join(map(repr, FILTER_PLACEMENTS))}, got {filter_on!r}"
+        )
+    if law.filter is None:
+        return False, False, False
+    return (
+        filter_on in ("record", "input"),
+        filter_on in ("record", "outputs"),
+        filter_on in ("record", "outputs", "error"),
+    )
+
+
+# --- the lifted map ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class LiftedMap:
+    """One batch of the closed loop as an affine map, ``X_k = Φ X_{k-1} + c_k``.
+
+    ``X`` stacks the previous batch's signals, ``[y_0(0..T), ..., y_{S-1}(0..T), u(0..T)]``:
+    exactly what the controller remembers (a :class:`BatchRecord`), so that ``Φ`` acts on
+    any record, recorded or filtered, not only on the plant's own responses. Build it
+    with :func:`lifted_map`. All arrays are read-only.
+
+    Attributes
+    ----------
+    T : int
+        Last sample index.
+    stages : int
+        ``S``, stages of the true plant.
+    outputs : tuple of numpy.ndarray
+        ``P_i``, ``(T+1) x (T+1)`` lower-triangular Toeplitz: the true plant from
+        ``u(0..T)`` to ``y_i(0..T)``; with the identity they form ``Γ``.
+    law : numpy.ndarray
+        ``Ψ``, ``(T+1) x (S+1)(T+1)``: the law's map from the stored record (after the
+        learning filter) to the next batch's input.
+    input_map : numpy.ndarray
+        ``Φ_u = Ψ Γ``, ``(T+1) x (T+1)``: input to input when the record is the
+        plant's response; ``Φ = Γ Ψ`` has the same non-zero eigenvalues.
+    reference_input : numpy.ndarray
+        ``Λ^-1 E y_r``: the part of ``u_k`` set by the reference.
+    characteristic : numpy.ndarray
+        ``χ`` by lag: ``Λ^-1`` is ``Π A_i / χ`` (the within-batch closed loop).
+    plant : Cascade
+        The true plant (for the disturbance part of ``c``).
+    feedback : tuple of tuple
+        ``(stage, Y_i)``: the law's polynomial on ``Δk y_i`` of each stage it reads.
+    """
+
+    T: int
+    stages: int
+    outputs: tuple[np.ndarray, ...]
+    law: np.ndarray
+    input_map: np.ndarray
+    reference_input: np.ndarray
+    characteristic: np.ndarray
+    plant: Cascade
+    feedback: tuple[tuple[int, np.ndarray], ...]
+
+    @property
+    def size(self) -> int:
+        """Length of ``X``, ``(S + 1)(T + 1)``."""
+        return (self.stages + 1) * (self.T + 1)
+
+    def matrix(self) -> np.ndarray:
+        """``Φ = Γ Ψ`` as a dense matrix (``O(S² T²)`` numbers: small ``T`` only).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape ``(size, size)``.
+        """
+        return np.vstack([*(P @ self.law for P in self.outputs), self.law])
+
+    def disturbance_input(self, d: Any) -> np.ndarray:
+        """The part of ``u_k`` set by this batch's disturbances, ``Λ^-1 sum_i Y_i y^d_i``.
+
+        Parameters
+        ----------
+        d : array_like
+            Equation errors ``d_i(0..T, k)`` of every stage, shape ``(S, T + 1)``.
+
+        Returns
+        -------
+        numpy.ndarray
+            Length ``T + 1``.
+        """
+        yd = _disturbance_response(self.plant, self._check_d(d))
+        ff = np.zeros(self.T + 1)
+        for row, poly in self.feedback:
+            ff += scipy.signal.lfilter(poly, [1.0], yd[row])
+        prod_a = np.ones(1)
+        for st in self.plant.stages:
+            prod_a = np.convolve(prod_a, st.A)
+        return _causal(prod_a, self.characteristic, ff)
+
+    def offset(self, d: Any) -> np.ndarray:
+        """``c_k`` for the disturbances of batch ``k``.
+
+        Parameters
+        ----------
+        d : array_like
+            Equation errors of batch ``k``, shape ``(S, T + 1)``.
+
+        Returns
+        -------
+        numpy.ndarray
+            Length :attr:`size`: ``Γ (Λ^-1 E y_r + Λ^-1 sum_i Y_i y^d_i) + [y^d; 0]``.
+        """
+        d = self._check_d(d)
+        u = self.reference_input + self.disturbance_input(d)
+        yd = _disturbance_response(self.plant, d)
+        return np.concatenate([*(P @ u + y for P, y in zip(self.outputs, yd, strict=True)), u])
+
+    def step(self, X: Any, d: Any) -> np.ndarray:
+        """One batch: ``Φ X + c``, without forming ``Φ``.
+
+        Parameters
+        ----------
+        X : array_like
+            The previous batch's record, length :attr:`size`.
+        d : array_like
+            Equation errors of this batch, shape ``(S, T + 1)``.
+
+        Returns
+        -------
+        numpy.ndarray
+            This batch's record.
+        """
+        X = to_float_array("X", X, SimulationError, "a record of numbers")
+        if X.shape != (self.size,):
+            raise SimulationError(f"X must have shape ({self.size},), got {X.shape}")
+        u = self.law @ X
+        c = self.offset(d)
+        return np.concatenate([*(P @ u for P in self.outputs), u]) + c
+
+    def _check_d(self, d: Any) -> np.ndarray:
+        arr = to_float_array("d", d, SimulationError, "a table of numbers")
+        if arr.shape != (self.stages, self.T + 1) or not np.all(np.isfinite(arr)):
+            raise SimulationError(
+                f"d must be finite, of shape ({self.stages}, {self.T + 1}), got {arr.shape}"
+            )
+        return arr
+
+
+@dataclass(frozen=True, eq=False)
+class _Built:
+    """Everything :func:`analyze` needs of one (design, plant, T): built once."""
+
+    law: _LawTerms
+    plant: _PlantTerms
+    T: int
+    P: tuple[np.ndarray, ...]  # P_i dense
+    inv: Any  # M -> Λ^-1 M
+    Ew: scipy.sparse.csr_matrix
+    Q: np.ndarray | None
+    filtered: tuple[bool, bool, bool]  # input, outputs, error
+    psi: np.ndarray
+    phi_u: np.ndarray
+
+
+def _build(law: _LawTerms, plant: Cascade, T: int, filter_on: str) -> _Built:
+    pt = _plant_terms(law, plant)
+    if pt.delay > T:
+        raise SimulationError(
+            f"the plant's delay from u to y0 is {pt.delay} samples, beyond T = {T}: the input "
+            "cannot act on the error within a batch"
+        )
+    n, S = T + 1, len(plant.stages)
+    P = tuple(_lower_toeplitz(_markov(pt, i, n)) for i in range(S))
+
+    def inv(M: np.ndarray) -> np.ndarray:
+        return _causal(pt.prod_a, pt.char, M)
+
+    Ew = _window(law.E0, T)
+    filt_u, filt_y, filt_e = _placement(law, filter_on)
+    Q = law.filter.matrix(T) if law.filter is not None else None
+    eye = np.eye(n)
+    Qu = Q if filt_u else eye
+    Qy = Q if filt_y else eye
+    Qe = Q if filt_e else eye
+    ydt = np.convolve([1.0, -1.0], _padd(np.ones(1), -law.U))  # (1 - U)(1 - q^-1)
+    psi = np.zeros((n, (S + 1) * n))
+    Y = {}
+    for row, poly in law.Y:
+        Y[row] = _padd(Y.get(row, np.zeros(1)), poly)
+    for i in range(S):
+        block = -_causal(Y[i], [1.0], Qy) if i in Y else np.zeros((n, n))
+        if i == 0:
+            block = block - Ew @ Qe
+        psi[:, i * n : (i + 1) * n] = inv(block)
+    psi[:, S * n :] = inv(_causal(ydt, [1.0], Qu))
+    with np.errstate(all="ignore"):
+        if filt_u or filt_y:
+            inner = _causal(ydt, [1.0], Qu) - Ew @ (Qe @ P[0])
+            for row, poly in Y.items():
+                inner -= _causal(poly, [1.0], Qy @ P[row])
+            phi_u = inv(inner)
+        else:  # Φ_u = I - Λ^-1 E Q_e P_0 exactly (Λ^-1 Λ = I), keeping exact zeros
+            phi_u = eye - inv(Ew @ (Qe @ P[0]))
+    return _Built(law, pt, T, P, inv, Ew, Q, (filt_u, filt_y, filt_e), psi, phi_u)
+
+
+def _prepare(
+    design: Any, plant: Any, reference: Any, observed: Sequence[int] | None
+) -> tuple[_LawTerms, Cascade, np.ndarray]:
+    plant = _check_plant(plant)
+    ref = as_reference(reference)
+    return _law_terms(design, observed, len(plant.stages)), plant, ref
+
+
+def lifted_map(
+    design: CascadeDesign | BaselineDesign,
+    plant: Cascade,
+    reference: Any,
+    *,
+    observed: Sequence[int] | None = None,
+    filter_on: str = "record",
+) -> LiftedMap:
+    """Build ``Φ`` and ``c`` of one batch exactly, from the structure (no simulation).
+
+    ``P_i`` are Toeplitz matrices of the plant's Markov parameters; ``Λ^-1`` is applied
+    as the recursive filter ``Π A / χ``; the law's terms are short polynomials and the
+    horizon matrix ``E`` is banded. ``Ψ`` costs ``O(S T²)`` operations (``O(T² log T)``
+    more with a learning filter).
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        Solution 2 (its ``filter`` included) or Solution 1.
+    plant : Cascade
+        The true plant (any orders; may differ from the design model).
+    reference : array_like
+        ``y_r(0..T)``.
+    observed : sequence of int, optional
+        For a design with fewer stages than the plant: the plant stage each design stage
+        reads (as for the controllers).
+    filter_on : str, optional
+        Which stored signals the design's learning filter acts on, one of
+        :data:`FILTER_PLACEMENTS`; ``"record"`` (all of them) is what the controllers do,
+        the others are for comparison.
+
+    Returns
+    -------
+    LiftedMap
+        ``Φ`` (as ``Γ`` and ``Ψ``) and the parts of ``c``.
+    """
+    law, plant, ref = _prepare(design, plant, reference, observed)
+    b = _build(law, plant, ref.size - 1, filter_on)
+    return LiftedMap(
+        T=b.T,
+        stages=len(plant.stages),
+        outputs=tuple(frozen(P) for P in b.P),
+        law=frozen(b.psi),
+        input_map=frozen(b.phi_u),
+        reference_input=frozen(b.inv(b.Ew @ ref)),
+        characteristic=frozen(b.plant.char),
+        plant=plant,
+        feedback=law.Y,
+    )
+
+
+# --- time direction ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class TimeDirection:
+    """The within-batch closed loop: linear and time-invariant in ``t``.
+
+    Attributes
+    ----------
+    characteristic : numpy.ndarray
+        ``χ`` by lag: ``(1 - q^-1)(1 - U) Π A_i - sum_i Y_i Π_{j<i} A_j Π_{j>=i} B_j``,
+        with the law's ``U``, ``Y_i`` and the true plant's ``A_j``, ``B_j``.
+    poles : numpy.ndarray
+        Roots of ``z^n χ(1/z)`` (poles at the origin left out), by decreasing modulus.
+    radius : float
+        Largest ``|pole|``.
+    stable : bool
+        Every pole strictly inside the unit circle.
+    growth : float
+        ``radius^T``: how much a within-batch mode can grow over one batch.
+    """
+
+    characteristic: np.ndarray
+    poles: np.ndarray
+    radius: float
+    stable: bool
+    growth: float
+
+
+def _time(pt: _PlantTerms, T: int) -> TimeDirection:
+    char = np.trim_zeros(pt.char, "b")
+    poles = np.roots(char) if char.size > 1 else np.zeros(0, complex)
+    poles = poles[np.argsort(-np.abs(poles), kind="stable")]
+    radius = float(np.max(np.abs(poles))) if poles.size else 0.0
+    with np.errstate(over="ignore"):
+        growth = float(min(radius**T, np.inf))
+    return TimeDirection(
+        characteristic=frozen(pt.char),
+        poles=_frozen_complex(poles),
+        radius=radius,
+        stable=radius < 1.0 - TIME_TOL,
+        growth=growth,
+    )
+
+
+def time_direction(
+    design: CascadeDesign | BaselineDesign,
+    plant: Cascade,
+    *,
+    observed: Sequence[int] | None = None,
+) -> TimeDirection:
+    """Poles of the within-batch closed loop of a design on a true plant.
+
+    Within a batch the law feeds back ``Δk y_i`` and past moves through the integrator
+    ``u(t,k) = u(t-1,k) + ... + ΔkΔt u`` (34): a linear time-invariant loop whose
+    characteristic polynomial is ``χ``. A pole outside the unit circle makes every
+    batch grow like ``|pole|^t`` whatever was learned: Solution 1 on the paper's plant
+    has a real pole near 1.21, so the first batch already reaches ``1.21^200 ≈ 1e16``.
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        The design.
+    plant : Cascade
+        The true plant.
+    observed : sequence of int, optional
+        Plant stage each design stage reads (for a design with fewer stages).
+
+    Returns
+    -------
+    TimeDirection
+        Poles and stability.
+    """
+    plant = _check_plant(plant)
+    law = _law_terms(design, observed, len(plant.stages))
+    return _time(_plant_terms(law, plant), 1)
+
+
+# --- frequency view ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class LearningGain:
+    """Batch-to-batch gain of each frequency for long batches (the symbol of ``Φ``).
+
+    Away from the ends of a long batch every matrix above is Toeplitz, and a sinusoid of
+    frequency ``ω`` in the error is multiplied each batch by ``G(ω)`` (with the filter's
+    gain ``H``: ``H(ω) L(ω)``, ``L = 1 - P_0 E / D``, ``D`` the within-batch loop).
+    Frequencies with ``|G| > 1`` grow from batch to batch: a long enough batch diverges
+    there, whatever the finite-``T`` eigenvalues say for short ones.
+
+    Attributes
+    ----------
+    omega : numpy.ndarray
+        Frequencies in ``[0, π]``, radians per sample.
+    response : numpy.ndarray
+        ``G(e^{jω})`` (complex).
+    magnitude : numpy.ndarray
+        ``|G|``.
+    peak : float
+        ``max |G|``.
+    peak_frequency : float
+        Where it is reached.
+    growing : tuple of tuple of float
+        The bands ``(ω_lo, ω_hi)`` where ``|G| > 1``.
+    """
+
+    omega: np.ndarray
+    response: np.ndarray
+    magnitude: np.ndarray
+    peak: float
+    peak_frequency: float
+    growing: tuple[tuple[float, float], ...]
+
+
+def _freq(law: _LawTerms, pt: _PlantTerms, filter_on: str, points: int) -> LearningGain:
+    w = np.linspace(0.0, np.pi, points)
+    zi = np.exp(-1j * w)  # q^-1 on the unit circle
+
+    def ev(p: np.ndarray) -> np.ndarray:
+        return np.polyval(p[::-1], zi)
+
+    with np.errstate(all="ignore"):
+        P = [ev(n) / ev(d) for n, d in zip(pt.num, pt.den, strict=True)]
+        E = sum(c * np.exp(1j * w * (j + 1)) for j, c in enumerate(law.E0))
+        dt = (1 - zi) * (1 - ev(law.U))
+        fb = sum(ev(poly) * P[row] for row, poly in law.Y)
+        D = dt - fb
+        filt_u, filt_y, filt_e = _placement(law, filter_on)
+        H = law.filter.gain(w) if law.filter is not None else np.ones_like(w)
+        qu, qe = (H if filt_u else 1.0), (H if filt_e else 1.0)
+        qfb = sum(ev(poly) * P[row] * (H if filt_y else 1.0) for row, poly in law.Y)
+        G = (dt * qu - qfb - E * qe * P[0]) / D
+    mag = np.abs(G)
+    mag = np.where(np.isfinite(mag), mag, np.inf)
+    i = int(np.argmax(mag))
+    return LearningGain(
+        omega=frozen(w),
+        response=_frozen_complex(G),
+        magnitude=frozen(mag),
+        peak=float(mag[i]),
+        peak_frequency=float(w[i]),
+        growing=_bands(w, mag > 1.0),
+    )
+
+
+def _frozen_complex(z: np.ndarray) -> np.ndarray:
+    out = np.array(z, dtype=complex, copy=True)
+    out.setflags(write=False)
+    return out
+
+
+def _bands(w: np.ndarray, mask: np.ndarray) -> tuple[tuple[float, float], ...]:
+    out = []
+    for key, group in itertools.groupby(range(w.size), key=lambda j: bool(mask[j])):
+        idx = list(group)
+        if key:
+            out.append((float(w[idx[0]]), float(w[idx[-1]])))
+    return tuple(out)
+
+
+def learning_gain(
+    design: CascadeDesign | BaselineDesign,
+    plant: Cascade,
+    *,
+    observed: Sequence[int] | None = None,
+    filter_on: str = "record",
+    points: int = 1025,
+) -> LearningGain:
+    """The long-batch learning gain versus frequency: which frequencies grow.
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        The design (with its learning filter, if any).
+    plant : Cascade
+        The true plant.
+    observed : sequence of int, optional
+        Plant stage each design stage reads.
+    filter_on : str, optional
+        Where the filter acts, one of :data:`FILTER_PLACEMENTS`.
+    points : int, optional
+        Number of frequencies in ``[0, π]``.
+
+    Returns
+    -------
+    LearningGain
+        ``G(ω)`` and the bands where ``|G| > 1``.
+    """
+    plant = _check_plant(plant)
+    law = _law_terms(design, observed, len(plant.stages))
+    if isinstance(points, bool) or not isinstance(points, int | np.integer) or points < 2:
+        raise DesignError(f"points must be an integer >= 2, got {points!r}")
+    return _freq(law, _plant_terms(law, plant), filter_on, int(points))
+
+
+# --- batch direction --------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class BatchDirection:
+    """The batch-to-batch map ``Φ`` on the part that reaches the error and is learned.
+
+    Attributes
+    ----------
+    eigenvalues : numpy.ndarray
+        Eigenvalues of that part, by decreasing modulus.
+    spectral_radius : float
+        Their largest modulus: the asymptotic factor per batch.
+    spectral_radius_error : float
+        First-order bound on its rounding error (``Φ`` is far from normal); computed
+        after a diagonal similarity ``diag(r^t)`` that makes the dominant eigenvector
+        flat (docs/analysis.md).
+    norm : float
+        Induced 2-norm of ``Φ`` on that part: below 1, the record converges
+        monotonically in the 2-norm.
+    norms : numpy.ndarray
+        ``||Φ^k||_2`` for ``k = 1..K`` on that part (exact; ``inf`` past ``1e200``).
+    transient_growth : float
+        ``max_k ||Φ^k||_2`` over ``k <= K``.
+    peak_batch : int
+        The ``k`` where it is reached.
+    invisible_inputs : tuple of int
+        Samples ``t`` of ``u`` whose effect falls beyond ``T`` (the plant's delay):
+        they never reach the error. Without a filter each sits on the unit circle
+        (``u(t)`` is a pure integrator across batches).
+    invisible_eigenvalues : numpy.ndarray
+        Eigenvalues of ``Φ`` on those inputs.
+    unlearned : tuple of int
+        Directions of the error that the learning does not act on (``Φ v = v``): a
+        sample the law never reads (the model's delay exceeds the plant's), an input
+        shape the plant does not pass (the zero of a non-minimum-phase plant, whose
+        lifted gain is ``|zero|^-T``). Each has eigenvalue 1 (to
+        ``UNLEARNED_TOL``), is left out of the spectral radius and keeps the value
+        the first batches give it; reported by the sample where it peaks.
+    uncontrollable : tuple of int
+        Samples ``t`` of the error that no input can change (``t`` below the plant's
+        delay): constant from batch to batch.
+    input_drift : float
+        At the limit, ``max |u(t,k) - u(t,k-1)|`` over the invisible inputs (0 when they
+        settle; otherwise they ramp without bound while the error stays put).
+    predicted_sae : numpy.ndarray
+        SAE (50) of batches ``1..K`` predicted by iterating the exact map (no noise).
+    error_limit : numpy.ndarray or None
+        Converged error ``y_r - y0`` over ``t = 0..T`` (the fixed point reached from a
+        zero batch 0), ``None`` when the learning does not converge.
+    sae_limit : float or None
+        Its SAE.
+    drifting : bool
+        The learned part converges but the unlearned directions are driven at the
+        limit: they ramp by the same amount every batch (a marginal case).
+    """
+
+    eigenvalues: np.ndarray
+    spectral_radius: float
+    spectral_radius_error: float
+    norm: float
+    norms: np.ndarray
+    transient_growth: float
+    peak_batch: int
+    invisible_inputs: tuple[int, ...]
+    invisible_eigenvalues: np.ndarray
+    unlearned: tuple[int, ...]
+    uncontrollable: tuple[int, ...]
+    input_drift: float
+    predicted_sae: np.ndarray
+    error_limit: np.ndarray | None
+    sae_limit: float | None
+    drifting: bool
+
+
+def _scaled(A: np.ndarray, r: float) -> np.ndarray:
+    s = r ** np.arange(A.shape[0])
+    return s[:, None] * A / s[None, :]
+
+
+def _spectrum(A: np.ndarray, skip: int = 0) -> tuple[np.ndarray, float, float]:
+    """Eigenvalues, spectral radius and its error bound, with a flattening similarity.
+
+    The ``skip`` eigenvalues nearest 1 (the unlearned directions, known to sit at 1)
+    are left out.
+
+    Non-normal Toeplitz-like matrices have exponentially localized eigenvectors and
+    eigenvalues with condition numbers near ``1e13``. ``diag(r^t) A diag(r^-t)`` has the
+    same eigenvalues; choosing ``r`` to flatten the dominant right eigenvector brings
+    its condition number down to about 1 (the left one is its mirror image).
+    """
+    m = A.shape[0]
+    if m == 0:
+        return np.zeros(0, complex), 0.0, 0.0
+    if not np.all(np.isfinite(A)):
+        return np.full(m, np.nan + 0j), math.inf, math.inf
+    if not np.any(np.triu(A, 1)) or not np.any(np.tril(A, -1)):
+        # triangular (e.g. a law that reads a single sample of the horizon): the
+        # eigenvalues are the diagonal, exactly, however defective
+        w = np.diag(A).astype(complex)
+        w = np.delete(w, np.argsort(np.abs(w - 1.0), kind="stable")[:skip])
+        rho = float(np.max(np.abs(w))) if w.size else 0.0
+        return w[np.argsort(-np.abs(w), kind="stable")], rho, 0.0
+    limit = 300.0 / max(m - 1, 1)  # keep r^±(m-1) within 1e±130
+    r, best, spread = 1.0, None, []
+    for _ in range(3):
+        As = _scaled(A, r)
+        w, vl, vr = scipy.linalg.eig(As, left=True, right=True)
+        learned = np.argsort(np.abs(w - 1.0), kind="stable")[skip:]
+        if learned.size == 0:
+            return np.zeros(0, complex), 0.0, 0.0
+        w, vl, vr = w[learned], vl[:, learned], vr[:, learned]
+        i = int(np.argmax(np.abs(w)))
+        x, y = vr[:, i], vl[:, i]
+        with np.errstate(all="ignore"):
+            kappa = np.linalg.norm(x) * np.linalg.norm(y) / abs(np.vdot(y, x))
+            bound = float(kappa * _EPS * np.linalg.norm(As))
+        spread.append(float(abs(w[i])))
+        if best is None or not bound >= best[2]:
+            best = (w, float(abs(w[i])), bound)
+        lx = np.log(np.abs(x) + 1e-300)
+        keep = lx > lx.max() - 500.0
+        t = np.arange(m)[keep]
+        if t.size < 2 or bound < 1e-12:
+            break
+        slope = float(np.polyfit(t, lx[keep], 1)[0])
+        r_new = float(np.clip(r * math.exp(-slope), math.exp(-limit), math.exp(limit)))
+        if abs(math.log(r_new / r)) < 1e-6:
+            break
+        r = r_new
+    w, rho, bound = best
+    if not np.isfinite(bound):  # a defective dominant eigenvalue: use the spread instead
+        bound = float(np.ptp(spread)) if len(spread) > 1 else math.inf
+    return w[np.argsort(-np.abs(w), kind="stable")], rho, bound
+
+
+def _top_singular(B: np.ndarray, V: np.ndarray) -> tuple[float, np.ndarray, bool]:
+    """Largest singular value of ``B`` by block subspace iteration warm-started at ``V``.
+
+    Rayleigh-Ritz on the block: the estimate is a lower bound that converges like
+    ``(σ_{p+1}/σ_1)^2`` per iteration. Returns the estimate, the block (rotated to the
+    Ritz vectors, to warm-start the next call) and whether it converged.
+    """
+    prev = -1.0
+    for _ in range(40):
+        V, _ = np.linalg.qr(B.T @ (B @ V))
+        _, sv, vt = np.linalg.svd(B @ V, full_matrices=False)
+        V = V @ vt.T
+        if abs(sv[0] - prev) <= 1e-12 * sv[0]:
+            return float(sv[0]), V, True
+        prev = sv[0]
+    return float(prev), V, False
+
+
+def _powers_norms(G: np.ndarray, A: np.ndarray, Psi: np.ndarray, K: int) -> np.ndarray:
+    """``||G A^(k-1) Psi||_2`` for ``k = 1..K`` via ``G = Q1 R1``, ``Psi' = Q2 R2``.
+
+    ``Q1`` and ``Q2`` have orthonormal columns, so the norm is that of the square
+    ``R1 A^(k-1) R2'``: by a singular value decomposition up to ``_DENSE_NORM`` rows,
+    beyond by a warm-started subspace iteration (converged to ``1e-12``), the largest
+    then confirmed by a full decomposition.
+    """
+    R1 = scipy.linalg.qr(G, mode="r")[0][: G.shape[1]]
+    R2 = scipy.linalg.qr(Psi.T, mode="r")[0][: Psi.shape[0]]
+    m = R1.shape[1]
+    M = R2.T.copy()
+    out = np.full(K, math.inf)
+    block = min(6, m)
+    V = np.linalg.qr(np.random.default_rng(0).standard_normal((M.shape[1], block)))[0]
+    with np.errstate(all="ignore"):
+        for k in range(K):
+            B = R1 @ M
+            if not np.all(np.isfinite(B)):
+                break
+            if m <= _DENSE_NORM:
+                out[k] = np.linalg.norm(B, 2)
+            else:
+                s, V, ok = _top_singular(B, V)
+                out[k] = s if ok else np.linalg.norm(B, 2)
+            if not out[k] < HUGE:
+                out[k:] = math.inf
+                break
+            M = A @ M
+        finite = np.isfinite(out)
+        if np.any(finite):  # the peak, exactly
+            k = int(np.argmax(np.where(finite, out, -1.0)))
+            Mk = np.linalg.matrix_power(A, k) @ R2.T
+            out[k] = max(out[k], float(np.linalg.norm(R1 @ Mk, 2)))
+    return out
+
+
+def _repeatable(d: Any, plant: Cascade, T: int) -> np.ndarray:
+    """Repeatable equation errors ``(S, T+1)`` from an array, SignalSpecs, or None."""
+    S = len(plant.stages)
+    if d is None:
+        return np.zeros((S, T + 1))
+    if isinstance(d, Sequence) and d and all(isinstance(s, SignalSpec) for s in d):
+        if len(d) != S:
+            raise SimulationError(f"disturbances must give {S} SignalSpec (one per stage)")
+        rows = []
+        for spec in d:
+            row = spec.repeatable(T)
+            if spec.values is not None and spec.values.ndim == 1:
+                if spec.values.size != T + 1:
+                    raise SimulationError(
+                        f"disturbance values have {spec.values.size} samples, expected {T + 1}"
+                    )
+                row = row + spec.values
+            rows.append(row)
+        return np.stack(rows)
+    arr = to_float_array("disturbances", d, SimulationError, "a table of numbers")
+    if arr.shape != (S, T + 1) or not np.all(np.isfinite(arr)):
+        raise SimulationError(
+            f"disturbances must be finite, of shape ({S}, {T + 1}) (repeated in every "
+            f"batch), or {S} SignalSpec, got shape {arr.shape}"
+        )
+    return arr
+
+
+def _tail(b: _Built) -> int:
+    """Start of the invisible inputs: ``u(s)``, ``s >= start``, never reach the error."""
+    n = b.T + 1
+    start = max(n - b.plant.delay, 1)  # P_0[:, s] = 0 for s > T - delay
+    assert not np.any(b.P[0][:, start:]), "inputs beyond T - delay reach y0"
+    while start < n and np.any(b.phi_u[:start, start:] != 0.0):
+        start += 1  # a filter on the stored input mixes them back: not invisible
+    return start
+
+
+@dataclass(frozen=True, eq=False)
+class _Learning:
+    """The learned part of the batch map: its spectrum, and the limit of the error."""
+
+    eigenvalues: np.ndarray
+    rho: float
+    rho_err: float
+    unlearned: tuple[int, ...]  # sample where each unlearned direction peaks
+    e_star: np.ndarray | None  # error at the limit (None if it drifts)
+    input_directions: np.ndarray  # (head, p) unlearned directions in u, for the norms
+
+
+def _null_split(B: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """Numerical nullity ``p`` of ``B`` and its SVD ``U, s, Vt``."""
+    if B.size == 0:
+        return 0, np.zeros((0, 0)), np.zeros(0), np.zeros((0, 0))
+    U, sv, Vt = np.linalg.svd(B)
+    p = int(np.sum(sv <= UNLEARNED_TOL * sv[0])) if sv[0] > 0 else sv.size
+    return p, U, sv, Vt
+
+
+def _error_space(
+    b: _Built,
+    ref: np.ndarray,
+    g: np.ndarray,
+    u1: np.ndarray,
+    U_: np.ndarray,
+    start: int,
+    stable: bool,
+) -> _Learning:
+    """Without a filter on the stored input and outputs: ``e_k = M e_{k-1} + m``.
+
+    ``M = I - B``, ``B = P_0 Λ^-1 E Q_e`` (``Q_e`` the filter on the error alone, if
+    any), ``m = -P_0 Λ^-1 E (I - Q_e) y_r``. Samples ``U_`` below the plant's delay are
+    constant. On the controllable samples ``C`` the directions the law does not learn
+    from (``B z = 0``: an unread sample, an input direction the plant does not pass, such
+    as the zero of a non-minimum-phase plant) have eigenvalue 1 and keep the value batch
+    1 gives them; the rest converges to ``B e = M_CU e_U + m_C`` when its spectral radius
+    is below 1.
+    """
+    n, P0 = b.T + 1, b.P[0]
+    filt_e = b.filtered[2]
+    with np.errstate(all="ignore"):
+        EQ = b.Ew @ b.Q if filt_e else b.Ew.toarray()
+        PL = P0 @ b.inv(EQ)
+        m = -(P0 @ b.inv(b.Ew @ ref - EQ @ ref)) if filt_e else np.zeros(n)
+    C = np.setdiff1d(np.arange(n), U_)
+    if not np.all(np.isfinite(PL)):
+        return _Learning(
+            np.full(C.size, np.nan + 0j), math.inf, math.inf, (), None, np.zeros((start, 0))
+        )
+    B = PL[np.ix_(C, C)]
+    p, Ul, sv, Vt = _null_split(B)
+    if not stable:  # Λ^-1 grows like |pole|^T: no singular value is small in earnest
+        p = 0
+    eigenvalues, rho, err = _spectrum(np.eye(C.size) - B, skip=p)
+    force = -PL[np.ix_(C, U_)] @ g[U_] + m[C]  # M_CU e_U + m_C
+    keep = sv.size - p
+    e_p = Vt[:keep].T @ ((Ul[:, :keep].T @ force) / sv[:keep])  # least squares, B e = f
+    e1 = (g - P0 @ u1)[C]
+    e_c = e_p
+    unlearned: tuple[int, ...] = ()
+    if p:
+        Z, W = Vt[keep:].T, Ul[:, keep:]
+        with np.errstate(all="ignore"):
+            proj = Z @ np.linalg.solve(W.T @ Z, W.T)  # spectral projector of eigenvalue 1
+        e_c = e_p + proj @ (e1 - e_p)
+        unlearned = tuple(int(C[np.argmax(np.abs(Z[:, j]))]) for j in range(p))
+    scale = max(float(np.max(np.abs(g))), 1.0)
+    drifts = np.linalg.norm(B @ e_p - force) > 1e-9 * scale * math.sqrt(C.size)
+    e_star = np.array(g, dtype=float)
+    e_star[C] = e_c
+    # inputs that change only the unlearned directions, for the norms: null(I - A)
+    A = b.phi_u[:start, :start]
+    Zu = np.zeros((start, 0))
+    if p:
+        Zu = np.linalg.svd(np.eye(start) - A)[2][start - p :].T
+    ok = not drifts and np.all(np.isfinite(e_star))
+    return _Learning(eigenvalues, rho, err, unlearned, e_star if ok else None, Zu)
+
+
+def _input_space(b: _Built, f: np.ndarray, g: np.ndarray, start: int) -> _Learning:
+    """With a filter on the stored record: the input map's head ``A`` is the learning part."""
+    A = b.phi_u[:start, :start]
+    eigenvalues, rho, err = _spectrum(A, skip=0)
+    with np.errstate(all="ignore"):
+        try:
+            uh = np.linalg.solve(np.eye(start) - A, f[:start])
+            e_star = g - b.P[0][:, :start] @ uh
+        except np.linalg.LinAlgError:
+            e_star = None
+    ok = e_star is not None and np.all(np.isfinite(e_star))
+    return _Learning(eigenvalues, rho, err, (), e_star if ok else None, np.zeros((start, 0)))
+
+
+def _batch(
+    b: _Built,
+    ref: np.ndarray,
+    d: np.ndarray,
+    K: int,
+    transient: bool,
+    plant: Cascade,
+    stable: bool,
+) -> BatchDirection:
+    n = b.T + 1
+    filt_u, filt_y, filt_e = b.filtered
+    start = _tail(b)
+    tail = np.arange(start, n)
+    P0 = b.P[0]
+    yd = _disturbance_response(plant, d)
+    g = ref - yd[0]  # error with zero input
+    # batch 1 (batch 0 is all zeros), then u_k = Φ_u u_{k-1} + f
+    ff = np.zeros(n)
+    for row, poly in b.law.Y:
+        ff += scipy.signal.lfilter(poly, [1.0], yd[row])
+    with np.errstate(all="ignore"):
+        u1 = b.inv(b.Ew @ ref + ff)
+        f = b.psi @ np.concatenate([*yd, np.zeros(n)]) + u1
+    predicted = np.full(K, math.inf)
+    u = u1
+    with np.errstate(all="ignore"):
+        for k in range(K):
+            s = float(sae(g - P0 @ u))
+            if not s < HUGE:
+                break
+            predicted[k] = s
+            u = b.phi_u @ u + f
+    U_ = np.flatnonzero(~np.any(P0 != 0.0, axis=1))
+    if filt_u or filt_y:
+        lrn = _input_space(b, f, g, start)
+    else:
+        lrn = _error_space(b, ref, g, u1, U_, start, stable)
+    inv_eigs = np.linalg.eigvals(b.phi_u[start:, start:]) if tail.size else np.zeros(0, complex)
+    # drift of the invisible inputs at the limit: their increment per batch
+    drift = 0.0
+    if lrn.e_star is not None and tail.size:
+        with np.errstate(all="ignore"):
+            y0_star = ref - lrn.e_star
+            if filt_u or filt_y:
+                uh = np.linalg.lstsq(P0[:, :start], g - lrn.e_star, rcond=None)[0]
+                inc = b.phi_u[start:, :start] @ uh + f[start:]
+                if not np.array_equal(b.phi_u[start:, start:], np.eye(tail.size)):
+                    inc = np.zeros(tail.size) if np.max(np.abs(inv_eigs)) < 1 else inc
+            else:
+                EQy = b.Ew @ (b.Q @ y0_star) if filt_e else b.Ew @ y0_star
+                inc = b.inv(b.Ew @ ref - EQy)[start:]
+        drift = float(np.max(np.abs(inc)))
+    converging = lrn.rho + lrn.rho_err < 1.0 - BATCH_TOL and lrn.e_star is not None
+    error_limit = frozen(lrn.e_star) if converging else None
+    if transient and np.all(np.isfinite(b.psi)) and np.all(np.isfinite(b.phi_u)):
+        norms = _learning_norms(b, start, lrn.input_directions, K)
+    else:
+        norms = np.full(K, math.nan)
+    valid = ~np.isnan(norms)
+    peak = int(np.argmax(np.where(valid, norms, -1.0))) + 1
+    return BatchDirection(
+        eigenvalues=_frozen_complex(lrn.eigenvalues),
+        spectral_radius=lrn.rho,
+        spectral_radius_error=lrn.rho_err,
+        norm=float(norms[0]),
+        norms=frozen(norms),
+        transient_growth=float(np.max(norms[valid])) if np.any(valid) else math.nan,
+        peak_batch=peak,
+        invisible_inputs=tuple(int(t) for t in tail),
+        invisible_eigenvalues=_frozen_complex(inv_eigs),
+        unlearned=lrn.unlearned,
+        uncontrollable=tuple(int(t) for t in U_),
+        input_drift=drift,
+        predicted_sae=frozen(predicted),
+        error_limit=error_limit,
+        sae_limit=float(sae(error_limit)) if error_limit is not None else None,
+        drifting=lrn.e_star is None and lrn.rho + lrn.rho_err < 1.0 - BATCH_TOL,
+    )
+
+
+def _learning_norms(b: _Built, start: int, Zu: np.ndarray, K: int) -> np.ndarray:
+    """``||Φ^k||`` for ``k <= K`` on the learning part of ``X``, exactly.
+
+    ``Φ^k = Γ Φ_u^(k-1) Ψ``. The invisible inputs and the outputs they drive form an
+    invariant subspace of ``Φ`` that never reaches the rest: rows and columns ``W`` of
+    ``X`` outside it carry ``Φ_WW^k = Γ_W A^(k-1) Ψ_W``. The unlearned directions
+    (``Φ v = v``, ``v = Γ_W z`` for ``z`` in ``Zu``) are factored out by projecting both
+    sides onto their orthogonal complement (the quotient norm).
+    """
+    n = b.T + 1
+    Gam = np.vstack([*b.P, np.eye(n)])
+    W = ~np.any(Gam[:, start:] != 0.0, axis=1)
+    G = Gam[np.ix_(W, np.arange(start))]
+    Psi = b.psi[:start][:, W]
+    A = b.phi_u[:start, :start]
+    if Zu.shape[1]:
+        V = scipy.linalg.qr(G @ Zu, mode="economic")[0]
+        G = G - V @ (V.T @ G)
+        Psi = Psi - (Psi @ V) @ V.T
+    return _powers_norms(G, A, Psi, K)
+
+
+# --- verdict ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Will it converge: the answer and the figures behind it.
+
+    Attributes
+    ----------
+    kind : str
+        One of :data:`VERDICTS`.
+    reason : str
+        One sentence with the deciding numbers.
+    time_radius : float
+        Largest within-batch pole modulus.
+    spectral_radius : float
+        Of ``Φ`` on its learning part.
+    spectral_radius_error : float
+        Rounding bound on it.
+    norm : float
+        ``||Φ||_2`` on the learning part (< 1: monotonic convergence).
+    transient_growth : float
+        ``max_k ||Φ^k||_2`` over the first ``batches`` batches.
+    batches : int
+        ``K`` of ``transient_growth``.
+    learning_gain_peak : float
+        Largest long-batch learning gain ``max_ω |G(ω)|``.
+    sae_limit : float or None
+        Converged SAE (50), when it converges.
+    invisible_modes : int
+        Modes left out of the spectral radius: invisible inputs plus unlearned samples.
+    input_drift : float
+        Drift per batch of the invisible inputs at the limit.
+    """
+
+    kind: str
+    reason: str
+    time_radius: float
+    spectral_radius: float
+    spectral_radius_error: float
+    norm: float
+    transient_growth: float
+    batches: int
+    learning_gain_peak: float
+    sae_limit: float | None
+    invisible_modes: int
+    input_drift: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The verdict as JSON-ready data (non-finite numbers as ``None``).
+
+        Returns
+        -------
+        dict of str to Any
+            Every field.
+        """
+        return {k: _json(v) for k, v in self.__dict__.items()}
+
+
+def _json(v: Any) -> Any:
+    if isinstance(v, float | np.floating):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: int) -> Verdict:
+    rho, err = batch.spectral_radius, batch.spectral_radius_error
+    if time.radius > 1.0 + TIME_TOL:
+        kind = "diverges in time"
+        reason = (
+            f"a within-batch pole has modulus {time.radius:.6g} > 1: every batch grows like "
+            f"{time.radius:.4g}^t (x{time.growth:.3g} over the batch)"
+        )
+    elif time.radius >= 1.0 - TIME_TOL:
+        kind = "marginal"
+        reason = f"a within-batch pole sits on the unit circle (|p| = {time.radius:.12g})"
+    elif not np.isfinite(rho):
+        kind = "diverges in time"
+        reason = "the batch map is not finite: the within-batch loop overflows"
+    elif rho - err > 1.0 + BATCH_TOL:
+        kind = "diverges across batches"
+        reason = (
+            f"spectral radius {rho:.8g} > 1 on the learned part: the error grows about "
+            f"x{rho:.6g} per batch (transient max ||Φ^k|| = {batch.transient_growth:.3g} "
+            f"over {K} batches)"
+        )
+    elif rho + err < 1.0 - BATCH_TOL and batch.error_limit is not None:
+        kind = "converges"
+        reason = (
+            f"spectral radius {rho:.6g} < 1 (±{err:.1g}); SAE limit {batch.sae_limit:.6g}; "
+            f"||Φ|| = {batch.norm:.4g}, max ||Φ^k|| = {batch.transient_growth:.4g} "
+            f"(batch {batch.peak_batch})"
+        )
+        if batch.input_drift > 0:
+            reason += f"; invisible inputs drift by {batch.input_drift:.3g} per batch"
+    elif batch.drifting:
+        kind = "marginal"
+        reason = (
+            f"spectral radius {rho:.6g} < 1, but the unlearned directions of the error are "
+            "driven at the limit: they ramp by the same amount every batch"
+        )
+    else:
+        kind = "marginal"
+        reason = f"spectral radius {rho:.10g} is 1 within {max(err, BATCH_TOL):.1g}"
+    return Verdict(
+        kind=kind,
+        reason=reason,
+        time_radius=time.radius,
+        spectral_radius=rho,
+        spectral_radius_error=err,
+        norm=batch.norm,
+        transient_growth=batch.transient_growth,
+        batches=K,
+        learning_gain_peak=freq.peak,
+        sae_limit=batch.sae_limit if kind == "converges" else None,
+        invisible_modes=len(batch.invisible_inputs) + len(batch.unlearned),
+        input_drift=batch.input_drift,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Analysis:
+    """2D stability and convergence analysis of one design on one true plant.
+
+    Attributes
+    ----------
+    T : int
+        Last sample index.
+    filter_on : str
+        Where the learning filter acts (:data:`FILTER_PLACEMENTS`).
+    learning_filter : LearningFilter or None
+        The design's learning filter.
+    time : TimeDirection
+        Within-batch poles.
+    batch : BatchDirection
+        Batch-to-batch figures.
+    frequency : LearningGain
+        Long-batch learning gain versus frequency.
+    verdict : Verdict
+        The answer.
+    """
+
+    T: int
+    filter_on: str
+    learning_filter: LearningFilter | None
+    time: TimeDirection
+    batch: BatchDirection
+    frequency: LearningGain
+    verdict: Verdict
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready report (complex numbers as ``[re, im]``, non-finite as ``None``).
+
+        Returns
+        -------
+        dict of str to Any
+            The verdict, and the time, batch and frequency figures.
+        """
+        b, t, f = self.batch, self.time, self.frequency
+
+        def cx(z: np.ndarray) -> list[list[float]]:
+            return [[_json(float(v.real)), _json(float(v.imag))] for v in np.asarray(z)]
+
+        def fl(a: Any) -> Any:
+            return None if a is None else [_json(float(v)) for v in np.asarray(a)]
+
+        return {
+            "verdict": self.verdict.to_dict(),
+            "T": self.T,
+            "learning_filter": None
+            if self.learning_filter is None
+            else ({**self.learning_filter.to_dict(), "filter_on": self.filter_on}),
+            "time": {
+                "poles": cx(t.poles),
+                "radius": _json(t.radius),
+                "stable": t.stable,
+                "growth_over_batch": _json(t.growth),
+                "characteristic": fl(t.characteristic),
+            },
+            "batch": {
+                "spectral_radius": _json(b.spectral_radius),
+                "spectral_radius_error": _json(b.spectral_radius_error),
+                "eigenvalues": cx(b.eigenvalues[:20]),
+                "norm": _json(b.norm),
+                "transient_growth": _json(b.transient_growth),
+                "peak_batch": b.peak_batch,
+                "norms": fl(b.norms),
+                "invisible_inputs": list(b.invisible_inputs),
+                "invisible_eigenvalues": cx(b.invisible_eigenvalues),
+                "unlearned_samples": list(b.unlearned),
+                "uncontrollable_samples": list(b.uncontrollable),
+                "input_drift": _json(b.input_drift),
+                "predicted_sae": fl(b.predicted_sae),
+                "sae_limit": _json(b.sae_limit) if b.sae_limit is not None else None,
+                "error_limit": fl(b.error_limit),
+            },
+            "frequency": {
+                "peak": _json(f.peak),
+                "peak_frequency": _json(f.peak_frequency),
+                "growing_bands": [list(band) for band in f.growing],
+            },
+        }
+
+
+def _count(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise DesignError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _analyze(
+    law: _LawTerms,
+    plant: Cascade,
+    ref: np.ndarray,
+    d: Any,
+    filter_on: str,
+    batches: int,
+    transient: bool,
+    points: int = 1025,
+) -> Analysis:
+    T = ref.size - 1
+    b = _build(law, plant, T, filter_on)
+    time = _time(b.plant, T)
+    batch = _batch(b, ref, _repeatable(d, plant, T), batches, transient, plant, time.stable)
+    freq = _freq(law, b.plant, filter_on, points)
+    return Analysis(
+        T=T,
+        filter_on=filter_on,
+        learning_filter=law.filter,
+        time=time,
+        batch=batch,
+        frequency=freq,
+        verdict=_decide(time, batch, freq, batches),
+    )
+
+
+def analyze(
+    design: CascadeDesign | BaselineDesign,
+    plant: Cascade,
+    reference: Any,
+    disturbances: Any = None,
+    *,
+    observed: Sequence[int] | None = None,
+    filter_on: str = "record",
+    batches: int = 100,
+    transient: bool = True,
+) -> Analysis:
+    """Analyse a design on a true plant: time direction, batch direction, frequencies.
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        Solution 2 (with its learning filter, if any) or Solution 1.
+    plant : Cascade
+        The true plant (any orders, ``S >= 2`` stages).
+    reference : array_like
+        ``y_r(0..T)``.
+    disturbances : array_like or sequence of SignalSpec, optional
+        The repeatable equation errors, ``(S, T + 1)`` (the same in every batch), or one
+        :class:`SignalSpec` per stage (its offset, sinusoids and one-row values; the
+        noise and per-batch tables are not repeatable and are left out). Zero by default.
+    observed : sequence of int, optional
+        Plant stage each design stage reads.
+    filter_on : str, optional
+        Where the learning filter acts (:data:`FILTER_PLACEMENTS`); ``"record"`` is what
+        the controllers do.
+    batches : int, optional
+        ``K``: the transient ``max_k ||Φ^k||`` and the predicted SAE cover ``k = 1..K``.
+    transient : bool, optional
+        Compute the norms (the most expensive part, ``O(K T³)``); without them only the
+        eigenvalues, the predicted SAE and the limit.
+
+    Returns
+    -------
+    Analysis
+        The figures and the verdict.
+    """
+    law, plant, ref = _prepare(design, plant, reference, observed)
+    return _analyze(
+        law, plant, ref, disturbances, filter_on, _count("batches", batches, 1), bool(transient)
+    )
+
+
+def verdict(
+    design: CascadeDesign | BaselineDesign,
+    plant: Cascade,
+    reference: Any,
+    disturbances: Any = None,
+    *,
+    observed: Sequence[int] | None = None,
+    filter_on: str = "record",
+    batches: int = 100,
+) -> Verdict:
+    """Decide whether the learning converges, diverges in time or across batches.
+
+    Decided in that order (docs/analysis.md): a within-batch pole outside the unit
+    circle makes it diverge in time; one on it, or a spectral radius within rounding of
+    1, is marginal; otherwise the spectral radius of ``Φ`` on its learning part decides.
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        The design.
+    plant : Cascade
+        The true plant.
+    reference : array_like
+        ``y_r(0..T)``.
+    disturbances : array_like or sequence of SignalSpec, optional
+        Repeatable equation errors (see :func:`analyze`).
+    observed : sequence of int, optional
+        Plant stage each design stage reads.
+    filter_on : str, optional
+        Where the learning filter acts.
+    batches : int, optional
+        ``K`` of the transient growth.
+
+    Returns
+    -------
+    Verdict
+        With the figures behind it.
+    """
+    return analyze(
+        design,
+        plant,
+        reference,
+        disturbances,
+        observed=observed,
+        filter_on=filter_on,
+        batches=batches,
+    ).verdict
+
+
+def analyze_scenario(
+    scenario: Any, solution: str, *, batches: int = 100, transient: bool = True
+) -> Analysis:
+    """Analyse one solution of a :class:`~cascade_ilc.scenarios.Scenario`.
+
+    Its design (with the scenario's learning filter for Solution 2), true plant,
+    reference and the repeatable part of its disturbances.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The scenario.
+    solution : str
+        A key of :data:`cascade_ilc.scenarios.SOLUTIONS`.
+    batches : int, optional
+        ``K`` of the transient growth and the predicted SAE.
+    transient : bool, optional
+        Compute the norms.
+
+    Returns
+    -------
+    Analysis
+        The analysis.
+    """
+    from .scenarios import make_design
+
+    design = make_design(scenario, solution)
+    return analyze(
+        design,
+        scenario.plant,
+        scenario.reference,
+        scenario.disturbances,
+        batches=batches,
+        transient=transient,
+    )
+
+
+# --- robustness -------------------------------------------------------------------------
+
+
+def _free_coefficients(plant: Cascade) -> list[tuple[int, str, int]]:
+    """(stage, "A" or "B", lag) of every coefficient that may be perturbed."""
+    out = []
+    for i, st in enumerate(plant.stages):
+        out += [(i, "A", j) for j in range(1, st.A.size) if st.A[j] != 0.0]
+        out += [(i, "B", j) for j in range(st.B.size) if st.B[j] != 0.0]
+    return out
+
+
+def _perturb(plant: Cascade, coefs: list, delta: np.ndarray) -> Cascade:
+    A = [st.A.copy() for st in plant.stages]
+    B = [st.B.copy() for st in plant.stages]
+    for (i, which, j), x in zip(coefs, delta, strict=True):
+        (A if which == "A" else B)[i][j] *= 1.0 + x
+    return Cascade(
+        tuple(SubProcess(a, b, st.name) for a, b, st in zip(A, B, plant.stages, strict=True))
+    )
+
+
+def perturbed_plants(
+    plant: Cascade, p: float, *, samples: int | None = None, seed: int = 0
+) -> tuple[Cascade, ...]:
+    """True plants around ``plant``: every coefficient times ``1 + p δ``, ``|δ| <= 1``.
+
+    The coefficients perturbed are every ``a_j`` (``j >= 1``) and every non-zero ``b_j``
+    of every stage (zeros stay zero, so delays and strict properness are kept).
+
+    Parameters
+    ----------
+    plant : Cascade
+        The centre (usually the design model).
+    p : float
+        Largest relative perturbation, ``>= 0``.
+    samples : int, optional
+        Number of seeded Monte-Carlo draws (``δ`` uniform); when omitted, every vertex
+        ``δ = ±1`` of the box (``2^m`` plants; ``m <= 12``).
+    seed : int, optional
+        Seed of the draws. The same seed gives the same directions ``δ`` for every
+        ``p``, so that the sets are nested as ``p`` grows.
+
+    Returns
+    -------
+    tuple of Cascade
+        The nominal plant first, then the perturbed ones.
+    """
+    plant = _check_plant(plant)
+    pv = to_float_array("p", p, DesignError, "a number")
+    if pv.ndim != 0 or not (np.isfinite(pv) and pv >= 0):
+        raise DesignError(f"p must be a relative perturbation >= 0, got {p!r}")
+    coefs = _free_coefficients(plant)
+    m = len(coefs)
+    if samples is None:
+        if m > 12:
+            raise DesignError(
+                f"the plant has {m} coefficients: 2^{m} vertices are too many, give samples="
+            )
+        deltas = np.array(list(itertools.product((-1.0, 1.0), repeat=m)))
+    else:
+        count = _count("samples", samples, 1)
+        deltas = np.random.default_rng(_count("seed", seed, 0)).uniform(-1.0, 1.0, (count, m))
+    return (plant, *(_perturb(plant, coefs, float(pv) * dl) for dl in deltas))
+
+
+@dataclass(frozen=True, eq=False)
+class Robustness:
+    """Worst case of every figure over a set of true plants.
+
+    Attributes
+    ----------
+    verdicts : tuple of Verdict
+        One per plant, in the order given.
+    worst : dict
+        Figure name to its worst value: ``time_radius``, ``spectral_radius``, ``norm``,
+        ``transient_growth``, ``learning_gain_peak`` (largest), ``sae_limit`` (largest
+        over the converging plants, ``inf`` if one does not converge).
+    worst_plant : dict
+        Figure name to the index of the plant where it is reached.
+    converges : bool
+        Every plant converges.
+    """
+
+    verdicts: tuple[Verdict, ...]
+    worst: dict[str, float]
+    worst_plant: dict[str, int]
+    converges: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary.
+
+        Returns
+        -------
+        dict of str to Any
+            Worst figures, where they are reached, and the count of each verdict.
+        """
+        counts = {k: sum(v.kind == k for v in self.verdicts) for k in VERDICTS}
+        return {
+            "plants": len(self.verdicts),
+            "converges": self.converges,
+            "verdict_counts": counts,
+            "worst": {k: _json(v) for k, v in self.worst.items()},
+            "worst_plant": dict(self.worst_plant),
+        }
+
+
+_FIGURES = ("time_radius", "spectral_radius", "norm", "transient_growth", "learning_gain_peak")
+
+
+def _robust(
+    law: _LawTerms,
+    plants: Sequence[Cascade],
+    ref: np.ndarray,
+    d: Any,
+    filter_on: str,
+    batches: int,
+    transient: bool,
+) -> Robustness:
+    verdicts = []
+    for plant in plants:
+        verdicts.append(
+            _analyze(law, _check_plant(plant), ref, d, filter_on, batches, transient, 257).verdict
+        )
+    worst, where = {}, {}
+    for name in _FIGURES:
+        vals = np.array([getattr(v, name) for v in verdicts], dtype=float)
+        vals = np.where(np.isnan(vals), -np.inf, vals)
+        i = int(np.argmax(vals))
+        worst[name], where[name] = float(vals[i]), i
+    saes = np.array([v.sae_limit if v.sae_limit is not None else np.inf for v in verdicts])
+    i = int(np.argmax(saes))
+    worst["sae_limit"], where["sae_limit"] = float(saes[i]), i
+    ok = all(v.kind == "converges" for v in verdicts)
+    return Robustness(verdicts=tuple(verdicts), worst=worst, worst_plant=where, converges=ok)
+
+
+def robustness(
+    design: CascadeDesign | BaselineDesign,
+    plants: Sequence[Cascade],
+    reference: Any,
+    disturbances: Any = None,
+    *,
+    observed: Sequence[int] | None = None,
+    filter_on: str = "record",
+    batches: int = 50,
+    transient: bool = True,
+) -> Robustness:
+    """Analyse one design over a set of true plants and keep the worst of each figure.
+
+    The law's parts (horizon matrix, feedback polynomials, filter matrix) are built
+    once; each plant adds only its Markov parameters, its within-batch loop and the
+    eigenvalues.
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        The design.
+    plants : sequence of Cascade
+        The true plants, e.g. from :func:`perturbed_plants`, or a list of one's own.
+    reference : array_like
+        ``y_r(0..T)``.
+    disturbances : array_like or sequence of SignalSpec, optional
+        Repeatable equation errors.
+    observed : sequence of int, optional
+        Plant stage each design stage reads.
+    filter_on : str, optional
+        Where the learning filter acts.
+    batches : int, optional
+        ``K`` of the transient growth.
+    transient : bool, optional
+        Compute the norms (off: eigenvalues, limits and poles only, much faster).
+
+    Returns
+    -------
+    Robustness
+        The worst case of every figure.
+    """
+    plants = list(plants) if isinstance(plants, Sequence) else []
+    if not plants:
+        raise DesignError("plants must be a non-empty sequence of Cascade")
+    S = len(_check_plant(plants[0]).stages)
+    law = _law_terms(design, observed, S)
+    ref = as_reference(reference)
+    return _robust(
+        law, plants, ref, disturbances, filter_on, _count("batches", batches, 1), bool(transient)
+    )
+
+
+def largest_perturbation(
+    design: CascadeDesign | BaselineDesign,
+    plant: Cascade,
+    reference: Any,
+    disturbances: Any = None,
+    *,
+    samples: int | None = 16,
+    seed: int = 0,
+    p_max: float = 1.0,
+    tol: float = 1e-3,
+    observed: Sequence[int] | None = None,
+) -> float:
+    """The largest ``p`` for which every plant of :func:`perturbed_plants` converges.
+
+    Bisection on ``p`` over the nested sets ``perturbed_plants(plant, p, samples=...,
+    seed=...)`` (eigenvalues only: no norms).
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        The design.
+    plant : Cascade
+        The centre of the set (usually the design model).
+    reference : array_like
+        ``y_r(0..T)``.
+    disturbances : array_like or sequence of SignalSpec, optional
+        Repeatable equation errors.
+    samples : int or None, optional
+        Monte-Carlo draws per ``p`` (``None``: every vertex).
+    seed : int, optional
+        Seed of the draws.
+    p_max : float, optional
+        Upper end of the search.
+    tol : float, optional
+        Width of the final bracket.
+    observed : sequence of int, optional
+        Plant stage each design stage reads.
+
+    Returns
+    -------
+    float
+        ``p`` (``0.0`` if even the centre does not converge, ``p_max`` if all of
+        ``[0, p_max]`` does).
+    """
+    law, plant, ref = _prepare(design, plant, reference, observed)
+    hi = to_float_array("p_max", p_max, DesignError, "a number")
+    tl = to_float_array("tol", tol, DesignError, "a number")
+    if hi.ndim or tl.ndim or not (hi > 0 and tl > 0):
+        raise DesignError(f"p_max and tol must be positive numbers, got {p_max!r}, {tol!r}")
+
+    def ok(p: float) -> bool:
+        plants = perturbed_plants(plant, p, samples=samples, seed=seed)
+        try:
+            return _robust(law, plants, ref, disturbances, "record", 1, False).converges
+        except CascadeILCError:
+            return False  # e.g. a perturbed plant's delay beyond T
+
+    lo, hi = 0.0, float(hi)
+    if not ok(0.0):
+        return 0.0
+    if ok(hi):
+        return hi
+    while hi - lo > float(tl):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
+
+
+# --- choosing the learning filter ---------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class FilterChoice:
+    """The learning filter chosen over an uncertainty set.
+
+    Attributes
+    ----------
+    learning_filter : LearningFilter or None
+        The chosen filter (``None`` when no cut-off makes every plant converge).
+    cutoffs : numpy.ndarray
+        The cut-offs tried, increasing.
+    spectral_radius : numpy.ndarray
+        Worst spectral radius over the plants at each cut-off.
+    sae_limit : numpy.ndarray
+        Worst converged SAE over the plants at each cut-off (``inf`` where one does not
+        converge).
+    design : CascadeDesign or None
+        The design with the chosen filter.
+    """
+
+    learning_filter: LearningFilter | None
+    cutoffs: np.ndarray
+    spectral_radius: np.ndarray
+    sae_limit: np.ndarray
+    design: CascadeDesign | None
+
+
+def choose_filter(
+    design: CascadeDesign,
+    plants: Sequence[Cascade],
+    reference: Any,
+    disturbances: Any = None,
+    *,
+    cutoffs: Any = None,
+    order: int = 2,
+    observed: Sequence[int] | None = None,
+) -> FilterChoice:
+    """Choose the cut-off so that every plant converges with the smallest worst SAE limit.
+
+    Every cut-off of the grid is analysed over all plants (eigenvalues and limits);
+    among those where every plant converges, the one with the smallest worst-case SAE
+    limit is kept. A lower cut-off filters more of what is learned: it makes the
+    learning robust but leaves more error at the limit, so the best cut-off is usually
+    just inside the converging region; the edge of that region next to the best grid
+    point is then located by bisection and kept if better.
+
+    Parameters
+    ----------
+    design : CascadeDesign
+        Solution 2 (its own filter, if any, is replaced).
+    plants : sequence of Cascade
+        The uncertainty set (include the nominal plant).
+    reference : array_like
+        ``y_r(0..T)``.
+    disturbances : array_like or sequence of SignalSpec, optional
+        Repeatable equation errors.
+    cutoffs : array_like, optional
+        Cut-offs to try, in ``(0, π)``; by default 20 log-spaced from ``0.02π`` to
+        ``0.95π``.
+    order : int, optional
+        Order of the filters.
+    observed : sequence of int, optional
+        Plant stage each design stage reads.
+
+    Returns
+    -------
+    FilterChoice
+        The filter and the figures of every cut-off tried.
+    """
+    if not isinstance(design, CascadeDesign):
+        raise DesignError(
+            f"the learning filter is an option of Solution 2: design must be a CascadeDesign, "
+            f"got {type(design).__name__}"
+        )
+    plants = list(plants) if isinstance(plants, Sequence) else []
+    if not plants:
+        raise DesignError("plants must be a non-empty sequence of Cascade")
+    ref = as_reference(reference)
+    grid = (
+        np.geomspace(0.02 * np.pi, 0.95 * np.pi, 20)
+        if cutoffs is None
+        else np.sort(to_float_array("cutoffs", cutoffs, DesignError, "frequencies").ravel())
+    )
+    if grid.size == 0:
+        raise DesignError("cutoffs must hold at least one frequency")
+
+    def evaluate(c: float) -> tuple[float, float]:
+        d = replace(design, filter=LearningFilter(float(c), order))
+        law = _law_terms(d, observed, len(_check_plant(plants[0]).stages))
+        rob = _robust(law, plants, ref, disturbances, "record", 1, False)
+        return rob.worst["spectral_radius"], rob.worst["sae_limit"] if rob.converges else np.inf
+
+    rho = np.empty(grid.size)
+    limit = np.empty(grid.size)
+    for j, c in enumerate(grid):
+        rho[j], limit[j] = evaluate(c)
+    best_c, best_sae = None, np.inf
+    if np.any(np.isfinite(limit)):
+        j = int(np.argmin(limit))
+        best_c, best_sae = float(grid[j]), float(limit[j])
+        if j + 1 < grid.size and not np.isfinite(limit[j + 1]):
+            lo, hi = float(grid[j]), float(grid[j + 1])
+            for _ in range(8):  # the converging edge above the best grid point
+                mid = math.sqrt(lo * hi)
+                s = evaluate(mid)[1]
+                if np.isfinite(s):
+                    lo = mid
+                    if s < best_sae:
+                        best_c, best_sae = mid, s
+                else:
+                    hi = mid
+    chosen = LearningFilter(best_c, order) if best_c is not None else None
+    return FilterChoice(
+        learning_filter=chosen,
+        cutoffs=frozen(grid),
+        spectral_radius=frozen(rho),
+        sae_limit=frozen(limit),
+        design=replace(design, filter=chosen) if chosen is not None else None,
+    )
+
+
+# --- tuning maps --------------------------------------------------------------------------
+
+#: Parameters a tuning map may vary.
+_TUNABLE = ("alpha", "beta", "gamma", "N", "M", "cutoff")
+
+
+@dataclass(frozen=True, eq=False)
+class TuningMap:
+    """Verdict and figures over a grid of two design parameters.
+
+    Attributes
+    ----------
+    x, y : str
+        The parameters (``"alpha"``, ``"beta"``, ``"gamma"``, ``"N"``, ``"M"``,
+        ``"cutoff"``); ``x`` varies along columns, ``y`` along rows.
+    x_values, y_values : numpy.ndarray
+        Their values.
+    verdict : numpy.ndarray
+        ``(len(y), len(x))`` of str: a :data:`VERDICTS` entry, or ``"invalid"`` where no
+        design exists (e.g. ``M > N``).
+    spectral_radius, transient_growth, sae_limit, time_radius : numpy.ndarray
+        ``(len(y), len(x))`` floats (NaN where invalid; ``sae_limit`` NaN where it does
+        not converge).
+    """
+
+    x: str
+    y: str
+    x_values: np.ndarray
+    y_values: np.ndarray
+    verdict: np.ndarray
+    spectral_radius: np.ndarray
+    transient_growth: np.ndarray
+    sae_limit: np.ndarray
+    time_radius: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready grids.
+
+        Returns
+        -------
+        dict of str to Any
+            Names, values and every grid as nested lists.
+        """
+
+        def grid(a: np.ndarray) -> list:
+            return [[_json(float(v)) for v in row] for row in a]
+
+        return {
+            "x": self.x,
+            "y": self.y,
+            "x_values": [float(v) for v in self.x_values],
+            "y_values": [float(v) for v in self.y_values],
+            "verdict": self.verdict.tolist(),
+            "spectral_radius": grid(self.spectral_radius),
+            "transient_growth": grid(self.transient_growth),
+            "sae_limit": grid(self.sae_limit),
+            "time_radius": grid(self.time_radius),
+        }
+
+
+def tuning_map(
+    model: Cascade,
+    plant: Cascade,
+    reference: Any,
+    disturbances: Any = None,
+    *,
+    weights: Weights,
+    x: tuple[str, Any],
+    y: tuple[str, Any],
+    solution: str = "solution2",
+    learning_filter: LearningFilter | None = None,
+    batches: int = 30,
+    observed: Sequence[int] | None = None,
+) -> TuningMap:
+    """Verdict, spectral radius, transient growth and SAE limit over two parameters.
+
+    Parameters
+    ----------
+    model : Cascade
+        The design model.
+    plant : Cascade
+        The true plant.
+    reference : array_like
+        ``y_r(0..T)``.
+    disturbances : array_like or sequence of SignalSpec, optional
+        Repeatable equation errors.
+    weights : Weights
+        The design's settings; the two parameters are replaced at each grid point.
+    x, y : tuple of (str, array_like)
+        Parameter name and values along the columns and the rows. ``"N"`` and ``"M"``
+        take integers; ``"cutoff"`` (Solution 2 only) is the learning filter's cut-off.
+    solution : str, optional
+        ``"solution2"`` (the cascade design) or ``"solution1"`` (the baseline).
+    learning_filter : LearningFilter, optional
+        Solution 2's filter at every grid point (its cut-off varies when ``"cutoff"`` is
+        a parameter; order 2 when it is and no filter is given).
+    batches : int, optional
+        ``K`` of the transient growth.
+    observed : sequence of int, optional
+        Plant stage each design stage reads.
+
+    Returns
+    -------
+    TuningMap
+        The grids.
+    """
+    if not isinstance(weights, Weights):
+        raise DesignError(f"weights must be a Weights, got {type(weights).__name__}")
+    if solution not in ("solution1", "solution2"):
+        raise DesignError(f"solution must be 'solution1' or 'solution2', got {solution!r}")
+    axes = []
+    for what, arg in (("x", x), ("y", y)):
+        if not (isinstance(arg, tuple) and len(arg) == 2 and arg[0] in _TUNABLE):
+            raise DesignError(
+                f"{what} must be (name, values) with name in {', '.join(_TUNABLE)}, got {arg!r}"
+            )
+        vals = to_float_array(f"{what} values", arg[1], DesignError, "numbers").ravel()
+        if vals.size == 0:
+            raise DesignError(f"{what} must give at least one value")
+        if arg[0] == "cutoff" and solution != "solution2":
+            raise DesignError("the learning filter (cutoff) is an option of Solution 2 only")
+        axes.append((arg[0], vals))
+    (xn, xv), (yn, yv) = axes
+    if xn == yn:
+        raise DesignError(f"x and y must be different parameters, got {xn!r} twice")
+    shape = (yv.size, xv.size)
+    out = {k: np.full(shape, np.nan) for k in ("rho", "growth", "sae", "time")}
+    kinds = np.full(shape, "invalid", dtype=object)
+    ref = as_reference(reference)
+    plant = _check_plant(plant)
+    K = _count("batches", batches, 1)
+    for (i, yval), (j, xval) in itertools.product(enumerate(yv), enumerate(xv)):
+        params = {
+            "N": weights.N,
+            "M": weights.M,
+            "alpha": weights.alpha,
+            "beta": weights.beta,
+            "gamma": weights.gamma,
+        }
+        cutoff = learning_filter.cutoff if learning_filter is not None else None
+        for name, val in ((xn, xval), (yn, yval)):
+            if name == "cutoff":
+                cutoff = float(val)
+            elif name in ("N", "M"):
+                params[name] = round(val)
+            else:
+                params[name] = float(val)
+        for name in ("alpha", "gamma", "beta"):  # a vector weight does not fit a new horizon
+            size = params["M"] if name == "gamma" else params["N"]
+            v = np.asarray(params[name])
+            if v.ndim == 1 and v.size != size:
+                params[name] = float(v[0]) if np.all(v == v[0]) else v
+        try:
+            if solution == "solution1":
+                des = design_baseline(
+                    model, params["N"], params["M"], params["alpha"], params["gamma"]
+                )
+            else:
+                des = design_cascade(
+                    model,
+                    params["N"],
+                    params["M"],
+                    params["alpha"],
+                    params["beta"],
+                    params["gamma"],
+                )
+                if cutoff is not None:
+                    order = learning_filter.order if learning_filter is not None else 2
+                    des = replace(des, filter=LearningFilter(cutoff, order))
+            law = _law_terms(des, observed, len(plant.stages))
+            v = _analyze(law, plant, ref, disturbances, "record", K, True, 257).verdict
+        except CascadeILCError:
+            continue
+        kinds[i, j] = v.kind
+        out["rho"][i, j] = v.spectral_radius
+        out["growth"][i, j] = v.transient_growth
+        out["sae"][i, j] = v.sae_limit if v.sae_limit is not None else np.nan
+        out["time"][i, j] = v.time_radius
+    return TuningMap(
+        x=xn,
+        y=yn,
+        x_values=frozen(xv),
+        y_values=frozen(yv),
+        verdict=kinds,
+        spectral_radius=frozen(out["rho"]),
+        transient_growth=frozen(out["growth"]),
+        sae_limit=frozen(out["sae"]),
+        time_radius=frozen(out["time"]),
+    )

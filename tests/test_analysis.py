@@ -1,0 +1,704 @@
+"""Tests of cascade_ilc.analysis: the lifted map, the verdict, robustness and tuning maps.
+
+Every prediction is checked against the step-by-step controllers run by ``simulate()``
+on a ``CascadePlant`` (the pure-Python path), never against the analysis itself.
+"""
+
+import functools
+import importlib.util
+import inspect
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cascade_ilc import analysis
+from cascade_ilc.analysis import (
+    FILTER_PLACEMENTS,
+    VERDICTS,
+    analyze,
+    analyze_scenario,
+    choose_filter,
+    largest_perturbation,
+    learning_gain,
+    lifted_map,
+    perturbed_plants,
+    robustness,
+    time_direction,
+    tuning_map,
+    verdict,
+)
+from cascade_ilc.controllers import BaselineController, IntegratedController, LoopController
+from cascade_ilc.design import Weights, design_baseline, design_cascade
+from cascade_ilc.exceptions import DesignError, ModelError, SimulationError
+from cascade_ilc.learning_filter import LearningFilter
+from cascade_ilc.metrics import sae
+from cascade_ilc.models import Cascade, SubProcess
+from cascade_ilc.scenarios import paper_scenario
+from cascade_ilc.simulation import CascadePlant, Disturbances, SignalSpec, simulate
+
+PAPER = paper_scenario()
+
+# Small processes (coefficients chosen by hand: stable, mismatched, one non-minimum-phase).
+# (delay 2 from u to y0, so that e(1) is out of reach and the SAE limit is not 0)
+TWO_MODEL = Cascade.of(SubProcess([1, -0.7], [0, 0, 1.0]), SubProcess([1, -0.5], [1.0]))
+TWO_PLANT = Cascade.of(SubProcess([1, -0.75], [0, 0, 0.9, 0.1]), SubProcess([1, -0.45], [1.1]))
+THREE_MODEL = Cascade(
+    (
+        SubProcess([1, -0.8], [0, 0.5]),
+        SubProcess([1, -0.6], [0, 1.0]),
+        SubProcess([1, -0.5], [1.0]),
+    )
+)
+THREE_PLANT = Cascade(
+    (
+        SubProcess([1, -0.82], [0, 0.45]),
+        SubProcess([1, -0.55, 0.05], [0, 1.1]),
+        SubProcess([1, -0.45], [0.9, 0.1]),
+    )
+)
+# zero of B0 at q = 2: a non-minimum-phase outer stage
+NMP = Cascade.of(SubProcess([1, -0.9], [0, -0.5, 1.0]), SubProcess([1, -0.7], [1.0, 0.3]))
+
+
+def step_reference(T):
+    return np.where(np.arange(T + 1) < (T + 1) // 2, 1.0, 2.0)
+
+
+def repeatable(S, T):
+    """A sinusoid on the outer stage and offsets on the others, the same in every batch."""
+    t = np.arange(T + 1)
+    return np.stack([0.3 * np.sin(0.2 * t)] + [np.full(T + 1, 0.1)] * (S - 1))
+
+
+def controller(kind, design, ref, S, observed=None):
+    if kind == "baseline":
+        return BaselineController(design, ref, stages=S)
+    cls = IntegratedController if kind == "integrated" else LoopController
+    return cls(design, ref, observed=observed)
+
+
+def record(res, k):
+    """Batch ``k`` (0-based) of a simulation as the lifted state X."""
+    return np.concatenate([*res.y[:, k], res.u[k]])
+
+
+def relgap(a, b):
+    return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300)
+
+
+def paper_design(**kw):
+    w = PAPER.design
+    return design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, **kw)
+
+
+# (label, design, plant, controller kind, observed)
+MAP_CASES = [
+    ("paper S2, M<N", lambda: paper_design(), PAPER.plant, "integrated", None),
+    ("paper S2 loops", lambda: paper_design(), PAPER.plant, "loops", None),
+    (
+        "paper S1",
+        lambda: design_baseline(PAPER.model, 5, 2, 1.0, 100.0),
+        PAPER.plant,
+        "baseline",
+        None,
+    ),
+    (
+        "three stages S2",
+        lambda: design_cascade(THREE_MODEL, 4, 2, 1.0, [[1.0], [2.0]], 0.5),
+        THREE_PLANT,
+        "integrated",
+        None,
+    ),
+    (
+        "three stages S1",
+        lambda: design_baseline(THREE_MODEL, 4, 2, 1.0, 0.5),
+        THREE_PLANT,
+        "baseline",
+        None,
+    ),
+    (
+        "two-stage design on three",
+        lambda: design_cascade(THREE_MODEL.observed((0, 2)), 5, 2, 1.0, 1.0, 0.5),
+        THREE_PLANT,
+        "integrated",
+        (0, 2),
+    ),
+    (
+        "paper S2 with filter",
+        lambda: paper_design(filter=LearningFilter(0.9, 2)),
+        PAPER.plant,
+        "integrated",
+        None,
+    ),
+    (
+        "filter, three stages, loops",
+        lambda: design_cascade(THREE_MODEL, 4, 2, 1.0, 1.0, 0.5, filter=LearningFilter(1.2, 1)),
+        THREE_PLANT,
+        "loops",
+        None,
+    ),
+]
+
+
+class TestLiftedMap:
+    """X_k = Φ X_{k-1} + c_k reproduces simulate() batch by batch (issue item 1)."""
+
+    @pytest.mark.parametrize(("label", "make", "plant", "kind", "observed"), MAP_CASES)
+    @pytest.mark.parametrize("noise", [False, True])
+    def test_matches_simulation(self, label, make, plant, kind, observed, noise):
+        design = make()
+        T, K, S = 30, 5, len(plant.stages)
+        ref = step_reference(T)
+        d = repeatable(S, T)
+        specs = [SignalSpec(values=row, noise=0.05 if noise else 0.0) for row in d]
+        dist = Disturbances.draw(specs, K, T, seed=11)
+        res = simulate(controller(kind, design, ref, S, observed), CascadePlant(plant), dist)
+        lm = lifted_map(design, plant, ref, observed=observed)
+        Phi = lm.matrix()
+        X = np.zeros(lm.size)  # batch 0 is all zeros (method.md)
+        for k in range(K):
+            X_next = Phi @ X + lm.offset(dist.d[:, k])
+            assert relgap(X_next, record(res, k)) < 1e-9, (label, k)
+            # step() without forming Φ, from the simulated record
+            assert relgap(lm.step(X, dist.d[:, k]), X_next) < 1e-9
+            X = record(res, k)
+
+    def test_structure(self):
+        lm = lifted_map(paper_design(), PAPER.plant, step_reference(20))
+        n = 21
+        assert lm.matrix().shape == (3 * n, 3 * n)
+        Gamma = np.vstack([*lm.outputs, np.eye(n)])
+        assert np.allclose(lm.input_map, lm.law @ Gamma)  # Φ_u = Ψ Γ
+        # P_i is the true plant's impulse response: y0 = P_0 u for u = impulse
+        h = lm.outputs[0][:, 0]
+        assert h[0] == 0.0 and h[1] == pytest.approx(1.239)  # b_{0,1} b_{1,0} of (42)-(43)
+        # without a filter Φ_u = I - Λ^-1 E P_0, and u(T) (delay 1) is an integrator
+        assert lm.input_map[n - 1, n - 1] == 1.0
+        assert not np.any(lm.input_map[: n - 1, n - 1])
+
+    def test_bad_input(self):
+        lm = lifted_map(paper_design(), PAPER.plant, step_reference(10))
+        with pytest.raises(SimulationError, match="shape"):
+            lm.step(np.zeros(5), np.zeros((2, 11)))
+        with pytest.raises(SimulationError, match="d must be finite"):
+            lm.offset(np.zeros((3, 11)))
+        with pytest.raises(DesignError, match="filter_on"):
+            lifted_map(paper_design(), PAPER.plant, step_reference(10), filter_on="u")
+        with pytest.raises(ModelError, match="plant must be a Cascade"):
+            lifted_map(paper_design(), PAPER.plant.inner, step_reference(10))
+        with pytest.raises(DesignError, match="observed"):
+            lifted_map(paper_design(), THREE_PLANT, step_reference(10))
+        with pytest.raises(DesignError, match="design must be"):
+            lifted_map(PAPER.model, PAPER.plant, step_reference(10))
+
+
+class TestTimeDirection:
+    """Within a batch the loop is LTI in t; its poles explain Solution 1's failure."""
+
+    def test_hand_computed_characteristic(self):
+        # First-order inner and outer stages, N = M = 1 (hand-derived): the law's first
+        # row is E0 e(t+1) + Y0 Δk y0(t) + Y1 Δk y1(t-1..) and χ = (1-q^-1) A0 A1 - ...;
+        # here we rebuild χ from the collapsed law's coefficients independently.
+        model = Cascade.of(SubProcess([1, -0.5], [0, 1.0]), SubProcess([1, -0.2], [1.0]))
+        d = design_cascade(model, 1, 1, 1.0, 0.0, 1.0)
+        Y0 = d.law.outputs[0][0]  # Δk y0(t): lag 0 (p = 1)
+        Y1 = d.law.outputs[1][0]  # Δk y1(t-2..t-1): lags 2, 1
+        A0, A1 = np.array([1, -0.5]), np.array([1, -0.2])
+        base = np.convolve([1, -1], np.convolve(A0, A1))  # (1 - q^-1) A0 A1 (no moves term)
+        fb0 = np.convolve([Y0[-1]], [0, 1.0])  # Y0 B0 B1
+        fb1 = np.convolve(np.concatenate([[0], Y1[::-1]]), np.convolve(A0, [1.0]))  # Y1 A0 B1
+        chi = np.zeros(5)
+        chi[:4] += base
+        chi[: fb0.size] -= fb0
+        chi[: fb1.size] -= fb1
+        td = time_direction(d, model)
+        assert np.allclose(np.trim_zeros(td.characteristic, "b"), np.trim_zeros(chi, "b"))
+        assert np.allclose(
+            np.sort_complex(td.poles), np.sort_complex(np.roots(np.trim_zeros(chi, "b")))
+        )
+
+    def test_solution1_on_the_paper_is_unstable_in_time(self):
+        d = design_baseline(PAPER.model, 5, 2, 1.0, 100.0)
+        td = time_direction(d, PAPER.plant)
+        # a real pole near 1.206 (computed; the paper only reports the explosion)
+        assert not td.stable and td.radius == pytest.approx(1.2064, abs=1e-4)
+        assert abs(td.poles[0].imag) < 1e-12
+        # while on the exact model the same law is stable in time
+        assert time_direction(d, PAPER.model).stable
+        # the explosion of batch 1 of the paper's run (2.8e17 with noise) is that pole:
+        a = analyze(d, PAPER.plant, PAPER.reference, PAPER.disturbances, batches=1)
+        assert 1e16 < a.batch.predicted_sae[0] < 1e18
+        assert a.verdict.kind == "diverges in time"
+
+    def test_solution2_on_the_paper_is_stable_in_time(self):
+        td = time_direction(paper_design(), PAPER.plant)
+        assert td.stable and td.radius == pytest.approx(0.9123, abs=1e-4)
+
+
+def run(kind, design, plant, T, K, observed=None):
+    """A noise-free run with the repeatable disturbances, and the analysis of it."""
+    S = len(plant.stages)
+    ref = step_reference(T)
+    d = repeatable(S, T)
+    res = simulate(
+        controller(kind, design, ref, S, observed),
+        CascadePlant(plant),
+        Disturbances(list(d), batches=K),
+    )
+    a = analyze(design, plant, ref, d, observed=observed, batches=K)
+    return res, a
+
+
+# (label, design, plant, controller, observed, T, K, expected verdict)
+VERDICT_CASES = [
+    (
+        "S2 converges, M<N",
+        lambda: design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001),
+        TWO_PLANT,
+        "integrated",
+        None,
+        24,
+        60,
+        "converges",
+    ),
+    (
+        "S1 converges, M<N",
+        lambda: design_baseline(TWO_MODEL, 4, 3, 1.0, 0.01),
+        TWO_PLANT,
+        "baseline",
+        None,
+        24,
+        60,
+        "converges",
+    ),
+    (
+        "S2 three stages",
+        lambda: design_cascade(THREE_MODEL, 2, 1, 1.0, 0.01, 0.01),
+        THREE_PLANT,
+        "loops",
+        None,
+        24,
+        60,
+        "converges",
+    ),
+    (
+        "S2 design of two on three",
+        lambda: design_cascade(THREE_MODEL.observed((0, 2)), 2, 1, 1.0, 0.01, 0.01),
+        THREE_PLANT,
+        "integrated",
+        (0, 2),
+        24,
+        60,
+        "converges",
+    ),
+    (
+        "S2 with filter",
+        lambda: paper_design(filter=LearningFilter(1.0, 2)),
+        PAPER.plant,
+        "integrated",
+        None,
+        30,
+        250,
+        "converges",
+    ),
+    (
+        "S1 unstable in time",
+        lambda: design_baseline(PAPER.model, 5, 2, 1.0, 100.0),
+        PAPER.plant,
+        "baseline",
+        None,
+        100,
+        2,
+        "diverges in time",
+    ),
+    (
+        "S2 exact model, unstable in time",
+        lambda: design_cascade(PAPER.model, 2, 1, 1.0, 0.0, 10.0),
+        PAPER.model,
+        "integrated",
+        None,
+        100,
+        2,
+        "diverges in time",
+    ),
+    (
+        "S2 exact model, slowly diverging",
+        lambda: design_cascade(NMP, 3, 1, 1.0, 1.0, 10.0),
+        NMP,
+        "integrated",
+        None,
+        30,
+        400,
+        "diverges across batches",
+    ),
+]
+
+
+class TestVerdictAgainstSimulation:
+    """The verdict and the SAE limit against long noise-free runs (issue item 4)."""
+
+    @pytest.mark.parametrize(
+        ("label", "make", "plant", "kind", "observed", "T", "K", "expected"), VERDICT_CASES
+    )
+    def test_case(self, label, make, plant, kind, observed, T, K, expected):
+        res, a = run(kind, make(), plant, T, K, observed)
+        v = a.verdict
+        assert v.kind == expected, v.reason
+        finite = np.isfinite(res.sae)
+        # the exact map predicts every batch of the simulation
+        assert relgap(a.batch.predicted_sae[finite], res.sae[finite]) < 1e-8
+        if expected == "converges":
+            last, before = res.sae[-1], res.sae[-2]
+            assert abs(last - before) < 1e-6 * last, "the run has not settled"
+            assert v.sae_limit == pytest.approx(last, rel=0.01)
+            assert v.spectral_radius < 1 and a.batch.error_limit is not None
+            assert np.allclose(a.batch.error_limit, res.error[-1], atol=1e-6 * np.max(last))
+        elif expected == "diverges across batches":
+            assert v.spectral_radius > 1 and v.time_radius < 1
+            assert res.diverged_at is None  # no batch explodes within itself
+            assert res.sae[-1] > 10 * np.min(res.sae)  # ... but the SAE grows
+            assert np.argmin(res.sae) < K // 2
+            # its asymptotic rate is the spectral radius (seen as a bound on the last ratio)
+            assert res.sae[-1] / res.sae[-2] < v.spectral_radius + 0.05
+        else:
+            # batch 1 already grows along t like the unstable pole
+            assert v.time_radius > 1
+            u = np.abs(res.u[0])
+            assert np.max(u[T // 2 :]) > v.time_radius ** (T // 4) * np.max(u[: T // 2])
+
+    def test_paper_scenario_diverges_slowly(self):
+        """Issue: 300 noise-free batches of the paper diverge slowly from about batch 40."""
+        K = 90
+        sc = PAPER
+        d = np.stack([spec.repeatable(sc.T) for spec in sc.disturbances])
+        res = simulate(
+            IntegratedController(paper_design(), sc.reference),
+            CascadePlant(sc.plant),
+            Disturbances(list(d), batches=K),
+        )
+        a = analyze_scenario(sc, "solution2", batches=K)
+        assert relgap(a.batch.predicted_sae, res.sae) < 1e-8
+        v = a.verdict
+        assert v.kind == "diverges across batches"
+        assert 1.002 < v.spectral_radius < 1.004  # 1.0027925 (this analysis, T = 200)
+        assert 25 < int(np.argmin(res.sae)) < 50
+        # the growing wave has period ~4.6 samples: the long-batch gain peaks there
+        assert a.frequency.peak > 1 and a.frequency.peak_frequency == pytest.approx(1.36, abs=0.02)
+        assert 40 < a.batch.predicted_sae[-1] - np.min(a.batch.predicted_sae)
+        # unlearned: e(1), which the model (delay 2) never reads, and the horizon's blind
+        # spots at the start (roots of the first row of E inside the unit disc)
+        assert 1 in a.batch.unlearned and max(a.batch.unlearned) < 10
+        assert a.batch.invisible_inputs == (sc.T,)  # u(T) acts beyond T (plant delay 1)
+        assert np.allclose(a.batch.invisible_eigenvalues, [1.0])
+
+
+class TestBatchFigures:
+    def test_norms_are_those_of_the_powers(self):
+        # Dense check on a small case: ||Φ^k|| on the learning part equals the norm of
+        # the k-th power restricted to the visible rows/columns (no unlearned directions).
+        design = design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001)
+        ref = step_reference(16)
+        a = analyze(design, TWO_PLANT, ref, batches=6)
+        lm = lifted_map(design, TWO_PLANT, ref)
+        assert a.batch.unlearned == ()
+        n = 17
+        Phi = lm.matrix()
+        tail = list(a.batch.invisible_inputs)
+        Gam = np.vstack([*lm.outputs, np.eye(n)])
+        W = ~np.any(Gam[:, tail] != 0, axis=1)
+        Pk = np.eye(Phi.shape[0])
+        for k in range(6):
+            Pk = Pk @ Phi
+            assert a.batch.norms[k] == pytest.approx(np.linalg.norm(Pk[np.ix_(W, W)], 2), rel=1e-9)
+        assert a.batch.transient_growth == pytest.approx(np.max(a.batch.norms))
+        assert a.batch.norm == a.batch.norms[0]
+
+    def test_eigenvalues_are_those_of_the_input_map(self):
+        design = design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001)
+        ref = step_reference(16)
+        a = analyze(design, TWO_PLANT, ref, batches=2)
+        lm = lifted_map(design, TWO_PLANT, ref)
+        assert a.batch.invisible_inputs == (15, 16)  # delay 2: u(T-1), u(T) act beyond T
+        head = lm.input_map[:15, :15]
+        assert not np.any(lm.input_map[:15, 15:])  # they never feed back
+        ev = np.linalg.eigvals(head)
+        learned = ev[np.abs(ev - 1) > 1e-8]
+        assert ev.size - learned.size == len(a.batch.unlearned)
+        assert a.batch.spectral_radius == pytest.approx(np.max(np.abs(learned)), rel=1e-8)
+
+    def test_exact_triangular_case(self):
+        # N = 2, M = 1 on the exact paper model: the law reads one sample of the horizon,
+        # the error map is lower-triangular Toeplitz (a single, defective eigenvalue)
+        d = design_cascade(PAPER.model, 2, 1, 1.0, 1.0, 1.0)
+        a = analyze(d, PAPER.model, step_reference(30), batches=3)
+        assert a.batch.spectral_radius_error == 0.0
+        assert np.allclose(a.batch.eigenvalues, a.batch.eigenvalues[0])
+
+    def test_nmp_zero_is_unlearned(self):
+        # Solution 1 on the exact non-minimum-phase model: the input shape 2^t that the
+        # zero at 2 blocks is never learned; the rest converges and the run settles there
+        d = design_baseline(NMP, 4, 2, 1.0, 1.0)
+        a = analyze(d, NMP, step_reference(30), batches=3)
+        assert a.verdict.kind == "converges" and len(a.batch.unlearned) == 1
+
+    def test_learning_gain_matches_the_lifted_map_inside_a_long_batch(self):
+        # Away from the ends, Φ_u is Toeplitz with symbol G: a slowly modulated sinusoid
+        # u(t) = w(t) cos(ωt) comes back as w(t) |G| cos(ωt + arg G).
+        design = paper_design()
+        T, omega = 600, 0.9
+        lm = lifted_map(design, PAPER.plant, np.ones(T + 1))
+        t = np.arange(T + 1)
+        window = np.exp(-(((t - 300) / 80.0) ** 2))
+        out = lm.input_map @ (window * np.cos(omega * t))
+        G = learning_gain(design, PAPER.plant, points=4097)
+        g = G.response[np.argmin(np.abs(G.omega - omega))]
+        pred = window * np.abs(g) * np.cos(omega * t + np.angle(g))
+        mid = slice(240, 360)
+        assert np.max(np.abs(out[mid] - pred[mid])) < 0.02
+
+
+class TestFilterInTheAnalysis:
+    """Filtering only some of the stored signals can be much worse (issue item 6)."""
+
+    def test_partial_filtering_is_worse(self):
+        design = paper_design(filter=LearningFilter(0.3, 2))
+        out = {
+            on: analyze(
+                design,
+                PAPER.plant,
+                PAPER.reference,
+                PAPER.disturbances,
+                batches=20,
+                filter_on=on,
+                transient=False,
+            ).verdict
+            for on in FILTER_PLACEMENTS
+        }
+        assert out["record"].kind == "converges" and out["record"].spectral_radius < 0.6
+        for on in ("input", "outputs", "error"):
+            assert out[on].kind == "diverges across batches", on
+        assert out["input"].spectral_radius > 1.05
+        assert out["outputs"].spectral_radius > 1.3
+        assert out["input"].learning_gain_peak > 1.4 > out["record"].learning_gain_peak
+
+    def test_filter_gain_multiplies_the_learning_gain(self):
+        q = LearningFilter(0.8, 2)
+        plain = learning_gain(paper_design(), PAPER.plant, points=257)
+        filt = learning_gain(paper_design(filter=q), PAPER.plant, points=257)
+        assert np.allclose(filt.response, q.gain(plain.omega) * plain.response)
+
+    def test_filter_makes_the_paper_converge(self):
+        a = analyze(
+            paper_design(filter=LearningFilter(1.0, 2)),
+            PAPER.plant,
+            PAPER.reference,
+            PAPER.disturbances,
+            batches=20,
+            transient=False,
+        )
+        assert a.verdict.kind == "converges"
+        assert a.batch.invisible_inputs == ()  # the filter mixes u(T) back in
+
+
+class TestRobustness:
+    def test_perturbed_plants(self):
+        vertices = perturbed_plants(TWO_MODEL, 0.1)
+        m = 4  # a_{0,1}, b_{0,1}, a_{1,1}, b_{1,0}
+        assert len(vertices) == 2**m + 1 and vertices[0] is TWO_MODEL
+        assert vertices[1].stages[0].A[1] == pytest.approx(-0.7 * 0.9)
+        mc = perturbed_plants(PAPER.plant, 0.2, samples=5, seed=3)
+        again = perturbed_plants(PAPER.plant, 0.2, samples=5, seed=3)
+        assert len(mc) == 6
+        for a, b in zip(mc, again, strict=True):
+            assert all(np.array_equal(x.B, y.B) for x, y in zip(a.stages, b.stages, strict=True))
+        for plant in mc:  # zeros stay zero: delays and strict properness are kept
+            assert plant.stages[0].B[0] == 0.0
+            assert np.all(np.abs(plant.stages[0].A[1:] / PAPER.plant.stages[0].A[1:] - 1) <= 0.2)
+        with pytest.raises(DesignError, match="p must be"):
+            perturbed_plants(TWO_MODEL, -1)
+        with pytest.raises(DesignError, match="samples"):
+            perturbed_plants(THREE_PLANT.observed((0, 2)), 0.1, samples=0)
+
+    def test_worst_case_is_the_max_over_plants(self):
+        design = design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001)
+        ref = step_reference(20)
+        plants = perturbed_plants(TWO_MODEL, 0.15, samples=4, seed=1)
+        rob = robustness(design, plants, ref, batches=5)
+        each = [verdict(design, p, ref, batches=5) for p in plants]
+        for name in ("spectral_radius", "transient_growth", "time_radius", "norm"):
+            vals = [getattr(v, name) for v in each]
+            assert rob.worst[name] == pytest.approx(max(vals))
+            assert rob.worst_plant[name] == int(np.argmax(vals))
+        assert rob.converges == all(v.kind == "converges" for v in each)
+        assert rob.to_dict()["plants"] == len(plants)
+
+    def test_largest_perturbation_brackets_the_boundary(self):
+        design = design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001)
+        ref = step_reference(16)
+        p = largest_perturbation(design, TWO_MODEL, ref, samples=6, seed=2, p_max=2.0, tol=0.01)
+        assert 0 < p < 2.0
+        inside = robustness(
+            design,
+            perturbed_plants(TWO_MODEL, p, samples=6, seed=2),
+            ref,
+            batches=1,
+            transient=False,
+        )
+        outside = robustness(
+            design,
+            perturbed_plants(TWO_MODEL, p + 0.01, samples=6, seed=2),
+            ref,
+            batches=1,
+            transient=False,
+        )
+        assert inside.converges and not outside.converges
+
+
+class TestChooseFilter:
+    def test_choice_converges_with_the_smallest_worst_sae(self):
+        T = 40
+        ref = step_reference(T)
+        # (the plant's pole at 0.996 leaves the unit circle beyond 0.4 % on a_{0,1})
+        plants = list(perturbed_plants(PAPER.plant, 0.01, samples=2, seed=0))
+        cutoffs = [0.3, 0.6, 1.0, 1.5, 2.5]
+        choice = choose_filter(paper_design(), plants, ref, cutoffs=cutoffs)
+        assert choice.learning_filter is not None
+        for p in plants:
+            v = verdict(choice.design, p, ref, batches=2)
+            assert v.kind == "converges"
+        worst = max(verdict(choice.design, p, ref, batches=2).sae_limit for p in plants)
+        assert worst <= np.min(choice.sae_limit[np.isfinite(choice.sae_limit)]) + 1e-9
+        assert not np.isfinite(choice.sae_limit[-1])  # 2.5 rad/sample diverges
+        with pytest.raises(DesignError, match="Solution 2"):
+            choose_filter(design_baseline(PAPER.model, 5, 2), plants, ref)
+
+
+class TestTuningMap:
+    def test_grid(self):
+        ref = step_reference(20)
+        w = Weights(4, 2, 1.0, 0.1, 0.01)
+        tm = tuning_map(
+            TWO_MODEL,
+            TWO_PLANT,
+            ref,
+            weights=w,
+            x=("beta", [0.1, 1.0]),
+            y=("gamma", [0.01, 0.1, 10.0]),
+            batches=3,
+        )
+        assert tm.verdict.shape == (3, 2)
+        for i, g in enumerate([0.01, 0.1, 10.0]):
+            for j, b in enumerate([0.1, 1.0]):
+                v = verdict(design_cascade(TWO_MODEL, 4, 2, 1.0, b, g), TWO_PLANT, ref, batches=3)
+                assert tm.verdict[i, j] == v.kind
+                assert tm.spectral_radius[i, j] == pytest.approx(v.spectral_radius)
+
+    def test_invalid_points_and_cutoff(self):
+        ref = step_reference(20)
+        w = Weights(4, 2, 1.0, 0.1, 0.01)
+        tm = tuning_map(
+            TWO_MODEL,
+            TWO_PLANT,
+            ref,
+            weights=w,
+            x=("N", [2, 3]),
+            y=("M", [1, 3]),
+            solution="solution1",
+            batches=2,
+        )
+        assert tm.verdict[1, 0] == "invalid" and np.isnan(tm.spectral_radius[1, 0])  # M > N
+        assert tm.verdict[0, 0] in VERDICTS
+        tc = tuning_map(
+            PAPER.model,
+            PAPER.plant,
+            step_reference(30),
+            weights=PAPER.design,
+            x=("cutoff", [0.5, 2.5]),
+            y=("gamma", [100.0]),
+            batches=2,
+        )
+        assert tc.verdict[0, 0] == "converges" and tc.verdict[0, 1] != "converges"
+        assert set(tc.to_dict()) >= {"verdict", "sae_limit", "transient_growth"}
+        with pytest.raises(DesignError, match="different"):
+            tuning_map(TWO_MODEL, TWO_PLANT, ref, weights=w, x=("N", [2]), y=("N", [3]))
+        with pytest.raises(DesignError, match="Solution 2"):
+            tuning_map(
+                TWO_MODEL,
+                TWO_PLANT,
+                ref,
+                weights=w,
+                x=("cutoff", [1]),
+                y=("N", [3]),
+                solution="solution1",
+            )
+
+
+class TestReport:
+    def test_to_dict_is_json(self):
+        import json
+
+        a = analyze_scenario(PAPER, "solution1", batches=3)
+        text = json.dumps(a.to_dict(), allow_nan=False)
+        assert "diverges in time" in text
+
+    def test_disturbance_specs_and_arrays_agree(self):
+        d = np.stack([s.repeatable(PAPER.T) for s in PAPER.disturbances])
+        a = analyze(paper_design(), PAPER.plant, PAPER.reference, d, batches=3, transient=False)
+        b = analyze(
+            paper_design(),
+            PAPER.plant,
+            PAPER.reference,
+            PAPER.disturbances,
+            batches=3,
+            transient=False,
+        )
+        assert np.array_equal(a.batch.predicted_sae, b.batch.predicted_sae)
+        with pytest.raises(SimulationError, match="disturbances"):
+            analyze(paper_design(), PAPER.plant, PAPER.reference, np.zeros((2, 5)))
+        with pytest.raises(DesignError, match="batches"):
+            analyze(paper_design(), PAPER.plant, PAPER.reference, batches=0)
+
+
+@functools.cache
+def _docstring_checker():
+    """The checks of tests/test_docstrings.py, for a module it does not list."""
+    path = Path(__file__).with_name("test_docstrings.py")
+    spec = importlib.util.spec_from_file_location("_docstring_checks", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses need their module registered
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("name", analysis.__all__)
+def test_docstrings(name):
+    checks = _docstring_checker()
+    obj = getattr(analysis, name)
+    if not (inspect.isclass(obj) or inspect.isfunction(obj)):
+        return
+    qual = f"cascade_ilc.analysis.{name}"
+    kind = "class" if inspect.isclass(obj) else "function"
+    targets = [checks.Target(qual, kind, obj)]
+    if inspect.isclass(obj):
+        targets += checks._members(obj, qual)
+    for target in targets:
+        assert not checks.problems_of(target), (target.qualname, checks.problems_of(target))
+
+
+def test_sae_of_limit_is_metric():
+    a = analyze(
+        design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001), TWO_PLANT, step_reference(20), batches=2
+    )
+    assert a.batch.sae_limit == pytest.approx(float(sae(a.batch.error_limit)))
+
+
+def test_filter_is_a_design_option():
+    base = paper_design()
+    d = replace(base, filter=LearningFilter(1.0))
+    assert d.filter == LearningFilter(1.0) and base.filter is None
+    assert d.law is base.law  # the law is unchanged; only what it learns from is filtered
+    with pytest.raises(DesignError, match="filter must be a LearningFilter"):
+        replace(base, filter=1.0)

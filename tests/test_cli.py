@@ -190,3 +190,79 @@ class TestArguments:
             [sys.executable, "-m", "cascade_ilc.cli", "--version"], capture_output=True, text=True
         )
         assert proc.returncode == 0 and "cascade-ilc 0.1.0" in proc.stdout
+
+
+# --- analyze, and the verdicts of reproduce (issue 4) -----------------------------------
+
+SMALL = """
+name = "small"
+T = 30
+batches = 4
+[[plant.stages]]
+A = [1, -0.75]
+B = [0, 0, 0.9, 0.1]
+[[plant.stages]]
+A = [1, -0.45]
+B = [1.1]
+[[model.stages]]
+A = [1, -0.7]
+B = [0, 0, 1]
+[[model.stages]]
+A = [1, -0.5]
+B = [1]
+[design]
+N = 4
+M = 3
+alpha = 1
+beta = 0.1
+gamma = 0.001
+[baseline]
+gamma = 0.01
+[reference]
+initial = 1
+steps = [{ at = 15, value = 2 }]
+[disturbance.d0]
+sinusoids = [{ amplitude = 0.3, frequency = 0.2 }]
+[disturbance.d1]
+noise = 0.5
+"""
+
+
+class TestAnalyze:
+    def test_report_figures_and_verdicts(self, tmp_path, capsys):
+        scen = tmp_path / "small.toml"
+        scen.write_text(SMALL)
+        out = tmp_path / "out"
+        assert main(["analyze", str(scen), "--out", str(out), "--batches", "30"]) == 0
+        text = capsys.readouterr().out
+        assert "Solution 1 (non-cascade 2D-GPILC): CONVERGES" in text
+        assert "Solution 2 (cascade 2D-MPC ILC): CONVERGES" in text
+        report = json.loads((out / "analysis.json").read_text())
+        s2 = report["solutions"]["solution2"]
+        assert s2["verdict"]["kind"] == "converges"
+        # the noise-free simulation settles on the predicted limit
+        assert s2["simulated_sae"][-1] == pytest.approx(s2["batch"]["sae_limit"], rel=1e-6)
+        assert len(s2["batch"]["predicted_sae"]) == 30
+        assert set(s2["tuning_maps"]) == {"N_M", "cutoff_gamma"}
+        for key in ("solution1", "solution2"):
+            for kind in ("poles", "learning_gain", "sae_prediction", "tuning_N_M"):
+                assert (out / f"{key}_{kind}.png").stat().st_size > 1000
+        assert (out / "learning_gain.png").exists()
+
+    def test_paper_example_verdicts_in_reproduce(self, reproduced):
+        out, _ = reproduced
+        report = json.loads((out / "results.json").read_text())
+        s1, s2 = report["solutions"]["solution1"], report["solutions"]["solution2"]
+        assert s1["verdict"]["kind"] == "diverges in time"
+        assert s1["verdict"]["time_radius"] == pytest.approx(1.2064, abs=1e-4)
+        assert s2["verdict"]["kind"] == "diverges across batches"
+
+    def test_verdict_printed_beside_sae(self, tmp_path, capsys):
+        assert main(["reproduce", "--out", str(tmp_path), "--batches", "2"]) == 0
+        text = capsys.readouterr().out
+        assert "solution1: SAE(2) = " in text and "diverges in time" in text
+        assert "solution2: SAE(2) = " in text and "diverges across batches" in text
+
+    def test_bad_scenario(self, tmp_path, capsys):
+        assert main(["analyze", str(tmp_path / "missing.toml"), "--out", str(tmp_path)]) == 2
+        assert "cannot read the scenario file" in capsys.readouterr().err

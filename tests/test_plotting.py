@@ -362,3 +362,63 @@ def test_public_docstrings_name_every_argument(name):
         missing = set(inspect.signature(obj).parameters) - names
         assert not missing, f"{name} does not document {sorted(missing)}"
         assert "Fig." in doc or name == "save_figure", f"{name} should cite the paper's figure"
+
+
+# --- analysis figures (issue 4) ------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def analysed():
+    from cascade_ilc.analysis import analyze
+    from cascade_ilc.scenarios import paper_scenario
+
+    sc = paper_scenario()
+    design = design_cascade(sc.model, 5, 2, 1.0, 10.0, 100.0)
+    ref = sc.reference[: T + 1]
+    return analyze(design, sc.plant, ref, batches=K), sc, design, ref
+
+
+class TestAnalysisFigures:
+    def test_poles(self, analysed, tmp_path):
+        a = analysed[0]
+        fig = plotting.plot_poles(a)
+        left, right = fig.axes[:2]
+        xs = np.concatenate([c.get_offsets()[:, 0] for c in left.collections])
+        assert np.allclose(np.sort(xs), np.sort(a.time.poles.real))
+        assert "spectral radius" in right.get_title()
+        assert save_figure(fig, tmp_path / "p.png").read_bytes()[:8] == PNG_MAGIC
+        with pytest.raises(TypeError, match="analysis must be"):
+            plotting.plot_poles("x")
+
+    def test_learning_gain(self, analysed):
+        a = analysed[0]
+        fig = plotting.plot_learning_gain({"S2": a.frequency, "again": a.frequency})
+        lines = [ln for ln in fig.axes[0].get_lines() if ln.get_label() in ("S2", "again")]
+        assert len(lines) == 2
+        assert np.allclose(lines[0].get_ydata(), a.frequency.magnitude)
+        with pytest.raises(PlottingError, match="at least one"):
+            plotting.plot_learning_gain({})
+        with pytest.raises(TypeError, match="LearningGain"):
+            plotting.plot_learning_gain({"x": 1})
+
+    def test_sae_prediction_against_a_run(self, analysed, converging):
+        a = analysed[0]
+        fig = plotting.plot_sae_prediction(a, converging)
+        ax = fig.axes[0]
+        pred = ax.get_lines()[0]
+        assert np.allclose(pred.get_ydata(), a.batch.predicted_sae)
+        assert any(ln.get_label() == converging.label for ln in ax.get_lines())
+
+    def test_tuning_map(self, analysed, tmp_path):
+        from cascade_ilc.analysis import tuning_map
+        from cascade_ilc.design import Weights
+
+        _, sc, _, ref = analysed
+        tm = tuning_map(sc.model, sc.plant, ref, weights=Weights(5, 2, 1.0, 10.0, 100.0),
+                        x=("N", [3, 5]), y=("M", [1, 4]), batches=2)  # fmt: skip
+        fig = plotting.plot_tuning_map(tm)
+        assert len([ax for ax in fig.axes if ax.get_title()]) >= 4
+        assert fig.axes[0].get_xlabel() == "N" and fig.axes[0].get_ylabel() == "M"
+        save_figure(fig, tmp_path / "t.svg")
+        with pytest.raises(TypeError, match="TuningMap"):
+            plotting.plot_tuning_map(None)

@@ -6,9 +6,26 @@ predictors (:mod:`~cascade_ilc.prediction`), the integrated design and the
 non-cascade baseline (:mod:`~cascade_ilc.design`), step-by-step controllers
 (:mod:`~cascade_ilc.controllers`), batch simulation (:mod:`~cascade_ilc.simulation`),
 performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
-(:mod:`~cascade_ilc.scenarios`).
+(:mod:`~cascade_ilc.scenarios`); the 2D stability and convergence analysis
+(:mod:`~cascade_ilc.analysis`) and the learning filter (:mod:`~cascade_ilc.learning_filter`).
 """
 
+from .analysis import (
+    Analysis,
+    LiftedMap,
+    Verdict,
+    analyze,
+    analyze_scenario,
+    choose_filter,
+    largest_perturbation,
+    learning_gain,
+    lifted_map,
+    perturbed_plants,
+    robustness,
+    time_direction,
+    tuning_map,
+    verdict,
+)
 from .controllers import (
     BaselineController,
     BatchController,
@@ -28,6 +45,7 @@ from .exceptions import (
     SimulationError,
 )
 from .law import CollapsedLaw
+from .learning_filter import LearningFilter
 from .metrics import iae, rmse, sae
 from .models import Cascade, SubProcess
 from .scenarios import Scenario, load_scenario, make_controller, paper_scenario, run_scenario
@@ -45,6 +63,7 @@ from .simulation import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "Analysis",
     "BaselineController",
     "BaselineDesign",
     "BatchController",
@@ -60,6 +79,8 @@ __all__ = [
     "Disturbances",
     "EnsembleResult",
     "IntegratedController",
+    "LearningFilter",
+    "LiftedMap",
     "LoopController",
     "ModelError",
     "PlottingError",
@@ -70,17 +91,29 @@ __all__ = [
     "SimulationResult",
     "SubProcess",
     "ThreeLoopController",
+    "Verdict",
     "Weights",
     "__version__",
+    "analyze",
+    "analyze_scenario",
+    "choose_filter",
     "design_baseline",
     "design_cascade",
     "iae",
+    "largest_perturbation",
+    "learning_gain",
+    "lifted_map",
     "load_scenario",
     "make_controller",
     "paper_scenario",
+    "perturbed_plants",
     "rmse",
+    "robustness",
     "run_scenario",
     "sae",
     "simulate",
     "simulate_ensemble",
+    "time_direction",
+    "tuning_map",
+    "verdict",
 ]

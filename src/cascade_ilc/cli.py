@@ -4,11 +4,17 @@
     Both solutions on the paper's scenario (section 5).
 ``cascade-ilc run SCENARIO.toml --out DIR [--batches K] [--seed S]``
     The same for a scenario file (format: :mod:`cascade_ilc.scenarios`).
+``cascade-ilc analyze SCENARIO.toml --out DIR [--batches K]``
+    Will it converge? The 2D analysis of every solution (:mod:`cascade_ilc.analysis`,
+    docs/analysis.md): writes ``DIR/analysis.json`` and figures (poles, learning gain
+    versus frequency, predicted SAE against a noise-free simulation, tuning maps) and
+    prints each solution's verdict.
 
-Each writes ``DIR/results.json`` (SAE per batch and the settings), ``DIR/signals.npz``
-(``y0``, ``y1``, ..., ``u``, ``d0``, ``d1``, ... of every solution as batch x time arrays, keyed
-``<solution>_<signal>``, and the ``reference``) and figures, and prints a table of SAE (50)
-per batch.
+``reproduce`` and ``run`` write ``DIR/results.json`` (SAE per batch, the settings and each
+solution's verdict), ``DIR/signals.npz`` (``y0``, ``y1``, ..., ``u``, ``d0``, ``d1``, ... of
+every solution as batch x time arrays, keyed ``<solution>_<signal>``, and the
+``reference``) and figures, and print a table of SAE (50) per batch and the verdict of the
+noise-free analysis beside the last SAE of each solution.
 """
 
 from __future__ import annotations
@@ -25,10 +31,28 @@ from typing import Any
 import numpy as np
 
 from . import __version__
+from .analysis import Analysis, Verdict, analyze_scenario, largest_perturbation, tuning_map
 from .exceptions import CascadeILCError
-from .plotting import plot_outputs, plot_sae, plot_sae_comparison, save_figure
-from .scenarios import SOLUTIONS, Scenario, load_scenario, paper_scenario, run_scenario
-from .simulation import SimulationResult
+from .plotting import (
+    plot_learning_gain,
+    plot_outputs,
+    plot_poles,
+    plot_sae,
+    plot_sae_comparison,
+    plot_sae_prediction,
+    plot_tuning_map,
+    save_figure,
+)
+from .scenarios import (
+    SOLUTIONS,
+    Scenario,
+    load_scenario,
+    make_controller,
+    make_design,
+    paper_scenario,
+    run_scenario,
+)
+from .simulation import CascadePlant, Disturbances, SimulationResult, simulate
 
 __all__ = ["main"]
 
@@ -60,7 +84,24 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the solutions of a scenario TOML file")
     run.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
     common(run)
+    ana = sub.add_parser(
+        "analyze", help="will it converge? analyse the solutions of a scenario TOML file"
+    )
+    ana.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
+    ana.add_argument(
+        "--out", required=True, type=_directory, help="directory for the report and figures"
+    )
+    ana.add_argument(
+        "--batches",
+        type=_at_least(1),
+        default=ANALYZE_BATCHES,
+        help=f"batches K of the transient and of the simulation (default {ANALYZE_BATCHES})",
+    )
     return p
+
+
+#: Default number of batches ``analyze`` predicts and simulates.
+ANALYZE_BATCHES = 300
 
 
 def _directory(text: str) -> Path:
@@ -102,6 +143,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         scenario = paper_scenario() if args.command == "reproduce" else load_scenario(args.scenario)
+        if args.command == "analyze":
+            return _analyze(scenario, args)
         return _execute(scenario, args, paper=args.command == "reproduce")
     except CascadeILCError as exc:
         print(f"cascade-ilc: error: {exc}", file=sys.stderr)
@@ -133,8 +176,11 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
         print(f"cascade-ilc: error: cannot create --out {out}: {exc}", file=sys.stderr)
         return 2
     results = run_scenario(scenario, batches=batches, seed=seed, progress=sys.stderr.isatty())
+    verdicts = _verdicts(scenario, list(results), batches)
     try:
-        written = _write(scenario, results, out, batches=batches, seed=seed, paper=paper)
+        written = _write(
+            scenario, results, out, batches=batches, seed=seed, paper=paper, verdicts=verdicts
+        )
     except OSError as exc:
         print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)
         return 2
@@ -145,6 +191,10 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
         if res.diverged_at is not None:
             k, t = res.diverged_at
             _say(f"{SOLUTIONS[key]}: diverged at batch {k}, t = {t} (stopped; later SAE is inf)")
+    _say("verdict of the noise-free analysis (docs/analysis.md), beside the last SAE:")
+    for key, res in results.items():
+        last = _fmt(res.sae[-1])
+        _say(f"  {key}: SAE({res.batches}) = {last}: {verdicts[key].kind} ({verdicts[key].reason})")
     for name in written:
         _say(f"wrote {out / name}")
     return 0
@@ -158,10 +208,13 @@ def _write(
     batches: int,
     seed: int,
     paper: bool,
+    verdicts: dict[str, Verdict],
 ) -> list[str]:
     """Write the report, the signals and the figures; return the file names."""
     figures = _figures(results, out, paper=paper, name=scenario.name)
     report = _report(scenario, results, batches=batches, seed=seed, figures=figures)
+    for key, v in verdicts.items():
+        report["solutions"][key]["verdict"] = v.to_dict()
     (out / "results.json").write_text(
         json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
     )
@@ -260,6 +313,169 @@ def _report(
         "solutions": solutions,
         "figures": figures,
     }
+
+
+def _verdicts(scenario: Scenario, keys: list[str], batches: int) -> dict[str, Verdict]:
+    """The verdict of each solution (the two forms of Solution 2 share theirs)."""
+    out: dict[str, Verdict] = {}
+    for key in keys:
+        base = "solution2" if key == "solution2-loops" else key
+        if base not in out:
+            out[base] = analyze_scenario(scenario, base, batches=batches).verdict
+        out[key] = out[base]
+    return {key: out[key] for key in keys}
+
+
+def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
+    """``cascade-ilc analyze``: the report, the figures and the verdicts."""
+    out: Path = args.out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"cascade-ilc: error: cannot create --out {out}: {exc}", file=sys.stderr)
+        return 2
+    K = args.batches
+    keys = [k for k in scenario.solutions if k != "solution2-loops"]
+    if "solution2-loops" in scenario.solutions and "solution2" not in keys:
+        keys.append("solution2")
+    analyses = {key: analyze_scenario(scenario, key, batches=K) for key in keys}
+    runs = {key: _noise_free_run(scenario, key, K) for key in keys}
+    maps = {key: _tuning(scenario, key) for key in keys}
+    margins = {key: _margin(scenario, key) for key in keys}
+    report = {
+        "scenario": scenario.name,
+        "description": scenario.description,
+        "notes": list(scenario.notes),
+        "batches": K,
+        "method": "docs/analysis.md: the exact batch-to-batch map of the noise-free loop",
+        "solutions": {},
+    }
+    files = []
+    try:
+        for key, a in analyses.items():
+            label = SOLUTIONS[key]
+            entry = a.to_dict()
+            entry["name"] = label
+            entry["simulated_sae"] = _finite_list(runs[key].sae)
+            entry["tuning_maps"] = {name: m.to_dict() for name, m in maps[key].items()}
+            entry["largest_perturbation"] = margins[key]
+            report["solutions"][key] = entry
+            figs = {
+                "poles": plot_poles(a, title=f"{scenario.name}: {label}: {a.verdict.kind}"),
+                "learning_gain": plot_learning_gain(
+                    a.frequency, title=f"{scenario.name}: {label}: learning gain per batch"
+                ),
+                "sae_prediction": plot_sae_prediction(
+                    a, runs[key], title=f"{scenario.name}: {label}: SAE, predicted and simulated"
+                ),
+                **{
+                    f"tuning_{name}": plot_tuning_map(m, title=f"{scenario.name}: {label}")
+                    for name, m in maps[key].items()
+                },
+            }
+            for kind, fig in figs.items():
+                files.append(save_figure(fig, out / f"{key}_{kind}.png").name)
+        if len(analyses) > 1:
+            fig = plot_learning_gain(
+                {SOLUTIONS[k]: a.frequency for k, a in analyses.items()},
+                title=f"{scenario.name}: learning gain per batch",
+            )
+            files.append(save_figure(fig, out / "learning_gain.png").name)
+        report["figures"] = files
+        (out / "analysis.json").write_text(
+            json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
+        )
+    except OSError as exc:
+        print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)
+        return 2
+    for note in scenario.notes:
+        _say(f"note: {note}")
+    for key, a in analyses.items():
+        _say(_verdict_lines(SOLUTIONS[key], a, runs[key], margins[key]))
+    for name in ["analysis.json", *files]:
+        _say(f"wrote {out / name}")
+    return 0
+
+
+def _verdict_lines(label: str, a: Analysis, run: SimulationResult, margin: float | None) -> str:
+    v, b = a.verdict, a.batch
+    lines = [
+        f"{label}: {v.kind.upper()}",
+        f"  {v.reason}",
+        f"  within a batch: max |pole| = {a.time.radius:.6g}",
+        f"  across batches: spectral radius {b.spectral_radius:.8g} "
+        f"(±{b.spectral_radius_error:.1g}), ||Φ|| = {b.norm:.4g}, "
+        f"max_k ||Φ^k|| = {b.transient_growth:.4g} (k = {b.peak_batch})",
+        f"  long batches: max learning gain {a.frequency.peak:.5g} at ω = "
+        f"{a.frequency.peak_frequency:.3g} rad/sample",
+        f"  modes left out: {len(b.invisible_inputs)} invisible input(s), "
+        f"{len(b.unlearned)} unlearned direction(s)",
+        f"  SAE: predicted {_fmt(b.predicted_sae[-1])} and simulated {_fmt(run.sae[-1])} at batch "
+        f"{b.predicted_sae.size}; limit "
+        + (f"{b.sae_limit:.6g}" if b.sae_limit is not None else "none (does not converge)"),
+    ]
+    if margin is not None and margin > 0:
+        lines.append(f"  converges for every plant within ±{margin:.3g} of the model (sampled)")
+    elif margin is not None:
+        lines.append("  does not converge even on the exact model")
+    return "\n".join(lines)
+
+
+def _noise_free_run(scenario: Scenario, key: str, K: int) -> SimulationResult:
+    """The solution against the plant with only the repeatable disturbances."""
+    d = np.stack([_repeatable(spec, scenario.T) for spec in scenario.disturbances])
+    return simulate(
+        make_controller(scenario, key),
+        CascadePlant(scenario.plant),
+        Disturbances(list(d), batches=K),
+        label="simulation, no noise",
+    )
+
+
+def _repeatable(spec: Any, T: int) -> np.ndarray:
+    row = spec.repeatable(T)
+    if spec.values is not None and spec.values.ndim == 1:
+        row = row + spec.values
+    return row
+
+
+def _tuning(scenario: Scenario, key: str) -> dict[str, Any]:
+    """Tuning maps around the scenario's design: (N, M), and for Solution 2 (cut-off, γ)."""
+    w = scenario.baseline if key == "solution1" else scenario.design
+    solution = "solution1" if key == "solution1" else "solution2"
+    N = sorted({max(1, w.N - 3), w.N, w.N + 3, 2 * w.N, 3 * w.N, 4 * w.N})
+    grids = {"N_M": (("N", N), ("M", [1, 2, 3, 4]))}
+    if solution == "solution2":
+        gamma = float(np.mean(w.gamma)) * np.array([0.1, 0.3, 1.0, 3.0, 10.0])
+        grids["cutoff_gamma"] = (("cutoff", [0.3, 0.6, 1.0, 1.5, 2.0, 2.5]), ("gamma", gamma))
+    lf = scenario.learning_filter if solution == "solution2" else None
+    return {
+        name: tuning_map(
+            scenario.model,
+            scenario.plant,
+            scenario.reference,
+            scenario.disturbances,
+            weights=w,
+            x=x,
+            y=y,
+            solution=solution,
+            learning_filter=lf,
+            batches=20,
+        )
+        for name, (x, y) in grids.items()
+    }
+
+
+def _margin(scenario: Scenario, key: str) -> float | None:
+    """Largest relative perturbation of the model for which every sampled plant converges."""
+    design = make_design(scenario, key)
+    try:
+        return largest_perturbation(
+            design, scenario.model, scenario.reference, scenario.disturbances,
+            samples=8, seed=scenario.seed, p_max=1.0, tol=0.01,
+        )  # fmt: skip
+    except CascadeILCError:
+        return None
 
 
 if __name__ == "__main__":  # pragma: no cover

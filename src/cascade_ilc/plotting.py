@@ -27,9 +27,14 @@ from .exceptions import PlottingError
 from .simulation import SimulationResult
 
 __all__ = [
+    "VERDICT_COLORS",
+    "plot_learning_gain",
     "plot_outputs",
+    "plot_poles",
     "plot_sae",
     "plot_sae_comparison",
+    "plot_sae_prediction",
+    "plot_tuning_map",
     "save_figure",
 ]
 
@@ -462,3 +467,304 @@ def save_figure(fig: Figure | SubFigure, path: str | Path, *, dpi: float = DPI) 
     with rc_context({"svg.hashsalt": "cascade-ilc"}):  # fixed element ids in an SVG
         fig.savefig(path, format=fmt, dpi=dpi, metadata=metadata)
     return path
+
+
+# --- analysis figures (docs/analysis.md) ----------------------------------------------------
+
+#: Colours of the verdicts in a tuning map.
+VERDICT_COLORS = {
+    "converges": "tab:green",
+    "marginal": "tab:olive",
+    "diverges across batches": "tab:orange",
+    "diverges in time": "tab:red",
+    "invalid": "lightgray",
+}
+
+
+def _check_kind(name: str, value: Any, kind: type) -> Any:
+    if not isinstance(value, kind):
+        raise TypeError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
+    return value
+
+
+def _unit_circle(ax: Axes) -> None:
+    theta = np.linspace(0.0, 2.0 * np.pi, 361)
+    ax.plot(np.cos(theta), np.sin(theta), color="gray", linewidth=1.0, linestyle="--")
+    ax.axhline(0.0, color="gray", linewidth=0.5)
+    ax.axvline(0.0, color="gray", linewidth=0.5)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("Re")
+    ax.set_ylabel("Im")
+    ax.grid(True, alpha=0.3)
+
+
+def plot_poles(
+    analysis: Any, *, ax: Sequence[Axes] | None = None, title: str | None = None
+) -> Figure | SubFigure:
+    """Within-batch poles and batch-to-batch eigenvalues against the unit circle.
+
+    Not in the paper, whose Fig. 4 to Fig. 6 show only SAE and outputs: the left panel
+    shows the poles of the within-batch closed loop (time direction), the right one the
+    eigenvalues of the batch map ``Φ`` on its learned part (batch direction), with the
+    invisible inputs and unlearned directions (eigenvalue 1) marked apart. A pole outside
+    the circle on the left makes every batch diverge in time; an eigenvalue outside on
+    the right makes the learning diverge across batches.
+
+    Parameters
+    ----------
+    analysis : Analysis
+        From :func:`cascade_ilc.analysis.analyze`.
+    ax : sequence of two matplotlib Axes, optional
+        Axes to draw into (left, right); a new figure when omitted.
+    title : str, optional
+        Figure title; ``""`` for none.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure drawn into.
+    """
+    from .analysis import Analysis
+
+    a = _check_kind("analysis", analysis, Analysis)
+    if ax is None:
+        fig = Figure(figsize=(FIGSIZE[0] * 1.5, FIGSIZE[1] * 1.2), layout="constrained")
+        axes = list(fig.subplots(1, 2))
+    else:
+        fig, axes = _new_axes(ax, 2)
+    left, right = axes
+    poles = a.time.poles
+    _unit_circle(left)
+    left.scatter(poles.real, poles.imag, marker="x", color="tab:blue", zorder=3)
+    left.set_title(f"within a batch (t): max |pole| = {a.time.radius:.4g}")
+    _unit_circle(right)
+    ev = a.batch.eigenvalues
+    finite = np.isfinite(ev)
+    right.scatter(ev[finite].real, ev[finite].imag, s=8, color="tab:blue", label="learned part")
+    hidden = len(a.batch.invisible_inputs) + len(a.batch.unlearned)
+    if hidden:
+        right.scatter(
+            [1.0],
+            [0.0],
+            marker="s",
+            facecolors="none",
+            edgecolors="tab:red",
+            s=60,
+            label=f"invisible / unlearned ({hidden})",
+        )
+    right.set_title(f"across batches (k): spectral radius {a.batch.spectral_radius:.6g}")
+    right.legend(loc="lower left", fontsize="small")
+    rho = a.batch.spectral_radius
+    threshold = max(0.9, rho - 0.02) if np.isfinite(rho) else np.inf
+    near = ev[finite & (np.abs(ev) > threshold)]
+    if near.size:  # the eigenvalues that decide, magnified around the dominant one
+        top = near[np.argmax(np.abs(near))]
+        zoom = right.inset_axes((0.6, 0.6, 0.38, 0.38))
+        span = max(1.2 * float(np.max(np.abs(near - top))), 3.0 * abs(abs(top) - 1.0), 1e-3)
+        theta = np.angle(top) + np.linspace(-span, span, 201)
+        zoom.plot(np.cos(theta), np.sin(theta), color="gray", linestyle="--", linewidth=1.0)
+        zoom.scatter(near.real, near.imag, s=8, color="tab:blue")
+        zoom.set_xlim(top.real - span, top.real + span)
+        zoom.set_ylim(top.imag - span, top.imag + span)
+        zoom.tick_params(labelsize="xx-small")
+        zoom.text(0.03, 0.9, f"|λ| > {threshold:.4g}", transform=zoom.transAxes,
+                  fontsize="x-small")  # fmt: skip
+    heading = f"verdict: {a.verdict.kind}" if title is None else title
+    if heading:
+        fig.suptitle(heading)
+    return fig
+
+
+def plot_learning_gain(
+    gains: Any, *, ax: Axes | None = None, title: str | None = None
+) -> Figure | SubFigure:
+    """Long-batch learning gain ``|G(ω)|`` against frequency: which frequencies grow.
+
+    Not in the paper (Fig. 4 to Fig. 6 show SAE and outputs): for a long batch a
+    sinusoid of frequency ``ω`` in the error is multiplied by ``G(ω)`` each batch. Above
+    the dashed line at 1 it grows (shaded), below it is learned away. A learning filter
+    multiplies ``G`` by its gain.
+
+    Parameters
+    ----------
+    gains : LearningGain or mapping of str to LearningGain
+        One curve, or several with their legend labels.
+    ax : matplotlib.axes.Axes, optional
+        Axes to draw into; a new figure when omitted.
+    title : str, optional
+        Axes title; by default ``"learning gain per batch"``; ``""`` for none.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure drawn into.
+    """
+    from .analysis import LearningGain
+
+    curves = dict(gains) if isinstance(gains, Mapping) else {"": gains}
+    if not curves:
+        raise PlottingError("gains must hold at least one LearningGain, got none")
+    for name, g in curves.items():
+        _check_kind(f"gains[{name!r}]" if name else "gains", g, LearningGain)
+    fig, (axes,) = _new_axes(ax)
+    for name, g in curves.items():
+        (line,) = axes.plot(g.omega, _finite(g.magnitude), label=name or None)
+        for lo, hi in g.growing:
+            axes.axvspan(lo, hi, color=line.get_color(), alpha=0.12, linewidth=0)
+    axes.axhline(1.0, color="black", linestyle="--", linewidth=1.0)
+    axes.set_xlim(0.0, np.pi)
+    axes.set_xlabel("ω (rad/sample)")
+    axes.set_ylabel("|G(ω)| (per batch)")
+    axes.grid(True, alpha=0.4)
+    axes.set_title("learning gain per batch" if title is None else title)
+    if any(curves):
+        axes.legend(loc="best")
+    return fig
+
+
+def plot_sae_prediction(
+    analysis: Any,
+    result: SimulationResult | None = None,
+    *,
+    ax: Axes | None = None,
+    log: bool | None = None,
+    title: str | None = None,
+) -> Figure | SubFigure:
+    """Predicted SAE per batch and its limit, against a simulation.
+
+    Complements the paper's Fig. 4 and Fig. 6 (SAE of a run): the line is the SAE (50) that
+    the exact batch map predicts for every batch without noise, the dotted line its limit
+    (when the learning converges), the markers the SAE of a simulated run.
+
+    Parameters
+    ----------
+    analysis : Analysis
+        From :func:`cascade_ilc.analysis.analyze`.
+    result : SimulationResult, optional
+        A run to compare with.
+    ax : matplotlib.axes.Axes, optional
+        Axes to draw into; a new figure when omitted.
+    log : bool, optional
+        Logarithmic SAE axis; by default when the values span over three decades.
+    title : str, optional
+        Axes title; by default the verdict; ``""`` for none.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure drawn into.
+    """
+    from .analysis import Analysis
+
+    a = _check_kind("analysis", analysis, Analysis)
+    fig, (axes,) = _new_axes(ax)
+    pred = a.batch.predicted_sae
+    k = np.arange(1, pred.size + 1)
+    axes.plot(k, _finite(pred), color="tab:blue", label="predicted (exact map, no noise)")
+    values = [pred]
+    if a.batch.sae_limit is not None:
+        axes.axhline(
+            a.batch.sae_limit,
+            color="tab:green",
+            linestyle=":",
+            label=f"limit {a.batch.sae_limit:.6g}",
+        )
+    K = pred.size
+    if result is not None:
+        r = _check_result("result", result)
+        axes.plot(
+            np.arange(1, r.batches + 1),
+            _finite(r.sae),
+            "o",
+            markersize=3,
+            color="tab:orange",
+            label=r.label or "simulation",
+        )
+        values.append(r.sae)
+        K = max(K, r.batches)
+    if log is None:
+        log = _wants_log(np.concatenate(values))
+    axes.set_xlim(0.5, K + 0.5)
+    if log:
+        axes.set_yscale("log")
+    axes.set_xlabel("batch k")
+    axes.set_ylabel("SAE(k)")
+    axes.grid(True, alpha=0.4)
+    axes.legend(loc="best")
+    axes.set_title(f"verdict: {a.verdict.kind}" if title is None else title)
+    return fig
+
+
+def plot_tuning_map(tuning: Any, *, title: str | None = None) -> Figure:
+    """Heat maps of a tuning grid: verdict, spectral radius, transient growth, SAE limit.
+
+    Not in the paper (its Fig. 4 to Fig. 6 fix the weights of Table 1): four panels over
+    the two design parameters of a :class:`~cascade_ilc.analysis.TuningMap`, with
+    logarithmic colour scales for the transient growth and the SAE limit.
+
+    Parameters
+    ----------
+    tuning : TuningMap
+        From :func:`cascade_ilc.analysis.tuning_map`.
+    title : str, optional
+        Figure title; ``""`` for none.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        A new figure.
+    """
+    from matplotlib.colors import BoundaryNorm, ListedColormap, LogNorm
+    from matplotlib.patches import Patch
+
+    from .analysis import TuningMap
+
+    tm = _check_kind("tuning", tuning, TuningMap)
+    fig = Figure(figsize=(FIGSIZE[0] * 1.6, FIGSIZE[1] * 1.9), layout="constrained")
+    axes = fig.subplots(2, 2).ravel()
+    nx, ny = tm.x_values.size, tm.y_values.size
+    kinds = list(VERDICT_COLORS)
+    codes = np.vectorize(kinds.index)(tm.verdict).astype(float)
+    cmap = ListedColormap([VERDICT_COLORS[k] for k in kinds])
+    axes[0].imshow(
+        codes,
+        origin="lower",
+        aspect="auto",
+        cmap=cmap,
+        norm=BoundaryNorm(np.arange(len(kinds) + 1) - 0.5, len(kinds)),
+    )
+    present = [k for k in kinds if np.any(tm.verdict == k)]
+    axes[0].legend(
+        handles=[Patch(color=VERDICT_COLORS[k], label=k) for k in present],
+        fontsize="x-small",
+        loc="upper right",
+    )
+    axes[0].set_title("verdict")
+    panels = (
+        (axes[1], tm.spectral_radius, "spectral radius of Φ", None),
+        (axes[2], tm.transient_growth, "max_k ||Φ^k||", "log"),
+        (axes[3], tm.sae_limit, "SAE limit (converging points)", "log"),
+    )
+    for ax, grid, name, scale in panels:
+        data = np.where(np.isfinite(grid), grid, np.nan)
+        positive = data[np.isfinite(data) & (data > 0)]
+        norm = None
+        if scale == "log" and positive.size and positive.max() > positive.min():
+            norm = LogNorm(positive.min(), positive.max())
+        ax.set_title(name)
+        if not np.any(np.isfinite(data)):
+            ax.text(0.5, 0.5, "none", transform=ax.transAxes, ha="center", va="center")
+            ax.imshow(np.zeros_like(data), origin="lower", aspect="auto", cmap="Greys", vmin=0,
+                      vmax=1)  # fmt: skip
+            continue
+        image = ax.imshow(data, origin="lower", aspect="auto", cmap="viridis", norm=norm)
+        fig.colorbar(image, ax=ax, shrink=0.85)
+    for ax in axes:
+        ax.set_xticks(range(nx), [f"{v:.3g}" for v in tm.x_values], fontsize="small")
+        ax.set_yticks(range(ny), [f"{v:.3g}" for v in tm.y_values], fontsize="small")
+        ax.set_xlabel(tm.x)
+        ax.set_ylabel(tm.y)
+    heading = f"tuning map over ({tm.x}, {tm.y})" if title is None else title
+    if heading:
+        fig.suptitle(heading)
+    return fig

@@ -32,6 +32,8 @@ errors)::
                                  # also one row per stage below the outermost:
                                  # [[10], [5]] or [[N numbers], [N numbers]]
     gamma = 100                  # a number, or a list of M numbers
+    filter = { cutoff = 1.0, order = 2 }   # optional: Solution 2's learning filter
+                                 # (docs/analysis.md), cut-off in rad/sample
 
     [baseline]                   # optional: Solution 1's N, M, alpha, gamma
                                  # (each defaults to [design]'s)
@@ -74,6 +76,7 @@ from .controllers import (
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
 from .exceptions import CascadeILCError, ScenarioError
+from .learning_filter import LearningFilter
 from .models import Cascade, SubProcess
 from .simulation import CascadePlant, Disturbances, SignalSpec, SimulationResult, simulate
 
@@ -132,6 +135,9 @@ class Scenario:
         Keys of :data:`SOLUTIONS` to run.
     notes : tuple of str
         Assumptions worth printing with the results.
+    learning_filter : LearningFilter or None
+        Solution 2's optional learning filter (``[design] filter``); ``None`` for the
+        paper's law.
     """
 
     name: str
@@ -146,6 +152,7 @@ class Scenario:
     solutions: tuple[str, ...] = ("solution1", "solution2")
     description: str = ""
     notes: tuple[str, ...] = ()
+    learning_filter: LearningFilter | None = None
 
     def __post_init__(self) -> None:
         kinds = {"plant": Cascade, "model": Cascade, "design": Weights, "baseline": Weights}
@@ -181,6 +188,13 @@ class Scenario:
             )
         object.__setattr__(self, "solutions", solutions)
         object.__setattr__(self, "notes", tuple(str(n) for n in self.notes))
+        if self.learning_filter is not None and not isinstance(
+            self.learning_filter, LearningFilter
+        ):
+            raise ScenarioError(
+                "learning_filter must be a LearningFilter or None, "
+                f"got {type(self.learning_filter).__name__}"
+            )
 
     @property
     def T(self) -> int:
@@ -244,6 +258,11 @@ class Scenario:
                 "alpha": w.alpha.tolist(),
                 "beta": w.beta.tolist(),
                 "gamma": w.gamma.tolist(),
+                **(
+                    {"filter": self.learning_filter.to_dict()}
+                    if self.learning_filter is not None
+                    else {}
+                ),
             },
             "baseline": {"N": b.N, "M": b.M, "alpha": b.alpha.tolist(), "gamma": b.gamma.tolist()},
             "reference": {"values": self.reference.tolist()},
@@ -331,7 +350,9 @@ def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDe
         b = scenario.baseline
         return design_baseline(scenario.model, b.N, b.M, b.alpha, b.gamma)
     w = scenario.design
-    return design_cascade(scenario.model, w.N, w.M, w.alpha, w.beta, w.gamma)
+    return design_cascade(
+        scenario.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=scenario.learning_filter
+    )
 
 
 def run_scenario(
@@ -460,8 +481,9 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
     if not solutions:
         raise ScenarioError("solutions must name at least one solution")
     weights = {"N", "M", "alpha", "beta", "gamma"}
-    design_t = table.table("design", weights, required=weights)
+    design_t = table.table("design", weights | {"filter"}, required=weights)
     design = _weights(design_t, defaults={})  # every key is required
+    learning = _learning_filter(design_t)
     base_keys = {"N", "M", "alpha", "gamma"}
     base_t = table.table("baseline", base_keys, optional=True)
     base_N = base_t.integer("N", minimum=1, default=design.N)
@@ -507,6 +529,7 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         batches=table.integer("batches", minimum=1, default=20),
         seed=_seed(table.get("seed", 0, int)),
         solutions=solutions,
+        learning_filter=learning,
     )
     for key in solutions:  # design now, so that a bad setting is reported with its table
         design = _wrap(
@@ -661,6 +684,15 @@ def _weights(t: _Table, defaults: Mapping[str, Any]) -> Weights:
     N = t.integer("N", minimum=1, default=defaults.get("N"))
     M = t.integer("M", minimum=1, default=defaults.get("M"))
     return _wrap(t.path, lambda: Weights(N, M, value("alpha"), value("beta"), value("gamma")))
+
+
+def _learning_filter(design: _Table) -> LearningFilter | None:
+    """The optional ``[design] filter = { cutoff = ..., order = ... }``."""
+    if "filter" not in design.data:
+        return None
+    t = design.table("filter", {"cutoff", "order"}, required={"cutoff"})
+    order = t.integer("order", minimum=1, default=2)
+    return _wrap(t.path, lambda: LearningFilter(t.number("cutoff"), order))
 
 
 def _reference(t: _Table, T: int) -> np.ndarray:

@@ -5,6 +5,7 @@ Batch/Repetitive Processes": CARMA models (:mod:`~cascade_ilc.models`), the band
 predictors (:mod:`~cascade_ilc.prediction`), the integrated design and the
 non-cascade baseline (:mod:`~cascade_ilc.design`), step-by-step controllers
 (:mod:`~cascade_ilc.controllers`), batch simulation (:mod:`~cascade_ilc.simulation`),
+its compiled engine for CARMA plants and ensembles (:mod:`~cascade_ilc.engine`),
 performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
 (:mod:`~cascade_ilc.scenarios`).
 """
@@ -18,6 +19,18 @@ from .controllers import (
     ThreeLoopController,
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
+from .engine import (
+    CampaignResult,
+    DisturbanceDraw,
+    FastController,
+    FastEnsembleResult,
+    SaeSummary,
+    compiled_available,
+    perturbed_plants,
+    sae_summary,
+    simulate_fast,
+    simulate_fast_ensemble,
+)
 from .exceptions import (
     CallOrderError,
     CascadeILCError,
@@ -51,18 +64,23 @@ __all__ = [
     "BatchPlant",
     "BatchRecord",
     "CallOrderError",
+    "CampaignResult",
     "Cascade",
     "CascadeDesign",
     "CascadeILCError",
     "CascadePlant",
     "CollapsedLaw",
     "DesignError",
+    "DisturbanceDraw",
     "Disturbances",
     "EnsembleResult",
+    "FastController",
+    "FastEnsembleResult",
     "IntegratedController",
     "LoopController",
     "ModelError",
     "PlottingError",
+    "SaeSummary",
     "Scenario",
     "ScenarioError",
     "SignalSpec",
@@ -72,15 +90,20 @@ __all__ = [
     "ThreeLoopController",
     "Weights",
     "__version__",
+    "compiled_available",
     "design_baseline",
     "design_cascade",
     "iae",
     "load_scenario",
     "make_controller",
     "paper_scenario",
+    "perturbed_plants",
     "rmse",
     "run_scenario",
     "sae",
+    "sae_summary",
     "simulate",
     "simulate_ensemble",
+    "simulate_fast",
+    "simulate_fast_ensemble",
 ]

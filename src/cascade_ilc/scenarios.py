@@ -73,6 +73,7 @@ from .controllers import (
     as_reference,
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
+from .engine import simulate_fast
 from .exceptions import CascadeILCError, ScenarioError
 from .models import Cascade, SubProcess
 from .simulation import CascadePlant, Disturbances, SignalSpec, SimulationResult, simulate
@@ -340,8 +341,15 @@ def run_scenario(
     batches: int | None = None,
     seed: int | None = None,
     progress: bool = False,
+    engine: str = "auto",
 ) -> dict[str, SimulationResult]:
     """Run every solution of a scenario on the same disturbance realization.
+
+    Solution 1 and the integrated Solution 2 run on the compiled engine
+    (:func:`cascade_ilc.engine.simulate_fast`, the same results as their step-by-step
+    controllers to rounding) unless ``engine="python"``; the loop form
+    ``"solution2-loops"`` always runs its own step-by-step controller, which is what
+    it is there to show.
 
     Parameters
     ----------
@@ -352,7 +360,10 @@ def run_scenario(
     seed : int, optional
         Overrides ``scenario.seed``.
     progress : bool, optional
-        Show progress bars.
+        Show progress bars (of the step-by-step runs; the compiled ones are quick).
+    engine : {"auto", "compiled", "python"}, optional
+        ``"auto"``: compiled when numba is available, else (with a warning) the
+        step-by-step controllers; ``"python"``: the step-by-step controllers.
 
     Returns
     -------
@@ -368,12 +379,21 @@ def run_scenario(
                 f"disturbance.d{i}: the explicit values have {values.shape[0]} rows (one per "
                 f"batch), fewer than the {K} batches to run: give more rows or fewer batches"
             )
+    if engine not in ("auto", "compiled", "python"):
+        raise ScenarioError(f"engine must be 'auto', 'compiled' or 'python', got {engine!r}")
     dist = Disturbances.draw(scenario.disturbances, K, scenario.T, s)
     results = {}
     for key in scenario.solutions:
+        label = SOLUTIONS[key]
+        if engine != "python" and key != "solution2-loops":
+            design = make_design(scenario, key)
+            results[key] = simulate_fast(
+                design, scenario.reference, scenario.plant, dist, label=label, engine=engine
+            )
+            continue
         ctrl = make_controller(scenario, key)
         plant = CascadePlant(scenario.plant)
-        results[key] = simulate(ctrl, plant, dist, label=SOLUTIONS[key], progress=progress)
+        results[key] = simulate(ctrl, plant, dist, label=label, progress=progress)
     return results
 
 

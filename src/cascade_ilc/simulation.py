@@ -263,7 +263,9 @@ class SignalSpec:
             d += amp * np.sin(freq * t + phase)
         return d
 
-    def realize(self, batches: int, T: int, rng: np.random.Generator) -> np.ndarray:
+    def realize(
+        self, batches: int, T: int, rng: np.random.Generator, first: int = 0
+    ) -> np.ndarray:
         """Draw ``d(t, k)`` for ``batches`` batches.
 
         Parameters
@@ -275,6 +277,10 @@ class SignalSpec:
         rng : numpy.random.Generator
             Source of the non-repeatable noise (drawn even when ``noise = 0``, so that
             a stream does not depend on the amplitude).
+        first : int, optional
+            Index of the first batch drawn: the rows of a per-batch ``values`` table
+            start there. Drawing a campaign in consecutive blocks from one generator
+            gives the same numbers as drawing it at once.
 
         Returns
         -------
@@ -288,13 +294,14 @@ class SignalSpec:
         d = self.repeatable(T)[None, :] + self.noise * n
         if self.values is not None:
             table = self.values
-            rows = table.shape[0] if table.ndim == 2 else batches
-            if table.shape[-1] != T + 1 or rows < batches:
+            end = first + batches
+            rows = table.shape[0] if table.ndim == 2 else end
+            if table.shape[-1] != T + 1 or rows < end:
                 raise SimulationError(
                     f"values has shape {table.shape}: expected ({T + 1},) or (K, {T + 1}) with "
-                    f"K >= {batches} batches"
+                    f"K >= {end} batches"
                 )
-            d += table[:batches] if table.ndim == 2 else table[None, :]
+            d += table[first:end] if table.ndim == 2 else table[None, :]
         return d
 
 

@@ -1,0 +1,1506 @@
+"""A compiled closed-loop engine for linear CARMA plants, ensembles and long campaigns.
+
+Once a design is made, the control law (33) (or Solution 1's) is the fixed linear
+combination :class:`~cascade_ilc.law.CollapsedLaw` of a few regressors, and a CARMA
+plant (1)-(2) is a short recursion per stage: one closed-loop sample is a few dozen
+multiply-adds. :func:`simulate_fast` and :func:`simulate_fast_ensemble` run exactly
+that arithmetic in a loop compiled by numba (``@njit(cache=True)``: the machine code
+is kept on disk, so a second process start does not compile again), for any number
+of stages ``S >= 2``, any orders of the true process, the cascade law and the
+baseline. Their results equal :func:`~cascade_ilc.simulation.simulate` with the
+step-by-step controllers to rounding, with the same divergence rule (a run stops at
+the first sample beyond :data:`~cascade_ilc.simulation.DIVERGENCE_LIMIT`; later
+samples are NaN and the SAE of unfinished batches is ``inf``).
+
+The step-by-step path stays the reference and the fall-back: without numba the same
+functions run the step-by-step controllers (with a warning), and a nonlinear
+:class:`~cascade_ilc.simulation.BatchPlant` runs through ``simulate`` as before.
+:class:`FastController` is a step-by-step controller (as on a machine) that reads the
+collapsed law in plain Python floats.
+
+Memory. ``keep="all"`` keeps every batch; ``keep=n`` every ``n``-th batch and the
+last; ``keep="sae"`` the SAE and RMSE of every batch and the signals of the last one.
+With :class:`DisturbanceDraw` the disturbances are drawn batch by batch (the same
+numbers as :meth:`Disturbances.draw <cascade_ilc.simulation.Disturbances.draw>`), so
+memory does not grow with the number of batches unless signals are kept.
+
+Batch-to-batch memory. At the end of every batch the kernel copies the batch into
+the memory the next batch learns from; ``memory_filter`` (a ``(T+1) x (T+1)``
+matrix ``Q``) replaces that copy by ``memory_i = Q y_i`` for every signal row
+(outputs and ``u``), e.g. for a learning filter in the batch direction. The kernel
+also runs any range of batches from a given memory, so a driver may transform the
+memory between batches in Python.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ._arrays import frozen, to_float_array
+from .controllers import (
+    BaselineController,
+    BatchController,
+    BatchRecord,
+    IntegratedController,
+    as_reference,
+)
+from .design import BaselineDesign, CascadeDesign
+from .exceptions import DesignError, SimulationError
+from .models import Cascade, SubProcess
+from .simulation import (
+    DIVERGENCE_LIMIT,
+    CascadePlant,
+    Disturbances,
+    SignalSpec,
+    SimulationResult,
+    simulate,
+)
+
+__all__ = [
+    "CampaignResult",
+    "DisturbanceDraw",
+    "FastController",
+    "FastEnsembleResult",
+    "SaeSummary",
+    "compiled_available",
+    "perturbed_plants",
+    "sae_summary",
+    "simulate_fast",
+    "simulate_fast_ensemble",
+]
+
+#: Bytes of disturbance samples handed to the kernel at once (draws and copies are
+#: made in blocks of about this size, so memory does not grow with the campaign).
+BLOCK_BYTES = 4 << 20
+
+_ENGINES = ("auto", "compiled", "python")
+
+
+# -- the collapsed law and the plant as flat arrays ------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class _Law:
+    """First rows of a :class:`CollapsedLaw`, laid out for the kernel."""
+
+    error: np.ndarray  # (N,): multiplies e(t+1..t+N, k-1)
+    rows: np.ndarray  # (L,) int64: signal row read by each output term
+    last: np.ndarray  # (L,) int64: o_i, newest sample of the window relative to t
+    width: np.ndarray  # (L,) int64: p_i
+    coef: np.ndarray  # (L, max p_i): the coefficients, oldest first
+    moves: np.ndarray  # (q,): multiplies ΔkΔt u(t-q .. t-1)
+
+    @property
+    def depth(self) -> int:
+        """How far back (in samples before ``t``) the law reads."""
+        reach = [int(w - o) for w, o in zip(self.width, self.last, strict=True)]
+        return max([self.moves.size + 1, 1, *reach])
+
+
+def _law_of(design: CascadeDesign | BaselineDesign) -> _Law:
+    law = design.law
+    widths = [c.shape[1] for c in law.outputs]
+    coef = np.zeros((len(widths), max([1, *widths])))
+    for i, c in enumerate(law.outputs):
+        coef[i, : c.shape[1]] = c[0]
+    return _Law(
+        error=np.array(law.error[0]),
+        rows=np.arange(len(widths), dtype=np.int64),  # outermost first: stage i is row i
+        last=np.array(law.output_last, dtype=np.int64),
+        width=np.array(widths, dtype=np.int64),
+        coef=coef,
+        moves=np.array(law.moves[0]),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Plants:
+    """Coefficients of one or ``E`` CARMA cascades of equal ``S``, zero-padded."""
+
+    A: np.ndarray  # (Ep, S, max n + 1)
+    n: np.ndarray  # (S,) int64: orders of A (largest over members)
+    B: np.ndarray  # (Ep, S, max m + 1)
+    m: np.ndarray  # (S,) int64
+
+    @property
+    def stages(self) -> int:
+        return self.A.shape[1]
+
+    @property
+    def depth(self) -> int:
+        return int(max(self.n.max(), self.m.max()))
+
+
+def _plants_of(cascades: Sequence[Cascade]) -> _Plants:
+    S = len(cascades[0].stages)
+    n = np.zeros(S, dtype=np.int64)
+    m = np.zeros(S, dtype=np.int64)
+    for c in cascades:
+        n = np.maximum(n, [st.n for st in c.stages])
+        m = np.maximum(m, [st.m for st in c.stages])
+    A = np.zeros((len(cascades), S, n.max() + 1))
+    B = np.zeros((len(cascades), S, m.max() + 1))
+    for e, c in enumerate(cascades):
+        for i, st in enumerate(c.stages):
+            A[e, i, : st.A.size] = st.A
+            B[e, i, : st.B.size] = st.B
+    return _Plants(A=A, n=n, B=B, m=m)
+
+
+# -- the compiled kernel -----------------------------------------------------------------
+
+
+def _run_batches(
+    A, n, B, m, law_e, rows, last, width, coef, moves,
+    yr, yr_ext, d, k0, memory, slots, y_out, sae, ssq, status, qmat, limit, pad,
+):  # fmt: skip
+    """Run batches ``k0 .. k0 + d.shape[2] - 1`` of every member, from ``memory``.
+
+    Per member ``e`` (plant ``A[e]``/``B[e]`` when one per member is given, disturbances
+    ``d[e]`` likewise) and batch, in the causal order of method.md: the stages
+    ``S-2..0`` are measured (1), the collapsed law gives ``u(t)`` through (34), and the
+    innermost stage (2) responds. ``memory[e]`` (signal rows ``y_0..y_{S-1}, u``,
+    ``pad`` zeros before ``t = 0``) is the previous batch on entry and the last batch
+    run (or ``qmat`` times it) on exit. A kept batch (``slots[k] >= 0``) is written to
+    ``y_out[e, :, slots[k]]`` (row ``S`` is ``u``); ``sae``/``ssq`` get the sums of
+    ``|e|`` and ``e^2`` over ``t = 1..T``. ``status[e] = (code, k, t)``: code 1 when a
+    signal left ``(-limit, limit)`` (the member stops; stored values stay, the rest of
+    the slot is left as it was), 2 when ``u`` was not finite. Members whose status is
+    already set are skipped.
+    """
+    E = memory.shape[0]
+    S = A.shape[1]
+    T = yr.shape[0] - 1
+    N = law_e.shape[0]
+    q = moves.shape[0]
+    P = pad
+    cur = np.zeros((S + 1, P + T + 1))
+    err = np.empty(T + 1 + N)
+    for e in range(E):
+        if status[e, 0] != 0:
+            continue
+        pe = e if A.shape[0] > 1 else 0
+        de = e if d.shape[0] > 1 else 0
+        mem = memory[e]
+        for kk in range(d.shape[2]):
+            k = k0 + kk
+            cur[:, :] = 0.0
+            for j in range(T + 1 + N):  # previous batch's error, held beyond T
+                err[j] = yr_ext[j] - mem[0, P + min(j, T)]
+            code = 0
+            stop = T
+            acc = 0.0
+            acc2 = 0.0
+            for t in range(T + 1):
+                c = P + t
+                # 1. y_i(t) of the strictly proper stages, (1): A_i y_i = B_i y_{i+1} + d_i
+                bad = False
+                for i in range(S - 2, -1, -1):
+                    sa = 0.0
+                    for j in range(1, n[i] + 1):
+                        sa += A[pe, i, j] * cur[i, c - j]
+                    sb = 0.0
+                    for j in range(m[i] + 1):
+                        sb += B[pe, i, j] * cur[i + 1, c - j]
+                    y = -sa + sb + d[de, i, kk, t]
+                    cur[i, c] = y
+                    if not abs(y) < limit:
+                        bad = True
+                if bad:
+                    code = 1
+                # 2. the collapsed law (33) and (34)
+                if code == 0:
+                    v = 0.0
+                    for j in range(N):
+                        v += law_e[j] * err[t + 1 + j]
+                    for i in range(rows.shape[0]):
+                        r = rows[i]
+                        s0 = c + last[i] - width[i] + 1
+                        for j in range(width[i]):
+                            v += coef[i, j] * (cur[r, s0 + j] - mem[r, s0 + j])
+                    for j in range(q):
+                        s = c - q + j
+                        v += moves[j] * ((cur[S, s] - mem[S, s]) - (cur[S, s - 1] - mem[S, s - 1]))
+                    u = cur[S, c - 1] + mem[S, c] - mem[S, c - 1] + v
+                    if not math.isfinite(u):
+                        code = 2
+                if code != 0:
+                    cur[S - 1, c] = np.nan
+                    cur[S, c] = np.nan
+                    stop = t
+                    break
+                cur[S, c] = u
+                # 3. the innermost stage responds to u(t), (2)
+                i = S - 1
+                sa = 0.0
+                for j in range(1, n[i] + 1):
+                    sa += A[pe, i, j] * cur[i, c - j]
+                sb = 0.0
+                for j in range(m[i] + 1):
+                    sb += B[pe, i, j] * cur[S, c - j]
+                y = -sa + sb + d[de, i, kk, t]
+                cur[i, c] = y
+                if not (abs(u) < limit and abs(y) < limit):
+                    code = 1
+                    stop = t
+                    break
+                if t > 0:
+                    dev = yr[t] - cur[0, c]
+                    acc += abs(dev)
+                    acc2 += dev * dev
+            slot = slots[k]
+            if slot >= 0:
+                for r in range(S + 1):
+                    for t in range(stop + 1):
+                        y_out[e, r, slot, t] = cur[r, P + t]
+            if code != 0:
+                status[e, 0] = code
+                status[e, 1] = k
+                status[e, 2] = stop
+                break
+            sae[e, k] = acc
+            ssq[e, k] = acc2
+            if qmat.shape[0] == 0:
+                mem[:, :] = cur
+            else:  # a linear operator along t on every signal row
+                for r in range(S + 1):
+                    for t in range(T + 1):
+                        f = 0.0
+                        for s in range(T + 1):
+                            f += qmat[t, s] * cur[r, P + s]
+                        mem[r, P + t] = f
+
+
+_KERNEL: Any = None
+_KERNEL_ERROR: str | None = None
+_WARNED = False
+
+
+def compiled_available() -> bool:
+    """Whether the compiled engine can run (numba is importable and compiled the kernel).
+
+    Returns
+    -------
+    bool
+        ``False`` when numba is missing or failed; the engine's functions then run the
+        step-by-step controllers instead (``engine="auto"``).
+    """
+    return _kernel() is not None
+
+
+def _kernel() -> Any:
+    """The numba-compiled :func:`_run_batches` (compiled or loaded from cache once)."""
+    global _KERNEL, _KERNEL_ERROR
+    if _KERNEL is None and _KERNEL_ERROR is None:
+        try:
+            import numba
+        except ImportError:
+            _KERNEL_ERROR = "numba is not installed (pip install numba)"
+        else:
+            _KERNEL = numba.njit(cache=True, nogil=True)(_run_batches)
+    return _KERNEL
+
+
+def _use_compiled(engine: str) -> bool:
+    """Resolve ``engine``; warn once when ``"auto"`` has to fall back."""
+    global _WARNED
+    if engine not in _ENGINES:
+        raise SimulationError(
+            f"engine must be one of {', '.join(map(repr, _ENGINES))}, got {engine!r}"
+        )
+    if engine == "python":
+        return False
+    if _kernel() is not None:
+        return True
+    if engine == "compiled":
+        raise SimulationError(f"the compiled engine is not available: {_KERNEL_ERROR}")
+    if not _WARNED:
+        warnings.warn(
+            f"cascade_ilc.engine: {_KERNEL_ERROR}; running the pure-Python step-by-step "
+            "controllers instead (same results, much slower)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        _WARNED = True
+    return False
+
+
+# -- disturbances: given, or drawn batch by batch ----------------------------------------
+
+
+def _seeds(value: Any) -> tuple[int, ...]:
+    items = [value] if isinstance(value, int | np.integer) else value
+    try:
+        items = list(items)
+    except TypeError:
+        items = []
+    ok = bool(items) and all(
+        isinstance(s, int | np.integer) and not isinstance(s, bool) and s >= 0 for s in items
+    )
+    if not ok:
+        raise SimulationError(
+            f"seeds must be an integer >= 0 or a non-empty sequence of them, got {value!r}"
+        )
+    return tuple(int(s) for s in items)
+
+
+@dataclass(frozen=True, eq=False)
+class DisturbanceDraw:
+    """Disturbances drawn batch by batch: the numbers of :meth:`Disturbances.draw`.
+
+    Member ``e`` of an ensemble gets ``Disturbances.draw(specs, batches, T,
+    seeds[e])``, drawn in blocks of batches as the run goes, so a long campaign never
+    holds every batch's disturbances.
+
+    Parameters
+    ----------
+    specs : sequence of SignalSpec
+        One per stage, outermost first (``d0``, ``d1``, ...).
+    batches : int
+        Number of batches ``K >= 1``.
+    seeds : int or sequence of int
+        Seed (``>= 0``) of each member; one for a single run.
+    """
+
+    specs: tuple[SignalSpec, ...]
+    batches: int
+    seeds: tuple[int, ...] = (0,)
+
+    def __post_init__(self) -> None:
+        specs = tuple(self.specs) if isinstance(self.specs, Sequence) else ()
+        if len(specs) < 2 or not all(isinstance(s, SignalSpec) for s in specs):
+            raise SimulationError(
+                f"specs must be a sequence of SignalSpec, one per stage (>= 2), got {self.specs!r}"
+            )
+        if isinstance(self.batches, bool) or not isinstance(self.batches, int | np.integer):
+            raise SimulationError(f"batches must be an integer >= 1, got {self.batches!r}")
+        if self.batches < 1:
+            raise SimulationError(f"batches must be an integer >= 1, got {self.batches!r}")
+        object.__setattr__(self, "specs", specs)
+        object.__setattr__(self, "batches", int(self.batches))
+        object.__setattr__(self, "seeds", _seeds(self.seeds))
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return len(self.specs)
+
+    def realize(self, T: int, member: int = 0) -> Disturbances:
+        """Every batch of one member at once (what :func:`simulate` needs).
+
+        Parameters
+        ----------
+        T : int
+            Last sample index.
+        member : int, optional
+            Index into :attr:`seeds`.
+
+        Returns
+        -------
+        Disturbances
+            ``Disturbances.draw(specs, batches, T, seeds[member])``.
+        """
+        return Disturbances.draw(self.specs, self.batches, T, self.seeds[member])
+
+    def _streams(self, member: int) -> list[np.random.Generator]:
+        # as Disturbances.draw: one stream per stage spawned from the member's seed
+        spawned = np.random.SeedSequence(self.seeds[member]).spawn(self.stages)
+        return [np.random.default_rng(s) for s in spawned]
+
+
+class _Source:
+    """Disturbance blocks ``(1 or e1-e0, S, k1-k0, T+1)``, read-only, C-ordered."""
+
+    def __init__(self, value: Any, T: int):
+        self.T = T
+        self.draw = value if isinstance(value, DisturbanceDraw) else None
+        if self.draw is not None:
+            self.members = len(self.draw.seeds)
+            self.batches = self.draw.batches
+            self.stages = self.draw.stages
+            return
+        items = [value] if isinstance(value, Disturbances) else value
+        self.items = list(items)
+        self.members = len(self.items)
+        self.batches = self.items[0].batches
+        self.stages = self.items[0].stages
+        for x in self.items:
+            if (x.batches, x.T, x.stages) != (self.batches, T, self.stages):
+                raise SimulationError(
+                    "every member's disturbances must have the same shape "
+                    f"({self.stages}, {self.batches}, {T + 1}), got {x.d.shape}"
+                )
+
+    @property
+    def shared(self) -> bool:
+        return self.members == 1
+
+    def open(self, e0: int, e1: int) -> _Reader:
+        return _Reader(self, e0, e1)
+
+    def whole(self) -> np.ndarray | None:
+        """The one shared array (no copy), when there is one."""
+        return self.items[0].d[None] if self.draw is None and self.shared else None
+
+
+class _Reader:
+    """Consecutive blocks of batches for members ``e0 .. e1 - 1``."""
+
+    def __init__(self, source: _Source, e0: int, e1: int):
+        self.src = source
+        self.sel = range(0, 1) if source.shared else range(e0, e1)
+        draw = source.draw
+        self.rngs = [draw._streams(e) for e in self.sel] if draw is not None else None
+
+    def block(self, k0: int, k1: int) -> np.ndarray:
+        src = self.src
+        if self.rngs is None:
+            whole = src.whole()
+            if whole is not None and (k0, k1) == (0, src.batches):
+                return whole
+            out = np.stack([src.items[e].d[:, k0:k1] for e in self.sel])
+        else:
+            out = np.empty((len(self.sel), src.stages, k1 - k0, src.T + 1))
+            for j, rngs in enumerate(self.rngs):
+                for i, (spec, rng) in enumerate(zip(src.draw.specs, rngs, strict=True)):
+                    try:
+                        out[j, i] = spec.realize(k1 - k0, src.T, rng, first=k0)
+                    except SimulationError as exc:
+                        raise SimulationError(f"d{i}: {exc}") from None
+        out.setflags(write=False)
+        return out
+
+
+# -- runners: the compiled kernel, or the step-by-step controllers -----------------------
+
+
+def _filtered(kind: type, qmat: np.ndarray) -> type:
+    """``kind`` whose memory becomes ``Q`` times the batch just closed (every signal row)."""
+
+    class Filtered(kind):
+        def _on_end_batch(self) -> None:
+            super()._on_end_batch()
+            p = self._pad
+            self._prev[:, p:] = self._prev[:, p:] @ qmat.T
+            self._y0p_ext = self._held(self._prev[0])
+
+    Filtered.__name__ = f"Filtered{kind.__name__}"
+    return Filtered
+
+
+@dataclass
+class _Run:
+    """What the driver fills: kept signals, per-batch sums and the members' status."""
+
+    kept: np.ndarray  # batch numbers k (1-based) whose signals are kept
+    slots: np.ndarray  # (K,) int64: slot of each batch in y, or -1
+    y: np.ndarray  # (E, S + 1, len(kept), T + 1): rows y_0..y_{S-1}, u
+    d: np.ndarray  # (E or 1, S, len(kept), T + 1)
+    sae: np.ndarray  # (E, K)
+    ssq: np.ndarray  # (E, K)
+    status: np.ndarray  # (E, 3) int64: code, k (0-based), t
+
+
+class _Compiled:
+    """Runs blocks of batches through the numba kernel."""
+
+    def __init__(self, spec: _Spec):
+        self.spec = spec
+        self.kernel = _kernel()
+        law, plants = spec.law, spec.plants
+        self.pad = max(law.depth, plants.depth) + 1
+        T, N = spec.T, spec.design.N
+        self.yr = np.array(spec.reference)
+        self.yr_ext = np.concatenate([self.yr, np.full(N, self.yr[-1])])
+        self.qmat = np.zeros((0, 0)) if spec.qmat is None else np.array(spec.qmat)
+        S = plants.stages
+        self.memory0 = np.zeros((S + 1, self.pad + T + 1))
+        if spec.initial_batch is not None:
+            self.memory0[:S, self.pad :] = spec.initial_batch.y
+            self.memory0[S, self.pad :] = spec.initial_batch.u
+
+    def open(self, e0: int, e1: int) -> None:
+        self.e0, self.e1 = e0, e1
+        self.memory = np.repeat(self.memory0[None], e1 - e0, axis=0)
+        A, B = self.spec.plants.A, self.spec.plants.B
+        self.A = A if A.shape[0] == 1 else np.ascontiguousarray(A[e0:e1])
+        self.B = B if B.shape[0] == 1 else np.ascontiguousarray(B[e0:e1])
+
+    def run(self, k0: int, d: np.ndarray, run: _Run) -> None:
+        law, plants = self.spec.law, self.spec.plants
+        e0, e1 = self.e0, self.e1
+        self.kernel(
+            self.A, plants.n, self.B, plants.m,
+            law.error, law.rows, law.last, law.width, law.coef, law.moves,
+            self.yr, self.yr_ext, d, k0, self.memory, run.slots,
+            run.y[e0:e1], run.sae[e0:e1], run.ssq[e0:e1], run.status[e0:e1],
+            self.qmat, DIVERGENCE_LIMIT, self.pad,
+        )  # fmt: skip
+
+
+class _Python:
+    """Runs blocks of batches through the step-by-step controllers (the reference)."""
+
+    def __init__(self, spec: _Spec):
+        self.spec = spec
+        design = spec.design
+        kind = IntegratedController if isinstance(design, CascadeDesign) else BaselineController
+        self.kind = kind if spec.qmat is None else _filtered(kind, np.asarray(spec.qmat))
+
+    def _controller(self) -> BatchController:
+        spec = self.spec
+        if isinstance(spec.design, CascadeDesign):
+            return self.kind(spec.design, spec.reference, spec.initial_batch)
+        return self.kind(spec.design, spec.reference, spec.initial_batch, stages=spec.plants.stages)
+
+    def open(self, e0: int, e1: int) -> None:
+        self.e0 = e0
+        self.members = [
+            (self._controller(), CascadePlant(self.spec.cascades[e if self.spec.per_plant else 0]))
+            for e in range(e0, e1)
+        ]
+
+    def run(self, k0: int, d: np.ndarray, run: _Run) -> None:
+        S = self.spec.plants.stages
+        for j, (ctrl, plant) in enumerate(self.members):
+            e = self.e0 + j
+            if run.status[e, 0] != 0:
+                continue
+            res = simulate(ctrl, plant, Disturbances(d[j if d.shape[0] > 1 else 0]))
+            for kk in range(res.batches):
+                slot = run.slots[k0 + kk]
+                if slot >= 0:
+                    run.y[e, :S, slot] = res.y[:, kk]
+                    run.y[e, S, slot] = res.u[kk]
+            ok = np.all(np.isfinite(res.y), axis=(0, 2)) & np.all(np.isfinite(res.u), axis=1)
+            done = k0 + np.flatnonzero(ok)
+            run.sae[e, done] = res.sae[ok]
+            run.ssq[e, done] = np.sum(np.square(res.error[ok, 1:]), axis=-1)
+            if res.diverged_at is not None:
+                k, t = res.diverged_at
+                run.status[e] = (1, k - 1, t)
+
+
+# -- the driver ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class _Spec:
+    """A checked request: one design, its reference, one or ``E`` plants, disturbances."""
+
+    design: CascadeDesign | BaselineDesign
+    reference: np.ndarray
+    cascades: tuple[Cascade, ...]
+    source: _Source
+    keep: Any
+    initial_batch: BatchRecord | None
+    qmat: np.ndarray | None
+    law: _Law
+    plants: _Plants
+    members: int
+
+    @property
+    def T(self) -> int:
+        return self.reference.size - 1
+
+    @property
+    def per_plant(self) -> bool:
+        return len(self.cascades) > 1
+
+
+def _kept(keep: Any, K: int) -> np.ndarray:
+    """Batch numbers (1-based) whose signals are kept."""
+    if isinstance(keep, str) and keep in ("all", "sae"):
+        return np.arange(1, K + 1) if keep == "all" else np.array([K])
+    if isinstance(keep, bool) or not isinstance(keep, int | np.integer) or keep < 1:
+        raise SimulationError(
+            f"keep must be 'all', 'sae' or an integer n >= 1 (every n-th batch and the "
+            f"last), got {keep!r}"
+        )
+    return np.union1d(np.arange(int(keep), K + 1, int(keep)), [K])
+
+
+def _drive(spec: _Spec, compiled: bool) -> _Run:
+    E, src, T = spec.members, spec.source, spec.T
+    S, K = spec.plants.stages, src.batches
+    kept = _kept(spec.keep, K)
+    slots = np.full(K, -1, dtype=np.int64)
+    slots[kept - 1] = np.arange(kept.size)
+    run = _Run(
+        kept=kept,
+        slots=slots,
+        y=np.full((E, S + 1, kept.size, T + 1), np.nan),
+        d=np.full((src.members, S, kept.size, T + 1), np.nan),
+        sae=np.full((E, K), np.inf),
+        ssq=np.full((E, K), np.inf),
+        status=np.zeros((E, 3), dtype=np.int64),
+    )
+    per_batch = S * (T + 1) * 8
+    if src.whole() is not None:
+        chunk, group = K, E
+    else:
+        chunk = min(K, max(1, BLOCK_BYTES // per_batch))
+        group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
+    runner = _Compiled(spec) if compiled else _Python(spec)
+    for e0 in range(0, E, group):
+        e1 = min(E, e0 + group)
+        runner.open(e0, e1)
+        reader = src.open(e0, e1)
+        for k0 in range(0, K, chunk):
+            if np.all(run.status[e0:e1, 0] != 0):
+                break
+            k1 = min(K, k0 + chunk)
+            block = reader.block(k0, k1)
+            runner.run(k0, block, run)
+            inside = slots[k0:k1] >= 0
+            if np.any(inside) and (e0 == 0 or not src.shared):
+                rows = run.d[0:1] if src.shared else run.d[e0:e1]
+                rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
+    _raise_overflow(run.status)
+    return run
+
+
+def _raise_overflow(status: np.ndarray) -> None:
+    for e in np.flatnonzero(status[:, 0] == 2):
+        member = f" (ensemble member {e})" if status.shape[0] > 1 else ""
+        raise SimulationError(
+            f"u(t={status[e, 2]}, k={status[e, 1] + 1}) is not finite{member}: the "
+            "measurements are too large for the law (overflow)"
+        )
+
+
+def _diverged(status: np.ndarray) -> tuple[tuple[int, int] | None, ...]:
+    return tuple((int(k) + 1, int(t)) if code else None for code, k, t in status.tolist())
+
+
+# -- checking a request ----------------------------------------------------------------------
+
+
+def _cascades(plants: Any, *, many: bool) -> tuple[Cascade, ...]:
+    def one(p: Any) -> Cascade | None:
+        if isinstance(p, Cascade):
+            return p
+        return p.cascade if isinstance(p, CascadePlant) else None
+
+    items = [plants] if one(plants) is not None or not many else plants
+    try:
+        items = list(items)
+    except TypeError:
+        items = [items]
+    out = [one(p) for p in items]
+    if not out or any(c is None for c in out):
+        what = "a Cascade or CascadePlant" + (" or a non-empty sequence of them" if many else "")
+        raise SimulationError(
+            f"plant{'s' if many else ''} must be {what} (the compiled engine runs CARMA "
+            f"cascades; run any other BatchPlant with simulate()), got {plants!r}"
+        )
+    S = {len(c.stages) for c in out}
+    if len(S) != 1:
+        raise SimulationError(f"every plant must have the same number of stages, got {sorted(S)}")
+    return tuple(out)
+
+
+def _disturbance_source(value: Any, T: int) -> _Source:
+    if isinstance(value, DisturbanceDraw | Disturbances):
+        return _Source(value, T)
+    try:
+        items = list(value)
+    except TypeError:
+        items = []
+    if not items or not all(isinstance(x, Disturbances) for x in items):
+        raise SimulationError(
+            "disturbances must be Disturbances, a DisturbanceDraw, or a non-empty sequence "
+            f"of Disturbances (one per member), got {type(value).__name__}"
+        )
+    return _Source(items, T)
+
+
+def _memory_filter(value: Any, T: int) -> np.ndarray | None:
+    if value is None:
+        return None
+    q = to_float_array("memory_filter", value, SimulationError, "a (T+1) x (T+1) matrix")
+    if q.shape != (T + 1, T + 1) or not np.all(np.isfinite(q)):
+        raise SimulationError(
+            f"memory_filter must be a finite ({T + 1}, {T + 1}) matrix (applied along t to "
+            f"every signal of a batch), got shape {q.shape}"
+        )
+    return frozen(q)
+
+
+def _spec(
+    design: Any,
+    reference: Any,
+    plants: Any,
+    disturbances: Any,
+    *,
+    many: bool,
+    keep: Any,
+    initial_batch: Any,
+    memory_filter: Any,
+) -> _Spec:
+    if not isinstance(design, CascadeDesign | BaselineDesign):
+        raise DesignError(
+            f"design must be a CascadeDesign or BaselineDesign, got {type(design).__name__}"
+        )
+    reference = as_reference(reference)
+    T = reference.size - 1
+    cascades = _cascades(plants, many=many)
+    S = len(cascades[0].stages)
+    if isinstance(design, CascadeDesign) and design.stages != S:
+        raise SimulationError(f"the plant has {S} stages, the design {design.stages}")
+    source = _disturbance_source(disturbances, T)
+    if not many and source.members != 1:
+        raise SimulationError(
+            f"disturbances must describe one run, got {source.members} members "
+            "(use simulate_fast_ensemble)"
+        )
+    if source.stages != S:
+        raise SimulationError(f"the plant has {S} stages, the disturbances {source.stages}")
+    if source.draw is None and source.items[0].T != T:
+        raise SimulationError(
+            f"disturbances cover t = 0..{source.items[0].T}, the reference t = 0..{T}"
+        )
+    E = max(len(cascades), source.members)
+    for name, count in (("plants", len(cascades)), ("disturbances", source.members)):
+        if count not in (1, E):
+            raise SimulationError(f"{name} must have 1 or {E} members, got {count}")
+    if initial_batch is not None and (
+        not isinstance(initial_batch, BatchRecord)
+        or initial_batch.T != T
+        or initial_batch.stages != S
+    ):
+        raise SimulationError(
+            f"initial_batch must be a BatchRecord with {S} stages and T = {T}, "
+            f"got {initial_batch!r}"
+        )
+    _kept(keep, source.batches)
+    return _Spec(
+        design=design,
+        reference=reference,
+        cascades=cascades,
+        source=source,
+        keep=keep,
+        initial_batch=initial_batch,
+        qmat=_memory_filter(memory_filter, T),
+        law=_law_of(design),
+        plants=_plants_of(cascades),
+        members=E,
+    )
+
+
+# -- results -------------------------------------------------------------------------------
+
+
+def _readonly(arr: np.ndarray) -> np.ndarray:
+    """A read-only view of an array the engine made and hands over (no copy)."""
+    out = arr.view()
+    out.flags.writeable = False
+    return out
+
+
+def _taken(name: str, value: Any) -> np.ndarray:
+    """``value`` as a float array that cannot be written.
+
+    Read-only float arrays are taken as they are (the engine hands over arrays nobody
+    else holds); anything else is copied.
+    """
+    if isinstance(value, np.ndarray) and value.dtype == float and not value.flags.writeable:
+        return value
+    return frozen(to_float_array(name, value, SimulationError))
+
+
+def _check_kept(
+    kept: Any, y: Any, u: Any, d: Any, sae: Any, rmse: Any, *, lead: tuple[int, ...]
+) -> dict[str, np.ndarray]:
+    """Shapes of a campaign's arrays (``lead`` is ``()`` or ``(E,)``), read-only."""
+    arrays = {
+        name: _taken(name, value)
+        for name, value in (("y", y), ("u", u), ("d", d), ("sae", sae), ("rmse", rmse))
+    }
+    raw = np.asarray(kept)
+    if raw.ndim != 1 or raw.size == 0 or raw.dtype.kind not in "iu":
+        raise SimulationError(f"kept must be a non-empty sequence of batch numbers, got {kept!r}")
+    L = len(lead)
+    sae_shape = arrays["sae"].shape
+    if len(sae_shape) != L + 1 or sae_shape[:L] != lead:
+        raise SimulationError(f"sae has shape {sae_shape}, expected {(*lead, 'K')}")
+    K = sae_shape[-1]
+    if np.any(np.diff(raw) <= 0) or raw[0] < 1 or raw[-1] > K:
+        raise SimulationError(f"kept must be increasing batch numbers in 1..{K}, got {kept!r}")
+    y = arrays["y"]
+    if y.ndim != L + 3 or y.shape[:L] != lead or y.shape[L] < 2 or y.shape[L + 1] != raw.size:
+        raise SimulationError(f"y has shape {y.shape}, expected {(*lead, 'S', raw.size, 'T+1')}")
+    S, T1 = y.shape[L], y.shape[-1]
+    expected = {"u": (*lead, raw.size, T1), "d": (*lead, S, raw.size, T1), "rmse": sae_shape}
+    for name, shape in expected.items():
+        if arrays[name].shape != shape:
+            raise SimulationError(f"{name} has shape {arrays[name].shape}, expected {shape}")
+    arrays["kept"] = np.array(raw, dtype=np.int64)
+    arrays["kept"].setflags(write=False)
+    return arrays
+
+
+@dataclass(frozen=True, eq=False)
+class CampaignResult:
+    """A run of ``K`` batches that kept the signals of some of them (read-only arrays).
+
+    Row ``j`` of ``y``, ``u`` and ``d`` is batch ``kept[j]``; ``sae`` and ``rmse``
+    cover every batch. A diverged run has NaN signals after ``diverged_at`` and an
+    ``inf`` SAE and RMSE from that batch on, as in
+    :class:`~cascade_ilc.simulation.SimulationResult`.
+
+    Parameters
+    ----------
+    label : str
+        Which controller produced it.
+    reference : array_like
+        ``y_r(0..T)``.
+    kept : array_like of int
+        Batch numbers ``k`` (from 1, increasing) whose signals are kept.
+    y : array_like
+        Outputs of every stage of the kept batches, ``(S, len(kept), T + 1)``.
+    u : array_like
+        Input of the kept batches, ``(len(kept), T + 1)``.
+    d : array_like
+        Disturbances of the kept batches, ``(S, len(kept), T + 1)``.
+    sae : array_like
+        SAE (50) of every batch, ``(K,)``.
+    rmse : array_like
+        RMSE over ``t = 1..T`` of every batch, ``(K,)``.
+    diverged_at : tuple of int or None, optional
+        ``(k, t)`` where the run was stopped, if it was.
+    """
+
+    label: str
+    reference: np.ndarray
+    kept: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    d: np.ndarray
+    sae: np.ndarray
+    rmse: np.ndarray
+    diverged_at: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        arrays = _check_kept(self.kept, self.y, self.u, self.d, self.sae, self.rmse, lead=())
+        arrays["reference"] = _reference_of(self.reference, self.y)
+        for name, value in arrays.items():
+            object.__setattr__(self, name, value)
+
+    @property
+    def batches(self) -> int:
+        """Number of batches ``K`` run."""
+        return self.sae.shape[-1]
+
+    @property
+    def T(self) -> int:
+        """Last sample index."""
+        return self.reference.size - 1
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return self.y.shape[0]
+
+    @property
+    def y0(self) -> np.ndarray:
+        """Outermost output of the kept batches."""
+        return self.y[0]
+
+    @property
+    def y1(self) -> np.ndarray:
+        """Output of stage 1 of the kept batches."""
+        return self.y[1]
+
+    @property
+    def error(self) -> np.ndarray:
+        """``y_r - y0`` of the kept batches."""
+        return self.reference - self.y[0]
+
+
+def _reference_of(reference: Any, y: np.ndarray) -> np.ndarray:
+    ref = as_reference(reference)
+    if ref.size != y.shape[-1]:
+        raise SimulationError(f"reference has {ref.size} samples, the signals {y.shape[-1]}")
+    return ref
+
+
+@dataclass(frozen=True, eq=False)
+class SaeSummary:
+    """Statistics of the SAE (50) over the members of an ensemble, batch by batch.
+
+    A member whose run diverged has ``SAE = inf`` from that batch on: it counts in
+    ``diverged``, ``worst`` and the quantiles, not in ``mean`` and ``std``.
+
+    Attributes
+    ----------
+    members : int
+        Number of members ``E``.
+    levels : numpy.ndarray
+        Probability levels of :attr:`quantiles`, in ``[0, 1]``.
+    mean : numpy.ndarray
+        Mean over the members that had not diverged, ``(K,)`` (NaN if none).
+    std : numpy.ndarray
+        Sample standard deviation (``ddof = 1``) over the same members (NaN if fewer
+        than 2).
+    quantiles : numpy.ndarray
+        ``(len(levels), K)``: the nearest-rank quantile, the smallest SAE that at
+        least a fraction ``level`` of the members do not exceed (level 0: the best).
+    best, worst : numpy.ndarray
+        Smallest and largest SAE, ``(K,)``.
+    diverged : numpy.ndarray
+        Number of members whose run had diverged by each batch, ``(K,)``.
+    """
+
+    members: int
+    levels: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    quantiles: np.ndarray
+    best: np.ndarray
+    worst: np.ndarray
+    diverged: np.ndarray
+
+
+def sae_summary(sae: Any, levels: Sequence[float] = (0.05, 0.5, 0.95)) -> SaeSummary:
+    """Mean, spread, quantiles and extremes of the SAE per batch over an ensemble.
+
+    Parameters
+    ----------
+    sae : array_like
+        ``(E, K)``: the SAE of every member and batch (``inf`` where a run diverged).
+    levels : sequence of float, optional
+        Probability levels of the quantiles, each in ``[0, 1]``.
+
+    Returns
+    -------
+    SaeSummary
+        One value per batch for every statistic.
+    """
+    x = to_float_array("sae", sae, SimulationError, "an (E, K) table of numbers")
+    if x.ndim != 2 or x.size == 0 or np.any(np.isnan(x)) or np.any(x < 0):
+        raise SimulationError(
+            f"sae must be a non-empty (E, K) table of SAE values >= 0 (inf where a run "
+            f"diverged), got shape {x.shape}"
+        )
+    q = to_float_array("levels", list(levels), SimulationError, "a sequence of numbers")
+    if q.ndim != 1 or not np.all((q >= 0) & (q <= 1)):
+        raise SimulationError(f"levels must be numbers in [0, 1], got {list(levels)!r}")
+    E = x.shape[0]
+    ok = np.isfinite(x)
+    count = ok.sum(axis=0)
+    total = np.where(ok, x, 0.0).sum(axis=0)
+    mean = np.divide(total, count, out=np.full(count.shape, np.nan), where=count > 0)
+    dev2 = np.where(ok, np.square(x - np.where(ok, mean, 0.0)), 0.0).sum(axis=0)
+    std = np.sqrt(np.divide(dev2, count - 1, out=np.full(count.shape, np.nan), where=count > 1))
+    ranked = np.sort(x, axis=0)
+    ranks = np.maximum(np.ceil(q * E).astype(int) - 1, 0)  # nearest rank
+    return SaeSummary(
+        members=E,
+        levels=frozen(q),
+        mean=frozen(mean),
+        std=frozen(std),
+        quantiles=frozen(ranked[ranks]),
+        best=frozen(ranked[0]),
+        worst=frozen(ranked[-1]),
+        diverged=frozen(E - count).astype(np.int64),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class FastEnsembleResult:
+    """``E`` runs of one design on a leading ensemble axis (read-only arrays).
+
+    Parameters
+    ----------
+    label : str
+        Which controller produced it.
+    reference : array_like
+        ``y_r(0..T)``.
+    kept : array_like of int
+        Batch numbers ``k`` (from 1, increasing) whose signals are kept.
+    y : array_like
+        ``(E, S, len(kept), T + 1)``.
+    u : array_like
+        ``(E, len(kept), T + 1)``.
+    d : array_like
+        ``(E, S, len(kept), T + 1)``: the disturbances of the kept batches.
+    sae, rmse : array_like
+        ``(E, K)``: every batch of every member.
+    diverged_at : tuple
+        Per member, ``(k, t)`` where its run was stopped, or ``None``.
+    """
+
+    label: str
+    reference: np.ndarray
+    kept: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    d: np.ndarray
+    sae: np.ndarray
+    rmse: np.ndarray
+    diverged_at: tuple[tuple[int, int] | None, ...]
+
+    def __post_init__(self) -> None:
+        E = np.shape(self.sae)[0] if np.ndim(self.sae) == 2 else -1
+        arrays = _check_kept(self.kept, self.y, self.u, self.d, self.sae, self.rmse, lead=(E,))
+        arrays["reference"] = _reference_of(self.reference, arrays["y"])
+        div = tuple(self.diverged_at)
+        if len(div) != E:
+            raise SimulationError(
+                f"diverged_at must have one entry per member ({E}), got {len(div)}"
+            )
+        for name, value in arrays.items():
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "diverged_at", div)
+
+    def __len__(self) -> int:
+        return self.sae.shape[0]
+
+    def __getitem__(self, e: int) -> SimulationResult | CampaignResult:
+        if not isinstance(e, int | np.integer) or not -len(self) <= e < len(self):
+            raise SimulationError(
+                f"member index must be an integer in 0..{len(self) - 1}, got {e!r}"
+            )
+        if self.kept.size == self.batches:
+            return SimulationResult(
+                label=self.label,
+                reference=self.reference,
+                y=self.y[e],
+                u=self.u[e],
+                d=self.d[e],
+                diverged_at=self.diverged_at[e],
+            )
+        return CampaignResult(
+            label=self.label,
+            reference=self.reference,
+            kept=self.kept,
+            y=self.y[e],
+            u=self.u[e],
+            d=self.d[e],
+            sae=self.sae[e],
+            rmse=self.rmse[e],
+            diverged_at=self.diverged_at[e],
+        )
+
+    @property
+    def batches(self) -> int:
+        """Number of batches ``K`` run."""
+        return self.sae.shape[-1]
+
+    @property
+    def T(self) -> int:
+        """Last sample index."""
+        return self.reference.size - 1
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return self.y.shape[1]
+
+    @property
+    def y0(self) -> np.ndarray:
+        """Outermost outputs of the kept batches, ``(E, len(kept), T + 1)``."""
+        return self.y[:, 0]
+
+    @property
+    def y1(self) -> np.ndarray:
+        """Outputs of stage 1 of the kept batches, ``(E, len(kept), T + 1)``."""
+        return self.y[:, 1]
+
+    @property
+    def error(self) -> np.ndarray:
+        """``y_r - y0`` of the kept batches, ``(E, len(kept), T + 1)``."""
+        return self.reference - self.y[:, 0]
+
+    def summary(self, levels: Sequence[float] = (0.05, 0.5, 0.95)) -> SaeSummary:
+        """SAE per batch over the members: mean, spread, quantiles, best and worst.
+
+        Parameters
+        ----------
+        levels : sequence of float, optional
+            Probability levels of the quantiles.
+
+        Returns
+        -------
+        SaeSummary
+            See :func:`sae_summary`.
+        """
+        return sae_summary(self.sae, levels)
+
+
+# -- the public entry points -----------------------------------------------------------------
+
+
+def simulate_fast(
+    design: CascadeDesign | BaselineDesign,
+    reference: Any,
+    plant: Cascade | CascadePlant,
+    disturbances: Disturbances | DisturbanceDraw,
+    *,
+    keep: str | int = "all",
+    initial_batch: BatchRecord | None = None,
+    memory_filter: Any = None,
+    label: str = "",
+    engine: str = "auto",
+) -> SimulationResult | CampaignResult:
+    """Run ``K`` closed-loop batches of a design against a CARMA cascade, compiled.
+
+    The same closed loop as :func:`~cascade_ilc.simulation.simulate` with an
+    :class:`~cascade_ilc.controllers.IntegratedController` (a
+    :class:`~cascade_ilc.design.CascadeDesign`) or a
+    :class:`~cascade_ilc.controllers.BaselineController` (a
+    :class:`~cascade_ilc.design.BaselineDesign`) and a
+    :class:`~cascade_ilc.simulation.CascadePlant`, computed through the collapsed law.
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        The law to run.
+    reference : array_like
+        ``y_r(0..T)``.
+    plant : Cascade or CascadePlant
+        The true process: any number of stages (that of a cascade design) and orders.
+    disturbances : Disturbances or DisturbanceDraw
+        Equation errors of every stage, batch and sample; a :class:`DisturbanceDraw`
+        (one seed) draws them batch by batch. They set ``K``.
+    keep : {"all", "sae"} or int, optional
+        Signals to keep: every batch (a ``SimulationResult``), every ``n``-th batch and
+        the last, or the last only (a :class:`CampaignResult`; SAE and RMSE of every
+        batch are always kept).
+    initial_batch : BatchRecord, optional
+        Recorded batch 0; zeros when omitted.
+    memory_filter : array_like, optional
+        ``(T+1) x (T+1)`` matrix ``Q``: the next batch learns from ``Q`` times each
+        signal of the batch just run instead of the batch itself.
+    label : str, optional
+        Stored in the result.
+    engine : {"auto", "compiled", "python"}, optional
+        ``"auto"`` compiles when numba is available and otherwise warns and runs the
+        step-by-step controllers; ``"python"`` always runs them (the reference).
+
+    Returns
+    -------
+    SimulationResult or CampaignResult
+        ``SimulationResult`` when ``keep="all"``.
+    """
+    spec = _spec(
+        design, reference, plant, disturbances,
+        many=False, keep=keep, initial_batch=initial_batch, memory_filter=memory_filter,
+    )  # fmt: skip
+    run = _drive(spec, _use_compiled(engine))
+    S = spec.plants.stages
+    diverged = _diverged(run.status)[0]
+    if isinstance(keep, str) and keep == "all":
+        return SimulationResult(
+            label=label,
+            reference=spec.reference,
+            y=run.y[0, :S],
+            u=run.y[0, S],
+            d=run.d[0],
+            diverged_at=diverged,
+        )
+    return CampaignResult(
+        label=label,
+        reference=spec.reference,
+        kept=run.kept,
+        y=_readonly(run.y[0, :S]),
+        u=_readonly(run.y[0, S]),
+        d=_readonly(run.d[0]),
+        sae=_readonly(run.sae[0]),
+        rmse=_readonly(np.sqrt(run.ssq[0] / spec.T)),
+        diverged_at=diverged,
+    )
+
+
+def simulate_fast_ensemble(
+    design: CascadeDesign | BaselineDesign,
+    reference: Any,
+    plants: Cascade | CascadePlant | Sequence[Cascade | CascadePlant],
+    disturbances: Disturbances | DisturbanceDraw | Sequence[Disturbances],
+    *,
+    keep: str | int = "all",
+    initial_batch: BatchRecord | None = None,
+    memory_filter: Any = None,
+    label: str = "",
+    engine: str = "auto",
+) -> FastEnsembleResult:
+    """Run ``E`` closed loops of one design at once: other noise, other plants, or both.
+
+    Member ``e`` is the run of :func:`simulate_fast` with plant ``e`` and disturbances
+    ``e`` (a single plant or realization is shared by every member).
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        The law every member runs.
+    reference : array_like
+        ``y_r(0..T)``.
+    plants : Cascade, CascadePlant, or sequence of them
+        One true process for every member, or one per member (e.g. from
+        :func:`perturbed_plants`).
+    disturbances : Disturbances, DisturbanceDraw, or sequence of Disturbances
+        One realization for every member, one per member, or a
+        :class:`DisturbanceDraw` with one seed per member (drawn batch by batch, the
+        numbers of ``Disturbances.draw`` with that seed).
+    keep : {"all", "sae"} or int, optional
+        Signals to keep, as in :func:`simulate_fast`.
+    initial_batch : BatchRecord, optional
+        Recorded batch 0 of every member; zeros when omitted.
+    memory_filter : array_like, optional
+        As in :func:`simulate_fast`.
+    label : str, optional
+        Stored in the result.
+    engine : {"auto", "compiled", "python"}, optional
+        As in :func:`simulate_fast`.
+
+    Returns
+    -------
+    FastEnsembleResult
+        Signals of the kept batches and the SAE of every batch, on a leading
+        ensemble axis; :meth:`FastEnsembleResult.summary` gives its statistics.
+    """
+    spec = _spec(
+        design, reference, plants, disturbances,
+        many=True, keep=keep, initial_batch=initial_batch, memory_filter=memory_filter,
+    )  # fmt: skip
+    run = _drive(spec, _use_compiled(engine))
+    S, E = spec.plants.stages, spec.members
+    return FastEnsembleResult(
+        label=label,
+        reference=spec.reference,
+        kept=run.kept,
+        y=_readonly(run.y[:, :S]),
+        u=_readonly(run.y[:, S]),
+        d=_readonly(np.broadcast_to(run.d, (E, *run.d.shape[1:]))),
+        sae=_readonly(run.sae),
+        rmse=_readonly(np.sqrt(run.ssq / spec.T)),
+        diverged_at=_diverged(run.status),
+    )
+
+
+def perturbed_plants(cascade: Cascade, count: int, scale: float, seed: int) -> tuple[Cascade, ...]:
+    """True processes scattered around a cascade: every coefficient scaled by ``1 + scale n``.
+
+    ``n`` is standard normal, drawn afresh for every coefficient of every member;
+    the lag-0 coefficient of ``A`` (1) and zero coefficients (e.g. ``b_0 = 0`` of a
+    strictly proper stage) are left as they are, so the structure is kept.
+
+    Parameters
+    ----------
+    cascade : Cascade
+        The nominal process.
+    count : int
+        Number of members ``E >= 1``.
+    scale : float
+        Relative standard deviation of the coefficients, ``>= 0``.
+    seed : int
+        Seed (``>= 0``) of the generator: same seed, same plants.
+
+    Returns
+    -------
+    tuple of Cascade
+        ``count`` cascades with the stage names of ``cascade``.
+    """
+    if not isinstance(cascade, Cascade):
+        raise SimulationError(f"cascade must be a Cascade, got {type(cascade).__name__}")
+    if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
+        raise SimulationError(f"count must be an integer >= 1, got {count!r}")
+    sc = to_float_array("scale", scale, SimulationError, "a number")
+    if sc.ndim or not np.isfinite(sc) or sc < 0:
+        raise SimulationError(f"scale must be a finite number >= 0, got {scale!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise SimulationError(f"seed must be an integer >= 0, got {seed!r}")
+    rng = np.random.default_rng(int(seed))
+    out = []
+    for _ in range(int(count)):
+        stages = []
+        for st in cascade.stages:
+            a = st.A * (1.0 + float(sc) * rng.standard_normal(st.A.size))
+            b = st.B * (1.0 + float(sc) * rng.standard_normal(st.B.size))
+            a[0] = 1.0
+            stages.append(SubProcess(a, b, st.name))
+        out.append(Cascade(tuple(stages)))
+    return tuple(out)
+
+
+# -- a step-by-step controller on the collapsed law ---------------------------------------
+
+
+class FastController(BatchController):
+    """Solution 2 or Solution 1, one sample at a time, read from the collapsed law.
+
+    Gives the inputs of :class:`~cascade_ilc.controllers.IntegratedController` (for a
+    :class:`~cascade_ilc.design.CascadeDesign`) or of
+    :class:`~cascade_ilc.controllers.BaselineController` (for a
+    :class:`~cascade_ilc.design.BaselineDesign`) to rounding, with the same calls,
+    checks and errors, at a fraction of the cost per call: the part of the law that
+    reads only the previous batch, ``E e(t+1..t+N, k-1)``, is computed for the whole
+    batch when the previous one closes, and a step evaluates the remaining few terms
+    of :class:`~cascade_ilc.law.CollapsedLaw` in plain Python floats, then (34).
+
+    Parameters
+    ----------
+    design : CascadeDesign or BaselineDesign
+        The design to run.
+    reference : array_like
+        ``y_r(0..T)``.
+    initial_batch : BatchRecord, optional
+        Recorded batch 0; zeros when omitted.
+    stages : int, optional
+        Number of stages of the process; for a baseline design (default 2), whose
+        law reads ``y0`` only. A cascade design sets it.
+    """
+
+    form: ClassVar[str] = "the collapsed law"
+
+    def __init__(
+        self,
+        design: CascadeDesign | BaselineDesign,
+        reference: Any,
+        initial_batch: BatchRecord | None = None,
+        *,
+        stages: int | None = None,
+    ):
+        if not isinstance(design, CascadeDesign | BaselineDesign):
+            raise DesignError(
+                f"{self.form} needs a CascadeDesign or BaselineDesign, got {type(design).__name__}"
+            )
+        cascade = isinstance(design, CascadeDesign)
+        count = (design.stages if cascade else 2) if stages is None else stages
+        bad = isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 2
+        if bad or (cascade and count != design.stages):
+            expected = f"{design.stages} (the design's)" if cascade else "an integer >= 2"
+            raise SimulationError(f"stages must be {expected}, got {stages!r}")
+        self._stages = int(count)
+        self._needs = cascade
+        super().__init__(design, reference, initial_batch)
+        law = design.law
+        self._terms = tuple(
+            (i, tuple(c[0].tolist()), last - c.shape[1] + 1)
+            for i, (c, last) in enumerate(zip(law.outputs, law.output_last, strict=True))
+            if c.shape[1]
+        )
+        self._moves = tuple(law.moves[0].tolist())
+        self._error = np.array(law.error[0])
+        self._load_memory()
+        self._fresh_batch()
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S`` whose outputs are recorded."""
+        return self._stages
+
+    @property
+    def needs_inner(self) -> bool:  # type: ignore[override]
+        """Whether :meth:`observe_inner` is required (not for the baseline)."""
+        return self._needs
+
+    def _load_memory(self) -> None:
+        """Lists of the memory, and ``E e(t+1..t+N, k-1)`` for every ``t`` of the batch."""
+        self._pl = [row.tolist() for row in self._prev]
+        e = self._yr_ext - self._y0p_ext  # y_r - y0(., k-1), held beyond T
+        windows = np.lib.stride_tricks.sliding_window_view(e[1:], self.design.N)
+        self._ffe = (windows[: self.T + 1] @ self._error).tolist()
+
+    def _fresh_batch(self) -> None:
+        size = self._cur.shape[1]
+        self._cl = [[0.0] * size for _ in range(self._stages + 1)]  # this batch
+        self._dk = [[0.0] * size for _ in range(self._stages + 1)]  # its Δk
+
+    def _on_end_batch(self) -> None:
+        self._load_memory()
+
+    def start_batch(self) -> None:
+        """Begin batch ``k``: every signal of the new batch starts from rest."""
+        super().start_batch()
+        self._fresh_batch()
+
+    def step(self, y: Any) -> float:
+        """Take the outputs measured at the current sample and return ``u(t, k)``.
+
+        Parameters
+        ----------
+        y : float or sequence of float
+            ``y0(t, k)``; for a chain of ``S > 2`` stages, ``y_0(t)..y_{S-2}(t)``.
+
+        Returns
+        -------
+        float
+            ``u(t, k)``.
+        """
+        t = self._t + 1
+        if self._phase == "idle" or (self._phase == "y1" and self._needs) or t > self.T:
+            return super().step(y)  # raises the call-order error
+        S = self._stages
+        if S == 2 and isinstance(y, float | int) and not isinstance(y, bool) and math.isfinite(y):
+            values = (float(y),)
+        else:
+            values = self._measured(y, t)  # checks, and raises on bad input
+        p = self._pad + t
+        cl, dk, pl = self._cl, self._dk, self._pl
+        for i, x in enumerate(values):
+            cl[i][p] = x
+            dk[i][p] = x - pl[i][p]
+        v = self._ffe[t]
+        for row, coefs, offset in self._terms:
+            w, s = dk[row], p + offset
+            for c in coefs:
+                v += c * w[s]
+                s += 1
+        if self._moves:
+            du, s = dk[S], p - len(self._moves)
+            for c in self._moves:
+                v += c * (du[s] - du[s - 1])
+                s += 1
+        cu, pu = cl[S], pl[S]
+        u = cu[p - 1] + pu[p] - pu[p - 1] + v  # (34)
+        if not math.isfinite(u):
+            for i in range(len(values)):
+                cl[i][p] = dk[i][p] = 0.0  # as if this step had not been called
+            raise SimulationError(
+                f"u(t={t}, k={self.k}) is {u}: the measurements are too large for the law "
+                "(overflow); the controller's memory is unchanged"
+            )
+        cu[p] = u
+        dk[S][p] = u - pu[p]
+        self._t = t
+        self._phase = "y1"
+        return u
+
+    def observe_inner(self, y: float) -> None:
+        """Take the innermost output ``y_{S-1}(t, k)``, measured after ``u(t, k)``.
+
+        Parameters
+        ----------
+        y : float
+            Innermost output at the current sample.
+        """
+        S = self._stages
+        p = self._pad + self._t
+        if self._phase == "y1" and isinstance(y, float) and math.isfinite(y):
+            x = float(y)
+            self._phase = "y0"
+        else:
+            super().observe_inner(y)  # checks, and raises on bad input or call order
+            x = float(self._cur[S - 1, p])
+        self._cl[S - 1][p] = x
+        self._dk[S - 1][p] = x - self._pl[S - 1][p]
+
+    def end_batch(self) -> BatchRecord:
+        """Close batch ``k`` and make it the memory of batch ``k + 1``.
+
+        Returns
+        -------
+        BatchRecord
+            The batch just closed.
+        """
+        if self._phase != "idle":
+            self._cur[:] = self._cl
+        return super().end_batch()

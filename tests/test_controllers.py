@@ -11,6 +11,7 @@ from cascade_ilc.controllers import (
     BaselineController,
     BatchRecord,
     IntegratedController,
+    LoopController,
     ThreeLoopController,
     as_reference,
 )
@@ -399,3 +400,182 @@ class TestIdentityProperty:
                 b.observe_inner(y1)
             a.end_batch()
             b.end_batch()
+
+
+def random_chain(rng, S, *, orders=None):
+    """A random stable chain of S stages: all but the innermost strictly proper."""
+    stages = []
+    for i in range(S):
+        n, m = orders[i] if orders else (int(rng.integers(0, 3)), int(rng.integers(1, 3)))
+        b = rng.uniform(0.2, 1.0, size=m + 1)
+        if i < S - 1:
+            b[0] = 0.0
+        stages.append(SubProcess(stable(rng, n), b))
+    return Cascade(tuple(stages))
+
+
+class TestChains:
+    """S > 2 stages (docs/multistage.md): S + 1 loops equal the integrated law."""
+
+    @pytest.mark.parametrize(
+        ("S", "N", "M", "orders"),
+        [
+            (3, 5, 2, [(1, 2), (2, 1), (1, 1)]),
+            (3, 4, 4, [(2, 1), (1, 2), (0, 0)]),
+            (4, 6, 3, [(1, 1), (1, 2), (2, 1), (1, 0)]),
+            (3, 2, 1, [(1, 1), (1, 1), (1, 1)]),  # N = S - 1: the shortest that reaches y0
+        ],
+    )
+    def test_loops_equal_integrated_in_closed_loop(self, S, N, M, orders):
+        rng = np.random.default_rng(S * 10 + N + M)
+        model = random_chain(rng, S, orders=orders)
+        plant = perturbed(model, rng)
+        betas = rng.uniform(0.5, 3.0, size=(S - 1, N))
+        design = design_cascade(model, N, M, 1.0, betas, rng.uniform(0.5, 5.0))
+        T, K = 50, 5
+        ref = np.where(np.arange(T + 1) < 25, 1.0, 2.0)
+        specs = [SignalSpec(sinusoids=((0.1, 0.2, 0.0),))] + [SignalSpec(noise=0.05)] * (S - 1)
+        dist = Disturbances.draw(specs, K, T, seed=S)
+        a = simulate(IntegratedController(design, ref), CascadePlant(plant), dist)
+        b = simulate(LoopController(design, ref), CascadePlant(plant), dist)
+        assert a.diverged_at is None and a.y.shape == (S, K, T + 1)
+        assert relative_gap(b.u, a.u) < 1e-9  # docs/multistage.md: an exact rewriting
+
+    def test_recorded_initial_batch(self):
+        rng = np.random.default_rng(4)
+        model = random_chain(rng, 3)
+        design = design_cascade(model, 4, 2, 1.0, 2.0, 3.0)
+        T = 25
+        batch0 = BatchRecord(rng.normal(size=(3, T + 1)), rng.normal(size=T + 1))
+        ref = np.ones(T + 1)
+        dist = Disturbances.zeros(3, T, stages=3)
+        a = simulate(IntegratedController(design, ref, batch0), CascadePlant(model), dist)
+        b = simulate(LoopController(design, ref, batch0), CascadePlant(model), dist)
+        assert relative_gap(b.u, a.u) < 1e-9
+
+    def test_chained_predictions_are_exact(self):
+        # Plant = model, no disturbance: at every (t, k), Δk ŷ_0 = Π_0 G_{S-1,M} v + φ_0 with the
+        # moves the run actually made (M = N, so nothing is truncated) equals the measured Δk y0
+        # over t+1..t+N, using only measurements available at t (docs/multistage.md).
+        rng = np.random.default_rng(8)
+        model = random_chain(rng, 3, orders=[(1, 2), (2, 1), (1, 1)])
+        N = 4
+        design = design_cascade(model, N, N, 1.0, 1.0, 2.0)
+        T, K = 30, 3
+        ref = rng.normal(size=T + 1)
+        res = simulate(
+            IntegratedController(design, ref), CascadePlant(model), Disturbances.zeros(K, T, 3)
+        )
+        pad = 6
+        y = np.pad(res.y, ((0, 0), (0, 0), (pad, N + 1)))
+        u = np.pad(res.u, ((0, 0), (pad, N + 1)))
+        y_prev = np.concatenate([np.zeros_like(y[:, :1]), y[:, :-1]], axis=1)
+        u_prev = np.concatenate([np.zeros_like(u[:1]), u[:-1]])
+        dy, du = y - y_prev, u - u_prev
+        ddu = np.diff(du, axis=-1, prepend=0.0)
+        for k in range(K):
+            for t in range(0, T - N):
+                c = pad + t
+
+                def past(sig, last, count, c=c):
+                    return sig[c + last - count + 1 : c + last + 1]
+
+                F = []
+                for j, pred in enumerate(design.predictors):
+                    w = past(dy[j, k], pred.shift - 1, pred.n_w_past)
+                    x_sig = ddu[k] if j == 2 else dy[j + 1, k]
+                    F.append(pred.free_response(w, past(x_sig, pred.x_shift - 1, pred.n_x_past)))
+                v = ddu[k, c : c + N]
+                pred_y2 = design.G1M @ v + F[2]
+                pred_y1 = design.predictors[1].G @ pred_y2 + F[1]
+                pred_y0 = design.predictors[0].G @ pred_y1 + F[0]
+                np.testing.assert_allclose(pred_y2, dy[2, k, c : c + N], atol=1e-9)
+                np.testing.assert_allclose(pred_y1, dy[1, k, c + 1 : c + N + 1], atol=1e-9)
+                np.testing.assert_allclose(pred_y0, dy[0, k, c + 1 : c + N + 1], atol=1e-9)
+
+    def test_two_stage_design_on_three_stages(self):
+        # observed=(0, 2): a design on the merged chain reads y0 and y2 only; y1 is recorded.
+        rng = np.random.default_rng(6)
+        chain = random_chain(rng, 3)
+        design = design_cascade(chain.observed((0, 2)), 5, 2, 1.0, 1.0, 2.0)
+        T = 30
+        ref = np.ones(T + 1)
+        dist = Disturbances.draw([SignalSpec(noise=0.05)] * 3, 3, T, seed=1)
+        a = simulate(IntegratedController(design, ref, observed=(0, 2)), CascadePlant(chain), dist)
+        b = simulate(LoopController(design, ref, observed=(0, 2)), CascadePlant(chain), dist)
+        assert a.y.shape == (3, 3, T + 1)
+        assert relative_gap(b.u, a.u) < 1e-9
+        # the same inputs as the two-stage controller driven with y0 and y2 by hand
+        c = IntegratedController(design, ref)
+        for k in range(3):
+            c.start_batch()
+            for t in range(T + 1):
+                assert c.step(a.y0[k, t]) == pytest.approx(a.u[k, t], rel=1e-12, abs=1e-12)
+                c.observe_inner(a.y[2, k, t])
+            c.end_batch()
+
+    @pytest.mark.parametrize(
+        ("observed", "match"),
+        [((0, 1), "design's 2 stages"), ((1, 2), "from 0"), ((0, 2, 1), "2 stages"),
+         ((0, 0), "increasing"), ("ab", "increasing")],
+    )  # fmt: skip
+    def test_observed_validation(self, observed, match):
+        design = design_cascade(random_chain(np.random.default_rng(1), 2), 3, 1)
+        if observed == (0, 1):
+            IntegratedController(design, np.ones(5), observed=observed)  # the default, fine
+            return
+        with pytest.raises(DesignError, match=match):
+            IntegratedController(design, np.ones(5), observed=observed)
+
+    def test_step_takes_the_outer_outputs(self):
+        design = design_cascade(random_chain(np.random.default_rng(2), 3), 3, 1)
+        ctrl = IntegratedController(design, np.ones(5))
+        ctrl.start_batch()
+        with pytest.raises(SimulationError, match=r"takes the 2 output\(s\) measured before u"):
+            ctrl.step(1.0)
+        with pytest.raises(SimulationError, match=r"y1\(t=0, k=1\) is nan"):
+            ctrl.step([1.0, np.nan])
+        assert np.isfinite(ctrl.step([1.0, 2.0]))
+        ctrl.observe_inner(0.5)
+        assert ctrl.stages == 3
+
+    @settings(max_examples=30, deadline=None)
+    @given(S=st.integers(3, 5), extra=st.integers(0, 3), data=st.data())
+    def test_identity_on_any_measurements(self, S, extra, data):
+        N = S - 1 + extra  # u(t) reaches y0 at t + S - 1 at the earliest
+        rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
+        M = data.draw(st.integers(1, N))
+        model = random_chain(rng, S)
+        betas = rng.uniform(0.1, 2, size=(S - 1, N))
+        design = design_cascade(model, N, M, rng.uniform(0.1, 2, N), betas, rng.uniform(0.1, 5, M))
+        T = int(rng.integers(1, 12))
+        ref = rng.normal(size=T + 1)
+        a, b = IntegratedController(design, ref), LoopController(design, ref)
+        for _ in range(3):
+            a.start_batch()
+            b.start_batch()
+            for _ in range(T + 1):
+                ys = rng.normal(size=S)
+                ua, ub = a.step(ys[: S - 1]), b.step(ys[: S - 1])
+                assert ub == pytest.approx(ua, rel=1e-9, abs=1e-9 * (1 + abs(ua)))
+                a.observe_inner(ys[-1])
+                b.observe_inner(ys[-1])
+            a.end_batch()
+            b.end_batch()
+
+
+class TestTwoStageReduction:
+    """S = 2 is a special case of the general code: the core issue's numbers, to 1e-12."""
+
+    def test_paper_scenario_matches_the_two_stage_recording(self):
+        # tests/data/two_stage_reference.npz was recorded with the two-stage-only code
+        # (commit 16d2938) from run_scenario(paper_scenario(), batches=20, seed=0).
+        from pathlib import Path
+
+        from cascade_ilc.scenarios import run_scenario
+
+        ref = np.load(Path(__file__).parent / "data" / "two_stage_reference.npz")
+        res = run_scenario(PAPER, batches=20, seed=0)["solution2"]
+        assert relative_gap(res.u, ref["paper_u"]) < 1e-12
+        assert relative_gap(res.y0, ref["paper_y0"]) < 1e-12
+        assert relative_gap(res.y1, ref["paper_y1"]) < 1e-12

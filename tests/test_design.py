@@ -59,6 +59,24 @@ def _cascade_cost(d: CascadeDesign, v: np.ndarray, e0: np.ndarray, F1: np.ndarra
 
 
 class TestWeights:
+    def test_beta_per_stage(self):
+        w = Weights(3, 1, 1.0, [[1.0], [2.0, 3.0, 4.0]], 1.0)
+        np.testing.assert_array_equal(w.beta, [[1, 1, 1], [2, 3, 4]])  # (S - 1, N)
+        np.testing.assert_array_equal(w.betas(2), w.beta)
+        with pytest.raises(DesignError, match="one row per stage: use betas"):
+            _ = w.R
+        one = Weights(3, 1, 1.0, 2.0, 1.0)
+        np.testing.assert_array_equal(one.betas(3), np.full((3, 3), 2.0))  # repeated per stage
+
+    @pytest.mark.parametrize(
+        ("beta", "match"),
+        [([[1.0, 2.0]], r"beta must be .* got shape \(2,\) in row 0"), ([[[1.0]]], "got shape"),
+         ([[1.0], [-1.0]], r"beta\[1\] must be >= 0"), (np.zeros((0, 3)), "got shape")],
+    )  # fmt: skip
+    def test_beta_rows_validation(self, beta, match):
+        with pytest.raises(DesignError, match=match):
+            Weights(3, 1, 1.0, beta, 1.0)
+
     def test_scalars_are_repeated(self):
         w = Weights(5, 2, 1.0, 10.0, 100.0)  # Table 1
         np.testing.assert_array_equal(w.alpha, np.ones(5))  # α_1..α_N

@@ -450,6 +450,43 @@ class TestSeries:
         np.testing.assert_allclose(series.B, [0.0, 0.0, 6.0, 2.0], rtol=1e-14)
 
 
+class TestObserved:
+    STAGES = (
+        SubProcess([1.0, -0.5], [0.0, 1.0], "a"),
+        SubProcess([1.0, 0.2], [0.0, 2.0], "b"),
+        SubProcess([1.0, -0.1], [0.0, 0.5], "c"),
+        SubProcess([1.0], [3.0, 1.0], "d"),
+    )
+
+    def test_outer_and_inner_only(self):
+        merged = Cascade(self.STAGES[:3] + self.STAGES[3:]).observed((0, 3))
+        assert len(merged.stages) == 2
+        outer = merged.outer
+        # (48) over stages a, b, c: A = (1 - 0.5 q^-1)(1 + 0.2 q^-1)(1 - 0.1 q^-1)
+        np.testing.assert_allclose(
+            outer.A, np.convolve(np.convolve([1, -0.5], [1, 0.2]), [1, -0.1])
+        )
+        # B = q^-1 * 2 q^-1 * 0.5 q^-1 = q^-3
+        np.testing.assert_allclose(outer.B, [0.0, 0.0, 0.0, 1.0])
+        assert outer.name == "a * b * c"
+        assert merged.inner is self.STAGES[3]
+
+    def test_middle_group(self):
+        merged = Cascade(self.STAGES).observed((0, 1, 3))
+        assert merged.stages[0] is self.STAGES[0]
+        np.testing.assert_allclose(merged.stages[1].B, [0.0, 0.0, 1.0])  # 2 q^-1 * 0.5 q^-1
+        assert merged.inner is self.STAGES[3]
+
+    def test_all_kept_is_the_same(self):
+        chain = Cascade(self.STAGES)
+        assert chain.observed(range(4)) is chain
+
+    @pytest.mark.parametrize("keep", [(1, 3), (0, 2), (0,), (0, 2, 1, 3), (0, 0, 3), "03", None])
+    def test_validation(self, keep):
+        with pytest.raises(ModelError, match="keep must list increasing stage indices from 0 to 3"):
+            Cascade(self.STAGES).observed(keep)
+
+
 class TestOutputWindows:
     def test_wrong_window_lengths(self):
         sp = SubProcess([1.0, -0.5], [0.0, 1.0], name="cavity")

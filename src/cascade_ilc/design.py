@@ -139,16 +139,24 @@ class Weights:
 def _beta(value: Any, N: int) -> np.ndarray:
     """``beta`` as ``(N,)``, or ``(rows, N)`` when given per stage."""
     what = "a number, N numbers, or one row of 1 or N numbers per stage below the outermost"
-    arr = to_float_array("beta", value, DesignError, what)
-    if arr.ndim < 2:
-        return _weight("beta", arr, N, positive=False)
-    if arr.ndim > 2 or arr.shape[0] == 0 or arr.shape[1] not in (1, N):
-        raise DesignError(f"beta must be {what} (N = {N}), got shape {arr.shape}")
-    rows = [
-        _weight(f"beta[{i}]", row if row.size > 1 else row[0], N, positive=False)
-        for i, row in enumerate(arr)
-    ]
-    return frozen(np.stack(rows))
+    if isinstance(value, list | tuple) and value and all(np.ndim(r) == 1 for r in value):
+        rows = list(value)  # one row per stage, each of 1 or N numbers (may differ)
+    else:
+        arr = to_float_array("beta", value, DesignError, what)
+        if arr.ndim < 2:
+            return _weight("beta", arr, N, positive=False)
+        if arr.ndim > 2 or arr.shape[0] == 0:
+            raise DesignError(f"beta must be {what} (N = {N}), got shape {arr.shape}")
+        rows = list(arr)
+    out = []
+    for i, row in enumerate(rows):
+        r = to_float_array(f"beta[{i}]", row, DesignError, what)
+        if r.ndim != 1 or r.size not in (1, N):
+            raise DesignError(
+                f"beta must be {what} (N = {N}), got shape {np.shape(row)} in row {i}"
+            )
+        out.append(_weight(f"beta[{i}]", r if r.size > 1 else r[0], N, positive=False))
+    return frozen(np.stack(out))
 
 
 def _solve_spd(H: np.ndarray, rhs: np.ndarray, what: str) -> np.ndarray:

@@ -11,7 +11,7 @@ errors)::
     T = 200                      # last sample index, batches have T + 1 samples
     batches = 20                 # K
     seed = 0                     # seed of the non-repeatable noise
-    solutions = ["solution1", "solution2"]   # also "solution2-loops"
+    solutions = ["solution1", "solution2"]   # also "solution2-loops", "solution2-two-stage"
 
     [[plant.stages]]             # the true process, outermost stage first (2 or more)
     name = "cavity pressure"     # optional
@@ -94,6 +94,7 @@ SOLUTIONS = {
     "solution1": "Solution 1 (non-cascade 2D-GPILC)",
     "solution2": "Solution 2 (cascade 2D-MPC ILC)",
     "solution2-loops": "Solution 2, loop form (35)-(41)",
+    "solution2-two-stage": "Solution 2 on two stages (y0 and the innermost output only)",
 }
 
 #: What the paper does not give, and what this project uses instead (method.md).
@@ -178,6 +179,11 @@ class Scenario:
             raise ScenarioError(
                 f"solutions must be distinct keys among {', '.join(map(repr, SOLUTIONS))}, "
                 f"got {self.solutions!r}"
+            )
+        if "solution2-two-stage" in solutions and S == 2:
+            raise ScenarioError(
+                "solution2-two-stage drops the intermediate measurements of a chain of 3 or "
+                "more stages; this process has 2 (use solution2)"
             )
         object.__setattr__(self, "solutions", solutions)
         object.__setattr__(self, "notes", tuple(str(n) for n in self.notes))
@@ -308,6 +314,8 @@ def make_controller(scenario: Scenario, solution: str) -> BatchController:
     design = make_design(scenario, solution)
     if solution == "solution1":
         return BaselineController(design, scenario.reference, stages=scenario.stages)
+    if solution == "solution2-two-stage":
+        return IntegratedController(design, scenario.reference, observed=(0, scenario.stages - 1))
     kind = IntegratedController if solution == "solution2" else LoopController
     return kind(design, scenario.reference)
 
@@ -331,6 +339,12 @@ def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDe
         b = scenario.baseline
         return design_baseline(scenario.model, b.N, b.M, b.alpha, b.gamma)
     w = scenario.design
+    if solution == "solution2-two-stage":
+        # the chain seen through y0 and the innermost output only: the inner stages merge
+        # into the outer one (48); beta keeps the innermost stage's row
+        model = scenario.model.observed((0, scenario.stages - 1))
+        beta = w.betas(scenario.stages - 1)[-1]
+        return design_cascade(model, w.N, w.M, w.alpha, beta, w.gamma)
     return design_cascade(scenario.model, w.N, w.M, w.alpha, w.beta, w.gamma)
 
 

@@ -48,6 +48,7 @@ from .controllers import (
     BatchController,
     BatchRecord,
     IntegratedController,
+    _observed_rows,
     as_reference,
 )
 from .design import BaselineDesign, CascadeDesign
@@ -103,7 +104,7 @@ class _Law:
         return max([self.moves.size + 1, 1, *reach])
 
 
-def _law_of(design: CascadeDesign | BaselineDesign) -> _Law:
+def _law_of(design: CascadeDesign | BaselineDesign, rows: tuple[int, ...]) -> _Law:
     law = design.law
     widths = [c.shape[1] for c in law.outputs]
     coef = np.zeros((len(widths), max([1, *widths])))
@@ -111,7 +112,7 @@ def _law_of(design: CascadeDesign | BaselineDesign) -> _Law:
         coef[i, : c.shape[1]] = c[0]
     return _Law(
         error=np.array(law.error[0]),
-        rows=np.arange(len(widths), dtype=np.int64),  # outermost first: stage i is row i
+        rows=np.array(rows, dtype=np.int64),  # the process stage each term reads
         last=np.array(law.output_last, dtype=np.int64),
         width=np.array(widths, dtype=np.int64),
         coef=coef,
@@ -431,7 +432,9 @@ class _Source:
         self.batches = self.items[0].batches
         self.stages = self.items[0].stages
         for x in self.items:
-            if (x.batches, x.T, x.stages) != (self.batches, T, self.stages):
+            if x.T != T:
+                raise SimulationError(f"disturbances cover t = 0..{x.T}, the reference t = 0..{T}")
+            if (x.batches, x.stages) != (self.batches, self.stages):
                 raise SimulationError(
                     "every member's disturbances must have the same shape "
                     f"({self.stages}, {self.batches}, {T + 1}), got {x.d.shape}"
@@ -556,7 +559,9 @@ class _Python:
     def _controller(self) -> BatchController:
         spec = self.spec
         if isinstance(spec.design, CascadeDesign):
-            return self.kind(spec.design, spec.reference, spec.initial_batch)
+            return self.kind(
+                spec.design, spec.reference, spec.initial_batch, observed=spec.observed
+            )
         return self.kind(spec.design, spec.reference, spec.initial_batch, stages=spec.plants.stages)
 
     def open(self, e0: int, e1: int) -> None:
@@ -601,6 +606,7 @@ class _Spec:
     keep: Any
     initial_batch: BatchRecord | None
     qmat: np.ndarray | None
+    observed: tuple[int, ...]
     law: _Law
     plants: _Plants
     members: int
@@ -743,6 +749,7 @@ def _spec(
     keep: Any,
     initial_batch: Any,
     memory_filter: Any,
+    observed: Any,
 ) -> _Spec:
     if not isinstance(design, CascadeDesign | BaselineDesign):
         raise DesignError(
@@ -752,8 +759,16 @@ def _spec(
     T = reference.size - 1
     cascades = _cascades(plants, many=many)
     S = len(cascades[0].stages)
-    if isinstance(design, CascadeDesign) and design.stages != S:
-        raise SimulationError(f"the plant has {S} stages, the design {design.stages}")
+    if isinstance(design, CascadeDesign):
+        rows = _observed_rows(observed, design.stages)
+        if rows[-1] + 1 != S:
+            raise SimulationError(
+                f"the plant has {S} stages, the design reads {rows[-1] + 1} (observed={rows})"
+            )
+    elif observed is not None:
+        raise SimulationError("observed applies to a cascade design; the baseline reads y0 only")
+    else:
+        rows = (0,)
     source = _disturbance_source(disturbances, T)
     if not many and source.members != 1:
         raise SimulationError(
@@ -762,10 +777,6 @@ def _spec(
         )
     if source.stages != S:
         raise SimulationError(f"the plant has {S} stages, the disturbances {source.stages}")
-    if source.draw is None and source.items[0].T != T:
-        raise SimulationError(
-            f"disturbances cover t = 0..{source.items[0].T}, the reference t = 0..{T}"
-        )
     E = max(len(cascades), source.members)
     for name, count in (("plants", len(cascades)), ("disturbances", source.members)):
         if count not in (1, E):
@@ -788,7 +799,8 @@ def _spec(
         keep=keep,
         initial_batch=initial_batch,
         qmat=_memory_filter(memory_filter, T),
-        law=_law_of(design),
+        observed=rows,
+        law=_law_of(design, rows),
         plants=_plants_of(cascades),
         members=E,
     )
@@ -1147,6 +1159,7 @@ def simulate_fast(
     keep: str | int = "all",
     initial_batch: BatchRecord | None = None,
     memory_filter: Any = None,
+    observed: Sequence[int] | None = None,
     label: str = "",
     engine: str = "auto",
 ) -> SimulationResult | CampaignResult:
@@ -1166,7 +1179,8 @@ def simulate_fast(
     reference : array_like
         ``y_r(0..T)``.
     plant : Cascade or CascadePlant
-        The true process: any number of stages (that of a cascade design) and orders.
+        The true process: any number of stages (those a cascade design reads, see
+        ``observed``) and orders.
     disturbances : Disturbances or DisturbanceDraw
         Equation errors of every stage, batch and sample; a :class:`DisturbanceDraw`
         (one seed) draws them batch by batch. They set ``K``.
@@ -1179,6 +1193,9 @@ def simulate_fast(
     memory_filter : array_like, optional
         ``(T+1) x (T+1)`` matrix ``Q``: the next batch learns from ``Q`` times each
         signal of the batch just run instead of the batch itself.
+    observed : sequence of int, optional
+        For a cascade design with fewer stages than the plant, the plant stage each
+        design stage reads (as for :class:`~cascade_ilc.controllers.IntegratedController`).
     label : str, optional
         Stored in the result.
     engine : {"auto", "compiled", "python"}, optional
@@ -1193,6 +1210,7 @@ def simulate_fast(
     spec = _spec(
         design, reference, plant, disturbances,
         many=False, keep=keep, initial_batch=initial_batch, memory_filter=memory_filter,
+        observed=observed,
     )  # fmt: skip
     run = _drive(spec, _use_compiled(engine))
     S = spec.plants.stages
@@ -1228,6 +1246,7 @@ def simulate_fast_ensemble(
     keep: str | int = "all",
     initial_batch: BatchRecord | None = None,
     memory_filter: Any = None,
+    observed: Sequence[int] | None = None,
     label: str = "",
     engine: str = "auto",
 ) -> FastEnsembleResult:
@@ -1255,6 +1274,8 @@ def simulate_fast_ensemble(
         Recorded batch 0 of every member; zeros when omitted.
     memory_filter : array_like, optional
         As in :func:`simulate_fast`.
+    observed : sequence of int, optional
+        As in :func:`simulate_fast`.
     label : str, optional
         Stored in the result.
     engine : {"auto", "compiled", "python"}, optional
@@ -1269,6 +1290,7 @@ def simulate_fast_ensemble(
     spec = _spec(
         design, reference, plants, disturbances,
         many=True, keep=keep, initial_batch=initial_batch, memory_filter=memory_filter,
+        observed=observed,
     )  # fmt: skip
     run = _drive(spec, _use_compiled(engine))
     S, E = spec.plants.stages, spec.members
@@ -1354,8 +1376,11 @@ class FastController(BatchController):
     initial_batch : BatchRecord, optional
         Recorded batch 0; zeros when omitted.
     stages : int, optional
-        Number of stages of the process; for a baseline design (default 2), whose
-        law reads ``y0`` only. A cascade design sets it.
+        Number of stages of the process, for a baseline design (default 2), whose law
+        reads ``y0`` only. For a cascade design it follows from ``observed``.
+    observed : sequence of int, optional
+        For a cascade design with fewer stages than the process, the process stage
+        each design stage reads (see :class:`~cascade_ilc.controllers.BatchController`).
     """
 
     form: ClassVar[str] = "the collapsed law"
@@ -1367,23 +1392,27 @@ class FastController(BatchController):
         initial_batch: BatchRecord | None = None,
         *,
         stages: int | None = None,
+        observed: Sequence[int] | None = None,
     ):
         if not isinstance(design, CascadeDesign | BaselineDesign):
             raise DesignError(
                 f"{self.form} needs a CascadeDesign or BaselineDesign, got {type(design).__name__}"
             )
         cascade = isinstance(design, CascadeDesign)
-        count = (design.stages if cascade else 2) if stages is None else stages
+        if not cascade and observed is not None:
+            raise SimulationError("observed applies to a cascade design; the baseline reads y0")
+        natural = _observed_rows(observed, design.stages)[-1] + 1 if cascade else 2
+        count = natural if stages is None else stages
         bad = isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 2
-        if bad or (cascade and count != design.stages):
-            expected = f"{design.stages} (the design's)" if cascade else "an integer >= 2"
+        if bad or (cascade and count != natural):
+            expected = f"{natural} (the design's)" if cascade else "an integer >= 2"
             raise SimulationError(f"stages must be {expected}, got {stages!r}")
         self._stages = int(count)
         self._needs = cascade
-        super().__init__(design, reference, initial_batch)
+        super().__init__(design, reference, initial_batch, observed=observed)
         law = design.law
         self._terms = tuple(
-            (i, tuple(c[0].tolist()), last - c.shape[1] + 1)
+            (self.observed[i], tuple(c[0].tolist()), last - c.shape[1] + 1)
             for i, (c, last) in enumerate(zip(law.outputs, law.output_last, strict=True))
             if c.shape[1]
         )
@@ -1405,9 +1434,10 @@ class FastController(BatchController):
     def _load_memory(self) -> None:
         """Lists of the memory, and ``E e(t+1..t+N, k-1)`` for every ``t`` of the batch."""
         self._pl = [row.tolist() for row in self._prev]
-        e = self._yr_ext - self._y0p_ext  # y_r - y0(., k-1), held beyond T
-        windows = np.lib.stride_tricks.sliding_window_view(e[1:], self.design.N)
-        self._ffe = (windows[: self.T + 1] @ self._error).tolist()
+        with np.errstate(over="ignore", invalid="ignore"):  # step() refuses what overflows
+            e = self._yr_ext - self._y0p_ext  # y_r - y0(., k-1), held beyond T
+            windows = np.lib.stride_tricks.sliding_window_view(e[1:], self.design.N)
+            self._ffe = (windows[: self.T + 1] @ self._error).tolist()
 
     def _fresh_batch(self) -> None:
         size = self._cur.shape[1]

@@ -400,9 +400,15 @@ def run_scenario(
     for key in scenario.solutions:
         label = SOLUTIONS[key]
         if engine != "python" and key != "solution2-loops":
-            design = make_design(scenario, key)
+            two = key == "solution2-two-stage"
             results[key] = simulate_fast(
-                design, scenario.reference, scenario.plant, dist, label=label, engine=engine
+                make_design(scenario, key),
+                scenario.reference,
+                scenario.plant,
+                dist,
+                observed=(0, scenario.stages - 1) if two else None,
+                label=label,
+                engine=engine,
             )
             continue
         ctrl = make_controller(scenario, key)

@@ -263,9 +263,7 @@ class SignalSpec:
             d += amp * np.sin(freq * t + phase)
         return d
 
-    def realize(
-        self, batches: int, T: int, rng: np.random.Generator, first: int = 0
-    ) -> np.ndarray:
+    def realize(self, batches: int, T: int, rng: np.random.Generator, first: int = 0) -> np.ndarray:
         """Draw ``d(t, k)`` for ``batches`` batches.
 
         Parameters

@@ -89,6 +89,20 @@ class TestRun:
             report = json.loads((tmp_path / example.stem / "results.json").read_text())
             assert all(len(s["sae"]) == 2 for s in report["solutions"].values())
 
+    def test_three_stage_example(self, tmp_path):
+        example = EXAMPLE.parent / "three_stage.toml"
+        assert main(["run", str(example), "--out", str(tmp_path), "--batches", "3"]) == 0
+        report = json.loads((tmp_path / "results.json").read_text())
+        assert set(report["solutions"]) == {"solution1", "solution2", "solution2-two-stage"}
+        import numpy as np
+
+        with np.load(tmp_path / "signals.npz") as sig:
+            for i in range(3):  # every stage's output and disturbance is saved
+                assert sig[f"solution2_y{i}"].shape == sig[f"solution2_d{i}"].shape == (3, 201)
+        # Solution 1 explodes there, so the bounded solutions get a figure of their own
+        assert report["solutions"]["solution1"]["sae"][0] > 1e6
+        assert (tmp_path / "sae_comparison_bounded.png").stat().st_size > 1000
+
     def test_bad_scenario(self, tmp_path, capsys):
         f = tmp_path / "bad.toml"
         f.write_text(

@@ -13,13 +13,16 @@ from cascade_ilc.exceptions import ScenarioError
 from cascade_ilc.scenarios import (
     PAPER_NOTES,
     load_scenario,
+    make_controller,
+    make_design,
     paper_scenario,
     run_scenario,
     scenario_from_dict,
 )
 from cascade_ilc.simulation import SignalSpec
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "paper.toml"
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLE = EXAMPLES / "paper.toml"
 
 
 def example_dict():
@@ -398,6 +401,22 @@ class TestScenarioConsistency:
         res = run_scenario(sc, batches=2)
         assert res["solution2"].y.shape == (3, 2, 201)
         assert scenario_from_dict(sc.to_dict()).to_dict() == sc.to_dict()
+
+    def test_two_stage_key_needs_a_longer_chain(self):
+        with pytest.raises(ScenarioError, match="solution2-two-stage drops the intermediate"):
+            scenario_from_dict(mutate(("solutions",), ["solution2-two-stage"]))
+
+    def test_two_stage_key_on_three_stages(self):
+        sc = load_scenario(EXAMPLES / "three_stage.toml")
+        design = make_design(sc, "solution2-two-stage")
+        assert design.stages == 2
+        # the outer stage of the reduced design is cavity x nozzle, (48)
+        np.testing.assert_allclose(
+            design.model.outer.A, np.convolve(sc.model.stages[0].A, sc.model.stages[1].A)
+        )
+        assert design.model.inner is sc.model.inner
+        ctrl = make_controller(sc, "solution2-two-stage")
+        assert ctrl.observed == (0, 2) and ctrl.stages == 3
 
     def test_stage_counts_must_match(self):
         d = example_dict()

@@ -210,6 +210,10 @@ def _figures(
     if len(results) > 1:
         fig = plot_sae_comparison(list(results.values()), title=f"{name}: SAE per batch")
         files.append(save_figure(fig, out / "sae_comparison.png").name)
+        bounded = [r for r in results.values() if not _exploded(r)]
+        if 1 < len(bounded) < len(results):  # the exploded ones hide the others' differences
+            fig = plot_sae_comparison(bounded, title=f"{name}: SAE per batch, solutions below 1e6")
+            files.append(save_figure(fig, out / "sae_comparison_bounded.png").name)
     return files
 
 

@@ -760,3 +760,47 @@ class TestFastController:
     def test_bad_arguments(self, args, kwargs, error, match):
         with pytest.raises(error, match=match):
             FastController(*args, step_ref(5), **kwargs)
+
+
+def numpydoc_problems(module):
+    """Run tests/test_docstrings.py's checker over one module's public objects."""
+    import inspect
+
+    import test_docstrings as td
+
+    problems = []
+    for name in module.__all__:
+        obj = getattr(module, name)
+        qualname = f"{obj.__module__}.{obj.__qualname__}"
+        kind = "class" if inspect.isclass(obj) else "function"
+        targets = [td.Target(qualname, kind, obj)]
+        targets += td._members(obj, qualname) if kind == "class" else []
+        problems += [f"{t.qualname}: {p}" for t in targets for p in td.problems_of(t)]
+    return problems
+
+
+def test_docstrings():
+    assert numpydoc_problems(engine) == []
+
+
+class TestResultsShareNoWritableMemory:
+    def test_engine_hands_over_read_only_arrays(self):
+        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
+        res = simulate_fast(design, ref, plant, dist)
+        assert not res.y.flags.writeable and not res.u.flags.writeable
+        assert np.shares_memory(res.d, dist.d)  # the frozen disturbances, not a copy
+        part = simulate_fast(design, ref, plant, dist, keep="sae")
+        assert not part.sae.flags.writeable and not part.y.flags.writeable
+
+    def test_writable_input_is_copied(self):
+        # SimulationResult keeps only arrays nothing can write; a read-only view of a
+        # writable array is copied, so the result cannot change under it.
+        y, u, d = np.zeros((2, 1, 3)), np.zeros((1, 3)), np.zeros((2, 1, 3))
+        view = y.view()
+        view.setflags(write=False)
+        res = SimulationResult("", np.ones(3), view, u, d)
+        y[0, 0, 0] = 5.0
+        assert res.y[0, 0, 0] == 0.0 and not np.shares_memory(res.u, u)
+        frozen_y = np.zeros((2, 1, 3))
+        frozen_y.setflags(write=False)
+        assert SimulationResult("", np.ones(3), frozen_y, u, d).y is frozen_y

@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -60,6 +61,7 @@ from .simulation import (
     Disturbances,
     SignalSpec,
     SimulationResult,
+    _kept_or_copied,
     simulate,
 )
 
@@ -171,8 +173,8 @@ def _run_batches(
     run (or ``qmat`` times it) on exit. A kept batch (``slots[k] >= 0``) is written to
     ``y_out[e, :, slots[k]]`` (row ``S`` is ``u``); ``sae``/``ssq`` get the sums of
     ``|e|`` and ``e^2`` over ``t = 1..T``. ``status[e] = (code, k, t)``: code 1 when a
-    signal left ``(-limit, limit)`` (the member stops; stored values stay, the rest of
-    the slot is left as it was), 2 when ``u`` was not finite. Members whose status is
+    signal left ``(-limit, limit)`` (the member stops; the samples computed stay, the
+    rest of the batch is NaN), 2 when ``u`` was not finite. Members whose status is
     already set are skipped.
     """
     E = memory.shape[0]
@@ -258,8 +260,8 @@ def _run_batches(
             slot = slots[k]
             if slot >= 0:
                 for r in range(S + 1):
-                    for t in range(stop + 1):
-                        y_out[e, r, slot, t] = cur[r, P + t]
+                    for t in range(T + 1):
+                        y_out[e, r, slot, t] = cur[r, P + t] if t <= stop else np.nan
             if code != 0:
                 status[e, 0] = code
                 status[e, 1] = k
@@ -480,6 +482,49 @@ class _Reader:
         return out
 
 
+class _Blocks:
+    """Disturbance blocks in the order of a plan, the next one drawn meanwhile.
+
+    With ``threaded``, one worker thread draws (numpy's generators release the GIL,
+    and so does the compiled kernel): while the kernel runs a block, the next is
+    drawn. Draws stay in plan order, so the numbers do not depend on it.
+    """
+
+    def __init__(self, source: _Source, *, threaded: bool):
+        self.src = source
+        self.reader: tuple[int, _Reader] | None = None
+        self.pool = ThreadPoolExecutor(max_workers=1) if threaded else None
+        self.pending: tuple[tuple[int, ...], Future] | None = None
+
+    def __enter__(self) -> _Blocks:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def _draw(self, item: tuple[int, int, int, int]) -> np.ndarray:
+        e0, e1, k0, k1 = item
+        if self.reader is None or self.reader[0] != e0:
+            self.reader = (e0, self.src.open(e0, e1))
+        return self.reader[1].block(k0, k1)
+
+    def get(self, item: tuple[int, ...], following: tuple[int, ...] | None) -> np.ndarray:
+        """The block of ``item``; starts drawing ``following`` before returning."""
+        if self.pool is None:
+            return self._draw(item)
+        ahead, self.pending = self.pending, None
+        if ahead is not None and ahead[0] == item:
+            block = ahead[1].result()
+        else:
+            if ahead is not None:
+                ahead[1].result()  # a guess that is not needed: let it finish first
+            block = self.pool.submit(self._draw, item).result()
+        if following is not None:
+            self.pending = (following, self.pool.submit(self._draw, following))
+        return block
+
+
 # -- runners: the compiled kernel, or the step-by-step controllers -----------------------
 
 
@@ -638,37 +683,58 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
     kept = _kept(spec.keep, K)
     slots = np.full(K, -1, dtype=np.int64)
     slots[kept - 1] = np.arange(kept.size)
+    whole = src.whole()
+    if whole is None:
+        d = np.empty((src.members, S, kept.size, T + 1))
+    else:  # the caller's array, no copy when every batch is kept
+        d = whole if kept.size == K else whole[:, :, kept - 1]
     run = _Run(
         kept=kept,
         slots=slots,
-        y=np.full((E, S + 1, kept.size, T + 1), np.nan),
-        d=np.full((src.members, S, kept.size, T + 1), np.nan),
+        y=np.empty((E, S + 1, kept.size, T + 1)),  # the kernel writes every kept sample
+        d=d,
         sae=np.full((E, K), np.inf),
         ssq=np.full((E, K), np.inf),
         status=np.zeros((E, 3), dtype=np.int64),
     )
     per_batch = S * (T + 1) * 8
-    if src.whole() is not None:
+    if whole is not None:
         chunk, group = K, E
     else:
         chunk = min(K, max(1, BLOCK_BYTES // per_batch))
         group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
     runner = _Compiled(spec) if compiled else _Python(spec)
-    for e0 in range(0, E, group):
-        e1 = min(E, e0 + group)
-        runner.open(e0, e1)
-        reader = src.open(e0, e1)
-        for k0 in range(0, K, chunk):
-            if np.all(run.status[e0:e1, 0] != 0):
-                break
-            k1 = min(K, k0 + chunk)
-            block = reader.block(k0, k1)
-            runner.run(k0, block, run)
+    plan = [
+        (e0, min(E, e0 + group), k0, min(K, k0 + chunk))
+        for e0 in range(0, E, group)
+        for k0 in range(0, K, chunk)
+    ]
+    with _Blocks(src, threaded=compiled and whole is None) as blocks:
+        i = 0
+        while i < len(plan):
+            e0, e1, k0, k1 = plan[i]
+            if k0 == 0:
+                runner.open(e0, e1)
+            active = not np.all(run.status[e0:e1, 0] != 0)
+            if not active and (whole is not None or not np.any(slots[k0:] >= 0)):
+                while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
+                    i += 1
+                continue
+            block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
+            if active:
+                runner.run(k0, block, run)
             inside = slots[k0:k1] >= 0
-            if np.any(inside) and (e0 == 0 or not src.shared):
+            if whole is None and np.any(inside) and (e0 == 0 or not src.shared):
                 rows = run.d[0:1] if src.shared else run.d[e0:e1]
                 rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
+            i += 1
+    for e in np.flatnonzero(run.status[:, 0]):  # batches after a divergence are NaN
+        later = slots[run.status[e, 1] + 1 :]
+        run.y[e][:, later[later >= 0]] = np.nan
     _raise_overflow(run.status)
+    for arr in (run.y, run.d, run.sae, run.ssq):  # handed over to the results: no copies
+        if arr.base is None:
+            arr.setflags(write=False)
     return run
 
 
@@ -809,22 +875,12 @@ def _spec(
 # -- results -------------------------------------------------------------------------------
 
 
-def _readonly(arr: np.ndarray) -> np.ndarray:
-    """A read-only view of an array the engine made and hands over (no copy)."""
-    out = arr.view()
-    out.flags.writeable = False
-    return out
-
-
 def _taken(name: str, value: Any) -> np.ndarray:
-    """``value`` as a float array that cannot be written.
-
-    Read-only float arrays are taken as they are (the engine hands over arrays nobody
-    else holds); anything else is copied.
-    """
-    if isinstance(value, np.ndarray) and value.dtype == float and not value.flags.writeable:
-        return value
-    return frozen(to_float_array(name, value, SimulationError))
+    """``value`` as a float array that cannot be written (copied unless nothing can)."""
+    arr = _kept_or_copied(name, value)
+    if arr.flags.writeable:
+        arr.setflags(write=False)
+    return arr
 
 
 def _check_kept(
@@ -1228,11 +1284,11 @@ def simulate_fast(
         label=label,
         reference=spec.reference,
         kept=run.kept,
-        y=_readonly(run.y[0, :S]),
-        u=_readonly(run.y[0, S]),
-        d=_readonly(run.d[0]),
-        sae=_readonly(run.sae[0]),
-        rmse=_readonly(np.sqrt(run.ssq[0] / spec.T)),
+        y=run.y[0, :S],
+        u=run.y[0, S],
+        d=run.d[0],
+        sae=run.sae[0],
+        rmse=np.sqrt(run.ssq[0] / spec.T),
         diverged_at=diverged,
     )
 
@@ -1298,11 +1354,11 @@ def simulate_fast_ensemble(
         label=label,
         reference=spec.reference,
         kept=run.kept,
-        y=_readonly(run.y[:, :S]),
-        u=_readonly(run.y[:, S]),
-        d=_readonly(np.broadcast_to(run.d, (E, *run.d.shape[1:]))),
-        sae=_readonly(run.sae),
-        rmse=_readonly(np.sqrt(run.ssq / spec.T)),
+        y=run.y[:, :S],
+        u=run.y[:, S],
+        d=np.broadcast_to(run.d, (E, *run.d.shape[1:])),
+        sae=run.sae,
+        rmse=np.sqrt(run.ssq / spec.T),
         diverged_at=_diverged(run.status),
     )
 

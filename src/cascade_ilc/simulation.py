@@ -447,6 +447,22 @@ class Disturbances:
         return cls(out, batches)
 
 
+def _kept_or_copied(name: str, value: Any) -> np.ndarray:
+    """``value`` itself if nothing can write it, else a new float array to make read-only.
+
+    Nothing can write a float array that is read-only, as is every array it views
+    (as :func:`~cascade_ilc._arrays.frozen` makes them).
+    """
+    arr = value
+    while isinstance(arr, np.ndarray) and not arr.flags.writeable:
+        if arr.base is None:
+            if value.dtype == np.float64:
+                return value
+            break
+        arr = arr.base
+    return to_float_array(name, value, SimulationError)
+
+
 @dataclass(frozen=True, eq=False)
 class SimulationResult:
     """Signals of ``K`` closed-loop batches (batch x time, per stage).
@@ -454,7 +470,8 @@ class SimulationResult:
     Row ``j`` of every ``(K, T + 1)`` array is batch ``k = j + 1``. When a run
     diverged, ``diverged_at`` holds ``(k, t)`` of the first sample beyond
     :data:`DIVERGENCE_LIMIT`, later samples are NaN and the SAE of the unfinished
-    batches is ``inf``.
+    batches is ``inf``. Arrays that nothing can write (read-only, like the library's
+    own) are kept as they are; others are copied.
 
     Attributes
     ----------
@@ -489,7 +506,7 @@ class SimulationResult:
 
     def __post_init__(self) -> None:
         arrays = {
-            name: to_float_array(name, getattr(self, name), SimulationError)
+            name: _kept_or_copied(name, getattr(self, name))
             for name in ("reference", "y", "u", "d")
         }
         shape = arrays["u"].shape
@@ -505,12 +522,15 @@ class SimulationResult:
                 f"reference has shape {arrays['reference'].shape}, expected {shape[-1:]}"
             )
         for name, arr in arrays.items():
-            object.__setattr__(self, name, frozen(arr))
+            if arr.flags.writeable:
+                arr.setflags(write=False)  # a fresh copy already: no second one
+            object.__setattr__(self, name, arr)
         error = self.reference - self.y[0]
         values = {"error": error, "sae": sae(error), "rmse": rmse(error), "iae": iae(error)}
         for name, value in values.items():
             value = np.where(np.isnan(value), np.inf, value) if name != "error" else value
-            object.__setattr__(self, name, frozen(value))
+            value.setflags(write=False)  # computed here: nobody else holds it
+            object.__setattr__(self, name, value)
 
     @property
     def stages(self) -> int:

@@ -1,0 +1,62 @@
+"""Run every ``bench/bench_*.py`` module and write their figures to ``out/bench.json``.
+
+Each module's ``run()`` prints its own tables and returns a dict of figures; this
+driver calls them in name order and writes ``{module: figures}`` (non-finite numbers
+as ``null``). A module that fails is reported and the others still run; the exit
+status is then 1. Benchmarks are never part of the tests (``make bench``).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE.parent / "out" / "bench.json"
+
+
+def _plain(value: Any) -> Any:
+    """JSON-ready: numpy scalars and arrays as Python numbers, non-finite as None."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if hasattr(value, "tolist"):
+        return _plain(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def main() -> int:
+    """Run the benchmark modules; return the exit status."""
+    sys.path.insert(0, str(HERE))
+    results: dict[str, Any] = {}
+    status = 0
+    for path in sorted(HERE.glob("bench_*.py")):
+        print(f"\n=== {path.stem} ===", flush=True)
+        start = time.perf_counter()
+        try:
+            spec = importlib.util.spec_from_file_location(path.stem, path)
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+            results[path.stem] = module.run()
+        except Exception:  # report it, run the others
+            traceback.print_exc()
+            results[path.stem] = {"error": traceback.format_exc(limit=3)}
+            status = 1
+        print(f"({path.stem}: {time.perf_counter() - start:.1f} s)", flush=True)
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps(_plain(results), indent=2) + "\n", encoding="utf-8")
+    print(f"\nwrote {OUT}")
+    return status
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

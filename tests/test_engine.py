@@ -435,7 +435,9 @@ class TestMemoryFilter:
 
     def test_bad_filter(self):
         design, ref = paper_cascade(), step_ref(20)
-        with pytest.raises(SimulationError, match=r"memory_filter must be a finite \(21, 21\)"):
+        with pytest.raises(
+            SimulationError, match=r"memory_filter must be a function or a finite \(21, 21\)"
+        ):
             simulate_fast(
                 design, ref, PAPER.plant, Disturbances.zeros(2, 20), memory_filter=np.eye(20)
             )
@@ -467,6 +469,17 @@ class TestFallback:
     def test_python_engine_needs_no_numba(self, no_numba):
         design, ref, plant, dist = case("paper, Solution 1 (explodes)")
         simulate_fast_ensemble(design, ref, plant, [dist, dist], engine="python")
+
+    def test_compile_failure_falls_back(self, monkeypatch):
+        # numba present but unable to compile: the same fall-back, with numba's reason
+        monkeypatch.setattr(engine, "_KERNEL", None)
+        monkeypatch.setattr(engine, "_KERNEL_ERROR", None)
+        monkeypatch.setattr(engine, "_WARNED", False)
+        monkeypatch.setattr(engine, "_smoke_arguments", lambda: ("not", "arrays"))
+        design, ref, plant, dist = case("paper, Solution 1 (explodes)")
+        with pytest.warns(RuntimeWarning, match="numba could not compile the engine"):
+            slow = simulate_fast(design, ref, plant, dist)
+        assert_same_run(slow, reference_run(design, ref, plant, dist), rel=1e-15)
 
     def test_bad_engine(self):
         with pytest.raises(SimulationError, match="engine must be one of"):
@@ -804,3 +817,31 @@ class TestResultsShareNoWritableMemory:
         frozen_y = np.zeros((2, 1, 3))
         frozen_y.setflags(write=False)
         assert SimulationResult("", np.ones(3), frozen_y, u, d).y is frozen_y
+
+
+class TestMemoryFilterFunction:
+    def test_function_equals_matrix(self):
+        design, ref, plant, dist = case("three stages, other plant orders")
+        n = ref.size
+        Q = (2 * np.eye(n) + np.eye(n, k=1) + np.eye(n, k=-1)) / 4
+        seen = []
+
+        def smooth(rows):
+            seen.append(rows.shape)
+            return rows @ Q.T
+
+        by_matrix = simulate_fast(design, ref, plant, dist, memory_filter=Q)
+        by_function = simulate_fast(design, ref, plant, dist, memory_filter=smooth)
+        assert_same_run(by_function, by_matrix, rel=1e-12)
+        assert seen == [(4, n)] * dist.batches  # every batch, rows y0, y1, y2, u
+        slow = simulate_fast(design, ref, plant, dist, memory_filter=smooth, engine="python")
+        assert_same_run(slow, by_matrix)
+        ens = simulate_fast_ensemble(design, ref, plant, [dist, dist], memory_filter=smooth)
+        np.testing.assert_allclose(ens.u[1], by_matrix.u, rtol=1e-12)
+
+    def test_bad_result(self):
+        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
+        with pytest.raises(SimulationError, match="memory_filter must return finite rows"):
+            simulate_fast(design, ref, plant, dist, memory_filter=lambda rows: rows[:1])
+        with pytest.raises(SimulationError, match="memory_filter's result must be"):
+            simulate_fast(design, ref, plant, dist, memory_filter=lambda rows: "x")

@@ -25,11 +25,11 @@ numbers as :meth:`Disturbances.draw <cascade_ilc.simulation.Disturbances.draw>`)
 memory does not grow with the number of batches unless signals are kept.
 
 Batch-to-batch memory. At the end of every batch the kernel copies the batch into
-the memory the next batch learns from; ``memory_filter`` (a ``(T+1) x (T+1)``
-matrix ``Q``) replaces that copy by ``memory_i = Q y_i`` for every signal row
-(outputs and ``u``), e.g. for a learning filter in the batch direction. The kernel
-also runs any range of batches from a given memory, so a driver may transform the
-memory between batches in Python.
+the memory the next batch learns from. ``memory_filter`` replaces that copy, e.g.
+by a learning filter in the batch direction: a ``(T+1) x (T+1)`` matrix ``Q`` is
+applied inside the compiled loop (``memory_i = Q y_i`` for every signal row, outputs
+and ``u``); a Python function of the batch's rows is applied between batches (the
+kernel then runs one batch per call, from the memory it is given).
 """
 
 from __future__ import annotations
@@ -305,9 +305,30 @@ def _kernel() -> Any:
             import numba
         except ImportError:
             _KERNEL_ERROR = "numba is not installed (pip install numba)"
+            return None
+        kernel = numba.njit(cache=True, nogil=True)(_run_batches)
+        try:
+            kernel(*_smoke_arguments())  # compiles (or loads) for the one signature used
+        except Exception as exc:  # whatever numba raises, fall back (see _use_compiled)
+            _KERNEL_ERROR = f"numba could not compile the engine ({type(exc).__name__}: {exc})"
         else:
-            _KERNEL = numba.njit(cache=True, nogil=True)(_run_batches)
+            _KERNEL = kernel
     return _KERNEL
+
+
+def _smoke_arguments() -> tuple:
+    """A one-sample closed loop with the argument types of every real call."""
+    f, i = np.float64, np.int64
+    d = np.zeros((1, 2, 1, 2))
+    d.setflags(write=False)  # disturbances are always handed in read-only
+    return (
+        np.array([[[1.0, -0.5], [1.0, 0.0]]]), np.array([1, 0], dtype=i),
+        np.array([[[0.0, 1.0], [1.0, 0.0]]]), np.array([1, 0], dtype=i),
+        np.ones(1, dtype=f), np.zeros(1, dtype=i), np.zeros(1, dtype=i),
+        np.ones(1, dtype=i), np.zeros((1, 1)), np.zeros(0), np.ones(2), np.ones(3), d, 0,
+        np.zeros((1, 3, 5)), np.zeros(1, dtype=i), np.zeros((1, 3, 1, 2)), np.zeros((1, 1)),
+        np.zeros((1, 1)), np.zeros((1, 3), dtype=i), np.zeros((0, 0)), DIVERGENCE_LIMIT, 3,
+    )  # fmt: skip
 
 
 def _use_compiled(engine: str) -> bool:
@@ -409,6 +430,11 @@ class DisturbanceDraw:
         Disturbances
             ``Disturbances.draw(specs, batches, T, seeds[member])``.
         """
+        ok = isinstance(member, int | np.integer) and not isinstance(member, bool)
+        if not ok or not 0 <= member < len(self.seeds):
+            raise SimulationError(
+                f"member must be an integer in 0..{len(self.seeds) - 1}, got {member!r}"
+            )
         return Disturbances.draw(self.specs, self.batches, T, self.seeds[member])
 
     def _streams(self, member: int) -> list[np.random.Generator]:
@@ -528,14 +554,14 @@ class _Blocks:
 # -- runners: the compiled kernel, or the step-by-step controllers -----------------------
 
 
-def _filtered(kind: type, qmat: np.ndarray) -> type:
-    """``kind`` whose memory becomes ``Q`` times the batch just closed (every signal row)."""
+def _filtered(kind: type, memory_filter: Any) -> type:
+    """``kind`` whose memory becomes the filtered batch just closed (every signal row)."""
 
     class Filtered(kind):
         def _on_end_batch(self) -> None:
             super()._on_end_batch()
             p = self._pad
-            self._prev[:, p:] = self._prev[:, p:] @ qmat.T
+            self._prev[:, p:] = _apply_filter(memory_filter, self._prev[:, p:])
             self._y0p_ext = self._held(self._prev[0])
 
     Filtered.__name__ = f"Filtered{kind.__name__}"
@@ -566,7 +592,9 @@ class _Compiled:
         T, N = spec.T, spec.design.N
         self.yr = np.array(spec.reference)
         self.yr_ext = np.concatenate([self.yr, np.full(N, self.yr[-1])])
-        self.qmat = np.zeros((0, 0)) if spec.qmat is None else np.array(spec.qmat)
+        mf = spec.memory_filter
+        self.qmat = np.array(mf) if isinstance(mf, np.ndarray) else np.zeros((0, 0))
+        self.between = None if isinstance(mf, np.ndarray) else mf  # a function, or None
         S = plants.stages
         self.memory0 = np.zeros((S + 1, self.pad + T + 1))
         if spec.initial_batch is not None:
@@ -590,6 +618,10 @@ class _Compiled:
             run.y[e0:e1], run.sae[e0:e1], run.ssq[e0:e1], run.status[e0:e1],
             self.qmat, DIVERGENCE_LIMIT, self.pad,
         )  # fmt: skip
+        if self.between is not None:  # one batch per call (see _drive)
+            for j in np.flatnonzero(run.status[e0:e1, 0] == 0):
+                rows = self.memory[j, :, self.pad :]
+                rows[:] = _apply_filter(self.between, rows)
 
 
 class _Python:
@@ -599,7 +631,8 @@ class _Python:
         self.spec = spec
         design = spec.design
         kind = IntegratedController if isinstance(design, CascadeDesign) else BaselineController
-        self.kind = kind if spec.qmat is None else _filtered(kind, np.asarray(spec.qmat))
+        mf = spec.memory_filter
+        self.kind = kind if mf is None else _filtered(kind, mf)
 
     def _controller(self) -> BatchController:
         spec = self.spec
@@ -650,7 +683,7 @@ class _Spec:
     source: _Source
     keep: Any
     initial_batch: BatchRecord | None
-    qmat: np.ndarray | None
+    memory_filter: Any  # None, a read-only (T+1) x (T+1) matrix, or a function
     observed: tuple[int, ...]
     law: _Law
     plants: _Plants
@@ -698,7 +731,9 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
         status=np.zeros((E, 3), dtype=np.int64),
     )
     per_batch = S * (T + 1) * 8
-    if whole is not None:
+    if callable(spec.memory_filter):
+        chunk, group = 1, E  # the memory is filtered in Python between batches
+    elif whole is not None:
         chunk, group = K, E
     else:
         chunk = min(K, max(1, BLOCK_BYTES // per_batch))
@@ -793,16 +828,29 @@ def _disturbance_source(value: Any, T: int) -> _Source:
     return _Source(items, T)
 
 
-def _memory_filter(value: Any, T: int) -> np.ndarray | None:
-    if value is None:
-        return None
+def _memory_filter(value: Any, T: int) -> Any:
+    if value is None or callable(value):
+        return value
     q = to_float_array("memory_filter", value, SimulationError, "a (T+1) x (T+1) matrix")
     if q.shape != (T + 1, T + 1) or not np.all(np.isfinite(q)):
         raise SimulationError(
-            f"memory_filter must be a finite ({T + 1}, {T + 1}) matrix (applied along t to "
-            f"every signal of a batch), got shape {q.shape}"
+            f"memory_filter must be a function or a finite ({T + 1}, {T + 1}) matrix (applied "
+            f"along t to every signal of a batch), got shape {q.shape}"
         )
     return frozen(q)
+
+
+def _apply_filter(memory_filter: Any, rows: np.ndarray) -> np.ndarray:
+    """The memory the next batch learns from, from the rows ``y_0..y_{S-1}, u`` of a batch."""
+    if isinstance(memory_filter, np.ndarray):
+        return rows @ memory_filter.T
+    out = to_float_array("memory_filter's result", memory_filter(np.array(rows)), SimulationError)
+    if out.shape != rows.shape or not np.all(np.isfinite(out)):
+        raise SimulationError(
+            f"memory_filter must return finite rows of shape {rows.shape} (y_0..y_(S-1), u "
+            f"over t = 0..T), got shape {out.shape}"
+        )
+    return out
 
 
 def _spec(
@@ -864,7 +912,7 @@ def _spec(
         source=source,
         keep=keep,
         initial_batch=initial_batch,
-        qmat=_memory_filter(memory_filter, T),
+        memory_filter=_memory_filter(memory_filter, T),
         observed=rows,
         law=_law_of(design, rows),
         plants=_plants_of(cascades),
@@ -1246,9 +1294,12 @@ def simulate_fast(
         batch are always kept).
     initial_batch : BatchRecord, optional
         Recorded batch 0; zeros when omitted.
-    memory_filter : array_like, optional
-        ``(T+1) x (T+1)`` matrix ``Q``: the next batch learns from ``Q`` times each
-        signal of the batch just run instead of the batch itself.
+    memory_filter : array_like or callable, optional
+        What the next batch learns from instead of the batch just run: a
+        ``(T+1) x (T+1)`` matrix ``Q`` applied along ``t`` to each signal (inside the
+        compiled loop), or a function taking the batch's rows ``y_0..y_{S-1}, u``
+        (an ``(S+1, T+1)`` array) and returning the memory's rows (called between
+        batches).
     observed : sequence of int, optional
         For a cascade design with fewer stages than the plant, the plant stage each
         design stage reads (as for :class:`~cascade_ilc.controllers.IntegratedController`).
@@ -1328,7 +1379,7 @@ def simulate_fast_ensemble(
         Signals to keep, as in :func:`simulate_fast`.
     initial_batch : BatchRecord, optional
         Recorded batch 0 of every member; zeros when omitted.
-    memory_filter : array_like, optional
+    memory_filter : array_like or callable, optional
         As in :func:`simulate_fast`.
     observed : sequence of int, optional
         As in :func:`simulate_fast`.

@@ -9,6 +9,13 @@ method.md::
         ctrl.observe_inner(y1)   # u(t, k) applied  -> y1(t, k) measured
     ctrl.end_batch()
 
+Options for a real machine (docs/real_machine.md): ``constraints=`` bounds ``u``,
+``Δt u`` and the intermediate variables (:mod:`~cascade_ilc.constraints`);
+:meth:`BatchController.report_applied` (or ``observe_inner(y, applied_u=...)``) stores
+the input the actuator really applied, so a saturating actuator winds up neither
+integral of the 2D law; ``faults=`` says what to do with a bad measurement
+(:mod:`~cascade_ilc.faults`); :meth:`BatchController.abort_batch` ends a batch early.
+
 A controller keeps only what the law needs: the current batch and the previous one
 (plus, for the three-loop form, the outer ILC's reference ``y_r0``), ``O(T N)`` numbers
 whatever the number of batches.
@@ -22,8 +29,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ._arrays import frozen, to_float_array
+from .constraints import ConstrainedMove, Constraints, ConstraintStatus
 from .design import BaselineDesign, CascadeDesign
 from .exceptions import CallOrderError, DesignError, SimulationError
+from .faults import BatchAborted, FaultPolicy, one_step_models
 from .prediction import BandedPredictor
 
 __all__ = [
@@ -138,14 +147,14 @@ class BatchRecord:
         return self.y[1]
 
 
-def _scalar(name: str, value: Any, t: int, k: int) -> float:
+def _scalar(name: str, value: Any, t: int, k: int, finite: bool = True) -> float:
     try:
         if isinstance(value, str | bytes):
             raise TypeError
         x = float(value)
     except (TypeError, ValueError):
         raise SimulationError(f"{name}(t={t}, k={k}) must be a number, got {value!r}") from None
-    if not np.isfinite(x):
+    if finite and not np.isfinite(x):
         raise SimulationError(
             f"{name}(t={t}, k={k}) is {x}: a measurement must be finite; the controller's "
             "memory is unchanged"
@@ -172,13 +181,28 @@ class BatchController:
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded data used as batch 0; all zeros when omitted.
+    constraints : Constraints, optional
+        Bounds on ``u``, ``Δt u`` and the intermediate variables; each sample then
+        solves the QP of :mod:`~cascade_ilc.constraints` (only when the closed-form
+        move breaks a bound). Unconstrained when omitted.
+    faults : FaultPolicy, optional
+        What to do with a bad measurement (:mod:`~cascade_ilc.faults`); without one a
+        non-finite measurement raises (the ``"raise"`` policy).
     """
 
     needs_inner: ClassVar[bool] = True
     design_kind: ClassVar[type] = object
     form: ClassVar[str] = "a batch controller"
 
-    def __init__(self, design: Any, reference: Any, initial_batch: BatchRecord | None = None):
+    def __init__(
+        self,
+        design: Any,
+        reference: Any,
+        initial_batch: BatchRecord | None = None,
+        *,
+        constraints: Constraints | None = None,
+        faults: FaultPolicy | None = None,
+    ):
         if not isinstance(design, self.design_kind):
             raise DesignError(
                 f"{self.form} needs a {self.design_kind.__name__}, got {type(design).__name__}"
@@ -209,6 +233,30 @@ class BatchController:
         self._k = 1
         self._t = -1
         self._phase = "idle"
+        self._machine_options(constraints, faults)
+
+    def _machine_options(self, constraints: Any, faults: Any) -> None:
+        """Constraints, fault policy and their per-sample flags (docs/real_machine.md)."""
+        if constraints is not None and not isinstance(constraints, Constraints):
+            raise DesignError(
+                f"constraints must be Constraints or None, got {type(constraints).__name__}"
+            )
+        if faults is not None and not isinstance(faults, FaultPolicy):
+            raise SimulationError(
+                f"faults must be a FaultPolicy or None, got {type(faults).__name__}"
+            )
+        S, T = self.stages, self.T
+        empty = constraints is None or constraints.empty
+        self._move = None if empty else ConstrainedMove(constraints, self.design, T)
+        if faults is not None:
+            faults.check_stages(S)
+        self._faults = faults
+        self._models = one_step_models(self.design, S) if faults is not None else ()
+        self._replaced = np.zeros((S, T + 1), dtype=bool)
+        self._status = np.zeros(T + 1, dtype=np.int8)
+        self._runs = np.zeros(S, dtype=int)
+        self._aborted = 0
+        self._u_free = np.zeros(T + 1)  # the law's u(t, k) before constraints and actuator
 
     @property
     def design(self) -> Any:
@@ -241,6 +289,9 @@ class BatchController:
 
     def _on_end_batch(self) -> None:
         """Roll any extra memory over to the next batch."""
+
+    def _on_learn_partial(self, samples: int) -> None:
+        """Roll extra memory of samples ``0..samples-1`` over (a learned aborted batch)."""
 
     def _commit(self, t: int) -> None:
         """Store what the law needs to remember of sample ``t`` once ``u(t)`` is accepted."""
@@ -316,6 +367,9 @@ class BatchController:
         self._cur[:] = 0.0
         self._t = -1
         self._phase = "y0"
+        self._replaced[:] = False
+        self._status[:] = ConstraintStatus.FREE
+        self._runs[:] = 0
 
     def _measured(self, y: Any, t: int) -> list[float]:
         """The outputs measured before ``u(t)``: ``y_0..y_{S-2}``, checked."""
@@ -330,7 +384,8 @@ class BatchController:
                 f"step() takes the {count} output(s) measured before u(t) (y0..y{count - 1}), "
                 f"got {y!r}"
             )
-        return [_scalar(f"y{i}", v, t, self.k) for i, v in enumerate(values)]
+        finite = self._faults is None
+        return [_scalar(f"y{i}", v, t, self.k, finite) for i, v in enumerate(values)]
 
     def step(self, y: Any) -> float:
         """Take the outputs measured at the current sample and return ``u(t, k)``.
@@ -357,11 +412,13 @@ class BatchController:
             raise CallOrderError(
                 f"batch {self.k} has T + 1 = {self.T + 1} samples: call end_batch()"
             )
-        values = self._measured(y, t)
+        values, runs = self._screen(self._measured(y, t), 0, t)
         col = self._pad + t
         self._cur[: len(values), col] = values
         with np.errstate(over="ignore", invalid="ignore"):
-            u = float(self._law(t))
+            u = u_free = float(self._law(t))
+            if self._move is not None and np.isfinite(u):
+                u = self._constrained(t, u)
         if not np.isfinite(u):
             self._cur[: len(values), col] = 0.0  # as if this step had not been called
             raise SimulationError(
@@ -370,23 +427,190 @@ class BatchController:
             )
         self._t = t
         self._cur[self.stages, col] = u
+        self._u_free[t] = u_free
         self._commit(t)
         self._phase = "y1"
+        self._flag(runs, 0, t)
         return u
 
-    def observe_inner(self, y: float) -> None:
+    def observe_inner(self, y: float, *, applied_u: float | None = None) -> None:
         """Take the innermost output ``y_{S-1}(t, k)``, measured after ``u(t, k)``.
 
         Parameters
         ----------
         y : float
             Innermost output at the current sample (``y1`` of a two-stage cascade).
+        applied_u : float, optional
+            The input the actuator really applied at ``t``, as for
+            :meth:`report_applied` (given first, so that a model prediction of a bad
+            ``y`` uses it).
         """
         if self._phase != "y1":
             raise CallOrderError("observe_inner() must follow step() within a sample")
-        S = self.stages
-        self._cur[S - 1, self._pad + self._t] = _scalar(f"y{S - 1}", y, self._t, self.k)
+        S, t = self.stages, self._t
+        col = self._pad + t
+        commanded = self._cur[S, col]
+        if applied_u is not None:
+            self.report_applied(applied_u)
+        try:
+            value = _scalar(f"y{S - 1}", y, t, self.k, self._faults is None)
+            values, runs = self._screen([value], S - 1, t)
+        except SimulationError:
+            self._cur[S, col] = commanded  # the memory is as before the call
+            raise
+        self._cur[S - 1, col] = values[0]
         self._phase = "y0"
+        self._flag(runs, S - 1, t)
+
+    def report_applied(self, u: float) -> None:
+        """Store the input the actuator really applied at the current sample.
+
+        When an actuator clips (or rate-limits) ``u(t, k)``, the law must integrate,
+        along ``t`` and along ``k`` (34), the input that was applied, not the one it
+        asked for: otherwise both integrals wind up. Call this after :meth:`step` and
+        before the next one; the value replaces ``u(t, k)`` in the memory.
+
+        Parameters
+        ----------
+        u : float
+            The applied input ``u(t, k)``, finite.
+        """
+        if self._phase == "idle" or self._t < 0:
+            raise CallOrderError("report_applied() must follow step() within a sample")
+        x = _scalar("applied u", u, self._t, self.k)
+        self._cur[self.stages, self._pad + self._t] = x
+
+    # -- bad measurements (faults.py) -------------------------------------------------
+    def _screen(self, values: list[float], first: int, t: int) -> tuple[list[float], list]:
+        """Apply the fault policy to the outputs of stages ``first, first + 1, ...``.
+
+        Returns the values to store and the new run lengths of replaced samples.
+        Raises for ``"raise"``; aborts the batch (and raises) for ``"abort"``, or when a
+        run of replaced samples exceeds ``max_run``.
+        """
+        policy = self._faults
+        if policy is None:
+            return values, []
+        out, runs = [], []
+        for j, x in enumerate(values):
+            i = first + j
+            if policy.plausible(i, x):
+                out.append(x)
+                runs.append(0)
+                continue
+            what = "not finite" if not np.isfinite(x) else "outside its plausible range"
+            if policy.action == "raise":
+                raise SimulationError(
+                    f"y{i}(t={t}, k={self.k}) is {x}, {what}: the controller's memory is unchanged"
+                )
+            run = int(self._runs[i]) + 1
+            if policy.action == "abort" or (policy.max_run is not None and run > policy.max_run):
+                why = f"y{i}(t={t}) is {x}, {what}"
+                if policy.action != "abort":
+                    why += f" ({run} samples in a row, max_run = {policy.max_run})"
+                self._abort_by_policy(why)
+            out.append(self._replacement(i, t))
+            runs.append(run)
+        return out, runs
+
+    def _replacement(self, i: int, t: int) -> float:
+        """A stand-in for a bad ``y_i(t)``: the model's one-step prediction, or held."""
+        model = self._models[i] if self._faults.action == "predict" else None
+        p = self._pad + t
+        if model is not None:
+            w = self._dk(i, t - 1, model.a.size - 1)
+            m = model.b.size
+            x = self._dkdt_u(t, m) if model.integrated else self._dk(model.x_row, t, m)
+            with np.errstate(over="ignore", invalid="ignore"):
+                value = self._prev[i, p] + model.increment(w, x)
+            if np.isfinite(value):
+                return float(value)
+        return float(self._cur[i, p - 1] if t > 0 else self._prev[i, p])  # hold
+
+    def _flag(self, runs: list, first: int, t: int) -> None:
+        """Record the run lengths (and replaced-sample flags) once a call succeeded."""
+        for j, run in enumerate(runs):
+            self._runs[first + j] = run
+            self._replaced[first + j, t] = run > 0
+
+    def _abort_by_policy(self, why: str) -> None:
+        k = self.k
+        kept = self.abort_batch(learn=self._faults.learn_aborted)
+        learned = "learned from" if self.k > k else "not learned from"
+        raise BatchAborted(
+            f"batch {k} aborted by the fault policy: {why}; {kept} complete sample(s), {learned}",
+            samples=kept,
+            learned=self.k > k,
+        )
+
+    @property
+    def faults(self) -> FaultPolicy | None:
+        """The bad-measurement policy (``None``: non-finite measurements raise)."""
+        return self._faults
+
+    @property
+    def constraints(self) -> Constraints | None:
+        """The constraints (``None``: unconstrained)."""
+        return None if self._move is None else self._move.constraints
+
+    @property
+    def replaced(self) -> np.ndarray:
+        """Which samples of the current (or last) batch the fault policy replaced.
+
+        Shape ``(S, T + 1)``, a read-only copy; reset by :meth:`start_batch`.
+        """
+        out = self._replaced.copy()
+        out.setflags(write=False)
+        return out
+
+    @property
+    def constraint_status(self) -> np.ndarray:
+        """How every sample's move of the current (or last) batch was obtained.
+
+        :class:`~cascade_ilc.constraints.ConstraintStatus` codes, ``(T + 1,)`` ``int8``,
+        read-only; reset by :meth:`start_batch`.
+        """
+        out = self._status.copy()
+        out.setflags(write=False)
+        return out
+
+    # -- constraints (constraints.py) -------------------------------------------------
+    def _law_moves(self, t: int) -> np.ndarray:
+        """The ``M`` unconstrained moves ``v*`` from the collapsed law's regressors."""
+        law = self.design.law
+        e = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
+        outs = tuple(
+            self._dk(i, t + o, c.shape[1])
+            for i, (c, o) in enumerate(zip(law.outputs, law.output_last, strict=True))
+        )
+        return law.moves_at(e, outs, self._dkdt_u(t - 1, law.moves.shape[1]))
+
+    def _constrained(self, t: int, u_free: float) -> float:
+        """``u(t, k)`` that meets the constraints; ``u_free`` when it already does."""
+        p, S, move = self._pad + t, self.stages, self._move
+        cur, prev = self._cur[S], self._prev[S]
+        base = cur[p - 1] + prev[p] - prev[p - 1]  # (34) without the move
+        v_star = self._law_moves(t)
+        v_star[0] = u_free - base  # the controller's own closed form
+        h = move.horizon
+        idx = np.minimum(p + np.arange(h), prev.size - 1)
+        bases = {
+            "u": prev[idx] + (cur[p - 1] - prev[p - 1]),  # u(t+j, k-1) + Δk u(t-1)
+            "rate": prev[idx] - prev[idx - 1],  # Δt u(t+j, k-1)
+        }
+        if move.lowest_output is not None:
+            d, last = self.design, prev.size - 1
+            f = self._free(S - 1, t, None)  # f_{S-1} = F_{S-1}
+            for i in range(S - 1, move.lowest_output - 1, -1):
+                if i < S - 1:
+                    f = d.predictors[i].G @ f + self._free(i, t, None)  # f_i = G_i f_i+1 + F_i
+                rows = np.minimum(p + d.predictors[i].shift + np.arange(h), last)
+                bases[f"y{i}"] = self._prev[i, rows] + f[:h]  # y_i(., k-1) + Δk ŷ_i(v = 0)
+        v, status = move.solve(t, v_star, bases)
+        self._status[t] = status
+        if status == ConstraintStatus.CLIPPED:
+            return move.clip(t, u_free)
+        return u_free if v is None else float(base + v[0])
 
     def end_batch(self) -> BatchRecord:
         """Close batch ``k`` and make it the memory of batch ``k + 1``.
@@ -408,6 +632,61 @@ class BatchController:
         self._phase = "idle"
         return self.memory
 
+    def abort_batch(self, *, learn: bool = False) -> int:
+        """End batch ``k`` early (an aborted cycle).
+
+        By default the aborted batch is not learned from: the memory stays the last
+        complete batch, ``k`` does not advance (the next batch is run as batch ``k``
+        again, learning from batch ``k - 1``) and :attr:`aborted` counts it. With
+        ``learn=True`` its complete samples replace the memory's samples
+        ``0..samples-1`` (the rest stay those of the previous batch) and ``k``
+        advances, as after :meth:`end_batch`; a batch with no complete sample is never
+        learned from. The batch's signals stay readable in :attr:`current` until the
+        next :meth:`start_batch`.
+
+        Parameters
+        ----------
+        learn : bool, optional
+            Learn from the samples given so far (default ``False``).
+
+        Returns
+        -------
+        int
+            The number of complete samples of the batch (``0..T``): ``t = 0..samples-1``
+            had every output, and the input, given.
+        """
+        if self._phase == "idle":
+            raise CallOrderError("abort_batch() needs a batch in progress: call start_batch()")
+        if not isinstance(learn, bool):
+            raise SimulationError(f"learn must be True or False, got {learn!r}")
+        samples = self._t + (0 if self._phase == "y1" and self.needs_inner else 1)
+        self._phase = "idle"
+        if learn and samples > 0:
+            stop = self._pad + samples
+            self._prev[:, :stop] = self._cur[:, :stop]
+            self._y0p_ext = self._held(self._prev[0])
+            self._on_learn_partial(samples)
+            self._k += 1
+        else:
+            self._aborted += 1
+        return samples
+
+    @property
+    def aborted(self) -> int:
+        """How many batches were aborted without being learned from."""
+        return self._aborted
+
+    @property
+    def current(self) -> BatchRecord:
+        """The batch in progress as stored (replaced measurements, applied inputs).
+
+        Samples not yet given are 0. After :meth:`abort_batch` it still holds the
+        aborted batch, until :meth:`start_batch`; after :meth:`end_batch`, read
+        :attr:`memory` instead.
+        """
+        p, S = self._pad, self.stages
+        return BatchRecord(self._cur[:S, p:], self._cur[S, p:])
+
 
 class IntegratedController(BatchController):
     """Solution 2 as the integrated law (33), applied through (34).
@@ -425,6 +704,11 @@ class IntegratedController(BatchController):
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded batch 0; zeros when omitted.
+    constraints : Constraints, optional
+        Bounds on ``u``, ``Δt u`` and the intermediate variables (see
+        :class:`BatchController`).
+    faults : FaultPolicy, optional
+        Bad-measurement policy (see :class:`BatchController`).
     """
 
     design_kind: ClassVar[type] = CascadeDesign
@@ -455,6 +739,10 @@ class LoopController(BatchController):
     integrated law (method.md). When a recorded batch 0 is handed in, a fixed
     feed-forward ``c(t)`` (what (38) cannot explain of batch 0's ``Δt u``) is added to
     (38), which keeps the equality exact: it is batch-invariant, so ``Δk`` removes it.
+    When the stored input differs from the loops' (a constraint, or an actuator that
+    clipped it, :meth:`report_applied`), ``c(t)`` takes up the difference at the end
+    of the batch, so the loops again explain the applied ``Δt u`` and the equality
+    with the integrated law stays exact (no windup of the outer ILC (41)).
 
     Parameters
     ----------
@@ -465,20 +753,31 @@ class LoopController(BatchController):
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded batch 0; zeros when omitted.
+    constraints : Constraints, optional
+        Bounds on ``u``, ``Δt u`` and the intermediate variables (see
+        :class:`BatchController`).
+    faults : FaultPolicy, optional
+        Bad-measurement policy (see :class:`BatchController`).
     """
 
     design_kind: ClassVar[type] = CascadeDesign
     form: ClassVar[str] = "the loop form (35)-(41)"
 
     def __init__(
-        self, design: CascadeDesign, reference: Any, initial_batch: BatchRecord | None = None
+        self,
+        design: CascadeDesign,
+        reference: Any,
+        initial_batch: BatchRecord | None = None,
+        *,
+        constraints: Constraints | None = None,
+        faults: FaultPolicy | None = None,
     ):
         if isinstance(design, CascadeDesign) and design.L is None:
             raise DesignError(
                 "the loop form (35)-(41) needs G0'QG0 + R (every P_j) to be non-singular; it "
                 "is singular for these weights (use beta > 0, or the integrated law)"
             )
-        super().__init__(design, reference, initial_batch)
+        super().__init__(design, reference, initial_batch, constraints=constraints, faults=faults)
         N = design.N
         self._yr0_prev = np.zeros((self.T + 1, N))
         self._yr0_cur = np.zeros((self.T + 1, N))
@@ -514,6 +813,16 @@ class LoopController(BatchController):
 
     def _on_end_batch(self) -> None:
         self._yr0_prev, self._yr0_cur = self._yr0_cur, self._yr0_prev
+        # Applied-input feedback: where the stored u differs from the loops' u (a
+        # constraint, a saturating actuator), c(t) absorbs the difference, so that
+        # (38) on this batch gives the Δt u that was applied and the loop form stays
+        # the integrated law (33) exactly; it adds 0 when nothing was changed.
+        self._c = self._c + (self._prev[self.stages, self._pad :] - self._u_free)
+
+    def _on_learn_partial(self, samples: int) -> None:
+        self._yr0_prev[:samples] = self._yr0_cur[:samples]
+        applied = self._prev[self.stages, self._pad : self._pad + samples]
+        self._c[:samples] += applied - self._u_free[:samples]
 
     @property
     def outer_ilc_reference(self) -> np.ndarray:
@@ -543,6 +852,12 @@ class BaselineController(BatchController):
         Recorded batch 0; zeros when omitted.
     stages : int, optional
         Number of stages of the process, whose outputs are recorded (default 2).
+    constraints : Constraints, optional
+        Bounds on ``u`` and ``Δt u`` (Solution 1 has no model of the intermediate
+        variables: output bounds are refused).
+    faults : FaultPolicy, optional
+        Bad-measurement policy; ``"predict"`` uses the series model (48) for ``y0``
+        and holds the other outputs, which the law does not read.
     """
 
     needs_inner: ClassVar[bool] = False
@@ -557,11 +872,13 @@ class BaselineController(BatchController):
         initial_batch: BatchRecord | None = None,
         *,
         stages: int = 2,
+        constraints: Constraints | None = None,
+        faults: FaultPolicy | None = None,
     ):
         if isinstance(stages, bool) or not isinstance(stages, int | np.integer) or stages < 2:
             raise SimulationError(f"stages must be an integer >= 2, got {stages!r}")
         self._stages = int(stages)
-        super().__init__(design, reference, initial_batch)
+        super().__init__(design, reference, initial_batch, constraints=constraints, faults=faults)
 
     @property
     def stages(self) -> int:

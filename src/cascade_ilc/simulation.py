@@ -8,7 +8,7 @@ the design model. Disturbances are equation errors, ``A0 y0 = B0 y1 + d0`` and
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from ._arrays import frozen, to_float_array
 from .controllers import BatchController
 from .exceptions import SimulationError
+from .faults import BatchAborted
 from .metrics import iae, rmse, sae
 from .models import Cascade
 
@@ -26,6 +27,8 @@ __all__ = [
     "CascadePlant",
     "Disturbances",
     "EnsembleResult",
+    "FaultyPlant",
+    "SaturatingPlant",
     "SignalSpec",
     "SimulationResult",
     "simulate",
@@ -46,6 +49,11 @@ class BatchPlant(Protocol):
     ``u(t)`` is applied). ``d`` holds the disturbances of that sample, one per stage; a
     plant may use them as equation errors or ignore them. Any nonlinear plant with
     ``stages`` and these three methods can be simulated.
+
+    A plant whose actuator may change the input (limits, a rate limit) also has an
+    attribute ``applied_input``: the ``u`` it really applied at the last
+    :meth:`apply`. :func:`simulate` reports it to the controller
+    (:meth:`~cascade_ilc.controllers.BatchController.report_applied`).
     """
 
     stages: int
@@ -165,6 +173,184 @@ class CascadePlant:
         y = self._advance(S - 1, u, float(d[S - 1]))
         self._x[S - 2][0] = y
         return y
+
+
+def _limit(name: str, value: Any) -> float:
+    x = to_float_array(name, value, SimulationError, "a number")
+    if x.ndim != 0 or np.isnan(x):
+        raise SimulationError(f"{name} must be a number (±inf for none), got {value!r}")
+    return float(x)
+
+
+class SaturatingPlant:
+    """An actuator with limits the controller may not know, in front of a plant.
+
+    ``apply(u)`` applies ``clip(u(t), u(t-1) - rate, u(t-1) + rate)`` clipped to
+    ``[lower, upper]`` (``u(-1) = 0``: a batch starts from rest), and keeps it in
+    :attr:`applied_input`, which :func:`simulate` reports to the controller.
+
+    Parameters
+    ----------
+    plant : BatchPlant
+        The process behind the actuator.
+    lower, upper : float, optional
+        Limits of the applied input (``-inf`` / ``inf``: none).
+    rate : float, optional
+        Largest ``|u(t) - u(t-1)|`` the actuator can follow, ``> 0`` (``inf``: none).
+    """
+
+    def __init__(
+        self, plant: BatchPlant, lower: float = -np.inf, upper: float = np.inf, rate=np.inf
+    ):
+        if not isinstance(plant, BatchPlant):
+            raise SimulationError(f"plant must be a BatchPlant, got {type(plant).__name__}")
+        self.plant = plant
+        self.lower, self.upper = _limit("lower", lower), _limit("upper", upper)
+        self.rate = _limit("rate", rate)
+        if not self.lower < self.upper or not self.rate > 0:
+            raise SimulationError(
+                f"need lower < upper and rate > 0, got lower = {lower}, upper = {upper}, "
+                f"rate = {rate}"
+            )
+        self.applied_input: float | None = None
+        self._last = 0.0
+
+    @property
+    def stages(self) -> int:
+        """Number of stages of the plant."""
+        return self.plant.stages
+
+    def start_batch(self) -> None:
+        """Return to rest (the actuator too)."""
+        self.plant.start_batch()
+        self._last = 0.0
+        self.applied_input = None
+
+    def measure(self, d: np.ndarray) -> Any:
+        """The plant's outer outputs, unchanged.
+
+        Parameters
+        ----------
+        d : numpy.ndarray
+            Disturbances of this sample.
+
+        Returns
+        -------
+        float or sequence of float
+            As the plant's :meth:`BatchPlant.measure`.
+        """
+        return self.plant.measure(d)
+
+    def apply(self, u: float, d: np.ndarray) -> float:
+        """Clip ``u`` as the actuator does, apply it, return the innermost output.
+
+        Parameters
+        ----------
+        u : float
+            Input asked for by the controller.
+        d : numpy.ndarray
+            Disturbances of this sample.
+
+        Returns
+        -------
+        float
+            The plant's innermost output for the applied input.
+        """
+        ua = min(max(u, self._last - self.rate), self._last + self.rate)
+        ua = min(max(ua, self.lower), self.upper)
+        self._last = self.applied_input = float(ua)
+        return self.plant.apply(self.applied_input, d)
+
+
+class FaultyPlant:
+    """A plant whose sensors fail at given samples: to test fault policies.
+
+    Parameters
+    ----------
+    plant : BatchPlant
+        The process; its state is not touched by a glitch.
+    glitches : mapping of (int, int, int) to float
+        ``{(cycle, t, i): value}``: in the ``cycle``-th batch run on this plant
+        (counted from 0 by :meth:`start_batch`), the measured ``y_i(t)`` reads
+        ``value`` (NaN, an infinity, an outlier) instead of the plant's output.
+    """
+
+    def __init__(self, plant: BatchPlant, glitches: Mapping[tuple[int, int, int], float]):
+        if not isinstance(plant, BatchPlant):
+            raise SimulationError(f"plant must be a BatchPlant, got {type(plant).__name__}")
+        if not isinstance(glitches, Mapping):
+            raise SimulationError(
+                f"glitches must map (cycle, t, stage) to a value, got {type(glitches).__name__}"
+            )
+        S = _plant_stages(plant)
+        table = {}
+        for key, value in glitches.items():
+            ok = isinstance(key, tuple) and len(key) == 3
+            ok = ok and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in key)
+            if not ok or key[2] >= S:
+                raise SimulationError(
+                    f"glitches keys must be (cycle, t, stage) with integers >= 0 and stage < "
+                    f"{S}, got {key!r}"
+                )
+            table[key] = float(to_float_array(f"glitches[{key}]", value, SimulationError))
+        self.plant = plant
+        self.glitches = table
+        self._cycle = -1
+        self._t = -1
+
+    @property
+    def stages(self) -> int:
+        """Number of stages of the plant."""
+        return self.plant.stages
+
+    @property
+    def applied_input(self) -> float | None:
+        """The wrapped plant's applied input, if it reports one."""
+        return getattr(self.plant, "applied_input", None)
+
+    def start_batch(self) -> None:
+        """Return to rest; the next batch is the next cycle."""
+        self.plant.start_batch()
+        self._cycle += 1
+        self._t = -1
+
+    def measure(self, d: np.ndarray) -> Any:
+        """The plant's outer outputs, with this sample's glitches.
+
+        Parameters
+        ----------
+        d : numpy.ndarray
+            Disturbances of this sample.
+
+        Returns
+        -------
+        float or list of float
+            As the plant's, some replaced.
+        """
+        self._t += 1
+        ys = self.plant.measure(d)
+        out = [float(v) for v in np.atleast_1d(np.asarray(ys, dtype=float))]
+        for i in range(len(out)):
+            out[i] = self.glitches.get((self._cycle, self._t, i), out[i])
+        return out[0] if self.stages == 2 else out
+
+    def apply(self, u: float, d: np.ndarray) -> float:
+        """Apply ``u``; the innermost output, with this sample's glitch.
+
+        Parameters
+        ----------
+        u : float
+            Input.
+        d : numpy.ndarray
+            Disturbances of this sample.
+
+        Returns
+        -------
+        float
+            As the plant's, or the glitch.
+        """
+        y = self.plant.apply(u, d)
+        return self.glitches.get((self._cycle, self._t, self.stages - 1), y)
 
 
 @dataclass(frozen=True, eq=False)
@@ -465,6 +651,16 @@ class SimulationResult:
         The disturbances the run used, ``(S, K, T + 1)``.
     diverged_at : tuple of int or None
         ``(k, t)`` where the run was stopped, if it was.
+    replaced : numpy.ndarray, optional
+        ``(S, K, T + 1)`` booleans: the samples a fault policy replaced (their value
+        in ``y`` is the replacement the controller stored). All ``False`` by default.
+    aborted : numpy.ndarray, optional
+        ``(K,)`` booleans: the batches aborted before ``T``; their samples after the
+        abort are NaN and their SAE, RMSE and IAE NaN. All ``False`` by default.
+    constraint_status : numpy.ndarray, optional
+        ``(K, T + 1)`` ``int8``: the
+        :class:`~cascade_ilc.constraints.ConstraintStatus` of every sample (0 by
+        default).
     error, sae, rmse, iae : numpy.ndarray
         ``y_r - y0`` and the per-batch indices (50).
     y0, y1, d0, d1 : numpy.ndarray
@@ -477,6 +673,9 @@ class SimulationResult:
     u: np.ndarray
     d: np.ndarray
     diverged_at: tuple[int, int] | None = None
+    replaced: np.ndarray | None = None
+    aborted: np.ndarray | None = None
+    constraint_status: np.ndarray | None = None
     error: np.ndarray = field(init=False)
     sae: np.ndarray = field(init=False)
     rmse: np.ndarray = field(init=False)
@@ -501,11 +700,33 @@ class SimulationResult:
             )
         for name, arr in arrays.items():
             object.__setattr__(self, name, frozen(arr))
+        self._flags(y.shape)
         error = self.reference - self.y[0]
         values = {"error": error, "sae": sae(error), "rmse": rmse(error), "iae": iae(error)}
         for name, value in values.items():
-            value = np.where(np.isnan(value), np.inf, value) if name != "error" else value
+            if name != "error":  # diverged: inf; aborted: NaN (undefined)
+                value = np.where(self.aborted, np.nan, np.where(np.isnan(value), np.inf, value))
             object.__setattr__(self, name, frozen(value))
+
+    def _flags(self, shape: tuple[int, ...]) -> None:
+        """Check ``replaced``, ``aborted`` and ``constraint_status``; default them."""
+        specs = {
+            "replaced": (shape, bool),
+            "aborted": (shape[1:2], bool),
+            "constraint_status": (shape[1:], np.int8),
+        }
+        for name, (want, dtype) in specs.items():
+            value = getattr(self, name)
+            arr = np.zeros(want, dtype=dtype) if value is None else np.asarray(value)
+            kind = "b" if dtype is bool else "iu"
+            if arr.shape != want or arr.dtype.kind not in kind:
+                raise SimulationError(
+                    f"{name} must be an array of {np.dtype(dtype).name} of shape {want}, got "
+                    f"{arr.dtype} of shape {arr.shape}"
+                )
+            arr = arr.astype(dtype, copy=True)
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
 
     @property
     def stages(self) -> int:
@@ -550,6 +771,9 @@ def simulate(
     *,
     label: str = "",
     progress: bool = False,
+    feedback_applied: bool = True,
+    aborts: Mapping[int, int] | None = None,
+    learn_aborted: bool = False,
 ) -> SimulationResult:
     """Run ``K`` batches of a controller against a true process.
 
@@ -565,11 +789,22 @@ def simulate(
         Stored in the result.
     progress : bool, optional
         Show a progress bar over batches.
+    feedback_applied : bool, optional
+        Report the plant's ``applied_input`` (a :class:`SaturatingPlant`) to the
+        controller after every sample (default ``True``); ``False`` runs a naive
+        controller that learns from the input it asked for.
+    aborts : mapping of int to int, optional
+        ``{j: t}``: stop the ``j``-th batch run (0-based) at sample ``t`` (before
+        ``y(t)`` is measured; ``0 <= t <= T``), as an operator aborting a cycle.
+    learn_aborted : bool, optional
+        Whether the batches stopped by ``aborts`` are learned from (default
+        ``False``; see :meth:`~cascade_ilc.controllers.BatchController.abort_batch`).
 
     Returns
     -------
     SimulationResult
-        Every signal of every batch.
+        Every signal of every batch, as the controller stored it (replaced
+        measurements, applied inputs when reported).
     """
     if not isinstance(controller, BatchController):
         raise SimulationError(
@@ -594,11 +829,21 @@ def simulate(
         if count != S:
             raise SimulationError(f"the plant has {S} stages, the {name} {count}")
     K = disturbances.batches
+    stops = _aborts(aborts, K, T)
+    for name, flag in (("feedback_applied", feedback_applied), ("learn_aborted", learn_aborted)):
+        if not isinstance(flag, bool):
+            raise SimulationError(f"{name} must be True or False, got {flag!r}")
     y = np.full((S, K, T + 1), np.nan)
     u = np.full((K, T + 1), np.nan)
+    replaced = np.zeros((S, K, T + 1), dtype=bool)
+    status = np.zeros((K, T + 1), dtype=np.int8)
+    aborted = np.zeros(K, dtype=bool)
     diverged = None
+    run = _Run(controller, plant, feedback_applied, learn_aborted)
     for j in tqdm(range(K), disable=not progress, desc=label or "batches", unit="batch"):
-        diverged = _run_batch(controller, plant, disturbances.d[:, j], y[:, j], u[j])
+        diverged, aborted[j] = run.batch(disturbances.d[:, j], y[:, j], u[j], stops.get(j))
+        replaced[:, j] = controller.replaced
+        status[j] = controller.constraint_status
         if diverged is not None:
             break
     return SimulationResult(
@@ -608,7 +853,26 @@ def simulate(
         u=u,
         d=disturbances.d,
         diverged_at=diverged,
+        replaced=replaced,
+        aborted=aborted,
+        constraint_status=status,
     )
+
+
+def _aborts(aborts: Any, K: int, T: int) -> dict[int, int]:
+    if aborts is None:
+        return {}
+    if not isinstance(aborts, Mapping):
+        raise SimulationError(f"aborts must map batch rows to samples, got {aborts!r}")
+    out = {}
+    for j, t in aborts.items():
+        for name, v, top in (("row", j, K - 1), ("sample", t, T)):
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or not 0 <= v <= top:
+                raise SimulationError(
+                    f"aborts {name} must be an integer in 0..{top}, got {v!r} (in {j!r}: {t!r})"
+                )
+        out[int(j)] = int(t)
+    return out
 
 
 def _plant_stages(plant: BatchPlant) -> int:
@@ -618,38 +882,62 @@ def _plant_stages(plant: BatchPlant) -> int:
     return int(S)
 
 
-def _run_batch(
-    controller: BatchController,
-    plant: BatchPlant,
-    d: np.ndarray,
-    y: np.ndarray,
-    u: np.ndarray,
-) -> tuple[int, int] | None:
-    """One batch in the causal order of method.md; ``(k, t)`` if it diverged.
+class _Run:
+    """Batches of one controller against one plant, in the causal order of method.md."""
 
-    ``d`` is ``(S, T + 1)``; ``y`` (``(S, T + 1)``) and ``u`` are filled in place.
-    """
-    controller.start_batch()
-    plant.start_batch()
-    S = y.shape[0]
-    for t in range(controller.T + 1):
-        dt = d[:, t]
-        measured = plant.measure(dt)  # 1. y_0..y_{S-2}(t, k) are measured
-        outer = np.atleast_1d(np.asarray(measured, dtype=float))
-        if outer.shape != (S - 1,):
-            raise SimulationError(
-                f"plant.measure() must return {S - 1} output(s), got {measured!r}"
-            )
-        y[: S - 1, t] = outer
-        if not np.all(np.abs(outer) < DIVERGENCE_LIMIT):
-            return controller.k, t
-        u[t] = controller.step(outer[0] if S == 2 else outer)  # 2. u(t, k) from the law
-        y[S - 1, t] = float(plant.apply(u[t], dt))  # 3. u applied, y_{S-1}(t, k) follows
-        if not (abs(u[t]) < DIVERGENCE_LIMIT and abs(y[S - 1, t]) < DIVERGENCE_LIMIT):
-            return controller.k, t
-        controller.observe_inner(y[S - 1, t])
-    controller.end_batch()
-    return None
+    def __init__(self, controller: BatchController, plant: BatchPlant, feedback: bool, learn):
+        self.ctrl, self.plant = controller, plant
+        self.feedback, self.learn = feedback, learn
+        # Without a fault policy a non-finite output ends the run as divergent (as it
+        # always has); with one, it is the controller's to handle.
+        self.screened = controller.faults is not None
+
+    def _diverged(self, values: np.ndarray) -> bool:
+        mag = np.abs(values[np.isfinite(values)] if self.screened else values)
+        return not np.all(mag < DIVERGENCE_LIMIT)
+
+    def batch(
+        self, d: np.ndarray, y: np.ndarray, u: np.ndarray, stop: int | None
+    ) -> tuple[tuple[int, int] | None, bool]:
+        """One batch; ``((k, t) if it diverged, whether it was aborted)``.
+
+        ``d`` is ``(S, T + 1)``; ``y`` (``(S, T + 1)``) and ``u`` are filled in place.
+        """
+        ctrl, plant = self.ctrl, self.plant
+        ctrl.start_batch()
+        plant.start_batch()
+        S = y.shape[0]
+        for t in range(ctrl.T + 1):
+            if t == stop:
+                return None, self._aborted(ctrl.abort_batch(learn=self.learn), y, u)
+            dt = d[:, t]
+            measured = plant.measure(dt)  # 1. y_0..y_{S-2}(t, k) are measured
+            outer = np.atleast_1d(np.asarray(measured, dtype=float))
+            if outer.shape != (S - 1,):
+                raise SimulationError(
+                    f"plant.measure() must return {S - 1} output(s), got {measured!r}"
+                )
+            y[: S - 1, t] = outer
+            if self._diverged(outer):
+                return (ctrl.k, t), False
+            try:
+                u[t] = ctrl.step(outer[0] if S == 2 else outer)  # 2. u(t, k) from the law
+                y[S - 1, t] = float(plant.apply(u[t], dt))  # 3. u applied, y_{S-1} follows
+                if self._diverged(np.array([u[t], y[S - 1, t]])):
+                    return (ctrl.k, t), False
+                applied = getattr(plant, "applied_input", None) if self.feedback else None
+                ctrl.observe_inner(y[S - 1, t], applied_u=applied)
+            except BatchAborted as exc:
+                return None, self._aborted(exc.samples, y, u)
+        rec = ctrl.end_batch()
+        y[:], u[:] = rec.y, rec.u  # what the controller stored and learns from
+        return None, False
+
+    def _aborted(self, samples: int, y: np.ndarray, u: np.ndarray) -> bool:
+        rec = self.ctrl.current
+        y[:, :samples], u[:samples] = rec.y[:, :samples], rec.u[:samples]
+        y[:, samples:], u[samples:] = np.nan, np.nan
+        return True
 
 
 @dataclass(frozen=True, eq=False)

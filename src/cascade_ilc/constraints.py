@@ -307,7 +307,7 @@ class ConstrainedMove:
             times = t + g.offset + np.arange(g.P.shape[0])
             inside = times <= self._T
             idx = np.minimum(times, self._T)
-            base = bases[g.name]
+            base = bases[g.name][: g.P.shape[0]]
             with np.errstate(invalid="ignore", over="ignore"):
                 b.append(np.concatenate([g.upper[idx] - base, base - g.lower[idx]]))
             valid.append(np.concatenate([inside, inside]))

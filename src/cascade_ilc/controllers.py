@@ -246,8 +246,8 @@ class BatchController:
                 f"faults must be a FaultPolicy or None, got {type(faults).__name__}"
             )
         S, T = self.stages, self.T
-        empty = constraints is None or constraints.empty
-        self._move = None if empty else ConstrainedMove(constraints, self.design, T)
+        move = None if constraints is None else ConstrainedMove(constraints, self.design, T)
+        self._move = None if move is None or constraints.empty else move
         if faults is not None:
             faults.check_stages(S)
         self._faults = faults

@@ -1,0 +1,637 @@
+"""Tests of cascade_ilc.constraints: bounds on u, Δt u and the intermediate variables.
+
+The per-sample QP is rebuilt here from the design's matrices by code of its own (the
+free responses from the predictors' windows, the rows from (34) and (25)-(27)) and
+solved by a second solver (quadprog, called directly) and by scipy's SLSQP; the
+controller's input must match it. Saturation and anti-windup (applied-input feedback)
+are tested here too: they are the actuator's side of the same limits.
+"""
+
+import numpy as np
+import pytest
+import quadprog
+from scipy.optimize import minimize
+
+import cascade_ilc.constraints as constraints_module
+from cascade_ilc.constraints import Bounds, ConstraintStatus, Constraints
+from cascade_ilc.controllers import BaselineController, IntegratedController, LoopController
+from cascade_ilc.design import design_baseline, design_cascade
+from cascade_ilc.exceptions import DesignError, SimulationError
+from cascade_ilc.models import Cascade, SubProcess
+from cascade_ilc.scenarios import paper_scenario
+from cascade_ilc.simulation import CascadePlant, Disturbances, SaturatingPlant, simulate
+
+PAPER = paper_scenario()
+TOL = 1e-9
+
+
+def paper_design(**kw):
+    w = PAPER.design
+    return design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, **kw)
+
+
+def chain3():
+    """A three-stage chain (y0 <- y1 <- y2 <- u), strictly proper outer stages."""
+    return Cascade(
+        (
+            SubProcess([1, -0.9], [0, 0.5, 0.1], "outer"),
+            SubProcess([1, -0.7], [0, 0.8], "middle"),
+            SubProcess([1, -0.5, 0.06], [1, 0.2], "inner"),
+        )
+    )
+
+
+def chain3_plant():
+    return Cascade(
+        (
+            SubProcess([1, -0.88], [0, 0.52, 0.1]),
+            SubProcess([1, -0.72], [0, 0.78]),
+            SubProcess([1, -0.52, 0.05], [1.05, 0.2]),
+        )
+    )
+
+
+def chain3_design(M=2):
+    return design_cascade(chain3(), 6, M, alpha=1.0, beta=[[2.0], [1.0]], gamma=20.0)
+
+
+def step_ref(T, low, high):
+    return np.where(np.arange(T + 1) < T // 2, low, high)
+
+
+# -- an independent build of the per-sample QP ----------------------------------------
+
+
+def at(sig, tau):
+    """sig(tau) with the conventions of method.md: 0 before t = 0, held beyond T."""
+    if tau < 0:
+        return 0.0
+    return sig[min(tau, sig.size - 1)]
+
+
+def window(sig, first, count):
+    return np.array([at(sig, first + i) for i in range(count)])
+
+
+class Reference:
+    """u(t, k) of the constrained law, from the design's matrices and stored signals."""
+
+    def __init__(self, design, ref, cons):
+        self.d, self.ref, self.c = design, ref, cons
+        self.cascade = hasattr(design, "Pi")
+
+    def free(self, j, t, cur, prev):
+        pred = self.d.predictors[j]
+        last = j == len(self.d.predictors) - 1
+        s, r = pred.shift, pred.x_shift
+        dk_w = cur.y[j] - prev.y[j] if self.cascade else cur.y[0] - prev.y[0]
+        w = window(dk_w, t + s - pred.n_w_past, pred.n_w_past)
+        nx = pred.n_x_past
+        first = t + r - nx
+        if last or not self.cascade:
+            dku = cur.u - prev.u
+            x = np.array([at(dku, first + i) - at(dku, first + i - 1) for i in range(nx)])
+        else:
+            x = window(cur.y[j + 1] - prev.y[j + 1], first, nx)
+        return pred.Fx @ x + pred.Fw @ w
+
+    def problem(self, t, cur, prev):
+        d, c = self.d, self.c
+        N, M, T = d.N, d.M, self.ref.size - 1
+        e = window(self.ref, t + 1, N) - window(prev.y[0], t + 1, N)
+        if self.cascade:
+            S = d.stages
+            P = (d.weights.Q, *d.P)
+            frees = [self.free(j, t, cur, prev) for j in range(S)]
+            bracket = d.Pi[0].T @ d.weights.Q @ e
+            for j in range(S):
+                bracket -= d.Pi[j].T @ P[j] @ frees[j]
+            v_star = d.K @ bracket  # (32)
+            GM = d.G1M
+            H = GM.T @ P[-1] @ GM + d.weights.S
+        else:
+            v_star = d.K @ (e - self.free(0, t, cur, prev))  # minimizer of (49)
+            GM = d.GM
+            H = GM.T @ d.weights.Q @ GM + d.weights.S
+        h = c.horizon or M
+        rows, rhs = [], []
+
+        def bound(coef, base, time, b):
+            lo = b.lower if b.lower.ndim == 0 else b.lower[min(time, T)]
+            hi = b.upper if b.upper.ndim == 0 else b.upper[min(time, T)]
+            if time > T:
+                return
+            if np.isfinite(hi):
+                rows.append(coef)
+                rhs.append(hi - base)
+            if np.isfinite(lo):
+                rows.append(-coef)
+                rhs.append(base - lo)
+
+        dku_last = at(cur.u, t - 1) - at(prev.u, t - 1)
+        for j in range(h):
+            if c.u is not None:
+                coef = np.array([1.0 if i <= j else 0.0 for i in range(M)])
+                bound(coef, at(prev.u, t + j) + dku_last, t + j, c.u)
+            if c.rate is not None and j < M:
+                base = at(prev.u, t + j) - at(prev.u, t + j - 1)
+                bound(np.eye(M)[j], base, t + j, c.rate)
+        if c.outputs:
+            f = frees[S - 1]
+            fs = {S - 1: f}
+            for i in range(S - 2, -1, -1):
+                f = d.predictors[i].G @ f + frees[i]
+                fs[i] = f
+            for i, b in c.outputs:
+                pred_rows = d.Pi[i] @ GM
+                s = d.predictors[i].shift
+                for j in range(h):
+                    base = at(prev.y[i], t + s + j) + fs[i][j]
+                    bound(pred_rows[j], base, t + s + j, b)
+        A = np.array(rows).reshape(-1, M)
+        return H, v_star, A, np.array(rhs)
+
+    def u(self, t, cur, prev):
+        H, v_star, A, b = self.problem(t, cur, prev)
+        base = at(cur.u, t - 1) + at(prev.u, t) - at(prev.u, t - 1)
+        if np.all(A @ v_star <= b):
+            return base + v_star[0], False
+        # quadprog: min ½ x'Gx - a'x  s.t.  C'x >= b
+        v = quadprog.solve_qp(H, H @ v_star, -A.T, -b)[0]
+        Hs = H / np.abs(H).max()  # scaled: SLSQP's line search likes O(1) costs
+        slsqp = minimize(
+            lambda x: 0.5 * (x - v_star) @ Hs @ (x - v_star),
+            np.zeros_like(v_star),
+            jac=lambda x: Hs @ (x - v_star),
+            constraints=[{"type": "ineq", "fun": lambda x: b - A @ x, "jac": lambda x: -A}],
+            method="SLSQP",
+            options={"ftol": 1e-14, "maxiter": 500},
+        )
+        # SLSQP may stop with "positive directional derivative" at the optimum: its
+        # point is checked, not its flag.
+        assert np.all(A @ slsqp.x - b <= 1e-7 * (1 + np.abs(b)))
+        assert np.allclose(slsqp.x, v, rtol=1e-5, atol=1e-6 * (1 + np.abs(v).max()))
+        return base + v[0], True
+
+
+def run_checked(ctrl, plant, dist, cons):
+    """Run batches sample by sample; at each sample compare with the independent QP."""
+    ref = Reference(ctrl.design, ctrl.reference, cons)
+    solved, worst = 0, 0.0
+    us = []
+    for j in range(dist.batches):
+        ctrl.start_batch()
+        plant.start_batch()
+        row = []
+        for t in range(ctrl.T + 1):
+            dt = dist.d[:, j, t]
+            y = plant.measure(dt)
+            u = ctrl.step(y)
+            expected, qp = ref.u(t, ctrl.current, ctrl.memory)
+            assert ctrl.constraint_status[t] in (ConstraintStatus.FREE, ConstraintStatus.SOLVED)
+            assert qp == (ctrl.constraint_status[t] == ConstraintStatus.SOLVED)
+            worst = max(worst, abs(u - expected) / (1 + abs(expected)))
+            solved += qp
+            ctrl.observe_inner(plant.apply(u, dt))
+            row.append(u)
+        ctrl.end_batch()
+        us.append(row)
+    return np.array(us), solved, worst
+
+
+# -- validation -----------------------------------------------------------------------
+
+
+class TestBounds:
+    def test_defaults_are_unbounded(self):
+        b = Bounds()
+        assert b.lower == -np.inf and b.upper == np.inf
+
+    @pytest.mark.parametrize(
+        ("kw", "match"),
+        [
+            ({"lower": 2.0, "upper": 1.0}, "lower must be <= upper at every sample"),
+            ({"lower": np.nan}, "lower must not be NaN"),
+            ({"upper": -np.inf}, "bounds must allow some value"),
+            ({"lower": np.inf}, "bounds must allow some value"),
+            ({"lower": "a"}, "lower must be a number or a sequence"),
+            ({"lower": [[1.0]]}, "lower must be a number or a sequence"),
+            ({"lower": [0, 0], "upper": [1, 1, 1]}, "same length, got 2 and 3"),
+            ({"lower": [0, 2], "upper": [1, 1]}, "lower > upper at index 1"),
+        ],
+    )
+    def test_rejects(self, kw, match):
+        with pytest.raises(DesignError, match=match):
+            Bounds(**kw)
+
+    def test_per_sample_length_checked_against_T(self):
+        c = Constraints(u=Bounds(upper=np.ones(5)))
+        with pytest.raises(DesignError, match=r"bounds of u have 5 values.*T \+ 1 = 11"):
+            IntegratedController(paper_design(), PAPER.reference[:11], constraints=c)
+
+
+class TestConstraintsSpec:
+    @pytest.mark.parametrize(
+        ("kw", "match"),
+        [
+            ({"u": (0, 1)}, "u must be Bounds or None, got tuple"),
+            ({"rate": 1.0}, "rate must be Bounds or None"),
+            ({"outputs": {0: Bounds()}}, "stage indices >= 1"),
+            ({"outputs": {"y1": Bounds()}}, "stage indices >= 1"),
+            ({"outputs": {1: (0, 1)}}, r"outputs\[1\] must be Bounds"),
+            ({"outputs": 3}, "outputs must map stage indices to Bounds"),
+            ({"outputs": [(1, Bounds()), (1, Bounds())]}, "names a stage twice"),
+            ({"horizon": 0}, "horizon must be an integer >= 1"),
+            ({"horizon": 2.0}, "horizon must be an integer >= 1"),
+            ({"solver": "nope"}, "solver must be one of the installed QP solvers"),
+        ],
+    )
+    def test_rejects(self, kw, match):
+        with pytest.raises(DesignError, match=match):
+            Constraints(**kw)
+
+    def test_checked_against_the_design(self):
+        ref = PAPER.reference[:11]
+        with pytest.raises(DesignError, match=r"outputs names stage 2.*stages 0..1"):
+            IntegratedController(
+                paper_design(), ref, constraints=Constraints(outputs={2: Bounds(upper=1.0)})
+            )
+        with pytest.raises(DesignError, match="horizon must be <= N = 5"):
+            IntegratedController(paper_design(), ref, constraints=Constraints(horizon=6))
+        with pytest.raises(DesignError, match="constraints must be Constraints or None"):
+            IntegratedController(paper_design(), ref, constraints={"u": (0, 1)})
+
+    def test_solution1_refuses_output_bounds(self):
+        b = PAPER.baseline
+        d = design_baseline(PAPER.model, b.N, b.M, b.alpha, b.gamma)
+        c = Constraints(u=Bounds(0, 1), outputs={1: Bounds(upper=1.0)})
+        with pytest.raises(DesignError, match="Solution 1 .* has none"):
+            BaselineController(d, PAPER.reference, constraints=c)
+        ctrl = BaselineController(d, PAPER.reference, constraints=c.inputs_only())
+        assert ctrl.constraints.outputs == () and ctrl.constraints.u is c.u
+
+    def test_outputs_sorted_tuple(self):
+        c = Constraints(outputs={2: Bounds(upper=1.0), 1: Bounds(lower=0.0)})
+        assert [i for i, _ in c.outputs] == [1, 2]
+        assert Constraints().empty and not c.empty
+
+
+# -- inactive: the closed form, bit for bit -------------------------------------------
+
+
+def controllers_s2():
+    b = PAPER.baseline
+    base = design_baseline(PAPER.model, b.N, b.M, b.alpha, b.gamma)
+    return [
+        (IntegratedController, paper_design(), {}),
+        (LoopController, paper_design(), {}),
+        (BaselineController, base, {}),
+    ]
+
+
+class TestInactive:
+    @pytest.mark.parametrize("case", range(3))
+    def test_loose_bounds_give_the_closed_form_exactly(self, case, monkeypatch):
+        cls, design, kw = controllers_s2()[case]
+        T = 60
+        ref = PAPER.reference[70 : 70 + T + 1]
+        plant = CascadePlant(PAPER.model)  # Solution 1 is unstable on the paper's plant
+        dist = Disturbances.draw(PAPER.disturbances, 3, T, seed=4)
+        calls = []
+        real = constraints_module.qpsolvers.solve_qp
+        monkeypatch.setattr(
+            constraints_module.qpsolvers,
+            "solve_qp",
+            lambda *a, **k: calls.append(1) or real(*a, **k),
+        )
+        loose = Constraints(u=Bounds(-1e6, 1e6), rate=Bounds(-1e6, 1e6))
+        if cls is not BaselineController:
+            loose = Constraints(u=loose.u, rate=loose.rate, outputs={1: Bounds(-1e6, 1e6)})
+        free = simulate(cls(design, ref, **kw), plant, dist)
+        ctrl = cls(design, ref, constraints=loose, **kw)
+        bounded = simulate(ctrl, plant, dist)
+        assert np.array_equal(bounded.u, free.u)  # bit for bit
+        assert np.array_equal(bounded.y, free.y)
+        assert not calls  # the solver is skipped when the closed form is feasible
+        assert np.all(bounded.constraint_status == ConstraintStatus.FREE)
+
+    def test_three_stages_inactive(self):
+        d = chain3_design()
+        T = 40
+        ref = step_ref(T, 1.0, 2.0)
+        dist = Disturbances.zeros(2, T, stages=3)
+        plant = CascadePlant(chain3_plant())
+        free = simulate(IntegratedController(d, ref), plant, dist)
+        c = Constraints(u=Bounds(-1e3, 1e3), outputs={1: Bounds(-1e3, 1e3), 2: Bounds(upper=1e3)})
+        bounded = simulate(IntegratedController(d, ref, constraints=c), plant, dist)
+        assert np.array_equal(bounded.u, free.u)
+
+    def test_empty_constraints_are_no_constraints(self):
+        ctrl = IntegratedController(paper_design(), PAPER.reference, constraints=Constraints())
+        assert ctrl.constraints is None
+
+
+# -- active: every bound met, the same QP solved independently ------------------------
+
+
+class TestActive:
+    def test_paper_plant_u_rate_y1(self):
+        # Mismatched plant and noise (the paper's): u, Δt u hard; y1 bounded on the
+        # prediction. Bounds chosen active in many samples but always feasible.
+        T = 80
+        ref = PAPER.reference[60 : 60 + T + 1]
+        cons = Constraints(u=Bounds(-3.0, 13.0), rate=Bounds(-2.5, 2.5), horizon=3)
+        ctrl = IntegratedController(paper_design(), ref, constraints=cons)
+        dist = Disturbances.draw(PAPER.disturbances, 4, T, seed=1)
+        us, solved, worst = run_checked(ctrl, CascadePlant(PAPER.plant), dist, cons)
+        assert solved > 40  # the test is not vacuous: the QP was needed often
+        assert worst < 1e-9
+        assert us.max() <= 13.0 + TOL and us.min() >= -3.0 - TOL
+        rate = np.diff(np.concatenate([np.zeros((us.shape[0], 1)), us], axis=1), axis=1)
+        assert np.abs(rate).max() <= 2.5 + TOL
+
+    def test_model_plant_y1_bound_is_met(self):
+        # Plant = model, no disturbance: the first predicted y1(t) is exact, so the
+        # measured y1 meets its bound (to 1e-9) at every sample.
+        T = 60
+        ref = step_ref(T, 100.0, 150.0)
+        cons = Constraints(u=Bounds(-1.0, 6.0), outputs={1: Bounds(-2.0, 9.0)})
+        ctrl = IntegratedController(paper_design(), ref, constraints=cons)
+        dist = Disturbances.zeros(4, T)
+        plant = CascadePlant(PAPER.model)
+        us, solved, worst = run_checked(ctrl, plant, dist, cons)
+        assert solved > 20 and worst < 1e-9
+        res = simulate(IntegratedController(paper_design(), ref, constraints=cons), plant, dist)
+        assert res.y1.max() <= 9.0 + TOL and res.y1.min() >= -2.0 - TOL
+        assert np.array_equal(res.u, us)
+
+    def test_loop_form_equals_integrated_under_constraints(self):
+        T = 80
+        ref = PAPER.reference[60 : 60 + T + 1]
+        cons = Constraints(u=Bounds(-3.0, 13.0), rate=Bounds(-2.5, 2.5), outputs={1: Bounds(upper=35)})
+        dist = Disturbances.draw(PAPER.disturbances, 5, T, seed=2)
+        plant = CascadePlant(PAPER.plant)
+        a = simulate(IntegratedController(paper_design(), ref, constraints=cons), plant, dist)
+        b = simulate(LoopController(paper_design(), ref, constraints=cons), plant, dist)
+        assert np.any(a.constraint_status == ConstraintStatus.SOLVED)
+        assert np.max(np.abs(a.u - b.u)) <= 1e-9 * np.max(np.abs(a.u))
+
+    @pytest.mark.parametrize("M", [1, 2, 3])
+    def test_three_stages(self, M):
+        d = chain3_design(M)
+        T = 50
+        ref = step_ref(T, 1.0, 2.5)
+        cons = Constraints(
+            u=Bounds(-0.005, 0.12),
+            rate=Bounds(-0.03, 0.03),
+            outputs={1: Bounds(upper=0.7), 2: Bounds(0.0, 0.3)},
+            horizon=min(M + 1, d.N),
+        )
+        ctrl = IntegratedController(d, ref, constraints=cons)
+        dist = Disturbances.zeros(3, T, stages=3)
+        plant = CascadePlant(chain3())  # plant = model: predicted y1(t+1), y2(t) exact
+        us, solved, worst = run_checked(ctrl, plant, dist, cons)
+        assert solved > 10 and worst < 1e-9
+        res = simulate(IntegratedController(d, ref, constraints=cons), plant, dist)
+        assert us.max() <= 0.12 + TOL and us.min() >= -0.005 - TOL
+        assert res.y[1].max() <= 0.7 + TOL
+        assert res.y[2].max() <= 0.3 + TOL and res.y[2].min() >= 0.0 - TOL
+
+    def test_solution1_u_and_rate(self):
+        b = PAPER.baseline
+        d = design_baseline(PAPER.model, b.N, b.M, b.alpha, b.gamma)
+        T = 60
+        ref = step_ref(T, 100.0, 150.0)
+        cons = Constraints(u=Bounds(-3.0, 9.0), rate=Bounds(-3.0, 3.0), horizon=2)
+        ctrl = BaselineController(d, ref, constraints=cons)
+        dist = Disturbances.draw(PAPER.disturbances, 3, T, seed=5)
+        us, solved, worst = run_checked(ctrl, CascadePlant(PAPER.model), dist, cons)
+        assert solved > 10 and worst < 1e-9
+        assert us.max() <= 9.0 + TOL and us.min() >= -3.0 - TOL
+        assert np.abs(np.diff(us, axis=1)).max() <= 3.0 + TOL
+
+    def test_time_varying_bounds(self):
+        T = 40
+        ref = step_ref(T, 100.0, 150.0)
+        upper = np.where(np.arange(T + 1) < 25, 3.0, 5.0)
+        cons = Constraints(u=Bounds(upper=upper))
+        res = simulate(
+            IntegratedController(paper_design(), ref, constraints=cons),
+            CascadePlant(PAPER.model),
+            Disturbances.zeros(3, T),
+        )
+        assert np.all(res.u <= upper + TOL)
+        assert np.any(np.isclose(res.u, upper))  # active somewhere
+
+    def test_quadprog_solver_gives_the_same(self):
+        T = 40
+        ref = step_ref(T, 100.0, 150.0)
+        kw = {"u": Bounds(-1, 6), "rate": Bounds(-2, 2)}
+        dist = Disturbances.zeros(3, T)
+        plant = CascadePlant(PAPER.plant)
+        runs = [
+            simulate(
+                IntegratedController(paper_design(), ref, constraints=Constraints(**kw, solver=s)),
+                plant,
+                dist,
+            )
+            for s in ("daqp", "quadprog")
+        ]
+        assert np.max(np.abs(runs[0].u - runs[1].u)) < 1e-9
+
+
+# -- infeasible: documented fallback, never a crash -----------------------------------
+
+
+class TestInfeasible:
+    def test_unreachable_output_bound_is_dropped(self):
+        T = 30
+        ref = step_ref(T, 100.0, 150.0)
+        cons = Constraints(u=Bounds(-10, 30), outputs={1: Bounds(upper=-1e3)})  # unreachable
+        res = simulate(
+            IntegratedController(paper_design(), ref, constraints=cons),
+            CascadePlant(PAPER.plant),
+            Disturbances.zeros(2, T),
+        )
+        assert np.all(np.isfinite(res.u))
+        assert np.all(res.constraint_status >= ConstraintStatus.OUTPUTS_DROPPED)
+        assert np.all(res.constraint_status <= ConstraintStatus.RATE_DROPPED)
+        assert res.u.max() <= 30 + TOL and res.u.min() >= -10 - TOL  # input bounds kept
+
+    def test_rate_too_slow_for_a_jump_of_the_bounds(self):
+        # u must jump from [0, 1] to [5, 6] at t = 10 with |Δt u| <= 0.5: the rate
+        # bound is given up there, the input bound kept.
+        T = 20
+        t = np.arange(T + 1)
+        lower, upper = np.where(t < 10, 0.0, 5.0), np.where(t < 10, 1.0, 6.0)
+        cons = Constraints(u=Bounds(lower, upper), rate=Bounds(-0.5, 0.5), horizon=1)
+        res = simulate(
+            IntegratedController(paper_design(), np.full(T + 1, 50.0), constraints=cons),
+            CascadePlant(PAPER.model),
+            Disturbances.zeros(1, T),
+        )
+        assert res.constraint_status[0, 10] == ConstraintStatus.RATE_DROPPED
+        assert np.all(res.u[0] >= lower - TOL) and np.all(res.u[0] <= upper + TOL)
+
+    def test_clipped_when_input_bounds_beyond_M_conflict(self):
+        # M = 1, horizon 2: u(t+1) = u(t) in batch 1 (no moves beyond M), but the
+        # bounds at t = 9 and t = 10 do not overlap: even the input bounds are
+        # infeasible, and the closed-form u(9) is clipped to [0.3, 1].
+        d = design_cascade(PAPER.model, 5, 1, 1.0, 10.0, 100.0)
+        T = 20
+        t = np.arange(T + 1)
+        lower, upper = np.where(t < 10, 0.3, 5.0), np.where(t < 10, 1.0, 6.0)
+        cons = Constraints(u=Bounds(lower, upper), horizon=2)
+        ref = np.full(T + 1, 50.0)
+        ctrl = IntegratedController(d, ref, constraints=cons)
+        check = Reference(d, ref, cons)
+        plant = CascadePlant(PAPER.model)
+        ctrl.start_batch()
+        plant.start_batch()
+        for t in range(T + 1):
+            u = ctrl.step(plant.measure(np.zeros(2)))
+            if t == 9:
+                H, v_star, A, b = check.problem(t, ctrl.current, ctrl.memory)
+                free = ctrl.current.u[8] + v_star[0]  # batch 0 is zero: (34)
+                assert ctrl.constraint_status[9] == ConstraintStatus.CLIPPED
+                assert free > 1.0  # the clipping is needed
+                assert abs(u - min(max(free, 0.3), 1.0)) < 1e-12
+            ctrl.observe_inner(plant.apply(u, np.zeros(2)))
+            assert lower[t] - TOL <= u <= upper[t] + TOL
+        assert np.all(ctrl.constraint_status[:9] <= ConstraintStatus.SOLVED)
+
+
+# -- saturation and anti-windup -------------------------------------------------------
+
+
+class Recording(SaturatingPlant):
+    """A saturating actuator that also keeps what the controller asked for."""
+
+    def start_batch(self):
+        super().start_batch()
+        self.asked = []
+
+    def apply(self, u, d):
+        self.asked.append(u)
+        return super().apply(u, d)
+
+
+def saturated_runs(make, plant_model, S, K=25, T=60, limit=0.3):
+    """Campaigns with and without applied-input feedback; the commanded inputs."""
+    out = {}
+    for feedback in (True, False):
+        ctrl = make()
+        plant = Recording(CascadePlant(plant_model), upper=limit)
+        asked = []
+        stored = []
+        for _ in range(K):
+            res = simulate(
+                ctrl, plant, Disturbances.zeros(1, T, stages=S), feedback_applied=feedback
+            )
+            asked.append(plant.asked)
+            stored.append(res.u[0])
+        out[feedback] = (ctrl, np.array(asked), np.array(stored))
+    return out
+
+
+class TestSaturation:
+    @pytest.mark.parametrize("kind", ["integrated", "loops", "baseline", "three-stage"])
+    def test_no_windup_with_applied_feedback(self, kind):
+        # The reference needs more input than the actuator gives: y_r = 400 needs
+        # u = 0.4 in steady state (gain 200 * 5 = 1000 of (46)-(47); 34 for the chain,
+        # y_r = 4 needs 0.118), the actuator stops at 0.3 (0.08): the error never vanishes.
+        T = 60
+        b = PAPER.baseline
+        if kind == "three-stage":
+            ref, model, S, limit = step_ref(T, 1.0, 4.0), chain3(), 3, 0.08
+            make = lambda: IntegratedController(chain3_design(), ref)  # noqa: E731
+        else:
+            ref, model, S, limit = step_ref(T, 100.0, 400.0), PAPER.model, 2, 0.3
+            if kind == "baseline":
+                d = design_baseline(PAPER.model, b.N, b.M, b.alpha, b.gamma)
+                make = lambda: BaselineController(d, ref)  # noqa: E731
+            else:
+                cls = IntegratedController if kind == "integrated" else LoopController
+                make = lambda: cls(paper_design(), ref)  # noqa: E731
+        runs = saturated_runs(make, model, S, T=T, limit=limit)
+        ctrl, asked, stored = runs[True]
+        naive, asked_naive, stored_naive = runs[False]
+        # With feedback the memory is the applied input: never beyond the limit ...
+        assert ctrl.memory.u.max() <= limit
+        assert stored.max() <= limit
+        # ... and what the controller asks for stays near it: it does not grow with k.
+        excess = asked.max(axis=1) - limit
+        assert excess[-1] <= 1.1 * excess[5]
+        # The naive controller integrates the clipped part along k: it winds up, by
+        # about the same amount every batch.
+        naive_excess = asked_naive.max(axis=1) - limit
+        assert naive.memory.u.max() > 100 * limit
+        assert np.all(np.diff(naive_excess[5:]) > 0.5 * naive_excess[1] / 2)
+        assert naive_excess[-1] > 100 * excess[-1]
+
+    def test_loop_form_equals_integrated_when_saturated(self):
+        T = 60
+        ref = step_ref(T, 100.0, 400.0)
+        dist = Disturbances.draw(PAPER.disturbances, 8, T, seed=3)
+        runs = []
+        for cls in (IntegratedController, LoopController):
+            plant = SaturatingPlant(CascadePlant(PAPER.plant), lower=-5.0, upper=20.0, rate=3.0)
+            runs.append(simulate(cls(paper_design(), ref), plant, dist))
+        assert np.max(np.abs(runs[0].u - runs[1].u)) <= 1e-9 * np.max(np.abs(runs[0].u))
+        assert runs[0].u.max() <= 20.0
+
+    def test_recovers_when_the_limit_is_lifted(self):
+        # After 15 saturated batches the actuator is repaired: with feedback the next
+        # batch tracks about as well as a fresh controller's first batch; the naive
+        # memory's wound-up input drives y0 far beyond the reference.
+        T = 60
+        ref = step_ref(T, 100.0, 400.0)
+        plant = CascadePlant(PAPER.model)
+        fresh = simulate(IntegratedController(paper_design(), ref), plant, Disturbances.zeros(1, T))
+        after = {}
+        for feedback in (True, False):
+            ctrl = IntegratedController(paper_design(), ref)
+            sat = SaturatingPlant(plant, upper=0.3)
+            simulate(ctrl, sat, Disturbances.zeros(15, T), feedback_applied=feedback)
+            after[feedback] = simulate(ctrl, plant, Disturbances.zeros(1, T))
+        assert after[True].sae[0] < 2 * fresh.sae[0]
+        assert after[False].sae[0] > 20 * after[True].sae[0]
+        assert after[False].y0.max() > 10 * ref.max()
+
+    def test_report_applied_order_and_value(self):
+        ctrl = IntegratedController(paper_design(), PAPER.reference[:5])
+        with pytest.raises(Exception, match="report_applied"):
+            ctrl.report_applied(0.0)
+        ctrl.start_batch()
+        with pytest.raises(Exception, match="report_applied"):
+            ctrl.report_applied(0.0)
+        ctrl.step(0.0)
+        with pytest.raises(SimulationError, match=r"applied u\(t=0, k=1\) is nan"):
+            ctrl.report_applied(np.nan)
+        ctrl.report_applied(0.25)
+        assert ctrl.current.u[0] == 0.25
+        with pytest.raises(SimulationError, match=r"applied u\(t=0, k=1\) must be a number"):
+            ctrl.observe_inner(1.0, applied_u="x")
+        assert ctrl.current.u[0] == 0.25 and ctrl.current.y1[0] == 0.0
+
+    def test_saturating_plant_validation(self):
+        plant = CascadePlant(PAPER.model)
+        with pytest.raises(SimulationError, match="need lower < upper and rate > 0"):
+            SaturatingPlant(plant, lower=1.0, upper=0.0)
+        with pytest.raises(SimulationError, match="rate > 0"):
+            SaturatingPlant(plant, rate=0.0)
+        with pytest.raises(SimulationError, match="upper must be a number"):
+            SaturatingPlant(plant, upper=np.nan)
+        with pytest.raises(SimulationError, match="plant must be a BatchPlant"):
+            SaturatingPlant(object())
+
+    def test_saturating_plant_clips_level_then_rate(self):
+        sat = SaturatingPlant(CascadePlant(PAPER.model), lower=-1.0, upper=2.0, rate=0.5)
+        sat.start_batch()
+        got = []
+        for u in (5.0, 5.0, 5.0, 5.0, 5.0, -5.0):
+            sat.measure(np.zeros(2))
+            sat.apply(u, np.zeros(2))
+            got.append(sat.applied_input)
+        # rate 0.5 per sample from rest, then the level 2.0, then down by 0.5
+        assert got == [0.5, 1.0, 1.5, 2.0, 2.0, 1.5]

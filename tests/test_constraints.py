@@ -476,11 +476,11 @@ class TestInfeasible:
     def test_clipped_when_input_bounds_beyond_M_conflict(self):
         # M = 1, horizon 2: u(t+1) = u(t) in batch 1 (no moves beyond M), but the
         # bounds at t = 9 and t = 10 do not overlap: even the input bounds are
-        # infeasible, and the closed-form u(9) is clipped to [0.3, 1].
+        # infeasible, and the closed-form u(9) is clipped to [0.1, 0.2].
         d = design_cascade(PAPER.model, 5, 1, 1.0, 10.0, 100.0)
         T = 20
         t = np.arange(T + 1)
-        lower, upper = np.where(t < 10, 0.3, 5.0), np.where(t < 10, 1.0, 6.0)
+        lower, upper = np.where(t < 10, 0.1, 5.0), np.where(t < 10, 0.2, 6.0)
         cons = Constraints(u=Bounds(lower, upper), horizon=2)
         ref = np.full(T + 1, 50.0)
         ctrl = IntegratedController(d, ref, constraints=cons)
@@ -494,8 +494,8 @@ class TestInfeasible:
                 H, v_star, A, b = check.problem(t, ctrl.current, ctrl.memory)
                 free = ctrl.current.u[8] + v_star[0]  # batch 0 is zero: (34)
                 assert ctrl.constraint_status[9] == ConstraintStatus.CLIPPED
-                assert free > 1.0  # the clipping is needed
-                assert abs(u - min(max(free, 0.3), 1.0)) < 1e-12
+                assert free > 0.2  # the clipping is needed
+                assert abs(u - min(max(free, 0.1), 0.2)) < 1e-12
             ctrl.observe_inner(plant.apply(u, np.zeros(2)))
             assert lower[t] - TOL <= u <= upper[t] + TOL
         assert np.all(ctrl.constraint_status[:9] <= ConstraintStatus.SOLVED)

@@ -13,7 +13,7 @@ import quadprog
 from scipy.optimize import minimize
 
 import cascade_ilc.constraints as constraints_module
-from cascade_ilc.constraints import Bounds, ConstraintStatus, Constraints
+from cascade_ilc.constraints import Bounds, Constraints, ConstraintStatus
 from cascade_ilc.controllers import BaselineController, IntegratedController, LoopController
 from cascade_ilc.design import design_baseline, design_cascade
 from cascade_ilc.exceptions import DesignError, SimulationError
@@ -252,7 +252,8 @@ class TestConstraintsSpec:
 
     def test_checked_against_the_design(self):
         ref = PAPER.reference[:11]
-        with pytest.raises(DesignError, match=r"outputs names stage 2.*stages 0..1"):
+        msg = r"outputs names stage 2, but the design models process stages \[0, 1\]"
+        with pytest.raises(DesignError, match=msg):
             IntegratedController(
                 paper_design(), ref, constraints=Constraints(outputs={2: Bounds(upper=1.0)})
             )
@@ -265,7 +266,7 @@ class TestConstraintsSpec:
         b = PAPER.baseline
         d = design_baseline(PAPER.model, b.N, b.M, b.alpha, b.gamma)
         c = Constraints(u=Bounds(0, 1), outputs={1: Bounds(upper=1.0)})
-        with pytest.raises(DesignError, match="Solution 1 .* has none"):
+        with pytest.raises(DesignError, match=r"Solution 1 .* has none"):
             BaselineController(d, PAPER.reference, constraints=c)
         ctrl = BaselineController(d, PAPER.reference, constraints=c.inputs_only())
         assert ctrl.constraints.outputs == () and ctrl.constraints.u is c.u
@@ -368,7 +369,9 @@ class TestActive:
     def test_loop_form_equals_integrated_under_constraints(self):
         T = 80
         ref = PAPER.reference[60 : 60 + T + 1]
-        cons = Constraints(u=Bounds(-3.0, 13.0), rate=Bounds(-2.5, 2.5), outputs={1: Bounds(upper=35)})
+        cons = Constraints(
+            u=Bounds(-3.0, 13.0), rate=Bounds(-2.5, 2.5), outputs={1: Bounds(upper=35)}
+        )
         dist = Disturbances.draw(PAPER.disturbances, 5, T, seed=2)
         plant = CascadePlant(PAPER.plant)
         a = simulate(IntegratedController(paper_design(), ref, constraints=cons), plant, dist)
@@ -491,7 +494,7 @@ class TestInfeasible:
         for t in range(T + 1):
             u = ctrl.step(plant.measure(np.zeros(2)))
             if t == 9:
-                H, v_star, A, b = check.problem(t, ctrl.current, ctrl.memory)
+                _, v_star, _, _ = check.problem(t, ctrl.current, ctrl.memory)
                 free = ctrl.current.u[8] + v_star[0]  # batch 0 is zero: (34)
                 assert ctrl.constraint_status[9] == ConstraintStatus.CLIPPED
                 assert free > 0.2  # the clipping is needed

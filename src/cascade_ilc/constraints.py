@@ -245,9 +245,12 @@ class ConstrainedMove:
         The law: its Hessian and, for output bounds, its predictors.
     T : int
         Last sample index of a batch.
+    observed : sequence of int, optional
+        The process stage each design stage reads (every stage by default); output
+        bounds name process stages, which must be observed.
     """
 
-    def __init__(self, constraints: Constraints, design: Any, T: int):
+    def __init__(self, constraints: Constraints, design: Any, T: int, observed: Any = None):
         law = design.law
         M, N = law.M, law.N
         h = M if constraints.horizon is None else constraints.horizon
@@ -264,22 +267,26 @@ class ConstrainedMove:
             Ir = np.eye(min(h, M), M)  # Δt u(t+j) = Δt u(t+j, k-1) + v_j, j < M
             groups.append(_Group("rate", 1, 0, Ir, *constraints.rate.over(T, "rate")))
         preds = design.predictors
-        S = len(preds) if constraints.outputs else 0
+        rows = tuple(range(len(preds))) if observed is None else tuple(observed)
         if constraints.outputs and not hasattr(design, "Pi"):
             raise DesignError(
                 "output bounds need the cascade's model of the intermediate variables: "
                 "Solution 1 (non-cascade) has none; give it u and rate bounds only"
             )
+        lowest = None
         for i, b in constraints.outputs:
-            if i >= S:
+            if i not in rows:
                 raise DesignError(
-                    f"outputs names stage {i}, but the cascade has stages 0..{S - 1} "
-                    f"(intermediate variables 1..{S - 1})"
+                    f"outputs names stage {i}, but the design models process stages "
+                    f"{list(rows)} (intermediate variables {list(rows[1:])})"
                 )
-            P = (design.Pi[i] @ design.G1M)[:h]  # (25)-(27): Δk ŷ_i = Π_i G_{S-1,M} v + f_i
-            groups.append(_Group(f"y{i}", 0, preds[i].shift, P, *b.over(T, f"y{i}")))
+            j = rows.index(i)  # the design stage that models process stage i
+            lowest = j if lowest is None else min(lowest, j)
+            P = (design.Pi[j] @ design.G1M)[:h]  # (25)-(27): Δk ŷ_j = Π_j G_{S-1,M} v + f_j
+            groups.append(_Group(f"y{i}", 0, preds[j].shift, P, *b.over(T, f"y{i}")))
         self.groups = tuple(groups)
-        self.lowest_output = min((i for i, _ in constraints.outputs), default=None)
+        #: The outermost design stage with bounded output (``None`` without output bounds).
+        self.lowest_output = lowest
         rows = [np.vstack([g.P, -g.P]) for g in groups]
         self._A = np.vstack(rows) if rows else np.zeros((0, M))
         self._level = np.concatenate([np.full(2 * g.P.shape[0], g.level) for g in groups] or [[]])

@@ -23,6 +23,8 @@ whatever the number of batches.
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -147,6 +149,23 @@ class BatchRecord:
         return self.y[1]
 
 
+def _observed_rows(observed: Any, count: int) -> tuple[int, ...]:
+    """Validate ``observed`` against a design of ``count`` stages."""
+    if observed is None:
+        return tuple(range(max(count, 2)))  # the baseline's one predictor reads y0 of 2+
+    try:
+        rows = tuple(int(i) for i in observed) if not isinstance(observed, str | bytes) else ()
+    except (TypeError, ValueError):
+        rows = ()
+    ok = len(rows) == count >= 2 and rows[0] == 0
+    if not ok or any(b <= a for a, b in itertools.pairwise(rows)):
+        raise DesignError(
+            f"observed must give the process stage of each of the design's {count} stages, "
+            f"increasing from 0 (the outermost), got {observed!r}"
+        )
+    return rows
+
+
 def _scalar(name: str, value: Any, t: int, k: int, finite: bool = True) -> float:
     try:
         if isinstance(value, str | bytes):
@@ -181,6 +200,11 @@ class BatchController:
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded data used as batch 0; all zeros when omitted.
+    observed : sequence of int, optional
+        For a cascade design with fewer stages than the process: the process stage
+        whose output each design stage reads, increasing from 0 to ``S - 1`` (e.g.
+        ``(0, 2)`` for a two-stage design on a three-stage chain, designed on
+        ``Cascade.observed((0, 2))``). Every stage by default.
     constraints : Constraints, optional
         Bounds on ``u``, ``Δt u`` and the intermediate variables; each sample then
         solves the QP of :mod:`~cascade_ilc.constraints` (only when the closed-form
@@ -200,6 +224,7 @@ class BatchController:
         reference: Any,
         initial_batch: BatchRecord | None = None,
         *,
+        observed: Sequence[int] | None = None,
         constraints: Constraints | None = None,
         faults: FaultPolicy | None = None,
     ):
@@ -207,6 +232,7 @@ class BatchController:
             raise DesignError(
                 f"{self.form} needs a {self.design_kind.__name__}, got {type(design).__name__}"
             )
+        self._rows = _observed_rows(observed, len(design.predictors))
         self._design = design
         self._reference = as_reference(reference)
         N = design.N
@@ -246,12 +272,14 @@ class BatchController:
                 f"faults must be a FaultPolicy or None, got {type(faults).__name__}"
             )
         S, T = self.stages, self.T
-        move = None if constraints is None else ConstrainedMove(constraints, self.design, T)
+        move = None
+        if constraints is not None:
+            move = ConstrainedMove(constraints, self.design, T, observed=self._rows)
         self._move = None if move is None or constraints.empty else move
         if faults is not None:
             faults.check_stages(S)
         self._faults = faults
-        self._models = one_step_models(self.design, S) if faults is not None else ()
+        self._models = one_step_models(self.design, S, self._rows) if faults else ()
         self._replaced = np.zeros((S, T + 1), dtype=bool)
         self._status = np.zeros(T + 1, dtype=np.int8)
         self._runs = np.zeros(S, dtype=int)
@@ -265,8 +293,13 @@ class BatchController:
 
     @property
     def stages(self) -> int:
-        """Number of stages ``S`` whose outputs are recorded."""
-        return self.design.stages
+        """Number of stages ``S`` of the process, whose outputs are recorded."""
+        return self._rows[-1] + 1
+
+    @property
+    def observed(self) -> tuple[int, ...]:
+        """The process stage each design stage reads."""
+        return self._rows
 
     @property
     def reference(self) -> np.ndarray:
@@ -335,13 +368,15 @@ class BatchController:
         pred = self.design.predictors[j]
         (wl, wc), (xl, xc) = self._past(pred, t)
         last_stage = j == len(self.design.predictors) - 1
+        w_row = self._rows[j]
+        x_row = self.stages if last_stage else self._rows[j + 1]  # u drives the innermost
         if batch is None:
-            w = self._dk(j, wl, wc)
-            x = self._dkdt_u(xl, xc) if last_stage else self._dk(j + 1, xl, xc)
+            w = self._dk(w_row, wl, wc)
+            x = self._dkdt_u(xl, xc) if last_stage else self._dk(x_row, xl, xc)
         else:
-            w = self._win(batch[j], wl, wc)
-            x = np.diff(self._win(batch[j + 1], xl, xc + 1)) if last_stage else None
-            x = self._win(batch[j + 1], xl, xc) if x is None else x
+            w = self._win(batch[w_row], wl, wc)
+            x = self._win(batch[x_row], xl, xc + last_stage)
+            x = np.diff(x) if last_stage else x
         return pred.free_response(w, x)
 
     def _future(self, sig_ext: np.ndarray, t: int) -> np.ndarray:
@@ -374,9 +409,10 @@ class BatchController:
     def _measured(self, y: Any, t: int) -> list[float]:
         """The outputs measured before ``u(t)``: ``y_0..y_{S-2}``, checked."""
         count = self.stages - 1
-        values = [y] if count == 1 and np.ndim(y) == 0 else y
+        if count == 1:
+            return [_scalar("y0", y, t, self.k)]
         try:
-            values = list(values)
+            values = [] if isinstance(y, str | bytes) else list(y)
         except TypeError:
             values = []
         if len(values) != count:
@@ -580,7 +616,7 @@ class BatchController:
         law = self.design.law
         e = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
         outs = tuple(
-            self._dk(i, t + o, c.shape[1])
+            self._dk(self._rows[i], t + o, c.shape[1])
             for i, (c, o) in enumerate(zip(law.outputs, law.output_last, strict=True))
         )
         return law.moves_at(e, outs, self._dkdt_u(t - 1, law.moves.shape[1]))
@@ -600,12 +636,14 @@ class BatchController:
         }
         if move.lowest_output is not None:
             d, last = self.design, prev.size - 1
-            f = self._free(S - 1, t, None)  # f_{S-1} = F_{S-1}
-            for i in range(S - 1, move.lowest_output - 1, -1):
-                if i < S - 1:
-                    f = d.predictors[i].G @ f + self._free(i, t, None)  # f_i = G_i f_i+1 + F_i
-                rows = np.minimum(p + d.predictors[i].shift + np.arange(h), last)
-                bases[f"y{i}"] = self._prev[i, rows] + f[:h]  # y_i(., k-1) + Δk ŷ_i(v = 0)
+            top = len(d.predictors) - 1
+            f = self._free(top, t, None)  # f_{S-1} = F_{S-1}
+            for j in range(top, move.lowest_output - 1, -1):  # design stages
+                if j < top:
+                    f = d.predictors[j].G @ f + self._free(j, t, None)  # f_j = G_j f_j+1 + F_j
+                cols = np.minimum(p + d.predictors[j].shift + np.arange(h), last)
+                row = self._rows[j]
+                bases[f"y{row}"] = self._prev[row, cols] + f[:h]  # y(., k-1) + Δk ŷ(v = 0)
         v, status = move.solve(t, v_star, bases)
         self._status[t] = status
         if status == ConstraintStatus.CLIPPED:
@@ -704,6 +742,8 @@ class IntegratedController(BatchController):
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded batch 0; zeros when omitted.
+    observed : sequence of int, optional
+        The process stage each design stage reads (see :class:`BatchController`).
     constraints : Constraints, optional
         Bounds on ``u``, ``Δt u`` and the intermediate variables (see
         :class:`BatchController`).
@@ -753,6 +793,8 @@ class LoopController(BatchController):
         ``y_r(0..T)``.
     initial_batch : BatchRecord, optional
         Recorded batch 0; zeros when omitted.
+    observed : sequence of int, optional
+        The process stage each design stage reads (see :class:`BatchController`).
     constraints : Constraints, optional
         Bounds on ``u``, ``Δt u`` and the intermediate variables (see
         :class:`BatchController`).
@@ -769,6 +811,7 @@ class LoopController(BatchController):
         reference: Any,
         initial_batch: BatchRecord | None = None,
         *,
+        observed: Sequence[int] | None = None,
         constraints: Constraints | None = None,
         faults: FaultPolicy | None = None,
     ):
@@ -777,7 +820,14 @@ class LoopController(BatchController):
                 "the loop form (35)-(41) needs G0'QG0 + R (every P_j) to be non-singular; it "
                 "is singular for these weights (use beta > 0, or the integrated law)"
             )
-        super().__init__(design, reference, initial_batch, constraints=constraints, faults=faults)
+        super().__init__(
+            design,
+            reference,
+            initial_batch,
+            observed=observed,
+            constraints=constraints,
+            faults=faults,
+        )
         N = design.N
         self._yr0_prev = np.zeros((self.T + 1, N))
         self._yr0_cur = np.zeros((self.T + 1, N))

@@ -208,27 +208,34 @@ class OneStepModel:
         return float(self.b[::-1] @ x_recent - self.a[:0:-1] @ w_past)
 
 
-def one_step_models(design: Any, stages: int) -> tuple[OneStepModel | None, ...]:
-    """The one-step prediction of every stage a design has a model of.
+def one_step_models(
+    design: Any, stages: int, observed: Any = None
+) -> tuple[OneStepModel | None, ...]:
+    """The one-step prediction of every process stage a design has a model of.
 
     Parameters
     ----------
     design : CascadeDesign or BaselineDesign
         The controller's design.
     stages : int
-        Number of stages ``S`` whose outputs are measured.
+        Number of stages ``S`` of the process, whose outputs are measured.
+    observed : sequence of int, optional
+        The process stage each design stage reads (every stage by default).
 
     Returns
     -------
     tuple of OneStepModel or None
-        One per stage; ``None`` where the design has no model of that output
-        (Solution 1 models only ``y0``, from ``u``), where ``"predict"`` falls back
-        to ``"hold"``.
+        One per process stage; ``None`` where the design has no model of that output
+        (Solution 1 models only ``y0``, from ``u``; a design on observed stages
+        has none of the stages it skips), where ``"predict"`` falls back to ``"hold"``.
     """
     if isinstance(design, CascadeDesign):
         sts = design.model.stages
-        out = [OneStepModel(st.A, st.B, i + 1, False) for i, st in enumerate(sts[:-1])]
-        out.append(OneStepModel(delta_t(sts[-1].A), sts[-1].B, stages, True))  # (9)
+        rows = tuple(range(len(sts))) if observed is None else tuple(observed)
+        out: list[OneStepModel | None] = [None] * stages
+        for j, st in enumerate(sts[:-1]):
+            out[rows[j]] = OneStepModel(st.A, st.B, rows[j + 1], False)  # (8)
+        out[rows[-1]] = OneStepModel(delta_t(sts[-1].A), sts[-1].B, stages, True)  # (9)
         return tuple(out)
     if isinstance(design, BaselineDesign):
         m = design.model  # (48): Δt A Δk y0 = B ΔkΔt u

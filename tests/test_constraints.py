@@ -569,6 +569,7 @@ class TestSaturation:
         # about the same amount every batch.
         naive_excess = asked_naive.max(axis=1) - limit
         assert naive.memory.u.max() > 100 * limit
+        assert stored_naive[-1].max() > stored_naive[5].max() > limit  # drifting away
         assert np.all(np.diff(naive_excess[5:]) > 0.5 * naive_excess[1] / 2)
         assert naive_excess[-1] > 100 * excess[-1]
 

@@ -408,9 +408,9 @@ class BatchController:
 
     def _measured(self, y: Any, t: int) -> list[float]:
         """The outputs measured before ``u(t)``: ``y_0..y_{S-2}``, checked."""
-        count = self.stages - 1
+        count, finite = self.stages - 1, self._faults is None
         if count == 1:
-            return [_scalar("y0", y, t, self.k)]
+            return [_scalar("y0", y, t, self.k, finite)]
         try:
             values = [] if isinstance(y, str | bytes) else list(y)
         except TypeError:
@@ -420,7 +420,6 @@ class BatchController:
                 f"step() takes the {count} output(s) measured before u(t) (y0..y{count - 1}), "
                 f"got {y!r}"
             )
-        finite = self._faults is None
         return [_scalar(f"y{i}", v, t, self.k, finite) for i, v in enumerate(values)]
 
     def step(self, y: Any) -> float:
@@ -871,8 +870,16 @@ class LoopController(BatchController):
 
     def _on_learn_partial(self, samples: int) -> None:
         self._yr0_prev[:samples] = self._yr0_cur[:samples]
-        applied = self._prev[self.stages, self._pad : self._pad + samples]
-        self._c[:samples] += applied - self._u_free[:samples]
+        # The memory is now spliced from two batches: (38) evaluated on it, near the
+        # seam, is not what either batch applied; c(t) is set afresh so that the loops
+        # explain the memory's Δt u at every t (as for a recorded batch 0).
+        S, mem = self.stages, self._prev
+        self._c = np.array(
+            [
+                np.diff(self._win(mem[S], t, 2))[0] - self._loops(t, self._yr0_prev[t], mem)
+                for t in range(self.T + 1)
+            ]
+        )
 
     @property
     def outer_ilc_reference(self) -> np.ndarray:

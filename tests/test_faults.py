@@ -184,7 +184,7 @@ class TestReplace:
         prev = ctrl.memory
         ctrl.start_batch()
         plant.start_batch()
-        for t in range(3):
+        for _t in range(3):
             u = ctrl.step(plant.measure(np.zeros(2)) + 1.0)
             ctrl.observe_inner(plant.apply(u, np.zeros(2)) - 0.5)
         cur = ctrl.current
@@ -230,7 +230,7 @@ class TestReplace:
     def test_out_of_range_replaced(self):
         policy = FaultPolicy("predict", ranges={1: (-50.0, 80.0)})
         glitches = {(0, 5, 1): 1e4, (0, 6, 1): -1e4}
-        ctrl, res = campaign(CASES["integrated"][0], PAPER.model, 2, glitches, K=1, faults=policy)
+        _ctrl, res = campaign(CASES["integrated"][0], PAPER.model, 2, glitches, K=1, faults=policy)
         assert res.replaced[1, 0, 5] and res.replaced[1, 0, 6] and res.replaced.sum() == 2
         assert -50.0 <= res.y1[0, 5] <= 80.0
 
@@ -262,7 +262,7 @@ class TestReplace:
 def run_batch(ctrl, plant, upto=None):
     ctrl.start_batch()
     plant.start_batch()
-    for t in range(T + 1 if upto is None else upto):
+    for _t in range(T + 1 if upto is None else upto):
         u = ctrl.step(plant.measure(np.zeros(2)))
         ctrl.observe_inner(plant.apply(u, np.zeros(2)))
 
@@ -399,7 +399,7 @@ class TestSimulate:
             simulate(make(), plant, dist, feedback_applied=None)
 
     def test_nan_without_policy_is_divergence_as_before(self):
-        ctrl, res = campaign(CASES["integrated"][0], PAPER.model, 2, {(0, 4, 0): np.nan})
+        _ctrl, res = campaign(CASES["integrated"][0], PAPER.model, 2, {(0, 4, 0): np.nan})
         assert res.diverged_at == (1, 4)
 
     def test_result_flags_validation(self):

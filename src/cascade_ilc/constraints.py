@@ -290,7 +290,21 @@ class ConstrainedMove:
         rows = [np.vstack([g.P, -g.P]) for g in groups]
         self._A = np.vstack(rows) if rows else np.zeros((0, M))
         self._level = np.concatenate([np.full(2 * g.P.shape[0], g.level) for g in groups] or [[]])
-        self._T = T
+        # Row r reads  sign_r * (signal at t + offset_r) <= bound_r(t + offset_r): the
+        # upper bound (sign +1) or minus the lower bound (sign -1). table[t, r] is that
+        # bound at sample t, +inf where there is none or the time is beyond T.
+        signs, columns = [], []
+        for g in groups:
+            n = g.P.shape[0]
+            for sign, side in ((1.0, g.upper), (-1.0, -g.lower)):
+                signs.append(np.full(n, sign))
+                times = np.arange(T + 1)[:, None] + g.offset + np.arange(n)[None, :]
+                col = np.full(times.shape, np.inf)
+                inside = times <= T
+                col[inside] = side[times[inside]]
+                columns.append(col)
+        self._sign = np.concatenate(signs) if signs else np.zeros(0)
+        self._table = np.hstack(columns) if columns else np.zeros((T + 1, 0))
 
     def rhs(self, t: int, bases: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Right-hand sides ``b`` of ``A v <= b`` at ``t``, and which rows apply.
@@ -301,7 +315,7 @@ class ConstrainedMove:
             Sample index.
         bases : mapping of str to numpy.ndarray
             For every group (``"u"``, ``"rate"``, ``"y1"``, ...), the signal over the
-            horizon when ``v = 0``, one value per row of the group.
+            horizon when ``v = 0``, at least one value per row of the group.
 
         Returns
         -------
@@ -309,19 +323,15 @@ class ConstrainedMove:
             ``b`` for every row, and a mask of the rows that apply (finite bound,
             time within the batch).
         """
-        b, valid = [], []
+        parts = []
         for g in self.groups:
-            times = t + g.offset + np.arange(g.P.shape[0])
-            inside = times <= self._T
-            idx = np.minimum(times, self._T)
             base = bases[g.name][: g.P.shape[0]]
-            with np.errstate(invalid="ignore", over="ignore"):
-                b.append(np.concatenate([g.upper[idx] - base, base - g.lower[idx]]))
-            valid.append(np.concatenate([inside, inside]))
-        if not b:
+            parts += [base, base]
+        if not parts:
             return np.zeros(0), np.zeros(0, dtype=bool)
-        b_all, mask = np.concatenate(b), np.concatenate(valid)
-        return b_all, mask & np.isfinite(b_all)
+        with np.errstate(invalid="ignore", over="ignore"):
+            b = self._table[t] - self._sign * np.concatenate(parts)
+        return b, np.isfinite(b)
 
     def solve(
         self, t: int, v_star: np.ndarray, bases: Mapping[str, np.ndarray]
@@ -345,20 +355,24 @@ class ConstrainedMove:
             (``CLIPPED``); otherwise the QP's moves.
         """
         b_all, mask = self.rhs(t, bases)
+        slack = b_all - self._A @ v_star  # >= 0 on every row the closed form meets
+        if np.all((slack >= 0) | ~mask):
+            return None, ConstraintStatus.FREE  # the common case: no solver
+        previous = mask
         for level, status in (
-            (0, ConstraintStatus.FREE),
+            (0, ConstraintStatus.SOLVED),
             (1, ConstraintStatus.OUTPUTS_DROPPED),
             (2, ConstraintStatus.RATE_DROPPED),
         ):
             keep = mask & (self._level >= level)
-            if level and not np.any(keep != (mask & (self._level >= level - 1))):
-                continue  # nothing dropped at this level: same problem, already infeasible
-            A, b = self._A[keep], b_all[keep]
-            if np.all(A @ v_star <= b):
-                return None, status
-            v = self._qp(v_star, A, b)
+            if level and np.array_equal(keep, previous):
+                continue  # nothing dropped at this level: the same, infeasible problem
+            previous = keep
+            if level and np.all(slack[keep] >= 0):
+                return None, status  # the closed form meets what is left
+            v = self._qp(v_star, self._A[keep], b_all[keep])
             if v is not None:
-                return v, ConstraintStatus.SOLVED if level == 0 else status
+                return v, status
         return None, ConstraintStatus.CLIPPED
 
     def _qp(self, v_star: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:

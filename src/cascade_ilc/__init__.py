@@ -9,6 +9,7 @@ performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
 (:mod:`~cascade_ilc.scenarios`).
 """
 
+from .constraints import Bounds, Constraints, ConstraintStatus
 from .controllers import (
     BaselineController,
     BatchController,
@@ -27,6 +28,7 @@ from .exceptions import (
     ScenarioError,
     SimulationError,
 )
+from .faults import BatchAborted, FaultPolicy
 from .law import CollapsedLaw
 from .metrics import iae, rmse, sae
 from .models import Cascade, SubProcess
@@ -36,6 +38,8 @@ from .simulation import (
     CascadePlant,
     Disturbances,
     EnsembleResult,
+    FaultyPlant,
+    SaturatingPlant,
     SignalSpec,
     SimulationResult,
     simulate,
@@ -47,22 +51,29 @@ __version__ = "0.1.0"
 __all__ = [
     "BaselineController",
     "BaselineDesign",
+    "BatchAborted",
     "BatchController",
     "BatchPlant",
     "BatchRecord",
+    "Bounds",
     "CallOrderError",
     "Cascade",
     "CascadeDesign",
     "CascadeILCError",
     "CascadePlant",
     "CollapsedLaw",
+    "ConstraintStatus",
+    "Constraints",
     "DesignError",
     "Disturbances",
     "EnsembleResult",
+    "FaultPolicy",
+    "FaultyPlant",
     "IntegratedController",
     "LoopController",
     "ModelError",
     "PlottingError",
+    "SaturatingPlant",
     "Scenario",
     "ScenarioError",
     "SignalSpec",

@@ -667,3 +667,66 @@ def test_docstrings(target):
     from test_docstrings import problems_of
 
     assert not problems_of(target), f"{target.qualname}: {problems_of(target)}"
+
+
+# -- the [constraints] table of scenario files ----------------------------------------
+
+
+def paper_dict(**tables):
+    data = PAPER.to_dict()
+    data["batches"] = 3
+    data.update(tables)
+    return data
+
+
+class TestScenarioTable:
+    def test_parsed_and_applied(self):
+        from cascade_ilc.scenarios import make_controller, run_scenario, scenario_from_dict
+
+        table = {
+            "horizon": 3,
+            "u": {"lower": -3, "upper": 13.0},
+            "rate": {"upper": 2.5, "lower": -2.5},
+            "y1": {"upper": 35},
+        }
+        sc = scenario_from_dict(paper_dict(constraints=table, solutions=["solution1", "solution2"]))
+        c = sc.constraints
+        assert c.horizon == 3 and float(c.u.upper) == 13.0 and float(c.rate.lower) == -2.5
+        assert [i for i, _ in c.outputs] == [1]
+        assert make_controller(sc, "solution1").constraints.outputs == ()  # inputs only
+        assert make_controller(sc, "solution2").constraints.outputs == c.outputs
+        res = run_scenario(sc)["solution2"]
+        assert res.u.max() <= 13.0 + TOL and res.u.min() >= -3.0 - TOL
+        assert np.any(res.constraint_status == ConstraintStatus.SOLVED)
+        again = scenario_from_dict(sc.to_dict())
+        assert again.constraints.horizon == 3
+        assert np.array_equal(again.constraints.u.upper, c.u.upper)
+        assert again.constraints.rate.lower == c.rate.lower
+
+    def test_per_sample_bounds(self):
+        from cascade_ilc.scenarios import scenario_from_dict
+
+        upper = [20.0] * 100 + [30.0] * 101
+        sc = scenario_from_dict(paper_dict(constraints={"u": {"upper": upper}}))
+        assert np.array_equal(sc.constraints.u.upper, upper)
+
+    @pytest.mark.parametrize(
+        ("table", "match"),
+        [
+            ({"y2": {"upper": 1}}, r"unknown key 'constraints.y2'"),
+            ({"u": {"upper": "a"}}, r"constraints.u.upper must be a number"),
+            ({"u": {"upper": [1, 2]}}, r"constraints.u.upper must be a number or T \+ 1 = 201"),
+            ({"u": {"lower": 2, "upper": 1}}, r"constraints.u: lower must be <= upper"),
+            ({"u": {"max": 1}}, r"unknown key 'constraints.u.max'"),
+            ({"u": 3}, r"constraints.u must be a table"),
+            ({"horizon": 0}, r"constraints.horizon must be an integer >= 1"),
+            ({"horizon": 9}, r"constraints: horizon must be <= N = 5"),
+            ({"solver": "nope"}, r"constraints: solver must be one of the installed"),
+        ],
+    )
+    def test_bad_tables(self, table, match):
+        from cascade_ilc.exceptions import ScenarioError
+        from cascade_ilc.scenarios import scenario_from_dict
+
+        with pytest.raises(ScenarioError, match=match):
+            scenario_from_dict(paper_dict(constraints=table))

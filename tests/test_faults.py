@@ -440,3 +440,54 @@ def test_docstrings(target):
     from test_docstrings import problems_of
 
     assert not problems_of(target), f"{target.qualname}: {problems_of(target)}"
+
+
+class TestScenarioTable:
+    def paper_dict(self, **tables):
+        data = PAPER.to_dict()
+        data["batches"] = 2
+        data.update(tables)
+        return data
+
+    def test_parsed_and_applied(self):
+        from cascade_ilc.scenarios import make_controller, scenario_from_dict
+
+        table = {"action": "predict", "max_run": 4, "ranges": {"y1": [-100, 100]}}
+        sc = scenario_from_dict(self.paper_dict(faults=table))
+        f = sc.faults
+        assert f.action == "predict" and f.max_run == 4 and f.ranges == ((1, -100.0, 100.0),)
+        assert not f.learn_aborted
+        for key in sc.solutions:
+            assert make_controller(sc, key).faults is f
+        again = scenario_from_dict(sc.to_dict())
+        assert again.faults.ranges == f.ranges and again.faults.max_run == 4
+
+    @pytest.mark.parametrize(
+        ("table", "match"),
+        [
+            ({"action": "ignore"}, r"faults: action must be one of"),
+            ({"action": 1}, r"faults.action must be a string"),
+            ({"ranges": {"y2": [0, 1]}}, r"unknown key 'faults.ranges.y2'"),
+            ({"ranges": {"y0": [1]}}, r"faults.ranges.y0 must be \[lower, upper\]"),
+            ({"ranges": {"y0": [1, 0]}}, r"faults: ranges\[0\] must be \(lower, upper\)"),
+            ({"learn_aborted": 1}, r"faults.learn_aborted must be true or false"),
+            ({"max_run": -1}, r"faults.max_run must be an integer >= 0"),
+            ({"when": 1}, r"unknown key 'faults.when'"),
+        ],
+    )
+    def test_bad_tables(self, table, match):
+        from cascade_ilc.exceptions import ScenarioError
+        from cascade_ilc.scenarios import scenario_from_dict
+
+        with pytest.raises(ScenarioError, match=match):
+            scenario_from_dict(self.paper_dict(faults=table))
+
+    def test_scenario_type_checked(self):
+        import dataclasses
+
+        from cascade_ilc.exceptions import ScenarioError
+
+        with pytest.raises(ScenarioError, match="faults must be a FaultPolicy or None"):
+            dataclasses.replace(PAPER, faults="hold")
+        with pytest.raises(ScenarioError, match="constraints must be a Constraints or None"):
+            dataclasses.replace(PAPER, constraints={"u": 1})

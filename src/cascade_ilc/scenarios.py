@@ -52,6 +52,22 @@ errors)::
     [disturbance.d1]             # equation error of stage 1 (the inner stage of two)
     noise = 2
                                  # [disturbance.d2], ... for longer chains
+
+    [constraints]                # optional: bounds over the horizon (docs/real_machine.md)
+    horizon = 2                  # optional: samples bounded (default M, at most N)
+    solver = "daqp"              # optional: a qpsolvers solver name
+    u = { lower = 0, upper = 40 }        # either side optional; a number or T + 1 numbers
+    rate = { lower = -5, upper = 5 }     # Δt u
+    [constraints.y1]             # an intermediate variable, y1..y{S-1} (Solution 2 only:
+    upper = 60                   # Solution 1 gets the u and rate bounds; the
+                                 # solution2-two-stage key the bounds on y{S-1} only)
+
+    [faults]                     # optional: bad measurements (docs/real_machine.md)
+    action = "predict"           # "raise" (the default), "predict", "hold" or "abort"
+    max_run = 5                  # optional: abort after more replaced samples in a row
+    learn_aborted = false        # optional: learn from a batch the policy aborts
+    [faults.ranges]              # optional: plausible [lower, upper] of each output
+    y0 = [-50, 500]
 """
 
 from __future__ import annotations
@@ -65,6 +81,7 @@ from typing import Any
 
 import numpy as np
 
+from .constraints import Bounds, Constraints
 from .controllers import (
     BaselineController,
     BatchController,
@@ -74,6 +91,7 @@ from .controllers import (
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
 from .exceptions import CascadeILCError, ScenarioError
+from .faults import FaultPolicy
 from .models import Cascade, SubProcess
 from .simulation import CascadePlant, Disturbances, SignalSpec, SimulationResult, simulate
 
@@ -133,6 +151,10 @@ class Scenario:
         Keys of :data:`SOLUTIONS` to run.
     notes : tuple of str
         Assumptions worth printing with the results.
+    constraints : Constraints or None
+        Bounds for the controllers (``None``: unconstrained).
+    faults : FaultPolicy or None
+        Bad-measurement policy of the controllers (``None``: a bad value raises).
     """
 
     name: str
@@ -147,6 +169,8 @@ class Scenario:
     solutions: tuple[str, ...] = ("solution1", "solution2")
     description: str = ""
     notes: tuple[str, ...] = ()
+    constraints: Constraints | None = None
+    faults: FaultPolicy | None = None
 
     def __post_init__(self) -> None:
         kinds = {"plant": Cascade, "model": Cascade, "design": Weights, "baseline": Weights}
@@ -187,6 +211,12 @@ class Scenario:
             )
         object.__setattr__(self, "solutions", solutions)
         object.__setattr__(self, "notes", tuple(str(n) for n in self.notes))
+        for name, kind in (("constraints", Constraints), ("faults", FaultPolicy)):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, kind):
+                raise ScenarioError(
+                    f"{name} must be a {kind.__name__} or None, got {type(value).__name__}"
+                )
 
     @property
     def T(self) -> int:
@@ -254,7 +284,39 @@ class Scenario:
             "baseline": {"N": b.N, "M": b.M, "alpha": b.alpha.tolist(), "gamma": b.gamma.tolist()},
             "reference": {"values": self.reference.tolist()},
             "disturbance": {f"d{i}": signal(d) for i, d in enumerate(self.disturbances)},
+            **_machine_dict(self.constraints, self.faults),
         }
+
+
+def _machine_dict(constraints: Constraints | None, faults: FaultPolicy | None) -> dict:
+    """The ``[constraints]`` and ``[faults]`` tables of :meth:`Scenario.to_dict`."""
+
+    def bounds(b: Bounds) -> dict[str, Any]:
+        out = {}
+        for side in ("lower", "upper"):
+            v = getattr(b, side)
+            if v.ndim or np.isfinite(v):
+                out[side] = v.tolist()
+        return out
+
+    out: dict[str, Any] = {}
+    if constraints is not None:
+        c: dict[str, Any] = {"solver": constraints.solver}
+        if constraints.horizon is not None:
+            c["horizon"] = constraints.horizon
+        for name in ("u", "rate"):
+            if getattr(constraints, name) is not None:
+                c[name] = bounds(getattr(constraints, name))
+        c.update({f"y{i}": bounds(b) for i, b in constraints.outputs})
+        out["constraints"] = c
+    if faults is not None:
+        f: dict[str, Any] = {"action": faults.action, "learn_aborted": faults.learn_aborted}
+        if faults.max_run is not None:
+            f["max_run"] = faults.max_run
+        if faults.ranges:
+            f["ranges"] = {f"y{i}": [lo, hi] for i, lo, hi in faults.ranges}
+        out["faults"] = f
+    return out
 
 
 def paper_scenario() -> Scenario:
@@ -312,12 +374,25 @@ def make_controller(scenario: Scenario, solution: str) -> BatchController:
         Solution 1, the integrated law (33), or its loop form (35)-(41).
     """
     design = make_design(scenario, solution)
+    machine = {"constraints": _constraints_for(scenario, solution), "faults": scenario.faults}
     if solution == "solution1":
-        return BaselineController(design, scenario.reference, stages=scenario.stages)
+        return BaselineController(design, scenario.reference, stages=scenario.stages, **machine)
     if solution == "solution2-two-stage":
-        return IntegratedController(design, scenario.reference, observed=(0, scenario.stages - 1))
+        return IntegratedController(
+            design, scenario.reference, observed=(0, scenario.stages - 1), **machine
+        )
     kind = IntegratedController if solution == "solution2" else LoopController
-    return kind(design, scenario.reference)
+    return kind(design, scenario.reference, **machine)
+
+
+def _constraints_for(scenario: Scenario, solution: str) -> Constraints | None:
+    """The scenario's constraints that a solution can apply (see the module docstring)."""
+    c = scenario.constraints
+    if c is None or solution in ("solution2", "solution2-loops"):
+        return c
+    keep = () if solution == "solution1" else (scenario.stages - 1,)
+    outputs = {i: b for i, b in c.outputs if i in keep}
+    return Constraints(u=c.u, rate=c.rate, outputs=outputs, horizon=c.horizon, solver=c.solver)
 
 
 def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDesign:
@@ -437,6 +512,7 @@ def load_scenario(path: str | Path) -> Scenario:
 _TOP = {
     "name", "description", "notes", "T", "batches", "seed", "solutions",
     "plant", "model", "design", "baseline", "reference", "disturbance",
+    "constraints", "faults",
 }  # fmt: skip
 
 
@@ -521,6 +597,8 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         batches=table.integer("batches", minimum=1, default=20),
         seed=_seed(table.get("seed", 0, int)),
         solutions=solutions,
+        constraints=_constraints(table, len(plant.stages), T),
+        faults=_faults(table, len(plant.stages)),
     )
     for key in solutions:  # design now, so that a bad setting is reported with its table
         design = _wrap(
@@ -531,6 +609,8 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
                 "design: the loop form (solution2-loops) needs G0'QG0 + R (every P_j) "
                 "non-singular; use beta > 0 or the solution2 key"
             )
+        if scenario.constraints is not None:  # e.g. a horizon beyond this solution's N
+            _wrap("constraints", lambda k=key: make_controller(scenario, k))
     return scenario
 
 
@@ -716,6 +796,58 @@ def _reference(t: _Table, T: int) -> np.ndarray:
         )
         y[stop:] = target
     return as_reference(y)
+
+
+def _bounds(t: _Table, name: str, T: int) -> Bounds:
+    b = t.table(name, {"lower", "upper"})
+    sides = {}
+    for side in ("lower", "upper"):
+        if side in b.data:
+            v = b.data[side]
+            sides[side] = _numbers(b.key(side), v) if isinstance(v, list) else b.number(side)
+            if isinstance(v, list) and len(v) != T + 1:
+                raise ScenarioError(
+                    f"{b.key(side)} must be a number or T + 1 = {T + 1} numbers, got {len(v)}"
+                )
+    return _wrap(b.path, lambda: Bounds(**sides))
+
+
+def _constraints(table: _Table, S: int, T: int) -> Constraints | None:
+    """The optional ``[constraints]`` table."""
+    if "constraints" not in table.data:
+        return None
+    outputs = {f"y{i}" for i in range(1, S)}
+    t = table.table("constraints", {"horizon", "solver", "u", "rate", *outputs})
+    horizon = t.integer("horizon", minimum=1) if "horizon" in t.data else None
+    kw = {name: _bounds(t, name, T) for name in ("u", "rate") if name in t.data}
+    ys = {int(name[1:]): _bounds(t, name, T) for name in sorted(outputs) if name in t.data}
+    solver = t.get("solver", "daqp", str)
+    return _wrap(t.path, lambda: Constraints(**kw, outputs=ys, horizon=horizon, solver=solver))
+
+
+def _faults(table: _Table, S: int) -> FaultPolicy | None:
+    """The optional ``[faults]`` table."""
+    if "faults" not in table.data:
+        return None
+    t = table.table("faults", {"action", "max_run", "learn_aborted", "ranges"})
+    names = {f"y{i}" for i in range(S)}
+    r = t.table("ranges", names, optional=True)
+    ranges = {}
+    for name in sorted(names):
+        if name in r.data:
+            pair = _numbers(r.key(name), r.data[name])
+            if len(pair) != 2:
+                raise ScenarioError(f"{r.key(name)} must be [lower, upper], got {pair}")
+            ranges[int(name[1:])] = pair
+    max_run = t.integer("max_run", minimum=0) if "max_run" in t.data else None
+    learn = t.data.get("learn_aborted", False)
+    if not isinstance(learn, bool):
+        raise ScenarioError(f"{t.key('learn_aborted')} must be true or false, got {_kind(learn)}")
+    action = t.get("action", "raise", str)
+    return _wrap(
+        t.path,
+        lambda: FaultPolicy(action, ranges=ranges, max_run=max_run, learn_aborted=learn),
+    )
 
 
 def _signal(dist: _Table, name: str, base_dir: Path) -> SignalSpec:

@@ -730,3 +730,53 @@ class TestScenarioTable:
 
         with pytest.raises(ScenarioError, match=match):
             scenario_from_dict(paper_dict(constraints=table))
+
+
+class TestObservedStages:
+    def test_two_stage_design_on_a_three_stage_chain(self):
+        # Designed on Cascade.observed((0, 2)): y1 is not modelled, y2 is the design's
+        # inner stage. A bound on y2 applies and is met (plant = model, the first
+        # predicted sample y2(t) exact); a bound on y1 is refused.
+        from cascade_ilc.faults import FaultPolicy
+
+        chain = chain3()
+        d = design_cascade(chain.observed((0, 2)), 6, 2, alpha=1.0, beta=2.0, gamma=20.0)
+        T = 50
+        ref = step_ref(T, 1.0, 2.5)
+        with pytest.raises(DesignError, match=r"outputs names stage 1.*process stages \[0, 2\]"):
+            IntegratedController(
+                d, ref, observed=(0, 2), constraints=Constraints(outputs={1: Bounds(upper=1)})
+            )
+        cons = Constraints(u=Bounds(upper=0.12), outputs={2: Bounds(upper=0.3)})
+        ctrl = IntegratedController(
+            d, ref, observed=(0, 2), constraints=cons, faults=FaultPolicy("predict")
+        )
+        res = simulate(ctrl, CascadePlant(chain), Disturbances.zeros(3, T, stages=3))
+        assert np.any(res.constraint_status == ConstraintStatus.SOLVED)
+        assert res.u.max() <= 0.12 + TOL and res.y[2].max() <= 0.3 + TOL
+        # y1 is not in the design: a lost y1 is held
+        ctrl.start_batch()
+        ctrl.step([1.0, 2.0])
+        ctrl.observe_inner(0.1)
+        ctrl.step([1.5, np.nan])
+        assert ctrl.current.y[1, 1] == 2.0 and ctrl.replaced[1, 1]
+
+
+def test_loop_form_equals_integrated_three_stages_constrained_and_saturated():
+    # S + 1 = 4 loops; c(t) takes up both the QP's and the actuator's changes.
+    T = 50
+    ref = step_ref(T, 1.0, 4.0)
+    cons = Constraints(rate=Bounds(-0.02, 0.02), outputs={2: Bounds(upper=0.3)})
+    runs = []
+    for cls in (IntegratedController, LoopController):
+        plant = SaturatingPlant(CascadePlant(chain3_plant()), upper=0.1)
+        runs.append(
+            simulate(
+                cls(chain3_design(), ref, constraints=cons),
+                plant,
+                Disturbances.zeros(6, T, stages=3),
+            )
+        )
+    assert np.any(runs[0].constraint_status == ConstraintStatus.SOLVED)
+    assert runs[0].u.max() <= 0.1
+    assert np.max(np.abs(runs[0].u - runs[1].u)) <= 1e-9 * np.max(np.abs(runs[0].u))

@@ -780,3 +780,47 @@ def test_loop_form_equals_integrated_three_stages_constrained_and_saturated():
     assert np.any(runs[0].constraint_status == ConstraintStatus.SOLVED)
     assert runs[0].u.max() <= 0.1
     assert np.max(np.abs(runs[0].u - runs[1].u)) <= 1e-9 * np.max(np.abs(runs[0].u))
+
+
+# -- property: any bounds, any model: finite inputs that meet the hard bounds ---------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    M=st.integers(1, 3),
+    width=st.floats(0.01, 50.0),
+    rate=st.one_of(st.none(), st.floats(0.001, 10.0)),
+    y1_upper=st.one_of(st.none(), st.floats(-100.0, 100.0)),
+    horizon=st.integers(1, 4),
+)
+def test_any_bounds_never_crash(seed, M, width, rate, y1_upper, horizon):
+    rng = np.random.default_rng(seed)
+    a0 = np.poly(rng.uniform(-0.9, 0.9, size=rng.integers(1, 3)))
+    b0 = np.concatenate([[0.0], rng.uniform(0.1, 1.0, size=rng.integers(1, 3))])
+    a1 = np.atleast_1d(np.poly(rng.uniform(-0.9, 0.9, size=rng.integers(0, 3))))
+    b1 = rng.uniform(0.2, 1.0, size=rng.integers(1, 3))
+    model = Cascade.of(SubProcess(a0, b0), SubProcess(a1, b1))
+    d = design_cascade(model, 5, M, alpha=1.0, beta=rng.uniform(0, 5), gamma=rng.uniform(0.1, 10))
+    lo = rng.uniform(-width, 0.0)
+    cons = Constraints(
+        u=Bounds(lo, lo + width),
+        rate=None if rate is None else Bounds(-rate, rate),
+        outputs={} if y1_upper is None else {1: Bounds(upper=y1_upper)},
+        horizon=horizon,
+    )
+    T = 30
+    ref = rng.uniform(-20, 20) * (np.arange(T + 1) >= 10)
+    dist = Disturbances.draw(PAPER.disturbances, 2, T, seed=seed)
+    res = simulate(IntegratedController(d, ref, constraints=cons), CascadePlant(model), dist)
+    assert np.all(np.isfinite(res.u))
+    assert np.all(res.u >= lo - TOL * (1 + width)) and np.all(
+        res.u <= lo + width + TOL * (1 + width)
+    )
+    if rate is not None:
+        du = np.diff(np.concatenate([np.zeros((2, 1)), res.u], axis=1), axis=1)
+        kept = res.constraint_status <= ConstraintStatus.OUTPUTS_DROPPED
+        assert np.all(np.abs(du[kept]) <= rate + TOL * (1 + rate))

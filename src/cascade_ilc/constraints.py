@@ -354,6 +354,8 @@ class ConstrainedMove:
             (``FREE``, or feasible once bounds were dropped) or must be clipped
             (``CLIPPED``); otherwise the QP's moves.
         """
+        if not np.all(np.isfinite(v_star)):
+            return None, ConstraintStatus.CLIPPED  # no QP on an overflowed optimum
         b_all, mask = self.rhs(t, bases)
         slack = b_all - self._A @ v_star  # >= 0 on every row the closed form meets
         if np.all((slack >= 0) | ~mask):
@@ -381,8 +383,8 @@ class ConstrainedMove:
         kwargs = {"primal_tol": TOLERANCE} if self.constraints.solver == "daqp" else {}
         try:
             v = qpsolvers.solve_qp(H, -(H @ v_star), A, b, solver=self.constraints.solver, **kwargs)
-        except qpsolvers.QPError:
-            return None
+        except (qpsolvers.QPError, ValueError, ArithmeticError):
+            return None  # a solver's failure is an infeasible sample, never a crash
         if v is None or not np.all(np.isfinite(v)):
             return None
         scale = 1.0 + np.abs(b)

@@ -8,6 +8,7 @@ the design model. Disturbances are equation errors, ``A0 y0 = B0 y1 + d0`` and
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -892,9 +893,15 @@ class _Run:
         # always has); with one, it is the controller's to handle.
         self.screened = controller.faults is not None
 
-    def _diverged(self, values: np.ndarray) -> bool:
-        mag = np.abs(values[np.isfinite(values)] if self.screened else values)
-        return not np.all(mag < DIVERGENCE_LIMIT)
+    def _diverged(self, outer: np.ndarray) -> bool:
+        if self.screened:
+            return bool(np.any((np.abs(outer) >= DIVERGENCE_LIMIT) & np.isfinite(outer)))
+        return not np.all(np.abs(outer) < DIVERGENCE_LIMIT)
+
+    def _diverged_inner(self, u: float, y: float) -> bool:
+        if self.screened and not math.isfinite(y):
+            return not abs(u) < DIVERGENCE_LIMIT
+        return not (abs(u) < DIVERGENCE_LIMIT and abs(y) < DIVERGENCE_LIMIT)
 
     def batch(
         self, d: np.ndarray, y: np.ndarray, u: np.ndarray, stop: int | None
@@ -923,7 +930,7 @@ class _Run:
             try:
                 u[t] = ctrl.step(outer[0] if S == 2 else outer)  # 2. u(t, k) from the law
                 y[S - 1, t] = float(plant.apply(u[t], dt))  # 3. u applied, y_{S-1} follows
-                if self._diverged(np.array([u[t], y[S - 1, t]])):
+                if self._diverged_inner(u[t], y[S - 1, t]):
                     return (ctrl.k, t), False
                 applied = getattr(plant, "applied_input", None) if self.feedback else None
                 ctrl.observe_inner(y[S - 1, t], applied_u=applied)

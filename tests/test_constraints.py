@@ -824,3 +824,20 @@ def test_any_bounds_never_crash(seed, M, width, rate, y1_upper, horizon):
         du = np.diff(np.concatenate([np.zeros((2, 1)), res.u], axis=1), axis=1)
         kept = res.constraint_status <= ConstraintStatus.OUTPUTS_DROPPED
         assert np.all(np.abs(du[kept]) <= rate + TOL * (1 + rate))
+
+
+def test_loop_form_with_recorded_batch0_under_saturation():
+    # c(t) starts from what (38) cannot explain of batch 0, then takes up the clipping.
+    from cascade_ilc.controllers import BatchRecord
+
+    T = 40
+    ref = step_ref(T, 100.0, 400.0)
+    rng = np.random.default_rng(0)
+    batch0 = BatchRecord(rng.normal(size=(2, T + 1)), rng.normal(size=T + 1))
+    runs = []
+    for cls in (IntegratedController, LoopController):
+        plant = SaturatingPlant(CascadePlant(PAPER.plant), lower=-1.0, upper=0.35)
+        ctrl = cls(paper_design(), ref, initial_batch=batch0)
+        runs.append(simulate(ctrl, plant, Disturbances.zeros(6, T)))
+    assert runs[0].u.max() <= 0.35
+    assert np.max(np.abs(runs[0].u - runs[1].u)) <= 1e-9 * np.max(np.abs(runs[0].u))

@@ -308,7 +308,11 @@ class BatchController:
 
     @property
     def k(self) -> int:
-        """Index of the current batch (or of the next one, between batches)."""
+        """Index of the current batch (or of the next one, between batches).
+
+        The learning iteration: one more than the number of batches learned from. A
+        batch aborted without learning (:meth:`abort_batch`) does not advance it.
+        """
         return self._k
 
     @property

@@ -633,7 +633,9 @@ class Disturbances:
 class SimulationResult:
     """Signals of ``K`` closed-loop batches (batch x time, per stage).
 
-    Row ``j`` of every ``(K, T + 1)`` array is batch ``k = j + 1``. When a run
+    Row ``j`` of every ``(K, T + 1)`` array is the ``j``-th batch run: batch
+    ``k = j + 1`` unless an earlier batch was aborted without being learned from
+    (``aborted``; docs/real_machine.md). When a run
     diverged, ``diverged_at`` holds ``(k, t)`` of the first sample beyond
     :data:`DIVERGENCE_LIMIT`, later samples are NaN and the SAE of the unfinished
     batches is ``inf``.

@@ -26,23 +26,18 @@ import dataclasses
 import functools
 import importlib
 import inspect
+import pkgutil
 import re
 from dataclasses import dataclass
 from typing import Any
 
 import pytest
 
-MODULES = (
-    "models",
-    "prediction",
-    "design",
-    "controllers",
-    "simulation",
-    "metrics",
-    "scenarios",
-    "plotting",
-    "cli",
-    "exceptions",
+import cascade_ilc
+
+#: Every public module of the package (new modules are checked without being listed).
+MODULES = tuple(
+    m.name for m in pkgutil.iter_modules(cascade_ilc.__path__) if not m.name.startswith("_")
 )
 
 #: Section titles of the numpydoc standard (numpydoc.docscrape.NumpyDocString).

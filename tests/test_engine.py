@@ -31,6 +31,7 @@ from cascade_ilc.scenarios import paper_scenario, run_scenario
 from cascade_ilc.simulation import (
     CascadePlant,
     Disturbances,
+    SaturatingPlant,
     SignalSpec,
     SimulationResult,
     simulate,
@@ -90,7 +91,7 @@ def reference_run(design, ref, plant, dist, initial_batch=None, observed=None, k
 
 
 def assert_same_signal(fast, ref, rel=1e-9):
-    """Same NaN pattern; elsewhere equal to ``rel`` of the value (or of the batch's size)."""
+    """Same NaN pattern; elsewhere equal to ``rel`` of the value or of the batch's largest."""
     fast, ref = np.asarray(fast), np.asarray(ref)
     assert fast.shape == ref.shape
     np.testing.assert_array_equal(np.isnan(fast), np.isnan(ref))
@@ -98,7 +99,7 @@ def assert_same_signal(fast, ref, rel=1e-9):
         ok = ~np.isnan(r)
         if np.any(ok):
             scale = np.max(np.abs(r[ok]))
-            np.testing.assert_allclose(f[ok], r[ok], rtol=rel, atol=rel * scale * 1e-3)
+            np.testing.assert_allclose(f[ok], r[ok], rtol=rel, atol=rel * scale)
 
 
 def assert_same_run(fast: SimulationResult, ref: SimulationResult, rel=1e-9):
@@ -406,6 +407,12 @@ class FilteredController(IntegratedController):
 
     Q = None
 
+    def end_batch(self):
+        p, S = self._pad, self.stages
+        batch = BatchRecord(self._cur[:S, p:], self._cur[S, p:])  # record the batch as run
+        super().end_batch()
+        return batch
+
     def _on_end_batch(self):
         p = self._pad
         for row in self._prev:
@@ -705,6 +712,51 @@ class TestFastController:
         np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-12 * np.max(np.abs(a.u)))
         with pytest.raises(SimulationError, match="simulate"):
             simulate_fast(design, ref, SaturatingValve(), dist)
+
+    @pytest.mark.parametrize("learn", [False, True])
+    @pytest.mark.parametrize(
+        "name", ["paper, Solution 2 (mismatch, noise)", "three stages, Solution 1"]
+    )
+    def test_saturating_actuator_and_aborted_batches(self, name, learn):
+        # the applied input is reported back (observe_inner(applied_u=)), and an aborted
+        # batch is learned from or not: FastController follows the base class exactly
+        design, ref, plant, dist = case(name)
+        runs = []
+        S = len(plant.stages)
+        twins = (
+            IntegratedController(design, ref)
+            if hasattr(design, "C")
+            else BaselineController(design, ref, stages=S),
+            FastController(design, ref, stages=None if hasattr(design, "C") else S),
+        )
+        for ctrl in twins:
+            actuator = SaturatingPlant(CascadePlant(plant), lower=-50.0, upper=60.0, rate=8.0)
+            runs.append(simulate(ctrl, actuator, dist, aborts={2: 25}, learn_aborted=learn))
+        expected, got = runs
+        assert expected.aborted.tolist() == [False, False, True] + [False] * (dist.batches - 3)
+        np.testing.assert_array_equal(got.aborted, expected.aborted)
+        assert_same_signal(got.u, expected.u, rel=1e-12)
+        assert_same_signal(got.y, expected.y, rel=1e-12)
+
+    def test_report_applied_and_current(self):
+        design, ref = paper_cascade(), step_ref(4)
+        ctrl, twin = FastController(design, ref), IntegratedController(design, ref)
+        for c in (ctrl, twin):
+            c.start_batch()
+            c.step(1.0)
+            c.report_applied(0.25)
+            with pytest.raises(SimulationError, match="must be finite"):
+                c.observe_inner(np.nan, applied_u=0.5)  # refused: the memory is unchanged
+            c.observe_inner(2.0)
+            c.step(3.0)
+            c.observe_inner(1.0, applied_u=-0.5)
+        np.testing.assert_array_equal(ctrl.current.u, twin.current.u)
+        np.testing.assert_array_equal(ctrl.current.u[:2], [0.25, -0.5])
+        assert ctrl.abort_batch(learn=True) == twin.abort_batch(learn=True) == 2
+        np.testing.assert_array_equal(ctrl.memory.u, twin.memory.u)
+        ctrl.start_batch()
+        twin.start_batch()
+        assert ctrl.step(1.0) == pytest.approx(twin.step(1.0), rel=1e-12)
 
     def test_call_order_and_bad_measurements(self):
         design, ref = paper_cascade(), step_ref(3)

@@ -10,6 +10,7 @@ performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
 (:mod:`~cascade_ilc.scenarios`).
 """
 
+from .constraints import Bounds, Constraints, ConstraintStatus
 from .controllers import (
     BaselineController,
     BatchController,
@@ -40,6 +41,7 @@ from .exceptions import (
     ScenarioError,
     SimulationError,
 )
+from .faults import BatchAborted, FaultPolicy
 from .law import CollapsedLaw
 from .metrics import iae, rmse, sae
 from .models import Cascade, SubProcess
@@ -49,6 +51,8 @@ from .simulation import (
     CascadePlant,
     Disturbances,
     EnsembleResult,
+    FaultyPlant,
+    SaturatingPlant,
     SignalSpec,
     SimulationResult,
     simulate,
@@ -60,9 +64,11 @@ __version__ = "0.1.0"
 __all__ = [
     "BaselineController",
     "BaselineDesign",
+    "BatchAborted",
     "BatchController",
     "BatchPlant",
     "BatchRecord",
+    "Bounds",
     "CallOrderError",
     "CampaignResult",
     "Cascade",
@@ -70,17 +76,22 @@ __all__ = [
     "CascadeILCError",
     "CascadePlant",
     "CollapsedLaw",
+    "ConstraintStatus",
+    "Constraints",
     "DesignError",
     "DisturbanceDraw",
     "Disturbances",
     "EnsembleResult",
     "FastController",
     "FastEnsembleResult",
+    "FaultPolicy",
+    "FaultyPlant",
     "IntegratedController",
     "LoopController",
     "ModelError",
     "PlottingError",
     "SaeSummary",
+    "SaturatingPlant",
     "Scenario",
     "ScenarioError",
     "SignalSpec",

@@ -558,6 +558,12 @@ def _filtered(kind: type, memory_filter: Any) -> type:
     """``kind`` whose memory becomes the filtered batch just closed (every signal row)."""
 
     class Filtered(kind):
+        def end_batch(self) -> BatchRecord:
+            p, S = self._pad, self.stages
+            batch = BatchRecord(self._cur[:S, p:], self._cur[S, p:])  # as run, not filtered
+            super().end_batch()
+            return batch
+
         def _on_end_batch(self) -> None:
             super()._on_end_batch()
             p = self._pad
@@ -1611,24 +1617,63 @@ class FastController(BatchController):
         self._phase = "y1"
         return u
 
-    def observe_inner(self, y: float) -> None:
+    def observe_inner(self, y: float, *, applied_u: float | None = None) -> None:
         """Take the innermost output ``y_{S-1}(t, k)``, measured after ``u(t, k)``.
 
         Parameters
         ----------
         y : float
             Innermost output at the current sample.
+        applied_u : float, optional
+            The input the actuator really applied at ``t`` (see :meth:`report_applied`).
         """
         S = self._stages
         p = self._pad + self._t
-        if self._phase == "y1" and isinstance(y, float) and math.isfinite(y):
+        fast = applied_u is None and isinstance(y, float) and math.isfinite(y)
+        if self._phase == "y1" and fast:
             x = float(y)
             self._phase = "y0"
         else:
-            super().observe_inner(y)  # checks, and raises on bad input or call order
+            self._sync()
+            commanded = self._cl[S][p] if self._phase == "y1" else None
+            try:
+                super().observe_inner(y, applied_u=applied_u)  # checks; raises on bad input
+            except Exception:
+                if commanded is not None:
+                    self._set_u(commanded)  # the memory is as before the call
+                raise
             x = float(self._cur[S - 1, p])
+            self._set_u(float(self._cur[S, p]))
         self._cl[S - 1][p] = x
         self._dk[S - 1][p] = x - self._pl[S - 1][p]
+
+    def report_applied(self, u: float) -> None:
+        """Store the input the actuator really applied at the current sample.
+
+        Parameters
+        ----------
+        u : float
+            The applied input ``u(t, k)``, finite; it replaces ``u(t, k)`` in the
+            memory, as in :meth:`BatchController.report_applied`.
+        """
+        super().report_applied(u)  # checks the call order and the value
+        self._set_u(float(self._cur[self._stages, self._pad + self._t]))
+
+    def _set_u(self, u: float) -> None:
+        p, S = self._pad + self._t, self._stages
+        self._cl[S][p] = u
+        self._dk[S][p] = u - self._pl[S][p]
+
+    def _sync(self) -> None:
+        """Write this batch's lists into the arrays the base class reads."""
+        if self._phase != "idle":
+            self._cur[:] = self._cl
+
+    @property
+    def current(self) -> BatchRecord:
+        """The batch in progress as stored (see :attr:`BatchController.current`)."""
+        self._sync()
+        return super().current
 
     def end_batch(self) -> BatchRecord:
         """Close batch ``k`` and make it the memory of batch ``k + 1``.
@@ -1638,6 +1683,23 @@ class FastController(BatchController):
         BatchRecord
             The batch just closed.
         """
-        if self._phase != "idle":
-            self._cur[:] = self._cl
+        self._sync()
         return super().end_batch()
+
+    def abort_batch(self, *, learn: bool = False) -> int:
+        """End batch ``k`` early, as :meth:`BatchController.abort_batch` does.
+
+        Parameters
+        ----------
+        learn : bool, optional
+            Learn from the samples given so far (default ``False``).
+
+        Returns
+        -------
+        int
+            The number of complete samples of the batch.
+        """
+        self._sync()
+        samples = super().abort_batch(learn=learn)
+        self._load_memory()
+        return samples

@@ -827,27 +827,6 @@ class TestFastController:
             FastController(*args, step_ref(5), **kwargs)
 
 
-def numpydoc_problems(module):
-    """Run tests/test_docstrings.py's checker over one module's public objects."""
-    import inspect
-
-    import test_docstrings as td
-
-    problems = []
-    for name in module.__all__:
-        obj = getattr(module, name)
-        qualname = f"{obj.__module__}.{obj.__qualname__}"
-        kind = "class" if inspect.isclass(obj) else "function"
-        targets = [td.Target(qualname, kind, obj)]
-        targets += td._members(obj, qualname) if kind == "class" else []
-        problems += [f"{t.qualname}: {p}" for t in targets for p in td.problems_of(t)]
-    return problems
-
-
-def test_docstrings():
-    assert numpydoc_problems(engine) == []
-
-
 class TestResultsShareNoWritableMemory:
     def test_engine_hands_over_read_only_arrays(self):
         design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")

@@ -303,11 +303,3 @@ class TestHandComputed:
         np.testing.assert_allclose(law.error, [[0.4]], rtol=1e-14)
         np.testing.assert_allclose(law.outputs[0], [[0.2, -0.6]], rtol=1e-14)
         assert law.moves.shape == (1, 0) and law.output_last == (0,)
-
-
-def test_docstrings():
-    from test_engine import numpydoc_problems
-
-    import cascade_ilc.law as law
-
-    assert numpydoc_problems(law) == []

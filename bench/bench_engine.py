@@ -108,8 +108,12 @@ class RefKernel:
         """Remove the compiled library."""
         shutil.rmtree(self.dir, ignore_errors=True)
 
-    def run(self, design, reference, cascades, d, *, store: bool):
-        """Run the closed loop; ``d`` is ``(1 or E, S, K, T+1)``; returns (sae, y or None)."""
+    def bind(self, design, reference, cascades, d, *, store: bool):
+        """A call of the closed loop on these inputs, laid out once (not timed).
+
+        ``d`` is ``(1 or E, S, K, T+1)``. The call allocates its outputs (the SAE, and
+        every signal when ``store``) and returns ``(sae, y or None)``.
+        """
         law = design.law
         S = len(cascades[0].stages)
         E = max(len(cascades), d.shape[0])
@@ -127,48 +131,31 @@ class RefKernel:
         for i, c in enumerate(law.outputs):
             coef[i, : c.shape[1]] = c[0]
         last = np.array(law.output_last, dtype=np.int64)
-        rows = np.arange(widths.size, dtype=np.int64)
         q = law.moves.shape[1]
         P = int(max(n.max(), m.max(), (widths - last).max(), q + 1)) + 1
         yr = np.ascontiguousarray(reference, dtype=float)
-        yr_ext = np.concatenate([yr, np.full(law.N, yr[-1])])
-        y = np.full((E, S + 1, K, T + 1), np.nan) if store else None
-        sae = np.zeros((E, K))
-        status = np.zeros((E, 3), dtype=np.int64)
-        rc = self.lib.ref_run(
-            E,
-            S,
-            T,
-            K,
-            P,
-            len(cascades),
-            n.max(),
-            m.max(),
-            A,
-            B,
-            n,
-            m,
-            law.N,
-            widths.size,
-            coef.shape[1],
-            q,
-            np.array(law.error[0]),
-            rows,
-            last,
-            widths,
-            coef,
-            np.ascontiguousarray(law.moves[0]),
-            yr,
-            yr_ext,
-            d.shape[0],
-            np.ascontiguousarray(d),
-            None if y is None else y.ctypes.data,
-            sae,
-            status,
-            DIVERGENCE_LIMIT,
-        )
-        assert rc == 0, "the reference kernel could not allocate its buffers"
-        return sae, y
+        args = (
+            E, S, T, K, P, len(cascades), n.max(), m.max(), A, B, n, m,
+            law.N, widths.size, coef.shape[1], q, np.array(law.error[0]),
+            np.arange(widths.size, dtype=np.int64), last, widths, coef,
+            np.ascontiguousarray(law.moves[0]), yr, np.concatenate([yr, np.full(law.N, yr[-1])]),
+            d.shape[0], np.ascontiguousarray(d),
+        )  # fmt: skip
+        call = self.lib.ref_run
+
+        def run():
+            y = np.empty((E, S + 1, K, T + 1)) if store else None
+            sae = np.empty((E, K))
+            status = np.empty((E, 3), dtype=np.int64)
+            rc = call(*args, None if y is None else y.ctypes.data, sae, status, DIVERGENCE_LIMIT)
+            assert rc == 0, "the reference kernel could not allocate its buffers"
+            return sae, y
+
+        return run
+
+    def run(self, design, reference, cascades, d, *, store: bool):
+        """One call of :meth:`bind`'s closed loop."""
+        return self.bind(design, reference, cascades, d, store=store)()
 
 
 # -- measuring -----------------------------------------------------------------------------
@@ -264,13 +251,13 @@ def header():
 
 
 def kernel_on(ref_kernel, design, reference, cascades, d, store):
-    """A call of the reference kernel on the same inputs."""
-    return lambda: ref_kernel.run(design, reference, cascades, d, store=store)
+    """A call of the reference kernel on the same inputs (laid out beforehand)."""
+    return ref_kernel.bind(design, reference, cascades, d, store=store)
 
 
 def python_loop(ref_kernel):
     """The loop a user would write: simulate() with a step-by-step controller."""
-    T, K = PAPER.T, 3
+    T, K = PAPER.T, 50
     dist = Disturbances.draw(SPECS, K, T, 0)
     n = K * (T + 1)
     ref = kernel_on(ref_kernel, SOL2, PAPER.reference, (PAPER.plant,), dist.d[None], True)
@@ -282,7 +269,7 @@ def python_loop(ref_kernel):
         def go(kind=kind):
             simulate(kind(SOL2, PAPER.reference), CascadePlant(PAPER.plant), dist)
 
-        measure(f"pure-Python loop: simulate() + {name}", n, go, ref, 2, "T=200, K=3")
+        measure(f"pure-Python loop: simulate() + {name}", n, go, ref, 1, "T=200, K=50")
 
 
 def one_run(ref_kernel):

@@ -198,6 +198,42 @@ class TestEngineEqualsStepByStep:
         np.testing.assert_allclose(res.sae[[0, 4, 19]], [15255.38, 1054.75, 809.53], atol=0.01)
 
 
+def random_chain(rng, S):
+    """A random CARMA chain of ``S`` stages (outer stages strictly proper), orders 0..3."""
+    stages = []
+    for i in range(S):
+        n, m = int(rng.integers(0, 3)), int(rng.integers(1 if i < S - 1 else 0, 4))
+        A = np.concatenate([[1.0], rng.uniform(-0.5, 0.5, n) / max(n, 1)])
+        B = rng.uniform(0.2, 1.0, m + 1) * rng.choice([-1.0, 1.0])
+        if i < S - 1:
+            B[0] = 0.0
+        stages.append(SubProcess(A, B))
+    return Cascade(tuple(stages))
+
+
+class TestRandomChains:
+    @pytest.mark.parametrize("seed", range(24))
+    def test_engine_equals_step_by_step(self, seed):
+        # random S = 2..4, model and plant orders, horizons, weights, T (down to 1), K
+        rng = np.random.default_rng(seed)
+        S = int(rng.integers(2, 5))
+        model, plant = random_chain(rng, S), random_chain(rng, S)
+        N = int(rng.integers(S, 8))
+        M = int(rng.integers(1, N + 1))
+        T, K = int(rng.integers(1, 30)), int(rng.integers(1, 4))
+        if seed % 3:
+            weights = (rng.uniform(0.5, 2), rng.uniform(0, 5), rng.uniform(0.1, 10))
+            design = design_cascade(model, N, M, *weights)
+        else:
+            design = design_baseline(model, N, M, rng.uniform(0.5, 2), rng.uniform(0.1, 10))
+        ref = rng.normal(size=T + 1) * 10
+        specs = [SignalSpec(noise=float(rng.uniform(0, 2))) for _ in range(S)]
+        dist = Disturbances.draw(specs, K, T, seed)
+        assert_same_run(
+            simulate_fast(design, ref, plant, dist), reference_run(design, ref, plant, dist)
+        )
+
+
 class TestRunScenario:
     def test_auto_equals_python(self):
         auto = run_scenario(PAPER, batches=3)

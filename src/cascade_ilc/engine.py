@@ -306,7 +306,10 @@ def _kernel() -> Any:
         except ImportError:
             _KERNEL_ERROR = "numba is not installed (pip install numba)"
             return None
-        kernel = numba.njit(cache=True, nogil=True)(_run_batches)
+        try:
+            kernel = numba.njit(cache=True, nogil=True)(_run_batches)
+        except RuntimeError:  # no writable cache directory: compile in every process
+            kernel = numba.njit(nogil=True)(_run_batches)
         try:
             kernel(*_smoke_arguments())  # compiles (or loads) for the one signature used
         except Exception as exc:  # whatever numba raises, fall back (see _use_compiled)
@@ -750,7 +753,7 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
         for e0 in range(0, E, group)
         for k0 in range(0, K, chunk)
     ]
-    with _Blocks(src, threaded=compiled and whole is None) as blocks:
+    with _Blocks(src, threaded=compiled and whole is None and len(plan) > 1) as blocks:
         i = 0
         while i < len(plan):
             e0, e1, k0, k1 = plan[i]

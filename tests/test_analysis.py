@@ -24,10 +24,10 @@ from cascade_ilc.analysis import (
     largest_perturbation,
     learning_gain,
     lifted_map,
-    perturbed_plants,
     robustness,
     time_direction,
     tuning_map,
+    uncertainty_set,
     verdict,
 )
 from cascade_ilc.controllers import BaselineController, IntegratedController, LoopController
@@ -504,13 +504,13 @@ class TestFilterInTheAnalysis:
 
 
 class TestRobustness:
-    def test_perturbed_plants(self):
-        vertices = perturbed_plants(TWO_MODEL, 0.1)
+    def test_uncertainty_set(self):
+        vertices = uncertainty_set(TWO_MODEL, 0.1)
         m = 4  # a_{0,1}, b_{0,1}, a_{1,1}, b_{1,0}
         assert len(vertices) == 2**m + 1 and vertices[0] is TWO_MODEL
         assert vertices[1].stages[0].A[1] == pytest.approx(-0.7 * 0.9)
-        mc = perturbed_plants(PAPER.plant, 0.2, samples=5, seed=3)
-        again = perturbed_plants(PAPER.plant, 0.2, samples=5, seed=3)
+        mc = uncertainty_set(PAPER.plant, 0.2, samples=5, seed=3)
+        again = uncertainty_set(PAPER.plant, 0.2, samples=5, seed=3)
         assert len(mc) == 6
         for a, b in zip(mc, again, strict=True):
             assert all(np.array_equal(x.B, y.B) for x, y in zip(a.stages, b.stages, strict=True))
@@ -518,14 +518,14 @@ class TestRobustness:
             assert plant.stages[0].B[0] == 0.0
             assert np.all(np.abs(plant.stages[0].A[1:] / PAPER.plant.stages[0].A[1:] - 1) <= 0.2)
         with pytest.raises(DesignError, match="p must be"):
-            perturbed_plants(TWO_MODEL, -1)
+            uncertainty_set(TWO_MODEL, -1)
         with pytest.raises(DesignError, match="samples"):
-            perturbed_plants(THREE_PLANT.observed((0, 2)), 0.1, samples=0)
+            uncertainty_set(THREE_PLANT.observed((0, 2)), 0.1, samples=0)
 
     def test_worst_case_is_the_max_over_plants(self):
         design = design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001)
         ref = step_reference(20)
-        plants = perturbed_plants(TWO_MODEL, 0.15, samples=4, seed=1)
+        plants = uncertainty_set(TWO_MODEL, 0.15, samples=4, seed=1)
         rob = robustness(design, plants, ref, batches=5)
         each = [verdict(design, p, ref, batches=5) for p in plants]
         for name in ("spectral_radius", "transient_growth", "time_radius", "norm"):
@@ -542,14 +542,14 @@ class TestRobustness:
         assert 0 < p < 2.0
         inside = robustness(
             design,
-            perturbed_plants(TWO_MODEL, p, samples=6, seed=2),
+            uncertainty_set(TWO_MODEL, p, samples=6, seed=2),
             ref,
             batches=1,
             transient=False,
         )
         outside = robustness(
             design,
-            perturbed_plants(TWO_MODEL, p + 0.01, samples=6, seed=2),
+            uncertainty_set(TWO_MODEL, p + 0.01, samples=6, seed=2),
             ref,
             batches=1,
             transient=False,
@@ -562,7 +562,7 @@ class TestChooseFilter:
         T = 40
         ref = step_reference(T)
         # (the plant's pole at 0.996 leaves the unit circle beyond 0.4 % on a_{0,1})
-        plants = list(perturbed_plants(PAPER.plant, 0.01, samples=2, seed=0))
+        plants = list(uncertainty_set(PAPER.plant, 0.01, samples=2, seed=0))
         cutoffs = [0.3, 0.6, 1.0, 1.5, 2.5]
         choice = choose_filter(paper_design(), plants, ref, cutoffs=cutoffs)
         assert choice.learning_filter is not None

@@ -5,6 +5,7 @@ Batch/Repetitive Processes": CARMA models (:mod:`~cascade_ilc.models`), the band
 predictors (:mod:`~cascade_ilc.prediction`), the integrated design and the
 non-cascade baseline (:mod:`~cascade_ilc.design`), step-by-step controllers
 (:mod:`~cascade_ilc.controllers`), batch simulation (:mod:`~cascade_ilc.simulation`),
+its compiled engine for CARMA plants and ensembles (:mod:`~cascade_ilc.engine`),
 performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
 (:mod:`~cascade_ilc.scenarios`); the 2D stability and convergence analysis
 (:mod:`~cascade_ilc.analysis`) and the learning filter (:mod:`~cascade_ilc.learning_filter`).
@@ -20,12 +21,13 @@ from .analysis import (
     largest_perturbation,
     learning_gain,
     lifted_map,
-    perturbed_plants,
     robustness,
     time_direction,
     tuning_map,
+    uncertainty_set,
     verdict,
 )
+from .constraints import Bounds, Constraints, ConstraintStatus
 from .controllers import (
     BaselineController,
     BatchController,
@@ -35,6 +37,18 @@ from .controllers import (
     ThreeLoopController,
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
+from .engine import (
+    CampaignResult,
+    DisturbanceDraw,
+    FastController,
+    FastEnsembleResult,
+    SaeSummary,
+    compiled_available,
+    perturbed_plants,
+    sae_summary,
+    simulate_fast,
+    simulate_fast_ensemble,
+)
 from .exceptions import (
     CallOrderError,
     CascadeILCError,
@@ -44,6 +58,7 @@ from .exceptions import (
     ScenarioError,
     SimulationError,
 )
+from .faults import BatchAborted, FaultPolicy
 from .law import CollapsedLaw
 from .learning_filter import LearningFilter
 from .metrics import iae, rmse, sae
@@ -54,6 +69,8 @@ from .simulation import (
     CascadePlant,
     Disturbances,
     EnsembleResult,
+    FaultyPlant,
+    SaturatingPlant,
     SignalSpec,
     SimulationResult,
     simulate,
@@ -66,24 +83,36 @@ __all__ = [
     "Analysis",
     "BaselineController",
     "BaselineDesign",
+    "BatchAborted",
     "BatchController",
     "BatchPlant",
     "BatchRecord",
+    "Bounds",
     "CallOrderError",
+    "CampaignResult",
     "Cascade",
     "CascadeDesign",
     "CascadeILCError",
     "CascadePlant",
     "CollapsedLaw",
+    "ConstraintStatus",
+    "Constraints",
     "DesignError",
+    "DisturbanceDraw",
     "Disturbances",
     "EnsembleResult",
+    "FastController",
+    "FastEnsembleResult",
+    "FaultPolicy",
+    "FaultyPlant",
     "IntegratedController",
     "LearningFilter",
     "LiftedMap",
     "LoopController",
     "ModelError",
     "PlottingError",
+    "SaeSummary",
+    "SaturatingPlant",
     "Scenario",
     "ScenarioError",
     "SignalSpec",
@@ -97,6 +126,7 @@ __all__ = [
     "analyze",
     "analyze_scenario",
     "choose_filter",
+    "compiled_available",
     "design_baseline",
     "design_cascade",
     "iae",
@@ -111,9 +141,13 @@ __all__ = [
     "robustness",
     "run_scenario",
     "sae",
+    "sae_summary",
     "simulate",
     "simulate_ensemble",
+    "simulate_fast",
+    "simulate_fast_ensemble",
     "time_direction",
     "tuning_map",
+    "uncertainty_set",
     "verdict",
 ]

@@ -75,10 +75,10 @@ __all__ = [
     "largest_perturbation",
     "learning_gain",
     "lifted_map",
-    "perturbed_plants",
     "robustness",
     "time_direction",
     "tuning_map",
+    "uncertainty_set",
     "verdict",
 ]
 
@@ -1500,11 +1500,13 @@ def analyze_scenario(
     from .scenarios import make_design
 
     design = make_design(scenario, solution)
+    observed = (0, scenario.stages - 1) if solution == "solution2-two-stage" else None
     return analyze(
         design,
         scenario.plant,
         scenario.reference,
         scenario.disturbances,
+        observed=observed,
         batches=batches,
         transient=transient,
     )
@@ -1532,7 +1534,7 @@ def _perturb(plant: Cascade, coefs: list, delta: np.ndarray) -> Cascade:
     )
 
 
-def perturbed_plants(
+def uncertainty_set(
     plant: Cascade, p: float, *, samples: int | None = None, seed: int = 0
 ) -> tuple[Cascade, ...]:
     """True plants around ``plant``: every coefficient times ``1 + p δ``, ``|δ| <= 1``.
@@ -1669,7 +1671,7 @@ def robustness(
     design : CascadeDesign or BaselineDesign
         The design.
     plants : sequence of Cascade
-        The true plants, e.g. from :func:`perturbed_plants`, or a list of one's own.
+        The true plants, e.g. from :func:`uncertainty_set`, or a list of one's own.
     reference : array_like
         ``y_r(0..T)``.
     disturbances : array_like or sequence of SignalSpec, optional
@@ -1711,9 +1713,9 @@ def largest_perturbation(
     tol: float = 1e-3,
     observed: Sequence[int] | None = None,
 ) -> float:
-    """The largest ``p`` for which every plant of :func:`perturbed_plants` converges.
+    """The largest ``p`` for which every plant of :func:`uncertainty_set` converges.
 
-    Bisection on ``p`` over the nested sets ``perturbed_plants(plant, p, samples=...,
+    Bisection on ``p`` over the nested sets ``uncertainty_set(plant, p, samples=...,
     seed=...)`` (eigenvalues only: no norms).
 
     Parameters
@@ -1750,7 +1752,7 @@ def largest_perturbation(
         raise DesignError(f"p_max and tol must be positive numbers, got {p_max!r}, {tol!r}")
 
     def ok(p: float) -> bool:
-        plants = perturbed_plants(plant, p, samples=samples, seed=seed)
+        plants = uncertainty_set(plant, p, samples=samples, seed=seed)
         try:
             return _robust(law, plants, ref, disturbances, "record", 1, False).converges
         except CascadeILCError:

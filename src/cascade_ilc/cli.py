@@ -32,6 +32,7 @@ import numpy as np
 
 from . import __version__
 from .analysis import Analysis, Verdict, analyze_scenario, largest_perturbation, tuning_map
+from .design import Weights
 from .exceptions import CascadeILCError
 from .plotting import (
     plot_learning_gain,
@@ -263,6 +264,10 @@ def _figures(
     if len(results) > 1:
         fig = plot_sae_comparison(list(results.values()), title=f"{name}: SAE per batch")
         files.append(save_figure(fig, out / "sae_comparison.png").name)
+        bounded = [r for r in results.values() if not _exploded(r)]
+        if 1 < len(bounded) < len(results):  # the exploded ones hide the others' differences
+            fig = plot_sae_comparison(bounded, title=f"{name}: SAE per batch, solutions below 1e6")
+            files.append(save_figure(fig, out / "sae_comparison_bounded.png").name)
     return files
 
 
@@ -443,6 +448,11 @@ def _tuning(scenario: Scenario, key: str) -> dict[str, Any]:
     """Tuning maps around the scenario's design: (N, M), and for Solution 2 (cut-off, γ)."""
     w = scenario.baseline if key == "solution1" else scenario.design
     solution = "solution1" if key == "solution1" else "solution2"
+    model, observed = scenario.model, None
+    if key == "solution2-two-stage":  # the design make_design builds for this key
+        observed = (0, scenario.stages - 1)
+        model = scenario.model.observed(observed)
+        w = Weights(w.N, w.M, w.alpha, w.betas(scenario.stages - 1)[-1], w.gamma)
     N = sorted({max(1, w.N - 3), w.N, w.N + 3, 2 * w.N, 3 * w.N, 4 * w.N})
     grids = {"N_M": (("N", N), ("M", [1, 2, 3, 4]))}
     if solution == "solution2":
@@ -451,7 +461,7 @@ def _tuning(scenario: Scenario, key: str) -> dict[str, Any]:
     lf = scenario.learning_filter if solution == "solution2" else None
     return {
         name: tuning_map(
-            scenario.model,
+            model,
             scenario.plant,
             scenario.reference,
             scenario.disturbances,
@@ -461,6 +471,7 @@ def _tuning(scenario: Scenario, key: str) -> dict[str, Any]:
             solution=solution,
             learning_filter=lf,
             batches=20,
+            observed=observed,
         )
         for name, (x, y) in grids.items()
     }
@@ -469,10 +480,11 @@ def _tuning(scenario: Scenario, key: str) -> dict[str, Any]:
 def _margin(scenario: Scenario, key: str) -> float | None:
     """Largest relative perturbation of the model for which every sampled plant converges."""
     design = make_design(scenario, key)
+    observed = (0, scenario.stages - 1) if key == "solution2-two-stage" else None
     try:
         return largest_perturbation(
             design, scenario.model, scenario.reference, scenario.disturbances,
-            samples=8, seed=scenario.seed, p_max=1.0, tol=0.01,
+            samples=8, seed=scenario.seed, p_max=1.0, tol=0.01, observed=observed,
         )  # fmt: skip
     except CascadeILCError:
         return None

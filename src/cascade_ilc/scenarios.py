@@ -11,7 +11,7 @@ errors)::
     T = 200                      # last sample index, batches have T + 1 samples
     batches = 20                 # K
     seed = 0                     # seed of the non-repeatable noise
-    solutions = ["solution1", "solution2"]   # also "solution2-loops"
+    solutions = ["solution1", "solution2"]   # also "solution2-loops", "solution2-two-stage"
 
     [[plant.stages]]             # the true process, outermost stage first (2 or more)
     name = "cavity pressure"     # optional
@@ -54,10 +54,27 @@ errors)::
     [disturbance.d1]             # equation error of stage 1 (the inner stage of two)
     noise = 2
                                  # [disturbance.d2], ... for longer chains
+
+    [constraints]                # optional: bounds over the horizon (docs/real_machine.md)
+    horizon = 2                  # optional: samples bounded (default M, at most N)
+    solver = "daqp"              # optional: a qpsolvers solver name
+    u = { lower = 0, upper = 40 }        # either side optional; a number or T + 1 numbers
+    rate = { lower = -5, upper = 5 }     # Δt u
+    [constraints.y1]             # an intermediate variable, y1..y{S-1} (Solution 2 only:
+    upper = 60                   # Solution 1 gets the u and rate bounds; the
+                                 # solution2-two-stage key the bounds on y{S-1} only)
+
+    [faults]                     # optional: bad measurements (docs/real_machine.md)
+    action = "predict"           # "raise" (the default), "predict", "hold" or "abort"
+    max_run = 5                  # optional: abort after more replaced samples in a row
+    learn_aborted = false        # optional: learn from a batch the policy aborts
+    [faults.ranges]              # optional: plausible [lower, upper] of each output
+    y0 = [-50, 500]
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import tomllib
 from collections.abc import Mapping
@@ -67,6 +84,7 @@ from typing import Any
 
 import numpy as np
 
+from .constraints import Bounds, Constraints
 from .controllers import (
     BaselineController,
     BatchController,
@@ -75,7 +93,9 @@ from .controllers import (
     as_reference,
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
+from .engine import simulate_fast
 from .exceptions import CascadeILCError, ScenarioError
+from .faults import FaultPolicy
 from .learning_filter import LearningFilter
 from .models import Cascade, SubProcess
 from .simulation import CascadePlant, Disturbances, SignalSpec, SimulationResult, simulate
@@ -97,6 +117,7 @@ SOLUTIONS = {
     "solution1": "Solution 1 (non-cascade 2D-GPILC)",
     "solution2": "Solution 2 (cascade 2D-MPC ILC)",
     "solution2-loops": "Solution 2, loop form (35)-(41)",
+    "solution2-two-stage": "Solution 2 on two stages (y0 and the innermost output only)",
 }
 
 #: What the paper does not give, and what this project uses instead (method.md).
@@ -135,6 +156,10 @@ class Scenario:
         Keys of :data:`SOLUTIONS` to run.
     notes : tuple of str
         Assumptions worth printing with the results.
+    constraints : Constraints or None
+        Bounds for the controllers (``None``: unconstrained).
+    faults : FaultPolicy or None
+        Bad-measurement policy of the controllers (``None``: a bad value raises).
     learning_filter : LearningFilter or None
         Solution 2's optional learning filter (``[design] filter``); ``None`` for the
         paper's law.
@@ -152,6 +177,8 @@ class Scenario:
     solutions: tuple[str, ...] = ("solution1", "solution2")
     description: str = ""
     notes: tuple[str, ...] = ()
+    constraints: Constraints | None = None
+    faults: FaultPolicy | None = None
     learning_filter: LearningFilter | None = None
 
     def __post_init__(self) -> None:
@@ -186,8 +213,19 @@ class Scenario:
                 f"solutions must be distinct keys among {', '.join(map(repr, SOLUTIONS))}, "
                 f"got {self.solutions!r}"
             )
+        if "solution2-two-stage" in solutions and S == 2:
+            raise ScenarioError(
+                "solution2-two-stage drops the intermediate measurements of a chain of 3 or "
+                "more stages; this process has 2 (use solution2)"
+            )
         object.__setattr__(self, "solutions", solutions)
         object.__setattr__(self, "notes", tuple(str(n) for n in self.notes))
+        for name, kind in (("constraints", Constraints), ("faults", FaultPolicy)):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, kind):
+                raise ScenarioError(
+                    f"{name} must be a {kind.__name__} or None, got {type(value).__name__}"
+                )
         if self.learning_filter is not None and not isinstance(
             self.learning_filter, LearningFilter
         ):
@@ -267,7 +305,39 @@ class Scenario:
             "baseline": {"N": b.N, "M": b.M, "alpha": b.alpha.tolist(), "gamma": b.gamma.tolist()},
             "reference": {"values": self.reference.tolist()},
             "disturbance": {f"d{i}": signal(d) for i, d in enumerate(self.disturbances)},
+            **_machine_dict(self.constraints, self.faults),
         }
+
+
+def _machine_dict(constraints: Constraints | None, faults: FaultPolicy | None) -> dict:
+    """The ``[constraints]`` and ``[faults]`` tables of :meth:`Scenario.to_dict`."""
+
+    def bounds(b: Bounds) -> dict[str, Any]:
+        out = {}
+        for side in ("lower", "upper"):
+            v = getattr(b, side)
+            if v.ndim or np.isfinite(v):
+                out[side] = v.tolist()
+        return out
+
+    out: dict[str, Any] = {}
+    if constraints is not None:
+        c: dict[str, Any] = {"solver": constraints.solver}
+        if constraints.horizon is not None:
+            c["horizon"] = constraints.horizon
+        for name in ("u", "rate"):
+            if getattr(constraints, name) is not None:
+                c[name] = bounds(getattr(constraints, name))
+        c.update({f"y{i}": bounds(b) for i, b in constraints.outputs})
+        out["constraints"] = c
+    if faults is not None:
+        f: dict[str, Any] = {"action": faults.action, "learn_aborted": faults.learn_aborted}
+        if faults.max_run is not None:
+            f["max_run"] = faults.max_run
+        if faults.ranges:
+            f["ranges"] = {f"y{i}": [lo, hi] for i, lo, hi in faults.ranges}
+        out["faults"] = f
+    return out
 
 
 def paper_scenario() -> Scenario:
@@ -325,10 +395,25 @@ def make_controller(scenario: Scenario, solution: str) -> BatchController:
         Solution 1, the integrated law (33), or its loop form (35)-(41).
     """
     design = make_design(scenario, solution)
+    machine = {"constraints": _constraints_for(scenario, solution), "faults": scenario.faults}
     if solution == "solution1":
-        return BaselineController(design, scenario.reference, stages=scenario.stages)
+        return BaselineController(design, scenario.reference, stages=scenario.stages, **machine)
+    if solution == "solution2-two-stage":
+        return IntegratedController(
+            design, scenario.reference, observed=(0, scenario.stages - 1), **machine
+        )
     kind = IntegratedController if solution == "solution2" else LoopController
-    return kind(design, scenario.reference)
+    return kind(design, scenario.reference, **machine)
+
+
+def _constraints_for(scenario: Scenario, solution: str) -> Constraints | None:
+    """The scenario's constraints that a solution can apply (see the module docstring)."""
+    c = scenario.constraints
+    if c is None or solution in ("solution2", "solution2-loops"):
+        return c
+    keep = () if solution == "solution1" else (scenario.stages - 1,)
+    outputs = {i: b for i, b in c.outputs if i in keep}
+    return Constraints(u=c.u, rate=c.rate, outputs=outputs, horizon=c.horizon, solver=c.solver)
 
 
 def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDesign:
@@ -350,6 +435,14 @@ def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDe
         b = scenario.baseline
         return design_baseline(scenario.model, b.N, b.M, b.alpha, b.gamma)
     w = scenario.design
+    if solution == "solution2-two-stage":
+        # the chain seen through y0 and the innermost output only: the inner stages merge
+        # into the outer one (48); beta keeps the innermost stage's row
+        model = scenario.model.observed((0, scenario.stages - 1))
+        beta = w.betas(scenario.stages - 1)[-1]
+        return design_cascade(
+            model, w.N, w.M, w.alpha, beta, w.gamma, filter=scenario.learning_filter
+        )
     return design_cascade(
         scenario.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=scenario.learning_filter
     )
@@ -361,8 +454,16 @@ def run_scenario(
     batches: int | None = None,
     seed: int | None = None,
     progress: bool = False,
+    engine: str = "auto",
 ) -> dict[str, SimulationResult]:
     """Run every solution of a scenario on the same disturbance realization.
+
+    Solution 1 and the integrated Solution 2 run on the compiled engine
+    (:func:`cascade_ilc.engine.simulate_fast`, the same results as their step-by-step
+    controllers to rounding) unless ``engine="python"``, or unless the scenario has
+    constraints or a fault policy for them (the engine runs the unconstrained law on
+    good measurements); the loop form ``"solution2-loops"`` always runs its own
+    step-by-step controller, which is what it is there to show.
 
     Parameters
     ----------
@@ -373,7 +474,10 @@ def run_scenario(
     seed : int, optional
         Overrides ``scenario.seed``.
     progress : bool, optional
-        Show progress bars.
+        Show progress bars (of the step-by-step runs; the compiled ones are quick).
+    engine : {"auto", "compiled", "python"}, optional
+        ``"auto"``: compiled when numba is available, else (with a warning) the
+        step-by-step controllers; ``"python"``: the step-by-step controllers.
 
     Returns
     -------
@@ -389,12 +493,31 @@ def run_scenario(
                 f"disturbance.d{i}: the explicit values have {values.shape[0]} rows (one per "
                 f"batch), fewer than the {K} batches to run: give more rows or fewer batches"
             )
+    if engine not in ("auto", "compiled", "python"):
+        raise ScenarioError(f"engine must be 'auto', 'compiled' or 'python', got {engine!r}")
     dist = Disturbances.draw(scenario.disturbances, K, scenario.T, s)
     results = {}
     for key in scenario.solutions:
+        label = SOLUTIONS[key]
+        plain = _constraints_for(scenario, key) is None and scenario.faults is None
+        if engine != "python" and key != "solution2-loops" and plain:
+            two = key == "solution2-two-stage"
+            design = make_design(scenario, key)
+            q = getattr(design, "filter", None)  # the engine filters the memory itself
+            results[key] = simulate_fast(
+                design if q is None else dataclasses.replace(design, filter=None),
+                scenario.reference,
+                scenario.plant,
+                dist,
+                observed=(0, scenario.stages - 1) if two else None,
+                memory_filter=None if q is None else q.matrix(scenario.T),
+                label=label,
+                engine=engine,
+            )
+            continue
         ctrl = make_controller(scenario, key)
         plant = CascadePlant(scenario.plant)
-        results[key] = simulate(ctrl, plant, dist, label=SOLUTIONS[key], progress=progress)
+        results[key] = simulate(ctrl, plant, dist, label=label, progress=progress)
     return results
 
 
@@ -444,6 +567,7 @@ def load_scenario(path: str | Path) -> Scenario:
 _TOP = {
     "name", "description", "notes", "T", "batches", "seed", "solutions",
     "plant", "model", "design", "baseline", "reference", "disturbance",
+    "constraints", "faults",
 }  # fmt: skip
 
 
@@ -529,6 +653,8 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         batches=table.integer("batches", minimum=1, default=20),
         seed=_seed(table.get("seed", 0, int)),
         solutions=solutions,
+        constraints=_constraints(table, len(plant.stages), T),
+        faults=_faults(table, len(plant.stages)),
         learning_filter=learning,
     )
     for key in solutions:  # design now, so that a bad setting is reported with its table
@@ -540,6 +666,8 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
                 "design: the loop form (solution2-loops) needs G0'QG0 + R (every P_j) "
                 "non-singular; use beta > 0 or the solution2 key"
             )
+        if scenario.constraints is not None:  # e.g. a horizon beyond this solution's N
+            _wrap("constraints", lambda k=key: make_controller(scenario, k))
     return scenario
 
 
@@ -734,6 +862,58 @@ def _reference(t: _Table, T: int) -> np.ndarray:
         )
         y[stop:] = target
     return as_reference(y)
+
+
+def _bounds(t: _Table, name: str, T: int) -> Bounds:
+    b = t.table(name, {"lower", "upper"})
+    sides = {}
+    for side in ("lower", "upper"):
+        if side in b.data:
+            v = b.data[side]
+            sides[side] = _numbers(b.key(side), v) if isinstance(v, list) else b.number(side)
+            if isinstance(v, list) and len(v) != T + 1:
+                raise ScenarioError(
+                    f"{b.key(side)} must be a number or T + 1 = {T + 1} numbers, got {len(v)}"
+                )
+    return _wrap(b.path, lambda: Bounds(**sides))
+
+
+def _constraints(table: _Table, S: int, T: int) -> Constraints | None:
+    """The optional ``[constraints]`` table."""
+    if "constraints" not in table.data:
+        return None
+    outputs = {f"y{i}" for i in range(1, S)}
+    t = table.table("constraints", {"horizon", "solver", "u", "rate", *outputs})
+    horizon = t.integer("horizon", minimum=1) if "horizon" in t.data else None
+    kw = {name: _bounds(t, name, T) for name in ("u", "rate") if name in t.data}
+    ys = {int(name[1:]): _bounds(t, name, T) for name in sorted(outputs) if name in t.data}
+    solver = t.get("solver", "daqp", str)
+    return _wrap(t.path, lambda: Constraints(**kw, outputs=ys, horizon=horizon, solver=solver))
+
+
+def _faults(table: _Table, S: int) -> FaultPolicy | None:
+    """The optional ``[faults]`` table."""
+    if "faults" not in table.data:
+        return None
+    t = table.table("faults", {"action", "max_run", "learn_aborted", "ranges"})
+    names = {f"y{i}" for i in range(S)}
+    r = t.table("ranges", names, optional=True)
+    ranges = {}
+    for name in sorted(names):
+        if name in r.data:
+            pair = _numbers(r.key(name), r.data[name])
+            if len(pair) != 2:
+                raise ScenarioError(f"{r.key(name)} must be [lower, upper], got {pair}")
+            ranges[int(name[1:])] = pair
+    max_run = t.integer("max_run", minimum=0) if "max_run" in t.data else None
+    learn = t.data.get("learn_aborted", False)
+    if not isinstance(learn, bool):
+        raise ScenarioError(f"{t.key('learn_aborted')} must be true or false, got {_kind(learn)}")
+    action = t.get("action", "raise", str)
+    return _wrap(
+        t.path,
+        lambda: FaultPolicy(action, ranges=ranges, max_run=max_run, learn_aborted=learn),
+    )
 
 
 def _signal(dist: _Table, name: str, base_dir: Path) -> SignalSpec:

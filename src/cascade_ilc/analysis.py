@@ -99,8 +99,6 @@ UNLEARNED_TOL = 1e-10
 #: Norms beyond this are reported as infinite (the powers would overflow).
 HUGE = 1e200
 _EPS = np.finfo(float).eps
-#: Up to this size the norms of the powers are computed by a full SVD each.
-_DENSE_NORM = 800
 
 
 # --- the law and the plant as polynomials -----------------------------------------------
@@ -849,58 +847,27 @@ def _spectrum(A: np.ndarray, skip: int = 0) -> tuple[np.ndarray, float, float]:
     return w[np.argsort(-np.abs(w), kind="stable")], rho, bound
 
 
-def _top_singular(B: np.ndarray, V: np.ndarray) -> tuple[float, np.ndarray, bool]:
-    """Largest singular value of ``B`` by block subspace iteration warm-started at ``V``.
-
-    Rayleigh-Ritz on the block: the estimate is a lower bound that converges like
-    ``(σ_{p+1}/σ_1)^2`` per iteration. Returns the estimate, the block (rotated to the
-    Ritz vectors, to warm-start the next call) and whether it converged.
-    """
-    prev = -1.0
-    for _ in range(40):
-        V, _ = np.linalg.qr(B.T @ (B @ V))
-        _, sv, vt = np.linalg.svd(B @ V, full_matrices=False)
-        V = V @ vt.T
-        if abs(sv[0] - prev) <= 1e-12 * sv[0]:
-            return float(sv[0]), V, True
-        prev = sv[0]
-    return float(prev), V, False
-
-
 def _powers_norms(G: np.ndarray, A: np.ndarray, Psi: np.ndarray, K: int) -> np.ndarray:
     """``||G A^(k-1) Psi||_2`` for ``k = 1..K`` via ``G = Q1 R1``, ``Psi' = Q2 R2``.
 
     ``Q1`` and ``Q2`` have orthonormal columns, so the norm is that of the square
-    ``R1 A^(k-1) R2'``: by a singular value decomposition up to ``_DENSE_NORM`` rows,
-    beyond by a warm-started subspace iteration (converged to ``1e-12``), the largest
-    then confirmed by a full decomposition.
+    ``R1 A^(k-1) R2'``, by a singular value decomposition each (iterative estimates
+    converge badly: the top singular values of these near-Toeplitz matrices cluster).
     """
     R1 = scipy.linalg.qr(G, mode="r")[0][: G.shape[1]]
     R2 = scipy.linalg.qr(Psi.T, mode="r")[0][: Psi.shape[0]]
-    m = R1.shape[1]
     M = R2.T.copy()
     out = np.full(K, math.inf)
-    block = min(6, m)
-    V = np.linalg.qr(np.random.default_rng(0).standard_normal((M.shape[1], block)))[0]
     with np.errstate(all="ignore"):
         for k in range(K):
             B = R1 @ M
             if not np.all(np.isfinite(B)):
                 break
-            if m <= _DENSE_NORM:
-                out[k] = np.linalg.norm(B, 2)
-            else:
-                s, V, ok = _top_singular(B, V)
-                out[k] = s if ok else np.linalg.norm(B, 2)
+            out[k] = np.linalg.norm(B, 2)
             if not out[k] < HUGE:
                 out[k:] = math.inf
                 break
             M = A @ M
-        finite = np.isfinite(out)
-        if np.any(finite):  # the peak, exactly
-            k = int(np.argmax(np.where(finite, out, -1.0)))
-            Mk = np.linalg.matrix_power(A, k) @ R2.T
-            out[k] = max(out[k], float(np.linalg.norm(R1 @ Mk, 2)))
     return out
 
 

@@ -204,3 +204,76 @@ def test_docstrings(name):
     for target in targets:
         assert inspect.getdoc(target.obj)
         assert not checks.problems_of(target), (target.qualname, checks.problems_of(target))
+
+
+class TestScenarioFilter:
+    """``[design] filter`` in a scenario file: Solution 2 learns through it."""
+
+    TOML = """
+T = 40
+batches = 3
+solutions = ["solution2", "solution2-loops"]
+[[plant.stages]]
+A = [1, -0.75]
+B = [0, 0, 0.9, 0.1]
+[[plant.stages]]
+A = [1, -0.45]
+B = [1.1]
+[[model.stages]]
+A = [1, -0.7]
+B = [0, 0, 1]
+[[model.stages]]
+A = [1, -0.5]
+B = [1]
+[design]
+N = 4
+M = 3
+alpha = 1
+beta = 0.1
+gamma = 0.001
+filter = { cutoff = 0.8, order = 3 }
+[reference]
+initial = 1
+steps = [{ at = 20, value = 2 }]
+[disturbance.d1]
+noise = 0.1
+"""
+
+    def test_load_design_and_run(self, tmp_path):
+        from cascade_ilc.scenarios import (
+            load_scenario,
+            make_design,
+            run_scenario,
+            scenario_from_dict,
+        )
+
+        path = tmp_path / "f.toml"
+        path.write_text(self.TOML)
+        sc = load_scenario(path)
+        assert sc.learning_filter == LearningFilter(0.8, 3)
+        assert make_design(sc, "solution2").filter == LearningFilter(0.8, 3)
+        again = scenario_from_dict(sc.to_dict())
+        assert again.learning_filter == sc.learning_filter
+        fast = run_scenario(sc)  # the compiled engine, given the filter's matrix
+        slow = run_scenario(sc, engine="python")
+        for key in sc.solutions:
+            assert np.allclose(fast[key].u, slow[key].u, rtol=1e-9, atol=1e-12)
+        assert np.allclose(slow["solution2"].u, slow["solution2-loops"].u, rtol=1e-12)
+        plain = run_scenario(scenario_from_dict({**sc.to_dict(), "design": {
+            k: v for k, v in sc.to_dict()["design"].items() if k != "filter"}}))  # fmt: skip
+        assert not np.allclose(plain["solution2"].u[-1], slow["solution2"].u[-1])
+
+    def test_bad_filter_keys(self, tmp_path):
+        from cascade_ilc.exceptions import ScenarioError
+        from cascade_ilc.scenarios import load_scenario
+
+        for bad, match in [
+            ("filter = { cutoff = 4.0 }", "cutoff must be a frequency"),
+            ("filter = { order = 2 }", "missing key 'design.filter.cutoff'"),
+            ("filter = { cutoff = 1.0, width = 2 }", "unknown key 'design.filter.width'"),
+            ("filter = 1.0", "design.filter must be a table"),
+        ]:
+            path = tmp_path / "bad.toml"
+            path.write_text(self.TOML.replace("filter = { cutoff = 0.8, order = 3 }", bad))
+            with pytest.raises(ScenarioError, match=match):
+                load_scenario(path)

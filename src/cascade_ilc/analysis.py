@@ -1753,7 +1753,7 @@ class FilterChoice:
         Worst spectral radius over the plants at each cut-off.
     sae_limit : numpy.ndarray
         Worst converged SAE over the plants at each cut-off (``inf`` where one does not
-        converge).
+        converge, or not within the margin).
     design : CascadeDesign or None
         The design with the chosen filter.
     """
@@ -1773,12 +1773,15 @@ def choose_filter(
     *,
     cutoffs: Any = None,
     order: int = 2,
+    margin: float = 0.02,
     observed: Sequence[int] | None = None,
 ) -> FilterChoice:
     """Choose the cut-off so that every plant converges with the smallest worst SAE limit.
 
     Every cut-off of the grid is analysed over all plants (eigenvalues and limits);
-    among those where every plant converges, the one with the smallest worst-case SAE
+    among those where every plant converges with a spectral radius at most
+    ``1 - margin`` (so that it settles in a reasonable number of batches: about
+    ``14 / margin`` for a factor ``1e-6``), the one with the smallest worst-case SAE
     limit is kept. A lower cut-off filters more of what is learned: it makes the
     learning robust but leaves more error at the limit, so the best cut-off is usually
     just inside the converging region; the edge of that region next to the best grid
@@ -1799,6 +1802,8 @@ def choose_filter(
         ``0.95π``.
     order : int, optional
         Order of the filters.
+    margin : float, optional
+        Required distance of the worst spectral radius from 1, in ``[0, 1)``.
     observed : sequence of int, optional
         Plant stage each design stage reads.
 
@@ -1824,11 +1829,17 @@ def choose_filter(
     if grid.size == 0:
         raise DesignError("cutoffs must hold at least one frequency")
 
+    mg = to_float_array("margin", margin, DesignError, "a number")
+    if mg.ndim or not 0.0 <= float(mg) < 1.0:
+        raise DesignError(f"margin must be a number in [0, 1), got {margin!r}")
+
     def evaluate(c: float) -> tuple[float, float]:
         d = replace(design, filter=LearningFilter(float(c), order))
         law = _law_terms(d, observed, len(_check_plant(plants[0]).stages))
         rob = _robust(law, plants, ref, disturbances, "record", 1, False)
-        return rob.worst["spectral_radius"], rob.worst["sae_limit"] if rob.converges else np.inf
+        rho = rob.worst["spectral_radius"]
+        ok = rob.converges and rho <= 1.0 - float(mg)
+        return rho, rob.worst["sae_limit"] if ok else np.inf
 
     rho = np.empty(grid.size)
     limit = np.empty(grid.size)

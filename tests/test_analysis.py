@@ -59,6 +59,9 @@ THREE_PLANT = Cascade(
         SubProcess([1, -0.45], [0.9, 0.1]),
     )
 )
+# delay 1: the plant's extra sample of delay is out of the law's reach (e(1) is read but
+# cannot be changed), which drives the inputs beyond T - 2 at the limit
+ONE_MODEL = Cascade.of(SubProcess([1, -0.7], [0, 1.0]), SubProcess([1, -0.5], [1.0]))
 # zero of B0 at q = 2: a non-minimum-phase outer stage
 NMP = Cascade.of(SubProcess([1, -0.9], [0, -0.5, 1.0]), SubProcess([1, -0.7], [1.0, 0.3]))
 
@@ -396,6 +399,24 @@ class TestVerdictAgainstSimulation:
 
 
 class TestBatchFigures:
+    def test_far_from_normal(self):
+        # spectral radius 0.95, yet the error grows a million-fold before it decays
+        a = analyze(design_cascade(ONE_MODEL, 3, 2, 1.0, 0.1, 0.1), TWO_PLANT,
+                    step_reference(24), repeatable(2, 24), batches=200)  # fmt: skip
+        assert a.verdict.kind == "converges" and a.verdict.spectral_radius < 0.96
+        assert a.batch.transient_growth > 1e6 and 50 < a.batch.peak_batch < 150
+        assert "max ||Φ^k||" in a.verdict.reason
+
+    def test_invisible_inputs_drift(self):
+        # u(T-1), u(T) act beyond T (plant delay 2): at the limit they ramp by a constant
+        # amount every batch while the error has settled
+        res, a = run("integrated", design_cascade(ONE_MODEL, 3, 2, 1.0, 1.0, 0.01), TWO_PLANT,
+                     24, 350)  # fmt: skip
+        assert a.verdict.kind == "converges" and a.batch.invisible_inputs == (23, 24)
+        inc = res.u[-1, 23:] - res.u[-2, 23:]
+        assert a.batch.input_drift == pytest.approx(np.max(np.abs(inc)), rel=1e-6)
+        assert a.verdict.sae_limit == pytest.approx(res.sae[-1], rel=1e-6)
+
     def test_norms_are_those_of_the_powers(self):
         # Dense check on a small case: ||Φ^k|| on the learning part equals the norm of
         # the k-th power restricted to the visible rows/columns (no unlearned directions).

@@ -431,28 +431,31 @@ def _build(law: _LawTerms, plant: Cascade, T: int, filter_on: str) -> _Built:
     filt_u, filt_y, filt_e = _placement(law, filter_on)
     Q = law.filter.matrix(T) if law.filter is not None else None
     eye = np.eye(n)
-    Qu = Q if filt_u else eye
-    Qy = Q if filt_y else eye
-    Qe = Q if filt_e else eye
+
+    def q(M: np.ndarray, on: bool) -> np.ndarray:
+        """``Q M`` where the filter acts, ``M`` elsewhere."""
+        return Q @ M if on else M
+
     ydt = np.convolve([1.0, -1.0], _padd(np.ones(1), -law.U))  # (1 - U)(1 - q^-1)
     psi = np.zeros((n, (S + 1) * n))
     Y = {}
     for row, poly in law.Y:
         Y[row] = _padd(Y.get(row, np.zeros(1)), poly)
     for i in range(S):
-        block = -_causal(Y[i], [1.0], Qy) if i in Y else np.zeros((n, n))
+        block = -_causal(Y[i], [1.0], q(eye, filt_y)) if i in Y else np.zeros((n, n))
         if i == 0:
-            block = block - Ew @ Qe
+            block = block - (Ew @ Q if filt_e else Ew.toarray())
         psi[:, i * n : (i + 1) * n] = inv(block)
-    psi[:, S * n :] = inv(_causal(ydt, [1.0], Qu))
+    psi[:, S * n :] = inv(_causal(ydt, [1.0], q(eye, filt_u)))
     with np.errstate(all="ignore"):
+        EQP = Ew @ q(P[0], filt_e)
         if filt_u or filt_y:
-            inner = _causal(ydt, [1.0], Qu) - Ew @ (Qe @ P[0])
+            inner = _causal(ydt, [1.0], q(eye, filt_u)) - EQP
             for row, poly in Y.items():
-                inner -= _causal(poly, [1.0], Qy @ P[row])
+                inner -= _causal(poly, [1.0], q(P[row], filt_y))
             phi_u = inv(inner)
         else:  # Φ_u = I - Λ^-1 E Q_e P_0 exactly (Λ^-1 Λ = I), keeping exact zeros
-            phi_u = eye - inv(Ew @ (Qe @ P[0]))
+            phi_u = eye - inv(EQP)
     return _Built(law, pt, T, P, inv, Ew, Q, (filt_u, filt_y, filt_e), psi, phi_u)
 
 
@@ -476,8 +479,8 @@ def lifted_map(
 
     ``P_i`` are Toeplitz matrices of the plant's Markov parameters; ``Λ^-1`` is applied
     as the recursive filter ``Π A / χ``; the law's terms are short polynomials and the
-    horizon matrix ``E`` is banded. ``Ψ`` costs ``O(S T²)`` operations (``O(T² log T)``
-    more with a learning filter).
+    horizon matrix ``E`` is banded. ``Ψ`` costs ``O(S T²)`` operations (``O(S T³)`` with a
+    learning filter: products with the dense ``Q``).
 
     Parameters
     ----------
@@ -745,11 +748,13 @@ class BatchDirection:
         Eigenvalues of ``Φ`` on those inputs.
     unlearned : tuple of int
         Directions of the error that the learning does not act on (``Φ v = v``): a
-        sample the law never reads (the model's delay exceeds the plant's), an input
-        shape the plant does not pass (the zero of a non-minimum-phase plant, whose
-        lifted gain is ``|zero|^-T``). Each has eigenvalue 1 (to
-        ``UNLEARNED_TOL``), is left out of the spectral radius and keeps the value
-        the first batches give it; reported by the sample where it peaks.
+        sample the law never reads (the model's delay exceeds the plant's), a blind
+        spot of the horizon (an error shape ``λ^t`` at the start of the batch, ``λ`` a
+        root of the first row of ``E`` inside the unit disc, of gain ``|λ|^T``), an input
+        shape the plant does not pass (the zero of a non-minimum-phase plant, of gain
+        ``|zero|^-T``). Each has eigenvalue 1 (to ``UNLEARNED_TOL``), is left out of the
+        spectral radius and keeps the value the first batches give it; reported by the
+        sample where it peaks.
     uncontrollable : tuple of int
         Samples ``t`` of the error that no input can change (``t`` below the plant's
         delay): constant from batch to batch.
@@ -918,7 +923,7 @@ class _Learning:
     rho_err: float
     unlearned: tuple[int, ...]  # sample where each unlearned direction peaks
     e_star: np.ndarray | None  # error at the limit (None if it drifts)
-    input_directions: np.ndarray  # (head, p) unlearned directions in u, for the norms
+    drift: np.ndarray  # increment per batch of the invisible inputs at the limit
 
 
 def _null_split(B: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
@@ -956,10 +961,9 @@ def _error_space(
         PL = P0 @ b.inv(EQ)
         m = -(P0 @ b.inv(b.Ew @ ref - EQ @ ref)) if filt_e else np.zeros(n)
     C = np.setdiff1d(np.arange(n), U_)
+    tail = slice(start, n)
     if not np.all(np.isfinite(PL)):
-        return _Learning(
-            np.full(C.size, np.nan + 0j), math.inf, math.inf, (), None, np.zeros((start, 0))
-        )
+        return _Learning(np.full(C.size, np.nan + 0j), math.inf, math.inf, (), None, np.zeros(0))
     B = PL[np.ix_(C, C)]
     p, Ul, sv, Vt = _null_split(B)
     if not stable:  # Λ^-1 grows like |pole|^T: no singular value is small in earnest
@@ -981,27 +985,36 @@ def _error_space(
     drifts = np.linalg.norm(B @ e_p - force) > 1e-9 * scale * math.sqrt(C.size)
     e_star = np.array(g, dtype=float)
     e_star[C] = e_c
-    # inputs that change only the unlearned directions, for the norms: null(I - A)
-    A = b.phi_u[:start, :start]
-    Zu = np.zeros((start, 0))
-    if p:
-        Zu = np.linalg.svd(np.eye(start) - A)[2][start - p :].T
+    # u_k - u_{k-1} = Λ^-1 E (y_r - Q_e y0_{k-1}) at the limit: 0 but on the invisible inputs
+    with np.errstate(all="ignore"):
+        inc = b.inv(b.Ew @ ref - EQ @ (ref - e_star))[tail]
     ok = not drifts and np.all(np.isfinite(e_star))
-    return _Learning(eigenvalues, rho, err, unlearned, e_star if ok else None, Zu)
+    return _Learning(eigenvalues, rho, err, unlearned, e_star if ok else None, inc)
 
 
 def _input_space(b: _Built, f: np.ndarray, g: np.ndarray, start: int) -> _Learning:
-    """With a filter on the stored record: the input map's head ``A`` is the learning part."""
+    """With a filter on the stored record: ``u_k = Φ_u u_{k-1} + f`` is the learning part.
+
+    (The filter mixes the inputs beyond the plant's delay back in: there is no invisible
+    part unless ``Φ_u`` happens to keep one, ``start < T + 1``.)
+    """
     A = b.phi_u[:start, :start]
     eigenvalues, rho, err = _spectrum(A, skip=0)
     with np.errstate(all="ignore"):
         try:
             uh = np.linalg.solve(np.eye(start) - A, f[:start])
-            e_star = g - b.P[0][:, :start] @ uh
         except np.linalg.LinAlgError:
-            e_star = None
-    ok = e_star is not None and np.all(np.isfinite(e_star))
-    return _Learning(eigenvalues, rho, err, (), e_star if ok else None, np.zeros((start, 0)))
+            uh = np.full(start, np.nan)
+        e_star = g - b.P[0][:, :start] @ uh
+        tt = b.phi_u[start:, start:]
+        if np.array_equal(tt, np.eye(tt.shape[0])):  # integrators: their increment
+            inc = b.phi_u[start:, :start] @ uh + f[start:]
+        elif tt.size and np.max(np.abs(np.linalg.eigvals(tt))) >= 1.0:
+            inc = np.full(tt.shape[0], np.inf)
+        else:
+            inc = np.zeros(tt.shape[0])
+    ok = bool(np.all(np.isfinite(e_star)))
+    return _Learning(eigenvalues, rho, err, (), e_star if ok else None, inc)
 
 
 def _batch(
@@ -1014,7 +1027,7 @@ def _batch(
     stable: bool,
 ) -> BatchDirection:
     n = b.T + 1
-    filt_u, filt_y, filt_e = b.filtered
+    filt_u, filt_y, _ = b.filtered
     start = _tail(b)
     tail = np.arange(start, n)
     P0 = b.P[0]
@@ -1042,24 +1055,11 @@ def _batch(
     else:
         lrn = _error_space(b, ref, g, u1, U_, start, stable)
     inv_eigs = np.linalg.eigvals(b.phi_u[start:, start:]) if tail.size else np.zeros(0, complex)
-    # drift of the invisible inputs at the limit: their increment per batch
-    drift = 0.0
-    if lrn.e_star is not None and tail.size:
-        with np.errstate(all="ignore"):
-            y0_star = ref - lrn.e_star
-            if filt_u or filt_y:
-                uh = np.linalg.lstsq(P0[:, :start], g - lrn.e_star, rcond=None)[0]
-                inc = b.phi_u[start:, :start] @ uh + f[start:]
-                if not np.array_equal(b.phi_u[start:, start:], np.eye(tail.size)):
-                    inc = np.zeros(tail.size) if np.max(np.abs(inv_eigs)) < 1 else inc
-            else:
-                EQy = b.Ew @ (b.Q @ y0_star) if filt_e else b.Ew @ y0_star
-                inc = b.inv(b.Ew @ ref - EQy)[start:]
-        drift = float(np.max(np.abs(inc)))
+    drift = float(np.max(np.abs(lrn.drift))) if lrn.drift.size and lrn.e_star is not None else 0.0
     converging = lrn.rho + lrn.rho_err < 1.0 - BATCH_TOL and lrn.e_star is not None
     error_limit = frozen(lrn.e_star) if converging else None
     if transient and np.all(np.isfinite(b.psi)) and np.all(np.isfinite(b.phi_u)):
-        norms = _learning_norms(b, start, lrn.input_directions, K)
+        norms = _learning_norms(b, start, len(lrn.unlearned), K)
     else:
         norms = np.full(K, math.nan)
     valid = ~np.isnan(norms)
@@ -1084,14 +1084,14 @@ def _batch(
     )
 
 
-def _learning_norms(b: _Built, start: int, Zu: np.ndarray, K: int) -> np.ndarray:
+def _learning_norms(b: _Built, start: int, p: int, K: int) -> np.ndarray:
     """``||Φ^k||`` for ``k <= K`` on the learning part of ``X``, exactly.
 
     ``Φ^k = Γ Φ_u^(k-1) Ψ``. The invisible inputs and the outputs they drive form an
     invariant subspace of ``Φ`` that never reaches the rest: rows and columns ``W`` of
-    ``X`` outside it carry ``Φ_WW^k = Γ_W A^(k-1) Ψ_W``. The unlearned directions
-    (``Φ v = v``, ``v = Γ_W z`` for ``z`` in ``Zu``) are factored out by projecting both
-    sides onto their orthogonal complement (the quotient norm).
+    ``X`` outside it carry ``Φ_WW^k = Γ_W A^(k-1) Ψ_W``. The ``p`` unlearned directions
+    (``Φ v = v``, ``v = Γ_W z``, ``z`` in the null space of ``I - A``) are factored out by
+    projecting both sides onto their orthogonal complement (the quotient norm).
     """
     n = b.T + 1
     Gam = np.vstack([*b.P, np.eye(n)])
@@ -1099,7 +1099,8 @@ def _learning_norms(b: _Built, start: int, Zu: np.ndarray, K: int) -> np.ndarray
     G = Gam[np.ix_(W, np.arange(start))]
     Psi = b.psi[:start][:, W]
     A = b.phi_u[:start, :start]
-    if Zu.shape[1]:
+    if p:
+        Zu = np.linalg.svd(np.eye(start) - A)[2][start - p :].T
         V = scipy.linalg.qr(G @ Zu, mode="economic")[0]
         G = G - V @ (V.T @ G)
         Psi = Psi - (Psi @ V) @ V.T

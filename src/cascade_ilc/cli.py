@@ -320,13 +320,18 @@ def _report(
     }
 
 
+#: The transient behind a verdict of ``reproduce`` and ``run`` covers at most this many batches.
+VERDICT_BATCHES = 1000
+
+
 def _verdicts(scenario: Scenario, keys: list[str], batches: int) -> dict[str, Verdict]:
     """The verdict of each solution (the two forms of Solution 2 share theirs)."""
     out: dict[str, Verdict] = {}
+    K = min(batches, VERDICT_BATCHES)
     for key in keys:
         base = "solution2" if key == "solution2-loops" else key
         if base not in out:
-            out[base] = analyze_scenario(scenario, base, batches=batches).verdict
+            out[base] = analyze_scenario(scenario, base, batches=K).verdict
         out[key] = out[base]
     return {key: out[key] for key in keys}
 

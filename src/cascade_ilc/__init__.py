@@ -9,11 +9,13 @@ performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
 (:mod:`~cascade_ilc.scenarios`).
 """
 
+from .campaign import CampaignResult, batch_disturbances, resume_campaign, run_campaign
 from .controllers import (
     BaselineController,
     BatchController,
     BatchRecord,
     IntegratedController,
+    LearningState,
     LoopController,
     ThreeLoopController,
 )
@@ -26,6 +28,7 @@ from .exceptions import (
     PlottingError,
     ScenarioError,
     SimulationError,
+    StoreError,
 )
 from .law import CollapsedLaw
 from .metrics import iae, rmse, sae
@@ -41,6 +44,7 @@ from .simulation import (
     simulate,
     simulate_ensemble,
 )
+from .store import LearningStore
 
 __version__ = "0.1.0"
 
@@ -51,6 +55,7 @@ __all__ = [
     "BatchPlant",
     "BatchRecord",
     "CallOrderError",
+    "CampaignResult",
     "Cascade",
     "CascadeDesign",
     "CascadeILCError",
@@ -60,6 +65,8 @@ __all__ = [
     "Disturbances",
     "EnsembleResult",
     "IntegratedController",
+    "LearningState",
+    "LearningStore",
     "LoopController",
     "ModelError",
     "PlottingError",
@@ -68,17 +75,21 @@ __all__ = [
     "SignalSpec",
     "SimulationError",
     "SimulationResult",
+    "StoreError",
     "SubProcess",
     "ThreeLoopController",
     "Weights",
     "__version__",
+    "batch_disturbances",
     "design_baseline",
     "design_cascade",
     "iae",
     "load_scenario",
     "make_controller",
     "paper_scenario",
+    "resume_campaign",
     "rmse",
+    "run_campaign",
     "run_scenario",
     "sae",
     "simulate",

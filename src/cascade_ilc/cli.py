@@ -4,11 +4,20 @@
     Both solutions on the paper's scenario (section 5).
 ``cascade-ilc run SCENARIO.toml --out DIR [--batches K] [--seed S]``
     The same for a scenario file (format: :mod:`cascade_ilc.scenarios`).
+``cascade-ilc campaign SCENARIO.toml --store FILE --batches K [--seed S] [--solutions ...]``
+    Run the scenario's solutions for ``K`` batches in all, batch by batch, with their
+    learning kept in the SQLite store ``FILE`` (:mod:`cascade_ilc.campaign`); a store that
+    already holds this campaign is continued.
+``cascade-ilc resume --store FILE [--batches K]``
+    Continue the campaign of a store after a crash or a restart, from its last complete
+    batch, up to its number of batches (or ``K`` in all).
 
-Each writes ``DIR/results.json`` (SAE per batch and the settings), ``DIR/signals.npz``
+``run`` and ``reproduce`` write ``DIR/results.json`` (SAE per batch and the settings),
+``DIR/signals.npz``
 (``y0``, ``y1``, ..., ``u``, ``d0``, ``d1``, ... of every solution as batch x time arrays, keyed
 ``<solution>_<signal>``, and the ``reference``) and figures, and prints a table of SAE (50)
-per batch.
+per batch. ``campaign`` and ``resume`` print, per solution, the batches complete and the
+SAE of the first, best and last of them.
 """
 
 from __future__ import annotations
@@ -25,10 +34,12 @@ from typing import Any
 import numpy as np
 
 from . import __version__
+from .campaign import CampaignResult, resume_campaign, run_campaign
 from .exceptions import CascadeILCError
 from .plotting import plot_outputs, plot_sae, plot_sae_comparison, save_figure
 from .scenarios import SOLUTIONS, Scenario, load_scenario, paper_scenario, run_scenario
 from .simulation import SimulationResult
+from .store import LearningStore
 
 __all__ = ["main"]
 
@@ -60,6 +71,19 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the solutions of a scenario TOML file")
     run.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
     common(run)
+    camp = sub.add_parser(
+        "campaign", help="run a scenario batch by batch with its learning kept in a store"
+    )
+    camp.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
+    camp.add_argument("--store", required=True, type=_directory, help="SQLite store file")
+    camp.add_argument(
+        "--batches", required=True, type=_at_least(1), help="number of batches in all"
+    )
+    camp.add_argument("--seed", type=_at_least(0), help="seed of the non-repeatable noise")
+    camp.add_argument("--solutions", nargs="+", choices=list(SOLUTIONS), help="solutions to run")
+    res = sub.add_parser("resume", help="continue a campaign from its store")
+    res.add_argument("--store", required=True, type=_directory, help="SQLite store file")
+    res.add_argument("--batches", type=_at_least(1), help="new number of batches in all")
     return p
 
 
@@ -100,6 +124,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         written.
     """
     args = _parser().parse_args(argv)
+    if args.command in ("campaign", "resume"):
+        return _campaign(args)
     try:
         scenario = paper_scenario() if args.command == "reproduce" else load_scenario(args.scenario)
         return _execute(scenario, args, paper=args.command == "reproduce")
@@ -113,6 +139,53 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+
+
+def _campaign(args: argparse.Namespace) -> int:
+    """``campaign`` and ``resume``: run batches into a store, then print where it stands."""
+    bar = sys.stderr.isatty()
+    try:
+        if args.command == "campaign":
+            scenario = load_scenario(args.scenario)
+            result = run_campaign(
+                scenario,
+                args.store,
+                args.batches,
+                seed=args.seed,
+                solutions=args.solutions,
+                progress=bar,
+            )
+        else:
+            result = resume_campaign(args.store, batches=args.batches, progress=bar)
+        _say(_campaign_table(result))
+    except CascadeILCError as exc:
+        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            f"cascade-ilc: interrupted; the store keeps every complete batch: "
+            f"cascade-ilc resume --store {args.store}",
+            file=sys.stderr,
+        )
+        return 130
+    return 0
+
+
+def _campaign_table(result: CampaignResult) -> str:
+    """Per solution: batches complete, SAE (50) of the first, best and last of them."""
+    lines = [
+        f"store {result.store}: {result.ran} batch(es) run now, campaign of {result.batches}",
+        "SAE(k) = sum_{t=1..T} |y_r(t) - y0(t, k)|, (50)",
+        f"{'solution':<16}{'batches':>8}{'first':>14}{'best':>14}{'last':>14}",
+    ]
+    with LearningStore(result.store, create=False) as st:
+        for key, done in result.completed.items():
+            sae = st.history(key).sae
+            cells = [_fmt(x) for x in (sae[0], sae.min(), sae[-1])] if sae.size else ["-"] * 3
+            lines.append(f"{key:<16}{done:>8}" + "".join(f"{c:>14}" for c in cells))
+    for key, reason in result.stopped.items():
+        lines.append(f"{key}: stopped, {reason}")
+    return "\n".join(lines)
 
 
 def _say(text: str) -> None:

@@ -31,6 +31,7 @@ __all__ = [
     "BatchController",
     "BatchRecord",
     "IntegratedController",
+    "LearningState",
     "LoopController",
     "ThreeLoopController",
     "as_reference",
@@ -136,6 +137,55 @@ class BatchRecord:
     def y1(self) -> np.ndarray:
         """Output of stage 1 (the inner output of a two-stage cascade)."""
         return self.y[1]
+
+
+@dataclass(frozen=True, eq=False)
+class LearningState:
+    """What a controller has learned, between two batches: enough to continue exactly.
+
+    Get it with :meth:`BatchController.state` and hand it to
+    :meth:`BatchController.restore` of a controller of the same design (e.g. after a
+    restart; :mod:`cascade_ilc.store` keeps it in a database).
+
+    Parameters
+    ----------
+    k : int
+        Index of the next batch, ``>= 1`` (``k - 1`` batches are complete).
+    memory : BatchRecord
+        The last complete batch ``k - 1`` (batch 0: zeros or a recorded batch).
+    outer_ilc_reference : array_like, optional
+        ``y_r0(t, k-1)`` of the outer ILC (41), shape ``(T + 1, N)``: the loop form's
+        batch-direction memory (:class:`LoopController` only).
+    feedforward : array_like, optional
+        The loop form's fixed feed-forward ``c(t)`` (non-zero only with a recorded batch
+        0), length ``T + 1`` (:class:`LoopController` only).
+    """
+
+    k: int
+    memory: BatchRecord
+    outer_ilc_reference: np.ndarray | None = None
+    feedforward: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        k = self.k
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
+            raise SimulationError(f"k must be an integer >= 1 (the next batch), got {k!r}")
+        if not isinstance(self.memory, BatchRecord):
+            raise SimulationError(f"memory must be a BatchRecord, got {type(self.memory).__name__}")
+        object.__setattr__(self, "k", int(k))
+        T = self.memory.T
+        if self.outer_ilc_reference is not None:
+            yr0 = to_float_array(
+                "outer_ilc_reference", self.outer_ilc_reference, SimulationError, "a table"
+            )
+            if yr0.ndim != 2 or yr0.shape[0] != T + 1 or not np.all(np.isfinite(yr0)):
+                raise SimulationError(
+                    f"outer_ilc_reference must be finite, of shape (T + 1 = {T + 1}, N), "
+                    f"got shape {yr0.shape}"
+                )
+            object.__setattr__(self, "outer_ilc_reference", frozen(yr0))
+        if self.feedforward is not None:
+            object.__setattr__(self, "feedforward", _signal("feedforward", self.feedforward, T + 1))
 
 
 def _scalar(name: str, value: Any, t: int, k: int) -> float:
@@ -408,6 +458,63 @@ class BatchController:
         self._phase = "idle"
         return self.memory
 
+    def state(self) -> LearningState:
+        """What this controller has learned so far (between batches only).
+
+        Returns
+        -------
+        LearningState
+            The next batch's index, the last complete batch and, for the loop form, the
+            outer ILC's reference.
+        """
+        if self._phase != "idle":
+            raise CallOrderError(f"batch {self.k} is in progress: state() is taken between batches")
+        return LearningState(self.k, self.memory, **self._extra_state())
+
+    def restore(self, state: LearningState) -> None:
+        """Continue from ``state``, as if this controller had run the batches before it.
+
+        Only between batches. The controller's design and reference must be those the
+        state was learned with (:mod:`cascade_ilc.store` checks that); its shapes are
+        checked here.
+
+        Parameters
+        ----------
+        state : LearningState
+            From :meth:`state` of a controller of the same design and form.
+        """
+        if self._phase != "idle":
+            raise CallOrderError(f"batch {self.k} is in progress: restore() between batches")
+        if not isinstance(state, LearningState):
+            raise SimulationError(f"state must be a LearningState, got {type(state).__name__}")
+        S = self.stages
+        if state.memory.stages != S or state.memory.T != self.T:
+            raise SimulationError(
+                f"state holds a batch of {state.memory.stages} stages and T = {state.memory.T}; "
+                f"this controller has {S} stages and T = {self.T}"
+            )
+        extra = self._extra_state()
+        for name in ("outer_ilc_reference", "feedforward"):
+            value = getattr(state, name)
+            if (value is None) != (name not in extra) or (
+                value is not None and value.shape != extra[name].shape
+            ):
+                want = "none" if name not in extra else f"shape {extra[name].shape}"
+                got = "none" if value is None else f"shape {value.shape}"
+                raise SimulationError(f"state.{name}: {self.form} needs {want}, got {got}")
+        self._prev[:S, self._pad :] = state.memory.y
+        self._prev[S, self._pad :] = state.memory.u
+        self._y0p_ext = self._held(self._prev[0])
+        self._restore_extra(state)
+        self._k = state.k
+
+    def _extra_state(self) -> dict[str, np.ndarray]:
+        """Memory beyond the last batch that a subclass learns (none here)."""
+        return {}
+
+    def _restore_extra(self, state: LearningState) -> None:
+        """Take that memory back from ``state``."""
+
 
 class IntegratedController(BatchController):
     """Solution 2 as the integrated law (33), applied through (34).
@@ -514,6 +621,13 @@ class LoopController(BatchController):
 
     def _on_end_batch(self) -> None:
         self._yr0_prev, self._yr0_cur = self._yr0_cur, self._yr0_prev
+
+    def _extra_state(self) -> dict[str, np.ndarray]:
+        return {"outer_ilc_reference": frozen(self._yr0_prev), "feedforward": frozen(self._c)}
+
+    def _restore_extra(self, state: LearningState) -> None:
+        self._yr0_prev[:] = state.outer_ilc_reference
+        self._c = np.array(state.feedforward)
 
     @property
     def outer_ilc_reference(self) -> np.ndarray:

@@ -15,6 +15,7 @@ __all__ = [
     "PlottingError",
     "ScenarioError",
     "SimulationError",
+    "StoreError",
 ]
 
 
@@ -44,3 +45,7 @@ class ScenarioError(CascadeILCError, ValueError):
 
 class PlottingError(CascadeILCError, ValueError):
     """A plotting argument (batch numbers, axes, file name) is out of range."""
+
+
+class StoreError(CascadeILCError, ValueError):
+    """A learning store (:mod:`cascade_ilc.store`) is unusable or belongs to another design."""

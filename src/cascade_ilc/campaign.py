@@ -1,0 +1,328 @@
+"""Campaigns: a scenario's solutions run batch after batch, their learning kept in a store.
+
+:func:`run_campaign` runs the solutions of a :class:`~cascade_ilc.scenarios.Scenario`
+through the step-by-step controllers against its true process, batch by batch, and
+records every batch in a :class:`~cascade_ilc.store.LearningStore` (one transaction
+per batch, every solution's batch ``k`` together). :func:`resume_campaign` continues a
+campaign from its store alone, after a crash or a restart, exactly where the last
+complete batch left off: the scenario, the seed and the number of batches are kept in
+the store.
+
+Reproducible noise
+    The disturbances of batch ``k`` depend on ``(seed, k)`` only
+    (:func:`batch_disturbances`): stage ``i``'s non-repeatable noise is drawn from
+    ``numpy.random.SeedSequence(seed, spawn_key=(k, i))``, the ``(k, i)`` grandchild
+    of the seed. A resumed campaign therefore gives bitwise the same numbers as an
+    uninterrupted one. (They differ from ``run_scenario``'s numbers for the same seed,
+    which draws all batches of a stage from one stream.)
+
+Divergence
+    A solution whose signals leave ``[-DIVERGENCE_LIMIT, DIVERGENCE_LIMIT]`` or whose
+    law overflows in batch ``k`` is stopped: its entry keeps batch ``k - 1`` as memory
+    and records why; the other solutions go on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from os import PathLike
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .exceptions import CascadeILCError, ScenarioError, SimulationError, StoreError
+from .scenarios import SOLUTIONS, Scenario, make_controller, scenario_from_dict
+from .simulation import CascadePlant, SignalSpec, _run_batch
+from .store import LearningStore
+
+__all__ = ["CampaignResult", "batch_disturbances", "resume_campaign", "run_campaign"]
+
+#: The store's meta key of the campaign settings.
+META_KEY = "campaign"
+
+
+def _int(name: str, value: Any, minimum: int, error: type[Exception] = ScenarioError) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise error(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def batch_disturbances(specs: Sequence[SignalSpec], T: int, seed: int, k: int) -> np.ndarray:
+    """The equation errors of batch ``k`` of a campaign, from ``(seed, k)`` alone.
+
+    ``d_i(t, k) = offset + sinusoids(t) + values(t, k) + noise * n_i(t, k)``
+    (:class:`~cascade_ilc.simulation.SignalSpec`), with ``n_i(., k)`` drawn from
+    ``SeedSequence(seed, spawn_key=(k, i))``.
+
+    Parameters
+    ----------
+    specs : sequence of SignalSpec
+        One per stage, outermost first.
+    T : int
+        Last sample index, ``>= 1``.
+    seed : int
+        Seed of the campaign, ``>= 0``.
+    k : int
+        Batch number, ``>= 1``.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape ``(S, T + 1)``.
+    """
+    specs = list(specs) if isinstance(specs, Sequence) else []
+    if len(specs) < 2 or not all(isinstance(s, SignalSpec) for s in specs):
+        raise SimulationError("specs must be a sequence of SignalSpec, one per stage (>= 2)")
+    T = _int("T", T, 1, SimulationError)
+    seed = _int("seed", seed, 0, SimulationError)
+    k = _int("k", k, 1, SimulationError)
+    out = np.empty((len(specs), T + 1))
+    for i, spec in enumerate(specs):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(k, i)))
+        if spec.noise_kind == "uniform":
+            n = rng.uniform(-1.0, 1.0, size=T + 1)
+        else:
+            n = rng.standard_normal(size=T + 1)
+        out[i] = spec.repeatable(T) + spec.noise * n
+        table = spec.values
+        if table is not None:
+            rows = table.shape[0] if table.ndim == 2 else k
+            if table.shape[-1] != T + 1 or rows < k:
+                raise SimulationError(
+                    f"d{i}: values has shape {table.shape}: expected ({T + 1},) or (K, {T + 1}) "
+                    f"with K >= {k} batches"
+                )
+            out[i] += table[k - 1] if table.ndim == 2 else table
+    return out
+
+
+@dataclass(frozen=True)
+class CampaignResult:
+    """Where a campaign stands after :func:`run_campaign` or :func:`resume_campaign`.
+
+    Attributes
+    ----------
+    store : str
+        The store file.
+    batches : int
+        The campaign's number of batches ``K``.
+    ran : int
+        Batches run by this call.
+    completed : dict of str to int
+        Complete batches per solution.
+    last_sae : dict of str to float
+        SAE (50) of each solution's last complete batch (NaN before the first).
+    stopped : dict of str to str
+        Solutions that were stopped, and why.
+    """
+
+    store: str
+    batches: int
+    ran: int
+    completed: dict[str, int]
+    last_sae: dict[str, float]
+    stopped: dict[str, str]
+
+
+def run_campaign(
+    scenario: Scenario,
+    store: str | PathLike,
+    batches: int,
+    *,
+    seed: int | None = None,
+    solutions: Sequence[str] | None = None,
+    progress: bool = False,
+    on_batch: Callable[[int, dict[str, float]], None] | None = None,
+    synchronous: str = "FULL",
+) -> CampaignResult:
+    """Run (or continue) a campaign of ``batches`` batches with its learning in ``store``.
+
+    A new store records the scenario, the seed and the solutions. A store that already
+    holds this campaign is continued from its last complete batch up to ``batches``
+    (which may extend it); a store made for another design, process, disturbances,
+    seed or set of solutions is refused, naming what differs.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Process, design model, weights, reference and disturbances.
+    store : str or os.PathLike
+        The store file (created when missing).
+    batches : int
+        Total number of batches of the campaign, ``>= 1``.
+    seed : int, optional
+        Seed of the noise (:func:`batch_disturbances`); the scenario's by default.
+    solutions : sequence of str, optional
+        Keys of :data:`~cascade_ilc.scenarios.SOLUTIONS`; the scenario's by default.
+    progress : bool, optional
+        Show a progress bar.
+    on_batch : callable, optional
+        Called as ``on_batch(k, {solution: SAE})`` once batch ``k`` is committed.
+    synchronous : {"FULL", "NORMAL"}, optional
+        Durability of each commit (:class:`~cascade_ilc.store.LearningStore`).
+
+    Returns
+    -------
+    CampaignResult
+        The campaign's state once ``batches`` are complete (or every solution stopped).
+    """
+    if not isinstance(scenario, Scenario):
+        raise ScenarioError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    batches = _int("batches", batches, 1)
+    seed = scenario.seed if seed is None else _int("seed", seed, 0)
+    keys = tuple(scenario.solutions if solutions is None else _solutions(solutions))
+    settings = {
+        "scenario": scenario.to_dict(),
+        "seed": seed,
+        "solutions": list(keys),
+        "batches": batches,
+    }
+    with LearningStore(store, synchronous=synchronous) as st:
+        return _run(st, scenario, settings, progress=progress, on_batch=on_batch)
+
+
+def resume_campaign(
+    store: str | PathLike,
+    *,
+    batches: int | None = None,
+    progress: bool = False,
+    on_batch: Callable[[int, dict[str, float]], None] | None = None,
+    synchronous: str = "FULL",
+) -> CampaignResult:
+    """Continue the campaign a store holds, from its last complete batch.
+
+    Parameters
+    ----------
+    store : str or os.PathLike
+        A store written by :func:`run_campaign`.
+    batches : int, optional
+        New total number of batches; the campaign's own by default.
+    progress : bool, optional
+        Show a progress bar.
+    on_batch : callable, optional
+        Called as ``on_batch(k, {solution: SAE})`` once batch ``k`` is committed.
+    synchronous : {"FULL", "NORMAL"}, optional
+        Durability of each commit (:class:`~cascade_ilc.store.LearningStore`).
+
+    Returns
+    -------
+    CampaignResult
+        The campaign's state once its batches are complete.
+    """
+    with LearningStore(store, create=False, synchronous=synchronous) as st:
+        settings = st.meta(META_KEY)
+        if not isinstance(settings, dict):
+            raise StoreError(f"{st.path} holds no campaign (it was not written by run_campaign)")
+        try:
+            scenario = scenario_from_dict(settings["scenario"])
+        except (CascadeILCError, KeyError, TypeError) as exc:
+            raise StoreError(f"{st.path}: the campaign's scenario cannot be read: {exc}") from None
+        if batches is not None:
+            settings = {**settings, "batches": _int("batches", batches, 1)}
+        return _run(st, scenario, settings, progress=progress, on_batch=on_batch)
+
+
+def _solutions(value: Any) -> tuple[str, ...]:
+    if isinstance(value, str) or not isinstance(value, Sequence) or not value:
+        raise ScenarioError(f"solutions must be a non-empty list of solution keys, got {value!r}")
+    for i, key in enumerate(value):
+        if key not in SOLUTIONS or key in value[:i]:
+            raise ScenarioError(
+                f"solutions[{i}] must be a distinct key among "
+                f"{', '.join(map(repr, SOLUTIONS))}, got {key!r}"
+            )
+    return tuple(value)
+
+
+def _check_same(path: Any, stored: dict[str, Any], settings: dict[str, Any]) -> None:
+    """Refuse to continue a campaign with another process, noise, seed or solution set."""
+    old, new = stored["scenario"], settings["scenario"]
+    checks = [
+        ("solutions", stored["solutions"], settings["solutions"]),
+        ("seed", stored["seed"], settings["seed"]),
+        ("plant", old.get("plant"), new.get("plant")),
+        ("disturbance", old.get("disturbance"), new.get("disturbance")),
+    ]
+    for what, a, b in checks:
+        if a != b:
+            raise StoreError(
+                f"{path} holds a campaign with other {what}: {a!r} in the store, {b!r} here "
+                "(use another store for another campaign)"
+            )
+
+
+def _run(
+    st: LearningStore,
+    scenario: Scenario,
+    settings: dict[str, Any],
+    *,
+    progress: bool,
+    on_batch: Callable[[int, dict[str, float]], None] | None,
+) -> CampaignResult:
+    keys, seed, target = settings["solutions"], settings["seed"], settings["batches"]
+    _solutions(keys)
+    if on_batch is not None and not callable(on_batch):
+        raise ScenarioError(f"on_batch must be callable, got {type(on_batch).__name__}")
+    for i, spec in enumerate(scenario.disturbances):
+        if spec.values is not None and spec.values.ndim == 2 and spec.values.shape[0] < target:
+            raise ScenarioError(
+                f"disturbance.d{i}: the explicit values have {spec.values.shape[0]} rows (one "
+                f"per batch), fewer than the {target} batches of the campaign"
+            )
+    stored = st.meta(META_KEY)
+    if stored is not None:
+        _check_same(st.path, stored, settings)
+    ctrls = {key: make_controller(scenario, key) for key in keys}
+    with st.transaction():  # a new campaign's entries and settings appear together
+        done = {key: st.attach(key, ctrl) for key, ctrl in ctrls.items()}
+        st.set_meta({META_KEY: settings})
+    active = {key: c for key, c in ctrls.items() if st.stopped(key) is None}
+    if len({done[key] for key in active}) > 1:
+        raise StoreError(f"{st.path}: the solutions' batch counters differ: {done}")
+    start = max(done.values(), default=0) if not active else done[next(iter(active))]
+    plant = CascadePlant(scenario.plant)
+    S, T = scenario.stages, scenario.T
+    y, u = np.empty((S, T + 1)), np.empty(T + 1)
+    ran = 0
+    bar = tqdm(total=max(target - start, 0), disable=not progress, desc="batches", unit="batch")
+    with bar:
+        for k in range(start + 1, target + 1):
+            if not active:
+                break
+            d = batch_disturbances(scenario.disturbances, T, seed, k)
+            stops = {}
+            for key, ctrl in active.items():
+                try:
+                    diverged = _run_batch(ctrl, plant, d, y, u)
+                except SimulationError as exc:
+                    stops[key] = f"batch {k}: {exc}"
+                    continue
+                if diverged is not None:
+                    stops[key] = (
+                        f"diverged at batch {diverged[0]}, t = {diverged[1]} "
+                        "(a signal beyond the divergence limit)"
+                    )
+            saved = [key for key in active if key not in stops]
+            st.save(saved, stopped=stops)
+            for key in stops:
+                del active[key]
+            ran += 1
+            bar.update()
+            if on_batch is not None:
+                on_batch(k, {key: st.last_sae(key) for key in saved})
+    return _result(st, target, ran)
+
+
+def _result(st: LearningStore, target: int, ran: int) -> CampaignResult:
+    names = st.names
+    stopped = {n: s["reason"] for n in names if (s := st.stopped(n)) is not None}
+    return CampaignResult(
+        store=str(st.path),
+        batches=target,
+        ran=ran,
+        completed={n: st.batches(n) for n in names},
+        last_sae={n: st.last_sae(n) for n in names},
+        stopped=stopped,
+    )

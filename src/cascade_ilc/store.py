@@ -1,0 +1,774 @@
+"""Learning that survives a restart: the controllers' memory in an SQLite file.
+
+A :class:`LearningStore` keeps, for every controller attached to it under a name,
+
+- the design it belongs to: a canonical description (:func:`describe_design`: form,
+  design model, horizons, weights, reference) and its SHA-256 fingerprint;
+- the batch counter and the learning state (:class:`~cascade_ilc.controllers.LearningState`):
+  the last complete batch and, for the loop form, the outer ILC's reference ``y_r0``;
+- the SAE (50) history, one row per batch, with a SHA-256 digest of each batch's
+  signals (so two runs can be compared bitwise without keeping every signal).
+
+Every :meth:`LearningStore.save` is one SQLite transaction: a batch's history row, the
+new memory and the counter change together or not at all. The journal is in WAL mode
+with ``synchronous = FULL``, so a committed batch survives a killed process (and a power
+cut); a process killed at any other moment leaves the store at the end of the last
+committed batch. Attaching a controller to an entry made for another design is refused,
+naming what differs.
+
+Schema (``PRAGMA user_version = 1``, ``application_id`` 0x43494C43, "CILC")::
+
+    meta(key TEXT PRIMARY KEY, value TEXT)           -- JSON, free for the caller
+    controller(name TEXT PRIMARY KEY, form, fingerprint, design (JSON), stages, T, N,
+               first,                                -- first batch the history records
+               batches,                              -- complete batches: memory is batch `batches`
+               y BLOB, u BLOB, yr0 BLOB, feedforward BLOB,   -- little-endian float64
+               digest,                               -- SHA-256 of y and u
+               stopped)                              -- JSON {"k", "reason"} or NULL
+    history(name, k, sae REAL, digest, PRIMARY KEY (name, k)) WITHOUT ROWID
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import reprlib
+import sqlite3
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._arrays import frozen
+from .controllers import BaselineController, BatchController, BatchRecord, LearningState
+from .design import CascadeDesign
+from .exceptions import CallOrderError, CascadeILCError, StoreError
+from .metrics import sae
+from .models import fmt_number
+
+__all__ = [
+    "APPLICATION_ID",
+    "SCHEMA_VERSION",
+    "LearningStore",
+    "StoreHistory",
+    "batch_digest",
+    "describe_design",
+    "design_differences",
+    "fingerprint",
+]
+
+#: ``PRAGMA application_id`` of a store ("CILC").
+APPLICATION_ID = 0x43494C43
+#: ``PRAGMA user_version`` of the schema written by this version.
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE controller (
+    name TEXT PRIMARY KEY,
+    form TEXT NOT NULL,
+    fingerprint TEXT NOT NULL,
+    design TEXT NOT NULL,
+    stages INTEGER NOT NULL,
+    T INTEGER NOT NULL,
+    N INTEGER NOT NULL,
+    first INTEGER NOT NULL,
+    batches INTEGER NOT NULL,
+    y BLOB NOT NULL,
+    u BLOB NOT NULL,
+    yr0 BLOB,
+    feedforward BLOB,
+    digest TEXT NOT NULL,
+    stopped TEXT
+);
+CREATE TABLE history (
+    name TEXT NOT NULL,
+    k INTEGER NOT NULL,
+    sae REAL NOT NULL,
+    digest TEXT NOT NULL,
+    PRIMARY KEY (name, k)
+) WITHOUT ROWID;
+"""
+
+
+def describe_design(controller: BatchController) -> dict[str, Any]:
+    """The design a controller's learning belongs to, as plain JSON-ready values.
+
+    Two controllers can share a learning memory exactly when these descriptions are
+    equal: same form (class), number of stages, design model, horizons, weights and
+    reference (stage names and the true process are not part of it).
+
+    Parameters
+    ----------
+    controller : BatchController
+        Any step-by-step controller of :mod:`cascade_ilc.controllers`.
+
+    Returns
+    -------
+    dict of str to Any
+        ``form``, ``stages``, ``model`` (one ``{"A", "B"}`` per stage; the series model
+        for Solution 1), ``N``, ``M``, ``alpha``, ``beta`` (Solution 2 only), ``gamma``
+        and ``reference``; numbers are floats, exact in JSON.
+    """
+    if not isinstance(controller, BatchController):
+        raise StoreError(f"controller must be a BatchController, got {type(controller).__name__}")
+    design = controller.design
+    if isinstance(design, CascadeDesign):
+        stages = design.model.stages
+    else:
+        stages = (design.model,)
+    w = design.weights
+    desc: dict[str, Any] = {
+        "form": type(controller).__name__,
+        "stages": controller.stages,
+        "model": [{"A": st.A.tolist(), "B": st.B.tolist()} for st in stages],
+        "N": w.N,
+        "M": w.M,
+        "alpha": w.alpha.tolist(),
+        "gamma": w.gamma.tolist(),
+        "reference": controller.reference.tolist(),
+    }
+    if not isinstance(controller, BaselineController):
+        desc["beta"] = w.beta.tolist()
+    return desc
+
+
+def fingerprint(description: Mapping[str, Any]) -> str:
+    """SHA-256 (hex) of a design description's canonical JSON.
+
+    Parameters
+    ----------
+    description : mapping
+        From :func:`describe_design`.
+
+    Returns
+    -------
+    str
+        64 hexadecimal digits; equal descriptions give equal fingerprints.
+    """
+    text = json.dumps(description, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, float):
+        return fmt_number(value)
+    if isinstance(value, list) and all(isinstance(x, float) for x in value):
+        return reprlib.repr([float(fmt_number(x)) for x in value]).replace("'", "")
+    return reprlib.repr(value)
+
+
+def design_differences(stored: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    """What differs between two design descriptions, one phrase per difference.
+
+    Parameters
+    ----------
+    stored : mapping
+        The description kept in a store.
+    current : mapping
+        The description of the controller being attached.
+
+    Returns
+    -------
+    list of str
+        E.g. ``"N: 5 in the store, 6 here"``; empty when the designs are equal.
+    """
+    out = []
+    for key in sorted(set(stored) | set(current)):
+        a, b = stored.get(key), current.get(key)
+        if a == b:
+            continue
+        if key == "reference" and isinstance(a, list) and isinstance(b, list):
+            if len(a) != len(b):
+                out.append(f"reference: T = {len(a) - 1} in the store, {len(b) - 1} here")
+                continue
+            diff = [t for t, (x, y) in enumerate(zip(a, b, strict=True)) if x != y]
+            more = f" (and {len(diff) - 1} more samples)" if len(diff) > 1 else ""
+            t = diff[0]
+            out.append(f"reference(t={t}): {_show(a[t])} in the store, {_show(b[t])} here" + more)
+        elif key == "model" and isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+            for i, (sa, sb) in enumerate(zip(a, b, strict=True)):
+                for poly in ("A", "B"):
+                    if sa.get(poly) != sb.get(poly):
+                        out.append(
+                            f"model stage {i} {poly}: {_show(sa.get(poly))} in the store, "
+                            f"{_show(sb.get(poly))} here"
+                        )
+        else:
+            out.append(f"{key}: {_show(a)} in the store, {_show(b)} here")
+    return out
+
+
+def batch_digest(record: BatchRecord) -> str:
+    """SHA-256 (hex) of a batch's signals, ``y`` then ``u`` as little-endian float64.
+
+    Parameters
+    ----------
+    record : BatchRecord
+        One batch.
+
+    Returns
+    -------
+    str
+        Equal exactly when every sample of ``y`` and ``u`` is bitwise equal.
+    """
+    h = hashlib.sha256(_blob(record.y))
+    h.update(_blob(record.u))
+    return h.hexdigest()
+
+
+def _blob(arr: np.ndarray) -> bytes:
+    return np.ascontiguousarray(arr, dtype="<f8").tobytes()
+
+
+def _array(blob: bytes | None, shape: tuple[int, ...], what: str) -> np.ndarray:
+    if not isinstance(blob, bytes) or len(blob) != 8 * int(np.prod(shape)):
+        raise StoreError(f"the store is damaged: {what} does not hold {shape} float64 values")
+    return frozen(np.frombuffer(blob, dtype="<f8").reshape(shape))
+
+
+@dataclass(frozen=True, eq=False)
+class StoreHistory:
+    """The per-batch record of one controller in a store (read-only arrays).
+
+    Attributes
+    ----------
+    name : str
+        The controller's entry.
+    k : numpy.ndarray
+        Batch numbers, increasing by one.
+    sae : numpy.ndarray
+        SAE (50) of each batch.
+    digest : tuple of str
+        :func:`batch_digest` of each batch.
+    """
+
+    name: str
+    k: np.ndarray
+    sae: np.ndarray
+    digest: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return len(self.digest)
+
+
+def _store_path(path: Any) -> Path:
+    if isinstance(path, bool) or not isinstance(path, str | PathLike):
+        raise StoreError(f"path must be a file name, got {path!r}")
+    p = Path(path)
+    if not str(path).strip():
+        raise StoreError("path must be a file name, got an empty string")
+    if p.is_dir():
+        raise StoreError(f"path {p} is a directory, expected a store file")
+    return p
+
+
+class LearningStore:
+    """An SQLite file holding the learning memory of named controllers.
+
+    Use as a context manager (``with LearningStore(path) as store:``), attach each
+    controller under a name with :meth:`attach` (which restores what the store holds),
+    and call :meth:`save` after every batch.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The store file (``-wal`` and ``-shm`` files appear beside it while it is open).
+    create : bool, optional
+        Create the file when it does not exist (default); with ``False`` a missing
+        file is an error.
+    timeout : float, optional
+        Seconds to wait for another process's lock before giving up.
+    synchronous : {"FULL", "NORMAL"}, optional
+        SQLite's ``synchronous`` setting. ``"FULL"`` (default): every committed batch
+        survives a killed process and a power cut (one ``fsync`` per batch).
+        ``"NORMAL"``: a committed batch survives a killed process; a power cut may lose
+        the last batches (never half of one, and the file stays consistent).
+
+    Raises
+    ------
+    StoreError
+        If the file cannot be opened, is not a cascade-ilc store, or was written by
+        another version of the schema.
+    """
+
+    def __init__(
+        self,
+        path: str | PathLike,
+        *,
+        create: bool = True,
+        timeout: float = 10.0,
+        synchronous: str = "FULL",
+    ):
+        self._path = _store_path(path)
+        if synchronous not in ("FULL", "NORMAL"):
+            raise StoreError(f"synchronous must be 'FULL' or 'NORMAL', got {synchronous!r}")
+        self._synchronous = synchronous
+        if not isinstance(create, bool):
+            raise StoreError(f"create must be True or False, got {create!r}")
+        if isinstance(timeout, bool) or not isinstance(timeout, int | float) or not timeout >= 0:
+            raise StoreError(f"timeout must be a number of seconds >= 0, got {timeout!r}")
+        if not create and not self._path.exists():
+            raise StoreError(f"no store at {self._path}")
+        self._depth = 0
+        self._con: sqlite3.Connection | None = None
+        try:
+            self._con = sqlite3.connect(self._path, timeout=float(timeout), isolation_level=None)
+            self._open()
+        except sqlite3.Error as exc:
+            self.close()
+            raise StoreError(f"{self._path}: cannot use as a store: {exc}") from None
+        except StoreError:
+            self.close()
+            raise
+
+    def _open(self) -> None:
+        con = self._db
+        app = con.execute("PRAGMA application_id").fetchone()[0]
+        tables = con.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
+        if app == 0 and tables == 0:
+            mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if mode.lower() != "wal":
+                raise StoreError(f"{self._path}: the file system does not allow WAL mode")
+            with self.transaction():
+                for statement in _SCHEMA.split(";"):
+                    if statement.strip():
+                        con.execute(statement)
+                con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+                con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        elif app != APPLICATION_ID:
+            raise StoreError(
+                f"{self._path} is an SQLite file but not a cascade-ilc learning store "
+                f"(application_id {app:#x}, expected {APPLICATION_ID:#x})"
+            )
+        version = con.execute("PRAGMA user_version").fetchone()[0]
+        if version != SCHEMA_VERSION:
+            raise StoreError(
+                f"{self._path} has schema version {version}; this version of cascade-ilc "
+                f"reads version {SCHEMA_VERSION}"
+            )
+        mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+        if mode.lower() != "wal":
+            raise StoreError(f"{self._path}: the file system does not allow WAL mode")
+        con.execute(f"PRAGMA synchronous = {self._synchronous}")
+        self._attached: dict[str, tuple[BatchController, str]] = {}
+
+    # -- plumbing ---------------------------------------------------------------------
+    @property
+    def path(self) -> Path:
+        """The store file."""
+        return self._path
+
+    @property
+    def _db(self) -> sqlite3.Connection:
+        if self._con is None:
+            raise StoreError(f"the store {self._path} is closed")
+        return self._con
+
+    def close(self) -> None:
+        """Close the file (a transaction in progress is rolled back)."""
+        if self._con is not None:
+            self._con.close()
+            self._con = None
+
+    def __enter__(self) -> LearningStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @contextmanager
+    def transaction(self) -> Iterator[None]:
+        """Group the calls inside the ``with`` block into one transaction.
+
+        Calls that open their own transaction (:meth:`attach`, :meth:`save`,
+        :meth:`set_meta`) join this one; on an exception nothing of it is written.
+
+        Yields
+        ------
+        None
+            Inside the transaction.
+        """
+        con = self._db
+        if self._depth == 0:
+            try:
+                con.execute("BEGIN IMMEDIATE")
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self._path}: cannot write: {exc}") from None
+        self._depth += 1
+        try:
+            yield
+        except BaseException:
+            self._depth -= 1
+            if self._depth == 0:
+                con.execute("ROLLBACK")
+            raise
+        self._depth -= 1
+        if self._depth == 0:
+            try:
+                con.execute("COMMIT")
+            except sqlite3.Error as exc:
+                con.execute("ROLLBACK")
+                raise StoreError(f"{self._path}: cannot commit: {exc}") from None
+
+    # -- metadata ---------------------------------------------------------------------
+    def meta(self, key: str, default: Any = None) -> Any:
+        """A value stored with :meth:`set_meta`.
+
+        Parameters
+        ----------
+        key : str
+            Its name.
+        default : object, optional
+            Returned when the key is absent.
+
+        Returns
+        -------
+        object
+            The JSON value.
+        """
+        row = self._db.execute("SELECT value FROM meta WHERE key = ?", (str(key),)).fetchone()
+        return default if row is None else json.loads(row[0])
+
+    def set_meta(self, values: Mapping[str, Any]) -> None:
+        """Store JSON-serializable values by name (one transaction).
+
+        Parameters
+        ----------
+        values : mapping of str to object
+            Names and values (lists, dicts, strings, finite numbers).
+        """
+        if not isinstance(values, Mapping) or not all(isinstance(k, str) for k in values):
+            raise StoreError(f"set_meta: values must be a mapping with str keys, got {values!r}")
+        try:
+            rows = [(k, json.dumps(v, allow_nan=False)) for k, v in values.items()]
+        except (TypeError, ValueError) as exc:
+            raise StoreError(f"set_meta: values must be JSON (finite numbers): {exc}") from None
+        with self.transaction():
+            self._db.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)", rows)
+
+    # -- controllers ------------------------------------------------------------------
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Names of the controllers the store holds, in creation order."""
+        rows = self._db.execute("SELECT name FROM controller ORDER BY rowid").fetchall()
+        return tuple(r[0] for r in rows)
+
+    def _row(self, name: str) -> sqlite3.Row | None:
+        self._db.row_factory = sqlite3.Row
+        try:
+            return self._db.execute("SELECT * FROM controller WHERE name = ?", (name,)).fetchone()
+        finally:
+            self._db.row_factory = None
+
+    def _need(self, name: Any) -> sqlite3.Row:
+        if not isinstance(name, str) or not name:
+            raise StoreError(f"name must be a non-empty string, got {name!r}")
+        row = self._row(name)
+        if row is None:
+            raise StoreError(
+                f"{self._path} holds no controller named {name!r} (it holds "
+                f"{', '.join(map(repr, self.names)) or 'none'})"
+            )
+        return row
+
+    def attach(self, name: str, controller: BatchController) -> int:
+        """Bind a controller to the entry ``name``, restoring what the store holds.
+
+        A new entry records the controller's design and its current learning state (a
+        fresh controller: batch 0). An existing entry must belong to the same design
+        (:func:`describe_design`); the controller then continues from its last complete
+        batch.
+
+        Parameters
+        ----------
+        name : str
+            The entry (e.g. a solution key).
+        controller : BatchController
+            Between batches.
+
+        Returns
+        -------
+        int
+            Number of complete batches the entry holds (the controller's next batch is
+            this plus one).
+
+        Raises
+        ------
+        StoreError
+            If the entry was made for another design (the message names every
+            difference) or the store is damaged.
+        """
+        if not isinstance(name, str) or not name:
+            raise StoreError(f"name must be a non-empty string, got {name!r}")
+        desc = describe_design(controller)
+        fp = fingerprint(desc)
+        try:
+            state = controller.state()
+        except CallOrderError as exc:
+            raise StoreError(f"attach {name!r}: {exc}") from None
+        with self.transaction():
+            row = self._row(name)
+            if row is None:
+                self._db.execute(
+                    "INSERT INTO controller (name, form, fingerprint, design, stages, T, N, first, "
+                    "batches, y, u, yr0, feedforward, digest) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    (
+                        name,
+                        desc["form"],
+                        fp,
+                        json.dumps(desc, sort_keys=True, allow_nan=False),
+                        controller.stages,
+                        controller.T,
+                        controller.design.N,
+                        state.k,
+                        state.k - 1,
+                        *self._state_blobs(state),
+                        batch_digest(state.memory),
+                    ),
+                )
+                self._attached[name] = (controller, fp)
+                return state.k - 1
+            if row["fingerprint"] != fp:
+                diffs = design_differences(json.loads(row["design"]), desc)
+                raise StoreError(
+                    f"{self._path}: {name!r} was made for another design: "
+                    + ("; ".join(diffs) or "the fingerprints differ")
+                )
+            stored = self._load(row)
+            controller.restore(stored)
+            self._attached[name] = (controller, fp)
+            return stored.k - 1
+
+    @staticmethod
+    def _state_blobs(state: LearningState) -> tuple[bytes | None, ...]:
+        def opt(x: np.ndarray | None) -> bytes | None:
+            return None if x is None else _blob(x)
+
+        return (
+            _blob(state.memory.y),
+            _blob(state.memory.u),
+            opt(state.outer_ilc_reference),
+            opt(state.feedforward),
+        )
+
+    def _load(self, row: sqlite3.Row) -> LearningState:
+        S, T, N, name = row["stages"], row["T"], row["N"], row["name"]
+        y = _array(row["y"], (S, T + 1), f"{name!r} memory y")
+        u = _array(row["u"], (T + 1,), f"{name!r} memory u")
+        extra = {}
+        if row["yr0"] is not None:
+            extra["outer_ilc_reference"] = _array(row["yr0"], (T + 1, N), f"{name!r} y_r0")
+        if row["feedforward"] is not None:
+            extra["feedforward"] = _array(row["feedforward"], (T + 1,), f"{name!r} feedforward")
+        try:
+            state = LearningState(row["batches"] + 1, BatchRecord(y, u), **extra)
+        except CascadeILCError as exc:
+            raise StoreError(f"the store is damaged: {name!r} memory: {exc}") from None
+        if batch_digest(state.memory) != row["digest"]:
+            raise StoreError(f"the store is damaged: {name!r} memory does not match its digest")
+        return state
+
+    def state(self, name: str) -> LearningState:
+        """The learning state an entry holds (to restore a controller by hand).
+
+        Parameters
+        ----------
+        name : str
+            The entry.
+
+        Returns
+        -------
+        LearningState
+            Its next batch, last complete batch and extra memory.
+        """
+        return self._load(self._need(name))
+
+    def batches(self, name: str) -> int:
+        """Number of complete batches an entry holds.
+
+        Parameters
+        ----------
+        name : str
+            The entry.
+
+        Returns
+        -------
+        int
+            The batch counter (0 before the first batch).
+        """
+        return int(self._need(name)["batches"])
+
+    def design(self, name: str) -> dict[str, Any]:
+        """The design description an entry was made for.
+
+        Parameters
+        ----------
+        name : str
+            The entry.
+
+        Returns
+        -------
+        dict of str to Any
+            As :func:`describe_design` returned it.
+        """
+        return json.loads(self._need(name)["design"])
+
+    def stopped(self, name: str) -> dict[str, Any] | None:
+        """Why an entry was stopped, if it was (see :meth:`save`).
+
+        Parameters
+        ----------
+        name : str
+            The entry.
+
+        Returns
+        -------
+        dict or None
+            ``{"k": batch, "reason": text}``, or ``None`` while it runs.
+        """
+        raw = self._need(name)["stopped"]
+        return None if raw is None else json.loads(raw)
+
+    def history(self, name: str) -> StoreHistory:
+        """The SAE (50) and digest of every batch an entry recorded.
+
+        Parameters
+        ----------
+        name : str
+            The entry.
+
+        Returns
+        -------
+        StoreHistory
+            One row per batch, in order.
+        """
+        self._need(name)
+        rows = self._db.execute(
+            "SELECT k, sae, digest FROM history WHERE name = ? ORDER BY k", (name,)
+        ).fetchall()
+        k = np.array([r[0] for r in rows], dtype=np.int64)
+        k.setflags(write=False)
+        return StoreHistory(
+            name=name,
+            k=k,
+            sae=frozen([r[1] for r in rows]),
+            digest=tuple(r[2] for r in rows),
+        )
+
+    def last_sae(self, name: str) -> float:
+        """SAE (50) of the last batch an entry recorded.
+
+        Parameters
+        ----------
+        name : str
+            The entry.
+
+        Returns
+        -------
+        float
+            NaN when it has recorded none.
+        """
+        self._need(name)
+        row = self._db.execute(
+            "SELECT sae FROM history WHERE name = ? ORDER BY k DESC LIMIT 1", (name,)
+        ).fetchone()
+        return float("nan") if row is None else float(row[0])
+
+    def save(
+        self,
+        names: Iterable[str] | None = None,
+        *,
+        stopped: Mapping[str, str] | None = None,
+    ) -> None:
+        """Record the batch each attached controller has just completed: one transaction.
+
+        Every controller named must have completed exactly one batch since the store
+        last recorded it. Its history gains that batch's SAE (50) and digest; its
+        memory and counter move on.
+
+        Parameters
+        ----------
+        names : iterable of str, optional
+            Entries to save (attached controllers); all attached ones when omitted.
+        stopped : mapping of str to str, optional
+            Entries to mark as stopped, with the reason (e.g. a run that diverged in
+            the middle of a batch); their memory stays at their last complete batch.
+        """
+        stopped = dict(stopped or {})
+        names = list(self._attached if names is None else names)
+        for name in [*names, *stopped]:
+            if name not in self._attached:
+                raise StoreError(f"save: {name!r} is not attached to this store")
+        with self.transaction():
+            for name in names:
+                self._save_one(name)
+            for name, reason in stopped.items():
+                k = self._attached[name][0].k
+                note = json.dumps({"k": int(k), "reason": str(reason)})
+                self._db.execute("UPDATE controller SET stopped = ? WHERE name = ?", (note, name))
+
+    def _save_one(self, name: str) -> None:
+        controller, fp = self._attached[name]
+        try:
+            state = controller.state()
+        except CallOrderError as exc:
+            raise StoreError(f"save {name!r}: {exc}") from None
+        row = self._need(name)
+        if row["fingerprint"] != fp:  # pragma: no cover - a design cannot change
+            raise StoreError(f"save {name!r}: the entry belongs to another design")
+        done = state.k - 1
+        if done != row["batches"] + 1:
+            raise StoreError(
+                f"save {name!r}: the controller has completed batch {done}, the store holds "
+                f"batches up to {row['batches']}: save after every batch (or another process "
+                "is writing this store)"
+            )
+        digest = batch_digest(state.memory)
+        value = float(sae(controller.reference - state.memory.y0))  # (50)
+        self._db.execute("INSERT INTO history VALUES (?, ?, ?, ?)", (name, done, value, digest))
+        y, u, yr0, ff = self._state_blobs(state)
+        self._db.execute(
+            "UPDATE controller SET batches = ?, y = ?, u = ?, yr0 = ?, feedforward = ?, "
+            "digest = ? WHERE name = ?",
+            (done, y, u, yr0, ff, digest, name),
+        )
+
+    def check(self) -> None:
+        """Verify the file and every entry: nothing lost or half-written.
+
+        Runs SQLite's integrity check and, for every entry, checks that its history is
+        a run of consecutive batches ending at its counter and that the memory it holds
+        is that last batch (by digest).
+
+        Raises
+        ------
+        StoreError
+            Naming the first problem found.
+        """
+        result = self._db.execute("PRAGMA integrity_check").fetchone()[0]
+        if result != "ok":
+            raise StoreError(f"{self._path}: integrity check failed: {result}")
+        for name in self.names:
+            row = self._need(name)
+            self._load(row)
+            lo, hi, count = self._db.execute(
+                "SELECT min(k), max(k), count(*) FROM history WHERE name = ?", (name,)
+            ).fetchone()
+            first, done = row["first"], row["batches"]
+            if count == 0 and done < first:
+                continue
+            if count == 0 or (lo, hi, count) != (first, done, done - first + 1):
+                raise StoreError(
+                    f"{self._path}: {name!r} history holds {count} batches "
+                    f"({lo}..{hi}), expected batches {first}..{done}"
+                )
+            last = self._db.execute(
+                "SELECT digest FROM history WHERE name = ? AND k = ?", (name, hi)
+            ).fetchone()[0]
+            if last != row["digest"]:
+                raise StoreError(f"{self._path}: {name!r} memory is not its last batch {hi}")

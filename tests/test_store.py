@@ -1,0 +1,548 @@
+"""Tests of cascade_ilc.store and of the controllers' learning state (state / restore)."""
+
+import json
+import sqlite3
+
+import numpy as np
+import pytest
+from test_docstrings import Target, _members, problems_of
+
+from cascade_ilc import (
+    BaselineController,
+    BatchRecord,
+    CallOrderError,
+    Cascade,
+    CascadePlant,
+    Disturbances,
+    IntegratedController,
+    LearningState,
+    LearningStore,
+    LoopController,
+    SignalSpec,
+    SimulationError,
+    StoreError,
+    SubProcess,
+    design_baseline,
+    design_cascade,
+)
+from cascade_ilc.simulation import _run_batch
+from cascade_ilc.store import (
+    APPLICATION_ID,
+    batch_digest,
+    describe_design,
+    design_differences,
+    fingerprint,
+)
+
+T = 40
+REF = np.where(np.arange(T + 1) < 20, 1.0, 2.0)
+
+
+def two_stage(a0=-0.9, b1=1.0):
+    return Cascade.of(SubProcess([1, a0], [0, 0.5]), SubProcess([1, -0.6], [b1]))
+
+
+def three_stage():
+    return Cascade(
+        (
+            SubProcess([1, -0.9], [0, 0.5]),
+            SubProcess([1, -0.7], [0, 1.0, 0.2]),
+            SubProcess([1, -0.5], [1.0]),
+        )
+    )
+
+
+PLANT2 = Cascade.of(SubProcess([1, -0.85], [0, 0.55, 0.05]), SubProcess([1, -0.55], [1.1]))
+PLANT3 = Cascade(
+    (
+        SubProcess([1, -0.88], [0, 0.52]),
+        SubProcess([1, -0.72], [0, 1.0, 0.25]),
+        SubProcess([1, -0.48], [1.05]),
+    )
+)
+
+
+def controller(kind, S=2, N=5, M=2, beta=1.0, reference=REF, initial_batch=None):
+    model = two_stage() if S == 2 else three_stage()
+    if kind == "baseline":
+        d = design_baseline(model, N, M, 1.0, 2.0)
+        return BaselineController(d, reference, initial_batch, stages=S)
+    d = design_cascade(model, N, M, 1.0, beta, 2.0)
+    cls = IntegratedController if kind == "integrated" else LoopController
+    return cls(d, reference, initial_batch)
+
+
+def disturbances(S, K, seed=4):
+    specs = [SignalSpec(sinusoids=((0.1, 0.2, 0.0),))] + [SignalSpec(noise=0.05)] * (S - 1)
+    return Disturbances.draw(specs, K, T, seed=seed).d
+
+
+def run(ctrl, S, d, batches):
+    """Run the given batch columns of d; return the records."""
+    plant = CascadePlant(PLANT2 if S == 2 else PLANT3)
+    y, u = np.empty((S, T + 1)), np.empty(T + 1)
+    out = []
+    for j in batches:
+        assert _run_batch(ctrl, plant, d[:, j], y, u) is None
+        out.append(ctrl.memory)
+    return out
+
+
+KINDS = [(k, S) for k in ("integrated", "loops", "baseline") for S in (2, 3)]
+
+
+# -- LearningState / state() / restore() --------------------------------------------
+
+
+class TestStateRestore:
+    @pytest.mark.parametrize(("kind", "S"), KINDS)
+    def test_restored_controller_continues_bitwise(self, kind, S):
+        # A controller restored from the state after batch 3 gives exactly the batches
+        # 4..6 of the controller that ran all six.
+        d = disturbances(S, 6)
+        a = controller(kind, S)
+        first = run(a, S, d, range(3))
+        state = a.state()
+        assert state.k == 4 and np.array_equal(state.memory.y, first[-1].y)
+        rest_a = run(a, S, d, range(3, 6))
+        b = controller(kind, S)
+        b.restore(state)
+        assert b.k == 4
+        rest_b = run(b, S, d, range(3, 6))
+        for ra, rb in zip(rest_a, rest_b, strict=True):
+            assert np.array_equal(ra.y, rb.y) and np.array_equal(ra.u, rb.u)
+
+    def test_loop_form_state_carries_the_outer_ilc_reference(self):
+        d = disturbances(2, 2)
+        a = controller("loops")
+        run(a, 2, d, range(2))
+        state = a.state()
+        # y_r0(t, 2) of (41) is the sum of the errors of batches 0 and 1: not zero
+        assert state.outer_ilc_reference.shape == (T + 1, 5)
+        assert np.any(state.outer_ilc_reference != 0)
+        np.testing.assert_array_equal(state.outer_ilc_reference, a.outer_ilc_reference)
+        assert controller("integrated").state().outer_ilc_reference is None
+
+    def test_loop_form_with_recorded_batch_zero(self):
+        # The feed-forward c(t) computed from a recorded batch 0 is part of the state,
+        # so a controller built without batch 0 continues exactly after restore().
+        rng = np.random.default_rng(0)
+        batch0 = BatchRecord(rng.normal(size=(2, T + 1)), rng.normal(size=T + 1))
+        d = disturbances(2, 4)
+        a = controller("loops", initial_batch=batch0)
+        run(a, 2, d, range(2))
+        state = a.state()
+        assert np.any(state.feedforward != 0)
+        rest_a = run(a, 2, d, range(2, 4))
+        b = controller("loops")
+        b.restore(state)
+        rest_b = run(b, 2, d, range(2, 4))
+        assert all(np.array_equal(x.u, z.u) for x, z in zip(rest_a, rest_b, strict=True))
+
+    def test_state_only_between_batches(self):
+        c = controller("integrated")
+        c.start_batch()
+        with pytest.raises(CallOrderError, match="in progress: state"):
+            c.state()
+        with pytest.raises(CallOrderError, match="in progress: restore"):
+            c.restore(controller("integrated").state())
+
+    @pytest.mark.parametrize(
+        ("make", "match"),
+        [
+            (lambda c: "state", "state must be a LearningState, got str"),
+            (
+                lambda c: LearningState(2, BatchRecord(np.zeros((2, 11)), np.zeros(11))),
+                "state holds a batch of 2 stages and T = 10; this controller has 2 stages "
+                "and T = 40",
+            ),
+            (
+                lambda c: LearningState(2, BatchRecord(np.zeros((3, T + 1)), np.zeros(T + 1))),
+                "state holds a batch of 3 stages",
+            ),
+            (
+                lambda c: LearningState(2, c.memory, outer_ilc_reference=np.zeros((T + 1, 5))),
+                r"state.outer_ilc_reference: the integrated law \(33\) needs none, got shape",
+            ),
+        ],
+    )
+    def test_restore_refuses(self, make, match):
+        c = controller("integrated")
+        with pytest.raises(SimulationError, match=match):
+            c.restore(make(c))
+        assert c.k == 1  # untouched
+
+    def test_loop_form_needs_its_reference(self):
+        c = controller("loops")
+        with pytest.raises(SimulationError, match=r"outer_ilc_reference: the loop form .* needs"):
+            c.restore(LearningState(3, c.memory))
+        wrong = LearningState(
+            3, c.memory, outer_ilc_reference=np.zeros((T + 1, 4)), feedforward=np.zeros(T + 1)
+        )
+        with pytest.raises(SimulationError, match=r"needs shape \(41, 5\), got shape \(41, 4\)"):
+            c.restore(wrong)
+
+    @pytest.mark.parametrize(
+        ("kwargs", "match"),
+        [
+            ({"k": 0}, "k must be an integer >= 1"),
+            ({"k": True}, "k must be an integer >= 1"),
+            ({"k": 2.0}, "k must be an integer >= 1"),
+            ({"memory": np.zeros((2, 5))}, "memory must be a BatchRecord, got ndarray"),
+            ({"outer_ilc_reference": np.zeros(5)}, r"shape \(T \+ 1 = 5, N\), got shape \(5,\)"),
+            ({"outer_ilc_reference": np.full((5, 2), np.nan)}, "must be finite"),
+            ({"outer_ilc_reference": "x"}, "outer_ilc_reference must be a table"),
+            ({"feedforward": np.zeros(4)}, r"feedforward must have shape \(5,\)"),
+        ],
+    )
+    def test_learning_state_validation(self, kwargs, match):
+        args = {"k": 1, "memory": BatchRecord(np.zeros((2, 5)), np.zeros(5)), **kwargs}
+        with pytest.raises(SimulationError, match=match):
+            LearningState(**args)
+
+
+# -- the store -----------------------------------------------------------------------
+
+
+@pytest.fixture
+def path(tmp_path):
+    return tmp_path / "learn.db"
+
+
+class TestStore:
+    @pytest.mark.parametrize(("kind", "S"), KINDS)
+    def test_save_reopen_continue(self, path, kind, S):
+        # Batches 1..3 saved, the store closed; a fresh controller attached to the
+        # reopened store continues with batches 4..5 exactly as an uninterrupted one.
+        d = disturbances(S, 5)
+        ref = controller(kind, S)
+        full = run(ref, S, d, range(5))
+        with LearningStore(path) as st:
+            c = controller(kind, S)
+            assert st.attach("c", c) == 0
+            for j in range(3):
+                run(c, S, d, [j])
+                st.save()
+        with LearningStore(path, create=False) as st:
+            c = controller(kind, S)
+            assert st.attach("c", c) == 3 and c.k == 4
+            for j in range(3, 5):
+                run(c, S, d, [j])
+                st.save(["c"])
+            h = st.history("c")
+            st.check()
+        assert h.k.tolist() == [1, 2, 3, 4, 5] and len(h) == 5
+        assert list(h.digest) == [batch_digest(r) for r in full]
+        # SAE (50) recomputed from the uninterrupted run's outputs
+        expected = [np.abs(REF[1:] - r.y0[1:]).sum() for r in full]
+        assert h.sae.tolist() == expected
+        assert np.array_equal(c.memory.u, full[-1].u)
+
+    def test_wal_and_identity(self, path):
+        with LearningStore(path) as st:
+            st.attach("c", controller("integrated"))
+        con = sqlite3.connect(path)
+        assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert con.execute("PRAGMA application_id").fetchone()[0] == APPLICATION_ID
+        con.close()
+
+    @pytest.mark.parametrize("sync", ["FULL", "NORMAL"])
+    def test_synchronous(self, path, sync):
+        with LearningStore(path, synchronous=sync) as st:
+            value = st._db.execute("PRAGMA synchronous").fetchone()[0]
+        assert value == {"FULL": 2, "NORMAL": 1}[sync]  # SQLite's codes
+
+    def test_memory_of_a_fresh_entry_is_batch_zero(self, path):
+        rng = np.random.default_rng(1)
+        batch0 = BatchRecord(rng.normal(size=(2, T + 1)), rng.normal(size=T + 1))
+        with LearningStore(path) as st:
+            st.attach("c", controller("integrated", initial_batch=batch0))
+            assert st.batches("c") == 0 and len(st.history("c")) == 0
+            assert np.array_equal(st.state("c").memory.y, batch0.y)
+            assert np.isnan(st.last_sae("c"))
+            st.check()
+
+    def test_names_design_meta(self, path):
+        c = controller("loops")
+        with LearningStore(path) as st:
+            st.attach("b", c)
+            st.attach("a", controller("baseline"))
+            st.set_meta({"campaign": {"x": [1, 2.5]}, "other": "y"})
+            assert st.names == ("b", "a")
+            assert st.design("b") == describe_design(c)
+            assert st.meta("campaign") == {"x": [1, 2.5]} and st.meta("none", 7) == 7
+            with pytest.raises(StoreError, match="values must be JSON"):
+                st.set_meta({"bad": float("nan")})
+            with pytest.raises(StoreError, match="values must be a mapping with str keys"):
+                st.set_meta({1: 2})
+
+    def test_transaction_rolls_back(self, path):
+        with LearningStore(path) as st:
+            with pytest.raises(RuntimeError), st.transaction():
+                st.attach("c", controller("integrated"))
+                st.set_meta({"x": 1})
+                raise RuntimeError("boom")
+            assert st.names == () and st.meta("x") is None
+
+    def test_a_failed_save_writes_nothing(self, path):
+        # save() of two entries where the second has no new batch: the first's batch
+        # is not recorded either (one transaction).
+        d = disturbances(2, 1)
+        with LearningStore(path) as st:
+            a, b = controller("integrated"), controller("loops")
+            st.attach("a", a)
+            st.attach("b", b)
+            run(a, 2, d, [0])
+            with pytest.raises(StoreError, match="'b': the controller has completed batch 0"):
+                st.save(["a", "b"])
+            assert st.batches("a") == 0 and len(st.history("a")) == 0
+            st.save(["a"])
+            assert st.batches("a") == 1
+
+    def test_skipped_batch_refused(self, path):
+        d = disturbances(2, 2)
+        with LearningStore(path) as st:
+            c = controller("integrated")
+            st.attach("c", c)
+            run(c, 2, d, [0, 1])
+            with pytest.raises(
+                StoreError, match="completed batch 2, the store holds batches up to 0"
+            ):
+                st.save()
+
+    def test_two_writers_detected(self, path):
+        # Two processes (here two connections) driving the same entry: the second
+        # save of batch 1 is refused instead of corrupting the history.
+        d = disturbances(2, 1)
+        with LearningStore(path) as s1, LearningStore(path) as s2:
+            c1, c2 = controller("integrated"), controller("integrated")
+            s1.attach("c", c1)
+            s2.attach("c", c2)
+            run(c1, 2, d, [0])
+            run(c2, 2, d, [0])
+            s1.save()
+            with pytest.raises(StoreError, match="another process is writing this store"):
+                s2.save()
+
+    def test_save_errors(self, path):
+        with LearningStore(path) as st:
+            c = controller("integrated")
+            with pytest.raises(StoreError, match="'c' is not attached"):
+                st.save(["c"])
+            st.attach("c", c)
+            c.start_batch()
+            with pytest.raises(StoreError, match="save 'c': batch 1 is in progress"):
+                st.save()
+            with pytest.raises(StoreError, match="attach 'd': batch 1 is in progress"):
+                st.attach("d", c)
+
+    def test_stopped(self, path):
+        with LearningStore(path) as st:
+            c = controller("integrated")
+            st.attach("c", c)
+            assert st.stopped("c") is None
+            st.save([], stopped={"c": "diverged"})
+            assert st.stopped("c") == {"k": 1, "reason": "diverged"}
+
+
+# -- another design ------------------------------------------------------------------
+
+
+def _cascade_ctrl(**over):
+    model = over.pop("model", two_stage())
+    kw = {"N": 5, "M": 2, "alpha": 1.0, "beta": 1.0, "gamma": 2.0, **over}
+    ref = kw.pop("reference", REF)
+    cls = kw.pop("cls", IntegratedController)
+    return cls(design_cascade(model, **kw), ref)
+
+
+OTHER_DESIGNS = [
+    ({"N": 6}, "N: 5 in the store, 6 here"),
+    ({"M": 1}, "M: 2 in the store, 1 here"),
+    ({"alpha": [1, 1, 1, 1, 2]}, r"alpha: \[1.0, 1.0, 1.0, 1.0, 1.0\] in the store, "),
+    ({"beta": 3.0}, "beta: "),
+    ({"gamma": [2.0, 2.5]}, r"gamma: \[2.0, 2.0\] in the store, \[2.0, 2.5\] here"),
+    ({"model": two_stage(a0=-0.8)}, r"model stage 0 A: \[1.0, -0.9\] in the store, \[1.0, -0.8\]"),
+    ({"model": two_stage(b1=2.0)}, r"model stage 1 B: \[1.0\] in the store, \[2.0\] here"),
+    ({"model": three_stage()}, "stages: 2 in the store, 3 here"),
+    ({"reference": REF[:-1]}, "reference: T = 40 in the store, 39 here"),
+    ({"reference": REF + (np.arange(T + 1) >= 38)},
+     r"reference\(t=38\): 2 in the store, 3 here \(and 2 more samples\)"),
+    ({"cls": LoopController}, "form: 'IntegratedController' in the store, 'LoopController' here"),
+]  # fmt: skip
+
+
+class TestAnotherDesign:
+    @pytest.mark.parametrize(("over", "match"), OTHER_DESIGNS)
+    def test_refused_naming_the_difference(self, path, over, match):
+        with LearningStore(path) as st:
+            st.attach("c", _cascade_ctrl())
+        with LearningStore(path) as st:
+            with pytest.raises(StoreError, match="'c' was made for another design: .*" + match):
+                st.attach("c", _cascade_ctrl(**over))
+            assert st.design("c") == describe_design(_cascade_ctrl())  # unchanged
+
+    def test_names_are_not_the_design(self):
+        a = _cascade_ctrl()
+        model = Cascade.of(SubProcess([1, -0.9], [0, 0.5], "x"), SubProcess([1, -0.6], [1], "y"))
+        b = _cascade_ctrl(model=model)
+        assert fingerprint(describe_design(a)) == fingerprint(describe_design(b))
+
+    def test_differences_empty_for_equal(self):
+        d = describe_design(_cascade_ctrl())
+        assert design_differences(d, d) == []
+        assert describe_design(controller("baseline"))["model"][0]["B"] == [0.0, 0.5]
+
+    def test_describe_refuses_non_controller(self):
+        with pytest.raises(StoreError, match="controller must be a BatchController, got str"):
+            describe_design("x")
+
+
+# -- files that are not stores, damage -----------------------------------------------
+
+
+class TestBadFiles:
+    def test_not_sqlite(self, tmp_path):
+        p = tmp_path / "x.db"
+        p.write_bytes(b"this is not a database at all, just some text" * 20)
+        with pytest.raises(StoreError, match="cannot use as a store: file is not a database"):
+            LearningStore(p)
+
+    def test_other_sqlite_file(self, tmp_path):
+        p = tmp_path / "x.db"
+        con = sqlite3.connect(p)
+        con.execute("CREATE TABLE t (x)")
+        con.commit()
+        con.close()
+        with pytest.raises(StoreError, match="not a cascade-ilc learning store"):
+            LearningStore(p)
+
+    def test_other_schema_version(self, path):
+        LearningStore(path).close()
+        con = sqlite3.connect(path)
+        con.execute("PRAGMA user_version = 7")
+        con.close()
+        with pytest.raises(StoreError, match=r"schema version 7; .* reads version 1"):
+            LearningStore(path)
+
+    @pytest.mark.parametrize(
+        ("value", "match"),
+        [
+            ("", "got an empty string"),
+            ("   ", "got an empty string"),
+            (3, "path must be a file name, got 3"),
+            (None, "path must be a file name, got None"),
+        ],
+    )
+    def test_bad_path(self, value, match):
+        with pytest.raises(StoreError, match=match):
+            LearningStore(value)
+
+    def test_directory_missing_closed(self, tmp_path):
+        with pytest.raises(StoreError, match="is a directory"):
+            LearningStore(tmp_path)
+        with pytest.raises(StoreError, match="no store at"):
+            LearningStore(tmp_path / "none.db", create=False)
+        assert not (tmp_path / "none.db").exists()
+        st = LearningStore(tmp_path / "a.db")
+        st.close()
+        with pytest.raises(StoreError, match="is closed"):
+            st.names  # noqa: B018
+
+    @pytest.mark.parametrize(
+        ("kwargs", "match"),
+        [
+            ({"synchronous": "OFF"}, "synchronous must be 'FULL' or 'NORMAL', got 'OFF'"),
+            ({"create": 1}, "create must be True or False, got 1"),
+            ({"timeout": -1}, "timeout must be a number of seconds >= 0, got -1"),
+            ({"timeout": float("nan")}, "timeout must be a number"),
+        ],
+    )
+    def test_bad_options(self, path, kwargs, match):
+        with pytest.raises(StoreError, match=match):
+            LearningStore(path, **kwargs)
+
+    def test_unknown_entry(self, path):
+        with LearningStore(path) as st:
+            with pytest.raises(StoreError, match=r"holds no controller named 'x' .*none"):
+                st.history("x")
+            with pytest.raises(StoreError, match="name must be a non-empty string, got ''"):
+                st.attach("", controller("integrated"))
+
+    def _store_with_batches(self, path, n=2):
+        d = disturbances(2, n)
+        with LearningStore(path) as st:
+            c = controller("integrated")
+            st.attach("c", c)
+            for j in range(n):
+                run(c, 2, d, [j])
+                st.save()
+
+    @pytest.mark.parametrize(
+        ("sql", "match"),
+        [
+            ("UPDATE controller SET y = zeroblob(16)", r"y does not hold \(2, 41\) float64"),
+            ("UPDATE controller SET u = zeroblob(328)", "memory does not match its digest"),
+            ("DELETE FROM history WHERE k = 1", r"holds 1 batches \(2..2\), expected batches 1..2"),
+            ("DELETE FROM history", r"holds 0 batches \(None..None\), expected batches 1..2"),
+            ("UPDATE controller SET batches = 5", r"2 batches \(1..2\), expected batches 1..5"),
+            ("UPDATE history SET digest = 'x' WHERE k = 2", "memory is not its last batch 2"),
+        ],
+    )  # fmt: skip
+    def test_damage_detected(self, path, sql, match):
+        self._store_with_batches(path)
+        con = sqlite3.connect(path)
+        con.execute(sql)
+        con.commit()
+        con.close()
+        with LearningStore(path) as st, pytest.raises(StoreError, match=match):
+            st.check()
+
+    def test_damaged_memory_refused_on_attach(self, path):
+        self._store_with_batches(path)
+        con = sqlite3.connect(path)
+        blob = con.execute("SELECT u FROM controller").fetchone()[0]
+        arr = np.frombuffer(blob, "<f8").copy()
+        arr[3] = np.nan
+        con.execute("UPDATE controller SET u = ?", (arr.tobytes(),))
+        con.commit()
+        con.close()
+        with LearningStore(path) as st, pytest.raises(StoreError, match="damaged: 'c' memory: u"):
+            st.attach("c", controller("integrated"))
+
+    def test_design_json_is_readable(self, path):
+        with LearningStore(path) as st:
+            st.attach("c", controller("integrated"))
+        con = sqlite3.connect(path)
+        design = json.loads(con.execute("SELECT design FROM controller").fetchone()[0])
+        con.close()
+        assert design["N"] == 5 and design["form"] == "IntegratedController"
+
+
+# -- docstrings (the shared checker, on the modules of this file's subject) ------------
+
+
+def _targets():
+    import cascade_ilc.controllers as controllers
+    import cascade_ilc.store as store
+
+    out = []
+    for module, names in ((store, store.__all__), (controllers, ["LearningState"])):
+        for name in names:
+            obj = getattr(module, name)
+            if isinstance(obj, type):
+                out.append(Target(f"{module.__name__}.{name}", "class", obj))
+                out += _members(obj, f"{module.__name__}.{name}")
+            elif callable(obj):
+                out.append(Target(f"{module.__name__}.{name}", "function", obj))
+    out += [
+        t
+        for t in _members(controllers.BatchController, "BatchController")
+        if t.qualname.endswith((".state", ".restore"))
+    ]
+    return out
+
+
+@pytest.mark.parametrize("target", _targets(), ids=lambda t: t.qualname)
+def test_docstrings(target):
+    assert problems_of(target) == []

@@ -190,3 +190,61 @@ class TestArguments:
             [sys.executable, "-m", "cascade_ilc.cli", "--version"], capture_output=True, text=True
         )
         assert proc.returncode == 0 and "cascade-ilc 0.1.0" in proc.stdout
+
+
+# -- campaign and resume (learning kept in a store) -------------------------------------
+
+
+class TestCampaignCommands:
+    def test_campaign_then_resume(self, tmp_path, capsys):
+        db = tmp_path / "c.db"
+        assert main(["campaign", str(EXAMPLE), "--store", str(db), "--batches", "2"]) == 0
+        out = capsys.readouterr().out
+        assert "2 batch(es) run now, campaign of 2" in out
+        # SAE of batch 1 of Solution 2 with the campaign's per-batch noise (seed 0); the
+        # paper's 15255.38 is with run's one-stream noise (cascade_ilc.campaign docstring)
+        assert "solution2              2      15235.04" in out
+        assert main(["resume", "--store", str(db), "--batches", "3"]) == 0
+        assert "1 batch(es) run now, campaign of 3" in capsys.readouterr().out
+        assert main(["resume", "--store", str(db)]) == 0
+        assert "0 batch(es) run now, campaign of 3" in capsys.readouterr().out
+
+    def test_solutions_and_seed(self, tmp_path, capsys):
+        db = tmp_path / "c.db"
+        args = ["campaign", str(EXAMPLE), "--store", str(db), "--batches", "1"]
+        assert main([*args, "--seed", "4", "--solutions", "solution2-loops"]) == 0
+        out = capsys.readouterr().out
+        assert "solution2-loops" in out and "solution1 " not in out
+        assert main([*args, "--seed", "5", "--solutions", "solution2-loops"]) == 2
+        assert "other seed: 4 in the store, 5 here" in capsys.readouterr().err
+
+    def test_errors(self, tmp_path, capsys):
+        assert main(["resume", "--store", str(tmp_path / "none.db")]) == 2
+        assert "cascade-ilc: error: no store at" in capsys.readouterr().err
+        bad = tmp_path / "bad.db"
+        bad.write_text("not a database" * 100)
+        assert main(["resume", "--store", str(bad)]) == 2
+        assert "file is not a database" in capsys.readouterr().err
+        empty = tmp_path / "empty.toml"
+        empty.write_text("")
+        assert (
+            main(["campaign", str(empty), "--store", str(tmp_path / "x.db"), "--batches", "1"]) == 2
+        )
+        assert "the scenario file is empty" in capsys.readouterr().err
+
+    @pytest.mark.parametrize(
+        "argv",
+        [
+            ["campaign", "x.toml", "--batches", "1"],  # no --store
+            ["campaign", "x.toml", "--store", "a.db"],  # no --batches
+            ["campaign", "x.toml", "--store", "a.db", "--batches", "0"],
+            ["campaign", "x.toml", "--store", "", "--batches", "1"],
+            ["campaign", "x.toml", "--store", "a.db", "--batches", "1", "--solutions", "s3"],
+            ["resume"],
+            ["resume", "--store", "a.db", "--batches", "-2"],
+        ],
+    )
+    def test_bad_arguments(self, argv):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2

@@ -99,8 +99,9 @@ def describe_design(controller: BatchController) -> dict[str, Any]:
     """The design a controller's learning belongs to, as plain JSON-ready values.
 
     Two controllers can share a learning memory exactly when these descriptions are
-    equal: same form (class), number of stages, design model, horizons, weights and
-    reference (stage names and the true process are not part of it).
+    equal: same form (class), number of stages (and, for Solution 2, which process
+    stages the design reads), design model, horizons, weights and reference (stage names
+    and the true process are not part of it).
 
     Parameters
     ----------
@@ -111,8 +112,8 @@ def describe_design(controller: BatchController) -> dict[str, Any]:
     -------
     dict of str to Any
         ``form``, ``stages``, ``model`` (one ``{"A", "B"}`` per stage; the series model
-        for Solution 1), ``N``, ``M``, ``alpha``, ``beta`` (Solution 2 only), ``gamma``
-        and ``reference``; numbers are floats, exact in JSON.
+        for Solution 1), ``N``, ``M``, ``alpha``, ``beta`` and ``observed`` (Solution 2
+        only), ``gamma`` and ``reference``; numbers are floats, exact in JSON.
     """
     if not isinstance(controller, BatchController):
         raise StoreError(f"controller must be a BatchController, got {type(controller).__name__}")
@@ -134,6 +135,7 @@ def describe_design(controller: BatchController) -> dict[str, Any]:
     }
     if not isinstance(controller, BaselineController):
         desc["beta"] = w.beta.tolist()
+        desc["observed"] = list(controller.observed)
     return desc
 
 

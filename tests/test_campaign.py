@@ -177,7 +177,7 @@ class TestCampaign:
     @pytest.mark.parametrize("S", [2, 3])
     def test_split_run_equals_straight_run(self, tmp_path, three_toml, S):
         sc = small_paper() if S == 2 else load_scenario(three_toml)
-        keys = ["solution1", "solution2", "solution2-loops"]
+        keys = ["solution1", "solution2", "solution2-loops"] + ["solution2-two-stage"] * (S == 3)
         straight = run_campaign(sc, tmp_path / "a.db", 6, solutions=keys)
         run_campaign(sc, tmp_path / "b.db", 2, solutions=keys)
         r = resume_campaign(tmp_path / "b.db", batches=4)

@@ -3,11 +3,71 @@
 from __future__ import annotations
 
 import reprlib
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = ["frozen", "to_float_array"]
+__all__ = ["MAX_VALUES", "check_size", "finite_number", "frozen", "to_float_array"]
+
+#: Most values one array of the library may hold (2**31 floats, 16 GiB): a larger
+#: horizon, number of stages, batches or samples is refused before numpy is asked.
+MAX_VALUES = 2**31
+
+
+def check_size(what: str, dims: Sequence[tuple[str, int]], error: type[Exception]) -> None:
+    """Refuse sizes whose product exceeds :data:`MAX_VALUES`, naming them.
+
+    Parameters
+    ----------
+    what : str
+        The array, for the message.
+    dims : sequence of (str, int)
+        Named sizes (already checked to be integers >= 0).
+    error : type of Exception
+        Raised when too large.
+    """
+    total = 1
+    for _, n in dims:
+        total *= int(n)
+    if total > MAX_VALUES:
+        sizes = " x ".join(f"{k} = {v}" for k, v in dims)
+        raise error(
+            f"{sizes} needs {what} of {total} values, more than the {MAX_VALUES} this "
+            "library holds in one array: reduce them"
+        )
+
+
+def finite_number(name: str, value: Any, error: type[Exception]) -> float:
+    """A finite real number (not a bool, string or array), or ``error`` naming ``name``.
+
+    Parameters
+    ----------
+    name : str
+        Argument name for the message.
+    value : object
+        An int, float or numpy scalar.
+    error : type of Exception
+        Raised on failure.
+
+    Returns
+    -------
+    float
+        ``float(value)``.
+    """
+    if type(value) is float and value - value == 0.0:  # fast path: a finite float
+        return value
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.number):
+        raise error(f"{name} must be a finite number, got {reprlib.repr(value)}")
+    if isinstance(value, complex | np.complexfloating):
+        raise error(f"{name} must be a real number, got {value!r}")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = float("inf")
+    if not np.isfinite(x):
+        raise error(f"{name} must be a finite number, got {value!r}")
+    return x
 
 
 def frozen(arr: Any) -> np.ndarray:

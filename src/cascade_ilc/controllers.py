@@ -17,13 +17,14 @@ whatever the number of batches.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
-from ._arrays import frozen, to_float_array
+from ._arrays import check_size, frozen, to_float_array
 from .design import BaselineDesign, CascadeDesign
 from .exceptions import CallOrderError, DesignError, SimulationError
 from .prediction import BandedPredictor
@@ -208,13 +209,18 @@ def _observed_rows(observed: Any, count: int) -> tuple[int, ...]:
 
 
 def _scalar(name: str, value: Any, t: int, k: int) -> float:
-    try:
-        if isinstance(value, str | bytes):
-            raise TypeError
-        x = float(value)
-    except (TypeError, ValueError):
-        raise SimulationError(f"{name}(t={t}, k={k}) must be a number, got {value!r}") from None
-    if not np.isfinite(x):
+    if type(value) is float:
+        x = value
+    elif isinstance(value, bool | np.bool_) or not isinstance(
+        value, int | np.integer | np.floating
+    ):
+        raise SimulationError(f"{name}(t={t}, k={k}) must be a real number, got {value!r}")
+    else:
+        try:
+            x = float(value)
+        except OverflowError:
+            x = float("inf")
+    if not math.isfinite(x):
         raise SimulationError(
             f"{name}(t={t}, k={k}) is {x}: a measurement must be finite; the controller's "
             "memory is unchanged"
@@ -273,6 +279,11 @@ class BatchController:
         self._pad = max(max(p.n_w_past, p.n_x_past) for p in design.predictors) + 3
         size = self._pad + self.T + 1
         S = self.stages
+        check_size(
+            "its signal memory",
+            [("stages + 1", S + 1), ("samples (T + 1, padded)", size)],
+            SimulationError,
+        )
         self._cur = np.zeros((S + 1, size))
         self._prev = np.zeros((S + 1, size))
         if initial_batch is not None:
@@ -380,7 +391,7 @@ class BatchController:
             w = self._win(batch[w_row], wl, wc)
             x = self._win(batch[x_row], xl, xc + last_stage)
             x = np.diff(x) if last_stage else x
-        return pred.free_response(w, x)
+        return pred._free_response(w, x)
 
     def _future(self, sig_ext: np.ndarray, t: int) -> np.ndarray:
         """``f(t+1 .. t+N)`` of a signal extended by holding beyond ``T``."""
@@ -736,7 +747,7 @@ class BaselineController(BatchController):
         pred = d.predictor
         (wl, wc), (xl, xc) = self._past(pred, t)
         # Δk ŷ0(t+1..t+N) = G v + F, F the free response of Δt A Δk y0 = B ΔkΔt u (method.md)
-        free = pred.free_response(self._dk(0, wl, wc), self._dkdt_u(xl, xc))
+        free = pred._free_response(self._dk(0, wl, wc), self._dkdt_u(xl, xc))
         # first move of the minimizer of (49): ŷ0 = y0(., k-1) + Δk ŷ0
         v = d.K1 @ (self._future(self._yr_ext, t) - self._future(self._y0p_ext, t) - free)
         return self._integrate(t, v)  # (34)

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from ._arrays import frozen, to_float_array
+from ._arrays import check_size, frozen, to_float_array
 from .exceptions import DesignError
 from .law import CollapsedLaw, collapse
 from .models import Cascade, SubProcess, fmt_number
@@ -34,6 +34,7 @@ def _horizons(N: Any, M: Any) -> tuple[int, int]:
             raise DesignError(f"{name} must be an integer horizon, got {value!r}")
     if N < 1:
         raise DesignError(f"N must be at least 1 (prediction horizon), got {N}")
+    check_size("N x N matrices", [("N", N), ("N", N)], DesignError)
     if not 1 <= M <= N:
         raise DesignError(f"M must satisfy 1 <= M <= N = {N} (control horizon, (27)), got {M}")
     return int(N), int(M)
@@ -108,6 +109,11 @@ class Weights:
         numpy.ndarray
             One row per stage ``1..S-1``; a one-row ``beta`` is repeated.
         """
+        if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
+            raise DesignError(
+                f"count must be an integer >= 1 (stages below the outermost), got {count!r}"
+            )
+        check_size("the beta table", [("count", count), ("N", self.N)], DesignError)
         rows = np.atleast_2d(self.beta)
         if rows.shape[0] == count:
             return rows
@@ -189,6 +195,13 @@ def _finite_design(what: str, **arrays: np.ndarray) -> None:
                 f"{what}: {name} is not finite: the model's coefficients or the weights are "
                 "too large (or the model too unstable over the horizon) to design with"
             )
+
+
+def _law_arrays(law: CollapsedLaw) -> dict[str, np.ndarray]:
+    """The law's coefficient arrays by name, for :func:`_finite_design`."""
+    arrays = {"E": law.error, "U": law.moves}
+    arrays.update({f"Y{i}": c for i, c in enumerate(law.outputs)})
+    return arrays
 
 
 @dataclass(frozen=True, eq=False)
@@ -339,6 +352,8 @@ def stage_predictors(model: Cascade, N: int) -> tuple[BandedPredictor, ...]:
     tuple of BandedPredictor
         One per stage.
     """
+    if not isinstance(model, Cascade):
+        raise DesignError(f"model must be a Cascade, got {type(model).__name__}")
     S = len(model.stages)
     preds = [
         banded_predictor(st.A, st.B, N, shift=1, x_shift=int(j < S - 2))  # (12), (14)-(15)
@@ -414,7 +429,7 @@ def design_cascade(
         W = [Pi[j].T @ P[j] for j in range(S)]  # bracket: Π_0'Q e - sum_j Π_j' P_j F_j
         C = [K[0] @ Wj for Wj in W]  # (33): C_0 = K1 G0'Q = Gamma, C_{S-1} = K1 P = K10
         law = collapse(K, preds, tuple(W), W[0], H)
-    _finite_design("design_cascade", K=K, C=np.stack(C), E=law.error)
+    _finite_design("design_cascade", K=K, C=np.stack(C), **_law_arrays(law))
     C = [frozen(x) for x in C]
     return CascadeDesign(
         model=model,
@@ -551,6 +566,8 @@ def design_baseline(
     _finite_design("design_baseline", G=pred.G, H=H)
     _check_reaches(w.alpha, GM, w.N)
     KG = _solve_spd(H, GM.T, "G'QG + S")
-    K = KG @ Q
-    law = collapse(KG, (pred,), (Q,), Q, H)
+    with np.errstate(over="ignore", invalid="ignore"):
+        K = KG @ Q
+        law = collapse(KG, (pred,), (Q,), Q, H)
+    _finite_design("design_baseline", K=K, **_law_arrays(law))
     return BaselineDesign(model=model, weights=w, predictor=pred, K=frozen(K), law=law)

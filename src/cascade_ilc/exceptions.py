@@ -8,6 +8,7 @@ the argument, the value, and what was expected.
 from __future__ import annotations
 
 __all__ = [
+    "ArgumentTypeError",
     "CallOrderError",
     "CascadeILCError",
     "DesignError",
@@ -41,6 +42,10 @@ class SimulationError(CascadeILCError, ValueError):
 
 class ScenarioError(CascadeILCError, ValueError):
     """A scenario file or dictionary is malformed; the message names the key."""
+
+
+class ArgumentTypeError(CascadeILCError, TypeError):
+    """An argument is not of the kind expected (e.g. not a figure or a result)."""
 
 
 class PlottingError(CascadeILCError, ValueError):

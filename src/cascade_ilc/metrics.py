@@ -6,18 +6,24 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import to_float_array
+from ._arrays import finite_number, to_float_array
 from .exceptions import SimulationError
 
 __all__ = ["iae", "rmse", "sae"]
 
 
 def _errors(error: Any) -> np.ndarray:
-    """``error`` as a float array with at least one sample after ``t = 0``."""
+    """``error`` as a finite float array with at least one sample after ``t = 0``."""
     e = to_float_array("error", error, SimulationError, "an array of numbers")
     if e.ndim == 0 or e.shape[-1] < 2:
         raise SimulationError(
             f"error must have time on its last axis with t = 0..T, T >= 1, got shape {e.shape}"
+        )
+    if not np.all(np.isfinite(e)):
+        where = tuple(int(i) for i in np.argwhere(~np.isfinite(e))[0])
+        raise SimulationError(
+            f"error must be finite, got {e[where]} at index {where} (a diverged run? "
+            "SimulationResult gives such batches an index of inf)"
         )
     return e
 
@@ -33,9 +39,12 @@ def sae(error: np.ndarray) -> np.ndarray:
     Returns
     -------
     numpy.ndarray
-        One value per batch (the last axis summed away).
+        One value per batch (the last axis summed away); ``inf`` only if the sum
+        exceeds the largest float.
     """
-    return np.sum(np.abs(_errors(error)[..., 1:]), axis=-1)
+    e = _errors(error)
+    with np.errstate(over="ignore"):
+        return np.sum(np.abs(e[..., 1:]), axis=-1)
 
 
 def rmse(error: np.ndarray) -> np.ndarray:
@@ -49,9 +58,13 @@ def rmse(error: np.ndarray) -> np.ndarray:
     Returns
     -------
     numpy.ndarray
-        One value per batch.
+        One value per batch (computed scaled by the largest error, so that it does not
+        overflow for errors beyond ``1e154``).
     """
-    return np.sqrt(np.mean(np.square(_errors(error)[..., 1:]), axis=-1))
+    e = np.abs(_errors(error)[..., 1:])
+    scale = np.max(e, axis=-1, keepdims=True)
+    unit = np.divide(e, scale, out=np.zeros_like(e), where=scale > 0)
+    return scale[..., 0] * np.sqrt(np.mean(np.square(unit), axis=-1))
 
 
 def iae(error: np.ndarray, sample_time: float = 1.0) -> np.ndarray:
@@ -67,9 +80,13 @@ def iae(error: np.ndarray, sample_time: float = 1.0) -> np.ndarray:
     Returns
     -------
     numpy.ndarray
-        One value per batch.
+        One value per batch (``inf`` only beyond the largest float).
     """
-    dt = None if isinstance(sample_time, bool | str) else np.asarray(sample_time)
-    if dt is None or dt.dtype.kind not in "iuf" or dt.ndim or not (np.isfinite(dt) and dt > 0):
+    try:
+        dt = finite_number("sample_time", sample_time, SimulationError)
+    except SimulationError:
+        dt = -1.0
+    if not dt > 0:
         raise SimulationError(f"sample_time must be a positive number, got {sample_time!r}")
-    return float(dt) * sae(error)
+    with np.errstate(over="ignore"):
+        return float(dt) * sae(error)

@@ -11,13 +11,14 @@ manipulated input ``u``. Every stage but the innermost is strictly proper
 from __future__ import annotations
 
 import itertools
+import reprlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ._arrays import frozen, to_float_array
+from ._arrays import finite_number, frozen, to_float_array
 from .exceptions import ModelError
 
 __all__ = ["Cascade", "SubProcess", "as_coefficients", "fmt_number"]
@@ -29,7 +30,7 @@ def fmt_number(x: float) -> str:
     Parameters
     ----------
     x : float
-        The number to write (anything ``float()`` accepts).
+        The number to write (an int, a float or a numpy real).
 
     Returns
     -------
@@ -37,7 +38,13 @@ def fmt_number(x: float) -> str:
         Positional notation with no trailing zeros or point, as short as possible while
         still reading back as ``float(x)`` exactly.
     """
-    return np.format_float_positional(float(x), trim="-")
+    if isinstance(x, bool | np.bool_) or not isinstance(x, int | float | np.integer | np.floating):
+        raise ModelError(f"x must be a real number, got {reprlib.repr(x)}")
+    try:
+        value = float(x)
+    except OverflowError:
+        return str(x)  # an integer beyond the float range, exactly
+    return np.format_float_positional(value, trim="-")
 
 
 def as_coefficients(name: str, value: Any, *, error: type[Exception] = ModelError) -> np.ndarray:
@@ -91,6 +98,8 @@ class SubProcess:
     name: str = "sub-process"
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str):
+            raise ModelError(f"name must be a string, got {type(self.name).__name__}")
         a = as_coefficients(f"{self.name}: A", self.A)
         b = as_coefficients(f"{self.name}: B", self.B)
         if a[0] != 1.0:
@@ -151,13 +160,37 @@ class SubProcess:
         -------
         float
             ``y(t) = -sum_j a_j y(t-j) + sum_j b_j x(t-j) + d(t)``.
+
+        Raises
+        ------
+        ModelError
+            On windows of the wrong length or non-finite values, or if ``y(t)``
+            overflows.
         """
-        if len(y_past) != self.n or len(x_recent) != self.m + 1:
+        windows = [
+            to_float_array(f"{self.name}: {name}", value, ModelError, "a sequence of numbers")
+            for name, value in (("y_past", y_past), ("x_recent", x_recent))
+        ]
+        if windows[0].shape != (self.n,) or windows[1].shape != (self.m + 1,):
             raise ModelError(
                 f"{self.name}: output() needs {self.n} past outputs and {self.m + 1} recent "
-                f"inputs, got {len(y_past)} and {len(x_recent)}"
+                f"inputs, got shapes {windows[0].shape} and {windows[1].shape}"
             )
-        return float(-self.A[1:] @ y_past + self.B @ x_recent + d)
+        if not all(np.all(np.isfinite(w)) for w in windows):
+            raise ModelError(
+                f"{self.name}: output() needs finite values, got y_past = "
+                f"{reprlib.repr(windows[0].tolist())}, "
+                f"x_recent = {reprlib.repr(windows[1].tolist())}"
+            )
+        y = self._output(*windows, finite_number(f"{self.name}: d", d, ModelError))
+        if not np.isfinite(y):
+            raise ModelError(f"{self.name}: output() overflows: y(t) = {y}")
+        return y
+
+    def _output(self, y_past: np.ndarray, x_recent: np.ndarray, d: float) -> float:
+        """:meth:`output` without the checks (the plant's hot path); may overflow to inf."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            return float(-self.A[1:] @ y_past + self.B @ x_recent + d)
 
     def steady_state_gain(self) -> float:
         """Return ``B(1) / A(1)``, signed ``inf`` when ``A`` has a root at 1.
@@ -194,6 +227,13 @@ class SubProcess:
         control.TransferFunction
             ``B(z^-1) / A(z^-1)`` written in positive powers of ``z``.
         """
+        if dt is not True:
+            dt = finite_number("dt", dt, ModelError)
+            if dt <= 0:
+                raise ModelError(
+                    f"dt must be True (unspecified) or a positive sampling time, got {dt!r}: "
+                    "the model is discrete"
+                )
         control = _import_control()
         length = max(self.A.size, self.B.size)
         num = np.zeros(length)

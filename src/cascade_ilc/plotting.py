@@ -12,6 +12,7 @@ Show a figure in a notebook by leaving it as the cell's value, or save it with
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from os import PathLike
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,7 @@ from matplotlib.figure import Figure, SubFigure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import FixedLocator, MaxNLocator, NullLocator
 
-from .exceptions import PlottingError
+from .exceptions import ArgumentTypeError, PlottingError
 from .simulation import SimulationResult
 
 __all__ = [
@@ -39,6 +40,8 @@ FIGSIZE = (7.0, 4.0)
 LOG_RANGE = 1e3
 #: Resolution of saved PNG files.
 DPI = 150
+#: Highest resolution accepted (a 7 x 4 inch figure is then 70000 x 40000 pixels).
+MAX_DPI = 10_000
 _SUFFIXES = (".png", ".svg")
 _DIVERGED_COLOR = "tab:red"
 
@@ -48,12 +51,18 @@ _DIVERGED_COLOR = "tab:red"
 
 def _check_result(name: str, result: Any) -> SimulationResult:
     if not isinstance(result, SimulationResult):
-        raise TypeError(f"{name} must be a SimulationResult, got {type(result).__name__}")
+        raise ArgumentTypeError(f"{name} must be a SimulationResult, got {type(result).__name__}")
     if result.sae.ndim != 1:
         raise PlottingError(
             f"{name} must hold one run, SAE of shape (K,), got shape {result.sae.shape}"
         )
     return result
+
+
+def _check_flag(name: str, value: Any, *, optional: bool = False) -> None:
+    if not (isinstance(value, bool) or (optional and value is None)):
+        allowed = "True, False or None" if optional else "True or False"
+        raise PlottingError(f"{name} must be {allowed}, got {value!r}")
 
 
 def _check_batches(batches: Any, K: int) -> list[int]:
@@ -93,7 +102,7 @@ def _new_axes(
         return fig, list(axes)
     given = [ax] if isinstance(ax, Axes) else list(ax) if isinstance(ax, Sequence) else [ax]
     if not all(isinstance(a, Axes) for a in given):
-        raise TypeError(f"ax must be a matplotlib Axes, got {type(ax).__name__}")
+        raise ArgumentTypeError(f"ax must be a matplotlib Axes, got {type(ax).__name__}")
     if len(given) != nrows:
         what = "one Axes" if nrows == 1 else f"a sequence of {nrows} Axes"
         raise PlottingError(f"ax must be {what} for this plot, got {len(given)}")
@@ -223,6 +232,8 @@ def plot_sae(
         The figure drawn into (``ax.figure`` when ``ax`` is given).
     """
     result = _check_result("result", result)
+    _check_flag("log", log, optional=True)
+    _title(title, "", "")
     fig, (axes,) = _new_axes(ax)
     if log is None:
         log = _wants_log(result.sae)
@@ -246,7 +257,9 @@ def _labelled(results: Any) -> list[tuple[str, SimulationResult]]:
         pairs = [(r.label if isinstance(r, SimulationResult) else "", r) for r in results]
     else:
         kind = type(results).__name__
-        raise TypeError(f"results must be a mapping or sequence of SimulationResult, got {kind}")
+        raise ArgumentTypeError(
+            f"results must be a mapping or sequence of SimulationResult, got {kind}"
+        )
     if not pairs:
         raise PlottingError("results must hold at least one SimulationResult, got none")
     out = []
@@ -286,6 +299,8 @@ def plot_sae_comparison(
     matplotlib.figure.Figure
         The figure drawn into (``ax.figure`` when ``ax`` is given).
     """
+    _check_flag("log", log)
+    _title(title, "", "")
     pairs = _labelled(results)
     fig, (axes,) = _new_axes(ax)
     K = max(r.batches for _, r in pairs)
@@ -307,6 +322,8 @@ def plot_sae_comparison(
 
 
 def _title(title: str | None, label: str, what: str) -> str:
+    if title is not None and not isinstance(title, str):
+        raise PlottingError(f"title must be a string or None, got {title!r}")
     if title is not None:
         return title
     return f"{label}: {what}" if label else what
@@ -355,6 +372,8 @@ def plot_outputs(
     """
     result = _check_result("result", result)
     ks = _check_batches(batches, result.batches)
+    _check_flag("show_inner", show_inner)
+    _title(title, "", "")
     fig, axes = _new_axes(ax, 2 if show_inner else 1)
     t = np.arange(result.T + 1)
     top = axes[0]
@@ -447,15 +466,18 @@ def save_figure(fig: Figure | SubFigure, path: str | Path, *, dpi: float = DPI) 
     if isinstance(fig, SubFigure):
         fig = fig.figure
     if not isinstance(fig, Figure):
-        raise TypeError(f"fig must be a matplotlib Figure, got {type(fig).__name__}")
+        raise ArgumentTypeError(f"fig must be a matplotlib Figure, got {type(fig).__name__}")
+    if not isinstance(path, str | PathLike):
+        raise ArgumentTypeError(f"path must be a file name, got {path!r}")
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in _SUFFIXES:
         raise PlottingError(
             f"path must end in .png or .svg, got {path.name!r} (suffix {path.suffix!r})"
         )
-    if not (np.isfinite(dpi) and dpi > 0):
-        raise PlottingError(f"dpi must be a positive number, got {dpi!r}")
+    number = isinstance(dpi, int | float | np.integer | np.floating) and not isinstance(dpi, bool)
+    if not (number and np.isfinite(float(dpi)) and 0 < dpi <= MAX_DPI):
+        raise PlottingError(f"dpi must be a positive number, at most {MAX_DPI}, got {dpi!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
     fmt = suffix[1:]
     metadata = {"Date": None} if fmt == "svg" else None

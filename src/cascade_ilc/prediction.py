@@ -28,13 +28,15 @@ Solving for the future gives ``w_fut = G x_fut + Fw w_past + Fx x_past`` with
 
 from __future__ import annotations
 
+import reprlib
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import solve_triangular
 
-from ._arrays import frozen
-from .exceptions import DesignError, ModelError
+from ._arrays import check_size, frozen, to_float_array
+from .exceptions import DesignError, ModelError, SimulationError
+from .models import as_coefficients
 
 __all__ = ["BandedPredictor", "banded_predictor", "delta_t"]
 
@@ -53,7 +55,7 @@ def delta_t(a: np.ndarray) -> np.ndarray:
         ``[a_0, a_1 - a_0, ..., a_n - a_{n-1}, -a_n]`` (length ``n + 2``): ``A'_1`` of
         (10) for ``a = A1``, and ``Δt A`` of the baseline's 2D CARIMA form of (48).
     """
-    return np.convolve(a, [1.0, -1.0])
+    return np.convolve(as_coefficients("a", a), [1.0, -1.0])
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,8 +125,37 @@ class BandedPredictor:
             inner stage (``w = Δk y1``, ``x = ΔkΔt u``) this is ``F1`` of (24); for the
             outer stage (``w = Δk y0``, ``x = Δk y1``) it is
             ``F0 + H0 - y0(t+1..t+N, k-1)`` of (21)-(22).
+
+        Raises
+        ------
+        SimulationError
+            If a window has the wrong length or a value that is not finite, or the
+            response overflows.
         """
+        windows = []
+        pairs = (("w_past", w_past, self.n_w_past), ("x_past", x_past, self.n_x_past))
+        for name, value, size in pairs:
+            arr = to_float_array(name, value, SimulationError, "a sequence of numbers")
+            if arr.shape != (size,) or not np.all(np.isfinite(arr)):
+                raise SimulationError(
+                    f"{name} must hold {size} finite values, oldest first, got "
+                    f"{reprlib.repr(arr.tolist())}"
+                )
+            windows.append(arr)
+        with np.errstate(over="ignore", invalid="ignore"):
+            out = self._free_response(*windows)
+        if not np.all(np.isfinite(out)):
+            raise SimulationError("the free response overflows: the past values are too large")
+        return out
+
+    def _free_response(self, w_past: np.ndarray, x_past: np.ndarray) -> np.ndarray:
+        """:meth:`free_response` without the checks (the controllers' hot path)."""
         return self.Fx @ x_past + self.Fw @ w_past
+
+
+def _flag(value: object) -> bool:
+    """An integer 0 or 1 (not a bool or a float)."""
+    return isinstance(value, int | np.integer) and not isinstance(value, bool) and value in (0, 1)
 
 
 def banded_predictor(
@@ -151,17 +182,19 @@ def banded_predictor(
     BandedPredictor
         Matrices and the solved predictor.
     """
+    a, b = as_coefficients("a", a), as_coefficients("b", b)
     n = a.size - 1
     m = b.size - 1
     if isinstance(N, bool) or not isinstance(N, int | np.integer) or N < 1:
         raise DesignError(f"N must be at least 1 (prediction horizon), got {N!r}")
-    if a.ndim != 1 or a.size == 0 or a[0] != 1.0:
+    check_size("N x N matrices", [("N", N), ("N", N)], DesignError)
+    if a[0] != 1.0:
         raise ModelError(f"a must be a monic polynomial by lag, [1, a_1, ...], got {a.tolist()}")
     s = shift
-    if isinstance(s, bool) or s not in (0, 1) or (s == 1 and b[0] != 0.0):
+    if not _flag(s) or (s == 1 and b[0] != 0.0):
         raise DesignError(f"shift must be 0, or 1 with b_0 = 0; got shift={shift!r}, b_0={b[0]}")
     r = x_shift
-    if isinstance(r, bool) or r not in (0, 1) or r > s:
+    if not _flag(r) or r > s:
         raise DesignError(f"x_shift must be 0, or 1 with shift = 1; got {x_shift!r}")
 
     def coef(poly: np.ndarray, lag: np.ndarray) -> np.ndarray:

@@ -60,11 +60,13 @@ import itertools
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
+from os import PathLike
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ._arrays import check_size
 from .controllers import (
     BaselineController,
     BatchController,
@@ -149,6 +151,11 @@ class Scenario:
     notes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        for name in ("name", "description"):
+            if not isinstance(getattr(self, name), str):
+                raise ScenarioError(
+                    f"{name} must be a string, got {type(getattr(self, name)).__name__}"
+                )
         kinds = {"plant": Cascade, "model": Cascade, "design": Weights, "baseline": Weights}
         for name, kind in kinds.items():
             if not isinstance(getattr(self, name), kind):
@@ -173,7 +180,9 @@ class Scenario:
         )
         object.__setattr__(self, "batches", _positive_int("batches", self.batches))
         object.__setattr__(self, "seed", _seed(self.seed))
-        solutions = tuple(self.solutions)
+        given = self.solutions
+        is_seq = isinstance(given, tuple | list) and all(isinstance(s, str) for s in given)
+        solutions = tuple(given) if is_seq else ()
         unknown = [s for s in solutions if s not in SOLUTIONS]
         if not solutions or unknown or len(set(solutions)) != len(solutions):
             raise ScenarioError(
@@ -186,7 +195,10 @@ class Scenario:
                 "more stages; this process has 2 (use solution2)"
             )
         object.__setattr__(self, "solutions", solutions)
-        object.__setattr__(self, "notes", tuple(str(n) for n in self.notes))
+        notes = self.notes
+        if not isinstance(notes, tuple | list) or not all(isinstance(n, str) for n in notes):
+            raise ScenarioError(f"notes must be a sequence of strings, got {notes!r}")
+        object.__setattr__(self, "notes", tuple(notes))
 
     @property
     def T(self) -> int:
@@ -296,6 +308,16 @@ def paper_scenario() -> Scenario:
     )
 
 
+def _solution_of(scenario: Any, solution: Any) -> None:
+    """Refuse anything but a Scenario and one of its solution keys."""
+    if not isinstance(scenario, Scenario):
+        raise ScenarioError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    if not isinstance(solution, str) or solution not in SOLUTIONS:
+        raise ScenarioError(
+            f"solution must be one of {', '.join(map(repr, SOLUTIONS))}, got {solution!r}"
+        )
+
+
 def make_controller(scenario: Scenario, solution: str) -> BatchController:
     """A fresh step-by-step controller of one solution of a scenario.
 
@@ -335,6 +357,7 @@ def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDe
     CascadeDesign or BaselineDesign
         The design.
     """
+    _solution_of(scenario, solution)
     if solution == "solution1":
         b = scenario.baseline
         return design_baseline(scenario.model, b.N, b.M, b.alpha, b.gamma)
@@ -373,6 +396,8 @@ def run_scenario(
     dict of str to SimulationResult
         Keyed by solution, in the scenario's order.
     """
+    if not isinstance(scenario, Scenario):
+        raise ScenarioError(f"scenario must be a Scenario, got {type(scenario).__name__}")
     K = scenario.batches if batches is None else _positive_int("batches", batches)
     s = scenario.seed if seed is None else _seed(seed)
     for i, spec in enumerate(scenario.disturbances):
@@ -413,6 +438,8 @@ def load_scenario(path: str | Path) -> Scenario:
         If the file is missing, empty, not TOML, or a key is missing, unknown, or has a
         bad value; the message names the file and the key.
     """
+    if isinstance(path, bool) or not isinstance(path, str | PathLike):
+        raise ScenarioError(f"path must be a file name, got {path!r}")
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -463,8 +490,13 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
     """
     table = _Table(data, "", _TOP, required={"T", "plant", "model", "design", "reference"})
     T = table.integer("T", minimum=1)
+    check_size("a reference", [("T + 1", T + 1)], ScenarioError)
+    if base_dir is not None and not isinstance(base_dir, str | PathLike):
+        raise ScenarioError(f"base_dir must be a folder name, got {base_dir!r}")
     solutions = tuple(table.get("solutions", ["solution1", "solution2"], list))
     for i, key in enumerate(solutions):
+        if not isinstance(key, str):
+            raise ScenarioError(f"solutions[{i}] must be a string, got {_kind(key)}")
         if key in solutions[:i]:
             raise ScenarioError(f"solutions[{i}] repeats {key!r}")
         if key not in SOLUTIONS:

@@ -8,6 +8,7 @@ the design model. Disturbances are equation errors, ``A0 y0 = B0 y1 + d0`` and
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -15,7 +16,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from tqdm.auto import tqdm
 
-from ._arrays import frozen, to_float_array
+from ._arrays import check_size, finite_number, frozen, to_float_array
 from .controllers import BatchController
 from .exceptions import SimulationError
 from .metrics import iae, rmse, sae
@@ -106,6 +107,7 @@ class CascadePlant:
         # per stage: y_i(t-1), ..., y_i(t-n_i) and its input x_i(t), ..., x_i(t-m_i)
         self._y = [np.zeros(st.n) for st in cascade.stages]
         self._x = [np.zeros(st.m + 1) for st in cascade.stages]
+        self._checked: tuple[Any, list[float]] = (None, [])
 
     @staticmethod
     def _push(buf: np.ndarray, value: float) -> None:
@@ -120,9 +122,24 @@ class CascadePlant:
 
     def _advance(self, i: int, x: float, d: float) -> float:
         self._push(self._x[i], x)
-        y = self.cascade.stages[i].output(self._y[i], self._x[i], d)
+        y = self.cascade.stages[i]._output(self._y[i], self._x[i], d)  # may overflow to inf
         self._push(self._y[i], y)
         return y
+
+    def _disturbance(self, d: Any, *, again: bool = False) -> list[float]:
+        """``d`` as ``S`` finite numbers; ``again``: apply() given what measure() checked."""
+        if again and d is self._checked[0]:
+            return self._checked[1]
+        arr = to_float_array("d", d, SimulationError, "a sequence of numbers, one per stage")
+        if arr.shape != (self.stages,):
+            raise SimulationError(
+                f"d must hold one disturbance per stage ({self.stages}), got {d!r}"
+            )
+        values = arr.tolist()
+        if not all(map(math.isfinite, values)):
+            raise SimulationError(f"d must be finite, got {values}")
+        self._checked = (d, values)
+        return values
 
     def measure(self, d: np.ndarray) -> float | list[float]:
         """Outputs of the strictly proper stages at ``t``, from (1).
@@ -139,11 +156,12 @@ class CascadePlant:
             for ``i = 0..S-2``, innermost first computed (a float for two stages).
         """
         S = self.stages
+        d = self._disturbance(d)
         ys = [0.0] * (S - 1)
         for i in range(S - 2, -1, -1):
             # slot for y_{i+1}(t): b_{i,0} = 0, so it is filled (for the record) later
             x_now = ys[i + 1] if i + 1 < S - 1 else 0.0
-            ys[i] = self._advance(i, x_now, float(d[i]))
+            ys[i] = self._advance(i, x_now, d[i])
         return ys[0] if S == 2 else ys
 
     def apply(self, u: float, d: np.ndarray) -> float:
@@ -162,7 +180,8 @@ class CascadePlant:
             ``y(t) = -sum_j a_j y(t-j) + sum_j b_j u(t-j) + d(t)``, (2).
         """
         S = self.stages
-        y = self._advance(S - 1, u, float(d[S - 1]))
+        u = finite_number("u", u, SimulationError)
+        y = self._advance(S - 1, u, self._disturbance(d, again=True)[S - 1])
         self._x[S - 2][0] = y
         return y
 
@@ -200,6 +219,8 @@ class SignalSpec:
 
     def __post_init__(self) -> None:
         triples = "a sequence of (amplitude, frequency, phase) triples"
+        if isinstance(self.sinusoids, str | bytes) or not isinstance(self.sinusoids, Sequence):
+            raise SimulationError(f"sinusoids must be {triples}, got {self.sinusoids!r}")
         sins = to_float_array("sinusoids", list(self.sinusoids), SimulationError, triples)
         if sins.size and (sins.ndim != 2 or sins.shape[1] != 3):
             raise SimulationError(f"sinusoids must be {triples}, got {self.sinusoids!r}")
@@ -215,7 +236,7 @@ class SignalSpec:
             raise SimulationError(f"sinusoids must be finite, got {sins.tolist()}")
         if scalars["noise"] < 0:
             raise SimulationError(f"noise must be >= 0 (an amplitude), got {self.noise}")
-        if self.noise_kind not in ("uniform", "gaussian"):
+        if not isinstance(self.noise_kind, str) or self.noise_kind not in ("uniform", "gaussian"):
             raise SimulationError(
                 f"noise_kind must be 'uniform' or 'gaussian', got {self.noise_kind!r}"
             )
@@ -257,10 +278,17 @@ class SignalSpec:
         numpy.ndarray
             Shape ``(T + 1,)``.
         """
+        T = _count("T", T, 1)
+        check_size("a disturbance", [("T + 1", T + 1)], SimulationError)
         t = np.arange(T + 1, dtype=float)
         d = np.full(T + 1, self.offset)
-        for amp, freq, phase in self.sinusoids:
-            d += amp * np.sin(freq * t + phase)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for amp, freq, phase in self.sinusoids:
+                d += amp * np.sin(freq * t + phase)
+        if not np.all(np.isfinite(d)):
+            raise SimulationError(
+                f"the offset and sinusoids {self.sinusoids} overflow: their sum is not finite"
+            )
         return d
 
     def realize(self, batches: int, T: int, rng: np.random.Generator) -> np.ndarray:
@@ -281,11 +309,17 @@ class SignalSpec:
         numpy.ndarray
             Shape ``(batches, T + 1)``.
         """
+        batches, T = _count("batches", batches, 1), _count("T", T, 1)
+        if not isinstance(rng, np.random.Generator):
+            raise SimulationError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        check_size("a disturbance", [("batches", batches), ("T + 1", T + 1)], SimulationError)
+        base = self.repeatable(T)
         if self.noise_kind == "uniform":
             n = rng.uniform(-1.0, 1.0, size=(batches, T + 1))
         else:
             n = rng.standard_normal(size=(batches, T + 1))
-        d = self.repeatable(T)[None, :] + self.noise * n
+        with np.errstate(over="ignore", invalid="ignore"):
+            d = base[None, :] + self.noise * n
         if self.values is not None:
             table = self.values
             rows = table.shape[0] if table.ndim == 2 else batches
@@ -294,7 +328,13 @@ class SignalSpec:
                     f"values has shape {table.shape}: expected ({T + 1},) or (K, {T + 1}) with "
                     f"K >= {batches} batches"
                 )
-            d += table[:batches] if table.ndim == 2 else table[None, :]
+            with np.errstate(over="ignore", invalid="ignore"):
+                d += table[:batches] if table.ndim == 2 else table[None, :]
+        if not np.all(np.isfinite(d)):
+            raise SimulationError(
+                "the disturbance overflows: offset, sinusoids, noise and values are too "
+                "large to add up"
+            )
         return d
 
 
@@ -352,6 +392,12 @@ class Disturbances:
             K = Ks.pop()
         else:
             K = _count("batches", self.batches, 1)
+        width = arrays[0].shape[-1]
+        check_size(
+            "the disturbances",
+            [("stages", len(arrays)), ("batches", K), ("T + 1", width)],
+            SimulationError,
+        )
         arrays = [np.broadcast_to(a, (K, a.shape[-1])) if a.ndim == 1 else a for a in arrays]
         shapes = [a.shape for a in arrays]
         if len(set(shapes)) != 1 or shapes[0][0] != K:
@@ -399,8 +445,12 @@ class Disturbances:
         Disturbances
             Zeros of shape ``(stages, batches, T + 1)``.
         """
-        z = np.zeros(_count("T", T, 1) + 1)
-        return cls([z] * _count("stages", stages, 2), batches)
+        T, S = _count("T", T, 1), _count("stages", stages, 2)
+        K = _count("batches", batches, 1)
+        check_size(
+            "the disturbances", [("stages", S), ("batches", K), ("T + 1", T + 1)], SimulationError
+        )
+        return cls([np.zeros(T + 1)] * S, K)
 
     @classmethod
     def draw(cls, specs: Sequence[SignalSpec], batches: int, T: int, seed: int) -> Disturbances:
@@ -448,8 +498,8 @@ class SimulationResult:
 
     Row ``j`` of every ``(K, T + 1)`` array is batch ``k = j + 1``. When a run
     diverged, ``diverged_at`` holds ``(k, t)`` of the first sample beyond
-    :data:`DIVERGENCE_LIMIT`, later samples are NaN and the SAE of the unfinished
-    batches is ``inf``.
+    :data:`DIVERGENCE_LIMIT`, later samples are NaN and the SAE (and RMSE, IAE) of the
+    unfinished batches, those with a NaN or a signal beyond the limit, is ``inf``.
 
     Attributes
     ----------
@@ -483,6 +533,9 @@ class SimulationResult:
     iae: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.label, str):
+            raise SimulationError(f"label must be a string, got {type(self.label).__name__}")
+        _diverged_at(self.diverged_at)
         arrays = {
             name: to_float_array(name, getattr(self, name), SimulationError)
             for name in ("reference", "y", "u", "d")
@@ -502,10 +555,15 @@ class SimulationResult:
         for name, arr in arrays.items():
             object.__setattr__(self, name, frozen(arr))
         error = self.reference - self.y[0]
-        values = {"error": error, "sae": sae(error), "rmse": rmse(error), "iae": iae(error)}
-        for name, value in values.items():
-            value = np.where(np.isnan(value), np.inf, value) if name != "error" else value
-            object.__setattr__(self, name, frozen(value))
+        object.__setattr__(self, "error", frozen(error))
+        # a batch with a signal beyond DIVERGENCE_LIMIT (or NaN: not reached) is unfinished
+        # (simulate stopped there) and gets an index of inf
+        done = np.all(np.isfinite(error[..., 1:]), axis=-1)
+        done &= np.all(np.abs(self.y) < DIVERGENCE_LIMIT, axis=(0, 2))
+        done &= np.all(np.abs(self.u) < DIVERGENCE_LIMIT, axis=-1)
+        clean = np.where(np.isfinite(error), error, 0.0)
+        for name, index in (("sae", sae), ("rmse", rmse), ("iae", iae)):
+            object.__setattr__(self, name, frozen(np.where(done, index(clean), np.inf)))
 
     @property
     def stages(self) -> int:
@@ -575,6 +633,7 @@ def simulate(
         raise SimulationError(
             f"controller must be a BatchController, got {type(controller).__name__}"
         )
+    _label_progress(label, progress)
     if not isinstance(plant, BatchPlant):
         raise SimulationError(
             "plant must have stages, start_batch(), measure(d) and apply(u, d), "
@@ -609,6 +668,28 @@ def simulate(
         d=disturbances.d,
         diverged_at=diverged,
     )
+
+
+def _diverged_at(value: Any) -> None:
+    """``None`` or ``(k, t)`` with ``k >= 1``, ``t >= 0`` integers."""
+    ok = value is None or (
+        isinstance(value, tuple)
+        and len(value) == 2
+        and all(isinstance(v, int | np.integer) and not isinstance(v, bool) for v in value)
+        and value[0] >= 1
+        and value[1] >= 0
+    )
+    if not ok:
+        raise SimulationError(
+            f"diverged_at must be None or (k, t) with integers k >= 1, t >= 0, got {value!r}"
+        )
+
+
+def _label_progress(label: Any, progress: Any) -> None:
+    if not isinstance(label, str):
+        raise SimulationError(f"label must be a string, got {type(label).__name__}")
+    if not isinstance(progress, bool):
+        raise SimulationError(f"progress must be True or False, got {progress!r}")
 
 
 def _plant_stages(plant: BatchPlant) -> int:
@@ -731,6 +812,7 @@ def simulate_ensemble(
     EnsembleResult
         The runs, with a leading ensemble axis.
     """
+    _label_progress(label, progress)
     if not callable(make_controller):
         raise SimulationError(
             f"make_controller must be a callable returning a fresh controller, "

@@ -25,7 +25,7 @@ from cascade_ilc import (
     design_baseline,
     design_cascade,
 )
-from cascade_ilc.simulation import _run_batch
+from cascade_ilc.simulation import _Run
 from cascade_ilc.store import (
     APPLICATION_ID,
     batch_digest,
@@ -83,7 +83,7 @@ def run(ctrl, S, d, batches):
     y, u = np.empty((S, T + 1)), np.empty(T + 1)
     out = []
     for j in batches:
-        assert _run_batch(ctrl, plant, d[:, j], y, u) is None
+        assert _Run(ctrl, plant, True, False).batch(d[:, j], y, u, None) == (None, False)
         out.append(ctrl.memory)
     return out
 

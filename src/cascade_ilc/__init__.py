@@ -10,6 +10,7 @@ performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
 """
 
 from .campaign import CampaignResult, batch_disturbances, resume_campaign, run_campaign
+from .constraints import Bounds, Constraints, ConstraintStatus
 from .controllers import (
     BaselineController,
     BatchController,
@@ -30,6 +31,7 @@ from .exceptions import (
     SimulationError,
     StoreError,
 )
+from .faults import BatchAborted, FaultPolicy
 from .law import CollapsedLaw
 from .metrics import iae, rmse, sae
 from .models import Cascade, SubProcess
@@ -39,6 +41,8 @@ from .simulation import (
     CascadePlant,
     Disturbances,
     EnsembleResult,
+    FaultyPlant,
+    SaturatingPlant,
     SignalSpec,
     SimulationResult,
     simulate,
@@ -51,9 +55,11 @@ __version__ = "0.1.0"
 __all__ = [
     "BaselineController",
     "BaselineDesign",
+    "BatchAborted",
     "BatchController",
     "BatchPlant",
     "BatchRecord",
+    "Bounds",
     "CallOrderError",
     "CampaignResult",
     "Cascade",
@@ -61,15 +67,20 @@ __all__ = [
     "CascadeILCError",
     "CascadePlant",
     "CollapsedLaw",
+    "ConstraintStatus",
+    "Constraints",
     "DesignError",
     "Disturbances",
     "EnsembleResult",
+    "FaultPolicy",
+    "FaultyPlant",
     "IntegratedController",
     "LearningState",
     "LearningStore",
     "LoopController",
     "ModelError",
     "PlottingError",
+    "SaturatingPlant",
     "Scenario",
     "ScenarioError",
     "SignalSpec",

@@ -16,10 +16,13 @@ Reproducible noise
     uninterrupted one. (They differ from ``run_scenario``'s numbers for the same seed,
     which draws all batches of a stage from one stream.)
 
-Divergence
+Divergence, aborted batches
     A solution whose signals leave ``[-DIVERGENCE_LIMIT, DIVERGENCE_LIMIT]`` or whose
     law overflows in batch ``k`` is stopped: its entry keeps batch ``k - 1`` as memory
-    and records why; the other solutions go on.
+    and records why; the other solutions go on. So is one whose batch ``k`` is aborted
+    by the scenario's fault policy without being learned from (``learn_aborted =
+    false``): batch ``k`` would run again with the same noise and abort again. With
+    ``learn_aborted = true`` the partial batch is learned and recorded as batch ``k``.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from tqdm.auto import tqdm
 
 from .exceptions import CascadeILCError, ScenarioError, SimulationError, StoreError
 from .scenarios import SOLUTIONS, Scenario, make_controller, scenario_from_dict
-from .simulation import CascadePlant, SignalSpec, _run_batch
+from .simulation import CascadePlant, SignalSpec, _Run
 from .store import LearningStore
 
 __all__ = ["CampaignResult", "batch_disturbances", "resume_campaign", "run_campaign"]
@@ -295,7 +298,7 @@ def _run(
             stops = {}
             for key, ctrl in active.items():
                 try:
-                    diverged = _run_batch(ctrl, plant, d, y, u)
+                    diverged, aborted = _Run(ctrl, plant, True, False).batch(d, y, u, None)
                 except SimulationError as exc:
                     stops[key] = f"batch {k}: {exc}"
                     continue
@@ -304,6 +307,8 @@ def _run(
                         f"diverged at batch {diverged[0]}, t = {diverged[1]} "
                         "(a signal beyond the divergence limit)"
                     )
+                elif aborted and ctrl.k == k:  # not learned from: it would repeat as is
+                    stops[key] = f"batch {k} aborted by the fault policy and not learned from"
             saved = [key for key in active if key not in stops]
             st.save(saved, stopped=stops)
             for key in stops:

@@ -30,6 +30,7 @@ Schema (``PRAGMA user_version = 1``, ``application_id`` 0x43494C43, "CILC")::
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import reprlib
@@ -100,8 +101,8 @@ def describe_design(controller: BatchController) -> dict[str, Any]:
 
     Two controllers can share a learning memory exactly when these descriptions are
     equal: same form (class), number of stages (and, for Solution 2, which process
-    stages the design reads), design model, horizons, weights and reference (stage names
-    and the true process are not part of it).
+    stages the design reads), design model, horizons, weights, reference, constraints
+    and fault policy (stage names and the true process are not part of it).
 
     Parameters
     ----------
@@ -113,7 +114,8 @@ def describe_design(controller: BatchController) -> dict[str, Any]:
     dict of str to Any
         ``form``, ``stages``, ``model`` (one ``{"A", "B"}`` per stage; the series model
         for Solution 1), ``N``, ``M``, ``alpha``, ``beta`` and ``observed`` (Solution 2
-        only), ``gamma`` and ``reference``; numbers are floats, exact in JSON.
+        only), ``gamma``, ``reference``, ``constraints`` and ``faults`` (their settings,
+        or ``None``); numbers are floats, exact in JSON.
     """
     if not isinstance(controller, BatchController):
         raise StoreError(f"controller must be a BatchController, got {type(controller).__name__}")
@@ -136,7 +138,26 @@ def describe_design(controller: BatchController) -> dict[str, Any]:
     if not isinstance(controller, BaselineController):
         desc["beta"] = w.beta.tolist()
         desc["observed"] = list(controller.observed)
+    desc["constraints"] = _plain(controller.constraints)
+    desc["faults"] = _plain(controller.faults)
     return desc
+
+
+def _plain(value: Any) -> Any:
+    """JSON-ready form of a settings object: dataclasses by field, infinities as text."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray | list | tuple):
+        return [_plain(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
+    if isinstance(value, bool | str) or value is None:
+        return value
+    if isinstance(value, int | np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else repr(float(value))
+    return repr(value)
 
 
 def fingerprint(description: Mapping[str, Any]) -> str:

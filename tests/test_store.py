@@ -10,6 +10,10 @@ from test_docstrings import Target, _members, problems_of
 from cascade_ilc import (
     BaselineController,
     BatchRecord,
+    Bounds,
+    Constraints,
+    FaultPolicy,
+    SaturatingPlant,
     CallOrderError,
     Cascade,
     CascadePlant,
@@ -62,14 +66,14 @@ PLANT3 = Cascade(
 )
 
 
-def controller(kind, S=2, N=5, M=2, beta=1.0, reference=REF, initial_batch=None):
+def controller(kind, S=2, N=5, M=2, beta=1.0, reference=REF, initial_batch=None, **machine):
     model = two_stage() if S == 2 else three_stage()
     if kind == "baseline":
         d = design_baseline(model, N, M, 1.0, 2.0)
-        return BaselineController(d, reference, initial_batch, stages=S)
+        return BaselineController(d, reference, initial_batch, stages=S, **machine)
     d = design_cascade(model, N, M, 1.0, beta, 2.0)
     cls = IntegratedController if kind == "integrated" else LoopController
-    return cls(d, reference, initial_batch)
+    return cls(d, reference, initial_batch, **machine)
 
 
 def disturbances(S, K, seed=4):
@@ -77,9 +81,9 @@ def disturbances(S, K, seed=4):
     return Disturbances.draw(specs, K, T, seed=seed).d
 
 
-def run(ctrl, S, d, batches):
+def run(ctrl, S, d, batches, plant=None):
     """Run the given batch columns of d; return the records."""
-    plant = CascadePlant(PLANT2 if S == 2 else PLANT3)
+    plant = plant or CascadePlant(PLANT2 if S == 2 else PLANT3)
     y, u = np.empty((S, T + 1)), np.empty(T + 1)
     out = []
     for j in batches:
@@ -138,6 +142,29 @@ class TestStateRestore:
         b.restore(state)
         rest_b = run(b, 2, d, range(2, 4))
         assert all(np.array_equal(x.u, z.u) for x, z in zip(rest_a, rest_b, strict=True))
+
+    @pytest.mark.parametrize("kind", ["integrated", "loops"])
+    def test_with_constraints_and_a_saturating_actuator(self, kind):
+        # Active input bounds and an actuator that clips harder than the controller
+        # knows: the loop form's feed-forward c(t) then changes every batch (applied-
+        # input feedback) and must travel with the state for the continuation to be exact.
+        d = disturbances(2, 6)
+        bounds = Constraints(u=Bounds(-0.5, 0.5))
+
+        def plant():
+            return SaturatingPlant(CascadePlant(PLANT2), lower=-0.4, upper=0.45)
+
+        a = controller(kind, constraints=bounds)
+        run(a, 2, d, range(3), plant())
+        state = a.state()
+        rest_a = run(a, 2, d, range(3, 6), plant())
+        assert np.max(np.concatenate([r.u for r in rest_a])) == 0.45  # the actuator clips
+        b = controller(kind, constraints=bounds)
+        b.restore(state)
+        rest_b = run(b, 2, d, range(3, 6), plant())
+        assert all(np.array_equal(x.u, z.u) for x, z in zip(rest_a, rest_b, strict=True))
+        if kind == "loops":
+            assert np.any(state.feedforward != 0)
 
     def test_state_only_between_batches(self):
         c = controller("integrated")
@@ -353,7 +380,8 @@ def _cascade_ctrl(**over):
     kw = {"N": 5, "M": 2, "alpha": 1.0, "beta": 1.0, "gamma": 2.0, **over}
     ref = kw.pop("reference", REF)
     cls = kw.pop("cls", IntegratedController)
-    return cls(design_cascade(model, **kw), ref)
+    machine = {k: kw.pop(k) for k in ("constraints", "faults") if k in kw}
+    return cls(design_cascade(model, **kw), ref, **machine)
 
 
 OTHER_DESIGNS = [
@@ -369,6 +397,8 @@ OTHER_DESIGNS = [
     ({"reference": REF + (np.arange(T + 1) >= 38)},
      r"reference\(t=38\): 2 in the store, 3 here \(and 2 more samples\)"),
     ({"cls": LoopController}, "form: 'IntegratedController' in the store, 'LoopController' here"),
+    ({"constraints": Constraints(u=Bounds(0, 5))}, "constraints: None in the store, "),
+    ({"faults": FaultPolicy()}, "faults: None in the store, "),
 ]  # fmt: skip
 
 

@@ -8,7 +8,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["MAX_VALUES", "check_size", "finite_number", "frozen", "to_float_array"]
+__all__ = [
+    "MAX_VALUES",
+    "check_size",
+    "finite_matrix",
+    "finite_number",
+    "frozen",
+    "to_float_array",
+]
 
 #: Most values one array of the library may hold (2**31 floats, 16 GiB): a larger
 #: horizon, number of stages, batches or samples is refused before numpy is asked.
@@ -105,3 +112,42 @@ def to_float_array(
         return np.array(raw, dtype=float)
     except (TypeError, ValueError):
         raise error(f"{name} must be {what}, got {reprlib.repr(value)}") from None
+
+
+def finite_matrix(
+    name: str,
+    value: Any,
+    rows: int | None,
+    cols: int | None,
+    error: type[Exception],
+    *,
+    finite: bool = True,
+) -> np.ndarray:
+    """A read-only finite 2-D float array of the given shape (``None``: any), or ``error``.
+
+    Parameters
+    ----------
+    name : str
+        Argument name for the message.
+    value : array_like
+        The matrix.
+    rows, cols : int or None
+        Expected numbers of rows and columns.
+    error : type of Exception
+        Raised on failure.
+    finite : bool, optional
+        Also refuse NaN and infinities (default).
+
+    Returns
+    -------
+    numpy.ndarray
+        A read-only copy.
+    """
+    arr = to_float_array(name, value, error, "a matrix of numbers")
+    want = (rows, cols)
+    if arr.ndim != 2 or any(w is not None and n != w for n, w in zip(arr.shape, want, strict=True)):
+        shape = tuple("any" if w is None else w for w in want)
+        raise error(f"{name} must be a matrix of shape {shape}, got shape {arr.shape}")
+    if finite and not np.all(np.isfinite(arr)):
+        raise error(f"{name} must be finite, got a NaN or an infinity")
+    return frozen(arr)

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from ._arrays import check_size, frozen, to_float_array
+from ._arrays import check_size, finite_matrix, frozen, to_float_array
 from .exceptions import DesignError
 from .law import CollapsedLaw, collapse
 from .models import Cascade, SubProcess, fmt_number
@@ -204,6 +204,34 @@ def _law_arrays(law: CollapsedLaw) -> dict[str, np.ndarray]:
     return arrays
 
 
+def _check_parts(design: Any, model_kind: type, stages: int) -> None:
+    """Types and shapes of a design built by hand (design_* build them right)."""
+    kinds = {"model": model_kind, "weights": Weights, "law": CollapsedLaw}
+    for name, kind in kinds.items():
+        if not isinstance(getattr(design, name), kind):
+            raise DesignError(
+                f"{name} must be a {kind.__name__}, got {type(getattr(design, name)).__name__}"
+            )
+    preds = design.predictors
+    w = design.weights
+    if (
+        not isinstance(preds, tuple)
+        or len(preds) != stages
+        or not all(isinstance(p, BandedPredictor) and p.N == w.N for p in preds)
+    ):
+        raise DesignError(
+            f"the design needs {stages} BandedPredictor of N = {w.N} (one per stage), got {preds!r}"
+        )
+    law = design.law
+    if law.error.shape != (w.M, w.N) or len(law.outputs) != (stages if stages > 1 else 1):
+        raise DesignError(
+            f"law must have M x N = ({w.M}, {w.N}) error coefficients and one output block "
+            f"per stage read, got {law.error.shape} and {len(law.outputs)}"
+        )
+    K = finite_matrix("K", design.K, w.M, w.N, DesignError)
+    object.__setattr__(design, "K", K)
+
+
 @dataclass(frozen=True, eq=False)
 class CascadeDesign:
     """The integrated cascade 2D predictive ILC (Solution 2), sections 3.1-4.
@@ -257,6 +285,11 @@ class CascadeDesign:
     K10: np.ndarray
     L: tuple[np.ndarray, ...] | None
     law: CollapsedLaw
+
+    def __post_init__(self) -> None:
+        _check_parts(
+            self, Cascade, len(self.model.stages) if isinstance(self.model, Cascade) else 0
+        )
 
     @property
     def N(self) -> int:
@@ -490,6 +523,9 @@ class BaselineDesign:
     predictor: BandedPredictor
     K: np.ndarray
     law: CollapsedLaw
+
+    def __post_init__(self) -> None:
+        _check_parts(self, SubProcess, 1)
 
     @property
     def predictors(self) -> tuple[BandedPredictor, ...]:

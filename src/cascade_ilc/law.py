@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._arrays import frozen
+from ._arrays import finite_matrix, frozen
+from .exceptions import DesignError
 from .prediction import BandedPredictor
 
 __all__ = ["CollapsedLaw"]
@@ -56,6 +57,34 @@ class CollapsedLaw:
     output_last: tuple[int, ...]
     moves: np.ndarray
     hessian: np.ndarray
+
+    def __post_init__(self) -> None:
+        error = finite_matrix("error", self.error, None, None, DesignError)
+        M = error.shape[0]
+        outputs, last = self.outputs, self.output_last
+        if not isinstance(outputs, tuple | list) or not isinstance(last, tuple | list):
+            raise DesignError("outputs and output_last must be tuples, one entry per stage read")
+        if len(last) != len(outputs) or not all(
+            isinstance(o, int) and not isinstance(o, bool) and o in (0, -1) for o in last
+        ):
+            raise DesignError(
+                f"output_last must hold 0 or -1 for each of the {len(outputs)} outputs, "
+                f"got {last!r}"
+            )
+        object.__setattr__(self, "error", error)
+        object.__setattr__(
+            self,
+            "outputs",
+            tuple(
+                finite_matrix(f"outputs[{i}]", c, M, None, DesignError)
+                for i, c in enumerate(outputs)
+            ),
+        )
+        object.__setattr__(self, "output_last", tuple(last))
+        object.__setattr__(self, "moves", finite_matrix("moves", self.moves, M, None, DesignError))
+        object.__setattr__(
+            self, "hessian", finite_matrix("hessian", self.hessian, M, M, DesignError)
+        )
 
     @property
     def N(self) -> int:
@@ -145,10 +174,16 @@ def collapse(
         width = max(own.shape[1], above.shape[1])
         outputs.append(frozen(_embed(width, own) + _embed(width, above)))
         last.append(pred.shift - 1)
+    error, moves = K @ error_weight, parts[-1] @ predictors[-1].Fx
+    if not all(np.all(np.isfinite(a)) for a in (error, moves, hessian, *outputs)):
+        raise DesignError(
+            "the law's coefficients are not finite: the model's coefficients or the weights "
+            "are too large (or the model too unstable over the horizon) to design with"
+        )
     return CollapsedLaw(
-        error=frozen(K @ error_weight),
+        error=frozen(error),
         outputs=tuple(outputs),
         output_last=tuple(last),
-        moves=frozen(parts[-1] @ predictors[-1].Fx),
+        moves=frozen(moves),
         hessian=frozen(hessian),
     )

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_triangular
 
-from ._arrays import check_size, frozen, to_float_array
+from ._arrays import check_size, finite_matrix, frozen, to_float_array
 from .exceptions import DesignError, ModelError, SimulationError
 from .models import as_coefficients
 
@@ -97,6 +97,27 @@ class BandedPredictor:
     G: np.ndarray
     Fx: np.ndarray
     Fw: np.ndarray
+
+    def __post_init__(self) -> None:
+        N = self.N
+        if isinstance(N, bool) or not isinstance(N, int | np.integer) or N < 1:
+            raise DesignError(f"N must be at least 1 (prediction horizon), got {N!r}")
+        if not _flag(self.shift) or not _flag(self.x_shift) or self.x_shift > self.shift:
+            raise DesignError(
+                f"shift and x_shift must be 0 or 1, x_shift <= shift; got {self.shift!r}, "
+                f"{self.x_shift!r}"
+            )
+        n = np.shape(self.A_past)[-1] if np.ndim(self.A_past) == 2 else None
+        m = np.shape(self.B_past)[-1] if np.ndim(self.B_past) == 2 else None
+        shapes = {
+            "A_past": (N, None), "A_fut": (N, N), "B_past": (N, None), "B_fut": (N, N),
+            "G": (N, N), "Fx": (N, m), "Fw": (N, n),
+        }  # fmt: skip
+        for name, (rows, cols) in shapes.items():
+            # finiteness is the design's to judge (an overflowing model is named there)
+            arr = finite_matrix(name, getattr(self, name), rows, cols, DesignError, finite=False)
+            object.__setattr__(self, name, arr)
+        object.__setattr__(self, "N", int(N))
 
     @property
     def n_w_past(self) -> int:

@@ -616,6 +616,7 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
                 f"disturbance.{key}: explicit values need T + 1 = {T + 1} samples per batch, "
                 f"got {width}"
             )
+        _wrap(f"disturbance.{key}", lambda spec=spec: spec.repeatable(T))  # overflow?
     scenario = Scenario(
         name=table.get("name", "scenario", str),
         description=table.get("description", "", str),

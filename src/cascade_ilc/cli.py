@@ -13,11 +13,10 @@
     batch, up to its number of batches (or ``K`` in all).
 
 ``run`` and ``reproduce`` write ``DIR/results.json`` (SAE per batch and the settings),
-``DIR/signals.npz``
-(``y0``, ``y1``, ..., ``u``, ``d0``, ``d1``, ... of every solution as batch x time arrays, keyed
-``<solution>_<signal>``, and the ``reference``) and figures, and prints a table of SAE (50)
-per batch. ``campaign`` and ``resume`` print, per solution, the batches complete and the
-SAE of the first, best and last of them.
+``DIR/signals.npz`` (``y0``, ``y1``, ..., ``u``, ``d0``, ``d1``, ... of every solution as
+batch x time arrays, keyed ``<solution>_<signal>``, and the ``reference``) and figures,
+and print a table of SAE (50) per batch. ``campaign`` and ``resume`` print, per solution,
+the batches complete and the SAE of the first, best and last of them (docs/store.md).
 """
 
 from __future__ import annotations

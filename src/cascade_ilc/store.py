@@ -359,13 +359,15 @@ class LearningStore:
             mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
             if mode.lower() != "wal":
                 raise StoreError(f"{self._path}: the file system does not allow WAL mode")
-            with self.transaction():
-                for statement in _SCHEMA.split(";"):
-                    if statement.strip():
-                        con.execute(statement)
-                con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
-                con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
-        elif app != APPLICATION_ID:
+            with self.transaction():  # another process may have created it meanwhile
+                if con.execute("SELECT count(*) FROM sqlite_master").fetchone()[0] == 0:
+                    for statement in _SCHEMA.split(";"):
+                        if statement.strip():
+                            con.execute(statement)
+                    con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+                    con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            app = con.execute("PRAGMA application_id").fetchone()[0]
+        if app != APPLICATION_ID:
             raise StoreError(
                 f"{self._path} is an SQLite file but not a cascade-ilc learning store "
                 f"(application_id {app:#x}, expected {APPLICATION_ID:#x})"

@@ -1,0 +1,156 @@
+"""Long runs with a learning store (issue 5, item 6): memory and time per batch stay flat.
+
+A campaign of 10^5 batches of Solution 2 (the integrated law (33), step by step:
+``start_batch`` / ``step`` / ``observe_inner`` / ``end_batch`` for every sample, via
+:func:`cascade_ilc.campaign.run_campaign`) on the paper's process and design (section 5)
+with its noise (45), every batch committed to an SQLite store in its own transaction.
+Every 1 % of the run it records the wall time of the last batches, the resident set
+size (current, from ``/proc/self/statm``, and peak, ``ru_maxrss``) and the store's size.
+
+Why T = 20: the cost is ``batches x (T + 1)`` samples through the pure-Python step API
+(about 50-60 us per sample for the controller and the plant, plus about 0.3 ms per batch
+for the noise and the commit), so 10^5 batches of T = 20 take about 2-3 minutes on one
+core; the paper's T = 200 would take half an hour. The reference is the paper's step
+profile compressed to T = 20 (200, then 300 from t = 10). What is measured - whether
+memory and time per batch grow with the number of batches - does not depend on T.
+
+The long run commits with ``synchronous = NORMAL`` (a committed batch survives a killed
+process; a power cut may lose the last ones): with ``FULL`` every commit waits for an
+``fsync``, which on this machine alone costs as much as the batch; a shorter run with
+``FULL`` reports that cost separately.
+
+Run standalone with ``python bench/bench_store.py [BATCHES]`` or through ``make bench``.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cascade_ilc.campaign import run_campaign
+from cascade_ilc.scenarios import paper_scenario, scenario_from_dict
+from cascade_ilc.store import LearningStore
+
+BATCHES = 100_000
+T = 20
+FULL_BATCHES = 2_000
+POINTS = 100  # records over the run
+
+
+def scenario(T: int = T):
+    """The paper's scenario (section 5), Solution 2 only, shortened to ``T``."""
+    d = paper_scenario().to_dict()
+    d.update(T=T, solutions=["solution2"], batches=1)
+    d["reference"] = {"initial": 200.0, "steps": [{"at": T // 2, "value": 300.0}]}
+    return scenario_from_dict(d)
+
+
+def _rss_mib() -> float:
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _peak_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+
+
+def campaign(batches: int, synchronous: str, folder: Path) -> dict:
+    """Run a campaign, recording time, memory and store size ``POINTS`` times."""
+    path = folder / f"long-{synchronous}.db"
+    every = max(batches // POINTS, 1)
+    marks = []
+    last = [time.perf_counter()]
+
+    def on_batch(k: int, _sae: dict) -> None:
+        if k % every == 0:
+            now = time.perf_counter()
+            size = sum(p.stat().st_size for p in folder.glob(path.name + "*"))
+            marks.append((k, (now - last[0]) / every, _rss_mib(), _peak_mib(), size / 2**20))
+            last[0] = now
+
+    start = time.perf_counter()
+    result = run_campaign(scenario(), path, batches, seed=0, on_batch=on_batch, synchronous=synchronous)
+    total = time.perf_counter() - start
+    with LearningStore(path, create=False) as st:
+        st.check()
+        sae = st.history("solution2").sae
+    k, per_batch, rss, peak, size = (np.array(col) for col in zip(*marks, strict=True))
+    return {
+        "batches": result.completed["solution2"],
+        "seconds": total,
+        "k": k.tolist(),
+        "ms_per_batch": (1e3 * per_batch).tolist(),
+        "rss_mib": rss.tolist(),
+        "peak_rss_mib": peak.tolist(),
+        "store_mib": size.tolist(),
+        "sae_first_last": [float(sae[0]), float(sae[-1])],
+        "sae_last_1000_mean": float(np.mean(sae[-1000:])),
+    }
+
+
+def _flat(values: list[float]) -> float:
+    """Mean of the last tenth over the mean of the second tenth (1.0: flat)."""
+    n = len(values)
+    first = np.mean(values[n // 10 : 2 * n // 10]) if n >= 10 else values[0]
+    return float(np.mean(values[-max(n // 10, 1) :]) / first)
+
+
+def run(batches: int = BATCHES) -> dict:
+    """Run the long campaign and the FULL-durability one; print a table.
+
+    Parameters
+    ----------
+    batches : int, optional
+        Length of the long campaign.
+
+    Returns
+    -------
+    dict
+        The measurements (see :func:`campaign`) of ``normal`` (the long run) and
+        ``full``, and the flatness ratios.
+    """
+    with tempfile.TemporaryDirectory() as d:
+        folder = Path(d)
+        normal = campaign(batches, "NORMAL", folder)
+        full = campaign(min(FULL_BATCHES, batches), "FULL", folder)
+    out = {
+        "T": T,
+        "normal": normal,
+        "full": full,
+        "time_ratio_last_vs_early": _flat(normal["ms_per_batch"]),
+        "rss_ratio_last_vs_early": _flat(normal["rss_mib"]),
+    }
+    print(f"Long campaign: {normal['batches']} batches of T = {T}, Solution 2, step by step")
+    print(f"{'batch':>8} {'ms/batch':>9} {'RSS MiB':>8} {'peak MiB':>9} {'store MiB':>10}")
+    n = len(normal["k"])
+    for i in sorted({0, 1, n // 10, n // 4, n // 2, 3 * n // 4, n - 1}):
+        print(
+            f"{normal['k'][i]:>8} {normal['ms_per_batch'][i]:>9.3f} {normal['rss_mib'][i]:>8.1f} "
+            f"{normal['peak_rss_mib'][i]:>9.1f} {normal['store_mib'][i]:>10.2f}"
+        )
+    print(
+        f"total {normal['seconds']:.0f} s; time per batch, last tenth / second tenth: "
+        f"{out['time_ratio_last_vs_early']:.3f}; RSS, same: {out['rss_ratio_last_vs_early']:.3f}; "
+        f"peak RSS {max(normal['peak_rss_mib']):.1f} MiB"
+    )
+    print(
+        f"SAE (50): batch 1 {normal['sae_first_last'][0]:.1f}, mean of the last 1000 "
+        f"{normal['sae_last_1000_mean']:.1f}"
+    )
+    print(
+        f"synchronous = FULL ({full['batches']} batches): "
+        f"{1e3 * full['seconds'] / full['batches']:.3f} ms/batch against "
+        f"{1e3 * normal['seconds'] / normal['batches']:.3f} with NORMAL"
+    )
+    return out
+
+
+if __name__ == "__main__":
+    run(int(sys.argv[1]) if len(sys.argv) > 1 else BATCHES)

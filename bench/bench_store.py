@@ -76,7 +76,9 @@ def campaign(batches: int, synchronous: str, folder: Path) -> dict:
             last[0] = now
 
     start = time.perf_counter()
-    result = run_campaign(scenario(), path, batches, seed=0, on_batch=on_batch, synchronous=synchronous)
+    result = run_campaign(
+        scenario(), path, batches, seed=0, on_batch=on_batch, synchronous=synchronous
+    )
     total = time.perf_counter() - start
     with LearningStore(path, create=False) as st:
         st.check()

@@ -8,16 +8,19 @@ Every 1 % of the run it records the wall time of the last batches, the resident 
 size (current, from ``/proc/self/statm``, and peak, ``ru_maxrss``) and the store's size.
 
 Why T = 20: the cost is ``batches x (T + 1)`` samples through the pure-Python step API
-(about 50-60 us per sample for the controller and the plant, plus about 0.3 ms per batch
-for the noise and the commit), so 10^5 batches of T = 20 take about 2-3 minutes on one
-core; the paper's T = 200 would take half an hour. The reference is the paper's step
-profile compressed to T = 20 (200, then 300 from t = 10). What is measured - whether
-memory and time per batch grow with the number of batches - does not depend on T.
+(about 35-50 us per sample for the controller and the plant) plus, per batch, the noise
+of (45) and the commit (an ``fsync`` with the default ``synchronous = FULL``: 0.1-1 ms
+on this machine), so 10^5 batches of T = 20 take 1.5-3 minutes on one core; the
+paper's T = 200 would take half an hour. The reference is the paper's step profile
+compressed to T = 20 (200, then 300 from t = 10). What is measured - whether memory and
+time per batch grow with the number of batches - does not depend on T. A shorter run
+with ``synchronous = NORMAL`` (no ``fsync``; a committed batch still survives a killed
+process) shows what the ``fsync`` costs.
 
-The long run commits with ``synchronous = NORMAL`` (a committed batch survives a killed
-process; a power cut may lose the last ones): with ``FULL`` every commit waits for an
-``fsync``, which on this machine alone costs as much as the batch; a shorter run with
-``FULL`` reports that cost separately.
+The SAE printed at the end is not the store's doing: on the paper's process and model
+Solution 2 itself drifts along the batches after a few hundred of them, with or without
+the noise (its SAE is lowest near batch 50, then grows), and at T = 20 it reaches about
+1e7 by batch 10^5 (finite: no signal reaches the divergence limit).
 
 Run standalone with ``python bench/bench_store.py [BATCHES]`` or through ``make bench``.
 """
@@ -39,7 +42,7 @@ from cascade_ilc.store import LearningStore
 
 BATCHES = 100_000
 T = 20
-FULL_BATCHES = 2_000
+NORMAL_BATCHES = 2_000
 POINTS = 100  # records over the run
 
 
@@ -63,7 +66,7 @@ def _peak_mib() -> float:
 
 def campaign(batches: int, synchronous: str, folder: Path) -> dict:
     """Run a campaign, recording time, memory and store size ``POINTS`` times."""
-    path = folder / f"long-{synchronous}.db"
+    path = folder / f"campaign-{synchronous}.db"
     every = max(batches // POINTS, 1)
     marks = []
     last = [time.perf_counter()]
@@ -105,7 +108,7 @@ def _flat(values: list[float]) -> float:
 
 
 def run(batches: int = BATCHES) -> dict:
-    """Run the long campaign and the FULL-durability one; print a table.
+    """Run the long campaign (``FULL``) and a short ``NORMAL`` one; print a table.
 
     Parameters
     ----------
@@ -115,41 +118,44 @@ def run(batches: int = BATCHES) -> dict:
     Returns
     -------
     dict
-        The measurements (see :func:`campaign`) of ``normal`` (the long run) and
-        ``full``, and the flatness ratios.
+        The measurements (see :func:`campaign`) of ``full`` (the long run) and
+        ``normal``, and the flatness ratios of the long run.
     """
     with tempfile.TemporaryDirectory() as d:
         folder = Path(d)
-        normal = campaign(batches, "NORMAL", folder)
-        full = campaign(min(FULL_BATCHES, batches), "FULL", folder)
+        long = campaign(batches, "FULL", folder)
+        short = campaign(min(NORMAL_BATCHES, batches), "NORMAL", folder)
     out = {
         "T": T,
-        "normal": normal,
-        "full": full,
-        "time_ratio_last_vs_early": _flat(normal["ms_per_batch"]),
-        "rss_ratio_last_vs_early": _flat(normal["rss_mib"]),
+        "full": long,
+        "normal": short,
+        "time_ratio_last_vs_early": _flat(long["ms_per_batch"]),
+        "rss_ratio_last_vs_early": _flat(long["rss_mib"]),
     }
-    print(f"Long campaign: {normal['batches']} batches of T = {T}, Solution 2, step by step")
+    print(
+        f"Long campaign: {long['batches']} batches of T = {T}, Solution 2, step by step, "
+        "synchronous = FULL"
+    )
     print(f"{'batch':>8} {'ms/batch':>9} {'RSS MiB':>8} {'peak MiB':>9} {'store MiB':>10}")
-    n = len(normal["k"])
+    n = len(long["k"])
     for i in sorted({0, 1, n // 10, n // 4, n // 2, 3 * n // 4, n - 1}):
         print(
-            f"{normal['k'][i]:>8} {normal['ms_per_batch'][i]:>9.3f} {normal['rss_mib'][i]:>8.1f} "
-            f"{normal['peak_rss_mib'][i]:>9.1f} {normal['store_mib'][i]:>10.2f}"
+            f"{long['k'][i]:>8} {long['ms_per_batch'][i]:>9.3f} {long['rss_mib'][i]:>8.1f} "
+            f"{long['peak_rss_mib'][i]:>9.1f} {long['store_mib'][i]:>10.2f}"
         )
     print(
-        f"total {normal['seconds']:.0f} s; time per batch, last tenth / second tenth: "
+        f"total {long['seconds']:.0f} s; time per batch, last tenth / second tenth: "
         f"{out['time_ratio_last_vs_early']:.3f}; RSS, same: {out['rss_ratio_last_vs_early']:.3f}; "
-        f"peak RSS {max(normal['peak_rss_mib']):.1f} MiB"
+        f"peak RSS {max(long['peak_rss_mib']):.1f} MiB"
     )
     print(
-        f"SAE (50): batch 1 {normal['sae_first_last'][0]:.1f}, mean of the last 1000 "
-        f"{normal['sae_last_1000_mean']:.1f}"
+        f"SAE (50): batch 1 {long['sae_first_last'][0]:.1f}, mean of the last 1000 "
+        f"{long['sae_last_1000_mean']:.1f}"
     )
     print(
-        f"synchronous = FULL ({full['batches']} batches): "
-        f"{1e3 * full['seconds'] / full['batches']:.3f} ms/batch against "
-        f"{1e3 * normal['seconds'] / normal['batches']:.3f} with NORMAL"
+        f"synchronous = NORMAL ({short['batches']} batches): "
+        f"{1e3 * short['seconds'] / short['batches']:.3f} ms/batch against "
+        f"{1e3 * long['seconds'] / long['batches']:.3f} with FULL (the long run)"
     )
     return out
 

@@ -69,14 +69,15 @@ def campaign(batches: int, synchronous: str, folder: Path) -> dict:
     path = folder / f"campaign-{synchronous}.db"
     every = max(batches // POINTS, 1)
     marks = []
-    last = [time.perf_counter()]
+    last = [time.perf_counter(), time.process_time()]
 
     def on_batch(k: int, _sae: dict) -> None:
         if k % every == 0:
-            now = time.perf_counter()
+            now, cpu = time.perf_counter(), time.process_time()
             size = sum(p.stat().st_size for p in folder.glob(path.name + "*"))
-            marks.append((k, (now - last[0]) / every, _rss_mib(), _peak_mib(), size / 2**20))
-            last[0] = now
+            wall, cpu_per = (now - last[0]) / every, (cpu - last[1]) / every
+            marks.append((k, wall, cpu_per, _rss_mib(), _peak_mib(), size / 2**20))
+            last[:] = [now, cpu]
 
     start = time.perf_counter()
     result = run_campaign(
@@ -86,12 +87,13 @@ def campaign(batches: int, synchronous: str, folder: Path) -> dict:
     with LearningStore(path, create=False) as st:
         st.check()
         sae = st.history("solution2").sae
-    k, per_batch, rss, peak, size = (np.array(col) for col in zip(*marks, strict=True))
+    k, per_batch, cpu, rss, peak, size = (np.array(col) for col in zip(*marks, strict=True))
     return {
         "batches": result.completed["solution2"],
         "seconds": total,
         "k": k.tolist(),
         "ms_per_batch": (1e3 * per_batch).tolist(),
+        "cpu_ms_per_batch": (1e3 * cpu).tolist(),
         "rss_mib": rss.tolist(),
         "peak_rss_mib": peak.tolist(),
         "store_mib": size.tolist(),
@@ -101,10 +103,14 @@ def campaign(batches: int, synchronous: str, folder: Path) -> dict:
 
 
 def _flat(values: list[float]) -> float:
-    """Mean of the last tenth over the mean of the second tenth (1.0: flat)."""
+    """Median of the last tenth over the median of the second tenth (1.0: flat).
+
+    Medians, so that a moment when another process held the CPU or the disk does not
+    pass for a trend.
+    """
     n = len(values)
-    first = np.mean(values[n // 10 : 2 * n // 10]) if n >= 10 else values[0]
-    return float(np.mean(values[-max(n // 10, 1) :]) / first)
+    first = np.median(values[n // 10 : 2 * n // 10]) if n >= 10 else values[0]
+    return float(np.median(values[-max(n // 10, 1) :]) / first)
 
 
 def run(batches: int = BATCHES) -> dict:
@@ -130,23 +136,26 @@ def run(batches: int = BATCHES) -> dict:
         "full": long,
         "normal": short,
         "time_ratio_last_vs_early": _flat(long["ms_per_batch"]),
+        "cpu_ratio_last_vs_early": _flat(long["cpu_ms_per_batch"]),
         "rss_ratio_last_vs_early": _flat(long["rss_mib"]),
     }
     print(
         f"Long campaign: {long['batches']} batches of T = {T}, Solution 2, step by step, "
         "synchronous = FULL"
     )
-    print(f"{'batch':>8} {'ms/batch':>9} {'RSS MiB':>8} {'peak MiB':>9} {'store MiB':>10}")
+    head = f"{'batch':>8} {'wall ms':>8} {'CPU ms':>7} {'RSS MiB':>8} {'peak MiB':>9}"
+    print(head + f" {'store MiB':>10}   (per batch, over the last 1 % of the run)")
     n = len(long["k"])
     for i in sorted({0, 1, n // 10, n // 4, n // 2, 3 * n // 4, n - 1}):
+        row = [long[name][i] for name in ("ms_per_batch", "cpu_ms_per_batch", "rss_mib")]
         print(
-            f"{long['k'][i]:>8} {long['ms_per_batch'][i]:>9.3f} {long['rss_mib'][i]:>8.1f} "
+            f"{long['k'][i]:>8} {row[0]:>8.3f} {row[1]:>7.3f} {row[2]:>8.1f} "
             f"{long['peak_rss_mib'][i]:>9.1f} {long['store_mib'][i]:>10.2f}"
         )
     print(
-        f"total {long['seconds']:.0f} s; time per batch, last tenth / second tenth: "
-        f"{out['time_ratio_last_vs_early']:.3f}; RSS, same: {out['rss_ratio_last_vs_early']:.3f}; "
-        f"peak RSS {max(long['peak_rss_mib']):.1f} MiB"
+        f"total {long['seconds']:.0f} s; median per batch, last tenth / second tenth: wall "
+        f"{out['time_ratio_last_vs_early']:.3f}, CPU {out['cpu_ratio_last_vs_early']:.3f}, "
+        f"RSS {out['rss_ratio_last_vs_early']:.3f}; peak RSS {max(long['peak_rss_mib']):.1f} MiB"
     )
     print(
         f"SAE (50): batch 1 {long['sae_first_last'][0]:.1f}, mean of the last 1000 "

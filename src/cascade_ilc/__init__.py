@@ -5,11 +5,12 @@ Batch/Repetitive Processes": CARMA models (:mod:`~cascade_ilc.models`), the band
 predictors (:mod:`~cascade_ilc.prediction`), the integrated design and the
 non-cascade baseline (:mod:`~cascade_ilc.design`), step-by-step controllers
 (:mod:`~cascade_ilc.controllers`), batch simulation (:mod:`~cascade_ilc.simulation`),
+its compiled engine for CARMA plants and ensembles (:mod:`~cascade_ilc.engine`),
 performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
 (:mod:`~cascade_ilc.scenarios`).
 """
 
-from .campaign import CampaignResult, batch_disturbances, resume_campaign, run_campaign
+from .campaign import CampaignStatus, batch_disturbances, resume_campaign, run_campaign
 from .constraints import Bounds, Constraints, ConstraintStatus
 from .controllers import (
     BaselineController,
@@ -21,6 +22,18 @@ from .controllers import (
     ThreeLoopController,
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
+from .engine import (
+    CampaignResult,
+    DisturbanceDraw,
+    FastController,
+    FastEnsembleResult,
+    SaeSummary,
+    compiled_available,
+    perturbed_plants,
+    sae_summary,
+    simulate_fast,
+    simulate_fast_ensemble,
+)
 from .exceptions import (
     CallOrderError,
     CascadeILCError,
@@ -62,6 +75,7 @@ __all__ = [
     "Bounds",
     "CallOrderError",
     "CampaignResult",
+    "CampaignStatus",
     "Cascade",
     "CascadeDesign",
     "CascadeILCError",
@@ -70,8 +84,11 @@ __all__ = [
     "ConstraintStatus",
     "Constraints",
     "DesignError",
+    "DisturbanceDraw",
     "Disturbances",
     "EnsembleResult",
+    "FastController",
+    "FastEnsembleResult",
     "FaultPolicy",
     "FaultyPlant",
     "IntegratedController",
@@ -80,6 +97,7 @@ __all__ = [
     "LoopController",
     "ModelError",
     "PlottingError",
+    "SaeSummary",
     "SaturatingPlant",
     "Scenario",
     "ScenarioError",
@@ -92,17 +110,22 @@ __all__ = [
     "Weights",
     "__version__",
     "batch_disturbances",
+    "compiled_available",
     "design_baseline",
     "design_cascade",
     "iae",
     "load_scenario",
     "make_controller",
     "paper_scenario",
+    "perturbed_plants",
     "resume_campaign",
     "rmse",
     "run_campaign",
     "run_scenario",
     "sae",
+    "sae_summary",
     "simulate",
     "simulate_ensemble",
+    "simulate_fast",
+    "simulate_fast_ensemble",
 ]

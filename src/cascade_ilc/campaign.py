@@ -40,7 +40,7 @@ from .scenarios import SOLUTIONS, Scenario, make_controller, scenario_from_dict
 from .simulation import CascadePlant, SignalSpec, _Run
 from .store import LearningStore
 
-__all__ = ["CampaignResult", "batch_disturbances", "resume_campaign", "run_campaign"]
+__all__ = ["CampaignStatus", "batch_disturbances", "resume_campaign", "run_campaign"]
 
 #: The store's meta key of the campaign settings.
 META_KEY = "campaign"
@@ -102,7 +102,7 @@ def batch_disturbances(specs: Sequence[SignalSpec], T: int, seed: int, k: int) -
 
 
 @dataclass(frozen=True)
-class CampaignResult:
+class CampaignStatus:
     """Where a campaign stands after :func:`run_campaign` or :func:`resume_campaign`.
 
     Attributes
@@ -139,7 +139,7 @@ def run_campaign(
     progress: bool = False,
     on_batch: Callable[[int, dict[str, float]], None] | None = None,
     synchronous: str = "FULL",
-) -> CampaignResult:
+) -> CampaignStatus:
     """Run (or continue) a campaign of ``batches`` batches with its learning in ``store``.
 
     A new store records the scenario, the seed and the solutions. A store that already
@@ -168,7 +168,7 @@ def run_campaign(
 
     Returns
     -------
-    CampaignResult
+    CampaignStatus
         The campaign's state once ``batches`` are complete (or every solution stopped).
     """
     if not isinstance(scenario, Scenario):
@@ -193,7 +193,7 @@ def resume_campaign(
     progress: bool = False,
     on_batch: Callable[[int, dict[str, float]], None] | None = None,
     synchronous: str = "FULL",
-) -> CampaignResult:
+) -> CampaignStatus:
     """Continue the campaign a store holds, from its last complete batch.
 
     Parameters
@@ -211,7 +211,7 @@ def resume_campaign(
 
     Returns
     -------
-    CampaignResult
+    CampaignStatus
         The campaign's state once its batches are complete.
     """
     with LearningStore(store, create=False, synchronous=synchronous) as st:
@@ -263,7 +263,7 @@ def _run(
     *,
     progress: bool,
     on_batch: Callable[[int, dict[str, float]], None] | None,
-) -> CampaignResult:
+) -> CampaignStatus:
     keys, seed, target = settings["solutions"], settings["seed"], settings["batches"]
     _solutions(keys)
     if on_batch is not None and not callable(on_batch):
@@ -320,10 +320,10 @@ def _run(
     return _result(st, target, ran)
 
 
-def _result(st: LearningStore, target: int, ran: int) -> CampaignResult:
+def _result(st: LearningStore, target: int, ran: int) -> CampaignStatus:
     names = st.names
     stopped = {n: s["reason"] for n in names if (s := st.stopped(n)) is not None}
-    return CampaignResult(
+    return CampaignStatus(
         store=str(st.path),
         batches=target,
         ran=ran,

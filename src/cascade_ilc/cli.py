@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .campaign import CampaignResult, resume_campaign, run_campaign
+from .campaign import CampaignStatus, resume_campaign, run_campaign
 from .exceptions import CascadeILCError
 from .plotting import plot_outputs, plot_sae, plot_sae_comparison, save_figure
 from .scenarios import SOLUTIONS, Scenario, load_scenario, paper_scenario, run_scenario
@@ -170,7 +170,7 @@ def _campaign(args: argparse.Namespace) -> int:
     return 0
 
 
-def _campaign_table(result: CampaignResult) -> str:
+def _campaign_table(result: CampaignStatus) -> str:
     """Per solution: batches complete, SAE (50) of the first, best and last of them."""
     lines = [
         f"store {result.store}: {result.ran} batch(es) run now, campaign of {result.batches}",

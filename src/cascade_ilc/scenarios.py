@@ -92,6 +92,7 @@ from .controllers import (
     as_reference,
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
+from .engine import simulate_fast
 from .exceptions import CascadeILCError, ScenarioError
 from .faults import FaultPolicy
 from .models import Cascade, SubProcess
@@ -452,8 +453,16 @@ def run_scenario(
     batches: int | None = None,
     seed: int | None = None,
     progress: bool = False,
+    engine: str = "auto",
 ) -> dict[str, SimulationResult]:
     """Run every solution of a scenario on the same disturbance realization.
+
+    Solution 1 and the integrated Solution 2 run on the compiled engine
+    (:func:`cascade_ilc.engine.simulate_fast`, the same results as their step-by-step
+    controllers to rounding) unless ``engine="python"``, or unless the scenario has
+    constraints or a fault policy for them (the engine runs the unconstrained law on
+    good measurements); the loop form ``"solution2-loops"`` always runs its own
+    step-by-step controller, which is what it is there to show.
 
     Parameters
     ----------
@@ -464,7 +473,10 @@ def run_scenario(
     seed : int, optional
         Overrides ``scenario.seed``.
     progress : bool, optional
-        Show progress bars.
+        Show progress bars (of the step-by-step runs; the compiled ones are quick).
+    engine : {"auto", "compiled", "python"}, optional
+        ``"auto"``: compiled when numba is available, else (with a warning) the
+        step-by-step controllers; ``"python"``: the step-by-step controllers.
 
     Returns
     -------
@@ -482,12 +494,28 @@ def run_scenario(
                 f"disturbance.d{i}: the explicit values have {values.shape[0]} rows (one per "
                 f"batch), fewer than the {K} batches to run: give more rows or fewer batches"
             )
+    if engine not in ("auto", "compiled", "python"):
+        raise ScenarioError(f"engine must be 'auto', 'compiled' or 'python', got {engine!r}")
     dist = Disturbances.draw(scenario.disturbances, K, scenario.T, s)
     results = {}
     for key in scenario.solutions:
+        label = SOLUTIONS[key]
+        plain = _constraints_for(scenario, key) is None and scenario.faults is None
+        if engine != "python" and key != "solution2-loops" and plain:
+            two = key == "solution2-two-stage"
+            results[key] = simulate_fast(
+                make_design(scenario, key),
+                scenario.reference,
+                scenario.plant,
+                dist,
+                observed=(0, scenario.stages - 1) if two else None,
+                label=label,
+                engine=engine,
+            )
+            continue
         ctrl = make_controller(scenario, key)
         plant = CascadePlant(scenario.plant)
-        results[key] = simulate(ctrl, plant, dist, label=SOLUTIONS[key], progress=progress)
+        results[key] = simulate(ctrl, plant, dist, label=label, progress=progress)
     return results
 
 

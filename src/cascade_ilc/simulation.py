@@ -477,7 +477,7 @@ class SignalSpec:
             )
         return d
 
-    def realize(self, batches: int, T: int, rng: np.random.Generator) -> np.ndarray:
+    def realize(self, batches: int, T: int, rng: np.random.Generator, first: int = 0) -> np.ndarray:
         """Draw ``d(t, k)`` for ``batches`` batches.
 
         Parameters
@@ -489,6 +489,10 @@ class SignalSpec:
         rng : numpy.random.Generator
             Source of the non-repeatable noise (drawn even when ``noise = 0``, so that
             a stream does not depend on the amplitude).
+        first : int, optional
+            Index of the first batch drawn: the rows of a per-batch ``values`` table
+            start there. Drawing a campaign in consecutive blocks from one generator
+            gives the same numbers as drawing it at once.
 
         Returns
         -------
@@ -496,6 +500,7 @@ class SignalSpec:
             Shape ``(batches, T + 1)``.
         """
         batches, T = _count("batches", batches, 1), _count("T", T, 1)
+        first = _count("first", first, 0)
         if not isinstance(rng, np.random.Generator):
             raise SimulationError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         check_size("a disturbance", [("batches", batches), ("T + 1", T + 1)], SimulationError)
@@ -508,14 +513,15 @@ class SignalSpec:
             d = base[None, :] + self.noise * n
         if self.values is not None:
             table = self.values
-            rows = table.shape[0] if table.ndim == 2 else batches
-            if table.shape[-1] != T + 1 or rows < batches:
+            end = first + batches
+            rows = table.shape[0] if table.ndim == 2 else end
+            if table.shape[-1] != T + 1 or rows < end:
                 raise SimulationError(
                     f"values has shape {table.shape}: expected ({T + 1},) or (K, {T + 1}) with "
-                    f"K >= {batches} batches"
+                    f"K >= {end} batches"
                 )
             with np.errstate(over="ignore", invalid="ignore"):
-                d += table[:batches] if table.ndim == 2 else table[None, :]
+                d += table[first:end] if table.ndim == 2 else table[None, :]
         if not np.all(np.isfinite(d)):
             raise SimulationError(
                 "the disturbance overflows: offset, sinusoids, noise and values are too "
@@ -678,6 +684,22 @@ class Disturbances:
         return cls(out, batches)
 
 
+def _kept_or_copied(name: str, value: Any) -> np.ndarray:
+    """``value`` itself if nothing can write it, else a new float array to make read-only.
+
+    Nothing can write a float array that is read-only, as is every array it views
+    (as :func:`~cascade_ilc._arrays.frozen` makes them).
+    """
+    arr = value
+    while isinstance(arr, np.ndarray) and not arr.flags.writeable:
+        if arr.base is None:
+            if value.dtype == np.float64:
+                return value
+            break
+        arr = arr.base
+    return to_float_array(name, value, SimulationError)
+
+
 @dataclass(frozen=True, eq=False)
 class SimulationResult:
     """Signals of ``K`` closed-loop batches (batch x time, per stage).
@@ -687,7 +709,9 @@ class SimulationResult:
     (``aborted``; docs/real_machine.md). When a run
     diverged, ``diverged_at`` holds ``(k, t)`` of the first sample beyond
     :data:`DIVERGENCE_LIMIT`, later samples are NaN and the SAE (and RMSE, IAE) of the
-    unfinished batches, those with a NaN or a signal beyond the limit, is ``inf``.
+    unfinished batches, those with a NaN or a signal beyond the limit, is ``inf``. Arrays
+    that nothing can write (read-only, like the library's own) are kept as they are;
+    others are copied.
 
     Attributes
     ----------
@@ -738,7 +762,7 @@ class SimulationResult:
             raise SimulationError(f"label must be a string, got {type(self.label).__name__}")
         _diverged_at(self.diverged_at)
         arrays = {
-            name: to_float_array(name, getattr(self, name), SimulationError)
+            name: _kept_or_copied(name, getattr(self, name))
             for name in ("reference", "y", "u", "d")
         }
         shape = arrays["u"].shape
@@ -754,10 +778,13 @@ class SimulationResult:
                 f"reference has shape {arrays['reference'].shape}, expected {shape[-1:]}"
             )
         for name, arr in arrays.items():
-            object.__setattr__(self, name, frozen(arr))
+            if arr.flags.writeable:
+                arr.setflags(write=False)  # a fresh copy already: no second one
+            object.__setattr__(self, name, arr)
         self._flags(y.shape)
         error = self.reference - self.y[0]
-        object.__setattr__(self, "error", frozen(error))
+        error.setflags(write=False)  # computed here: nobody else holds it
+        object.__setattr__(self, "error", error)
         # a batch with a signal beyond DIVERGENCE_LIMIT (or NaN: not reached) is unfinished
         # (simulate stopped there) and gets an index of inf; an aborted batch gets NaN
         # (undefined, docs/real_machine.md)
@@ -767,7 +794,8 @@ class SimulationResult:
         clean = np.where(np.isfinite(error), error, 0.0)
         for name, index in (("sae", sae), ("rmse", rmse), ("iae", iae)):
             value = np.where(self.aborted, np.nan, np.where(done, index(clean), np.inf))
-            object.__setattr__(self, name, frozen(value))
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
     def _flags(self, shape: tuple[int, ...]) -> None:
         """Check ``replaced``, ``aborted`` and ``constraint_status``; default them."""

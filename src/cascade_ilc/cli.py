@@ -172,16 +172,17 @@ def _campaign(args: argparse.Namespace) -> int:
 
 def _campaign_table(result: CampaignStatus) -> str:
     """Per solution: batches complete, SAE (50) of the first, best and last of them."""
+    w = max(16, *(len(key) + 2 for key in result.completed))
     lines = [
         f"store {result.store}: {result.ran} batch(es) run now, campaign of {result.batches}",
         "SAE(k) = sum_{t=1..T} |y_r(t) - y0(t, k)|, (50)",
-        f"{'solution':<16}{'batches':>8}{'first':>14}{'best':>14}{'last':>14}",
+        f"{'solution':<{w}}{'batches':>8}{'first':>14}{'best':>14}{'last':>14}",
     ]
     with LearningStore(result.store, create=False) as st:
         for key, done in result.completed.items():
             sae = st.history(key).sae
             cells = [_fmt(x) for x in (sae[0], sae.min(), sae[-1])] if sae.size else ["-"] * 3
-            lines.append(f"{key:<16}{done:>8}" + "".join(f"{c:>14}" for c in cells))
+            lines.append(f"{key:<{w}}{done:>8}" + "".join(f"{c:>14}" for c in cells))
     for key, reason in result.stopped.items():
         lines.append(f"{key}: stopped, {reason}")
     return "\n".join(lines)

@@ -207,7 +207,7 @@ def test_docstrings(name):
 
 
 class TestScenarioFilter:
-    """``[design] filter`` in a scenario file: Solution 2 learns through it."""
+    """``[design] learning_filter`` in a scenario file: Solution 2 learns through it."""
 
     TOML = """
 T = 40
@@ -231,7 +231,7 @@ M = 3
 alpha = 1
 beta = 0.1
 gamma = 0.001
-filter = { cutoff = 0.8, order = 3 }
+learning_filter = { cutoff = 0.8, order = 3 }
 [reference]
 initial = 1
 steps = [{ at = 20, value = 2 }]
@@ -259,8 +259,9 @@ noise = 0.1
         for key in sc.solutions:
             assert np.allclose(fast[key].u, slow[key].u, rtol=1e-9, atol=1e-12)
         assert np.allclose(slow["solution2"].u, slow["solution2-loops"].u, rtol=1e-12)
-        plain = run_scenario(scenario_from_dict({**sc.to_dict(), "design": {
-            k: v for k, v in sc.to_dict()["design"].items() if k != "filter"}}))  # fmt: skip
+        data = sc.to_dict()
+        del data["design"]["learning_filter"]
+        plain = run_scenario(scenario_from_dict(data))
         assert not np.allclose(plain["solution2"].u[-1], slow["solution2"].u[-1])
 
     def test_bad_filter_keys(self, tmp_path):
@@ -268,12 +269,15 @@ noise = 0.1
         from cascade_ilc.scenarios import load_scenario
 
         for bad, match in [
-            ("filter = { cutoff = 4.0 }", "cutoff must be a frequency"),
-            ("filter = { order = 2 }", "missing key 'design.filter.cutoff'"),
-            ("filter = { cutoff = 1.0, width = 2 }", "unknown key 'design.filter.width'"),
-            ("filter = 1.0", "design.filter must be a table"),
+            ("learning_filter = { cutoff = 4.0 }", "cutoff must be a frequency"),
+            ("learning_filter = { order = 2 }", "missing key 'design.learning_filter.cutoff'"),
+            (
+                "learning_filter = { cutoff = 1.0, width = 2 }",
+                "unknown key 'design.learning_filter.width'",
+            ),
+            ("learning_filter = 1.0", "design.learning_filter must be a table"),
         ]:
             path = tmp_path / "bad.toml"
-            path.write_text(self.TOML.replace("filter = { cutoff = 0.8, order = 3 }", bad))
+            path.write_text(self.TOML.replace("learning_filter = { cutoff = 0.8, order = 3 }", bad))
             with pytest.raises(ScenarioError, match=match):
                 load_scenario(path)

@@ -27,12 +27,14 @@ from .analysis import (
     uncertainty_set,
     verdict,
 )
+from .campaign import CampaignStatus, batch_disturbances, resume_campaign, run_campaign
 from .constraints import Bounds, Constraints, ConstraintStatus
 from .controllers import (
     BaselineController,
     BatchController,
     BatchRecord,
     IntegratedController,
+    LearningState,
     LoopController,
     ThreeLoopController,
 )
@@ -57,6 +59,7 @@ from .exceptions import (
     PlottingError,
     ScenarioError,
     SimulationError,
+    StoreError,
 )
 from .faults import BatchAborted, FaultPolicy
 from .law import CollapsedLaw
@@ -76,6 +79,7 @@ from .simulation import (
     simulate,
     simulate_ensemble,
 )
+from .store import LearningStore
 
 __version__ = "0.1.0"
 
@@ -90,6 +94,7 @@ __all__ = [
     "Bounds",
     "CallOrderError",
     "CampaignResult",
+    "CampaignStatus",
     "Cascade",
     "CascadeDesign",
     "CascadeILCError",
@@ -107,6 +112,8 @@ __all__ = [
     "FaultyPlant",
     "IntegratedController",
     "LearningFilter",
+    "LearningState",
+    "LearningStore",
     "LiftedMap",
     "LoopController",
     "ModelError",
@@ -118,6 +125,7 @@ __all__ = [
     "SignalSpec",
     "SimulationError",
     "SimulationResult",
+    "StoreError",
     "SubProcess",
     "ThreeLoopController",
     "Verdict",
@@ -125,6 +133,7 @@ __all__ = [
     "__version__",
     "analyze",
     "analyze_scenario",
+    "batch_disturbances",
     "choose_filter",
     "compiled_available",
     "design_baseline",
@@ -137,8 +146,10 @@ __all__ = [
     "make_controller",
     "paper_scenario",
     "perturbed_plants",
+    "resume_campaign",
     "rmse",
     "robustness",
+    "run_campaign",
     "run_scenario",
     "sae",
     "sae_summary",

@@ -1563,6 +1563,9 @@ class FastController(BatchController):
     def _on_end_batch(self) -> None:
         self._load_memory()
 
+    def _restore_extra(self, state: Any) -> None:
+        self._load_memory()  # the memory restored by BatchController.restore (a store)
+
     def start_batch(self) -> None:
         """Begin batch ``k``: every signal of the new batch starts from rest."""
         super().start_batch()

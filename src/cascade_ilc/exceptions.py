@@ -8,6 +8,7 @@ the argument, the value, and what was expected.
 from __future__ import annotations
 
 __all__ = [
+    "ArgumentTypeError",
     "CallOrderError",
     "CascadeILCError",
     "DesignError",
@@ -15,6 +16,7 @@ __all__ = [
     "PlottingError",
     "ScenarioError",
     "SimulationError",
+    "StoreError",
 ]
 
 
@@ -42,5 +44,13 @@ class ScenarioError(CascadeILCError, ValueError):
     """A scenario file or dictionary is malformed; the message names the key."""
 
 
+class ArgumentTypeError(CascadeILCError, TypeError):
+    """An argument is not of the kind expected (e.g. not a figure or a result)."""
+
+
 class PlottingError(CascadeILCError, ValueError):
     """A plotting argument (batch numbers, axes, file name) is out of range."""
+
+
+class StoreError(CascadeILCError, ValueError):
+    """A learning store (:mod:`cascade_ilc.store`) is unusable or belongs to another design."""

@@ -195,7 +195,7 @@ class LearningFilter:
         return np.moveaxis(out, -1, axis)
 
     def to_dict(self) -> dict[str, Any]:
-        """The filter as plain data (the ``[design] filter`` table of a scenario file).
+        """The filter as plain data (the ``[design] learning_filter`` table of a scenario file).
 
         Returns
         -------

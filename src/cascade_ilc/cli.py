@@ -474,6 +474,11 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
         return 2
     for note in scenario.notes:
         _say(f"note: {note}")
+    if scenario.constraints is not None or scenario.faults is not None:
+        _say(
+            "note: the analysis is of the linear, unconstrained law; the scenario's constraints "
+            "and fault policy are in the simulation only"
+        )
     for key, a in analyses.items():
         _say(_verdict_lines(SOLUTIONS[key], a, runs[key], margins[key]))
     for name in ["analysis.json", *files]:

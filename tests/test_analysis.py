@@ -386,7 +386,10 @@ class TestVerdictAgainstSimulation:
         assert relgap(a.batch.predicted_sae, res.sae) < 1e-8
         v = a.verdict
         assert v.kind == "diverges across batches"
-        assert 1.002 < v.spectral_radius < 1.004  # 1.0027925 (this analysis, T = 200)
+        # 1.00124 ± 0.002 in double precision (1.000527 to 40 digits, mpmath): the
+        # eigenvalues cannot tell, the norms grow like the long-batch gain's peak
+        assert 1.0 < v.spectral_radius < 1.003 and v.spectral_radius_error > 1e-4
+        assert v.norm_growth == pytest.approx(a.frequency.peak, abs=0.002)
         assert 25 < int(np.argmin(res.sae)) < 50
         # the growing wave has period ~4.6 samples: the long-batch gain peaks there
         assert a.frequency.peak > 1 and a.frequency.peak_frequency == pytest.approx(1.36, abs=0.02)
@@ -499,8 +502,11 @@ class TestFilterInTheAnalysis:
             for on in FILTER_PLACEMENTS
         }
         assert out["record"].kind == "converges" and out["record"].spectral_radius < 0.6
-        for on in ("input", "outputs", "error"):
+        for on in ("input", "outputs"):
             assert out[on].kind == "diverges across batches", on
+        # the error alone: nothing above the cut-off is damped, the radius is 1 (marginal)
+        assert out["error"].kind != "converges"
+        assert abs(out["error"].spectral_radius - 1) < 1e-5
         assert out["input"].spectral_radius > 1.05
         assert out["outputs"].spectral_radius > 1.3
         assert out["input"].learning_gain_peak > 1.4 > out["record"].learning_gain_peak

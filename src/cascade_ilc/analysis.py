@@ -728,9 +728,10 @@ class BatchDirection:
     spectral_radius : float
         Their largest modulus: the asymptotic factor per batch.
     spectral_radius_error : float
-        First-order bound on its rounding error (``Φ`` is far from normal); computed
-        after a diagonal similarity ``diag(r^t)`` that makes the dominant eigenvector
-        flat (docs/analysis.md).
+        Estimate of its rounding error (``Φ`` is far from normal): the larger of the
+        first-order bound after a diagonal similarity ``diag(r^t)`` that makes the
+        dominant eigenvector flat, and the spread over nearby similarities
+        (docs/analysis.md). About ``1e-3`` for the paper's ``T = 200``.
     norm : float
         Induced 2-norm of ``Φ`` on that part: below 1, the record converges
         monotonically in the 2-norm.
@@ -740,6 +741,11 @@ class BatchDirection:
         ``max_k ||Φ^k||_2`` over ``k <= K``.
     peak_batch : int
         The ``k`` where it is reached.
+    norm_growth : float
+        ``(||Φ^K|| / ||Φ^(K-q)||)^(1/q)`` over the last quarter of the ``K`` batches
+        (``q = K // 4``): how ``||Φ^k||`` grows per batch at the end of the horizon.
+        Singular values are well conditioned where the eigenvalues are not: when the
+        spectral radius is 1 within its error, this decides (docs/analysis.md).
     invisible_inputs : tuple of int
         Samples ``t`` of ``u`` whose effect falls beyond ``T`` (the plant's delay):
         they never reach the error. Without a filter each sits on the unit circle
@@ -780,6 +786,7 @@ class BatchDirection:
     norms: np.ndarray
     transient_growth: float
     peak_batch: int
+    norm_growth: float
     invisible_inputs: tuple[int, ...]
     invisible_eigenvalues: np.ndarray
     unlearned: tuple[int, ...]
@@ -835,7 +842,7 @@ def _spectrum(A: np.ndarray, skip: int = 0) -> tuple[np.ndarray, float, float]:
             bound = float(kappa * _EPS * np.linalg.norm(As))
         spread.append(float(abs(w[i])))
         if best is None or not bound >= best[2]:
-            best = (w, float(abs(w[i])), bound)
+            best = (w, float(abs(w[i])), bound, r)
         lx = np.log(np.abs(x) + 1e-300)
         keep = lx > lx.max() - 500.0
         t = np.arange(m)[keep]
@@ -846,9 +853,15 @@ def _spectrum(A: np.ndarray, skip: int = 0) -> tuple[np.ndarray, float, float]:
         if abs(math.log(r_new / r)) < 1e-6:
             break
         r = r_new
-    w, rho, bound = best
-    if not np.isfinite(bound):  # a defective dominant eigenvalue: use the spread instead
-        bound = float(np.ptp(spread)) if len(spread) > 1 else math.inf
+    w, rho, bound, r = best
+    # The spread over nearby similarities measures what the first-order bound misses
+    # when the dominant eigenvalues cluster (the computed values scatter by more).
+    for rr in (r * math.exp(-0.05), r * math.exp(0.05)):
+        wr = np.linalg.eigvals(_scaled(A, rr))
+        wr = wr[np.argsort(np.abs(wr - 1.0), kind="stable")[skip:]]
+        if wr.size and np.all(np.isfinite(wr)):
+            spread.append(float(np.max(np.abs(wr))))
+    bound = max(bound, float(np.ptp(spread))) if len(spread) > 1 else bound
     return w[np.argsort(-np.abs(w), kind="stable")], rho, bound
 
 
@@ -956,10 +969,13 @@ def _error_space(
     """
     n, P0 = b.T + 1, b.P[0]
     filt_e = b.filtered[2]
+    # P_0 Λ^-1 = (B_0..B_{S-1} / Π A)(Π A / χ) = B_0..B_{S-1} / χ: one stable filter (the
+    # product of the two matrices would lose the decay of its far entries to cancellation)
+    pl = (b.plant.num[0], b.plant.char)
     with np.errstate(all="ignore"):
         EQ = b.Ew @ b.Q if filt_e else b.Ew.toarray()
-        PL = P0 @ b.inv(EQ)
-        m = -(P0 @ b.inv(b.Ew @ ref - EQ @ ref)) if filt_e else np.zeros(n)
+        PL = _causal(*pl, EQ)
+        m = -_causal(*pl, b.Ew @ ref - EQ @ ref) if filt_e else np.zeros(n)
     C = np.setdiff1d(np.arange(n), U_)
     tail = slice(start, n)
     if not np.all(np.isfinite(PL)):
@@ -1064,6 +1080,9 @@ def _batch(
         norms = np.full(K, math.nan)
     valid = ~np.isnan(norms)
     peak = int(np.argmax(np.where(valid, norms, -1.0))) + 1
+    q = max(1, K // 4)
+    with np.errstate(all="ignore"):
+        growth_rate = float((norms[-1] / norms[-1 - q]) ** (1.0 / q)) if K > q else math.nan
     return BatchDirection(
         eigenvalues=_frozen_complex(lrn.eigenvalues),
         spectral_radius=lrn.rho,
@@ -1072,6 +1091,7 @@ def _batch(
         norms=frozen(norms),
         transient_growth=float(np.max(norms[valid])) if np.any(valid) else math.nan,
         peak_batch=peak,
+        norm_growth=growth_rate,
         invisible_inputs=tuple(int(t) for t in tail),
         invisible_eigenvalues=_frozen_complex(inv_eigs),
         unlearned=lrn.unlearned,
@@ -1125,13 +1145,15 @@ class Verdict:
     spectral_radius : float
         Of ``Φ`` on its learning part.
     spectral_radius_error : float
-        Rounding bound on it.
+        Estimate of its rounding error.
     norm : float
         ``||Φ||_2`` on the learning part (< 1: monotonic convergence).
     transient_growth : float
         ``max_k ||Φ^k||_2`` over the first ``batches`` batches.
     batches : int
         ``K`` of ``transient_growth``.
+    norm_growth : float
+        Growth of ``||Φ^k||`` per batch over the last quarter of the ``K`` batches.
     learning_gain_peak : float
         Largest long-batch learning gain ``max_ω |G(ω)|``.
     sae_limit : float or None
@@ -1150,6 +1172,7 @@ class Verdict:
     norm: float
     transient_growth: float
     batches: int
+    norm_growth: float
     learning_gain_peak: float
     sae_limit: float | None
     invisible_modes: int
@@ -1204,6 +1227,14 @@ def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: i
         )
         if batch.input_drift > 0:
             reason += f"; invisible inputs drift by {batch.input_drift:.3g} per batch"
+    elif batch.norm_growth > 1.0 + BATCH_TOL and rho > 1.0 - err:
+        # the eigenvalues cannot tell (Φ is far from normal), the norms can
+        kind = "diverges across batches"
+        reason = (
+            f"spectral radius {rho:.6g} is 1 within its rounding error ±{err:.1g}, but "
+            f"||Φ^k|| grows by x{batch.norm_growth:.6g} per batch at the end of {K} batches "
+            f"(max ||Φ^k|| = {batch.transient_growth:.3g})"
+        )
     elif batch.drifting:
         kind = "marginal"
         reason = (
@@ -1212,7 +1243,10 @@ def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: i
         )
     else:
         kind = "marginal"
-        reason = f"spectral radius {rho:.10g} is 1 within {max(err, BATCH_TOL):.1g}"
+        reason = (
+            f"spectral radius {rho:.10g} is 1 within {max(err, BATCH_TOL):.1g}, and "
+            f"||Φ^k|| does not grow at the end of {K} batches (x{batch.norm_growth:.6g} per batch)"
+        )
     return Verdict(
         kind=kind,
         reason=reason,
@@ -1222,6 +1256,7 @@ def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: i
         norm=batch.norm,
         transient_growth=batch.transient_growth,
         batches=K,
+        norm_growth=batch.norm_growth,
         learning_gain_peak=freq.peak,
         sae_limit=batch.sae_limit if kind == "converges" else None,
         invisible_modes=len(batch.invisible_inputs) + len(batch.unlearned),
@@ -1295,6 +1330,7 @@ class Analysis:
                 "norm": _json(b.norm),
                 "transient_growth": _json(b.transient_growth),
                 "peak_batch": b.peak_batch,
+                "norm_growth": _json(b.norm_growth),
                 "norms": fl(b.norms),
                 "invisible_inputs": list(b.invisible_inputs),
                 "invisible_eigenvalues": cx(b.invisible_eigenvalues),

@@ -251,7 +251,7 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
         print(f"cascade-ilc: error: cannot create --out {out}: {exc}", file=sys.stderr)
         return 2
     results = run_scenario(scenario, batches=batches, seed=seed, progress=sys.stderr.isatty())
-    verdicts = _verdicts(scenario, list(results), batches)
+    verdicts = _verdicts(scenario, list(results))
     try:
         written = _write(
             scenario, results, out, batches=batches, seed=seed, paper=paper, verdicts=verdicts
@@ -394,14 +394,18 @@ def _report(
     }
 
 
-#: The transient behind a verdict of ``reproduce`` and ``run`` covers at most this many batches.
-VERDICT_BATCHES = 1000
+#: The transient behind a verdict of ``reproduce`` and ``run`` covers this many batches.
+VERDICT_BATCHES = 100
 
 
-def _verdicts(scenario: Scenario, keys: list[str], batches: int) -> dict[str, Verdict]:
-    """The verdict of each solution (the two forms of Solution 2 share theirs)."""
+def _verdicts(scenario: Scenario, keys: list[str]) -> dict[str, Verdict]:
+    """The verdict of each solution (the two forms of Solution 2 share theirs).
+
+    The transient behind it covers :data:`VERDICT_BATCHES` batches, whatever the run's
+    length: the verdict is about the learning.
+    """
     out: dict[str, Verdict] = {}
-    K = min(batches, VERDICT_BATCHES)
+    K = VERDICT_BATCHES
     for key in keys:
         base = "solution2" if key == "solution2-loops" else key
         if base not in out:

@@ -476,6 +476,33 @@ class TestMemoryFilter:
         plain = simulate_fast(design, ref, plant, dist)
         assert not np.allclose(plain.u[1:], expected.u[1:])  # the filter does act
 
+    @pytest.mark.parametrize("recorded", [False, True])
+    def test_design_with_a_learning_filter(self, recorded):
+        # design.filter (the learning filter of docs/analysis.md) is read by the engine
+        # itself: the same runs as the step-by-step controller that filters its memory,
+        # recorded batch 0 included.
+        from cascade_ilc.learning_filter import LearningFilter
+
+        w = PAPER.design
+        design = design_cascade(
+            PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=LearningFilter(0.8, 2)
+        )
+        T = 60
+        ref = step_ref(T)
+        rng = np.random.default_rng(3)
+        batch0 = (
+            BatchRecord(rng.normal(size=(2, T + 1)), rng.normal(size=T + 1)) if recorded else None
+        )
+        dist = Disturbances.draw([PAPER.d0, PAPER.d1], 6, T, seed=2)
+        expected = simulate(
+            IntegratedController(design, ref, batch0), CascadePlant(PAPER.plant), dist
+        )
+        for eng in ("compiled", "python"):
+            got = simulate_fast(design, ref, PAPER.plant, dist, initial_batch=batch0, engine=eng)
+            assert_same_run(got, expected)
+        with pytest.raises(SimulationError, match="memory_filter must not be given as well"):
+            simulate_fast(design, ref, PAPER.plant, dist, memory_filter=np.eye(T + 1))
+
     def test_bad_filter(self):
         design, ref = paper_cascade(), step_ref(20)
         with pytest.raises(

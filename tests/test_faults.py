@@ -327,6 +327,28 @@ class TestAbort:
             runs.append(ctrl.end_batch().u)
         assert np.max(np.abs(runs[0] - runs[1])) <= 1e-9 * np.max(np.abs(runs[0]))
 
+    def test_learned_abort_with_a_learning_filter(self):
+        # the spliced record is filtered like any memory, and the loop form stays equal
+        from cascade_ilc.learning_filter import LearningFilter
+
+        w = PAPER.design
+        filt = LearningFilter(0.8, 2)
+        design = design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=filt)
+        plant = CascadePlant(PAPER.plant)
+        runs = []
+        for cls in (IntegratedController, LoopController):
+            ctrl = cls(design, REF)
+            run_batch(ctrl, plant)
+            ctrl.end_batch()
+            run_batch(ctrl, plant, upto=22)
+            part, before = ctrl.current, ctrl.memory
+            ctrl.abort_batch(learn=True)
+            spliced = np.concatenate([part.u[:22], before.u[22:]])
+            np.testing.assert_allclose(ctrl.memory.u, filt.apply(spliced), rtol=1e-12, atol=1e-12)
+            run_batch(ctrl, plant)
+            runs.append(ctrl.end_batch().u)
+        assert np.max(np.abs(runs[0] - runs[1])) <= 1e-9 * np.max(np.abs(runs[0]))
+
     def test_abort_call_order(self):
         ctrl = IntegratedController(paper_design(), REF)
         with pytest.raises(CallOrderError, match="abort_batch"):

@@ -29,6 +29,7 @@ from cascade_ilc import (
     design_baseline,
     design_cascade,
 )
+from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.simulation import _Run
 from cascade_ilc.store import (
     APPLICATION_ID,
@@ -415,6 +416,7 @@ OTHER_DESIGNS = [
     ({"cls": LoopController}, "form: 'IntegratedController' in the store, 'LoopController' here"),
     ({"constraints": Constraints(u=Bounds(0, 5))}, "constraints: None in the store, "),
     ({"faults": FaultPolicy()}, "faults: None in the store, "),
+    ({"filter": LearningFilter(1.0, 2)}, "learning_filter: None in the store, "),
 ]  # fmt: skip
 
 

@@ -754,9 +754,10 @@ class BatchController:
         again, learning from batch ``k - 1``) and :attr:`aborted` counts it. With
         ``learn=True`` its complete samples replace the memory's samples
         ``0..samples-1`` (the rest stay those of the previous batch) and ``k``
-        advances, as after :meth:`end_batch`; a batch with no complete sample is never
-        learned from. The batch's signals stay readable in :attr:`current` until the
-        next :meth:`start_batch`.
+        advances, as after :meth:`end_batch` (with a learning filter, the spliced record
+        is filtered); a batch with no complete sample is never learned from. The
+        batch's signals stay readable in :attr:`current` until the next
+        :meth:`start_batch`.
 
         Parameters
         ----------
@@ -778,6 +779,7 @@ class BatchController:
         if learn and samples > 0:
             stop = self._pad + samples
             self._prev[:, :stop] = self._cur[:, :stop]
+            self._filter_memory()  # a spliced memory is filtered like any other
             self._y0p_ext = self._held(self._prev[0])
             self._on_learn_partial(samples)
             self._k += 1

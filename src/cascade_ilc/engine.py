@@ -34,6 +34,7 @@ kernel then runs one batch per call, from the memory it is given).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from collections.abc import Sequence
@@ -880,6 +881,18 @@ def _spec(
         )
     reference = as_reference(reference)
     T = reference.size - 1
+    q = getattr(design, "filter", None)
+    if q is not None:  # Solution 2's learning filter: the engine filters the memory itself
+        if memory_filter is not None:
+            raise SimulationError(
+                "the design has a learning filter (design.filter): memory_filter must not "
+                "be given as well"
+            )
+        memory_filter = q.matrix(T)
+        if isinstance(initial_batch, BatchRecord) and initial_batch.T == T:
+            # the controllers filter a recorded batch 0 as they filter every memory
+            initial_batch = BatchRecord(q.apply(initial_batch.y), q.apply(initial_batch.u))
+        design = dataclasses.replace(design, filter=None)
     cascades = _cascades(plants, many=many)
     S = len(cascades[0].stages)
     if isinstance(design, CascadeDesign):

@@ -74,7 +74,6 @@ errors)::
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import tomllib
 from collections.abc import Mapping
@@ -527,15 +526,12 @@ def run_scenario(
         plain = _constraints_for(scenario, key) is None and scenario.faults is None
         if engine != "python" and key != "solution2-loops" and plain:
             two = key == "solution2-two-stage"
-            design = make_design(scenario, key)
-            q = getattr(design, "filter", None)  # the engine filters the memory itself
             results[key] = simulate_fast(
-                design if q is None else dataclasses.replace(design, filter=None),
+                make_design(scenario, key),
                 scenario.reference,
                 scenario.plant,
                 dist,
                 observed=(0, scenario.stages - 1) if two else None,
-                memory_filter=None if q is None else q.matrix(scenario.T),
                 label=label,
                 engine=engine,
             )

@@ -101,8 +101,9 @@ def describe_design(controller: BatchController) -> dict[str, Any]:
 
     Two controllers can share a learning memory exactly when these descriptions are
     equal: same form (class), number of stages (and, for Solution 2, which process
-    stages the design reads), design model, horizons, weights, reference, constraints
-    and fault policy (stage names and the true process are not part of it).
+    stages the design reads and its learning filter), design model, horizons, weights,
+    reference, constraints and fault policy (stage names and the true process are not
+    part of it).
 
     Parameters
     ----------
@@ -138,6 +139,7 @@ def describe_design(controller: BatchController) -> dict[str, Any]:
     if not isinstance(controller, BaselineController):
         desc["beta"] = w.beta.tolist()
         desc["observed"] = list(controller.observed)
+        desc["learning_filter"] = _plain(getattr(design, "filter", None))
     desc["constraints"] = _plain(controller.constraints)
     desc["faults"] = _plain(controller.faults)
     return desc

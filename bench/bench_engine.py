@@ -364,14 +364,15 @@ def long_runs(ref_kernel):
 
 
 def step_api(ref_ns):
-    """Cost per call of step() (and of step() + observe_inner()) as a machine calls them."""
+    """Median cost per call of step() (and of step() + observe_inner()), as a machine calls them."""
     T = PAPER.T
     out = {}
     rng = np.random.default_rng(0)
     ys = (rng.normal(size=(2, T + 1)) * 10 + 200).tolist()
 
     def per_call(ctrl, batches=5):
-        pair = step = 0.0
+        # the median over calls: one stall of the machine must not swing the figure
+        steps, pairs = [], []
         clock = time.perf_counter
         for _ in range(batches):
             ctrl.start_batch()
@@ -381,11 +382,10 @@ def step_api(ref_ns):
                 b = clock()
                 ctrl.observe_inner(ys[1][t])
                 c = clock()
-                step += b - a
-                pair += c - a
+                steps.append(b - a)
+                pairs.append(c - a)
             ctrl.end_batch()
-        n = batches * (T + 1)
-        return step / n, pair / n
+        return float(np.median(steps)), float(np.median(pairs))
 
     clock_cost = min(-(time.perf_counter() - time.perf_counter()) for _ in range(1000))
     cases = {

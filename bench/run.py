@@ -1,8 +1,9 @@
 """Run every ``bench/bench_*.py`` module and write their figures to ``out/bench.json``.
 
 Each module's ``run()`` prints its own tables and returns a dict of figures; this
-driver calls them in name order and writes ``{module: figures}`` (non-finite numbers
-as ``null``). A module that fails is reported and the others still run; the exit
+driver calls them (the engine first, the slow analysis last) and writes
+``{module: figures}`` (non-finite numbers as ``null``) after each, so that an interrupted
+run keeps what it measured. A module that fails is reported and the others still run; the exit
 status is then 1. Benchmarks are never part of the tests (``make bench``).
 """
 
@@ -19,6 +20,8 @@ from typing import Any
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "out" / "bench.json"
+#: Run first (0), then the rest by name, then last (2).
+ORDER = {"bench_engine": 0, "bench_analysis": 2}
 
 
 def _plain(value: Any) -> Any:
@@ -39,7 +42,8 @@ def main() -> int:
     sys.path.insert(0, str(HERE))
     results: dict[str, Any] = {}
     status = 0
-    for path in sorted(HERE.glob("bench_*.py")):
+    paths = sorted(HERE.glob("bench_*.py"), key=lambda p: (ORDER.get(p.stem, 1), p.stem))
+    for path in paths:
         print(f"\n=== {path.stem} ===", flush=True)
         start = time.perf_counter()
         try:
@@ -52,8 +56,8 @@ def main() -> int:
             results[path.stem] = {"error": traceback.format_exc(limit=3)}
             status = 1
         print(f"({path.stem}: {time.perf_counter() - start:.1f} s)", flush=True)
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(_plain(results), indent=2) + "\n", encoding="utf-8")
+        OUT.parent.mkdir(parents=True, exist_ok=True)
+        OUT.write_text(json.dumps(_plain(results), indent=2) + "\n", encoding="utf-8")
     print(f"\nwrote {OUT}")
     return status
 

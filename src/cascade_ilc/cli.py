@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from . import __version__
 from .analysis import Analysis, Verdict, analyze_scenario, largest_perturbation, tuning_map
@@ -166,6 +167,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         written.
     """
     args = _parser().parse_args(argv)
+    # The analyses behind every command are many small dense problems: one BLAS thread is
+    # faster than several that compete for two cores (and much faster on a loaded machine).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _command(args)
+
+
+def _command(args: argparse.Namespace) -> int:
     if args.command in ("campaign", "resume"):
         return _campaign(args)
     try:

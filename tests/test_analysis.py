@@ -729,3 +729,28 @@ def test_filter_is_a_design_option():
     assert d.law is base.law  # the law is unchanged; only what it learns from is filtered
     with pytest.raises(DesignError, match="filter must be a LearningFilter"):
         replace(base, filter=1.0)
+
+
+class TestSlowlyLearnedDirections:
+    def test_limit_of_nearly_unlearned_directions(self):
+        # Exact model, beta = 0, N = 10: the learning operator has two singular values below
+        # UNLEARNED_TOL at sample 1, yet they are learned (slowly, rho = 0.99982). The limit is
+        # where 2**30 batches lead (repeated squaring), not a projection: here 0, which a run of
+        # 200000 batches approaches (SAE 2e3 at batch 1e4, 2.4e-7 at batch 2e5; acceptance
+        # review of issue 4).
+        from cascade_ilc.engine import simulate_fast
+
+        T = 100
+        ref = np.where(np.arange(T + 1) < 50, 1.0, 2.0)
+        plant = Cascade.of(
+            SubProcess([1, -1.2, 0.4], [0, 0.5, 0.3]), SubProcess([1, -0.7], [0.8, 0.1])
+        )
+        specs = (SignalSpec(sinusoids=((0.1, 0.07, 0.3),)), SignalSpec(offset=0.05))
+        design = design_cascade(plant, N=10, M=2, alpha=1, beta=0, gamma=0.1)
+        a = analyze(design, plant, ref, specs, transient=False)
+        assert a.verdict.kind == "converges"
+        assert a.batch.unlearned  # the nearly unlearned directions are still reported
+        assert a.verdict.sae_limit < 1e-6
+        dist = Disturbances([s.repeatable(T) for s in specs], batches=200_000)
+        sim = simulate_fast(design, ref, plant, dist, keep="sae")
+        assert sim.sae[-1] < 1e-4 < sim.sae[10_000]

@@ -99,9 +99,23 @@ class TestRun:
         with np.load(tmp_path / "signals.npz") as sig:
             for i in range(3):  # every stage's output and disturbance is saved
                 assert sig[f"solution2_y{i}"].shape == sig[f"solution2_d{i}"].shape == (3, 201)
-        # Solution 1 explodes there, so the bounded solutions get a figure of their own
-        assert report["solutions"]["solution1"]["sae"][0] > 1e6
-        assert (tmp_path / "sae_comparison_bounded.png").stat().st_size > 1000
+        # with its bounds and learning filter (examples/three_stage.toml) nothing explodes
+        sae = {k: s["sae"] for k, s in report["solutions"].items()}
+        assert max(sae["solution2"]) < 1e4 < min(sae["solution1"])
+
+    def test_bounded_comparison_figure(self, tmp_path):
+        # Solution 1 explodes on the paper's scenario: the two bounded curves get their own figure
+        f = tmp_path / "three.toml"
+        text = EXAMPLE.read_text()
+        f.write_text(
+            text.replace(
+                'solutions = ["solution1", "solution2"]',
+                'solutions = ["solution1", "solution2", "solution2-loops"]',
+            )
+        )
+        assert 'solution2-loops"]' in f.read_text()
+        assert main(["run", str(f), "--out", str(tmp_path / "o"), "--batches", "2"]) == 0
+        assert (tmp_path / "o" / "sae_comparison_bounded.png").stat().st_size > 1000
 
     def test_bad_scenario(self, tmp_path, capsys):
         f = tmp_path / "bad.toml"

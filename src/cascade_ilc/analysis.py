@@ -96,6 +96,8 @@ TIME_TOL = 1e-9
 BATCH_TOL = 1e-6
 #: Singular values of the learning operator below this (relative) are unlearned directions.
 UNLEARNED_TOL = 1e-10
+#: With unlearned directions, the SAE limit is the error after 2**LIMIT_DOUBLINGS batches.
+LIMIT_DOUBLINGS = 30
 #: Norms beyond this are reported as infinite (the powers would overflow).
 HUGE = 1e200
 _EPS = np.finfo(float).eps
@@ -992,10 +994,16 @@ def _error_space(
     e_c = e_p
     unlearned: tuple[int, ...] = ()
     if p:
-        Z, W = Vt[keep:].T, Ul[:, keep:]
+        # Which fixed point batch 1 leads to: iterate e <- (I - B) e + f for 2^LIMIT_DOUBLINGS
+        # batches by repeated squaring. (A spectral projector Z (W'Z)^-1 W' onto the
+        # directions of tiny singular value is not it: for a far-from-normal B a tiny
+        # singular value need not be an eigenvalue near 0, and W'Z is then ill-conditioned.)
+        Z = Vt[keep:].T
+        A, c = np.eye(C.size) - B, force
         with np.errstate(all="ignore"):
-            proj = Z @ np.linalg.solve(W.T @ Z, W.T)  # spectral projector of eigenvalue 1
-        e_c = e_p + proj @ (e1 - e_p)
+            for _ in range(LIMIT_DOUBLINGS):
+                A, c = A @ A, A @ c + c
+            e_c = A @ e1 + c
         unlearned = tuple(int(C[np.argmax(np.abs(Z[:, j]))]) for j in range(p))
     scale = max(float(np.max(np.abs(g))), 1.0)
     drifts = np.linalg.norm(B @ e_p - force) > 1e-9 * scale * math.sqrt(C.size)

@@ -444,3 +444,12 @@ def test_digest_is_bitwise():
     a = BatchRecord(np.zeros((2, 3)), np.zeros(3))
     b = BatchRecord(np.zeros((2, 3)), np.array([0.0, 0.0, 5e-324]))
     assert batch_digest(a) != batch_digest(b) and batch_digest(a) == batch_digest(a)
+
+
+def test_resume_refuses_a_total_below_what_ran(tmp_path):
+    # acceptance review: a smaller --batches must not overwrite the campaign's total
+    store = tmp_path / "c.db"
+    run_campaign(load_scenario(EXAMPLE), store, batches=3, seed=0, solutions=["solution2"])
+    with pytest.raises(StoreError, match="at least the 3 batches already run; got 2"):
+        resume_campaign(store, batches=2)
+    assert resume_campaign(store).batches == 3  # the total is unchanged

@@ -217,13 +217,24 @@ def resume_campaign(
     with LearningStore(store, create=False, synchronous=synchronous) as st:
         settings = st.meta(META_KEY)
         if not isinstance(settings, dict):
-            raise StoreError(f"{st.path} holds no campaign (it was not written by run_campaign)")
+            raise StoreError(
+                f"{st.path} holds no campaign (it was not written by run_campaign, or the "
+                "campaign was stopped before its first batch): start it again with "
+                "run_campaign (cascade-ilc campaign)"
+            )
         try:
             scenario = scenario_from_dict(settings["scenario"])
         except (CascadeILCError, KeyError, TypeError) as exc:
             raise StoreError(f"{st.path}: the campaign's scenario cannot be read: {exc}") from None
         if batches is not None:
-            settings = {**settings, "batches": _int("batches", batches, 1)}
+            total = _int("batches", batches, 1)
+            done = max((st.batches(name) for name in st.names), default=0)
+            if total < done:
+                raise StoreError(
+                    f"batches must be the campaign's new total, at least the {done} batches "
+                    f"already run; got {total}"
+                )
+            settings = {**settings, "batches": total}
         return _run(st, scenario, settings, progress=progress, on_batch=on_batch)
 
 

@@ -118,7 +118,7 @@ SOLUTIONS = {
     "solution1": "Solution 1 (non-cascade 2D-GPILC)",
     "solution2": "Solution 2 (cascade 2D-MPC ILC)",
     "solution2-loops": "Solution 2, loop form (35)-(41)",
-    "solution2-two-stage": "Solution 2 on two stages (y0 and the innermost output only)",
+    "solution2-two-stage": "Solution 2, two-stage design (y0, innermost)",
 }
 
 #: What the paper does not give, and what this project uses instead (method.md).

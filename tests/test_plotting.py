@@ -202,13 +202,15 @@ class TestPlotOutputs:
 
     def test_inner_panel(self, converging):
         fig = plot_outputs(converging, [1, 5], show_inner=True)
-        top, bottom = fig.axes
+        top, bottom, right = fig.axes  # u on its own (right) axis
         assert len(_data_lines(top)) == 1 + 2
-        inner = _data_lines(bottom)
-        assert len(inner) == 2 * 2  # y1 and u of each batch
+        inner, inputs = _data_lines(bottom), _data_lines(right)
+        assert len(inner) == len(inputs) == 2  # y1 and u of each batch
         np.testing.assert_array_equal(inner[0].get_ydata(), converging.y1[0])
-        np.testing.assert_array_equal(inner[1].get_ydata(), converging.u[0])
+        np.testing.assert_array_equal(inputs[0].get_ydata(), converging.u[0])
         assert inner[0].get_color() == _data_lines(top)[1].get_color()  # colour = batch
+        assert inputs[0].get_color() == inner[0].get_color()
+        assert right.get_ylabel() == "u (dashed)"
         assert bottom.get_xlabel() == "t (samples)"
         assert [t.get_text() for t in bottom.get_legend().get_texts()] == [
             "y1 (inner output)",

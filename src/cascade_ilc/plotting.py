@@ -347,8 +347,8 @@ def plot_outputs(
     Fig. 5 of the paper shows Solution 2 tracking the set point almost perfectly
     after two batches. One line is drawn per requested batch, plus the reference
     (dashed black). With ``show_inner`` a second panel below shows the intermediate
-    variable ``y1`` (solid) and the input ``u`` (dashed) of the same batches, in the
-    same colours. Samples after a divergence are NaN and leave a gap.
+    variable ``y1`` (solid, left axis) and the input ``u`` (dashed, right axis) of the
+    same batches, in the same colours. Samples after a divergence are NaN and leave a gap.
 
     Parameters
     ----------
@@ -396,6 +396,7 @@ def plot_outputs(
     top.legend(loc="best")
     if show_inner:
         bottom = axes[1]
+        right = bottom.twinx()  # u has its own scale (a valve in %, pressures in bar)
         styles = ["-", "-.", ":", (0, (5, 1, 1, 1, 1, 1))]
         S = result.stages
         for k, color in zip(ks, colors, strict=True):
@@ -403,7 +404,7 @@ def plot_outputs(
                 bottom.plot(
                     t, _finite(result.y[i, k - 1]), color=color, linestyle=styles[(i - 1) % 4]
                 )
-            bottom.plot(t, _finite(result.u[k - 1]), color=color, linestyle="--")
+            right.plot(t, _finite(result.u[k - 1]), color=color, linestyle="--")
         proxies = [
             Line2D([], [], color="gray", linestyle=styles[(i - 1) % 4],
                    label=f"y{i} ({'inner' if i == S - 1 else 'intermediate'} output)")
@@ -412,11 +413,13 @@ def plot_outputs(
         proxies.append(Line2D([], [], color="gray", linestyle="--", label="u (input)"))
         bottom.legend(handles=proxies, loc="best")
         idx = [k - 1 for k in ks]
-        inner = np.concatenate([*(result.y[i, idx] for i in range(1, S)), result.u[idx]])
-        early = _finite(inner[:, : max(2, (result.T + 1) // 10)])  # scale of the first tenth
-        scale = float(np.nanmax(np.abs(early))) if np.any(np.isfinite(early)) else 1.0
-        _symlog_if_exploded(bottom, scale, inner)
-        bottom.set_ylabel(", ".join(f"y{i}" for i in range(1, S)) + ", u")
+        for ax_, sig in ((bottom, result.y[1:, idx]), (right, result.u[idx])):
+            sig = sig.reshape(-1, result.T + 1)
+            early = _finite(sig[:, : max(2, (result.T + 1) // 10)])  # scale of the first tenth
+            scale = float(np.nanmax(np.abs(early))) if np.any(np.isfinite(early)) else 1.0
+            _symlog_if_exploded(ax_, scale, sig)
+        bottom.set_ylabel(", ".join(f"y{i}" for i in range(1, S)))
+        right.set_ylabel("u (dashed)")
     for a in axes:
         a.grid(True, alpha=0.4)
         a.set_xlim(0, result.T)
@@ -736,7 +739,7 @@ def plot_tuning_map(tuning: Any, *, title: str | None = None) -> Figure:
     matplotlib.figure.Figure
         A new figure.
     """
-    from matplotlib.colors import BoundaryNorm, ListedColormap, LogNorm
+    from matplotlib.colors import BoundaryNorm, ListedColormap, LogNorm, TwoSlopeNorm
     from matplotlib.patches import Patch
 
     from .analysis import TuningMap
@@ -763,23 +766,29 @@ def plot_tuning_map(tuning: Any, *, title: str | None = None) -> Figure:
     )
     axes[0].set_title("verdict")
     panels = (
-        (axes[1], tm.spectral_radius, "spectral radius of Φ", None),
+        (axes[1], tm.spectral_radius, "spectral radius of Φ (1 white, ≥ 2 dark red)", "around 1"),
         (axes[2], tm.transient_growth, "max_k ||Φ^k||", "log"),
         (axes[3], tm.sae_limit, "SAE limit (converging points)", "log"),
     )
     for ax, grid, name, scale in panels:
         data = np.where(np.isfinite(grid), grid, np.nan)
         positive = data[np.isfinite(data) & (data > 0)]
-        norm = None
+        norm, cmap = None, "viridis"
         if scale == "log" and positive.size and positive.max() > positive.min():
             norm = LogNorm(positive.min(), positive.max())
+        if scale == "around 1" and np.any(np.isfinite(data)):
+            # below 1 (blue) converges, above 1 (red) does not, whatever the spread
+            # (values beyond 2 take the darkest red: how far beyond matters less)
+            lo, hi = np.nanmin(data), np.nanmax(data)
+            top = min(max(hi, 1 + 1e-3), 2.0)
+            norm, cmap = TwoSlopeNorm(1.0, min(lo, 1 - 1e-3), top), "RdBu_r"
         ax.set_title(name)
         if not np.any(np.isfinite(data)):
             ax.text(0.5, 0.5, "none", transform=ax.transAxes, ha="center", va="center")
             ax.imshow(np.zeros_like(data), origin="lower", aspect="auto", cmap="Greys", vmin=0,
                       vmax=1)  # fmt: skip
             continue
-        image = ax.imshow(data, origin="lower", aspect="auto", cmap="viridis", norm=norm)
+        image = ax.imshow(data, origin="lower", aspect="auto", cmap=cmap, norm=norm)
         fig.colorbar(image, ax=ax, shrink=0.85)
     for ax in axes:
         ax.set_xticks(range(nx), [f"{v:.3g}" for v in tm.x_values], fontsize="small")

@@ -389,6 +389,89 @@ class TestStore:
             assert st.stopped("c") == {"k": 1, "reason": "diverged"}
 
 
+class TestEvents:
+    def test_recorded_in_order_and_polled(self, path):
+        with LearningStore(path) as st:
+            st.attach("a", controller("integrated"))
+            st.attach("b", controller("loop"))
+            first = st.record_event("a", 3, "aborted", {"reason": "NaN at t=4"})
+            with st.transaction():  # joins the caller's transaction, e.g. a save
+                st.record_event("b", 3, "freeze", {"reason": "SAE x2 the best", "best": 1})
+            st.record_event("a", 4, "timing", {"p50": 0.001, "misses": 0})
+            assert [e.kind for e in st.events()] == ["aborted", "freeze", "timing"]
+            assert [e.k for e in st.events("a")] == [3, 4]
+            assert st.events(kinds=["freeze"])[0].detail == {"reason": "SAE x2 the best", "best": 1}
+            assert [e.kind for e in st.events(after=first)] == ["freeze", "timing"]
+            st.check()  # events are not part of the history's consistency
+
+    def test_a_rolled_back_transaction_leaves_no_event(self, path):
+        with LearningStore(path) as st:
+            st.attach("a", controller("integrated"))
+            with pytest.raises(RuntimeError), st.transaction():
+                st.record_event("a", 1, "warn", {"reason": "x"})
+                raise RuntimeError
+            assert st.events() == ()
+
+    @pytest.mark.parametrize(
+        ("args", "match"),
+        [
+            (("zz", 1, "warn", {}), "'zz'"),
+            (("a", -1, "warn", {}), "k must be a batch number >= 0, got -1"),
+            (("a", True, "warn", {}), "k must be a batch number"),
+            (("a", 1, "explode", {}), "kind must be one of aborted, .*got 'explode'"),
+            (("a", 1, "warn", {"x": float("nan")}), "detail must be JSON"),
+            (("a", 1, "warn", {1: 2}), "detail must be a mapping with str keys"),
+        ],
+    )
+    def test_bad_events(self, path, args, match):
+        with LearningStore(path) as st:
+            st.attach("a", controller("integrated"))
+            with pytest.raises(StoreError, match=match):
+                st.record_event(*args)
+
+    def test_version_1_store_is_upgraded(self, path):
+        with LearningStore(path) as st:
+            st.attach("a", controller("integrated"))
+        con = sqlite3.connect(path)
+        con.execute("DROP TABLE events")
+        con.execute("PRAGMA user_version = 1")
+        con.close()
+        with LearningStore(path, readonly=True) as st:  # read-only: nothing upgraded
+            assert st.events() == ()
+        with LearningStore(path) as st:
+            st.record_event("a", 0, "note", {"reason": "upgraded"})
+        con = sqlite3.connect(path)
+        assert con.execute("PRAGMA user_version").fetchone()[0] == 2
+        con.close()
+
+
+class TestReadOnly:
+    def test_reads_while_a_writer_runs_and_never_writes(self, path):
+        writer = LearningStore(path)
+        c = controller("integrated")
+        writer.attach("c", c)
+        d = disturbances(2, 2)
+        run(c, 2, d, [0])
+        writer.save()
+        before = path.read_bytes()
+        with LearningStore(path, readonly=True) as ro:
+            assert ro.names == ("c",) and len(ro.history("c")) == 1
+            with pytest.raises(StoreError, match="opened read-only"):
+                ro.set_meta({"x": 1})
+            with pytest.raises(StoreError, match="opened read-only"):
+                ro.record_event("c", 1, "note", {})
+            run(c, 2, d, [1])  # the writer goes on while the reader is open
+            writer.save()
+            assert len(ro.history("c")) == 2
+        writer.close()
+        assert path.read_bytes() != before  # the writer's batches landed
+
+    def test_missing_file_is_not_created(self, tmp_path):
+        with pytest.raises(StoreError, match="no store at"):
+            LearningStore(tmp_path / "none.db", readonly=True)
+        assert not (tmp_path / "none.db").exists()
+
+
 # -- another design ------------------------------------------------------------------
 
 
@@ -470,7 +553,7 @@ class TestBadFiles:
         con = sqlite3.connect(path)
         con.execute("PRAGMA user_version = 7")
         con.close()
-        with pytest.raises(StoreError, match=r"schema version 7; .* reads version 1"):
+        with pytest.raises(StoreError, match=r"schema version 7; .* reads version 2"):
             LearningStore(path)
 
     @pytest.mark.parametrize(

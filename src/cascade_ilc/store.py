@@ -16,7 +16,7 @@ cut); a process killed at any other moment leaves the store at the end of the la
 committed batch. Attaching a controller to an entry made for another design is refused,
 naming what differs.
 
-Schema (``PRAGMA user_version = 1``, ``application_id`` 0x43494C43, "CILC")::
+Schema (``PRAGMA user_version = 2``, ``application_id`` 0x43494C43, "CILC")::
 
     meta(key TEXT PRIMARY KEY, value TEXT)           -- JSON, free for the caller
     controller(name TEXT PRIMARY KEY, form, fingerprint, design (JSON), stages, T, N,
@@ -26,6 +26,11 @@ Schema (``PRAGMA user_version = 1``, ``application_id`` 0x43494C43, "CILC")::
                digest,                               -- SHA-256 of y and u
                stopped)                              -- JSON {"k", "reason"} or NULL
     history(name, k, sae REAL, digest, PRIMARY KEY (name, k)) WITHOUT ROWID
+    events(id INTEGER PRIMARY KEY, name, k INTEGER, kind TEXT, detail TEXT)
+                                                     -- JSON detail; see record_event
+
+Schema version 2 added ``events``; a version-1 store gains the (empty) table when it is
+opened for writing.
 """
 
 from __future__ import annotations
@@ -53,7 +58,9 @@ from .models import fmt_number
 
 __all__ = [
     "APPLICATION_ID",
+    "EVENT_KINDS",
     "SCHEMA_VERSION",
+    "Event",
     "LearningStore",
     "StoreHistory",
     "batch_digest",
@@ -65,7 +72,7 @@ __all__ = [
 #: ``PRAGMA application_id`` of a store ("CILC").
 APPLICATION_ID = 0x43494C43
 #: ``PRAGMA user_version`` of the schema written by this version.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -93,7 +100,32 @@ CREATE TABLE history (
     digest TEXT NOT NULL,
     PRIMARY KEY (name, k)
 ) WITHOUT ROWID;
+CREATE TABLE events (
+    id INTEGER PRIMARY KEY,
+    name TEXT NOT NULL,
+    k INTEGER NOT NULL,
+    kind TEXT NOT NULL,
+    detail TEXT NOT NULL
+);
 """
+
+#: The kinds of :meth:`LearningStore.record_event`, and what each means.
+EVENT_KINDS = {
+    "aborted": "the batch was aborted (fault policy, lost connection, missed deadlines)",
+    "faulted": "the batch ran with flagged samples (bad readings, late or missing inputs)",
+    "warn": "a supervisor warning",
+    "freeze": "the supervisor froze learning",
+    "revert": "the supervisor reverted to the best memory",
+    "stop": "the supervisor or the campaign stopped the entry",
+    "timing": "per-cycle latency of live control (p50, p99, max, deadline misses)",
+    "note": "anything else worth showing beside the batch",
+}
+
+#: Schema versions this version reads; older ones are upgraded when opened.
+_UPGRADES = {
+    1: "CREATE TABLE events (id INTEGER PRIMARY KEY, name TEXT NOT NULL, "
+    "k INTEGER NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL)"
+}
 
 
 def describe_design(controller: BatchController) -> dict[str, Any]:
@@ -283,6 +315,31 @@ class StoreHistory:
         return len(self.digest)
 
 
+@dataclass(frozen=True)
+class Event:
+    """Something that happened to an entry at a batch (:meth:`LearningStore.record_event`).
+
+    Attributes
+    ----------
+    id : int
+        Increasing with the order in which events were recorded (poll with ``after=``).
+    name : str
+        The entry.
+    k : int
+        The batch it concerns.
+    kind : str
+        One of :data:`EVENT_KINDS`.
+    detail : dict of str to Any
+        JSON values: a ``"reason"`` text and whatever the recorder adds.
+    """
+
+    id: int
+    name: str
+    k: int
+    kind: str
+    detail: dict[str, Any]
+
+
 def _store_path(path: Any) -> Path:
     if isinstance(path, bool) or not isinstance(path, str | PathLike):
         raise StoreError(f"path must be a file name, got {path!r}")
@@ -315,6 +372,9 @@ class LearningStore:
         survives a killed process and a power cut (one ``fsync`` per batch).
         ``"NORMAL"``: a committed batch survives a killed process; a power cut may lose
         the last batches (never half of one, and the file stays consistent).
+    readonly : bool, optional
+        Open for reading only (a dashboard, a report): nothing is created, upgraded or
+        written, and no write lock is ever taken; writing calls raise :class:`StoreError`.
 
     Raises
     ------
@@ -330,8 +390,12 @@ class LearningStore:
         create: bool = True,
         timeout: float = 10.0,
         synchronous: str = "FULL",
+        readonly: bool = False,
     ):
         self._path = _store_path(path)
+        if not isinstance(readonly, bool):
+            raise StoreError(f"readonly must be True or False, got {readonly!r}")
+        self._readonly = readonly
         if synchronous not in ("FULL", "NORMAL"):
             raise StoreError(f"synchronous must be 'FULL' or 'NORMAL', got {synchronous!r}")
         self._synchronous = synchronous
@@ -339,12 +403,20 @@ class LearningStore:
             raise StoreError(f"create must be True or False, got {create!r}")
         if isinstance(timeout, bool) or not isinstance(timeout, int | float) or not timeout >= 0:
             raise StoreError(f"timeout must be a number of seconds >= 0, got {timeout!r}")
-        if not create and not self._path.exists():
+        if (readonly or not create) and not self._path.exists():
             raise StoreError(f"no store at {self._path}")
         self._depth = 0
         self._con: sqlite3.Connection | None = None
         try:
-            self._con = sqlite3.connect(self._path, timeout=float(timeout), isolation_level=None)
+            if readonly:
+                uri = f"{self._path.resolve().as_uri()}?mode=ro"
+                self._con = sqlite3.connect(
+                    uri, timeout=float(timeout), isolation_level=None, uri=True
+                )
+            else:
+                self._con = sqlite3.connect(
+                    self._path, timeout=float(timeout), isolation_level=None
+                )
             self._open()
         except sqlite3.Error as exc:
             self.close()
@@ -357,7 +429,7 @@ class LearningStore:
         con = self._db
         app = con.execute("PRAGMA application_id").fetchone()[0]
         tables = con.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]
-        if app == 0 and tables == 0:
+        if app == 0 and tables == 0 and not self._readonly:
             mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
             if mode.lower() != "wal":
                 raise StoreError(f"{self._path}: the file system does not allow WAL mode")
@@ -375,6 +447,19 @@ class LearningStore:
                 f"(application_id {app:#x}, expected {APPLICATION_ID:#x})"
             )
         version = con.execute("PRAGMA user_version").fetchone()[0]
+        self._attached: dict[str, tuple[BatchController, str]] = {}
+        if self._readonly:
+            if version not in (SCHEMA_VERSION, *_UPGRADES):
+                raise StoreError(
+                    f"{self._path} has schema version {version}; this version of cascade-ilc "
+                    f"reads version {SCHEMA_VERSION}"
+                )
+            return
+        if version in _UPGRADES:
+            with self.transaction():
+                con.execute(_UPGRADES[version])
+                con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            version = SCHEMA_VERSION
         if version != SCHEMA_VERSION:
             raise StoreError(
                 f"{self._path} has schema version {version}; this version of cascade-ilc "
@@ -384,7 +469,6 @@ class LearningStore:
         if mode.lower() != "wal":
             raise StoreError(f"{self._path}: the file system does not allow WAL mode")
         con.execute(f"PRAGMA synchronous = {self._synchronous}")
-        self._attached: dict[str, tuple[BatchController, str]] = {}
 
     # -- plumbing ---------------------------------------------------------------------
     @property
@@ -423,6 +507,8 @@ class LearningStore:
             Inside the transaction.
         """
         con = self._db
+        if self._readonly:
+            raise StoreError(f"{self._path} was opened read-only")
         if self._depth == 0:
             try:
                 con.execute("BEGIN IMMEDIATE")
@@ -707,6 +793,84 @@ class LearningStore:
             "SELECT sae FROM history WHERE name = ? ORDER BY k DESC LIMIT 1", (name,)
         ).fetchone()
         return float("nan") if row is None else float(row[0])
+
+    def record_event(self, name: str, k: int, kind: str, detail: Mapping[str, Any]) -> int:
+        """Record what happened to an entry at batch ``k`` (joins an open transaction).
+
+        Aborted or faulted batches, supervisor actions and live-control timing are kept
+        here, beside the history; :meth:`check` does not depend on them.
+
+        Parameters
+        ----------
+        name : str
+            An entry of the store.
+        k : int
+            The batch concerned (>= 0).
+        kind : str
+            One of :data:`EVENT_KINDS`.
+        detail : mapping of str to Any
+            JSON values (finite numbers), e.g. ``{"reason": "..."}``.
+
+        Returns
+        -------
+        int
+            The event's id.
+        """
+        self._need(name)
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 0:
+            raise StoreError(f"record_event: k must be a batch number >= 0, got {k!r}")
+        if kind not in EVENT_KINDS:
+            raise StoreError(
+                f"record_event: kind must be one of {', '.join(EVENT_KINDS)}, got {kind!r}"
+            )
+        if not isinstance(detail, Mapping) or not all(isinstance(x, str) for x in detail):
+            raise StoreError("record_event: detail must be a mapping with str keys")
+        try:
+            text = json.dumps(dict(detail), allow_nan=False, sort_keys=True)
+        except (TypeError, ValueError) as exc:
+            raise StoreError(f"record_event: detail must be JSON (finite numbers): {exc}") from None
+        with self.transaction():
+            cur = self._db.execute(
+                "INSERT INTO events (name, k, kind, detail) VALUES (?, ?, ?, ?)",
+                (name, int(k), kind, text),
+            )
+        return int(cur.lastrowid)
+
+    def events(
+        self, name: str | None = None, *, kinds: Iterable[str] | None = None, after: int = 0
+    ) -> tuple[Event, ...]:
+        """The events recorded, oldest first.
+
+        Parameters
+        ----------
+        name : str, optional
+            Only this entry's (all entries' when omitted).
+        kinds : iterable of str, optional
+            Only these kinds.
+        after : int, optional
+            Only events with an id above this (to poll for new ones).
+
+        Returns
+        -------
+        tuple of Event
+            In the order they were recorded.
+        """
+        has = self._db.execute(
+            "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = 'events'"
+        ).fetchone()[0]
+        if not has:  # a version-1 store opened read-only
+            return ()
+        sql, args = "SELECT id, name, k, kind, detail FROM events WHERE id > ?", [int(after)]
+        if name is not None:
+            self._need(name)
+            sql += " AND name = ?"
+            args.append(name)
+        if kinds is not None:
+            wanted = list(kinds)
+            sql += f" AND kind IN ({', '.join('?' * len(wanted))})"
+            args.extend(wanted)
+        rows = self._db.execute(sql + " ORDER BY id", args).fetchall()
+        return tuple(Event(r[0], r[1], r[2], r[3], json.loads(r[4])) for r in rows)
 
     def save(
         self,

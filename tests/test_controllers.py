@@ -565,11 +565,16 @@ class TestChains:
 
 
 class TestTwoStageReduction:
-    """S = 2 is a special case of the general code: the core issue's numbers, to 1e-12."""
+    """Regression test: the general S-stage code reproduces the two-stage code's numbers.
+
+    This is not a correctness check (the recording came from this project's own earlier
+    code); correctness is checked against the independent oracles (test_independent.py for
+    S = 2, test_independent_chain.py for S >= 3).
+    """
 
     def test_paper_scenario_matches_the_two_stage_recording(self):
-        # tests/data/two_stage_reference.npz was recorded with the two-stage-only code
-        # (commit 16d2938) from run_scenario(paper_scenario(), batches=20, seed=0).
+        # REGRESSION REFERENCE: tests/data/two_stage_reference.npz was recorded with the
+        # two-stage-only code (commit 16d2938) from run_scenario(paper_scenario(), 20, seed=0).
         from pathlib import Path
 
         from cascade_ilc.scenarios import run_scenario

@@ -377,8 +377,11 @@ class TestCascade:
         assert cascade.inner is stages[2]
 
     def test_inner_stage_may_be_strictly_proper(self):
-        # Only the outer stages must be strictly proper, (4); b_{1,0} = 0 is allowed.
-        Cascade.of(SubProcess(MODEL_A0, MODEL_B0), SubProcess([1.0], [0.0, 1.0]))
+        # Only the outer stages must be strictly proper, (4); b_{1,0} = 0 is allowed, and
+        # kept as given (a delay of one sample in the inner stage).
+        cascade = Cascade.of(SubProcess(MODEL_A0, MODEL_B0), SubProcess([1.0], [0.0, 1.0]))
+        np.testing.assert_array_equal(cascade.inner.B, [0.0, 1.0])
+        np.testing.assert_array_equal(cascade.outer.B, MODEL_B0)
 
     def test_outer_stage_not_strictly_proper(self):
         outer = SubProcess([1.0, -0.5], [0.3, 1.0], name="cavity")

@@ -218,8 +218,9 @@ class TestDisturbances:
 
     def test_does_not_freeze_the_callers_array(self):
         d0 = np.zeros((2, 5))
-        Disturbances([d0, d0])
-        d0[0, 0] = 1.0  # still writable
+        dist = Disturbances([d0, d0])
+        d0[0, 0] = 1.0  # still writable ...
+        assert dist.d[0, 0, 0] == 0.0 and dist.d[1, 0, 0] == 0.0  # ... and copied, not shared
 
 
 class TestSimulationResult:

@@ -23,6 +23,8 @@ Divergence, aborted batches
     by the scenario's fault policy without being learned from (``learn_aborted =
     false``): batch ``k`` would run again with the same noise and abort again. With
     ``learn_aborted = true`` the partial batch is learned and recorded as batch ``k``.
+    Either way the store records an ``aborted`` event for batch ``k`` in the batch's
+    transaction (shown by the dashboard).
 """
 
 from __future__ import annotations
@@ -306,7 +308,7 @@ def _run(
             if not active:
                 break
             d = batch_disturbances(scenario.disturbances, T, seed, k)
-            stops = {}
+            stops, aborts = {}, {}
             for key, ctrl in active.items():
                 try:
                     diverged, aborted = _Run(ctrl, plant, True, False).batch(d, y, u, None)
@@ -318,10 +320,18 @@ def _run(
                         f"diverged at batch {diverged[0]}, t = {diverged[1]} "
                         "(a signal beyond the divergence limit)"
                     )
-                elif aborted and ctrl.k == k:  # not learned from: it would repeat as is
-                    stops[key] = f"batch {k} aborted by the fault policy and not learned from"
+                elif aborted:
+                    learned = ctrl.k != k
+                    aborts[key] = "aborted by the fault policy and " + (
+                        "learned from" if learned else "not learned from"
+                    )
+                    if not learned:  # it would repeat as is
+                        stops[key] = f"batch {k} {aborts[key]}"
             saved = [key for key in active if key not in stops]
-            st.save(saved, stopped=stops)
+            with st.transaction():  # the batch and its aborted events together
+                st.save(saved, stopped=stops)
+                for key, reason in aborts.items():
+                    st.record_event(key, k, "aborted", {"reason": reason})
             for key in stops:
                 del active[key]
             ran += 1

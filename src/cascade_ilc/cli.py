@@ -123,6 +123,15 @@ def _parser() -> argparse.ArgumentParser:
     res = sub.add_parser("resume", help="continue a campaign from its store")
     res.add_argument("--store", required=True, type=_directory, help="SQLite store file")
     res.add_argument("--batches", type=_at_least(1), help="new number of batches in all")
+    dash = sub.add_parser("dashboard", help="serve a live view of a store in the browser")
+    dash.add_argument("--store", required=True, type=_directory, help="SQLite store file")
+    dash.add_argument("--port", type=_at_least(1), default=5006, help="TCP port (default 5006)")
+    dash.add_argument(
+        "--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1 only)"
+    )
+    dash.add_argument(
+        "--interval", type=_at_least(100), default=1000, help="ms between polls (default 1000)"
+    )
     return p
 
 
@@ -176,6 +185,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _command(args: argparse.Namespace) -> int:
     if args.command in ("campaign", "resume"):
         return _campaign(args)
+    if args.command == "dashboard":
+        return _dashboard(args)
     try:
         scenario = paper_scenario() if args.command == "reproduce" else load_scenario(args.scenario)
         if args.command == "analyze":
@@ -220,6 +231,24 @@ def _campaign(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
+    return 0
+
+
+def _dashboard(args: argparse.Namespace) -> int:
+    """``dashboard``: serve the live view of a store until interrupted."""
+    from .dashboard import serve
+
+    try:
+        print(f"cascade-ilc: dashboard of {args.store} on http://{args.bind}:{args.port}/")
+        serve(args.store, port=args.port, bind=args.bind, interval=args.interval)
+    except CascadeILCError as exc:
+        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 0
     return 0
 
 

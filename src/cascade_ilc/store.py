@@ -530,6 +530,14 @@ class LearningStore:
                 con.execute("ROLLBACK")
                 raise StoreError(f"{self._path}: cannot commit: {exc}") from None
 
+    @property
+    def data_version(self) -> int:
+        """A number that changes when another connection commits (``PRAGMA data_version``).
+
+        A reader polls it to know, at the cost of one pragma, whether to read again.
+        """
+        return int(self._db.execute("PRAGMA data_version").fetchone()[0])
+
     # -- metadata ---------------------------------------------------------------------
     def meta(self, key: str, default: Any = None) -> Any:
         """A value stored with :meth:`set_meta`.
@@ -749,13 +757,15 @@ class LearningStore:
         raw = self._need(name)["stopped"]
         return None if raw is None else json.loads(raw)
 
-    def history(self, name: str) -> StoreHistory:
+    def history(self, name: str, *, after: int = 0) -> StoreHistory:
         """The SAE (50) and digest of every batch an entry recorded.
 
         Parameters
         ----------
         name : str
             The entry.
+        after : int, optional
+            Only batches above this one (to poll for new ones).
 
         Returns
         -------
@@ -764,7 +774,8 @@ class LearningStore:
         """
         self._need(name)
         rows = self._db.execute(
-            "SELECT k, sae, digest FROM history WHERE name = ? ORDER BY k", (name,)
+            "SELECT k, sae, digest FROM history WHERE name = ? AND k > ? ORDER BY k",
+            (name, int(after)),
         ).fetchall()
         k = np.array([r[0] for r in rows], dtype=np.int64)
         k.setflags(write=False)

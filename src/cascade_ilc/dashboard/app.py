@@ -77,14 +77,26 @@ class Dashboard:
             for cat in MARK_STYLE
         }
         self.sae_fig.scatter(
-            "k", "sae", source=self.best, marker="star", size=16, color="gold",
-            line_color="black", legend_label="best batch",
-        )  # fmt: skip
+            "k",
+            "sae",
+            source=self.best,
+            marker="star",
+            size=16,
+            color="gold",
+            line_color="black",
+            legend_label="best batch",
+        )
         for cat, (marker, color, label) in MARK_STYLE.items():
             self.sae_fig.scatter(
-                "k", "sae", source=self.marks[cat], marker=marker, size=13, line_width=3,
-                color=color, legend_label=label,
-            )  # fmt: skip
+                "k",
+                "sae",
+                source=self.marks[cat],
+                marker=marker,
+                size=13,
+                line_width=3,
+                color=color,
+                legend_label=label,
+            )
         self.sae_fig.add_tools(
             HoverTool(tooltips=[("batch", "@k"), ("SAE", "@sae"), ("", "@entry @reason")])
         )
@@ -182,26 +194,43 @@ class Dashboard:
             return self.figs[name]
         view = self.watcher.entries[name]
         S = int(view.design.get("stages", 2))
-        out = figure(title=f"{name}: last batch, outputs", height=300, sizing_mode="stretch_width",
-                     x_axis_label="t")  # fmt: skip
+        out = figure(
+            title=f"{name}: last batch, outputs",
+            height=300,
+            sizing_mode="stretch_width",
+            x_axis_label="t",
+        )
         src_y = ColumnDataSource({"t": [], "ref": [], **{f"y{i}": [] for i in range(S)}})
         out.line("t", "ref", source=src_y, color="black", line_dash="dashed", legend_label="y_r")
         for i in range(S):
             out.line("t", f"y{i}", source=src_y, color=Category10_10[i % 10], legend_label=f"y{i}")
-        inp = figure(title=f"{name}: last batch, input", height=300, sizing_mode="stretch_width",
-                     x_axis_label="t")  # fmt: skip
+        inp = figure(
+            title=f"{name}: last batch, input",
+            height=300,
+            sizing_mode="stretch_width",
+            x_axis_label="t",
+        )
         src_u = ColumnDataSource({"t": [], "u": [], "lo": [], "hi": []})
         inp.line("t", "u", source=src_u, color="#1f77b4", legend_label="u")
         inp.line("t", "lo", source=src_u, color="red", line_dash="dotted", legend_label="bounds")
         inp.line("t", "hi", source=src_u, color="red", line_dash="dotted")
-        heat = figure(title=f"{name}: error y_r - y0 (batches seen)", height=320,
-                      sizing_mode="stretch_width", x_axis_label="t", y_axis_label="batch k")  # fmt: skip
+        heat = figure(
+            title=f"{name}: error y_r - y0 (batches seen)",
+            height=320,
+            sizing_mode="stretch_width",
+            x_axis_label="t",
+            y_axis_label="batch k",
+        )
         heat.y_range.flipped = True
         mapper = LinearColorMapper(palette=RdBu11, nan_color=(0, 0, 0, 0))
         src_h = ColumnDataSource({"image": [], "x": [], "y": [], "dw": [], "dh": []})
         heat.image("image", x="x", y="y", dw="dw", dh="dh", source=src_h, color_mapper=mapper)
-        timing = figure(title=f"{name}: live control latency per batch", height=320,
-                        sizing_mode="stretch_width", x_axis_label="batch k")  # fmt: skip
+        timing = figure(
+            title=f"{name}: live control latency per batch",
+            height=320,
+            sizing_mode="stretch_width",
+            x_axis_label="batch k",
+        )
         src_t = ColumnDataSource({"k": [], "p50": [], "p99": [], "max": [], "misses": []})
         for key, color in (("p50", "#2ca02c"), ("p99", "#ff7f0e"), ("max", "#d62728")):
             timing.line("k", key, source=src_t, color=color, legend_label=key)
@@ -211,15 +240,21 @@ class Dashboard:
         note = pn.pane.HTML("")
         live = pn.Row(timing, misses, sizing_mode="stretch_width", visible=False)
         figs = {
-            "y": src_y, "u": src_u, "heat": src_h, "mapper": mapper, "timing": src_t,
-            "note": note, "S": S, "live": live,
+            "y": src_y,
+            "u": src_u,
+            "heat": src_h,
+            "mapper": mapper,
+            "timing": src_t,
+            "note": note,
+            "S": S,
+            "live": live,
             "layout": pn.Column(
                 pn.Row(out, inp, sizing_mode="stretch_width"),
                 pn.Row(heat, note, sizing_mode="stretch_width"),
                 live,
                 sizing_mode="stretch_width",
             ),
-        }  # fmt: skip
+        }
         self.figs[name] = figs
         return figs
 
@@ -236,7 +271,7 @@ class Dashboard:
             rows.append(("analysis", str(self.watcher.analysis)))
         self.design.object = "<h3>Design in force</h3>" + _table(rows, ("", name), "design")
         if view.last is not None:
-            k, y, u = view.last
+            _, y, u = view.last
             lb = last_batch(view.design, y, u, self.max_points)
             data = {"t": lb.t, "ref": lb.reference}
             data.update({f"y{i}": lb.outputs[i] for i in range(figs["S"])})
@@ -262,8 +297,12 @@ class Dashboard:
             }
         tm = timing_series(name, self.watcher.timing.get(name, ()), self.max_points)
         figs["timing"].data = {
-            "k": tm.k, "p50": tm.p50, "p99": tm.p99, "max": tm.max, "misses": tm.misses,
-        }  # fmt: skip
+            "k": tm.k,
+            "p50": tm.p50,
+            "p99": tm.p99,
+            "max": tm.max,
+            "misses": tm.misses,
+        }
         figs["live"].visible = bool(tm.k.size)
         figs["note"].object = (
             f"latency in {html.escape(tm.unit)}; {int(tm.misses.sum())} deadline misses"

@@ -9,6 +9,7 @@ batches gives plot data of a few thousand numbers.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -83,8 +84,8 @@ def downsample(x: Any, y: Any, max_points: int) -> tuple[np.ndarray, np.ndarray]
     edges = np.linspace(0, n, runs + 1).astype(np.int64)
     safe_lo = np.where(np.isnan(y), np.inf, y)
     safe_hi = np.where(np.isnan(y), -np.inf, y)
-    lo = np.array([a + np.argmin(safe_lo[a:b]) for a, b in zip(edges[:-1], edges[1:], strict=True)])
-    hi = np.array([a + np.argmax(safe_hi[a:b]) for a, b in zip(edges[:-1], edges[1:], strict=True)])
+    lo = np.array([a + np.argmin(safe_lo[a:b]) for a, b in itertools.pairwise(edges)])
+    hi = np.array([a + np.argmax(safe_hi[a:b]) for a, b in itertools.pairwise(edges)])
     keep = np.unique(np.concatenate([lo, hi]))
     return x[keep], y[keep]
 

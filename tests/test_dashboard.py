@@ -1,0 +1,483 @@
+"""Tests of cascade_ilc.dashboard: plot data, the read-only watcher, and the page in Chromium."""
+
+import contextlib
+import os
+import shutil
+import socket
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cascade_ilc import LearningStore, PlottingError, StoreError, resume_campaign, run_campaign
+from cascade_ilc.dashboard import (
+    StoreWatcher,
+    design_rows,
+    downsample,
+    error_heatmap,
+    event_rows,
+    last_batch,
+    sae_series,
+    timing_series,
+)
+from cascade_ilc.scenarios import load_scenario
+from cascade_ilc.store import Event
+
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM = Path("/usr/bin/chromium")
+#: Batch of the scenario below whose d0 spike (1e5 at t = 20) takes y0 beyond the
+#: plausible range [-1000, 1000], so that the fault policy aborts it (and learns from it).
+ABORTED = 5
+
+SCENARIO = """
+name = "dashboard test"
+T = 40
+batches = 10
+seed = 0
+solutions = ["solution1", "solution2"]
+[[plant.stages]]
+A = [1, -1.607, 0.6086]
+B = [0, 1.239, -0.9282]
+[[plant.stages]]
+A = [1, -0.85]
+B = [1]
+[[model.stages]]
+A = [1, -0.995]
+B = [0, 0, 1]
+[[model.stages]]
+A = [1, -0.8]
+B = [1]
+[design]
+N = 5
+M = 2
+alpha = 1
+beta = 10
+gamma = 100
+[reference]
+initial = 200
+steps = [{ at = 20, value = 300 }]
+[disturbance.d0]
+sinusoids = [{ amplitude = 5, frequency = 0.05, phase = 0 }]
+file = "d0.npy"
+[disturbance.d1]
+noise = 2
+[constraints]
+u = { lower = -100, upper = 100 }
+[faults]
+action = "abort"
+learn_aborted = true
+[faults.ranges]
+y0 = [-1000, 1000]
+"""
+
+
+def write_scenario(folder: Path) -> Path:
+    d0 = np.zeros((100, 41))
+    d0[ABORTED - 1, 20] = 1e5  # row k - 1 is batch k
+    np.save(folder / "d0.npy", d0)
+    path = folder / "scen.toml"
+    path.write_text(SCENARIO)
+    return path
+
+
+def ev(i, name, k, kind, **detail):
+    return Event(i, name, k, kind, detail)
+
+
+class TestDownsample:
+    def test_short_series_is_returned_whole(self):
+        x, y = downsample([1, 2, 3], [3.0, 1.0, 2.0], 4)
+        assert x.tolist() == [1, 2, 3] and y.tolist() == [3.0, 1.0, 2.0]
+
+    def test_hand_computed_min_max(self):
+        y = [5, 1, 7, 3, 9, 2, 8, 4, 6, 0]
+        x, v = downsample(np.arange(10), y, 4)
+        # two runs, 0..4 and 5..9: min at 1 (1), max at 4 (9); max at 6 (8), min at 9 (0)
+        assert x.tolist() == [1, 4, 6, 9] and v.tolist() == [1, 9, 8, 0]
+
+    def test_long_series_bounded_keeping_extremes(self):
+        rng = np.random.default_rng(0)
+        y = rng.uniform(1, 2, size=100_000)
+        y[77_777], y[12_345] = 0.5, 3.0  # the best batch and a spike
+        x, _ = downsample(np.arange(1, y.size + 1), y, 2000)
+        assert x.size <= 2000 and np.all(np.diff(x) > 0)
+        assert 77_778 in x and 12_346 in x  # batch numbers start at 1
+
+    def test_nan_is_skipped(self):
+        x, _ = downsample(np.arange(6), [np.nan, 2, 3, 1, np.nan, 5], 2)
+        assert x.tolist() == [3, 5]  # min 1 at x = 3, max 5 at x = 5
+
+    def test_bad_budget(self):
+        with pytest.raises(PlottingError, match="max_points must be an integer >= 2"):
+            downsample([1, 2], [1, 2], 1)
+
+
+class TestSAESeries:
+    def test_best_and_marks_of_several_entries(self):
+        k = np.arange(1, 7)
+        sae = np.array([9.0, 7.0, 8.0, 3.0, 4.0, 5.0])
+        events = [
+            ev(1, "a", 3, "aborted", reason="fault policy"),
+            ev(2, "b", 2, "aborted", reason="other entry"),
+            ev(3, "a", 5, "freeze", reason="supervisor"),
+            ev(4, "a", 7, "aborted", reason="not learned"),  # beyond the history
+            ev(5, "a", 6, "timing", p50=0.001),  # marks nothing
+        ]
+        s = sae_series("a", k, sae, events)
+        assert (s.best_k, s.best_sae, s.batches) == (4, 3.0, 6)
+        mk, value, reason = s.marks["aborted"]
+        # batch 3 has SAE 8; batch 7 has none, so the last one recorded (batch 6: 5)
+        assert mk.tolist() == [3, 7] and value.tolist() == [8.0, 5.0]
+        assert reason[0] == "aborted: fault policy"
+        assert s.marks["supervisor"][0].tolist() == [5]
+        assert s.marks["faulted"][0].size == 0
+        b = sae_series("b", k, sae[::-1], events)
+        assert b.marks["aborted"][0].tolist() == [2] and b.best_k == 3  # sae[::-1] min at k=3
+
+    def test_non_positive_sae_is_not_drawn(self):
+        s = sae_series("a", [1, 2, 3], [2.0, 0.0, 1.0])
+        assert np.isnan(s.sae[1]) and s.best_k == 3  # 0 cannot sit on a log axis
+
+    def test_empty_history(self):
+        s = sae_series("a", [], [], [ev(1, "a", 1, "aborted", reason="r")])
+        assert s.best_k is None and s.k.size == 0
+        assert np.isnan(s.marks["aborted"][1][0])  # no SAE to put it at
+
+    def test_downsampled_hundred_thousand_batches(self):
+        k = np.arange(1, 100_001)
+        sae = 1e3 + np.cos(k)
+        sae[54_321] = 1.0
+        s = sae_series("a", k, sae, [], max_points=1000)
+        assert s.k.size <= 1000 and s.batches == 100_000 and s.best_k == 54_322
+
+    def test_shape_mismatch(self):
+        with pytest.raises(PlottingError, match="k and sae must be 1-D of equal length"):
+            sae_series("a", [1, 2], [1.0])
+
+
+#: A design description as the store keeps it (describe_design): infinities as text.
+BOUNDED = {
+    "reference": [0.0, 1.0, 2.0, 3.0],
+    "constraints": {
+        "u": {"lower": "-inf", "upper": 5.0},
+        "rate": None,
+        "outputs": [[1, {"lower": [0.0, -1.0, -2.0, -3.0], "upper": "inf"}]],
+    },
+}
+
+
+class TestLastBatch:
+    def test_bounds_and_downsampling(self):
+        y = np.array([[0, 1, 2, 3], [10, 11, 12, 13]], dtype=float)
+        lb = last_batch(BOUNDED, y, [4.0, 5.0, 6.0, 7.0], max_points=2)
+        # T + 1 = 4 samples, at most 2: every ceil(4 / 2) = 2nd, t = 0, 2, and the last, 3
+        assert lb.t.tolist() == [0, 2, 3]
+        assert lb.outputs[1].tolist() == [10, 12, 13] and lb.reference.tolist() == [0, 2, 3]
+        assert lb.bounds["u"][0].tolist() == [-np.inf] * 3 and lb.bounds["u"][1].tolist() == [5] * 3
+        assert lb.bounds["y1"][0].tolist() == [0, -2, -3]
+        assert set(lb.bounds) == {"u", "y1"}
+
+    def test_no_constraints(self):
+        lb = last_batch({"reference": [1.0, 2.0], "constraints": None}, [[1, 2], [3, 4]], [0, 0])
+        assert lb.bounds == {} and lb.t.tolist() == [0, 1]
+
+    def test_from_a_real_design(self, tmp_path):
+        sc = load_scenario(write_scenario(tmp_path))
+        run_campaign(sc, tmp_path / "s.db", 1, solutions=["solution2"])
+        with LearningStore(tmp_path / "s.db", readonly=True) as st:
+            mem = st.state("solution2").memory
+            lb = last_batch(st.design("solution2"), mem.y, mem.u)
+        assert lb.bounds["u"][0].tolist() == [-100.0] * 41  # the scenario's u bounds
+        assert lb.bounds["u"][1].tolist() == [100.0] * 41
+
+    def test_wrong_length(self):
+        with pytest.raises(PlottingError, match=r"T \+ 1 = 2 \(the reference\)"):
+            last_batch({"reference": [1.0, 2.0]}, [[1, 2, 3]], [0, 0, 0])
+
+
+class TestHeatmap:
+    def test_hand_computed_grid(self):
+        e = [[1, 3, 5, 7], [2, 4, 6, 8], [0, 0, 1, 1]]
+        hm = error_heatmap([1, 2, 4], e, max_rows=2, max_cols=2)
+        # 4 samples in 2 columns of 2; batches 1..4 in 2 rows of 2: row 0 holds batch 2
+        # (the later of 1 and 2), row 1 batch 4 (batch 3 was not seen)
+        assert (hm.k0, hm.dk, hm.dt) == (1, 2, 2)
+        assert hm.image.tolist() == [[3.0, 7.0], [0.0, 1.0]]
+
+    def test_gaps_are_nan_and_grid_bounded(self):
+        k = [1, 500, 1000]
+        hm = error_heatmap(k, np.ones((3, 1001)), max_rows=100, max_cols=50)
+        assert hm.image.shape[0] <= 100 and hm.image.shape[1] <= 50
+        assert np.isnan(hm.image).any() and np.nanmax(hm.image) == 1.0
+
+    def test_empty(self):
+        assert error_heatmap([], []).image.shape == (0, 0)
+
+    def test_batches_must_increase(self):
+        with pytest.raises(PlottingError, match="k increasing"):
+            error_heatmap([2, 1], [[0.0], [0.0]])
+
+
+class TestTimingEventsDesign:
+    def test_timing_series(self):
+        events = [
+            ev(1, "a", 1, "timing", p50=0.001, p99=0.002, max=0.004, misses=0, unit="s"),
+            ev(2, "b", 1, "timing", p50=9.0),
+            ev(3, "a", 2, "timing", p50=0.001, max=0.02, deadline_misses=3, unit="s"),
+        ]
+        tm = timing_series("a", events)
+        assert tm.k.tolist() == [1, 2] and tm.misses.tolist() == [0, 3]
+        assert np.isnan(tm.p99[1]) and tm.max.tolist() == [0.004, 0.02] and tm.unit == "s"
+        assert timing_series("a", events, max_points=1).k.tolist() == [2]
+
+    def test_event_rows_newest_first_without_timing(self):
+        events = [
+            ev(1, "a", 3, "aborted", reason="r"),
+            ev(2, "a", 3, "timing", p50=1.0),
+            ev(3, "a", 4, "warn", reason="SAE rising", ratio=1.5),
+        ]
+        rows = event_rows(events)
+        assert rows == [(3, "a", 4, "warn", "SAE rising; ratio = 1.5"), (1, "a", 3, "aborted", "r")]
+        assert len(event_rows(events, limit=1)) == 1
+
+    def test_design_rows(self, tmp_path):
+        run_campaign(load_scenario(write_scenario(tmp_path)), tmp_path / "s.db", 1)
+        with LearningStore(tmp_path / "s.db", readonly=True) as st:
+            rows = dict(design_rows(st.design("solution2")))
+            base = dict(design_rows(st.design("solution1")))
+        assert rows["horizons"] == "N = 5, M = 2"  # the scenario's [design]
+        assert rows["beta"] == "10 (x5)" and rows["gamma"] == "100 (x2)"
+        assert "u = lower = -100; upper = 100" in rows["constraints"]
+        assert "beta" not in base and base["form"].startswith("BaselineController")
+
+
+class TestWatcher:
+    def test_reads_only_what_is_new(self, tmp_path):
+        sc = load_scenario(write_scenario(tmp_path))
+        db = tmp_path / "w.db"
+        run_campaign(sc, db, 3)
+        w = StoreWatcher(db, buffer=2)
+        assert w.poll() is True and w.error is None
+        assert list(w.entries) == ["solution1", "solution2"]
+        assert w.entries["solution2"].k.tolist() == [1, 2, 3]
+        assert w.poll() is False  # nothing committed since: data_version unchanged
+        resume_campaign(db, batches=7)
+        assert w.poll() is True
+        view = w.entries["solution2"]
+        with LearningStore(db, readonly=True) as st:
+            hist = st.history("solution2")
+            mem = st.state("solution2").memory
+        np.testing.assert_array_equal(view.k, hist.k)  # the increments add up to all of it
+        np.testing.assert_array_equal(view.sae, hist.sae)
+        assert view.batches == 7 and view.last[0] == 7
+        np.testing.assert_array_equal(view.last[1], mem.y)
+        assert [k for k, _ in view.seen] == [3, 7]  # the batches seen while watching
+        assert [(e.name, e.k, e.kind) for e in w.marks] == [
+            ("solution1", ABORTED, "aborted"),
+            ("solution2", ABORTED, "aborted"),
+        ]
+        assert w.campaign["batches"] == 7 and w.reads == 2 and w.polls == 3
+        w.close()
+
+    def test_waits_for_a_missing_store(self, tmp_path):
+        w = StoreWatcher(tmp_path / "later.db")
+        assert w.poll() is True and "no store at" in w.error
+        assert w.poll() is False  # the same error: nothing to redraw
+        assert not (tmp_path / "later.db").exists()  # a reader creates nothing
+
+    def test_holds_no_lock(self, tmp_path):
+        sc = load_scenario(write_scenario(tmp_path))
+        db = tmp_path / "w.db"
+        run_campaign(sc, db, 2)
+        w = StoreWatcher(db)
+        w.poll()
+        con = sqlite3.connect(db, timeout=0, isolation_level=None)
+        con.execute("BEGIN IMMEDIATE")  # a writer gets the write lock at once
+        con.execute("COMMIT")
+        # and a full checkpoint is not held back by a read transaction left open
+        assert con.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()[0] == 0
+        con.close()
+        w.close()
+
+    def test_bad_buffer(self, tmp_path):
+        with pytest.raises(StoreError, match="buffer must be an integer >= 1"):
+            StoreWatcher(tmp_path / "x.db", buffer=0)
+
+
+# -- the page in a real browser ---------------------------------------------------------
+
+#: The campaign writer of the browser test: batch 1 at once (so the store exists), then
+#: waits for the file GO, then the other batches with a pause after each one.
+WRITER = """
+import sys, time
+from pathlib import Path
+from cascade_ilc import load_scenario, run_campaign
+scen, store, total, pause, go = sys.argv[1:]
+sc = load_scenario(scen)
+run_campaign(sc, store, 1)
+for _ in range(600):
+    if Path(go).exists():
+        break
+    time.sleep(0.1)
+run_campaign(sc, store, int(total), on_batch=lambda k, s: time.sleep(float(pause)))
+"""
+
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(what, check, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = check()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@contextlib.contextmanager
+def process(args, log):
+    with open(log, "w") as out:
+        proc = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, 15)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.kill(proc.pid, 9)
+                proc.wait(10)
+
+
+def page_state(page):
+    """Batch counters, SAE points per entry (in the browser's Bokeh models), aborted marks."""
+    counters = {
+        e.get_attribute("data-entry"): int(e.inner_text())
+        for e in page.locator(".batch-counter").all()
+    }
+    js = """names => {
+        const doc = Bokeh.documents[0];
+        const pts = {};
+        for (const n of names) { pts[n] = doc.get_model_by_name('sae:' + n).data.k.length; }
+        const ab = doc.get_model_by_name('aborted').data;
+        return [pts, Array.from(ab.k), Array.from(ab.entry)];
+    }"""
+    pts, ab_k, ab_entry = page.evaluate(js, list(counters))
+    return counters, pts, sorted(zip(ab_entry, ab_k, strict=True))
+
+
+def test_page_in_chromium(tmp_path):
+    if not CHROMIUM.exists():
+        pytest.skip(
+            "Debian's chromium is not installed (/usr/bin/chromium missing); `make test` "
+            "installs it with apt-get where it can"
+        )
+    playwright = pytest.importorskip("playwright.sync_api", reason="the test extra: playwright")
+    scen = write_scenario(tmp_path)
+    db, go, total = tmp_path / "live.db", tmp_path / "go", 9
+    port = free_port()
+    writer = [sys.executable, "-c", WRITER, str(scen), str(db), str(total), "0.7", str(go)]
+    server = [sys.executable, "-m", "cascade_ilc.cli", "dashboard", "--store", str(db)]
+    server += ["--port", str(port), "--interval", "200"]
+    with process(writer, tmp_path / "writer.log") as camp:
+        wait_for("the store's first batch", lambda: db.exists() and camp.poll() is None, 60)
+        time.sleep(0.5)
+        with process(server, tmp_path / "server.log"):
+            url = f"http://127.0.0.1:{port}/"
+
+            def up():
+                with contextlib.suppress(OSError):
+                    return urllib.request.urlopen(url, timeout=2).status == 200
+
+            wait_for("the dashboard to answer", up, 90)
+            profile = tempfile.mkdtemp(prefix="chromium-")
+            try:
+                with playwright.sync_playwright() as p:
+                    browser = p.chromium.launch_persistent_context(
+                        profile,
+                        executable_path=str(CHROMIUM),
+                        headless=True,
+                        args=CHROMIUM_ARGS,
+                        viewport={"width": 1400, "height": 1500},
+                    )
+                    try:
+                        page = browser.new_page()
+                        # the page needs nothing from outside this machine
+                        outside = []
+                        page.route(
+                            "**/*",
+                            lambda r: (
+                                r.continue_()
+                                if r.request.url.startswith(url)
+                                else (outside.append(r.request.url), r.abort())
+                            ),
+                        )
+                        page.goto(url, timeout=60_000)
+                        page.wait_for_selector(".batch-counter", timeout=60_000)
+                        counters, pts, _ = page_state(page)
+                        assert counters == {"solution1": 1, "solution2": 1}
+                        assert pts == {"solution1": 1, "solution2": 1}
+                        go.touch()  # the campaign goes on while the page is open
+                        wait_for(
+                            "batch 3 on the page",
+                            lambda: page_state(page)[0]["solution2"] >= 3,
+                            60,
+                        )
+                        counters, pts, _ = page_state(page)
+                        assert pts["solution2"] == counters["solution2"] >= 3  # one per batch
+                        wait_for("the campaign to end", lambda: camp.poll() is not None, 120)
+                        assert camp.returncode == 0
+                        wait_for(
+                            f"batch {total} on the page",
+                            lambda: page_state(page)[0] == {"solution1": total, "solution2": total},
+                            30,
+                        )
+                        counters, pts, aborted = page_state(page)
+                        assert pts == {"solution1": total, "solution2": total}
+                        assert aborted == [("solution1", ABORTED), ("solution2", ABORTED)]
+                        marks = page.locator(".marks").all_inner_texts()
+                        assert marks == ["1 aborted", "1 aborted"]
+                        assert outside == []
+                        # while the page is open and polling, a writer locks the store at
+                        # once and can checkpoint all of the WAL (no read left open)
+                        con = sqlite3.connect(db, timeout=0, isolation_level=None)
+                        try:
+                            con.execute("BEGIN IMMEDIATE")
+                            con.execute("COMMIT")
+                            busy = [
+                                con.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()[0]
+                                for _ in range(5)
+                            ]
+                        finally:
+                            con.close()
+                        assert 0 in busy
+                        out = ROOT / "out"
+                        out.mkdir(exist_ok=True)
+                        page.screenshot(path=str(out / "dashboard_test.png"), full_page=True)
+                    finally:
+                        browser.close()
+            finally:
+                shutil.rmtree(profile, ignore_errors=True)

@@ -218,6 +218,30 @@ class TestCampaign:
             assert st.stopped("solution1")["k"] == 1
             assert not np.any(st.state("solution1").memory.y)  # batch 0 kept
 
+    @pytest.mark.parametrize("learn", [True, False])
+    def test_aborted_batch_is_recorded_as_an_event(self, tmp_path, learn):
+        # A spike of 1e5 in d0 at batch 3, t = 30 takes y0 beyond its plausible range
+        # [-1000, 1000]: the fault policy aborts batch 3 of Solution 2 (Solution 1 leaves
+        # the range by itself on this plant, test_diverging_solution_... above).
+        T = 60
+        d = small_paper(T).to_dict()
+        spike = np.zeros((5, T + 1))
+        spike[2, 30] = 1e5
+        d["disturbance"]["d0"]["values"] = spike.tolist()
+        d["faults"] = {"action": "abort", "learn_aborted": learn, "ranges": {"y0": [-1e3, 1e3]}}
+        r = run_campaign(scenario_from_dict(d), tmp_path / "c.db", 5, solutions=["solution2"])
+        with LearningStore(tmp_path / "c.db", readonly=True) as st:
+            events = [(e.name, e.k, e.kind, e.detail["reason"]) for e in st.events()]
+        how = "learned from" if learn else "not learned from"
+        assert events == [("solution2", 3, "aborted", f"aborted by the fault policy and {how}")]
+        if learn:  # recorded as batch 3, and the campaign goes on
+            assert r.completed == {"solution2": 5} and r.stopped == {}
+        else:  # stopped as before: batch 3 would abort again
+            assert r.completed == {"solution2": 2}
+            assert (
+                r.stopped["solution2"] == "batch 3 aborted by the fault policy and not learned from"
+            )
+
     @pytest.mark.parametrize(
         ("change", "match"),
         [

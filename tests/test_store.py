@@ -466,6 +466,23 @@ class TestReadOnly:
         writer.close()
         assert path.read_bytes() != before  # the writer's batches landed
 
+    def test_polling_with_data_version_and_history_after(self, path):
+        writer = LearningStore(path)
+        c = controller("integrated")
+        writer.attach("c", c)
+        d = disturbances(2, 3)
+        with LearningStore(path, readonly=True) as ro:
+            v0 = ro.data_version
+            assert ro.data_version == v0  # nothing committed: the same number
+            for j in range(3):
+                run(c, 2, d, [j])
+                writer.save()
+            assert ro.data_version != v0  # another connection committed
+            assert ro.history("c", after=1).k.tolist() == [2, 3]
+            np.testing.assert_array_equal(ro.history("c", after=1).sae, ro.history("c").sae[1:])
+            assert len(ro.history("c", after=3)) == 0
+        writer.close()
+
     def test_missing_file_is_not_created(self, tmp_path):
         with pytest.raises(StoreError, match="no store at"):
             LearningStore(tmp_path / "none.db", readonly=True)

@@ -63,7 +63,6 @@ def serve(
     interval: int = 1000,
     max_points: int = 2000,
     show: bool = False,
-    **kwargs: Any,
 ) -> None:
     """Serve the dashboard of a store until interrupted.
 
@@ -81,8 +80,6 @@ def serve(
         Bound on the points of each series sent to the browser (>= 10).
     show : bool, optional
         Open a browser.
-    **kwargs
-        Passed to :func:`panel.serve`.
 
     Raises
     ------
@@ -120,5 +117,4 @@ def serve(
         show=show,
         title="cascade-ilc dashboard",
         websocket_origin=[f"{bind}:{port}", f"localhost:{port}", f"127.0.0.1:{port}"],
-        **kwargs,
     )

@@ -69,7 +69,14 @@ from cascade_ilc import (
     simulate,
     simulate_ensemble,
 )
-from cascade_ilc import dashboard
+from cascade_ilc.dashboard import (
+    StoreWatcher,
+    downsample,
+    error_heatmap,
+    last_batch,
+    sae_series,
+    serve,
+)
 from cascade_ilc.design import stage_predictors
 from cascade_ilc.exceptions import ArgumentTypeError
 from cascade_ilc.models import fmt_number
@@ -445,16 +452,16 @@ CASES: list[Case] = [
     api("`save_figure(path=)`", "'x.jpg'", P, r"path must end in .png or .svg, got 'x.jpg'", lambda: save_figure(plot_sae(result()), "x.jpg")),
     api("`save_figure(dpi=)`", "0", P, r"dpi must be a positive number, at most 10000, got 0", lambda: save_figure(plot_sae(result()), "x.png", dpi=0)),
     # -- dashboard --
-    Case("`dashboard.serve(store=)`", "a missing file", ST, r"store .*none.db does not exist \(start the campaign first\)", lambda tmp: dashboard.serve(tmp / "none.db")),
-    Case("`dashboard.serve(port=)`", "0", ST, r"port must be an integer >= 1, got 0", lambda tmp: dashboard.serve(campaign_store(tmp), port=0)),
-    Case("`dashboard.serve(interval=)`", "10", ST, r"interval must be an integer >= 100, got 10", lambda tmp: dashboard.serve(campaign_store(tmp), interval=10)),
-    api("`dashboard.StoreWatcher(buffer=)`", "0", ST, r"buffer must be an integer >= 1, got 0", lambda: dashboard.StoreWatcher("x.db", buffer=0)),
-    api("`dashboard.downsample(max_points=)`", "1", P, r"max_points must be an integer >= 2, got 1", lambda: dashboard.downsample([1, 2], [1, 2], 1)),
-    api("`dashboard.downsample(y=)`", "2 values for 3 x", P, r"x and y must be 1-D of equal length, got shapes \(3,\) and \(2,\)", lambda: dashboard.downsample([1, 2, 3], [1, 2], 2)),
-    api("`dashboard.sae_series(sae=)`", "1 value for 2 batches", P, r"k and sae must be 1-D of equal length, got shapes \(2,\) and \(1,\)", lambda: dashboard.sae_series("a", [1, 2], [1.0])),
-    api("`dashboard.last_batch(y=)`", "T + 1 = 3, reference of 2", P, r"y must be \(S, T \+ 1\) and u \(T \+ 1,\) with T \+ 1 = 2 \(the reference\), got \(1, 3\) and \(3,\)", lambda: dashboard.last_batch({"reference": [1.0, 2.0]}, [[1, 2, 3]], [0, 0, 0])),
-    api("`dashboard.error_heatmap(k=)`", "[2, 1]", P, r"errors must be one signal per batch in k \(k increasing\), got \(2, 1\) for 2 batches", lambda: dashboard.error_heatmap([2, 1], [[0.0], [0.0]])),
-    api("`dashboard.error_heatmap(max_cols=)`", "0", P, r"max_cols must be an integer >= 1, got 0", lambda: dashboard.error_heatmap([1], [[0.0]], max_cols=0)),
+    Case("`dashboard.serve(store=)`", "a missing file", ST, r"store .*none.db does not exist \(start the campaign first\)", lambda tmp: serve(tmp / "none.db")),
+    Case("`dashboard.serve(port=)`", "0", ST, r"port must be an integer >= 1, got 0", lambda tmp: serve(campaign_store(tmp), port=0)),
+    Case("`dashboard.serve(interval=)`", "10", ST, r"interval must be an integer >= 100, got 10", lambda tmp: serve(campaign_store(tmp), interval=10)),
+    api("`dashboard.StoreWatcher(buffer=)`", "0", ST, r"buffer must be an integer >= 1, got 0", lambda: StoreWatcher("x.db", buffer=0)),
+    api("`dashboard.downsample(max_points=)`", "1", P, r"max_points must be an integer >= 2, got 1", lambda: downsample([1, 2], [1, 2], 1)),
+    api("`dashboard.downsample(y=)`", "2 values for 3 x", P, r"x and y must be 1-D of equal length, got shapes \(3,\) and \(2,\)", lambda: downsample([1, 2, 3], [1, 2], 2)),
+    api("`dashboard.sae_series(sae=)`", "1 value for 2 batches", P, r"k and sae must be 1-D of equal length, got shapes \(2,\) and \(1,\)", lambda: sae_series("a", [1, 2], [1.0])),
+    api("`dashboard.last_batch(y=)`", "T + 1 = 3, reference of 2", P, r"y must be \(S, T \+ 1\) and u \(T \+ 1,\) with T \+ 1 = 2 \(the reference\), got \(1, 3\) and \(3,\)", lambda: last_batch({"reference": [1.0, 2.0]}, [[1, 2, 3]], [0, 0, 0])),
+    api("`dashboard.error_heatmap(k=)`", "[2, 1]", P, r"errors must be one signal per batch in k \(k increasing\), got \(2, 1\) for 2 batches", lambda: error_heatmap([2, 1], [[0.0], [0.0]])),
+    api("`dashboard.error_heatmap(max_cols=)`", "0", P, r"max_cols must be an integer >= 1, got 0", lambda: error_heatmap([1], [[0.0]], max_cols=0)),
 ]  # fmt: skip
 
 

@@ -4,15 +4,22 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench venv clean
+.PHONY: demo test lint bench venv clean chromium
 
 demo: $(STAMP)
 	$(BIN)/cascade-ilc reproduce --out out/paper
 
-test: $(STAMP)
+test: $(STAMP) chromium
 	$(BIN)/ruff check src tests
 	$(BIN)/ruff format --check src tests
 	$(BIN)/python -m pytest -q
+
+# The dashboard's browser test drives Debian's chromium (Playwright cannot download its own
+# browser here). Installed when missing; if that fails, the test skips and says why.
+chromium:
+	@test -x /usr/bin/chromium || { apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } || \
+		echo "chromium could not be installed: the dashboard's browser test will skip"
 
 # Benchmarks (not part of the tests): prints the tables, writes out/bench.json.
 bench: $(STAMP)

@@ -278,6 +278,32 @@ class TestCampaignCommands:
         assert exc.value.code == 2
 
 
+class TestDashboardCommand:
+    def test_missing_store(self, tmp_path, capsys):
+        assert main(["dashboard", "--store", str(tmp_path / "none.db")]) == 2
+        err = capsys.readouterr().err
+        assert (
+            "cascade-ilc: error: store" in err
+            and "does not exist (start the campaign first)" in err
+        )
+        assert not (tmp_path / "none.db").exists()
+
+    @pytest.mark.parametrize(
+        "argv",
+        [
+            ["dashboard"],  # no --store
+            ["dashboard", "--store", "a.db", "--port", "0"],
+            ["dashboard", "--store", "a.db", "--interval", "50"],
+        ],
+    )
+    def test_bad_arguments(self, argv):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+
+    # serving a store is tested in a real browser: tests/test_dashboard.py
+
+
 # --- analyze, and the verdicts of reproduce (issue 4) -----------------------------------
 
 SMALL = """

@@ -26,7 +26,7 @@ from cascade_ilc.dashboard import (
     sae_series,
     timing_series,
 )
-from cascade_ilc.scenarios import load_scenario
+from cascade_ilc.scenarios import load_scenario, paper_scenario, scenario_from_dict
 from cascade_ilc.store import Event
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -283,6 +283,21 @@ class TestWatcher:
             ("solution2", ABORTED, "aborted"),
         ]
         assert w.campaign["batches"] == 7 and w.reads == 2 and w.polls == 3
+        w.close()
+
+    def test_a_stopped_entry(self, tmp_path):
+        # With T = 1300, Solution 1 diverges within batch 1 on the paper's plant
+        # (test_campaign.py, test_diverging_solution_is_stopped_and_the_other_goes_on)
+        d = paper_scenario().to_dict()
+        d["T"] = 1300
+        d["reference"] = {"initial": 200.0, "steps": [{"at": 650, "value": 300.0}]}
+        run_campaign(scenario_from_dict(d), tmp_path / "s.db", 1)
+        w = StoreWatcher(tmp_path / "s.db")
+        w.poll()
+        one, two = w.entries["solution1"], w.entries["solution2"]
+        assert one.stopped["k"] == 1 and "diverged at batch 1" in one.stopped["reason"]
+        assert one.k.size == 0 and one.last is None and one.batches == 0  # nothing to draw
+        assert two.stopped is None and two.batches == 1
         w.close()
 
     def test_waits_for_a_missing_store(self, tmp_path):

@@ -239,7 +239,6 @@ def _dashboard(args: argparse.Namespace) -> int:
     from .dashboard import serve
 
     try:
-        print(f"cascade-ilc: dashboard of {args.store} on http://{args.bind}:{args.port}/")
         serve(args.store, port=args.port, bind=args.bind, interval=args.interval)
     except CascadeILCError as exc:
         print(f"cascade-ilc: error: {exc}", file=sys.stderr)

@@ -364,9 +364,10 @@ def free_port() -> int:
 def wait_for(what, check, timeout):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        value = check()
-        if value:
-            return value
+        with contextlib.suppress(Exception):  # not there yet (a page being redrawn, ...)
+            value = check()
+            if value:
+                return value
         time.sleep(0.1)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
@@ -389,10 +390,10 @@ def process(args, log):
 
 def page_state(page):
     """Batch counters, SAE points per entry (in the browser's Bokeh models), aborted marks."""
-    counters = {
-        e.get_attribute("data-entry"): int(e.inner_text())
-        for e in page.locator(".batch-counter").all()
-    }
+    cells = page.locator(".batch-counter").evaluate_all(  # one snapshot of the status
+        "els => els.map(e => [e.dataset.entry, e.textContent])"
+    )
+    counters = {name: int(text) for name, text in cells}
     js = """names => {
         const doc = Bokeh.documents[0];
         const pts = {};
@@ -418,8 +419,12 @@ def test_page_in_chromium(tmp_path):
     server = [sys.executable, "-m", "cascade_ilc.cli", "dashboard", "--store", str(db)]
     server += ["--port", str(port), "--interval", "200"]
     with process(writer, tmp_path / "writer.log") as camp:
-        wait_for("the store's first batch", lambda: db.exists() and camp.poll() is None, 60)
-        time.sleep(0.5)
+
+        def first_batch():
+            with LearningStore(db, readonly=True) as st:
+                return [st.batches(n) for n in st.names] == [1, 1]
+
+        wait_for("the store's first batch", first_batch, 60)
         with process(server, tmp_path / "server.log"):
             url = f"http://127.0.0.1:{port}/"
 
@@ -452,9 +457,10 @@ def test_page_in_chromium(tmp_path):
                         )
                         page.goto(url, timeout=60_000)
                         page.wait_for_selector(".batch-counter", timeout=60_000)
+                        one = {"solution1": 1, "solution2": 1}
+                        wait_for("batch 1 on the page", lambda: page_state(page)[0] == one, 30)
                         counters, pts, _ = page_state(page)
-                        assert counters == {"solution1": 1, "solution2": 1}
-                        assert pts == {"solution1": 1, "solution2": 1}
+                        assert counters == one and pts == one  # one SAE point per batch
                         go.touch()  # the campaign goes on while the page is open
                         wait_for(
                             "batch 3 on the page",

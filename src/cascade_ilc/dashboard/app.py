@@ -102,6 +102,7 @@ class Dashboard:
         )
         self.sae_fig.legend.location = "top_right"
         self.sae_fig.legend.click_policy = "hide"
+        self.sae_fig.legend.background_fill_alpha = 0.6
         self.select = pn.widgets.Select(name="entry shown below", options=[])
         self.select.param.watch(lambda _: self.refresh_entry(), "value")
         self.design = pn.pane.HTML("", width=420)
@@ -250,7 +251,8 @@ class Dashboard:
             "live": live,
             "layout": pn.Column(
                 pn.Row(out, inp, sizing_mode="stretch_width"),
-                pn.Row(heat, note, sizing_mode="stretch_width"),
+                heat,
+                note,
                 live,
                 sizing_mode="stretch_width",
             ),
@@ -291,7 +293,7 @@ class Dashboard:
             figs["heat"].data = {
                 "image": [hm.image],
                 "x": [0],
-                "y": [hm.k0],
+                "y": [hm.k0 - 0.5],  # row i centred on its first batch
                 "dw": [hm.image.shape[1] * hm.dt],
                 "dh": [hm.image.shape[0] * hm.dk],
             }

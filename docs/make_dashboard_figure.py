@@ -1,7 +1,7 @@
 """Make docs/figures/dashboard.png: the browser test's screenshot, in 64 colours.
 
 The figure is what tests/test_dashboard.py::test_page_in_chromium sees at the end of its
-campaign (two entries, 9 batches, batch 5 aborted by the fault policy): this script runs
+campaign (two entries, 9 batches, batch 5 aborted by the fault policy, Solution 1 stopped): this script runs
 that test (it writes out/dashboard_test.png) and reduces the screenshot's palette.
 Run: ``.venv/bin/python docs/make_dashboard_figure.py``.
 """

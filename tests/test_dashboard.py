@@ -328,11 +328,12 @@ class TestWatcher:
 # -- the page in a real browser ---------------------------------------------------------
 
 #: The campaign writer of the browser test: batch 1 at once (so the store exists), then
-#: waits for the file GO, then the other batches with a pause after each one.
+#: waits for the file GO, then the other batches with a pause after each one; at the end
+#: Solution 1 is stopped, with a `stop` event, as an operator or a supervisor would.
 WRITER = """
 import sys, time
 from pathlib import Path
-from cascade_ilc import load_scenario, run_campaign
+from cascade_ilc import LearningStore, load_scenario, make_controller, run_campaign
 scen, store, total, pause, go = sys.argv[1:]
 sc = load_scenario(scen)
 run_campaign(sc, store, 1)
@@ -341,6 +342,12 @@ for _ in range(600):
         break
     time.sleep(0.1)
 run_campaign(sc, store, int(total), on_batch=lambda k, s: time.sleep(float(pause)))
+time.sleep(float(pause))
+with LearningStore(store) as st:
+    st.attach("solution1", make_controller(sc, "solution1"))
+    with st.transaction():
+        st.save([], stopped={"solution1": "stopped by the operator"})
+        st.record_event("solution1", int(total), "stop", {"reason": "stopped by the operator"})
 """
 
 CHROMIUM_ARGS = [
@@ -479,8 +486,20 @@ def test_page_in_chromium(tmp_path):
                         counters, pts, aborted = page_state(page)
                         assert pts == {"solution1": total, "solution2": total}
                         assert aborted == [("solution1", ABORTED), ("solution2", ABORTED)]
+                        # the stopped entry, with its reason, and its supervisor mark
+                        states = ["stopped at batch 10: stopped by the operator", "running"]
+                        wait_for(
+                            "the stop on the page",
+                            lambda: page.locator(".state").all_inner_texts() == states,
+                            30,
+                        )
                         marks = page.locator(".marks").all_inner_texts()
-                        assert marks == ["1 aborted", "1 aborted"]
+                        assert marks == ["1 aborted, 1 supervisor", "1 aborted"]
+                        stop = page.evaluate(
+                            "() => Array.from(Bokeh.documents[0]"
+                            ".get_model_by_name('supervisor').data.k)"
+                        )
+                        assert stop == [total]  # the batch the stop event names
                         assert outside == []
                         # while the page is open and polling, a writer locks the store at
                         # once and can checkpoint all of the WAL (no read left open)

@@ -100,7 +100,7 @@ class Dashboard:
         self.sae_fig.add_tools(
             HoverTool(tooltips=[("batch", "@k"), ("SAE", "@sae"), ("", "@entry @reason")])
         )
-        self.sae_fig.legend.location = "top_right"
+        self.sae_fig.legend.location = "bottom_left"
         self.sae_fig.legend.click_policy = "hide"
         self.sae_fig.legend.background_fill_alpha = 0.6
         self.select = pn.widgets.Select(name="entry shown below", options=[])

@@ -325,6 +325,41 @@ class TestWatcher:
             StoreWatcher(tmp_path / "x.db", buffer=0)
 
 
+class TestApp:
+    """The page's Python side, without a browser (the browser test below shows it)."""
+
+    def test_stream_then_downsample_and_timing(self, tmp_path):
+        pytest.importorskip("panel", reason="the dashboard extra: panel")
+        from cascade_ilc.dashboard.app import Dashboard
+
+        sc = load_scenario(write_scenario(tmp_path))
+        db = tmp_path / "a.db"
+        run_campaign(sc, db, 3)
+        with LearningStore(db) as st:  # as live control records it (p50, p99, max in s)
+            st.record_event(
+                "solution2", 3, "timing", {"p50": 1e-3, "p99": 2e-3, "max": 4e-3, "misses": 1}
+            )
+        page = Dashboard(str(db), interval=1000, max_points=10)
+        src = page.sources["solution2"]
+        assert list(src.data["k"]) == [1, 2, 3] and page.sent["solution2"] == 3
+        figs = page.figs["solution2"]  # the last entry is shown in detail
+        assert list(figs["timing"].data["misses"]) == [1] and figs["live"].visible
+        assert 'data-entry="solution2">3</span> of 3' in page.status.object
+        resume_campaign(db, batches=8)
+        page.update()
+        assert list(src.data["k"]) == list(range(1, 9)) and page.sent["solution2"] == 8  # streamed
+        resume_campaign(db, batches=12)
+        page.update()
+        # 12 batches > max_points = 10: min-max decimated (5 runs of 2 or 3 batches: the
+        # lowest and highest of each) and sent whole
+        assert len(src.data["k"]) <= 10 and page.sent["solution2"] == -1
+        assert page.best.data["k"][1] in list(src.data["k"])  # the best batch is drawn
+        assert list(page.marks["aborted"].data["k"]) == [ABORTED, ABORTED]
+        t, hi = figs["u"].data["t"], figs["u"].data["hi"]
+        assert len(t) <= 11 and set(hi) == {100.0}  # the u bound of the scenario, 0..T kept
+        page.watcher.close()
+
+
 # -- the page in a real browser ---------------------------------------------------------
 
 #: The campaign writer of the browser test: batch 1 at once (so the store exists), then

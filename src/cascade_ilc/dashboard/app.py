@@ -103,7 +103,7 @@ class Dashboard:
         self.sae_fig.legend.location = "bottom_left"
         self.sae_fig.legend.click_policy = "hide"
         self.sae_fig.legend.background_fill_alpha = 0.6
-        self.select = pn.widgets.Select(name="entry shown below", options=[])
+        self.select = pn.widgets.Select(label="entry shown below", options=[])
         self.select.param.watch(lambda _: self.refresh_entry(), "value")
         self.design = pn.pane.HTML("", width=420)
         self.events = pn.pane.HTML("", sizing_mode="stretch_width")

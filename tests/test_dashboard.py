@@ -24,6 +24,7 @@ from cascade_ilc.dashboard import (
     event_rows,
     last_batch,
     sae_series,
+    serve,
     timing_series,
 )
 from cascade_ilc.scenarios import load_scenario, paper_scenario, scenario_from_dict
@@ -358,6 +359,12 @@ class TestApp:
         t, hi = figs["u"].data["t"], figs["u"].data["hi"]
         assert len(t) <= 11 and set(hi) == {100.0}  # the u bound of the scenario, 0..T kept
         page.watcher.close()
+
+    def test_missing_extra_is_named(self, tmp_path, monkeypatch):
+        run_campaign(load_scenario(write_scenario(tmp_path)), tmp_path / "s.db", 1)
+        monkeypatch.setitem(sys.modules, "panel", None)  # as if Panel were not installed
+        with pytest.raises(ImportError, match=r"pip install 'cascade-ilc\[dashboard\]'"):
+            serve(tmp_path / "s.db")
 
 
 # -- the page in a real browser ---------------------------------------------------------

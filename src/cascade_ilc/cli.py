@@ -17,6 +17,12 @@
     Continue the campaign of a store after a crash or a restart, from its last complete
     batch, up to its number of batches (or ``K`` in all).
 
+``cascade-ilc machine-sim SCENARIO.toml --endpoint URL [--period P | --lockstep]``
+    Serve the scenario's true process as a simulated OPC UA machine.
+``cascade-ilc control SCENARIO.toml --endpoint URL --store FILE [--batches K]``
+    Control a machine over OPC UA, learning into a store (:mod:`cascade_ilc.machine`,
+    docs/real_machine.md); ``machine-cert`` makes a self-signed certificate for it.
+
 ``run`` and ``reproduce`` write ``DIR/results.json`` (SAE per batch, the settings and each
 solution's verdict), ``DIR/signals.npz`` (``y0``, ``y1``, ..., ``u``, ``d0``, ``d1``, ... of
 every solution as batch x time arrays, keyed ``<solution>_<signal>``, and the
@@ -123,6 +129,10 @@ def _parser() -> argparse.ArgumentParser:
     res = sub.add_parser("resume", help="continue a campaign from its store")
     res.add_argument("--store", required=True, type=_directory, help="SQLite store file")
     res.add_argument("--batches", type=_at_least(1), help="new number of batches in all")
+    # live control over OPC UA (cascade_ilc.machine, docs/real_machine.md)
+    from .machine.commands import add_parsers as add_machine_parsers
+
+    add_machine_parsers(sub, _at_least)
     return p
 
 
@@ -174,6 +184,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _command(args: argparse.Namespace) -> int:
+    if args.command in ("machine-sim", "control", "machine-cert"):
+        from .machine.commands import run_command
+
+        return run_command(args)
     if args.command in ("campaign", "resume"):
         return _campaign(args)
     try:

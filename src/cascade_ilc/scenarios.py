@@ -70,6 +70,9 @@ errors)::
     learn_aborted = false        # optional: learn from a batch the policy aborts
     [faults.ranges]              # optional: plausible [lower, upper] of each output
     y0 = [-50, 500]
+
+    [machine]                    # optional: live control of a machine over OPC UA, read by
+                                 # cascade_ilc.machine (docs/real_machine.md)
 """
 
 from __future__ import annotations
@@ -591,6 +594,7 @@ _TOP = {
     "name", "description", "notes", "T", "batches", "seed", "solutions",
     "plant", "model", "design", "baseline", "reference", "disturbance",
     "constraints", "faults",
+    "machine",  # read and validated by cascade_ilc.machine (docs/real_machine.md)
 }  # fmt: skip
 
 

@@ -137,7 +137,7 @@ def _disturbances(sc, cycles) -> Disturbances:
 
 def _learned_cycles(store: Path, name: str) -> list[int]:
     with LearningStore(store, readonly=True) as st:
-        return [e.detail["cycle"] for e in st.events(name, ["timing"]) if e.detail["status"] == "learned"]
+        return [e.detail["cycle"] for e in st.events(name, kinds=["timing"]) if e.detail["status"] == "learned"]
 
 
 def _history(store: Path, name: str) -> np.ndarray:
@@ -202,6 +202,7 @@ class TestLockstep:
             make_design(sc, "solution2"), sc.reference, sc.plant, _disturbances(sc, range(1, 11))
         )
         np.testing.assert_allclose(_history(store, "solution2"), ref.sae, rtol=1e-9)
+        np.testing.assert_allclose([c["sae"] for c in report.cycles], ref.sae, rtol=1e-9)
         data = json.loads((tmp_path / "r.json").read_text())
         assert len(data["cycles"]) == 10 and (tmp_path / "r.png").stat().st_size > 0
 
@@ -211,10 +212,14 @@ class TestLockstep:
         _machine(procs, tmp_path, path, port, "--lockstep", "--cycles", "4", "--pause", "0.02")
         sc, cfg = _config(path, port)
         store = tmp_path / "learn.db"
-        run_control(sc, cfg, store, batches=4, log=lambda _: None, timeout=BOUND)
+        report = run_control(sc, cfg, store, batches=4, log=lambda _: None, timeout=BOUND)
         # the scenario has constraints: `run` simulates its step-by-step controller
-        ref = simulate(make_controller(sc, "solution2"), CascadePlant(sc.plant), _disturbances(sc, range(1, 5)))
-        np.testing.assert_allclose(_history(store, "solution2"), ref.sae, rtol=1e-9)
+        ctrl = make_controller(sc, "solution2")
+        ref = simulate(ctrl, CascadePlant(sc.plant), _disturbances(sc, range(1, 5)))
+        np.testing.assert_allclose([c["sae"] for c in report.cycles], ref.sae, rtol=1e-9)
+        # the store's history is the SAE of the memory, smoothed by the learning filter
+        with LearningStore(store, readonly=True) as st:
+            np.testing.assert_allclose(st.state("solution2").memory.y, ctrl.memory.y, rtol=1e-9)
 
 
 class TestRealTime:
@@ -224,13 +229,13 @@ class TestRealTime:
         _machine(procs, tmp_path, path, port, "--period", "0.02", "--cycles", "3", "--pause", "0.05")
         sc, cfg = _config(path, port)
         store = tmp_path / "learn.db"
-        report = run_control(sc, cfg, store, batches=3, log=lambda _: None, timeout=BOUND)
+        report = run_control(sc, cfg, store, cycles=3, log=lambda _: None, timeout=BOUND)
         # the test asserts that misses are counted and reported, not that there are none
-        assert len(report.cycles) >= 3
+        assert len(report.cycles) == 3
         with LearningStore(store, readonly=True) as st:
-            timing = st.events("solution2", ["timing"])
-            aborted = st.events("solution2", ["aborted"])
-            assert st.batches("solution2") == 3
+            timing = st.events("solution2", kinds=["timing"])
+            aborted = st.events("solution2", kinds=["aborted"])
+            assert st.batches("solution2") == sum(c["status"] == "learned" for c in report.cycles)
         assert len(timing) == len(report.cycles)
         for e, c in zip(timing, report.cycles, strict=True):
             assert e.detail["missing"] == c["missing"] >= 0 and e.detail["late"] >= 0
@@ -298,7 +303,7 @@ class TestRestarts:
         report = out["report"]
         assert report.batches == 4 and report.reconnects >= 1
         with LearningStore(store, readonly=True) as st:
-            aborted = st.events("solution2", ["aborted"])
+            aborted = st.events("solution2", kinds=["aborted"])
         assert any("connection lost" in e.detail["reason"] for e in aborted), aborted
         assert any(line.startswith("reconnected") for line in lines)
 
@@ -341,7 +346,7 @@ class TestFaults:
         store = tmp_path / "learn.db"
         run_control(sc, cfg, store, batches=3, log=lambda _: None, timeout=BOUND)
         with LearningStore(store, readonly=True) as st:
-            aborted = {e.detail["cycle"]: e.detail for e in st.events("solution2", ["aborted"])}
+            aborted = {e.detail["cycle"]: e.detail for e in st.events("solution2", kinds=["aborted"])}
             memory = st.state("solution2").memory
         assert sorted(aborted) == [2, 3] and not any(d["learned"] for d in aborted.values())
         assert _learned_cycles(store, "solution2") == [1, 4, 5]

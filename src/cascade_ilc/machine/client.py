@@ -33,6 +33,7 @@ from ..controllers import BatchController
 from ..engine import FastController
 from ..exceptions import CascadeILCError
 from ..faults import BatchAborted
+from ..metrics import sae
 from ..scenarios import Scenario, make_controller, make_design
 from ..store import LearningStore
 from ._opcua import Client, ua
@@ -64,7 +65,9 @@ class ControlReport:
         One entry per machine cycle seen: ``cycle``, ``k``, ``status`` (``"learned"`` or
         ``"aborted"``), ``reason``, ``samples``, ``latency_ms`` (``p50``, ``p99``,
         ``max`` of receive-to-write per sample), ``missing`` and ``late`` (the
-        machine's counts), ``slow`` (samples whose latency exceeded the deadline).
+        machine's counts), ``slow`` (samples whose latency exceeded the deadline) and,
+        for a learned cycle, ``sae``: SAE (50) of the outputs as measured (the store's
+        history holds that of the memory, which a learning filter smooths).
     reconnects : int
         Connections re-established after a loss.
     """
@@ -368,9 +371,9 @@ async def _secure(client: Any, cfg: MachineConfig) -> None:
 class _Controller:
     """The cycles of one run: the controller, its store entry, the report."""
 
-    def __init__(self, scenario, config, store, name, target, log):
+    def __init__(self, scenario, config, store, name, target, cycles, log):
         self.sc, self.cfg, self.store, self.name = scenario, config, store, name
-        self.target, self.log = target, log
+        self.target, self.limit, self.log = target, cycles, log
         self.ctrl = live_controller(scenario, name)
         self.done = store.attach(name, self.ctrl)
         self.cycles: list[dict[str, Any]] = []
@@ -378,11 +381,18 @@ class _Controller:
 
     async def serve(self, s: _Session) -> None:
         latest = s.latest
-        while self.done < self.target:
+        while not self.finished:
             await s.until(lambda: latest.get("state") == "running", None)
             c = latest["cycle"]
-            joined = latest.get("t") != 0 or latest.get("t_applied") != -1
+            joined = latest.get("t_applied") != -1 or latest.get("t", -1) > 0
             await self.cycle(s, c, joined)
+
+    @property
+    def finished(self) -> bool:
+        """Whether the store holds the batches asked for, or the cycles are run."""
+        return self.done >= self.target or (
+            self.limit is not None and len(self.cycles) >= self.limit
+        )
 
     async def cycle(self, s: _Session, c: int, joined: bool) -> None:
         cfg, ctrl, latest = self.cfg, self.ctrl, s.latest
@@ -458,7 +468,8 @@ class _Controller:
         learn = self.cfg.learn_incomplete or (ctrl.faults is not None and ctrl.faults.learn_aborted)
         with st.transaction():
             if reason is None:
-                ctrl.end_batch()
+                measured = ctrl.end_batch()  # before any learning filter
+                timing["sae"] = float(sae(self.sc.reference - measured.y0))  # (50)
                 st.save([self.name])
                 status = "learned"
             else:
@@ -475,7 +486,7 @@ class _Controller:
         self.cycles.append(entry)
         self.log(
             f"cycle {c}: batch {k} {status}"
-            + (f" ({reason})" if reason else f", SAE {st.last_sae(self.name):.6g}")
+            + (f" ({reason})" if reason else f", SAE {timing['sae']:.6g}")
             + f"; latency p50 {_ms(stats['p50'])} p99 {_ms(stats['p99'])} max {_ms(stats['max'])}"
             + f"; missing {timing['missing']}, late {timing['late']}"
         )
@@ -487,7 +498,7 @@ def _ms(x: float | None) -> str:
 
 async def _control(runner: _Controller, cfg: MachineConfig, insecure: bool) -> None:
     wait, failures, connected = cfg.backoff_first, 0, False
-    while runner.done < runner.target:
+    while not runner.finished:
         s = _Session(cfg, insecure)
         try:
             await s.open()
@@ -516,6 +527,7 @@ def run_control(
     store: str | os.PathLike,
     *,
     batches: int | None = None,
+    cycles: int | None = None,
     insecure: bool = False,
     report: str | os.PathLike | None = None,
     log: Callable[[str], None] | None = None,
@@ -533,6 +545,8 @@ def run_control(
         The learning store; a store that holds this solution is continued.
     batches : int, optional
         Complete batches in all (default ``scenario.batches``).
+    cycles : int, optional
+        Stop after this many machine cycles (learned or not) at the latest.
     insecure : bool, optional
         Allow an unencrypted connection to a machine that is not on loopback.
     report : str or os.PathLike, optional
@@ -559,9 +573,11 @@ def run_control(
     target = scenario.batches if batches is None else batches
     if isinstance(target, bool) or not isinstance(target, int) or target < 1:
         raise MachineError(f"batches must be an integer >= 1, got {batches!r}")
+    if cycles is not None and (isinstance(cycles, bool) or not isinstance(cycles, int) or cycles < 1):
+        raise MachineError(f"cycles must be an integer >= 1 or None, got {cycles!r}")
     log = log or (lambda line: print(line, flush=True))
     with LearningStore(store) as st:
-        runner = _Controller(scenario, config, st, name, target, log)
+        runner = _Controller(scenario, config, st, name, target, cycles, log)
         if runner.done:
             log(f"store {store}: {name} continues after batch {runner.done}")
         try:

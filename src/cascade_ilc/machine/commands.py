@@ -42,6 +42,7 @@ def add_parsers(sub: Any, positive: Any) -> None:
     ctl.add_argument("--endpoint", help="opc.tcp://HOST:PORT (default: [machine] endpoint)")
     ctl.add_argument("--store", required=True, type=Path, help="SQLite learning store")
     ctl.add_argument("--batches", type=positive(1), help="complete batches in all")
+    ctl.add_argument("--cycles", type=positive(1), help="stop after this many machine cycles")
     ctl.add_argument("--report", type=Path, help="JSON report (default: beside the store)")
     ctl.add_argument(
         "--insecure", action="store_true", help="allow an unencrypted non-loopback endpoint"
@@ -131,7 +132,8 @@ def run_command(args: argparse.Namespace) -> int:
 
         report = args.report or args.store.with_suffix(".control.json")
         result = run_control(
-            scenario, config, args.store, batches=args.batches, insecure=args.insecure,
+            scenario, config, args.store, batches=args.batches, cycles=args.cycles,
+            insecure=args.insecure,
             report=report,
         )  # fmt: skip
         print(f"{result.name}: {result.batches} batch(es) in {args.store}; wrote {report}")

@@ -64,12 +64,15 @@ class ControlReport:
     cycles : tuple of dict
         One entry per machine cycle seen: ``cycle``, ``k``, ``status`` (``"learned"`` or
         ``"aborted"``), ``reason``, ``samples``, ``latency_ms`` (``p50``, ``p99``,
-        ``max`` of receive-to-write per sample), ``missing`` and ``late`` (the
+        ``max`` of receive-to-write per sample), ``seconds`` (from the first sample
+        received to the end), ``missing`` and ``late`` (the
         machine's counts), ``slow`` (samples whose latency exceeded the deadline) and,
         for a learned cycle, ``sae``: SAE (50) of the outputs as measured (the store's
         history holds that of the memory, which a learning filter smooths).
     reconnects : int
         Connections re-established after a loss.
+    latency_ms : tuple of float
+        Receive-to-write latency of every sample the controller answered, in ms.
     """
 
     store: str
@@ -77,6 +80,7 @@ class ControlReport:
     batches: int
     cycles: tuple[dict[str, Any], ...]
     reconnects: int
+    latency_ms: tuple[float, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form of the report.
@@ -86,15 +90,13 @@ class ControlReport:
         dict
             The fields, with the latency over every sample of every cycle.
         """
-        lat = [c["latency_ms"] for c in self.cycles if c["latency_ms"]["max"] is not None]
         return {
             "store": self.store,
             "name": self.name,
             "batches": self.batches,
             "reconnects": self.reconnects,
             "latency_definition": "ms from receiving y_0..y_{S-2}(t) to writing u(t)",
-            "worst_p99_ms": max((x["p99"] for x in lat), default=None),
-            "max_ms": max((x["max"] for x in lat), default=None),
+            "latency_ms": _stats(list(self.latency_ms), 1.0),
             "cycles": list(self.cycles),
         }
 
@@ -130,10 +132,10 @@ def live_controller(scenario: Scenario, solution: str) -> BatchController:
     return FastController(design, scenario.reference, observed=observed)
 
 
-def _stats(latency: list[float]) -> dict[str, float | None]:
+def _stats(latency: list[float], scale: float = 1e3) -> dict[str, float | None]:
     if not latency:
         return {"p50": None, "p99": None, "max": None}
-    a = np.asarray(latency) * 1e3
+    a = np.asarray(latency) * scale
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
             "max": float(a.max())}  # fmt: skip
 
@@ -377,6 +379,7 @@ class _Controller:
         self.ctrl = live_controller(scenario, name)
         self.done = store.attach(name, self.ctrl)
         self.cycles: list[dict[str, Any]] = []
+        self.latency: list[float] = []
         self.reconnects = 0
 
     async def serve(self, s: _Session) -> None:
@@ -404,6 +407,7 @@ class _Controller:
             ctrl.start_batch()
             ctrl_open = True
         latency: list[float] = []
+        began = time.perf_counter()
         wait = max(cfg.heartbeat_timeout * 2, 10 * cfg.period, 2.0)
         t = max(int(latest.get("t", 0)), 0) if joined else 0
 
@@ -453,18 +457,19 @@ class _Controller:
                 t += 1
         except _Lost as exc:
             reason = reason or f"connection lost at t = {t}: {exc}"
-            self._close(c, k, reason, ctrl_open, latency, {})
+            self._close(c, k, reason, ctrl_open, latency, {}, began)
             raise
-        self._close(c, k, reason, ctrl_open, latency, latest)
+        self._close(c, k, reason, ctrl_open, latency, latest, began)
 
-    def _close(self, c, k, reason, ctrl_open, latency, latest) -> None:
+    def _close(self, c, k, reason, ctrl_open, latency, latest, began) -> None:
         """End the batch: learn it, or abort it; record the events in one transaction."""
         ctrl, st = self.ctrl, self.store
         stats = _stats(latency)
         slow = int(sum(x > self.cfg.deadline for x in latency))
         timing = {"cycle": int(c), "samples": len(latency), "latency_ms": stats,
                   "missing": int(latest.get("missing", 0)), "late": int(latest.get("late", 0)),
-                  "slow": slow}  # fmt: skip
+                  "slow": slow, "seconds": time.perf_counter() - began}  # fmt: skip
+        self.latency.extend(latency)
         learn = self.cfg.learn_incomplete or (ctrl.faults is not None and ctrl.faults.learn_aborted)
         with st.transaction():
             if reason is None:
@@ -586,7 +591,10 @@ def run_control(
             raise MachineError(
                 f"{runner.done} of {target} batches after the timeout of {timeout} s"
             ) from None
-        out = ControlReport(str(store), name, runner.done, tuple(runner.cycles), runner.reconnects)
+        out = ControlReport(
+            str(store), name, runner.done, tuple(runner.cycles), runner.reconnects,
+            tuple(1e3 * x for x in runner.latency),
+        )  # fmt: skip
     if report is not None:
         write_report(out, report)
     return out

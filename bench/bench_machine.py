@@ -59,13 +59,14 @@ def _case(folder: Path, label: str, period: float | None, deadline: float, publi
     text = EXAMPLE.read_text(encoding="utf-8")
     pace = ["--lockstep"] if period is None else ["--period", str(period)]
     machine_file.write_text(
-        text + f'\n[machine]\ndeadline = {deadline}\nperiod = {period or 0.02}\n'
+        text + f"\n[machine]\ndeadline = {deadline}\nperiod = {period or 0.02}\n"
         "heartbeat = { period = 0.05, timeout = 1.0 }\n",
         encoding="utf-8",
     )
     cmd = [sys.executable, "-m", "cascade_ilc.cli", "machine-sim", str(machine_file),
-           "--endpoint", cfg.endpoint, "--cycles", str(CYCLES), "--pause", "0.1", *pace]  # fmt: skip
-    log = open(folder / f"{label}.log", "w")  # noqa: SIM115
+           "--endpoint", cfg.endpoint, "--cycles", str(CYCLES), "--pause", "0.1",
+           *pace]  # fmt: skip
+    log = open(folder / f"{label}.log", "w")
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
     try:
         report = run_control(
@@ -110,9 +111,9 @@ def run() -> dict:
     print(f"{'case':<13}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'missing':>9}{'aborted':>9}"
           f"{'samples/s':>11}")  # fmt: skip
     for label, r in out.items():
+        rate = f"{r['samples_per_s']:>11.0f}" if label == "lockstep" else f"{'-':>11}"
         print(f"{label:<13}{r['p50_ms']:>9.2f}{r['p99_ms']:>9.2f}{r['max_ms']:>9.2f}"
-              f"{r['missing']:>9}{r['aborted']:>9}"
-              + (f"{r['samples_per_s']:>11.0f}" if label == "lockstep" else f"{'-':>11}"))  # fmt: skip
+              f"{r['missing']:>9}{r['aborted']:>9}{rate}")  # fmt: skip
     return out
 
 

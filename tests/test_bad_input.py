@@ -71,6 +71,7 @@ from cascade_ilc import (
 )
 from cascade_ilc.design import stage_predictors
 from cascade_ilc.exceptions import ArgumentTypeError
+from cascade_ilc.machine import MachineConfig, MachineError, machine_config
 from cascade_ilc.models import fmt_number
 from cascade_ilc.plotting import plot_outputs, plot_sae, save_figure
 from cascade_ilc.prediction import banded_predictor, delta_t
@@ -443,6 +444,17 @@ CASES: list[Case] = [
     api("`plot_outputs(batches=)`", "0", P, r"batches must be in 1..2 \(the run has K = 2\), got 0", lambda: plot_outputs(result(), 0)),
     api("`save_figure(path=)`", "'x.jpg'", P, r"path must end in .png or .svg, got 'x.jpg'", lambda: save_figure(plot_sae(result()), "x.jpg")),
     api("`save_figure(dpi=)`", "0", P, r"dpi must be a positive number, at most 10000, got 0", lambda: save_figure(plot_sae(result()), "x.png", dpi=0)),
+    # -- machine --
+    api("`[machine]` key", "perod = 0.02", MachineError, r"unknown key machine.perod", lambda: machine_config({"perod": 0.02}, 2)),
+    api("`[machine] period`", "0", MachineError, r"machine.period must be a number of seconds > 0, got 0", lambda: machine_config({"period": 0}, 2)),
+    api("`[machine] deadline`", "0.03 (period 0.02)", MachineError, r"machine.deadline \(0.03 s\) must not exceed machine.period", lambda: machine_config({"deadline": 0.03}, 2)),
+    api("`[machine] heartbeat`", "{period = 1, timeout = 0.5}", MachineError, r"machine.heartbeat.timeout \(0.5 s\) must exceed its period", lambda: machine_config({"heartbeat": {"period": 1, "timeout": 0.5}}, 2)),
+    api("`[machine] fallback`", "'zero'", MachineError, r"machine.fallback must be 'hold' or 'safe'", lambda: machine_config({"fallback": "zero"}, 2)),
+    api("`[machine] safe_u`", "50 (u in [0, 10])", MachineError, r"machine.safe_u = 50.0 must lie within the input bounds", lambda: machine_config({"safe_u": 50, "u": {"lower": 0, "upper": 10}}, 2)),
+    api("`[machine.nodes]`", "y2 (2 stages)", MachineError, r"unknown key machine.nodes.y2", lambda: machine_config({"nodes": {"y2": "ns=2;s=y2"}}, 2)),
+    api("`[machine] endpoint`", "'http://host:1'", MachineError, r"endpoint must look like opc.tcp://host:port", lambda: machine_config({"endpoint": "http://host:1"}, 2)),
+    api("`[machine.security] policy`", "'Basic128'", MachineError, r"machine.security.policy must be one of", lambda: machine_config({"security": {"policy": "Basic128"}}, 2)),
+    api("`run_control(config=)`", "unencrypted, not loopback", MachineError, r"refusing an unencrypted connection to opc.tcp://192.0.2.7:4840", lambda: __import__("cascade_ilc.machine.client", fromlist=["run_control"]).run_control(paper_scenario(), MachineConfig(stages=2, endpoint="opc.tcp://192.0.2.7:4840", solution="solution2"), "s.db", batches=1, log=lambda _: None, timeout=10)),
 ]  # fmt: skip
 
 

@@ -78,7 +78,7 @@ class Proc:
 
     def __init__(self, args: list[str], log: Path):
         self.log = log
-        self.out = open(log, "w")  # noqa: SIM115 - closed in stop()
+        self.out = open(log, "w")
         cmd = [sys.executable, "-m", "cascade_ilc.cli", *args]
         self.p = subprocess.Popen(cmd, stdout=self.out, stderr=subprocess.STDOUT)
 
@@ -137,7 +137,11 @@ def _disturbances(sc, cycles) -> Disturbances:
 
 def _learned_cycles(store: Path, name: str) -> list[int]:
     with LearningStore(store, readonly=True) as st:
-        return [e.detail["cycle"] for e in st.events(name, kinds=["timing"]) if e.detail["status"] == "learned"]
+        return [
+            e.detail["cycle"]
+            for e in st.events(name, kinds=["timing"])
+            if e.detail["status"] == "learned"
+        ]
 
 
 def _history(store: Path, name: str) -> np.ndarray:
@@ -175,7 +179,7 @@ class TestConfig:
     def test_unencrypted_remote_endpoint_is_refused_before_any_connection(self, tmp_path):
         sc = load_scenario(_scenario(tmp_path, T=20))
         cfg = MachineConfig(stages=2, endpoint="opc.tcp://192.0.2.7:4840", solution="solution2")
-        with pytest.raises(MachineError, match="refusing an unencrypted connection.*--insecure"):
+        with pytest.raises(MachineError, match=r"refusing an unencrypted connection.*--insecure"):
             run_control(sc, cfg, tmp_path / "s.db", batches=1, log=lambda _: None, timeout=20)
 
     def test_scenario_files_accept_the_machine_table(self, tmp_path):
@@ -226,7 +230,9 @@ class TestRealTime:
     def test_twenty_ms_period_counts_deadline_misses(self, procs, tmp_path):
         path = _scenario(tmp_path, T=30)
         port = _port()
-        _machine(procs, tmp_path, path, port, "--period", "0.02", "--cycles", "3", "--pause", "0.05")
+        _machine(
+            procs, tmp_path, path, port, "--period", "0.02", "--cycles", "3", "--pause", "0.05"
+        )
         sc, cfg = _config(path, port)
         store = tmp_path / "learn.db"
         report = run_control(sc, cfg, store, cycles=3, log=lambda _: None, timeout=BOUND)
@@ -242,7 +248,9 @@ class TestRealTime:
             assert e.detail["samples"] == c["samples"]
             if c["status"] == "learned":  # every sample's input was in time
                 assert c["missing"] == 0 and c["samples"] == sc.T + 1
-                assert 0 < c["latency_ms"]["p50"] <= c["latency_ms"]["p99"] <= c["latency_ms"]["max"]
+                assert (
+                    0 < c["latency_ms"]["p50"] <= c["latency_ms"]["p99"] <= c["latency_ms"]["max"]
+                )
         assert len(aborted) == sum(c["status"] == "aborted" for c in report.cycles)
 
 
@@ -269,10 +277,13 @@ class TestRestarts:
         # the uninterrupted library run over the same cycles, with the unlearned ones aborted
         cycles = range(1, max(learned) + 1)
         aborts = {c - 1: 50 for c in cycles if c not in learned}
+        sc = load_scenario(path)
         res = simulate(
-            live_controller(load_scenario(path), "solution2"), CascadePlant(load_scenario(path).plant),
-            _disturbances(load_scenario(path), cycles), aborts=aborts,
-        )  # fmt: skip
+            live_controller(sc, "solution2"),
+            CascadePlant(sc.plant),
+            _disturbances(sc, cycles),
+            aborts=aborts,
+        )
         np.testing.assert_allclose(_history(store, "solution2"), res.sae[~res.aborted], rtol=1e-9)
 
     def test_server_killed_mid_cycle_the_controller_reconnects(self, procs, tmp_path):
@@ -286,7 +297,9 @@ class TestRestarts:
 
         def control():
             try:
-                out["report"] = run_control(sc, cfg, store, batches=4, log=lines.append, timeout=BOUND)
+                out["report"] = run_control(
+                    sc, cfg, store, batches=4, log=lines.append, timeout=BOUND
+                )
             except Exception as exc:  # reported below
                 out["error"] = exc
 
@@ -318,7 +331,10 @@ class TestFaults:
 
         async def watch():
             async with Client(f"opc.tcp://127.0.0.1:{port}", timeout=5) as c:
-                node = {n: c.get_node(f"ns=2;s={n}") for n in ("heartbeat", "state", "u", "flag", "t_applied")}
+                node = {
+                    n: c.get_node(f"ns=2;s={n}")
+                    for n in ("heartbeat", "state", "u", "flag", "t_applied")
+                }
                 for beat in range(200):  # alive until the cycle runs (bounded: 200 x 20 ms)
                     await node["heartbeat"].write_value(ua.Variant(beat, ua.VariantType.Int64))
                     if await node["state"].read_value() == "running":
@@ -346,7 +362,9 @@ class TestFaults:
         store = tmp_path / "learn.db"
         run_control(sc, cfg, store, batches=3, log=lambda _: None, timeout=BOUND)
         with LearningStore(store, readonly=True) as st:
-            aborted = {e.detail["cycle"]: e.detail for e in st.events("solution2", kinds=["aborted"])}
+            aborted = {
+                e.detail["cycle"]: e.detail for e in st.events("solution2", kinds=["aborted"])
+            }
             memory = st.state("solution2").memory
         assert sorted(aborted) == [2, 3] and not any(d["learned"] for d in aborted.values())
         assert _learned_cycles(store, "solution2") == [1, 4, 5]
@@ -392,9 +410,13 @@ class TestConnect:
         sc, cfg = _config(path, port)
         with pytest.raises(MachineError, match=r"node y1 \(ns=2;s=y1\) cannot be used"):
             run_control(sc, cfg, tmp_path / "a.db", batches=1, log=lambda _: None, timeout=BOUND)
-        path = _scenario(tmp_path, T=20, machine=MACHINE + '[machine.nodes]\ny1 = "ns=2;s=y1_alt"\n')
+        path = _scenario(
+            tmp_path, T=20, machine=MACHINE + '[machine.nodes]\ny1 = "ns=2;s=y1_alt"\n'
+        )
         sc, cfg = _config(path, port)
-        with pytest.raises(MachineError, match=r"node t \(ns=2;s=t\) has data type .* expected Int64"):
+        with pytest.raises(
+            MachineError, match=r"node t \(ns=2;s=t\) has data type .* expected Int64"
+        ):
             run_control(sc, cfg, tmp_path / "b.db", batches=1, log=lambda _: None, timeout=BOUND)
 
     def test_encrypted_connection_with_self_signed_certificates(self, procs, tmp_path, monkeypatch):
@@ -418,6 +440,8 @@ password_env = "CASCADE_ILC_TEST_PASSWORD"
         _machine(procs, tmp_path, path, port, "--lockstep", "--cycles", "2", "--pause", "0.02")
         sc, cfg = _config(path, port)
         assert cfg.security.encrypted
-        report = run_control(sc, cfg, tmp_path / "s.db", batches=2, log=lambda _: None, timeout=BOUND)
+        report = run_control(
+            sc, cfg, tmp_path / "s.db", batches=2, log=lambda _: None, timeout=BOUND
+        )
         assert [c["status"] for c in report.cycles] == ["learned", "learned"]
         assert math.isfinite(_history(tmp_path / "s.db", "solution2")[-1])

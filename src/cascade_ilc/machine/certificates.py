@@ -125,7 +125,9 @@ def certificate_uri(certificate: str | os.PathLike) -> str:
         alt = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
         uris = alt.get_values_for_type(x509.UniformResourceIdentifier)
     except (ValueError, x509.ExtensionNotFound) as exc:
-        raise MachineError(f"{certificate}: not a certificate with an application URI ({exc})") from None
+        raise MachineError(
+            f"{certificate}: not a certificate with an application URI ({exc})"
+        ) from None
     if not uris:
         raise MachineError(f"{certificate}: the certificate names no application URI")
     return uris[0]

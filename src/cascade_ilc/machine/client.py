@@ -230,7 +230,9 @@ class _Session:
         params.PublishingEnabled = True
         params.Priority = 0
         names = {self.nodes[n].nodeid: n for n in watched}
-        sub = Subscription(client.uaclient.session, params, _Handler(names, self.changed, self.latest))
+        sub = Subscription(
+            client.uaclient.session, params, _Handler(names, self.changed, self.latest)
+        )
         result = await sub.init()
         client._subscriptions.append(sub)  # deleted with the session
         limit = max(cfg.period / 2, 0.01) * 1e3
@@ -416,9 +418,11 @@ class _Controller:
 
         try:
             while t <= T:
-                await s.until(lambda: ended() or latest.get("t", -1) >= t, wait)
+                await s.until(lambda t=t: ended() or latest.get("t", -1) >= t, wait)
                 if ended():
-                    reason = reason or f"the machine ended the cycle as {latest.get('state')} at t = {t}"
+                    reason = (
+                        reason or f"the machine ended the cycle as {latest.get('state')} at t = {t}"
+                    )
                     break
                 if latest["t"] > t and reason is None:
                     reason = f"sample t = {t} missed (the machine is at t = {latest['t']})"
@@ -439,7 +443,8 @@ class _Controller:
                         ctrl.report_applied(clamped)
                 else:
                     await s.write(float(latest.get("u", cfg.safe_u)), t)  # hold the input
-                def applied() -> bool:
+
+                def applied(t: int = t) -> bool:
                     return latest.get("cycle") == c and latest.get("t_applied", -1) >= t
 
                 await s.until(lambda: ended() or applied(), wait)
@@ -519,7 +524,9 @@ async def _control(runner: _Controller, cfg: MachineConfig, insecure: bool) -> N
                 raise MachineError(
                     f"no connection to {cfg.endpoint} after {cfg.backoff_attempts} attempts: {exc}"
                 ) from None
-            runner.log(f"connection to {cfg.endpoint} lost or refused ({exc}); retry in {wait:.2g} s")
+            runner.log(
+                f"connection to {cfg.endpoint} lost or refused ({exc}); retry in {wait:.2g} s"
+            )
             await asyncio.sleep(wait)
             wait = min(2 * wait, cfg.backoff_max)
         finally:
@@ -578,7 +585,9 @@ def run_control(
     target = scenario.batches if batches is None else batches
     if isinstance(target, bool) or not isinstance(target, int) or target < 1:
         raise MachineError(f"batches must be an integer >= 1, got {batches!r}")
-    if cycles is not None and (isinstance(cycles, bool) or not isinstance(cycles, int) or cycles < 1):
+    if cycles is not None and (
+        isinstance(cycles, bool) or not isinstance(cycles, int) or cycles < 1
+    ):
         raise MachineError(f"cycles must be an integer >= 1 or None, got {cycles!r}")
     log = log or (lambda line: print(line, flush=True))
     with LearningStore(store) as st:

@@ -50,7 +50,9 @@ def add_parsers(sub: Any, positive: Any) -> None:
     cert = sub.add_parser("machine-cert", help="make a self-signed OPC UA certificate and key")
     cert.add_argument("--certificate", required=True, type=Path, help="DER file to write")
     cert.add_argument("--private-key", required=True, type=Path, help="PEM file to write")
-    cert.add_argument("--uri", required=True, help="application URI, e.g. urn:cascade-ilc:controller")
+    cert.add_argument(
+        "--uri", required=True, help="application URI, e.g. urn:cascade-ilc:controller"
+    )
     cert.add_argument("--host", action="append", default=None, help="host name or address")
 
 
@@ -120,7 +122,9 @@ def run_command(args: argparse.Namespace) -> int:
             from .server import SimulatedMachine, serve_machine
 
             if args.period is not None:
-                config = replace(config, period=args.period, deadline=min(config.deadline, args.period))
+                config = replace(
+                    config, period=args.period, deadline=min(config.deadline, args.period)
+                )
             machine = SimulatedMachine(
                 scenario, config, lockstep=args.lockstep, seed=args.seed,
                 plant=_plant(args.plant, scenario) if args.plant else None,

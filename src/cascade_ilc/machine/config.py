@@ -114,7 +114,9 @@ class Security:
 
     def __post_init__(self) -> None:
         if self.policy not in _POLICIES:
-            raise MachineError(f"machine.security.policy must be one of {_POLICIES}, got {self.policy!r}")
+            raise MachineError(
+                f"machine.security.policy must be one of {_POLICIES}, got {self.policy!r}"
+            )
         if self.mode not in _MODES:
             raise MachineError(f"machine.security.mode must be one of {_MODES}, got {self.mode!r}")
 
@@ -201,11 +203,14 @@ class MachineConfig:
         if isinstance(self.stages, bool) or not isinstance(self.stages, int) or self.stages < 2:
             raise MachineError(f"stages must be an integer >= 2, got {self.stages!r}")
         check_endpoint(self.endpoint)
-        for name in ("period", "deadline", "heartbeat_period", "heartbeat_timeout",
-                     "publishing_interval", "connect_timeout", "backoff_first", "backoff_max"):  # fmt: skip
+        seconds = ("period", "deadline", "heartbeat_period", "heartbeat_timeout",
+                   "publishing_interval", "connect_timeout", "backoff_first", "backoff_max")  # fmt: skip
+        for name in seconds:
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not (
-                0 < value < math.inf
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | float)
+                or not (0 < value < math.inf)
             ):
                 raise MachineError(f"machine.{name} must be a number of seconds > 0, got {value!r}")
             object.__setattr__(self, name, float(value))
@@ -341,7 +346,8 @@ _PLAIN = {
 }  # fmt: skip
 _TABLES = {
     "u": ({"lower", "upper"}, {"lower": "u_lower", "upper": "u_upper"}),
-    "heartbeat": ({"period", "timeout"}, {"period": "heartbeat_period", "timeout": "heartbeat_timeout"}),
+    "heartbeat": ({"period", "timeout"},
+                  {"period": "heartbeat_period", "timeout": "heartbeat_timeout"}),
     "backoff": ({"first", "max", "attempts"},
                 {"first": "backoff_first", "max": "backoff_max", "attempts": "backoff_attempts"}),
 }  # fmt: skip
@@ -387,7 +393,9 @@ def machine_config(
         if key not in data:
             continue
         value = _number(data, key, "machine") if kind is float else data[key]
-        if kind is not float and (isinstance(value, bool) != (kind is bool) or not isinstance(value, kind)):
+        if kind is not float and (
+            isinstance(value, bool) != (kind is bool) or not isinstance(value, kind)
+        ):
             raise MachineError(f"machine.{key} must be a {kind.__name__}, got {value!r}")
         kw[key] = value
     for key, (keys, names) in _TABLES.items():

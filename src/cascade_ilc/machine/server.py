@@ -256,8 +256,11 @@ class SimulatedMachine:
         return "done", missing
 
     async def _wait(self, deadline: float) -> tuple[str, float]:
-        """``("ok", u)``; ``("missed", nan)`` past the deadline; ``("lost", nan)`` when
-        the heartbeat stopped."""
+        """Wait for the pending sample's input.
+
+        ``("ok", u)``; ``("missed", nan)`` past the deadline; ``("lost", nan)`` when the
+        heartbeat stopped.
+        """
         loop = asyncio.get_running_loop()
         step = self.config.heartbeat_period
         while True:

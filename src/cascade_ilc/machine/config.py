@@ -78,6 +78,16 @@ SIGNAL_NODES = {
 }
 
 _POLICIES = ("None", "Basic256Sha256")
+_SECONDS = (
+    "period",
+    "deadline",
+    "heartbeat_period",
+    "heartbeat_timeout",
+    "publishing_interval",
+    "connect_timeout",
+    "backoff_first",
+    "backoff_max",
+)
 _MODES = ("Sign", "SignAndEncrypt")
 
 
@@ -203,9 +213,7 @@ class MachineConfig:
         if isinstance(self.stages, bool) or not isinstance(self.stages, int) or self.stages < 2:
             raise MachineError(f"stages must be an integer >= 2, got {self.stages!r}")
         check_endpoint(self.endpoint)
-        seconds = ("period", "deadline", "heartbeat_period", "heartbeat_timeout",
-                   "publishing_interval", "connect_timeout", "backoff_first", "backoff_max")  # fmt: skip
-        for name in seconds:
+        for name in _SECONDS:
             value = getattr(self, name)
             if (
                 isinstance(value, bool)

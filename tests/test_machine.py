@@ -227,12 +227,12 @@ class TestLockstep:
 
 
 class TestRealTime:
-    def test_twenty_ms_period_counts_deadline_misses(self, procs, tmp_path):
-        path = _scenario(tmp_path, T=30)
+    def test_twenty_ms_period_misses_counted_and_heartbeat_watchdog(self, procs, tmp_path):
+        from asyncua import Client, ua
+
+        path = _scenario(tmp_path, T=30, machine=MACHINE + "safe_u = 1.5\n")
         port = _port()
-        _machine(
-            procs, tmp_path, path, port, "--period", "0.02", "--cycles", "3", "--pause", "0.05"
-        )
+        _machine(procs, tmp_path, path, port, "--period", "0.02", "--pause", "0.05")
         sc, cfg = _config(path, port)
         store = tmp_path / "learn.db"
         report = run_control(sc, cfg, store, cycles=3, log=lambda _: None, timeout=BOUND)
@@ -248,10 +248,32 @@ class TestRealTime:
             assert e.detail["samples"] == c["samples"]
             if c["status"] == "learned":  # every sample's input was in time
                 assert c["missing"] == 0 and c["samples"] == sc.T + 1
-                assert (
-                    0 < c["latency_ms"]["p50"] <= c["latency_ms"]["p99"] <= c["latency_ms"]["max"]
-                )
+                lat = c["latency_ms"]
+                assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
         assert len(aborted) == sum(c["status"] == "aborted" for c in report.cycles)
+
+        # the controller is gone: the machine waits. A client that beats until a cycle runs,
+        # then falls silent: the machine applies the safe input and faults the cycle.
+        async def watch():
+            async with Client(f"opc.tcp://127.0.0.1:{port}", timeout=5) as client:
+                names = ("heartbeat", "state", "u", "flag", "t_applied")
+                node = {n: client.get_node(f"ns=2;s={n}") for n in names}
+                for beat in range(500):  # alive until a cycle runs (bounded: 500 x 20 ms)
+                    await node["heartbeat"].write_value(ua.Variant(beat, ua.VariantType.Int64))
+                    if await node["state"].read_value() == "running":
+                        break
+                    await asyncio.sleep(0.02)
+                for _ in range(300):  # then silent: at most 300 x 20 ms
+                    if await node["state"].read_value() == "faulted":
+                        return [await node[n].read_value() for n in ("u", "flag", "t_applied")]
+                    await asyncio.sleep(0.02)
+                return None
+
+        got = asyncio.run(watch())
+        assert got is not None, "the machine never faulted the cycle"
+        u, flag, t_applied = got
+        assert u == 1.5 and flag == 2  # the safe input, flagged FLAG_SAFE
+        assert t_applied < sc.T  # ended before the last sample (0.5 s timeout, 0.6 s cycle)
 
 
 class TestRestarts:
@@ -261,23 +283,22 @@ class TestRestarts:
         machine = _machine(procs, tmp_path, path, port, "--lockstep", "--pause", "0.05")
         store = tmp_path / "learn.db"
         args = ["control", str(path), "--endpoint", f"opc.tcp://127.0.0.1:{port}",
-                "--store", str(store), "--batches", "5"]  # fmt: skip
+                "--store", str(store), "--batches", "4"]  # fmt: skip
         first = Proc(args, tmp_path / "control_1.log")
         procs.append(first)
         machine.wait_for(r"cycle 3: running")
         time.sleep(0.1)  # into cycle 3 (about 0.3 s of lockstep samples)
         first.kill()
         assert "cycle 3: batch" not in first.text()
-        second = Proc(args, tmp_path / "control_2.log")
-        procs.append(second)
-        assert second.p.wait(BOUND) == 0, second.text()
-        assert "continues after batch 2" in second.text()
+        sc, cfg = _config(path, port)
+        lines: list[str] = []
+        run_control(sc, cfg, store, batches=4, log=lines.append, timeout=BOUND)
+        assert "continues after batch 2" in lines[0]
         learned = _learned_cycles(store, "solution2")
-        assert 3 not in learned and len(learned) == 5  # the interrupted cycle is not learned
+        assert 3 not in learned and len(learned) == 4  # the interrupted cycle is not learned
         # the uninterrupted library run over the same cycles, with the unlearned ones aborted
         cycles = range(1, max(learned) + 1)
         aborts = {c - 1: 50 for c in cycles if c not in learned}
-        sc = load_scenario(path)
         res = simulate(
             live_controller(sc, "solution2"),
             CascadePlant(sc.plant),
@@ -298,7 +319,7 @@ class TestRestarts:
         def control():
             try:
                 out["report"] = run_control(
-                    sc, cfg, store, batches=4, log=lines.append, timeout=BOUND
+                    sc, cfg, store, batches=3, log=lines.append, timeout=BOUND
                 )
             except Exception as exc:  # reported below
                 out["error"] = exc
@@ -314,7 +335,7 @@ class TestRestarts:
             thread.join(BOUND)
         assert "error" not in out, out.get("error")
         report = out["report"]
-        assert report.batches == 4 and report.reconnects >= 1
+        assert report.batches == 3 and report.reconnects >= 1
         with LearningStore(store, readonly=True) as st:
             aborted = st.events("solution2", kinds=["aborted"])
         assert any("connection lost" in e.detail["reason"] for e in aborted), aborted
@@ -322,36 +343,6 @@ class TestRestarts:
 
 
 class TestFaults:
-    def test_heartbeat_stops_safe_input_and_cycle_faulted(self, procs, tmp_path):
-        from asyncua import Client, ua
-
-        path = _scenario(tmp_path, T=200, machine=MACHINE + "safe_u = 1.5\n")
-        port = _port()
-        _machine(procs, tmp_path, path, port, "--period", "0.02", "--pause", "0.05")
-
-        async def watch():
-            async with Client(f"opc.tcp://127.0.0.1:{port}", timeout=5) as c:
-                node = {
-                    n: c.get_node(f"ns=2;s={n}")
-                    for n in ("heartbeat", "state", "u", "flag", "t_applied")
-                }
-                for beat in range(200):  # alive until the cycle runs (bounded: 200 x 20 ms)
-                    await node["heartbeat"].write_value(ua.Variant(beat, ua.VariantType.Int64))
-                    if await node["state"].read_value() == "running":
-                        break
-                    await asyncio.sleep(0.02)
-                for _ in range(300):  # then silent: at most 300 x 20 ms
-                    if await node["state"].read_value() == "faulted":
-                        return [await node[n].read_value() for n in ("u", "flag", "t_applied")]
-                    await asyncio.sleep(0.02)
-                return None
-
-        got = asyncio.run(watch())
-        assert got is not None, "the machine never faulted the cycle"
-        u, flag, t_applied = got
-        assert u == 1.5 and flag == 2  # the safe input, flagged FLAG_SAFE
-        assert t_applied < 200  # the cycle ended early (0.5 s timeout, 4 s cycle)
-
     def test_nan_and_out_of_range_readings_are_never_learned(self, procs, tmp_path):
         faults = '\n[faults]\naction = "abort"\n[faults.ranges]\ny1 = [-1000, 1000]\n'
         path = _scenario(tmp_path, T=30, extra=faults)

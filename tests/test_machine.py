@@ -76,11 +76,14 @@ def _scenario(tmp_path: Path, *, base="paper.toml", T=None, extra="", machine=MA
 class Proc:
     """A subprocess whose output goes to a file; killed by PID in teardown."""
 
-    def __init__(self, args: list[str], log: Path):
+    def __init__(self, args: list[str], log: Path, path: Path | None = None):
         self.log = log
         self.out = open(log, "w")
         cmd = [sys.executable, "-m", "cascade_ilc.cli", *args]
-        self.p = subprocess.Popen(cmd, stdout=self.out, stderr=subprocess.STDOUT)
+        env = dict(os.environ)
+        if path is not None:  # a folder with the user's plant module
+            env["PYTHONPATH"] = os.pathsep.join([str(path), env.get("PYTHONPATH", "")])
+        self.p = subprocess.Popen(cmd, stdout=self.out, stderr=subprocess.STDOUT, env=env)
 
     def text(self) -> str:
         return self.log.read_text()
@@ -118,6 +121,7 @@ def _machine(procs, tmp_path, scenario: Path, port: int, *args: str) -> Proc:
     p = Proc(
         ["machine-sim", str(scenario), "--endpoint", f"opc.tcp://127.0.0.1:{port}", *args],
         tmp_path / f"machine_{n}.log",
+        tmp_path,
     )
     procs.append(p)
     p.wait_for("machine listening")
@@ -346,9 +350,16 @@ class TestFaults:
     def test_nan_and_out_of_range_readings_are_never_learned(self, procs, tmp_path):
         faults = '\n[faults]\naction = "abort"\n[faults.ranges]\ny1 = [-1000, 1000]\n'
         path = _scenario(tmp_path, T=30, extra=faults)
+        # the true process is a user's BatchPlant (here the scenario's CARMA chain, so that
+        # the numbers are known), with two sensor glitches
+        (tmp_path / "userplant.py").write_text(
+            "from cascade_ilc.simulation import CascadePlant\n"
+            "def make(scenario):\n    return CascadePlant(scenario.plant)\n"
+        )
         port = _port()
+        glitches = ["--glitch", "2:10:0=nan", "--glitch", "3:12:1=1e6"]
         _machine(procs, tmp_path, path, port, "--lockstep", "--cycles", "5", "--pause", "0.02",
-                 "--glitch", "2:10:0=nan", "--glitch", "3:12:1=1e6")  # fmt: skip
+                 *glitches, "--plant", "userplant:make")  # fmt: skip
         sc, cfg = _config(path, port)
         store = tmp_path / "learn.db"
         run_control(sc, cfg, store, batches=3, log=lambda _: None, timeout=BOUND)

@@ -349,7 +349,8 @@ class TestRestarts:
 class TestFaults:
     def test_nan_and_out_of_range_readings_are_never_learned(self, procs, tmp_path):
         faults = '\n[faults]\naction = "abort"\n[faults.ranges]\ny1 = [-1000, 1000]\n'
-        path = _scenario(tmp_path, T=30, extra=faults)
+        polling = 'transport = "polling"\n'  # read every 2 ms instead of a subscription
+        path = _scenario(tmp_path, T=30, extra=faults, machine=MACHINE + polling)
         # the true process is a user's BatchPlant (here the scenario's CARMA chain, so that
         # the numbers are known), with two sensor glitches
         (tmp_path / "userplant.py").write_text(

@@ -385,10 +385,15 @@ class _Controller:
         self.reconnects = 0
 
     async def serve(self, s: _Session) -> None:
-        latest = s.latest
+        latest, last = s.latest, None
         while not self.finished:
-            await s.until(lambda: latest.get("state") == "running", None)
-            c = latest["cycle"]
+            # a cycle not served yet on this connection (the one just served may still
+            # read as running until the machine's "done" arrives)
+            await s.until(
+                lambda last=last: latest.get("state") == "running" and latest["cycle"] != last,
+                None,
+            )
+            c = last = latest["cycle"]
             joined = latest.get("t_applied") != -1 or latest.get("t", -1) > 0
             await self.cycle(s, c, joined)
 

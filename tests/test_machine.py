@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -443,8 +444,10 @@ password_env = "CASCADE_ILC_TEST_PASSWORD"
         _machine(procs, tmp_path, path, port, "--lockstep", "--cycles", "2", "--pause", "0.02")
         sc, cfg = _config(path, port)
         assert cfg.security.encrypted
-        report = run_control(
-            sc, cfg, tmp_path / "s.db", batches=2, log=lambda _: None, timeout=BOUND
-        )
-        assert [c["status"] for c in report.cycles] == ["learned", "learned"]
+        sign = replace(cfg, security=replace(cfg.security, mode="Sign"))
+        for k, c in enumerate((sign, cfg), start=1):  # Sign, then SignAndEncrypt
+            report = run_control(
+                sc, c, tmp_path / "s.db", batches=k, log=lambda _: None, timeout=BOUND
+            )
+            assert [c["status"] for c in report.cycles] == ["learned"]
         assert math.isfinite(_history(tmp_path / "s.db", "solution2")[-1])

@@ -56,7 +56,9 @@ class SimulatedMachine:
         Supplies ``T``, the true process and the disturbances.
     config : MachineConfig
         Endpoint, node ids, period, deadline, fallback, safe input, heartbeat timeout and
-        security (the simulator uses ``server_certificate`` and ``server_private_key``).
+        security (the simulator uses ``server_certificate`` and ``server_private_key``;
+        with ``Basic256Sha256`` it offers the Sign and the SignAndEncrypt endpoints, and
+        with ``user`` set it admits only that user).
     lockstep : bool, optional
         Wait for every input instead of keeping the period (deterministic).
     seed : int, optional
@@ -136,8 +138,13 @@ class SimulatedMachine:
                     "machine.security: an encrypted simulator needs server_certificate and "
                     "server_private_key"
                 )
-            kind = "Basic256Sha256_" + sec.mode
-            server.set_security_policy([getattr(ua.SecurityPolicyType, kind)])
+            # both modes of the policy: the controller chooses (never an unsecured endpoint)
+            server.set_security_policy(
+                [
+                    ua.SecurityPolicyType.Basic256Sha256_Sign,
+                    ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt,
+                ]
+            )
             await server.load_certificate(str(sec.server_certificate))
             await server.load_private_key(str(sec.server_private_key))
         else:

@@ -143,17 +143,19 @@ def _stats(latency: list[float], scale: float = 1e3) -> dict[str, float | None]:
 class _Handler:
     """Keeps the latest value of every subscribed node; wakes the controller."""
 
-    def __init__(self, names: dict[Any, str], changed: asyncio.Event, latest: dict[str, Any]):
-        self.names, self.changed, self.latest = names, changed, latest
+    def __init__(self, names: dict[Any, str], session: _Session):
+        self.names, self.session = names, session
 
     def datachange_notification(self, node: Any, val: Any, data: Any) -> None:
-        """Record a value (called by asyncua)."""
-        self.latest[self.names[node.nodeid]] = val
-        self.changed.set()
+        """Record a value and when it arrived (called by asyncua)."""
+        name = self.names[node.nodeid]
+        self.session.latest[name] = val
+        self.session.arrived[name] = time.perf_counter()
+        self.session.changed.set()
 
     def status_change_notification(self, status: Any) -> None:
         """A subscription status change: the connection may be gone."""
-        self.changed.set()
+        self.session.changed.set()
 
 
 class _Session:
@@ -162,6 +164,7 @@ class _Session:
     def __init__(self, config: MachineConfig, insecure: bool):
         self.cfg, self.insecure = config, insecure
         self.latest: dict[str, Any] = {}
+        self.arrived: dict[str, float] = {}  # perf_counter() of each node's last value
         self.changed = asyncio.Event()
         self.lost: BaseException | None = None
         self.lock = asyncio.Lock()
@@ -230,9 +233,7 @@ class _Session:
         params.PublishingEnabled = True
         params.Priority = 0
         names = {self.nodes[n].nodeid: n for n in watched}
-        sub = Subscription(
-            client.uaclient.session, params, _Handler(names, self.changed, self.latest)
-        )
+        sub = Subscription(client.uaclient.session, params, _Handler(names, self))
         result = await sub.init()
         client._subscriptions.append(sub)  # deleted with the session
         limit = max(cfg.period / 2, 0.01) * 1e3
@@ -278,7 +279,10 @@ class _Session:
         try:
             while True:
                 values = await self.client.read_values(nodes)
-                self.latest.update(zip(self.watched, values, strict=True))
+                now = time.perf_counter()
+                for name, value in zip(self.watched, values, strict=True):
+                    if self.latest.get(name) != value:
+                        self.latest[name], self.arrived[name] = value, now
                 self.changed.set()
                 await asyncio.sleep(self.cfg.publishing_interval)
         except (asyncio.CancelledError, GeneratorExit):
@@ -432,7 +436,7 @@ class _Controller:
                 if latest["t"] > t and reason is None:
                     reason = f"sample t = {t} missed (the machine is at t = {latest['t']})"
                 t = latest["t"]
-                received = time.perf_counter()
+                received = s.arrived.get("t", time.perf_counter())  # the notification of t
                 if reason is None:
                     y = [float(latest[f"y{i}"]) for i in range(S - 1)]
                     try:

@@ -484,7 +484,8 @@ class _Controller:
                   "missing": int(latest.get("missing", 0)), "late": int(latest.get("late", 0)),
                   "slow": slow, "seconds": time.perf_counter() - began}  # fmt: skip
         self.latency.extend(latency)
-        learn = self.cfg.learn_incomplete or (ctrl.faults is not None and ctrl.faults.learn_aborted)
+        # (a batch the fault policy aborted was learned or not by the policy already)
+        learn = self.cfg.learn_incomplete
         with st.transaction():
             if reason is None:
                 measured = ctrl.end_batch()  # before any learning filter

@@ -79,6 +79,7 @@ from cascade_ilc.dashboard import (
 )
 from cascade_ilc.design import stage_predictors
 from cascade_ilc.exceptions import ArgumentTypeError
+from cascade_ilc.machine import MachineConfig, MachineError, machine_config
 from cascade_ilc.models import fmt_number
 from cascade_ilc.plotting import plot_outputs, plot_sae, save_figure
 from cascade_ilc.prediction import banded_predictor, delta_t
@@ -462,6 +463,17 @@ CASES: list[Case] = [
     api("`dashboard.last_batch(y=)`", "T + 1 = 3, reference of 2", P, r"y must be \(S, T \+ 1\) and u \(T \+ 1,\) with T \+ 1 = 2 \(the reference\), got \(1, 3\) and \(3,\)", lambda: last_batch({"reference": [1.0, 2.0]}, [[1, 2, 3]], [0, 0, 0])),
     api("`dashboard.error_heatmap(k=)`", "[2, 1]", P, r"errors must be one signal per batch in k \(k increasing\), got \(2, 1\) for 2 batches", lambda: error_heatmap([2, 1], [[0.0], [0.0]])),
     api("`dashboard.error_heatmap(max_cols=)`", "0", P, r"max_cols must be an integer >= 1, got 0", lambda: error_heatmap([1], [[0.0]], max_cols=0)),
+    # -- machine --
+    api("`[machine]` key", "perod = 0.02", MachineError, r"unknown key machine.perod", lambda: machine_config({"perod": 0.02}, 2)),
+    api("`[machine] period`", "0", MachineError, r"machine.period must be a number of seconds > 0, got 0", lambda: machine_config({"period": 0}, 2)),
+    api("`[machine] deadline`", "0.03 (period 0.02)", MachineError, r"machine.deadline \(0.03 s\) must not exceed machine.period", lambda: machine_config({"deadline": 0.03}, 2)),
+    api("`[machine] heartbeat`", "{period = 1, timeout = 0.5}", MachineError, r"machine.heartbeat.timeout \(0.5 s\) must exceed its period", lambda: machine_config({"heartbeat": {"period": 1, "timeout": 0.5}}, 2)),
+    api("`[machine] fallback`", "'zero'", MachineError, r"machine.fallback must be 'hold' or 'safe'", lambda: machine_config({"fallback": "zero"}, 2)),
+    api("`[machine] safe_u`", "50 (u in [0, 10])", MachineError, r"machine.safe_u = 50.0 must lie within the input bounds", lambda: machine_config({"safe_u": 50, "u": {"lower": 0, "upper": 10}}, 2)),
+    api("`[machine.nodes]`", "y2 (2 stages)", MachineError, r"unknown key machine.nodes.y2", lambda: machine_config({"nodes": {"y2": "ns=2;s=y2"}}, 2)),
+    api("`[machine] endpoint`", "'http://host:1'", MachineError, r"endpoint must look like opc.tcp://host:port", lambda: machine_config({"endpoint": "http://host:1"}, 2)),
+    api("`[machine.security] policy`", "'Basic128'", MachineError, r"machine.security.policy must be one of", lambda: machine_config({"security": {"policy": "Basic128"}}, 2)),
+    api("`run_control(config=)`", "unencrypted, not loopback", MachineError, r"refusing an unencrypted connection to opc.tcp://192.0.2.7:4840", lambda: __import__("cascade_ilc.machine.client", fromlist=["run_control"]).run_control(paper_scenario(), MachineConfig(stages=2, endpoint="opc.tcp://192.0.2.7:4840", solution="solution2"), "s.db", batches=1, log=lambda _: None, timeout=10)),
 ]  # fmt: skip
 
 

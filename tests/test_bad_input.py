@@ -365,9 +365,9 @@ CASES: list[Case] = [
     # scenario files: the file itself
     Case("file (empty)", "''", SC, r"the scenario file is empty", lambda tmp: load_scenario(write(tmp, "e.toml", "  \n"))),
     Case("file (not TOML)", "'T = = 3'", SC, r"not valid TOML: ", lambda tmp: load_scenario(write(tmp, "b.toml", "T = = 3"))),
-    Case("file (not UTF-8)", "b'\\xff\\xfe'", SC, r"the scenario file must be UTF-8 text \(TOML\); byte 0 is not", lambda tmp: load_scenario(write(tmp, "u.toml", b"\xff\xfe"))),
+    Case("file (not UTF-8)", "b'\\xff\\xfe'", SC, r"the scenario file must be UTF-8 text; byte 0 is not", lambda tmp: load_scenario(write(tmp, "u.toml", b"\xff\xfe"))),
     Case("file (missing)", "'none.toml'", SC, r"none.toml: cannot read the scenario file \(No such file or directory\)", lambda tmp: load_scenario(tmp / "none.toml")),
-    Case("file (a folder)", "a directory", SC, r"cannot read the scenario file \(Is a directory\)", lambda tmp: load_scenario(tmp)),
+    Case("file (a folder)", "a directory", SC, r"the scenario file must be a regular file, not a device, a pipe or a folder", lambda tmp: load_scenario(tmp)),
     # scenario files: keys (every key is checked; shown as TOML values)
     key("foo", 1, SC, r"unknown key 'foo'; expected one of: T, baseline, batches"),
     key("design.P", 1, SC, r"unknown key 'design.P'; expected one of: M, N, alpha, beta, gamma"),
@@ -425,7 +425,7 @@ CASES: list[Case] = [
     key("disturbance.d0.noise_kind", "poisson", SC, r"disturbance.d0: noise_kind must be 'uniform' or 'gaussian', got 'poisson'"),
     key("disturbance.d0.sinusoids", [{"amplitude": 1}], SC, r"missing key 'disturbance.d0.sinusoids\[0\].frequency'"),
     key("disturbance.d0.values", [1, 2, 3], SC, r"disturbance.d0: explicit values need T \+ 1 = 201 samples per batch, got 3"),
-    key("disturbance.d0.file", "none.csv", SC, r"disturbance.d0.file: cannot read none.csv"),
+    key("disturbance.d0.file", "none.csv", SC, r"disturbance.d0.file: none.csv: cannot read the data file \(No such file or directory\)"),
     key("disturbance.d0", {"offset": 1e308, "sinusoids": [{"amplitude": 1e308, "frequency": 0, "phase": 1.5707963267948966}]}, SC, r"disturbance.d0: the offset and sinusoids .* overflow: their sum is not finite", "offset 1e308 + amplitude 1e308"),
     # learning store and campaigns
     Case("`LearningStore(path=)`", "a text file", ST, r"cannot use as a store: file is not a database", lambda tmp: LearningStore(write(tmp, "t.db", "not a database " * 50))),

@@ -315,8 +315,8 @@ class TestExplicitDisturbances:
             ({"values": [[1] * 201, [1] * 200]}, "rows must all have the same length"),
             ({"values": [1, "a"]}, r"values\[0\]\[1\] must be a finite number"),
             ({"values": [1] * 201, "file": "x.csv"}, "excludes"),
-            ({"file": "missing.csv"}, "disturbance.d1.file: cannot read"),
-            ({"file": "nan.csv"}, "nan.csv must hold finite numbers"),
+            ({"file": "missing.csv"}, "disturbance.d1.file: .*missing.csv: cannot read"),
+            ({"file": "nan.csv"}, "nan.csv: line 1, column 2: expected a finite number"),
         ],
     )
     def test_bad(self, d1, match, tmp_path):

@@ -14,6 +14,7 @@ __all__ = [
     "finite_matrix",
     "finite_number",
     "frozen",
+    "real_number",
     "to_float_array",
 ]
 
@@ -68,13 +69,51 @@ def finite_number(name: str, value: Any, error: type[Exception]) -> float:
         raise error(f"{name} must be a finite number, got {reprlib.repr(value)}")
     if isinstance(value, complex | np.complexfloating):
         raise error(f"{name} must be a real number, got {value!r}")
-    try:
-        x = float(value)
-    except OverflowError:
-        x = float("inf")
+    x = _as_float(name, value, error)
     if not np.isfinite(x):
         raise error(f"{name} must be a finite number, got {value!r}")
     return x
+
+
+def _as_float(name: str, value: Any, error: type[Exception]) -> float:
+    """``float(value)``, or ``error`` for an integer beyond the float range (no traceback)."""
+    try:
+        return float(value)
+    except OverflowError:
+        bits = int(value).bit_length() if isinstance(value, int | np.integer) else None
+        size = f"an integer of {bits} bits" if bits else "a number"
+        raise error(
+            f"{name} must be a finite number, got {size}, beyond the float range (about 1.8e308)"
+        ) from None
+
+
+def real_number(name: str, value: Any, error: type[Exception], *, finite: bool = True) -> float:
+    """A real number (an int, float or numpy scalar; not a bool or a string), or ``error``.
+
+    The shared check of every number the library is handed: integers too large for a
+    float are refused with a message, not turned into an infinity.
+
+    Parameters
+    ----------
+    name : str
+        Argument name for the message.
+    value : object
+        The value.
+    error : type of Exception
+        Raised on failure.
+    finite : bool, optional
+        Also refuse NaN and infinities (default).
+
+    Returns
+    -------
+    float
+        ``float(value)``.
+    """
+    if finite:
+        return finite_number(name, value, error)
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
+        raise error(f"{name} must be a number, got {reprlib.repr(value)}")
+    return _as_float(name, value, error)
 
 
 def frozen(arr: Any) -> np.ndarray:

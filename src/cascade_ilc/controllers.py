@@ -31,7 +31,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ._arrays import check_size, frozen, to_float_array
+from ._arrays import check_size, frozen, real_number, to_float_array
 from .constraints import ConstrainedMove, Constraints, ConstraintStatus
 from .design import BaselineDesign, CascadeDesign
 from .exceptions import CallOrderError, DesignError, SimulationError
@@ -220,15 +220,8 @@ def _observed_rows(observed: Any, count: int) -> tuple[int, ...]:
 def _scalar(name: str, value: Any, t: int, k: int, finite: bool = True) -> float:
     if type(value) is float:
         x = value
-    elif isinstance(value, bool | np.bool_) or not isinstance(
-        value, int | np.integer | np.floating
-    ):
-        raise SimulationError(f"{name}(t={t}, k={k}) must be a number, got {value!r}")
     else:
-        try:
-            x = float(value)
-        except OverflowError:
-            x = float("inf")
+        x = real_number(f"{name}(t={t}, k={k})", value, SimulationError, finite=False)
     if finite and not math.isfinite(x):
         raise SimulationError(
             f"{name}(t={t}, k={k}) is {x}: a measurement must be finite; the controller's "
@@ -732,8 +725,13 @@ class BatchController:
         BatchRecord
             The batch just closed, as measured (before any filter).
         """
+        if self._phase == "idle":
+            raise CallOrderError(
+                f"end_batch() closes a batch in progress; batch {self.k} has not been started "
+                "(call start_batch() first; end_batch() once per batch)"
+            )
         complete = self._t == self.T and not (self._phase == "y1" and self.needs_inner)
-        if self._phase == "idle" or not complete:
+        if not complete:
             raise CallOrderError(
                 f"batch {self.k} is incomplete: {self._t + 1} of {self.T + 1} samples given"
             )

@@ -74,7 +74,13 @@ errors)::
 
 from __future__ import annotations
 
+import io
 import itertools
+import math
+import os
+import reprlib
+import stat
+import sys
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -84,7 +90,7 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import check_size
+from ._arrays import check_size, real_number
 from .constraints import Bounds, Constraints
 from .controllers import (
     BaselineController,
@@ -567,20 +573,22 @@ def load_scenario(path: str | Path) -> Scenario:
     if isinstance(path, bool) or not isinstance(path, str | PathLike):
         raise ScenarioError(f"path must be a file name, got {path!r}")
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read the scenario file ({exc.strerror})") from None
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(
-            f"{path}: the scenario file must be UTF-8 text (TOML); byte {exc.start} is not"
-        ) from None
+    text = _text(_read_bytes(path, "the scenario file", MAX_SCENARIO_BYTES), path, "the scenario file")
     if not text.strip():
         raise ScenarioError(f"{path}: the scenario file is empty")
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
+    except tomllib.TOMLDecodeError as exc:  # its message gives the line and column only
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(
+            f"{path}: arrays or tables nested too deep (at most {MAX_DEPTH} levels)"
+        ) from None
+    except ValueError:  # Python's limit on the digits of an integer
+        raise ScenarioError(
+            f"{path}: not valid TOML here: an integer of more than {sys.get_int_max_str_digits()} "
+            "digits"
+        ) from None
     try:
         return scenario_from_dict(data, base_dir=path.parent)
     except ScenarioError as exc:
@@ -615,6 +623,7 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
     ScenarioError
         Naming the key that is missing, unknown or bad.
     """
+    _limits(data)
     table = _Table(data, "", _TOP, required={"T", "plant", "model", "design", "reference"})
     T = table.integer("T", minimum=1)
     check_size("a reference", [("T + 1", T + 1)], ScenarioError)
@@ -670,7 +679,7 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
             )
         _wrap(f"disturbance.{key}", lambda spec=spec: spec.repeatable(T))  # overflow?
     scenario = Scenario(
-        name=table.get("name", "scenario", str),
+        name=_name(table, "name", "scenario"),
         description=table.get("description", "", str),
         notes=tuple(notes),
         plant=plant,
@@ -738,15 +747,18 @@ class _Table:
         value = self.get(name, default, int)
         if value < minimum:
             raise ScenarioError(f"{self.key(name)} must be an integer >= {minimum}, got {value}")
+        if value > MAX_INT:
+            raise ScenarioError(f"{self.key(name)} must be an integer <= 2**63 - 1, got {_kind(value)}")
         return value
 
     def number(self, name: str, default: float | None = None) -> float:
         value = self.data.get(name, default)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ScenarioError(f"{self.key(name)} must be a number, got {_kind(value)}")
-        if not np.isfinite(value):
+        x = real_number(self.key(name), value, ScenarioError, finite=False)  # huge integers
+        if not math.isfinite(x):
             raise ScenarioError(f"{self.key(name)} must be finite, got {value}")
-        return float(value)
+        return x
 
     def table(
         self, name: str, allowed: set[str], required: set[str] = frozenset(), optional: bool = False
@@ -764,7 +776,9 @@ _TYPE_NAMES = {int: "an integer", str: "a string", list: "a list", float: "a num
 def _kind(value: Any) -> str:
     if value is None:
         return "nothing"
-    return f"{value!r} ({type(value).__name__})"
+    if isinstance(value, int) and value.bit_length() > 64:
+        return f"an integer of {value.bit_length()} bits"
+    return f"{reprlib.repr(value)} ({type(value).__name__})"
 
 
 def _inherited(w: np.ndarray, length: int, name: str, table: _Table) -> Any:
@@ -794,10 +808,14 @@ def _seed(value: Any) -> int:
 def _numbers(key: str, value: Any) -> list[float]:
     if not isinstance(value, list) or not value:
         raise ScenarioError(f"{key} must be a non-empty list of numbers, got {_kind(value)}")
+    out = []
     for i, x in enumerate(value):
-        if isinstance(x, bool) or not isinstance(x, int | float) or not np.isfinite(x):
+        if isinstance(x, bool) or not isinstance(x, int | float):
             raise ScenarioError(f"{key}[{i}] must be a finite number, got {_kind(x)}")
-    return [float(x) for x in value]
+        out.append(real_number(f"{key}[{i}]", x, ScenarioError, finite=False))  # huge integers
+        if not math.isfinite(out[-1]):
+            raise ScenarioError(f"{key}[{i}] must be a finite number, got {_kind(x)}")
+    return out
 
 
 def _cascade(table: _Table, name: str) -> Cascade:
@@ -812,7 +830,7 @@ def _cascade(table: _Table, name: str) -> Cascade:
     out = []
     for i, raw in enumerate(stages):
         st = _Table(raw, f"{t.key('stages')}[{i}]", {"name", "A", "B"}, required={"A", "B"})
-        label = st.get("name", f"{name} stage {i}", str)
+        label = _name(st, "name", f"{name} stage {i}")
         A = _numbers(st.key("A"), st.data["A"])
         B = _numbers(st.key("B"), st.data["B"])
         out.append(_wrap(st.path, lambda A=A, B=B, label=label: SubProcess(A, B, label)))
@@ -955,14 +973,11 @@ def _signal(dist: _Table, name: str, base_dir: Path) -> SignalSpec:
         sins.append((s.number("amplitude"), s.number("frequency"), s.number("phase", 0.0)))
     noise = t.number("noise", 0.0)
     kind = t.get("noise_kind", "uniform", str)
+    offset, values = t.number("offset", 0.0), _table_values(t, base_dir)
     return _wrap(
         t.path,
         lambda: SignalSpec(
-            offset=t.number("offset", 0.0),
-            sinusoids=tuple(sins),
-            noise=noise,
-            noise_kind=kind,
-            values=_table_values(t, base_dir),
+            offset=offset, sinusoids=tuple(sins), noise=noise, noise_kind=kind, values=values
         ),
     )
 
@@ -973,7 +988,14 @@ def _table_values(t: _Table, base_dir: Path) -> np.ndarray | None:
         raise ScenarioError(f"{t.key('values')} excludes {t.key('file')}: give one or the other")
     if "values" in t.data:
         raw = t.data["values"]
-        rows = raw if raw and all(isinstance(r, list) for r in raw) else [raw]
+        nested = isinstance(raw, list) and any(isinstance(r, list) for r in raw)
+        for i, r in enumerate(raw if nested else []):
+            if not isinstance(r, list):
+                raise ScenarioError(
+                    f"{t.key('values')}[{i}] must be a row (a list of numbers) like the other "
+                    f"rows, got {_kind(r)}"
+                )
+        rows = raw if nested else [raw]
         table = [_numbers(f"{t.key('values')}[{i}]", r) for i, r in enumerate(rows)]
         if len({len(r) for r in table}) != 1:
             raise ScenarioError(f"{t.key('values')} rows must all have the same length")
@@ -982,16 +1004,156 @@ def _table_values(t: _Table, base_dir: Path) -> np.ndarray | None:
         return None
     path = base_dir / t.get("file", "", str)
     try:
-        if path.suffix == ".npy":
-            arr = np.load(path, allow_pickle=False)
-        else:
-            arr = np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=1)
-        arr = np.asarray(arr, dtype=float)
-    except (OSError, ValueError, TypeError) as exc:
-        raise ScenarioError(f"{t.key('file')}: cannot read {path}: {exc}") from None
-    if arr.ndim not in (1, 2) or arr.size == 0 or not np.all(np.isfinite(arr)):
+        arr = _data_file(path)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{t.key('file')}: {exc}") from None
+    if arr.ndim not in (1, 2) or arr.size == 0:
         raise ScenarioError(
             f"{t.key('file')}: {path} must hold finite numbers, one row per batch "
             f"(or one row for all), got shape {arr.shape}"
         )
     return arr
+
+
+# -- files: limits, and messages that never show what a file holds ----------------------
+
+#: Largest scenario file read (bytes): a scenario is settings, not data.
+MAX_SCENARIO_BYTES = 8 * 2**20
+#: Largest disturbance data file read (bytes).
+MAX_DATA_BYTES = 64 * 2**20
+#: Deepest nesting of arrays and tables in a scenario (the format needs 5).
+MAX_DEPTH = 16
+#: Longest string of a scenario (characters); names are shorter, :data:`MAX_NAME`.
+MAX_TEXT = 4096
+#: Longest scenario or stage name (characters): names are labels of figures and messages.
+MAX_NAME = 200
+#: Largest integer of a scenario (an SQLite and numpy int64).
+MAX_INT = 2**63 - 1
+
+#: What a numpy dtype kind holds, for the message refusing it.
+_DTYPE_KINDS = {
+    "b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "objects",
+    "V": "records", "M": "dates", "m": "time spans",
+}  # fmt: skip
+
+
+def _read_bytes(path: Path, what: str, limit: int) -> bytes:
+    """A regular file's bytes, at most ``limit`` of them; devices and pipes are refused.
+
+    The file is opened without blocking (a FIFO with no writer) and checked on its
+    descriptor before anything is read. Messages name the file and the problem.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read {what} ({_reason(exc)})") from None
+    with os.fdopen(fd, "rb") as f:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise ScenarioError(
+                f"{path}: {what} must be a regular file, not a device, a pipe or a folder"
+            )
+        if info.st_size > limit:
+            raise ScenarioError(
+                f"{path}: {what} has {info.st_size} bytes, more than the {limit} allowed"
+            )
+        try:
+            data = f.read(limit + 1)
+        except OSError as exc:
+            raise ScenarioError(f"{path}: cannot read {what} ({_reason(exc)})") from None
+    if len(data) > limit:
+        raise ScenarioError(f"{path}: {what} has more than the {limit} bytes allowed")
+    return data
+
+
+def _reason(exc: OSError) -> str:
+    """An OSError's reason, without the file name it repeats (ELOOP: a symlink loop)."""
+    return exc.strerror or type(exc).__name__
+
+
+def _text(data: bytes, path: Path, what: str) -> str:
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: {what} must be UTF-8 text; byte {exc.start} is not") from None
+
+
+def _data_file(path: Path) -> np.ndarray:
+    """Finite numbers of a ``.npy``, ``.csv`` or whitespace-separated text file.
+
+    A value that is not a finite number is reported by its row and column (the line of
+    the file, counted from 1), never shown: the file may be anything.
+    """
+    data = _read_bytes(path, "the data file", MAX_DATA_BYTES)
+    if path.suffix == ".npy":
+        try:
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+        except Exception:  # numpy's messages quote the file's header
+            raise ScenarioError(
+                f"{path}: not a .npy file of numbers (numpy cannot read it without pickles)"
+            ) from None
+        if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "iuf":
+            kind = _DTYPE_KINDS.get(getattr(arr, "dtype", np.dtype(object)).kind, "non-numbers")
+            raise ScenarioError(f"{path}: holds {kind}; expected real numbers (integer or float)")
+        arr = np.array(arr, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            raise ScenarioError(f"{path}: holds a NaN or an infinity; expected finite numbers")
+        return arr
+    text = _text(data, path, "a .csv or .txt data file")
+    sep = "," if path.suffix == ".csv" else None
+    rows: list[list[float]] = []
+    for line_no, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        row = []
+        for col, field in enumerate(line.split(sep), 1):
+            try:
+                x = float(field)
+            except ValueError:
+                x = math.nan
+            if not math.isfinite(x):
+                raise ScenarioError(f"{path}: line {line_no}, column {col}: expected a finite number")
+            row.append(x)
+        if rows and len(row) != len(rows[0]):
+            raise ScenarioError(
+                f"{path}: line {line_no} has {len(row)} columns, the first row {len(rows[0])}: "
+                "expected rows of equal length (one per batch)"
+            )
+        rows.append(row)
+    return np.atleast_1d(np.array(rows, dtype=float).squeeze())
+
+
+def _limits(data: Any) -> None:
+    """Refuse nesting deeper than :data:`MAX_DEPTH` and strings longer than :data:`MAX_TEXT`."""
+    stack: list[tuple[Any, tuple]] = [(data, ())]
+    while stack:
+        node, where = stack.pop()
+        if len(where) > MAX_DEPTH:
+            raise ScenarioError(f"arrays or tables nested too deep (at most {MAX_DEPTH} levels)")
+        if isinstance(node, str) and len(node) > MAX_TEXT:
+            key = "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in where)
+            raise ScenarioError(
+                f"{key.lstrip('.') or 'a key'} has {len(node)} characters, more than the "
+                f"{MAX_TEXT} allowed"
+            )
+        if isinstance(node, Mapping):
+            for k, v in node.items():
+                stack.extend([(k, where), (v, (*where, str(k)[:40]))])
+        elif isinstance(node, list | tuple):
+            stack.extend((v, (*where, i)) for i, v in enumerate(node))
+
+
+def _name(table: _Table, key: str, default: str) -> str:
+    """A name: printable text of at most :data:`MAX_NAME` characters (it labels figures)."""
+    value = table.get(key, default, str)
+    if len(value) > MAX_NAME:
+        raise ScenarioError(
+            f"{table.key(key)} must be at most {MAX_NAME} characters, got {len(value)}"
+        )
+    bad = next((i for i, c in enumerate(value) if not c.isprintable()), None)
+    if bad is not None:
+        raise ScenarioError(
+            f"{table.key(key)} must be printable text, got a control character at position {bad}"
+        )
+    return value

@@ -16,7 +16,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from tqdm.auto import tqdm
 
-from ._arrays import check_size, finite_number, frozen, to_float_array
+from ._arrays import check_size, finite_number, frozen, real_number, to_float_array
 from .controllers import BatchController
 from .exceptions import SimulationError
 from .faults import BatchAborted
@@ -1030,7 +1030,7 @@ class _Run:
                 return None, self._aborted(ctrl.abort_batch(learn=self.learn), y, u)
             dt = d[:, t]
             measured = plant.measure(dt)  # 1. y_0..y_{S-2}(t, k) are measured
-            outer = np.atleast_1d(np.asarray(measured, dtype=float))
+            outer = np.atleast_1d(to_float_array("plant.measure()", measured, SimulationError))
             if outer.shape != (S - 1,):
                 raise SimulationError(
                     f"plant.measure() must return {S - 1} output(s), got {measured!r}"
@@ -1040,7 +1040,8 @@ class _Run:
                 return (ctrl.k, t), False
             try:
                 u[t] = ctrl.step(outer[0] if S == 2 else outer)  # 2. u(t, k) from the law
-                y[S - 1, t] = float(plant.apply(u[t], dt))  # 3. u applied, y_{S-1} follows
+                inner = plant.apply(u[t], dt)  # 3. u applied, y_{S-1} follows
+                y[S - 1, t] = real_number("plant.apply()", inner, SimulationError, finite=False)
                 if self._diverged_inner(u[t], y[S - 1, t]):
                     return (ctrl.k, t), False
                 applied = getattr(plant, "applied_input", None) if self.feedback else None

@@ -215,6 +215,7 @@ def resume_campaign(
         The campaign's state once its batches are complete.
     """
     with LearningStore(store, create=False, synchronous=synchronous) as st:
+        st.check()  # a store edited or damaged since is not resumed
         settings = st.meta(META_KEY)
         if not isinstance(settings, dict):
             raise StoreError(
@@ -224,8 +225,13 @@ def resume_campaign(
             )
         try:
             scenario = scenario_from_dict(settings["scenario"])
-        except (CascadeILCError, KeyError, TypeError) as exc:
-            raise StoreError(f"{st.path}: the campaign's scenario cannot be read: {exc}") from None
+            _check_settings(settings)
+        except (CascadeILCError, KeyError, TypeError):  # its message would quote the store
+            raise StoreError(
+                f"{st.path}: the campaign's scenario cannot be read: the settings in the store do not pass "
+                "the scenario's checks (the store was edited or damaged): start the campaign again "
+                "in a new store"
+            ) from None
         if batches is not None:
             total = _int("batches", batches, 1)
             done = max((st.batches(name) for name in st.names), default=0)
@@ -250,8 +256,23 @@ def _solutions(value: Any) -> tuple[str, ...]:
     return tuple(value)
 
 
+def _check_settings(settings: Any) -> None:
+    """The campaign settings a store holds: seed, solutions and batches of the right kinds."""
+    if not isinstance(settings, dict) or not isinstance(settings.get("scenario"), dict):
+        raise TypeError
+    _int("seed", settings["seed"], 0)
+    _int("batches", settings["batches"], 1)
+    _solutions(settings["solutions"])
+
+
 def _check_same(path: Any, stored: dict[str, Any], settings: dict[str, Any]) -> None:
     """Refuse to continue a campaign with another process, noise, seed or solution set."""
+    try:
+        _check_settings(stored)
+    except (CascadeILCError, KeyError, TypeError):
+        raise StoreError(
+            f"{path}: the campaign's settings in the store are damaged or were edited"
+        ) from None
     old, new = stored["scenario"], settings["scenario"]
     checks = [
         ("solutions", stored["solutions"], settings["solutions"]),
@@ -260,11 +281,45 @@ def _check_same(path: Any, stored: dict[str, Any], settings: dict[str, Any]) -> 
         ("disturbance", old.get("disturbance"), new.get("disturbance")),
     ]
     for what, a, b in checks:
-        if a != b:
+        if what in ("solutions", "seed") and a != b:
             raise StoreError(
                 f"{path} holds a campaign with other {what}: {a!r} in the store, {b!r} here "
                 "(use another store for another campaign)"
             )
+        where = _first_difference(_without_names(a), _without_names(b), what)
+        if where is not None:
+            raise StoreError(
+                f"{path} holds a campaign with another {what}: {where} differs from the "
+                "store's (use another store for another campaign)"
+            )
+
+
+def _without_names(value: Any) -> Any:
+    """Settings without the stages' display names (labels, not part of a process)."""
+    if isinstance(value, dict):
+        return {k: _without_names(v) for k, v in value.items() if k != "name"}
+    if isinstance(value, list):
+        return [_without_names(v) for v in value]
+    return value
+
+
+def _first_difference(a: Any, b: Any, key: str) -> str | None:
+    """The dotted key of the first difference between two settings trees, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            if k not in a or k not in b:
+                return f"{key}.{k}"
+            found = _first_difference(a[k], b[k], f"{key}.{k}")
+            if found:
+                return found
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            found = _first_difference(x, y, f"{key}[{i}]")
+            if found:
+                return found
+        return None
+    return None if a == b else key
 
 
 def _run(
@@ -288,10 +343,14 @@ def _run(
     stored = st.meta(META_KEY)
     if stored is not None:
         _check_same(st.path, stored, settings)
+        st.check()  # a store edited or damaged since is not continued
     ctrls = {key: make_controller(scenario, key) for key in keys}
-    with st.transaction():  # a new campaign's entries and settings appear together
+    if stored == settings:  # nothing to record (a read-only store can still say so)
         done = {key: st.attach(key, ctrl) for key, ctrl in ctrls.items()}
-        st.set_meta({META_KEY: settings})
+    else:
+        with st.transaction():  # a new campaign's entries and settings appear together
+            done = {key: st.attach(key, ctrl) for key, ctrl in ctrls.items()}
+            st.set_meta({META_KEY: settings})
     active = {key: c for key, c in ctrls.items() if st.stopped(key) is None}
     if len({done[key] for key in active}) > 1:
         raise StoreError(f"{st.path}: the solutions' batch counters differ: {done}")

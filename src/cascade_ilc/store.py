@@ -36,11 +36,13 @@ opened for writing.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
+import re
 import reprlib
 import sqlite3
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from os import PathLike
@@ -121,11 +123,99 @@ EVENT_KINDS = {
     "note": "anything else worth showing beside the batch",
 }
 
-#: Schema versions this version reads; older ones are upgraded when opened.
-_UPGRADES = {
-    1: "CREATE TABLE events (id INTEGER PRIMARY KEY, name TEXT NOT NULL, "
-    "k INTEGER NOT NULL, kind TEXT NOT NULL, detail TEXT NOT NULL)"
+#: Schema versions this version reads, and the tables of ``_SCHEMA`` each lacks; an older
+#: store gains them when opened for writing.
+_UPGRADES = {1: ("events",)}
+
+#: ``_SCHEMA``'s statements by table name: the one definition of what a store holds.
+_STATEMENTS = {
+    re.match(r"CREATE TABLE (\w+)", st.strip()).group(1): st.strip()
+    for st in _SCHEMA.split(";")
+    if st.strip()
 }
+
+
+def _tokens(sql: str | None) -> tuple[str, ...]:
+    """A statement as its words and symbols (whitespace and case do not matter)."""
+    return tuple(re.findall(r"\w+|[^\w\s]", (sql or "").lower()))
+
+
+@functools.cache
+def _expected(version: int) -> tuple[frozenset, dict[str, tuple]]:
+    """The schema objects of a store of ``version``, and every table's columns.
+
+    Built by running ``_SCHEMA`` (less the tables added since ``version``) in memory,
+    so that whatever the schema becomes, the check follows it. Objects are
+    ``(type, name, table, tokens of the statement)``; columns ``(name, type, notnull)``.
+    """
+    missing = {t for v, tables in _UPGRADES.items() if v >= version for t in tables}
+    con = sqlite3.connect(":memory:")
+    try:
+        for name, statement in _STATEMENTS.items():
+            if name not in missing:
+                con.execute(statement)
+        rows = con.execute("SELECT type, name, tbl_name, sql FROM sqlite_master").fetchall()
+        objects = frozenset((t, n, tb, _tokens(sql)) for t, n, tb, sql in rows)
+        columns = {
+            name: tuple(
+                (c[1], c[2].upper(), bool(c[3]))
+                for c in con.execute(f"PRAGMA table_info({name})").fetchall()
+            )
+            for name in _STATEMENTS
+            if name not in missing
+        }
+    finally:
+        con.close()
+    return objects, columns
+
+
+#: The Python type of a value in a column of each declared type (SQLite stores any).
+_COLUMN_TYPES = {"TEXT": (str,), "INTEGER": (int,), "REAL": (float, int), "BLOB": (bytes,)}
+
+
+def _reason(exc: sqlite3.Error) -> str:
+    """SQLite's reason for an error, never the data it quotes (a text that is not UTF-8)."""
+    text = str(exc)
+    if "decode" in text.lower():
+        return "a text value is not UTF-8 (the file is damaged)"
+    hints = {
+        "readonly": " (the file, or the folder that holds its -wal and -shm files, is "
+        "read-only; LearningStore(path, readonly=True) reads it)",
+        "full": " (the disk is full; nothing of the failed transaction was written)",
+    }
+    return text + next((h for key, h in hints.items() if key in text.replace("-", "")), "")
+
+
+def _guarded(method: Callable) -> Callable:
+    """Report any failure of SQLite or of a damaged value as a :class:`StoreError`."""
+
+    @functools.wraps(method)
+    def call(self: LearningStore, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.Error as exc:
+            raise StoreError(f"{self._path}: {_reason(exc)}") from None
+        except StoreError as exc:  # a damaged value: name the store
+            if str(exc).startswith("the store is damaged"):
+                raise StoreError(f"{self._path}: {exc}") from None
+            raise
+        except (RecursionError, MemoryError):
+            raise StoreError(f"{self._path}: a value is nested too deep or too large") from None
+
+    return call
+
+
+def _json(text: Any, what: str, kind: type | None = None) -> Any:
+    """A JSON value read from the store, or :class:`StoreError` (it never quotes the text)."""
+    try:
+        value = json.loads(text)
+    except (TypeError, ValueError):
+        raise StoreError(f"the store is damaged: {what} is not JSON") from None
+    except RecursionError:
+        raise StoreError(f"the store is damaged: {what} is JSON nested too deep") from None
+    if kind is not None and not isinstance(value, kind):
+        raise StoreError(f"the store is damaged: {what} is not a JSON {kind.__name__}")
+    return value
 
 
 def describe_design(controller: BatchController) -> dict[str, Any]:
@@ -340,12 +430,24 @@ class Event:
     detail: dict[str, Any]
 
 
+def _stopped(raw: Any, name: str) -> dict[str, Any]:
+    note = _json(raw, f"{name!r} stopped", dict)
+    if not isinstance(note.get("k"), int) or not isinstance(note.get("reason"), str):
+        raise StoreError(f"the store is damaged: {name!r} stopped lacks its batch and reason")
+    return note
+
+
 def _store_path(path: Any) -> Path:
     if isinstance(path, bool) or not isinstance(path, str | PathLike):
         raise StoreError(f"path must be a file name, got {path!r}")
     p = Path(path)
     if not str(path).strip():
         raise StoreError("path must be a file name, got an empty string")
+    if str(path) == ":memory:" or str(path).startswith("file:"):
+        raise StoreError(
+            f"path must be a file name, got {str(path)!r}: SQLite reads it as an in-memory "
+            "database or a URI, and a learning store must outlive the process"
+        )
     if p.is_dir():
         raise StoreError(f"path {p} is a directory, expected a store file")
     return p
@@ -420,7 +522,10 @@ class LearningStore:
             self._open()
         except sqlite3.Error as exc:
             self.close()
-            raise StoreError(f"{self._path}: cannot use as a store: {exc}") from None
+            raise StoreError(f"{self._path}: cannot use as a store: {_reason(exc)}") from None
+        except (RecursionError, MemoryError):
+            self.close()
+            raise StoreError(f"{self._path}: cannot use as a store: it is damaged") from None
         except StoreError:
             self.close()
             raise
@@ -454,10 +559,14 @@ class LearningStore:
                     f"{self._path} has schema version {version}; this version of cascade-ilc "
                     f"reads version {SCHEMA_VERSION}"
                 )
+            self._version = version
+            self._check_schema(version)
             return
         if version in _UPGRADES:
+            self._check_schema(version)
             with self.transaction():
-                con.execute(_UPGRADES[version])
+                for table in _UPGRADES[version]:
+                    con.execute(_STATEMENTS[table])
                 con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             version = SCHEMA_VERSION
         if version != SCHEMA_VERSION:
@@ -465,10 +574,47 @@ class LearningStore:
                 f"{self._path} has schema version {version}; this version of cascade-ilc "
                 f"reads version {SCHEMA_VERSION}"
             )
+        self._version = version
+        self._check_schema(version)
         mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
         if mode.lower() != "wal":
             raise StoreError(f"{self._path}: the file system does not allow WAL mode")
         con.execute(f"PRAGMA synchronous = {self._synchronous}")
+
+    def _check_schema(self, version: int) -> None:
+        """Refuse a store whose tables, indexes, triggers or views are not the library's.
+
+        A trigger or a view the library did not create could change what is written
+        or read (e.g. rewrite every SAE), so any object beyond ``_SCHEMA`` is refused.
+        """
+        rows = self._db.execute("SELECT type, name, tbl_name, sql FROM sqlite_master").fetchall()
+        found = {(t, n, tb, _tokens(sql)) for t, n, tb, sql in rows}
+        expected = _expected(version)[0]
+        extra = sorted(found - expected)
+        missing = sorted(expected - found)
+        if extra or missing:
+            what = (
+                f"{extra[0][0]} {extra[0][1]!r} that cascade-ilc did not create (or changed)"
+                if extra
+                else f"no {missing[0][0]} {missing[0][1]!r}"
+            )
+            raise StoreError(
+                f"{self._path}: not the schema of a learning store (version {version}): it "
+                f"holds {what}; the store is damaged or was edited"
+            )
+
+    def _typed(self, table: str, row: Any, what: str) -> Any:
+        """Refuse a row whose values are not of their columns' declared types."""
+        columns = _expected(self._version)[1][table]
+        for (name, kind, notnull), value in zip(columns, row, strict=False):
+            if value is None and not notnull:
+                continue
+            if type(value) not in _COLUMN_TYPES[kind]:
+                raise StoreError(
+                    f"the store is damaged: {what} column {name} holds "
+                    f"{'nothing' if value is None else type(value).__name__}, expected {kind}"
+                )
+        return row
 
     # -- plumbing ---------------------------------------------------------------------
     @property
@@ -513,24 +659,34 @@ class LearningStore:
             try:
                 con.execute("BEGIN IMMEDIATE")
             except sqlite3.Error as exc:
-                raise StoreError(f"{self._path}: cannot write: {exc}") from None
+                raise StoreError(f"{self._path}: cannot write: {_reason(exc)}") from None
         self._depth += 1
         try:
             yield
-        except BaseException:
+        except BaseException as exc:
             self._depth -= 1
             if self._depth == 0:
-                con.execute("ROLLBACK")
+                self._rollback()
+            if isinstance(exc, sqlite3.Error):
+                raise StoreError(f"{self._path}: cannot write: {_reason(exc)}") from None
             raise
         self._depth -= 1
         if self._depth == 0:
             try:
                 con.execute("COMMIT")
             except sqlite3.Error as exc:
-                con.execute("ROLLBACK")
-                raise StoreError(f"{self._path}: cannot commit: {exc}") from None
+                self._rollback()
+                raise StoreError(f"{self._path}: cannot commit: {_reason(exc)}") from None
+
+    def _rollback(self) -> None:
+        """Undo the open transaction; SQLite may already have (a full disk): not an error."""
+        try:
+            self._db.execute("ROLLBACK")
+        except sqlite3.Error:
+            pass
 
     # -- metadata ---------------------------------------------------------------------
+    @_guarded
     def meta(self, key: str, default: Any = None) -> Any:
         """A value stored with :meth:`set_meta`.
 
@@ -546,9 +702,13 @@ class LearningStore:
         object
             The JSON value.
         """
-        row = self._db.execute("SELECT value FROM meta WHERE key = ?", (str(key),)).fetchone()
-        return default if row is None else json.loads(row[0])
+        row = self._db.execute("SELECT * FROM meta WHERE key = ?", (str(key),)).fetchone()
+        if row is None:
+            return default
+        self._typed("meta", row, f"meta {str(key)!r}")
+        return _json(row[1], f"meta {str(key)!r}")
 
+    @_guarded
     def set_meta(self, values: Mapping[str, Any]) -> None:
         """Store JSON-serializable values by name (one transaction).
 
@@ -568,15 +728,19 @@ class LearningStore:
 
     # -- controllers ------------------------------------------------------------------
     @property
+    @_guarded
     def names(self) -> tuple[str, ...]:
         """Names of the controllers the store holds, in creation order."""
         rows = self._db.execute("SELECT name FROM controller ORDER BY rowid").fetchall()
+        if not all(isinstance(r[0], str) for r in rows):
+            raise StoreError("the store is damaged: a controller name is not text")
         return tuple(r[0] for r in rows)
 
     def _row(self, name: str) -> sqlite3.Row | None:
         self._db.row_factory = sqlite3.Row
         try:
-            return self._db.execute("SELECT * FROM controller WHERE name = ?", (name,)).fetchone()
+            row = self._db.execute("SELECT * FROM controller WHERE name = ?", (name,)).fetchone()
+            return None if row is None else self._typed("controller", row, f"{name!r}")
         finally:
             self._db.row_factory = None
 
@@ -591,6 +755,7 @@ class LearningStore:
             )
         return row
 
+    @_guarded
     def attach(self, name: str, controller: BatchController) -> int:
         """Bind a controller to the entry ``name``, restoring what the store holds.
 
@@ -626,38 +791,41 @@ class LearningStore:
             state = controller.state()
         except CallOrderError as exc:
             raise StoreError(f"attach {name!r}: {exc}") from None
-        with self.transaction():
-            row = self._row(name)
-            if row is None:
-                self._db.execute(
-                    "INSERT INTO controller (name, form, fingerprint, design, stages, T, N, first, "
-                    "batches, y, u, yr0, feedforward, digest) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                    (
-                        name,
-                        desc["form"],
-                        fp,
-                        json.dumps(desc, sort_keys=True, allow_nan=False),
-                        controller.stages,
-                        controller.T,
-                        controller.design.N,
-                        state.k,
-                        state.k - 1,
-                        *self._state_blobs(state),
-                        batch_digest(state.memory),
-                    ),
-                )
-                self._attached[name] = (controller, fp)
-                return state.k - 1
-            if row["fingerprint"] != fp:
-                diffs = design_differences(json.loads(row["design"]), desc)
-                raise StoreError(
-                    f"{self._path}: {name!r} was made for another design: "
-                    + ("; ".join(diffs) or "the fingerprints differ")
-                )
-            stored = self._load(row)
-            controller.restore(stored)
-            self._attached[name] = (controller, fp)
-            return stored.k - 1
+        row = self._row(name)
+        if row is None:
+            with self.transaction():
+                row = self._row(name)  # another process may have made it meanwhile
+                if row is None:
+                    self._db.execute(
+                        "INSERT INTO controller (name, form, fingerprint, design, stages, T, N, "
+                        "first, batches, y, u, yr0, feedforward, digest) "
+                        "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                        (
+                            name,
+                            desc["form"],
+                            fp,
+                            json.dumps(desc, sort_keys=True, allow_nan=False),
+                            controller.stages,
+                            controller.T,
+                            controller.design.N,
+                            state.k,
+                            state.k - 1,
+                            *self._state_blobs(state),
+                            batch_digest(state.memory),
+                        ),
+                    )
+                    self._attached[name] = (controller, fp)
+                    return state.k - 1
+        if row["fingerprint"] != fp:  # an existing entry: nothing is written
+            diffs = design_differences(_json(row["design"], f"{name!r} design", dict), desc)
+            raise StoreError(
+                f"{self._path}: {name!r} was made for another design: "
+                + ("; ".join(diffs) or "the fingerprints differ")
+            )
+        stored = self._load(row)
+        controller.restore(stored)
+        self._attached[name] = (controller, fp)
+        return stored.k - 1
 
     @staticmethod
     def _state_blobs(state: LearningState) -> tuple[bytes | None, ...]:
@@ -688,6 +856,7 @@ class LearningStore:
             raise StoreError(f"the store is damaged: {name!r} memory does not match its digest")
         return state
 
+    @_guarded
     def state(self, name: str) -> LearningState:
         """The learning state an entry holds (to restore a controller by hand).
 
@@ -703,6 +872,7 @@ class LearningStore:
         """
         return self._load(self._need(name))
 
+    @_guarded
     def batches(self, name: str) -> int:
         """Number of complete batches an entry holds.
 
@@ -718,6 +888,7 @@ class LearningStore:
         """
         return int(self._need(name)["batches"])
 
+    @_guarded
     def design(self, name: str) -> dict[str, Any]:
         """The design description an entry was made for.
 
@@ -731,8 +902,9 @@ class LearningStore:
         dict of str to Any
             As :func:`describe_design` returned it.
         """
-        return json.loads(self._need(name)["design"])
+        return _json(self._need(name)["design"], f"{name!r} design", dict)
 
+    @_guarded
     def stopped(self, name: str) -> dict[str, Any] | None:
         """Why an entry was stopped, if it was (see :meth:`save`).
 
@@ -747,8 +919,9 @@ class LearningStore:
             ``{"k": batch, "reason": text}``, or ``None`` while it runs.
         """
         raw = self._need(name)["stopped"]
-        return None if raw is None else json.loads(raw)
+        return None if raw is None else _stopped(raw, name)
 
+    @_guarded
     def history(self, name: str) -> StoreHistory:
         """The SAE (50) and digest of every batch an entry recorded.
 
@@ -764,8 +937,9 @@ class LearningStore:
         """
         self._need(name)
         rows = self._db.execute(
-            "SELECT k, sae, digest FROM history WHERE name = ? ORDER BY k", (name,)
+            "SELECT name, k, sae, digest FROM history WHERE name = ? ORDER BY k", (name,)
         ).fetchall()
+        rows = [self._typed("history", r, f"{name!r} history")[1:] for r in rows]
         k = np.array([r[0] for r in rows], dtype=np.int64)
         k.setflags(write=False)
         return StoreHistory(
@@ -775,6 +949,7 @@ class LearningStore:
             digest=tuple(r[2] for r in rows),
         )
 
+    @_guarded
     def last_sae(self, name: str) -> float:
         """SAE (50) of the last batch an entry recorded.
 
@@ -790,10 +965,11 @@ class LearningStore:
         """
         self._need(name)
         row = self._db.execute(
-            "SELECT sae FROM history WHERE name = ? ORDER BY k DESC LIMIT 1", (name,)
+            "SELECT * FROM history WHERE name = ? ORDER BY k DESC LIMIT 1", (name,)
         ).fetchone()
-        return float("nan") if row is None else float(row[0])
+        return float("nan") if row is None else float(self._typed("history", row, name)[2])
 
+    @_guarded
     def record_event(self, name: str, k: int, kind: str, detail: Mapping[str, Any]) -> int:
         """Record what happened to an entry at batch ``k`` (joins an open transaction).
 
@@ -836,6 +1012,7 @@ class LearningStore:
             )
         return int(cur.lastrowid)
 
+    @_guarded
     def events(
         self, name: str | None = None, *, kinds: Iterable[str] | None = None, after: int = 0
     ) -> tuple[Event, ...]:
@@ -870,8 +1047,10 @@ class LearningStore:
             sql += f" AND kind IN ({', '.join('?' * len(wanted))})"
             args.extend(wanted)
         rows = self._db.execute(sql + " ORDER BY id", args).fetchall()
-        return tuple(Event(r[0], r[1], r[2], r[3], json.loads(r[4])) for r in rows)
+        rows = [self._typed("events", r, f"event {r[0]}") for r in rows]
+        return tuple(Event(*r[:4], _json(r[4], f"event {r[0]} detail", dict)) for r in rows)
 
+    @_guarded
     def save(
         self,
         names: Iterable[str] | None = None,
@@ -931,6 +1110,7 @@ class LearningStore:
             (done, y, u, yr0, ff, digest, name),
         )
 
+    @_guarded
     def check(self) -> None:
         """Verify the file and every entry: nothing lost or half-written.
 
@@ -946,6 +1126,7 @@ class LearningStore:
         result = self._db.execute("PRAGMA integrity_check").fetchone()[0]
         if result != "ok":
             raise StoreError(f"{self._path}: integrity check failed: {result}")
+        self._check_schema(self._version)
         for name in self.names:
             row = self._need(name)
             self._load(row)

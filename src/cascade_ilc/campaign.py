@@ -27,14 +27,15 @@ Divergence, aborted batches
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from os import PathLike
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
+from ._progress import Progress
 from .exceptions import CascadeILCError, ScenarioError, SimulationError, StoreError
 from .scenarios import SOLUTIONS, Scenario, make_controller, scenario_from_dict
 from .simulation import CascadePlant, SignalSpec, _Run
@@ -175,7 +176,12 @@ def run_campaign(
         raise ScenarioError(f"scenario must be a Scenario, got {type(scenario).__name__}")
     batches = _int("batches", batches, 1)
     seed = scenario.seed if seed is None else _int("seed", seed, 0)
-    keys = tuple(scenario.solutions if solutions is None else _solutions(solutions))
+    if solutions is not None:  # the scenario's own rules (e.g. solution2-two-stage: S > 2)
+        try:
+            scenario = dataclasses.replace(scenario, solutions=_solutions(solutions))
+        except ScenarioError as exc:
+            raise ScenarioError(f"solutions: {exc}") from None
+    keys = scenario.solutions
     settings = {
         "scenario": scenario.to_dict(),
         "seed": seed,
@@ -359,7 +365,7 @@ def _run(
     S, T = scenario.stages, scenario.T
     y, u = np.empty((S, T + 1)), np.empty(T + 1)
     ran = 0
-    bar = tqdm(total=max(target - start, 0), disable=not progress, desc="batches", unit="batch")
+    bar = Progress(target - start, "campaign", enabled=progress)
     with bar:
         for k in range(start + 1, target + 1):
             if not active:
@@ -384,9 +390,10 @@ def _run(
             for key in stops:
                 del active[key]
             ran += 1
-            bar.update()
+            sae = {key: st.last_sae(key) for key in saved}
+            bar.update(sae=min(sae.values(), default=None))
             if on_batch is not None:
-                on_batch(k, {key: st.last_sae(key) for key in saved})
+                on_batch(k, sae)
     return _result(st, target, ran)
 
 

@@ -33,6 +33,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ from threadpoolctl import threadpool_limits
 
 from . import __version__
 from .analysis import Analysis, Verdict, analyze_scenario, largest_perturbation, tuning_map
+from ._progress import Progress
 from .campaign import CampaignStatus, resume_campaign, run_campaign
 from .design import Weights
 from .exceptions import CascadeILCError
@@ -114,14 +116,14 @@ def _parser() -> argparse.ArgumentParser:
         "campaign", help="run a scenario batch by batch with its learning kept in a store"
     )
     camp.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
-    camp.add_argument("--store", required=True, type=_directory, help="SQLite store file")
+    camp.add_argument("--store", required=True, type=_store_file, help="SQLite store file")
     camp.add_argument(
         "--batches", required=True, type=_at_least(1), help="number of batches in all"
     )
     camp.add_argument("--seed", type=_at_least(0), help="seed of the non-repeatable noise")
     camp.add_argument("--solutions", nargs="+", choices=list(SOLUTIONS), help="solutions to run")
     res = sub.add_parser("resume", help="continue a campaign from its store")
-    res.add_argument("--store", required=True, type=_directory, help="SQLite store file")
+    res.add_argument("--store", required=True, type=_store_file, help="SQLite store file")
     res.add_argument("--batches", type=_at_least(1), help="new number of batches in all")
     return p
 
@@ -134,6 +136,13 @@ def _directory(text: str) -> Path:
     """An argparse type: a non-empty path."""
     if not text.strip():
         raise argparse.ArgumentTypeError("expected a directory, got an empty path")
+    return Path(text)
+
+
+def _store_file(text: str) -> Path:
+    """An argparse type: a non-empty file name."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a store file name, got an empty path")
     return Path(text)
 
 
@@ -182,20 +191,49 @@ def _command(args: argparse.Namespace) -> int:
             return _analyze(scenario, args)
         return _execute(scenario, args, paper=args.command == "reproduce")
     except CascadeILCError as exc:
-        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
-        return 2
+        return _error(exc)
     except MemoryError:
-        print(
-            "cascade-ilc: error: not enough memory for this run (batches x (T + 1) samples "
-            "of every signal are kept): reduce --batches or T",
-            file=sys.stderr,
+        return _error(
+            "not enough memory for this run (batches x (T + 1) samples of every signal are "
+            "kept): reduce --batches or T"
         )
-        return 2
+
+
+def _error(message: Any) -> int:
+    """Print ``cascade-ilc: error: ...`` as one line on stderr (control characters escaped)."""
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(message))
+    print(f"cascade-ilc: error: {text}", file=sys.stderr)
+    return 2
+
+
+def _out_ready(out: Path) -> int | None:
+    """Create ``--out`` and check that a file can be written in it, before any run."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        why = "it is a file, not a folder" if out.is_file() else exc.strerror or exc
+        return _error(f"cannot create --out {out}: {why}")
+    try:
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        return _error(f"cannot write to --out {out}: {exc.strerror or exc}")
+    return None
+
+
+def _caveat(scenario: Scenario) -> str | None:
+    """Why an analysis verdict may not hold for this scenario's runs (constraints, faults)."""
+    if scenario.constraints is None and scenario.faults is None:
+        return None
+    return (
+        "note: the analysis is of the linear, unconstrained law; the scenario's constraints "
+        "and fault policy are in the simulation only"
+    )
 
 
 def _campaign(args: argparse.Namespace) -> int:
     """``campaign`` and ``resume``: run batches into a store, then print where it stands."""
-    bar = sys.stderr.isatty()
+    bar = True  # a bar on a terminal, a line every few seconds otherwise (stderr)
     try:
         if args.command == "campaign":
             scenario = load_scenario(args.scenario)
@@ -211,8 +249,7 @@ def _campaign(args: argparse.Namespace) -> int:
             result = resume_campaign(args.store, batches=args.batches, progress=bar)
         _say(_campaign_table(result))
     except CascadeILCError as exc:
-        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
-        return 2
+        return _error(exc)
     except KeyboardInterrupt:
         print(
             f"cascade-ilc: interrupted; the store keeps every complete batch: "
@@ -253,20 +290,16 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     out: Path = args.out
     batches = scenario.batches if args.batches is None else args.batches
     seed = scenario.seed if args.seed is None else args.seed
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"cascade-ilc: error: cannot create --out {out}: {exc}", file=sys.stderr)
-        return 2
-    results = run_scenario(scenario, batches=batches, seed=seed, progress=sys.stderr.isatty())
+    if (failed := _out_ready(out)) is not None:
+        return failed
+    results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
     verdicts = _verdicts(scenario, list(results))
     try:
         written = _write(
             scenario, results, out, batches=batches, seed=seed, paper=paper, verdicts=verdicts
         )
     except OSError as exc:
-        print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)
-        return 2
+        return _error(f"cannot write to --out {out}: {exc}")
     for note in scenario.notes:
         _say(f"note: {note}")
     _say(_table(results))
@@ -275,6 +308,8 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
             k, t = res.diverged_at
             _say(f"{SOLUTIONS[key]}: diverged at batch {k}, t = {t} (stopped; later SAE is inf)")
     _say("verdict of the noise-free analysis (docs/analysis.md), beside the last SAE:")
+    if (caveat := _caveat(scenario)) is not None:
+        _say(caveat)
     for key, res in results.items():
         last = _fmt(res.sae[-1])
         _say(f"  {key}: SAE({res.batches}) = {last}: {verdicts[key].kind} ({verdicts[key].reason})")
@@ -414,30 +449,36 @@ def _verdicts(scenario: Scenario, keys: list[str]) -> dict[str, Verdict]:
     """
     out: dict[str, Verdict] = {}
     K = VERDICT_BATCHES
-    for key in keys:
-        base = "solution2" if key == "solution2-loops" else key
-        if base not in out:
-            out[base] = analyze_scenario(scenario, base, batches=K).verdict
-        out[key] = out[base]
+    with Progress(len(keys), "verdicts", unit="solution") as bar:
+        for key in keys:
+            base = "solution2" if key == "solution2-loops" else key
+            if base not in out:
+                out[base] = analyze_scenario(scenario, base, batches=K).verdict
+            out[key] = out[base]
+            bar.update()
     return {key: out[key] for key in keys}
 
 
 def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     """``cascade-ilc analyze``: the report, the figures and the verdicts."""
     out: Path = args.out
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"cascade-ilc: error: cannot create --out {out}: {exc}", file=sys.stderr)
-        return 2
+    if (failed := _out_ready(out)) is not None:
+        return failed
     K = args.batches
     keys = [k for k in scenario.solutions if k != "solution2-loops"]
     if "solution2-loops" in scenario.solutions and "solution2" not in keys:
         keys.append("solution2")
-    analyses = {key: analyze_scenario(scenario, key, batches=K) for key in keys}
-    runs = {key: _noise_free_run(scenario, key, K) for key in keys}
-    maps = {key: _tuning(scenario, key) for key in keys}
-    margins = {key: _margin(scenario, key) for key in keys}
+    analyses, runs, maps, margins = {}, {}, {}, {}
+    with Progress(4 * len(keys), "analyze", unit="step") as bar:
+        for key in keys:
+            analyses[key] = analyze_scenario(scenario, key, batches=K)
+            bar.update()
+            runs[key] = _noise_free_run(scenario, key, K)
+            bar.update()
+            maps[key] = _tuning(scenario, key)
+            bar.update()
+            margins[key] = _margin(scenario, key)
+            bar.update()
     report = {
         "scenario": scenario.name,
         "description": scenario.description,
@@ -482,15 +523,11 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
             json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
         )
     except OSError as exc:
-        print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)
-        return 2
+        return _error(f"cannot write to --out {out}: {exc}")
     for note in scenario.notes:
         _say(f"note: {note}")
-    if scenario.constraints is not None or scenario.faults is not None:
-        _say(
-            "note: the analysis is of the linear, unconstrained law; the scenario's constraints "
-            "and fault policy are in the simulation only"
-        )
+    if (caveat := _caveat(scenario)) is not None:
+        _say(caveat)
     for key, a in analyses.items():
         _say(_verdict_lines(SOLUTIONS[key], a, runs[key], margins[key]))
     for name in ["analysis.json", *files]:

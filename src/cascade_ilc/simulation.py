@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from tqdm.auto import tqdm
 
+from ._progress import Progress
 from ._arrays import check_size, finite_number, frozen, real_number, to_float_array
 from .controllers import BatchController
 from .exceptions import SimulationError
@@ -930,12 +930,14 @@ def simulate(
     aborted = np.zeros(K, dtype=bool)
     diverged = None
     run = _Run(controller, plant, feedback_applied, learn_aborted)
-    for j in tqdm(range(K), disable=not progress, desc=label or "batches", unit="batch"):
-        diverged, aborted[j] = run.batch(disturbances.d[:, j], y[:, j], u[j], stops.get(j))
-        replaced[:, j] = controller.replaced
-        status[j] = controller.constraint_status
-        if diverged is not None:
-            break
+    with Progress(K, label or "simulate", enabled=progress) as bar:
+        for j in range(K):
+            diverged, aborted[j] = run.batch(disturbances.d[:, j], y[:, j], u[j], stops.get(j))
+            replaced[:, j] = controller.replaced
+            status[j] = controller.constraint_status
+            bar.update()
+            if diverged is not None:
+                break
     return SimulationResult(
         label=label,
         reference=controller.reference,
@@ -1151,10 +1153,12 @@ def simulate_ensemble(
         if len(items) not in (1, E):
             raise SimulationError(f"{name} must have 1 or {E} members, got {len(items)}")
     runs = []
-    for e in tqdm(range(E), disable=not progress, desc=label or "ensemble", unit="run"):
-        plant = plant_list[e if len(plant_list) > 1 else 0]
-        dist = dist_list[e if len(dist_list) > 1 else 0]
-        runs.append(simulate(make_controller(), plant, dist, label=label))
+    with Progress(E, label or "ensemble", unit="run", enabled=progress) as bar:
+        for e in range(E):
+            plant = plant_list[e if len(plant_list) > 1 else 0]
+            dist = dist_list[e if len(dist_list) > 1 else 0]
+            runs.append(simulate(make_controller(), plant, dist, label=label))
+            bar.update()
     shapes = {r.y0.shape for r in runs}
     if len(shapes) != 1:
         raise SimulationError(f"ensemble members must share K and T, got shapes {sorted(shapes)}")

@@ -39,6 +39,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import os
 import re
 import reprlib
 import sqlite3
@@ -522,7 +523,16 @@ class LearningStore:
             self._open()
         except sqlite3.Error as exc:
             self.close()
-            raise StoreError(f"{self._path}: cannot use as a store: {_reason(exc)}") from None
+            folder = self._path.resolve().parent
+            hint = (
+                f" (the folder {folder} is read-only: SQLite creates the store's -wal and -shm "
+                "files beside it)"
+                if "unable to open" in str(exc) and not os.access(folder, os.W_OK)
+                else ""
+            )
+            raise StoreError(
+                f"{self._path}: cannot use as a store: {_reason(exc)}{hint}"
+            ) from None
         except (RecursionError, MemoryError):
             self.close()
             raise StoreError(f"{self._path}: cannot use as a store: it is damaged") from None
@@ -1146,3 +1156,6 @@ class LearningStore:
             ).fetchone()[0]
             if last != row["digest"]:
                 raise StoreError(f"{self._path}: {name!r} memory is not its last batch {hi}")
+            self.history(name)  # every row of the types of its columns
+            self.stopped(name)
+        self.events()

@@ -111,7 +111,9 @@ def real_number(name: str, value: Any, error: type[Exception], *, finite: bool =
     """
     if finite:
         return finite_number(name, value, error)
-    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
+    if isinstance(value, bool | np.bool_) or not isinstance(
+        value, int | float | np.integer | np.floating
+    ):
         raise error(f"{name} must be a number, got {reprlib.repr(value)}")
     return _as_float(name, value, error)
 

@@ -68,9 +68,7 @@ class Progress:
         self._sae: float | None = None
         self._enabled = bool(enabled) and self.total > 0
         tty = self._enabled and getattr(self._stream, "isatty", lambda: False)()
-        self._bar = (
-            tqdm(total=self.total, desc=desc, unit=unit, file=self._stream) if tty else None
-        )
+        self._bar = tqdm(total=self.total, desc=desc, unit=unit, file=self._stream) if tty else None
 
     def update(self, n: int = 1, *, sae: float | None = None) -> None:
         """Count ``n`` more steps done; ``sae``: the SAE (50) of the last batch, if any.

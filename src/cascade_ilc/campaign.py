@@ -234,9 +234,9 @@ def resume_campaign(
             _check_settings(settings)
         except (CascadeILCError, KeyError, TypeError):  # its message would quote the store
             raise StoreError(
-                f"{st.path}: the campaign's scenario cannot be read: the settings in the store do not pass "
-                "the scenario's checks (the store was edited or damaged): start the campaign again "
-                "in a new store"
+                f"{st.path}: the campaign's scenario cannot be read: the settings in the store "
+                "do not pass the scenario's checks (the store was edited or damaged): start the "
+                "campaign again in a new store"
             ) from None
         if batches is not None:
             total = _int("batches", batches, 1)

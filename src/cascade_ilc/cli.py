@@ -42,8 +42,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from . import __version__
-from .analysis import Analysis, Verdict, analyze_scenario, largest_perturbation, tuning_map
 from ._progress import Progress
+from .analysis import Analysis, Verdict, analyze_scenario, largest_perturbation, tuning_map
 from .campaign import CampaignStatus, resume_campaign, run_campaign
 from .design import Weights
 from .exceptions import CascadeILCError

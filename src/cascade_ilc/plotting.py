@@ -11,6 +11,7 @@ Show a figure in a notebook by leaving it as the cell's value, or save it with
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Iterable, Mapping, Sequence
 from os import PathLike
 from pathlib import Path
@@ -22,6 +23,7 @@ from matplotlib.axes import Axes
 from matplotlib.colors import to_hex
 from matplotlib.figure import Figure, SubFigure
 from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
 from matplotlib.ticker import FixedLocator, MaxNLocator, NullLocator
 
 from .exceptions import ArgumentTypeError, PlottingError
@@ -93,6 +95,26 @@ def _check_batches(batches: Any, K: int) -> list[int]:
         if int(k) not in out:
             out.append(int(k))
     return out
+
+
+def _plain_text(text: str) -> str:
+    """A user's string (a scenario, stage or run name) as text, never as mathtext.
+
+    Matplotlib reads a pair of ``$`` as a formula (an unbalanced one raises when the
+    figure is drawn): every string a caller gives is escaped by this, before any
+    plotting call draws it.
+    """
+    return text.replace("$", r"\$")
+
+
+#: Characters per title line; longer titles wrap instead of running off the figure.
+TITLE_WIDTH = 60
+
+
+def _heading(text: str, width: int = TITLE_WIDTH) -> str:
+    """A title as plain text (:func:`_plain_text`), wrapped to fit above its axes."""
+    lines = text.split("\n")
+    return _plain_text("\n".join(textwrap.fill(line, width) if line else line for line in lines))
 
 
 def _new_axes(
@@ -182,7 +204,7 @@ def _draw_sae(
         marker=marker,
         linestyle=linestyle,
         markersize=size,
-        label=label or None,
+        label=_plain_text(label) or None,
         color=color,
     )
     return to_hex(line.get_color())
@@ -201,7 +223,7 @@ def _style_sae_axes(ax: Axes, K: int, log: bool, title: str) -> None:
     if log:
         ax.grid(True, which="minor", alpha=0.15)
     if title:
-        ax.set_title(title)
+        ax.set_title(_heading(title))
 
 
 def plot_sae(
@@ -390,9 +412,13 @@ def plot_outputs(
         (line,) = top.plot(t, _finite(result.y0[k - 1]), label=f"batch {k}")
         colors.append(line.get_color())
     top.set_ylabel("y0 (outer output)")
-    _symlog_if_exploded(top, np.max(np.abs(result.reference)), result.y0[[k - 1 for k in ks]])
-    if _title(title, result.label, "output responses"):
-        top.set_title(_title(title, result.label, "output responses"))
+    ref_scale = max(float(np.max(np.abs(result.reference))), 1.0)
+    exploded = _symlog_if_exploded(top, ref_scale, result.y0[[k - 1 for k in ks]])
+    heading = _title(title, result.label, "output responses")
+    if heading and exploded:  # the scale is no longer linear: say so where it is read
+        heading += f"\n(y0 explodes: log scale beyond ±{ref_scale:.4g}, linear within)"
+    if heading:
+        top.set_title(_heading(heading))
     top.legend(loc="best")
     if show_inner:
         bottom = axes[1]
@@ -427,8 +453,8 @@ def plot_outputs(
     return fig
 
 
-def _symlog_if_exploded(ax: Axes, scale: float, y: np.ndarray) -> None:
-    """Symmetric log scale when ``y`` exceeds its expected ``scale`` a hundredfold."""
+def _symlog_if_exploded(ax: Axes, scale: float, y: np.ndarray) -> bool:
+    """Symmetric log scale when ``y`` exceeds its expected ``scale`` a hundredfold (True)."""
     scale = max(float(scale), 1.0)
     peak = _finite(y)
     peak = float(np.nanmax(np.abs(peak))) if np.any(np.isfinite(peak)) else 0.0
@@ -440,6 +466,8 @@ def _symlog_if_exploded(ax: Axes, scale: float, y: np.ndarray) -> None:
         ticks = [-(10.0**d) for d in decades[::-1]] + [0.0] + [10.0**d for d in decades]
         ax.yaxis.set_major_locator(FixedLocator(ticks))
         ax.yaxis.set_minor_locator(NullLocator())
+        return True
+    return False
 
 
 # --- files --------------------------------------------------------------------------
@@ -561,7 +589,7 @@ def plot_poles(
     poles = a.time.poles
     _unit_circle(left)
     left.scatter(poles.real, poles.imag, marker="x", color="tab:blue", zorder=3)
-    left.set_title(f"within a batch (t): max |pole| = {a.time.radius:.4g}")
+    left.set_title(_heading(f"within a batch (t): max |pole| = {a.time.radius:.4g}", 40))
     _unit_circle(right)
     ev = a.batch.eigenvalues
     finite = np.isfinite(ev)
@@ -577,7 +605,9 @@ def plot_poles(
             s=60,
             label=f"invisible / unlearned ({hidden})",
         )
-    right.set_title(f"across batches (k): spectral radius {a.batch.spectral_radius:.6g}")
+    right.set_title(
+        _heading(f"across batches (k): spectral radius {a.batch.spectral_radius:.6g}", 40)
+    )
     right.legend(loc="lower left", fontsize="small")
     rho = a.batch.spectral_radius
     threshold = max(0.9, rho - 0.02) if np.isfinite(rho) else np.inf
@@ -596,7 +626,7 @@ def plot_poles(
                   fontsize="x-small")  # fmt: skip
     heading = f"verdict: {a.verdict.kind}" if title is None else title
     if heading:
-        fig.suptitle(heading)
+        fig.suptitle(_heading(heading, 2 * TITLE_WIDTH))
     return fig
 
 
@@ -632,18 +662,22 @@ def plot_learning_gain(
     for name, g in curves.items():
         _check_kind(f"gains[{name!r}]" if name else "gains", g, LearningGain)
     fig, (axes,) = _new_axes(ax)
+    bands = []
     for name, g in curves.items():
-        (line,) = axes.plot(g.omega, _finite(g.magnitude), label=name or None)
+        (line,) = axes.plot(g.omega, _finite(g.magnitude), label=_plain_text(name) or None)
         for lo, hi in g.growing:
             axes.axvspan(lo, hi, color=line.get_color(), alpha=0.12, linewidth=0)
-    axes.axhline(1.0, color="black", linestyle="--", linewidth=1.0)
+        if len(g.growing):
+            what = f"{_plain_text(name)}: " if name else ""
+            bands.append(Patch(color=line.get_color(), alpha=0.12, label=f"{what}|G| > 1, grows"))
+    axes.axhline(1.0, color="black", linestyle="--", linewidth=1.0, label="|G| = 1")
     axes.set_xlim(0.0, np.pi)
     axes.set_xlabel("ω (rad/sample)")
     axes.set_ylabel("|G(ω)| (per batch)")
     axes.grid(True, alpha=0.4)
-    axes.set_title("learning gain per batch" if title is None else title)
-    if any(curves):
-        axes.legend(loc="best")
+    axes.set_title(_heading("learning gain per batch" if title is None else title))
+    handles, _ = axes.get_legend_handles_labels()
+    axes.legend(handles=handles + bands, loc="best", fontsize="small")
     return fig
 
 
@@ -703,7 +737,7 @@ def plot_sae_prediction(
             "o",
             markersize=3,
             color="tab:orange",
-            label=r.label or "simulation",
+            label=_plain_text(r.label) or "simulation",
         )
         values.append(r.sae)
         K = max(K, r.batches)
@@ -716,7 +750,7 @@ def plot_sae_prediction(
     axes.set_ylabel("SAE(k)")
     axes.grid(True, alpha=0.4)
     axes.legend(loc="best")
-    axes.set_title(f"verdict: {a.verdict.kind}" if title is None else title)
+    axes.set_title(_heading(f"verdict: {a.verdict.kind}" if title is None else title))
     return fig
 
 
@@ -797,5 +831,5 @@ def plot_tuning_map(tuning: Any, *, title: str | None = None) -> Figure:
         ax.set_ylabel(tm.y)
     heading = f"tuning map over ({tm.x}, {tm.y})" if title is None else title
     if heading:
-        fig.suptitle(heading)
+        fig.suptitle(_heading(heading, 2 * TITLE_WIDTH))
     return fig

@@ -573,7 +573,9 @@ def load_scenario(path: str | Path) -> Scenario:
     if isinstance(path, bool) or not isinstance(path, str | PathLike):
         raise ScenarioError(f"path must be a file name, got {path!r}")
     path = Path(path)
-    text = _text(_read_bytes(path, "the scenario file", MAX_SCENARIO_BYTES), path, "the scenario file")
+    text = _text(
+        _read_bytes(path, "the scenario file", MAX_SCENARIO_BYTES), path, "the scenario file"
+    )
     if not text.strip():
         raise ScenarioError(f"{path}: the scenario file is empty")
     try:
@@ -748,7 +750,9 @@ class _Table:
         if value < minimum:
             raise ScenarioError(f"{self.key(name)} must be an integer >= {minimum}, got {value}")
         if value > MAX_INT:
-            raise ScenarioError(f"{self.key(name)} must be an integer <= 2**63 - 1, got {_kind(value)}")
+            raise ScenarioError(
+                f"{self.key(name)} must be an integer <= 2**63 - 1, got {_kind(value)}"
+            )
         return value
 
     def number(self, name: str, default: float | None = None) -> float:
@@ -1113,7 +1117,9 @@ def _data_file(path: Path) -> np.ndarray:
             except ValueError:
                 x = math.nan
             if not math.isfinite(x):
-                raise ScenarioError(f"{path}: line {line_no}, column {col}: expected a finite number")
+                raise ScenarioError(
+                    f"{path}: line {line_no}, column {col}: expected a finite number"
+                )
             row.append(x)
         if rows and len(row) != len(rows[0]):
             raise ScenarioError(

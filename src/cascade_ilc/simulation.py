@@ -15,8 +15,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ._progress import Progress
 from ._arrays import check_size, finite_number, frozen, real_number, to_float_array
+from ._progress import Progress
 from .controllers import BatchController
 from .exceptions import SimulationError
 from .faults import BatchAborted

@@ -530,9 +530,7 @@ class LearningStore:
                 if "unable to open" in str(exc) and not os.access(folder, os.W_OK)
                 else ""
             )
-            raise StoreError(
-                f"{self._path}: cannot use as a store: {_reason(exc)}{hint}"
-            ) from None
+            raise StoreError(f"{self._path}: cannot use as a store: {_reason(exc)}{hint}") from None
         except (RecursionError, MemoryError):
             self.close()
             raise StoreError(f"{self._path}: cannot use as a store: it is damaged") from None

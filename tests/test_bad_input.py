@@ -175,6 +175,8 @@ def other_sqlite(tmp: Path) -> Path:
 
 
 def campaign_store(tmp: Path) -> Path:
+    for old in tmp.glob("c.db*"):  # the doc's table runs every case in one folder
+        old.unlink()
     p = tmp / "c.db"
     sc = scenario_from_dict({**edited(("T",), 10), "reference": {"initial": 1.0}})
     run_campaign(sc, p, 1)
@@ -183,6 +185,94 @@ def campaign_store(tmp: Path) -> Path:
 
 def short_paper(T: int = 10):
     return scenario_from_dict({**edited(("T",), T), "reference": {"initial": 1.0}})
+
+
+# -- fixtures of the hardening cases (issue 14) --
+
+
+def scenario_file(tmp: Path, **changes: Any) -> Path:
+    """A short scenario file (T = 10) with top-level keys or d0 keys changed, as TOML text."""
+    d0 = changes.pop("d0", None)
+    base = Path(__file__).resolve().parents[1] / "examples" / "paper.toml"
+    body = base.read_text(encoding="utf-8").replace("T = 200", "T = 10")
+    for k, v in changes.items():  # top-level keys come first in the file
+        body = re.sub(rf"^{k} = .*$", lambda m, k=k, v=v: f"{k} = {v}", body, count=1, flags=re.M)
+    body = re.sub(
+        r"^\[reference\]\n(?:[^\[\n].*\n|\n)*", "[reference]\ninitial = 1.0\n\n", body, flags=re.M
+    )
+    if d0 is not None:
+        body = body.replace("[disturbance.d0]", f"[disturbance.d0]\n{d0}")
+    return write(tmp, "s.toml", body)
+
+
+def data_file(tmp: Path, name: str, make: Callable[[Path], Any]) -> Path:
+    """A scenario whose d0 reads ``file = name``, made in ``tmp`` by ``make``."""
+    make(tmp / name)
+    return scenario_file(tmp, d0=f'file = "{name}"')
+
+
+def loop(p: Path) -> None:
+    os.symlink(p.with_name(p.name + ".b"), p)
+    os.symlink(p, p.with_name(p.name + ".b"))
+
+
+def edited_store(tmp: Path, sql: str) -> Path:
+    """A campaign store of 1 batch changed by ``sql`` behind the library's back."""
+    p = campaign_store(tmp)
+    con = sqlite3.connect(p)
+    con.executescript(sql)
+    con.commit()
+    con.close()
+    return p
+
+
+def full_disk(tmp: Path) -> None:
+    """Save a batch into a store that cannot grow (SQLite's max_page_count: a full disk)."""
+    st = LearningStore(tmp / "full.db")
+    c = ctrl()
+    st.attach("c", c)
+    pages = st._db.execute("PRAGMA page_count").fetchone()[0]
+    st._db.execute(f"PRAGMA max_page_count = {pages}")
+    for _ in range(100):  # a few batches fill the pages left
+        ended(c)
+        st.save()
+
+
+class _Strings(CascadePlant):
+    """A plant whose measure() returns text."""
+
+    def measure(self, d):
+        return "12"
+
+
+def _sized(p: Path, size: int) -> Path:
+    with open(p, "wb") as f:  # sparse: no disk used
+        f.truncate(size)
+    return p
+
+
+def _fifo(p: Path) -> Path:
+    os.mkfifo(p)
+    return p
+
+
+def _looped(p: Path) -> Path:
+    loop(p)
+    return p
+
+
+def ended(c):
+    """``c`` after one more complete batch."""
+    c.start_batch()
+    for _ in range(T + 1):
+        c.step(1.0)
+        c.observe_inner(1.0)
+    c.end_batch()
+    return c
+
+
+def twice_ended():
+    ended(ctrl()).end_batch()
 
 
 # -- the cases ---------------------------------------------------------------------
@@ -443,6 +533,43 @@ CASES: list[Case] = [
     api("`plot_outputs(batches=)`", "0", P, r"batches must be in 1..2 \(the run has K = 2\), got 0", lambda: plot_outputs(result(), 0)),
     api("`save_figure(path=)`", "'x.jpg'", P, r"path must end in .png or .svg, got 'x.jpg'", lambda: save_figure(plot_sae(result()), "x.jpg")),
     api("`save_figure(dpi=)`", "0", P, r"dpi must be a positive number, at most 10000, got 0", lambda: save_figure(plot_sae(result()), "x.png", dpi=0)),
+    # -- hardening (issue 14): hostile files, damaged stores, misuse --
+    key("disturbance.d0.sinusoids[0].amplitude", 10**400, SC, r"disturbance.d0.sinusoids\[0\].amplitude must be a finite number, got an integer of 1329 bits, beyond the float range", "10**400"),
+    key("plant.stages[0].A", [1, -(10**400)], SC, r"plant.stages\[0\].A\[1\] must be a finite number, got an integer of 1329 bits", "[1, -10**400]"),
+    key("design.N", 2**64, SC, r"design.N must be an integer <= 2\*\*63 - 1, got an integer of 65 bits", "2**64"),
+    Case("file (size)", "160 MB", SC, r"the scenario file has 167772160 bytes, more than the 8388608 allowed", lambda tmp: load_scenario(_sized(tmp / "big.toml", 160 * 2**20))),
+    Case("file (nesting)", "x = [[[...]]] 5000 deep", SC, r"arrays or tables nested too deep \(at most 16 levels\)", lambda tmp: load_scenario(write(tmp, "d.toml", "x = " + "[" * 5000 + "]" * 5000))),
+    Case("file (string length)", "name of 1 MB", SC, r"name has 1000000 characters, more than the 4096 allowed", lambda tmp: load_scenario(scenario_file(tmp, name='"' + "x" * 10**6 + '"'))),
+    Case("file (integer digits)", "T = 1 followed by 5000 zeros", SC, r"an integer of more than 4300 digits", lambda tmp: load_scenario(write(tmp, "i.toml", "T = 1" + "0" * 5000))),
+    Case("file: `name`", "'a\\x1bb' (a control character)", SC, r"name must be printable text, got a control character at position 1", lambda tmp: load_scenario(scenario_file(tmp, name='"a\\u001bb"'))),
+    Case("file: `plant.stages[0].name`", "201 characters", SC, r"plant.stages\[0\].name must be at most 200 characters, got 201", lambda tmp: scenario_from_dict(edited(("plant", "stages", 0, "name"), "x" * 201))),
+    Case("file (the scenario)", "/dev/zero", SC, r"/dev/zero: the scenario file must be a regular file, not a device, a pipe or a folder", lambda tmp: load_scenario("/dev/zero")),
+    Case("file (the scenario)", "a FIFO", SC, r"fifo.toml: the scenario file must be a regular file", lambda tmp: load_scenario(_fifo(tmp / "fifo.toml"))),
+    Case("file (the scenario)", "a symlink loop", SC, r"loop.toml: cannot read the scenario file \(Too many levels of symbolic links\)", lambda tmp: load_scenario(_looped(tmp / "loop.toml"))),
+    Case("file: `disturbance.d0.file`", "'/dev/urandom'", SC, r"disturbance.d0.file: /dev/urandom: the data file must be a regular file, not a device", lambda tmp: load_scenario(scenario_file(tmp, d0='file = "/dev/urandom"'))),
+    Case("file: `disturbance.d0.file`", "a FIFO", SC, r"disturbance.d0.file: .*fifo.csv: the data file must be a regular file", lambda tmp: load_scenario(data_file(tmp, "fifo.csv", os.mkfifo))),
+    Case("file: `disturbance.d0.file`", "a symlink loop", SC, r"disturbance.d0.file: .*loop.csv: cannot read the data file \(Too many levels of symbolic links\)", lambda tmp: load_scenario(data_file(tmp, "loop.csv", loop))),
+    Case("file: `disturbance.d0.file`", "a .npy of complex", SC, r"complex.npy: holds complex numbers; expected real numbers", lambda tmp: load_scenario(data_file(tmp, "complex.npy", lambda p: np.save(p, np.ones(11) * 1j)))),
+    Case("file: `disturbance.d0.file`", "a .npy of bool", SC, r"bool.npy: holds booleans; expected real numbers", lambda tmp: load_scenario(data_file(tmp, "bool.npy", lambda p: np.save(p, np.ones(11, bool))))),
+    Case("file: `disturbance.d0.file`", "a .npy of strings", SC, r"str.npy: holds strings; expected real numbers", lambda tmp: load_scenario(data_file(tmp, "str.npy", lambda p: np.save(p, np.array(["a"] * 11))))),
+    Case("file: `disturbance.d0.file`", "a secret text file", SC, r"secret.csv: line 2, column 1: expected a finite number$", lambda tmp: load_scenario(data_file(tmp, "secret.csv", lambda p: p.write_text("1\nroot:x:0:0:secret\n")))),
+    Case("file: `disturbance.d0.file`", "'/proc/self/environ'", SC, r"/proc/self/environ: (the data file must be a regular file|.*expected a finite number$)", lambda tmp: load_scenario(scenario_file(tmp, d0='file = "/proc/self/environ"'))),
+    key("disturbance.d0.values", [[0.0] * 201, 1.0, [0.0] * 201], SC, r"disturbance.d0.values\[1\] must be a row \(a list of numbers\) like the other rows, got 1.0", "[[201 numbers], 1.0, [...]]"),
+    Case("`LearningStore(path=)`", "':memory:'", ST, r"got ':memory:': SQLite reads it as an in-memory database", lambda tmp: LearningStore(":memory:")),
+    Case("`resume_campaign(store=)`", "a digest that is not UTF-8", ST, r"c.db: a text value is not UTF-8 \(the file is damaged\)", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE history SET digest = CAST(X'FFFE' AS TEXT)"))),
+    Case("`resume_campaign(store=)`", "meta that is not JSON", ST, r"c.db: the store is damaged: meta 'campaign' is not JSON", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE meta SET value = '{x'"))),
+    Case("`resume_campaign(store=)`", "meta nested 100,000 deep", ST, r"c.db: the store is damaged: meta 'campaign' is JSON nested too deep", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE meta SET value = '" + "[" * 10**5 + "]" * 10**5 + "'"))),
+    Case("`resume_campaign(store=)`", "table events dropped", ST, r"c.db: not the schema of a learning store \(version 2\): it holds no table 'events'", lambda tmp: resume_campaign(edited_store(tmp, "DROP TABLE events"))),
+    Case("`resume_campaign(store=)`", "batches = 'abc'", ST, r"c.db: the store is damaged: 'solution1' column batches holds str, expected INTEGER", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE controller SET batches = 'abc'"))),
+    Case("`resume_campaign(store=)`", "a trigger that rewrites SAE", ST, r"c.db: not the schema of a learning store .* holds trigger 'fake' that cascade-ilc did not create", lambda tmp: resume_campaign(edited_store(tmp, "CREATE TRIGGER fake AFTER INSERT ON history BEGIN UPDATE history SET sae = 0; END"))),
+    Case("`resume_campaign(store=)`", "batch counter raised by 5", ST, r"c.db: 'solution1' history holds 1 batches \(1..1\), expected batches 1..6", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE controller SET batches = batches + 5"))),
+    Case("`resume_campaign(store=)`", "a history row deleted", ST, r"c.db: 'solution1' history holds 0 batches \(None..None\), expected batches 1..1", lambda tmp: resume_campaign(edited_store(tmp, "DELETE FROM history WHERE name = 'solution1'"))),
+    Case("`LearningStore.save()`", "a full disk", ST, r"full.db: cannot write: database or disk is full \(the disk is full; nothing of the failed transaction was written\)", full_disk),
+    Case("`run_campaign(scenario=)`", "another plant, store made for the paper's", ST, r"holds a campaign with another plant: plant.stages\[0\].A\[1\] differs from the store's", lambda tmp: run_campaign(scenario_from_dict({**edited(("plant", "stages", 0, "A"), [1, -1.6, 0.6086]), "T": 10, "reference": {"initial": 1.0}}), campaign_store(tmp), 2)),
+    api("`run_campaign(solutions=)`", "['solution2-two-stage'], 2 stages", SC, r"solutions: solution2-two-stage drops the intermediate measurements of a chain of 3 or more stages", lambda: run_campaign(short_paper(), "x.db", 1, solutions=["solution2-two-stage"])),
+    api("`BatchController.end_batch()`", "twice", CO, r"end_batch\(\) closes a batch in progress; batch 2 has not been started", twice_ended),
+    api("`BatchController.step(y=)`", "10**400", SE, r"y0\(t=0, k=1\) must be a finite number, got an integer of 1329 bits, beyond the float range", lambda: started().step(10**400)),
+    api("`simulate(plant=)`", "measure() returns '12'", SE, r"plant.measure\(\) must be numbers, got '12'", lambda: simulate(ctrl(), _Strings(MODEL), Disturbances.draw([SignalSpec()] * 2, 1, T, 0))),
 ]  # fmt: skip
 
 

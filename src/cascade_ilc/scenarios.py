@@ -1051,12 +1051,13 @@ def _read_bytes(path: Path, what: str, limit: int) -> bytes:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read {what} ({_reason(exc)})") from None
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode):
+        os.close(fd)
+        raise ScenarioError(
+            f"{path}: {what} must be a regular file, not a device, a pipe or a folder"
+        )
     with os.fdopen(fd, "rb") as f:
-        info = os.fstat(fd)
-        if not stat.S_ISREG(info.st_mode):
-            raise ScenarioError(
-                f"{path}: {what} must be a regular file, not a device, a pipe or a folder"
-            )
         if info.st_size > limit:
             raise ScenarioError(
                 f"{path}: {what} has {info.st_size} bytes, more than the {limit} allowed"

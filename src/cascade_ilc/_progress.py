@@ -58,12 +58,12 @@ class Progress:
         unit: str = "batch",
         enabled: bool = True,
         stream: IO[str] | None = None,
-        interval: float = INTERVAL,
+        interval: float | None = None,
     ):
         self.total, self.desc, self.unit = max(int(total), 0), desc, unit
         self.done = 0
         self._stream = sys.stderr if stream is None else stream
-        self._interval = float(interval)
+        self._interval = INTERVAL if interval is None else float(interval)
         self._start = self._last = time.monotonic()
         self._sae: float | None = None
         self._enabled = bool(enabled) and self.total > 0

@@ -555,7 +555,7 @@ def _time(pt: _PlantTerms, T: int) -> TimeDirection:
     poles = poles[np.argsort(-np.abs(poles), kind="stable")]
     radius = float(np.max(np.abs(poles))) if poles.size else 0.0
     with np.errstate(over="ignore"):
-        growth = float(min(radius**T, np.inf))
+        growth = float(min(np.float64(radius) ** T, np.inf))  # a Python float raises
     return TimeDirection(
         characteristic=frozen(pt.char),
         poles=_frozen_complex(poles),

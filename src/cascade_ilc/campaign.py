@@ -39,12 +39,27 @@ from ._progress import Progress
 from .exceptions import CascadeILCError, ScenarioError, SimulationError, StoreError
 from .scenarios import SOLUTIONS, Scenario, make_controller, scenario_from_dict
 from .simulation import CascadePlant, SignalSpec, _Run
-from .store import LearningStore
+from .store import LearningStore, fingerprint
 
 __all__ = ["CampaignStatus", "batch_disturbances", "resume_campaign", "run_campaign"]
 
 #: The store's meta key of the campaign settings.
 META_KEY = "campaign"
+#: The meta key of the settings' SHA-256 (:func:`~cascade_ilc.store.fingerprint`): the
+#: process and the noise are not part of a design's fingerprint, so this guards them.
+DIGEST_KEY = "campaign_sha256"
+
+
+def _stored(st: LearningStore) -> Any:
+    """The campaign settings a store holds, refused if they no longer match their digest."""
+    settings = st.meta(META_KEY)
+    digest = st.meta(DIGEST_KEY)  # absent in stores written before it was kept
+    if settings is not None and digest is not None and digest != fingerprint(settings):
+        raise StoreError(
+            f"{st.path}: the campaign's settings do not match their SHA-256 (the store was "
+            "edited or damaged): start the campaign again in a new store"
+        )
+    return settings
 
 
 def _int(name: str, value: Any, minimum: int, error: type[Exception] = ScenarioError) -> int:
@@ -222,7 +237,7 @@ def resume_campaign(
     """
     with LearningStore(store, create=False, synchronous=synchronous) as st:
         st.check()  # a store edited or damaged since is not resumed
-        settings = st.meta(META_KEY)
+        settings = _stored(st)
         if not isinstance(settings, dict):
             raise StoreError(
                 f"{st.path} holds no campaign (it was not written by run_campaign, or the "
@@ -346,7 +361,7 @@ def _run(
                 f"disturbance.d{i}: the explicit values have {spec.values.shape[0]} rows (one "
                 f"per batch), fewer than the {target} batches of the campaign"
             )
-    stored = st.meta(META_KEY)
+    stored = _stored(st)
     if stored is not None:
         _check_same(st.path, stored, settings)
         st.check()  # a store edited or damaged since is not continued
@@ -356,7 +371,7 @@ def _run(
     else:
         with st.transaction():  # a new campaign's entries and settings appear together
             done = {key: st.attach(key, ctrl) for key, ctrl in ctrls.items()}
-            st.set_meta({META_KEY: settings})
+            st.set_meta({META_KEY: settings, DIGEST_KEY: fingerprint(settings)})
     active = {key: c for key, c in ctrls.items() if st.stopped(key) is None}
     if len({done[key] for key in active}) > 1:
         raise StoreError(f"{st.path}: the solutions' batch counters differ: {done}")

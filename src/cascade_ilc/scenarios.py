@@ -691,7 +691,7 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         reference=_reference(table.table("reference", {"values", "initial", "steps", "ramps"}), T),
         disturbances=specs,
         batches=table.integer("batches", minimum=1, default=20),
-        seed=_seed(table.get("seed", 0, int)),
+        seed=table.integer("seed", minimum=0, default=0),
         solutions=solutions,
         constraints=_constraints(table, len(plant.stages), T),
         faults=_faults(table, len(plant.stages)),
@@ -748,7 +748,8 @@ class _Table:
     def integer(self, name: str, *, minimum: int, default: int | None = None) -> int:
         value = self.get(name, default, int)
         if value < minimum:
-            raise ScenarioError(f"{self.key(name)} must be an integer >= {minimum}, got {value}")
+            shown = value if value.bit_length() <= 64 else _kind(value)
+            raise ScenarioError(f"{self.key(name)} must be an integer >= {minimum}, got {shown}")
         if value > MAX_INT:
             raise ScenarioError(
                 f"{self.key(name)} must be an integer <= 2**63 - 1, got {_kind(value)}"

@@ -202,6 +202,10 @@ def _guarded(method: Callable) -> Callable:
             raise
         except (RecursionError, MemoryError):
             raise StoreError(f"{self._path}: a value is nested too deep or too large") from None
+        except UnicodeDecodeError:  # in SQLite's own message about a damaged file
+            raise StoreError(
+                f"{self._path}: the file is damaged (text that is not UTF-8)"
+            ) from None
 
     return call
 
@@ -531,7 +535,7 @@ class LearningStore:
                 else ""
             )
             raise StoreError(f"{self._path}: cannot use as a store: {_reason(exc)}{hint}") from None
-        except (RecursionError, MemoryError):
+        except (RecursionError, MemoryError, UnicodeDecodeError):  # SQLite's message too
             self.close()
             raise StoreError(f"{self._path}: cannot use as a store: it is damaged") from None
         except StoreError:
@@ -1155,5 +1159,10 @@ class LearningStore:
             if last != row["digest"]:
                 raise StoreError(f"{self._path}: {name!r} memory is not its last batch {hi}")
             self.history(name)  # every row of the types of its columns
-            self.stopped(name)
+            note = self.stopped(name)
+            if note is not None and note["k"] != done + 1:  # save(stopped=) records k = done + 1
+                raise StoreError(
+                    f"{self._path}: {name!r} is marked stopped in batch {note['k']} but holds "
+                    f"batches up to {done}"
+                )
         self.events()

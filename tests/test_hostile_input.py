@@ -188,8 +188,8 @@ def test_names_with_dollars_are_text(tmp_path):
     text = text.replace('name = "paper"', 'name = "A costs $5, B $6 and $"')
     text = text.replace('name = "cavity pressure (42)"', 'name = "cavity $ pressure"')
     text = text.replace("T = 200", "T = 40")
-    text = re.sub(r"^\[reference\]\n(?:[^\[\n].*\n|\n)*", "[reference]\ninitial = 1.0\nsteps = [{ at = 20, value = 2.0 }]\n\n",
-                  text, flags=re.M)  # fmt: skip
+    reference = "[reference]\ninitial = 1.0\nsteps = [{ at = 20, value = 2.0 }]\n\n"
+    text = re.sub(r"^\[reference\]\n(?:[^\[\n].*\n|\n)*", reference, text, flags=re.M)
     text += "\n[constraints]\nu = { lower = -50, upper = 50 }\n"
     (tmp_path / "s.toml").write_text(text)
     status, out, err = cli("run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"),
@@ -275,7 +275,7 @@ SQL_EDITS = st.one_of(
         "UPDATE meta SET value = replace(value, '{}', '{}')".format,
         st.sampled_from(["-1.607", "0.05", "2.0", "5.0"]),
         st.sampled_from(["-1.6", "9"]),
-    ),  # fmt: skip
+    ),
     st.sampled_from(
         [
             "CREATE TRIGGER t AFTER INSERT ON history BEGIN UPDATE history SET sae = 0; END",

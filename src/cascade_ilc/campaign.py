@@ -234,6 +234,13 @@ def resume_campaign(
     -------
     CampaignStatus
         The campaign's state once its batches are complete.
+
+    Raises
+    ------
+    StoreError
+        If the store fails :meth:`~cascade_ilc.store.LearningStore.check` (damaged, or
+        edited: a raised counter, a deleted history row, a foreign trigger), or its
+        campaign settings no longer match their SHA-256.
     """
     with LearningStore(store, create=False, synchronous=synchronous) as st:
         st.check()  # a store edited or damaged since is not resumed

@@ -29,23 +29,39 @@ Divergence, aborted batches
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from os import PathLike
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
+from ._progress import Progress
 from .exceptions import CascadeILCError, ScenarioError, SimulationError, StoreError
 from .scenarios import SOLUTIONS, Scenario, make_controller, scenario_from_dict
 from .simulation import CascadePlant, SignalSpec, _Run
-from .store import LearningStore
+from .store import LearningStore, fingerprint
 
 __all__ = ["CampaignStatus", "batch_disturbances", "resume_campaign", "run_campaign"]
 
 #: The store's meta key of the campaign settings.
 META_KEY = "campaign"
+#: The meta key of the settings' SHA-256 (:func:`~cascade_ilc.store.fingerprint`): the
+#: process and the noise are not part of a design's fingerprint, so this guards them.
+DIGEST_KEY = "campaign_sha256"
+
+
+def _stored(st: LearningStore) -> Any:
+    """The campaign settings a store holds, refused if they no longer match their digest."""
+    settings = st.meta(META_KEY)
+    digest = st.meta(DIGEST_KEY)  # absent in stores written before it was kept
+    if settings is not None and digest is not None and digest != fingerprint(settings):
+        raise StoreError(
+            f"{st.path}: the campaign's settings do not match their SHA-256 (the store was "
+            "edited or damaged): start the campaign again in a new store"
+        )
+    return settings
 
 
 def _int(name: str, value: Any, minimum: int, error: type[Exception] = ScenarioError) -> int:
@@ -177,7 +193,12 @@ def run_campaign(
         raise ScenarioError(f"scenario must be a Scenario, got {type(scenario).__name__}")
     batches = _int("batches", batches, 1)
     seed = scenario.seed if seed is None else _int("seed", seed, 0)
-    keys = tuple(scenario.solutions if solutions is None else _solutions(solutions))
+    if solutions is not None:  # the scenario's own rules (e.g. solution2-two-stage: S > 2)
+        try:
+            scenario = dataclasses.replace(scenario, solutions=_solutions(solutions))
+        except ScenarioError as exc:
+            raise ScenarioError(f"solutions: {exc}") from None
+    keys = scenario.solutions
     settings = {
         "scenario": scenario.to_dict(),
         "seed": seed,
@@ -215,9 +236,17 @@ def resume_campaign(
     -------
     CampaignStatus
         The campaign's state once its batches are complete.
+
+    Raises
+    ------
+    StoreError
+        If the store fails :meth:`~cascade_ilc.store.LearningStore.check` (damaged, or
+        edited: a raised counter, a deleted history row, a foreign trigger), or its
+        campaign settings no longer match their SHA-256.
     """
     with LearningStore(store, create=False, synchronous=synchronous) as st:
-        settings = st.meta(META_KEY)
+        st.check()  # a store edited or damaged since is not resumed
+        settings = _stored(st)
         if not isinstance(settings, dict):
             raise StoreError(
                 f"{st.path} holds no campaign (it was not written by run_campaign, or the "
@@ -226,8 +255,13 @@ def resume_campaign(
             )
         try:
             scenario = scenario_from_dict(settings["scenario"])
-        except (CascadeILCError, KeyError, TypeError) as exc:
-            raise StoreError(f"{st.path}: the campaign's scenario cannot be read: {exc}") from None
+            _check_settings(settings)
+        except (CascadeILCError, KeyError, TypeError):  # its message would quote the store
+            raise StoreError(
+                f"{st.path}: the campaign's scenario cannot be read: the settings in the store "
+                "do not pass the scenario's checks (the store was edited or damaged): start the "
+                "campaign again in a new store"
+            ) from None
         if batches is not None:
             total = _int("batches", batches, 1)
             done = max((st.batches(name) for name in st.names), default=0)
@@ -252,8 +286,23 @@ def _solutions(value: Any) -> tuple[str, ...]:
     return tuple(value)
 
 
+def _check_settings(settings: Any) -> None:
+    """The campaign settings a store holds: seed, solutions and batches of the right kinds."""
+    if not isinstance(settings, dict) or not isinstance(settings.get("scenario"), dict):
+        raise TypeError
+    _int("seed", settings["seed"], 0)
+    _int("batches", settings["batches"], 1)
+    _solutions(settings["solutions"])
+
+
 def _check_same(path: Any, stored: dict[str, Any], settings: dict[str, Any]) -> None:
     """Refuse to continue a campaign with another process, noise, seed or solution set."""
+    try:
+        _check_settings(stored)
+    except (CascadeILCError, KeyError, TypeError):
+        raise StoreError(
+            f"{path}: the campaign's settings in the store are damaged or were edited"
+        ) from None
     old, new = stored["scenario"], settings["scenario"]
     checks = [
         ("solutions", stored["solutions"], settings["solutions"]),
@@ -262,11 +311,45 @@ def _check_same(path: Any, stored: dict[str, Any], settings: dict[str, Any]) -> 
         ("disturbance", old.get("disturbance"), new.get("disturbance")),
     ]
     for what, a, b in checks:
-        if a != b:
+        if what in ("solutions", "seed") and a != b:
             raise StoreError(
                 f"{path} holds a campaign with other {what}: {a!r} in the store, {b!r} here "
                 "(use another store for another campaign)"
             )
+        where = _first_difference(_without_names(a), _without_names(b), what)
+        if where is not None:
+            raise StoreError(
+                f"{path} holds a campaign with another {what}: {where} differs from the "
+                "store's (use another store for another campaign)"
+            )
+
+
+def _without_names(value: Any) -> Any:
+    """Settings without the stages' display names (labels, not part of a process)."""
+    if isinstance(value, dict):
+        return {k: _without_names(v) for k, v in value.items() if k != "name"}
+    if isinstance(value, list):
+        return [_without_names(v) for v in value]
+    return value
+
+
+def _first_difference(a: Any, b: Any, key: str) -> str | None:
+    """The dotted key of the first difference between two settings trees, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            if k not in a or k not in b:
+                return f"{key}.{k}"
+            found = _first_difference(a[k], b[k], f"{key}.{k}")
+            if found:
+                return found
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            found = _first_difference(x, y, f"{key}[{i}]")
+            if found:
+                return found
+        return None
+    return None if a == b else key
 
 
 def _run(
@@ -287,13 +370,17 @@ def _run(
                 f"disturbance.d{i}: the explicit values have {spec.values.shape[0]} rows (one "
                 f"per batch), fewer than the {target} batches of the campaign"
             )
-    stored = st.meta(META_KEY)
+    stored = _stored(st)
     if stored is not None:
         _check_same(st.path, stored, settings)
+        st.check()  # a store edited or damaged since is not continued
     ctrls = {key: make_controller(scenario, key) for key in keys}
-    with st.transaction():  # a new campaign's entries and settings appear together
+    if stored == settings:  # nothing to record (a read-only store can still say so)
         done = {key: st.attach(key, ctrl) for key, ctrl in ctrls.items()}
-        st.set_meta({META_KEY: settings})
+    else:
+        with st.transaction():  # a new campaign's entries and settings appear together
+            done = {key: st.attach(key, ctrl) for key, ctrl in ctrls.items()}
+            st.set_meta({META_KEY: settings, DIGEST_KEY: fingerprint(settings)})
     active = {key: c for key, c in ctrls.items() if st.stopped(key) is None}
     if len({done[key] for key in active}) > 1:
         raise StoreError(f"{st.path}: the solutions' batch counters differ: {done}")
@@ -302,7 +389,7 @@ def _run(
     S, T = scenario.stages, scenario.T
     y, u = np.empty((S, T + 1)), np.empty(T + 1)
     ran = 0
-    bar = tqdm(total=max(target - start, 0), disable=not progress, desc="batches", unit="batch")
+    bar = Progress(target - start, "campaign", enabled=progress)
     with bar:
         for k in range(start + 1, target + 1):
             if not active:
@@ -335,9 +422,10 @@ def _run(
             for key in stops:
                 del active[key]
             ran += 1
-            bar.update()
+            sae = {key: st.last_sae(key) for key in saved}
+            bar.update(sae=min(sae.values(), default=None))
             if on_batch is not None:
-                on_batch(k, {key: st.last_sae(key) for key in saved})
+                on_batch(k, sae)
     return _result(st, target, ran)
 
 

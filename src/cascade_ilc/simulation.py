@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from tqdm.auto import tqdm
 
-from ._arrays import check_size, finite_number, frozen, to_float_array
+from ._arrays import check_size, finite_number, frozen, real_number, to_float_array
+from ._progress import Progress
 from .controllers import BatchController
 from .exceptions import SimulationError
 from .faults import BatchAborted
@@ -930,12 +930,14 @@ def simulate(
     aborted = np.zeros(K, dtype=bool)
     diverged = None
     run = _Run(controller, plant, feedback_applied, learn_aborted)
-    for j in tqdm(range(K), disable=not progress, desc=label or "batches", unit="batch"):
-        diverged, aborted[j] = run.batch(disturbances.d[:, j], y[:, j], u[j], stops.get(j))
-        replaced[:, j] = controller.replaced
-        status[j] = controller.constraint_status
-        if diverged is not None:
-            break
+    with Progress(K, label or "simulate", enabled=progress) as bar:
+        for j in range(K):
+            diverged, aborted[j] = run.batch(disturbances.d[:, j], y[:, j], u[j], stops.get(j))
+            replaced[:, j] = controller.replaced
+            status[j] = controller.constraint_status
+            bar.update()
+            if diverged is not None:
+                break
     return SimulationResult(
         label=label,
         reference=controller.reference,
@@ -1030,7 +1032,7 @@ class _Run:
                 return None, self._aborted(ctrl.abort_batch(learn=self.learn), y, u)
             dt = d[:, t]
             measured = plant.measure(dt)  # 1. y_0..y_{S-2}(t, k) are measured
-            outer = np.atleast_1d(np.asarray(measured, dtype=float))
+            outer = np.atleast_1d(to_float_array("plant.measure()", measured, SimulationError))
             if outer.shape != (S - 1,):
                 raise SimulationError(
                     f"plant.measure() must return {S - 1} output(s), got {measured!r}"
@@ -1040,7 +1042,8 @@ class _Run:
                 return (ctrl.k, t), False
             try:
                 u[t] = ctrl.step(outer[0] if S == 2 else outer)  # 2. u(t, k) from the law
-                y[S - 1, t] = float(plant.apply(u[t], dt))  # 3. u applied, y_{S-1} follows
+                inner = plant.apply(u[t], dt)  # 3. u applied, y_{S-1} follows
+                y[S - 1, t] = real_number("plant.apply()", inner, SimulationError, finite=False)
                 if self._diverged_inner(u[t], y[S - 1, t]):
                     return (ctrl.k, t), False
                 applied = getattr(plant, "applied_input", None) if self.feedback else None
@@ -1150,10 +1153,12 @@ def simulate_ensemble(
         if len(items) not in (1, E):
             raise SimulationError(f"{name} must have 1 or {E} members, got {len(items)}")
     runs = []
-    for e in tqdm(range(E), disable=not progress, desc=label or "ensemble", unit="run"):
-        plant = plant_list[e if len(plant_list) > 1 else 0]
-        dist = dist_list[e if len(dist_list) > 1 else 0]
-        runs.append(simulate(make_controller(), plant, dist, label=label))
+    with Progress(E, label or "ensemble", unit="run", enabled=progress) as bar:
+        for e in range(E):
+            plant = plant_list[e if len(plant_list) > 1 else 0]
+            dist = dist_list[e if len(dist_list) > 1 else 0]
+            runs.append(simulate(make_controller(), plant, dist, label=label))
+            bar.update()
     shapes = {r.y0.shape for r in runs}
     if len(shapes) != 1:
         raise SimulationError(f"ensemble members must share K and T, got shapes {sorted(shapes)}")

@@ -60,6 +60,7 @@ from .exceptions import (
     ScenarioError,
     SimulationError,
     StoreError,
+    SweepError,
 )
 from .faults import BatchAborted, FaultPolicy
 from .law import CollapsedLaw
@@ -80,6 +81,7 @@ from .simulation import (
     simulate_ensemble,
 )
 from .store import LearningStore
+from .sweep import Sweep, load_sweep, run_sweep
 
 __version__ = "0.1.0"
 
@@ -127,6 +129,8 @@ __all__ = [
     "SimulationResult",
     "StoreError",
     "SubProcess",
+    "Sweep",
+    "SweepError",
     "ThreeLoopController",
     "Verdict",
     "Weights",
@@ -143,6 +147,7 @@ __all__ = [
     "learning_gain",
     "lifted_map",
     "load_scenario",
+    "load_sweep",
     "make_controller",
     "paper_scenario",
     "perturbed_plants",
@@ -151,6 +156,7 @@ __all__ = [
     "robustness",
     "run_campaign",
     "run_scenario",
+    "run_sweep",
     "sae",
     "sae_summary",
     "simulate",

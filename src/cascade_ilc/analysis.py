@@ -49,6 +49,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from ._arrays import frozen, to_float_array
+from ._executor import check_executor, map_chunked
 from .controllers import as_reference
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
 from .exceptions import CascadeILCError, DesignError, ModelError, SimulationError
@@ -1642,12 +1643,11 @@ def _robust(
     filter_on: str,
     batches: int,
     transient: bool,
+    executor: Any = None,
 ) -> Robustness:
-    verdicts = []
-    for plant in plants:
-        verdicts.append(
-            _analyze(law, _check_plant(plant), ref, d, filter_on, batches, transient, 257).verdict
-        )
+    verdicts = map_chunked(
+        executor, _plant_verdict, plants, law, ref, d, filter_on, batches, transient
+    )
     worst, where = {}, {}
     for name in _FIGURES:
         vals = np.array([getattr(v, name) for v in verdicts], dtype=float)
@@ -1661,6 +1661,19 @@ def _robust(
     return Robustness(verdicts=tuple(verdicts), worst=worst, worst_plant=where, converges=ok)
 
 
+def _plant_verdict(
+    plant: Cascade,
+    law: _LawTerms,
+    ref: np.ndarray,
+    d: Any,
+    filter_on: str,
+    batches: int,
+    transient: bool,
+) -> Verdict:
+    """The verdict on one plant (a plain function: what an executor's worker runs)."""
+    return _analyze(law, _check_plant(plant), ref, d, filter_on, batches, transient, 257).verdict
+
+
 def robustness(
     design: CascadeDesign | BaselineDesign,
     plants: Sequence[Cascade],
@@ -1671,6 +1684,7 @@ def robustness(
     filter_on: str = "record",
     batches: int = 50,
     transient: bool = True,
+    executor: Any = None,
 ) -> Robustness:
     """Analyse one design over a set of true plants and keep the worst of each figure.
 
@@ -1696,6 +1710,9 @@ def robustness(
         ``K`` of the transient growth.
     transient : bool, optional
         Compute the norms (off: eigenvalues, limits and poles only, much faster).
+    executor : concurrent.futures.Executor, optional
+        Analyse the plants on it, in chunks (e.g. a ``ProcessPoolExecutor`` or a Dask
+        ``Client.get_executor()``); the same numbers as without.
 
     Returns
     -------
@@ -1709,8 +1726,9 @@ def robustness(
     law = _law_terms(design, observed, S)
     ref = as_reference(reference)
     return _robust(
-        law, plants, ref, disturbances, filter_on, _count("batches", batches, 1), bool(transient)
-    )
+        law, plants, ref, disturbances, filter_on, _count("batches", batches, 1), bool(transient),
+        check_executor(executor),
+    )  # fmt: skip
 
 
 def largest_perturbation(
@@ -1820,6 +1838,7 @@ def choose_filter(
     order: int = 2,
     margin: float = 0.02,
     observed: Sequence[int] | None = None,
+    executor: Any = None,
 ) -> FilterChoice:
     """Choose the cut-off so that every plant converges with the smallest worst SAE limit.
 
@@ -1851,6 +1870,9 @@ def choose_filter(
         Required distance of the worst spectral radius from 1, in ``[0, 1)``.
     observed : sequence of int, optional
         Plant stage each design stage reads.
+    executor : concurrent.futures.Executor, optional
+        Analyse the cut-offs of the grid on it (and the plants of each bisection step);
+        the same numbers as without.
 
     Returns
     -------
@@ -1878,18 +1900,13 @@ def choose_filter(
     if mg.ndim or not 0.0 <= float(mg) < 1.0:
         raise DesignError(f"margin must be a number in [0, 1), got {margin!r}")
 
-    def evaluate(c: float) -> tuple[float, float]:
-        d = replace(design, filter=LearningFilter(float(c), order))
-        law = _law_terms(d, observed, len(_check_plant(plants[0]).stages))
-        rob = _robust(law, plants, ref, disturbances, "record", 1, False)
-        rho = rob.worst["spectral_radius"]
-        ok = rob.converges and rho <= 1.0 - float(mg)
-        return rho, rob.worst["sae_limit"] if ok else np.inf
+    executor = check_executor(executor)
+    fixed = (design, order, observed, plants, ref, disturbances, float(mg))
 
-    rho = np.empty(grid.size)
-    limit = np.empty(grid.size)
-    for j, c in enumerate(grid):
-        rho[j], limit[j] = evaluate(c)
+    def evaluate(c: float) -> tuple[float, float]:
+        return _filter_figures(c, *fixed, executor)
+
+    rho, limit = np.array(map_chunked(executor, _filter_figures, grid, *fixed)).T.copy()
     best_c, best_sae = None, np.inf
     if np.any(np.isfinite(limit)):
         j = int(np.argmin(limit))
@@ -1913,6 +1930,26 @@ def choose_filter(
         sae_limit=frozen(limit),
         design=replace(design, filter=chosen) if chosen is not None else None,
     )
+
+
+def _filter_figures(
+    c: float,
+    design: CascadeDesign,
+    order: int,
+    observed: Sequence[int] | None,
+    plants: Sequence[Cascade],
+    ref: np.ndarray,
+    disturbances: Any,
+    margin: float,
+    executor: Any = None,
+) -> tuple[float, float]:
+    """Worst spectral radius and SAE limit at one cut-off (``inf`` outside the margin)."""
+    d = replace(design, filter=LearningFilter(float(c), order))
+    law = _law_terms(d, observed, len(_check_plant(plants[0]).stages))
+    rob = _robust(law, plants, ref, disturbances, "record", 1, False, executor)
+    rho = rob.worst["spectral_radius"]
+    ok = rob.converges and rho <= 1.0 - margin
+    return rho, rob.worst["sae_limit"] if ok else np.inf
 
 
 # --- tuning maps --------------------------------------------------------------------------
@@ -1975,6 +2012,57 @@ class TuningMap:
         }
 
 
+def _tuning_point(
+    point: tuple[tuple[str, float], tuple[str, float]],
+    model: Cascade,
+    plant: Cascade,
+    ref: np.ndarray,
+    disturbances: Any,
+    weights: Weights,
+    solution: str,
+    learning_filter: LearningFilter | None,
+    K: int,
+    observed: Sequence[int] | None,
+) -> tuple[str, float, float, float, float]:
+    """Verdict and figures at one grid point (``"invalid"`` and NaN where no design exists)."""
+    params = {
+        "N": weights.N,
+        "M": weights.M,
+        "alpha": weights.alpha,
+        "beta": weights.beta,
+        "gamma": weights.gamma,
+    }
+    cutoff = learning_filter.cutoff if learning_filter is not None else None
+    for name, val in point:
+        if name == "cutoff":
+            cutoff = float(val)
+        elif name in ("N", "M"):
+            params[name] = round(val)
+        else:
+            params[name] = float(val)
+    for name in ("alpha", "gamma", "beta"):  # a vector weight does not fit a new horizon
+        size = params["M"] if name == "gamma" else params["N"]
+        v = np.asarray(params[name])
+        if v.ndim == 1 and v.size != size:
+            params[name] = float(v[0]) if np.all(v == v[0]) else v
+    try:
+        if solution == "solution1":
+            des = design_baseline(model, params["N"], params["M"], params["alpha"], params["gamma"])
+        else:
+            des = design_cascade(
+                model, params["N"], params["M"], params["alpha"], params["beta"], params["gamma"]
+            )
+            if cutoff is not None:
+                order = learning_filter.order if learning_filter is not None else 2
+                des = replace(des, filter=LearningFilter(cutoff, order))
+        law = _law_terms(des, observed, len(plant.stages))
+        v = _analyze(law, plant, ref, disturbances, "record", K, True, 257).verdict
+    except CascadeILCError:
+        return ("invalid", np.nan, np.nan, np.nan, np.nan)
+    limit = v.sae_limit if v.sae_limit is not None else np.nan
+    return (v.kind, v.spectral_radius, v.transient_growth, limit, v.time_radius)
+
+
 def tuning_map(
     model: Cascade,
     plant: Cascade,
@@ -1988,6 +2076,7 @@ def tuning_map(
     learning_filter: LearningFilter | None = None,
     batches: int = 30,
     observed: Sequence[int] | None = None,
+    executor: Any = None,
 ) -> TuningMap:
     """Verdict, spectral radius, transient growth and SAE limit over two parameters.
 
@@ -2015,6 +2104,8 @@ def tuning_map(
         ``K`` of the transient growth.
     observed : sequence of int, optional
         Plant stage each design stage reads.
+    executor : concurrent.futures.Executor, optional
+        Analyse the grid points on it, in chunks; the same numbers as without.
 
     Returns
     -------
@@ -2041,58 +2132,15 @@ def tuning_map(
     if xn == yn:
         raise DesignError(f"x and y must be different parameters, got {xn!r} twice")
     shape = (yv.size, xv.size)
-    out = {k: np.full(shape, np.nan) for k in ("rho", "growth", "sae", "time")}
-    kinds = np.full(shape, "invalid", dtype=object)
     ref = as_reference(reference)
     plant = _check_plant(plant)
     K = _count("batches", batches, 1)
-    for (i, yval), (j, xval) in itertools.product(enumerate(yv), enumerate(xv)):
-        params = {
-            "N": weights.N,
-            "M": weights.M,
-            "alpha": weights.alpha,
-            "beta": weights.beta,
-            "gamma": weights.gamma,
-        }
-        cutoff = learning_filter.cutoff if learning_filter is not None else None
-        for name, val in ((xn, xval), (yn, yval)):
-            if name == "cutoff":
-                cutoff = float(val)
-            elif name in ("N", "M"):
-                params[name] = round(val)
-            else:
-                params[name] = float(val)
-        for name in ("alpha", "gamma", "beta"):  # a vector weight does not fit a new horizon
-            size = params["M"] if name == "gamma" else params["N"]
-            v = np.asarray(params[name])
-            if v.ndim == 1 and v.size != size:
-                params[name] = float(v[0]) if np.all(v == v[0]) else v
-        try:
-            if solution == "solution1":
-                des = design_baseline(
-                    model, params["N"], params["M"], params["alpha"], params["gamma"]
-                )
-            else:
-                des = design_cascade(
-                    model,
-                    params["N"],
-                    params["M"],
-                    params["alpha"],
-                    params["beta"],
-                    params["gamma"],
-                )
-                if cutoff is not None:
-                    order = learning_filter.order if learning_filter is not None else 2
-                    des = replace(des, filter=LearningFilter(cutoff, order))
-            law = _law_terms(des, observed, len(plant.stages))
-            v = _analyze(law, plant, ref, disturbances, "record", K, True, 257).verdict
-        except CascadeILCError:
-            continue
-        kinds[i, j] = v.kind
-        out["rho"][i, j] = v.spectral_radius
-        out["growth"][i, j] = v.transient_growth
-        out["sae"][i, j] = v.sae_limit if v.sae_limit is not None else np.nan
-        out["time"][i, j] = v.time_radius
+    grid = [((xn, xval), (yn, yval)) for yval in yv for xval in xv]
+    fixed = (model, plant, ref, disturbances, weights, solution, learning_filter, K, observed)
+    figures = map_chunked(executor, _tuning_point, grid, *fixed)
+    kinds = np.array([f[0] for f in figures], dtype=object).reshape(shape)
+    values = np.array([f[1:] for f in figures], dtype=float).T.reshape(4, *shape)
+    out = dict(zip(("rho", "growth", "sae", "time"), values, strict=True))
     return TuningMap(
         x=xn,
         y=yn,

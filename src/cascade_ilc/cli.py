@@ -16,6 +16,10 @@
 ``cascade-ilc resume --store FILE [--batches K]``
     Continue the campaign of a store after a crash or a restart, from its last complete
     batch, up to its number of batches (or ``K`` in all).
+``cascade-ilc sweep SWEEP.toml --out DIR [--workers N | --scheduler tcp://HOST:PORT]``
+    A sweep of design points over uncertain plants and noise (:mod:`cascade_ilc.sweep`,
+    docs/sweep.md), in this process, on ``N`` local processes or on a Dask cluster;
+    a rerun computes only the points missing from ``DIR/results.sqlite``.
 
 ``run`` and ``reproduce`` write ``DIR/results.json`` (SAE per batch, the settings and each
 solution's verdict), ``DIR/signals.npz`` (``y0``, ``y1``, ..., ``u``, ``d0``, ``d1``, ... of
@@ -123,6 +127,14 @@ def _parser() -> argparse.ArgumentParser:
     res = sub.add_parser("resume", help="continue a campaign from its store")
     res.add_argument("--store", required=True, type=_directory, help="SQLite store file")
     res.add_argument("--batches", type=_at_least(1), help="new number of batches in all")
+    swp = sub.add_parser("sweep", help="run a sweep of design points (docs/sweep.md)")
+    swp.add_argument("sweep", type=Path, help="sweep file (see examples/sweep.toml)")
+    swp.add_argument(
+        "--out", required=True, type=_directory, help="directory for results.sqlite and figures"
+    )
+    where = swp.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_at_least(1), help="local worker processes")
+    where.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://HOST:PORT)")
     return p
 
 
@@ -176,6 +188,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _command(args: argparse.Namespace) -> int:
     if args.command in ("campaign", "resume"):
         return _campaign(args)
+    if args.command == "sweep":
+        from .sweep import main_sweep
+
+        return main_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler)
     try:
         scenario = paper_scenario() if args.command == "reproduce" else load_scenario(args.scenario)
         if args.command == "analyze":

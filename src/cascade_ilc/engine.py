@@ -45,6 +45,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ._arrays import frozen, to_float_array
+from ._executor import check_executor, chunked, workers_of
 from .controllers import (
     BaselineController,
     BatchController,
@@ -1378,6 +1379,7 @@ def simulate_fast_ensemble(
     observed: Sequence[int] | None = None,
     label: str = "",
     engine: str = "auto",
+    executor: Any = None,
 ) -> FastEnsembleResult:
     """Run ``E`` closed loops of one design at once: other noise, other plants, or both.
 
@@ -1409,6 +1411,10 @@ def simulate_fast_ensemble(
         Stored in the result.
     engine : {"auto", "compiled", "python"}, optional
         As in :func:`simulate_fast`.
+    executor : concurrent.futures.Executor, optional
+        Run the members on it, in chunks of consecutive members (each member's run is
+        independent of the others: the same numbers as without). A ``memory_filter``
+        function must then be importable (no closure or lambda).
 
     Returns
     -------
@@ -1421,6 +1427,11 @@ def simulate_fast_ensemble(
         many=True, keep=keep, initial_batch=initial_batch, memory_filter=memory_filter,
         observed=observed,
     )  # fmt: skip
+    executor = check_executor(executor)
+    if executor is not None and spec.members > 1:
+        options = {"keep": keep, "initial_batch": initial_batch, "memory_filter": memory_filter,
+                   "observed": observed, "label": label, "engine": engine}  # fmt: skip
+        return _ensemble_on(executor, design, spec, disturbances, options)
     run = _drive(spec, _use_compiled(engine))
     S, E = spec.plants.stages, spec.members
     return FastEnsembleResult(
@@ -1433,6 +1444,53 @@ def simulate_fast_ensemble(
         sae=run.sae,
         rmse=np.sqrt(run.ssq / spec.T),
         diverged_at=_diverged(run.status),
+    )
+
+
+def _members(value: Any, a: int, b: int) -> Any:
+    """Members ``a..b-1`` of plants or disturbances (one shared by all stays as it is)."""
+    if isinstance(value, DisturbanceDraw):
+        shared = len(value.seeds) == 1
+        return value if shared else dataclasses.replace(value, seeds=value.seeds[a:b])
+    if isinstance(value, Disturbances) or len(value) == 1:
+        return value
+    return list(value)[a:b]
+
+
+def _ensemble_part(
+    part: tuple[int, int],
+    design: Any,
+    reference: np.ndarray,
+    plants: Any,
+    disturbances: Any,
+    options: dict[str, Any],
+) -> FastEnsembleResult:
+    """Members ``part[0]..part[1]-1`` of an ensemble (what an executor's worker runs)."""
+    a, b = part
+    return simulate_fast_ensemble(
+        design, reference, _members(plants, a, b), _members(disturbances, a, b), **options
+    )
+
+
+def _ensemble_on(
+    executor: Any, design: Any, spec: _Spec, disturbances: Any, options: dict[str, Any]
+) -> FastEnsembleResult:
+    """An ensemble run in chunks of consecutive members on an executor, put back together."""
+    E = spec.members
+    size = math.ceil(E / (4 * workers_of(executor)))
+    parts = [(c[0], c[-1] + 1) for c in chunked(range(E), size)]
+    fixed = (design, spec.reference, spec.cascades, disturbances, options)
+    done = [f.result() for f in [executor.submit(_ensemble_part, p, *fixed) for p in parts]]
+    joined = {
+        name: np.concatenate([getattr(r, name) for r in done])
+        for name in ("y", "u", "d", "sae", "rmse")
+    }
+    return FastEnsembleResult(
+        label=done[0].label,
+        reference=done[0].reference,
+        kept=done[0].kept,
+        diverged_at=tuple(x for r in done for x in r.diverged_at),
+        **joined,
     )
 
 

@@ -17,6 +17,7 @@ __all__ = [
     "ScenarioError",
     "SimulationError",
     "StoreError",
+    "SweepError",
 ]
 
 
@@ -54,3 +55,7 @@ class PlottingError(CascadeILCError, ValueError):
 
 class StoreError(CascadeILCError, ValueError):
     """A learning store (:mod:`cascade_ilc.store`) is unusable or belongs to another design."""
+
+
+class SweepError(CascadeILCError, ValueError):
+    """A sweep description or its results file is not valid (:mod:`cascade_ilc.sweep`)."""

@@ -1398,8 +1398,8 @@ def main_sweep(
         if scheduler is not None:
             client = _client(scheduler)
             try:
-                caches = sorted(set(client.run(_worker_setup).values()))
-                print(f"Dask workers: {len(caches and client.nthreads())}; numba cache: {caches}")
+                caches = client.run(_worker_setup)  # worker address -> its numba cache
+                print(f"Dask: {len(caches)} workers; numba cache: {sorted(set(caches.values()))}")
                 rep = run_sweep(sweep, results, executor=client.get_executor(), progress=progress)
             finally:
                 client.close()

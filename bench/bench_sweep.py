@@ -73,9 +73,10 @@ def run() -> dict:
     run_points(sweep, [0])  # compile / load the numba cache before timing
     with tempfile.TemporaryDirectory() as d:
         folder = Path(d)
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         serial = run_sweep(sweep, folder / "serial.sqlite")
         serial_s = time.perf_counter() - t
+        serial_cpu = time.process_time() - cpu  # both threads: the kernel and the noise draws
         compute_s = _compute_seconds(folder / "serial.sqlite")
         with _pool(2) as pool:
             list(pool.map(run_points, [sweep, sweep], [[0], [1]]))  # start and warm the workers
@@ -90,14 +91,14 @@ def run() -> dict:
         same = _rows(folder / "serial.sqlite") == _rows(folder / "two.sqlite")
     speedup = serial_s / two_s
     per_sample = compute_s / samples
-    overhead_point = max(0.0, two_s - compute_s / 2) * 2 / P  # worker-seconds per point
-    overhead_task = task_s / two.chunk
+    cpu_per_sample = serial_cpu / samples  # what a dedicated core would take, at most
+    loss = max(0.0, 2 * two_s - compute_s) / (2 * two_s)  # idle or contended worker time
+    overhead_point = task_s / two.chunk  # scheduling: an empty task, per point of a chunk
     big_points, big_plants, big_batches = BIG
     big_samples = big_points * big_plants * big_batches * T1
-    point_s = big_plants * big_batches * T1 * per_sample
-    projected = {
-        w: math.ceil(big_points / w) * point_s + big_points / w * overhead_point for w in (1, 10, 100)
-    }
+    point_s = big_plants * big_batches * T1 * cpu_per_sample
+    rounds = {w: math.ceil(big_points / w) for w in (1, 10, 100)}  # one point per task
+    projected = {w: r * (point_s + overhead_point) for w, r in rounds.items()}
     print(
         f"sweep: {P} points x {sweep.members} plants x {sweep.batches} batches x {T1} samples "
         f"= {samples:.3g} closed-loop samples, {serial.invalid} invalid"
@@ -107,14 +108,21 @@ def run() -> dict:
     print(f"{'2 workers':<12} {two_s:8.2f} {two.computed:7d} {two.chunk:6d}")
     print(f"speed-up 2 workers / serial: {speedup:.2f}x (target >= 1.7x); same results: {same}")
     print(
-        f"compute {compute_s:.2f} s = {per_sample * 1e9:.1f} ns per sample; scheduling overhead "
-        f"{overhead_point * 1e3:.2f} ms per point ({overhead_point / (compute_s / P):.1%} of a "
-        f"point's {compute_s / P * 1e3:.1f} ms); an empty task costs {task_s * 1e3:.2f} ms = "
-        f"{overhead_task * 1e3:.3f} ms per point of a chunk"
+        f"serial: {compute_s:.2f} s of points = {per_sample * 1e9:.1f} ns per sample (wall), "
+        f"{serial_cpu:.2f} s CPU = {cpu_per_sample * 1e9:.1f} ns per sample: the process had "
+        f"{serial_cpu / serial_s:.2f} cores (the machine is shared; the engine draws noise in a "
+        "thread beside its kernel)"
+    )
+    print(
+        f"scheduling: an empty task costs {task_s * 1e3:.2f} ms = {overhead_point * 1e3:.3f} ms "
+        f"per point in chunks of {two.chunk} ({overhead_point / (compute_s / P):.2%} of a "
+        f"point's {compute_s / P * 1e3:.1f} ms); 2 workers: {loss:.1%} of their time beyond "
+        "the serial compute (contention for the 2 cores, the last chunks)"
     )
     print(
         f"projected: {big_points} points x {big_plants} plants x {big_batches} batches "
-        f"({big_samples:.2g} samples), one point = {point_s:.0f} s:"
+        f"({big_samples:.2g} samples), one point = {point_s:.0f} s on a dedicated core (the "
+        "CPU time per sample), one point per task:"
     )
     for w, s in projected.items():
         print(f"  {w:>4} workers: {s:10.0f} s = {s / 3600:7.2f} h")
@@ -126,9 +134,12 @@ def run() -> dict:
         "speedup": speedup,
         "identical": same,
         "ns_per_sample": per_sample * 1e9,
+        "serial_cpu_s": serial_cpu,
+        "cpu_ns_per_sample": cpu_per_sample * 1e9,
         "overhead_ms_per_point": overhead_point * 1e3,
         "overhead_fraction": overhead_point / (compute_s / P),
         "empty_task_ms": task_s * 1e3,
+        "two_workers_loss": loss,
         "chunk": two.chunk,
         "projected_s": {str(w): s for w, s in projected.items()},
     }

@@ -32,6 +32,7 @@ from cascade_ilc.sweep import (
     _design,
     _scaled_stage,
     main_sweep,
+    run_points,
     write_report,
 )
 
@@ -252,8 +253,50 @@ class TestRun:
             assert not better.any()
         assert best[0] in front  # the smallest worst-case SAE is always on the front
 
+    def test_constraint_activity_counts_the_samples_beyond_each_bound(self, tmp_path):
+        bounds = "\n[constraints]\nu = { upper = 10 }\nrate = { lower = -2, upper = 2 }\n"
+        (tmp_path / "scenario.toml").write_text(SCENARIO + bounds, encoding="utf-8")
+        body = 'record = ["constraints"]\nnoise_seeds = 2\n[grid]\ngamma = [100]\n'
+        path = tmp_path / "s.toml"
+        path.write_text('scenario = "scenario.toml"\n' + body, encoding="utf-8")
+        sweep = load_sweep(path)
+        (p,) = run_points(sweep, [0])
+        # by hand: the last batch of both members, u > 10 and |Δt u| > 2 (u(-1) = 0)
+        sc = sweep.scenario
+        run = simulate_fast_ensemble(
+            _design(sweep, p.params), sc.reference, sc.plant,
+            DisturbanceDraw(sc.disturbances, 4, sweep.noise(0)), keep="sae",
+        )  # fmt: skip
+        u = run.u[:, -1]
+        du = np.diff(u, prepend=0.0, axis=-1)
+        assert p.figures["constraints"] == {
+            "u": float(np.mean(u > 10)),
+            "rate": float(np.mean((du > 2) | (du < -2))),
+        }
+        assert 0 < p.figures["constraints"]["u"] < 1  # u starts near 19 (printed once), then falls
+
 
 class TestDistributed:
+    def test_a_broken_process_pool_leaves_points_missing_for_the_next_run(self, serial, tmp_path):
+        import multiprocessing
+
+        sweep, path, _ = serial
+        ctx = multiprocessing.get_context("spawn")
+        results = tmp_path / "pool.sqlite"
+        with ProcessPoolExecutor(2, mp_context=ctx) as pool:
+            list(pool.map(abs, [1, 2]))  # both processes started
+
+            def kill_one(done: int, total: int) -> None:
+                if done == 1:
+                    os.kill(next(iter(pool._processes)), signal.SIGKILL)
+
+            first = run_sweep(sweep, results, executor=pool, progress=kill_one)
+        assert first.missing > 0 and "BrokenProcessPool" in first.error
+        with ProcessPoolExecutor(2, mp_context=ctx) as pool:  # what --workers does next
+            second = run_sweep(sweep, results, executor=pool)
+        assert second.computed == first.missing and second.missing == 0
+        assert _rows(results) == _rows(path)
+
     def test_local_cluster_and_one_worker_give_the_serial_numbers(self, serial, client, tmp_path):
         sweep, path, _ = serial
         dask_path = tmp_path / "dask.sqlite"

@@ -281,19 +281,17 @@ class TestDistributed:
         import multiprocessing
 
         sweep, path, _ = serial
-        ctx = multiprocessing.get_context("spawn")
         results = tmp_path / "pool.sqlite"
-        with ProcessPoolExecutor(2, mp_context=ctx) as pool:
-            list(pool.map(abs, [1, 2]))  # both processes started
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            pool.submit(abs, 1).result()  # the process is up
 
-            def kill_one(done: int, total: int) -> None:
-                if done == 1:
+            def kill_it(done: int, total: int) -> None:
+                if done == 1:  # the pool's only worker, with 7 points queued
                     os.kill(next(iter(pool._processes)), signal.SIGKILL)
 
-            first = run_sweep(sweep, results, executor=pool, progress=kill_one)
+            first = run_sweep(sweep, results, executor=pool, progress=kill_it)
         assert first.missing > 0 and "BrokenProcessPool" in first.error
-        with ProcessPoolExecutor(2, mp_context=ctx) as pool:  # what --workers does next
-            second = run_sweep(sweep, results, executor=pool)
+        second = run_sweep(sweep, results)  # what --workers does next, with a new pool
         assert second.computed == first.missing and second.missing == 0
         assert _rows(results) == _rows(path)
 

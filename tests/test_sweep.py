@@ -305,6 +305,17 @@ class TestDistributed:
         assert main_sweep(sweep_file, tmp_path / "one", workers=1) == 0
         assert _rows(tmp_path / "one" / "results.sqlite") == _rows(path)
 
+    def test_the_command_on_a_running_scheduler(self, serial, client, tmp_path, capsys):
+        sweep_file = _sweep_file(tmp_path, SMALL)
+        assert main_sweep(sweep_file, tmp_path / "s", scheduler=client.scheduler.address) == 0
+        assert _rows(tmp_path / "s" / "results.sqlite") == _rows(serial[1])
+        assert "Dask: 2 workers; numba cache:" in capsys.readouterr().out
+
+    def test_scheduler_without_dask_names_the_extra(self, tmp_path, monkeypatch, capsys):
+        monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed fails
+        assert main_sweep(_sweep_file(tmp_path, SMALL), tmp_path, scheduler="tcp://x:1") == 2
+        assert "pip install 'cascade-ilc[distributed]'" in capsys.readouterr().err
+
     def test_executor_gives_the_same_numbers(self, client, tmp_path):
         ex = client.get_executor()
         sc = _scenario(tmp_path)
@@ -399,3 +410,11 @@ def test_killed_command_reruns_only_the_missing_points(serial, tmp_path):
     reference = tmp_path / "reference.sqlite"
     run_sweep(sweep, reference)
     assert _rows(out / "results.sqlite") == _rows(reference)
+
+
+def test_importing_the_package_does_not_import_dask():
+    code = (
+        "import sys, cascade_ilc.sweep; print(sorted({'dask', 'distributed'} & set(sys.modules)))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stderr

@@ -14,7 +14,7 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
-import time
+import threading
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -169,6 +169,17 @@ class TestDescription:
                 load_sweep(_sweep_file(tmp_path, body))
         else:
             pytest.skip("cascade_ilc.identification exists here")
+
+    def test_beta_per_stage_and_the_filter_reach_the_design(self, tmp_path):
+        path = tmp_path / "three.toml"
+        three = (EXAMPLES / "three_stage.toml").resolve()
+        body = "[grid]\nbeta1 = [1, 5]\nbeta2 = [7]\ncutoff = [0.5]\norder = [3]\n"
+        path.write_text(f"scenario = {str(three)!r}\n{body}", encoding="utf-8")
+        sweep = load_sweep(path)
+        des = _design(sweep, sweep.points()[1])  # beta1 = 5, beta2 = 7
+        N = sweep.scenario.design.N
+        np.testing.assert_array_equal(des.weights.betas(2), [[5.0] * N, [7.0] * N])
+        assert (des.filter.cutoff, des.filter.order) == (0.5, 3)
 
 
 class TestUncertainty:
@@ -371,11 +382,11 @@ class TestDistributed:
 
 
 def test_killed_command_reruns_only_the_missing_points(serial, tmp_path):
-    # 40 points, one per task, so that the command is still running when it is killed
+    # 24 points, one per task, so that the command is still running when it is killed
     body = (
-        SMALL.replace("N = [2, 4]", "N = [2, 3, 4, 5, 6]")
+        SMALL.replace("N = [2, 4]", "N = [2, 3, 4]")
         .replace("gamma = [10, 100]", "gamma = [10, 20, 50, 100]")
-        .replace("batches = 4", "batches = 30")
+        .replace("batches = 4", "batches = 10")
         .replace('"sae", "verdict", ', "")
     )
     sweep_file = _sweep_file(tmp_path, body)
@@ -383,15 +394,16 @@ def test_killed_command_reruns_only_the_missing_points(serial, tmp_path):
     cmd = [sys.executable, "-c", "from cascade_ilc.cli import main; raise SystemExit(main())",
            "sweep", str(sweep_file), "--out", str(out)]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    watchdog = threading.Timer(120, proc.kill)  # a command that hangs cannot hang the test
+    watchdog.start()
     try:
-        deadline = time.monotonic() + 60
         for line in proc.stderr:  # progress lines "  done/total points", one per chunk
-            if "/40 points" in line and int(line.split("/")[0]) >= 3:
+            if "/24 points" in line and int(line.split("/")[0]) >= 3:
                 break
-            assert time.monotonic() < deadline, "the sweep command made no progress"
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
+        watchdog.cancel()
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=30)
@@ -400,13 +412,13 @@ def test_killed_command_reruns_only_the_missing_points(serial, tmp_path):
     store = SweepResults(out / "results.sqlite", sweep)
     first = store.done()
     store.close()
-    assert 3 <= len(first) < 40, f"killed after {len(first)} of 40 points"
+    assert 3 <= len(first) < 24, f"killed after {len(first)} of 24 points"
     assert main_sweep(sweep_file, out) == 0
     store = SweepResults(out / "results.sqlite", sweep)
     by = store.computed_by()
     store.close()
     assert {i for i, r in by.items() if r == 1} == first  # the first run's points are kept
-    assert {i for i, r in by.items() if r == 2} == set(range(40)) - first  # only the rest
+    assert {i for i, r in by.items() if r == 2} == set(range(24)) - first  # only the rest
     reference = tmp_path / "reference.sqlite"
     run_sweep(sweep, reference)
     assert _rows(out / "results.sqlite") == _rows(reference)

@@ -914,6 +914,11 @@ class SweepRun:
         The run's number in the file.
     seconds : float
         Wall time.
+    busy : float
+        Seconds spent computing the points of this run, summed over the points: beside
+        ``workers * seconds``, what scheduling and waiting left of the workers' time.
+    workers : int
+        Tasks the executor ran at once.
     error : str
         The last failure of a task, if any.
     """
@@ -927,6 +932,8 @@ class SweepRun:
     chunk: int
     run: int
     seconds: float
+    busy: float = 0.0
+    workers: int = 1
     error: str = ""
 
 
@@ -981,7 +988,7 @@ def run_sweep(
         size = _chunk_size(sweep, len(todo), workers)
         kind = "serial" if executor is None else type(executor).__name__
         run = store.start_run(kind, workers)
-        computed, error = 0, ""
+        computed, busy, error = 0, 0.0, ""
         chunks = chunked(todo, size)
         for _ in range(_integer("retries", retries, 0) + 1):
             if not chunks:
@@ -994,6 +1001,7 @@ def run_sweep(
                     continue
                 store.write(outcome, run)
                 computed += len(outcome)
+                busy += sum(r.seconds for r in outcome)
                 if progress is not None:
                     progress(reused + computed, total)
             chunks = failed
@@ -1013,6 +1021,8 @@ def run_sweep(
         chunk=size,
         run=run,
         seconds=seconds,
+        busy=busy,
+        workers=workers,
         error=error,
     )
 
@@ -1411,10 +1421,11 @@ def main_sweep(
                     break
         else:
             rep = run_sweep(sweep, results, progress=progress)
+        share = rep.busy / (rep.workers * rep.seconds) if rep.computed else 0.0
         print(
-            f"computed {rep.computed} points in {rep.seconds:.1f} s (chunks of {rep.chunk}), "
-            f"{rep.reused} already in {results}; {rep.invalid} invalid or failed, "
-            f"{rep.missing} missing"
+            f"computed {rep.computed} points in {rep.seconds:.1f} s (chunks of {rep.chunk}; "
+            f"{rep.workers} workers busy {share:.0%} of the time), {rep.reused} already in "
+            f"{results}; {rep.invalid} invalid or failed, {rep.missing} missing"
         )
         files = write_report(results, sweep, out)
         store = SweepResults(results, sweep)

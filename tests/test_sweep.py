@@ -128,6 +128,11 @@ class TestDescription:
         assert pts[-1] == {"N": 4, "M": 3, "gamma": 100.0}
         assert len(sweep.plants) == 3 and sweep.members == 6  # nominal + 2 draws, x 2 seeds
 
+    def test_the_example_sweep_file(self):
+        sweep = load_sweep(EXAMPLES / "sweeps" / "paper.toml")  # as documented in docs/sweep.md
+        assert len(sweep.points()) == 3 * 3 * 4 and sweep.members == 8 * 2
+        assert sweep.record == ("final", "best", "sae", "verdict")
+
     def test_noise_seeds_are_spawned_from_the_sweep_seed(self, serial):
         sweep, _, _ = serial
         child = np.random.SeedSequence(7).spawn(8)[5]  # the definition in the module docstring

@@ -128,7 +128,7 @@ def _parser() -> argparse.ArgumentParser:
     res.add_argument("--store", required=True, type=_directory, help="SQLite store file")
     res.add_argument("--batches", type=_at_least(1), help="new number of batches in all")
     swp = sub.add_parser("sweep", help="run a sweep of design points (docs/sweep.md)")
-    swp.add_argument("sweep", type=Path, help="sweep file (see examples/sweep.toml)")
+    swp.add_argument("sweep", type=Path, help="sweep file (see examples/sweeps/paper.toml)")
     swp.add_argument(
         "--out", required=True, type=_directory, help="directory for results.sqlite and figures"
     )

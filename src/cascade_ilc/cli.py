@@ -16,6 +16,10 @@
 ``cascade-ilc resume --store FILE [--batches K]``
     Continue the campaign of a store after a crash or a restart, from its last complete
     batch, up to its number of batches (or ``K`` in all).
+``cascade-ilc sweep SWEEP.toml --out DIR [--workers N | --scheduler tcp://HOST:PORT]``
+    A sweep of design points over uncertain plants and noise (:mod:`cascade_ilc.sweep`,
+    docs/sweep.md), in this process, on ``N`` local processes or on a Dask cluster;
+    a rerun computes only the points missing from ``DIR/results.sqlite``.
 
 ``cascade-ilc machine-sim SCENARIO.toml --endpoint URL [--period P | --lockstep]``
     Serve the scenario's true process as a simulated OPC UA machine.
@@ -132,7 +136,7 @@ def _parser() -> argparse.ArgumentParser:
     res.add_argument("--store", required=True, type=_store_file, help="SQLite store file")
     res.add_argument("--batches", type=_at_least(1), help="new number of batches in all")
     dash = sub.add_parser("dashboard", help="serve a live view of a store in the browser")
-    dash.add_argument("--store", required=True, type=_directory, help="SQLite store file")
+    dash.add_argument("--store", required=True, type=_store_file, help="SQLite store file")
     dash.add_argument("--port", type=_at_least(1), default=5006, help="TCP port (default 5006)")
     dash.add_argument(
         "--bind", default="127.0.0.1", help="address to listen on (default 127.0.0.1 only)"
@@ -144,6 +148,14 @@ def _parser() -> argparse.ArgumentParser:
     from .machine.commands import add_parsers as add_machine_parsers
 
     add_machine_parsers(sub, _at_least)
+    swp = sub.add_parser("sweep", help="run a sweep of design points (docs/sweep.md)")
+    swp.add_argument("sweep", type=Path, help="sweep file (see examples/sweeps/paper.toml)")
+    swp.add_argument(
+        "--out", required=True, type=_directory, help="directory for results.sqlite and figures"
+    )
+    where = swp.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_at_least(1), help="local worker processes")
+    where.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://HOST:PORT)")
     return p
 
 
@@ -210,6 +222,10 @@ def _command(args: argparse.Namespace) -> int:
         return _campaign(args)
     if args.command == "dashboard":
         return _dashboard(args)
+    if args.command == "sweep":
+        from .sweep import main_sweep
+
+        return main_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler)
     try:
         scenario = paper_scenario() if args.command == "reproduce" else load_scenario(args.scenario)
         if args.command == "analyze":

@@ -754,3 +754,18 @@ class TestSlowlyLearnedDirections:
         dist = Disturbances([s.repeatable(T) for s in specs], batches=200_000)
         sim = simulate_fast(design, ref, plant, dist, keep="sae")
         assert sim.sae[-1] < 1e-4 < sim.sae[10_000]
+
+
+def test_lfilter_equals_scipy():
+    # the analysis's own filter against scipy.signal.lfilter (what it replaces)
+    import scipy.signal
+
+    from cascade_ilc.analysis import _lfilter
+
+    rng = np.random.default_rng(1)
+    for b, a in (([1.0], [1, -1.5, 0.7]), ([0, 0.5, 0.2], [2.0, -1.5, 0.7, 0.1]), ([1, 2], [1.0])):
+        x = rng.normal(size=(40, 3))
+        np.testing.assert_allclose(
+            _lfilter(b, a, x), scipy.signal.lfilter(b, a, x, axis=0), rtol=1e-12, atol=1e-12
+        )
+        np.testing.assert_allclose(_lfilter(b, a, x[:, 0]), scipy.signal.lfilter(b, a, x[:, 0]))

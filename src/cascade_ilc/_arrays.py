@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import reprlib
-from collections.abc import Sequence
+import threading
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -14,6 +16,7 @@ __all__ = [
     "finite_matrix",
     "finite_number",
     "frozen",
+    "one_blas_thread",
     "to_float_array",
 ]
 
@@ -151,3 +154,40 @@ def finite_matrix(
     if finite and not np.all(np.isfinite(arr)):
         raise error(f"{name} must be finite, got a NaN or an infinity")
     return frozen(arr)
+
+
+_BLAS = threading.local()
+
+
+def one_blas_thread(fn: Callable) -> Callable:
+    """Run ``fn`` with one BLAS thread (threadpoolctl), once at the outermost call.
+
+    The library's dense algebra is many small problems: one thread is faster than
+    several competing for the cores, and much faster on a loaded machine. Nested calls
+    (an analysis inside a tuning map) do not pay for the limit again.
+
+    Parameters
+    ----------
+    fn : callable
+        The function to wrap.
+
+    Returns
+    -------
+    callable
+        ``fn`` with the same signature and docstring.
+    """
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        if getattr(_BLAS, "on", False):
+            return fn(*args, **kwargs)
+        from threadpoolctl import threadpool_limits
+
+        _BLAS.on = True
+        try:
+            with threadpool_limits(limits=1, user_api="blas"):
+                return fn(*args, **kwargs)
+        finally:
+            _BLAS.on = False
+
+    return wrapper

@@ -44,11 +44,8 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
-import scipy.sparse
-import scipy.sparse.linalg
 
-from ._arrays import frozen, to_float_array
+from ._arrays import frozen, one_blas_thread, to_float_array
 from .controllers import as_reference
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
 from .exceptions import CascadeILCError, DesignError, ModelError, SimulationError
@@ -214,11 +211,36 @@ def _plant_terms(law: _LawTerms, plant: Cascade) -> _PlantTerms:
     return _PlantTerms(num=tuple(num), den=tuple(den), char=char, prod_a=prod_a, delay=int(nz[0]))
 
 
+def _lfilter(b: Any, a: Any, x: np.ndarray) -> np.ndarray:
+    """``(b/a)(q^-1)`` applied along axis 0 from rest, as ``scipy.signal.lfilter(b, a, x, axis=0)``.
+
+    Written out (a short FIR sum, then the recursion in ``a``) so that importing this
+    module does not import :mod:`scipy.signal`.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float) / a[0]
+    a = a / a[0]
+    x = np.asarray(x, dtype=float)
+    n = x.shape[0]
+    w = np.zeros(x.shape)
+    for j, c in enumerate(b[:n]):
+        if c != 0.0:
+            w[j:] += c * x[: n - j]
+    p = int(np.max(np.flatnonzero(a), initial=0))
+    if p == 0:
+        return w
+    back = a[p:0:-1]  # a_p .. a_1, oldest first
+    y = np.zeros((p + n, *x.shape[1:]))
+    for t in range(n):
+        y[p + t] = w[t] - back @ y[t : t + p]
+    return y[p:]
+
+
 def _markov(pt: _PlantTerms, i: int, n: int) -> np.ndarray:
     """First ``n`` Markov parameters of the plant from ``u`` to ``y_i``."""
     imp = np.zeros(n)
     imp[0] = 1.0
-    return scipy.signal.lfilter(pt.num[i], pt.den[i], imp)
+    return _lfilter(pt.num[i], pt.den[i], imp)
 
 
 def _lower_toeplitz(h: np.ndarray) -> np.ndarray:
@@ -228,11 +250,13 @@ def _lower_toeplitz(h: np.ndarray) -> np.ndarray:
 def _causal(b: np.ndarray, a: np.ndarray, M: np.ndarray) -> np.ndarray:
     """``(b/a)(q^-1)`` applied to every column of ``M`` (a lower-triangular Toeplitz product)."""
     with np.errstate(all="ignore"):
-        return scipy.signal.lfilter(b, a, M, axis=0)
+        return _lfilter(b, a, M)
 
 
 def _window(E0: np.ndarray, T: int) -> scipy.sparse.csr_matrix:
     """``E``: row ``t`` is ``sum_j E0[j] e(min(t + 1 + j, T))`` (held beyond ``T``)."""
+    import scipy.sparse  # here: importing the module does not pay for scipy.sparse
+
     n = T + 1
     rows = np.repeat(np.arange(n), E0.size)
     cols = np.minimum(rows + 1 + np.tile(np.arange(E0.size), n), T)
@@ -247,7 +271,7 @@ def _disturbance_response(plant: Cascade, d: np.ndarray) -> np.ndarray:
     x = np.zeros(d.shape[1])
     for i in range(S - 1, -1, -1):
         st = plant.stages[i]
-        out[i] = scipy.signal.lfilter([1.0], st.A, scipy.signal.lfilter(st.B, [1.0], x) + d[i])
+        out[i] = _lfilter([1.0], st.A, _lfilter(st.B, [1.0], x) + d[i])
         x = out[i]
     return out
 
@@ -345,7 +369,7 @@ class LiftedMap:
         yd = _disturbance_response(self.plant, self._check_d(d))
         ff = np.zeros(self.T + 1)
         for row, poly in self.feedback:
-            ff += scipy.signal.lfilter(poly, [1.0], yd[row])
+            ff += _lfilter(poly, [1.0], yd[row])
         prod_a = np.ones(1)
         for st in self.plant.stages:
             prod_a = np.convolve(prod_a, st.A)
@@ -469,6 +493,7 @@ def _prepare(
     return _law_terms(design, observed, len(plant.stages)), plant, ref
 
 
+@one_blas_thread
 def lifted_map(
     design: CascadeDesign | BaselineDesign,
     plant: Cascade,
@@ -565,6 +590,7 @@ def _time(pt: _PlantTerms, T: int) -> TimeDirection:
     )
 
 
+@one_blas_thread
 def time_direction(
     design: CascadeDesign | BaselineDesign,
     plant: Cascade,
@@ -681,6 +707,7 @@ def _bands(w: np.ndarray, mask: np.ndarray) -> tuple[tuple[float, float], ...]:
     return tuple(out)
 
 
+@one_blas_thread
 def learning_gain(
     design: CascadeDesign | BaselineDesign,
     plant: Cascade,
@@ -1060,7 +1087,7 @@ def _batch(
     # batch 1 (batch 0 is all zeros), then u_k = Φ_u u_{k-1} + f
     ff = np.zeros(n)
     for row, poly in b.law.Y:
-        ff += scipy.signal.lfilter(poly, [1.0], yd[row])
+        ff += _lfilter(poly, [1.0], yd[row])
     with np.errstate(all="ignore"):
         u1 = b.inv(b.Ew @ ref + ff)
         f = b.psi @ np.concatenate([*yd, np.zeros(n)]) + u1
@@ -1389,6 +1416,7 @@ def _analyze(
     )
 
 
+@one_blas_thread
 def analyze(
     design: CascadeDesign | BaselineDesign,
     plant: Cascade,
@@ -1485,6 +1513,7 @@ def verdict(
     ).verdict
 
 
+@one_blas_thread
 def analyze_scenario(
     scenario: Any, solution: str, *, batches: int = 100, transient: bool = True
 ) -> Analysis:
@@ -1546,6 +1575,7 @@ def _perturb(plant: Cascade, coefs: list, delta: np.ndarray) -> Cascade:
     )
 
 
+@one_blas_thread
 def uncertainty_set(
     plant: Cascade, p: float, *, samples: int | None = None, seed: int = 0
 ) -> tuple[Cascade, ...]:
@@ -1661,6 +1691,7 @@ def _robust(
     return Robustness(verdicts=tuple(verdicts), worst=worst, worst_plant=where, converges=ok)
 
 
+@one_blas_thread
 def robustness(
     design: CascadeDesign | BaselineDesign,
     plants: Sequence[Cascade],
@@ -1713,6 +1744,7 @@ def robustness(
     )
 
 
+@one_blas_thread
 def largest_perturbation(
     design: CascadeDesign | BaselineDesign,
     plant: Cascade,
@@ -1810,6 +1842,7 @@ class FilterChoice:
     design: CascadeDesign | None
 
 
+@one_blas_thread
 def choose_filter(
     design: CascadeDesign,
     plants: Sequence[Cascade],
@@ -1975,6 +2008,7 @@ class TuningMap:
         }
 
 
+@one_blas_thread
 def tuning_map(
     model: Cascade,
     plant: Cascade,

@@ -44,17 +44,8 @@ from . import __version__
 from .analysis import Analysis, Verdict, analyze_scenario, largest_perturbation, tuning_map
 from .campaign import CampaignStatus, resume_campaign, run_campaign
 from .design import Weights
+from .engine import simulate_fast
 from .exceptions import CascadeILCError
-from .plotting import (
-    plot_learning_gain,
-    plot_outputs,
-    plot_poles,
-    plot_sae,
-    plot_sae_comparison,
-    plot_sae_prediction,
-    plot_tuning_map,
-    save_figure,
-)
 from .scenarios import (
     SOLUTIONS,
     Scenario,
@@ -307,7 +298,7 @@ def _write(
         for i in range(res.stages):
             signals[f"{key}_y{i}"] = res.y[i]
             signals[f"{key}_d{i}"] = res.d[i]
-    np.savez_compressed(out / "signals.npz", reference=scenario.reference, **signals)
+    np.savez(out / "signals.npz", reference=scenario.reference, **signals)
     return ["results.json", "signals.npz", *figures]
 
 
@@ -332,6 +323,8 @@ def _figures(
     results: dict[str, SimulationResult], out: Path, *, paper: bool, name: str
 ) -> list[str]:
     """Draw and save every figure, titled with the scenario (and the paper's figure)."""
+    from .plotting import plot_outputs, plot_sae, plot_sae_comparison, save_figure  # matplotlib
+
     files = []
     for key, res in results.items():
         for kind in ("sae", "outputs"):
@@ -424,6 +417,14 @@ def _verdicts(scenario: Scenario, keys: list[str]) -> dict[str, Verdict]:
 
 def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     """``cascade-ilc analyze``: the report, the figures and the verdicts."""
+    from .plotting import (  # matplotlib, only here
+        plot_learning_gain,
+        plot_poles,
+        plot_sae_prediction,
+        plot_tuning_map,
+        save_figure,
+    )
+
     out: Path = args.out
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -434,10 +435,15 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     keys = [k for k in scenario.solutions if k != "solution2-loops"]
     if "solution2-loops" in scenario.solutions and "solution2" not in keys:
         keys.append("solution2")
+    _stage("the batch-to-batch map and its verdict")
     analyses = {key: analyze_scenario(scenario, key, batches=K) for key in keys}
+    _stage(f"noise-free check: {K} batches of the closed loop")
     runs = {key: _noise_free_run(scenario, key, K) for key in keys}
+    _stage("tuning maps")
     maps = {key: _tuning(scenario, key) for key in keys}
+    _stage("largest model perturbation that still converges")
     margins = {key: _margin(scenario, key) for key in keys}
+    _stage("figures")
     report = {
         "scenario": scenario.name,
         "description": scenario.description,
@@ -522,9 +528,20 @@ def _verdict_lines(label: str, a: Analysis, run: SimulationResult, margin: float
     return "\n".join(lines)
 
 
+def _stage(text: str) -> None:
+    """One progress line on stderr per stage of ``analyze``."""
+    print(f"cascade-ilc analyze: {text} ...", file=sys.stderr, flush=True)
+
+
 def _noise_free_run(scenario: Scenario, key: str, K: int) -> SimulationResult:
     """The solution against the plant with only the repeatable disturbances."""
     d = np.stack([_repeatable(spec, scenario.T) for spec in scenario.disturbances])
+    if scenario.constraints is None and scenario.faults is None and key != "solution2-loops":
+        observed = (0, scenario.stages - 1) if key == "solution2-two-stage" else None
+        return simulate_fast(  # the compiled engine: the same numbers as the controller's
+            make_design(scenario, key), scenario.reference, scenario.plant,
+            Disturbances(list(d), batches=K), observed=observed, label="simulation, no noise",
+        )  # fmt: skip
     return simulate(
         make_controller(scenario, key),
         CascadePlant(scenario.plant),

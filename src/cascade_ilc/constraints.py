@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import qpsolvers
 
 from ._arrays import frozen, to_float_array
 from .exceptions import DesignError
@@ -200,6 +199,8 @@ class Constraints:
         h = self.horizon
         if h is not None and (isinstance(h, bool) or not isinstance(h, int | np.integer) or h < 1):
             raise DesignError(f"horizon must be an integer >= 1 or None, got {h!r}")
+        import qpsolvers  # here: importing cascade_ilc does not pay for it
+
         if self.solver not in qpsolvers.available_solvers:
             raise DesignError(
                 f"solver must be one of the installed QP solvers "
@@ -379,6 +380,8 @@ class ConstrainedMove:
 
     def _qp(self, v_star: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
         """``min ½ v'Hv - v'H v*`` s.t. ``A v <= b``; ``None`` if infeasible."""
+        import qpsolvers
+
         H = self.hessian
         kwargs = {"primal_tol": TOLERANCE} if self.constraints.solver == "daqp" else {}
         try:

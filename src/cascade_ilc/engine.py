@@ -162,7 +162,7 @@ def _plants_of(cascades: Sequence[Cascade]) -> _Plants:
 
 def _run_batches(
     A, n, B, m, law_e, rows, last, width, coef, moves,
-    yr, yr_ext, d, k0, memory, slots, y_out, sae, ssq, status, qmat, limit, pad,
+    yr, yr_ext, d, k0, memory, slots, y_out, sae, ssq, status, qmat, qlo, qhi, limit, pad,
 ):  # fmt: skip
     """Run batches ``k0 .. k0 + d.shape[2] - 1`` of every member, from ``memory``.
 
@@ -173,7 +173,8 @@ def _run_batches(
     ``pad`` zeros before ``t = 0``) is the previous batch on entry and the last batch
     run (or ``qmat`` times it) on exit. A kept batch (``slots[k] >= 0``) is written to
     ``y_out[e, :, slots[k]]`` (row ``S`` is ``u``); ``sae``/``ssq`` get the sums of
-    ``|e|`` and ``e^2`` over ``t = 1..T``. ``status[e] = (code, k, t)``: code 1 when a
+    ``|e|`` and ``e^2`` over ``t = 1..T``; ``qmat[t, qlo[t]:qhi[t]]`` holds the
+    nonzero entries of row ``t``. ``status[e] = (code, k, t)``: code 1 when a
     signal left ``(-limit, limit)`` (the member stops; the samples computed stay, the
     rest of the batch is NaN), 2 when ``u`` was not finite. Members whose status is
     already set are skipped.
@@ -185,7 +186,7 @@ def _run_batches(
     q = moves.shape[0]
     P = pad
     cur = np.zeros((S + 1, P + T + 1))
-    err = np.empty(T + 1 + N)
+    ff = np.empty(T + 1)
     for e in range(E):
         if status[e, 0] != 0:
             continue
@@ -195,8 +196,23 @@ def _run_batches(
         for kk in range(d.shape[2]):
             k = k0 + kk
             cur[:, :] = 0.0
-            for j in range(T + 1 + N):  # previous batch's error, held beyond T
-                err[j] = yr_ext[j] - mem[0, P + min(j, T)]
+            # Everything that reads only batch k-1, once per batch, off the recursion:
+            # E e(t+1..t+N, k-1) (held beyond T), minus the law's terms on the memory,
+            # plus u(t, k-1) - u(t-1, k-1) of (34).
+            for t in range(T + 1):
+                c = P + t
+                f = mem[S, c] - mem[S, c - 1]
+                for j in range(N):
+                    f += law_e[j] * (yr_ext[t + 1 + j] - mem[0, P + min(t + 1 + j, T)])
+                for i in range(rows.shape[0]):
+                    r = rows[i]
+                    s0 = c + last[i] - width[i] + 1
+                    for j in range(width[i]):
+                        f -= coef[i, j] * mem[r, s0 + j]
+                for j in range(q):
+                    s = c - q + j
+                    f -= moves[j] * (mem[S, s] - mem[S, s - 1])
+                ff[t] = f
             code = 0
             stop = T
             acc = 0.0
@@ -220,18 +236,16 @@ def _run_batches(
                     code = 1
                 # 2. the collapsed law (33) and (34)
                 if code == 0:
-                    v = 0.0
-                    for j in range(N):
-                        v += law_e[j] * err[t + 1 + j]
+                    v = ff[t]
                     for i in range(rows.shape[0]):
                         r = rows[i]
                         s0 = c + last[i] - width[i] + 1
                         for j in range(width[i]):
-                            v += coef[i, j] * (cur[r, s0 + j] - mem[r, s0 + j])
+                            v += coef[i, j] * cur[r, s0 + j]
                     for j in range(q):
                         s = c - q + j
-                        v += moves[j] * ((cur[S, s] - mem[S, s]) - (cur[S, s - 1] - mem[S, s - 1]))
-                    u = cur[S, c - 1] + mem[S, c] - mem[S, c - 1] + v
+                        v += moves[j] * (cur[S, s] - cur[S, s - 1])
+                    u = cur[S, c - 1] + v
                     if not math.isfinite(u):
                         code = 2
                 if code != 0:
@@ -276,7 +290,7 @@ def _run_batches(
                 for r in range(S + 1):
                     for t in range(T + 1):
                         f = 0.0
-                        for s in range(T + 1):
+                        for s in range(qlo[t], qhi[t]):  # the nonzero band of row t
                             f += qmat[t, s] * cur[r, P + s]
                         mem[r, P + t] = f
 
@@ -331,7 +345,8 @@ def _smoke_arguments() -> tuple:
         np.ones(1, dtype=f), np.zeros(1, dtype=i), np.zeros(1, dtype=i),
         np.ones(1, dtype=i), np.zeros((1, 1)), np.zeros(0), np.ones(2), np.ones(3), d, 0,
         np.zeros((1, 3, 5)), np.zeros(1, dtype=i), np.zeros((1, 3, 1, 2)), np.zeros((1, 1)),
-        np.zeros((1, 1)), np.zeros((1, 3), dtype=i), np.zeros((0, 0)), DIVERGENCE_LIMIT, 3,
+        np.zeros((1, 1)), np.zeros((1, 3), dtype=i), np.zeros((0, 0)), np.zeros(0, dtype=i),
+        np.zeros(0, dtype=i), DIVERGENCE_LIMIT, 3,
     )  # fmt: skip
 
 
@@ -604,12 +619,15 @@ class _Compiled:
         self.yr_ext = np.concatenate([self.yr, np.full(N, self.yr[-1])])
         mf = spec.memory_filter
         self.qmat = np.array(mf) if isinstance(mf, np.ndarray) else np.zeros((0, 0))
+        self.qlo, self.qhi = _band(self.qmat)
         self.between = None if isinstance(mf, np.ndarray) else mf  # a function, or None
         S = plants.stages
         self.memory0 = np.zeros((S + 1, self.pad + T + 1))
         if spec.initial_batch is not None:
             self.memory0[:S, self.pad :] = spec.initial_batch.y
             self.memory0[S, self.pad :] = spec.initial_batch.u
+
+        self.kernel = _specialized(spec) or self.kernel
 
     def open(self, e0: int, e1: int) -> None:
         self.e0, self.e1 = e0, e1
@@ -626,12 +644,42 @@ class _Compiled:
             law.error, law.rows, law.last, law.width, law.coef, law.moves,
             self.yr, self.yr_ext, d, k0, self.memory, run.slots,
             run.y[e0:e1], run.sae[e0:e1], run.ssq[e0:e1], run.status[e0:e1],
-            self.qmat, DIVERGENCE_LIMIT, self.pad,
+            self.qmat, self.qlo, self.qhi, DIVERGENCE_LIMIT, self.pad,
         )  # fmt: skip
         if self.between is not None:  # one batch per call (see _drive)
             for j in np.flatnonzero(run.status[e0:e1, 0] == 0):
                 rows = self.memory[j, :, self.pad :]
                 rows[:] = _apply_filter(self.between, rows)
+
+
+def _band(qmat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First and one past the last nonzero column of every row of ``qmat``."""
+    if qmat.size == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    nz = qmat != 0
+    lo = np.where(nz.any(axis=1), np.argmax(nz, axis=1), 0)
+    hi = np.where(nz.any(axis=1), qmat.shape[1] - np.argmax(nz[:, ::-1], axis=1), 0)
+    return lo.astype(np.int64), hi.astype(np.int64)
+
+
+#: A run of at least this many samples (members x batches x (T + 1)) compiles a kernel
+#: specialized to the structure of its law and plant (see :mod:`cascade_ilc._kernels`);
+#: a shorter one uses it only when it was compiled before (numba's disk cache).
+SPECIALIZE_SAMPLES = 100_000
+
+
+def _specialized(spec: _Spec) -> Any:
+    """The kernel specialized to ``spec``'s structure, when worth it; else ``None``."""
+    from . import _kernels
+
+    law, plants = spec.law, spec.plants
+    key = _kernels.structure(
+        plants.stages, plants.n, plants.m, law.rows, law.last, law.width, law.moves.size
+    )
+    samples = spec.members * spec.source.batches * (spec.T + 1)
+    if samples < SPECIALIZE_SAMPLES and not _kernels.cached(key):
+        return None
+    return _kernels.load(key, _kernel().signatures[0])
 
 
 class _Python:

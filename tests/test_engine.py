@@ -939,3 +939,69 @@ class TestMemoryFilterFunction:
             simulate_fast(design, ref, plant, dist, memory_filter=lambda rows: rows[:1])
         with pytest.raises(SimulationError, match="memory_filter's result must be"):
             simulate_fast(design, ref, plant, dist, memory_filter=lambda rows: "x")
+
+
+class TestSpecializedKernels:
+    """Kernels generated for one structure (cascade_ilc._kernels) give the same numbers."""
+
+    @pytest.fixture(autouse=True)
+    def always(self, monkeypatch):
+        monkeypatch.setattr(engine, "SPECIALIZE_SAMPLES", 0)  # every run specializes
+
+    def specialized(self, design, plant, observed=None):
+        from cascade_ilc import _kernels
+
+        rows = (0,) if not hasattr(design, "C") else (observed or tuple(range(design.stages)))
+        law, plants = engine._law_of(design, rows), engine._plants_of((plant,))
+        key = _kernels.structure(
+            plants.stages, plants.n, plants.m, law.rows, law.last, law.width, law.moves.size
+        )
+        return key in _kernels._LOADED
+
+    @pytest.mark.parametrize("name", list(CASES))
+    def test_cases(self, name):
+        # the paper's two laws, three stages, and the divergence cases (every code path)
+        design, ref, plant, dist = case(name)
+        fast = simulate_fast(design, ref, plant, dist)
+        assert self.specialized(design, plant)
+        assert_same_run(fast, reference_run(design, ref, plant, dist))
+
+    @pytest.mark.parametrize("seed", [0, 1, 2])
+    def test_random_chains_with_filter_and_recorded_batch(self, seed):
+        # random S = 2..4, orders, horizons; a banded memory filter; a recorded batch 0
+        rng = np.random.default_rng(100 + seed)
+        S = 2 + seed % 3
+        model, plant = random_chain(rng, S), random_chain(rng, S)
+        N = int(rng.integers(S, 8))
+        M = int(rng.integers(1, N + 1))
+        T, K = int(rng.integers(5, 30)), 3
+        design = design_cascade(model, N, M, 1.0, rng.uniform(0, 5), rng.uniform(1, 10))
+        ref = rng.normal(size=T + 1) * 10
+        dist = Disturbances.draw([SignalSpec(noise=1.0)] * S, K, T, seed)
+        batch0 = BatchRecord(rng.normal(size=(S, T + 1)), rng.normal(size=T + 1))
+        Q = (2 * np.eye(T + 1) + np.eye(T + 1, k=1) + np.eye(T + 1, k=-1)) / 4
+        FilteredController.Q = Q
+        expected = simulate(FilteredController(design, ref, batch0), CascadePlant(plant), dist)
+        got = simulate_fast(design, ref, plant, dist, initial_batch=batch0, memory_filter=Q)
+        assert self.specialized(design, plant)
+        assert_same_run(got, expected)
+
+    def test_ensemble_of_perturbed_plants_with_divergent_members(self):
+        design, ref, plant, dist = case("diverges in batch 6")
+        plants = perturbed_plants(plant, 4, 0.3, seed=1)
+        res = simulate_fast_ensemble(design, ref, plants, dist)
+        for e, p in enumerate(plants):
+            assert_same_run(res[e], reference_run(design, ref, p, dist))
+        assert any(d is not None for d in res.diverged_at)  # some members do diverge
+
+    def test_source_is_plain_python_in_the_general_kernels_order(self):
+        from cascade_ilc import _kernels
+
+        key = _kernels.structure(2, (1, 1), (1, 0), (0, 1), (0, -1), (2, 1), 1)
+        text = _kernels.source(key)
+        compile(text, "<kernel>", "exec")  # valid Python
+        # y0(t) = -a0_1 y0(t-1) + b0_0 * 0 (y1(t) not yet measured) + b0_1 y1(t-1) + d0
+        assert "sb += b0_0 * 0.0" in text and "sb += b0_1 * x1_1" in text
+        # the law's windows: y0(t-1..t) and y1(t-1), in registers
+        assert "v += w0_0 * x0_1" in text and "v += w0_1 * x0_0" in text
+        assert "v += w1_0 * x1_1" in text

@@ -236,8 +236,8 @@ def cached(key: tuple) -> bool:
 def load(key: tuple, signature: Any) -> Any:
     """The compiled kernel of ``key`` (generated, written and compiled once), or ``None``.
 
-    ``signature`` is the general kernel's numba signature: the specialized one takes the
-    same arguments, and is compiled for them here (or loaded from numba's disk cache).
+    ``signature()`` gives the general kernel's numba signature: the specialized one takes
+    the same arguments, and is compiled for them here (or loaded from numba's disk cache).
     """
     if key in _LOADED:
         return _LOADED[key]
@@ -259,7 +259,7 @@ def load(key: tuple, signature: Any) -> Any:
         module = importlib.util.module_from_spec(spec)
         sys.modules[name] = module
         spec.loader.exec_module(module)
-        kernel = numba.njit(signature, cache=True, nogil=True)(module.kernel)
+        kernel = numba.njit(signature(), cache=True, nogil=True)(module.kernel)
     except Exception:  # whatever fails, the general kernel runs instead
         _FAILED.add(key)
         return None

@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
+import weakref
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -107,7 +108,22 @@ class _Law:
         return max([self.moves.size + 1, 1, *reach])
 
 
+#: What depends only on the design (its law's first rows) or the plant, kept between
+#: calls for as long as the design or plant lives.
+_LAWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_PLANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_BANDS: dict[int, tuple] = {}  # id of a filter matrix: (it, a copy, its band)
+_UNFILTERED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _law_of(design: CascadeDesign | BaselineDesign, rows: tuple[int, ...]) -> _Law:
+    per_design = _LAWS.setdefault(design, {})
+    if rows not in per_design:
+        per_design[rows] = _new_law(design, rows)
+    return per_design[rows]
+
+
+def _new_law(design: CascadeDesign | BaselineDesign, rows: tuple[int, ...]) -> _Law:
     law = design.law
     widths = [c.shape[1] for c in law.outputs]
     coef = np.zeros((len(widths), max([1, *widths])))
@@ -142,6 +158,14 @@ class _Plants:
 
 
 def _plants_of(cascades: Sequence[Cascade]) -> _Plants:
+    if len(cascades) > 1:
+        return _new_plants(cascades)
+    if cascades[0] not in _PLANTS:
+        _PLANTS[cascades[0]] = _new_plants(cascades)
+    return _PLANTS[cascades[0]]
+
+
+def _new_plants(cascades: Sequence[Cascade]) -> _Plants:
     S = len(cascades[0].stages)
     n = np.zeros(S, dtype=np.int64)
     m = np.zeros(S, dtype=np.int64)
@@ -618,8 +642,15 @@ class _Compiled:
         self.yr = np.array(spec.reference)
         self.yr_ext = np.concatenate([self.yr, np.full(N, self.yr[-1])])
         mf = spec.memory_filter
-        self.qmat = np.array(mf) if isinstance(mf, np.ndarray) else np.zeros((0, 0))
-        self.qlo, self.qhi = _band(self.qmat)
+        if isinstance(mf, np.ndarray):
+            hit = _BANDS.get(id(mf))
+            if hit is None or hit[0] is not mf:
+                if len(_BANDS) >= 8:
+                    _BANDS.pop(next(iter(_BANDS)))
+                hit = _BANDS[id(mf)] = (mf, np.array(mf), *_band(mf))
+            self.qmat, self.qlo, self.qhi = hit[1:]
+        else:
+            self.qmat, self.qlo, self.qhi = _NO_FILTER
         self.between = None if isinstance(mf, np.ndarray) else mf  # a function, or None
         S = plants.stages
         self.memory0 = np.zeros((S + 1, self.pad + T + 1))
@@ -652,6 +683,9 @@ class _Compiled:
                 rows[:] = _apply_filter(self.between, rows)
 
 
+_NO_FILTER = (np.zeros((0, 0)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+
+
 def _band(qmat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """First and one past the last nonzero column of every row of ``qmat``."""
     if qmat.size == 0:
@@ -679,7 +713,7 @@ def _specialized(spec: _Spec) -> Any:
     samples = spec.members * spec.source.batches * (spec.T + 1)
     if samples < SPECIALIZE_SAMPLES and not _kernels.cached(key):
         return None
-    return _kernels.load(key, _kernel().signatures[0])
+    return _kernels.load(key, lambda: _kernel().signatures[0])
 
 
 class _Python:
@@ -940,7 +974,9 @@ def _spec(
         if isinstance(initial_batch, BatchRecord) and initial_batch.T == T:
             # the controllers filter a recorded batch 0 as they filter every memory
             initial_batch = BatchRecord(q.apply(initial_batch.y), q.apply(initial_batch.u))
-        design = dataclasses.replace(design, filter=None)
+        if design not in _UNFILTERED:  # the same design object every call: its law is kept
+            _UNFILTERED[design] = dataclasses.replace(design, filter=None)
+        design = _UNFILTERED[design]
     cascades = _cascades(plants, many=many)
     S = len(cascades[0].stages)
     if isinstance(design, CascadeDesign):

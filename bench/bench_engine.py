@@ -65,6 +65,38 @@ SOL1 = make_design(PAPER, "solution1")
 # -- the reference kernel ------------------------------------------------------------------
 
 
+def layout(design, reference, cascades, d) -> tuple:
+    """The arguments of ``ref_run`` (ref_kernel.c) up to ``d``, for these inputs."""
+    law = design.law
+    S = len(cascades[0].stages)
+    E = max(len(cascades), d.shape[0])
+    T, K = reference.size - 1, d.shape[2]
+    n = np.array([max(c.stages[i].n for c in cascades) for i in range(S)], dtype=np.int64)
+    m = np.array([max(c.stages[i].m for c in cascades) for i in range(S)], dtype=np.int64)
+    A = np.zeros((len(cascades), S, n.max() + 1))
+    B = np.zeros((len(cascades), S, m.max() + 1))
+    for e, c in enumerate(cascades):
+        for i, st in enumerate(c.stages):
+            A[e, i, : st.A.size] = st.A
+            B[e, i, : st.B.size] = st.B
+    widths = np.array([c.shape[1] for c in law.outputs], dtype=np.int64)
+    coef = np.zeros((widths.size, max(1, widths.max())))
+    for i, c in enumerate(law.outputs):
+        coef[i, : c.shape[1]] = c[0]
+    last = np.array(law.output_last, dtype=np.int64)
+    q = law.moves.shape[1]
+    P = int(max(n.max(), m.max(), (widths - last).max(), q + 1)) + 1
+    yr = np.ascontiguousarray(reference, dtype=float)
+    args = (
+        E, S, T, K, P, len(cascades), n.max(), m.max(), A, B, n, m,
+        law.N, widths.size, coef.shape[1], q, np.array(law.error[0]),
+        np.arange(widths.size, dtype=np.int64), last, widths, coef,
+        np.ascontiguousarray(law.moves[0]), yr, np.concatenate([yr, np.full(law.N, yr[-1])]),
+        d.shape[0], np.ascontiguousarray(d),
+    )  # fmt: skip
+    return args
+
+
 class RefKernel:
     """``ref_kernel.c`` compiled into a temporary directory, called through ctypes."""
 
@@ -114,33 +146,8 @@ class RefKernel:
         ``d`` is ``(1 or E, S, K, T+1)``. The call allocates its outputs (the SAE, and
         every signal when ``store``) and returns ``(sae, y or None)``.
         """
-        law = design.law
-        S = len(cascades[0].stages)
-        E = max(len(cascades), d.shape[0])
-        T, K = reference.size - 1, d.shape[2]
-        n = np.array([max(c.stages[i].n for c in cascades) for i in range(S)], dtype=np.int64)
-        m = np.array([max(c.stages[i].m for c in cascades) for i in range(S)], dtype=np.int64)
-        A = np.zeros((len(cascades), S, n.max() + 1))
-        B = np.zeros((len(cascades), S, m.max() + 1))
-        for e, c in enumerate(cascades):
-            for i, st in enumerate(c.stages):
-                A[e, i, : st.A.size] = st.A
-                B[e, i, : st.B.size] = st.B
-        widths = np.array([c.shape[1] for c in law.outputs], dtype=np.int64)
-        coef = np.zeros((widths.size, max(1, widths.max())))
-        for i, c in enumerate(law.outputs):
-            coef[i, : c.shape[1]] = c[0]
-        last = np.array(law.output_last, dtype=np.int64)
-        q = law.moves.shape[1]
-        P = int(max(n.max(), m.max(), (widths - last).max(), q + 1)) + 1
-        yr = np.ascontiguousarray(reference, dtype=float)
-        args = (
-            E, S, T, K, P, len(cascades), n.max(), m.max(), A, B, n, m,
-            law.N, widths.size, coef.shape[1], q, np.array(law.error[0]),
-            np.arange(widths.size, dtype=np.int64), last, widths, coef,
-            np.ascontiguousarray(law.moves[0]), yr, np.concatenate([yr, np.full(law.N, yr[-1])]),
-            d.shape[0], np.ascontiguousarray(d),
-        )  # fmt: skip
+        args = layout(design, reference, cascades, d)
+        E, S, T, K = args[:4]
         call = self.lib.ref_run
 
         def run():
@@ -587,6 +594,174 @@ def reproduce():
     return out
 
 
+# -- the floor: a plain C program of the same loop, and the targets of issue 10 --------------
+
+
+class Floor:
+    """``floor.c`` compiled once (gcc -O3 -march=native): the whole simulation in C."""
+
+    def __init__(self) -> None:
+        if shutil.which("gcc") is None:
+            raise RuntimeError("the floor is compiled with gcc, which is not on PATH")
+        self.dir = Path(tempfile.mkdtemp(prefix="cascade_ilc_floor_"))
+        self.exe = self.dir / "floor"
+        cmd = ["gcc", "-O3", "-march=native", "-I", str(HERE), "-o", str(self.exe)]
+        subprocess.run([*cmd, str(HERE / "floor.c"), "-lm"], check=True)
+        self.count = 0
+
+    def close(self) -> None:
+        """Remove the program and its inputs."""
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def inputs(self, design, reference, cascades, d, *, store: bool = False) -> Path:
+        """Write the inputs of one simulation to a file; return its path."""
+        args = layout(design, reference, cascades, d)
+        self.count += 1
+        path = self.dir / f"input{self.count}.bin"
+        with open(path, "wb") as fh:
+            head = [*args[:8], *args[12:16], args[24], int(store)]
+            np.array(head, dtype=np.int64).tofile(fh)
+            for a in (*args[8:12], *args[16:24], args[25]):
+                np.ascontiguousarray(a).tofile(fh)
+        return path
+
+    def run(self, path: Path, repeats: int) -> tuple[float, float]:
+        """Best seconds of one simulation over ``repeats``, and the sum of its SAE."""
+        out = subprocess.run(
+            [str(self.exe), str(path), str(repeats)], check=True, capture_output=True, text=True
+        )
+        seconds, total = out.stdout.split()
+        return float(seconds), float(total)
+
+
+def versus_floor(fn, floor: Floor, path: Path, rounds: int, inner: int) -> dict:
+    """Interleaved: ``rounds`` times the best of ``inner`` calls of ``fn``, then the floor.
+
+    Both see the same load of the shared machine; the best of each is kept.
+    """
+    fn()
+    best = best_floor = float("inf")
+    for _ in range(rounds):
+        for _ in range(inner):
+            a = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - a)
+        best_floor = min(best_floor, floor.run(path, inner)[0])
+    return {"seconds": best, "floor_seconds": best_floor, "ratio_to_floor": best_floor / best}
+
+
+TARGETS: list[dict] = []
+
+
+def target(name: str, value: float, goal: str, ok: bool, note: str = "") -> None:
+    """Print one measured figure beside its target and keep it."""
+    TARGETS.append({"figure": name, "value": value, "target": goal, "met": ok, "note": note})
+    print(f"{name:<58} {value:9.3g}  target {goal:<8} {'met' if ok else 'NOT met':<8} {note}")
+
+
+def engine_targets(floor: Floor, full: bool) -> dict:
+    """Every figure of the engine's targets (issue 10, item 2) beside its target."""
+    T = PAPER.T
+    rounds = 5 if full else 3
+    out = {}
+    print(f"{'figure':<58} {'value':>9}  (ratio = floor time / engine time)")
+
+    def sae_only(design, dist, plants=PAPER.plant, ensemble=False):
+        if ensemble:
+            return lambda: simulate_fast_ensemble(design, PAPER.reference, plants, dist, keep="sae")
+        return lambda: simulate_fast(design, PAPER.reference, plants, dist, keep="sae")
+
+    for K, goal, inner in ((1000, 1.0, 5), (50, 0.8, 50)):
+        dist = Disturbances.draw(SPECS, K, T, 0)
+        fn = sae_only(SOL2, dist)
+        path = floor.inputs(SOL2, PAPER.reference, (PAPER.plant,), dist.d[None])
+        r = versus_floor(fn, floor, path, rounds, inner)
+        total = float(np.sum(fn().sae))
+        r["sae_rel_diff"] = abs(total - floor.run(path, 1)[1]) / total
+        out[f"one_run_K{K}"] = r
+        target(
+            f"one run T=200, K={K}, SAE only: engine vs C floor", r["ratio_to_floor"],
+            f">= {goal}", r["ratio_to_floor"] >= goal, f"SAE equal to {r['sae_rel_diff']:.0e}",
+        )  # fmt: skip
+    E, K = 1000, 50
+    d4 = draw4(K, T, range(E))
+    dists = [Disturbances(list(d4[e]), K) for e in range(E)]
+    fn = sae_only(SOL2, dists, ensemble=True)
+    path = floor.inputs(SOL2, PAPER.reference, (PAPER.plant,), d4)
+    r = versus_floor(fn, floor, path, 2, 1)
+    total = float(np.sum(fn().sae))
+    r["sae_rel_diff"] = abs(total - floor.run(path, 1)[1]) / total
+    out["ensemble_E1000"] = r
+    target(
+        "ensemble E=1000, K=50, SAE only, one core: vs C floor", r["ratio_to_floor"], ">= 2.0",
+        r["ratio_to_floor"] >= 2.0, f"SAE equal to {r['sae_rel_diff']:.0e}",
+    )  # fmt: skip
+    K = 1000
+    given = Disturbances.draw(SPECS, K, T, 0)
+    draw = DisturbanceDraw(SPECS, K, 0)
+    from cascade_ilc import LearningFilter
+
+    w = PAPER.design
+    filtered = design_cascade(
+        PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=LearningFilter(1.0, 2)
+    )
+    pairs = {
+        "learning filter / unfiltered (T=200, K=1000)": (sae_only(filtered, given), 1.3),
+        "drawn / given disturbances (T=200, K=1000)": (sae_only(SOL2, draw), 1.2),
+    }
+    base = sae_only(SOL2, given)
+    for name, (fn, goal) in pairs.items():
+        sec, sec_base = paired(fn, base, 5 * rounds)
+        out[name] = {"seconds": sec, "base_seconds": sec_base, "ratio": sec / sec_base}
+        target(name, sec / sec_base, f"<= {goal}", sec / sec_base <= goal)
+    return out
+
+
+def cli_targets(full: bool) -> dict:
+    """The user's wait (item 3): import, ``run --batches 2000`` and ``analyze``."""
+    exe = Path(sys.executable).with_name("cascade-ilc")
+    scenario = HERE.parent / "examples" / "paper.toml"
+    out_dir = tempfile.mkdtemp(prefix="cascade_ilc_cli_")
+
+    def wall(cmd) -> float:
+        start = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        return time.perf_counter() - start
+
+    py = sys.executable
+    base_cmd = [py, "-c", "import numpy, scipy, matplotlib"]
+    cases = {
+        "import numpy": ([py, "-c", "import numpy"], 5),
+        "import cascade_ilc.cli": ([py, "-c", "import numpy, cascade_ilc.cli"], 5),
+        "run --batches 2000": ([str(exe), "run", str(scenario), "--batches", "2000",
+                                "--out", out_dir], 3),
+        "analyze": ([str(exe), "analyze", str(scenario), "--out", out_dir], 2 if full else 1),
+    }  # fmt: skip
+    wall(cases["run --batches 2000"][0])  # numba's cache and the kernel's file are warm
+    times: dict[str, float] = {}
+    base = float("inf")
+    try:
+        for name, (cmd, rounds) in cases.items():
+            best = float("inf")
+            for _ in range(rounds):  # interleaved with the baseline
+                best = min(best, wall(cmd))
+                base = min(base, wall(base_cmd))
+            times[name] = best
+    finally:
+        shutil.rmtree(out_dir, ignore_errors=True)
+    extra = times["import cascade_ilc.cli"] - times["import numpy"]
+    target("import cascade_ilc.cli beyond numpy, s", extra, "<= 0.5", extra <= 0.5)
+    for name, goal in (("run --batches 2000", 3.0), ("analyze", 6.0)):
+        ratio = times[name] / base
+        target(
+            f"{name} / import numpy+scipy+matplotlib", ratio, f"<= {goal}", ratio <= goal,
+            f"{times[name]:.2f} s vs {base:.2f} s",
+        )  # fmt: skip
+    return {"seconds": times, "import_numpy_scipy_matplotlib": base}
+
+
+
+
 def machine():
     """What the figures were measured on."""
     cpu = "unknown"
@@ -608,18 +783,32 @@ def machine():
     }
 
 
-def run() -> dict:
-    """Run every measurement, print the tables, return the figures."""
+def run(full: bool = False) -> dict:
+    """Print every target figure beside its target; with ``full`` the long tables too."""
     info = machine()
     print(", ".join(f"{k} {v}" for k, v in info.items()))
+    print(f"load average {os.getloadavg()[0]:.1f} (a shared machine: ratios are interleaved)")
+    start = time.perf_counter()
+    simulate_fast(SOL2, PAPER.reference, PAPER.plant, Disturbances.zeros(1, PAPER.T))
+    print(f"first engine call in this process: {time.perf_counter() - start:.2f} s\n")
+    TARGETS.clear()
+    floor = Floor()
+    try:
+        result = {"machine": info, "engine_targets": engine_targets(floor, full)}
+    finally:
+        floor.close()
+    result["cli_targets"] = cli_targets(full)
+    if full:
+        result.update(_full())
+    result["targets"] = list(TARGETS)
+    result["peak_rss_mb_this_process"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return result
+
+
+def _full() -> dict:
+    """The long tables: every case against the ctypes kernel, scaling, memory, caches."""
     ref_kernel = RefKernel()
     try:
-        start = time.perf_counter()
-        simulate_fast(SOL2, PAPER.reference, PAPER.plant, Disturbances.zeros(1, PAPER.T))
-        print(
-            f"first engine call in this process (compile or load the cache): "
-            f"{time.perf_counter() - start:.2f} s\n"
-        )
         header()
         ROWS.clear()
         one, agree = one_run(ref_kernel)
@@ -637,20 +826,7 @@ def run() -> dict:
         rep = reproduce()
     finally:
         ref_kernel.close()
-    targets = {
-        "one_run_ratio (>= 0.3)": one["all"]["ratio_to_ref"],
-        "ensemble_ratio (>= 0.5)": ens["given_all"]["ratio_to_ref"],
-        "step_speedup (>= 10)": api["speedup_Solution 2"],
-        "warm_reproduce_simulate_lt_figures": rep["warm_simulate_less_than_figures"],
-    }
-    print(
-        "\ntargets:",
-        ", ".join(
-            f"{k} = {v:.3g}" if isinstance(v, float) else f"{k} = {v}" for k, v in targets.items()
-        ),
-    )
     return {
-        "machine": info,
         "engine_ref_agreement": agree,
         "one_run": one,
         "ensemble": ens,
@@ -660,13 +836,11 @@ def run() -> dict:
         "campaign_rss": rss,
         "reproduce": rep,
         "long": long,
-        "targets": targets,
-        "peak_rss_mb_this_process": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
 
 if __name__ == "__main__":
-    result = run()
+    result = run(full="--full" in sys.argv)
     out = HERE.parent / "out" / "bench_engine.json"
     out.parent.mkdir(exist_ok=True)
     sys.path.insert(0, str(HERE))

@@ -5,11 +5,17 @@ driver calls them (the engine first, the slow analysis last) and writes
 ``{module: figures}`` (non-finite numbers as ``null``) after each, so that an interrupted
 run keeps what it measured. A module that fails is reported and the others still run; the exit
 status is then 1. Benchmarks are never part of the tests (``make bench``).
+
+``python bench/run.py`` runs the quick figures (every target of the engine, minutes in
+all); ``--full`` also the long measurements (scaling tables, memory of long campaigns,
+cold and warm caches). ``full`` is passed only to modules whose ``run()`` accepts it.
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
+import inspect
 import json
 import math
 import sys
@@ -37,8 +43,11 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     """Run the benchmark modules; return the exit status."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--full", action="store_true", help="also the long measurements")
+    full = parser.parse_args(argv).full
     sys.path.insert(0, str(HERE))
     results: dict[str, Any] = {}
     status = 0
@@ -50,7 +59,8 @@ def main() -> int:
             spec = importlib.util.spec_from_file_location(path.stem, path)
             module = importlib.util.module_from_spec(spec)
             spec.loader.exec_module(module)
-            results[path.stem] = module.run()
+            takes_full = "full" in inspect.signature(module.run).parameters
+            results[path.stem] = module.run(full=full) if takes_full else module.run()
         except Exception:  # report it, run the others
             traceback.print_exc()
             results[path.stem] = {"error": traceback.format_exc(limit=3)}

@@ -531,6 +531,38 @@ class _Reader:
         self.sel = range(0, 1) if source.shared else range(e0, e1)
         draw = source.draw
         self.rngs = [draw._streams(e) for e in self.sel] if draw is not None else None
+        self.repeatable: dict[int, np.ndarray] = {}
+
+    def fixed(self, i: int, spec: SignalSpec) -> np.ndarray:
+        if i not in self.repeatable:
+            self.repeatable[i] = spec.repeatable(self.src.T)
+        return self.repeatable[i]
+
+    def draw_into(self, out: np.ndarray, i: int, spec: SignalSpec, rng: Any) -> None:
+        """``spec.realize`` (without a values table) written into ``out``: the same numbers.
+
+        ``realize`` computes ``base + noise * n`` with ``n = uniform(-1, 1) = -1 + 2 r``
+        or ``standard_normal()``; here the draws go straight into ``out`` and the
+        arithmetic is done in place, in the same order. A stage without noise draws
+        nothing (``realize`` would multiply its draws by 0; every stage has its own
+        stream, so the others do not change).
+        """
+        base = self.fixed(i, spec)
+        if spec.noise == 0:
+            out[:] = base
+            return
+        bound = np.max(np.abs(base)) + spec.noise * (1.0 if spec.noise_kind == "uniform" else 40.0)
+        if not math.isfinite(bound):  # may overflow: realize checks and says so
+            out[:] = spec.realize(out.shape[0], self.src.T, rng)
+            return
+        if spec.noise_kind == "uniform":
+            rng.random(out=out)
+            out *= 2.0
+            out -= 1.0
+        else:
+            rng.standard_normal(out=out)
+        out *= spec.noise
+        out += base
 
     def block(self, k0: int, k1: int) -> np.ndarray:
         src = self.src
@@ -544,7 +576,10 @@ class _Reader:
             for j, rngs in enumerate(self.rngs):
                 for i, (spec, rng) in enumerate(zip(src.draw.specs, rngs, strict=True)):
                     try:
-                        out[j, i] = spec.realize(k1 - k0, src.T, rng, first=k0)
+                        if spec.values is None:
+                            self.draw_into(out[j, i], i, spec, rng)
+                        else:
+                            out[j, i] = spec.realize(k1 - k0, src.T, rng, first=k0)
                     except SimulationError as exc:
                         raise SimulationError(f"d{i}: {exc}") from None
         out.setflags(write=False)

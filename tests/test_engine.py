@@ -956,7 +956,7 @@ class TestSpecializedKernels:
         key = _kernels.structure(
             plants.stages, plants.n, plants.m, law.rows, law.last, law.width, law.moves.size
         )
-        return key in _kernels._LOADED
+        return (*key, 0) in _kernels._LOADED
 
     @pytest.mark.parametrize("name", list(CASES))
     def test_cases(self, name):
@@ -986,13 +986,20 @@ class TestSpecializedKernels:
         assert self.specialized(design, plant)
         assert_same_run(got, expected)
 
-    def test_ensemble_of_perturbed_plants_with_divergent_members(self):
-        design, ref, plant, dist = case("diverges in batch 6")
-        plants = perturbed_plants(plant, 4, 0.3, seed=1)
+    @pytest.mark.parametrize("name", ["diverges in batch 6", "three stages, other plant orders"])
+    def test_ensemble_in_lanes_with_divergent_members(self, name):
+        # 6 members: one full block of 4 lanes and a partial one; per-lane plants
+        from cascade_ilc import _kernels
+
+        design, ref, plant, dist = case(name)
+        plants = perturbed_plants(plant, 6, 0.3, seed=1)
         res = simulate_fast_ensemble(design, ref, plants, dist)
+        assert any(k[-1] == _kernels.LANES for k in _kernels._LOADED)
         for e, p in enumerate(plants):
             assert_same_run(res[e], reference_run(design, ref, p, dist))
-        assert any(d is not None for d in res.diverged_at)  # some members do diverge
+        if name.startswith("diverges"):
+            assert any(d is not None for d in res.diverged_at)  # some members do diverge
+            assert any(d is None for d in res.diverged_at)  # and some do not
 
     def test_source_is_plain_python_in_the_general_kernels_order(self):
         from cascade_ilc import _kernels

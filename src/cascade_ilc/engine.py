@@ -84,6 +84,9 @@ __all__ = [
 #: made in blocks of about this size, so memory does not grow with the campaign).
 BLOCK_BYTES = 4 << 20
 
+#: At most this many batches per drawn block (the next block is drawn meanwhile).
+DRAW_BATCHES = 128
+
 _ENGINES = ("auto", "compiled", "python")
 
 
@@ -745,6 +748,8 @@ def _specialized(spec: _Spec) -> Any:
     key = _kernels.structure(
         plants.stages, plants.n, plants.m, law.rows, law.last, law.width, law.moves.size
     )
+    lanes = _kernels.LANES if spec.members >= _kernels.LANES else 0  # members in SIMD lanes
+    key = (*key, lanes)
     samples = spec.members * spec.source.batches * (spec.T + 1)
     if samples < SPECIALIZE_SAMPLES and not _kernels.cached(key):
         return None
@@ -863,7 +868,8 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
     elif whole is not None:
         chunk, group = K, E
     else:
-        chunk = min(K, max(1, BLOCK_BYTES // per_batch))
+        # blocks small enough that drawing the next overlaps running this one (_Blocks)
+        chunk = min(K, max(1, BLOCK_BYTES // per_batch), DRAW_BATCHES)
         group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
     runner = _Compiled(spec) if compiled else _Python(spec)
     plan = [

@@ -299,11 +299,11 @@ class TestInactive:
         plant = CascadePlant(PAPER.model)  # Solution 1 is unstable on the paper's plant
         dist = Disturbances.draw(PAPER.disturbances, 3, T, seed=4)
         calls = []
-        real = constraints_module.qpsolvers.solve_qp
+        real = constraints_module.ConstrainedMove._qp  # every solve goes through it
         monkeypatch.setattr(
-            constraints_module.qpsolvers,
-            "solve_qp",
-            lambda *a, **k: calls.append(1) or real(*a, **k),
+            constraints_module.ConstrainedMove,
+            "_qp",
+            lambda self, *a: calls.append(1) or real(self, *a),
         )
         loose = Constraints(u=Bounds(-1e6, 1e6), rate=Bounds(-1e6, 1e6))
         if cls is not BaselineController:

@@ -380,14 +380,16 @@ class ConstrainedMove:
 
     def _qp(self, v_star: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
         """``min ½ v'Hv - v'H v*`` s.t. ``A v <= b``; ``None`` if infeasible."""
-        import qpsolvers
-
         H = self.hessian
-        kwargs = {"primal_tol": TOLERANCE} if self.constraints.solver == "daqp" else {}
-        try:
-            v = qpsolvers.solve_qp(H, -(H @ v_star), A, b, solver=self.constraints.solver, **kwargs)
-        except (qpsolvers.QPError, ValueError, ArithmeticError):
-            return None  # a solver's failure is an infeasible sample, never a crash
+        if self.constraints.solver == "daqp":
+            v = _daqp(H, -(H @ v_star), A, b)
+        else:
+            import qpsolvers
+
+            try:
+                v = qpsolvers.solve_qp(H, -(H @ v_star), A, b, solver=self.constraints.solver)
+            except (qpsolvers.QPError, ValueError, ArithmeticError):
+                return None  # a solver's failure is an infeasible sample, never a crash
         if v is None or not np.all(np.isfinite(v)):
             return None
         scale = 1.0 + np.abs(b)
@@ -412,3 +414,22 @@ class ConstrainedMove:
             if g.name == "u":
                 return float(min(max(u, g.lower[t]), g.upper[t]))
         return u
+
+
+def _daqp(H: np.ndarray, f: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """``min ½ v'Hv + f'v`` s.t. ``A v <= b`` by DAQP directly (``None`` if it finds none).
+
+    The call :mod:`qpsolvers` makes for ``solver="daqp"`` (lower bounds ``-1e30``, every
+    row an inequality), without its problem checks and copies, which cost several times
+    the solve of these few-variable problems.
+    """
+    import daqp
+
+    try:
+        x, _, exitflag, _ = daqp.solve(
+            H, f, A, b, np.full(b.size, -1e30), np.zeros(b.size, dtype=np.intc),
+            primal_tol=TOLERANCE,
+        )  # fmt: skip
+    except (ValueError, ArithmeticError, TypeError):
+        return None  # a solver's failure is an infeasible sample, never a crash
+    return x if exitflag > 0 else None

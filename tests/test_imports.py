@@ -16,4 +16,3 @@ def test_import_does_not_load_heavy_dependencies(module):
     code = f"import sys, {module}; print(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == []  # none of HEAVY was imported
-

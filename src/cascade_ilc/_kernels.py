@@ -42,9 +42,7 @@ _FAILED: set[tuple] = set()
 
 def structure(S: int, n: Any, m: Any, rows: Any, last: Any, width: Any, q: int) -> tuple:
     """The key of a specialized kernel: what the generated source depends on."""
-    terms = tuple(
-        (int(r), int(o), int(p)) for r, o, p in zip(rows, last, width, strict=True)
-    )
+    terms = tuple((int(r), int(o), int(p)) for r, o, p in zip(rows, last, width, strict=True))
     return (VERSION, int(S), tuple(int(x) for x in n), tuple(int(x) for x in m), terms, int(q))
 
 
@@ -354,12 +352,12 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(5, "mem[r, c, l] = memory[e, r, c]")
     put(2, "if alive == 0:")
     put(3, "continue")
-    for l in range(W):
+    for ln in range(W):
         for i in range(S):
             for j in range(1, n[i] + 1):
-                put(2, f"a{i}_{j}_{l} = aa[{i}, {j}, {l}]")
+                put(2, f"a{i}_{j}_{ln} = aa[{i}, {j}, {ln}]")
             for j in range(m[i] + 1):
-                put(2, f"b{i}_{j}_{l} = bb[{i}, {j}, {l}]")
+                put(2, f"b{i}_{j}_{ln} = bb[{i}, {j}, {ln}]")
     put(2, "for kk in range(d.shape[2]):")
     put(3, "k = k0 + kk")
     put(3, f"for l in range({W}):")
@@ -390,83 +388,86 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(5, "ff[t, l] = f")
     need = _needs(key)
     lanes = range(W)
-    for l in lanes:
-        put(3, f"acc_{l} = 0.0")
-        put(3, f"acc2_{l} = 0.0")
-        put(3, f"code[{l}] = 0")
-        put(3, f"stop[{l}] = T")
+    for ln in lanes:
+        put(3, f"acc_{ln} = 0.0")
+        put(3, f"acc2_{ln} = 0.0")
+        put(3, f"code[{ln}] = 0")
+        put(3, f"stop[{ln}] = T")
         for r in range(S + 1):
             for lag in range(need[r] + 1):
-                put(3, f"x{r}_{lag}_{l} = 0.0")
+                put(3, f"x{r}_{lag}_{ln} = 0.0")
     put(3, "for t in range(T + 1):")
     put(4, "c = P + t")
     for r in range(S + 1):
         for lag in range(need[r], 0, -1):
-            for l in lanes:
-                put(4, f"x{r}_{lag}_{l} = x{r}_{lag - 1}_{l}")
+            for ln in lanes:
+                put(4, f"x{r}_{lag}_{ln} = x{r}_{lag - 1}_{ln}")
 
-    def xr(r: int, lag: int, l: int) -> str:
-        return "0.0" if lag == 0 and r not in fresh else f"x{r}_{lag}_{l}"
+    def xr(r: int, lag: int, ln: int) -> str:
+        return "0.0" if lag == 0 and r not in fresh else f"x{r}_{lag}_{ln}"
 
     fresh: set[int] = set()
-    for l in lanes:
-        put(4, f"ok_{l} = True")
+    for ln in lanes:
+        put(4, f"ok_{ln} = True")
     for i in range(S - 2, -1, -1):
-        for l in lanes:
-            put(4, f"sa_{l} = 0.0")
+        for ln in lanes:
+            put(4, f"sa_{ln} = 0.0")
         for j in range(1, n[i] + 1):
-            for l in lanes:
-                put(4, f"sa_{l} += a{i}_{j}_{l} * x{i}_{j}_{l}")
-        for l in lanes:
-            put(4, f"sb_{l} = 0.0")
+            for ln in lanes:
+                put(4, f"sa_{ln} += a{i}_{j}_{ln} * x{i}_{j}_{ln}")
+        for ln in lanes:
+            put(4, f"sb_{ln} = 0.0")
         for j in range(m[i] + 1):
-            for l in lanes:
-                put(4, f"sb_{l} += b{i}_{j}_{l} * {xr(i + 1, j, l)}")
-        for l in lanes:
-            put(4, f"x{i}_0_{l} = -sa_{l} + sb_{l} + dl[{i}, t, {l}]")
-        for l in lanes:
-            put(4, f"cur[{i}, c, {l}] = x{i}_0_{l}")
-            put(4, f"ok_{l} = ok_{l} & (abs(x{i}_0_{l}) < limit)")
+            for ln in lanes:
+                put(4, f"sb_{ln} += b{i}_{j}_{ln} * {xr(i + 1, j, ln)}")
+        for ln in lanes:
+            put(4, f"x{i}_0_{ln} = -sa_{ln} + sb_{ln} + dl[{i}, t, {ln}]")
+        for ln in lanes:
+            put(4, f"cur[{i}, c, {ln}] = x{i}_0_{ln}")
+            put(4, f"ok_{ln} = ok_{ln} & (abs(x{i}_0_{ln}) < limit)")
         fresh.add(i)
-    for l in lanes:
-        put(4, f"v_{l} = ff[t, {l}]")
+    for ln in lanes:
+        put(4, f"v_{ln} = ff[t, {ln}]")
     for i, (r, o, p) in enumerate(terms):
         for j in range(p):
-            for l in lanes:
-                put(4, f"v_{l} += w{i}_{j} * {xr(r, p - 1 - o - j, l)}")
+            for ln in lanes:
+                put(4, f"v_{ln} += w{i}_{j} * {xr(r, p - 1 - o - j, ln)}")
     for j in range(q):
-        for l in lanes:
-            put(4, f"v_{l} += g{j} * ({xr(S, q - j, l)} - {xr(S, q - j + 1, l)})")
-    for l in lanes:
-        put(4, f"x{S}_0_{l} = x{S}_1_{l} + v_{l}")
-        put(4, f"cur[{S}, c, {l}] = x{S}_0_{l}")
+        for ln in lanes:
+            put(4, f"v_{ln} += g{j} * ({xr(S, q - j, ln)} - {xr(S, q - j + 1, ln)})")
+    for ln in lanes:
+        put(4, f"x{S}_0_{ln} = x{S}_1_{ln} + v_{ln}")
+        put(4, f"cur[{S}, c, {ln}] = x{S}_0_{ln}")
     fresh.add(S)
     i = S - 1
-    for l in lanes:
-        put(4, f"sa_{l} = 0.0")
+    for ln in lanes:
+        put(4, f"sa_{ln} = 0.0")
     for j in range(1, n[i] + 1):
-        for l in lanes:
-            put(4, f"sa_{l} += a{i}_{j}_{l} * x{i}_{j}_{l}")
-    for l in lanes:
-        put(4, f"sb_{l} = 0.0")
+        for ln in lanes:
+            put(4, f"sa_{ln} += a{i}_{j}_{ln} * x{i}_{j}_{ln}")
+    for ln in lanes:
+        put(4, f"sb_{ln} = 0.0")
     for j in range(m[i] + 1):
-        for l in lanes:
-            put(4, f"sb_{l} += b{i}_{j}_{l} * x{S}_{j}_{l}")
-    for l in lanes:
-        put(4, f"x{i}_0_{l} = -sa_{l} + sb_{l} + dl[{i}, t, {l}]")
-    for l in lanes:
-        put(4, f"cur[{i}, c, {l}] = x{i}_0_{l}")
-        put(4, f"u_{l} = x{S}_0_{l}")
-        put(4, f"fin_{l} = math.isfinite(u_{l})")
-        put(4, f"in_{l} = (abs(u_{l}) < limit) & (abs(x{i}_0_{l}) < limit)")
-        put(4, f"fl_{l} = 0 if ok_{l} & fin_{l} & in_{l} else "
-               f"(1 if not ok_{l} else (2 if not fin_{l} else 3))")
-        put(4, f"dev_{l} = yr[t] - x0_0_{l}")
-        put(4, f"acc_{l} += abs(dev_{l}) if t > 0 else 0.0")
-        put(4, f"acc2_{l} += dev_{l} * dev_{l} if t > 0 else 0.0")
-    put(4, "if " + " | ".join(f"fl_{l}" for l in lanes) + " != 0:")
-    for l in lanes:
-        put(5, f"flag[{l}] = fl_{l}")
+        for ln in lanes:
+            put(4, f"sb_{ln} += b{i}_{j}_{ln} * x{S}_{j}_{ln}")
+    for ln in lanes:
+        put(4, f"x{i}_0_{ln} = -sa_{ln} + sb_{ln} + dl[{i}, t, {ln}]")
+    for ln in lanes:
+        put(4, f"cur[{i}, c, {ln}] = x{i}_0_{ln}")
+        put(4, f"u_{ln} = x{S}_0_{ln}")
+        put(4, f"fin_{ln} = math.isfinite(u_{ln})")
+        put(4, f"in_{ln} = (abs(u_{ln}) < limit) & (abs(x{i}_0_{ln}) < limit)")
+        put(
+            4,
+            f"fl_{ln} = 0 if ok_{ln} & fin_{ln} & in_{ln} else "
+            f"(1 if not ok_{ln} else (2 if not fin_{ln} else 3))",
+        )
+        put(4, f"dev_{ln} = yr[t] - x0_0_{ln}")
+        put(4, f"acc_{ln} += abs(dev_{ln}) if t > 0 else 0.0")
+        put(4, f"acc2_{ln} += dev_{ln} * dev_{ln} if t > 0 else 0.0")
+    put(4, "if " + " | ".join(f"fl_{ln}" for ln in lanes) + " != 0:")
+    for ln in lanes:
+        put(5, f"flag[{ln}] = fl_{ln}")
     put(5, "running = 0")
     put(5, f"for l in range({W}):")
     put(6, "if live[l] and code[l] == 0 and flag[l] != 0:")
@@ -480,9 +481,9 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(6, "running += live[l] and code[l] == 0")
     put(5, "if running == 0:")
     put(6, "break")
-    for l in lanes:
-        put(3, f"acc[{l}] = acc_{l}")
-        put(3, f"acc2[{l}] = acc2_{l}")
+    for ln in lanes:
+        put(3, f"acc[{ln}] = acc_{ln}")
+        put(3, f"acc2[{ln}] = acc2_{ln}")
     put(3, "slot = slots[k]")
     put(3, f"for l in range({W}):")
     put(4, "if not live[l]:")

@@ -18,6 +18,16 @@ functions run the step-by-step controllers (with a warning), and a nonlinear
 :class:`FastController` is a step-by-step controller (as on a machine) that reads the
 collapsed law in plain Python floats.
 
+Kernels. The general kernel reads the structure (stages, orders, window widths) from
+arrays. A run of at least :data:`SPECIALIZE_SAMPLES` samples, or one whose structure
+was compiled before, runs a kernel generated for its structure by
+:mod:`cascade_ilc._kernels` (loops unrolled, recent samples in registers, the
+previous batch's terms of the law summed once per batch off the recursion); an
+ensemble of at least ``_kernels.LANES`` members runs that many side by side in SIMD
+lanes. They form every sum in the general kernel's order: the same numbers. What
+depends only on the design or the plant (the law's rows, the plant's coefficients,
+the learning filter's band) is kept between calls.
+
 Memory. ``keep="all"`` keeps every batch; ``keep=n`` every ``n``-th batch and the
 last; ``keep="sae"`` the SAE and RMSE of every batch and the signals of the last one.
 With :class:`DisturbanceDraw` the disturbances are drawn batch by batch (the same

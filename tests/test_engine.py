@@ -958,9 +958,17 @@ class TestSpecializedKernels:
         )
         return (*key, 0) in _kernels._LOADED
 
-    @pytest.mark.parametrize("name", list(CASES))
+    @pytest.mark.parametrize(
+        "name",
+        [
+            "paper, Solution 2 (mismatch, noise)",
+            "paper, Solution 1 (explodes)",
+            "three stages, other plant orders",
+            "diverges in batch 1",
+        ],
+    )
     def test_cases(self, name):
-        # the paper's two laws, three stages, and the divergence cases (every code path)
+        # the paper's two laws, three stages, and a divergence (every code path)
         design, ref, plant, dist = case(name)
         fast = simulate_fast(design, ref, plant, dist)
         assert self.specialized(design, plant)

@@ -134,6 +134,13 @@ def run() -> dict:
             f"{row['active_share']:13.2f} {row['inactive_ratio']:11.2f} "
             f"{row['active_ratio']:9.2f}"
         )
+    for name, row in out.items():  # issue 10, item 4: each figure beside its target
+        active, ratio = row["active_us"], row["inactive_ratio"]
+        print(
+            f"  {name}: active bounds {active:.1f} us per step (target <= 30: "
+            f"{'met' if active <= 30 else 'NOT met'}), inactive {ratio:.2f}x the "
+            f"unconstrained step (target <= 1.5: {'met' if ratio <= 1.5 else 'NOT met'})"
+        )
     return out
 
 

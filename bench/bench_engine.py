@@ -731,10 +731,10 @@ def cli_targets(full: bool) -> dict:
     py = sys.executable
     base_cmd = [py, "-c", "import numpy, scipy, matplotlib"]
     cases = {
-        "import numpy": ([py, "-c", "import numpy"], 5),
-        "import cascade_ilc.cli": ([py, "-c", "import numpy, cascade_ilc.cli"], 5),
+        "import numpy": ([py, "-c", "import numpy"], 3),
+        "import cascade_ilc.cli": ([py, "-c", "import numpy, cascade_ilc.cli"], 3),
         "run --batches 2000": ([str(exe), "run", str(scenario), "--batches", "2000",
-                                "--out", out_dir], 3),
+                                "--out", out_dir], 3 if full else 2),
         "analyze": ([str(exe), "analyze", str(scenario), "--out", out_dir], 2 if full else 1),
     }  # fmt: skip
     wall(cases["run --batches 2000"][0])  # numba's cache and the kernel's file are warm
@@ -758,8 +758,6 @@ def cli_targets(full: bool) -> dict:
             f"{times[name]:.2f} s vs {base:.2f} s",
         )  # fmt: skip
     return {"seconds": times, "import_numpy_scipy_matplotlib": base}
-
-
 
 
 def machine():

@@ -113,13 +113,20 @@ def _flat(values: list[float]) -> float:
     return float(np.median(values[-max(n // 10, 1) :]) / first)
 
 
-def run(batches: int = BATCHES) -> dict:
+#: Length of the long campaign in the quick benchmark (``make bench`` without ``--full``).
+QUICK_BATCHES = 10_000
+
+
+def run(batches: int | None = None, full: bool = False) -> dict:
     """Run the long campaign (``FULL``) and a short ``NORMAL`` one; print a table.
 
     Parameters
     ----------
     batches : int, optional
-        Length of the long campaign.
+        Length of the long campaign: :data:`BATCHES` with ``full``, else
+        :data:`QUICK_BATCHES`.
+    full : bool, optional
+        The long measurement (``python bench/run.py --full``).
 
     Returns
     -------
@@ -127,6 +134,8 @@ def run(batches: int = BATCHES) -> dict:
         The measurements (see :func:`campaign`) of ``full`` (the long run) and
         ``normal``, and the flatness ratios of the long run.
     """
+    if batches is None:
+        batches = BATCHES if full else QUICK_BATCHES
     with tempfile.TemporaryDirectory() as d:
         folder = Path(d)
         long = campaign(batches, "FULL", folder)

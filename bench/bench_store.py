@@ -114,7 +114,7 @@ def _flat(values: list[float]) -> float:
 
 
 #: Length of the long campaign in the quick benchmark (``make bench`` without ``--full``).
-QUICK_BATCHES = 10_000
+QUICK_BATCHES = 2_000
 
 
 def run(batches: int | None = None, full: bool = False) -> dict:

@@ -77,14 +77,14 @@ def paper_against_simulation() -> dict:
     return out
 
 
-def growth_with_T() -> dict:
+def growth_with_T(sizes: tuple[int, ...] = SIZES) -> dict:
     """Time and peak memory of the analysis for T = 100 .. 2000."""
     sc = paper_scenario()
     design = make_design(sc, "solution2")
     rows = []
     print(f"\nSolution 2 on the paper's plant; transient over K = {TRANSIENT_BATCHES} batches")
     print(f"{'T':>6} {'no norms s':>11} {'MB':>8} {'with norms s':>13} {'MB':>8}  rho")
-    for T in SIZES:
+    for T in sizes:
         t = np.arange(T + 1)
         ref = np.where(t < (T + 1) // 2, 200.0, 300.0)
         d = np.stack([5.0 * np.sin(0.05 * t), np.zeros(T + 1)])
@@ -120,9 +120,10 @@ def growth_with_T() -> dict:
     return {"rows": rows, "exponents": fits}
 
 
-def run() -> dict:
-    """Both benchmarks; returns their figures."""
-    return {"paper": paper_against_simulation(), "growth": growth_with_T()}
+def run(full: bool = False) -> dict:
+    """Both benchmarks; returns their figures (T up to 500 only, unless ``full``)."""
+    sizes = SIZES if full else SIZES[:3]
+    return {"paper": paper_against_simulation(), "growth": growth_with_T(sizes)}
 
 
 if __name__ == "__main__":

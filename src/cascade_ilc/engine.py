@@ -18,6 +18,16 @@ functions run the step-by-step controllers (with a warning), and a nonlinear
 :class:`FastController` is a step-by-step controller (as on a machine) that reads the
 collapsed law in plain Python floats.
 
+Kernels. The general kernel reads the structure (stages, orders, window widths) from
+arrays. A run of at least :data:`SPECIALIZE_SAMPLES` samples, or one whose structure
+was compiled before, runs a kernel generated for its structure by
+:mod:`cascade_ilc._kernels` (loops unrolled, recent samples in registers, the
+previous batch's terms of the law summed once per batch off the recursion); an
+ensemble of at least ``_kernels.LANES`` members runs that many side by side in SIMD
+lanes. They form every sum in the general kernel's order: the same numbers. What
+depends only on the design or the plant (the law's rows, the plant's coefficients,
+the learning filter's band) is kept between calls.
+
 Memory. ``keep="all"`` keeps every batch; ``keep=n`` every ``n``-th batch and the
 last; ``keep="sae"`` the SAE and RMSE of every batch and the signals of the last one.
 With :class:`DisturbanceDraw` the disturbances are drawn batch by batch (the same
@@ -37,6 +47,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
+import weakref
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -84,6 +95,9 @@ __all__ = [
 #: made in blocks of about this size, so memory does not grow with the campaign).
 BLOCK_BYTES = 4 << 20
 
+#: At most this many batches per drawn block (the next block is drawn meanwhile).
+DRAW_BATCHES = 128
+
 _ENGINES = ("auto", "compiled", "python")
 
 
@@ -108,7 +122,22 @@ class _Law:
         return max([self.moves.size + 1, 1, *reach])
 
 
+#: What depends only on the design (its law's first rows) or the plant, kept between
+#: calls for as long as the design or plant lives.
+_LAWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_PLANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_BANDS: dict[int, tuple] = {}  # id of a filter matrix: (it, a copy, its band)
+_UNFILTERED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _law_of(design: CascadeDesign | BaselineDesign, rows: tuple[int, ...]) -> _Law:
+    per_design = _LAWS.setdefault(design, {})
+    if rows not in per_design:
+        per_design[rows] = _new_law(design, rows)
+    return per_design[rows]
+
+
+def _new_law(design: CascadeDesign | BaselineDesign, rows: tuple[int, ...]) -> _Law:
     law = design.law
     widths = [c.shape[1] for c in law.outputs]
     coef = np.zeros((len(widths), max([1, *widths])))
@@ -143,6 +172,14 @@ class _Plants:
 
 
 def _plants_of(cascades: Sequence[Cascade]) -> _Plants:
+    if len(cascades) > 1:
+        return _new_plants(cascades)
+    if cascades[0] not in _PLANTS:
+        _PLANTS[cascades[0]] = _new_plants(cascades)
+    return _PLANTS[cascades[0]]
+
+
+def _new_plants(cascades: Sequence[Cascade]) -> _Plants:
     S = len(cascades[0].stages)
     n = np.zeros(S, dtype=np.int64)
     m = np.zeros(S, dtype=np.int64)
@@ -163,7 +200,7 @@ def _plants_of(cascades: Sequence[Cascade]) -> _Plants:
 
 def _run_batches(
     A, n, B, m, law_e, rows, last, width, coef, moves,
-    yr, yr_ext, d, k0, memory, slots, y_out, sae, ssq, status, qmat, limit, pad,
+    yr, yr_ext, d, k0, memory, slots, y_out, sae, ssq, status, qmat, qlo, qhi, limit, pad,
 ):  # fmt: skip
     """Run batches ``k0 .. k0 + d.shape[2] - 1`` of every member, from ``memory``.
 
@@ -174,7 +211,8 @@ def _run_batches(
     ``pad`` zeros before ``t = 0``) is the previous batch on entry and the last batch
     run (or ``qmat`` times it) on exit. A kept batch (``slots[k] >= 0``) is written to
     ``y_out[e, :, slots[k]]`` (row ``S`` is ``u``); ``sae``/``ssq`` get the sums of
-    ``|e|`` and ``e^2`` over ``t = 1..T``. ``status[e] = (code, k, t)``: code 1 when a
+    ``|e|`` and ``e^2`` over ``t = 1..T``; ``qmat[t, qlo[t]:qhi[t]]`` holds the
+    nonzero entries of row ``t``. ``status[e] = (code, k, t)``: code 1 when a
     signal left ``(-limit, limit)`` (the member stops; the samples computed stay, the
     rest of the batch is NaN), 2 when ``u`` was not finite. Members whose status is
     already set are skipped.
@@ -186,7 +224,7 @@ def _run_batches(
     q = moves.shape[0]
     P = pad
     cur = np.zeros((S + 1, P + T + 1))
-    err = np.empty(T + 1 + N)
+    ff = np.empty(T + 1)
     for e in range(E):
         if status[e, 0] != 0:
             continue
@@ -196,8 +234,23 @@ def _run_batches(
         for kk in range(d.shape[2]):
             k = k0 + kk
             cur[:, :] = 0.0
-            for j in range(T + 1 + N):  # previous batch's error, held beyond T
-                err[j] = yr_ext[j] - mem[0, P + min(j, T)]
+            # Everything that reads only batch k-1, once per batch, off the recursion:
+            # E e(t+1..t+N, k-1) (held beyond T), minus the law's terms on the memory,
+            # plus u(t, k-1) - u(t-1, k-1) of (34).
+            for t in range(T + 1):
+                c = P + t
+                f = mem[S, c] - mem[S, c - 1]
+                for j in range(N):
+                    f += law_e[j] * (yr_ext[t + 1 + j] - mem[0, P + min(t + 1 + j, T)])
+                for i in range(rows.shape[0]):
+                    r = rows[i]
+                    s0 = c + last[i] - width[i] + 1
+                    for j in range(width[i]):
+                        f -= coef[i, j] * mem[r, s0 + j]
+                for j in range(q):
+                    s = c - q + j
+                    f -= moves[j] * (mem[S, s] - mem[S, s - 1])
+                ff[t] = f
             code = 0
             stop = T
             acc = 0.0
@@ -221,18 +274,16 @@ def _run_batches(
                     code = 1
                 # 2. the collapsed law (33) and (34)
                 if code == 0:
-                    v = 0.0
-                    for j in range(N):
-                        v += law_e[j] * err[t + 1 + j]
+                    v = ff[t]
                     for i in range(rows.shape[0]):
                         r = rows[i]
                         s0 = c + last[i] - width[i] + 1
                         for j in range(width[i]):
-                            v += coef[i, j] * (cur[r, s0 + j] - mem[r, s0 + j])
+                            v += coef[i, j] * cur[r, s0 + j]
                     for j in range(q):
                         s = c - q + j
-                        v += moves[j] * ((cur[S, s] - mem[S, s]) - (cur[S, s - 1] - mem[S, s - 1]))
-                    u = cur[S, c - 1] + mem[S, c] - mem[S, c - 1] + v
+                        v += moves[j] * (cur[S, s] - cur[S, s - 1])
+                    u = cur[S, c - 1] + v
                     if not math.isfinite(u):
                         code = 2
                 if code != 0:
@@ -277,7 +328,7 @@ def _run_batches(
                 for r in range(S + 1):
                     for t in range(T + 1):
                         f = 0.0
-                        for s in range(T + 1):
+                        for s in range(qlo[t], qhi[t]):  # the nonzero band of row t
                             f += qmat[t, s] * cur[r, P + s]
                         mem[r, P + t] = f
 
@@ -332,7 +383,8 @@ def _smoke_arguments() -> tuple:
         np.ones(1, dtype=f), np.zeros(1, dtype=i), np.zeros(1, dtype=i),
         np.ones(1, dtype=i), np.zeros((1, 1)), np.zeros(0), np.ones(2), np.ones(3), d, 0,
         np.zeros((1, 3, 5)), np.zeros(1, dtype=i), np.zeros((1, 3, 1, 2)), np.zeros((1, 1)),
-        np.zeros((1, 1)), np.zeros((1, 3), dtype=i), np.zeros((0, 0)), DIVERGENCE_LIMIT, 3,
+        np.zeros((1, 1)), np.zeros((1, 3), dtype=i), np.zeros((0, 0)), np.zeros(0, dtype=i),
+        np.zeros(0, dtype=i), DIVERGENCE_LIMIT, 3,
     )  # fmt: skip
 
 
@@ -493,6 +545,38 @@ class _Reader:
         self.sel = range(0, 1) if source.shared else range(e0, e1)
         draw = source.draw
         self.rngs = [draw._streams(e) for e in self.sel] if draw is not None else None
+        self.repeatable: dict[int, np.ndarray] = {}
+
+    def fixed(self, i: int, spec: SignalSpec) -> np.ndarray:
+        if i not in self.repeatable:
+            self.repeatable[i] = spec.repeatable(self.src.T)
+        return self.repeatable[i]
+
+    def draw_into(self, out: np.ndarray, i: int, spec: SignalSpec, rng: Any) -> None:
+        """``spec.realize`` (without a values table) written into ``out``: the same numbers.
+
+        ``realize`` computes ``base + noise * n`` with ``n = uniform(-1, 1) = -1 + 2 r``
+        or ``standard_normal()``; here the draws go straight into ``out`` and the
+        arithmetic is done in place, in the same order. A stage without noise draws
+        nothing (``realize`` would multiply its draws by 0; every stage has its own
+        stream, so the others do not change).
+        """
+        base = self.fixed(i, spec)
+        if spec.noise == 0:
+            out[:] = base
+            return
+        bound = np.max(np.abs(base)) + spec.noise * (1.0 if spec.noise_kind == "uniform" else 40.0)
+        if not math.isfinite(bound):  # may overflow: realize checks and says so
+            out[:] = spec.realize(out.shape[0], self.src.T, rng)
+            return
+        if spec.noise_kind == "uniform":
+            rng.random(out=out)
+            out *= 2.0
+            out -= 1.0
+        else:
+            rng.standard_normal(out=out)
+        out *= spec.noise
+        out += base
 
     def block(self, k0: int, k1: int) -> np.ndarray:
         src = self.src
@@ -506,7 +590,10 @@ class _Reader:
             for j, rngs in enumerate(self.rngs):
                 for i, (spec, rng) in enumerate(zip(src.draw.specs, rngs, strict=True)):
                     try:
-                        out[j, i] = spec.realize(k1 - k0, src.T, rng, first=k0)
+                        if spec.values is None:
+                            self.draw_into(out[j, i], i, spec, rng)
+                        else:
+                            out[j, i] = spec.realize(k1 - k0, src.T, rng, first=k0)
                     except SimulationError as exc:
                         raise SimulationError(f"d{i}: {exc}") from None
         out.setflags(write=False)
@@ -604,13 +691,23 @@ class _Compiled:
         self.yr = np.array(spec.reference)
         self.yr_ext = np.concatenate([self.yr, np.full(N, self.yr[-1])])
         mf = spec.memory_filter
-        self.qmat = np.array(mf) if isinstance(mf, np.ndarray) else np.zeros((0, 0))
+        if isinstance(mf, np.ndarray):
+            hit = _BANDS.get(id(mf))
+            if hit is None or hit[0] is not mf:
+                if len(_BANDS) >= 8:
+                    _BANDS.pop(next(iter(_BANDS)))
+                hit = _BANDS[id(mf)] = (mf, np.array(mf), *_band(mf))
+            self.qmat, self.qlo, self.qhi = hit[1:]
+        else:
+            self.qmat, self.qlo, self.qhi = _NO_FILTER
         self.between = None if isinstance(mf, np.ndarray) else mf  # a function, or None
         S = plants.stages
         self.memory0 = np.zeros((S + 1, self.pad + T + 1))
         if spec.initial_batch is not None:
             self.memory0[:S, self.pad :] = spec.initial_batch.y
             self.memory0[S, self.pad :] = spec.initial_batch.u
+
+        self.kernel = _specialized(spec) or self.kernel
 
     def open(self, e0: int, e1: int) -> None:
         self.e0, self.e1 = e0, e1
@@ -627,12 +724,47 @@ class _Compiled:
             law.error, law.rows, law.last, law.width, law.coef, law.moves,
             self.yr, self.yr_ext, d, k0, self.memory, run.slots,
             run.y[e0:e1], run.sae[e0:e1], run.ssq[e0:e1], run.status[e0:e1],
-            self.qmat, DIVERGENCE_LIMIT, self.pad,
+            self.qmat, self.qlo, self.qhi, DIVERGENCE_LIMIT, self.pad,
         )  # fmt: skip
         if self.between is not None:  # one batch per call (see _drive)
             for j in np.flatnonzero(run.status[e0:e1, 0] == 0):
                 rows = self.memory[j, :, self.pad :]
                 rows[:] = _apply_filter(self.between, rows)
+
+
+_NO_FILTER = (np.zeros((0, 0)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+
+
+def _band(qmat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First and one past the last nonzero column of every row of ``qmat``."""
+    if qmat.size == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    nz = qmat != 0
+    lo = np.where(nz.any(axis=1), np.argmax(nz, axis=1), 0)
+    hi = np.where(nz.any(axis=1), qmat.shape[1] - np.argmax(nz[:, ::-1], axis=1), 0)
+    return lo.astype(np.int64), hi.astype(np.int64)
+
+
+#: A run of at least this many samples (members x batches x (T + 1)) compiles a kernel
+#: specialized to the structure of its law and plant (see :mod:`cascade_ilc._kernels`);
+#: a shorter one uses it only when it was compiled before (numba's disk cache).
+SPECIALIZE_SAMPLES = 100_000
+
+
+def _specialized(spec: _Spec) -> Any:
+    """The kernel specialized to ``spec``'s structure, when worth it; else ``None``."""
+    from . import _kernels
+
+    law, plants = spec.law, spec.plants
+    key = _kernels.structure(
+        plants.stages, plants.n, plants.m, law.rows, law.last, law.width, law.moves.size
+    )
+    lanes = _kernels.LANES if spec.members >= _kernels.LANES else 0  # members in SIMD lanes
+    key = (*key, lanes)
+    samples = spec.members * spec.source.batches * (spec.T + 1)
+    if samples < SPECIALIZE_SAMPLES and not _kernels.cached(key):
+        return None
+    return _kernels.load(key, lambda: _kernel().signatures[0])
 
 
 class _Python:
@@ -747,7 +879,8 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
     elif whole is not None:
         chunk, group = K, E
     else:
-        chunk = min(K, max(1, BLOCK_BYTES // per_batch))
+        # blocks small enough that drawing the next overlaps running this one (_Blocks)
+        chunk = min(K, max(1, BLOCK_BYTES // per_batch), DRAW_BATCHES)
         group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
     runner = _Compiled(spec) if compiled else _Python(spec)
     plan = [
@@ -893,7 +1026,9 @@ def _spec(
         if isinstance(initial_batch, BatchRecord) and initial_batch.T == T:
             # the controllers filter a recorded batch 0 as they filter every memory
             initial_batch = BatchRecord(q.apply(initial_batch.y), q.apply(initial_batch.u))
-        design = dataclasses.replace(design, filter=None)
+        if design not in _UNFILTERED:  # the same design object every call: its law is kept
+            _UNFILTERED[design] = dataclasses.replace(design, filter=None)
+        design = _UNFILTERED[design]
     cascades = _cascades(plants, many=many)
     S = len(cascades[0].stages)
     if isinstance(design, CascadeDesign):

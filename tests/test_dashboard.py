@@ -511,22 +511,23 @@ def test_page_in_chromium(tmp_path):
                         counters, pts, _ = page_state(page)
                         assert counters == one and pts == one  # one SAE point per batch
                         go.touch()  # the campaign goes on while the page is open
-                        wait_for(
-                            "batch 3 on the page",
-                            lambda: page_state(page)[0]["solution2"] >= 3,
-                            60,
-                        )
-                        counters, pts, _ = page_state(page)
-                        assert pts["solution2"] == counters["solution2"] >= 3  # one per batch
+
+                        # the counter and the plot update in one poll but reach the page as
+                        # separate messages: wait until a snapshot shows both at batch >= 3
+                        def advanced():
+                            counters, pts, _ = page_state(page)
+                            return pts["solution2"] == counters["solution2"] >= 3  # one per batch
+
+                        wait_for("batch 3 on the page, counter and plot", advanced, 60)
                         wait_for("the campaign to end", lambda: camp.poll() is not None, 120)
                         assert camp.returncode == 0
+                        every = {"solution1": total, "solution2": total}
                         wait_for(
-                            f"batch {total} on the page",
-                            lambda: page_state(page)[0] == {"solution1": total, "solution2": total},
+                            f"batch {total} on the page, counter and plot",
+                            lambda: page_state(page)[:2] == (every, every),
                             30,
                         )
-                        counters, pts, aborted = page_state(page)
-                        assert pts == {"solution1": total, "solution2": total}
+                        _, _, aborted = page_state(page)
                         assert aborted == [("solution1", ABORTED), ("solution2", ABORTED)]
                         # the stopped entry, with its reason, and its supervisor mark
                         states = ["stopped at batch 10: stopped by the operator", "running"]

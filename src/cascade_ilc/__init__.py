@@ -62,6 +62,14 @@ from .exceptions import (
     StoreError,
 )
 from .faults import BatchAborted, FaultPolicy
+from .identification import (
+    BatchData,
+    Identification,
+    IdentificationError,
+    identify,
+    plausible_plants,
+    read_batches,
+)
 from .law import CollapsedLaw
 from .learning_filter import LearningFilter
 from .metrics import iae, rmse, sae
@@ -88,6 +96,7 @@ __all__ = [
     "BaselineController",
     "BaselineDesign",
     "BatchAborted",
+    "BatchData",
     "BatchController",
     "BatchPlant",
     "BatchRecord",
@@ -110,6 +119,8 @@ __all__ = [
     "FastEnsembleResult",
     "FaultPolicy",
     "FaultyPlant",
+    "Identification",
+    "IdentificationError",
     "IntegratedController",
     "LearningFilter",
     "LearningState",
@@ -139,6 +150,7 @@ __all__ = [
     "design_baseline",
     "design_cascade",
     "iae",
+    "identify",
     "largest_perturbation",
     "learning_gain",
     "lifted_map",
@@ -146,6 +158,8 @@ __all__ = [
     "make_controller",
     "paper_scenario",
     "perturbed_plants",
+    "plausible_plants",
+    "read_batches",
     "resume_campaign",
     "rmse",
     "robustness",

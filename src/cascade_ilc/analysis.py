@@ -1554,12 +1554,18 @@ def uncertainty_set(
     The coefficients perturbed are every ``a_j`` (``j >= 1``) and every non-zero ``b_j``
     of every stage (zeros stay zero, so delays and strict properness are kept).
 
+    Given an :class:`~cascade_ilc.identification.Identification` instead,
+    ``uncertainty_set(identification, count, seed=seed)`` draws ``count`` stable plants
+    from its estimated covariance
+    (:func:`~cascade_ilc.identification.plausible_plants`).
+
     Parameters
     ----------
-    plant : Cascade
-        The centre (usually the design model).
+    plant : Cascade or Identification
+        The centre (usually the design model), or an identification.
     p : float
-        Largest relative perturbation, ``>= 0``.
+        Largest relative perturbation, ``>= 0`` (for an identification: the number of
+        plants to draw).
     samples : int, optional
         Number of seeded Monte-Carlo draws (``δ`` uniform); when omitted, every vertex
         ``δ = ±1`` of the box (``2^m`` plants; ``m <= 12``).
@@ -1572,6 +1578,10 @@ def uncertainty_set(
     tuple of Cascade
         The nominal plant first, then the perturbed ones.
     """
+    from .identification import Identification, plausible_plants
+
+    if isinstance(plant, Identification):
+        return plausible_plants(plant, p, seed=seed)
     plant = _check_plant(plant)
     pv = to_float_array("p", p, DesignError, "a number")
     if pv.ndim != 0 or not (np.isfinite(pv) and pv >= 0):

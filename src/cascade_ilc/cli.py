@@ -16,6 +16,12 @@
 ``cascade-ilc resume --store FILE [--batches K]``
     Continue the campaign of a store after a crash or a restart, from its last complete
     batch, up to its number of batches (or ``K`` in all).
+``cascade-ilc identify DATA --out DIR [--orders auto|na,nb,delay ...] [--validate k-fold|last]``
+    Identify every stage from recorded batches (:mod:`cascade_ilc.identification`,
+    docs/identification.md): writes ``DIR/model.toml``, ``DIR/identification.json`` and
+    figures; with ``--scenario FILE`` also ``DIR/scenario.toml``, that scenario with the
+    identified model. ``analyze --uncertainty DIR/identification.json`` then analyses the
+    design over plants drawn from the identified uncertainty.
 
 ``run`` and ``reproduce`` write ``DIR/results.json`` (SAE per batch, the settings and each
 solution's verdict), ``DIR/signals.npz`` (``y0``, ``y1``, ..., ``u``, ``d0``, ``d1``, ... of
@@ -110,6 +116,14 @@ def _parser() -> argparse.ArgumentParser:
         default=ANALYZE_BATCHES,
         help=f"batches K of the transient and of the simulation (default {ANALYZE_BATCHES})",
     )
+    ana.add_argument(
+        "--uncertainty",
+        type=Path,
+        help="identification.json: also analyse Solution 2 over plants drawn from its covariance",
+    )
+    ana.add_argument(
+        "--draws", type=_at_least(1), default=50, help="plants drawn for --uncertainty (default 50)"
+    )
     camp = sub.add_parser(
         "campaign", help="run a scenario batch by batch with its learning kept in a store"
     )
@@ -123,6 +137,27 @@ def _parser() -> argparse.ArgumentParser:
     res = sub.add_parser("resume", help="continue a campaign from its store")
     res.add_argument("--store", required=True, type=_directory, help="SQLite store file")
     res.add_argument("--batches", type=_at_least(1), help="new number of batches in all")
+    idf = sub.add_parser("identify", help="identify the sub-processes from recorded batches")
+    idf.add_argument("data", type=Path, help="recorded batches: .csv, .npz or a signals.npz")
+    idf.add_argument("--out", required=True, type=_directory, help="directory for the model")
+    idf.add_argument(
+        "--orders", nargs="+", default=["auto"], help="auto, or na,nb,delay per stage (outer first)"
+    )
+    idf.add_argument("--validate", choices=["k-fold", "last"], default="k-fold")
+    idf.add_argument("--criterion", choices=["bic", "aic", "lobo"], default="bic")
+    idf.add_argument(
+        "--disturbance",
+        choices=["difference", "profile", "offset", "batch-offset", "none"],
+        default="profile",
+        help="handling of the repeatable disturbance (default profile, docs/identification.md)",
+    )
+    idf.add_argument(
+        "--columns", help="CSV roles: batch=NAME,t=NAME,y0=NAME,...,u=NAME, or a TOML [columns] file"
+    )
+    idf.add_argument("--solution", help="the solution to read from a signals.npz")
+    idf.add_argument(
+        "--scenario", type=Path, help="also write DIR/scenario.toml: FILE with the identified model"
+    )
     return p
 
 
@@ -176,6 +211,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _command(args: argparse.Namespace) -> int:
     if args.command in ("campaign", "resume"):
         return _campaign(args)
+    if args.command == "identify":
+        return _identify(args)
     try:
         scenario = paper_scenario() if args.command == "reproduce" else load_scenario(args.scenario)
         if args.command == "analyze":
@@ -478,6 +515,8 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
             )
             files.append(save_figure(fig, out / "learning_gain.png").name)
         report["figures"] = files
+        if args.uncertainty is not None:
+            report["uncertainty"] = _uncertainty(scenario, args.uncertainty, args.draws)
         (out / "analysis.json").write_text(
             json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
         )
@@ -493,6 +532,8 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
         )
     for key, a in analyses.items():
         _say(_verdict_lines(SOLUTIONS[key], a, runs[key], margins[key]))
+    if "uncertainty" in report:
+        _say(_uncertainty_lines(report["uncertainty"]))
     for name in ["analysis.json", *files]:
         _say(f"wrote {out / name}")
     return 0
@@ -584,6 +625,105 @@ def _margin(scenario: Scenario, key: str) -> float | None:
         )  # fmt: skip
     except CascadeILCError:
         return None
+
+
+def _uncertainty(scenario: Scenario, path: Path, draws: int) -> dict[str, Any]:
+    """Solution 2 over plants drawn from an identification's covariance."""
+    from .identification import Identification, assess_uncertainty, plausible_plants
+
+    ident = Identification.load(path)
+    plants = plausible_plants(ident, draws, seed=scenario.seed)
+    design = make_design(scenario, "solution2")
+    rep = assess_uncertainty(design, plants, scenario.reference, scenario.disturbances)
+    return {"identification": str(path), **rep.to_dict()}
+
+
+def _uncertainty_lines(u: dict[str, Any]) -> str:
+    lf = u["learning_filter"]
+    lines = [
+        f"Solution 2 over {u['plants']} plants plausible after {u['identification']} "
+        f"(the identified model and {u['plants'] - 1} stable draws; "
+        f"{u['rejected_unstable_draws']} unstable draws rejected):",
+        f"  converges for {100 * u['share_converging']:.1f} % of them; worst plant "
+        f"#{u['worst_plant']}, spectral radius {u['worst_spectral_radius']:.8g}",
+    ]
+    if u["share_converging"] < 1:
+        lines.append(
+            "  no learning filter found that makes all converge"
+            if lf is None
+            else f"  the learning filter cut-off {lf['cutoff']:.4g} rad/sample (order "
+            f"{lf['order']}) makes {100 * u['share_converging_with_filter']:.1f} % converge"
+        )
+    return "\n".join(lines)
+
+
+def _identify(args: argparse.Namespace) -> int:
+    """``cascade-ilc identify``: read the batches, fit every stage, write the model."""
+    from .identification import identify, read_batches, scenario_toml, write_identification
+
+    try:
+        data = read_batches(args.data, columns=_column_map(args.columns), solution=args.solution)
+        orders: Any = "auto"
+        if args.orders != ["auto"]:
+            orders = [o if o == "auto" else tuple(_ints(o)) for o in args.orders]
+        ident = identify(
+            data, orders=orders, disturbance=args.disturbance, criterion=args.criterion,
+            validate=args.validate,
+        )  # fmt: skip
+        scenario_text = None
+        if args.scenario is not None:
+            note = f"Design model identified from {args.data.name} (cascade-ilc identify)."
+            scenario_text = scenario_toml(load_scenario(args.scenario), ident.model, note=note)
+        written = write_identification(ident, data, args.out)
+        if scenario_text is not None:
+            (args.out / "scenario.toml").write_text(scenario_text, encoding="utf-8")
+            written.append("scenario.toml")
+    except CascadeILCError as exc:
+        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"cascade-ilc: error: cannot write to --out {args.out}: {exc}", file=sys.stderr)
+        return 2
+    from .identification import fit_table
+
+    _say(f"{len(data.batches)} batches from {args.data}; disturbance handling {args.disturbance}")
+    _say(fit_table(ident))
+    for name in written:
+        _say(f"wrote {args.out / name}")
+    return 0
+
+
+def _ints(text: str) -> list[int]:
+    from .identification import IdentificationError
+
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise IdentificationError(
+            f"--orders takes 'auto' or na,nb,delay per stage, got {text!r}"
+        ) from None
+
+
+def _column_map(text: str | None) -> dict[str, str] | None:
+    """``--columns``: ``role=name`` pairs, or a TOML file with a ``[columns]`` table."""
+    from .identification import IdentificationError
+
+    if text is None:
+        return None
+    if text.endswith(".toml"):
+        import tomllib
+
+        try:
+            table = tomllib.loads(Path(text).read_text(encoding="utf-8")).get("columns")
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise IdentificationError(f"--columns: cannot read {text}: {exc}") from None
+        if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+            raise IdentificationError(f"--columns: {text} needs a [columns] table of names")
+        return table
+    pairs = [p.split("=", 1) for p in text.split(",") if p.strip()]
+    if not pairs or any(len(p) != 2 for p in pairs):
+        raise IdentificationError(f"--columns takes role=name pairs, got {text!r}")
+    return {k.strip(): v.strip() for k, v in pairs}
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -71,6 +71,7 @@ from cascade_ilc import (
 )
 from cascade_ilc.design import stage_predictors
 from cascade_ilc.exceptions import ArgumentTypeError
+from cascade_ilc.identification import BatchData, IdentificationError, identify, read_batches
 from cascade_ilc.models import fmt_number
 from cascade_ilc.plotting import plot_outputs, plot_sae, save_figure
 from cascade_ilc.prediction import banded_predictor, delta_t
@@ -152,6 +153,12 @@ def edited(path: tuple, value: Any) -> dict:
 _DELETE = object()
 
 
+def npz(tmp: Path, **arrays: Any) -> Path:
+    p = tmp / "d.npz"
+    np.savez(p, **arrays)
+    return p
+
+
 def write(tmp: Path, name: str, data: bytes | str) -> Path:
     p = tmp / name
     p.write_bytes(data.encode() if isinstance(data, str) else data)
@@ -212,6 +219,7 @@ def api(where: str, value: str, error: type[Exception], match: str, call: Callab
     return Case(where, value, error, match, lambda tmp: call())
 
 
+IE = IdentificationError
 E, M, D, SE, SC, CO, ST, P = (
     CascadeILCError, ModelError, DesignError, SimulationError, ScenarioError, CallOrderError,
     StoreError, PlottingError,
@@ -443,6 +451,20 @@ CASES: list[Case] = [
     api("`plot_outputs(batches=)`", "0", P, r"batches must be in 1..2 \(the run has K = 2\), got 0", lambda: plot_outputs(result(), 0)),
     api("`save_figure(path=)`", "'x.jpg'", P, r"path must end in .png or .svg, got 'x.jpg'", lambda: save_figure(plot_sae(result()), "x.jpg")),
     api("`save_figure(dpi=)`", "0", P, r"dpi must be a positive number, at most 10000, got 0", lambda: save_figure(plot_sae(result()), "x.png", dpi=0)),
+    # -- identification --
+    Case("`read_batches(path=)`", "CSV, t = 0, 1, 3", IE, r"batch 1, row 4: t goes from 1 to 3: samples 2..2 are missing", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,0,0,1\n1,1,0,1\n1,3,0,1\n"))),
+    Case("`read_batches(path=)`", "CSV, an empty cell", IE, r"m.csv, row 3, column 'y0': '' is not a number \(an empty cell: a missing sample\)", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,0,0,1\n1,1,,1\n"))),
+    Case("`read_batches(path=)`", "CSV, a nan", IE, r"batch 2, row 4: y0 is nan, expected a finite number", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,0,0,1\n2,0,0,1\n2,1,nan,1\n"))),
+    Case("`read_batches(path=)`", "CSV, t = 0, 1, 2, 1", IE, r"batch 1, row 5: t goes from 2 to 1: t is not increasing", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,0,0,1\n1,1,0,1\n1,2,0,1\n1,1,0,1\n"))),
+    Case("`read_batches(path=)`", "CSV, a batch from t = 5", IE, r"batch 1, row 2: the batch starts at t = 5, expected 0", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,5,0,1\n"))),
+    Case("`read_batches(path=)`", "CSV without column u", IE, r"m.csv: no column for u \(column 'u'\)", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0\n1,0,0\n"))),
+    Case("`read_batches(path=)`", "npz, y0 (2, 5), u (2, 4)", IE, r"unequal shapes \(y0 \(2, 5\), u \(2, 4\)\)", lambda tmp: read_batches(npz(tmp, y0=np.zeros((2, 5)), u=np.zeros((2, 4))))),
+    Case("`read_batches(path=)`", "'x.txt'", IE, r"no data file at x.txt", lambda tmp: read_batches("x.txt")),
+    api("`BatchData(batches=)`", "batch 2 with inf", IE, r"batch 2, sample t = 1: u is inf", lambda: BatchData(("y0", "u"), (np.zeros((2, 3)), np.array([[0, 0, 0], [0, math.inf, 0]])))),
+    api("`identify(orders=)`", "(3, 3, 0), 2 batches of 3", IE, r"stage y0: 1 batch\(es\) give 3 equations for the 6 parameters .* too few batches for these orders", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 3)), np.ones((2, 3)))), orders=[(3, 3, 0)], disturbance="none", validate="last")),
+    api("`identify(orders=)`", "outer delay 0", IE, r"orders\[0\] \(stage y0\) must be \(na >= 0, nb >= 1, delay >= 1 \(the stage is strictly proper, \(4\)\)\)", lambda: identify(BatchData(("y0", "y1", "u"), (np.ones((3, 9)),) * 4), orders=[(1, 1, 0), (1, 1, 0)])),
+    api("`identify(data=)`", "1 batch, 'profile'", IE, r"1 batch\(es\) are too few: the 'profile' disturbance handling needs 2", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 9)),)))),
+    api("`identify(disturbance=)`", "'mean'", IE, r"disturbance must be one of 'difference', 'profile', 'offset', 'batch-offset', 'none', got 'mean'", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 9)),) * 3), disturbance="mean")),
 ]  # fmt: skip
 
 

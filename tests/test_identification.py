@@ -434,3 +434,60 @@ def test_scenario_toml_round_trip():
     back = scenario_from_dict(tomllib.loads(scenario_toml(sc, model)))
     assert back.model == model and back.plant == sc.plant
     np.testing.assert_array_equal(back.reference, sc.reference)
+
+
+SMALL = """
+T = 30
+batches = 5
+solutions = ["solution2"]
+[[plant.stages]]
+A = [1, -1.607, 0.6086]
+B = [0, 1.239, -0.9282]
+[[plant.stages]]
+A = [1, -0.85]
+B = [1]
+[[model.stages]]
+A = [1, -0.995]
+B = [0, 0, 1]
+[[model.stages]]
+A = [1, -0.8]
+B = [1]
+[design]
+N = 5
+M = 2
+alpha = 1
+beta = 10
+gamma = 100
+[reference]
+initial = 200
+steps = [{ at = 15, value = 300 }]
+[disturbance.d0]
+sinusoids = [{ amplitude = 5, frequency = 0.05, phase = 0 }]
+[disturbance.d1]
+noise = 2
+"""
+
+
+def test_cli_identify_then_analyze_with_the_uncertainty(tmp_path, capsys, monkeypatch):
+    import cascade_ilc.cli as cli
+
+    # the tuning maps and the perturbation margin of `analyze` are tested in test_cli.py
+    # and take most of its time: left out here
+    monkeypatch.setattr(cli, "_tuning", lambda scenario, key: {})
+    monkeypatch.setattr(cli, "_margin", lambda scenario, key: None)
+    (tmp_path / "small.toml").write_text(SMALL, encoding="utf-8")
+    data = two_stage_open_loop(0, K=6)
+    y0, y1, u = (np.array([b[i] for b in data.batches]) for i in range(3))
+    np.savez(tmp_path / "rec.npz", y0=y0, y1=y1, u=u)
+    out = tmp_path / "id"
+    args = ["identify", str(tmp_path / "rec.npz"), "--out", str(out), "--orders", "2,2,1", "1,1,0"]
+    assert main([*args, "--scenario", str(tmp_path / "small.toml")]) == 0
+    ana = tmp_path / "ana"
+    assert main([
+        "analyze", str(out / "scenario.toml"), "--out", str(ana), "--batches", "5",
+        "--uncertainty", str(out / "identification.json"), "--draws", "3",
+    ]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    assert "Solution 2 over 4 plants plausible after" in text
+    u = json.loads((ana / "analysis.json").read_text())["uncertainty"]
+    assert u["plants"] == 4 and 0 <= u["share_converging"] <= 1

@@ -122,7 +122,7 @@ def _parser() -> argparse.ArgumentParser:
         help="identification.json: also analyse Solution 2 over plants drawn from its covariance",
     )
     ana.add_argument(
-        "--draws", type=_at_least(1), default=50, help="plants drawn for --uncertainty (default 50)"
+        "--draws", type=_at_least(1), default=20, help="plants drawn for --uncertainty (default 20)"
     )
     camp = sub.add_parser(
         "campaign", help="run a scenario batch by batch with its learning kept in a store"

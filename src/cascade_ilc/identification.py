@@ -417,14 +417,6 @@ def read_batches(
 # --- regression -----------------------------------------------------------------------
 
 
-def _lags(s: np.ndarray, lags: np.ndarray) -> np.ndarray:
-    """Columns ``s(t - j)`` for ``j`` in ``lags``, zero before ``t = 0`` (from rest)."""
-    L, P = s.size, int(lags.max(initial=0))
-    padded = np.concatenate([np.zeros(P), s])
-    win = np.lib.stride_tricks.sliding_window_view(padded, L)
-    return win[P - lags].T
-
-
 @dataclass(frozen=True)
 class _Layout:
     """Columns of the full regressor: ``-y(t-1..t-na_max)``, ``x(t-0..t-x_max)``, ``y(t)``."""
@@ -440,16 +432,6 @@ class _Layout:
         a = np.arange(na)
         b = self.na_max + delay + np.arange(nb)
         return np.concatenate([a, b, [self.width - 1]])
-
-
-def _regressor(y: np.ndarray, x: np.ndarray, lay: _Layout) -> np.ndarray:
-    return np.hstack(
-        [
-            -_lags(y, np.arange(1, lay.na_max + 1)),
-            _lags(x, np.arange(lay.x_max + 1)),
-            y[:, None],
-        ]
-    )
 
 
 @dataclass(frozen=True)
@@ -505,9 +487,13 @@ def _transform(Z: list[np.ndarray], handling: str) -> tuple[list[np.ndarray], li
 def _units(Z: list[np.ndarray], handling: str, index: Sequence[int]) -> _Units:
     """The units of the batches ``index`` (their regressors ``Z``)."""
     blocks, units, lost, cross = _transform(Z, handling)
-    R = tuple(scipy.linalg.qr(b, mode="r", check_finite=False)[0] for b in blocks)
+    R: list[Any] = [None] * len(blocks)
+    for L in {b.shape[0] for b in blocks}:  # one stacked QR per block length
+        idx = [j for j, b in enumerate(blocks) if b.shape[0] == L]
+        for j, r in zip(idx, np.linalg.qr(np.stack([blocks[j] for j in idx]), mode="r"), strict=True):
+            R[j] = r
     rows = sum(b.shape[0] for b in blocks)
-    return _Units(R, rows, lost, tuple(tuple(index[j] for j in u) for u in units), cross)
+    return _Units(tuple(R), rows, lost, tuple(tuple(index[j] for j in u) for u in units), cross)
 
 
 @dataclass(frozen=True)
@@ -883,20 +869,53 @@ def _ljung_box(auto: np.ndarray, eps: list[np.ndarray]) -> dict[str, float]:
 # --- fitting one stage ----------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class _Stage:
-    """One stage's signals, its regressor layout and its candidate orders."""
+    """One stage's signals (batch x time, zero-padded), regressors and candidate orders."""
 
     name: str
     input: str
-    y: tuple[np.ndarray, ...]
-    x: tuple[np.ndarray, ...]
+    Y: np.ndarray
+    X: np.ndarray
+    lengths: tuple[int, ...]
     layout: _Layout
     candidates: tuple[tuple[int, int, int], ...]
+    Z: tuple[np.ndarray, ...] = ()
+
+    def __post_init__(self) -> None:
+        lay = self.layout
+        full = np.concatenate(
+            [-_shifted(self.Y, np.arange(1, lay.na_max + 1)),
+             _shifted(self.X, np.arange(lay.x_max + 1)), self.Y[:, :, None]],
+            axis=2,
+        )  # fmt: skip
+        object.__setattr__(self, "Z", tuple(full[k, :L] for k, L in enumerate(self.lengths)))
+
+    def y(self, k: int) -> np.ndarray:
+        return self.Y[k, : self.lengths[k]]
+
+    def x(self, k: int) -> np.ndarray:
+        return self.X[k, : self.lengths[k]]
 
     def units(self, batches: Sequence[int], handling: str) -> _Units:
-        Z = [_regressor(self.y[k], self.x[k], self.layout) for k in batches]
-        return _units(Z, handling, batches)
+        return _units([self.Z[k] for k in batches], handling, batches)
+
+    def residuals(self, A: np.ndarray, B: np.ndarray, batches: Sequence[int]) -> np.ndarray:
+        """Equation errors ``A y - B x`` from rest, (1)-(2), of the batches (padded rows)."""
+        idx = list(batches)
+        return scipy.signal.lfilter(A, [1.0], self.Y[idx], axis=1) - scipy.signal.lfilter(
+            B, [1.0], self.X[idx], axis=1
+        )
+
+
+def _shifted(S: np.ndarray, lags: np.ndarray) -> np.ndarray:
+    """``S(t - j)`` along axis 1 for every ``j`` in ``lags`` (zeros before ``t = 0``)."""
+    K, L = S.shape
+    out = np.zeros((K, L, lags.size))
+    for c, j in enumerate(lags):
+        if j < L:
+            out[:, j:, c] = S[:, : L - j]
+    return out
 
 
 @dataclass(frozen=True)
@@ -936,7 +955,8 @@ def _fit(st: _Stage, batches: Sequence[int], o: tuple, handling: str, u: _Units 
         )
     cov, s2, dof = _covariance(u, cols, f)
     A, B = _ab(f.theta, *o)
-    r = {k: _residual(A, B, st.y[k], st.x[k]) for k in batches}
+    res = st.residuals(A, B, batches)
+    r = {k: res[j, : st.lengths[k]] for j, k in enumerate(batches)}
     offsets: dict[int, float] = {}
     if handling == "none":
         profile = np.zeros(1)
@@ -955,11 +975,6 @@ def _fit(st: _Stage, batches: Sequence[int], o: tuple, handling: str, u: _Units 
     return _Model(o, f.theta, A, B, cov, s2, dof, profile, offsets)
 
 
-def _residual(A: np.ndarray, B: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Equation error ``A y - B x`` from rest, (1)-(2)."""
-    return scipy.signal.lfilter(A, [1.0], y) - scipy.signal.lfilter(B, [1.0], x)
-
-
 def _d(m: _Model, k: int, L: int) -> np.ndarray:
     """The estimated repeatable equation error of batch ``k`` (``L`` samples)."""
     if k in m.offsets:
@@ -970,18 +985,26 @@ def _d(m: _Model, k: int, L: int) -> np.ndarray:
     return np.concatenate([p[:L], np.full(max(L - p.size, 0), p[-1])])
 
 
-def _outputs(m: _Model, st: _Stage, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One-step prediction, simulation and residual (minus ``d``) of batch ``k``."""
-    y, x = st.y[k], st.x[k]
-    d = _d(m, k, y.size)
-    r = _residual(m.A, m.B, y, x) - d
-    sim = scipy.signal.lfilter(m.B, m.A, x) + scipy.signal.lfilter([1.0], m.A, d)
-    return y - r, sim, r
+def _outputs(m: _Model, st: _Stage, batches: Sequence[int]) -> tuple[list, list, list]:
+    """One-step predictions, simulations and residuals (minus ``d``) of the batches."""
+    idx = list(batches)
+    D = np.array([_d(m, k, st.Y.shape[1]) for k in idx])
+    r = st.residuals(m.A, m.B, idx) - D
+    pred = st.Y[idx] - r
+    sim = scipy.signal.lfilter(m.B, m.A, st.X[idx], axis=1) + scipy.signal.lfilter(
+        [1.0], m.A, D, axis=1
+    )
+    cut = [st.lengths[k] for k in idx]
+    return tuple([a[j, :L] for j, L in enumerate(cut)] for a in (pred, sim, r))
 
 
 def _criteria(st: _Stage, train: Sequence[int], handling: str, criterion: str) -> list[dict]:
     """The criterion table over the candidate orders (BIC, AIC; LOBO when chosen)."""
     u = st.units(train, handling)
+    # An exact fit (a noise-free stage, as the paper's outer one) leaves only rounding in
+    # the residual: below this floor every order that fits counts the same, so the
+    # criterion's penalty picks the smallest.
+    floor = 1e-20 * sum(float(r[:, -1] @ r[:, -1]) for r in u.R)
     table = []
     for o in st.candidates:
         cols = st.layout.columns(*o)
@@ -989,11 +1012,11 @@ def _criteria(st: _Stage, train: Sequence[int], handling: str, criterion: str) -
         n = u.rows - u.lost
         f = _solve(u.R, cols) if n > p else None
         row: dict[str, Any] = {"na": o[0], "nb": o[1], "delay": o[2], "parameters": p}
-        if f is None or f.ssr <= 0:
+        if f is None:
             row.update(bic=None, aic=None, lobo=None)
             table.append(row)
             continue
-        ll = n * math.log(f.ssr / n)
+        ll = n * math.log(max(f.ssr, floor, 1e-300) / n)
         row["bic"] = ll + p * math.log(n)  # Schwarz
         row["aic"] = ll + 2 * p  # Akaike
         row["lobo"] = _lobo(u, cols, train) if criterion == "lobo" else None
@@ -1090,14 +1113,16 @@ def _stage(data: BatchData, i: int, given: tuple | None, max_orders: tuple) -> _
     else:
         cands = (given,)
     lay = _Layout(max(c[0] for c in cands), max(c[1] + c[2] for c in cands) - 1)
-    return _Stage(
-        name=data.signals[i],
-        input=data.signals[i + 1],
-        y=tuple(b[i] for b in data.batches),
-        x=tuple(b[i + 1] for b in data.batches),
-        layout=lay,
-        candidates=cands,
-    )
+    return _Stage(data.signals[i], data.signals[i + 1], *_padded(data, i), lay, cands)
+
+
+def _padded(data: BatchData, i: int) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """Output ``i`` and its input as batch x time arrays, zero-padded to the longest batch."""
+    L = data.lengths
+    Y, X = np.zeros((2, len(L), max(L)))
+    for k, b in enumerate(data.batches):
+        Y[k, : L[k]], X[k, : L[k]] = b[i], b[i + 1]
+    return Y, X, L
 
 
 def _folds(train: Sequence[int], folds: int) -> list[list[int]]:
@@ -1219,27 +1244,27 @@ def _identify_stage(
         o = st.candidates[0]
     m = _fit(st, train, o, handling)
     # training figures, residuals
-    pred, sim, eps = zip(*(_outputs(m, st, k) for k in train), strict=True)
-    ys = [st.y[k] for k in train]
+    pred, sim, eps = _outputs(m, st, train)
+    ys = [st.y(k) for k in train]
     # held-out figures: the last batches, or each fold with the model of the others
     hp, hs, hy = [], [], []
     if val == "last":
-        for k in held:
-            a, b, _ = _outputs(m, st, k)
-            hp.append(a), hs.append(b), hy.append(st.y[k])
+        hp, hs, _ = _outputs(m, st, held)
+        hy = [st.y(k) for k in held]
     else:
         for part in _folds(train, folds):
             rest = [k for k in train if k not in part]
             mk = _fit(st, rest, o, handling)
-            for k in part:
-                a, b, _ = _outputs(mk, st, k)
-                hp.append(a), hs.append(b), hy.append(st.y[k])
+            a, b, _ = _outputs(mk, st, part)
+            hp += a
+            hs += b
+            hy += [st.y(k) for k in part]
     fit = {
-        "simulation": {"training": _nrmse_fit(ys, list(sim)), "held-out": _nrmse_fit(hy, hs)},
-        "prediction": {"training": _nrmse_fit(ys, list(pred)), "held-out": _nrmse_fit(hy, hp)},
+        "simulation": {"training": _nrmse_fit(ys, sim), "held-out": _nrmse_fit(hy, hs)},
+        "prediction": {"training": _nrmse_fit(ys, pred), "held-out": _nrmse_fit(hy, hp)},
     }
     h = max(1, min(lags, max(e.size for e in eps) - 1))
-    auto, cross = _correlations(list(eps), [st.x[k] for k in train], h)
+    auto, cross = _correlations(list(eps), [st.x(k) for k in train], h)
     n = sum(e.size for e in eps)
     return StageFit(
         name=st.name,
@@ -1374,6 +1399,9 @@ class UncertaintyReport:
         Number of plants.
     rejected : int
         Unstable draws rejected while drawing them.
+    failed : tuple of int
+        Plants whose analysis failed (an SVD that did not converge): left out of the
+        share.
     """
 
     share: float
@@ -1383,6 +1411,7 @@ class UncertaintyReport:
     filtered_share: float
     plants: int
     rejected: int
+    failed: tuple[int, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary.
@@ -1401,15 +1430,16 @@ class UncertaintyReport:
             "worst_spectral_radius": _finite(self.worst_spectral_radius),
             "learning_filter": None if lf is None else lf.to_dict(),
             "share_converging_with_filter": self.filtered_share,
+            "analysis_failed": list(self.failed),
         }
 
 
 def assess_uncertainty(
-    design: Any, plants: PlantSet, reference: Any, disturbances: Any = None
+    design: Any, plants: PlantSet, reference: Any, disturbances: Any = None, *, cutoffs: Any = None
 ) -> UncertaintyReport:
     """The share of plausible plants for which a design converges, and a filter for all.
 
-    Runs :func:`~cascade_ilc.analysis.robustness` over ``plants``; when some plant does
+    Runs :func:`~cascade_ilc.analysis.robustness` on each plant of ``plants``; when some plant does
     not converge and ``design`` is Solution 2, :func:`~cascade_ilc.analysis.choose_filter`
     looks for a learning filter making every one converge.
 
@@ -1423,6 +1453,9 @@ def assess_uncertainty(
         ``y_r(0..T)``.
     disturbances : array_like or sequence of SignalSpec, optional
         Repeatable equation errors.
+    cutoffs : array_like, optional
+        Cut-offs :func:`~cascade_ilc.analysis.choose_filter` tries (its default grid of
+        20 when omitted; every one costs an analysis of every plant).
 
     Returns
     -------
@@ -1434,24 +1467,39 @@ def assess_uncertainty(
 
     if not isinstance(plants, PlantSet):
         raise IdentificationError(f"plants must be a PlantSet, got {type(plants).__name__}")
-    rob = robustness(design, plants, reference, disturbances, transient=False)
-    share = float(np.mean([v.kind == "converges" for v in rob.verdicts]))
+    verdicts, failed = [], []
+    for i, plant in enumerate(plants):
+        try:
+            rob = robustness(design, [plant], reference, disturbances, transient=False)
+            verdicts.append((i, rob.verdicts[0]))
+        except np.linalg.LinAlgError:  # the analysis's SVD did not converge on this plant
+            failed.append(i)
+    if not verdicts:
+        raise IdentificationError("the analysis failed on every plausible plant")
+    ok = [v.kind == "converges" for _, v in verdicts]
+    share = float(np.mean(ok))
+    radius = [v.spectral_radius for _, v in verdicts]
+    j = int(np.nanargmax(radius))
     lf, fshare = None, share
-    if not rob.converges and isinstance(design, CascadeDesign):
-        choice = choose_filter(design, plants, reference, disturbances)
-        if choice.learning_filter is not None:
+    if not all(ok) and isinstance(design, CascadeDesign):
+        kept = [plants[i] for i, _ in verdicts]
+        try:
+            choice = choose_filter(design, kept, reference, disturbances, cutoffs=cutoffs)
+        except np.linalg.LinAlgError:
+            choice = None
+        if choice is not None and choice.learning_filter is not None:
             lf = choice.learning_filter
-            fr = robustness(choice.design, plants, reference, disturbances, transient=False)
+            fr = robustness(choice.design, kept, reference, disturbances, transient=False)
             fshare = float(np.mean([v.kind == "converges" for v in fr.verdicts]))
-    i = rob.worst_plant["spectral_radius"]
     return UncertaintyReport(
         share=share,
-        worst_plant=int(i),
-        worst_spectral_radius=float(rob.worst["spectral_radius"]),
+        worst_plant=verdicts[j][0],
+        worst_spectral_radius=float(radius[j]),
         learning_filter=lf,
         filtered_share=fshare,
         plants=len(plants),
         rejected=plants.rejected,
+        failed=tuple(failed),
     )
 
 
@@ -1557,13 +1605,12 @@ def plot_identification(ident: Identification, data: BatchData) -> dict[str, Any
     shown, kind = _shown_batches(ident)
     for i, s in enumerate(ident.stages):
         m = _Model(s.orders, s.theta, s.A, s.B, s.covariance, s.noise_variance, 0, s.profile)
-        st = _Stage(s.name, s.input, tuple(b[i] for b in data.batches),
-                    tuple(b[i + 1] for b in data.batches), _Layout(1, 0), ())  # fmt: skip
+        st = _Stage(s.name, s.input, *_padded(data, i), _Layout(0, 0), ())
         fig = Figure(figsize=(8, 2.2 * len(shown) + 0.6), layout="constrained")
         axes = fig.subplots(len(shown), 1, squeeze=False)[:, 0]
-        for ax, k in zip(axes, shown, strict=True):
-            pred, sim, _ = _outputs(m, st, k)
-            ax.plot(st.y[k], color="k", lw=1.2, label="measured")
+        preds, sims, _ = _outputs(m, st, shown)
+        for ax, k, pred, sim in zip(axes, shown, preds, sims, strict=True):
+            ax.plot(st.y(k), color="k", lw=1.2, label="measured")
             ax.plot(sim, color="C0", lw=1.0, label="simulated (from the input)")
             ax.plot(pred, color="C1", lw=0.8, ls="--", label="one-step prediction")
             ax.set_ylabel(f"{s.name}, batch {data.labels[k]}")

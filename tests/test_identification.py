@@ -364,12 +364,17 @@ def write_csv(tmp_path, lines):
 class TestBadData:
     def test_missing_sample(self, tmp_path):
         p = write_csv(tmp_path, ["1,0,0,1", "1,1,0,1", "1,3,0,1"])
-        with pytest.raises(IdentificationError, match=r"batch 1, row 4: t goes from 1 to 3: samples 2..2 are missing"):
+        with pytest.raises(
+            IdentificationError,
+            match=r"batch 1, row 4: t goes from 1 to 3: samples 2..2 are missing",
+        ):
             read_batches(p)
 
     def test_empty_cell(self, tmp_path):
         p = write_csv(tmp_path, ["1,0,0,1", "1,1,,1"])
-        with pytest.raises(IdentificationError, match=r"row 3, column 'y0': '' is not a number \(an empty cell"):
+        with pytest.raises(
+            IdentificationError, match=r"row 3, column 'y0': '' is not a number \(an empty cell"
+        ):
             read_batches(p)
 
     def test_nan(self, tmp_path):
@@ -379,12 +384,16 @@ class TestBadData:
 
     def test_non_monotone_t(self, tmp_path):
         p = write_csv(tmp_path, ["1,0,0,1", "1,1,0,1", "1,2,0,1", "1,1,0,1"])
-        with pytest.raises(IdentificationError, match=r"batch 1, row 5: t goes from 2 to 1: t is not increasing"):
+        with pytest.raises(
+            IdentificationError, match=r"batch 1, row 5: t goes from 2 to 1: t is not increasing"
+        ):
             read_batches(p)
 
     def test_unequal_signal_lengths(self, tmp_path):
         np.savez(tmp_path / "u.npz", y0=np.zeros((2, 5)), u=np.zeros((2, 4)))
-        with pytest.raises(IdentificationError, match=r"unequal shapes \(y0 \(2, 5\), u \(2, 4\)\)"):
+        with pytest.raises(
+            IdentificationError, match=r"unequal shapes \(y0 \(2, 5\), u \(2, 4\)\)"
+        ):
             read_batches(tmp_path / "u.npz")
 
     def test_too_few_batches_for_the_orders(self):
@@ -420,7 +429,10 @@ class TestCli:
 
     def test_bad_orders_exit_2(self, tmp_path, capsys):
         np.savez(tmp_path / "r.npz", y0=np.zeros((3, 5)), u=np.ones((3, 5)))
-        assert main(["identify", str(tmp_path / "r.npz"), "--out", str(tmp_path), "--orders", "x"]) == 2
+        assert (
+            main(["identify", str(tmp_path / "r.npz"), "--out", str(tmp_path), "--orders", "x"])
+            == 2
+        )
         assert "--orders takes 'auto' or na,nb,delay" in capsys.readouterr().err
 
 

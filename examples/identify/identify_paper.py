@@ -69,7 +69,9 @@ def record(seed: int) -> BatchData:
 def write_csv(data: BatchData, path: Path) -> None:
     rows = ["cycle,sample,cavity,hydraulic,valve"]
     for k, b in enumerate(data.batches):
-        rows += [f"{k + 1},{t}," + ",".join(repr(float(v)) for v in b[:, t]) for t in range(b.shape[1])]
+        rows += [
+            f"{k + 1},{t}," + ",".join(repr(float(v)) for v in b[:, t]) for t in range(b.shape[1])
+        ]
     path.write_text("\n".join(rows) + "\n", encoding="utf-8")
 
 

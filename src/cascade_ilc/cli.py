@@ -16,7 +16,7 @@
 ``cascade-ilc resume --store FILE [--batches K]``
     Continue the campaign of a store after a crash or a restart, from its last complete
     batch, up to its number of batches (or ``K`` in all).
-``cascade-ilc identify DATA --out DIR [--orders auto|na,nb,delay ...] [--validate k-fold|last]``
+``cascade-ilc identify DATA --out DIR [--orders auto|na,nb,delay ...] [--validate ...]``
     Identify every stage from recorded batches (:mod:`cascade_ilc.identification`,
     docs/identification.md): writes ``DIR/model.toml``, ``DIR/identification.json`` and
     figures; with ``--scenario FILE`` also ``DIR/scenario.toml``, that scenario with the
@@ -152,7 +152,7 @@ def _parser() -> argparse.ArgumentParser:
         help="handling of the repeatable disturbance (default profile, docs/identification.md)",
     )
     idf.add_argument(
-        "--columns", help="CSV roles: batch=NAME,t=NAME,y0=NAME,...,u=NAME, or a TOML [columns] file"
+        "--columns", help="CSV columns: batch=NAME,t=NAME,y0=NAME,...,u=NAME, or a TOML file"
     )
     idf.add_argument("--solution", help="the solution to read from a signals.npz")
     idf.add_argument(

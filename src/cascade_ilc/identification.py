@@ -61,8 +61,8 @@ __all__ = [
     "CRITERIA",
     "HANDLINGS",
     "BatchData",
-    "IdentificationError",
     "Identification",
+    "IdentificationError",
     "PlantSet",
     "StageFit",
     "UncertaintyReport",
@@ -94,7 +94,7 @@ class IdentificationError(CascadeILCError, ValueError):
 def _signal_names(signals: Any) -> tuple[str, ...]:
     names = tuple(signals) if isinstance(signals, Sequence) else ()
     S = len(names) - 1
-    expected = tuple(f"y{i}" for i in range(S)) + ("u",)
+    expected = (*(f"y{i}" for i in range(S)), "u")
     if S < 1 or names != expected:
         raise IdentificationError(
             f"signals must be y0, ..., y(S-1), u (outermost output first, the manipulated "
@@ -146,7 +146,9 @@ class BatchData:
             try:
                 arr = np.array(b, dtype=float)
             except (TypeError, ValueError) as exc:
-                raise IdentificationError(f"batch {label}: not an array of numbers ({exc})") from None
+                raise IdentificationError(
+                    f"batch {label}: not an array of numbers ({exc})"
+                ) from None
             if arr.ndim != 2 or arr.shape[0] != len(names) or arr.shape[1] < 1:
                 raise IdentificationError(
                     f"batch {label}: expected an array of shape ({len(names)}, samples), "
@@ -198,7 +200,7 @@ class BatchData:
             raise IdentificationError(
                 f"every signal needs the same number of batches, got {[len(r) for r in rows]}"
             )
-        names = tuple(f"y{i}" for i in range(len(y))) + ("u",)
+        names = (*(f"y{i}" for i in range(len(y))), "u")
         batches = []
         for k in range(K):
             lens = [np.size(r[k]) for r in rows]
@@ -274,8 +276,9 @@ def _long_batches(
         if bad.size:
             j = bad[0]
             what = (
-                "t is not increasing" if step[j] <= 0 else f"samples {_label(tt[j] + 1)}.."
-                f"{_label(tt[j + 1] - 1)} are missing"
+                "t is not increasing"
+                if step[j] <= 0
+                else f"samples {_label(tt[j] + 1)}..{_label(tt[j + 1] - 1)} are missing"
             )
             raise IdentificationError(
                 f"batch {label}, row {rows[s + j + 1]}: t goes from {_label(tt[j])} to "
@@ -302,9 +305,7 @@ def _read_csv(path: Path, columns: Mapping[str, str] | None) -> BatchData:
         reader = csv.reader(f)
         header = [h.strip() for h in next(reader, [])]
         mapping = _columns(columns, header, path)
-        names = _signal_names(
-            [k for k in sorted(mapping) if k.startswith("y")] + ["u"]
-        )
+        names = _signal_names([k for k in sorted(mapping) if k.startswith("y")] + ["u"])
         idx = {role: header.index(col) for role, col in mapping.items()}
         data = []
         for r, line in enumerate(reader, start=2):
@@ -411,7 +412,9 @@ def read_batches(
         return _read_csv(p, columns)
     if suffix == ".npz":
         return _read_npz(p, solution)
-    raise IdentificationError(f"{p.name}: expected a .csv or .npz file, got {suffix or 'no suffix'}")
+    raise IdentificationError(
+        f"{p.name}: expected a .csv or .npz file, got {suffix or 'no suffix'}"
+    )
 
 
 # --- regression -----------------------------------------------------------------------
@@ -490,7 +493,9 @@ def _units(Z: list[np.ndarray], handling: str, index: Sequence[int]) -> _Units:
     R: list[Any] = [None] * len(blocks)
     for L in {b.shape[0] for b in blocks}:  # one stacked QR per block length
         idx = [j for j, b in enumerate(blocks) if b.shape[0] == L]
-        for j, r in zip(idx, np.linalg.qr(np.stack([blocks[j] for j in idx]), mode="r"), strict=True):
+        for j, r in zip(
+            idx, np.linalg.qr(np.stack([blocks[j] for j in idx]), mode="r"), strict=True
+        ):
             R[j] = r
     rows = sum(b.shape[0] for b in blocks)
     return _Units(tuple(R), rows, lost, tuple(tuple(index[j] for j in u) for u in units), cross)
@@ -576,7 +581,8 @@ class StageFit:
         Fit % (NRMSE, ``100 (1 - ||y - ŷ|| / ||y - mean y||)``) keyed
         ``"simulation"``/``"prediction"`` then ``"training"``/``"held-out"``.
     ljung_box : dict
-        ``statistic``, ``dof``, ``p_value`` of the residual whiteness test.
+        ``statistic``, ``dof``, ``p_value`` of the residual whiteness test (NaN, with
+        ``exact_fit: True``, when the fit is exact to rounding: nothing to test).
     autocorrelation : numpy.ndarray
         Residual autocorrelation at lags ``0..h``.
     cross_correlation : numpy.ndarray
@@ -941,7 +947,9 @@ def _too_few(st: _Stage, batches: Sequence[int], u: _Units, handling: str, o: tu
     )
 
 
-def _fit(st: _Stage, batches: Sequence[int], o: tuple, handling: str, u: _Units | None = None) -> _Model:
+def _fit(
+    st: _Stage, batches: Sequence[int], o: tuple, handling: str, u: _Units | None = None
+) -> _Model:
     u = u or st.units(batches, handling)
     cols = st.layout.columns(*o)
     f = _solve(u.R, cols) if u.rows - u.lost > cols.size - 1 else None
@@ -1075,8 +1083,10 @@ def _orders_of(orders: Any, S: int) -> list[tuple[int, int, int] | None]:
         if isinstance(o, str) and o == "auto":
             out.append(None)
             continue
-        ok = isinstance(o, Sequence) and len(o) == 3 and all(
-            isinstance(v, int | np.integer) and not isinstance(v, bool) for v in o
+        ok = (
+            isinstance(o, Sequence)
+            and len(o) == 3
+            and all(isinstance(v, int | np.integer) and not isinstance(v, bool) for v in o)
         )
         if not ok or o[0] < 0 or o[1] < 1 or o[2] < (1 if i < S - 1 else 0):
             need = ">= 1 (the stage is strictly proper, (4))" if i < S - 1 else ">= 0"
@@ -1089,8 +1099,12 @@ def _orders_of(orders: Any, S: int) -> list[tuple[int, int, int] | None]:
 
 
 def _max_orders(value: Any) -> tuple[int, int, int]:
-    ok = isinstance(value, Sequence) and len(value) == 3 and all(
-        isinstance(v, int | np.integer) and not isinstance(v, bool) and v >= 0 for v in value
+    ok = (
+        isinstance(value, Sequence)
+        and len(value) == 3
+        and all(
+            isinstance(v, int | np.integer) and not isinstance(v, bool) and v >= 0 for v in value
+        )
     )
     if not ok or value[0] < 1 or value[1] < 1:
         raise IdentificationError(
@@ -1266,6 +1280,8 @@ def _identify_stage(
     h = max(1, min(lags, max(e.size for e in eps) - 1))
     auto, cross = _correlations(list(eps), [st.x(k) for k in train], h)
     n = sum(e.size for e in eps)
+    # a noise-free stage (as the paper's outer one) fits to rounding: no whiteness to test
+    exact = sum(float(e @ e) for e in eps) <= 1e-20 * sum(float(y @ y) for y in ys)
     return StageFit(
         name=st.name,
         input=st.input,
@@ -1278,7 +1294,9 @@ def _identify_stage(
         noise_variance=m.noise_variance,
         profile=frozen(m.profile),
         fit=fit,
-        ljung_box=_ljung_box(auto, list(eps)),
+        ljung_box=_ljung_box(auto, list(eps))
+        if not exact
+        else {"statistic": float("nan"), "dof": h, "p_value": float("nan"), "exact_fit": True},
         autocorrelation=frozen(auto),
         cross_correlation=frozen(cross),
         band=float(scipy.special.ndtri(0.5 + confidence / 2) / math.sqrt(n)),
@@ -1528,7 +1546,11 @@ def _toml_table(data: Mapping[str, Any], prefix: str) -> list[str]:
     def is_tables(v: Any) -> bool:
         return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
 
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not (isinstance(v, Mapping) or is_tables(v))]
+    lines = [
+        f"{k} = {_toml_value(v)}"
+        for k, v in data.items()
+        if not (isinstance(v, Mapping) or is_tables(v))
+    ]
     for k, v in data.items():
         name = f"{prefix}.{k}" if prefix else k
         if isinstance(v, Mapping):
@@ -1566,7 +1588,9 @@ def scenario_toml(scenario: Any, model: Cascade, *, note: str = "") -> str:
     try:
         new = replace(scenario, model=model, notes=notes)
     except CascadeILCError as exc:
-        raise IdentificationError(f"the identified model does not fit the scenario: {exc}") from None
+        raise IdentificationError(
+            f"the identified model does not fit the scenario: {exc}"
+        ) from None
     return "\n".join(_toml_table(new.to_dict(), "")).lstrip() + "\n"
 
 
@@ -1576,7 +1600,9 @@ def scenario_toml(scenario: Any, model: Cascade, *, note: str = "") -> str:
 def _shown_batches(ident: Identification) -> tuple[list[int], str]:
     if ident.held_out:
         return list(ident.held_out[-3:]), "held-out"
-    return list(range(max(0, ident.batches - 3), ident.batches)), "training (k-fold: every batch is in the final fit)"
+    return list(
+        range(max(0, ident.batches - 3), ident.batches)
+    ), "training (k-fold: every batch is in the final fit)"
 
 
 def plot_identification(ident: Identification, data: BatchData) -> dict[str, Any]:
@@ -1628,7 +1654,11 @@ def plot_identification(ident: Identification, data: BatchData) -> dict[str, Any
         a1, a2 = fig.subplots(2, 1)
         lags = np.arange(s.autocorrelation.size)
         for ax, r, title in (
-            (a1, s.autocorrelation, f"residual autocorrelation (Ljung-Box p = {s.ljung_box['p_value']:.3g})"),
+            (
+                a1,
+                s.autocorrelation,
+                f"residual autocorrelation (Ljung-Box p = {s.ljung_box['p_value']:.3g})",
+            ),
             (a2, s.cross_correlation, f"cross-correlation of the residual with {s.input}(t - τ)"),
         ):
             ax.vlines(lags, 0, r, color="C0")
@@ -1648,7 +1678,9 @@ def plot_identification(ident: Identification, data: BatchData) -> dict[str, Any
             v = np.array([r[ident.criterion] for r in rows])
             ax.plot(p, v, "o", color="C0", ms=4)
             j = next(j for j, r in enumerate(rows) if (r["na"], r["nb"], r["delay"]) == s.orders)
-            ax.plot(p[j], v[j], "*", color="C3", ms=14, label=f"chosen (na, nb, delay) = {s.orders}")
+            ax.plot(
+                p[j], v[j], "*", color="C3", ms=14, label=f"chosen (na, nb, delay) = {s.orders}"
+            )
             ax.set_xlabel("parameters na + nb")
             ax.set_ylabel(ident.criterion.upper())
             ax.set_title(f"{s.name}: order selection over (na, nb, delay)", fontsize="medium")
@@ -1721,10 +1753,12 @@ def fit_table(ident: Identification) -> str:
             f"{s.name:>6} {s.input:>6} {','.join(map(str, s.orders)):>8} {s.gain:>9.4g} "
             f"{f['simulation']['training']:>8.2f} {f['simulation']['held-out']:>8.2f} "
             f"{f['prediction']['training']:>8.2f} {f['prediction']['held-out']:>8.2f} "
-            f"{s.ljung_box['p_value']:>7.3g}"
+            + (
+                f"{'exact':>7}"
+                if s.ljung_box.get("exact_fit")
+                else f"{s.ljung_box['p_value']:>7.3g}"
+            )
         )
-        coef = ", ".join(
-            f"{v:.4g} ± {e:.2g}" for v, e in zip(s.theta, s.stderr, strict=True)
-        )
+        coef = ", ".join(f"{v:.4g} ± {e:.2g}" for v, e in zip(s.theta, s.stderr, strict=True))
         lines.append(f"{'':>6} theta = [{coef}]")
     return "\n".join(lines)

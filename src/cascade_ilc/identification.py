@@ -1013,12 +1013,14 @@ def _criteria(st: _Stage, train: Sequence[int], handling: str, criterion: str) -
     # the residual: below this floor every order that fits counts the same, so the
     # criterion's penalty picks the smallest.
     floor = 1e-20 * sum(float(r[:, -1] @ r[:, -1]) for r in u.R)
+    # One triangular factor of all rows serves every candidate: |Z c| = |R c| for any c.
+    whole = (np.linalg.qr(np.vstack(u.R), mode="r"),)
     table = []
     for o in st.candidates:
         cols = st.layout.columns(*o)
         p = cols.size - 1
         n = u.rows - u.lost
-        f = _solve(u.R, cols) if n > p else None
+        f = _solve(whole, cols) if n > p else None
         row: dict[str, Any] = {"na": o[0], "nb": o[1], "delay": o[2], "parameters": p}
         if f is None:
             row.update(bic=None, aic=None, lobo=None)

@@ -1029,7 +1029,8 @@ def _criteria(st: _Stage, train: Sequence[int], handling: str, criterion: str) -
         ll = n * math.log(max(f.ssr, floor, 1e-300) / n)
         row["bic"] = ll + p * math.log(n)  # Schwarz
         row["aic"] = ll + 2 * p  # Akaike
-        row["lobo"] = _lobo(u, cols, train) if criterion == "lobo" else None
+        lobo = _lobo(u, cols, train) if criterion == "lobo" else None
+        row["lobo"] = None if lobo is None else max(lobo, floor / u.rows)
         table.append(row)
     return table
 

@@ -63,6 +63,14 @@ from .exceptions import (
     SweepError,
 )
 from .faults import BatchAborted, FaultPolicy
+from .identification import (
+    BatchData,
+    Identification,
+    IdentificationError,
+    identify,
+    plausible_plants,
+    read_batches,
+)
 from .law import CollapsedLaw
 from .learning_filter import LearningFilter
 from .metrics import iae, rmse, sae
@@ -91,6 +99,7 @@ __all__ = [
     "BaselineDesign",
     "BatchAborted",
     "BatchController",
+    "BatchData",
     "BatchPlant",
     "BatchRecord",
     "Bounds",
@@ -112,6 +121,8 @@ __all__ = [
     "FastEnsembleResult",
     "FaultPolicy",
     "FaultyPlant",
+    "Identification",
+    "IdentificationError",
     "IntegratedController",
     "LearningFilter",
     "LearningState",
@@ -143,6 +154,7 @@ __all__ = [
     "design_baseline",
     "design_cascade",
     "iae",
+    "identify",
     "largest_perturbation",
     "learning_gain",
     "lifted_map",
@@ -151,6 +163,8 @@ __all__ = [
     "make_controller",
     "paper_scenario",
     "perturbed_plants",
+    "plausible_plants",
+    "read_batches",
     "resume_campaign",
     "rmse",
     "robustness",

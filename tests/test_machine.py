@@ -251,6 +251,8 @@ class TestRealTime:
         for e, c in zip(timing, report.cycles, strict=True):
             assert e.detail["missing"] == c["missing"] >= 0 and e.detail["late"] >= 0
             assert e.detail["samples"] == c["samples"]
+            assert e.detail["misses"] == c["missing"] + c["late"] and e.detail["unit"] == "ms"
+            assert e.detail["p50"] == c["latency_ms"]["p50"]  # the dashboard reads these
             if c["status"] == "learned":  # every sample's input was in time
                 assert c["missing"] == 0 and c["samples"] == sc.T + 1
                 lat = c["latency_ms"]

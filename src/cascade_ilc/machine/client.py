@@ -500,7 +500,11 @@ class _Controller:
                 detail = {"cycle": int(c), "reason": reason, "samples": samples,
                           "learned": ctrl.k > k}  # fmt: skip
                 st.record_event(self.name, k, "aborted", detail)
-            st.record_event(self.name, k, "timing", {**timing, "status": status})
+            # the event's latency keys are flat, in the dashboard's format (docs/dashboard.md)
+            event = {key: v for key, v in timing.items() if key != "latency_ms"}
+            misses = event["missing"] + event["late"]
+            event.update(stats, unit="ms", misses=misses, status=status)
+            st.record_event(self.name, k, "timing", event)
         self.done = st.batches(self.name)
         entry = {"cycle": int(c), "k": int(k), "status": status, "reason": reason, **timing}
         self.cycles.append(entry)

@@ -51,8 +51,9 @@ import scipy.sparse.linalg
 from ._arrays import frozen, to_float_array
 from .controllers import as_reference
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
-from .exceptions import CascadeILCError, DesignError, ModelError, SimulationError
+from .exceptions import CascadeILCError, DesignError, ModelError, NumericalError, SimulationError
 from .learning_filter import LearningFilter
+from .long_run import LongRun, long_run
 from .metrics import sae
 from .models import Cascade, SubProcess
 from .simulation import SignalSpec
@@ -779,6 +780,10 @@ class BatchDirection:
     drifting : bool
         The learned part converges but the unlearned directions are driven at the
         limit: they ramp by the same amount every batch (a marginal case).
+    long_run : LongRun or None
+        Growth rate bounds, worst transient over all batches and the batch where the
+        error settles or blows up (:mod:`cascade_ilc.long_run`); ``None`` when the batch
+        does not stay finite in time.
     """
 
     eigenvalues: np.ndarray
@@ -798,6 +803,7 @@ class BatchDirection:
     error_limit: np.ndarray | None
     sae_limit: float | None
     drifting: bool
+    long_run: LongRun | None
 
 
 def _scaled(A: np.ndarray, r: float) -> np.ndarray:
@@ -867,15 +873,12 @@ def _spectrum(A: np.ndarray, skip: int = 0) -> tuple[np.ndarray, float, float]:
     return w[np.argsort(-np.abs(w), kind="stable")], rho, bound
 
 
-def _powers_norms(G: np.ndarray, A: np.ndarray, Psi: np.ndarray, K: int) -> np.ndarray:
-    """``||G A^(k-1) Psi||_2`` for ``k = 1..K`` via ``G = Q1 R1``, ``Psi' = Q2 R2``.
+def _powers_norms(R1: np.ndarray, A: np.ndarray, R2: np.ndarray, K: int) -> np.ndarray:
+    """``||R1 A^(k-1) R2'||_2`` for ``k = 1..K``, by a singular value decomposition each.
 
-    ``Q1`` and ``Q2`` have orthonormal columns, so the norm is that of the square
-    ``R1 A^(k-1) R2'``, by a singular value decomposition each (iterative estimates
-    converge badly: the top singular values of these near-Toeplitz matrices cluster).
+    (Iterative estimates converge badly: the top singular values of these near-Toeplitz
+    matrices cluster.)
     """
-    R1 = scipy.linalg.qr(G, mode="r")[0][: G.shape[1]]
-    R2 = scipy.linalg.qr(Psi.T, mode="r")[0][: Psi.shape[0]]
     M = R2.T.copy()
     out = np.full(K, math.inf)
     with np.errstate(all="ignore"):
@@ -883,7 +886,7 @@ def _powers_norms(G: np.ndarray, A: np.ndarray, Psi: np.ndarray, K: int) -> np.n
             B = R1 @ M
             if not np.all(np.isfinite(B)):
                 break
-            out[k] = np.linalg.norm(B, 2)
+            out[k] = _norm2(B)
             if not out[k] < HUGE:
                 out[k:] = math.inf
                 break
@@ -941,11 +944,47 @@ class _Learning:
     drift: np.ndarray  # increment per batch of the invisible inputs at the limit
 
 
+def _svd(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``U, s, Vt`` of ``M``, with fallbacks when LAPACK's default driver does not converge.
+
+    ``gesdd`` (numpy) first, then ``gesvd`` (QR iteration, slower and more robust), then
+    ``gesvd`` on ``M`` scaled to unit norm with subnormal entries flushed to zero.
+    :class:`NumericalError` if all fail.
+    """
+    try:
+        return np.linalg.svd(M)
+    except np.linalg.LinAlgError:
+        pass
+    try:
+        return scipy.linalg.svd(M, lapack_driver="gesvd")
+    except (np.linalg.LinAlgError, ValueError):
+        pass
+    scale = float(np.max(np.abs(M))) if M.size else 1.0
+    try:
+        Ms = M / scale if scale > 0 and math.isfinite(scale) else M
+        Ms = np.where(np.abs(Ms) < np.finfo(float).tiny, 0.0, Ms)
+        U, sv, Vt = scipy.linalg.svd(Ms, lapack_driver="gesvd")
+        return U, sv * scale, Vt
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise NumericalError(
+            f"the singular value decomposition of a {M.shape[0]}x{M.shape[1]} matrix did not "
+            f"converge (gesdd, gesvd, scaled gesvd): {exc}"
+        ) from exc
+
+
+def _norm2(M: np.ndarray) -> float:
+    """Largest singular value of ``M`` (with the fallbacks of :func:`_svd`)."""
+    try:
+        return float(np.linalg.norm(M, 2))
+    except np.linalg.LinAlgError:
+        return float(_svd(M)[1][0]) if M.size else 0.0
+
+
 def _null_split(B: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """Numerical nullity ``p`` of ``B`` and its SVD ``U, s, Vt``."""
     if B.size == 0:
         return 0, np.zeros((0, 0)), np.zeros(0), np.zeros((0, 0))
-    U, sv, Vt = np.linalg.svd(B)
+    U, sv, Vt = _svd(B)
     p = int(np.sum(sv <= UNLEARNED_TOL * sv[0])) if sv[0] > 0 else sv.size
     return p, U, sv, Vt
 
@@ -1080,12 +1119,18 @@ def _batch(
         lrn = _error_space(b, ref, g, u1, U_, start, stable)
     inv_eigs = np.linalg.eigvals(b.phi_u[start:, start:]) if tail.size else np.zeros(0, complex)
     drift = float(np.max(np.abs(lrn.drift))) if lrn.drift.size and lrn.e_star is not None else 0.0
-    converging = lrn.rho + lrn.rho_err < 1.0 - BATCH_TOL and lrn.e_star is not None
+    A = b.phi_u[:start, :start]
+    finite = stable and bool(np.all(np.isfinite(b.psi)) and np.all(np.isfinite(b.phi_u)))
+    norms = np.full(K, math.nan)
+    lr = None
+    if finite:
+        R1, R2, Zu = _sandwich(b, start, len(lrn.unlearned))
+        if transient:
+            norms = _powers_norms(R1, A, R2, K)
+        limit = float(sae(lrn.e_star)) if lrn.e_star is not None else None
+        lr = long_run(A, f[:start], u1[:start], g, P0[:, :start], R1, R2, Zu, predicted, norms, limit)
+    converging = lr is not None and lr.decided == "converges" and lrn.e_star is not None
     error_limit = frozen(lrn.e_star) if converging else None
-    if transient and np.all(np.isfinite(b.psi)) and np.all(np.isfinite(b.phi_u)):
-        norms = _learning_norms(b, start, len(lrn.unlearned), K)
-    else:
-        norms = np.full(K, math.nan)
     valid = ~np.isnan(norms)
     peak = int(np.argmax(np.where(valid, norms, -1.0))) + 1
     q = max(1, K // 4)
@@ -1108,18 +1153,21 @@ def _batch(
         predicted_sae=frozen(predicted),
         error_limit=error_limit,
         sae_limit=float(sae(error_limit)) if error_limit is not None else None,
-        drifting=lrn.e_star is None and lrn.rho + lrn.rho_err < 1.0 - BATCH_TOL,
+        drifting=lrn.e_star is None and lr is not None and lr.decided == "converges",
+        long_run=lr,
     )
 
 
-def _learning_norms(b: _Built, start: int, p: int, K: int) -> np.ndarray:
-    """``||Φ^k||`` for ``k <= K`` on the learning part of ``X``, exactly.
+def _sandwich(b: _Built, start: int, p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``R1``, ``R2`` with ``||Φ^k|| = ||R1 A^(k-1) R2'||`` on the learning part, and ``Z``.
 
     ``Φ^k = Γ Φ_u^(k-1) Ψ``. The invisible inputs and the outputs they drive form an
     invariant subspace of ``Φ`` that never reaches the rest: rows and columns ``W`` of
     ``X`` outside it carry ``Φ_WW^k = Γ_W A^(k-1) Ψ_W``. The ``p`` unlearned directions
-    (``Φ v = v``, ``v = Γ_W z``, ``z`` in the null space of ``I - A``) are factored out by
-    projecting both sides onto their orthogonal complement (the quotient norm).
+    (``Φ v = v``, ``v = Γ_W z``, ``z`` in the null space ``Z`` of ``I - A``) are factored
+    out by projecting both sides onto their orthogonal complement (the quotient norm).
+    ``G = Q1 R1`` and ``Ψ' = Q2 R2`` with orthonormal ``Q1``, ``Q2``: the norm is that of
+    the square ``R1 A^(k-1) R2'``.
     """
     n = b.T + 1
     Gam = np.vstack([*b.P, np.eye(n)])
@@ -1127,12 +1175,15 @@ def _learning_norms(b: _Built, start: int, p: int, K: int) -> np.ndarray:
     G = Gam[np.ix_(W, np.arange(start))]
     Psi = b.psi[:start][:, W]
     A = b.phi_u[:start, :start]
+    Zu = np.zeros((start, 0))
     if p:
-        Zu = np.linalg.svd(np.eye(start) - A)[2][start - p :].T
+        Zu = _svd(np.eye(start) - A)[2][start - p :].T
         V = scipy.linalg.qr(G @ Zu, mode="economic")[0]
         G = G - V @ (V.T @ G)
         Psi = Psi - (Psi @ V) @ V.T
-    return _powers_norms(G, A, Psi, K)
+    R1 = scipy.linalg.qr(G, mode="r")[0][: G.shape[1]]
+    R2 = scipy.linalg.qr(Psi.T, mode="r")[0][: Psi.shape[0]]
+    return R1, R2, Zu
 
 
 # --- verdict ------------------------------------------------------------------------------
@@ -1170,6 +1221,23 @@ class Verdict:
         Modes left out of the spectral radius: invisible inputs plus unlearned samples.
     input_drift : float
         Drift per batch of the invisible inputs at the limit.
+    growth_rate : float
+        Growth rate of the error per batch in the long run (repeated squaring of the
+        batch map, :mod:`cascade_ilc.long_run`), NaN when the batch is not finite.
+    growth_rate_low, growth_rate_high : float
+        Proven bounds on it (rounding included); "marginal" only when 1 lies between.
+    precision : str
+        Arithmetic of those bounds (``"double"``, ``"longdouble"``, ``""`` if none).
+    worst_transient : float
+        ``max_k ||Φ^k||_2`` over all batches (NaN without the norms).
+    worst_transient_batch : int
+        Where it is reached.
+    horizon_batch : int or None
+        Converging: the batch from which the noise-free SAE stays within 1 % of its
+        limit. Diverging: the first batch after the best one where it exceeds twice the
+        best. ``None`` otherwise.
+    best_sae : float
+        Smallest noise-free SAE over all batches.
     """
 
     kind: str
@@ -1185,6 +1253,14 @@ class Verdict:
     sae_limit: float | None
     invisible_modes: int
     input_drift: float
+    growth_rate: float = math.nan
+    growth_rate_low: float = math.nan
+    growth_rate_high: float = math.nan
+    precision: str = ""
+    worst_transient: float = math.nan
+    worst_transient_batch: int = 0
+    horizon_batch: int | None = None
+    best_sae: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """The verdict as JSON-ready data (non-finite numbers as ``None``).
@@ -1205,8 +1281,17 @@ def _json(v: Any) -> Any:
     return v
 
 
+def _rate_text(lr: LongRun) -> str:
+    return (
+        f"growth rate {lr.rate:.10g} per batch, in [{lr.rate_low:.10g}, {lr.rate_high:.10g}] "
+        f"({lr.precision}, powers to batch 2^{lr.doublings})"
+    )
+
+
 def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: int) -> Verdict:
-    rho, err = batch.spectral_radius, batch.spectral_radius_error
+    """The verdict: within-batch poles first, then the long run of the batch map."""
+    rho, err, lr = batch.spectral_radius, batch.spectral_radius_error, batch.long_run
+    horizon = None
     if time.radius > 1.0 + TIME_TOL:
         kind = "diverges in time"
         reason = (
@@ -1216,45 +1301,41 @@ def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: i
     elif time.radius >= 1.0 - TIME_TOL:
         kind = "marginal"
         reason = f"a within-batch pole sits on the unit circle (|p| = {time.radius:.12g})"
-    elif not np.isfinite(rho):
+    elif not np.isfinite(rho) or lr is None:
         kind = "diverges in time"
         reason = "the batch map is not finite: the within-batch loop overflows"
-    elif rho - err > 1.0 + BATCH_TOL:
+    elif lr.decided == "diverges":
         kind = "diverges across batches"
-        reason = (
-            f"spectral radius {rho:.8g} > 1 on the learned part: the error grows about "
-            f"x{rho:.6g} per batch (transient max ||Φ^k|| = {batch.transient_growth:.3g} "
-            f"over {K} batches)"
-        )
-    elif rho + err < 1.0 - BATCH_TOL and batch.error_limit is not None:
+        horizon = lr.horizon_batch
+        reason = f"{_rate_text(lr)} > 1: the error grows without bound"
+        if horizon is not None:
+            reason += (
+                f"; its SAE exceeds twice its best ({lr.best_sae:.4g}, batch {lr.best_batch}) "
+                f"at batch {horizon}"
+            )
+    elif lr.decided == "converges" and batch.error_limit is not None:
         kind = "converges"
-        reason = (
-            f"spectral radius {rho:.6g} < 1 (±{err:.1g}); SAE limit {batch.sae_limit:.6g}; "
-            f"||Φ|| = {batch.norm:.4g}, max ||Φ^k|| = {batch.transient_growth:.4g} "
-            f"(batch {batch.peak_batch})"
-        )
+        horizon = lr.horizon_batch
+        reason = f"{_rate_text(lr)} < 1; SAE limit {batch.sae_limit:.6g}"
+        if horizon is not None:
+            reason += f", within 1 % of it from batch {horizon}"
+        if math.isfinite(lr.worst_transient):
+            reason += (
+                f"; max ||Φ^k|| over all batches {lr.worst_transient:.4g} "
+                f"(batch {lr.worst_transient_batch})"
+            )
         if batch.input_drift > 0:
             reason += f"; invisible inputs drift by {batch.input_drift:.3g} per batch"
-    elif batch.norm_growth > 1.0 + BATCH_TOL and rho > 1.0 - err:
-        # the eigenvalues cannot tell (Φ is far from normal), the norms can
-        kind = "diverges across batches"
-        reason = (
-            f"spectral radius {rho:.6g} is 1 within its rounding error ±{err:.1g}, but "
-            f"||Φ^k|| grows by x{batch.norm_growth:.6g} per batch at the end of {K} batches "
-            f"(max ||Φ^k|| = {batch.transient_growth:.3g})"
-        )
-    elif batch.drifting:
+    elif lr.decided == "converges":
         kind = "marginal"
         reason = (
-            f"spectral radius {rho:.6g} < 1, but the unlearned directions of the error are "
-            "driven at the limit: they ramp by the same amount every batch"
+            f"{_rate_text(lr)} < 1 on the learned part, but the unlearned directions of the "
+            "error are driven at the limit: they ramp by the same amount every batch"
         )
     else:
         kind = "marginal"
-        reason = (
-            f"spectral radius {rho:.10g} is 1 within {max(err, BATCH_TOL):.1g}, and "
-            f"||Φ^k|| does not grow at the end of {K} batches (x{batch.norm_growth:.6g} per batch)"
-        )
+        reason = f"{_rate_text(lr)}: 1 lies within these bounds"
+    nan = math.nan
     return Verdict(
         kind=kind,
         reason=reason,
@@ -1269,6 +1350,14 @@ def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: i
         sae_limit=batch.sae_limit if kind == "converges" else None,
         invisible_modes=len(batch.invisible_inputs) + len(batch.unlearned),
         input_drift=batch.input_drift,
+        growth_rate=lr.rate if lr is not None else nan,
+        growth_rate_low=lr.rate_low if lr is not None else nan,
+        growth_rate_high=lr.rate_high if lr is not None else nan,
+        precision=lr.precision if lr is not None else "",
+        worst_transient=lr.worst_transient if lr is not None else nan,
+        worst_transient_batch=lr.worst_transient_batch if lr is not None else 0,
+        horizon_batch=horizon,
+        best_sae=lr.best_sae if lr is not None else nan,
     )
 
 

@@ -54,3 +54,7 @@ class PlottingError(CascadeILCError, ValueError):
 
 class StoreError(CascadeILCError, ValueError):
     """A learning store (:mod:`cascade_ilc.store`) is unusable or belongs to another design."""
+
+
+class NumericalError(CascadeILCError, ArithmeticError):
+    """A numerical method failed on well-formed input (e.g. an SVD that does not converge)."""

@@ -1,0 +1,465 @@
+"""The long run of the batch map: growth rate, worst transient and settling, for all batches.
+
+The learning part of the batch map is ``u_k = A u_{k-1} + f`` (:mod:`cascade_ilc.analysis`):
+everything about batch ``k`` follows from the powers ``A^n``. This module computes them by
+repeated squaring, ``A^(2^j)`` for ``j = 0..J`` (and ``A^(3·2^j)`` between them), so that
+batch ``2^40`` costs forty products, and reads from them, independently of any window:
+
+- **Bounds on the growth rate** ``ρ`` (the spectral radius of ``A`` on its learned part, the
+  factor per batch in the long run), valid for the computed ``A``::
+
+      (|tr A^K| / m)^(1/K)  <=  ρ  <=  ||A^K||_F^(1/K)          (any K)
+
+  (``|tr A^K| = |Σ λ_i^K| <= m ρ^K`` and ``ρ^K <= ||A^K||_2 <= ||A^K||_F``), both widened by
+  the rounding error of the computed power. That error is bounded a posteriori: with
+  ``||X̃_j - X_j||_F <= ε_j ||X_j||_F`` and ``|fl(X X) - X X| <= γ_m |X| |X|``
+  (``γ_m = m u / (1 - m u)``, ``u`` the unit round-off), ::
+
+      ε_{j+1} ||X_{j+1}||_F <= ε_j (2 + ε_j) ||X_j||_F² + γ_m ||X̃_j||_F²
+
+  with the computed norms in place of the exact ones (corrected for ``ε``). Scaling by
+  powers of 2 is exact. The upper bound stays tight however far ``K`` goes; the lower bound
+  needs ``ε_j`` well below ``1/m``: when double precision (``u = 1.1e-16``) cannot separate
+  ``ρ`` from 1, the squaring is redone in ``numpy.longdouble`` (``u = 5.4e-20`` on x86).
+  The verdict is "marginal" only when ``1`` lies in the final interval, which is stated.
+- **The worst transient over all batches**, ``max_k ||Φ^k||``, ``Φ^k = G A^(k-1) Ψ``:
+  sampled at every ``k - 1 = 2^j`` and ``3·2^j`` and refined around the largest. Once
+  ``||Φ^K|| <= 1``, sub-multiplicativity (``||Φ^(qK+r)|| <= ||Φ^K||^q ||Φ^r||``) proves that
+  no later batch exceeds the largest before ``K``, and the search stops there.
+- **The batch after which the error stays within 1 % of its limit** (converging) or
+  **first exceeds twice its best** (diverging): the noise-free SAE of any batch ``n`` is
+  ``u_n = A^(n-1) u_1 + s_{n-1}``, ``s_n = Σ_{i<n} A^i f``, one product with a vector per
+  binary digit of ``n``; evaluated on a geometric grid of batches and bisected.
+
+The bounds are for the computed map ``A`` (its own rounding, about ``1e-15`` relative per
+entry, is not included: a growth rate within ``1e-13`` of 1 is beyond what the map's
+coefficients can decide). docs/analysis.md has the details and the measured cases.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .metrics import sae
+
+__all__ = ["LongRun", "long_run"]
+
+#: Largest number of squarings: ``2^MAX_DOUBLINGS`` batches (about 1e15).
+MAX_DOUBLINGS = 50
+#: The growth rate is decided once its interval excludes 1.
+_HUGE = 1e200
+
+
+@dataclass(frozen=True)
+class LongRun:
+    """The batch map over all batches (from repeated squaring, no window).
+
+    Attributes
+    ----------
+    rate : float
+        Estimate of the growth rate per batch ``ρ`` (``(||A^2K|| / ||A^K||)^(1/K)`` at the
+        last ``K``).
+    rate_low, rate_high : float
+        Bounds on ``ρ`` for the computed map (rounding included): proven ones when
+        ``proven``, otherwise the estimate ``rate ± 2 (|double - longdouble| + |last
+        doubling's change|)``.
+    proven : bool
+        The bounds are the rigorous ones (see the module docstring).
+    precision : str
+        ``"double"`` or ``"longdouble"``: the arithmetic the bounds come from.
+    doublings : int
+        Squarings done: the powers reach batch ``2^doublings``.
+    decided : str
+        ``"converges"``, ``"diverges"`` or ``"marginal"`` (``1`` within the bounds).
+    worst_transient : float
+        ``max_k ||Φ^k||_2`` over every batch (sampled as described above).
+    worst_transient_batch : int
+        Where it is reached.
+    best_sae : float
+        Smallest noise-free SAE over all batches (from a zero batch 0).
+    best_batch : int
+        Where it is reached.
+    horizon_batch : int or None
+        Converging: the batch after which the SAE stays within 1 % of its limit.
+        Diverging: the first batch after the best one whose SAE exceeds twice the best.
+        ``None`` when not found within ``2^doublings`` batches.
+    """
+
+    rate: float
+    rate_low: float
+    rate_high: float
+    proven: bool
+    precision: str
+    doublings: int
+    decided: str
+    worst_transient: float
+    worst_transient_batch: int
+    best_sae: float
+    best_batch: int
+    horizon_batch: int | None
+
+    @property
+    def rate_bound(self) -> float:
+        """Half-width of the interval on the growth rate."""
+        return 0.5 * (self.rate_high - self.rate_low)
+
+
+def _frobenius(X: np.ndarray) -> float:
+    """``||X||_F`` as a float (``X`` double or long double)."""
+    if X.dtype == np.float64:
+        return float(np.linalg.norm(X))
+    scale = np.max(np.abs(X)) if X.size else 0.0
+    if not scale > 0:
+        return float(scale)
+    return float(scale * np.sqrt(np.sum(np.square(X / scale))))
+
+
+class _Chain:
+    """``A^(c 2^j) = 2^e[j] X[j]`` by repeated squaring, with rounding bounds ``eps[j]``."""
+
+    def __init__(self, start: np.ndarray, dtype: type):
+        m = start.shape[0]
+        u = float(np.finfo(dtype).eps) / 2.0
+        self.gamma = m * u / (1.0 - m * u) * 1.01  # + the norms' own rounding
+        X, e = self._normal(np.asarray(start, dtype=dtype), 0)
+        self.X, self.e, self.eps, self.norm = [X], [e], [0.0], [_frobenius(X)]
+        self._learned: dict[int, tuple[float, float]] = {}
+
+    @staticmethod
+    def _normal(X: np.ndarray, e: int) -> tuple[np.ndarray, int]:
+        n = _frobenius(X)
+        if not (n > 0 and math.isfinite(n)):
+            return X, e
+        k = math.frexp(n)[1]
+        return np.ldexp(X, -k), e + k
+
+    def grow(self) -> bool:
+        X, e, eps, n = self.X[-1], self.e[-1], self.eps[-1], self.norm[-1]
+        if n == 0.0 or not math.isfinite(n):
+            return False
+        Y, f = self._normal(X @ X, 2 * e)
+        ny = _frobenius(Y)
+        nx = n / (1.0 - eps) if eps < 1.0 else math.inf
+        err = eps * (2.0 + eps) * nx * nx + self.gamma * n * n  # in units of 2^(2e)
+        err *= 2.0 ** (2 * e - f)
+        eps_new = err / (ny - err) if ny > err and math.isfinite(err) else math.inf
+        self.X.append(Y)
+        self.e.append(f)
+        self.eps.append(eps_new)
+        self.norm.append(ny)
+        return True
+
+    def learned(self, j: int, P: np.ndarray | None) -> tuple[float, float]:
+        """``||P X_j P||_F`` and ``|tr(P X_j P)|`` (in units of ``2^e[j]``), memoized."""
+        if j not in self._learned:
+            Xl = self.X[j] if P is None else P @ self.X[j] @ P
+            nrm = self.norm[j] if P is None else float(np.linalg.norm(Xl))
+            self._learned[j] = (nrm, abs(float(np.trace(Xl))))
+        return self._learned[j]
+
+    def log_norm(self, j: int) -> float:
+        return math.log(self.norm[j]) + self.e[j] * math.log(2.0) if self.norm[j] > 0 else -math.inf
+
+
+def _bounds(chain: _Chain, P: np.ndarray | None, m: int) -> tuple[float, float]:
+    """Proven bounds on ``ρ`` from the last power ``A^K`` of the chain (module docstring)."""
+    j = len(chain.X) - 1
+    K = 2**j
+    nrm, tr = chain.learned(j, P)
+    err = chain.eps[j] * chain.norm[j] * (1.0 + 1e-12)  # on the whole X, in units of 2^e
+    ln2e = chain.e[j] * math.log(2.0)
+    hi = math.exp((math.log(nrm + err) + ln2e) / K) if nrm + err > 0 else 0.0
+    low = tr - math.sqrt(m) * err
+    lo = math.exp((math.log(low / m) + ln2e) / K) if low > 0 else 0.0
+    return lo, hi
+
+
+def long_run(
+    A: np.ndarray,
+    f: np.ndarray,
+    u1: np.ndarray,
+    g: np.ndarray,
+    P0: np.ndarray,
+    R1: np.ndarray,
+    R2: np.ndarray,
+    unlearned: np.ndarray | None,
+    window_sae: np.ndarray,
+    window_norms: np.ndarray,
+    sae_limit: float | None,
+) -> LongRun:
+    """The long run of ``u_k = A u_{k-1} + f`` (see the module docstring).
+
+    Parameters
+    ----------
+    A : numpy.ndarray
+        ``(m, m)``: the input map on the inputs that reach the error.
+    f : numpy.ndarray
+        ``(m,)``: its constant term.
+    u1 : numpy.ndarray
+        ``(m,)``: the first batch's input (batch 0 is zero).
+    g : numpy.ndarray
+        ``(T+1,)``: the error with zero input.
+    P0 : numpy.ndarray
+        ``(T+1, m)``: the plant from those inputs to ``y0``.
+    R1, R2 : numpy.ndarray
+        ``Φ^k`` has the 2-norm of ``R1 A^(k-1) R2'`` on the learning part.
+    unlearned : numpy.ndarray or None
+        ``(m, p)`` orthonormal basis of the unlearned directions (``A z = z``), left out of
+        the growth rate (by the quotient ``(I - Z Z') A (I - Z Z')``).
+    window_sae : numpy.ndarray
+        Noise-free SAE of batches ``1..K`` (exact, already computed).
+    window_norms : numpy.ndarray
+        ``||Φ^k||`` for ``k = 1..K`` (NaN where not computed).
+    sae_limit : float or None
+        The SAE at the limit, when it converges.
+
+    Returns
+    -------
+    LongRun
+        Bounds, worst transient and the horizon batch.
+    """
+    m = A.shape[0]
+    P = None if unlearned is None or unlearned.shape[1] == 0 else np.eye(m) - unlearned @ unlearned.T
+    m_eff = m - (0 if P is None else unlearned.shape[1])
+    double = _Chain(A, np.float64)
+    lo, hi, J = _square(double, P, m_eff, MAX_DOUBLINGS)
+    chain, precision, proven = double, "double", lo > 1.0 or hi < 1.0
+    rate = _rate(double)
+    if not proven and m_eff:
+        wide = _Chain(A, np.longdouble)
+        lo2, hi2, _ = _square(wide, None if P is None else P.astype(np.longdouble), m_eff, J)
+        lo, hi = max(lo, lo2), min(hi, hi2)
+        chain, precision, proven = wide, "longdouble", lo > 1.0 or hi < 1.0
+        rate = _rate(wide)
+        if not proven:
+            # the rounding bounds are too wide for this non-normal map: estimate the error
+            # of the rate by the disagreement of the two precisions and the last doubling
+            est = abs(rate - _rate(double)) + abs(rate - _rate(wide, 1))
+            lo, hi = max(lo, rate - 2.0 * est), min(hi, rate + 2.0 * est)
+    if m_eff == 0:
+        lo, hi, rate, proven = 0.0, 0.0, 0.0, True
+    decided = "converges" if hi < 1.0 else "diverges" if lo > 1.0 else "marginal"
+    J = len(chain.X) - 1
+    X = [np.asarray(x, dtype=float) for x in chain.X]
+    e = chain.e
+    # the vectors s_(2^j) = sum_{i < 2^j} A^i f, in true scale
+    s = [np.asarray(f, dtype=float)]
+    with np.errstate(all="ignore"):
+        for j in range(J):
+            s.append(_times(X[j] @ s[j], e[j]) + s[j])
+
+    def u_at(n: int) -> np.ndarray:
+        """``u_n`` for batch ``n >= 1``."""
+        v = np.asarray(u1, dtype=float)
+        k, j = n - 1, 0
+        with np.errstate(all="ignore"):
+            while k:
+                if k & 1:
+                    v = _times(X[j] @ v, e[j]) + s[j]
+                k >>= 1
+                j += 1
+        return v
+
+    def sae_at(n: int) -> float:
+        with np.errstate(all="ignore"):
+            val = float(sae(g - P0 @ u_at(n)))
+        return val if val < _HUGE else math.inf
+
+    K0 = window_sae.size
+    grid = sorted({K0, *(int(round(K0 * 2 ** (i / 8))) for i in range(1, 8 * max(J - int(math.log2(max(K0, 1))), 0) + 1))})
+    grid = [n for n in grid if n <= 2**J + 1]
+    values = [sae_at(n) for n in grid]
+    ws = np.where(np.isfinite(window_sae), window_sae, np.inf)
+    best_i = int(np.argmin(ws))
+    best, best_k = float(ws[best_i]), best_i + 1
+    i_min = None
+    for i, (n, v) in enumerate(zip(grid, values, strict=True)):
+        if v < best:
+            best, best_k, i_min = v, n, i
+    if i_min is not None and 0 < i_min < len(grid) - 1:  # refine between the neighbours
+        best_k, best = _minimize(grid[i_min - 1], best_k, grid[i_min + 1], best, sae_at)
+    horizon = _horizon(decided, window_sae, grid, values, best, best_k, sae_limit, sae_at)
+    worst, worst_k = _worst_transient(X, e, R1, R2, window_norms, chain)
+    if decided == "diverges":
+        worst = math.inf
+    return LongRun(
+        rate=float(rate),
+        rate_low=float(lo),
+        rate_high=float(hi),
+        proven=proven,
+        precision=precision,
+        doublings=J,
+        decided=decided,
+        worst_transient=worst,
+        worst_transient_batch=worst_k,
+        best_sae=best,
+        best_batch=best_k,
+        horizon_batch=horizon,
+    )
+
+
+def _square(chain: _Chain, P: np.ndarray | None, m: int, most: int) -> tuple[float, float, int]:
+    """Square until the bounds exclude 1 and later batches add nothing, or ``most`` times.
+
+    Returns the tightest proven bounds met and the number of squarings.
+    """
+    lo, hi = 0.0, math.inf
+    while True:
+        j = len(chain.X) - 1
+        if chain.eps[j] < 0.5:
+            a, b = _bounds(chain, P, max(m, 1))
+            lo, hi = max(lo, a), min(hi, b)
+        if j >= 4 and _settled(chain, P):
+            break
+        if j >= most or not chain.grow():
+            break
+    return lo, hi, len(chain.X) - 1
+
+
+def _settled(chain: _Chain, P: np.ndarray | None) -> bool:
+    """Far enough that later batches add nothing: decayed to 1e-6, or grown to 1e200."""
+    j = len(chain.X) - 1
+    n = chain.learned(j, P)[0]
+    if n == 0.0:
+        return True
+    ln = math.log(n) + chain.e[j] * math.log(2.0)
+    return ln < math.log(1e-6) or ln > math.log(_HUGE)
+
+
+def _rate(chain: _Chain, back: int = 0) -> float:
+    """``(||A^(2K)|| / ||A^K||)^(1/K)`` at the last squaring (``back`` squarings earlier)."""
+    j = len(chain.X) - 1 - back
+    if j < 1:
+        return math.exp(chain.log_norm(0))
+    return math.exp((chain.log_norm(j) - chain.log_norm(j - 1)) / 2 ** (j - 1))
+
+
+def _minimize(a: int, m: int, b: int, fm: float, f: callable) -> tuple[int, float]:
+    """Smallest ``f`` on the integers of ``[a, b]``, ``f`` unimodal there, ``f(m) = fm``."""
+    while b - a > 2:
+        if m - a > b - m:
+            c = (a + m) // 2
+            fc = f(c)
+            a, m, b, fm = (a, c, m, fc) if fc < fm else (c, m, b, fm)
+        else:
+            c = (m + b) // 2
+            fc = f(c)
+            a, m, b, fm = (m, c, b, fc) if fc < fm else (a, m, c, fm)
+    return m, fm
+
+
+def _times(v: np.ndarray, e: int) -> np.ndarray:
+    """``v 2^e`` (overflowing to inf, underflowing to 0)."""
+    return np.ldexp(v, int(min(max(e, -1100), 1100)))
+
+
+def _bisect(lo: int, hi: int, bad: callable) -> int:
+    """Last ``n`` in ``[lo, hi)`` with ``bad(n)``, given ``bad(lo)`` and not ``bad(hi)``."""
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if bad(mid) else (lo, mid)
+    return lo
+
+
+def _horizon(
+    decided: str,
+    window: np.ndarray,
+    grid: list[int],
+    values: list[float],
+    best: float,
+    best_k: int,
+    limit: float | None,
+    sae_at: callable,
+) -> int | None:
+    ks = list(range(1, window.size + 1)) + grid[1:]
+    vs = list(window) + values[1:]
+    if decided == "converges" and limit is not None:
+        tol = 0.01 * max(limit, 1e-6 * float(window[0]))
+
+        def bad(n: int) -> bool:
+            return not abs(sae_at(n) - limit) <= tol
+
+        outside = [i for i, v in enumerate(vs) if not abs(v - limit) <= tol]
+        if not outside:
+            return 0
+        i = outside[-1]
+        if i + 1 >= len(ks):
+            return None
+        return _bisect(ks[i], ks[i + 1], bad) + 1 if ks[i] >= window.size else ks[i] + 1
+    if decided == "diverges":
+
+        def over(n: int) -> bool:
+            return not sae_at(n) <= 2.0 * best
+
+        for i, (k, v) in enumerate(zip(ks, vs, strict=True)):
+            if k > best_k and not v <= 2.0 * best:
+                if k <= window.size or i == 0:
+                    return k
+                return _bisect(ks[i - 1], k, lambda n: not over(n)) + 1
+    return None
+
+
+def _worst_transient(
+    X: list[np.ndarray],
+    e: list[int],
+    R1: np.ndarray,
+    R2: np.ndarray,
+    window: np.ndarray,
+    chain: _Chain,
+) -> tuple[float, int]:
+    """``max_k ||R1 A^(k-1) R2'||`` over the window and at ``k - 1 = 2^j, 3·2^(j-1)``."""
+    valid = ~np.isnan(window)
+    best = float(np.max(window[valid])) if np.any(valid) else -math.inf
+    best_k = int(np.argmax(np.where(valid, window, -1.0))) + 1 if np.any(valid) else 1
+    if R1.size == 0:
+        return max(best, 0.0), best_k
+    K0 = window.size
+
+    def norm_at(n: int) -> float:  # ||Φ^(n+1)||
+        W, scale, k, j = R2.T, 0, n, 0
+        with np.errstate(all="ignore"):
+            while k:
+                if k & 1:
+                    W = X[j] @ W
+                    scale += e[j]
+                k >>= 1
+                j += 1
+            val = float(np.linalg.norm(R1 @ W, 2))
+        if not (val > 0 and math.isfinite(val)):
+            return 0.0 if val == 0 else math.inf
+        lv = math.log(val) + scale * math.log(2.0)
+        return math.exp(lv) if lv < math.log(_HUGE) else math.inf
+
+    J = len(X) - 1
+    samples = []
+    for j in range(J + 1):
+        for n in (2**j, 3 * 2 ** max(j - 1, 0)):
+            if n >= K0 and n <= 2**J:
+                samples.append(n)
+    samples = sorted(set(samples))
+    vals = {}
+    for n in samples:
+        vals[n] = norm_at(n)
+        if vals[n] <= 1.0 and n > K0:
+            break  # nothing later exceeds what came before (sub-multiplicativity)
+        if vals[n] == math.inf:
+            break
+    if vals:
+        n_max = max(vals, key=vals.get)
+        if vals[n_max] > best:
+            lo = max((n for n in vals if n < n_max), default=n_max)
+            hi = min((n for n in vals if n > n_max), default=n_max)
+            for _ in range(6):  # golden-section-like refinement between the neighbours
+                for c in ((lo + n_max) // 2, (n_max + hi) // 2):
+                    if c not in vals and c > 0:
+                        vals[c] = norm_at(c)
+                n_new = max(vals, key=vals.get)
+                lo = max((n for n in vals if n < n_new), default=n_new)
+                hi = min((n for n in vals if n > n_new), default=n_new)
+                n_max = n_new
+            if vals[n_max] > best:
+                best, best_k = vals[n_max], n_max + 1
+    return best, best_k

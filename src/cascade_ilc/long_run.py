@@ -49,7 +49,11 @@ __all__ = ["LongRun", "long_run"]
 
 #: Largest number of squarings: ``2^MAX_DOUBLINGS`` batches (about 1e15).
 MAX_DOUBLINGS = 50
-#: The growth rate is decided once its interval excludes 1.
+#: Settled: the SAE is within this fraction of its limit ...
+SETTLED = 0.01
+#: ... or within this fraction of the first batch's SAE (a limit at or near 0).
+SETTLED_FLOOR = 1e-4
+#: Norms and SAE beyond this are infinite.
 _HUGE = 1e200
 
 
@@ -83,7 +87,8 @@ class LongRun:
     best_batch : int
         Where it is reached.
     horizon_batch : int or None
-        Converging: the batch after which the SAE stays within 1 % of its limit.
+        Converging: the batch from which the SAE stays within 1 % of its limit (or
+        within ``SETTLED_FLOOR`` of the first batch's SAE, when the limit is near 0).
         Diverging: the first batch after the best one whose SAE exceeds twice the best.
         ``None`` when not found within ``2^doublings`` batches.
     """
@@ -265,7 +270,10 @@ def long_run(
 
     def sae_at(n: int) -> float:
         with np.errstate(all="ignore"):
-            val = float(sae(g - P0 @ u_at(n)))
+            e = g - P0 @ u_at(n)
+        if not np.all(np.isfinite(e)):
+            return math.inf
+        val = float(sae(e))  # (50)
         return val if val < _HUGE else math.inf
 
     K0 = window_sae.size
@@ -320,21 +328,29 @@ def _square(chain: _Chain, P: np.ndarray | None, m: int, most: int) -> tuple[flo
 
 
 def _settled(chain: _Chain, P: np.ndarray | None) -> bool:
-    """Far enough that later batches add nothing: decayed to 1e-6, or grown to 1e200."""
+    """Far enough that later batches add nothing: decayed to 1e-12, or grown to 1e200."""
     j = len(chain.X) - 1
     n = chain.learned(j, P)[0]
     if n == 0.0:
         return True
     ln = math.log(n) + chain.e[j] * math.log(2.0)
-    return ln < math.log(1e-6) or ln > math.log(_HUGE)
+    return ln < math.log(1e-12) or ln > math.log(_HUGE)
 
 
 def _rate(chain: _Chain, back: int = 0) -> float:
-    """``(||A^(2K)|| / ||A^K||)^(1/K)`` at the last squaring (``back`` squarings earlier)."""
+    """The growth rate from the last three powers (``back`` squarings earlier).
+
+    With ``L_j = log ||A^(2^j)||`` of the form ``K ln ρ + p ln K + c`` (a Jordan block of
+    size ``p + 1``), ``D_j = L_j - L_{j-1}`` gives ``ln ρ = (D_j - D_{j-1}) / 2^(j-2)``
+    exactly; with two powers only, ``ln ρ ≈ D_j / 2^(j-1)``.
+    """
     j = len(chain.X) - 1 - back
-    if j < 1:
-        return math.exp(chain.log_norm(0))
-    return math.exp((chain.log_norm(j) - chain.log_norm(j - 1)) / 2 ** (j - 1))
+    L = [chain.log_norm(i) for i in range(max(j - 2, 0), j + 1)]
+    if j < 1 or not all(map(math.isfinite, L)):
+        return math.exp(L[-1]) if math.isfinite(L[-1]) else math.nan
+    if j < 2:
+        return math.exp((L[1] - L[0]) / 2 ** (j - 1))
+    return math.exp(((L[2] - L[1]) - (L[1] - L[0])) / 2 ** (j - 2))
 
 
 def _minimize(a: int, m: int, b: int, fm: float, f: callable) -> tuple[int, float]:
@@ -377,7 +393,7 @@ def _horizon(
     ks = list(range(1, window.size + 1)) + grid[1:]
     vs = list(window) + values[1:]
     if decided == "converges" and limit is not None:
-        tol = 0.01 * max(limit, 1e-6 * float(window[0]))
+        tol = max(SETTLED * limit, SETTLED_FLOOR * float(window[0]))
 
         def bad(n: int) -> bool:
             return not abs(sae_at(n) - limit) <= tol

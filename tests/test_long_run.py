@@ -1,0 +1,176 @@
+"""Tests of cascade_ilc.long_run: verdicts over all batches, checked by long simulations.
+
+Every verdict is checked against the compiled engine (:func:`simulate_fast`) run noise-free
+for as many batches as the verdict speaks of, never against the analysis itself.
+"""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from cascade_ilc.analysis import analyze
+from cascade_ilc.design import design_baseline, design_cascade
+from cascade_ilc.engine import simulate_fast
+from cascade_ilc.learning_filter import LearningFilter
+from cascade_ilc.long_run import SETTLED, SETTLED_FLOOR, long_run
+from cascade_ilc.models import Cascade, SubProcess
+from cascade_ilc.scenarios import paper_scenario
+from cascade_ilc.simulation import Disturbances
+
+PAPER = paper_scenario()
+# tests/test_analysis.py's three-stage process and its mismatched design model
+THREE_MODEL = Cascade(
+    (
+        SubProcess([1, -0.8], [0, 0.5]),
+        SubProcess([1, -0.6], [0, 1.0]),
+        SubProcess([1, -0.5], [1.0]),
+    )
+)
+THREE_PLANT = Cascade(
+    (
+        SubProcess([1, -0.82], [0, 0.45]),
+        SubProcess([1, -0.55, 0.05], [0, 1.1]),
+        SubProcess([1, -0.45], [0.9, 0.1]),
+    )
+)
+
+
+def paper_exact(T, N, M, gamma):
+    """The paper's plant (42)-(43) as its own design model, alpha = 1, beta = 10."""
+    return design_cascade(PAPER.plant, N, M, 1.0, 10.0, gamma), PAPER.plant, PAPER.reference[: T + 1]
+
+
+def step(T):
+    return np.where(np.arange(T + 1) < (T + 1) // 2, 1.0, 2.0)
+
+
+# name: (design, plant, reference, batches simulated). Measured figures in the comments
+# (growth rate per batch, and the batch the verdict names); docs/analysis.md has the table.
+CASES = {
+    # rate 1 + 5.0e-5 (gamma found by bisection on the rate): SAE twice its best at 6251
+    "rate 1+5e-5": (*paper_exact(40, 3, 3, 74.3186), 10_000),
+    # rate 1 + 9.4e-5, the paper's gamma 100: the issue's "exact model, N = M = 3" edge
+    "exact N=M=3 T=40": (*paper_exact(40, 3, 3, 100.0), 10_000),
+    # rate 1.00029: best batch 6694, twice the best at 7120
+    "exact N=M=3 T=60": (*paper_exact(60, 3, 3, 100.0), 10_000),
+    # the paper's mismatched model, T = 40: rate 1.00024 after a long plateau
+    "paper T=40": (design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0), PAPER.plant,
+                   PAPER.reference[:41], 12_000),
+    # S = 3, mismatched: rate 1 + 3.8e-6
+    "three stages": (design_cascade(THREE_MODEL, 4, 2, 1.0, [[5.0], [5.0]], 10.0), THREE_PLANT,
+                     step(40), 5_000),
+    # Solution 1 on its own model: stable within the batch, rate 1.00052 across batches
+    "baseline exact": (design_baseline(PAPER.plant, 5, 2, 1.0, 100.0), PAPER.plant,
+                       PAPER.reference[:41], 8_000),
+    # the paper's design with a learning filter at 1.47 rad/sample: rate 0.980
+    "paper T=40 filter": (replace(design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0),
+                                  filter=LearningFilter(1.47, 2)),
+                          PAPER.plant, PAPER.reference[:41], 2_000),
+    # S = 3 with a learning filter: rate 0.917
+    "three stages filter": (replace(design_cascade(THREE_MODEL, 4, 2, 1.0, [[5.0], [5.0]], 10.0),
+                                    filter=LearningFilter(1.0, 2)),
+                            THREE_PLANT, step(40), 1_000),
+    # exact model, N = 10: rate 0.99961, settles after ~3.7e4 batches
+    "exact N=10 T=40": (*paper_exact(40, 10, 2, 100.0), 45_000),
+    # far from normal: max ||Φ^k|| = 32.6 at batch ~7265, long after any window
+    "exact N=6 T=30": (*paper_exact(30, 6, 2, 100.0), 50_000),
+    # S = 3, exact: rate 1 - 6.3e-5, max ||Φ^k|| = 119 at batch ~12353, settles near 1e5
+    "three stages exact": (design_cascade(THREE_PLANT, 4, 2, 1.0, [[5.0], [5.0]], 10.0),
+                           THREE_PLANT, step(20), 110_000),
+}  # fmt: skip
+
+
+def simulated(design, plant, ref, K):
+    """Noise-free SAE of batches 1..K (no disturbance at all)."""
+    T = ref.size - 1
+    S = len(plant.stages)
+    d = Disturbances([np.zeros(T + 1)] * S, batches=K)
+    return np.asarray(simulate_fast(design, ref, plant, d, keep="sae").sae)
+
+
+@pytest.fixture(scope="module", params=sorted(CASES))
+def case(request):
+    design, plant, ref, K = CASES[request.param]
+    v = analyze(design, plant, ref, batches=50).verdict
+    return request.param, v, simulated(design, plant, ref, K)
+
+
+def test_verdict_holds_over_the_long_run(case):
+    name, v, s = case
+    K = s.size
+    assert v.kind in ("converges", "diverges across batches"), (name, v.reason)
+    assert v.growth_rate_low <= v.growth_rate <= v.growth_rate_high
+    finite = s[np.isfinite(s)]
+    best = float(np.min(finite))
+    if v.kind == "diverges across batches" or v.horizon_batch < K // 2:
+        # the best batch over all batches, as the simulation finds it (both are sums of
+        # powers of a far-from-normal map, by two different routes: 1e-3 apart at most)
+        assert v.best_sae == pytest.approx(best, rel=1e-3, abs=1e-4 * s[0]), name
+    if v.kind == "diverges across batches":
+        # the first batch after the best whose SAE exceeds twice the best
+        after = np.flatnonzero((s > 2.0 * best) & (np.arange(1, K + 1) > np.argmin(s) + 1))
+        assert after.size, f"{name}: no blow-up within {K} simulated batches"
+        assert v.horizon_batch == pytest.approx(after[0] + 1, rel=1e-3, abs=2), name
+    else:
+        limit = v.sae_limit
+        tol = max(SETTLED * limit, SETTLED_FLOOR * s[0])
+        outside = np.flatnonzero(np.abs(s - limit) > tol)
+        assert outside.size == 0 or outside[-1] + 1 < K, f"{name}: not settled in {K}"
+        first_inside = outside[-1] + 2 if outside.size else 1
+        # rounding noise of the simulation near a zero limit moves it by a few batches
+        assert v.horizon_batch == pytest.approx(first_inside, rel=1e-3, abs=3), name
+
+
+def test_near_one_rates_are_decided():
+    """Rates within 1e-4 of 1 are separated from 1 with bounds that exclude it."""
+    for name in ("rate 1+5e-5", "three stages", "three stages exact"):
+        design, plant, ref, _ = CASES[name]
+        v = analyze(design, plant, ref, batches=10, transient=False).verdict
+        assert abs(v.growth_rate - 1.0) < 1e-4, name
+        assert v.growth_rate_high < 1.0 or v.growth_rate_low > 1.0, name
+
+
+class TestLongRunDirect:
+    def test_diagonal_map(self):
+        """A = diag(0.5, 0.9): rate 0.9 exactly, proven; u_k = A u_{k-1} + f by hand."""
+        A = np.diag([0.5, 0.9])
+        f = np.array([1.0, 1.0])
+        u1 = f.copy()
+        g = np.array([0.0, 2.0, 10.0])  # t = 0 is not counted in the SAE
+        P0 = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+        # limit u* = (I - A)^-1 f = (2, 10): error (0, 0, 0), SAE limit 0
+        lr = long_run(A, f, u1, g, P0, np.eye(2), np.eye(2), None, np.array([10.0]), np.array([1.0]), 0.0)
+        assert lr.decided == "converges" and lr.proven
+        assert lr.rate == pytest.approx(0.9, rel=1e-9)
+        assert lr.rate_low <= 0.9 <= lr.rate_high
+        # the first batch within the floor, by iterating the map itself
+        u, k = u1.copy(), 1
+        while abs(np.sum(np.abs(g[1:] - P0[1:] @ u))) > SETTLED_FLOOR * 10.0:  # SAE(1) = |2 - 1| + |10 - 1|
+            u, k = A @ u + f, k + 1
+        assert lr.horizon_batch == k
+        assert lr.worst_transient == 1.0  # ||A^k|| <= 1, at k = 1 (the window)
+
+    def test_jordan_block_transient(self):
+        """A = [[0.99, 1], [0, 0.99]]: ||A^k|| ~ k 0.99^(k-1) peaks near k = 100, beyond a window of 10."""
+        A = np.array([[0.99, 1.0], [0.0, 0.99]])
+        norms = [np.linalg.norm(np.linalg.matrix_power(A, k - 1), 2) for k in range(1, 11)]
+        z = np.zeros(2)
+        lr = long_run(A, z, z, np.zeros(3), np.zeros((3, 2)), np.eye(2), np.eye(2), None,
+                      np.zeros(10), np.array(norms), 0.0)  # fmt: skip
+        exact = [np.linalg.norm(np.linalg.matrix_power(A, k - 1), 2) for k in range(1, 400)]
+        assert lr.worst_transient == pytest.approx(max(exact), rel=1e-3)
+        assert abs(lr.worst_transient_batch - (int(np.argmax(exact)) + 1)) <= 3
+        assert lr.decided == "converges" and lr.rate == pytest.approx(0.99, abs=1e-6)
+
+    def test_unit_rate_is_marginal(self):
+        """A rotation: rate exactly 1, and 1 stays inside the bounds."""
+        c, s_ = math.cos(0.3), math.sin(0.3)
+        A = np.array([[c, -s_], [s_, c]])
+        z = np.zeros(2)
+        lr = long_run(A, z, z, np.zeros(3), np.zeros((3, 2)), np.eye(2), np.eye(2), None,
+                      np.zeros(4), np.ones(4), None)  # fmt: skip
+        assert lr.decided == "marginal"
+        assert lr.rate_low <= 1.0 <= lr.rate_high
+        assert lr.rate_high - lr.rate_low < 1e-12

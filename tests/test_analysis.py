@@ -754,3 +754,55 @@ class TestSlowlyLearnedDirections:
         dist = Disturbances([s.repeatable(T) for s in specs], batches=200_000)
         sim = simulate_fast(design, ref, plant, dist, keep="sae")
         assert sim.sae[-1] < 1e-4 < sim.sae[10_000]
+
+
+class TestNumericalFailures:
+    """One grid point or plant that fails numerically never takes down the rest."""
+
+    def test_svd_falls_back_to_gesvd(self, monkeypatch):
+        B = np.random.default_rng(0).standard_normal((6, 6))
+        expected = np.linalg.svd(B)[1]
+
+        def broken(*args, **kwargs):
+            raise np.linalg.LinAlgError("SVD did not converge")
+
+        monkeypatch.setattr(np.linalg, "svd", broken)
+        # scipy's gesvd gives the same singular values (to rounding)
+        np.testing.assert_allclose(analysis._svd(B)[1], expected, rtol=1e-12)
+
+    def test_tuning_map_marks_the_failed_point(self, monkeypatch):
+        real = analysis._analyze
+        seen = []
+
+        def fails_at_n11_m1(law, *args, **kwargs):
+            if law.N == 11 and not seen:  # the first N = 11 point is M = 1 (rows first)
+                seen.append(law)
+                raise np.linalg.LinAlgError("SVD did not converge")
+            return real(law, *args, **kwargs)
+
+        monkeypatch.setattr(analysis, "_analyze", fails_at_n11_m1)
+        tm = tuning_map(
+            PAPER.model, PAPER.plant, PAPER.reference[:41],
+            weights=PAPER.design, x=("N", [5, 11]), y=("M", [1, 2]), batches=5,
+        )  # fmt: skip
+        # the failing point is marked, its neighbours analysed as usual
+        assert tm.verdict[0, 1] == "failed"
+        assert tm.failures == ((1.0, 11.0, "LinAlgError: SVD did not converge"),)
+        assert all(k in VERDICTS for k in (tm.verdict[0, 0], tm.verdict[1, 0], tm.verdict[1, 1]))
+        assert np.isnan(tm.spectral_radius[0, 1])
+
+    def test_robustness_marks_the_failed_plant(self, monkeypatch):
+        real = analysis._analyze
+        plants = uncertainty_set(TWO_MODEL, 0.05, samples=2, seed=1)
+
+        def fails_on_second(law, plant, *args, **kwargs):
+            if plant is plants[1]:
+                raise analysis.NumericalError("eigenvalues did not converge")
+            return real(law, plant, *args, **kwargs)
+
+        monkeypatch.setattr(analysis, "_analyze", fails_on_second)
+        design = design_cascade(TWO_MODEL, 4, 2, 1.0, 1.0, 0.5)
+        rob = robustness(design, plants, step_reference(20), batches=3)
+        assert [v.kind for v in rob.verdicts][1] == "failed"
+        assert not rob.converges  # a failed plant is not known to converge
+        assert rob.to_dict()["failed"] == [1]

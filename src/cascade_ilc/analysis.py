@@ -1446,6 +1446,30 @@ class Analysis:
         }
 
 
+#: Exceptions of a numerical method (not of the input): they mark one grid point or plant.
+_NUMERICAL = (NumericalError, np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError)
+
+
+def _failed(exc: BaseException) -> Verdict:
+    """The verdict of a plant or grid point whose analysis failed numerically."""
+    nan = math.nan
+    return Verdict(
+        kind="failed",
+        reason=f"the analysis failed numerically: {type(exc).__name__}: {exc}",
+        time_radius=nan,
+        spectral_radius=nan,
+        spectral_radius_error=nan,
+        norm=nan,
+        transient_growth=nan,
+        batches=0,
+        norm_growth=nan,
+        learning_gain_peak=nan,
+        sae_limit=None,
+        invisible_modes=0,
+        input_drift=nan,
+    )
+
+
 def _count(name: str, value: Any, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise DesignError(f"{name} must be an integer >= {minimum}, got {value!r}")
@@ -1686,7 +1710,8 @@ class Robustness:
     Attributes
     ----------
     verdicts : tuple of Verdict
-        One per plant, in the order given.
+        One per plant, in the order given; ``kind == "failed"`` where the analysis failed
+        numerically (after the fallbacks), with the error as the reason.
     worst : dict
         Figure name to its worst value: ``time_radius``, ``spectral_radius``, ``norm``,
         ``transient_growth``, ``learning_gain_peak`` (largest), ``sae_limit`` (largest
@@ -1710,9 +1735,10 @@ class Robustness:
         dict of str to Any
             Worst figures, where they are reached, and the count of each verdict.
         """
-        counts = {k: sum(v.kind == k for v in self.verdicts) for k in VERDICTS}
+        counts = {k: sum(v.kind == k for v in self.verdicts) for k in (*VERDICTS, "failed")}
         return {
             "plants": len(self.verdicts),
+            "failed": [i for i, v in enumerate(self.verdicts) if v.kind == "failed"],
             "converges": self.converges,
             "verdict_counts": counts,
             "worst": {k: _json(v) for k, v in self.worst.items()},
@@ -1734,9 +1760,11 @@ def _robust(
 ) -> Robustness:
     verdicts = []
     for plant in plants:
-        verdicts.append(
-            _analyze(law, _check_plant(plant), ref, d, filter_on, batches, transient, 257).verdict
-        )
+        plant = _check_plant(plant)
+        try:  # each plant on its own: a numerical failure marks it, the others go on
+            verdicts.append(_analyze(law, plant, ref, d, filter_on, batches, transient, 257).verdict)
+        except _NUMERICAL as exc:
+            verdicts.append(_failed(exc))
     worst, where = {}, {}
     for name in _FIGURES:
         vals = np.array([getattr(v, name) for v in verdicts], dtype=float)
@@ -2022,11 +2050,14 @@ class TuningMap:
     x_values, y_values : numpy.ndarray
         Their values.
     verdict : numpy.ndarray
-        ``(len(y), len(x))`` of str: a :data:`VERDICTS` entry, or ``"invalid"`` where no
-        design exists (e.g. ``M > N``).
+        ``(len(y), len(x))`` of str: a :data:`VERDICTS` entry, ``"invalid"`` where no
+        design exists (e.g. ``M > N``), or ``"failed"`` where the analysis failed
+        numerically (after the fallbacks of the SVD).
     spectral_radius, transient_growth, sae_limit, time_radius : numpy.ndarray
         ``(len(y), len(x))`` floats (NaN where invalid; ``sae_limit`` NaN where it does
         not converge).
+    failures : tuple of (float, float, str)
+        ``(y value, x value, error)`` of every point that failed numerically.
     """
 
     x: str
@@ -2038,6 +2069,7 @@ class TuningMap:
     transient_growth: np.ndarray
     sae_limit: np.ndarray
     time_radius: np.ndarray
+    failures: tuple[tuple[float, float, str], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready grids.
@@ -2061,6 +2093,7 @@ class TuningMap:
             "transient_growth": grid(self.transient_growth),
             "sae_limit": grid(self.sae_limit),
             "time_radius": grid(self.time_radius),
+            "failures": [list(f) for f in self.failures],
         }
 
 
@@ -2132,6 +2165,7 @@ def tuning_map(
     shape = (yv.size, xv.size)
     out = {k: np.full(shape, np.nan) for k in ("rho", "growth", "sae", "time")}
     kinds = np.full(shape, "invalid", dtype=object)
+    failures: list[tuple[float, float, str]] = []
     ref = as_reference(reference)
     plant = _check_plant(plant)
     K = _count("batches", batches, 1)
@@ -2174,8 +2208,13 @@ def tuning_map(
                     order = learning_filter.order if learning_filter is not None else 2
                     des = replace(des, filter=LearningFilter(cutoff, order))
             law = _law_terms(des, observed, len(plant.stages))
-            v = _analyze(law, plant, ref, disturbances, "record", K, True, 257).verdict
         except CascadeILCError:
+            continue
+        try:  # each point on its own: a numerical failure marks it, the map goes on
+            v = _analyze(law, plant, ref, disturbances, "record", K, True, 257).verdict
+        except _NUMERICAL as exc:
+            kinds[i, j] = "failed"
+            failures.append((float(yval), float(xval), f"{type(exc).__name__}: {exc}"))
             continue
         kinds[i, j] = v.kind
         out["rho"][i, j] = v.spectral_radius
@@ -2192,4 +2231,5 @@ def tuning_map(
         transient_growth=frozen(out["growth"]),
         sae_limit=frozen(out["sae"]),
         time_radius=frozen(out["time"]),
+        failures=tuple(failures),
     )

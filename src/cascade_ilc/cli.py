@@ -493,6 +493,12 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
         )
     for key, a in analyses.items():
         _say(_verdict_lines(SOLUTIONS[key], a, runs[key], margins[key]))
+        for name, m in maps[key].items():
+            for y, x, error in m.failures:  # one point never takes down the command
+                _say(
+                    f"  note: tuning map {name}: the point {m.y} = {y:g}, {m.x} = {x:g} failed "
+                    f"numerically and is marked 'failed' ({error})"
+                )
     for name in ["analysis.json", *files]:
         _say(f"wrote {out / name}")
     return 0

@@ -503,6 +503,7 @@ VERDICT_COLORS = {
     "diverges across batches": "tab:orange",
     "diverges in time": "tab:red",
     "invalid": "lightgray",
+    "failed": "black",
 }
 
 

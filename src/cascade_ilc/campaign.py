@@ -119,6 +119,9 @@ class CampaignStatus:
         SAE (50) of each solution's last complete batch (NaN before the first).
     stopped : dict of str to str
         Solutions that were stopped, and why.
+    actions : tuple of Event
+        The supervisor's actions recorded in the store (warn, freeze, revert, stop), every
+        one since the campaign began.
     """
 
     store: str
@@ -127,6 +130,7 @@ class CampaignStatus:
     completed: dict[str, int]
     last_sae: dict[str, float]
     stopped: dict[str, str]
+    actions: tuple = ()
 
 
 def run_campaign(
@@ -293,6 +297,7 @@ def _run(
         done = {key: st.attach(key, ctrl) for key, ctrl in ctrls.items()}
         st.set_meta({META_KEY: settings})
     active = {key: c for key, c in ctrls.items() if st.stopped(key) is None}
+    sups = _supervisors(st, scenario, active)
     if len({done[key] for key in active}) > 1:
         raise StoreError(f"{st.path}: the solutions' batch counters differ: {done}")
     start = max(done.values(), default=0) if not active else done[next(iter(active))]
@@ -321,7 +326,14 @@ def _run(
                 elif aborted and ctrl.k == k:  # not learned from: it would repeat as is
                     stops[key] = f"batch {k} aborted by the fault policy and not learned from"
             saved = [key for key in active if key not in stops]
-            st.save(saved, stopped=stops)
+            with st.transaction():  # the batch and the supervisor's action on it together
+                st.save(saved, stopped=stops)
+                for key in saved:
+                    if key in sups:
+                        act = sups[key].after_batch(active[key], k, st.last_sae(key))
+                        if act is not None and act.kind == "stop":
+                            stops[key] = f"batch {k}: the supervisor stopped it: {act.reason}"
+                            st.save([], stopped={key: stops[key]})
             for key in stops:
                 del active[key]
             ran += 1
@@ -329,6 +341,21 @@ def _run(
             if on_batch is not None:
                 on_batch(k, {key: st.last_sae(key) for key in saved})
     return _result(st, target, ran)
+
+
+def _supervisors(st: LearningStore, scenario: Scenario, active: dict) -> dict[str, Any]:
+    """One supervisor per active solution (the scenario's ``[supervisor]``), resumed."""
+    if scenario.supervisor is None:
+        return {}
+    from .supervisor import Supervisor
+
+    out = {}
+    for key, ctrl in active.items():
+        sup = Supervisor(scenario.supervisor, name=key, store=st)
+        if st.batches(key):
+            sup.resume(st.events(key), st.history(key), ctrl)
+        out[key] = sup
+    return out
 
 
 def _result(st: LearningStore, target: int, ran: int) -> CampaignStatus:
@@ -341,4 +368,5 @@ def _result(st: LearningStore, target: int, ran: int) -> CampaignStatus:
         completed={n: st.batches(n) for n in names},
         last_sae={n: st.last_sae(n) for n in names},
         stopped=stopped,
+        actions=st.events(kinds=("warn", "freeze", "revert", "stop")),
     )

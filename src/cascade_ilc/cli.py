@@ -238,6 +238,8 @@ def _campaign_table(result: CampaignStatus) -> str:
             lines.append(f"{key:<{w}}{done:>8}" + "".join(f"{c:>14}" for c in cells))
     for key, reason in result.stopped.items():
         lines.append(f"{key}: stopped, {reason}")
+    for ev in result.actions:  # the supervisor's actions (cascade_ilc.supervisor)
+        lines.append(f"{ev.name}: supervisor {ev.kind} after batch {ev.k}: {ev.detail.get('reason')}")
     return "\n".join(lines)
 
 
@@ -271,6 +273,8 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
         _say(f"note: {note}")
     _say(_table(results))
     for key, res in results.items():
+        for act in res.supervisor_actions:  # cascade_ilc.supervisor
+            _say(f"{SOLUTIONS[key]}: supervisor {act.kind} after batch {act.k}: {act.reason}")
         if res.diverged_at is not None:
             k, t = res.diverged_at
             _say(f"{SOLUTIONS[key]}: diverged at batch {k}, t = {t} (stopped; later SAE is inf)")

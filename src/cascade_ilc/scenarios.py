@@ -164,6 +164,9 @@ class Scenario:
     learning_filter : LearningFilter or None
         Solution 2's optional learning filter (``[design] learning_filter``); ``None`` for the
         paper's law.
+    supervisor : SupervisorSettings or None
+        The ``[supervisor]`` table (:mod:`cascade_ilc.supervisor`): watches every batch of
+        ``run`` (step by step) and of campaigns; ``None``: not supervised.
     """
 
     name: str
@@ -181,6 +184,7 @@ class Scenario:
     constraints: Constraints | None = None
     faults: FaultPolicy | None = None
     learning_filter: LearningFilter | None = None
+    supervisor: Any = None
 
     def __post_init__(self) -> None:
         for name in ("name", "description"):
@@ -317,6 +321,7 @@ class Scenario:
             "reference": {"values": self.reference.tolist()},
             "disturbance": {f"d{i}": signal(d) for i, d in enumerate(self.disturbances)},
             **_machine_dict(self.constraints, self.faults),
+            **({"supervisor": self.supervisor.to_dict()} if self.supervisor is not None else {}),
         }
 
 
@@ -524,6 +529,7 @@ def run_scenario(
     for key in scenario.solutions:
         label = SOLUTIONS[key]
         plain = _constraints_for(scenario, key) is None and scenario.faults is None
+        plain = plain and scenario.supervisor is None  # it acts between batches: step by step
         if engine != "python" and key != "solution2-loops" and plain:
             two = key == "solution2-two-stage"
             results[key] = simulate_fast(
@@ -538,7 +544,12 @@ def run_scenario(
             continue
         ctrl = make_controller(scenario, key)
         plant = CascadePlant(scenario.plant)
-        results[key] = simulate(ctrl, plant, dist, label=label, progress=progress)
+        sup = None
+        if scenario.supervisor is not None:
+            from .supervisor import Supervisor
+
+            sup = Supervisor(scenario.supervisor, name=key)
+        results[key] = simulate(ctrl, plant, dist, label=label, progress=progress, supervisor=sup)
     return results
 
 
@@ -590,7 +601,7 @@ def load_scenario(path: str | Path) -> Scenario:
 _TOP = {
     "name", "description", "notes", "T", "batches", "seed", "solutions",
     "plant", "model", "design", "baseline", "reference", "disturbance",
-    "constraints", "faults",
+    "constraints", "faults", "supervisor",
 }  # fmt: skip
 
 
@@ -685,6 +696,7 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         constraints=_constraints(table, len(plant.stages), T),
         faults=_faults(table, len(plant.stages)),
         learning_filter=learning,
+        supervisor=_supervisor(table),
     )
     for key in solutions:  # design now, so that a bad setting is reported with its table
         design = _wrap(
@@ -918,6 +930,15 @@ def _constraints(table: _Table, S: int, T: int) -> Constraints | None:
     ys = {int(name[1:]): _bounds(t, name, T) for name in sorted(outputs) if name in t.data}
     solver = t.get("solver", "daqp", str)
     return _wrap(t.path, lambda: Constraints(**kw, outputs=ys, horizon=horizon, solver=solver))
+
+
+def _supervisor(table: _Table) -> Any:
+    """The optional ``[supervisor]`` table (:class:`~cascade_ilc.supervisor.SupervisorSettings`)."""
+    if "supervisor" not in table.data:
+        return None
+    from .supervisor import supervisor_from_table
+
+    return supervisor_from_table(table.data["supervisor"])
 
 
 def _faults(table: _Table, S: int) -> FaultPolicy | None:

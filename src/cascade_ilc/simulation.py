@@ -737,6 +737,8 @@ class SimulationResult:
         ``(K, T + 1)`` ``int8``: the
         :class:`~cascade_ilc.constraints.ConstraintStatus` of every sample (0 by
         default).
+    supervisor_actions : tuple of Action, optional
+        What a :class:`~cascade_ilc.supervisor.Supervisor` did during the run.
     error, sae, rmse, iae : numpy.ndarray
         ``y_r - y0`` and the per-batch indices (50).
     y0, y1, d0, d1 : numpy.ndarray
@@ -752,6 +754,7 @@ class SimulationResult:
     replaced: np.ndarray | None = None
     aborted: np.ndarray | None = None
     constraint_status: np.ndarray | None = None
+    supervisor_actions: tuple = ()
     error: np.ndarray = field(init=False)
     sae: np.ndarray = field(init=False)
     rmse: np.ndarray = field(init=False)
@@ -863,6 +866,7 @@ def simulate(
     feedback_applied: bool = True,
     aborts: Mapping[int, int] | None = None,
     learn_aborted: bool = False,
+    supervisor: Any = None,
 ) -> SimulationResult:
     """Run ``K`` batches of a controller against a true process.
 
@@ -888,6 +892,10 @@ def simulate(
     learn_aborted : bool, optional
         Whether the batches stopped by ``aborts`` are learned from (default
         ``False``; see :meth:`~cascade_ilc.controllers.BatchController.abort_batch`).
+    supervisor : Supervisor, optional
+        Judges every complete batch and acts on the controller's memory
+        (:mod:`cascade_ilc.supervisor`); a ``stop`` ends the run (later batches NaN).
+        Its actions are in the result's ``supervisor_actions``.
 
     Returns
     -------
@@ -936,6 +944,11 @@ def simulate(
         status[j] = controller.constraint_status
         if diverged is not None:
             break
+        if supervisor is not None and not aborted[j]:
+            e = controller.reference - y[0, j]
+            act = supervisor.after_batch(controller, controller.k - 1, float(sae(e)))  # (50)
+            if act is not None and act.kind == "stop":
+                break
     return SimulationResult(
         label=label,
         reference=controller.reference,
@@ -946,6 +959,7 @@ def simulate(
         replaced=replaced,
         aborted=aborted,
         constraint_status=status,
+        supervisor_actions=tuple(supervisor.actions) if supervisor is not None else (),
     )
 
 

@@ -39,7 +39,11 @@ THREE_PLANT = Cascade(
 
 def paper_exact(T, N, M, gamma):
     """The paper's plant (42)-(43) as its own design model, alpha = 1, beta = 10."""
-    return design_cascade(PAPER.plant, N, M, 1.0, 10.0, gamma), PAPER.plant, PAPER.reference[: T + 1]
+    return (
+        design_cascade(PAPER.plant, N, M, 1.0, 10.0, gamma),
+        PAPER.plant,
+        PAPER.reference[: T + 1],
+    )
 
 
 def step(T):
@@ -141,19 +145,23 @@ class TestLongRunDirect:
         g = np.array([0.0, 2.0, 10.0])  # t = 0 is not counted in the SAE
         P0 = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
         # limit u* = (I - A)^-1 f = (2, 10): error (0, 0, 0), SAE limit 0
-        lr = long_run(A, f, u1, g, P0, np.eye(2), np.eye(2), None, np.array([10.0]), np.array([1.0]), 0.0)
+        lr = long_run(
+            A, f, u1, g, P0, np.eye(2), np.eye(2), None, np.array([10.0]), np.array([1.0]), 0.0
+        )
         assert lr.decided == "converges" and lr.proven
         assert lr.rate == pytest.approx(0.9, rel=1e-9)
         assert lr.rate_low <= 0.9 <= lr.rate_high
         # the first batch within the floor, by iterating the map itself
         u, k = u1.copy(), 1
-        while abs(np.sum(np.abs(g[1:] - P0[1:] @ u))) > SETTLED_FLOOR * 10.0:  # SAE(1) = |2 - 1| + |10 - 1|
+        while (
+            abs(np.sum(np.abs(g[1:] - P0[1:] @ u))) > SETTLED_FLOOR * 10.0
+        ):  # SAE(1) = |2 - 1| + |10 - 1|
             u, k = A @ u + f, k + 1
         assert lr.horizon_batch == k
         assert lr.worst_transient == 1.0  # ||A^k|| <= 1, at k = 1 (the window)
 
     def test_jordan_block_transient(self):
-        """A = [[0.99, 1], [0, 0.99]]: ||A^k|| ~ k 0.99^(k-1) peaks near k = 100, beyond a window of 10."""
+        """A = [[0.99, 1], [0, 0.99]]: ||A^k|| ~ k 0.99^(k-1) peaks near k = 100 (late)."""
         A = np.array([[0.99, 1.0], [0.0, 0.99]])
         norms = [np.linalg.norm(np.linalg.matrix_power(A, k - 1), 2) for k in range(1, 11)]
         z = np.zeros(2)

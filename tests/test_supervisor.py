@@ -49,7 +49,7 @@ def run_script(policy, script=SCRIPT, **kw):
 
 class TestPolicies:
     def test_warn_only_warns(self):
-        sup, mem, acts = run_script("warn")
+        _sup, mem, acts = run_script("warn")
         kinds = [(a.k, a.kind) for a in acts if a is not None]
         # 1.4x at batch 14 (> warn 1.3), then act = 1.5 at batch 16 applies "warn": once more
         assert kinds == [(14, "warn"), (16, "warn")]
@@ -67,7 +67,7 @@ class TestPolicies:
         assert acts[-1].kind == "stop" and acts[-1].k == 31
 
     def test_revert_filters_from_the_best_memory(self):
-        sup, mem, acts = run_script("revert", revert_cutoff=0.4)
+        _sup, mem, acts = run_script("revert", revert_cutoff=0.4)
         rev = next(a for a in acts if a is not None and a.kind == "revert")
         assert rev.k == 16 and rev.detail["cutoff"] == 0.4
         # after the revert the memory is the record through Q (cut-off 0.4), batch after batch
@@ -87,7 +87,7 @@ class TestPolicies:
         assert np.all(np.isfinite(res.sae[: stop[0].k]))
 
     def test_non_finite_sae_stops(self):
-        sup, mem, acts = run_script("warn", script=[2.0, 1.0, float("inf")])
+        _sup, _mem, acts = run_script("warn", script=[2.0, 1.0, float("inf")])
         assert acts[-1].kind == "stop" and acts[-1].k == 3
 
 

@@ -80,6 +80,7 @@ from .simulation import (
     simulate_ensemble,
 )
 from .store import LearningStore
+from .supervisor import Supervisor, SupervisorSettings
 
 __version__ = "0.1.0"
 
@@ -127,6 +128,8 @@ __all__ = [
     "SimulationResult",
     "StoreError",
     "SubProcess",
+    "Supervisor",
+    "SupervisorSettings",
     "ThreeLoopController",
     "Verdict",
     "Weights",

@@ -1128,7 +1128,9 @@ def _batch(
         if transient:
             norms = _powers_norms(R1, A, R2, K)
         limit = float(sae(lrn.e_star)) if lrn.e_star is not None else None
-        lr = long_run(A, f[:start], u1[:start], g, P0[:, :start], R1, R2, Zu, predicted, norms, limit)
+        lr = long_run(
+            A, f[:start], u1[:start], g, P0[:, :start], R1, R2, Zu, predicted, norms, limit
+        )
     converging = lr is not None and lr.decided == "converges" and lrn.e_star is not None
     error_limit = frozen(lrn.e_star) if converging else None
     valid = ~np.isnan(norms)
@@ -1762,7 +1764,9 @@ def _robust(
     for plant in plants:
         plant = _check_plant(plant)
         try:  # each plant on its own: a numerical failure marks it, the others go on
-            verdicts.append(_analyze(law, plant, ref, d, filter_on, batches, transient, 257).verdict)
+            verdicts.append(
+                _analyze(law, plant, ref, d, filter_on, batches, transient, 257).verdict
+            )
         except _NUMERICAL as exc:
             verdicts.append(_failed(exc))
     worst, where = {}, {}

@@ -239,7 +239,9 @@ def _campaign_table(result: CampaignStatus) -> str:
     for key, reason in result.stopped.items():
         lines.append(f"{key}: stopped, {reason}")
     for ev in result.actions:  # the supervisor's actions (cascade_ilc.supervisor)
-        lines.append(f"{ev.name}: supervisor {ev.kind} after batch {ev.k}: {ev.detail.get('reason')}")
+        lines.append(
+            f"{ev.name}: supervisor {ev.kind} after batch {ev.k}: {ev.detail.get('reason')}"
+        )
     return "\n".join(lines)
 
 

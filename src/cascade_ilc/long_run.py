@@ -227,7 +227,11 @@ def long_run(
         Bounds, worst transient and the horizon batch.
     """
     m = A.shape[0]
-    P = None if unlearned is None or unlearned.shape[1] == 0 else np.eye(m) - unlearned @ unlearned.T
+    P = (
+        None
+        if unlearned is None or unlearned.shape[1] == 0
+        else np.eye(m) - unlearned @ unlearned.T
+    )
     m_eff = m - (0 if P is None else unlearned.shape[1])
     double = _Chain(A, np.float64)
     lo, hi, J = _square(double, P, m_eff, MAX_DOUBLINGS)
@@ -277,7 +281,15 @@ def long_run(
         return val if val < _HUGE else math.inf
 
     K0 = window_sae.size
-    grid = sorted({K0, *(int(round(K0 * 2 ** (i / 8))) for i in range(1, 8 * max(J - int(math.log2(max(K0, 1))), 0) + 1))})
+    grid = sorted(
+        {
+            K0,
+            *(
+                round(K0 * 2 ** (i / 8))
+                for i in range(1, 8 * max(J - int(math.log2(max(K0, 1))), 0) + 1)
+            ),
+        }
+    )
     grid = [n for n in grid if n <= 2**J + 1]
     values = [sae_at(n) for n in grid]
     ws = np.where(np.isfinite(window_sae), window_sae, np.inf)

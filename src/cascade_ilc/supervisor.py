@@ -256,7 +256,9 @@ class Supervisor:
             self._told = s.policy == "warn"
             return self._action(s.policy, k, why, trend, drift)
         if self.mode == "reverted" and ratio > s.act:
-            return self._action("freeze", k, f"after the revert, trend {ratio:.3g}x the best", trend)
+            return self._action(
+                "freeze", k, f"after the revert, trend {ratio:.3g}x the best", trend
+            )
         if ratio > s.warn and not self._warned and self.mode == "learning":
             self._warned = True
             return self._action("warn", k, f"SAE trend {ratio:.3g}x the best", trend, drift)

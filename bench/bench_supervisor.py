@@ -1,0 +1,111 @@
+"""The supervisor on long noisy runs (issue 13 targets).
+
+1. The paper's unfiltered Solution 2 (diverging: growth rate ~1.004 per batch) over 20,000
+   noisy batches (the paper's noise, seed 1), step by step (``FastController`` and
+   ``simulate``) with the default ``[supervisor]`` (freeze at 1.5x the best trend): the
+   batch it is frozen at, the largest trend before (target: below 2x the best) and after
+   (target: within 1.5x of the best).
+2. False alarms: the same design with a learning filter at 1.47 rad/sample (converging)
+   over 10^4 noisy batches for 20 seeds (the compiled engine), judged by the same
+   thresholds: actions per run (target: none).
+
+Run standalone with ``python bench/bench_supervisor.py`` or through ``make bench``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from cascade_ilc.engine import DisturbanceDraw, FastController, simulate_fast_ensemble
+from cascade_ilc.learning_filter import LearningFilter
+from cascade_ilc.scenarios import make_design, paper_scenario
+from cascade_ilc.simulation import CascadePlant, Disturbances, simulate
+from cascade_ilc.supervisor import Supervisor, SupervisorSettings
+
+PAPER = paper_scenario()
+BATCHES = 20_000
+FALSE_ALARM_BATCHES = 10_000
+SEEDS = tuple(range(100, 120))
+
+
+def _trend(sae: np.ndarray, w: int) -> np.ndarray:
+    return np.array([np.median(sae[max(0, j - w + 1) : j + 1]) for j in range(sae.size)])
+
+
+def frozen_run() -> dict:
+    """Target 1: the unfiltered design frozen near its best."""
+    settings = SupervisorSettings()
+    sup = Supervisor(settings)
+    dist = Disturbances.draw(PAPER.disturbances, BATCHES, PAPER.T, 1)
+    start = time.perf_counter()
+    res = simulate(
+        FastController(make_design(PAPER, "solution2"), PAPER.reference),
+        CascadePlant(PAPER.plant),
+        dist,
+        supervisor=sup,
+    )
+    took = time.perf_counter() - start
+    sae = np.asarray(res.sae)
+    trend = _trend(sae, settings.window)
+    acts = [(a.k, a.kind) for a in res.supervisor_actions]
+    freeze = next((a for a in res.supervisor_actions if a.kind == "freeze"), None)
+    out = {"actions": acts, "seconds": took}
+    if freeze is not None:
+        best, b, k = freeze.detail["best"], freeze.detail["best_batch"], freeze.k
+        after = trend[k + settings.window :]
+        out.update(
+            best_trend=best,
+            best_batch=b,
+            frozen_at=k,
+            max_trend_before_over_best=float(np.max(trend[b - 1 : k]) / best),
+            max_trend_after_over_best=float(np.max(after) / best),
+            max_batch_after_over_best=float(np.max(sae[k:]) / best),
+            mean_after=float(np.mean(sae[k:])),
+        )
+    print(f"paper unfiltered, {BATCHES} noisy batches, step by step ({took:.0f} s): {out}")
+    return out
+
+
+def false_alarms() -> dict:
+    """Target 2: no action on a converging design."""
+    design = replace(make_design(PAPER, "solution2"), filter=LearningFilter(1.47, 2))
+    draw = DisturbanceDraw(PAPER.disturbances, FALSE_ALARM_BATCHES, seeds=SEEDS)
+    res = simulate_fast_ensemble(design, PAPER.reference, PAPER.plant, draw, keep="sae")
+
+    class Still:  # the SAE alone decides (drift not watched)
+        class memory:
+            u = np.zeros(1)
+
+        def state(self):
+            return None
+
+    counts, worst = [], []
+    for sae in np.asarray(res.sae):
+        sup = Supervisor(SupervisorSettings())
+        n = 0
+        for k, value in enumerate(sae, start=1):
+            n += sup.after_batch(Still(), k, value) is not None
+        counts.append(n)
+        tr = _trend(sae, 25)[25:]
+        worst.append(float(np.max(tr) / np.min(tr)))
+    out = {
+        "runs": len(SEEDS),
+        "batches": FALSE_ALARM_BATCHES,
+        "actions": counts,
+        "runs_with_action": int(np.sum(np.array(counts) > 0)),
+        "largest_trend_over_best": max(worst),
+    }
+    print(f"false alarms, converging design: {out}")
+    return out
+
+
+def run() -> dict:
+    """Both targets."""
+    return {"false_alarms": false_alarms(), "frozen": frozen_run()}
+
+
+if __name__ == "__main__":
+    run()

@@ -284,6 +284,8 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     for key, res in results.items():
         last = _fmt(res.sae[-1])
         _say(f"  {key}: SAE({res.batches}) = {last}: {verdicts[key].kind} ({verdicts[key].reason})")
+        if verdicts[key].kind == "diverges across batches":
+            _say("  " + _RECOMMEND)
     for name in written:
         _say(f"wrote {out / name}")
     return 0
@@ -408,6 +410,13 @@ def _report(
     }
 
 
+#: Printed beside a verdict that diverges.
+_RECOMMEND = (
+    "  recommendation: do not leave it running as it is: add a learning filter ([design] "
+    "learning_filter; choose_filter picks its cut-off over an uncertainty set) and a "
+    "[supervisor] table (docs/supervisor.md)"
+)
+
 #: The transient behind a verdict of ``reproduce`` and ``run`` covers this many batches.
 VERDICT_BATCHES = 100
 
@@ -518,7 +527,10 @@ def _verdict_lines(label: str, a: Analysis, run: SimulationResult, margin: float
         f"  within a batch: max |pole| = {a.time.radius:.6g}",
         f"  across batches: spectral radius {b.spectral_radius:.8g} "
         f"(±{b.spectral_radius_error:.1g}), ||Φ|| = {b.norm:.4g}, "
-        f"max_k ||Φ^k|| = {b.transient_growth:.4g} (k = {b.peak_batch})",
+        f"max_k ||Φ^k|| = {b.transient_growth:.4g} (k = {b.peak_batch} of {v.batches})",
+        f"  long run: growth rate {v.growth_rate:.10g} per batch in [{v.growth_rate_low:.10g}, "
+        f"{v.growth_rate_high:.10g}] ({v.precision or 'n/a'}); max ||Φ^k|| over all batches "
+        f"{v.worst_transient:.4g} (k = {v.worst_transient_batch})",
         f"  long batches: max learning gain {a.frequency.peak:.5g} at ω = "
         f"{a.frequency.peak_frequency:.3g} rad/sample",
         f"  modes left out: {len(b.invisible_inputs)} invisible input(s), "
@@ -527,6 +539,8 @@ def _verdict_lines(label: str, a: Analysis, run: SimulationResult, margin: float
         f"{b.predicted_sae.size}; limit "
         + (f"{b.sae_limit:.6g}" if b.sae_limit is not None else "none (does not converge)"),
     ]
+    if v.kind.startswith("diverges"):
+        lines.append(_RECOMMEND)
     if margin is not None and margin > 0:
         lines.append(f"  converges for every plant within ±{margin:.3g} of the model (sampled)")
     elif margin is not None:

@@ -79,7 +79,8 @@ class LongRun:
     decided : str
         ``"converges"``, ``"diverges"`` or ``"marginal"`` (``1`` within the bounds).
     worst_transient : float
-        ``max_k ||Φ^k||_2`` over every batch (sampled as described above).
+        ``max_k ||Φ^k||_2`` over every batch (sampled as described above); NaN when the
+        norms of the first batches were not computed (``analyze(transient=False)``).
     worst_transient_batch : int
         Where it is reached.
     best_sae : float
@@ -440,8 +441,10 @@ def _worst_transient(
 ) -> tuple[float, int]:
     """``max_k ||R1 A^(k-1) R2'||`` over the window and at ``k - 1 = 2^j, 3·2^(j-1)``."""
     valid = ~np.isnan(window)
-    best = float(np.max(window[valid])) if np.any(valid) else -math.inf
-    best_k = int(np.argmax(np.where(valid, window, -1.0))) + 1 if np.any(valid) else 1
+    if not np.any(valid):  # the norms were not asked for (transient=False)
+        return math.nan, 0
+    best = float(np.max(window[valid]))
+    best_k = int(np.argmax(np.where(valid, window, -1.0))) + 1
     if R1.size == 0:
         return max(best, 0.0), best_k
     K0 = window.size

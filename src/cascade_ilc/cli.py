@@ -123,6 +123,25 @@ def _parser() -> argparse.ArgumentParser:
     res = sub.add_parser("resume", help="continue a campaign from its store")
     res.add_argument("--store", required=True, type=_directory, help="SQLite store file")
     res.add_argument("--batches", type=_at_least(1), help="new number of batches in all")
+    tun = sub.add_parser(
+        "tune", help="choose Solution 2's learning filter for a set of plants around the scenario's"
+    )
+    tun.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
+    tun.add_argument(
+        "--uncertainty",
+        required=True,
+        help="relative ranges per stage, e.g. gain=0.2,tau=0.5 (static gain, dominant time "
+        "constant)",
+    )
+    tun.add_argument("--draws", type=_at_least(0), default=200, help="random plants (200)")
+    tun.add_argument("--seed", type=_at_least(0), default=0, help="seed of the draws (0)")
+    tun.add_argument(
+        "--batches",
+        type=_at_least(10),
+        default=10_000,
+        help="noise-free batches of the check on the whole set (10000; the search: a fifth)",
+    )
+    tun.add_argument("--out", required=True, type=_directory, help="directory for the result")
     return p
 
 
@@ -176,6 +195,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _command(args: argparse.Namespace) -> int:
     if args.command in ("campaign", "resume"):
         return _campaign(args)
+    if args.command == "tune":
+        from .tuning import tune_command
+
+        return tune_command(args)
     try:
         scenario = paper_scenario() if args.command == "reproduce" else load_scenario(args.scenario)
         if args.command == "analyze":

@@ -308,7 +308,7 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
         last = _fmt(res.sae[-1])
         _say(f"  {key}: SAE({res.batches}) = {last}: {verdicts[key].kind} ({verdicts[key].reason})")
         if verdicts[key].kind == "diverges across batches":
-            _say("  " + _RECOMMEND)
+            _say(_RECOMMEND)
     for name in written:
         _say(f"wrote {out / name}")
     return 0
@@ -435,9 +435,10 @@ def _report(
 
 #: Printed beside a verdict that diverges.
 _RECOMMEND = (
-    "  recommendation: do not leave it running as it is: add a learning filter ([design] "
-    "learning_filter; choose_filter picks its cut-off over an uncertainty set) and a "
-    "[supervisor] table (docs/supervisor.md)"
+    "  recommendation: do not leave it running as it is: `cascade-ilc tune SCENARIO "
+    "--uncertainty gain=0.2,tau=0.5 --out DIR` chooses a learning filter for which every plant "
+    "of the set converges ([design] learning_filter), and a [supervisor] table watches the "
+    "batches (docs/supervisor.md)"
 )
 
 #: The transient behind a verdict of ``reproduce`` and ``run`` covers this many batches.

@@ -153,14 +153,14 @@ class TuneResult:
         }
 
 
-def _judge(sae: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per run: converged (final within ``tolerance`` of its best, not growing), final SAE."""
+def _judge(sae: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per run: converged (final within ``tolerance`` of its best, not growing), final, best."""
     sae = np.asarray(sae, dtype=float)
     final = sae[:, -1]
     best = np.min(np.where(np.isfinite(sae), sae, np.inf), axis=1)
     tenth = sae[:, -max(sae.shape[1] // 10, 1)]
     ok = np.isfinite(final) & (final <= tolerance * best) & (final <= 1.01 * tenth)
-    return ok, final
+    return ok, final, best
 
 
 def tune(
@@ -182,7 +182,7 @@ def tune(
     plants : tuple of Cascade
         From :func:`uncertain_plants`: nominal, corners, draws.
     cutoffs : array_like, optional
-        Cut-offs to try (rad/sample); 24 log-spaced in ``[0.1, 2.5]`` by default.
+        Cut-offs to try (rad/sample); 12 log-spaced in ``[0.2, 2.5]`` by default.
     search : int, optional
         Noise-free batches of the search on the nominal plant and the corners.
     verify : int, optional
@@ -205,13 +205,13 @@ def tune(
     plants = tuple(plants)
     if not plants or not all(isinstance(p, Cascade) for p in plants):
         raise DesignError("plants must be a non-empty tuple of Cascade")
-    grid = np.geomspace(0.1, 2.5, 24) if cutoffs is None else np.sort(np.ravel(cutoffs))
+    grid = np.geomspace(0.2, 2.5, 12) if cutoffs is None else np.sort(np.ravel(cutoffs))
     S, T = scenario.stages, scenario.T
     few = plants[: 1 + 2 ** (2 * S)]
     d = np.stack([spec.repeatable(T) for spec in scenario.disturbances])
     base = make_design(scenario, "solution2")
 
-    def run(c: float, members: tuple[Cascade, ...], K: int) -> tuple[np.ndarray, np.ndarray]:
+    def run(c: float, members: tuple[Cascade, ...], K: int) -> tuple[np.ndarray, ...]:
         design = replace(base, filter=LearningFilter(float(c), order))
         dist = Disturbances(list(np.repeat(d[:, None, :], K, axis=1)))
         res = simulate_fast_ensemble(design, scenario.reference, members, dist, keep="sae")
@@ -219,21 +219,20 @@ def tune(
 
     worst = np.full(grid.size, np.inf)
     for j, c in enumerate(grid):
-        ok, final = run(c, few, search)
+        ok, final, _ = run(c, few, search)
         if np.all(ok):
             worst[j] = float(np.max(final))
     order_ = [int(j) for j in np.argsort(worst) if np.isfinite(worst[j])]
     chosen, verified = None, {"converged": 0, "failed": list(range(len(plants)))}
     for j in order_:
-        ok, final = run(grid[j], plants, verify)
-        best_ratio = None
+        ok, final, best = run(grid[j], plants, verify)
         verified = {
             "batches": verify,
             "converged": int(np.sum(ok)),
             "failed": [int(i) for i in np.flatnonzero(~ok)],
             "worst_final": float(np.max(final)),
             "worst_final_plant": int(np.argmax(final)),
-            "worst_ratio": best_ratio,
+            "worst_ratio": float(np.max(final / best)),
         }
         if np.all(ok):
             chosen = LearningFilter(float(grid[j]), order)
@@ -304,7 +303,18 @@ def _ranges(text: str) -> tuple[float, float]:
 
 
 def tune_command(args: Any) -> int:
-    """``cascade-ilc tune``: choose the filter, write the tuned scenario and a report."""
+    """``cascade-ilc tune``: choose the filter, write the tuned scenario and a report.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``scenario``, ``uncertainty``, ``draws``, ``seed``, ``batches``, ``out``.
+
+    Returns
+    -------
+    int
+        0 when a filter was found and written, 1 when none was, 2 on bad input.
+    """
     import json
     import sys
 

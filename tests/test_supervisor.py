@@ -86,6 +86,13 @@ class TestPolicies:
         assert stop and np.all(np.isinf(res.sae[stop[0].k :]))  # not run after the stop
         assert np.all(np.isfinite(res.sae[: stop[0].k]))
 
+    def test_drift_of_invisible_inputs_raises_the_alarm(self):
+        # a flat SAE, but the last two inputs (beyond the plant's delay of 2) keep moving
+        # while the controller learns: with a tiny drift limit the policy acts at batch 2
+        _sup, _mem, acts = run_script("freeze", script=[1.0] * 5, invisible=2, drift=1e-12)
+        first = next(a for a in acts if a is not None)
+        assert first.kind == "freeze" and first.k == 2 and "drift" in first.reason
+
     def test_non_finite_sae_stops(self):
         _sup, _mem, acts = run_script("warn", script=[2.0, 1.0, float("inf")])
         assert acts[-1].kind == "stop" and acts[-1].k == 3

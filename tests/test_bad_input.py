@@ -85,6 +85,7 @@ from cascade_ilc.models import fmt_number
 from cascade_ilc.plotting import plot_outputs, plot_sae, save_figure
 from cascade_ilc.prediction import banded_predictor, delta_t
 from cascade_ilc.scenarios import scenario_from_dict
+from cascade_ilc.supervisor import Supervisor
 from cascade_ilc.sweep import load_sweep, run_sweep
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "bad_input.md"
@@ -653,6 +654,14 @@ CASES: list[Case] = [
     api("`identify(orders=)`", "outer delay 0", IE, r"orders\[0\] \(stage y0\) must be \(na >= 0, nb >= 1, delay >= 1 \(the stage is strictly proper, \(4\)\)\)", lambda: identify(BatchData(("y0", "y1", "u"), (np.ones((3, 9)),) * 4), orders=[(1, 1, 0), (1, 1, 0)])),
     api("`identify(data=)`", "1 batch, 'profile'", IE, r"1 batch\(es\) are too few: the 'profile' disturbance handling needs 2", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 9)),)))),
     api("`identify(disturbance=)`", "'mean'", IE, r"disturbance must be one of 'difference', 'profile', 'offset', 'batch-offset', 'none', got 'mean'", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 9)),) * 3), disturbance="mean")),
+    # -- supervisor --
+    key("supervisor", {"policy": "panic"}, SC, r"supervisor.policy must be one of 'warn', 'freeze', 'revert', 'stop', got 'panic'"),
+    key("supervisor", {"windw": 5}, SC, r"supervisor: unknown key\(s\) windw"),
+    key("supervisor", {"warn": 2.0, "act": 1.5}, SC, r"supervisor thresholds must be numbers with 1 < warn <= act <= stop, got warn = 2.0, act = 1.5, stop = 3.0"),
+    key("supervisor", {"window": 0}, SC, r"supervisor.window must be an integer >= 1, got 0"),
+    key("supervisor", {"revert_cutoff": 4}, SC, r"supervisor.revert_cutoff must be in \(0, π\) rad/sample, got 4"),
+    key("supervisor", {"drift": 0}, SC, r"supervisor.drift must be a positive number, got 0"),
+    api("`Supervisor(settings=)`", "a dict", SC, r"settings must be a SupervisorSettings, got dict", lambda: Supervisor({})),
 ]  # fmt: skip
 
 

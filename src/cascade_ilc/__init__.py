@@ -89,6 +89,7 @@ from .simulation import (
     simulate_ensemble,
 )
 from .store import LearningStore
+from .supervisor import Supervisor, SupervisorSettings
 from .sweep import Sweep, load_sweep, run_sweep
 
 __version__ = "0.1.0"
@@ -140,6 +141,8 @@ __all__ = [
     "SimulationResult",
     "StoreError",
     "SubProcess",
+    "Supervisor",
+    "SupervisorSettings",
     "Sweep",
     "SweepError",
     "ThreeLoopController",

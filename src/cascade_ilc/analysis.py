@@ -49,8 +49,9 @@ from ._arrays import frozen, one_blas_thread, to_float_array
 from ._executor import check_executor, map_chunked
 from .controllers import as_reference
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
-from .exceptions import CascadeILCError, DesignError, ModelError, SimulationError
+from .exceptions import CascadeILCError, DesignError, ModelError, NumericalError, SimulationError
 from .learning_filter import LearningFilter
+from .long_run import LongRun, long_run
 from .metrics import sae
 from .models import Cascade, SubProcess
 from .simulation import SignalSpec
@@ -807,6 +808,10 @@ class BatchDirection:
     drifting : bool
         The learned part converges but the unlearned directions are driven at the
         limit: they ramp by the same amount every batch (a marginal case).
+    long_run : LongRun or None
+        Growth rate bounds, worst transient over all batches and the batch where the
+        error settles or blows up (:mod:`cascade_ilc.long_run`); ``None`` when the batch
+        does not stay finite in time.
     """
 
     eigenvalues: np.ndarray
@@ -826,6 +831,7 @@ class BatchDirection:
     error_limit: np.ndarray | None
     sae_limit: float | None
     drifting: bool
+    long_run: LongRun | None
 
 
 def _scaled(A: np.ndarray, r: float) -> np.ndarray:
@@ -895,15 +901,12 @@ def _spectrum(A: np.ndarray, skip: int = 0) -> tuple[np.ndarray, float, float]:
     return w[np.argsort(-np.abs(w), kind="stable")], rho, bound
 
 
-def _powers_norms(G: np.ndarray, A: np.ndarray, Psi: np.ndarray, K: int) -> np.ndarray:
-    """``||G A^(k-1) Psi||_2`` for ``k = 1..K`` via ``G = Q1 R1``, ``Psi' = Q2 R2``.
+def _powers_norms(R1: np.ndarray, A: np.ndarray, R2: np.ndarray, K: int) -> np.ndarray:
+    """``||R1 A^(k-1) R2'||_2`` for ``k = 1..K``, by a singular value decomposition each.
 
-    ``Q1`` and ``Q2`` have orthonormal columns, so the norm is that of the square
-    ``R1 A^(k-1) R2'``, by a singular value decomposition each (iterative estimates
-    converge badly: the top singular values of these near-Toeplitz matrices cluster).
+    (Iterative estimates converge badly: the top singular values of these near-Toeplitz
+    matrices cluster.)
     """
-    R1 = scipy.linalg.qr(G, mode="r")[0][: G.shape[1]]
-    R2 = scipy.linalg.qr(Psi.T, mode="r")[0][: Psi.shape[0]]
     M = R2.T.copy()
     out = np.full(K, math.inf)
     with np.errstate(all="ignore"):
@@ -911,7 +914,7 @@ def _powers_norms(G: np.ndarray, A: np.ndarray, Psi: np.ndarray, K: int) -> np.n
             B = R1 @ M
             if not np.all(np.isfinite(B)):
                 break
-            out[k] = np.linalg.norm(B, 2)
+            out[k] = _norm2(B)
             if not out[k] < HUGE:
                 out[k:] = math.inf
                 break
@@ -969,11 +972,47 @@ class _Learning:
     drift: np.ndarray  # increment per batch of the invisible inputs at the limit
 
 
+def _svd(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``U, s, Vt`` of ``M``, with fallbacks when LAPACK's default driver does not converge.
+
+    ``gesdd`` (numpy) first, then ``gesvd`` (QR iteration, slower and more robust), then
+    ``gesvd`` on ``M`` scaled to unit norm with subnormal entries flushed to zero.
+    :class:`NumericalError` if all fail.
+    """
+    try:
+        return np.linalg.svd(M)
+    except np.linalg.LinAlgError:
+        pass
+    try:
+        return scipy.linalg.svd(M, lapack_driver="gesvd")
+    except (np.linalg.LinAlgError, ValueError):
+        pass
+    scale = float(np.max(np.abs(M))) if M.size else 1.0
+    try:
+        Ms = M / scale if scale > 0 and math.isfinite(scale) else M
+        Ms = np.where(np.abs(Ms) < np.finfo(float).tiny, 0.0, Ms)
+        U, sv, Vt = scipy.linalg.svd(Ms, lapack_driver="gesvd")
+        return U, sv * scale, Vt
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise NumericalError(
+            f"the singular value decomposition of a {M.shape[0]}x{M.shape[1]} matrix did not "
+            f"converge (gesdd, gesvd, scaled gesvd): {exc}"
+        ) from exc
+
+
+def _norm2(M: np.ndarray) -> float:
+    """Largest singular value of ``M`` (with the fallbacks of :func:`_svd`)."""
+    try:
+        return float(np.linalg.norm(M, 2))
+    except np.linalg.LinAlgError:
+        return float(_svd(M)[1][0]) if M.size else 0.0
+
+
 def _null_split(B: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """Numerical nullity ``p`` of ``B`` and its SVD ``U, s, Vt``."""
     if B.size == 0:
         return 0, np.zeros((0, 0)), np.zeros(0), np.zeros((0, 0))
-    U, sv, Vt = np.linalg.svd(B)
+    U, sv, Vt = _svd(B)
     p = int(np.sum(sv <= UNLEARNED_TOL * sv[0])) if sv[0] > 0 else sv.size
     return p, U, sv, Vt
 
@@ -1108,12 +1147,20 @@ def _batch(
         lrn = _error_space(b, ref, g, u1, U_, start, stable)
     inv_eigs = np.linalg.eigvals(b.phi_u[start:, start:]) if tail.size else np.zeros(0, complex)
     drift = float(np.max(np.abs(lrn.drift))) if lrn.drift.size and lrn.e_star is not None else 0.0
-    converging = lrn.rho + lrn.rho_err < 1.0 - BATCH_TOL and lrn.e_star is not None
+    A = b.phi_u[:start, :start]
+    finite = stable and bool(np.all(np.isfinite(b.psi)) and np.all(np.isfinite(b.phi_u)))
+    norms = np.full(K, math.nan)
+    lr = None
+    if finite:
+        R1, R2, Zu = _sandwich(b, start, len(lrn.unlearned))
+        if transient:
+            norms = _powers_norms(R1, A, R2, K)
+        limit = float(sae(lrn.e_star)) if lrn.e_star is not None else None
+        lr = long_run(
+            A, f[:start], u1[:start], g, P0[:, :start], R1, R2, Zu, predicted, norms, limit
+        )
+    converging = lr is not None and lr.decided == "converges" and lrn.e_star is not None
     error_limit = frozen(lrn.e_star) if converging else None
-    if transient and np.all(np.isfinite(b.psi)) and np.all(np.isfinite(b.phi_u)):
-        norms = _learning_norms(b, start, len(lrn.unlearned), K)
-    else:
-        norms = np.full(K, math.nan)
     valid = ~np.isnan(norms)
     peak = int(np.argmax(np.where(valid, norms, -1.0))) + 1
     q = max(1, K // 4)
@@ -1136,18 +1183,21 @@ def _batch(
         predicted_sae=frozen(predicted),
         error_limit=error_limit,
         sae_limit=float(sae(error_limit)) if error_limit is not None else None,
-        drifting=lrn.e_star is None and lrn.rho + lrn.rho_err < 1.0 - BATCH_TOL,
+        drifting=lrn.e_star is None and lr is not None and lr.decided == "converges",
+        long_run=lr,
     )
 
 
-def _learning_norms(b: _Built, start: int, p: int, K: int) -> np.ndarray:
-    """``||Φ^k||`` for ``k <= K`` on the learning part of ``X``, exactly.
+def _sandwich(b: _Built, start: int, p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``R1``, ``R2`` with ``||Φ^k|| = ||R1 A^(k-1) R2'||`` on the learning part, and ``Z``.
 
     ``Φ^k = Γ Φ_u^(k-1) Ψ``. The invisible inputs and the outputs they drive form an
     invariant subspace of ``Φ`` that never reaches the rest: rows and columns ``W`` of
     ``X`` outside it carry ``Φ_WW^k = Γ_W A^(k-1) Ψ_W``. The ``p`` unlearned directions
-    (``Φ v = v``, ``v = Γ_W z``, ``z`` in the null space of ``I - A``) are factored out by
-    projecting both sides onto their orthogonal complement (the quotient norm).
+    (``Φ v = v``, ``v = Γ_W z``, ``z`` in the null space ``Z`` of ``I - A``) are factored
+    out by projecting both sides onto their orthogonal complement (the quotient norm).
+    ``G = Q1 R1`` and ``Ψ' = Q2 R2`` with orthonormal ``Q1``, ``Q2``: the norm is that of
+    the square ``R1 A^(k-1) R2'``.
     """
     n = b.T + 1
     Gam = np.vstack([*b.P, np.eye(n)])
@@ -1155,12 +1205,15 @@ def _learning_norms(b: _Built, start: int, p: int, K: int) -> np.ndarray:
     G = Gam[np.ix_(W, np.arange(start))]
     Psi = b.psi[:start][:, W]
     A = b.phi_u[:start, :start]
+    Zu = np.zeros((start, 0))
     if p:
-        Zu = np.linalg.svd(np.eye(start) - A)[2][start - p :].T
+        Zu = _svd(np.eye(start) - A)[2][start - p :].T
         V = scipy.linalg.qr(G @ Zu, mode="economic")[0]
         G = G - V @ (V.T @ G)
         Psi = Psi - (Psi @ V) @ V.T
-    return _powers_norms(G, A, Psi, K)
+    R1 = scipy.linalg.qr(G, mode="r")[0][: G.shape[1]]
+    R2 = scipy.linalg.qr(Psi.T, mode="r")[0][: Psi.shape[0]]
+    return R1, R2, Zu
 
 
 # --- verdict ------------------------------------------------------------------------------
@@ -1198,6 +1251,23 @@ class Verdict:
         Modes left out of the spectral radius: invisible inputs plus unlearned samples.
     input_drift : float
         Drift per batch of the invisible inputs at the limit.
+    growth_rate : float
+        Growth rate of the error per batch in the long run (repeated squaring of the
+        batch map, :mod:`cascade_ilc.long_run`), NaN when the batch is not finite.
+    growth_rate_low, growth_rate_high : float
+        Proven bounds on it (rounding included); "marginal" only when 1 lies between.
+    precision : str
+        Arithmetic of those bounds (``"double"``, ``"longdouble"``, ``""`` if none).
+    worst_transient : float
+        ``max_k ||Φ^k||_2`` over all batches (NaN without the norms).
+    worst_transient_batch : int
+        Where it is reached.
+    horizon_batch : int or None
+        Converging: the batch from which the noise-free SAE stays within 1 % of its
+        limit. Diverging: the first batch after the best one where it exceeds twice the
+        best. ``None`` otherwise.
+    best_sae : float
+        Smallest noise-free SAE over all batches.
     """
 
     kind: str
@@ -1213,6 +1283,14 @@ class Verdict:
     sae_limit: float | None
     invisible_modes: int
     input_drift: float
+    growth_rate: float = math.nan
+    growth_rate_low: float = math.nan
+    growth_rate_high: float = math.nan
+    precision: str = ""
+    worst_transient: float = math.nan
+    worst_transient_batch: int = 0
+    horizon_batch: int | None = None
+    best_sae: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """The verdict as JSON-ready data (non-finite numbers as ``None``).
@@ -1233,8 +1311,17 @@ def _json(v: Any) -> Any:
     return v
 
 
+def _rate_text(lr: LongRun) -> str:
+    return (
+        f"growth rate {lr.rate:.10g} per batch, in [{lr.rate_low:.10g}, {lr.rate_high:.10g}] "
+        f"({lr.precision}, powers to batch 2^{lr.doublings})"
+    )
+
+
 def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: int) -> Verdict:
-    rho, err = batch.spectral_radius, batch.spectral_radius_error
+    """The verdict: within-batch poles first, then the long run of the batch map."""
+    rho, err, lr = batch.spectral_radius, batch.spectral_radius_error, batch.long_run
+    horizon = None
     if time.radius > 1.0 + TIME_TOL:
         kind = "diverges in time"
         reason = (
@@ -1244,45 +1331,41 @@ def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: i
     elif time.radius >= 1.0 - TIME_TOL:
         kind = "marginal"
         reason = f"a within-batch pole sits on the unit circle (|p| = {time.radius:.12g})"
-    elif not np.isfinite(rho):
+    elif not np.isfinite(rho) or lr is None:
         kind = "diverges in time"
         reason = "the batch map is not finite: the within-batch loop overflows"
-    elif rho - err > 1.0 + BATCH_TOL:
+    elif lr.decided == "diverges":
         kind = "diverges across batches"
-        reason = (
-            f"spectral radius {rho:.8g} > 1 on the learned part: the error grows about "
-            f"x{rho:.6g} per batch (transient max ||Φ^k|| = {batch.transient_growth:.3g} "
-            f"over {K} batches)"
-        )
-    elif rho + err < 1.0 - BATCH_TOL and batch.error_limit is not None:
+        horizon = lr.horizon_batch
+        reason = f"{_rate_text(lr)} > 1: the error grows without bound"
+        if horizon is not None:
+            reason += (
+                f"; its SAE exceeds twice its best ({lr.best_sae:.4g}, batch {lr.best_batch}) "
+                f"at batch {horizon}"
+            )
+    elif lr.decided == "converges" and batch.error_limit is not None:
         kind = "converges"
-        reason = (
-            f"spectral radius {rho:.6g} < 1 (±{err:.1g}); SAE limit {batch.sae_limit:.6g}; "
-            f"||Φ|| = {batch.norm:.4g}, max ||Φ^k|| = {batch.transient_growth:.4g} "
-            f"(batch {batch.peak_batch})"
-        )
+        horizon = lr.horizon_batch
+        reason = f"{_rate_text(lr)} < 1; SAE limit {batch.sae_limit:.6g}"
+        if horizon is not None:
+            reason += f", within 1 % of it from batch {horizon}"
+        if math.isfinite(lr.worst_transient):
+            reason += (
+                f"; max ||Φ^k|| over all batches {lr.worst_transient:.4g} "
+                f"(batch {lr.worst_transient_batch})"
+            )
         if batch.input_drift > 0:
             reason += f"; invisible inputs drift by {batch.input_drift:.3g} per batch"
-    elif batch.norm_growth > 1.0 + BATCH_TOL and rho > 1.0 - err:
-        # the eigenvalues cannot tell (Φ is far from normal), the norms can
-        kind = "diverges across batches"
-        reason = (
-            f"spectral radius {rho:.6g} is 1 within its rounding error ±{err:.1g}, but "
-            f"||Φ^k|| grows by x{batch.norm_growth:.6g} per batch at the end of {K} batches "
-            f"(max ||Φ^k|| = {batch.transient_growth:.3g})"
-        )
-    elif batch.drifting:
+    elif lr.decided == "converges":
         kind = "marginal"
         reason = (
-            f"spectral radius {rho:.6g} < 1, but the unlearned directions of the error are "
-            "driven at the limit: they ramp by the same amount every batch"
+            f"{_rate_text(lr)} < 1 on the learned part, but the unlearned directions of the "
+            "error are driven at the limit: they ramp by the same amount every batch"
         )
     else:
         kind = "marginal"
-        reason = (
-            f"spectral radius {rho:.10g} is 1 within {max(err, BATCH_TOL):.1g}, and "
-            f"||Φ^k|| does not grow at the end of {K} batches (x{batch.norm_growth:.6g} per batch)"
-        )
+        reason = f"{_rate_text(lr)}: 1 lies within these bounds"
+    nan = math.nan
     return Verdict(
         kind=kind,
         reason=reason,
@@ -1297,6 +1380,14 @@ def _decide(time: TimeDirection, batch: BatchDirection, freq: LearningGain, K: i
         sae_limit=batch.sae_limit if kind == "converges" else None,
         invisible_modes=len(batch.invisible_inputs) + len(batch.unlearned),
         input_drift=batch.input_drift,
+        growth_rate=lr.rate if lr is not None else nan,
+        growth_rate_low=lr.rate_low if lr is not None else nan,
+        growth_rate_high=lr.rate_high if lr is not None else nan,
+        precision=lr.precision if lr is not None else "",
+        worst_transient=lr.worst_transient if lr is not None else nan,
+        worst_transient_batch=lr.worst_transient_batch if lr is not None else 0,
+        horizon_batch=horizon,
+        best_sae=lr.best_sae if lr is not None else nan,
     )
 
 
@@ -1383,6 +1474,30 @@ class Analysis:
                 "growing_bands": [list(band) for band in f.growing],
             },
         }
+
+
+#: Exceptions of a numerical method (not of the input): they mark one grid point or plant.
+_NUMERICAL = (NumericalError, np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError)
+
+
+def _failed(exc: BaseException) -> Verdict:
+    """The verdict of a plant or grid point whose analysis failed numerically."""
+    nan = math.nan
+    return Verdict(
+        kind="failed",
+        reason=f"the analysis failed numerically: {type(exc).__name__}: {exc}",
+        time_radius=nan,
+        spectral_radius=nan,
+        spectral_radius_error=nan,
+        norm=nan,
+        transient_growth=nan,
+        batches=0,
+        norm_growth=nan,
+        learning_gain_peak=nan,
+        sae_limit=None,
+        invisible_modes=0,
+        input_drift=nan,
+    )
 
 
 def _count(name: str, value: Any, minimum: int) -> int:
@@ -1638,7 +1753,8 @@ class Robustness:
     Attributes
     ----------
     verdicts : tuple of Verdict
-        One per plant, in the order given.
+        One per plant, in the order given; ``kind == "failed"`` where the analysis failed
+        numerically (after the fallbacks), with the error as the reason.
     worst : dict
         Figure name to its worst value: ``time_radius``, ``spectral_radius``, ``norm``,
         ``transient_growth``, ``learning_gain_peak`` (largest), ``sae_limit`` (largest
@@ -1662,9 +1778,10 @@ class Robustness:
         dict of str to Any
             Worst figures, where they are reached, and the count of each verdict.
         """
-        counts = {k: sum(v.kind == k for v in self.verdicts) for k in VERDICTS}
+        counts = {k: sum(v.kind == k for v in self.verdicts) for k in (*VERDICTS, "failed")}
         return {
             "plants": len(self.verdicts),
+            "failed": [i for i, v in enumerate(self.verdicts) if v.kind == "failed"],
             "converges": self.converges,
             "verdict_counts": counts,
             "worst": {k: _json(v) for k, v in self.worst.items()},
@@ -1710,8 +1827,15 @@ def _plant_verdict(
     batches: int,
     transient: bool,
 ) -> Verdict:
-    """The verdict on one plant (a plain function: what an executor's worker runs)."""
-    return _analyze(law, _check_plant(plant), ref, d, filter_on, batches, transient, 257).verdict
+    """The verdict on one plant (a plain function: what an executor's worker runs).
+
+    Each plant on its own: a numerical failure marks it, the others go on.
+    """
+    plant = _check_plant(plant)
+    try:
+        return _analyze(law, plant, ref, d, filter_on, batches, transient, 257).verdict
+    except _NUMERICAL as exc:
+        return _failed(exc)
 
 
 @one_blas_thread
@@ -2013,11 +2137,14 @@ class TuningMap:
     x_values, y_values : numpy.ndarray
         Their values.
     verdict : numpy.ndarray
-        ``(len(y), len(x))`` of str: a :data:`VERDICTS` entry, or ``"invalid"`` where no
-        design exists (e.g. ``M > N``).
+        ``(len(y), len(x))`` of str: a :data:`VERDICTS` entry, ``"invalid"`` where no
+        design exists (e.g. ``M > N``), or ``"failed"`` where the analysis failed
+        numerically (after the fallbacks of the SVD).
     spectral_radius, transient_growth, sae_limit, time_radius : numpy.ndarray
         ``(len(y), len(x))`` floats (NaN where invalid; ``sae_limit`` NaN where it does
         not converge).
+    failures : tuple of (float, float, str)
+        ``(y value, x value, error)`` of every point that failed numerically.
     """
 
     x: str
@@ -2029,6 +2156,7 @@ class TuningMap:
     transient_growth: np.ndarray
     sae_limit: np.ndarray
     time_radius: np.ndarray
+    failures: tuple[tuple[float, float, str], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready grids.
@@ -2052,6 +2180,7 @@ class TuningMap:
             "transient_growth": grid(self.transient_growth),
             "sae_limit": grid(self.sae_limit),
             "time_radius": grid(self.time_radius),
+            "failures": [list(f) for f in self.failures],
         }
 
 
@@ -2066,8 +2195,12 @@ def _tuning_point(
     learning_filter: LearningFilter | None,
     K: int,
     observed: Sequence[int] | None,
-) -> tuple[str, float, float, float, float]:
-    """Verdict and figures at one grid point (``"invalid"`` and NaN where no design exists)."""
+) -> tuple[str, float, float, float, float, str]:
+    """Verdict, figures and failure message at one grid point.
+
+    ``"invalid"`` and NaN where no design exists; ``"failed"``, NaN and the message where
+    the analysis failed numerically (the other points go on).
+    """
     params = {
         "N": weights.N,
         "M": weights.M,
@@ -2099,11 +2232,14 @@ def _tuning_point(
                 order = learning_filter.order if learning_filter is not None else 2
                 des = replace(des, filter=LearningFilter(cutoff, order))
         law = _law_terms(des, observed, len(plant.stages))
-        v = _analyze(law, plant, ref, disturbances, "record", K, True, 257).verdict
     except CascadeILCError:
-        return ("invalid", np.nan, np.nan, np.nan, np.nan)
+        return ("invalid", np.nan, np.nan, np.nan, np.nan, "")
+    try:
+        v = _analyze(law, plant, ref, disturbances, "record", K, True, 257).verdict
+    except _NUMERICAL as exc:
+        return ("failed", np.nan, np.nan, np.nan, np.nan, f"{type(exc).__name__}: {exc}")
     limit = v.sae_limit if v.sae_limit is not None else np.nan
-    return (v.kind, v.spectral_radius, v.transient_growth, limit, v.time_radius)
+    return (v.kind, v.spectral_radius, v.transient_growth, limit, v.time_radius, "")
 
 
 @one_blas_thread
@@ -2183,8 +2319,11 @@ def tuning_map(
     fixed = (model, plant, ref, disturbances, weights, solution, learning_filter, K, observed)
     figures = map_chunked(executor, _tuning_point, grid, *fixed)
     kinds = np.array([f[0] for f in figures], dtype=object).reshape(shape)
-    values = np.array([f[1:] for f in figures], dtype=float).T.reshape(4, *shape)
+    values = np.array([f[1:5] for f in figures], dtype=float).T.reshape(4, *shape)
     out = dict(zip(("rho", "growth", "sae", "time"), values, strict=True))
+    failures = [  # each point on its own: a numerical failure marks it, the map goes on
+        (float(p[1][1]), float(p[0][1]), f[5]) for p, f in zip(grid, figures, strict=True) if f[5]
+    ]
     return TuningMap(
         x=xn,
         y=yn,
@@ -2195,4 +2334,5 @@ def tuning_map(
         transient_growth=frozen(out["growth"]),
         sae_limit=frozen(out["sae"]),
         time_radius=frozen(out["time"]),
+        failures=tuple(failures),
     )

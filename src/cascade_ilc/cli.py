@@ -182,6 +182,25 @@ def _parser() -> argparse.ArgumentParser:
     idf.add_argument(
         "--scenario", type=Path, help="also write DIR/scenario.toml: FILE with the identified model"
     )
+    tun = sub.add_parser(
+        "tune", help="choose Solution 2's learning filter for a set of plants around the scenario's"
+    )
+    tun.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
+    tun.add_argument(
+        "--uncertainty",
+        required=True,
+        help="relative ranges per stage, e.g. gain=0.2,tau=0.5 (static gain, dominant time "
+        "constant)",
+    )
+    tun.add_argument("--draws", type=_at_least(0), default=200, help="random plants (200)")
+    tun.add_argument("--seed", type=_at_least(0), default=0, help="seed of the draws (0)")
+    tun.add_argument(
+        "--batches",
+        type=_at_least(10),
+        default=10_000,
+        help="noise-free batches of the check on the whole set (10000; the search: a fifth)",
+    )
+    tun.add_argument("--out", required=True, type=_directory, help="directory for the result")
     return p
 
 
@@ -254,6 +273,10 @@ def _command(args: argparse.Namespace) -> int:
         return main_sweep(args.sweep, args.out, workers=args.workers, scheduler=args.scheduler)
     if args.command == "identify":
         return _identify(args)
+    if args.command == "tune":
+        from .tuning import tune_command
+
+        return tune_command(args)
     try:
         scenario = paper_scenario() if args.command == "reproduce" else load_scenario(args.scenario)
         if args.command == "analyze":
@@ -361,6 +384,10 @@ def _campaign_table(result: CampaignStatus) -> str:
             lines.append(f"{key:<{w}}{done:>8}" + "".join(f"{c:>14}" for c in cells))
     for key, reason in result.stopped.items():
         lines.append(f"{key}: stopped, {reason}")
+    for ev in result.actions:  # the supervisor's actions (cascade_ilc.supervisor)
+        lines.append(
+            f"{ev.name}: supervisor {ev.kind} after batch {ev.k}: {ev.detail.get('reason')}"
+        )
     return "\n".join(lines)
 
 
@@ -390,6 +417,8 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
         _say(f"note: {note}")
     _say(_table(results))
     for key, res in results.items():
+        for act in res.supervisor_actions:  # cascade_ilc.supervisor
+            _say(f"{SOLUTIONS[key]}: supervisor {act.kind} after batch {act.k}: {act.reason}")
         if res.diverged_at is not None:
             k, t = res.diverged_at
             _say(f"{SOLUTIONS[key]}: diverged at batch {k}, t = {t} (stopped; later SAE is inf)")
@@ -399,6 +428,8 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     for key, res in results.items():
         last = _fmt(res.sae[-1])
         _say(f"  {key}: SAE({res.batches}) = {last}: {verdicts[key].kind} ({verdicts[key].reason})")
+        if verdicts[key].kind == "diverges across batches":
+            _say(_RECOMMEND)
     for name in written:
         _say(f"wrote {out / name}")
     return 0
@@ -525,6 +556,14 @@ def _report(
     }
 
 
+#: Printed beside a verdict that diverges.
+_RECOMMEND = (
+    "  recommendation: do not leave it running as it is: `cascade-ilc tune SCENARIO "
+    "--uncertainty gain=0.2,tau=0.5 --out DIR` chooses a learning filter for which every plant "
+    "of the set converges ([design] learning_filter), and a [supervisor] table watches the "
+    "batches (docs/supervisor.md)"
+)
+
 #: The transient behind a verdict of ``reproduce`` and ``run`` covers this many batches.
 VERDICT_BATCHES = 100
 
@@ -628,6 +667,12 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
         _say(caveat)
     for key, a in analyses.items():
         _say(_verdict_lines(SOLUTIONS[key], a, runs[key], margins[key]))
+        for name, m in maps[key].items():
+            for y, x, error in m.failures:  # one point never takes down the command
+                _say(
+                    f"  note: tuning map {name}: the point {m.y} = {y:g}, {m.x} = {x:g} failed "
+                    f"numerically and is marked 'failed' ({error})"
+                )
     if "uncertainty" in report:
         _say(_uncertainty_lines(report["uncertainty"]))
     for name in ["analysis.json", *files]:
@@ -643,7 +688,10 @@ def _verdict_lines(label: str, a: Analysis, run: SimulationResult, margin: float
         f"  within a batch: max |pole| = {a.time.radius:.6g}",
         f"  across batches: spectral radius {b.spectral_radius:.8g} "
         f"(±{b.spectral_radius_error:.1g}), ||Φ|| = {b.norm:.4g}, "
-        f"max_k ||Φ^k|| = {b.transient_growth:.4g} (k = {b.peak_batch})",
+        f"max_k ||Φ^k|| = {b.transient_growth:.4g} (k = {b.peak_batch} of {v.batches})",
+        f"  long run: growth rate {v.growth_rate:.10g} per batch in [{v.growth_rate_low:.10g}, "
+        f"{v.growth_rate_high:.10g}] ({v.precision or 'n/a'}); max ||Φ^k|| over all batches "
+        f"{v.worst_transient:.4g} (k = {v.worst_transient_batch})",
         f"  long batches: max learning gain {a.frequency.peak:.5g} at ω = "
         f"{a.frequency.peak_frequency:.3g} rad/sample",
         f"  modes left out: {len(b.invisible_inputs)} invisible input(s), "
@@ -652,6 +700,8 @@ def _verdict_lines(label: str, a: Analysis, run: SimulationResult, margin: float
         f"{b.predicted_sae.size}; limit "
         + (f"{b.sae_limit:.6g}" if b.sae_limit is not None else "none (does not converge)"),
     ]
+    if v.kind.startswith("diverges"):
+        lines.append(_RECOMMEND)
     if margin is not None and margin > 0:
         lines.append(f"  converges for every plant within ±{margin:.3g} of the model (sampled)")
     elif margin is not None:

@@ -59,3 +59,7 @@ class StoreError(CascadeILCError, ValueError):
 
 class SweepError(CascadeILCError, ValueError):
     """A sweep description or its results file is not valid (:mod:`cascade_ilc.sweep`)."""
+
+
+class NumericalError(CascadeILCError, ArithmeticError):
+    """A numerical method failed on well-formed input (e.g. an SVD that does not converge)."""

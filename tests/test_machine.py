@@ -40,6 +40,7 @@ from cascade_ilc.machine import (
 from cascade_ilc.scenarios import load_scenario, make_controller, make_design
 from cascade_ilc.simulation import CascadePlant, Disturbances, simulate
 from cascade_ilc.store import LearningStore
+from cascade_ilc.supervisor import Supervisor
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 BOUND = 60.0  # seconds: the longest any single wait of this file may take
@@ -229,6 +230,30 @@ class TestLockstep:
         # the store's history is the SAE of the memory, smoothed by the learning filter
         with LearningStore(store, readonly=True) as st:
             np.testing.assert_allclose(st.state("solution2").memory.y, ctrl.memory.y, rtol=1e-9)
+
+    def test_supervisor_acts_as_in_the_library(self, procs, tmp_path):
+        # the scenario's [supervisor] watches live control as it watches simulate(): the same
+        # actions at the same batches, recorded in the store, and the same SAE afterwards
+        table = "[supervisor]\npolicy = 'freeze'\nwindow = 1\nwarn = 1.0001\nact = 1.0002\n"
+        path = _scenario(tmp_path, T=30, extra=table)
+        port = _port()
+        _machine(procs, tmp_path, path, port, "--lockstep", "--cycles", "12", "--pause", "0.02")
+        sc, cfg = _config(path, port)
+        store = tmp_path / "learn.db"
+        report = run_control(sc, cfg, store, batches=12, log=lambda _: None, timeout=BOUND)
+        assert [c["status"] for c in report.cycles] == ["learned"] * 12
+        ref = simulate(
+            make_controller(sc, "solution2"), CascadePlant(sc.plant),
+            _disturbances(sc, range(1, 13)), supervisor=Supervisor(sc.supervisor),
+        )  # fmt: skip
+        expected = [(a.kind, a.k) for a in ref.supervisor_actions]
+        # with these thresholds and the machine's noise it freezes at batch 10 (measured with
+        # simulate); a run with no action would make the comparison below vacuous
+        assert [kind for kind, _ in expected] == ["freeze"]
+        with LearningStore(store, readonly=True) as st:
+            got = [(e.kind, e.k) for e in st.events("solution2", kinds=["warn", "freeze"])]
+        assert got == expected
+        np.testing.assert_allclose(_history(store, "solution2"), ref.sae, rtol=1e-9)
 
 
 class TestRealTime:

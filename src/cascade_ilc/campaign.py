@@ -446,13 +446,9 @@ def _supervisors(st: LearningStore, scenario: Scenario, active: dict) -> dict[st
         return {}
     from .supervisor import Supervisor
 
-    out = {}
-    for key, ctrl in active.items():
-        sup = Supervisor(scenario.supervisor, name=key, store=st)
-        if st.batches(key):
-            sup.resume(st.events(key), st.history(key), ctrl)
-        out[key] = sup
-    return out
+    return {
+        key: Supervisor.attached(scenario.supervisor, st, key, ctrl) for key, ctrl in active.items()
+    }
 
 
 def _result(st: LearningStore, target: int, ran: int) -> CampaignStatus:

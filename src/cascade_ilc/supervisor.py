@@ -190,6 +190,36 @@ class Supervisor:
         self._filter: LearningFilter | None = None
         self.actions: list[Action] = []
 
+    @classmethod
+    def attached(
+        cls, settings: SupervisorSettings, store: Any, name: str, controller: BatchController
+    ) -> Supervisor:
+        """The supervisor of a store entry, taken up where the store's run left off.
+
+        What a campaign, a resumed campaign and live control call once per entry, after
+        ``store.attach(name, controller)``.
+
+        Parameters
+        ----------
+        settings : SupervisorSettings
+            Thresholds and policy (the scenario's ``[supervisor]``).
+        store : LearningStore
+            The store the controller is attached to (actions are recorded there).
+        name : str
+            The entry.
+        controller : BatchController
+            The attached controller, between batches.
+
+        Returns
+        -------
+        Supervisor
+            Resumed from the entry's events and history when it holds batches.
+        """
+        sup = cls(settings, name=name, store=store)
+        if store.batches(name):
+            sup.resume(store.events(name), store.history(name), controller)
+        return sup
+
     @property
     def trend(self) -> float:
         """Median SAE of the last ``window`` batches (NaN before ``window`` batches)."""

@@ -384,6 +384,11 @@ class _Controller:
         self.target, self.limit, self.log = target, cycles, log
         self.ctrl = live_controller(scenario, name)
         self.done = store.attach(name, self.ctrl)
+        self.supervisor = None  # the scenario's [supervisor], taken up from the store
+        if scenario.supervisor is not None:
+            from ..supervisor import Supervisor
+
+            self.supervisor = Supervisor.attached(scenario.supervisor, store, name, self.ctrl)
         self.cycles: list[dict[str, Any]] = []
         self.latency: list[float] = []
         self.reconnects = 0
@@ -492,6 +497,14 @@ class _Controller:
                 timing["sae"] = float(sae(self.sc.reference - measured.y0))  # (50)
                 st.save([self.name])
                 status = "learned"
+                if self.supervisor is not None:  # its action joins this transaction
+                    act = self.supervisor.after_batch(ctrl, k, st.last_sae(self.name))
+                    if act is not None:
+                        self.log(f"cycle {c}: supervisor: {act.kind} ({act.reason})")
+                        if act.kind == "stop":
+                            note = f"batch {k}: the supervisor stopped it: {act.reason}"
+                            st.save([], stopped={self.name: note})
+                            self.target = k  # no further cycles
             else:
                 samples = ctrl.abort_batch(learn=learn) if ctrl_open else None
                 if ctrl.k > k:  # the complete samples were learned

@@ -26,7 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from cascade_ilc.sweep import _pool, run_points, run_sweep, sweep_from_dict
+from cascade_ilc.sweep import run_points, run_sweep, sweep_from_dict
+from cascade_ilc.sweep._run import _pool
 
 HERE = Path(__file__).resolve().parent
 EXAMPLES = HERE.parent / "examples"

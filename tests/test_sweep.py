@@ -26,15 +26,9 @@ from cascade_ilc.analysis import choose_filter, robustness, tuning_map, uncertai
 from cascade_ilc.engine import DisturbanceDraw, perturbed_plants, simulate_fast_ensemble
 from cascade_ilc.models import SubProcess
 from cascade_ilc.scenarios import load_scenario, make_design
-from cascade_ilc.sweep import (
-    SweepResults,
-    SweepTable,
-    _design,
-    _scaled_stage,
-    main_sweep,
-    run_points,
-    write_report,
-)
+from cascade_ilc.sweep import SweepResults, SweepTable, main_sweep, run_points, write_report
+from cascade_ilc.sweep._points import _design
+from cascade_ilc.sweep._uncertainty import _scaled_stage
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

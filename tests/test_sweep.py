@@ -8,6 +8,7 @@ a few batches) so that the file stays well under a minute.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import sqlite3
@@ -28,6 +29,7 @@ from cascade_ilc.models import SubProcess
 from cascade_ilc.scenarios import load_scenario, make_design
 from cascade_ilc.sweep import SweepResults, SweepTable, main_sweep, run_points, write_report
 from cascade_ilc.sweep._points import _design
+from cascade_ilc.sweep._run import _chunk_size
 from cascade_ilc.sweep._uncertainty import _scaled_stage
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -236,6 +238,15 @@ class TestRun:
         )
         last = run.sae[:, -1].reshape(3, 2).mean(axis=1)
         assert p.figures["nominal_sae"] == last[0] and p.figures["worst_sae"] == last.max()
+
+    def test_chunks_count_the_analysis_of_every_plant(self):
+        sweep = load_sweep(EXAMPLES / "sweeps" / "paper.toml")  # 36 points, 8 plants x 2 seeds
+        # without verdict: ceil(1e7 / (16 members x 50 batches x 201 samples)) = 63 points,
+        # capped at a quarter of a worker's share, ceil(36 / (4 x 2 workers)) = 5
+        runs_only = dataclasses.replace(sweep, record=("final", "best", "sae"))
+        assert _chunk_size(runs_only, 36, 2) == 5
+        # with verdict: + 8 plants x 80 x 201^2 = 2.6e7 samples a point, so one point a task
+        assert _chunk_size(sweep, 36, 2) == 1
 
     def test_rerun_computes_nothing_and_another_sweep_is_refused(self, serial, tmp_path):
         sweep, path, _ = serial

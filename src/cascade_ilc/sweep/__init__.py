@@ -63,6 +63,7 @@ from ._output import SweepTable, plot_pareto, plot_sweep_map, write_report
 from ._points import LEVELS as LEVELS
 from ._points import PointResult, run_points
 from ._results import SweepResults
+from ._run import ANALYSIS_SAMPLES as ANALYSIS_SAMPLES
 from ._run import POOL_ATTEMPTS as POOL_ATTEMPTS
 from ._run import TASK_SAMPLES as TASK_SAMPLES
 from ._run import SweepRun, run_sweep

@@ -26,6 +26,11 @@ __all__ = ["POOL_ATTEMPTS", "TASK_SAMPLES", "SweepRun", "run_sweep"]
 
 #: Closed-loop samples a task should hold at least (about 0.3 s of the engine).
 TASK_SAMPLES = 10_000_000
+#: What the analysis of one plant (the ``verdict`` record) costs, in closed-loop samples
+#: of the engine per ``(T + 1)^2``: measured 0.05, 0.15 and 0.67 s per plant at T = 100,
+#: 200 and 400 beside 1.5-2e7 samples/s, about 60-90 ``(T + 1)^2`` (the eigenvalues of
+#: the ``(T + 1)``-square batch map, growing a little faster than ``T^2`` at these sizes).
+ANALYSIS_SAMPLES = 80
 #: Pools a ``--workers`` run starts at most (a pool whose worker died is replaced).
 POOL_ATTEMPTS = 3
 
@@ -81,7 +86,10 @@ def _chunk_size(sweep: Sweep, missing: int, workers: int) -> int:
     """Points per task: a task holds at least TASK_SAMPLES, a worker gets several tasks."""
     if sweep.chunk is not None:
         return sweep.chunk
-    per_point = sweep.members * sweep.batches * (sweep.scenario.T + 1)
+    n = sweep.scenario.T + 1
+    per_point = sweep.members * sweep.batches * n
+    if "verdict" in sweep.record:  # then the analysis, not the runs, is most of the work
+        per_point += len(sweep.plants) * ANALYSIS_SAMPLES * n**2
     wanted = math.ceil(TASK_SAMPLES / per_point)
     spread = max(1, math.ceil(missing / (CHUNKS_PER_WORKER * workers)))
     return max(1, min(wanted, spread))

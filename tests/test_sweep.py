@@ -239,6 +239,24 @@ class TestRun:
         last = run.sae[:, -1].reshape(3, 2).mean(axis=1)
         assert p.figures["nominal_sae"] == last[0] and p.figures["worst_sae"] == last.max()
 
+    def test_verdict_where_the_eigenvalues_cannot_tell_is_the_full_analysis(self, tmp_path):
+        # the paper's scenario (T = 200) at N = 8, M = 4, gamma = 300: spectral radius
+        # 1.00015 +- 0.0003, 1 within its rounding error, so the eigenvalues alone say
+        # "marginal"; ||Φ^k|| grows x1.015 per batch over 50 batches (measured), so the
+        # full analysis says "diverges across batches"
+        path = tmp_path / "s.toml"
+        body = "batches = 2\nrecord = ['verdict']\n[grid]\nN = [8]\nM = [4]\ngamma = [300]\n"
+        path.write_text(f"scenario = {str(EXAMPLES / 'paper.toml')!r}\n{body}", encoding="utf-8")
+        sweep = load_sweep(path)
+        (p,) = run_points(sweep, [0])
+        sc, des = sweep.scenario, _design(sweep, p.params)
+        args = (des, sweep.plants, sc.reference, sc.disturbances)
+        fast = robustness(*args, transient=False).verdicts[0]
+        full = robustness(*args, transient=True).verdicts[0]
+        assert (fast.kind, full.kind) == ("marginal", "diverges across batches")
+        assert p.figures["verdict"] == p.figures["worst_verdict"] == full.kind
+        assert p.figures["growth"] == full.spectral_radius == fast.spectral_radius
+
     def test_chunks_count_the_analysis_of_every_plant(self):
         sweep = load_sweep(EXAMPLES / "sweeps" / "paper.toml")  # 36 points, 8 plants x 2 seeds
         # without verdict: ceil(1e7 / (16 members x 50 batches x 201 samples)) = 63 points,

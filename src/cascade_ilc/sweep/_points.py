@@ -130,13 +130,33 @@ def _figures(sweep: Sweep, design: Any, sae: np.ndarray) -> dict[str, Any]:
         "diverged": int(np.sum(~np.isfinite(sae[:, :, -1]))),
     }
     if "verdict" in sweep.record:
-        sc = sweep.scenario
-        rob = robustness(design, sweep.plants, sc.reference, sc.disturbances, transient=False)
-        kinds = [v.kind for v in rob.verdicts]
-        out["verdict"] = kinds[0]
-        out["worst_verdict"] = min(kinds, key=VERDICTS.index)
-        out["growth"] = rob.worst["spectral_radius"]
+        out.update(_verdicts(sweep, design))
     return out
+
+
+def _verdicts(sweep: Sweep, design: Any) -> dict[str, Any]:
+    """The verdict of every plant, as :func:`~cascade_ilc.analysis.robustness` gives it.
+
+    The eigenvalues alone (``transient=False``, the fast path) decide every kind but
+    ``marginal``: a spectral radius within its rounding error of 1 is decided by the
+    growth of ``||Φ^k||``, which they leave out (the fast path then says ``marginal``
+    where the norms may say ``diverges across batches``). Only those plants are
+    analysed again with the norms, so the kinds are those of ``transient=True``.
+    """
+    sc = sweep.scenario
+    args = (sc.reference, sc.disturbances)
+    rob = robustness(design, sweep.plants, *args, transient=False)
+    kinds = [v.kind for v in rob.verdicts]
+    unsure = [i for i, kind in enumerate(kinds) if kind == "marginal"]
+    if unsure:
+        full = robustness(design, [sweep.plants[i] for i in unsure], *args, transient=True)
+        for i, v in zip(unsure, full.verdicts, strict=True):
+            kinds[i] = v.kind
+    return {
+        "verdict": kinds[0],
+        "worst_verdict": min(kinds, key=VERDICTS.index),
+        "growth": rob.worst["spectral_radius"],  # the same with or without the norms
+    }
 
 
 def _point(sweep: Sweep, index: int, params: dict[str, float]) -> PointResult:

@@ -241,9 +241,11 @@ class TestRun:
 
     def test_verdict_where_the_eigenvalues_cannot_tell_is_the_full_analysis(self, tmp_path):
         # the paper's scenario (T = 200) at N = 8, M = 4, gamma = 300: spectral radius
-        # 1.00015 +- 0.0003, 1 within its rounding error, so the eigenvalues alone say
-        # "marginal"; ||Φ^k|| grows x1.015 per batch over 50 batches (measured), so the
-        # full analysis says "diverges across batches"
+        # 1.00015 +- 0.0003, 1 within its rounding error; ||Φ^k|| grows x1.015 per batch
+        # over 50 batches (measured). Before the window-independent verdicts (long_run:
+        # the growth rate from repeated squaring of the batch map) the eigenvalues alone
+        # said "marginal" here; now both paths say "diverges across batches", and the
+        # sweep records what the full analysis says (it re-analyses any "marginal")
         path = tmp_path / "s.toml"
         body = "batches = 2\nrecord = ['verdict']\n[grid]\nN = [8]\nM = [4]\ngamma = [300]\n"
         path.write_text(f"scenario = {str(EXAMPLES / 'paper.toml')!r}\n{body}", encoding="utf-8")
@@ -253,7 +255,7 @@ class TestRun:
         args = (des, sweep.plants, sc.reference, sc.disturbances)
         fast = robustness(*args, transient=False).verdicts[0]
         full = robustness(*args, transient=True).verdicts[0]
-        assert (fast.kind, full.kind) == ("marginal", "diverges across batches")
+        assert (fast.kind, full.kind) == ("diverges across batches",) * 2
         assert p.figures["verdict"] == p.figures["worst_verdict"] == full.kind
         assert p.figures["growth"] == full.spectral_radius == fast.spectral_radius
 

@@ -12,6 +12,7 @@ __all__ = [
     "CallOrderError",
     "CascadeILCError",
     "DesignError",
+    "IdentificationError",
     "ModelError",
     "PlottingError",
     "ScenarioError",
@@ -59,3 +60,7 @@ class StoreError(CascadeILCError, ValueError):
 
 class SweepError(CascadeILCError, ValueError):
     """A sweep description or its results file is not valid (:mod:`cascade_ilc.sweep`)."""
+
+
+class IdentificationError(CascadeILCError, ValueError):
+    """Recorded batches or identification settings are unusable; the message names them."""

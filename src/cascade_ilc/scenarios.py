@@ -77,12 +77,9 @@ errors)::
 
 from __future__ import annotations
 
-import io
 import itertools
 import math
-import os
 import reprlib
-import stat
 import sys
 import tomllib
 from collections.abc import Mapping
@@ -94,6 +91,7 @@ from typing import Any
 import numpy as np
 
 from ._arrays import check_size, real_number
+from ._files import _data_file, _read_bytes, _text
 from .constraints import Bounds, Constraints
 from .controllers import (
     BaselineController,
@@ -1028,8 +1026,6 @@ def _table_values(t: _Table, base_dir: Path) -> np.ndarray | None:
 
 #: Largest scenario file read (bytes): a scenario is settings, not data.
 MAX_SCENARIO_BYTES = 8 * 2**20
-#: Largest disturbance data file read (bytes).
-MAX_DATA_BYTES = 64 * 2**20
 #: Deepest nesting of arrays and tables in a scenario (the format needs 5).
 MAX_DEPTH = 16
 #: Longest string of a scenario (characters); names are shorter, :data:`MAX_NAME`.
@@ -1038,102 +1034,6 @@ MAX_TEXT = 4096
 MAX_NAME = 200
 #: Largest integer of a scenario (an SQLite and numpy int64).
 MAX_INT = 2**63 - 1
-
-#: What a numpy dtype kind holds, for the message refusing it.
-_DTYPE_KINDS = {
-    "b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "objects",
-    "V": "records", "M": "dates", "m": "time spans",
-}  # fmt: skip
-
-
-def _read_bytes(path: Path, what: str, limit: int) -> bytes:
-    """A regular file's bytes, at most ``limit`` of them; devices and pipes are refused.
-
-    The file is opened without blocking (a FIFO with no writer) and checked on its
-    descriptor before anything is read. Messages name the file and the problem.
-    """
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read {what} ({_reason(exc)})") from None
-    info = os.fstat(fd)
-    if not stat.S_ISREG(info.st_mode):
-        os.close(fd)
-        raise ScenarioError(
-            f"{path}: {what} must be a regular file, not a device, a pipe or a folder"
-        )
-    with os.fdopen(fd, "rb") as f:
-        if info.st_size > limit:
-            raise ScenarioError(
-                f"{path}: {what} has {info.st_size} bytes, more than the {limit} allowed"
-            )
-        try:
-            data = f.read(limit + 1)
-        except OSError as exc:
-            raise ScenarioError(f"{path}: cannot read {what} ({_reason(exc)})") from None
-    if len(data) > limit:
-        raise ScenarioError(f"{path}: {what} has more than the {limit} bytes allowed")
-    return data
-
-
-def _reason(exc: OSError) -> str:
-    """An OSError's reason, without the file name it repeats (ELOOP: a symlink loop)."""
-    return exc.strerror or type(exc).__name__
-
-
-def _text(data: bytes, path: Path, what: str) -> str:
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(f"{path}: {what} must be UTF-8 text; byte {exc.start} is not") from None
-
-
-def _data_file(path: Path) -> np.ndarray:
-    """Finite numbers of a ``.npy``, ``.csv`` or whitespace-separated text file.
-
-    A value that is not a finite number is reported by its row and column (the line of
-    the file, counted from 1), never shown: the file may be anything.
-    """
-    data = _read_bytes(path, "the data file", MAX_DATA_BYTES)
-    if path.suffix == ".npy":
-        try:
-            arr = np.load(io.BytesIO(data), allow_pickle=False)
-        except Exception:  # numpy's messages quote the file's header
-            raise ScenarioError(
-                f"{path}: not a .npy file of numbers (numpy cannot read it without pickles)"
-            ) from None
-        if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "iuf":
-            kind = _DTYPE_KINDS.get(getattr(arr, "dtype", np.dtype(object)).kind, "non-numbers")
-            raise ScenarioError(f"{path}: holds {kind}; expected real numbers (integer or float)")
-        arr = np.array(arr, dtype=float)
-        if not np.all(np.isfinite(arr)):
-            raise ScenarioError(f"{path}: holds a NaN or an infinity; expected finite numbers")
-        return arr
-    text = _text(data, path, "a .csv or .txt data file")
-    sep = "," if path.suffix == ".csv" else None
-    rows: list[list[float]] = []
-    for line_no, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        row = []
-        for col, field in enumerate(line.split(sep), 1):
-            try:
-                x = float(field)
-            except ValueError:
-                x = math.nan
-            if not math.isfinite(x):
-                raise ScenarioError(
-                    f"{path}: line {line_no}, column {col}: expected a finite number"
-                )
-            row.append(x)
-        if rows and len(row) != len(rows[0]):
-            raise ScenarioError(
-                f"{path}: line {line_no} has {len(row)} columns, the first row {len(rows[0])}: "
-                "expected rows of equal length (one per batch)"
-            )
-        rows.append(row)
-    return np.atleast_1d(np.array(rows, dtype=float).squeeze())
 
 
 def _limits(data: Any) -> None:

@@ -1,0 +1,348 @@
+"""Recorded batches (:class:`BatchData`) and their readers: CSV, ``.npz``, ``signals.npz``.
+
+Every file goes through :mod:`cascade_ilc._files`: regular files only, a size limit,
+and messages naming the file, the batch and the row, never what the file holds.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._arrays import frozen
+from ..exceptions import IdentificationError
+
+__all__ = ["BatchData", "read_batches"]
+
+
+def _signal_names(signals: Any) -> tuple[str, ...]:
+    names = tuple(signals) if isinstance(signals, Sequence) else ()
+    S = len(names) - 1
+    expected = (*(f"y{i}" for i in range(S)), "u")
+    if S < 1 or names != expected:
+        raise IdentificationError(
+            f"signals must be y0, ..., y(S-1), u (outermost output first, the manipulated "
+            f"input last), got {signals!r}"
+        )
+    return names
+
+
+@dataclass(frozen=True, eq=False)
+class BatchData:
+    """Recorded batches of every stage's output and of ``u``.
+
+    Parameters
+    ----------
+    signals : tuple of str
+        ``("y0", ..., "y{S-1}", "u")``: the stage outputs, outermost first, then ``u``.
+    batches : tuple of numpy.ndarray
+        One ``(S + 1, L_k)`` array per batch (rows as ``signals``, ``L_k >= 1``
+        samples from ``t = 0``); lengths may differ.
+    labels : tuple of str, optional
+        A label per batch for messages (default ``"1"``, ``"2"``, ...).
+    source : str, optional
+        Where the data came from.
+
+    Raises
+    ------
+    IdentificationError
+        On a non-finite sample (naming the batch, the signal and the sample) or a
+        batch of the wrong shape.
+    """
+
+    signals: tuple[str, ...]
+    batches: tuple[np.ndarray, ...]
+    labels: tuple[str, ...] = ()
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        names = _signal_names(self.signals)
+        raw = self.batches if isinstance(self.batches, Sequence) else None
+        if not raw:
+            raise IdentificationError("batches must be a non-empty sequence of arrays")
+        labels = tuple(str(x) for x in self.labels) or tuple(str(k + 1) for k in range(len(raw)))
+        if len(labels) != len(raw):
+            raise IdentificationError(
+                f"labels must give one label per batch: {len(raw)} batches, {len(labels)} labels"
+            )
+        out = []
+        for label, b in zip(labels, raw, strict=True):
+            try:
+                arr = np.array(b, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise IdentificationError(
+                    f"batch {label}: not an array of numbers ({exc})"
+                ) from None
+            if arr.ndim != 2 or arr.shape[0] != len(names) or arr.shape[1] < 1:
+                raise IdentificationError(
+                    f"batch {label}: expected an array of shape ({len(names)}, samples), "
+                    f"got {arr.shape}"
+                )
+            bad = np.argwhere(~np.isfinite(arr))
+            if bad.size:
+                r, t = bad[0]
+                raise IdentificationError(
+                    f"batch {label}, sample t = {t}: {names[r]} is {float(arr[r, t])!r}, expected "
+                    "a finite number (a missing or failed measurement)"
+                )
+            out.append(frozen(arr))
+        object.__setattr__(self, "signals", names)
+        object.__setattr__(self, "batches", tuple(out))
+        object.__setattr__(self, "labels", labels)
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return len(self.signals) - 1
+
+    @property
+    def lengths(self) -> tuple[int, ...]:
+        """Samples of each batch."""
+        return tuple(b.shape[1] for b in self.batches)
+
+    @classmethod
+    def from_arrays(cls, y: Sequence[Any], u: Any, *, source: str = "") -> BatchData:
+        """Batches from batch x time arrays of every output and of ``u``.
+
+        Parameters
+        ----------
+        y : sequence of array_like
+            ``y0, ..., y{S-1}``, each ``(K, T + 1)`` (or a list of ``K`` 1-D batches).
+        u : array_like
+            ``(K, T + 1)`` (or a list of ``K`` 1-D batches).
+        source : str, optional
+            Where the data came from.
+
+        Returns
+        -------
+        BatchData
+            One batch per row.
+        """
+        rows = [list(s) for s in (*y, u)]
+        K = len(rows[0])
+        if any(len(r) != K for r in rows):
+            raise IdentificationError(
+                f"every signal needs the same number of batches, got {[len(r) for r in rows]}"
+            )
+        names = (*(f"y{i}" for i in range(len(y))), "u")
+        batches = []
+        for k in range(K):
+            lens = [np.size(r[k]) for r in rows]
+            if len(set(lens)) != 1:
+                got = ", ".join(f"{n} {n_}" for n, n_ in zip(names, lens, strict=True))
+                raise IdentificationError(
+                    f"batch {k + 1}: the signals have unequal lengths ({got} samples)"
+                )
+            batches.append(np.array([np.ravel(r[k]) for r in rows], dtype=float))
+        return cls(names, tuple(batches), source=source)
+
+
+def _csv_float(text: str, where: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise IdentificationError(
+            f"{where}: {text.strip()!r} is not a number"
+            + (" (an empty cell: a missing sample)" if not text.strip() else "")
+        ) from None
+
+
+def _columns(columns: Mapping[str, str] | None, header: list[str], path: Path) -> dict[str, str]:
+    mapping = dict(columns or {})
+    bad = [k for k in mapping if k not in ("batch", "t", "u") and not re.fullmatch(r"y\d+", k)]
+    if bad:
+        raise IdentificationError(
+            f"columns maps unknown roles {bad}: expected batch, t, y0, y1, ..., u"
+        )
+    for role in ("batch", "t", "u"):
+        mapping.setdefault(role, role)
+    ys = sorted(
+        {k for k in mapping if k.startswith("y")} | {h for h in header if re.fullmatch(r"y\d+", h)}
+    )
+    for y in ys:
+        mapping.setdefault(y, y)
+    missing = [f"{role} (column {col!r})" for role, col in mapping.items() if col not in header]
+    if missing:
+        raise IdentificationError(
+            f"{path.name}: no column for {', '.join(missing)}; the header has {header}"
+        )
+    S = len(ys)
+    if S < 1 or ys != [f"y{i}" for i in range(S)]:
+        raise IdentificationError(
+            f"{path.name}: the outputs must be y0, ..., y(S-1) with none missing, got {ys}"
+        )
+    return mapping
+
+
+def _long_batches(
+    batch: np.ndarray, t: np.ndarray, values: np.ndarray, names: tuple[str, ...], rows: np.ndarray
+) -> tuple[list[np.ndarray], list[str]]:
+    """Split long-format samples into batches, checking t = 0, 1, 2, ... in each."""
+    out, labels, seen = [], [], set()
+    starts = np.flatnonzero(np.r_[True, batch[1:] != batch[:-1]])
+    ends = np.r_[starts[1:], batch.size]
+    for s, e in zip(starts, ends, strict=True):
+        label = _label(batch[s])
+        if label in seen:
+            raise IdentificationError(
+                f"batch {label}, row {rows[s]}: the batch appears again after other batches; "
+                "the rows of a batch must be contiguous"
+            )
+        seen.add(label)
+        tt = t[s:e]
+        if tt[0] != 0:
+            raise IdentificationError(
+                f"batch {label}, row {rows[s]}: the batch starts at t = {_label(tt[0])}, "
+                "expected 0 (every batch starts from rest at t = 0)"
+            )
+        step = np.diff(tt)
+        bad = np.flatnonzero(step != 1)
+        if bad.size:
+            j = bad[0]
+            what = (
+                "t is not increasing"
+                if step[j] <= 0
+                else f"samples {_label(tt[j] + 1)}..{_label(tt[j + 1] - 1)} are missing"
+            )
+            raise IdentificationError(
+                f"batch {label}, row {rows[s + j + 1]}: t goes from {_label(tt[j])} to "
+                f"{_label(tt[j + 1])}: {what}"
+            )
+        nan = np.argwhere(~np.isfinite(values[:, s:e]))
+        if nan.size:
+            r, j = nan[0]
+            raise IdentificationError(
+                f"batch {label}, row {rows[s + j]}: {names[r]} is {float(values[r, s + j])!r}, "
+                "expected a finite number"
+            )
+        out.append(values[:, s:e])
+        labels.append(label)
+    return out, labels
+
+
+def _label(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else repr(float(x))
+
+
+def _read_csv(path: Path, columns: Mapping[str, str] | None) -> BatchData:
+    with path.open(newline="", encoding="utf-8") as f:
+        reader = csv.reader(f)
+        header = [h.strip() for h in next(reader, [])]
+        mapping = _columns(columns, header, path)
+        names = _signal_names([k for k in sorted(mapping) if k.startswith("y")] + ["u"])
+        idx = {role: header.index(col) for role, col in mapping.items()}
+        data = []
+        for r, line in enumerate(reader, start=2):
+            if not line or not any(c.strip() for c in line):
+                continue
+            if len(line) < len(header):
+                raise IdentificationError(
+                    f"{path.name}, row {r}: {len(line)} cells, the header has {len(header)} "
+                    "(a missing sample)"
+                )
+            data.append(
+                [r]
+                + [
+                    _csv_float(line[idx[role]], f"{path.name}, row {r}, column {mapping[role]!r}")
+                    for role in ("batch", "t", *names)
+                ]
+            )
+    if not data:
+        raise IdentificationError(f"{path.name}: no samples after the header")
+    a = np.array(data)
+    batches, labels = _long_batches(a[:, 1], a[:, 2], a[:, 3:].T, names, a[:, 0].astype(int))
+    return BatchData(names, tuple(batches), tuple(labels), source=str(path))
+
+
+def _read_npz(path: Path, solution: str | None) -> BatchData:
+    with np.load(path, allow_pickle=False) as z:
+        keys = list(z.keys())
+        arrays = {k: np.asarray(z[k]) for k in keys}
+    if "batch" in arrays and "t" in arrays:  # long layout, as the CSV
+        ys = sorted(k for k in arrays if re.fullmatch(r"y\d+", k))
+        names = _signal_names([*ys, "u"] if "u" in arrays else ys)
+        values = np.array([np.ravel(arrays[n]) for n in names], dtype=float)
+        batch, t = np.ravel(arrays["batch"]).astype(float), np.ravel(arrays["t"]).astype(float)
+        batches, labels = _long_batches(batch, t, values, names, np.arange(batch.size))
+        return BatchData(names, tuple(batches), tuple(labels), source=str(path))
+    prefixes = sorted({k.rsplit("_", 1)[0] for k in keys if re.fullmatch(r".+_(y\d+|u)", k)})
+    if "u" not in arrays and prefixes:  # signals.npz of `cascade-ilc run`
+        if solution is None and len(prefixes) > 1:
+            raise IdentificationError(
+                f"{path.name} holds the signals of several solutions ({', '.join(prefixes)}): "
+                "choose one (solution=)"
+            )
+        sol = solution or prefixes[0]
+        if sol not in prefixes:
+            raise IdentificationError(
+                f"{path.name} has no solution {sol!r}; it has {', '.join(prefixes)}"
+            )
+        arrays = {k[len(sol) + 1 :]: v for k, v in arrays.items() if k.startswith(sol + "_")}
+    ys = sorted((k for k in arrays if re.fullmatch(r"y\d+", k)), key=lambda k: int(k[1:]))
+    if "u" not in arrays or not ys:
+        raise IdentificationError(
+            f"{path.name}: expected arrays y0, ..., u (batch x time), a long layout with "
+            f"batch and t, or a cascade-ilc signals.npz; it holds {keys}"
+        )
+    sigs = [np.atleast_2d(arrays[n]) for n in (*ys, "u")]
+    shapes = {s.shape for s in sigs}
+    if len(shapes) != 1:
+        got = ", ".join(f"{n} {s.shape}" for n, s in zip((*ys, "u"), sigs, strict=True))
+        raise IdentificationError(f"{path.name}: the signals have unequal shapes ({got})")
+    data = BatchData.from_arrays(sigs[:-1], sigs[-1], source=str(path))
+    return data
+
+
+def read_batches(
+    path: str | Path, *, columns: Mapping[str, str] | None = None, solution: str | None = None
+) -> BatchData:
+    """Read recorded batches from a CSV or ``.npz`` file.
+
+    Formats:
+
+    * CSV, one row per sample, with a header; columns for the batch, ``t`` and each
+      signal (``y0, ..., y{S-1}, u``), names mapped by ``columns``. The rows of a batch
+      are contiguous with ``t = 0, 1, 2, ...``.
+    * ``.npz`` with arrays ``y0, ..., u`` (batch x time, equal lengths), or 1-D arrays
+      ``batch, t, y0, ..., u`` in the CSV's long layout (unequal lengths).
+    * ``signals.npz`` written by ``cascade-ilc run`` (arrays ``<solution>_y0``, ...).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The file (``.csv`` or ``.npz``).
+    columns : mapping of str to str, optional
+        Role (``batch``, ``t``, ``y0``, ..., ``u``) to CSV column name; roles not given
+        use their own name.
+    solution : str, optional
+        In a ``signals.npz`` of several solutions, the one to read.
+
+    Returns
+    -------
+    BatchData
+        The batches.
+
+    Raises
+    ------
+    IdentificationError
+        On a missing sample or column, a non-number, NaN, non-monotone ``t``, or
+        signals of unequal lengths, naming the batch and the row.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise IdentificationError(f"no data file at {p}")
+    suffix = p.suffix.lower()
+    if suffix == ".csv":
+        return _read_csv(p, columns)
+    if suffix == ".npz":
+        return _read_npz(p, solution)
+    raise IdentificationError(
+        f"{p.name}: expected a .csv or .npz file, got {suffix or 'no suffix'}"
+    )

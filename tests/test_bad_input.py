@@ -69,6 +69,7 @@ from cascade_ilc import (
     simulate,
     simulate_ensemble,
 )
+from cascade_ilc.cli import _column_map
 from cascade_ilc.dashboard import (
     StoreWatcher,
     downsample,
@@ -79,7 +80,13 @@ from cascade_ilc.dashboard import (
 )
 from cascade_ilc.design import stage_predictors
 from cascade_ilc.exceptions import ArgumentTypeError, SweepError
-from cascade_ilc.identification import BatchData, IdentificationError, identify, read_batches
+from cascade_ilc.identification import (
+    BatchData,
+    Identification,
+    IdentificationError,
+    identify,
+    read_batches,
+)
 from cascade_ilc.machine import MachineConfig, MachineError, machine_config
 from cascade_ilc.models import fmt_number
 from cascade_ilc.plotting import plot_outputs, plot_sae, save_figure
@@ -270,6 +277,11 @@ def _sized(p: Path, size: int) -> Path:
 
 def _fifo(p: Path) -> Path:
     os.mkfifo(p)
+    return p
+
+
+def _linked(p: Path, target: str) -> Path:
+    os.symlink(target, p)
     return p
 
 
@@ -641,18 +653,34 @@ CASES: list[Case] = [
     Case("`run_sweep(executor=)`", "4", ArgumentTypeError, r"executor must be a concurrent.futures.Executor .* or None, got int", lambda tmp: run_sweep(load_sweep(sweep_file(tmp, "[grid]\nN = [3]\n")), tmp / "r.sqlite", executor=4)),
     # -- identification --
     Case("`read_batches(path=)`", "CSV, t = 0, 1, 3", IE, r"batch 1, row 4: t goes from 1 to 3: samples 2..2 are missing", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,0,0,1\n1,1,0,1\n1,3,0,1\n"))),
-    Case("`read_batches(path=)`", "CSV, an empty cell", IE, r"m.csv, row 3, column 'y0': '' is not a number \(an empty cell: a missing sample\)", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,0,0,1\n1,1,,1\n"))),
+    Case("`read_batches(path=)`", "CSV, an empty cell", IE, r"m.csv, row 3, column 'y0': an empty cell \(a missing sample\)$", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,0,0,1\n1,1,,1\n"))),
     Case("`read_batches(path=)`", "CSV, a nan", IE, r"batch 2, row 4: y0 is nan, expected a finite number", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,0,0,1\n2,0,0,1\n2,1,nan,1\n"))),
     Case("`read_batches(path=)`", "CSV, t = 0, 1, 2, 1", IE, r"batch 1, row 5: t goes from 2 to 1: t is not increasing", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,0,0,1\n1,1,0,1\n1,2,0,1\n1,1,0,1\n"))),
     Case("`read_batches(path=)`", "CSV, a batch from t = 5", IE, r"batch 1, row 2: the batch starts at t = 5, expected 0", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0,u\n1,5,0,1\n"))),
     Case("`read_batches(path=)`", "CSV without column u", IE, r"m.csv: no column for u \(column 'u'\)", lambda tmp: read_batches(write(tmp, "m.csv", "batch,t,y0\n1,0,0\n"))),
     Case("`read_batches(path=)`", "npz, y0 (2, 5), u (2, 4)", IE, r"unequal shapes \(y0 \(2, 5\), u \(2, 4\)\)", lambda tmp: read_batches(npz(tmp, y0=np.zeros((2, 5)), u=np.zeros((2, 4))))),
-    Case("`read_batches(path=)`", "'x.txt'", IE, r"no data file at x.txt", lambda tmp: read_batches("x.txt")),
+    Case("`read_batches(path=)`", "'x.txt'", IE, r"x.txt: expected a .csv or .npz file, got .txt", lambda tmp: read_batches("x.txt")),
+    Case("`read_batches(path=)`", "'x.csv' (missing)", IE, r"x.csv: cannot read the file of recorded batches \(No such file or directory\)", lambda tmp: read_batches("x.csv")),
     api("`BatchData(batches=)`", "batch 2 with inf", IE, r"batch 2, sample t = 1: u is inf", lambda: BatchData(("y0", "u"), (np.zeros((2, 3)), np.array([[0, 0, 0], [0, math.inf, 0]])))),
     api("`identify(orders=)`", "(3, 3, 0), 2 batches of 3", IE, r"stage y0: 1 batch\(es\) give 3 equations for the 6 parameters .* too few batches for these orders", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 3)), np.ones((2, 3)))), orders=[(3, 3, 0)], disturbance="none", validate="last")),
     api("`identify(orders=)`", "outer delay 0", IE, r"orders\[0\] \(stage y0\) must be \(na >= 0, nb >= 1, delay >= 1 \(the stage is strictly proper, \(4\)\)\)", lambda: identify(BatchData(("y0", "y1", "u"), (np.ones((3, 9)),) * 4), orders=[(1, 1, 0), (1, 1, 0)])),
     api("`identify(data=)`", "1 batch, 'profile'", IE, r"1 batch\(es\) are too few: the 'profile' disturbance handling needs 2", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 9)),)))),
     api("`identify(disturbance=)`", "'mean'", IE, r"disturbance must be one of 'difference', 'profile', 'offset', 'batch-offset', 'none', got 'mean'", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 9)),) * 3), disturbance="mean")),
+    Case("`read_batches(path=)`", "a FIFO", IE, r"fifo.csv: the file of recorded batches must be a regular file, not a device, a pipe or a folder", lambda tmp: read_batches(_fifo(tmp / "fifo.csv"))),
+    Case("`read_batches(path=)`", "a symlink to /dev/zero", IE, r"zero.npz: the file of recorded batches must be a regular file, not a device", lambda tmp: read_batches(_linked(tmp / "zero.npz", "/dev/zero"))),
+    Case("`read_batches(path=)`", "a CSV of 65 MiB", IE, r"big.csv: the file of recorded batches has 68157440 bytes, more than the 67108864 allowed", lambda tmp: read_batches(_sized(tmp / "big.csv", 65 * 2**20))),
+    Case("`read_batches(path=)`", "a CSV with a secret cell", IE, r"secret.csv, row 2, column 'y0': not a number$", lambda tmp: read_batches(write(tmp, "secret.csv", "batch,t,y0,u\n1,0,root:x:0:0:secret,1\n"))),
+    Case("`read_batches(path=)`", "a CSV with a secret header", IE, r"secret.csv: no column for batch \(column 'batch'\), t \(column 't'\), u \(column 'u'\) in the header \(row 1, 1 columns\)$", lambda tmp: read_batches(write(tmp, "secret.csv", "root:x:0:0:secret\n1\n"))),
+    Case("`read_batches(path=)`", "a CSV cell of 200 000 characters", IE, r"long.csv, row 2: not readable as CSV \(a binary file, or a cell too long\)$", lambda tmp: read_batches(write(tmp, "long.csv", "batch,t,y0,u\n" + "x" * 200_000 + ",0,0,0\n"))),
+    Case("`read_batches(path=)`", "a CSV of Latin-1 bytes", IE, r"latin.csv: the file of recorded batches must be UTF-8 text; byte 13 is not$", lambda tmp: read_batches(write(tmp, "latin.csv", b"batch,t,y0,u\n\xe9,0,0,0\n"))),
+    Case("`read_batches(path=)`", "secret text named .npz", IE, r"secret.npz: not an .npz file of arrays \(numpy cannot read it without pickles\)$", lambda tmp: read_batches(write(tmp, "secret.npz", "root:x:0:0:secret\n"))),
+    Case("`read_batches(path=)`", "an .npz of strings", IE, r"d.npz: array 'u' holds strings; expected real numbers$", lambda tmp: read_batches(npz(tmp, y0=np.zeros((2, 3)), u=np.array([["secret"] * 3] * 2)))),
+    Case("`read_batches(path=)`", "a long .npz, t shorter", IE, r"d.npz: the arrays of the long layout have unequal lengths \(batch 3, t 2, y0 3, u 3\)", lambda tmp: read_batches(npz(tmp, batch=np.ones(3), t=np.arange(2), y0=np.zeros(3), u=np.zeros(3)))),
+    Case("`Identification.load(path=)`", "a FIFO", IE, r"fifo.json: the identification report must be a regular file", lambda tmp: Identification.load(_fifo(tmp / "fifo.json"))),
+    Case("`Identification.load(path=)`", "a secret text file", IE, r"secret.json: the identification report is not JSON: Expecting value: line 1 column 1 \(char 0\)$", lambda tmp: Identification.load(write(tmp, "secret.json", "root:x:0:0:secret\n"))),
+    Case("`Identification.load(path=)`", "a report with a secret value", IE, r"not a cascade-ilc identification report: a value of the wrong type or shape$", lambda tmp: Identification.load(write(tmp, "r.json", '{"format": "cascade-ilc identification 1", "stages": [{"output": "y0", "input": "u", "orders": {"na": "secret", "nb": 1, "delay": 0}}]}'))),
+    Case("`cascade-ilc identify --columns`", "a FIFO named .toml", IE, r"--columns: .*fifo.toml: the column map must be a regular file", lambda tmp: _column_map(str(_fifo(tmp / "fifo.toml")))),
+    Case("`cascade-ilc identify --columns`", "a secret key in [columns]", IE, r"--columns: .*c.toml: key 2 of the \[columns\] table is not a role: expected batch, t, y0, y1, ..., u$", lambda tmp: _column_map(str(write(tmp, "c.toml", '[columns]\nu = "valve"\nsecret = "x"\n')))),
 ]  # fmt: skip
 
 

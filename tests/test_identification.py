@@ -373,7 +373,7 @@ class TestBadData:
     def test_empty_cell(self, tmp_path):
         p = write_csv(tmp_path, ["1,0,0,1", "1,1,,1"])
         with pytest.raises(
-            IdentificationError, match=r"row 3, column 'y0': '' is not a number \(an empty cell"
+            IdentificationError, match=r"row 3, column 'y0': an empty cell \(a missing sample\)"
         ):
             read_batches(p)
 

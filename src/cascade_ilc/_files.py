@@ -70,6 +70,13 @@ def _text(data: bytes, path: Path, what: str, error: type[CascadeILCError] = Sce
         raise error(f"{path}: {what} must be UTF-8 text; byte {exc.start} is not") from None
 
 
+def _read_text(
+    path: Path, what: str, limit: int, error: type[CascadeILCError] = ScenarioError
+) -> str:
+    """A regular file's UTF-8 text (:func:`_read_bytes` then :func:`_text`)."""
+    return _text(_read_bytes(path, what, limit, error), path, what, error)
+
+
 def _data_file(path: Path, error: type[CascadeILCError] = ScenarioError) -> np.ndarray:
     """Finite numbers of a ``.npy``, ``.csv`` or whitespace-separated text file.
 

@@ -813,15 +813,12 @@ def _column_map(text: str | None) -> dict[str, str] | None:
     if text is None:
         return None
     if text.endswith(".toml"):
-        import tomllib
+        from .identification._data import _column_map_file
 
         try:
-            table = tomllib.loads(Path(text).read_text(encoding="utf-8")).get("columns")
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise IdentificationError(f"--columns: cannot read {text}: {exc}") from None
-        if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
-            raise IdentificationError(f"--columns: {text} needs a [columns] table of names")
-        return table
+            return _column_map_file(Path(text))
+        except IdentificationError as exc:
+            raise IdentificationError(f"--columns: {exc}") from None
     pairs = [p.split("=", 1) for p in text.split(",") if p.strip()]
     if not pairs or any(len(p) != 2 for p in pairs):
         raise IdentificationError(f"--columns takes role=name pairs, got {text!r}")

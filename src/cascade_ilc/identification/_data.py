@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import io
 import re
+import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,9 +18,17 @@ from typing import Any
 import numpy as np
 
 from .._arrays import frozen
+from .._files import _DTYPE_KINDS, MAX_DATA_BYTES, _read_bytes, _read_text
 from ..exceptions import IdentificationError
 
 __all__ = ["BatchData", "read_batches"]
+
+#: What the messages call a file of recorded batches.
+WHAT = "the file of recorded batches"
+#: Largest TOML column map read (bytes).
+MAX_COLUMN_MAP_BYTES = 2**20
+#: Longest column name of a column map (characters).
+MAX_COLUMN_NAME = 200
 
 
 def _signal_names(signals: Any) -> tuple[str, ...]:
@@ -76,10 +85,8 @@ class BatchData:
         for label, b in zip(labels, raw, strict=True):
             try:
                 arr = np.array(b, dtype=float)
-            except (TypeError, ValueError) as exc:
-                raise IdentificationError(
-                    f"batch {label}: not an array of numbers ({exc})"
-                ) from None
+            except (TypeError, ValueError):  # numpy's message may quote the values
+                raise IdentificationError(f"batch {label}: not an array of numbers") from None
             if arr.ndim != 2 or arr.shape[0] != len(names) or arr.shape[1] < 1:
                 raise IdentificationError(
                     f"batch {label}: expected an array of shape ({len(names)}, samples), "
@@ -145,12 +152,14 @@ class BatchData:
 
 
 def _csv_float(text: str, where: str) -> float:
+    """A cell's number; the message names the cell, never shows it (the file may be anything)."""
     try:
         return float(text)
     except ValueError:
         raise IdentificationError(
-            f"{where}: {text.strip()!r} is not a number"
-            + (" (an empty cell: a missing sample)" if not text.strip() else "")
+            f"{where}: an empty cell (a missing sample)"
+            if not text.strip()
+            else f"{where}: not a number"
         ) from None
 
 
@@ -171,7 +180,8 @@ def _columns(columns: Mapping[str, str] | None, header: list[str], path: Path) -
     missing = [f"{role} (column {col!r})" for role, col in mapping.items() if col not in header]
     if missing:
         raise IdentificationError(
-            f"{path.name}: no column for {', '.join(missing)}; the header has {header}"
+            f"{path.name}: no column for {', '.join(missing)} in the header (row 1, "
+            f"{len(header)} columns)"
         )
     S = len(ys)
     if S < 1 or ys != [f"y{i}" for i in range(S)]:
@@ -232,8 +242,9 @@ def _label(x: float) -> str:
 
 
 def _read_csv(path: Path, columns: Mapping[str, str] | None) -> BatchData:
-    with path.open(newline="", encoding="utf-8") as f:
-        reader = csv.reader(f)
+    text = _read_text(path, WHAT, MAX_DATA_BYTES, IdentificationError)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
         header = [h.strip() for h in next(reader, [])]
         mapping = _columns(columns, header, path)
         names = _signal_names([k for k in sorted(mapping) if k.startswith("y")] + ["u"])
@@ -254,6 +265,11 @@ def _read_csv(path: Path, columns: Mapping[str, str] | None) -> BatchData:
                     for role in ("batch", "t", *names)
                 ]
             )
+    except csv.Error:  # e.g. a NUL byte or a cell past the csv module's field limit
+        raise IdentificationError(
+            f"{path.name}, row {reader.line_num}: not readable as CSV (a binary file, or a "
+            "cell too long)"
+        ) from None
     if not data:
         raise IdentificationError(f"{path.name}: no samples after the header")
     a = np.array(data)
@@ -261,17 +277,38 @@ def _read_csv(path: Path, columns: Mapping[str, str] | None) -> BatchData:
     return BatchData(names, tuple(batches), tuple(labels), source=str(path))
 
 
+def _npz_arrays(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` file: real numbers, unpacked size within the limit."""
+    data = _read_bytes(path, WHAT, MAX_DATA_BYTES, IdentificationError)
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            size = sum(info.file_size for info in z.zip.infolist())
+            if size > MAX_DATA_BYTES:
+                raise IdentificationError(
+                    f"{path}: the arrays of {WHAT} take {size} bytes unpacked, more than the "
+                    f"{MAX_DATA_BYTES} allowed"
+                )
+            arrays = {k: np.asarray(z[k]) for k in z.keys()}
+    except IdentificationError:
+        raise
+    except Exception:  # numpy's and zipfile's messages may quote the file
+        raise IdentificationError(
+            f"{path}: not an .npz file of arrays (numpy cannot read it without pickles)"
+        ) from None
+    for k, v in arrays.items():
+        if v.dtype.kind not in "iuf":
+            kind = _DTYPE_KINDS.get(v.dtype.kind, "non-numbers")
+            raise IdentificationError(
+                f"{path.name}: array {k!r} holds {kind}; expected real numbers"
+            )
+    return arrays
+
+
 def _read_npz(path: Path, solution: str | None) -> BatchData:
-    with np.load(path, allow_pickle=False) as z:
-        keys = list(z.keys())
-        arrays = {k: np.asarray(z[k]) for k in keys}
+    arrays = _npz_arrays(path)
+    keys = list(arrays)
     if "batch" in arrays and "t" in arrays:  # long layout, as the CSV
-        ys = sorted(k for k in arrays if re.fullmatch(r"y\d+", k))
-        names = _signal_names([*ys, "u"] if "u" in arrays else ys)
-        values = np.array([np.ravel(arrays[n]) for n in names], dtype=float)
-        batch, t = np.ravel(arrays["batch"]).astype(float), np.ravel(arrays["t"]).astype(float)
-        batches, labels = _long_batches(batch, t, values, names, np.arange(batch.size))
-        return BatchData(names, tuple(batches), tuple(labels), source=str(path))
+        return _read_long_npz(path, arrays)
     prefixes = sorted({k.rsplit("_", 1)[0] for k in keys if re.fullmatch(r".+_(y\d+|u)", k)})
     if "u" not in arrays and prefixes:  # signals.npz of `cascade-ilc run`
         if solution is None and len(prefixes) > 1:
@@ -289,15 +326,59 @@ def _read_npz(path: Path, solution: str | None) -> BatchData:
     if "u" not in arrays or not ys:
         raise IdentificationError(
             f"{path.name}: expected arrays y0, ..., u (batch x time), a long layout with "
-            f"batch and t, or a cascade-ilc signals.npz; it holds {keys}"
+            f"batch and t, or a cascade-ilc signals.npz; its {len(keys)} arrays are none of these"
         )
     sigs = [np.atleast_2d(arrays[n]) for n in (*ys, "u")]
     shapes = {s.shape for s in sigs}
     if len(shapes) != 1:
         got = ", ".join(f"{n} {s.shape}" for n, s in zip((*ys, "u"), sigs, strict=True))
         raise IdentificationError(f"{path.name}: the signals have unequal shapes ({got})")
-    data = BatchData.from_arrays(sigs[:-1], sigs[-1], source=str(path))
-    return data
+    return BatchData.from_arrays(sigs[:-1], sigs[-1], source=str(path))
+
+
+def _read_long_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> BatchData:
+    """An ``.npz`` of 1-D ``batch, t, y0, ..., u``: the CSV's long layout."""
+    ys = sorted(k for k in arrays if re.fullmatch(r"y\d+", k))
+    names = _signal_names([*ys, "u"] if "u" in arrays else ys)
+    sizes = {n: np.size(arrays[n]) for n in ("batch", "t", *names)}
+    if len(set(sizes.values())) != 1:
+        got = ", ".join(f"{n} {s}" for n, s in sizes.items())
+        raise IdentificationError(
+            f"{path.name}: the arrays of the long layout have unequal lengths ({got})"
+        )
+    values = np.array([np.ravel(arrays[n]) for n in names], dtype=float)
+    batch, t = np.ravel(arrays["batch"]).astype(float), np.ravel(arrays["t"]).astype(float)
+    batches, labels = _long_batches(batch, t, values, names, np.arange(batch.size))
+    return BatchData(names, tuple(batches), tuple(labels), source=str(path))
+
+
+def _column_map_file(path: Path) -> dict[str, str]:
+    """The ``[columns]`` table of a TOML file (``--columns FILE.toml``), read as a hostile file.
+
+    Roles and names are checked here; messages give the key's position, never its text.
+    """
+    what = "the column map"
+    text = _read_text(path, what, MAX_COLUMN_MAP_BYTES, IdentificationError)
+    try:
+        table = tomllib.loads(text).get("columns")
+    except tomllib.TOMLDecodeError as exc:  # its message gives the line and column only
+        raise IdentificationError(f"{path}: {what} is not valid TOML: {exc}") from None
+    except (RecursionError, ValueError):  # nesting, or an integer of too many digits
+        raise IdentificationError(f"{path}: {what} is not valid TOML") from None
+    if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+        raise IdentificationError(f"{path}: {what} needs a [columns] table of names")
+    for j, role in enumerate(table, 1):
+        if role not in ("batch", "t", "u") and not re.fullmatch(r"y\d{1,3}", role):
+            raise IdentificationError(
+                f"{path}: key {j} of the [columns] table is not a role: expected batch, t, "
+                "y0, y1, ..., u"
+            )
+        if len(table[role]) > MAX_COLUMN_NAME:
+            raise IdentificationError(
+                f"{path}: [columns] {role} has {len(table[role])} characters, more than the "
+                f"{MAX_COLUMN_NAME} allowed for a column name"
+            )
+    return table
 
 
 def read_batches(
@@ -333,11 +414,12 @@ def read_batches(
     ------
     IdentificationError
         On a missing sample or column, a non-number, NaN, non-monotone ``t``, or
-        signals of unequal lengths, naming the batch and the row.
+        signals of unequal lengths, naming the batch and the row; on a file that is not
+        a regular file (a FIFO, a device, a folder) or is larger than
+        ``MAX_DATA_BYTES`` (64 MiB), before reading it. No message shows what the
+        file holds.
     """
     p = Path(path)
-    if not p.is_file():
-        raise IdentificationError(f"no data file at {p}")
     suffix = p.suffix.lower()
     if suffix == ".csv":
         return _read_csv(p, columns)

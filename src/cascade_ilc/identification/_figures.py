@@ -11,7 +11,7 @@ import numpy as np
 
 from ._data import BatchData
 from ._fit import _Layout, _Model, _outputs, _padded, _Stage
-from ._report import Identification
+from ._report import Identification, StageFit
 
 __all__ = ["fit_table", "plot_identification", "write_identification"]
 
@@ -44,68 +44,83 @@ def plot_identification(ident: Identification, data: BatchData) -> dict[str, Any
     dict of str to matplotlib.figure.Figure
         The figures (not saved).
     """
-    from matplotlib.figure import Figure
-
     figs: dict[str, Any] = {}
     shown, kind = _shown_batches(ident)
     for i, s in enumerate(ident.stages):
-        m = _Model(s.orders, s.theta, s.A, s.B, s.covariance, s.noise_variance, 0, s.profile)
-        st = _Stage(s.name, s.input, *_padded(data, i), _Layout(0, 0), ())
-        fig = Figure(figsize=(8, 2.2 * len(shown) + 0.6), layout="constrained")
-        axes = fig.subplots(len(shown), 1, squeeze=False)[:, 0]
-        preds, sims, _ = _outputs(m, st, shown)
-        for ax, k, pred, sim in zip(axes, shown, preds, sims, strict=True):
-            ax.plot(st.y(k), color="k", lw=1.2, label="measured")
-            ax.plot(sim, color="C0", lw=1.0, label="simulated (from the input)")
-            ax.plot(pred, color="C1", lw=0.8, ls="--", label="one-step prediction")
-            ax.set_ylabel(f"{s.name}, batch {data.labels[k]}")
-        axes[0].legend(loc="best", fontsize="small")
-        axes[-1].set_xlabel("t")
-        f = s.fit
-        fig.suptitle(
-            f"{s.name}: {kind} batches; fit % simulation {f['simulation']['held-out']:.1f}, "
-            f"prediction {f['prediction']['held-out']:.1f} (held-out)",
-            fontsize="medium",
-        )
-        figs[f"{s.name}_fit"] = fig
-
-        fig = Figure(figsize=(8, 5), layout="constrained")
-        a1, a2 = fig.subplots(2, 1)
-        lags = np.arange(s.autocorrelation.size)
-        for ax, r, title in (
-            (
-                a1,
-                s.autocorrelation,
-                f"residual autocorrelation (Ljung-Box p = {s.ljung_box['p_value']:.3g})",
-            ),
-            (a2, s.cross_correlation, f"cross-correlation of the residual with {s.input}(t - τ)"),
-        ):
-            ax.vlines(lags, 0, r, color="C0")
-            ax.plot(lags, r, "o", color="C0", ms=3)
-            ax.axhspan(-s.band, s.band, color="0.85", zorder=0, label="confidence band")
-            ax.axhline(0, color="k", lw=0.6)
-            ax.set_title(f"{s.name}: {title}", fontsize="medium")
-        a2.set_xlabel("lag τ")
-        a1.legend(loc="upper right", fontsize="small")
-        figs[f"{s.name}_residuals"] = fig
-
+        figs[f"{s.name}_fit"] = _fit_figure(s, data, i, shown, kind)
+        figs[f"{s.name}_residuals"] = _residuals_figure(s)
         rows = [r for r in s.criterion if r.get(ident.criterion) is not None]
         if rows:
-            fig = Figure(figsize=(7, 4), layout="constrained")
-            ax = fig.subplots()
-            p = np.array([r["parameters"] for r in rows])
-            v = np.array([r[ident.criterion] for r in rows])
-            ax.plot(p, v, "o", color="C0", ms=4)
-            j = next(j for j, r in enumerate(rows) if (r["na"], r["nb"], r["delay"]) == s.orders)
-            ax.plot(
-                p[j], v[j], "*", color="C3", ms=14, label=f"chosen (na, nb, delay) = {s.orders}"
-            )
-            ax.set_xlabel("parameters na + nb")
-            ax.set_ylabel(ident.criterion.upper())
-            ax.set_title(f"{s.name}: order selection over (na, nb, delay)", fontsize="medium")
-            ax.legend(fontsize="small")
-            figs[f"{s.name}_criterion"] = fig
+            figs[f"{s.name}_criterion"] = _criterion_figure(s, rows, ident.criterion)
     return figs
+
+
+def _fit_figure(s: StageFit, data: BatchData, i: int, shown: list[int], kind: str) -> Any:
+    """Measured output against the simulation and the one-step prediction of a stage."""
+    from matplotlib.figure import Figure
+
+    m = _Model(s.orders, s.theta, s.A, s.B, s.covariance, s.noise_variance, 0, s.profile)
+    st = _Stage(s.name, s.input, *_padded(data, i), _Layout(0, 0), ())
+    fig = Figure(figsize=(8, 2.2 * len(shown) + 0.6), layout="constrained")
+    axes = fig.subplots(len(shown), 1, squeeze=False)[:, 0]
+    preds, sims, _ = _outputs(m, st, shown)
+    for ax, k, pred, sim in zip(axes, shown, preds, sims, strict=True):
+        ax.plot(st.y(k), color="k", lw=1.2, label="measured")
+        ax.plot(sim, color="C0", lw=1.0, label="simulated (from the input)")
+        ax.plot(pred, color="C1", lw=0.8, ls="--", label="one-step prediction")
+        ax.set_ylabel(f"{s.name}, batch {data.labels[k]}")
+    axes[0].legend(loc="best", fontsize="small")
+    axes[-1].set_xlabel("t")
+    f = s.fit
+    fig.suptitle(
+        f"{s.name}: {kind} batches; fit % simulation {f['simulation']['held-out']:.1f}, "
+        f"prediction {f['prediction']['held-out']:.1f} (held-out)",
+        fontsize="medium",
+    )
+    return fig
+
+
+def _residuals_figure(s: StageFit) -> Any:
+    """Residual autocorrelation and residual/input cross-correlation with their band."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 5), layout="constrained")
+    a1, a2 = fig.subplots(2, 1)
+    lags = np.arange(s.autocorrelation.size)
+    for ax, r, title in (
+        (
+            a1,
+            s.autocorrelation,
+            f"residual autocorrelation (Ljung-Box p = {s.ljung_box['p_value']:.3g})",
+        ),
+        (a2, s.cross_correlation, f"cross-correlation of the residual with {s.input}(t - τ)"),
+    ):
+        ax.vlines(lags, 0, r, color="C0")
+        ax.plot(lags, r, "o", color="C0", ms=3)
+        ax.axhspan(-s.band, s.band, color="0.85", zorder=0, label="confidence band")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_title(f"{s.name}: {title}", fontsize="medium")
+    a2.set_xlabel("lag τ")
+    a1.legend(loc="upper right", fontsize="small")
+    return fig
+
+
+def _criterion_figure(s: StageFit, rows: list[dict], criterion: str) -> Any:
+    """The criterion against the number of parameters, the chosen orders starred."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4), layout="constrained")
+    ax = fig.subplots()
+    p = np.array([r["parameters"] for r in rows])
+    v = np.array([r[criterion] for r in rows])
+    ax.plot(p, v, "o", color="C0", ms=4)
+    j = next(j for j, r in enumerate(rows) if (r["na"], r["nb"], r["delay"]) == s.orders)
+    ax.plot(p[j], v[j], "*", color="C3", ms=14, label=f"chosen (na, nb, delay) = {s.orders}")
+    ax.set_xlabel("parameters na + nb")
+    ax.set_ylabel(criterion.upper())
+    ax.set_title(f"{s.name}: order selection over (na, nb, delay)", fontsize="medium")
+    ax.legend(fontsize="small")
+    return fig
 
 
 def write_identification(ident: Identification, data: BatchData, out: str | Path) -> list[str]:

@@ -17,10 +17,14 @@ import numpy as np
 import scipy.special
 
 from .._arrays import frozen
+from .._files import _read_text
 from ..exceptions import CascadeILCError, IdentificationError
 from ..models import Cascade, SubProcess
 
 __all__ = ["Identification", "StageFit", "scenario_toml"]
+
+#: Largest ``identification.json`` read (bytes).
+MAX_REPORT_BYTES = 64 * 2**20
 
 
 @dataclass(frozen=True, eq=False)
@@ -248,9 +252,13 @@ class Identification:
                 held_out=tuple(int(k) for k in data["held_out"]),
                 source=str(data.get("source", "")),
             )
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        except KeyError as exc:  # a key of the format (or "format" itself)
             raise IdentificationError(
                 f"not a cascade-ilc identification report: bad or missing {exc}"
+            ) from None
+        except (TypeError, ValueError, AttributeError):  # their messages may quote values
+            raise IdentificationError(
+                "not a cascade-ilc identification report: a value of the wrong type or shape"
             ) from None
 
     @classmethod
@@ -266,12 +274,23 @@ class Identification:
         -------
         Identification
             The identification it holds.
+
+        Raises
+        ------
+        IdentificationError
+            If the file is not a regular file of at most 64 MiB, not JSON, or not a
+            report; the message names the file, never what it holds.
         """
         p = Path(path)
+        text = _read_text(p, "the identification report", MAX_REPORT_BYTES, IdentificationError)
         try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise IdentificationError(f"cannot read the identification {p}: {exc}") from None
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:  # its message gives the line and column only
+            raise IdentificationError(
+                f"{p}: the identification report is not JSON: {exc}"
+            ) from None
+        except (RecursionError, ValueError):  # nesting, or an integer of too many digits
+            raise IdentificationError(f"{p}: the identification report is not JSON") from None
         if not isinstance(data, dict):
             raise IdentificationError(f"{p}: not a cascade-ilc identification report")
         return cls.from_dict(data)

@@ -8,6 +8,7 @@ a few batches) so that the file stays well under a minute.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sqlite3
@@ -20,10 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.signal import lfilter
 
 from cascade_ilc import SweepError, load_sweep, run_sweep
 from cascade_ilc.analysis import choose_filter, robustness, tuning_map, uncertainty_set
 from cascade_ilc.engine import DisturbanceDraw, perturbed_plants, simulate_fast_ensemble
+from cascade_ilc.identification import BatchData, Identification, identify, plausible_plants
 from cascade_ilc.models import SubProcess
 from cascade_ilc.scenarios import load_scenario, make_design
 from cascade_ilc.sweep import (
@@ -165,16 +168,6 @@ class TestDescription:
         with pytest.raises(SweepError, match=match):
             load_sweep(_sweep_file(tmp_path, body))
 
-    def test_identification_report_without_the_module(self, tmp_path):
-        body = "[grid]\nN = [3]\n[uncertainty]\nidentification = 'report.json'\n"
-        try:
-            import cascade_ilc.identification  # noqa: F401
-        except ModuleNotFoundError:
-            with pytest.raises(SweepError, match="not available in this installation"):
-                load_sweep(_sweep_file(tmp_path, body))
-        else:
-            pytest.skip("cascade_ilc.identification exists here")
-
     def test_beta_per_stage_and_the_filter_reach_the_design(self, tmp_path):
         path = tmp_path / "three.toml"
         three = (EXAMPLES / "three_stage.toml").resolve()
@@ -207,6 +200,84 @@ class TestUncertainty:
         p0, p1 = np.sort(np.roots(st.A)), np.sort(np.roots(out.A))
         np.testing.assert_allclose(p1, p0 ** (1 / 1.1))
         np.testing.assert_allclose(out.B.sum() / out.A.sum(), 0.9 * st.B.sum() / st.A.sum())
+
+
+def _identification_report(tmp: Path) -> Path:
+    """identification.json of 6 recorded open-loop batches (T = 40) of the paper's process.
+
+    The stages (42)-(43) of examples/paper.toml, driven by a seeded random valve input,
+    with small equation-error noise; orders given as the true ones, (2, 2, 1) and (1, 1, 0).
+    """
+    plant = _scenario(tmp).plant
+    rng = np.random.default_rng(11)
+    u = rng.uniform(0.0, 1.0, (6, 41))
+    y1 = lfilter(plant.stages[1].B, plant.stages[1].A, u, axis=1)
+    y1 += lfilter([1.0], plant.stages[1].A, 1e-3 * rng.standard_normal(u.shape), axis=1)
+    y0 = lfilter(plant.stages[0].B, plant.stages[0].A, y1, axis=1)
+    y0 += lfilter([1.0], plant.stages[0].A, 1e-3 * rng.standard_normal(u.shape), axis=1)
+    ident = identify(
+        BatchData.from_arrays([y0, y1], u), orders=[(2, 2, 1), (1, 1, 0)], disturbance="none"
+    )
+    path = tmp / "identification.json"
+    path.write_text(json.dumps(ident.to_dict()), encoding="utf-8")
+    return path
+
+
+class TestIdentifiedPlants:
+    BODY = """
+    batches = 3
+    seed = 2
+    noise_seeds = 1
+    [grid]
+    N = [3]
+    [uncertainty]
+    samples = {samples}
+    seed = 5
+    identification = "identification.json"
+    """
+
+    def test_the_sweep_runs_on_the_drawn_plants(self, tmp_path):
+        report = _identification_report(tmp_path)
+        sweep = load_sweep(_sweep_file(tmp_path, self.BODY.format(samples=2)))
+        # the same report, count and seed give the same plants: the model, then 2 draws
+        drawn = plausible_plants(Identification.load(report), 2, seed=5)
+        assert len(sweep.plants) == len(drawn) == 3
+        for mine, theirs in zip(sweep.plants, drawn, strict=True):
+            for s, d in zip(mine.stages, theirs.stages, strict=True):
+                np.testing.assert_array_equal(s.A, d.A)
+                np.testing.assert_array_equal(s.B, d.B)
+        assert not np.array_equal(drawn[1].stages[0].A, drawn[0].stages[0].A)  # a real draw
+        rep = run_sweep(sweep, tmp_path / "results.sqlite")  # serial, in this process
+        store = SweepResults(tmp_path / "results.sqlite", sweep)
+        (p,) = store.points()
+        store.close()
+        assert rep.computed == 1 and p.status == "ok"
+        # the point by hand on the drawn plants (plant-major members, one noise seed each)
+        sc = sweep.scenario
+        seeds = sweep.noise(0)
+        run = simulate_fast_ensemble(
+            _design(sweep, p.params), sc.reference, list(drawn),
+            DisturbanceDraw(sc.disturbances, 3, seeds * 3), keep="sae",
+        )  # fmt: skip
+        last = run.sae[:, -1]
+        assert p.figures["nominal_sae"] == last[0] and p.figures["worst_sae"] == last.max()
+
+    def test_zero_samples_is_the_identified_model(self, tmp_path):
+        report = _identification_report(tmp_path)
+        sweep = load_sweep(_sweep_file(tmp_path, self.BODY.format(samples=0)))
+        model = Identification.load(report).model
+        assert len(sweep.plants) == 1
+        for s, m in zip(sweep.plants[0].stages, model.stages, strict=True):
+            np.testing.assert_array_equal(s.A, m.A)
+            np.testing.assert_array_equal(s.B, m.B)
+
+    def test_a_bad_report_names_the_key(self, tmp_path):
+        (tmp_path / "identification.json").write_text('{"format": "other"}', encoding="utf-8")
+        with pytest.raises(
+            SweepError,
+            match=r"uncertainty.identification: not a cascade-ilc identification report",
+        ):
+            load_sweep(_sweep_file(tmp_path, self.BODY.format(samples=2)))
 
 
 class TestRun:

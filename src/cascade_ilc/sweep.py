@@ -60,7 +60,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import hashlib
-import importlib
 import itertools
 import json
 import math
@@ -80,7 +79,8 @@ from ._executor import CHUNKS_PER_WORKER, check_executor, chunked, workers_of
 from .analysis import VERDICTS, robustness
 from .design import design_baseline, design_cascade
 from .engine import DisturbanceDraw, sae_summary, simulate_fast_ensemble
-from .exceptions import CascadeILCError, ScenarioError, SweepError
+from .exceptions import CascadeILCError, IdentificationError, ScenarioError, SweepError
+from .identification import Identification, plausible_plants
 from .learning_filter import LearningFilter
 from .models import Cascade, SubProcess
 from .scenarios import Scenario, _cascade, _Table, load_scenario
@@ -384,24 +384,23 @@ def _listed_plant(t: _Table, i: int, raw: Any) -> Cascade:
 
 
 def _identified(t: _Table, base: Path) -> tuple[Cascade, ...]:
-    """Plants from an identification report (needs :mod:`cascade_ilc.identification`)."""
+    """Plants from an identification report: the identified model, then ``samples`` draws.
+
+    The draws are :func:`~cascade_ilc.identification.plausible_plants` of the report
+    (stable draws from the estimated parameter covariance, seeded by ``seed``); with
+    ``samples = 0`` the identified model alone.
+    """
+    key = t.key("identification")
     path = base / t.get("identification", None, str)
-    try:
-        ident = importlib.import_module("cascade_ilc.identification")
-    except ModuleNotFoundError:
-        raise SweepError(
-            f"{t.key('identification')}: identification reports are not available in this "
-            "installation (no module cascade_ilc.identification); give gain/time_constant "
-            "ranges or a list of plants instead"
-        ) from None
-    make = getattr(ident, "uncertainty_plants", None)
-    if make is None:
-        raise SweepError(
-            f"{t.key('identification')}: cascade_ilc.identification has no "
-            "uncertainty_plants(report, samples, seed): not available in this version"
-        )
     samples = t.integer("samples", minimum=0, default=0)
-    return tuple(make(path, samples=samples, seed=t.integer("seed", minimum=0, default=0)))
+    seed = t.integer("seed", minimum=0, default=0)
+    try:
+        ident = Identification.load(path)
+        if samples == 0 and isinstance(ident.model, Cascade):  # no draws: the model itself
+            return (ident.model,)
+        return tuple(plausible_plants(ident, samples, seed))
+    except IdentificationError as exc:
+        raise SweepError(f"{key}: {exc}") from None
 
 
 def _wrap_scenario(build: Callable[[], Any]) -> Any:

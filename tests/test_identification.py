@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -321,6 +322,30 @@ class TestReaders:
         assert back.labels == ("7", "8", "9")
         for a, b in zip(back.batches, data.batches, strict=True):
             np.testing.assert_array_equal(a, b)
+
+    def test_column_map_file(self):
+        from cascade_ilc.cli import _column_map
+
+        # examples/identify/columns.toml maps the roles to recorded.csv's column names
+        cols = _column_map(str(Path(__file__).parents[1] / "examples/identify/columns.toml"))
+        assert cols == {
+            "batch": "cycle", "t": "sample", "y0": "cavity", "y1": "hydraulic", "u": "valve"
+        }  # fmt: skip
+
+    def test_hostile_files_never_show_their_content(self, tmp_path):
+        secret = "root:x:0:0:SECRET-TEXT"
+        (tmp_path / "a.csv").write_text(f"batch,t,y0,u\n1,0,{secret},1\n", encoding="utf-8")
+        (tmp_path / "b.csv").write_text(f"{secret}\n1\n", encoding="utf-8")
+        (tmp_path / "c.npz").write_text(secret, encoding="utf-8")
+        (tmp_path / "d.json").write_text(secret, encoding="utf-8")
+        np.savez(tmp_path / "e.npz", y0=np.zeros((1, 2)), u=np.array([[secret] * 2]))
+        calls = {n: (lambda n=n: read_batches(tmp_path / n)) for n in ("a.csv", "b.csv", "c.npz")}
+        calls["d.json"] = lambda: Identification.load(tmp_path / "d.json")
+        calls["e.npz"] = lambda: read_batches(tmp_path / "e.npz")
+        for name, call in calls.items():
+            with pytest.raises(IdentificationError, match=name) as info:
+                call()
+            assert "SECRET" not in str(info.value)  # names the file, never shows what it holds
 
     def test_npz_wide_and_long(self, tmp_path):
         data = two_stage_open_loop(0, K=3, T=20)

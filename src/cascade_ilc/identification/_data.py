@@ -295,11 +295,12 @@ def _npz_arrays(path: Path) -> dict[str, np.ndarray]:
         raise IdentificationError(
             f"{path}: not an .npz file of arrays (numpy cannot read it without pickles)"
         ) from None
-    for k, v in arrays.items():
+    for j, (k, v) in enumerate(arrays.items(), 1):
         if v.dtype.kind not in "iuf":
             kind = _DTYPE_KINDS.get(v.dtype.kind, "non-numbers")
+            name = repr(k) if re.fullmatch(r"([\w-]{1,40}_)?(y\d{1,3}|u|batch|t)", k) else str(j)
             raise IdentificationError(
-                f"{path.name}: array {k!r} holds {kind}; expected real numbers"
+                f"{path.name}: array {name} holds {kind}; expected real numbers"
             )
     return arrays
 

@@ -13,15 +13,25 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 
 from ..exceptions import IdentificationError
 from ._data import BatchData
 
 __all__ = ["HANDLINGS"]
 
+
 #: Ways of handling the repeatable disturbance (see :mod:`cascade_ilc.identification`).
 HANDLINGS = ("difference", "profile", "offset", "batch-offset", "none")
+
+
+def _lfilter(b: Any, a: Any, x: np.ndarray) -> np.ndarray:
+    """:func:`scipy.signal.lfilter` along the time axis, imported when first needed.
+
+    Importing the package must not pay for scipy.signal (tests/test_imports.py).
+    """
+    from scipy.signal import lfilter
+
+    return lfilter(b, a, x, axis=1)
 
 
 # --- regression -----------------------------------------------------------------------
@@ -197,9 +207,7 @@ class _Stage:
     def residuals(self, A: np.ndarray, B: np.ndarray, batches: Sequence[int]) -> np.ndarray:
         """Equation errors ``A y - B x`` from rest, (1)-(2), of the batches (padded rows)."""
         idx = list(batches)
-        return scipy.signal.lfilter(A, [1.0], self.Y[idx], axis=1) - scipy.signal.lfilter(
-            B, [1.0], self.X[idx], axis=1
-        )
+        return _lfilter(A, [1.0], self.Y[idx]) - _lfilter(B, [1.0], self.X[idx])
 
 
 def _shifted(S: np.ndarray, lags: np.ndarray) -> np.ndarray:
@@ -287,9 +295,7 @@ def _outputs(m: _Model, st: _Stage, batches: Sequence[int]) -> tuple[list, list,
     D = np.array([_d(m, k, st.Y.shape[1]) for k in idx])
     r = st.residuals(m.A, m.B, idx) - D
     pred = st.Y[idx] - r
-    sim = scipy.signal.lfilter(m.B, m.A, st.X[idx], axis=1) + scipy.signal.lfilter(
-        [1.0], m.A, D, axis=1
-    )
+    sim = _lfilter(m.B, m.A, st.X[idx]) + _lfilter([1.0], m.A, D)
     cut = [st.lengths[k] for k in idx]
     return tuple([a[j, :L] for j, L in enumerate(cut)] for a in (pred, sim, r))
 

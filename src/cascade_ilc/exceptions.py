@@ -12,6 +12,7 @@ __all__ = [
     "CallOrderError",
     "CascadeILCError",
     "DesignError",
+    "IdentificationError",
     "ModelError",
     "PlottingError",
     "ScenarioError",
@@ -63,3 +64,7 @@ class SweepError(CascadeILCError, ValueError):
 
 class NumericalError(CascadeILCError, ArithmeticError):
     """A numerical method failed on well-formed input (e.g. an SVD that does not converge)."""
+
+
+class IdentificationError(CascadeILCError, ValueError):
+    """Recorded batches or identification settings are unusable; the message names them."""

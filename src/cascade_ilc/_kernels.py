@@ -406,10 +406,8 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     def xr(r: int, lag: int, ln: int) -> str:
         return "0.0" if lag == 0 and r not in fresh else f"x{r}_{lag}_{ln}"
 
-    fresh: set[int] = set()
-    for ln in lanes:
-        put(4, f"ok_{ln} = True")
-    for i in range(S - 2, -1, -1):
+    def output(i: int, src: int) -> None:
+        """Stage i's output (1)-(2): A_i y_i = B_i x + d_i, x the output of row ``src``."""
         for ln in lanes:
             put(4, f"sa_{ln} = 0.0")
         for j in range(1, n[i] + 1):
@@ -419,9 +417,15 @@ def lane_source(key: tuple, W: int = LANES) -> str:
             put(4, f"sb_{ln} = 0.0")
         for j in range(m[i] + 1):
             for ln in lanes:
-                put(4, f"sb_{ln} += b{i}_{j}_{ln} * {xr(i + 1, j, ln)}")
+                put(4, f"sb_{ln} += b{i}_{j}_{ln} * {xr(src, j, ln)}")
         for ln in lanes:
             put(4, f"x{i}_0_{ln} = -sa_{ln} + sb_{ln} + dl[{i}, t, {ln}]")
+
+    fresh: set[int] = set()
+    for ln in lanes:
+        put(4, f"ok_{ln} = True")
+    for i in range(S - 2, -1, -1):
+        output(i, i + 1)
         for ln in lanes:
             put(4, f"cur[{i}, c, {ln}] = x{i}_0_{ln}")
             put(4, f"ok_{ln} = ok_{ln} & (abs(x{i}_0_{ln}) < limit)")
@@ -440,18 +444,7 @@ def lane_source(key: tuple, W: int = LANES) -> str:
         put(4, f"cur[{S}, c, {ln}] = x{S}_0_{ln}")
     fresh.add(S)
     i = S - 1
-    for ln in lanes:
-        put(4, f"sa_{ln} = 0.0")
-    for j in range(1, n[i] + 1):
-        for ln in lanes:
-            put(4, f"sa_{ln} += a{i}_{j}_{ln} * x{i}_{j}_{ln}")
-    for ln in lanes:
-        put(4, f"sb_{ln} = 0.0")
-    for j in range(m[i] + 1):
-        for ln in lanes:
-            put(4, f"sb_{ln} += b{i}_{j}_{ln} * x{S}_{j}_{ln}")
-    for ln in lanes:
-        put(4, f"x{i}_0_{ln} = -sa_{ln} + sb_{ln} + dl[{i}, t, {ln}]")
+    output(i, S)  # the innermost stage, driven by u (row S, already fresh)
     for ln in lanes:
         put(4, f"cur[{i}, c, {ln}] = x{i}_0_{ln}")
         put(4, f"u_{ln} = x{S}_0_{ln}")

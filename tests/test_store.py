@@ -33,9 +33,12 @@ from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.simulation import _Run
 from cascade_ilc.store import (
     APPLICATION_ID,
+    _profile,
+    _tokens,
     batch_digest,
     describe_design,
     design_differences,
+    error_bins,
     fingerprint,
 )
 
@@ -434,6 +437,7 @@ class TestEvents:
             st.attach("a", controller("integrated"))
         con = sqlite3.connect(path)
         con.execute("DROP TABLE events")
+        con.execute("ALTER TABLE history DROP COLUMN error")  # added by version 3
         con.execute("PRAGMA user_version = 1")
         con.close()
         with LearningStore(path, readonly=True) as st:  # read-only: nothing upgraded
@@ -441,8 +445,151 @@ class TestEvents:
         with LearningStore(path) as st:
             st.record_event("a", 0, "note", {"reason": "upgraded"})
         con = sqlite3.connect(path)
-        assert con.execute("PRAGMA user_version").fetchone()[0] == 2
+        assert con.execute("PRAGMA user_version").fetchone()[0] == 3
         con.close()
+
+
+#: The schema of version 2 (git show aabc70a:src/cascade_ilc/store.py), as written then.
+V2_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE controller (
+    name TEXT PRIMARY KEY,
+    form TEXT NOT NULL,
+    fingerprint TEXT NOT NULL,
+    design TEXT NOT NULL,
+    stages INTEGER NOT NULL,
+    T INTEGER NOT NULL,
+    N INTEGER NOT NULL,
+    first INTEGER NOT NULL,
+    batches INTEGER NOT NULL,
+    y BLOB NOT NULL,
+    u BLOB NOT NULL,
+    yr0 BLOB,
+    feedforward BLOB,
+    digest TEXT NOT NULL,
+    stopped TEXT
+);
+CREATE TABLE history (
+    name TEXT NOT NULL,
+    k INTEGER NOT NULL,
+    sae REAL NOT NULL,
+    digest TEXT NOT NULL,
+    PRIMARY KEY (name, k)
+) WITHOUT ROWID;
+CREATE TABLE events (
+    id INTEGER PRIMARY KEY,
+    name TEXT NOT NULL,
+    k INTEGER NOT NULL,
+    kind TEXT NOT NULL,
+    detail TEXT NOT NULL
+);
+"""
+
+
+class TestErrorProfiles:
+    def test_bins_of_300_samples(self):
+        edges = error_bins(300)
+        # 128 bins, edges[j] = floor(300 j / 128): 300 = 2 * 128 + 44, so 44 bins of 3
+        # samples and 84 of 2; by hand: floor(300/128) = 2, floor(600/128) = 4,
+        # floor(900/128) = 7, floor(300 * 127/128) = floor(297.66) = 297.
+        assert edges.size == 129 and edges[0] == 0 and edges[-1] == 300
+        assert list(edges[:4]) == [0, 2, 4, 7] and edges[-2] == 297
+        sizes = np.diff(edges)
+        assert (sizes == 2).sum() == 84 and (sizes == 3).sum() == 44
+        # e(t) = t: a bin's mean is the middle of its samples, (first + last) / 2:
+        # [0, 1] -> 0.5, [2, 3] -> 2.5, [4, 5, 6] -> 5, [297, 298, 299] -> 298.
+        means = np.frombuffer(_profile(np.arange(300.0)), "<f4")
+        assert means.size == 128 and list(means[:3]) == [0.5, 2.5, 5.0] and means[-1] == 298.0
+        # fewer samples than ERROR_BINS: one bin per sample, the error itself.
+        assert list(error_bins(41)) == list(range(42))
+        assert np.array_equal(np.frombuffer(_profile(REF), "<f4"), REF.astype(np.float32))
+        with pytest.raises(StoreError, match="samples must be an integer >= 1, got 0"):
+            error_bins(0)
+
+    def test_round_trip_of_a_long_batch(self, path):
+        # T + 1 = 300 samples: the profile is the hand-made bin mean of y_r - y_0.
+        T300 = 299
+        ref = np.where(np.arange(T300 + 1) < 150, 1.0, 2.0)
+        c = controller("integrated", reference=ref)
+        specs = [SignalSpec(sinusoids=((0.1, 0.2, 0.0),)), SignalSpec(noise=0.05)]
+        d = Disturbances.draw(specs, 3, T300, seed=4).d
+        y, u = np.empty((2, T300 + 1)), np.empty(T300 + 1)
+        errors = []
+        with LearningStore(path) as st:
+            st.attach("c", c)
+            for j in range(3):
+                _Run(c, CascadePlant(PLANT2), True, False).batch(d[:, j], y, u, None)
+                st.save()
+                errors.append(ref - st.state("c").memory.y[0])  # the batch as saved
+        edges = [int(np.floor(j * 300 / 128)) for j in range(129)]  # floor(j (T+1) / B)
+        hand = np.array([[e[a:b].mean() for a, b in zip(edges, edges[1:])] for e in errors])
+        with LearningStore(path, readonly=True) as st:
+            got = st.errors("c")
+            assert list(got.k) == [1, 2, 3] and got.profiles.shape == (3, 128)
+            assert list(got.edges) == edges and got.profiles.dtype == np.float32
+            assert np.array_equal(got.profiles, hand.astype(np.float32))
+            assert list(st.errors("c", after=1).k) == [2, 3]
+            assert list(st.errors("c", after=1, limit=1).k) == [2]
+            assert len(st.errors("c", after=3)) == 0
+            with pytest.raises(StoreError, match="limit must be an integer >= 1 or None, got 0"):
+                st.errors("c", limit=0)
+            with pytest.raises(ValueError, match="read-only"):
+                got.profiles[0, 0] = 1.0
+
+    def _version_2_store(self, path, tmp_path):
+        """A store written with the version-2 schema, holding 2 batches of entry 'c'."""
+        new = tmp_path / "new.db"
+        c = controller("integrated")
+        d = disturbances(2, 3)
+        with LearningStore(new) as st:
+            st.attach("c", c)
+            for j in range(2):
+                run(c, 2, d, [j])
+                st.save()
+            st.record_event("c", 1, "note", {"reason": "old"})
+        con = sqlite3.connect(path, isolation_level=None)
+        con.execute("PRAGMA journal_mode=WAL")
+        con.executescript(V2_SCHEMA)
+        con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+        con.execute("PRAGMA user_version = 2")
+        con.execute("ATTACH ? AS new", (str(new),))
+        for table in ("meta", "controller", "events"):
+            con.execute(f"INSERT INTO {table} SELECT * FROM new.{table}")
+        con.execute("INSERT INTO history SELECT name, k, sae, digest FROM new.history")
+        con.execute("DETACH new")
+        con.close()
+        return c, d, new
+
+    def test_version_2_store_read_only(self, path, tmp_path):
+        self._version_2_store(path, tmp_path)
+        before = path.read_bytes()
+        with LearningStore(path, readonly=True) as st:  # read as it is: no profiles
+            st.check()
+            assert len(st.history("c")) == 2 and len(st.events()) == 1
+            got = st.errors("c")
+            assert len(got) == 0 and got.profiles.shape == (0, 41) and got.edges.size == 42
+        assert path.read_bytes() == before  # nothing upgraded
+
+    def test_version_2_store_is_upgraded(self, path, tmp_path):
+        c, d, new = self._version_2_store(path, tmp_path)
+        with LearningStore(path) as st:
+            st.attach("c", c)
+            assert len(st.errors("c")) == 0  # the old rows keep NULL
+            run(c, 2, d, [2])
+            st.save()
+            st.check()
+            assert list(st.errors("c").k) == [3] and list(st.history("c").k) == [1, 2, 3]
+        con = sqlite3.connect(path)
+        assert con.execute("PRAGMA user_version").fetchone()[0] == 3
+        upgraded = con.execute("SELECT sql FROM sqlite_master WHERE name = 'history'").fetchone()
+        con.close()
+        con = sqlite3.connect(new)  # the statement of a store made at version 3
+        fresh = con.execute("SELECT sql FROM sqlite_master WHERE name = 'history'").fetchone()
+        con.close()
+        assert _tokens(upgraded[0]) == _tokens(fresh[0])
+        with LearningStore(path, readonly=True) as st:
+            st.check()
+            assert list(st.errors("c").k) == [3]
 
 
 class TestReadOnly:
@@ -570,7 +717,7 @@ class TestBadFiles:
         con = sqlite3.connect(path)
         con.execute("PRAGMA user_version = 7")
         con.close()
-        with pytest.raises(StoreError, match=r"schema version 7; .* reads version 2"):
+        with pytest.raises(StoreError, match=r"schema version 7; .* reads version 3"):
             LearningStore(path)
 
     @pytest.mark.parametrize(
@@ -635,6 +782,9 @@ class TestBadFiles:
             ("DELETE FROM history", r"holds 0 batches \(None..None\), expected batches 1..2"),
             ("UPDATE controller SET batches = 5", r"2 batches \(1..2\), expected batches 1..5"),
             ("UPDATE history SET digest = 'x' WHERE k = 2", "memory is not its last batch 2"),
+            ("UPDATE history SET error = zeroblob(8) WHERE k = 2",
+             "history error of batch 2 does not hold 41 float32 values"),
+            ("UPDATE history SET error = 'x'", "history error of batch 1 does not hold 41"),
         ],
     )  # fmt: skip
     def test_damage_detected(self, path, sql, match):

@@ -7,7 +7,9 @@ A :class:`LearningStore` keeps, for every controller attached to it under a name
 - the batch counter and the learning state (:class:`~cascade_ilc.controllers.LearningState`):
   the last complete batch and, for the loop form, the outer ILC's reference ``y_r0``;
 - the SAE (50) history, one row per batch, with a SHA-256 digest of each batch's
-  signals (so two runs can be compared bitwise without keeping every signal).
+  signals (so two runs can be compared bitwise without keeping every signal) and the
+  batch's error ``y_r - y_0`` downsampled to at most :data:`ERROR_BINS` values
+  (:func:`error_bins`; read back with :meth:`LearningStore.errors`).
 
 Every :meth:`LearningStore.save` is one SQLite transaction: a batch's history row, the
 new memory and the counter change together or not at all. The journal is in WAL mode
@@ -16,7 +18,7 @@ cut); a process killed at any other moment leaves the store at the end of the la
 committed batch. Attaching a controller to an entry made for another design is refused,
 naming what differs.
 
-Schema (``PRAGMA user_version = 2``, ``application_id`` 0x43494C43, "CILC")::
+Schema (``PRAGMA user_version = 3``, ``application_id`` 0x43494C43, "CILC")::
 
     meta(key TEXT PRIMARY KEY, value TEXT)           -- JSON, free for the caller
     controller(name TEXT PRIMARY KEY, form, fingerprint, design (JSON), stages, T, N,
@@ -25,12 +27,15 @@ Schema (``PRAGMA user_version = 2``, ``application_id`` 0x43494C43, "CILC")::
                y BLOB, u BLOB, yr0 BLOB, feedforward BLOB,   -- little-endian float64
                digest,                               -- SHA-256 of y and u
                stopped)                              -- JSON {"k", "reason"} or NULL
-    history(name, k, sae REAL, digest, PRIMARY KEY (name, k)) WITHOUT ROWID
+    history(name, k, sae REAL, digest,
+            error BLOB,                              -- little-endian float32, see error_bins
+            PRIMARY KEY (name, k)) WITHOUT ROWID
     events(id INTEGER PRIMARY KEY, name, k INTEGER, kind TEXT, detail TEXT)
                                                      -- JSON detail; see record_event
 
-Schema version 2 added ``events``; a version-1 store gains the (empty) table when it is
-opened for writing.
+Schema version 2 added ``events``, version 3 ``history.error``; an older store gains them
+when it is opened for writing (the table empty, the column NULL in the rows it held). Opened
+read-only, an older store is read as it is (no events, no error profiles).
 """
 
 from __future__ import annotations
@@ -61,21 +66,26 @@ from .models import fmt_number
 
 __all__ = [
     "APPLICATION_ID",
+    "ERROR_BINS",
     "EVENT_KINDS",
     "SCHEMA_VERSION",
+    "ErrorProfiles",
     "Event",
     "LearningStore",
     "StoreHistory",
     "batch_digest",
     "describe_design",
     "design_differences",
+    "error_bins",
     "fingerprint",
 ]
 
 #: ``PRAGMA application_id`` of a store ("CILC").
 APPLICATION_ID = 0x43494C43
 #: ``PRAGMA user_version`` of the schema written by this version.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
+#: Most values of a batch's error profile in ``history.error`` (:func:`error_bins`).
+ERROR_BINS = 128
 
 _SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -101,6 +111,7 @@ CREATE TABLE history (
     k INTEGER NOT NULL,
     sae REAL NOT NULL,
     digest TEXT NOT NULL,
+    error BLOB,
     PRIMARY KEY (name, k)
 ) WITHOUT ROWID;
 CREATE TABLE events (
@@ -124,9 +135,11 @@ EVENT_KINDS = {
     "note": "anything else worth showing beside the batch",
 }
 
-#: Schema versions this version reads, and the tables of ``_SCHEMA`` each lacks; an older
-#: store gains them when opened for writing.
-_UPGRADES = {1: ("events",)}
+#: Schema versions this version reads, and what of ``_SCHEMA`` each lacks of the next: a
+#: table, or a ``table.column`` (its line in ``_SCHEMA`` follows the table's last column, so
+#: that ``ALTER TABLE ... ADD COLUMN`` writes the statement ``_SCHEMA`` holds); an older
+#: store gains them, in order, when opened for writing.
+_UPGRADES = {1: ("events",), 2: ("history.error",)}
 
 #: ``_SCHEMA``'s statements by table name: the one definition of what a store holds.
 _STATEMENTS = {
@@ -134,6 +147,36 @@ _STATEMENTS = {
     for st in _SCHEMA.split(";")
     if st.strip()
 }
+
+
+def _added_since(version: int) -> set[str]:
+    """The tables and ``table.column`` of ``_SCHEMA`` that a store of ``version`` lacks."""
+    return {item for v, items in _UPGRADES.items() if v >= version for item in items}
+
+
+def _column(item: str) -> str:
+    """The definition of a ``table.column`` in ``_SCHEMA`` (e.g. ``"error BLOB"``)."""
+    table, column = item.split(".")
+    return re.search(rf"\n\s*({column} [^,\n]*),", _STATEMENTS[table]).group(1)
+
+
+def _statement(table: str, version: int) -> str:
+    """``table``'s CREATE TABLE statement in a store of ``version`` (later columns left out)."""
+    statement = _STATEMENTS[table]
+    for item in _added_since(version):
+        if item.startswith(f"{table}."):
+            statement = statement.replace(f"\n    {_column(item)},", "")
+    return statement
+
+
+def _upgrade(con: sqlite3.Connection, version: int) -> None:
+    """Bring the schema of a store of ``version`` to :data:`SCHEMA_VERSION`."""
+    for v in range(version, SCHEMA_VERSION):
+        for item in _UPGRADES[v]:
+            if "." in item:
+                con.execute(f"ALTER TABLE {item.split('.')[0]} ADD COLUMN {_column(item)}")
+            else:
+                con.execute(_statement(item, v + 1))
 
 
 def _tokens(sql: str | None) -> tuple[str, ...]:
@@ -145,16 +188,18 @@ def _tokens(sql: str | None) -> tuple[str, ...]:
 def _expected(version: int) -> tuple[frozenset, dict[str, tuple]]:
     """The schema objects of a store of ``version``, and every table's columns.
 
-    Built by running ``_SCHEMA`` (less the tables added since ``version``) in memory,
-    so that whatever the schema becomes, the check follows it. Objects are
-    ``(type, name, table, tokens of the statement)``; columns ``(name, type, notnull)``.
+    Built by running ``_SCHEMA`` (less the tables and columns added since ``version``)
+    in memory, so that whatever the schema becomes, the check follows it. An upgraded
+    store holds the same statements (an added column follows the table's last one).
+    Objects are ``(type, name, table, tokens of the statement)``; columns
+    ``(name, type, notnull)``.
     """
-    missing = {t for v, tables in _UPGRADES.items() if v >= version for t in tables}
+    missing = _added_since(version)
     con = sqlite3.connect(":memory:")
     try:
-        for name, statement in _STATEMENTS.items():
+        for name in _STATEMENTS:
             if name not in missing:
-                con.execute(statement)
+                con.execute(_statement(name, version))
         rows = con.execute("SELECT type, name, tbl_name, sql FROM sqlite_master").fetchall()
         objects = frozenset((t, n, tb, _tokens(sql)) for t, n, tb, sql in rows)
         columns = {
@@ -379,6 +424,40 @@ def _blob(arr: np.ndarray) -> bytes:
     return np.ascontiguousarray(arr, dtype="<f8").tobytes()
 
 
+def error_bins(samples: int) -> np.ndarray:
+    """The bins of t over which a batch's error profile averages its error.
+
+    ``samples = T + 1`` samples make ``B = min(T + 1, ERROR_BINS)`` bins; bin ``j`` holds
+    the samples ``t`` with ``edges[j] <= t < edges[j + 1]``, ``edges[j] = floor(j (T + 1)
+    / B)``: consecutive, each of ``floor((T + 1) / B)`` or one more samples (T + 1 = 300:
+    84 bins of 2 samples and 44 of 3, the first ``[0, 2)``, the last ``[297, 300)``).
+
+    Parameters
+    ----------
+    samples : int
+        ``T + 1``, at least 1.
+
+    Returns
+    -------
+    numpy.ndarray
+        The ``B + 1`` edges (int64), from 0 to ``T + 1``.
+    """
+    if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 1:
+        raise StoreError(f"samples must be an integer >= 1, got {samples!r}")
+    bins = min(int(samples), ERROR_BINS)
+    edges = np.arange(bins + 1, dtype=np.int64) * int(samples) // bins
+    edges.setflags(write=False)
+    return edges
+
+
+def _profile(error: np.ndarray) -> bytes:
+    """The error profile stored in ``history.error``: bin means (:func:`error_bins`), float32."""
+    edges = error_bins(error.size)
+    means = np.add.reduceat(error, edges[:-1]) / np.diff(edges)
+    with np.errstate(over="ignore"):  # a diverged batch: its profile holds inf
+        return np.ascontiguousarray(means, dtype="<f4").tobytes()
+
+
 def _array(blob: bytes | None, shape: tuple[int, ...], what: str) -> np.ndarray:
     if not isinstance(blob, bytes) or len(blob) != 8 * int(np.prod(shape)):
         raise StoreError(f"the store is damaged: {what} does not hold {shape} float64 values")
@@ -408,6 +487,33 @@ class StoreHistory:
 
     def __len__(self) -> int:
         return len(self.digest)
+
+
+@dataclass(frozen=True, eq=False)
+class ErrorProfiles:
+    """The error profiles of one controller's batches in a store (read-only arrays).
+
+    Attributes
+    ----------
+    name : str
+        The controller's entry.
+    k : numpy.ndarray
+        Batch numbers, increasing (batches recorded before schema version 3 have no
+        profile and are left out).
+    profiles : numpy.ndarray
+        ``(len(k), B)`` float32: row ``i`` is batch ``k[i]``'s error ``y_r - y_0``
+        averaged over the bins of :attr:`edges`.
+    edges : numpy.ndarray
+        The ``B + 1`` bin edges in samples (:func:`error_bins` of ``T + 1``).
+    """
+
+    name: str
+    k: np.ndarray
+    profiles: np.ndarray
+    edges: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.k.size)
 
 
 @dataclass(frozen=True)
@@ -577,8 +683,7 @@ class LearningStore:
         if version in _UPGRADES:
             self._check_schema(version)
             with self.transaction():
-                for table in _UPGRADES[version]:
-                    con.execute(_STATEMENTS[table])
+                _upgrade(con, version)
                 con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             version = SCHEMA_VERSION
         if version != SCHEMA_VERSION:
@@ -973,6 +1078,52 @@ class LearningStore:
         )
 
     @_guarded
+    def errors(self, name: str, *, after: int = 0, limit: int | None = None) -> ErrorProfiles:
+        """The error profile of every batch an entry recorded one (``history.error``).
+
+        Parameters
+        ----------
+        name : str
+            The entry.
+        after : int, optional
+            Only batches above this one (to poll for new ones).
+        limit : int, optional
+            At most this many batches, the first ones above ``after`` (to read a long
+            history in pages).
+
+        Returns
+        -------
+        ErrorProfiles
+            One row per batch that has a profile, in order; none for a store of schema
+            version 2 or older opened read-only.
+        """
+        row = self._need(name)
+        if limit is not None and (
+            isinstance(limit, bool) or not isinstance(limit, int | np.integer) or limit < 1
+        ):
+            raise StoreError(f"errors: limit must be an integer >= 1 or None, got {limit!r}")
+        edges = error_bins(row["T"] + 1)
+        bins = edges.size - 1
+        columns = self._db.execute("PRAGMA table_info(history)").fetchall()
+        rows = []
+        if any(c[1] == "error" for c in columns):  # not in a version-2 store read as it is
+            rows = self._db.execute(
+                "SELECT k, error FROM history WHERE name = ? AND k > ? AND error IS NOT NULL "
+                "ORDER BY k LIMIT ?",
+                (name, int(after), -1 if limit is None else int(limit)),
+            ).fetchall()
+        for k, blob in rows:
+            if type(k) is not int or not isinstance(blob, bytes) or len(blob) != 4 * bins:
+                raise StoreError(
+                    f"the store is damaged: {name!r} history error of batch {k!r} does not "
+                    f"hold {bins} float32 values"
+                )
+        k = np.array([r[0] for r in rows], dtype=np.int64)
+        k.setflags(write=False)
+        data = np.frombuffer(b"".join(r[1] for r in rows), dtype="<f4")  # read-only
+        return ErrorProfiles(name=name, k=k, profiles=data.reshape(k.size, bins), edges=edges)
+
+    @_guarded
     def last_sae(self, name: str) -> float:
         """SAE (50) of the last batch an entry recorded.
 
@@ -1124,8 +1275,11 @@ class LearningStore:
                 "is writing this store)"
             )
         digest = batch_digest(state.memory)
-        value = float(sae(controller.reference - state.memory.y0))  # (50)
-        self._db.execute("INSERT INTO history VALUES (?, ?, ?, ?)", (name, done, value, digest))
+        error = controller.reference - state.memory.y0
+        self._db.execute(
+            "INSERT INTO history (name, k, sae, digest, error) VALUES (?, ?, ?, ?, ?)",
+            (name, done, float(sae(error)), digest, _profile(error)),  # (50)
+        )
         y, u, yr0, ff = self._state_blobs(state)
         self._db.execute(
             "UPDATE controller SET batches = ?, y = ?, u = ?, yr0 = ?, feedforward = ?, "
@@ -1170,6 +1324,7 @@ class LearningStore:
             if last != row["digest"]:
                 raise StoreError(f"{self._path}: {name!r} memory is not its last batch {hi}")
             self.history(name)  # every row of the types of its columns
+            self.errors(name)  # every profile of its length
             note = self.stopped(name)
             if note is not None and note["k"] != done + 1:  # save(stopped=) records k = done + 1
                 raise StoreError(

@@ -17,6 +17,7 @@ import pytest
 
 from cascade_ilc import LearningStore, PlottingError, StoreError, resume_campaign, run_campaign
 from cascade_ilc.dashboard import (
+    EntryView,
     StoreWatcher,
     design_rows,
     downsample,
@@ -324,6 +325,66 @@ class TestWatcher:
     def test_bad_buffer(self, tmp_path):
         with pytest.raises(StoreError, match="buffer must be an integer >= 1"):
             StoreWatcher(tmp_path / "x.db", buffer=0)
+        with pytest.raises(StoreError, match="profiles must be an integer >= 2, got 1"):
+            StoreWatcher(tmp_path / "x.db", profiles=1)
+
+    def test_heat_map_of_batches_written_before_it_started(self, tmp_path):
+        # The campaign runs 6 batches before the watcher opens the store: the heat map
+        # still holds all 6 (the store's error profiles), not only the last one seen.
+        sc = load_scenario(write_scenario(tmp_path))
+        db = tmp_path / "h.db"
+        run_campaign(sc, db, 6)
+        w = StoreWatcher(db)
+        w.poll()
+        view = w.entries["solution2"]
+        with LearningStore(db, readonly=True) as st:
+            stored = st.errors("solution2")
+            mem = st.state("solution2").memory
+        assert view.profile_k.tolist() == stored.k.tolist() == [1, 2, 3, 4, 5, 6]
+        np.testing.assert_array_equal(view.profiles, stored.profiles)
+        assert [k for k, _ in view.seen] == [6]  # the rolling buffer alone: one batch
+        hm = error_heatmap(view.profile_k, view.profiles)
+        # T + 1 = 41 <= 128 samples: one bin per sample, so row 6 is y_r - y_0 of the
+        # last batch itself (in float32)
+        ref = np.asarray(view.design["reference"])
+        assert hm.image.shape == (6, 41) and hm.k0 == 1 and hm.dk == 1
+        np.testing.assert_array_equal(hm.image[5], (ref - mem.y[0]).astype(np.float32))
+        resume_campaign(db, batches=9)
+        assert w.poll() is True
+        assert view.profile_k.tolist() == list(range(1, 10))  # read incrementally
+        w.close()
+
+    def test_profiles_thinned_over_the_whole_campaign(self):
+        # 1000 batches kept in at most 10 rows: stride 128 (stride 64 would keep the 16
+        # batches 1, 65, ..., 961 and the latest, 17 > 10), so 1 + 128 i for i = 0..7
+        # and the latest, 1000; the same whether they come in one page or one by one.
+        k = np.arange(1, 1001)
+        p = np.repeat(k[:, None], 3, axis=1).astype(np.float32)  # profile = its batch
+        edges = np.array([0, 1, 2, 3])
+        whole, single = EntryView("a", {}), EntryView("a", {})
+        whole.keep_profiles(k, p, edges, 10)
+        for i in range(k.size):
+            single.keep_profiles(k[i : i + 1], p[i : i + 1], edges, 10)
+        expected = [1 + 128 * i for i in range(8)] + [1000]
+        assert whole.profile_k.tolist() == single.profile_k.tolist() == expected
+        assert whole.stride == single.stride == 128
+        assert whole.profiles[:, 0].tolist() == expected  # each row the profile of its batch
+
+    def test_store_without_profiles_falls_back_to_the_batches_seen(self, tmp_path):
+        sc = load_scenario(write_scenario(tmp_path))
+        db = tmp_path / "v2.db"
+        run_campaign(sc, db, 3)
+        con = sqlite3.connect(db)  # as a version-2 store holds it: no error column
+        con.execute("ALTER TABLE history DROP COLUMN error")
+        con.execute("PRAGMA user_version = 2")
+        con.commit()
+        con.close()
+        w = StoreWatcher(db)
+        assert w.poll() is True and w.error is None
+        view = w.entries["solution2"]
+        assert view.profile_k.size == 0 and view.edges is None
+        assert [k for k, _ in view.seen] == [3]
+        w.close()
 
 
 class TestApp:
@@ -344,6 +405,9 @@ class TestApp:
         src = page.sources["solution2"]
         assert list(src.data["k"]) == [1, 2, 3] and page.sent["solution2"] == 3
         figs = page.figs["solution2"]  # the last entry is shown in detail
+        # the heat map: batches 1..3 written before the page opened, over t = 0..T + 1
+        assert figs["heat"].data["image"][0].shape == (3, 41) and figs["heat"].data["dw"] == [41]
+        assert "batches 1..3 from the store" in figs["heat_fig"].title.text
         assert list(figs["timing"].data["misses"]) == [1] and figs["live"].visible
         assert 'data-entry="solution2">3</span> of 3' in page.status.object
         resume_campaign(db, batches=8)

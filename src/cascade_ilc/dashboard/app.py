@@ -216,7 +216,7 @@ class Dashboard:
         inp.line("t", "lo", source=src_u, color="red", line_dash="dotted", legend_label="bounds")
         inp.line("t", "hi", source=src_u, color="red", line_dash="dotted")
         heat = figure(
-            title=f"{name}: error y_r - y0 (batches seen)",
+            title=f"{name}: error y_r - y0",
             height=320,
             sizing_mode="stretch_width",
             x_axis_label="t",
@@ -244,6 +244,7 @@ class Dashboard:
             "y": src_y,
             "u": src_u,
             "heat": src_h,
+            "heat_fig": heat,
             "mapper": mapper,
             "timing": src_t,
             "note": note,
@@ -285,16 +286,26 @@ class Dashboard:
                 "lo": np.where(np.isfinite(lo), lo, np.nan),
                 "hi": np.where(np.isfinite(hi), hi, np.nan),
             }
-        seen = list(view.seen)
-        if seen:
+        seen, hm = list(view.seen), None
+        if view.profile_k.size:  # the whole campaign, from the store's error profiles
+            hm = error_heatmap(view.profile_k, view.profiles)
+            width = float(view.edges[-1])  # the bins cover t = 0..T
+            held = f"batches {view.profile_k[0]}..{view.profile_k[-1]} from the store"
+            if hm.dk > 1:
+                held += f" (a row per {hm.dk} batches)"
+        elif seen:  # a store without profiles: the batches seen since the page opened
             hm = error_heatmap([s[0] for s in seen], [s[1] for s in seen])
+            width = hm.image.shape[1] * hm.dt
+            held = f"the last {len(seen)} batches seen since this page opened"
+        if hm is not None:
+            figs["heat_fig"].title.text = f"{name}: error y_r - y0, {held}"
             top = float(np.nanmax(np.abs(hm.image))) if np.isfinite(hm.image).any() else 1.0
             figs["mapper"].low, figs["mapper"].high = -top or -1.0, top or 1.0
             figs["heat"].data = {
                 "image": [hm.image],
                 "x": [0],
                 "y": [hm.k0 - 0.5],  # row i centred on its first batch
-                "dw": [hm.image.shape[1] * hm.dt],
+                "dw": [width],
                 "dh": [hm.image.shape[0] * hm.dk],
             }
         tm = timing_series(name, self.watcher.timing.get(name, ()), self.max_points)
@@ -309,9 +320,7 @@ class Dashboard:
         figs["note"].object = (
             f"latency in {html.escape(tm.unit)}; {int(tm.misses.sum())} deadline misses"
             if tm.k.size
-            else "No timing events (live control records them, a simulated campaign does not). "
-            f"The heat map holds the batches seen since this page opened (at most "
-            f"{self.watcher.buffer}); the store keeps the signals of the last batch only."
+            else "No timing events (live control records them, a simulated campaign does not)."
         )
 
     def update(self) -> None:

@@ -4,8 +4,10 @@ A :class:`StoreWatcher` opens the store with ``LearningStore(path, readonly=True
 (SQLite ``mode=ro``: nothing is created, upgraded, written or locked) and, on each
 :meth:`StoreWatcher.poll`, first asks SQLite whether anything was committed since
 (``PRAGMA data_version``, one pragma); only then does it read the history rows after
-the last batch it has, the events after the last id it has, and the last batch of the
-entries whose counter moved. Every statement is its own read transaction, so no read
+the last batch it has, the error profiles (``history.error``) after the last one it has,
+the events after the last id it has, and the last batch of the entries whose counter
+moved. The error profiles of a long campaign are thinned as they come (:class:`EntryView`),
+so that what is kept stays bounded however many batches the store holds. Every statement is its own read transaction, so no read
 lock is held between polls and the writer's checkpoints are never held back.
 """
 
@@ -23,6 +25,9 @@ from ..store import Event, LearningStore
 from .data import MARKS
 
 __all__ = ["EntryView", "StoreWatcher"]
+
+#: Error profiles read per query (a first read of a long campaign takes several).
+_PAGE = 4096
 
 
 @dataclass(eq=False)
@@ -43,8 +48,19 @@ class EntryView:
         ``{"k", "reason"}`` once stopped.
     last : tuple or None
         ``(k, y, u)`` of the last complete batch seen (``None`` before the first).
+    profile_k : numpy.ndarray
+        Batches whose error profile (:meth:`~cascade_ilc.store.LearningStore.errors`) is
+        kept: every ``stride``-th from the first batch with a profile, and the latest.
+    profiles : numpy.ndarray
+        ``(len(profile_k), B)`` float32: their profiles.
+    edges : numpy.ndarray or None
+        The profiles' ``B + 1`` bin edges in samples (``None`` before the first).
+    stride : int
+        Batches between kept profiles: doubled whenever more than the watcher's
+        ``profiles`` would be kept, so the whole campaign stays covered.
     seen : collections.deque
-        ``(k, y_r - y_0)`` of the batches seen while watching, the latest ``buffer``.
+        ``(k, y_r - y_0)`` of the batches seen while watching, the latest ``buffer``
+        (the heat map of a store without profiles, schema version 2 or older).
     """
 
     name: str
@@ -54,7 +70,44 @@ class EntryView:
     batches: int = 0
     stopped: dict[str, Any] | None = None
     last: tuple[int, np.ndarray, np.ndarray] | None = None
+    profile_k: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    profiles: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.float32))
+    edges: np.ndarray | None = None
+    stride: int = 1
     seen: deque = field(default_factory=deque)
+
+    def keep_profiles(self, k: np.ndarray, profiles: np.ndarray, edges: np.ndarray, most: int):
+        """Add the profiles of later batches, then thin to at most ``most`` (``>= 2``).
+
+        Kept are the batches ``k0 + i * stride`` (``k0`` the first batch with a profile)
+        and the latest one; ``stride`` doubles until at most ``most`` remain.
+
+        Parameters
+        ----------
+        k : numpy.ndarray
+            Batches, increasing, after the last one kept.
+        profiles : numpy.ndarray
+            ``(len(k), B)``: their profiles.
+        edges : numpy.ndarray
+            Their bin edges.
+        most : int
+            Bound on the profiles kept.
+        """
+        if not k.size:
+            return
+        if self.edges is None:
+            self.profiles = np.zeros((0, profiles.shape[1]), dtype=np.float32)
+        self.edges = edges
+        ks = np.concatenate([self.profile_k, k])
+        ps = np.concatenate([self.profiles, profiles])
+        while True:
+            on = (ks - ks[0]) % self.stride == 0
+            on[-1] = True  # the latest batch is always shown
+            ks, ps = ks[on], ps[on]
+            if ks.size <= most:
+                break
+            self.stride *= 2
+        self.profile_k, self.profiles = ks, ps
 
 
 class StoreWatcher:
@@ -66,8 +119,11 @@ class StoreWatcher:
         The store. It may not exist yet, or not be a store yet: :meth:`poll` keeps
         trying and says why in :attr:`error`.
     buffer : int, optional
-        Batches whose signals are kept per entry for the heat map (the store keeps
-        only the last batch's signals).
+        Batches whose signals are kept per entry for the heat map of a store without
+        error profiles (schema version 2 or older keeps only the last batch's signals).
+    profiles : int, optional
+        Bound on the error profiles kept per entry (``>= 2``; thinned evenly over the
+        whole campaign, :meth:`EntryView.keep_profiles`).
     max_events : int, optional
         Events kept per category (marks, timing per entry, the event list).
 
@@ -91,12 +147,24 @@ class StoreWatcher:
         Polls made, and polls that found something new and read it.
     """
 
-    def __init__(self, path: str | PathLike, *, buffer: int = 200, max_events: int = 2000):
-        for name, value in (("buffer", buffer), ("max_events", max_events)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise StoreError(f"{name} must be an integer >= 1, got {value!r}")
+    def __init__(
+        self,
+        path: str | PathLike,
+        *,
+        buffer: int = 200,
+        max_events: int = 2000,
+        profiles: int = 400,
+    ):
+        for name, value, least in (
+            ("buffer", buffer, 1),
+            ("max_events", max_events, 1),
+            ("profiles", profiles, 2),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise StoreError(f"{name} must be an integer >= {least}, got {value!r}")
         self.path = path
         self.buffer = buffer
+        self.profiles = profiles
         self.entries: dict[str, EntryView] = {}
         self.marks: deque[Event] = deque(maxlen=max_events)
         self.timing: dict[str, deque[Event]] = {}
@@ -151,6 +219,12 @@ class StoreWatcher:
             if len(new):
                 view.k = np.concatenate([view.k, new.k])
                 view.sae = np.concatenate([view.sae, new.sae])
+            while True:  # in pages, so that a long campaign's first read stays bounded
+                after = int(view.profile_k[-1]) if view.profile_k.size else 0
+                page = st.errors(name, after=after, limit=_PAGE)
+                view.keep_profiles(page.k, page.profiles, page.edges, self.profiles)
+                if len(page) < _PAGE:
+                    break
             view.stopped = st.stopped(name)
             batches = st.batches(name)
             if batches != view.batches or view.last is None:

@@ -1,11 +1,13 @@
 """The dashboard's cost per poll on a store of 10^5 batches per entry.
 
 The store is made by a real campaign (2 entries, T = 40, 1 batch), whose history is then
-extended to 10^5 batches per entry with synthetic rows (SAE and digest), written straight
+extended to 10^5 batches per entry with synthetic rows (SAE, digest and error profile),
+written straight
 into the ``history`` table, with an ``aborted`` event every 1000 batches: running 10^5
 batches would take minutes (bench_store.py does) and the dashboard reads only these rows.
 Reported: the first poll (reads everything), a poll with nothing new (``PRAGMA
-data_version`` only), a poll after one more batch, and the plot data of one entry.
+data_version`` only), a poll after one more batch, and the plot data of one entry (SAE
+series, heat map).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from cascade_ilc import LearningStore, paper_scenario, run_campaign
-from cascade_ilc.dashboard import StoreWatcher, sae_series
+from cascade_ilc.dashboard import StoreWatcher, error_heatmap, sae_series
 from cascade_ilc.scenarios import scenario_from_dict
 
 BATCHES = 100_000
@@ -32,9 +34,13 @@ def _store(path: Path) -> None:
     rng = np.random.default_rng(0)
     con = sqlite3.connect(path, isolation_level=None)
     con.execute("BEGIN")
+    profile = rng.normal(size=41).astype("<f4").tobytes()  # T + 1 = 41 bins
     for name in ("solution1", "solution2"):
-        rows = ((name, k, float(s), "0" * 64) for k, s in enumerate(rng.uniform(1, 2, BATCHES), 2))
-        con.executemany("INSERT INTO history VALUES (?, ?, ?, ?)", rows)
+        rows = (
+            (name, k, float(s), "0" * 64, profile)
+            for k, s in enumerate(rng.uniform(1, 2, BATCHES), 2)
+        )
+        con.executemany("INSERT INTO history VALUES (?, ?, ?, ?, ?)", rows)
     con.execute("COMMIT")
     con.close()
     with LearningStore(path) as st, st.transaction():
@@ -66,7 +72,8 @@ def run() -> dict[str, float]:
 
         def one_more() -> None:
             con.execute(
-                "INSERT INTO history VALUES ('solution2', ?, 1.5, ?)", (k[0], "0" * 64)
+                "INSERT INTO history VALUES ('solution2', ?, 1.5, ?, zeroblob(164))",
+                (k[0], "0" * 64),
             )  # another process commits a batch
             k[0] += 1
             assert w.poll()
@@ -76,6 +83,8 @@ def run() -> dict[str, float]:
         view = w.entries["solution2"]
         series = _time(lambda: sae_series("solution2", view.k, view.sae, w.marks, 2000), 10)
         s = sae_series("solution2", view.k, view.sae, w.marks, 2000)
+        heat = _time(lambda: error_heatmap(view.profile_k, view.profiles), 10)
+        hm = error_heatmap(view.profile_k, view.profiles)
         w.close()
     figures = {
         "batches_per_entry": int(view.k.size),
@@ -85,6 +94,9 @@ def run() -> dict[str, float]:
         "sae_series_ms": series * 1e3,
         "points_sent": int(s.k.size),
         "marks": int(s.marks["aborted"][0].size),
+        "profiles_kept": int(view.profile_k.size),
+        "heatmap_ms": heat * 1e3,
+        "heatmap_rows": int(hm.image.shape[0]),
     }
     for key, value in figures.items():
         print(f"{key:>26}: {value:.4g}" if isinstance(value, float) else f"{key:>26}: {value}")

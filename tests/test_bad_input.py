@@ -85,6 +85,7 @@ from cascade_ilc.models import fmt_number
 from cascade_ilc.plotting import plot_outputs, plot_sae, save_figure
 from cascade_ilc.prediction import banded_predictor, delta_t
 from cascade_ilc.scenarios import scenario_from_dict
+from cascade_ilc.store import error_bins
 from cascade_ilc.supervisor import Supervisor
 from cascade_ilc.sweep import load_sweep, run_sweep
 
@@ -662,6 +663,10 @@ CASES: list[Case] = [
     key("supervisor", {"revert_cutoff": 4}, SC, r"supervisor.revert_cutoff must be in \(0, π\) rad/sample, got 4"),
     key("supervisor", {"drift": 0}, SC, r"supervisor.drift must be a positive number, got 0"),
     api("`Supervisor(settings=)`", "a dict", SC, r"settings must be a SupervisorSettings, got dict", lambda: Supervisor({})),
+    # -- store error profiles (issue 16 follow-up) --
+    Case("`resume_campaign(store=)`", "an error profile of 2 values", ST, r"c.db: the store is damaged: 'solution1' history error of batch 1 does not hold 11 float32 values", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE history SET error = zeroblob(8)"))),
+    Case("`LearningStore.errors(limit=)`", "0", ST, r"errors: limit must be an integer >= 1 or None, got 0", lambda tmp: LearningStore(store_with_design(tmp)).errors("c", limit=0)),
+    api("`error_bins(samples=)`", "0", ST, r"samples must be an integer >= 1, got 0", lambda: error_bins(0)),
 ]  # fmt: skip
 
 

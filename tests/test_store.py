@@ -1,5 +1,6 @@
 """Tests of cascade_ilc.store and of the controllers' learning state (state / restore)."""
 
+import itertools
 import json
 import sqlite3
 
@@ -522,7 +523,7 @@ class TestErrorProfiles:
                 st.save()
                 errors.append(ref - st.state("c").memory.y[0])  # the batch as saved
         edges = [int(np.floor(j * 300 / 128)) for j in range(129)]  # floor(j (T+1) / B)
-        hand = np.array([[e[a:b].mean() for a, b in zip(edges, edges[1:])] for e in errors])
+        hand = np.array([[e[a:b].mean() for a, b in itertools.pairwise(edges)] for e in errors])
         with LearningStore(path, readonly=True) as st:
             got = st.errors("c")
             assert list(got.k) == [1, 2, 3] and got.profiles.shape == (3, 128)

@@ -7,8 +7,9 @@ A :class:`StoreWatcher` opens the store with ``LearningStore(path, readonly=True
 the last batch it has, the error profiles (``history.error``) after the last one it has,
 the events after the last id it has, and the last batch of the entries whose counter
 moved. The error profiles of a long campaign are thinned as they come (:class:`EntryView`),
-so that what is kept stays bounded however many batches the store holds. Every statement is its own read transaction, so no read
-lock is held between polls and the writer's checkpoints are never held back.
+so that what is kept stays bounded however many batches the store holds. Every statement
+is its own read transaction, so no read lock is held between polls and the writer's
+checkpoints are never held back.
 """
 
 from __future__ import annotations

@@ -607,6 +607,13 @@ def test_page_in_chromium(tmp_path):
                             ".get_model_by_name('supervisor').data.k)"
                         )
                         assert stop == [total]  # the batch the stop event names
+                        # the heat map, from the store's error profiles, holds every batch (batch 1
+                        # was written before the page opened): a row per batch, a column per sample
+                        heat = page.evaluate(
+                            "() => Array.from(Bokeh.documents[0]"
+                            ".get_model_by_name('heat:solution2').data.image[0].shape)"
+                        )
+                        assert heat == [total, 41]
                         assert outside == []
                         # while the page is open and polling, a writer locks the store at
                         # once and can checkpoint all of the WAL (no read left open)

@@ -224,7 +224,9 @@ class Dashboard:
         )
         heat.y_range.flipped = True
         mapper = LinearColorMapper(palette=RdBu11, nan_color=(0, 0, 0, 0))
-        src_h = ColumnDataSource({"image": [], "x": [], "y": [], "dw": [], "dh": []})
+        src_h = ColumnDataSource(
+            {"image": [], "x": [], "y": [], "dw": [], "dh": []}, name=f"heat:{name}"
+        )
         heat.image("image", x="x", y="y", dw="dw", dh="dh", source=src_h, color_mapper=mapper)
         timing = figure(
             title=f"{name}: live control latency per batch",

@@ -92,6 +92,7 @@ from cascade_ilc.models import fmt_number
 from cascade_ilc.plotting import plot_outputs, plot_sae, save_figure
 from cascade_ilc.prediction import banded_predictor, delta_t
 from cascade_ilc.scenarios import scenario_from_dict
+from cascade_ilc.store import error_bins
 from cascade_ilc.supervisor import Supervisor
 from cascade_ilc.sweep import load_sweep, run_sweep
 
@@ -629,7 +630,7 @@ CASES: list[Case] = [
     Case("`resume_campaign(store=)`", "a digest that is not UTF-8", ST, r"c.db: a text value is not UTF-8 \(the file is damaged\)", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE history SET digest = CAST(X'FFFE' AS TEXT)"))),
     Case("`resume_campaign(store=)`", "meta that is not JSON", ST, r"c.db: the store is damaged: meta 'campaign' is not JSON", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE meta SET value = '{x'"))),
     Case("`resume_campaign(store=)`", "meta nested 100,000 deep", ST, r"c.db: the store is damaged: meta 'campaign' is JSON nested too deep", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE meta SET value = '" + "[" * 10**5 + "]" * 10**5 + "'"))),
-    Case("`resume_campaign(store=)`", "table events dropped", ST, r"c.db: not the schema of a learning store \(version 2\): it holds no table 'events'", lambda tmp: resume_campaign(edited_store(tmp, "DROP TABLE events"))),
+    Case("`resume_campaign(store=)`", "table events dropped", ST, r"c.db: not the schema of a learning store \(version 3\): it holds no table 'events'", lambda tmp: resume_campaign(edited_store(tmp, "DROP TABLE events"))),
     Case("`resume_campaign(store=)`", "batches = 'abc'", ST, r"c.db: the store is damaged: 'solution1' column batches holds str, expected INTEGER", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE controller SET batches = 'abc'"))),
     Case("`resume_campaign(store=)`", "a trigger that rewrites SAE", ST, r"c.db: not the schema of a learning store .* holds trigger 'fake' that cascade-ilc did not create", lambda tmp: resume_campaign(edited_store(tmp, "CREATE TRIGGER fake AFTER INSERT ON history BEGIN UPDATE history SET sae = 0; END"))),
     Case("`resume_campaign(store=)`", "batch counter raised by 5", ST, r"c.db: 'solution1' history holds 1 batches \(1..1\), expected batches 1..6", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE controller SET batches = batches + 5"))),
@@ -690,6 +691,10 @@ CASES: list[Case] = [
     Case("`Identification.load(path=)`", "a report with a secret value", IE, r"not a cascade-ilc identification report: a value of the wrong type or shape$", lambda tmp: Identification.load(write(tmp, "r.json", '{"format": "cascade-ilc identification 1", "stages": [{"output": "y0", "input": "u", "orders": {"na": "secret", "nb": 1, "delay": 0}}]}'))),
     Case("`cascade-ilc identify --columns`", "a FIFO named .toml", IE, r"--columns: .*fifo.toml: the column map must be a regular file", lambda tmp: _column_map(str(_fifo(tmp / "fifo.toml")))),
     Case("`cascade-ilc identify --columns`", "a secret key in [columns]", IE, r"--columns: .*c.toml: key 2 of the \[columns\] table is not a role: expected batch, t, y0, y1, ..., u$", lambda tmp: _column_map(str(write(tmp, "c.toml", '[columns]\nu = "valve"\nsecret = "x"\n')))),
+    # -- store error profiles (issue 16 follow-up) --
+    Case("`resume_campaign(store=)`", "an error profile of 2 values", ST, r"c.db: the store is damaged: 'solution1' history error of batch 1 does not hold 11 float32 values", lambda tmp: resume_campaign(edited_store(tmp, "UPDATE history SET error = zeroblob(8)"))),
+    Case("`LearningStore.errors(limit=)`", "0", ST, r"errors: limit must be an integer >= 1 or None, got 0", lambda tmp: LearningStore(store_with_design(tmp)).errors("c", limit=0)),
+    api("`error_bins(samples=)`", "0", ST, r"samples must be an integer >= 1, got 0", lambda: error_bins(0)),
 ]  # fmt: skip
 
 

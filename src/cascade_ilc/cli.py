@@ -183,22 +183,33 @@ def _parser() -> argparse.ArgumentParser:
         "--scenario", type=Path, help="also write DIR/scenario.toml: FILE with the identified model"
     )
     tun = sub.add_parser(
-        "tune", help="choose Solution 2's learning filter for a set of plants around the scenario's"
+        "tune", help="choose Solution 2's horizons, weights and learning filter for a set of plants"
     )
     tun.add_argument("scenario", type=Path, help="scenario file (see examples/paper.toml)")
     tun.add_argument(
         "--uncertainty",
         required=True,
         help="relative ranges per stage, e.g. gain=0.2,tau=0.5 (static gain, dominant time "
-        "constant)",
+        "constant), or an identification.json of `cascade-ilc identify` (its model and --draws "
+        "plausible plants)",
     )
+    tun.add_argument(
+        "--grid",
+        help="candidate designs: default (N-2..N+4, M in 1, 2, M, gamma x0.25, 1, 4), scenario "
+        "(only the filter), or N=-2,0,2;M=1,0;gamma=0.25,1;beta=1 (N offsets, M values with 0 "
+        "for the scenario's, factors)",
+    )
+    tun.add_argument(
+        "--margin", type=float, default=0.01, help="admissible: spectral radius <= 1 - margin"
+    )
+    tun.add_argument("--workers", type=_at_least(1), help="local worker processes for the screen")
     tun.add_argument("--draws", type=_at_least(0), default=200, help="random plants (200)")
     tun.add_argument("--seed", type=_at_least(0), default=0, help="seed of the draws (0)")
     tun.add_argument(
         "--batches",
         type=_at_least(10),
         default=10_000,
-        help="noise-free batches of the check on the whole set (10000; the search: a fifth)",
+        help="noise-free batches of the check on the whole set (10000)",
     )
     tun.add_argument("--out", required=True, type=_directory, help="directory for the result")
     return p
@@ -559,8 +570,8 @@ def _report(
 #: Printed beside a verdict that diverges.
 _RECOMMEND = (
     "  recommendation: do not leave it running as it is: `cascade-ilc tune SCENARIO "
-    "--uncertainty gain=0.2,tau=0.5 --out DIR` chooses a learning filter for which every plant "
-    "of the set converges ([design] learning_filter), and a [supervisor] table watches the "
+    "--uncertainty gain=0.2,tau=0.5 --out DIR` chooses horizons, weights and a learning filter "
+    "for which every plant of the set converges ([design]), and a [supervisor] table watches the "
     "batches (docs/supervisor.md)"
 )
 

@@ -12,6 +12,8 @@ from cascade_ilc.analysis import analyze, robustness
 from cascade_ilc.cli import main
 from cascade_ilc.engine import simulate_fast_ensemble
 from cascade_ilc.exceptions import DesignError
+from cascade_ilc.identification import BatchData, identify
+from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.scenarios import (
     load_scenario,
     make_design,
@@ -20,8 +22,6 @@ from cascade_ilc.scenarios import (
     scenario_from_dict,
 )
 from cascade_ilc.simulation import Disturbances
-from cascade_ilc.identification import BatchData, identify
-from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.tuning import _weights, candidates, scenario_toml, tune, uncertain_plants
 
 PAPER = paper_scenario()
@@ -151,7 +151,8 @@ def test_cli_tune_writes_a_scenario_that_loads(tmp_path, capsys):
     path.write_text(scenario_toml(short_paper().to_dict()), encoding="utf-8")
     out = tmp_path / "tuned"
     code = main(["tune", str(path), "--uncertainty", "gain=0.2,tau=0.5", "--draws", "2",
-                 "--grid", "N=0,1;M=0;gamma=1", "--batches", "1000", "--out", str(out)])  # fmt: skip
+                 "--grid", "N=0,1;M=0;gamma=1", "--batches", "1000",
+                 "--out", str(out)])  # fmt: skip
     assert code == 0
     assert "plants converge" in capsys.readouterr().out
     tuned = load_scenario(out / "tuned.toml")

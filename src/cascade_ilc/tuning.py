@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from .design import Weights
 from .exceptions import DesignError
 from .learning_filter import LearningFilter
-from .design import Weights
 from .models import Cascade, SubProcess
 
 __all__ = [
@@ -561,8 +561,10 @@ def tune_command(args: Any) -> int:
         print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)
         return 2
     v, c = result.verified, result.chosen
-    print(f"screened {len(result.candidates)} candidate designs on {result.screened} plants "
-          f"({source['source']}); admissible: spectral radius <= {1 - result.margin:.4g}")  # fmt: skip
+    print(
+        f"screened {len(result.candidates)} candidate designs on {result.screened} plants "
+        f"({source['source']}); admissible: spectral radius <= {1 - result.margin:.4g}"
+    )
     if c is None:
         print("no candidate design makes every plant of the set converge")
         return 1

@@ -1,8 +1,8 @@
 """``tune`` on the paper's scenario (issue 13 target).
 
 ±20 % static gain and ±50 % dominant time constant per stage: the 16 corners, the nominal
-plant and 200 seeded draws. The learning filter is chosen on the corners and the nominal plant
-(2,000 noise-free batches per cut-off) and checked on all 217 plants over 10^4 noise-free
+plant and 200 seeded draws. Horizons, weights and filter are screened on the corners and the
+nominal plant by the fast analysis and checked on all 217 plants over 10^4 noise-free
 batches with the compiled engine: every plant's final SAE within 1.5x of its own best, and the
 worst final SAE against the unfiltered design's best batch (449.9 noise-free).
 

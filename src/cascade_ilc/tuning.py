@@ -1,23 +1,27 @@
-"""A robust design by default: the learning filter that every plant of a set converges with.
+"""A robust design by default: horizons, weights and learning filter for a set of plants.
 
 :func:`uncertain_plants` builds the set from ranges per stage of the static gain and of the
-dominant time constant (the corners, the nominal plant and seeded draws inside);
-:func:`tune` chooses the cut-off of Solution 2's learning filter (the horizons and weights
-stay the scenario's) so that every plant of the set converges, minimizing the worst final
-SAE, and checks it on the whole set with the compiled engine
-(:func:`~cascade_ilc.engine.simulate_fast_ensemble`):
+dominant time constant (the nominal plant, the corners and seeded draws inside); the set may
+also be an identification's model and its plausible plants
+(:func:`cascade_ilc.identification.plausible_plants`). :func:`tune` chooses Solution 2's
+design so that every plant of the set converges with a margin, minimizing the worst SAE
+limit:
 
-1. every cut-off of a grid is run on the corners and the nominal plant for ``search``
-   noise-free batches (only the repeatable disturbances); a cut-off is admissible when every
-   plant's final SAE is within ``tolerance`` (1.5) of its own best and no longer grows (the
-   last tenth of the batches within 1 %);
-2. among the admissible ones, the one with the smallest worst final SAE is kept;
-3. it is verified on the whole set over ``verify`` batches; if a plant fails, the next lower
-   admissible cut-off is tried;
-4. the verdict of the analysis (:func:`~cascade_ilc.analysis.analyze`, window-independent)
-   is computed for the nominal plant and the corners with the chosen filter.
+1. candidates (:func:`candidates`, :data:`GRID`): the scenario's ``(N, M, γ, β)`` and its
+   neighbours;
+2. each candidate's cut-off: the cut-offs of a grid, scanned downwards, by the fast analysis
+   (:func:`~cascade_ilc.analysis.robustness` without the norms: eigenvalues, the long-run
+   growth rate and the SAE limit of the batch map) on the screened plants (the nominal and
+   the corners, or the nominal and the first draws); admissible when every one converges with
+   a spectral radius and growth rate ``<= 1 - margin``; the admissible cut-off with the
+   smallest worst SAE limit is kept;
+3. the admissible candidates in increasing worst SAE limit are checked on the whole set over
+   ``verify`` noise-free batches with the compiled engine
+   (:func:`~cascade_ilc.engine.simulate_fast_ensemble`): every plant's final SAE within
+   ``tolerance`` (1.5) of its own best and no longer growing (the last tenth within 1 %);
+   the first that passes is chosen.
 
-``cascade-ilc tune`` writes the scenario with that filter and a report.
+``cascade-ilc tune`` writes the scenario with that design and a report.
 """
 
 from __future__ import annotations

@@ -190,3 +190,14 @@ def test_cli_tune_from_an_identification_report(tmp_path, capsys):
     v = analyze(make_design(tuned, "solution2"), ident.model, tuned.reference,
                 tuned.disturbances, transient=False).verdict  # fmt: skip
     assert v.kind == "converges", v.reason
+
+
+def test_run_recommends_tune_beside_a_divergent_verdict(tmp_path, capsys):
+    data = short_paper(30).to_dict()
+    data["design"]["gamma"] = [25.0, 25.0]  # gamma/4, unfiltered: diverges across batches
+    path = tmp_path / "fast.toml"
+    path.write_text(scenario_toml(data), encoding="utf-8")
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--batches", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "diverges across batches" in out
+    assert "cascade-ilc tune SCENARIO" in out and "horizons, weights and a learning filter" in out

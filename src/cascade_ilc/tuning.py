@@ -127,7 +127,8 @@ class Candidate:
         Factors on the scenario's ``γ`` and ``β`` (its values, or their mean where the
         horizon changed).
     cutoff : float or None
-        The learning filter's cut-off chosen for it (``None``: no filter).
+        The learning filter's cut-off chosen for it (the last one tried when none is
+        admissible).
     worst_radius : float
         Worst spectral radius of the batch map over the screened plants, at that cut-off.
     worst_sae_limit : float
@@ -508,6 +509,11 @@ def _plant_set(scenario: Any, args: Any) -> tuple[tuple[Cascade, ...], dict[str,
         from .identification import Identification, plausible_plants
 
         ident = Identification.load(text)
+        if len(ident.stages) != scenario.stages:
+            raise DesignError(
+                f"--uncertainty {text}: the identification has {len(ident.stages)} stage(s), "
+                f"the scenario {scenario.stages}"
+            )
         drawn = plausible_plants(ident, max(args.draws, 1), seed=args.seed)
         source = {"source": "identification", "path": text, "draws": len(drawn) - 1,
                   "rejected_unstable_draws": drawn.rejected, "seed": args.seed}  # fmt: skip

@@ -2,7 +2,8 @@
 
 The batches are open-loop records of the true process (42)-(43) with the paper's
 disturbances (44)-(45) and a PRBS valve profile (new for each batch). Timed: one call of
-:func:`cascade_ilc.identification.identify` (the median of 5), for
+:func:`cascade_ilc.identification.identify` (the median of 5; ``lobo`` once in quick mode,
+5 times with ``--full``), for
 
 * ``given``: orders given, (2, 2, 1) and (1, 1, 0), k-fold validation (5 refits);
 * ``bic``: orders chosen by BIC over na, nb = 1..3, delay 0..3 (36 or 27 candidates per
@@ -42,17 +43,23 @@ def batches(seed: int = 0) -> BatchData:
     return BatchData(("y0", "y1", "u"), tuple(out))
 
 
-def _median_time(call, repeat: int) -> float:
+def _median_time(call, repeat: int):
+    """Median seconds of ``repeat`` calls, and the last call's result."""
     times = []
     for _ in range(repeat):
         start = time.perf_counter()
-        call()
+        result = call()
         times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return statistics.median(times), result
 
 
-def run() -> dict:
+def run(full: bool = False) -> dict:
     """Time the three settings; print a table.
+
+    Parameters
+    ----------
+    full : bool, optional
+        ``lobo`` as the median of 5 calls like the others; otherwise one call.
 
     Returns
     -------
@@ -68,12 +75,18 @@ def run() -> dict:
     results = {}
     print(f"identify {BATCHES} batches of T = {T}, both stages of (42)-(43)")
     for name, kw in settings.items():
-        seconds = _median_time(lambda kw=kw: identify(data, **kw), 5 if name != "lobo" else 1)
-        orders = [s.orders for s in identify(data, **kw).stages]
-        results[name] = {"seconds": seconds, "orders": orders}
-        print(f"  {name:>6}: {seconds:.3f} s  orders {orders}")
+        repeat = 5 if full or name != "lobo" else 1
+        seconds, res = _median_time(lambda kw=kw: identify(data, **kw), repeat)
+        orders = [s.orders for s in res.stages]
+        results[name] = {"seconds": seconds, "calls": repeat, "orders": orders}
+        print(
+            f"  {name:>6}: {seconds:.3f} s (median of {repeat}; target < 1 s: "
+            f"{'met' if seconds < 1 else 'NOT met'})  orders {orders}"
+        )
     return results
 
 
 if __name__ == "__main__":
-    run()
+    import sys
+
+    run(full="--full" in sys.argv)

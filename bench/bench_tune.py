@@ -6,7 +6,9 @@ plant and 200 seeded draws. The learning filter is chosen on the corners and the
 batches with the compiled engine: every plant's final SAE within 1.5x of its own best, and the
 worst final SAE against the unfiltered design's best batch (449.9 noise-free).
 
-Run standalone with ``python bench/bench_tune.py`` or through ``make bench``.
+Quick mode (``make bench``): the search as above, the check on the corners and the nominal
+plant only (17 plants, no draws); ``--full`` checks all 217. Run standalone with
+``python bench/bench_tune.py [--full]`` or through ``make bench``.
 """
 
 from __future__ import annotations
@@ -17,16 +19,33 @@ from cascade_ilc.scenarios import paper_scenario
 from cascade_ilc.tuning import tune, uncertain_plants
 
 
-def run() -> dict:
-    """The chosen filter and its check on the whole set."""
+def run(full: bool = False) -> dict:
+    """The chosen filter and its check on the whole set (``full``) or the corners."""
     sc = paper_scenario()
-    plants = uncertain_plants(sc.plant, 0.2, 0.5, draws=200, seed=0)
+    draws = 200 if full else 0
+    plants = uncertain_plants(sc.plant, 0.2, 0.5, draws=draws, seed=0)
     start = time.perf_counter()
     res = tune(sc, plants)
-    out = {**res.to_dict(), "seconds": time.perf_counter() - start}
-    print(out)
+    out = {
+        "mode": "full" if full else "quick",
+        "plants_checked": len(plants),
+        **res.to_dict(),
+        "seconds": time.perf_counter() - start,
+    }
+    print(f"{len(plants)} plants (nominal, 16 corners, {draws} draws): {out}")
+    lf = res.learning_filter
+    ok = lf is not None and res.verified.get("converged") == res.plants
+    print(
+        f"  filter {'none' if lf is None else lf.to_dict()}: converged on "
+        f"{res.verified.get('converged')} of {res.plants} plants, worst final / own best "
+        f"{res.verified.get('worst_ratio')} (target: every plant within 1.5x: "
+        f"{'met' if ok else 'NOT met'}); worst final SAE {res.verified.get('worst_final')} "
+        "(the unfiltered design's best batch: 449.9 noise-free)"
+    )
     return out
 
 
 if __name__ == "__main__":
-    run()
+    import sys
+
+    run(full="--full" in sys.argv)

@@ -6,7 +6,9 @@ twice its best (diverging) or settles within 1 % of its limit (converging). The 
 engine then runs the same noise-free loop for ``K`` batches, and the bench prints both side
 by side, with the growth per batch the simulation shows over its last half.
 
-Run standalone with ``python bench/bench_verdicts.py`` or through ``make bench``.
+Quick mode (``make bench``): a tenth of the batches (10^4 - 10^5, never fewer than the
+tests' own ``K``); ``--full`` the sizes of ``LONG``. Run standalone with
+``python bench/bench_verdicts.py [--full]`` or through ``make bench``.
 """
 
 from __future__ import annotations
@@ -54,15 +56,24 @@ def _measured(s: np.ndarray, v) -> dict:
     return out
 
 
-def run() -> dict:
-    """Every case: the verdict and its figures beside the simulation's."""
-    figures = {}
+def run(full: bool = False) -> dict:
+    """Every case: the verdict and its figures beside the simulation's.
+
+    Parameters
+    ----------
+    full : bool, optional
+        The batches of ``LONG``; otherwise a tenth (at least the tests' own ``K``).
+    """
+    figures = {"mode": "full" if full else "quick"}
+    print(f"mode: {figures['mode']} (batches in the column after 'sim growth')")
     head = ["case", "verdict", "rate", "±", "horizon", "sim", "best", "sim best", "sim growth"]
     widths = [-26, -12, 14, 9, 9, 9, 11, 11, 13]
     print(
         "".join(f"{h:<{-w}}" if w < 0 else f"{h:>{w}}" for h, w in zip(head, widths, strict=True))
     )
     for name, (design, plant, ref, K) in LONG.items():
+        if not full:
+            K = max(CASES[name][3] if name in CASES else 0, K // 10)
         t0 = time.perf_counter()
         v = analyze(design, plant, ref, batches=50).verdict
         t1 = time.perf_counter()
@@ -97,4 +108,4 @@ def run() -> dict:
 
 
 if __name__ == "__main__":
-    run()
+    run(full="--full" in sys.argv)

@@ -9,7 +9,9 @@
    without the transient norms and with them over K = 10 batches; the exponents of a
    power law fitted to the last three points.
 
-Run standalone with ``python bench/bench_analysis.py`` or through ``make bench``. The
+Quick mode (``make bench``): the growth table over T = 100, 150, 200 only; ``--full`` up
+to 2000. Run standalone with ``python bench/bench_analysis.py [--full]`` or through
+``make bench``. The
 times depend on the BLAS threads (``OPENBLAS_NUM_THREADS``) and on the load of the
 machine: a loaded 2-core machine runs dense linear algebra faster with one thread.
 """
@@ -27,6 +29,8 @@ from cascade_ilc.simulation import CascadePlant, Disturbances, simulate
 
 BATCHES = 300
 SIZES = (100, 200, 500, 1000, 2000)
+#: The growth table in quick mode (``make bench``; ``--full`` runs ``SIZES``).
+QUICK_SIZES = (100, 150, 200)
 TRANSIENT_BATCHES = 10
 
 
@@ -121,10 +125,13 @@ def growth_with_T(sizes: tuple[int, ...] = SIZES) -> dict:
 
 
 def run(full: bool = False) -> dict:
-    """Both benchmarks; returns their figures (T up to 500 only, unless ``full``)."""
-    sizes = SIZES if full else SIZES[:3]
+    """Both benchmarks; returns their figures (``QUICK_SIZES`` only, unless ``full``)."""
+    sizes = SIZES if full else QUICK_SIZES
+    print(f"growth with T over T = {sizes} ({'full' if full else 'quick'} mode)")
     return {"paper": paper_against_simulation(), "growth": growth_with_T(sizes)}
 
 
 if __name__ == "__main__":
-    run()
+    import sys
+
+    run(full="--full" in sys.argv)

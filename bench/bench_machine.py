@@ -3,7 +3,8 @@
 The simulated machine (``cascade-ilc machine-sim``, a subprocess on 127.0.0.1) runs the
 paper's process (section 5, T = 200, Solution 2); the controller
 (:func:`cascade_ilc.machine.run_control`, this process) answers every sample over
-asyncua. Three cases, three cycles each:
+asyncua. Three cases, three cycles each (two in quick mode, ``make bench``; three with
+``--full``):
 
 - real time at a 20 ms period (deadline 15 ms) and at a 5 ms period (deadline 4 ms):
   the receive-to-write latency of every sample (from the notification of ``t`` with
@@ -37,6 +38,7 @@ from cascade_ilc.scenarios import load_scenario
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper.toml"
 CYCLES = 3
+QUICK_CYCLES = 2
 
 
 def _port() -> int:
@@ -45,7 +47,9 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _case(folder: Path, label: str, period: float | None, deadline: float, publish: float):
+def _case(
+    folder: Path, label: str, period: float | None, deadline: float, publish: float, cycles: int
+):
     """Run one machine (real time at ``period``, or lockstep) and the controller."""
     sc = load_scenario(EXAMPLE)
     port = _port()
@@ -64,13 +68,13 @@ def _case(folder: Path, label: str, period: float | None, deadline: float, publi
         encoding="utf-8",
     )
     cmd = [sys.executable, "-m", "cascade_ilc.cli", "machine-sim", str(machine_file),
-           "--endpoint", cfg.endpoint, "--cycles", str(CYCLES), "--pause", "0.1",
+           "--endpoint", cfg.endpoint, "--cycles", str(cycles), "--pause", "0.1",
            *pace]  # fmt: skip
     log = open(folder / f"{label}.log", "w")
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
     try:
         report = run_control(
-            sc, replace(cfg), folder / f"{label}.db", cycles=CYCLES, log=lambda _: None,
+            sc, replace(cfg), folder / f"{label}.db", cycles=cycles, log=lambda _: None,
             timeout=300,
         )  # fmt: skip
     finally:
@@ -92,8 +96,9 @@ def _case(folder: Path, label: str, period: float | None, deadline: float, publi
     }
 
 
-def run() -> dict:
-    """Measure the three cases; print the table; return the figures."""
+def run(full: bool = False) -> dict:
+    """Measure the three cases (``CYCLES`` cycles each if ``full``, else ``QUICK_CYCLES``)."""
+    cycles = CYCLES if full else QUICK_CYCLES
     logging.getLogger("asyncua").setLevel(logging.CRITICAL)
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -105,17 +110,18 @@ def run() -> dict:
         }
         for label, (period, deadline, publish) in cases.items():
             start = time.perf_counter()
-            out[label] = _case(folder, label, period, deadline, publish)
+            out[label] = _case(folder, label, period, deadline, publish, cycles)
             out[label]["wall_s"] = time.perf_counter() - start
-    print(f"paper scenario, Solution 2, T = 200, {CYCLES} cycles per case, loopback OPC UA")
+    print(f"paper scenario, Solution 2, T = 200, {cycles} cycles per case, loopback OPC UA")
     print(f"{'case':<13}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'missing':>9}{'aborted':>9}"
           f"{'samples/s':>11}")  # fmt: skip
     for label, r in out.items():
         rate = f"{r['samples_per_s']:>11.0f}" if label == "lockstep" else f"{'-':>11}"
         print(f"{label:<13}{r['p50_ms']:>9.2f}{r['p99_ms']:>9.2f}{r['max_ms']:>9.2f}"
               f"{r['missing']:>9}{r['aborted']:>9}{rate}")  # fmt: skip
+    out["cycles"] = cycles
     return out
 
 
 if __name__ == "__main__":
-    run()
+    run(full="--full" in sys.argv)

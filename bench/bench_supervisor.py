@@ -9,7 +9,7 @@
    over 10^4 noisy batches for 20 seeds (the compiled engine), judged by the same
    thresholds: actions per run (target: none).
 
-Quick mode (``make bench``): 5,000 noisy batches step by step and 4 seeds of 10^4 batches;
+Quick mode (``make bench``): 2,000 noisy batches step by step and 4 seeds of 10^4 batches;
 ``--full`` runs the sizes above. Run standalone with ``python bench/bench_supervisor.py``
 (quick) or ``python bench/bench_supervisor.py --full``, or through ``make bench``.
 """
@@ -29,7 +29,7 @@ from cascade_ilc.supervisor import Supervisor, SupervisorSettings
 
 PAPER = paper_scenario()
 BATCHES = 20_000
-QUICK_BATCHES = 5_000
+QUICK_BATCHES = 2_000
 FALSE_ALARM_BATCHES = 10_000
 SEEDS = tuple(range(100, 120))
 QUICK_SEEDS = SEEDS[:4]

@@ -8,8 +8,7 @@ It is run
 - serially, in this process (``run_sweep`` without an executor);
 - on 2 local worker processes (the pool of ``cascade-ilc sweep --workers 2``);
 
-into fresh results files (quick mode, ``make bench``: 100 points, alpha in {1, 2}; ``--full``:
-all 200), and the two results are compared (they must be identical).
+into fresh results files, and the two results are compared (they must be identical).
 Printed: the wall times and the speed-up; the scheduling overhead per point (the wall
 time of 2 workers beyond half the serial compute time, per point, and the cost of a
 task that computes nothing, per point of a chunk); and the projected time of the
@@ -60,21 +59,15 @@ def _compute_seconds(path: Path) -> float:
         return float(db.execute("SELECT SUM(seconds) FROM points").fetchone()[0])
 
 
-def run(full: bool = False) -> dict:
+def run() -> dict:
     """Run the sweep serially and on 2 workers; print and return the figures.
-
-    Parameters
-    ----------
-    full : bool, optional
-        All 200 design points; otherwise 100 (alpha in {1, 2}).
 
     Returns
     -------
     dict
         Wall times, speed-up, overhead per point and the projections.
     """
-    spec = SWEEP if full else {**SWEEP, "grid": {**SWEEP["grid"], "alpha": [1.0, 2.0]}}
-    sweep = sweep_from_dict(spec, base_dir=EXAMPLES)
+    sweep = sweep_from_dict(SWEEP, base_dir=EXAMPLES)
     P = len(sweep.points())
     T1 = sweep.scenario.T + 1
     samples = P * sweep.members * sweep.batches * T1
@@ -109,8 +102,7 @@ def run(full: bool = False) -> dict:
     projected = {w: r * (point_s + overhead_point) for w, r in rounds.items()}
     print(
         f"sweep: {P} points x {sweep.members} plants x {sweep.batches} batches x {T1} samples "
-        f"= {samples:.3g} closed-loop samples, {serial.invalid} invalid "
-        f"({'full' if full else 'quick'} mode)"
+        f"= {samples:.3g} closed-loop samples, {serial.invalid} invalid"
     )
     print(f"{'run':<12} {'wall s':>8} {'points':>7} {'chunk':>6}")
     print(f"{'serial':<12} {serial_s:8.2f} {serial.computed:7d} {serial.chunk:6d}")
@@ -136,7 +128,6 @@ def run(full: bool = False) -> dict:
     for w, s in projected.items():
         print(f"  {w:>4} workers: {s:10.0f} s = {s / 3600:7.2f} h")
     return {
-        "mode": "full" if full else "quick",
         "points": P,
         "samples": samples,
         "serial_s": serial_s,
@@ -156,6 +147,4 @@ def run(full: bool = False) -> dict:
 
 
 if __name__ == "__main__":
-    import sys
-
-    run(full="--full" in sys.argv)
+    run()

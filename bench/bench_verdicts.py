@@ -6,8 +6,8 @@ twice its best (diverging) or settles within 1 % of its limit (converging). The 
 engine then runs the same noise-free loop for ``K`` batches, and the bench prints both side
 by side, with the growth per batch the simulation shows over its last half.
 
-Quick mode (``make bench``): a tenth of the batches (10^4 - 10^5, never fewer than the
-tests' own ``K``); ``--full`` the sizes of ``LONG``. Run standalone with
+Quick mode (``make bench``): at most ``QUICK`` = 2 x 10^5 batches (the two cases of 10^6
+are cut, past their horizons); ``--full`` the sizes of ``LONG``. Run standalone with
 ``python bench/bench_verdicts.py [--full]`` or through ``make bench``.
 """
 
@@ -36,6 +36,8 @@ LONG = {
                             PAPER.reference, 20_000),
     "exact N=10 T=200 (issue)": (*paper_exact(200, 10, 2, 100.0), 100_000),
 }  # fmt: skip
+#: Batches at most in quick mode.
+QUICK = 200_000
 
 
 def _measured(s: np.ndarray, v) -> dict:
@@ -62,7 +64,7 @@ def run(full: bool = False) -> dict:
     Parameters
     ----------
     full : bool, optional
-        The batches of ``LONG``; otherwise a tenth (at least the tests' own ``K``).
+        The batches of ``LONG``; otherwise at most ``QUICK``.
     """
     figures = {"mode": "full" if full else "quick"}
     print(f"mode: {figures['mode']} (batches in the column after 'sim growth')")
@@ -72,8 +74,7 @@ def run(full: bool = False) -> dict:
         "".join(f"{h:<{-w}}" if w < 0 else f"{h:>{w}}" for h, w in zip(head, widths, strict=True))
     )
     for name, (design, plant, ref, K) in LONG.items():
-        if not full:
-            K = max(CASES[name][3] if name in CASES else 0, K // 10)
+        K = K if full else min(K, QUICK)
         t0 = time.perf_counter()
         v = analyze(design, plant, ref, batches=50).verdict
         t1 = time.perf_counter()

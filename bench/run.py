@@ -8,7 +8,8 @@ status is then 1. Benchmarks are never part of the tests (``make bench``).
 
 ``python bench/run.py`` runs the quick figures (every target of the engine, minutes in
 all); ``--full`` also the long measurements (scaling tables, memory of long campaigns,
-cold and warm caches). ``full`` is passed only to modules whose ``run()`` accepts it.
+cold and warm caches) and the issue-sized runs of the other modules (without it they run
+smaller sizes and say which). ``full`` is passed only to modules whose ``run()`` accepts it.
 """
 
 from __future__ import annotations

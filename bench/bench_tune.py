@@ -33,14 +33,13 @@ def run(full: bool = False) -> dict:
         "seconds": time.perf_counter() - start,
     }
     print(f"{len(plants)} plants (nominal, 16 corners, {draws} draws): {out}")
-    lf = res.learning_filter
-    ok = lf is not None and res.verified.get("converged") == res.plants
+    v = res.verified
+    ok = v.get("converged") == res.plants
     print(
-        f"  filter {'none' if lf is None else lf.to_dict()}: converged on "
-        f"{res.verified.get('converged')} of {res.plants} plants, worst final / own best "
-        f"{res.verified.get('worst_ratio')} (target: every plant within 1.5x: "
-        f"{'met' if ok else 'NOT met'}); worst final SAE {res.verified.get('worst_final')} "
-        "(the unfiltered design's best batch: 449.9 noise-free)"
+        f"  converged on {v.get('converged')} of {res.plants} plants, worst final / own best "
+        f"{v.get('worst_ratio')} (target: every plant within 1.5x: {'met' if ok else 'NOT met'}); "
+        f"worst final SAE {v.get('worst_final')} (the unfiltered design's best batch: 449.9 "
+        "noise-free)"
     )
     return out
 

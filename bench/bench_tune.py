@@ -13,6 +13,7 @@ plant only (17 plants, no draws); ``--full`` checks all 217. Run standalone with
 
 from __future__ import annotations
 
+import inspect
 import time
 
 from cascade_ilc.scenarios import paper_scenario
@@ -25,10 +26,13 @@ def run(full: bool = False) -> dict:
     draws = 200 if full else 0
     plants = uncertain_plants(sc.plant, 0.2, 0.5, draws=draws, seed=0)
     start = time.perf_counter()
-    res = tune(sc, plants)
+    # quick: where tune searches horizons and weights too, only the scenario's (filter only)
+    quick_grid = not full and "grid" in inspect.signature(tune).parameters
+    res = tune(sc, plants, grid={}) if quick_grid else tune(sc, plants)
     out = {
         "mode": "full" if full else "quick",
         "plants_checked": len(plants),
+        "grid": "the scenario's design only" if quick_grid else "default",
         **res.to_dict(),
         "seconds": time.perf_counter() - start,
     }

@@ -1,7 +1,8 @@
 """Independent reference implementation of the paper's closed loop (a test oracle).
 
 This module re-implements, from the paper "A New Design Method of a Cascade Iterative Learning
-Control (ILC) for the Batch/Repetitive Processes" and the project's ``design/method.md`` alone,
+Control (ILC) for the Batch/Repetitive Processes" and the project's
+design notes (now ``docs/conventions.md``) alone,
 the cascade 2D predictive ILC (Solution 2) and the non-cascade 2D-GPILC baseline (Solution 1),
 together with the true two-stage CARMA plant they drive.  It was written without reading the
 library's source (``src/cascade_ilc``); it shares no code with it and deliberately uses a
@@ -9,7 +10,8 @@ different style:
 
 * the lifted matrices ``(A00|A01)``, ``(B00|B01)``, ``(A10|A11)``, ``(B10|B11)`` of (14)-(17)
   are filled in element by element, exactly as the paper prints them, with the sizes that
-  method.md pins down (``N x (N+n0)``, ``N x (N+m0-1)``, ``N x (N+n1+1)``, ``N x (N+m1)``);
+  docs/conventions.md pins down (``N x (N+n0)``, ``N x (N+m0-1)``, ``N x (N+n1+1)``,
+  ``N x (N+m1)``);
 * the past/future vectors of (12)-(13) are assembled sample by sample at every ``t``;
 * ``F0``, ``H0`` (21)-(22) and ``F1`` (24) are evaluated with explicit matrix inverses at every
   step, ``K`` comes from (32), and the applied input from the integrated law (33)/(34):
@@ -20,7 +22,8 @@ different style:
 * the plant is simulated with plain loops over the difference equations
   ``A0 y0 = B0 y1 + d0`` and ``A1 y1 = B1 u + d1`` (disturbances are equation errors).
 
-Conventions (method.md): batches ``k = 1..K`` over ``t = 0..T``; every batch starts from rest
+Conventions (docs/conventions.md): batches ``k = 1..K`` over ``t = 0..T``; every batch starts
+from rest
 (signals are zero for ``t < 0``); batch 0 is all zeros; beyond ``T`` the reference and the
 previous batch's ``y0`` are held at their value at ``t = T``; inside one sample, ``y0(t)`` is
 measured first, then ``u(t)`` is computed, then ``y1(t)`` follows.

@@ -161,7 +161,7 @@ class TestLiftedMap:
         res = simulate(controller(kind, design, ref, S, observed), CascadePlant(plant), dist)
         lm = lifted_map(design, plant, ref, observed=observed)
         Phi = lm.matrix()
-        X = np.zeros(lm.size)  # batch 0 is all zeros (method.md)
+        X = np.zeros(lm.size)  # batch 0 is all zeros (docs/conventions.md)
         for k in range(K):
             X_next = Phi @ X + lm.offset(dist.d[:, k])
             assert relgap(X_next, record(res, k)) < 1e-9, (label, k)

@@ -800,7 +800,7 @@ class TestAcceptedOnPurpose:
         assert np.all(np.isfinite(d.K))
 
     def test_horizon_beyond_the_batch(self):
-        # N > T: the reference and the previous batch are held beyond T (method.md).
+        # N > T: the reference and the previous batch are held beyond T (docs/conventions.md).
         d = design_cascade(MODEL, 8, 3)
         res = simulate(
             IntegratedController(d, [0.0, 1.0, 1.0]), CascadePlant(MODEL), Disturbances.zeros(3, 2)

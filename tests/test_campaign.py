@@ -188,7 +188,7 @@ class TestCampaign:
         assert resume_campaign(tmp_path / "b.db").ran == 0  # nothing left to do
 
     def test_integrated_and_loop_forms_agree(self, tmp_path):
-        # (35)-(41) is an exact rewriting of (33) (method.md): same SAE to rounding.
+        # (35)-(41) is an exact rewriting of (33) (docs/conventions.md): same SAE to rounding.
         sc = small_paper()
         run_campaign(sc, tmp_path / "c.db", 3, solutions=["solution2", "solution2-loops"])
         snap = snapshot(tmp_path / "c.db")

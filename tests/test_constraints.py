@@ -63,7 +63,7 @@ def step_ref(T, low, high):
 
 
 def at(sig, tau):
-    """sig(tau) with the conventions of method.md: 0 before t = 0, held beyond T."""
+    """sig(tau) with the conventions of docs/conventions.md: 0 before t = 0, held beyond T."""
     if tau < 0:
         return 0.0
     return sig[min(tau, sig.size - 1)]

@@ -12,7 +12,6 @@ from cascade_ilc.controllers import (
     BatchRecord,
     IntegratedController,
     LoopController,
-    ThreeLoopController,
     as_reference,
 )
 from cascade_ilc.design import design_baseline, design_cascade
@@ -62,7 +61,7 @@ IDENTITY_CASES = [
 
 
 class TestThreeLoopEqualsIntegrated:
-    """(35)-(41) are an exact rewriting of (33) (section 4, method.md)."""
+    """(35)-(41) are an exact rewriting of (33) (section 4, docs/conventions.md)."""
 
     @pytest.mark.parametrize(("n0", "m0", "n1", "m1", "N", "M", "beta"), IDENTITY_CASES)
     def test_closed_loop_with_mismatch_and_noise(self, n0, m0, n1, m1, N, M, beta):
@@ -76,9 +75,9 @@ class TestThreeLoopEqualsIntegrated:
             [SignalSpec(sinusoids=((0.1, 0.2, 0.0),)), SignalSpec(noise=0.05)], K, T, seed=3
         )
         a = simulate(IntegratedController(design, ref), CascadePlant(plant), dist)
-        b = simulate(ThreeLoopController(design, ref), CascadePlant(plant), dist)
+        b = simulate(LoopController(design, ref), CascadePlant(plant), dist)
         assert a.diverged_at is None
-        assert relative_gap(b.u, a.u) < 1e-9  # method.md: agree to about 1e-12
+        assert relative_gap(b.u, a.u) < 1e-9  # docs/conventions.md: agree to about 1e-12
         assert relative_gap(b.y0, a.y0) < 1e-9
 
     def test_paper_scenario(self):
@@ -87,7 +86,7 @@ class TestThreeLoopEqualsIntegrated:
         design = design_cascade(sc.model, w.N, w.M, w.alpha, w.beta, w.gamma)
         dist = Disturbances.draw([sc.d0, sc.d1], 10, sc.T, seed=1)
         a = simulate(IntegratedController(design, sc.reference), CascadePlant(sc.plant), dist)
-        b = simulate(ThreeLoopController(design, sc.reference), CascadePlant(sc.plant), dist)
+        b = simulate(LoopController(design, sc.reference), CascadePlant(sc.plant), dist)
         assert relative_gap(b.u, a.u) < 1e-12
 
     def test_per_index_weights(self):
@@ -102,12 +101,12 @@ class TestThreeLoopEqualsIntegrated:
         dist = Disturbances.draw([SignalSpec(), SignalSpec(noise=0.1)], 5, 40, seed=2)
         plant = CascadePlant(perturbed(model, np.random.default_rng(9)))
         a = simulate(IntegratedController(design, ref), plant, dist)
-        b = simulate(ThreeLoopController(design, ref), plant, dist)
+        b = simulate(LoopController(design, ref), plant, dist)
         assert relative_gap(b.u, a.u) < 1e-9
 
     def test_recorded_initial_batch(self):
         # With a recorded batch 0 the three-loop form carries a fixed feed-forward c(t),
-        # which keeps it equal to the integrated law (see ThreeLoopController).
+        # which keeps it equal to the integrated law (see LoopController).
         rng = np.random.default_rng(11)
         model = random_cascade(rng, 2, 2, 1, 1)
         design = design_cascade(model, 4, 2, 1.0, 2.0, 3.0)
@@ -118,14 +117,14 @@ class TestThreeLoopEqualsIntegrated:
         ref = np.ones(T + 1)
         dist = Disturbances.zeros(4, T)
         a = simulate(IntegratedController(design, ref, batch0), CascadePlant(model), dist)
-        b = simulate(ThreeLoopController(design, ref, batch0), CascadePlant(model), dist)
+        b = simulate(LoopController(design, ref, batch0), CascadePlant(model), dist)
         assert relative_gap(b.u, a.u) < 1e-9
 
     def test_outer_ilc_reference_41(self):
         # (41) with y_r0(., 0) = 0 and batch 0 zero: y_r0(t, 1) = e(t+1..t+N, 0) = y_r(t+1..t+N),
         # held at y_r(T) beyond T.
         ref = np.arange(8.0)
-        ctrl = ThreeLoopController(paper_design(), ref)
+        ctrl = LoopController(paper_design(), ref)
         ctrl.start_batch()
         for _ in range(8):
             ctrl.step(0.0)
@@ -141,7 +140,7 @@ class TestThreeLoopEqualsIntegrated:
         design = design_cascade(PAPER.model, 5, 2, 1.0, 0.0, 100.0)
         assert design.L is None
         with pytest.raises(DesignError, match=r"loop form .* non-singular"):
-            ThreeLoopController(design, PAPER.reference)
+            LoopController(design, PAPER.reference)
         IntegratedController(design, PAPER.reference)  # the integrated law still exists
 
 
@@ -165,7 +164,7 @@ class TestIntegratedLaw:
         ctrl.start_batch()
         assert ctrl.step(0.0) == pytest.approx(0.5 * 3.0)  # u(0, 1) = v(0, 1) = 1.5
 
-    @pytest.mark.parametrize("cls", [IntegratedController, ThreeLoopController])
+    @pytest.mark.parametrize("cls", [IntegratedController, LoopController])
     def test_zero_previous_error_repeats_the_previous_input(self, cls):
         # (34) integrates along both directions: u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + v.
         # If batch k-1 tracked its reference exactly and batch k sees the same measurements,
@@ -184,7 +183,7 @@ class TestIntegratedLaw:
 
 class TestBaseline:
     def test_explodes_on_paper_scenario_first_batch(self):
-        # Section 5: "the control system is totally unstable" (Fig. 4); method.md:
+        # Section 5: "the control system is totally unstable" (Fig. 4); docs/conventions.md:
         # "its SAE explodes, already within the first batch".
         sc = PAPER
         b = sc.baseline
@@ -219,7 +218,7 @@ def paper_design():
     return design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma)
 
 
-@pytest.mark.parametrize("cls", [IntegratedController, ThreeLoopController])
+@pytest.mark.parametrize("cls", [IntegratedController, LoopController])
 class TestStepInterface:
     def test_call_order(self, cls):
         ctrl = cls(paper_design(), np.ones(3))
@@ -387,7 +386,7 @@ class TestIdentityProperty:
         )  # fmt: skip
         T = int(rng.integers(1, 15))
         ref = rng.normal(size=T + 1)
-        a, b = IntegratedController(design, ref), ThreeLoopController(design, ref)
+        a, b = IntegratedController(design, ref), LoopController(design, ref)
         # Measurements need not come from a plant: the identity is algebraic (section 4).
         for _ in range(3):
             a.start_batch()

@@ -272,7 +272,7 @@ class TestDesignCascade:
     @pytest.mark.parametrize(("N", "M"), [(5, 2), (5, 5), (3, 1), (7, 4)])
     def test_shapes(self, N, M):
         d = design_cascade(MODEL, N, M, 1.0, 10.0, 100.0)
-        assert d.K.shape == (M, N)  # method.md: K is M x N
+        assert d.K.shape == (M, N)  # docs/conventions.md: K is M x N
         assert d.K1.shape == (N,)
         assert d.G0.shape == d.G1.shape == d.P[-1].shape == (N, N)
         assert d.G1M.shape == (N, M)

@@ -1,6 +1,7 @@
 """Compare the library's closed loop against the independent oracle in independent_paper.py.
 
-The oracle was written from the paper and design/method.md only (dense lifted matrices,
+The oracle was written from the paper and the project's design notes only (now
+docs/conventions.md) (dense lifted matrices,
 explicit inverses at every step, plain loops for the plant).  Every test runs the same plant,
 disturbances and reference through both and requires agreement to 1e-9 relative:
 max |x_lib - x_ref| / max |x_ref| for x in (u, y0, y1).
@@ -13,7 +14,7 @@ import pytest
 from independent_paper import lifted_A, lifted_B_inner, lifted_B_strict, paper_cascade_matrices
 from independent_paper import run_paper_law as oracle
 
-from cascade_ilc.controllers import BaselineController, IntegratedController, ThreeLoopController
+from cascade_ilc.controllers import BaselineController, IntegratedController, LoopController
 from cascade_ilc.design import design_baseline, design_cascade
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.simulation import CascadePlant, Disturbances, simulate
@@ -21,7 +22,8 @@ from cascade_ilc.simulation import CascadePlant, Disturbances, simulate
 RTOL = 1e-9
 
 # The paper's scenario: plant (42)-(43), design model (46)-(47), Table 1.  The paper gives
-# neither T nor y_r; method.md fixes T = 200 and the injection-molding step 200 -> 300 at t = 100.
+# neither T nor y_r; docs/conventions.md fixes T = 200 and the injection-molding step
+# 200 -> 300 at t = 100.
 PAPER_PLANT = (([1.0, -1.607, 0.6086], [0.0, 1.239, -0.9282]), ([1.0, -0.85], [1.0]))
 PAPER_MODEL = (([1.0, -0.995], [0.0, 0.0, 1.0]), ([1.0, -0.8], [1.0]))
 PAPER_T = 200
@@ -52,7 +54,7 @@ def _run_library(solution, plant, model, N, M, alpha, beta, gamma, yr, d0, d1, t
     dist = Disturbances([np.array(d0), np.array(d1)])
     if solution == "solution2":
         design = design_cascade(_cascade(model), N=N, M=M, alpha=alpha, beta=beta, gamma=gamma)
-        ctrl_cls = ThreeLoopController if three_loop else IntegratedController
+        ctrl_cls = LoopController if three_loop else IntegratedController
         ctrl = ctrl_cls(design, yr)
     else:
         design = design_baseline(_cascade(model), N=N, M=M, alpha=alpha, gamma=gamma)

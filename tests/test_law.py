@@ -78,7 +78,7 @@ def baseline_design(name):
 
 
 class Histories:
-    """Arbitrary signals of batches k-1 and k, zero before t = 0 (method.md)."""
+    """Arbitrary signals of batches k-1 and k, zero before t = 0 (docs/conventions.md)."""
 
     def __init__(self, rows, T, seed):
         rng = np.random.default_rng(seed)
@@ -178,7 +178,7 @@ class TestMovesEqualMatrixForm:
     @pytest.mark.parametrize("name", list(CASCADES))
     def test_law_reads_only_the_past(self, name):
         # What is not yet known at (t, k) is NaN: the collapsed law must not read it
-        # (y_{S-1}(t) and u(t) come after the law, method.md).
+        # (y_{S-1}(t) and u(t) come after the law, docs/conventions.md).
         design = cascade_design(name)
         S = design.stages
         T = 2 * design.N + 6
@@ -197,7 +197,7 @@ class TestAppliedInputEqualsControllers:
     @staticmethod
     def drive(ctrl, S, T, batches, seed, law, u_row, inner):
         rng = np.random.default_rng(seed)
-        prev = np.zeros((S + 1, T + 1))  # batch 0 is all zeros (method.md)
+        prev = np.zeros((S + 1, T + 1))  # batch 0 is all zeros (docs/conventions.md)
         for _ in range(batches):
             h = Histories(S + 1, T, 0)
             h.prev, h.cur = prev, np.zeros((S + 1, T + 1))

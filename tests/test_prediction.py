@@ -76,7 +76,7 @@ class TestDeltaT:
 
 class TestBandedPredictor:
     def test_outer_matrices_14_15_by_hand(self):
-        # N = 3. Row i is the equation at t + i (method.md):
+        # N = 3. Row i is the equation at t + i (docs/conventions.md):
         #   w(t+i) + a1 w(t+i-1) + a2 w(t+i-2) = b1 x(t+i-1) + b2 x(t+i-2) + b3 x(t+i-3),
         # past w = w(t-1), w(t) (n0 = 2 values), future w = w(t+1 .. t+3);
         # past x = x(t-2), x(t-1) (m0 - 1 = 2 values), future x = x(t .. t+2).
@@ -137,7 +137,7 @@ class TestBandedPredictor:
 
     def test_inner_matrices_16_17_by_hand(self):
         # A'1 = Δt A1 = 1 - 1.5 q^-1 + 0.5 q^-2 (10), B1 = 2 + q^-1, N = 3.
-        # Row i is the equation at t + i - 1 (method.md):
+        # Row i is the equation at t + i - 1 (docs/conventions.md):
         #   w(t+i-1) - 1.5 w(t+i-2) + 0.5 w(t+i-3) = 2 x(t+i-1) + x(t+i-2),
         # past w = w(t-2), w(t-1) (n1 + 1 = 2 values), future w = w(t .. t+2);
         # past x = x(t-1) (m1 = 1 value), future x = x(t .. t+2).
@@ -207,7 +207,7 @@ class TestBandedPredictor:
     @pytest.mark.parametrize(("a", "b", "shift"), CASES)
     @pytest.mark.parametrize("N", [1, 4])
     def test_sizes(self, a, b, shift, N):
-        # method.md: A is N x (N + n), B is N x (N + m - s).
+        # docs/conventions.md: A is N x (N + n), B is N x (N + m - s).
         n, m = a.size - 1, b.size - 1
         p = banded_predictor(a, b, N, shift=shift)
         assert p.A_past.shape == (N, n)
@@ -254,7 +254,7 @@ class TestBandedPredictor:
 
     @pytest.mark.parametrize(("a", "b", "shift"), CASES)
     def test_predicts_a_simulated_trajectory(self, a, b, shift):
-        # Timing of method.md: with w = (B/A) x simulated from rest, the predictor at t
+        # Timing of docs/conventions.md: with w = (B/A) x simulated from rest, the predictor at t
         # reads w(t+s-n .. t+s-1), x(t+s-m .. t-1), x(t .. t+N-1) and returns
         # w(t+s .. t+s+N-1) exactly.
         N, t = 4, 10
@@ -364,7 +364,7 @@ class TestPredictorsAreExact:
         T, K = 40, 3
         ref = np.where(np.arange(T + 1) < 20, 1.0, 2.0)
         res = simulate(IntegratedController(d, ref), CascadePlant(model), Disturbances.zeros(K, T))
-        pad = 10  # every signal is 0 for t < 0, and batch 0 is all zeros (method.md)
+        pad = 10  # every signal is 0 for t < 0, and batch 0 is all zeros (docs/conventions.md)
 
         def padded(x):
             return np.concatenate([np.zeros((1, T + 1)), x])  # prepend batch 0

@@ -49,7 +49,7 @@ class TestPaperScenario:
         # (44)-(45)
         assert sc.d0 == SignalSpec(sinusoids=((5.0, 0.05, 0.0),))
         assert sc.d1 == SignalSpec(noise=2.0)
-        # method.md: T = 200, y_r = 200 for t < 100, 300 from t = 100 (not in the paper)
+        # docs/conventions.md: T = 200, y_r = 200 for t < 100, 300 from t = 100 (not in the paper)
         assert sc.T == 200
         assert sc.reference[99] == 200.0 and sc.reference[100] == 300.0
         assert sc.batches == 20

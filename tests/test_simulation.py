@@ -29,7 +29,7 @@ def paper_design():
 
 class TestCascadePlant:
     def test_open_loop_matches_lfilter(self):
-        # A0 y0 = B0 y1 + d0 and A1 y1 = B1 u + d1 (method.md: equation errors), so
+        # A0 y0 = B0 y1 + d0 and A1 y1 = B1 u + d1 (docs/conventions.md: equation errors), so
         # y1 = B1/A1 u + 1/A1 d1 and y0 = B0/A0 y1 + 1/A0 d0, as scipy.signal.lfilter computes.
         rng = np.random.default_rng(0)
         plant = CascadePlant(PAPER.plant)
@@ -47,7 +47,7 @@ class TestCascadePlant:
         np.testing.assert_allclose(y0, y0_ref, rtol=1e-12, atol=1e-12)
 
     def test_causal_order(self):
-        # y0(t) is measured before u(t) is chosen: it cannot depend on u(t) (method.md).
+        # y0(t) is measured before u(t) is chosen: it cannot depend on u(t) (docs/conventions.md).
         plant = CascadePlant(PAPER.plant)
         plant.start_batch()
         zero = np.zeros(2)
@@ -65,7 +65,7 @@ class TestCascadePlant:
         assert plant.measure(np.zeros(2)) == 0.0
 
     def test_three_stages_match_lfilter(self):
-        # A_i y_i = B_i y_{i+1} + d_i down the chain (method.md's equation errors per stage).
+        # A_i y_i = B_i y_{i+1} + d_i down the chain (docs/conventions.md: equation errors).
         rng = np.random.default_rng(1)
         chain = Cascade(
             (

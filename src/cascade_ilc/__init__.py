@@ -36,7 +36,6 @@ from .controllers import (
     IntegratedController,
     LearningState,
     LoopController,
-    ThreeLoopController,
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
 from .engine import (
@@ -145,7 +144,6 @@ __all__ = [
     "SupervisorSettings",
     "Sweep",
     "SweepError",
-    "ThreeLoopController",
     "Verdict",
     "Weights",
     "__version__",

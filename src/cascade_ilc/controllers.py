@@ -1,7 +1,7 @@
 """Step-by-step controllers: the integrated law (33), its three-loop form (35)-(41), Solution 1.
 
 Every controller is used as on a machine, one sample at a time, in the causal order of
-method.md::
+docs/conventions.md, "Signals and time"::
 
     ctrl.start_batch()
     for t in range(T + 1):
@@ -45,7 +45,6 @@ __all__ = [
     "IntegratedController",
     "LearningState",
     "LoopController",
-    "ThreeLoopController",
     "as_reference",
 ]
 
@@ -236,7 +235,7 @@ class BatchController:
     Subclasses implement :meth:`_law`, which returns ``u(t, k)`` once the outputs
     measured at ``t`` are stored. Signals before ``t = 0`` are zero in every batch; the
     previous batch's ``y0`` and the reference are held at their ``t = T`` value beyond
-    ``T`` (method.md, "Signals and time").
+    ``T`` (docs/conventions.md, "Signals and time").
 
     Signals are kept as rows of one array: row ``i < S`` is ``y_i`` (outermost first),
     row ``S`` is ``u``.
@@ -909,7 +908,8 @@ class LoopController(BatchController):
     with the outer ILC (docs/multistage.md).
 
     With batch 0 zero and ``y_r0(., 0) = 0`` this gives the same ``u`` as the
-    integrated law (method.md). When a recorded batch 0 is handed in, a fixed
+    integrated law (docs/conventions.md, "The same law, three loops"). When a recorded
+    batch 0 is handed in, a fixed
     feed-forward ``c(t)`` (what (38) cannot explain of batch 0's ``Δt u``) is added to
     (38), which keeps the equality exact: it is batch-invariant, so ``Δk`` removes it.
     When the stored input differs from the loops' (a constraint, or an actuator that
@@ -1037,12 +1037,8 @@ class LoopController(BatchController):
         return frozen(self._yr0_prev)
 
 
-#: The paper's name for :class:`LoopController` on a two-stage cascade.
-ThreeLoopController = LoopController
-
-
 class BaselineController(BatchController):
-    """Solution 1: the non-cascade 2D-GPILC of ref. [11] (method.md).
+    """Solution 1: the non-cascade 2D-GPILC of ref. [11] (docs/conventions.md).
 
     ``Δk ŷ0(t+1..t+N) = G ΔkΔt u + F`` from ``Δt A Δk y0 = B ΔkΔt u``, the first move
     of the minimizer of (49), and ``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u``.
@@ -1096,7 +1092,7 @@ class BaselineController(BatchController):
         d = self.design
         pred = d.predictor
         (wl, wc), (xl, xc) = self._past(pred, t)
-        # Δk ŷ0(t+1..t+N) = G v + F, F the free response of Δt A Δk y0 = B ΔkΔt u (method.md)
+        # Δk ŷ0(t+1..t+N) = G v + F, F the free response of Δt A Δk y0 = B ΔkΔt u (conventions)
         free = pred._free_response(self._dk(0, wl, wc), self._dkdt_u(xl, xc))
         # first move of the minimizer of (49): ŷ0 = y0(., k-1) + Δk ŷ0
         v = d.K1 @ (self._future(self._yr_ext, t) - self._future(self._y0p_ext, t) - free)

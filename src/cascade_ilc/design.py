@@ -525,8 +525,8 @@ class BaselineDesign:
     weights : Weights
         Horizons and weights (``beta`` unused).
     predictor : BandedPredictor
-        Stacked equations of ``Δt A`` and ``B`` (method.md); ``G`` is its dynamic
-        matrix.
+        Stacked equations of ``Δt A`` and ``B`` (docs/conventions.md, "The non-cascade
+        baseline"); ``G`` is its dynamic matrix.
     K : numpy.ndarray
         ``(GM' Q GM + S)^-1 GM' Q``, ``M x N``: the minimizer of (49).
     law : CollapsedLaw
@@ -610,7 +610,7 @@ def design_baseline(
             f"applied): its lag-0 coefficient is {fmt_number(model.B[0])}, expected 0"
         )
     w = Weights(N, M, alpha, 0.0, gamma)
-    # 2D CARIMA form of (48): Δt A Δk y0 = B ΔkΔt u, stacked as (12) (method.md)
+    # 2D CARIMA form of (48): Δt A Δk y0 = B ΔkΔt u, stacked as (12) (docs/conventions.md)
     pred = banded_predictor(delta_t(model.A), model.B, w.N, shift=1)
     GM = pred.G[:, : w.M]
     Q = w.Q

@@ -205,7 +205,7 @@ def _run_batches(
     """Run batches ``k0 .. k0 + d.shape[2] - 1`` of every member, from ``memory``.
 
     Per member ``e`` (plant ``A[e]``/``B[e]`` when one per member is given, disturbances
-    ``d[e]`` likewise) and batch, in the causal order of method.md: the stages
+    ``d[e]`` likewise) and batch, in the causal order of docs/conventions.md: the stages
     ``S-2..0`` are measured (1), the collapsed law gives ``u(t)`` through (34), and the
     innermost stage (2) responds. ``memory[e]`` (signal rows ``y_0..y_{S-1}, u``,
     ``pad`` zeros before ``t = 0``) is the previous batch on entry and the last batch

@@ -11,7 +11,8 @@ the past 2D input increments::
 
 ``v`` holds the ``M`` moves ``ΔkΔt u(t..t+M-1, k)`` of the unconstrained optimum; its
 first entry is applied through (34). ``e = y_r - y0(., k-1)`` is held beyond ``T``
-(method.md). Stage ``i`` is measured before ``u(t)`` is computed (``o_i = 0``) unless
+(docs/conventions.md, "Signals and time"). Stage ``i`` is measured before ``u(t)`` is
+computed (``o_i = 0``) unless
 it is the innermost stage of a cascade (``o_i = -1``). The coefficients are computed
 once in :mod:`cascade_ilc.design`, from ``G``, ``K``, ``F0``, ``H0`` and ``F1`` of the
 paper, and every fast path (engine, analysis, constraints) reads them.

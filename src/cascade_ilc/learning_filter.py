@@ -18,7 +18,8 @@ response ``H(ω) = 1 / (1 + (tan(ω/2) / tan(ω_c/2))^(2n))``: the magnitude of 
 - before ``t = 0`` by its mirror image, ``f(-1-t) = f(t)``, so that no start-up
   transient pulls the start of the batch towards 0;
 - beyond ``t = T`` (and beyond the mirror image) by holding ``f(T)``, as the law itself
-  holds ``y_r`` and ``y0`` beyond ``T`` (method.md). Holding, rather than mirroring, the
+  holds ``y_r`` and ``y0`` beyond ``T`` (docs/conventions.md, "Signals and time").
+  Holding, rather than mirroring, the
   end keeps the inputs whose effect falls beyond ``T`` from being fed back into the
   samples that matter: with a mirror at ``T`` the paper's scenario diverges for cut-offs
   above about ``1.2``, with the hold only above about ``1.85`` rad/sample.

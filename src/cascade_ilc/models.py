@@ -154,7 +154,7 @@ class SubProcess:
             strictly proper sub-process ``x(t)`` is multiplied by 0 and may be anything
             finite.
         d : float, optional
-            Equation error ``d(t)``.
+            Disturbance ``d(t)`` (an equation error).
 
         Returns
         -------

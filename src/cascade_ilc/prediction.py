@@ -15,7 +15,7 @@ equation ``A(q^-1) w(t) = B(q^-1) x(t)`` stacked over ``N`` rows:
 
 With ``s = 1`` for a strictly proper ``B`` and ``s = 0`` otherwise, and ``r = 1``
 when ``x(t)`` is known at time ``t`` (``r = 0`` otherwise, the paper's case), the
-blocks are (method.md, "Where the paper's printed sizes slip"):
+blocks are (docs/conventions.md, "Where the paper's printed sizes slip"):
 
 - ``w_fut = w(t+s .. t+s+N-1)``, ``x_fut = x(t+r .. t+r+N-1)``;
 - ``w_past = w(t+s-n .. t+s-1)`` (``n`` values);

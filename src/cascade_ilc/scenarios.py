@@ -128,11 +128,11 @@ SOLUTIONS = {
     "solution2-two-stage": "Solution 2, two-stage design (y0, innermost)",
 }
 
-#: What the paper does not give, and what this project uses instead (method.md).
+#: What the paper does not give, and what this project uses instead (docs/conventions.md).
 PAPER_NOTES = (
     "The paper gives neither T nor the reference y_r. This scenario uses T = 200 and "
     "y_r(t) = 200 for t < 100, 300 from t = 100 on (the step profile of this research "
-    "group's injection molding studies), as fixed in the project's method notes.",
+    "group's injection molding studies), as fixed in docs/conventions.md.",
     "The noise n(t, k) of (45) is drawn from a seeded generator: numbers depend on the seed.",
 )
 
@@ -367,7 +367,7 @@ def paper_scenario() -> Scenario:
     """The injection-molding packing-pressure study of section 5.
 
     Plant (42)-(43), design models (46)-(47), disturbances (44)-(45), the settings of
-    Table 1, 20 batches, and the reference of method.md (``T = 200``,
+    Table 1, 20 batches, and the reference of docs/conventions.md (``T = 200``,
     ``y_r = 200`` then ``300`` from ``t = 100``), which the paper does not give.
 
     Returns

@@ -3,7 +3,7 @@
 The true process is any object with the step interface of :class:`BatchPlant`; a
 :class:`CascadePlant` simulates a CARMA cascade of any orders, which may differ from
 the design model. Disturbances are equation errors, ``A0 y0 = B0 y1 + d0`` and
-``A1 y1 = B1 u + d1`` (method.md), given per batch and sample.
+``A1 y1 = B1 u + d1`` (docs/conventions.md, "Disturbances"), given per batch and sample.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ DIVERGENCE_LIMIT = 1e100
 
 @runtime_checkable
 class BatchPlant(Protocol):
-    """Step interface of a true process of ``S`` stages, in the causal order of method.md.
+    """Step interface of a true process of ``S`` stages, in the causal order of docs/conventions.md.
 
     Per batch the simulator calls ``start_batch()`` once, then for ``t = 0..T``:
     ``y = measure(d)`` (the outputs ``y_0..y_{S-2}``, which depend on their inputs up
@@ -155,7 +155,7 @@ class CascadePlant:
         Parameters
         ----------
         d : numpy.ndarray
-            Equation errors ``d_i(t, k)``, one per stage.
+            Disturbances ``d_i(t, k)`` of this sample, one per stage (equation errors).
 
         Returns
         -------
@@ -180,7 +180,7 @@ class CascadePlant:
         u : float
             Input ``u(t, k)``.
         d : numpy.ndarray
-            Equation errors, one per stage; the innermost's is used.
+            Disturbances of this sample, one per stage (equation errors); the innermost's is used.
 
         Returns
         -------
@@ -251,7 +251,7 @@ class SaturatingPlant:
         Parameters
         ----------
         d : numpy.ndarray
-            Disturbances of this sample.
+            Disturbances of this sample, one per stage (equation errors).
 
         Returns
         -------
@@ -268,7 +268,7 @@ class SaturatingPlant:
         u : float
             Input asked for by the controller.
         d : numpy.ndarray
-            Disturbances of this sample.
+            Disturbances of this sample, one per stage (equation errors).
 
         Returns
         -------
@@ -339,7 +339,7 @@ class FaultyPlant:
         Parameters
         ----------
         d : numpy.ndarray
-            Disturbances of this sample.
+            Disturbances of this sample, one per stage (equation errors).
 
         Returns
         -------
@@ -361,7 +361,7 @@ class FaultyPlant:
         u : float
             Input.
         d : numpy.ndarray
-            Disturbances of this sample.
+            Disturbances of this sample, one per stage (equation errors).
 
         Returns
         -------
@@ -539,7 +539,7 @@ def _count(name: str, value: Any, minimum: int) -> int:
 
 @dataclass(frozen=True, eq=False)
 class Disturbances:
-    """Equation errors ``d[i, k, t]`` of every stage, batch and sample.
+    """Disturbances ``d[i, k, t]`` (equation errors) of every stage, batch and sample.
 
     Parameters
     ----------
@@ -611,12 +611,12 @@ class Disturbances:
 
     @property
     def d0(self) -> np.ndarray:
-        """Outermost stage's equation error, ``(K, T + 1)``."""
+        """Outermost stage's disturbance, ``(K, T + 1)``."""
         return self.d[0]
 
     @property
     def d1(self) -> np.ndarray:
-        """Stage 1's equation error (the inner stage of a two-stage cascade)."""
+        """Stage 1's disturbance (the inner stage of two; for S >= 3 the second)."""
         return self.d[1]
 
     @classmethod
@@ -1011,7 +1011,7 @@ def _plant_stages(plant: BatchPlant) -> int:
 
 
 class _Run:
-    """Batches of one controller against one plant, in the causal order of method.md."""
+    """Batches of one controller against one plant, in the causal order of docs/conventions.md."""
 
     def __init__(self, controller: BatchController, plant: BatchPlant, feedback: bool, learn):
         self.ctrl, self.plant = controller, plant

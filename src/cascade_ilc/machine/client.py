@@ -1,6 +1,6 @@
 """The controller as an OPC UA client: one sample of the law per sample of the machine.
 
-Per sample ``t`` of a cycle (method.md, "Running against a machine"): wait for the
+Per sample ``t`` of a cycle (docs/conventions.md, "Signals and time"): wait for the
 machine's ``t``, read ``y_0..y_{S-2}(t)``, compute ``u(t)`` with the scenario's
 controller, clamp it to ``[u_lower, u_upper]`` (the clamped value is what the
 controller stores, :meth:`~cascade_ilc.controllers.BatchController.report_applied`),

@@ -1,0 +1,80 @@
+"""The numbers the README and docs quote are the code's (docs/make_numbers.py).
+
+Every marked number must hold the value of ``docs/numbers.json``, and the fast groups
+(the paper's 20-batch study and its analysis) are recomputed here; the slow groups are
+checked by ``python docs/make_numbers.py --check``.
+"""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("make_numbers", ROOT / "docs" / "make_numbers.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+numbers = _load()
+STORED = json.loads(numbers.JSON.read_text(encoding="utf-8"))
+
+
+class TestMarkers:
+    def test_every_marker_holds_the_stored_value(self):
+        quoted = numbers.quoted()
+        assert quoted, "no marked number in README.md or docs/*.md"
+        unknown = sorted(set(quoted) - set(STORED))
+        assert not unknown, f"markers with no entry in docs/numbers.json: {unknown}"
+        stale = {k: v for k, v in quoted.items() if v != {STORED[k]}}
+        assert not stale, f"quoted numbers differ from docs/numbers.json: {stale}"
+
+    def test_every_stored_number_is_quoted(self):
+        # a key nobody quotes is a number that drifted out of the text
+        assert sorted(set(STORED) - set(numbers.quoted())) == []
+
+    def test_fill_rewrites_a_stale_value(self):
+        # the marker syntax the script fills: a changed value is written back
+        text = "SAE <!-- number:paper.s2_sae1 -->1<!-- /number --> in batch 1"
+        assert numbers.fill(text, {"paper.s2_sae1": "15255"}) == (
+            "SAE <!-- number:paper.s2_sae1 -->15255<!-- /number --> in batch 1"
+        )
+        with pytest.raises(KeyError):
+            numbers.fill(text, {})
+
+    def test_the_groups_cover_the_stored_keys(self):
+        prefixes = {k.split(".", 1)[0] for k in STORED}
+        assert prefixes == set(numbers.GROUPS)
+
+
+class TestFormats:
+    # hand-worked: 2.778e17 to one digit is 3·10¹⁷; 14405.9 to three is 1.44·10⁴;
+    # 9.96 to one digit rounds up into the next decade
+    @pytest.mark.parametrize(
+        ("x", "digits", "text"),
+        [
+            (2.778e17, 1, "3·10¹⁷"),
+            (14405.85, 3, "1.44·10⁴"),
+            (9.96, 1, "1·10¹"),
+            (3.2e-5, 2, "3.2·10⁻⁵"),
+        ],
+    )
+    def test_sci(self, x, digits, text):
+        assert numbers.sci(x, digits) == text
+
+    def test_near(self):
+        assert numbers.near(3387.6, 50) == "3400"  # 67.75 -> 68 multiples of 50
+        assert numbers.near(794.0, 100) == "800"
+
+
+@pytest.mark.parametrize("name", [n for n, (fast, _) in numbers.GROUPS.items() if fast])
+def test_fast_group_is_current(name):
+    # recomputed from the code: a change that moves a quoted number fails here
+    _, compute = numbers.GROUPS[name]
+    fresh = compute()
+    assert fresh == {k: v for k, v in STORED.items() if k.startswith(name + ".")}

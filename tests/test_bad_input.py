@@ -580,7 +580,7 @@ CASES: list[Case] = [
     # plotting
     api("`plot_sae(result=)`", "a dict", ArgumentTypeError, r"result must be a SimulationResult, got dict", lambda: plot_sae({})),
     api("`plot_sae(log=)`", "'yes'", P, r"log must be True, False or None, got 'yes'", lambda: plot_sae(result(), log="yes")),
-    api("`plot_outputs(batches=)`", "0", P, r"batches must be in 1..2 \(the run has K = 2\), got 0", lambda: plot_outputs(result(), 0)),
+    api("`plot_outputs(which=)`", "0", P, r"which must be in 1..2 \(the run has K = 2\), got 0", lambda: plot_outputs(result(), 0)),
     api("`save_figure(path=)`", "'x.jpg'", P, r"path must end in .png or .svg, got 'x.jpg'", lambda: save_figure(plot_sae(result()), "x.jpg")),
     api("`save_figure(dpi=)`", "0", P, r"dpi must be a positive number, at most 10000, got 0", lambda: save_figure(plot_sae(result()), "x.png", dpi=0)),
     # -- dashboard --

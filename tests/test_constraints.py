@@ -268,7 +268,7 @@ class TestConstraintsSpec:
         c = Constraints(u=Bounds(0, 1), outputs={1: Bounds(upper=1.0)})
         with pytest.raises(DesignError, match=r"Solution 1 .* has none"):
             BaselineController(d, PAPER.reference, constraints=c)
-        ctrl = BaselineController(d, PAPER.reference, constraints=c.inputs_only())
+        ctrl = BaselineController(d, PAPER.reference, constraints=c.keep_outputs())
         assert ctrl.constraints.outputs == () and ctrl.constraints.u is c.u
 
     def test_outputs_sorted_tuple(self):

@@ -188,11 +188,11 @@ class TestPlotOutputs:
         assert ax.get_legend() is not None
 
     @pytest.mark.parametrize(
-        ("batches", "expected"),
+        ("which", "expected"),
         [([2, 4], [2, 4]), (3, [3]), ((5, 1, 5), [5, 1]), (np.array([1, 2]), [1, 2])],
     )
-    def test_asked_batches_are_drawn(self, converging, batches, expected):
-        lines = _data_lines(plot_outputs(converging, batches).axes[0])
+    def test_asked_batches_are_drawn(self, converging, which, expected):
+        lines = _data_lines(plot_outputs(converging, which=which).axes[0])
         assert [line.get_label() for line in lines[1:]] == [f"batch {k}" for k in expected]
 
     def test_few_batches_default(self):
@@ -232,12 +232,12 @@ class TestPlotOutputs:
 
     @pytest.mark.parametrize("bad", [0, K + 1, -1, [1, 6], [2, 0]])
     def test_out_of_range_batches(self, converging, bad):
-        with pytest.raises(ValueError, match=rf"batches must be in 1\.\.{K}"):
+        with pytest.raises(ValueError, match=rf"which must be in 1\.\.{K}"):
             plot_outputs(converging, bad)
 
     @pytest.mark.parametrize("bad", [[1.5], [True], ["1"], 2.0, []])
     def test_malformed_batches(self, converging, bad):
-        with pytest.raises(PlottingError, match="batches"):
+        with pytest.raises(PlottingError, match="which must"):
             plot_outputs(converging, bad)
 
     def test_divergent_run_does_not_raise(self, diverged, tmp_path):

@@ -30,7 +30,7 @@ the horizon are infeasible, the closed-form ``u(t)`` is clipped to its bounds at
 from __future__ import annotations
 
 import enum
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -212,15 +212,26 @@ class Constraints:
         """Whether no bound is given at all."""
         return self.u is None and self.rate is None and not self.outputs
 
-    def inputs_only(self) -> Constraints:
-        """The same constraints without the output bounds (what Solution 1 can use).
+    def keep_outputs(self, stages: Sequence[int] = ()) -> Constraints:
+        """The same constraints with output bounds on ``stages`` only.
+
+        ``keep_outputs()`` keeps the input and rate bounds alone: what Solution 1, which
+        has no model of the intermediate variables, can use.
+
+        Parameters
+        ----------
+        stages : sequence of int, optional
+            Stages whose output bounds are kept (the others are dropped).
 
         Returns
         -------
         Constraints
-            ``u``, ``rate``, ``horizon`` and ``solver`` of this one.
+            ``u``, ``rate``, ``horizon`` and ``solver`` of this one, and the kept bounds.
         """
-        return Constraints(u=self.u, rate=self.rate, horizon=self.horizon, solver=self.solver)
+        outputs = {i: b for i, b in self.outputs if i in stages}
+        return Constraints(
+            u=self.u, rate=self.rate, outputs=outputs, horizon=self.horizon, solver=self.solver
+        )
 
 
 @dataclass(frozen=True, eq=False)

@@ -72,26 +72,26 @@ def _check_flag(name: str, value: Any, *, optional: bool = False) -> None:
         raise PlottingError(f"{name} must be {allowed}, got {value!r}")
 
 
-def _check_batches(batches: Any, K: int) -> list[int]:
+def _check_which(which: Any, K: int) -> list[int]:
     """Batch numbers ``1..K``, in the order given, without repeats."""
-    if batches is None:
+    if which is None:
         return sorted({k for k in (1, 2, 3, K) if k <= K})
-    if isinstance(batches, (int, np.integer)) and not isinstance(batches, bool):
-        batches = [batches]
+    if isinstance(which, (int, np.integer)) and not isinstance(which, bool):
+        which = [which]
     try:
-        items = list(batches)
+        items = list(which)
     except TypeError:
         raise PlottingError(
-            f"batches must be a batch number or a sequence of them, got {batches!r}"
+            f"which must be a batch number or a sequence of them, got {which!r}"
         ) from None
     if not items:
-        raise PlottingError("batches must name at least one batch, got an empty sequence")
+        raise PlottingError("which must name at least one batch, got an empty sequence")
     out: list[int] = []
     for k in items:
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
-            raise PlottingError(f"batches must be integers 1..{K}, got {k!r}")
+            raise PlottingError(f"which must be batch numbers (integers 1..{K}), got {k!r}")
         if not 1 <= k <= K:
-            raise PlottingError(f"batches must be in 1..{K} (the run has K = {K}), got {int(k)}")
+            raise PlottingError(f"which must be in 1..{K} (the run has K = {K}), got {int(k)}")
         if int(k) not in out:
             out.append(int(k))
     return out
@@ -358,7 +358,7 @@ def _title(title: str | None, label: str, what: str) -> str:
 
 def plot_outputs(
     result: SimulationResult,
-    batches: int | Iterable[int] | None = None,
+    which: int | Iterable[int] | None = None,
     *,
     ax: Axes | Sequence[Axes] | None = None,
     title: str | None = None,
@@ -368,16 +368,18 @@ def plot_outputs(
 
     Fig. 5 of the paper shows Solution 2 tracking the set point almost perfectly
     after two batches. One line is drawn per requested batch, plus the reference
-    (dashed black). With ``show_inner`` a second panel below shows the intermediate
-    variable ``y1`` (solid, left axis) and the input ``u`` (dashed, right axis) of the
-    same batches, in the same colours. Samples after a divergence are NaN and leave a gap.
+    (dashed black). With ``show_inner`` a second panel below shows the outputs
+    ``y1 .. y_{S-1}`` of the stages below the outermost (solid, left axis; ``y1`` is the
+    inner output of two stages) and the input ``u`` (dashed, right axis) of the same
+    batches, in the same colours. Samples after a divergence are NaN and leave a gap.
 
     Parameters
     ----------
     result : SimulationResult
         One run.
-    batches : int or iterable of int, optional
-        Batch numbers ``1..K`` to draw; by default 1, 2, 3 and the last ``K``.
+    which : int or iterable of int, optional
+        Which batches to draw, as batch numbers ``1..K`` (a selection, not a count:
+        ``which=[1, 5]``); by default 1, 2, 3 and the last ``K``.
     ax : matplotlib.axes.Axes or sequence of two Axes, optional
         Axes to draw into (two, top and bottom, with ``show_inner``); a new figure
         when omitted.
@@ -385,7 +387,7 @@ def plot_outputs(
         Title of the top axes; by default ``"<label>: output responses"``. ``""``
         for none.
     show_inner : bool, optional
-        Add the panel of ``y1`` and ``u``.
+        Add the panel of ``y1 .. y_{S-1}`` and ``u``.
 
     Returns
     -------
@@ -398,7 +400,7 @@ def plot_outputs(
         If a batch number is outside ``1..K`` or ``ax`` has the wrong length.
     """
     result = _check_result("result", result)
-    ks = _check_batches(batches, result.batches)
+    ks = _check_which(which, result.batches)
     _check_flag("show_inner", show_inner)
     _title(title, "", "")
     fig, axes = _new_axes(ax, 2 if show_inner else 1)

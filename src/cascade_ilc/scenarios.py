@@ -444,9 +444,7 @@ def _constraints_for(scenario: Scenario, solution: str) -> Constraints | None:
     c = scenario.constraints
     if c is None or solution in ("solution2", "solution2-loops"):
         return c
-    keep = () if solution == "solution1" else (scenario.stages - 1,)
-    outputs = {i: b for i, b in c.outputs if i in keep}
-    return Constraints(u=c.u, rate=c.rate, outputs=outputs, horizon=c.horizon, solver=c.solver)
+    return c.keep_outputs(() if solution == "solution1" else (scenario.stages - 1,))
 
 
 def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDesign:

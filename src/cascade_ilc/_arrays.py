@@ -78,6 +78,56 @@ def finite_number(name: str, value: Any, error: type[Exception]) -> float:
     return x
 
 
+def integer(
+    name: str,
+    value: Any,
+    error: type[Exception],
+    *,
+    minimum: int | None = None,
+    maximum: int | None = None,
+    what: str = "",
+) -> int:
+    """An integer (an int or numpy integer, not a bool) in range, or ``error`` naming ``name``.
+
+    The integer twin of :func:`finite_number`. The message reads ``"<name> must be an
+    integer >= <minimum> <what>, got <value>"`` (``in <minimum>..<maximum>`` when both
+    bounds are given, ``<= <maximum>`` for an upper bound alone).
+
+    Parameters
+    ----------
+    name : str
+        Argument name for the message.
+    value : object
+        The value to check.
+    error : type of Exception
+        Raised on failure.
+    minimum, maximum : int, optional
+        Inclusive bounds.
+    what : str, optional
+        What the integer is, added to the message (``"(prediction horizon)"``).
+
+    Returns
+    -------
+    int
+        ``int(value)``.
+    """
+    if (
+        isinstance(value, bool | np.bool_)
+        or not isinstance(value, int | np.integer)
+        or (minimum is not None and value < minimum)
+        or (maximum is not None and value > maximum)
+    ):
+        if minimum is not None and maximum is not None:
+            span = f" in {minimum}..{maximum}"
+        elif minimum is not None:
+            span = f" >= {minimum}"
+        else:
+            span = "" if maximum is None else f" <= {maximum}"
+        detail = f" {what}" if what else ""
+        raise error(f"{name} must be an integer{span}{detail}, got {reprlib.repr(value)}")
+    return int(value)
+
+
 def _as_float(name: str, value: Any, error: type[Exception]) -> float:
     """``float(value)``, or ``error`` for an integer beyond the float range (no traceback)."""
     try:

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import frozen, to_float_array
+from ._arrays import frozen, integer, to_float_array
 from .exceptions import DesignError
 
 __all__ = ["Bounds", "ConstrainedMove", "ConstraintStatus", "Constraints"]
@@ -197,8 +197,8 @@ class Constraints:
             raise DesignError(f"outputs names a stage twice: {[i for i, _ in pairs]}")
         object.__setattr__(self, "outputs", tuple(sorted(pairs, key=lambda p: p[0])))
         h = self.horizon
-        if h is not None and (isinstance(h, bool) or not isinstance(h, int | np.integer) or h < 1):
-            raise DesignError(f"horizon must be an integer >= 1 or None, got {h!r}")
+        if h is not None:
+            integer("horizon", h, DesignError, minimum=1, what="or None")
         import qpsolvers  # here: importing cascade_ilc does not pay for it
 
         if self.solver not in qpsolvers.available_solvers:

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
-from ._arrays import check_size, finite_matrix, frozen, to_float_array
+from ._arrays import check_size, finite_matrix, frozen, integer, to_float_array
 from .exceptions import DesignError
 from .law import CollapsedLaw, collapse
 from .learning_filter import LearningFilter
@@ -110,10 +110,7 @@ class Weights:
         numpy.ndarray
             One row per stage ``1..S-1``; a one-row ``beta`` is repeated.
         """
-        if isinstance(count, bool) or not isinstance(count, int | np.integer) or count < 1:
-            raise DesignError(
-                f"count must be an integer >= 1 (stages below the outermost), got {count!r}"
-            )
+        integer("count", count, DesignError, minimum=1, what="(stages below the outermost)")
         check_size("the beta table", [("count", count), ("N", self.N)], DesignError)
         rows = np.atleast_2d(self.beta)
         if rows.shape[0] == count:

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import frozen, to_float_array
+from ._arrays import frozen, integer, to_float_array
 from .design import BaselineDesign, CascadeDesign
 from .exceptions import CascadeILCError, SimulationError
 from .prediction import delta_t
@@ -115,8 +115,8 @@ class FaultPolicy:
             raise SimulationError(f"ranges names a stage twice: {[r[0] for r in rows]}")
         object.__setattr__(self, "ranges", tuple(sorted(rows)))
         m = self.max_run
-        if m is not None and (isinstance(m, bool) or not isinstance(m, int | np.integer) or m < 0):
-            raise SimulationError(f"max_run must be an integer >= 0 or None, got {m!r}")
+        if m is not None:
+            integer("max_run", m, SimulationError, minimum=0, what="or None")
         if not isinstance(self.learn_aborted, bool):
             raise SimulationError(
                 f"learn_aborted must be True or False, got {self.learn_aborted!r}"

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import frozen, to_float_array
+from ._arrays import frozen, integer, to_float_array
 from .exceptions import DesignError
 
 __all__ = ["LearningFilter"]
@@ -120,9 +120,7 @@ class LearningFilter:
             raise DesignError(
                 f"cutoff must be a frequency in (0, π) radians per sample, got {self.cutoff!r}"
             )
-        bad = isinstance(self.order, bool) or not isinstance(self.order, int | np.integer)
-        if bad or not 1 <= self.order <= 8:
-            raise DesignError(f"order must be an integer in 1..8, got {self.order!r}")
+        integer("order", self.order, DesignError, minimum=1, maximum=8)
         object.__setattr__(self, "cutoff", float(c))
         object.__setattr__(self, "order", int(self.order))
 
@@ -169,8 +167,7 @@ class LearningFilter:
             Read-only; rows sum to 1. Symmetric away from ``t = T``; the column of
             ``f(T)`` carries the held extension.
         """
-        if isinstance(T, bool) or not isinstance(T, int | np.integer) or T < 1:
-            raise DesignError(f"T must be an integer >= 1 (a batch of T + 1 samples), got {T!r}")
+        integer("T", T, DesignError, minimum=1, what="(a batch of T + 1 samples)")
         return _matrix(self.cutoff, self.order, int(T))
 
     def apply(self, x: Any, axis: int = -1) -> np.ndarray:

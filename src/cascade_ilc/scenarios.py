@@ -90,7 +90,7 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import check_size, real_number
+from ._arrays import check_size, integer, real_number
 from ._files import _data_file, _read_bytes, _text
 from .constraints import Bounds, Constraints
 from .controllers import (
@@ -221,8 +221,10 @@ class Scenario:
         object.__setattr__(
             self, "reference", _wrap("reference", lambda: as_reference(self.reference))
         )
-        object.__setattr__(self, "batches", _positive_int("batches", self.batches))
-        object.__setattr__(self, "seed", _seed(self.seed))
+        object.__setattr__(
+            self, "batches", integer("batches", self.batches, ScenarioError, minimum=1)
+        )
+        object.__setattr__(self, "seed", integer("seed", self.seed, ScenarioError, minimum=0))
         given = self.solutions
         is_seq = isinstance(given, tuple | list) and all(isinstance(s, str) for s in given)
         solutions = tuple(given) if is_seq else ()
@@ -518,8 +520,12 @@ def run_scenario(
     """
     if not isinstance(scenario, Scenario):
         raise ScenarioError(f"scenario must be a Scenario, got {type(scenario).__name__}")
-    K = scenario.batches if batches is None else _positive_int("batches", batches)
-    s = scenario.seed if seed is None else _seed(seed)
+    K = (
+        scenario.batches
+        if batches is None
+        else integer("batches", batches, ScenarioError, minimum=1)
+    )
+    s = scenario.seed if seed is None else integer("seed", seed, ScenarioError, minimum=0)
     for i, spec in enumerate(scenario.disturbances):
         values = spec.values
         if values is not None and values.ndim == 2 and values.shape[0] < K:
@@ -808,18 +814,6 @@ def _inherited(w: np.ndarray, length: int, name: str, table: _Table) -> Any:
         f"{table.key(name)} must be given: design.{name} has {w.size} different entries and "
         f"cannot be reused for a horizon of {length}"
     )
-
-
-def _positive_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
-        raise ScenarioError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
-
-
-def _seed(value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-        raise ScenarioError(f"seed must be an integer >= 0, got {value!r}")
-    return int(value)
 
 
 def _numbers(key: str, value: Any) -> list[float]:

@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import frozen
+from ._arrays import frozen, integer
 from .controllers import BaselineController, BatchController, BatchRecord, LearningState
 from .design import CascadeDesign
 from .exceptions import CallOrderError, CascadeILCError, StoreError
@@ -442,8 +442,7 @@ def error_bins(samples: int) -> np.ndarray:
     numpy.ndarray
         The ``B + 1`` edges (int64), from 0 to ``T + 1``.
     """
-    if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 1:
-        raise StoreError(f"samples must be an integer >= 1, got {samples!r}")
+    integer("samples", samples, StoreError, minimum=1)
     bins = min(int(samples), ERROR_BINS)
     edges = np.arange(bins + 1, dtype=np.int64) * int(samples) // bins
     edges.setflags(write=False)
@@ -1098,10 +1097,8 @@ class LearningStore:
             version 2 or older opened read-only.
         """
         row = self._need(name)
-        if limit is not None and (
-            isinstance(limit, bool) or not isinstance(limit, int | np.integer) or limit < 1
-        ):
-            raise StoreError(f"errors: limit must be an integer >= 1 or None, got {limit!r}")
+        if limit is not None:
+            integer("errors: limit", limit, StoreError, minimum=1, what="or None")
         edges = error_bins(row["T"] + 1)
         bins = edges.size - 1
         columns = self._db.execute("PRAGMA table_info(history)").fetchall()

@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from ._arrays import integer
 from .controllers import BatchController, BatchRecord, LearningState
 from .exceptions import ScenarioError
 from .learning_filter import LearningFilter
@@ -105,9 +106,7 @@ class SupervisorSettings:
                 f"got {self.policy!r}"
             )
         for name, low in (("window", 1), ("invisible", 0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < low:
-                raise ScenarioError(f"supervisor.{name} must be an integer >= {low}, got {v!r}")
+            integer(f"supervisor.{name}", getattr(self, name), ScenarioError, minimum=low)
         ok = all(
             isinstance(getattr(self, n), int | float) and not isinstance(getattr(self, n), bool)
             for n in ("warn", "act", "stop", "revert_cutoff")

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ._arrays import integer
 from .design import Weights
 from .exceptions import DesignError
 from .learning_filter import LearningFilter
@@ -97,8 +98,7 @@ def uncertain_plants(
     for name, v in (("gain", gain), ("tau", tau)):
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v < 1.0:
             raise DesignError(f"{name} must be a relative range in [0, 1), got {v!r}")
-    if isinstance(draws, bool) or not isinstance(draws, int) or draws < 0:
-        raise DesignError(f"draws must be an integer >= 0, got {draws!r}")
+    integer("draws", draws, DesignError, minimum=0)
     S = len(plant.stages)
 
     def make(f: np.ndarray) -> Cascade:  # f: (S, 2) factors (gain, tau)

@@ -19,6 +19,7 @@ from os import PathLike
 from pathlib import Path
 from typing import Any
 
+from .._arrays import integer
 from ..exceptions import StoreError
 from .data import (
     MARKS,
@@ -92,12 +93,10 @@ def serve(
     if not path.is_file():
         raise StoreError(f"store {path} does not exist (start the campaign first)")
     for name, value, low in (("port", port, 1), ("interval", interval, 100)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise StoreError(f"{name} must be an integer >= {low}, got {value!r}")
+        integer(name, value, StoreError, minimum=low)
     if port > 65535:
         raise StoreError(f"port must be at most 65535, got {port}")
-    if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 10:
-        raise StoreError(f"max_points must be an integer >= 10, got {max_points!r}")
+    integer("max_points", max_points, StoreError, minimum=10)
     try:
         import panel as pn
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .._arrays import integer
 from ..exceptions import PlottingError
 from ..store import Event
 
@@ -46,9 +47,7 @@ MARKS = {
 
 
 def _budget(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise PlottingError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+    return integer(name, value, PlottingError, minimum=minimum)
 
 
 def downsample(x: Any, y: Any, max_points: int) -> tuple[np.ndarray, np.ndarray]:

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from .._arrays import integer
 from ..exceptions import StoreError
 from ..store import Event, LearningStore
 from .data import MARKS
@@ -161,8 +162,7 @@ class StoreWatcher:
             ("max_events", max_events, 1),
             ("profiles", profiles, 2),
         ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise StoreError(f"{name} must be an integer >= {least}, got {value!r}")
+            integer(name, value, StoreError, minimum=least)
         self.path = path
         self.buffer = buffer
         self.profiles = profiles

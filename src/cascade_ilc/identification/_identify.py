@@ -10,7 +10,7 @@ import numpy as np
 import scipy.special
 from threadpoolctl import threadpool_limits
 
-from .._arrays import frozen
+from .._arrays import frozen, integer
 from ..exceptions import IdentificationError
 from ._data import BatchData
 from ._fit import HANDLINGS, _fit, _outputs, _Stage
@@ -98,8 +98,7 @@ def identify(
     given = _orders_of(orders, data.stages)
     mo = _max_orders(max_orders)
     for name, v, lo in (("folds", folds, 2), ("lags", lags, 1)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo:
-            raise IdentificationError(f"{name} must be an integer >= {lo}, got {v!r}")
+        integer(name, v, IdentificationError, minimum=lo)
     if not (isinstance(confidence, float | int) and 0 < confidence < 1):
         raise IdentificationError(f"confidence must be a number in (0, 1), got {confidence!r}")
     K = len(data.batches)

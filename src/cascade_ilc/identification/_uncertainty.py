@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from .._arrays import integer
 from ..exceptions import IdentificationError
 from ..models import Cascade, SubProcess
 from ._fit import _ab
@@ -78,8 +79,7 @@ def plausible_plants(identification: Identification, count: int, seed: int = 0) 
     if len(identification.stages) < 2:
         raise IdentificationError("plausible plants need a cascade of 2 or more stages, got 1")
     for name, v, lo in (("count", count, 1), ("seed", seed, 0)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo:
-            raise IdentificationError(f"{name} must be an integer >= {lo}, got {v!r}")
+        integer(name, v, IdentificationError, minimum=lo)
     rng = np.random.default_rng(int(seed))
     nominal = identification.model
     plants, drawn, rejected = [nominal], 0, 0

@@ -7,6 +7,7 @@ import ipaddress
 import os
 from pathlib import Path
 
+from .._arrays import integer
 from .config import MachineError
 
 __all__ = ["certificate_uri", "make_certificate"]
@@ -52,8 +53,7 @@ def make_certificate(
 
     if not isinstance(uri, str) or not uri:
         raise MachineError(f"uri must be a non-empty string, got {uri!r}")
-    if isinstance(days, bool) or not isinstance(days, int) or days < 1:
-        raise MachineError(f"days must be an integer >= 1, got {days!r}")
+    integer("days", days, MachineError, minimum=1)
     key = rsa.generate_private_key(public_exponent=65537, key_size=2048)
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
     alt: list[x509.GeneralName] = [x509.UniformResourceIdentifier(uri)]

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from .._arrays import integer
 from ..controllers import BatchController
 from ..engine import FastController
 from ..exceptions import CascadeILCError
@@ -610,12 +611,9 @@ def run_control(
             f"machine.solution {name!r} is not among the scenario's solutions {scenario.solutions}"
         )
     target = scenario.batches if batches is None else batches
-    if isinstance(target, bool) or not isinstance(target, int) or target < 1:
-        raise MachineError(f"batches must be an integer >= 1, got {batches!r}")
-    if cycles is not None and (
-        isinstance(cycles, bool) or not isinstance(cycles, int) or cycles < 1
-    ):
-        raise MachineError(f"cycles must be an integer >= 1 or None, got {cycles!r}")
+    integer("batches", target, MachineError, minimum=1)
+    if cycles is not None:
+        integer("cycles", cycles, MachineError, minimum=1, what="or None")
     log = log or (lambda line: print(line, flush=True))
     with LearningStore(store) as st:
         runner = _Controller(scenario, config, st, name, target, cycles, log)

@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+from .._arrays import integer
 from ..exceptions import CascadeILCError
 
 __all__ = [
@@ -210,8 +211,7 @@ class MachineConfig:
     security: Security = field(default_factory=Security)
 
     def __post_init__(self) -> None:
-        if isinstance(self.stages, bool) or not isinstance(self.stages, int) or self.stages < 2:
-            raise MachineError(f"stages must be an integer >= 2, got {self.stages!r}")
+        integer("stages", self.stages, MachineError, minimum=2)
         check_endpoint(self.endpoint)
         for name in _SECONDS:
             value = getattr(self, name)
@@ -249,9 +249,7 @@ class MachineConfig:
                 f"[{self.u_lower}, {self.u_upper}]"
             )
         for name, low in (("queue_size", 1), ("backoff_attempts", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise MachineError(f"machine.{name} must be an integer >= {low}, got {value!r}")
+            integer(f"machine.{name}", getattr(self, name), MachineError, minimum=low)
         if not isinstance(self.learn_incomplete, bool):
             raise MachineError(
                 f"machine.learn_incomplete must be true or false, got {self.learn_incomplete!r}"

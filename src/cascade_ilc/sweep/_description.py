@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from .._arrays import integer
 from ..exceptions import ScenarioError, SweepError
 from ..models import Cascade
 from ..scenarios import Scenario, _Table, load_scenario
@@ -203,9 +204,7 @@ def _parameter_names(S: int) -> tuple[str, ...]:
 
 
 def _integer(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise SweepError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+    return integer(name, value, SweepError, minimum=minimum)
 
 
 def _values(name: str, values: Any, mode: str) -> tuple[float, ...]:

@@ -276,6 +276,15 @@ class TestConstraintsSpec:
         assert [i for i, _ in c.outputs] == [1, 2]
         assert Constraints().empty and not c.empty
 
+    def test_keep_outputs_keeps_the_named_stages_only(self):
+        # what a two-stage design on a three-stage chain can bound: y_{S-1} = y2 only
+        y1, y2 = Bounds(lower=0.0), Bounds(upper=1.0)
+        c = Constraints(u=Bounds(0, 1), outputs={1: y1, 2: y2}, horizon=2)
+        kept = c.keep_outputs((2,))
+        assert kept.outputs == ((2, y2),)
+        assert (kept.u, kept.horizon, kept.solver) == (c.u, 2, c.solver)
+        assert c.keep_outputs().outputs == ()
+
 
 # -- inactive: the closed form, bit for bit -------------------------------------------
 

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_docstrings import Target, _members, problems_of
 
 from cascade_ilc import (
     CascadePlant,
@@ -447,19 +446,6 @@ class TestKillAndResume:
         r = resume_campaign(db)
         assert r.ran == K - 4
         assert snapshot(db) == uninterrupted[S]
-
-
-def test_docstrings():
-    import cascade_ilc.campaign as campaign
-
-    targets = []
-    for name in campaign.__all__:
-        obj = getattr(campaign, name)
-        kind = "class" if isinstance(obj, type) else "function"
-        targets.append(Target(f"campaign.{name}", kind, obj))
-        if kind == "class":
-            targets += _members(obj, f"campaign.{name}")
-    assert {t.qualname: problems_of(t) for t in targets} == {t.qualname: [] for t in targets}
 
 
 def test_digest_is_bitwise():

@@ -641,34 +641,6 @@ class TestSaturation:
         assert got == [0.5, 1.0, 1.5, 2.0, 2.0, 1.5]
 
 
-# -- docstrings of this module (the shared docstring test lists its modules) ----------
-
-
-def module_targets(modname):
-    import importlib
-    import inspect
-
-    from test_docstrings import Target, _members
-
-    module = importlib.import_module(f"cascade_ilc.{modname}")
-    out = []
-    for name in module.__all__:
-        obj = getattr(module, name)
-        if inspect.isclass(obj):
-            qualname = f"{obj.__module__}.{obj.__qualname__}"
-            out += [Target(qualname, "class", obj), *_members(obj, qualname)]
-        elif inspect.isfunction(obj):
-            out.append(Target(f"{obj.__module__}.{obj.__qualname__}", "function", obj))
-    return out
-
-
-@pytest.mark.parametrize("target", module_targets("constraints"), ids=lambda t: t.qualname)
-def test_docstrings(target):
-    from test_docstrings import problems_of
-
-    assert not problems_of(target), f"{target.qualname}: {problems_of(target)}"
-
-
 # -- the [constraints] table of scenario files ----------------------------------------
 
 

@@ -1,8 +1,10 @@
 """Every public docstring documents exactly the arguments of its signature (numpydoc).
 
-Walks the ``__all__`` of every module of :mod:`cascade_ilc` (as python-control's
-docstring test does) and, for each public function and class, and for each public
-method, property and classmethod defined in such a class, checks that
+Walks :mod:`cascade_ilc` and every public module and subpackage below it, at any
+depth (as python-control's docstring test does): the names of each ``__all__`` and,
+besides, every public function or class a public module defines, so that nothing
+public escapes by not being listed. For each public function and class, and for each
+public method, property and classmethod defined in such a class, it checks that
 
 (a) there is a docstring;
 (b) every parameter of the signature (``self``/``cls`` and ``*args``/``**kwargs``
@@ -35,9 +37,15 @@ import pytest
 
 import cascade_ilc
 
-#: Every public module of the package (new modules are checked without being listed).
-MODULES = tuple(
-    m.name for m in pkgutil.iter_modules(cascade_ilc.__path__) if not m.name.startswith("_")
+#: Every public module of the package, at any depth: no part of the dotted name after
+#: ``cascade_ilc`` starts with an underscore (new modules are checked without being listed).
+MODULES = (
+    "cascade_ilc",
+    *(
+        m.name
+        for m in pkgutil.walk_packages(cascade_ilc.__path__, "cascade_ilc.")
+        if not any(part.startswith("_") for part in m.name.split(".")[1:])
+    ),
 )
 
 #: Section titles of the numpydoc standard (numpydoc.docscrape.NumpyDocString).
@@ -168,12 +176,25 @@ def _members(cls: type, prefix: str) -> list[Target]:
     return out
 
 
+def public_names(module: Any) -> list[str]:
+    """The names of ``module.__all__``, then every other public function or class it defines."""
+    listed = list(getattr(module, "__all__", []))
+    defined = [
+        name
+        for name, obj in vars(module).items()
+        if not name.startswith("_")
+        and (inspect.isclass(obj) or inspect.isfunction(obj))
+        and obj.__module__ == module.__name__
+    ]
+    return listed + [name for name in defined if name not in listed]
+
+
 def collect() -> list[Target]:
     """Every object the test covers, in module order."""
     targets: dict[str, Target] = {}
     for modname in MODULES:
-        module = importlib.import_module(f"cascade_ilc.{modname}")
-        for name in module.__all__:
+        module = importlib.import_module(modname)
+        for name in public_names(module):
             obj = getattr(module, name)
             if not (inspect.isclass(obj) or inspect.isfunction(obj)):
                 continue  # a constant such as scenarios.SOLUTIONS
@@ -273,11 +294,34 @@ def test_docstring(target: Target) -> None:
 
 
 def test_every_module_is_covered() -> None:
+    # subpackages and their public modules are walked too (not only the top level)
+    assert {"cascade_ilc.machine.client", "cascade_ilc.dashboard.app"} <= set(MODULES)
     for modname in MODULES:
-        module = importlib.import_module(f"cascade_ilc.{modname}")
-        assert module.__all__, f"cascade_ilc.{modname} has an empty __all__"
-        covered = [t for t in TARGETS if t.qualname.startswith(f"cascade_ilc.{modname}.")]
-        assert covered, f"nothing public found in cascade_ilc.{modname}"
+        module = importlib.import_module(modname)
+        assert public_names(module), f"{modname} has nothing public"
+        covered = [t for t in TARGETS if t.qualname.startswith(f"{modname}.")]
+        # a package may only re-export what its private modules define
+        assert covered or hasattr(module, "__path__"), f"nothing public found in {modname}"
+
+
+def test_every_public_name_is_a_target() -> None:
+    # what the package, a public module or a class exposes cannot escape the walk
+    qualnames = {t.qualname for t in TARGETS}
+    for modname in MODULES:
+        module = importlib.import_module(modname)
+        for name in public_names(module):
+            obj = getattr(module, name)
+            if inspect.isclass(obj) or inspect.isfunction(obj):
+                assert f"{obj.__module__}.{obj.__qualname__}" in qualnames, (modname, name)
+    # the re-exports of the package and the members the other test files used to check
+    for name in (
+        "cascade_ilc.controllers.BatchController.restore",
+        "cascade_ilc.controllers.LearningState",
+        "cascade_ilc.supervisor.supervisor_from_table",
+        "cascade_ilc.store.LearningStore",
+        "cascade_ilc.campaign.run_campaign",
+    ):
+        assert name in qualnames, name
 
 
 class TestParser:

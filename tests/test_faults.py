@@ -4,7 +4,6 @@ import pickle
 
 import numpy as np
 import pytest
-from test_constraints import module_targets
 
 from cascade_ilc.controllers import BaselineController, IntegratedController, LoopController
 from cascade_ilc.design import design_baseline, design_cascade
@@ -455,13 +454,6 @@ class TestSimulate:
         res = simulate(ctrl, plant, Disturbances.zeros(2, T))
         assert res.u.max() <= 0.3 and res.replaced[1, 0, 5]
         assert np.all(np.isfinite(res.y)) and np.all(np.isfinite(ctrl.memory.y))
-
-
-@pytest.mark.parametrize("target", module_targets("faults"), ids=lambda t: t.qualname)
-def test_docstrings(target):
-    from test_docstrings import problems_of
-
-    assert not problems_of(target), f"{target.qualname}: {problems_of(target)}"
 
 
 class TestScenarioTable:

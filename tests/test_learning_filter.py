@@ -1,18 +1,12 @@
 """Tests of cascade_ilc.learning_filter and of the filter in the controllers."""
 
-import functools
-import importlib.util
-import inspect
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cascade_ilc import learning_filter
 from cascade_ilc.controllers import BatchRecord, IntegratedController, LoopController
 from cascade_ilc.design import design_cascade
 from cascade_ilc.exceptions import DesignError
@@ -183,27 +177,6 @@ class TestControllersWithFilter:
         d = paper_design(None)
         assert d.filter is None
         assert replace(d, filter=LearningFilter(1.0)).law is d.law
-
-
-@functools.cache
-def _docstring_checker():
-    path = Path(__file__).with_name("test_docstrings.py")
-    spec = importlib.util.spec_from_file_location("_docstring_checks", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-@pytest.mark.parametrize("name", learning_filter.__all__)
-def test_docstrings(name):
-    checks = _docstring_checker()
-    obj = getattr(learning_filter, name)
-    qual = f"cascade_ilc.learning_filter.{name}"
-    targets = [checks.Target(qual, "class", obj), *checks._members(obj, qual)]
-    for target in targets:
-        assert inspect.getdoc(target.obj)
-        assert not checks.problems_of(target), (target.qualname, checks.problems_of(target))
 
 
 class TestScenarioFilter:

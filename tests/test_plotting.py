@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import inspect
-import re
 import subprocess
 import sys
 
@@ -353,17 +352,13 @@ assert "matplotlib.pyplot" not in sys.modules, "pyplot was imported"
     assert (tmp_path / "a.png").read_bytes().startswith(PNG_MAGIC)
 
 
-@pytest.mark.parametrize("name", plotting.__all__)
-def test_public_docstrings_name_every_argument(name):
-    obj = getattr(plotting, name)
-    doc = inspect.getdoc(obj)
-    assert doc, f"{name} has no docstring"
-    if inspect.isfunction(obj):
-        documented = set(re.findall(r"^(\w+)(?:, (\w+))* :", doc, flags=re.MULTILINE))
-        names = {n for group in documented for n in group if n}
-        missing = set(inspect.signature(obj).parameters) - names
-        assert not missing, f"{name} does not document {sorted(missing)}"
-        assert "Fig." in doc or name == "save_figure", f"{name} should cite the paper's figure"
+def test_plot_functions_cite_the_paper_figure():
+    # the numpydoc sections are checked in tests/test_docstrings.py; this is the style
+    # guide's rule that a plot of the paper's illustration names the figure it redraws
+    plots = [n for n in plotting.__all__ if n.startswith("plot_")]
+    assert plots
+    for name in plots:
+        assert "Fig." in inspect.getdoc(getattr(plotting, name)), name
 
 
 # --- analysis figures (issue 4) ------------------------------------------------------

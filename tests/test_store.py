@@ -6,7 +6,6 @@ import sqlite3
 
 import numpy as np
 import pytest
-from test_docstrings import Target, _members, problems_of
 
 from cascade_ilc import (
     BaselineController,
@@ -816,32 +815,3 @@ class TestBadFiles:
         design = json.loads(con.execute("SELECT design FROM controller").fetchone()[0])
         con.close()
         assert design["N"] == 5 and design["form"] == "IntegratedController"
-
-
-# -- docstrings (the shared checker, on the modules of this file's subject) ------------
-
-
-def _targets():
-    import cascade_ilc.controllers as controllers
-    import cascade_ilc.store as store
-
-    out = []
-    for module, names in ((store, store.__all__), (controllers, ["LearningState"])):
-        for name in names:
-            obj = getattr(module, name)
-            if isinstance(obj, type):
-                out.append(Target(f"{module.__name__}.{name}", "class", obj))
-                out += _members(obj, f"{module.__name__}.{name}")
-            elif callable(obj):
-                out.append(Target(f"{module.__name__}.{name}", "function", obj))
-    out += [
-        t
-        for t in _members(controllers.BatchController, "BatchController")
-        if t.qualname.endswith((".state", ".restore"))
-    ]
-    return out
-
-
-@pytest.mark.parametrize("target", _targets(), ids=lambda t: t.qualname)
-def test_docstrings(target):
-    assert problems_of(target) == []

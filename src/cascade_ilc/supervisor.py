@@ -404,7 +404,25 @@ def _num(v: float) -> float | None:
 
 
 def supervisor_from_table(data: Any, path: str = "supervisor") -> SupervisorSettings:
-    """Read a ``[supervisor]`` table (a mapping) into settings, naming a bad key."""
+    """Read a ``[supervisor]`` table (a mapping) into settings, naming a bad key.
+
+    Parameters
+    ----------
+    data : Any
+        The table, as parsed from a scenario file.
+    path : str
+        Where the table sits in the file, for the error messages.
+
+    Returns
+    -------
+    SupervisorSettings
+        The settings the table gives.
+
+    Raises
+    ------
+    ScenarioError
+        If ``data`` is not a mapping or has a key that is not a setting.
+    """
     if not isinstance(data, dict):
         raise ScenarioError(f"{path} must be a table, got {type(data).__name__}")
     known = set(SupervisorSettings.__dataclass_fields__)

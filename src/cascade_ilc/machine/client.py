@@ -637,7 +637,20 @@ def run_control(
 
 
 def write_report(report: ControlReport, path: str | os.PathLike) -> list[Path]:
-    """Write the JSON report and a latency figure beside it."""
+    """Write the JSON report and a latency figure beside it.
+
+    Parameters
+    ----------
+    report : ControlReport
+        The report of :func:`run_control`.
+    path : str or os.PathLike
+        The JSON file; the figure goes beside it, with the suffix ``.png``.
+
+    Returns
+    -------
+    list of Path
+        The JSON file and the figure.
+    """
     from ..plotting import save_figure
     from .plots import plot_latency
 

@@ -293,7 +293,23 @@ class MachineConfig:
 
 
 def check_endpoint(endpoint: Any) -> str:
-    """Refuse anything but ``opc.tcp://host:port``; return the host."""
+    """Refuse anything but ``opc.tcp://host:port``; return the host.
+
+    Parameters
+    ----------
+    endpoint : Any
+        The endpoint, as read from a file or the command line.
+
+    Returns
+    -------
+    str
+        The host name of the endpoint.
+
+    Raises
+    ------
+    MachineError
+        If ``endpoint`` is not a string of the form ``opc.tcp://host:port``.
+    """
     if not isinstance(endpoint, str):
         raise MachineError(f"endpoint must be a string opc.tcp://host:port, got {endpoint!r}")
     url = urlparse(endpoint)

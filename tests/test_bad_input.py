@@ -731,7 +731,7 @@ def _ids() -> list[str]:
 def test_bad_input(case: Case, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)  # cases that name a relative file write nothing elsewhere
     exc = _raise(case, tmp_path)
-    assert type(exc) is case.error or isinstance(exc, case.error), f"{type(exc).__name__}: {exc}"
+    assert type(exc) is case.error, f"{type(exc).__name__}: {exc}"
     assert isinstance(exc, CascadeILCError) and isinstance(
         exc, ValueError | TypeError | RuntimeError
     )
@@ -864,7 +864,11 @@ def cases(draw):
 
 
 def _exercise(c: dict) -> None:
-    """Design, run two batches on the given measurements, then simulate against a plant."""
+    """Design, run two batches on the given measurements, then simulate against a plant.
+
+    Raises whatever the library raises; returns only when every result was finite or
+    (for the simulation) diverged as documented.
+    """
     model = Cascade(tuple(SubProcess(A, B) for A, B in c["model"]))
     S, ref = len(model.stages), c["reference"]
     alpha, beta, gamma = c["weights"]
@@ -886,12 +890,9 @@ def _exercise(c: dict) -> None:
         ctl.start_batch()
         for _ in range(len(ref)):
             y = next(values) if S == 2 else [next(values) for _ in range(S - 1)]
-            try:
-                u = ctl.step(y)
-            except SimulationError:
-                return  # a measurement refused (memory unchanged) or an overflow: fine
+            u = ctl.step(y)
             assert math.isfinite(u)
-            ctl.observe_inner(next(values) if math.isfinite(u) else 0.0)
+            ctl.observe_inner(next(values))
         record = ctl.end_batch()
         assert np.all(np.isfinite(record.y)) and np.all(np.isfinite(record.u))
     plant = Cascade(tuple(SubProcess(A, B) for A, B in c["plant"]))
@@ -908,18 +909,135 @@ def _exercise(c: dict) -> None:
 
 
 @settings(
-    max_examples=250, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck)
+    max_examples=120, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck)
 )
 @given(cases())
 def test_random_models_weights_and_measurements(c):
-    # Either finite results or the library's own exceptions: never a numpy warning
-    # (warnings are errors here), a crash or a NaN.
+    # Anything, extremes included: either finite results or the library's own
+    # exceptions, never a numpy warning (warnings are errors here), a crash or a NaN.
+    # Which exception a bad ingredient gets, and that a good case raises nothing, is
+    # test_one_bad_ingredient_is_named below.
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         try:
             _exercise(c)
         except CascadeILCError:
             pass
+
+
+# good cases: moderate finite numbers, each stage's B with a coefficient of at least
+# 0.1 in size (so each stage's input acts within one sample), S - 1 <= N, 1 <= M <= N,
+# positive weights
+small = st.floats(-2, 2, allow_nan=False)
+lead = st.floats(0.1, 2).flatmap(lambda b: st.sampled_from([b, -b]))
+
+
+@st.composite
+def good_chains(draw, S):
+    stages = []
+    for i in range(S):
+        A = [1.0, *draw(st.lists(small, max_size=2))]
+        B = ([0.0] if i < S - 1 else []) + [draw(lead), *draw(st.lists(small, max_size=2))]
+        stages.append((A, B))
+    return stages
+
+
+@st.composite
+def good_cases(draw):
+    S = draw(st.integers(2, 3))
+    N = draw(st.integers(S - 1, 6))  # the chain delays u by S - 1 samples on its way to y0
+    return {
+        "model": draw(good_chains(S)),
+        "plant": draw(good_chains(S)),
+        "N": N,
+        "M": draw(st.integers(1, N)),
+        "weights": tuple(draw(st.floats(0.1, 10)) for _ in range(3)),
+        "reference": draw(st.lists(small, min_size=2, max_size=10)),
+        "measurements": draw(st.lists(small, min_size=90, max_size=90)),
+        "kind": draw(st.sampled_from(["integrated", "loops", "baseline"])),
+        "noise": draw(st.floats(0, 2)),
+    }
+
+
+def _spoil(c: dict, what: str, pick: int, bad: Any) -> tuple[type, str]:
+    """Make one ingredient of the good case ``c`` bad, in place; return (error, match)."""
+    S, N = len(c["model"]), c["N"]
+    if what == "coefficient":  # a NaN or inf among the model's A and B (ModelError)
+        A, B = c["model"][pick % S]
+        name, poly = ("A", A) if pick // S % 2 else ("B", B)
+        poly.append(bad)  # one more lag, of a bad value
+        return ModelError, rf"{name} must have finite coefficients, got \["
+    if what == "zero B":  # the output would not depend on the input
+        A, B = c["model"][pick % S]
+        c["model"][pick % S] = (A, [0.0] * len(B))
+        return ModelError, r"B must have a non-zero coefficient, got \[0.0"
+    if what == "N":
+        c["N"] = 0 - pick % 2
+        return DesignError, rf"N must be at least 1 \(prediction horizon\), got {c['N']}$"
+    if what == "M":
+        c["M"] = 0 if pick % 2 else N + 1
+        return (
+            DesignError,
+            rf"M must satisfy 1 <= M <= N = {N} \(control horizon, \(27\)\), got {c['M']}$",
+        )
+    if what == "weight":  # alpha or gamma (the baseline has no beta): negative, NaN or 0
+        w = list(c["weights"])
+        index, name = (0, "alpha") if pick % 2 else (2, "gamma")
+        w[index] = bad
+        c["weights"] = tuple(w)
+        if bad != bad:  # NaN
+            return DesignError, rf"{name} must be finite, got \[nan"
+        if name == "gamma":
+            return DesignError, r"gamma must be > 0 \(the paper requires γ_i > 0, \(7\)\)"
+        return DesignError, r"alpha must be >= 0 \(\(7\)\), got \[-"
+    if what == "reference":
+        c["reference"][pick % len(c["reference"])] = bad
+        return SimulationError, r"reference must be finite, got a NaN or an infinity$"
+    if what == "measurement":  # the p-th value the first batch consumes
+        p = pick % (len(c["reference"]) * S)
+        c["measurements"][p] = bad
+        t, stage = divmod(p, S)
+        kind = (
+            "must be a number, got"
+            if isinstance(bad, bool | str)
+            else "is nan: a measurement must be finite"
+        )
+        return SimulationError, rf"^y{stage}\(t={t}, k=1\) {kind}"
+    c["noise"] = bad  # what == "noise"
+    return SimulationError, rf"^noise must be (>= 0 \(an amplitude\)|a finite number), got {bad}$"
+
+
+#: Each bad ingredient with a bad value it may take.
+SPOILS = [
+    *(("coefficient", v) for v in (math.nan, math.inf, -math.inf)),
+    ("zero B", 0.0),
+    ("N", None),
+    ("M", None),
+    *(("weight", v) for v in (-1.0, math.nan, 0.0)),
+    *(("reference", v) for v in (math.nan, math.inf)),
+    *(("measurement", v) for v in (math.nan, True, "1")),
+    *(("noise", v) for v in (-1.0, math.nan, math.inf)),
+]
+
+
+@pytest.mark.parametrize(("what", "bad"), SPOILS, ids=[f"{w}={b!r}" for w, b in SPOILS])
+@settings(max_examples=5, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(c=good_cases(), pick=st.integers(0, 99))
+def test_one_bad_ingredient_is_named(what, bad, c, pick):
+    # The good case runs through (no exception at all); the same case with one
+    # ingredient made bad raises exactly the error that names it. A library that
+    # raised on everything, or on nothing, fails here.
+    if what == "weight" and bad == 0.0 and pick % 2:
+        bad = -1.0  # alpha = 0 everywhere is refused differently (no weighted sample)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _exercise(copy.deepcopy(c))
+        spoiled = copy.deepcopy(c)
+        error, match = _spoil(spoiled, what, pick, bad)
+        with pytest.raises(CascadeILCError) as info:
+            _exercise(spoiled)
+    assert type(info.value) is error, f"{what}: {type(info.value).__name__}: {info.value}"
+    assert re.search(match, str(info.value)), f"{what}: {info.value}"
 
 
 if __name__ == "__main__":

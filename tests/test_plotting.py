@@ -142,12 +142,23 @@ class TestPlotSae:
         # perfect tracking gives SAE 0, which a log axis leaves out without a warning
         y0 = np.ones((3, T + 1)) * (100.0 - np.array([0.0, 1.0, 1e4])[:, None])
         fig = plot_sae(_synthetic("zero", y0, None), log=log)
-        assert fig.axes[0].get_yscale() == "log"
-        save_figure(fig, tmp_path / "zero.png")
+        ax = fig.axes[0]
+        assert ax.get_yscale() == "log"
+        # (50) by hand: |100 - y0| over t = 1..T, T = 40 samples: 0, 40 and 4e5
+        np.testing.assert_array_equal(_data_lines(ax)[0].get_ydata(), [0.0, 40.0, 4e5])
+        save_figure(fig, tmp_path / "zero.png")  # draws it; a warning would be an error
+        low, high = ax.get_ylim()
+        assert 0 < low < 40 and high > 4e5  # scaled by the positive values, both shown
 
     def test_only_zero_sae_on_a_log_axis(self, tmp_path):
         fig = plot_sae_comparison([_synthetic("zero", np.full((3, T + 1), 100.0), None)])
-        save_figure(fig, tmp_path / "zero.png")
+        (ax,) = fig.axes
+        np.testing.assert_array_equal(_data_lines(ax)[0].get_ydata(), [0.0, 0.0, 0.0])
+        save_figure(fig, tmp_path / "zero.png")  # draws it; a warning would be an error
+        # nothing positive to scale the log axis by: the fixed decade of _style_sae_axes
+        assert ax.get_yscale() == "log" and ax.get_ylim() == (1.0, 10.0)
+        # (7, 4) inches at plotting.DPI
+        assert imread(tmp_path / "zero.png").shape[:2] == (4 * plotting.DPI, 7 * plotting.DPI)
 
     def test_draws_into_given_axes(self, converging):
         fig = Figure()

@@ -219,8 +219,10 @@ class TestDisturbances:
     def test_does_not_freeze_the_callers_array(self):
         d0 = np.zeros((2, 5))
         dist = Disturbances([d0, d0])
-        d0[0, 0] = 1.0  # still writable ...
-        assert dist.d[0, 0, 0] == 0.0 and dist.d[1, 0, 0] == 0.0  # ... and copied, not shared
+        assert d0.flags.writeable and not np.shares_memory(dist.d, d0)  # a copy was taken
+        d0[0, 0] = 1.0  # the caller's array is still writable ...
+        assert dist.d[0, 0, 0] == 0.0 and dist.d[1, 0, 0] == 0.0  # ... and the copy unchanged
+        assert not dist.d.flags.writeable  # the copy is frozen (results are not written)
 
 
 class TestSimulationResult:

@@ -5,8 +5,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+from independent_paper import run_paper_law
 
+from cascade_ilc import batch_disturbances, load_scenario
 from cascade_ilc.cli import main
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "paper.toml"
@@ -16,6 +19,20 @@ PAPER_FIGS = [
     "fig6_solution2_sae.png",
     "sae_comparison.png",
 ]
+
+
+def _oracle_sae(d: list | np.ndarray) -> np.ndarray:
+    """SAE (50) of Solution 2 on the paper's scenario, by tests/independent_paper.py.
+
+    Plant (42)-(43), model (46)-(47), Table 1, T = 200 and y_r 200 -> 300 at t = 100
+    (method.md); ``d`` holds each batch's ``(d0, d1)``.
+    """
+    d = np.asarray(d)
+    plant = (([1.0, -1.607, 0.6086], [0.0, 1.239, -0.9282]), ([1.0, -0.85], [1.0]))
+    model = (([1.0, -0.995], [0.0, 0.0, 1.0]), ([1.0, -0.8], [1.0]))
+    yr = np.where(np.arange(201) < 100, 200.0, 300.0)
+    y0 = run_paper_law(plant, model, 5, 2, 1.0, 10.0, 100.0, yr, d[:, 0], d[:, 1])[0]
+    return np.abs(yr[1:] - y0[:, 1:]).sum(axis=1)
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +65,6 @@ class TestReproduce:
         assert "neither T nor the reference" in report["notes"][0]
 
     def test_signals_npz(self, reproduced):
-        import numpy as np
-
         out, _ = reproduced
         report = json.loads((out / "results.json").read_text())
         with np.load(out / "signals.npz") as sig:
@@ -57,6 +72,9 @@ class TestReproduce:
             # SAE (50) recomputed from the saved signals equals the reported one
             sae = np.abs(sig["reference"][1:] - sig["solution2_y0"][:, 1:]).sum(axis=1)
             np.testing.assert_allclose(sae, report["solutions"]["solution2"]["sae"], rtol=1e-12)
+            # ...and the independent oracle, on the saved disturbances, gives the same SAE
+            d = np.stack([sig["solution2_d0"], sig["solution2_d1"]], axis=1)
+            np.testing.assert_allclose(_oracle_sae(d), sae, rtol=1e-9)
 
     def test_prints_table(self, tmp_path, capsys):
         assert main(["reproduce", "--out", str(tmp_path), "--batches", "2"]) == 0
@@ -94,8 +112,6 @@ class TestRun:
         assert main(["run", str(example), "--out", str(tmp_path), "--batches", "3"]) == 0
         report = json.loads((tmp_path / "results.json").read_text())
         assert set(report["solutions"]) == {"solution1", "solution2", "solution2-two-stage"}
-        import numpy as np
-
         with np.load(tmp_path / "signals.npz") as sig:
             for i in range(3):  # every stage's output and disturbance is saved
                 assert sig[f"solution2_y{i}"].shape == sig[f"solution2_d{i}"].shape == (3, 201)
@@ -229,9 +245,15 @@ class TestCampaignCommands:
         assert main(["campaign", str(EXAMPLE), "--store", str(db), "--batches", "2"]) == 0
         out = capsys.readouterr().out
         assert "2 batch(es) run now, campaign of 2" in out
-        # SAE of batch 1 of Solution 2 with the campaign's per-batch noise (seed 0); the
-        # paper's 15255.38 is with run's one-stream noise (cascade_ilc.campaign docstring)
-        assert "solution2              2      15235.04" in out
+        # first, best and last SAE (50) of Solution 2 as the independent oracle gives them
+        # on the campaign's per-batch noise (seed 0): 15235.04, 5006.61, 5006.61 (the
+        # paper's 15255.38 of test_engine is run's one-stream noise, campaign docstring)
+        (row,) = [line.split() for line in out.splitlines() if line.startswith("solution2 ")]
+        sae = _oracle_sae([batch_disturbances(load_scenario(EXAMPLE).disturbances, 200, 0, k)
+                           for k in (1, 2)])  # fmt: skip
+        assert row[1] == "2"
+        np.testing.assert_allclose([float(v) for v in row[2:]], [sae[0], sae.min(), sae[1]],
+                                   rtol=0, atol=0.005)  # printed to 2 decimals  # fmt: skip
         assert main(["resume", "--store", str(db), "--batches", "3"]) == 0
         assert "1 batch(es) run now, campaign of 3" in capsys.readouterr().out
         assert main(["resume", "--store", str(db)]) == 0
@@ -366,7 +388,9 @@ class TestAnalyze:
         report = json.loads((out / "results.json").read_text())
         s1, s2 = report["solutions"]["solution1"], report["solutions"]["solution2"]
         assert s1["verdict"]["kind"] == "diverges in time"
-        assert s1["verdict"]["time_radius"] == pytest.approx(1.2064, abs=1e-4)
+        # the growth rate of |u| in the oracle's first batch, 1.2063962355: see
+        # test_independent.test_solution1_grows_at_the_time_direction_pole
+        assert s1["verdict"]["time_radius"] == pytest.approx(1.2063962355, rel=1e-9)
         assert s2["verdict"]["kind"] == "diverges across batches"
 
     def test_verdict_printed_beside_sae(self, tmp_path, capsys):

@@ -227,3 +227,18 @@ def test_other_cases_whole_runs(name, solution, three_loop):
     res = _run_library(solution, *args, three_loop=three_loop)
     for lib, r in zip((res.u, res.y0, res.y1), (u, y0, y1), strict=True):
         assert _rel(lib, r) < RTOL
+
+
+def test_solution1_grows_at_the_time_direction_pole():
+    # Batch 1 follows batch 0 = zeros, so within it Solution 1 is a time-invariant loop
+    # in t: the oracle's |u(t)| grows like |pole|^t at its dominant pole (real here: the
+    # ratio |u(t+1)/u(t)| settles to 12 digits by t = 150). time_direction computes that
+    # pole from the design and the plant, without simulating.
+    from cascade_ilc import time_direction
+
+    yr = _paper_signals(1)[0]
+    zero = np.zeros((1, PAPER_T + 1))
+    u = oracle(PAPER_PLANT, PAPER_MODEL, 5, 2, 1.0, 0.0, 100.0, yr, zero, zero, "solution1")[2]
+    rate = (abs(u[0, 200]) / abs(u[0, 150])) ** (1 / 50)  # 1.2063962355 (as cited in test_cli)
+    design = design_baseline(_cascade(PAPER_MODEL), N=5, M=2, alpha=1.0, gamma=100.0)
+    assert time_direction(design, _cascade(PAPER_PLANT)).radius == pytest.approx(rate, rel=1e-9)

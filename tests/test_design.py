@@ -364,7 +364,8 @@ class TestDesignCascade:
     @pytest.mark.parametrize("model", [MODEL, PLANT, SMALL])
     def test_l_and_the_three_loop_identity(self, model):
         # L = P^-1 G0'Q (39); K10 L = K1 P P^-1 G0'Q = K1 G0'Q = Gamma: the identity that
-        # makes (35)-(41) an exact rewriting of (33).
+        # makes (35)-(41) an exact rewriting of (33). With (46), β = 10 of Table 1 is what
+        # makes P non-singular (test_l_is_none_when_p_is_singular: β = 0).
         d = design_cascade(model, **TABLE1)
         assert d.L is not None
         np.testing.assert_allclose(d.P[-1] @ d.L[0], d.G0.T @ d.weights.Q, rtol=1e-10, atol=1e-12)
@@ -383,10 +384,6 @@ class TestDesignCascade:
     def test_l_is_none_with_one_zero_beta_on_the_dead_column(self):
         d = design_cascade(MODEL, 5, 2, 1.0, [1.0, 1.0, 1.0, 1.0, 0.0], 100.0)
         assert d.L is None
-
-    def test_l_exists_with_beta_and_delay(self):
-        d = design_cascade(MODEL, **TABLE1)  # β = 10 makes P non-singular
-        assert d.L is not None
 
     def test_near_singular_p_does_not_warn(self):
         with warnings.catch_warnings(record=True) as caught:

@@ -308,10 +308,37 @@ def _resume_or_refuse(path: Path, intact: dict) -> None:
     try:
         with bounded():
             resume_campaign(path, batches=4)
-    except StoreError:
+    except StoreError as exc:
+        assert str(exc).startswith(f"{path}: "), exc  # names the file it refuses
         return
     assert rejected is None, f"resumed a store check() rejects: {rejected}"
     assert _numbers(path) == intact
+
+
+@pytest.mark.parametrize(
+    ("edit", "refused"),
+    [
+        ("UPDATE controller SET batches = batches + 0", None),  # a no-op: resumes intact
+        ("INSERT INTO events (name, k, kind, detail) VALUES ('solution1', 1, 'note', '{}')", None),
+        ("DELETE FROM history WHERE k = 2", r"'solution1' history holds 1 batches \(1..1\)"),
+        ("UPDATE controller SET y = randomblob(8)", r"the store is damaged"),
+    ],
+)
+def test_the_fuzzed_check_both_resumes_and_refuses(campaign, tmp_path, edit, refused):
+    # The fuzz tests below accept a refusal or an intact resume: here one edit of each
+    # kind, so that a store refusing everything, or nothing, fails.
+    store, intact = campaign
+    path = tmp_path / "s.db"
+    shutil.copy(store, path)
+    with sqlite3.connect(path) as con:
+        con.executescript(edit)
+    con.close()
+    if refused is None:
+        resume_campaign(path, batches=4)
+        assert _numbers(path) == intact
+    else:
+        with pytest.raises(StoreError, match=refused):
+            resume_campaign(path, batches=4)
 
 
 @FUZZ

@@ -797,21 +797,34 @@ class TestAcceptedOnPurpose:
         # β = 0 is allowed by (7) (β_i >= 0): the integrated law exists (H > 0 by γ);
         # zeros in α are fine as long as one weighted sample is reachable.
         d = design_cascade(MODEL, 5, 2, alpha=[0, 1, 1, 0, 1], beta=0.0, gamma=1.0)
-        assert np.all(np.isfinite(d.K))
+        # (32) by hand with Q = diag(α), R = 0, S = γ I and the first M columns of G1 (27)
+        Q, G1 = np.diag([0.0, 1.0, 1.0, 0.0, 1.0]), d.G1[:, :2]
+        K = np.linalg.solve(G1.T @ d.G0.T @ Q @ d.G0 @ G1 + np.eye(2), G1.T)
+        np.testing.assert_allclose(d.K, K, rtol=1e-12, atol=1e-15)
 
     def test_horizon_beyond_the_batch(self):
         # N > T: the reference and the previous batch are held beyond T (method.md).
+        from independent_paper import run_paper_law
+
         d = design_cascade(MODEL, 8, 3)
         res = simulate(
             IntegratedController(d, [0.0, 1.0, 1.0]), CascadePlant(MODEL), Disturbances.zeros(3, 2)
         )
-        assert np.all(np.isfinite(res.sae))
+        # the independent oracle, which holds y_r and y0(k-1) beyond T as method.md says
+        stages = ((OUTER.A, OUTER.B), (INNER.A, INNER.B))
+        zero = np.zeros((3, 3))
+        y0 = run_paper_law(stages, stages, 8, 3, 1.0, 1.0, 1.0, [0.0, 1.0, 1.0], zero, zero)[0]
+        np.testing.assert_allclose(res.y0, y0, rtol=1e-9, atol=1e-12)
+        assert res.sae[-1] < res.sae[0]  # and it learns
 
     def test_numpy_scalars_and_large_seeds(self):
         d = design_cascade(MODEL, np.int64(5), np.int32(2))
         assert d.N == 5 and isinstance(d.N, int)
         dist = Disturbances.draw([SignalSpec(noise=1.0)] * 2, 1, 5, seed=2**80)
-        assert np.all(np.isfinite(dist.d))
+        assert np.all(np.abs(dist.d) <= 1.0) and np.any(dist.d != 0)  # noise 1: U[-1, 1]
+        again = Disturbances.draw([SignalSpec(noise=1.0)] * 2, 1, 5, seed=2**80)
+        other = Disturbances.draw([SignalSpec(noise=1.0)] * 2, 1, 5, seed=2**80 + 1)
+        assert np.array_equal(dist.d, again.d) and not np.array_equal(dist.d, other.d)
 
 
 # -- property test ---------------------------------------------------------------------

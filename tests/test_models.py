@@ -160,9 +160,13 @@ class TestSubProcess:
 
     @pytest.mark.parametrize("make", [lambda: SubProcess(MODEL_A0, MODEL_B0), paper_model])
     def test_models_can_be_compared_and_hashed(self, make):
+        # value semantics: two models built from the same coefficients are equal, hash
+        # alike (usable as dict keys), and differ from a model with other coefficients
         first, second = make(), make()
-        assert isinstance(first == second, bool)
-        hash(first)
+        assert first is not second and first == second and hash(first) == hash(second)
+        assert {first: 1}[second] == 1
+        other = SubProcess(MODEL_A1, MODEL_B1)
+        assert first != other and (first == other) is False
 
 
 class TestSubProcessOutput:

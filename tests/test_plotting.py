@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import inspect
-import re
 import subprocess
 import sys
 
@@ -143,12 +142,23 @@ class TestPlotSae:
         # perfect tracking gives SAE 0, which a log axis leaves out without a warning
         y0 = np.ones((3, T + 1)) * (100.0 - np.array([0.0, 1.0, 1e4])[:, None])
         fig = plot_sae(_synthetic("zero", y0, None), log=log)
-        assert fig.axes[0].get_yscale() == "log"
-        save_figure(fig, tmp_path / "zero.png")
+        ax = fig.axes[0]
+        assert ax.get_yscale() == "log"
+        # (50) by hand: |100 - y0| over t = 1..T, T = 40 samples: 0, 40 and 4e5
+        np.testing.assert_array_equal(_data_lines(ax)[0].get_ydata(), [0.0, 40.0, 4e5])
+        save_figure(fig, tmp_path / "zero.png")  # draws it; a warning would be an error
+        low, high = ax.get_ylim()
+        assert 0 < low < 40 and high > 4e5  # scaled by the positive values, both shown
 
     def test_only_zero_sae_on_a_log_axis(self, tmp_path):
         fig = plot_sae_comparison([_synthetic("zero", np.full((3, T + 1), 100.0), None)])
-        save_figure(fig, tmp_path / "zero.png")
+        (ax,) = fig.axes
+        np.testing.assert_array_equal(_data_lines(ax)[0].get_ydata(), [0.0, 0.0, 0.0])
+        save_figure(fig, tmp_path / "zero.png")  # draws it; a warning would be an error
+        # nothing positive to scale the log axis by: the fixed decade of _style_sae_axes
+        assert ax.get_yscale() == "log" and ax.get_ylim() == (1.0, 10.0)
+        # (7, 4) inches at plotting.DPI
+        assert imread(tmp_path / "zero.png").shape[:2] == (4 * plotting.DPI, 7 * plotting.DPI)
 
     def test_draws_into_given_axes(self, converging):
         fig = Figure()
@@ -353,17 +363,13 @@ assert "matplotlib.pyplot" not in sys.modules, "pyplot was imported"
     assert (tmp_path / "a.png").read_bytes().startswith(PNG_MAGIC)
 
 
-@pytest.mark.parametrize("name", plotting.__all__)
-def test_public_docstrings_name_every_argument(name):
-    obj = getattr(plotting, name)
-    doc = inspect.getdoc(obj)
-    assert doc, f"{name} has no docstring"
-    if inspect.isfunction(obj):
-        documented = set(re.findall(r"^(\w+)(?:, (\w+))* :", doc, flags=re.MULTILINE))
-        names = {n for group in documented for n in group if n}
-        missing = set(inspect.signature(obj).parameters) - names
-        assert not missing, f"{name} does not document {sorted(missing)}"
-        assert "Fig." in doc or name == "save_figure", f"{name} should cite the paper's figure"
+def test_plot_functions_cite_the_paper_figure():
+    # the numpydoc sections are checked in tests/test_docstrings.py; this is the style
+    # guide's rule that a plot of the paper's illustration names the figure it redraws
+    plots = [n for n in plotting.__all__ if n.startswith("plot_")]
+    assert plots
+    for name in plots:
+        assert "Fig." in inspect.getdoc(getattr(plotting, name)), name
 
 
 # --- analysis figures (issue 4) ------------------------------------------------------

@@ -810,7 +810,7 @@ class TestAcceptedOnPurpose:
         res = simulate(
             IntegratedController(d, [0.0, 1.0, 1.0]), CascadePlant(MODEL), Disturbances.zeros(3, 2)
         )
-        # the independent oracle, which holds y_r and y0(k-1) beyond T as method.md says
+        # the independent oracle, which holds y_r and y0(k-1) beyond T as docs/conventions.md says
         stages = ((OUTER.A, OUTER.B), (INNER.A, INNER.B))
         zero = np.zeros((3, 3))
         y0 = run_paper_law(stages, stages, 8, 3, 1.0, 1.0, 1.0, [0.0, 1.0, 1.0], zero, zero)[0]

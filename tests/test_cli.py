@@ -25,7 +25,7 @@ def _oracle_sae(d: list | np.ndarray) -> np.ndarray:
     """SAE (50) of Solution 2 on the paper's scenario, by tests/independent_paper.py.
 
     Plant (42)-(43), model (46)-(47), Table 1, T = 200 and y_r 200 -> 300 at t = 100
-    (method.md); ``d`` holds each batch's ``(d0, d1)``.
+    (docs/conventions.md); ``d`` holds each batch's ``(d0, d1)``.
     """
     d = np.asarray(d)
     plant = (([1.0, -1.607, 0.6086], [0.0, 1.239, -0.9282]), ([1.0, -0.85], [1.0]))

@@ -333,6 +333,50 @@ class TestSaveFigure:
         assert len(fig.axes[0].get_lines()) == 2
 
 
+class TestOneDraw:
+    """Issue 10 (the user's wait): a PNG is rendered once, log labels without mathtext."""
+
+    def test_png_has_the_pixels_of_savefig(self, diverged, tmp_path):
+        # the reference is matplotlib's own savefig (layout pass, then a second draw)
+        ours = save_figure(plot_outputs(diverged, show_inner=True), tmp_path / "a.png")
+        plot_outputs(diverged, show_inner=True).savefig(tmp_path / "b.png", dpi=plotting.DPI)
+        assert np.array_equal(imread(ours), imread(tmp_path / "b.png"))
+
+    def test_png_draws_once_and_leaves_the_figure_as_it_was(self, converging, tmp_path):
+        fig = plot_sae(converging)
+        canvas, dpi = fig.canvas, fig.dpi
+        draws = []
+        fig.canvas.mpl_connect("draw_event", draws.append)  # one event per full draw
+        save_figure(fig, tmp_path / "once.png")
+        assert len(draws) == 1  # Figure.savefig draws a constrained figure twice
+        fig.savefig(tmp_path / "twice.png")
+        assert len(draws) == 3  # (the reference: savefig's layout pass, then its draw)
+        assert fig.canvas is canvas and fig.dpi == dpi
+
+    @pytest.mark.parametrize(
+        ("label", "plain"),
+        [
+            # matplotlib's LogFormatterSciNotation output (ticker.py), and the plain form
+            (r"$\mathdefault{10^{29}}$", "10²⁹"),
+            (r"$\mathdefault{2\times10^{-3}}$", "2×10⁻³"),
+            (r"$\mathdefault{-10^{4}}$", "−10⁴"),
+            (r"$\mathdefault{0}$", "0"),
+            (r"$\mathdefault{10}$", "10"),
+            ("", ""),
+            ("300", "300"),
+        ],
+    )
+    def test_log_labels_without_mathtext(self, label, plain):
+        assert plotting._unmath(label) == plain
+
+    def test_log_axes_read_as_before(self, diverged, tmp_path):
+        fig = plot_sae(diverged, log=True)
+        save_figure(fig, tmp_path / "log.png")
+        labels = [t.get_text() for t in fig.axes[0].get_yticklabels() if t.get_text()]
+        # SAE of `diverged` spans decades: every major label is a power of ten, no mathtext
+        assert labels and all(re.fullmatch("10[⁰¹²³⁴⁵⁶⁷⁸⁹⁻]+", t) for t in labels), labels
+
+
 def test_pyplot_is_never_imported(tmp_path):
     """Plotting leaves an interactive session alone: no pyplot, no backend switch."""
     code = f"""

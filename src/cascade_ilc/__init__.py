@@ -11,22 +11,11 @@ performance indices (:mod:`~cascade_ilc.metrics`) and scenarios
 (:mod:`~cascade_ilc.analysis`) and the learning filter (:mod:`~cascade_ilc.learning_filter`).
 """
 
-from .analysis import (
-    Analysis,
-    LiftedMap,
-    Verdict,
-    analyze,
-    analyze_scenario,
-    choose_filter,
-    largest_perturbation,
-    learning_gain,
-    lifted_map,
-    robustness,
-    time_direction,
-    tuning_map,
-    uncertainty_set,
-    verdict,
-)
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
 from .campaign import CampaignStatus, batch_disturbances, resume_campaign, run_campaign
 from .constraints import Bounds, Constraints, ConstraintStatus
 from .controllers import (
@@ -90,9 +79,47 @@ from .simulation import (
 )
 from .store import LearningStore
 from .supervisor import Supervisor, SupervisorSettings
-from .sweep import Sweep, load_sweep, run_sweep
 
 __version__ = "0.1.0"
+
+#: Loaded on first use (PEP 562): the analysis pulls in scipy.linalg, which importing the
+#: package does not pay for (issue 10, tests/test_imports.py).
+_LAZY = {
+    **dict.fromkeys(
+        (
+            "Analysis",
+            "LiftedMap",
+            "Verdict",
+            "analyze",
+            "analyze_scenario",
+            "choose_filter",
+            "largest_perturbation",
+            "learning_gain",
+            "lifted_map",
+            "robustness",
+            "time_direction",
+            "tuning_map",
+            "uncertainty_set",
+            "verdict",
+        ),
+        "analysis",
+    ),
+    **dict.fromkeys(("Sweep", "load_sweep", "run_sweep"), "sweep"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    """The names of :data:`_LAZY` (and those modules), imported when first asked for."""
+    module = _LAZY.get(name, name if name in _LAZY.values() else None)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = importlib.import_module(f".{module}", __name__)
+    return value if name == module else getattr(value, name)
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})
+
 
 __all__ = [
     "Analysis",

@@ -222,6 +222,7 @@ def one_blas_thread(fn: Callable) -> Callable:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         if getattr(_BLAS, "on", False):
             return fn(*args, **kwargs)
+        import scipy.linalg  # noqa: F401  (loaded before the limit: it brings its own BLAS)
         from threadpoolctl import threadpool_limits
 
         _BLAS.on = True

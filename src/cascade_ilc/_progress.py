@@ -15,12 +15,17 @@ import sys
 import time
 from typing import IO, Any
 
-from tqdm.auto import tqdm
-
 __all__ = ["INTERVAL", "Progress"]
 
 #: Seconds between two plain progress lines (when stderr is not a terminal).
 INTERVAL = 5.0
+
+
+def _tqdm(**kwargs: Any) -> Any:
+    """A tqdm bar, imported only when one is shown (tqdm.auto loads asyncio)."""
+    from tqdm.auto import tqdm
+
+    return tqdm(**kwargs)
 
 
 def _duration(seconds: float) -> str:
@@ -68,7 +73,9 @@ class Progress:
         self._sae: float | None = None
         self._enabled = bool(enabled) and self.total > 0
         tty = self._enabled and getattr(self._stream, "isatty", lambda: False)()
-        self._bar = tqdm(total=self.total, desc=desc, unit=unit, file=self._stream) if tty else None
+        self._bar = None
+        if tty:
+            self._bar = _tqdm(total=self.total, desc=desc, unit=unit, file=self._stream)
 
     def update(self, n: int = 1, *, sae: float | None = None) -> None:
         """Count ``n`` more steps done; ``sae``: the SAE (50) of the last batch, if any.

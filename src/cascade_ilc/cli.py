@@ -51,15 +51,14 @@ import os
 import sys
 import tempfile
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from . import __version__
 from ._progress import Progress
-from .analysis import Analysis, Verdict, analyze_scenario, largest_perturbation, tuning_map
 from .campaign import CampaignStatus, resume_campaign, run_campaign
 from .design import Weights
 from .engine import simulate_fast
@@ -75,6 +74,9 @@ from .scenarios import (
 )
 from .simulation import CascadePlant, Disturbances, SimulationResult, simulate
 from .store import LearningStore
+
+if TYPE_CHECKING:  # the analysis (scipy.linalg) is imported by the commands that use it
+    from .analysis import Analysis, Verdict
 
 __all__ = ["main"]
 
@@ -263,6 +265,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         written.
     """
     args = _parser().parse_args(argv)
+    # Imported here (importing the CLI stays light), scipy before the limit: threadpoolctl
+    # limits only the BLAS libraries already loaded, and scipy brings its own.
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
     # The analyses behind every command are many small dense problems: one BLAS thread is
     # faster than several that compete for two cores (and much faster on a loaded machine).
     with threadpool_limits(limits=1, user_api="blas"):
@@ -417,11 +424,8 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     if (failed := _out_ready(out)) is not None:
         return failed
     results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
-    verdicts = _verdicts(scenario, list(results))
     try:
-        written = _write(
-            scenario, results, out, batches=batches, seed=seed, paper=paper, verdicts=verdicts
-        )
+        verdicts, written = _write(scenario, results, out, batches=batches, seed=seed, paper=paper)
     except OSError as exc:
         return _error(f"cannot write to --out {out}: {exc}")
     for note in scenario.notes:
@@ -454,16 +458,28 @@ def _write(
     batches: int,
     seed: int,
     paper: bool,
-    verdicts: dict[str, Verdict],
-) -> list[str]:
-    """Write the report, the signals and the figures; return the file names."""
-    figures = _figures(results, out, paper=paper, name=scenario.name)
+) -> tuple[dict[str, Verdict], list[str]]:
+    """Write the figures, the signals and the report; return the verdicts and the file names.
+
+    The verdicts (:func:`_verdicts`, mostly numpy products that release the GIL) are computed
+    in a second thread while the figures are drawn and the signals written.
+    """
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(_verdicts, scenario, list(results))
+        figures = _figures(results, out, paper=paper, name=scenario.name)
+        _write_signals(scenario, results, out)
+        verdicts = pending.result()
     report = _report(scenario, results, batches=batches, seed=seed, figures=figures)
     for key, v in verdicts.items():
         report["solutions"][key]["verdict"] = v.to_dict()
     (out / "results.json").write_text(
         json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
     )
+    return verdicts, ["results.json", "signals.npz", *figures]
+
+
+def _write_signals(scenario: Scenario, results: dict[str, SimulationResult], out: Path) -> None:
+    """``signals.npz``: every solution's signals as batch x time arrays (uncompressed)."""
     signals = {}
     for key, res in results.items():
         signals[f"{key}_u"] = res.u
@@ -471,7 +487,6 @@ def _write(
             signals[f"{key}_y{i}"] = res.y[i]
             signals[f"{key}_d{i}"] = res.d[i]
     np.savez(out / "signals.npz", reference=scenario.reference, **signals)
-    return ["results.json", "signals.npz", *figures]
 
 
 def _table(results: dict[str, SimulationResult]) -> str:
@@ -585,6 +600,8 @@ def _verdicts(scenario: Scenario, keys: list[str]) -> dict[str, Verdict]:
     The transient behind it covers :data:`VERDICT_BATCHES` batches, whatever the run's
     length: the verdict is about the learning.
     """
+    from .analysis import analyze_scenario
+
     out: dict[str, Verdict] = {}
     K = VERDICT_BATCHES
     with Progress(len(keys), "verdicts", unit="solution") as bar:
@@ -599,6 +616,7 @@ def _verdicts(scenario: Scenario, keys: list[str]) -> dict[str, Verdict]:
 
 def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     """``cascade-ilc analyze``: the report, the figures and the verdicts."""
+    from .analysis import analyze_scenario
     from .plotting import (  # matplotlib, only here
         plot_learning_gain,
         plot_poles,
@@ -746,6 +764,8 @@ def _repeatable(spec: Any, T: int) -> np.ndarray:
 
 def _tuning(scenario: Scenario, key: str) -> dict[str, Any]:
     """Tuning maps around the scenario's design: (N, M), and for Solution 2 (cut-off, γ)."""
+    from .analysis import tuning_map
+
     w = scenario.baseline if key == "solution1" else scenario.design
     solution = "solution1" if key == "solution1" else "solution2"
     model, observed = scenario.model, None
@@ -779,6 +799,8 @@ def _tuning(scenario: Scenario, key: str) -> dict[str, Any]:
 
 def _margin(scenario: Scenario, key: str) -> float | None:
     """Largest relative perturbation of the model for which every sampled plant converges."""
+    from .analysis import largest_perturbation
+
     design = make_design(scenario, key)
     observed = (0, scenario.stages - 1) if key == "solution2-two-stage" else None
     try:

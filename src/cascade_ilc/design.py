@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from ._arrays import check_size, finite_matrix, frozen, to_float_array
 from .exceptions import DesignError
@@ -167,6 +166,8 @@ def _beta(value: Any, N: int) -> np.ndarray:
 
 
 def _solve_spd(H: np.ndarray, rhs: np.ndarray, what: str) -> np.ndarray:
+    import scipy.linalg  # here: importing the package does not pay for scipy
+
     try:
         factor = scipy.linalg.cho_factor(H)
     except np.linalg.LinAlgError:

@@ -11,6 +11,7 @@ Show a figure in a notebook by leaving it as the cell's value, or save it with
 
 from __future__ import annotations
 
+import re
 import textwrap
 from collections.abc import Iterable, Mapping, Sequence
 from os import PathLike
@@ -24,7 +25,7 @@ from matplotlib.colors import to_hex
 from matplotlib.figure import Figure, SubFigure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
-from matplotlib.ticker import FixedLocator, MaxNLocator, NullLocator
+from matplotlib.ticker import FixedLocator, LogFormatterSciNotation, MaxNLocator, NullLocator
 
 from .exceptions import ArgumentTypeError, PlottingError
 from .simulation import SimulationResult
@@ -139,6 +140,35 @@ def _new_axes(
 # --- SAE per batch: Figs. 4 and 6 --------------------------------------------------
 
 
+#: Exponent digits as Unicode superscripts (tick labels without mathtext).
+_SUPERSCRIPT = str.maketrans("0123456789-", "⁰¹²³⁴⁵⁶⁷⁸⁹⁻")
+_MATH = re.compile(r"\$\\mathdefault\{(-?)([0-9.e+]+)(?:\\times([0-9]+))?(?:\^\{(-?[0-9]+)\})?\}\$")
+
+
+class _PlainLogFormatter(LogFormatterSciNotation):
+    """Matplotlib's log tick labels (``10³``, ``2×10³``), written as plain text.
+
+    The default formatter writes each label as mathtext, whose parser is about a sixth of
+    the drawing time of a figure with log axes (issue 10: the user's wait); these are the
+    same labels at the same ticks, the exponent in Unicode superscript digits.
+    """
+
+    def __call__(self, x: float, pos: int | None = None) -> str:
+        return _unmath(super().__call__(x, pos))
+
+
+def _unmath(label: str) -> str:
+    r"""``$\mathdefault{2\times10^{3}}$`` as ``2×10³``; any other label as it is."""
+    m = _MATH.fullmatch(label)
+    if m is None:
+        return label
+    sign, number, base, exponent = m.groups()
+    if exponent is None:
+        return ("−" if sign else "") + number + (base or "")
+    mantissa = f"{number}×{base}" if base is not None else number
+    return ("−" if sign else "") + mantissa + exponent.translate(_SUPERSCRIPT)
+
+
 def _finite(values: np.ndarray) -> np.ndarray:
     """``values`` with every non-finite entry as NaN (a gap in the curve)."""
     return np.where(np.isfinite(values), values, np.nan)
@@ -217,6 +247,8 @@ def _style_sae_axes(ax: Axes, K: int, log: bool, title: str) -> None:
         if not any(np.any(np.asarray(line.get_ydata()) > 0) for line in ax.get_lines()):
             ax.set_ylim(1.0, 10.0)  # nothing to scale a log axis by (a run diverged at once)
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(_PlainLogFormatter())
+        ax.yaxis.set_minor_formatter(_PlainLogFormatter(labelOnlyBase=False))
     ax.set_xlabel("batch k")
     ax.set_ylabel("SAE(k)")
     ax.grid(True, which="major", alpha=0.4)
@@ -465,6 +497,7 @@ def _symlog_if_exploded(ax: Axes, scale: float, y: np.ndarray) -> bool:
         decades = np.arange(low, high + 1, max(1, int(np.ceil((high - low + 1) / 4))))
         ticks = [-(10.0**d) for d in decades[::-1]] + [0.0] + [10.0**d for d in decades]
         ax.yaxis.set_major_locator(FixedLocator(ticks))
+        ax.yaxis.set_major_formatter(_PlainLogFormatter())
         ax.yaxis.set_minor_locator(NullLocator())
         return True
     return False
@@ -515,11 +548,32 @@ def save_figure(fig: Figure | SubFigure, path: str | Path, *, dpi: float = DPI) 
     if not (number and np.isfinite(float(dpi)) and 0 < dpi <= MAX_DPI):
         raise PlottingError(f"dpi must be a positive number, at most {MAX_DPI}, got {dpi!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fmt = suffix[1:]
-    metadata = {"Date": None} if fmt == "svg" else None
+    if suffix == ".png":
+        _save_png(fig, path, float(dpi))
+        return path
     with rc_context({"svg.hashsalt": "cascade-ilc"}):  # fixed element ids in an SVG
-        fig.savefig(path, format=fmt, dpi=dpi, metadata=metadata)
+        fig.savefig(path, format="svg", dpi=dpi, metadata={"Date": None})
     return path
+
+
+def _save_png(fig: Figure, path: Path, dpi: float) -> None:
+    """Render ``fig`` once with Agg at ``dpi`` and write it as a PNG.
+
+    ``Figure.savefig`` draws a figure that has a layout engine twice: once (without
+    rendering) to lay it out, then again with the engine off. Here the one Agg draw lays
+    the figure out (the engine runs at the start of ``Figure.draw``) and renders it: the
+    same positions and pixels, for about two thirds of the work (issue 10: the user's wait).
+    The figure keeps its own canvas and resolution.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas, own_dpi = fig.canvas, fig.dpi
+    try:
+        fig.dpi = dpi
+        FigureCanvasAgg(fig).print_png(path)
+    finally:
+        fig.dpi = own_dpi
+        fig.set_canvas(canvas)
 
 
 # --- analysis figures (docs/analysis.md) ----------------------------------------------------

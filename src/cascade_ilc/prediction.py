@@ -32,7 +32,6 @@ import reprlib
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 from ._arrays import check_size, finite_matrix, frozen, to_float_array
 from .exceptions import DesignError, ModelError, SimulationError
@@ -230,6 +229,8 @@ def banded_predictor(
     # Past column p (1-based) holds w(t+s-n+p-1): lag i + n - p; x(t+s-m+p-1): lag i + m - p.
     A_past = coef(a, rows + n - np.arange(n)[None, :])
     B_past = coef(b, rows + m - np.arange(m - s + r)[None, :])
+    from scipy.linalg import solve_triangular  # here: importing the package skips scipy
+
     G = solve_triangular(A_fut, B_fut, lower=True, unit_diagonal=True)
     Fx = solve_triangular(A_fut, B_past, lower=True, unit_diagonal=True)
     Fw = -solve_triangular(A_fut, A_past, lower=True, unit_diagonal=True)

@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from ..exceptions import IdentificationError
 from ._data import BatchData
@@ -127,6 +126,8 @@ class _Fit:
 
 def _solve(R: Sequence[np.ndarray], cols: np.ndarray) -> _Fit | None:
     """Least squares on the stacked triangular factors (the same solution as on the data)."""
+    import scipy.linalg  # here: importing the package does not pay for scipy
+
     stacked = np.vstack([r[:, cols] for r in R])
     Rc = scipy.linalg.qr(stacked, mode="r", check_finite=False)[0]
     p = cols.size - 1

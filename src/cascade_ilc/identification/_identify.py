@@ -7,8 +7,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import scipy.special
-from threadpoolctl import threadpool_limits
 
 from .._arrays import frozen
 from ..exceptions import IdentificationError
@@ -21,6 +19,13 @@ __all__ = ["identify"]
 
 #: Validation schemes of the held-out figures.
 VALIDATIONS = ("k-fold", "last")
+
+
+def _ndtri(p: float) -> float:
+    """The standard normal quantile; scipy.special is imported only here."""
+    import scipy.special
+
+    return float(scipy.special.ndtri(p))
 
 
 def _check_choice(name: str, value: Any, allowed: Sequence[str]) -> str:
@@ -114,6 +119,11 @@ def identify(
             + " out"
         )
     # Many small QR and triangular solves: one BLAS thread is much faster than several.
+    # Imported here (importing the package stays light), scipy before the limit:
+    # threadpoolctl limits only the BLAS libraries already loaded.
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
     with threadpool_limits(limits=1, user_api="blas"):
         stages = tuple(
             _identify_stage(_stage(data, i, given[i], mo), train, held, handling, crit, val,
@@ -191,6 +201,6 @@ def _identify_stage(
         else {"statistic": float("nan"), "dof": h, "p_value": float("nan"), "exact_fit": True},
         autocorrelation=frozen(auto),
         cross_correlation=frozen(cross),
-        band=float(scipy.special.ndtri(0.5 + confidence / 2) / math.sqrt(n)),
+        band=float(_ndtri(0.5 + confidence / 2) / math.sqrt(n)),
         criterion=tuple(table),
     )

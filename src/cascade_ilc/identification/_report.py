@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.special
 
 from .._arrays import frozen
 from .._files import _read_text
@@ -348,6 +347,13 @@ def _correlations(
     return auto, cross
 
 
+def _chdtrc(dof: int, q: float) -> float:
+    """The chi-square survival function; scipy.special is imported only here."""
+    import scipy.special
+
+    return float(scipy.special.chdtrc(dof, q))
+
+
 def _ljung_box(auto: np.ndarray, eps: list[np.ndarray]) -> dict[str, float]:
     """Ljung-Box ``Q = n (n + 2) Σ r_τ² / (n - τ)``, pooled: ``n - τ`` is the pairs at ``τ``.
 
@@ -358,7 +364,7 @@ def _ljung_box(auto: np.ndarray, eps: list[np.ndarray]) -> dict[str, float]:
     pairs = np.array([sum(max(e.size - t, 0) for e in eps) for t in taus], dtype=float)
     q = float(n * (n + 2) * np.sum(auto[1:] ** 2 / np.maximum(pairs, 1.0)))
     h = int(taus.size)
-    return {"statistic": q, "dof": h, "p_value": float(scipy.special.chdtrc(h, q)) if h else 1.0}
+    return {"statistic": q, "dof": h, "p_value": _chdtrc(h, q) if h else 1.0}
 
 
 # --- TOML -----------------------------------------------------------------------------

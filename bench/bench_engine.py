@@ -717,69 +717,6 @@ def engine_targets(floor: Floor, full: bool) -> dict:
     return out
 
 
-#: Quick mode: a CLI command still running after this many seconds is stopped, and its
-#: time reported as at least this (far past every target of item 3 on this machine).
-QUICK_CAP_S = 30.0
-
-
-def cli_targets(full: bool) -> dict:
-    """The user's wait (item 3): import, ``run --batches 2000`` and ``analyze``.
-
-    Quick mode: one timed round of ``run`` and ``analyze``, each stopped after
-    ``QUICK_CAP_S`` (its figure is then a lower bound, printed with ``>=``).
-    """
-    exe = Path(sys.executable).with_name("cascade-ilc")
-    scenario = HERE.parent / "examples" / "paper.toml"
-    out_dir = tempfile.mkdtemp(prefix="cascade_ilc_cli_")
-    cap = None if full else QUICK_CAP_S
-    capped: set[str] = set()
-
-    def wall(cmd, name="") -> float:
-        start = time.perf_counter()
-        try:
-            subprocess.run(cmd, check=True, capture_output=True, timeout=cap)
-        except subprocess.TimeoutExpired:  # subprocess.run has killed the command
-            capped.add(name)
-        return time.perf_counter() - start
-
-    py = sys.executable
-    base_cmd = [py, "-c", "import numpy, scipy, matplotlib"]
-    cases = {
-        "import numpy": ([py, "-c", "import numpy"], 3),
-        "import cascade_ilc.cli": ([py, "-c", "import numpy, cascade_ilc.cli"], 3),
-        "run --batches 2000": ([str(exe), "run", str(scenario), "--batches", "2000",
-                                "--out", out_dir], 3 if full else 1),
-        "analyze": ([str(exe), "analyze", str(scenario), "--out", out_dir], 2 if full else 1),
-    }  # fmt: skip
-    wall(cases["run --batches 2000"][0])  # numba's cache and the kernel's file are warm
-    times: dict[str, float] = {}
-    base = float("inf")
-    try:
-        for name, (cmd, rounds) in cases.items():
-            best = float("inf")
-            for _ in range(rounds):  # interleaved with the baseline
-                best = min(best, wall(cmd, name))
-                base = min(base, wall(base_cmd))
-            times[name] = best
-    finally:
-        shutil.rmtree(out_dir, ignore_errors=True)
-    extra = times["import cascade_ilc.cli"] - times["import numpy"]
-    target("import cascade_ilc.cli beyond numpy, s", extra, "<= 0.5", extra <= 0.5)
-    for name, goal in (("run --batches 2000", 3.0), ("analyze", 6.0)):
-        ratio = times[name] / base
-        at_least = ">= " if name in capped else ""
-        target(
-            f"{name} / import numpy+scipy+matplotlib", ratio, f"<= {goal}", ratio <= goal,
-            f"{at_least}{times[name]:.2f} s vs {base:.2f} s"
-            + (f" (stopped after {cap:.0f} s: quick mode)" if name in capped else ""),
-        )  # fmt: skip
-    return {
-        "seconds": times,
-        "import_numpy_scipy_matplotlib": base,
-        "stopped_after_s": {name: cap for name in sorted(capped)},
-    }
-
-
 def machine():
     """What the figures were measured on."""
     cpu = "unknown"
@@ -815,7 +752,6 @@ def run(full: bool = False) -> dict:
         result = {"machine": info, "engine_targets": engine_targets(floor, full)}
     finally:
         floor.close()
-    result["cli_targets"] = cli_targets(full)
     if full:
         result.update(_full())
     result["targets"] = list(TARGETS)

@@ -369,6 +369,19 @@ class TestAnalyze:
         assert s1["verdict"]["time_radius"] == pytest.approx(1.2064, abs=1e-4)
         assert s2["verdict"]["kind"] == "diverges across batches"
 
+    def test_verdicts_of_reproduce_are_those_of_the_analysis(self, reproduced):
+        # run and reproduce compute the verdicts in a second thread while the figures are
+        # drawn (issue 10): the report holds exactly what the analysis gives on its own
+        from cascade_ilc.analysis import analyze_scenario
+        from cascade_ilc.cli import VERDICT_BATCHES
+        from cascade_ilc.scenarios import paper_scenario
+
+        out, _ = reproduced
+        report = json.loads((out / "results.json").read_text())
+        for key in ("solution1", "solution2"):
+            direct = analyze_scenario(paper_scenario(), key, batches=VERDICT_BATCHES).verdict
+            assert report["solutions"][key]["verdict"] == json.loads(json.dumps(direct.to_dict()))
+
     def test_verdict_printed_beside_sae(self, tmp_path, capsys):
         assert main(["reproduce", "--out", str(tmp_path), "--batches", "2"]) == 0
         text = capsys.readouterr().out

@@ -563,7 +563,8 @@ def _save_png(fig: Figure, path: Path, dpi: float) -> None:
     rendering) to lay it out, then again with the engine off. Here the one Agg draw lays
     the figure out (the engine runs at the start of ``Figure.draw``) and renders it: the
     same positions and pixels, for about two thirds of the work (issue 10: the user's wait).
-    The figure keeps its own canvas and resolution.
+    The figure keeps its own canvas and resolution; ``savefig.*`` settings of matplotlib's
+    rcParams (a tight bounding box, another face colour) do not apply.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 

@@ -1,11 +1,15 @@
-"""Cost of a constrained step against the unconstrained one (issue 5, item 1).
+"""Cost of a constrained step against the unconstrained one (issue 10, item 4).
 
 Runs the step-by-step API (``step`` + ``observe_inner``) on the paper's scenario
 (S = 2) and on a three-stage chain, with and without constraints, and times every
-sample. Constrained samples are grouped by how their move was obtained
+``step`` call. Constrained samples are grouped by how their move was obtained
 (:class:`~cascade_ilc.constraints.ConstraintStatus`): ``FREE`` (bounds inactive, the
-solver skipped) and ``SOLVED`` (a QP solved). Run standalone with
-``python bench/bench_constraints.py`` or through ``make bench``.
+solver skipped) and ``SOLVED`` (a QP solved). The kinds of run are interleaved
+(A, B, C, A, B, C, ...) over ``ROUNDS`` rounds; each figure is the minimum over the
+rounds of the round's median (this machine is shared: the minimum is the least
+disturbed). ``engine.FastController``, while it exists, is timed beside the ordinary
+controller. Run standalone with ``python bench/bench_constraints.py`` or through
+``make bench``.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from cascade_ilc.scenarios import paper_scenario
 from cascade_ilc.simulation import CascadePlant, Disturbances
 
 BATCHES = 10
+ROUNDS = 5
 
 
 def _timed_campaign(ctrl, plant, dist):
@@ -86,58 +91,104 @@ def _cases():
     ]
 
 
+def _kinds(design, ref, loose, tight):
+    """Controllers to time, by name (FastController while the engine still has it)."""
+    from cascade_ilc import engine
+
+    kinds = {
+        "unconstrained": lambda: IntegratedController(design, ref),
+        "loose": lambda: IntegratedController(design, ref, constraints=loose),
+        "tight": lambda: IntegratedController(design, ref, constraints=tight),
+    }
+    if hasattr(engine, "FastController"):
+        kinds["fast"] = lambda: engine.FastController(design, ref)
+    return kinds
+
+
+def _round(kinds, plant_model, dist):
+    """One round: every kind once; per kind the step times and statuses.
+
+    ``"qp"`` holds the time of every call of the solver (``ConstrainedMove._qp``)
+    in the tight run: the part of an active step the solver itself takes.
+    """
+    from cascade_ilc.constraints import ConstrainedMove
+
+    out, qp, real = {}, [], ConstrainedMove._qp
+
+    def timed(self, *args):
+        start = time.perf_counter()
+        v = real(self, *args)
+        qp.append(time.perf_counter() - start)
+        return v
+
+    for name, make in kinds.items():
+        ConstrainedMove._qp = timed if name == "tight" else real
+        try:
+            out[name] = _timed_campaign(make(), CascadePlant(plant_model), dist)
+        finally:
+            ConstrainedMove._qp = real
+    out["qp"] = (np.array(qp), None)
+    return out
+
+
 def run() -> dict:
-    """Time the three kinds of step; print a table; return the numbers (microseconds).
+    """Time the kinds of step; print a table; return the numbers (microseconds).
 
     Returns
     -------
     dict
-        Per case: median microseconds per step of the unconstrained controller, of
-        constrained samples whose bounds were inactive (``FREE``) and of samples that
-        solved a QP (``SOLVED``), the share of such samples, and the ratios.
+        Per case: microseconds per step (minimum over rounds of the median) of the
+        unconstrained controller, of constrained samples whose bounds were inactive
+        (``FREE``) and of samples that solved a QP (``SOLVED``), the share of such
+        samples, the ratios, and FastController's step where it exists.
     """
     out = {}
     print(
         f"{'case':24s} {'unconstr. us':>13s} {'inactive us':>12s} {'active us':>10s} "
-        f"{'active share':>13s} {'inactive x':>11s} {'active x':>9s}"
+        f"{'active share':>13s} {'inactive x':>11s} {'active x':>9s} {'QP us':>6s} {'Fast us':>8s}"
     )
     for name, design, ref, plant_model, dist, loose, tight in _cases():
-        plant = CascadePlant(plant_model)
-        free_t, _ = _timed_campaign(IntegratedController(design, ref), plant, dist)
-        loose_t, loose_s = _timed_campaign(
-            IntegratedController(design, ref, constraints=loose), plant, dist
-        )
-        tight_t, tight_s = _timed_campaign(
-            IntegratedController(design, ref, constraints=tight), plant, dist
-        )
-        base = float(np.median(free_t)) * 1e6
-        inactive = (
-            float(np.median(np.concatenate([loose_t, tight_t[tight_s == ConstraintStatus.FREE]])))
-            * 1e6
-        )
-        solved = tight_s == ConstraintStatus.SOLVED
-        active = float(np.median(tight_t[solved])) * 1e6 if solved.any() else float("nan")
+        kinds = _kinds(design, ref, loose, tight)
+        best: dict[str, float] = {}
+        for _ in range(ROUNDS):
+            runs = _round(kinds, plant_model, dist)
+            (loose_t, loose_s), (tight_t, tight_s) = runs["loose"], runs["tight"]
+            assert np.all(loose_s == ConstraintStatus.FREE)
+            solved = tight_s == ConstraintStatus.SOLVED
+            figures = {
+                "unconstrained_us": np.median(runs["unconstrained"][0]),
+                "inactive_us": np.median(
+                    np.concatenate([loose_t, tight_t[tight_s == ConstraintStatus.FREE]])
+                ),
+                "active_us": np.median(tight_t[solved]) if solved.any() else np.nan,
+            }
+            if runs["qp"][0].size:
+                figures["qp_us"] = np.median(runs["qp"][0])
+            if "fast" in runs:
+                figures["fast_us"] = np.median(runs["fast"][0])
+            for key, value in figures.items():
+                best[key] = min(best.get(key, np.inf), float(value) * 1e6)
+        base, inactive, active = best["unconstrained_us"], best["inactive_us"], best["active_us"]
         row = {
-            "unconstrained_us": base,
-            "inactive_us": inactive,
-            "active_us": active,
+            **best,
             "active_share": float(solved.mean()),
             "dropped_share": float((tight_s >= ConstraintStatus.OUTPUTS_DROPPED).mean()),
             "inactive_ratio": inactive / base,
             "active_ratio": active / base,
-            "samples": int(free_t.size),
+            "samples": int(loose_t.size),
         }
-        assert np.all(loose_s == ConstraintStatus.FREE)
         out[name] = row
         print(
             f"{name:24s} {base:13.1f} {inactive:12.1f} {active:10.1f} "
             f"{row['active_share']:13.2f} {row['inactive_ratio']:11.2f} "
-            f"{row['active_ratio']:9.2f}"
+            f"{row['active_ratio']:9.2f} {best.get('qp_us', float('nan')):6.1f} "
+            f"{best.get('fast_us', float('nan')):8.1f}"
         )
     for name, row in out.items():  # issue 10, item 4: each figure beside its target
         active, ratio = row["active_us"], row["inactive_ratio"]
         print(
-            f"  {name}: active bounds {active:.1f} us per step (target <= 30: "
+            f"  {name}: active bounds {active:.1f} us per step, of which the QP "
+            f"{row.get('qp_us', float('nan')):.1f} us (target <= 30: "
             f"{'met' if active <= 30 else 'NOT met'}), inactive {ratio:.2f}x the "
             f"unconstrained step (target <= 1.5: {'met' if ratio <= 1.5 else 'NOT met'})"
         )

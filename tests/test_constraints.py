@@ -841,3 +841,67 @@ def test_loop_form_with_recorded_batch0_under_saturation():
         runs.append(simulate(ctrl, plant, Disturbances.zeros(6, T)))
     assert runs[0].u.max() <= 0.35
     assert np.max(np.abs(runs[0].u - runs[1].u)) <= 1e-9 * np.max(np.abs(runs[0].u))
+
+
+class TestQuantityForms:
+    """ConstrainedMove on its own: N = M = 1 and one input bound, checked by hand."""
+
+    def test_one_move_is_a_clip(self):
+        from cascade_ilc.constraints import ConstrainedMove
+        from cascade_ilc.law import StepLaw
+
+        model = Cascade.of(SubProcess([1, -0.5], [0, 1]), SubProcess([1, -0.8], [1]))
+        d = design_cascade(model, 1, 1)
+        T, pad = 3, 4
+        move = ConstrainedMove(Constraints(u=Bounds(-1.0, 1.0)), d, T, (0, 1), u_row=2)
+        prev = np.zeros((3, pad + T + 1))
+        prev[2, pad:] = [0.2, 0.4, 0.6, 0.8]  # u(., k-1)
+        e = np.array([0.0, 1.0, 2.0, 3.0, 3.0])  # y_r - y0(., k-1), held beyond T
+        move.load(prev, pad)
+        step = StepLaw.of(d.law, (0, 1), 2)
+        first = step.previous_batch(e, T, every=True)
+        rng = np.random.default_rng(0)
+        for scale in (0.01, 50.0):
+            dk = (scale * rng.normal(size=prev.shape)).tolist()
+            for t in range(T + 1):
+                p = pad + t
+                v = step.moves_at(first[t], dk, p)[0]
+                # the bounded quantity, by (34): u(t) = u(t, k-1) + Δk u(t-1) + v
+                u = prev[2, p] + dk[2][p - 1] + v
+                assert move.feasible(t, [v], dk, p) == (-1.0 <= u <= 1.0)
+                got, status = move.project(t, np.array([v]), dk, p)
+                if -1.0 <= u <= 1.0:
+                    assert got is None and status == ConstraintStatus.FREE
+                else:  # one variable, H > 0: the QP's answer is the clip of u to [-1, 1]
+                    assert status == ConstraintStatus.SOLVED
+                    clipped = min(max(u, -1.0), 1.0)
+                    assert got[0] == pytest.approx(v + clipped - u, rel=1e-9, abs=1e-9)
+
+    @pytest.mark.parametrize("S", [2, 3])
+    def test_generated_check_equals_the_loops(self, S):
+        # ConstrainedMove.check (generated source) against feasible() and
+        # StepLaw.moves_after (plain loops), on random increments, at every t.
+        from cascade_ilc.law import StepLaw
+
+        d = design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0) if S == 2 else chain3_design()
+        T = 12
+        outputs = {1: Bounds(-0.5, 0.5)} if S == 2 else {1: Bounds(upper=0.5), 2: Bounds(-0.5)}
+        cons = Constraints(u=Bounds(-1.0, 1.0), rate=Bounds(-0.5, 0.5), outputs=outputs, horizon=3)
+        ctrl = IntegratedController(d, np.ones(T + 1), constraints=cons)
+        move, step = ctrl._move, StepLaw.of(d.law, tuple(range(S)), S)
+        rng = np.random.default_rng(S)
+        prev = rng.normal(scale=0.3, size=ctrl._prev.shape)
+        move.load(prev, ctrl._pad)
+        previous = step.previous_batch(rng.normal(size=T + 1 + d.N), T, every=True)
+        verdicts = set()
+        for t in range(T + 1):
+            p = ctrl._pad + t
+            dk = rng.normal(scale=0.2, size=prev.shape).tolist()
+            first = float(rng.normal(scale=0.3))
+            v_star = step.moves_after(first, previous[t], dk, p)
+            got = move.check(t, first, previous[t], dk, p)
+            assert (got is None) == move.feasible(t, v_star, dk, p)
+            if got is not None:
+                np.testing.assert_allclose(got, v_star, rtol=1e-12, atol=1e-14)
+            verdicts.add(got is None)
+        assert verdicts == {True, False}  # both outcomes were checked

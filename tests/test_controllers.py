@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from matrix_form import MatrixBaseline, MatrixIntegrated
 
+from cascade_ilc.constraints import Bounds, Constraints
 from cascade_ilc.controllers import (
     BaselineController,
     BatchRecord,
@@ -17,6 +19,8 @@ from cascade_ilc.controllers import (
 )
 from cascade_ilc.design import design_baseline, design_cascade
 from cascade_ilc.exceptions import CallOrderError, DesignError, SimulationError
+from cascade_ilc.faults import FaultPolicy
+from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.scenarios import paper_scenario
 from cascade_ilc.simulation import CascadePlant, Disturbances, SignalSpec, simulate
@@ -584,3 +588,100 @@ class TestTwoStageReduction:
         assert relative_gap(res.u, ref["paper_u"]) < 1e-12
         assert relative_gap(res.y0, ref["paper_y0"]) < 1e-12
         assert relative_gap(res.y1, ref["paper_y1"]) < 1e-12
+
+
+class TestCollapsedEqualsMatrixForm:
+    """The controllers' collapsed law equals the matrix form of (33) (tests/matrix_form.py).
+
+    Closed loop on a mismatched plant with noise: every u(t, k) of the fast controller
+    equals the matrix-form reference's to 1e-9 relative, for random chains of S = 2..4
+    stages, with and without a learning filter, constraints, a fault policy and a
+    recorded batch 0; Solution 1 likewise.
+    """
+
+    @staticmethod
+    def binding(u):
+        """Bounds inside a free run's range of u and Δt u: the QP is solved at some samples."""
+        lo, hi = u.min(), u.max()
+        rate = 0.5 * np.abs(np.diff(u, axis=1)).max()
+        cut = 0.2 * (hi - lo)
+        return Constraints(u=Bounds(lo + cut, hi - cut), rate=Bounds(-rate, rate))
+
+    @staticmethod
+    def run_pair(fast, slow, plant_model, dist, bad=None):
+        """Both controllers, each on its own copy of the plant.
+
+        Returns the largest relative gap of u and the highest constraint status seen.
+        """
+        worst, pa, pb = 0.0, CascadePlant(plant_model), CascadePlant(plant_model)
+        statuses = []
+        for j in range(dist.batches):
+            for c, p in ((fast, pa), (slow, pb)):
+                c.start_batch()
+                p.start_batch()
+            for t in range(fast.T + 1):
+                d = dist.d[:, j, t]
+                ya, yb = pa.measure(d), pb.measure(d)
+                if bad is not None and (j, t) in bad:  # a sensor fault, given to both
+                    ya = yb = np.nan if np.ndim(ya) == 0 else [np.nan, *np.atleast_1d(ya)[1:]]
+                ua, ub = fast.step(ya), slow.step(yb)
+                worst = max(worst, abs(ua - ub) / (1.0 + abs(ub)))
+                fast.observe_inner(pa.apply(ua, d))
+                slow.observe_inner(pb.apply(ub, d))
+            fast.end_batch()
+            slow.end_batch()
+            assert np.array_equal(fast.constraint_status, slow.constraint_status)
+            assert np.array_equal(fast.replaced, slow.replaced)
+            statuses.append(fast.constraint_status.max())
+        return worst, max(statuses)
+
+    @pytest.mark.parametrize("S", [2, 3, 4])
+    @pytest.mark.parametrize("extra", ["plain", "filter", "constraints", "faults", "batch0"])
+    def test_integrated(self, S, extra):
+        rng = np.random.default_rng(40 + S)
+        model = random_chain(rng, S)
+        N, M, T = 4 + S % 2, 2, 30
+        q = LearningFilter(1.0) if extra == "filter" else None
+        design = design_cascade(model, N, M, beta=2.0, gamma=5.0, filter=q)
+        ref = np.where(np.arange(T + 1) < 15, 1.0, 2.0)
+        kw = {}
+        b0 = None
+        if extra == "batch0":  # a recorded batch 0 (random signals)
+            b0 = BatchRecord(rng.normal(size=(S, T + 1)), rng.normal(size=T + 1))
+        dist = Disturbances(0.05 * rng.uniform(-1, 1, size=(S, 4, T + 1)))
+        plant = perturbed(model, rng)
+        if extra == "constraints":
+            free = simulate(IntegratedController(design, ref), CascadePlant(plant), dist)
+            kw["constraints"] = self.binding(free.u)
+        if extra == "faults":
+            kw["faults"] = FaultPolicy("predict")
+        fast = IntegratedController(design, ref, b0, **kw)
+        slow = MatrixIntegrated(design, ref, b0, **kw)
+        bad = {(1, 5), (2, 11)} if extra == "faults" else None  # (batch, sample) of a NaN y0
+        worst, status = self.run_pair(fast, slow, plant, dist, bad)
+        assert worst < 1e-9
+        if extra == "constraints":
+            assert status >= 1  # some samples solved the QP (the projection was exercised)
+        if extra == "faults":
+            assert fast.replaced.sum() == 0 and slow.k == 5  # the flags of the last batch
+
+    @pytest.mark.parametrize("extra", ["plain", "constraints", "batch0"])
+    def test_baseline(self, extra):
+        rng = np.random.default_rng(7)
+        model = random_cascade(rng, 1, 2, 1, 1)
+        T = 30
+        design = design_baseline(model, 5, 2, gamma=5.0)
+        ref = np.where(np.arange(T + 1) < 15, 1.0, 2.0)
+        b0, kw = None, {}
+        if extra == "batch0":
+            b0 = BatchRecord(rng.normal(size=(2, T + 1)), rng.normal(size=T + 1))
+        dist = Disturbances(0.05 * rng.uniform(-1, 1, size=(2, 4, T + 1)))
+        plant = perturbed(model, rng, 0.02)
+        if extra == "constraints":
+            free = simulate(BaselineController(design, ref), CascadePlant(plant), dist)
+            kw["constraints"] = self.binding(free.u)
+        fast = BaselineController(design, ref, b0, **kw)
+        slow = MatrixBaseline(design, ref, b0, **kw)
+        worst, status = self.run_pair(fast, slow, plant, dist)
+        assert worst < 1e-9
+        assert status >= 1 or extra != "constraints"

@@ -513,3 +513,50 @@ class TestScenarioTable:
             dataclasses.replace(PAPER, faults="hold")
         with pytest.raises(ScenarioError, match="constraints must be a Constraints or None"):
             dataclasses.replace(PAPER, constraints={"u": 1})
+
+
+class TestFaultScreen:
+    """The screening part on its own, on a hand-filled memory."""
+
+    @staticmethod
+    def memory():
+        from cascade_ilc.memory import SignalMemory
+
+        mem = SignalMemory(3, 4, 2)  # y0, y1, u; T = 4
+        mem.prev[0, 2:] = [1.0, 2.0, 3.0, 4.0, 5.0]
+        mem.reload()
+        mem.clear()
+        mem.set(0, 0, 1.5)
+        return mem
+
+    def test_hold_and_max_run(self):
+        from cascade_ilc.faults import FaultScreen, PolicyAbort
+
+        screen = FaultScreen(FaultPolicy("hold", max_run=1), (None, None), 2, 4)
+        mem = self.memory()
+        values, runs = screen.screen([float("nan")], 0, 1, 1, mem)
+        assert values == [1.5] and runs == [1]  # held: y0(0, k) = 1.5, the first bad sample
+        screen.flag(runs, 0, 1)
+        assert screen.replaced[0].tolist() == [False, True, False, False, False]
+        with pytest.raises(PolicyAbort, match=r"y0\(t=2\) is inf, not finite \(2 samples in a row"):
+            screen.screen([float("inf")], 0, 2, 1, mem)  # a second one in a row > max_run
+        screen.clear()
+        assert not screen.replaced.any() and not screen.runs.any()
+
+    def test_hold_at_t0_and_good_values(self):
+        from cascade_ilc.faults import FaultScreen
+
+        screen = FaultScreen(FaultPolicy("hold", ranges={1: (0.0, 1.0)}), (None, None), 2, 4)
+        mem = self.memory()
+        assert screen.screen([0.5], 1, 0, 1, mem) == ([0.5], [0])
+        # out of range at t = 0: held at the previous batch's y1(0, k-1) = 0 (memory())
+        assert screen.screen([3.0], 1, 0, 1, mem) == ([0.0], [1])
+
+    def test_predict(self):
+        # One-step model y0: Δk ŷ0(t) = 0.5 Δk y0(t-1) + 2 Δk y1(t-1):
+        # at t = 1 with Δk y0(0) = 1.5 - 1 = 0.5 and Δk y1(0) = 0 - 0: ŷ0(1) = 2 + 0.25.
+        from cascade_ilc.faults import FaultScreen
+
+        model = OneStepModel(np.array([1.0, -0.5]), np.array([0.0, 2.0]), 1, False)
+        screen = FaultScreen(FaultPolicy("predict"), (model, None), 2, 4)
+        assert screen.screen([float("nan")], 0, 1, 1, self.memory()) == ([2.25], [1])

@@ -303,3 +303,77 @@ class TestHandComputed:
         np.testing.assert_allclose(law.error, [[0.4]], rtol=1e-14)
         np.testing.assert_allclose(law.outputs[0], [[0.2, -0.6]], rtol=1e-14)
         assert law.moves.shape == (1, 0) and law.output_last == (0,)
+
+
+class TestWindowForm:
+    def test_hand_computed(self):
+        # Two forms over rows 0 (window t-1..t) and 2 (window t-2..t-1, and one more
+        # coefficient on t-1 from a second block, which is merged into the same span).
+        from cascade_ilc.law import WindowForm
+
+        form = WindowForm.of(
+            2,
+            [
+                (0, 0, np.array([[1.0, 2.0], [0.0, 0.0]])),
+                (2, -1, np.array([[3.0, 4.0], [5.0, 0.0]])),
+                (2, -1, np.array([[0.0], [1.0]])),
+            ],
+        )
+        # row 0: 1*dk0[p-1] + 2*dk0[p] + 3*dk2[p-2] + 4*dk2[p-1]; row 1: 5*dk2[p-2] + 1*dk2[p-1]
+        dk = [[0.0, 10.0, 20.0], [0.0] * 3, [7.0, 8.0, 9.0]]
+        p = 2
+        assert form.at(dk, p) == [10 + 40 + 21 + 32, 35 + 8]
+        assert form.rows[1] == ((2, -2, (5.0, 1.0)),)  # the zero y0 term is dropped
+
+    def test_difference(self):
+        # c0 ΔkΔt u(t-2) + c1 ΔkΔt u(t-1) = -c0 Δk u(t-3) + (c0 - c1) Δk u(t-2) + c1 Δk u(t-1)
+        from cascade_ilc.law import _as_difference
+
+        np.testing.assert_array_equal(_as_difference(np.array([[2.0, 5.0]])), [[-2.0, -3.0, 5.0]])
+
+
+class TestStepLaw:
+    @pytest.mark.parametrize("name", ["paper, Table 1", "three stages"])
+    def test_equals_moves_at(self, name):
+        # The float evaluation equals CollapsedLaw.moves_at on the same regressors.
+        from cascade_ilc.law import StepLaw
+
+        model, N, M, alpha, beta, gamma = CASCADES[name]
+        law = design_cascade(model, N, M, alpha, beta, gamma).law
+        S = len(model.stages)
+        step = StepLaw.of(law, tuple(range(S)), S)
+        rng = np.random.default_rng(3)
+        pad, T = 8, 12
+        dk = rng.normal(size=(S + 1, pad + T + 1))
+        e = rng.normal(size=T + 1 + N)
+        previous = step.previous_batch(e, T, every=True)
+        first = step.previous_batch(e, T)
+        for t in (0, 5, T):
+            p = pad + t
+            outs = tuple(
+                dk[i, p + o - c.shape[1] + 1 : p + o + 1]
+                for i, (c, o) in enumerate(zip(law.outputs, law.output_last, strict=True))
+            )
+            q = law.moves.shape[1]
+            moves = np.diff(dk[S, p - q - 1 : p])  # ΔkΔt u(t-q..t-1)
+            want = law.moves_at(e[t + 1 : t + 1 + N], outs, moves)
+            got = step.moves_at(previous[t], dk.tolist(), p)
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+            got0 = step.move(first[t], dk.tolist(), p)
+            assert got0 == pytest.approx(want[0], rel=1e-12, abs=1e-12)
+
+    def test_kernel_arrays(self):
+        # The first rows as the engine lays them out: zero-padded, oldest first.
+        from cascade_ilc.law import StepLaw
+
+        law = design_cascade(PAPER, 5, 2, 1.0, 10.0, 100.0).law
+        step = StepLaw.of(law, (0, 1), 2)
+        assert step.rows.tolist() == [0, 1] and step.last.tolist() == list(law.output_last)
+        for i, c in enumerate(law.outputs):
+            np.testing.assert_array_equal(step.coef[i, : c.shape[1]], c[0])
+            assert not step.coef[i, c.shape[1] :].any()
+        np.testing.assert_array_equal(step.error, law.error[0])
+        np.testing.assert_array_equal(step.moves, law.moves[0])
+        # depth: the deepest window (p_i - o_i samples back) or ΔkΔt u's q + 1
+        reach = [int(w - o) for w, o in zip(step.width, step.last, strict=True)]
+        assert step.depth == max(law.moves.shape[1] + 1, *reach)

@@ -38,6 +38,7 @@ import numpy as np
 
 from ._arrays import frozen, to_float_array
 from .exceptions import DesignError
+from .law import StepLaw, WindowForm, _as_difference, _dot
 
 __all__ = ["Bounds", "ConstrainedMove", "ConstraintStatus", "Constraints"]
 
@@ -238,6 +239,13 @@ class _Group:
 class ConstrainedMove:
     """The per-sample QP of one controller: rows built once, right-hand sides per sample.
 
+    Every bounded quantity (``u(t+j)``, ``Δt u(t+j)``, ``y_i`` over the horizon) is,
+    ``P v`` plus its value at ``v = 0``: a fixed linear form in the current batch's
+    increments plus a part fixed by the previous batch. The forms are built here from
+    the design; the fixed part for every sample when a batch closes (:meth:`load`).
+    A sample then costs a few float sums on the closed-form moves (:meth:`feasible`);
+    only when a bound is broken is the QP set up and solved (:meth:`project`).
+
     Parameters
     ----------
     constraints : Constraints
@@ -249,17 +257,40 @@ class ConstrainedMove:
     observed : sequence of int, optional
         The process stage each design stage reads (every stage by default); output
         bounds name process stages, which must be observed.
+    u_row : int, optional
+        The signal row of ``u`` in the controller's memory (``S``; one past the last
+        observed stage by default).
     """
 
-    def __init__(self, constraints: Constraints, design: Any, T: int, observed: Any = None):
+    def __init__(
+        self,
+        constraints: Constraints,
+        design: Any,
+        T: int,
+        observed: Any = None,
+        u_row: int | None = None,
+    ):
         law = design.law
         M, N = law.M, law.N
         h = M if constraints.horizon is None else constraints.horizon
         if h > N:
             raise DesignError(f"horizon must be <= N = {N} (prediction horizon), got {h}")
-        self.constraints = constraints
-        self.horizon = h
+        self.constraints, self.horizon, self.T = constraints, h, T
         self.hessian = np.array(law.hessian)  # the solver needs a writable buffer
+        preds = design.predictors
+        rows = tuple(range(max(len(preds), 2))) if observed is None else tuple(observed)
+        self._u_row = rows[-1] + 1 if u_row is None else u_row
+        self.groups = self._groups(constraints, design, rows, T)
+        self.lowest_output = min(
+            (rows.index(int(g.name[1:])) for g in self.groups if g.level == 0), default=None
+        )
+        self._tables(T)
+        self._forms(design, rows)
+        self.check = self._compiled(StepLaw.of(law, rows, self._u_row))
+
+    def _groups(self, constraints: Constraints, design: Any, rows: tuple, T: int) -> tuple:
+        """One :class:`_Group` per bounded signal: its rows ``P v`` over the horizon."""
+        h, M = self.horizon, design.law.M
         groups = []
         if constraints.u is not None:
             L = np.tril(np.ones((h, M)))  # u(t+j) = base_j + v_0 + ... + v_min(j, M-1)
@@ -267,14 +298,11 @@ class ConstrainedMove:
         if constraints.rate is not None:
             Ir = np.eye(min(h, M), M)  # Δt u(t+j) = Δt u(t+j, k-1) + v_j, j < M
             groups.append(_Group("rate", 1, 0, Ir, *constraints.rate.over(T, "rate")))
-        preds = design.predictors
-        rows = tuple(range(len(preds))) if observed is None else tuple(observed)
         if constraints.outputs and not hasattr(design, "Pi"):
             raise DesignError(
                 "output bounds need the cascade's model of the intermediate variables: "
                 "Solution 1 (non-cascade) has none; give it u and rate bounds only"
             )
-        lowest = None
         for i, b in constraints.outputs:
             if i not in rows:
                 raise DesignError(
@@ -282,62 +310,155 @@ class ConstrainedMove:
                     f"{list(rows)} (intermediate variables {list(rows[1:])})"
                 )
             j = rows.index(i)  # the design stage that models process stage i
-            lowest = j if lowest is None else min(lowest, j)
             P = (design.Pi[j] @ design.G1M)[:h]  # (25)-(27): Δk ŷ_j = Π_j G_{S-1,M} v + f_j
-            groups.append(_Group(f"y{i}", 0, preds[j].shift, P, *b.over(T, f"y{i}")))
-        self.groups = tuple(groups)
-        #: The outermost design stage with bounded output (``None`` without output bounds).
-        self.lowest_output = lowest
-        rows = [np.vstack([g.P, -g.P]) for g in groups]
-        self._A = np.vstack(rows) if rows else np.zeros((0, M))
-        self._level = np.concatenate([np.full(2 * g.P.shape[0], g.level) for g in groups] or [[]])
-        # Row r reads  sign_r * (signal at t + offset_r) <= bound_r(t + offset_r): the
-        # upper bound (sign +1) or minus the lower bound (sign -1). table[t, r] is that
-        # bound at sample t, +inf where there is none or the time is beyond T.
-        signs, columns = [], []
-        for g in groups:
-            n = g.P.shape[0]
-            for sign, side in ((1.0, g.upper), (-1.0, -g.lower)):
-                signs.append(np.full(n, sign))
-                times = np.arange(T + 1)[:, None] + g.offset + np.arange(n)[None, :]
-                col = np.full(times.shape, np.inf)
-                inside = times <= T
-                col[inside] = side[times[inside]]
-                columns.append(col)
-        self._sign = np.concatenate(signs) if signs else np.zeros(0)
-        self._table = np.hstack(columns) if columns else np.zeros((T + 1, 0))
+            shift = design.predictors[j].shift
+            groups.append(_Group(f"y{i}", 0, shift, P, *b.over(T, f"y{i}")))
+        return tuple(groups)
 
-    def rhs(self, t: int, bases: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Right-hand sides ``b`` of ``A v <= b`` at ``t``, and which rows apply.
+    def _tables(self, T: int) -> None:
+        """The rows ``P`` of every bounded quantity and its bounds at every sample."""
+        groups, M = self.groups, self.hessian.shape[0]
+        self._Pq = np.vstack([g.P for g in groups] or [np.zeros((0, M))])
+        self._P_rows = [tuple(row) for row in self._Pq.tolist()]
+        self._level = np.concatenate([np.full(g.P.shape[0], g.level) for g in groups] or [[]])
+        # Quantity q of group g is the signal at t + offset + l; lo/hi[t, q] its bounds
+        # at sample t (infinite where there is none or the time is beyond T).
+        lo, hi = [], []
+        for g in groups:
+            times = np.arange(T + 1)[:, None] + g.offset + np.arange(g.P.shape[0])[None, :]
+            inside = times <= T
+            for side, out, fill in ((g.lower, lo, -np.inf), (g.upper, hi, np.inf)):
+                col = np.full(times.shape, fill)
+                col[inside] = side[times[inside]]
+                out.append(col)
+        self._lo = np.hstack(lo) if lo else np.zeros((T + 1, 0))
+        self._hi = np.hstack(hi) if hi else np.zeros((T + 1, 0))
+        self._lo_list, self._hi_list = self._lo.tolist(), self._hi.tolist()
+
+    def _forms(self, design: Any, rows: tuple) -> None:
+        """Every bounded quantity at ``v = 0``: a form over ``Δk`` plus a fixed part."""
+        count, blocks, first = self._Pq.shape[0], [], 0
+        for g in self.groups:
+            n, parts = g.P.shape[0], []
+            if g.name == "u":
+                parts.append((self._u_row, -1, np.ones((n, 1))))  # Δk u(t-1)
+            elif g.level == 0:
+                j = rows.index(int(g.name[1:]))
+                parts += [(r, last, C[:n]) for r, last, C in _free_blocks(design, rows, j, self)]
+            for r, last, C in parts:
+                full = np.zeros((count, C.shape[1]))
+                full[first : first + n] = C
+                blocks.append((r, last, full))
+            first += n
+        self._form = WindowForm.of(count, blocks)
+        self._fixed: list[list[float]] = [[0.0] * count for _ in range(self.T + 1)]
+
+    def load(self, prev: np.ndarray, pad: int) -> None:
+        """The part of every quantity fixed by the previous batch, for ``t = 0..T``.
+
+        Parameters
+        ----------
+        prev : numpy.ndarray
+            The previous batch's signal rows, padded with ``pad`` zero columns.
+        pad : int
+            Zero columns before ``t = 0``.
+        """
+        T, last, parts = self.T, prev.shape[1] - 1, []
+        cols = pad + np.arange(T + 1)[:, None]
+        u = prev[self._u_row]
+        for g in self.groups:
+            n = np.arange(g.P.shape[0])[None, :]
+            idx = np.minimum(cols + g.offset + n, last)
+            if g.name == "u":
+                parts.append(u[idx])  # u(t+j, k-1)
+            elif g.name == "rate":
+                parts.append(u[idx] - u[idx - 1])  # Δt u(t+j, k-1)
+            else:
+                parts.append(prev[int(g.name[1:]), idx])  # y_i(., k-1)
+        if parts:
+            self._fixed = np.hstack(parts).tolist()
+
+    def _compiled(self, step_law: StepLaw) -> Any:
+        """:meth:`feasible` and the moves ``v*_1..`` as one generated function of floats.
+
+        ``check(t, first, previous, dk, p)`` returns ``None`` when the closed-form moves
+        meet every bound at ``t`` and ``v*`` (a list) otherwise; ``first`` is ``v*_0``,
+        ``previous`` the row of ``E e(t+1..t+N, k-1)``. Written out term by term with
+        the coefficients as literals, it costs a fraction of the loops of
+        :meth:`feasible` (which it equals up to the order of the additions; tested).
+        ``base(t, dk, p)``, generated beside it, gives every quantity at ``v = 0``.
+        """
+        M = self.hessian.shape[0]
+        used = {
+            r
+            for rows in (step_law.form.rows, self._form.rows)
+            for terms in rows
+            for r, _, _ in terms
+        }
+        moves = ", ".join(f"v{m}" for m in range(M))
+        src = ["def check(t, first, previous, dk, p):"]
+        src += [f"    d{r} = dk[{r}]" for r in sorted(used)]
+        src += ["    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]", "    v0 = first"]
+        for m in range(1, M):
+            src.append(
+                f"    v{m} = " + " + ".join([f"previous[{m}]", *_source(step_law.form.rows[m])])
+            )
+        for q, (row, terms) in enumerate(zip(self._P_rows, self._form.rows, strict=True)):
+            pv = [_term(a, f"v{m}") for m, a in enumerate(row) if a]
+            src += [
+                "    x = " + " + ".join([f"fixed[{q}]", *_source(terms), *pv]),
+                f"    if not lo[{q}] <= x <= hi[{q}]:",
+                f"        return [{moves}]",
+            ]
+        src.append("    return None")
+        # base(t, dk, p): every quantity when v = 0 (the right-hand sides of the QP)
+        src += ["def base(t, dk, p):", *(f"    d{r} = dk[{r}]" for r in sorted(used))]
+        src += ["    fixed = move._fixed[t]", "    return ["]
+        src += [
+            "        " + " + ".join([f"fixed[{q}]", *_source(terms)]) + ","
+            for q, terms in enumerate(self._form.rows)
+        ]
+        src.append("    ]")
+        self.check_source = "\n".join(src)
+        space = {"move": self, "lo_list": self._lo_list, "hi_list": self._hi_list}
+        exec(compile(self.check_source, "<ConstrainedMove.check>", "exec"), space)
+        self._base = space["base"]
+        return space["check"]
+
+    def feasible(self, t: int, v_star: list[float], dk: list[list[float]], p: int) -> bool:
+        """Whether the closed-form moves meet every bound at ``t`` (no QP needed).
 
         Parameters
         ----------
         t : int
             Sample index.
-        bases : mapping of str to numpy.ndarray
-            For every group (``"u"``, ``"rate"``, ``"y1"``, ...), the signal over the
-            horizon when ``v = 0``, at least one value per row of the group.
+        v_star : list of float
+            The closed-form moves.
+        dk : list of list of float
+            ``Δk`` of the stored signals by column (:class:`~cascade_ilc.memory.SignalMemory`).
+        p : int
+            Column of ``t``.
 
         Returns
         -------
-        tuple of numpy.ndarray
-            ``b`` for every row, and a mask of the rows that apply (finite bound,
-            time within the batch).
+        bool
+            ``False`` also when a quantity is not finite (the QP path decides).
         """
-        parts = []
-        for g in self.groups:
-            base = bases[g.name][: g.P.shape[0]]
-            parts += [base, base]
-        if not parts:
-            return np.zeros(0), np.zeros(0, dtype=bool)
-        with np.errstate(invalid="ignore", over="ignore"):
-            b = self._table[t] - self._sign * np.concatenate(parts)
-        return b, np.isfinite(b)
+        for row, terms, c, lo, hi in zip(
+            self._P_rows, self._form.rows, self._fixed[t], self._lo_list[t], self._hi_list[t],
+            strict=True,
+        ):  # fmt: skip
+            at = c + _dot(terms, dk, p)  # the quantity when v = 0 ...
+            for a, v in zip(row, v_star, strict=True):
+                at += a * v  # ... plus (P v*)_q
+            if not lo <= at <= hi:
+                return False
+        return True
 
-    def solve(
-        self, t: int, v_star: np.ndarray, bases: Mapping[str, np.ndarray]
+    def project(
+        self, t: int, v_star: np.ndarray, dk: list[list[float]], p: int
     ) -> tuple[np.ndarray | None, ConstraintStatus]:
-        """The constrained moves at ``t``.
+        """The constrained moves at ``t``, from the closed-form ones.
 
         Parameters
         ----------
@@ -345,8 +466,10 @@ class ConstrainedMove:
             Sample index.
         v_star : numpy.ndarray
             The unconstrained optimum (closed-form moves), length ``M``.
-        bases : mapping of str to numpy.ndarray
-            See :meth:`rhs`.
+        dk : list of list of float
+            ``Δk`` of the stored signals by column.
+        p : int
+            Column of ``t``.
 
         Returns
         -------
@@ -355,45 +478,57 @@ class ConstrainedMove:
             (``FREE``, or feasible once bounds were dropped) or must be clipped
             (``CLIPPED``); otherwise the QP's moves.
         """
-        if not np.all(np.isfinite(v_star)):
+        if not np.isfinite(v_star).all():
             return None, ConstraintStatus.CLIPPED  # no QP on an overflowed optimum
-        b_all, mask = self.rhs(t, bases)
-        slack = b_all - self._A @ v_star  # >= 0 on every row the closed form meets
-        if np.all((slack >= 0) | ~mask):
-            return None, ConstraintStatus.FREE  # the common case: no solver
-        previous = mask
-        for level, status in (
-            (0, ConstraintStatus.SOLVED),
-            (1, ConstraintStatus.OUTPUTS_DROPPED),
-            (2, ConstraintStatus.RATE_DROPPED),
-        ):
-            keep = mask & (self._level >= level)
-            if level and np.array_equal(keep, previous):
+        base = np.array(self._base(t, dk, p))  # every quantity when v = 0
+        lo, hi = self._lo[t] - base, self._hi[t] - base  # lo <= P v <= hi
+        if not np.isfinite(base).all():  # a quantity that overflowed is not bounded
+            lo[~np.isfinite(lo)], hi[~np.isfinite(hi)] = -np.inf, np.inf
+        at = self._Pq @ v_star
+        if ((lo <= at) & (at <= hi)).all():
+            return None, ConstraintStatus.FREE  # met after all (rounding)
+        v = self._qp(v_star, lo, hi)
+        if v is not None:
+            return v, ConstraintStatus.SOLVED  # the common case: one QP
+        return self._dropping(v_star, lo, hi)
+
+    def _dropping(
+        self, v_star: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> tuple[np.ndarray | None, ConstraintStatus]:
+        """Infeasible with every bound: drop outputs, then rates (module docstring)."""
+        at = self._Pq @ v_star
+        drops = ((1, ConstraintStatus.OUTPUTS_DROPPED), (2, ConstraintStatus.RATE_DROPPED))
+        for level, status in drops:
+            dropped = self._level == level - 1
+            if not (np.isfinite(lo[dropped]).any() or np.isfinite(hi[dropped]).any()):
                 continue  # nothing dropped at this level: the same, infeasible problem
-            previous = keep
-            if level and np.all(slack[keep] >= 0):
+            lo, hi = np.where(dropped, -np.inf, lo), np.where(dropped, np.inf, hi)
+            if np.all((lo <= at) & (at <= hi)):
                 return None, status  # the closed form meets what is left
-            v = self._qp(v_star, self._A[keep], b_all[keep])
+            v = self._qp(v_star, lo, hi)
             if v is not None:
                 return v, status
         return None, ConstraintStatus.CLIPPED
 
-    def _qp(self, v_star: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
-        """``min ½ v'Hv - v'H v*`` s.t. ``A v <= b``; ``None`` if infeasible."""
-        H = self.hessian
+    def _qp(self, v_star: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+        """``min ½ v'Hv - v'H v*`` s.t. ``lo <= P v <= hi``; ``None`` if infeasible."""
+        H, P = self.hessian, self._Pq
         if self.constraints.solver == "daqp":
-            v = _daqp(H, -(H @ v_star), A, b)
+            v = _daqp(H, -(H @ v_star), P, hi, lo)
         else:
             import qpsolvers
 
+            A, b = np.vstack([P, -P]), np.concatenate([hi, -lo])
+            keep = np.isfinite(b)
             try:
-                v = qpsolvers.solve_qp(H, -(H @ v_star), A, b, solver=self.constraints.solver)
+                v = qpsolvers.solve_qp(
+                    H, -(H @ v_star), A[keep], b[keep], solver=self.constraints.solver
+                )
             except (qpsolvers.QPError, ValueError, ArithmeticError):
                 return None  # a solver's failure is an infeasible sample, never a crash
-        if v is None or not np.all(np.isfinite(v)):
+        if v is None:
             return None
-        scale = 1.0 + np.abs(b)
-        return v if np.all(A @ v - b <= 10 * TOLERANCE * scale) else None
+        return v if _meets(P @ v, lo, hi) else None
 
     def clip(self, t: int, u: float) -> float:
         """``u(t)`` clipped to its bounds at ``t`` (the last resort, ``CLIPPED``).
@@ -416,20 +551,68 @@ class ConstrainedMove:
         return u
 
 
-def _daqp(H: np.ndarray, f: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
-    """``min ½ v'Hv + f'v`` s.t. ``A v <= b`` by DAQP directly (``None`` if it finds none).
+def _daqp(
+    H: np.ndarray, f: np.ndarray, A: np.ndarray, upper: np.ndarray, lower: np.ndarray
+) -> np.ndarray | None:
+    """``min ½ v'Hv + f'v`` s.t. ``lower <= A v <= upper`` by DAQP (``None`` if it finds none).
 
-    The call :mod:`qpsolvers` makes for ``solver="daqp"`` (lower bounds ``-1e30``, every
-    row an inequality), without its problem checks and copies, which cost several times
+    DAQP is called directly, two-sided rows and infinite bounds as they are: the call
+    :mod:`qpsolvers` would make adds problem checks and copies that cost several times
     the solve of these few-variable problems.
     """
     import daqp
 
     try:
         x, _, exitflag, _ = daqp.solve(
-            H, f, A, b, np.full(b.size, -1e30), np.zeros(b.size, dtype=np.intc),
-            primal_tol=TOLERANCE,
-        )  # fmt: skip
+            H, f, A, upper, lower, np.zeros(upper.size, dtype=np.intc), primal_tol=TOLERANCE
+        )
     except (ValueError, ArithmeticError, TypeError):
         return None  # a solver's failure is an infeasible sample, never a crash
     return x if exitflag > 0 else None
+
+
+def _term(c: float, name: str) -> str:
+    """``c * name`` as Python source (``name`` alone for ``c = 1``)."""
+    return name if c == 1.0 else f"{c!r} * {name}"
+
+
+def _source(terms: tuple) -> list[str]:
+    """Python source of the terms of one :class:`~cascade_ilc.law.WindowForm` row.
+
+    The stored increments of signal row ``r`` are named ``d<r>``, the column of ``t``
+    is ``p``; zero coefficients are left out.
+    """
+    return [
+        _term(c, f"d{row}[p{offset + i:+d}]" if offset + i else f"d{row}[p]")
+        for row, offset, coefs in terms
+        for i, c in enumerate(coefs)
+        if c
+    ]
+
+
+def _meets(at: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """``lo <= at <= hi`` to the solver's tolerance (relative to ``1 + |bound|``)."""
+    tol = 10 * TOLERANCE
+    for x, lo_q, hi_q in zip(at.tolist(), lo.tolist(), hi.tolist(), strict=True):
+        if not (x - hi_q <= tol * (1.0 + abs(hi_q)) and lo_q - x <= tol * (1.0 + abs(lo_q))):
+            return False  # also for a NaN
+    return True
+
+
+def _free_blocks(design: Any, rows: tuple, j: int, move: ConstrainedMove) -> list:
+    """The free response ``f_j`` of design stage ``j`` as blocks over ``Δk`` windows.
+
+    ``f_{S-1} = F_{S-1}``, ``f_j = G_j f_{j+1} + F_j`` with ``F_l = Fw_l w_l + Fx_l x_l``
+    (21), (24): ``w_l = Δk y_l`` and ``x_l = Δk y_{l+1}`` (``ΔkΔt u`` for the last).
+    """
+    preds, out = design.predictors, []
+    top = len(preds) - 1
+    for level in range(top, j - 1, -1):
+        pred = preds[level]
+        if level == top:
+            x = (move._u_row, pred.x_shift - 1, _as_difference(pred.Fx))
+        else:
+            x = (rows[level + 1], pred.x_shift - 1, pred.Fx)
+        own = [(rows[level], pred.shift - 1, pred.Fw), x]
+        out = own + [(r, last, pred.G @ C) for r, last, C in out]
+    return out

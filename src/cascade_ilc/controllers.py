@@ -35,7 +35,9 @@ from ._arrays import check_size, frozen, real_number, to_float_array
 from .constraints import ConstrainedMove, Constraints, ConstraintStatus
 from .design import BaselineDesign, CascadeDesign
 from .exceptions import CallOrderError, DesignError, SimulationError
-from .faults import BatchAborted, FaultPolicy, one_step_models
+from .faults import BatchAborted, FaultPolicy, FaultScreen, PolicyAbort, one_step_models
+from .law import StepLaw
+from .memory import SignalMemory
 from .prediction import BandedPredictor
 
 __all__ = [
@@ -230,16 +232,65 @@ def _scalar(name: str, value: Any, t: int, k: int, finite: bool = True) -> float
     return x
 
 
+class _CallOrder:
+    """The call order of one batch, which raises :class:`CallOrderError` when broken.
+
+    ``start_batch``, then ``step`` / ``observe_inner`` per sample, then ``end_batch``
+    (method.md, causal order).
+    """
+
+    __slots__ = ("needs_inner", "phase", "t")
+
+    def __init__(self, needs_inner: bool):
+        self.needs_inner = needs_inner
+        self.phase, self.t = "idle", -1  # phase: "idle", "y0" (next: step) or "y1"
+
+    def begin(self, k: int) -> None:
+        if self.phase != "idle":
+            raise CallOrderError(f"batch {k} is in progress: call end_batch() first")
+        self.phase, self.t = "y0", -1
+
+    def next_sample(self, T: int, k: int) -> int:
+        """The sample a ``step()`` call is for (raises when it is not its turn)."""
+        if self.phase == "y0" and self.t < T:
+            return self.t + 1
+        if self.phase == "idle":
+            raise CallOrderError("call start_batch() before step()")
+        if self.phase == "y1" and self.needs_inner:
+            raise CallOrderError(
+                f"observe_inner() for t={self.t} must be called before the next step()"
+            )
+        if self.t >= T:
+            raise CallOrderError(f"batch {k} has T + 1 = {T + 1} samples: call end_batch()")
+        return self.t + 1
+
+    def samples(self) -> int:
+        """Number of complete samples so far."""
+        return self.t + (0 if self.phase == "y1" and self.needs_inner else 1)
+
+    def idle(self, k: int, what: str) -> None:
+        """Refuse ``what`` while a batch is in progress."""
+        if self.phase != "idle":
+            raise CallOrderError(f"batch {k} is in progress: {what} between batches")
+
+
 class BatchController:
-    """Common bookkeeping of a step-by-step batch controller.
+    """Common part of a step-by-step batch controller, composed of small parts.
 
-    Subclasses implement :meth:`_law`, which returns ``u(t, k)`` once the outputs
-    measured at ``t`` are stored. Signals before ``t = 0`` are zero in every batch; the
-    previous batch's ``y0`` and the reference are held at their ``t = T`` value beyond
-    ``T`` (method.md, "Signals and time").
+    - the signals of the current and the previous batch
+      (:class:`~cascade_ilc.memory.SignalMemory`);
+    - the call order of a batch (``start_batch``, ``step``, ``observe_inner``,
+      ``end_batch``);
+    - the law, evaluated one sample at a time from the collapsed law
+      (:class:`~cascade_ilc.law.StepLaw`): ``E e(t+1..t+N, k-1)`` is computed for the
+      whole batch when the previous one closes, a sample adds a few float terms and
+      integrates the move by (34). Subclasses may override :meth:`_law`;
+    - the fault screening (:class:`~cascade_ilc.faults.FaultScreen`) and the
+      constraint projection (:class:`~cascade_ilc.constraints.ConstrainedMove`);
+    - the learning state (:meth:`state`, :meth:`restore`).
 
-    Signals are kept as rows of one array: row ``i < S`` is ``y_i`` (outermost first),
-    row ``S`` is ``u``.
+    Signals before ``t = 0`` are zero in every batch; the previous batch's ``y0`` and
+    the reference are held at their ``t = T`` value beyond ``T`` (method.md).
 
     Parameters
     ----------
@@ -284,37 +335,33 @@ class BatchController:
         self._rows = _observed_rows(observed, len(design.predictors))
         self._design = design
         self._reference = as_reference(reference)
-        N = design.N
+        N, S, T = design.N, self.stages, self.T
         self._yr_ext = np.concatenate([self.reference, np.full(N, self.reference[-1])])
         # Longest past window any predictor reads, plus one for a Δt.
-        self._pad = max(max(p.n_w_past, p.n_x_past) for p in design.predictors) + 3
-        size = self._pad + self.T + 1
-        S = self.stages
+        pad = max(max(p.n_w_past, p.n_x_past) for p in design.predictors) + 3
         check_size(
             "its signal memory",
-            [("stages + 1", S + 1), ("samples (T + 1, padded)", size)],
+            [("stages + 1", S + 1), ("samples (T + 1, padded)", pad + T + 1)],
             SimulationError,
         )
-        self._cur = np.zeros((S + 1, size))
-        self._prev = np.zeros((S + 1, size))
+        self._mem = SignalMemory(S + 1, T, pad)
+        self._step_law = StepLaw.of(design.law, self._rows, S)
+        self._order = _CallOrder(self.needs_inner)
+        self._k = 1
+        self._machine_options(constraints, faults)
         if initial_batch is not None:
             if (
                 not isinstance(initial_batch, BatchRecord)
-                or initial_batch.T != self.T
+                or initial_batch.T != T
                 or initial_batch.stages != S
             ):
                 raise SimulationError(
-                    f"initial_batch must be a BatchRecord with {S} stages and T = {self.T}, "
+                    f"initial_batch must be a BatchRecord with {S} stages and T = {T}, "
                     f"got {initial_batch!r}"
                 )
-            self._prev[:S, self._pad :] = initial_batch.y
-            self._prev[S, self._pad :] = initial_batch.u
+            self._store_memory(initial_batch)
             self._filter_memory()
-        self._y0p_ext = self._held(self._prev[0])
-        self._k = 1
-        self._t = -1
-        self._phase = "idle"
-        self._machine_options(constraints, faults)
+        self._load_previous()
 
     def _machine_options(self, constraints: Any, faults: Any) -> None:
         """Constraints, fault policy and their per-sample flags (docs/real_machine.md)."""
@@ -329,17 +376,16 @@ class BatchController:
         S, T = self.stages, self.T
         move = None
         if constraints is not None:
-            move = ConstrainedMove(constraints, self.design, T, observed=self._rows)
+            move = ConstrainedMove(constraints, self.design, T, observed=self._rows, u_row=S)
         self._move = None if move is None or constraints.empty else move
-        if faults is not None:
-            faults.check_stages(S)
         self._faults = faults
-        self._models = one_step_models(self.design, S, self._rows) if faults else ()
-        self._replaced = np.zeros((S, T + 1), dtype=bool)
+        self._screen = None
+        if faults is not None:
+            models = one_step_models(self.design, S, self._rows)
+            self._screen = FaultScreen(faults, models, S, T)
         self._status = np.zeros(T + 1, dtype=np.int8)
-        self._runs = np.zeros(S, dtype=int)
         self._aborted = 0
-        self._u_free = np.zeros(T + 1)  # the law's u(t, k) before constraints and actuator
+        self._u_free = [0.0] * (T + 1)  # the law's u(t, k) before constraints and actuator
 
     @property
     def design(self) -> Any:
@@ -375,9 +421,71 @@ class BatchController:
         """Last sample index of a batch."""
         return self.reference.size - 1
 
+    @property
+    def t(self) -> int:
+        """Index of the last sample whose outputs were given (``-1`` before the first)."""
+        return self._order.t
+
+    # -- the memory as arrays, and the call order (for the engine's runners) -----------
+    @property
+    def _pad(self) -> int:
+        return self._mem.pad
+
+    @property
+    def _cur(self) -> np.ndarray:
+        return self._mem.cur
+
+    @property
+    def _prev(self) -> np.ndarray:
+        return self._mem.prev
+
+    @property
+    def _phase(self) -> str:
+        return self._order.phase
+
+    @_phase.setter
+    def _phase(self, value: str) -> None:
+        self._order.phase = value
+
+    @property
+    def _t(self) -> int:
+        return self._order.t
+
+    @_t.setter
+    def _t(self, value: int) -> None:
+        self._order.t = value
+
+    def _held(self, padded: np.ndarray) -> np.ndarray:
+        sig = padded[self._mem.pad :]
+        return np.concatenate([sig, np.full(self.design.N, sig[-1])])
+
+    def _store_memory(self, record: BatchRecord) -> None:
+        """Make ``record`` the previous batch (then :meth:`_load_previous`)."""
+        S, p = self.stages, self._mem.pad
+        self._mem.prev[:S, p:] = record.y
+        self._mem.prev[S, p:] = record.u
+
+    def _load_previous(self) -> None:
+        """Everything fixed by the previous batch, once it is in ``prev``.
+
+        ``E e(t+1..t+N, k-1)`` of the law (and of the bounded quantities) for every
+        ``t`` of the next batch.
+        """
+        mem = self._mem
+        mem.reload()
+        self._y0p_ext = mem.held(0, self.design.N)
+        with np.errstate(over="ignore", invalid="ignore"):  # step() refuses what overflows
+            e = self._yr_ext - self._y0p_ext  # y_r - y0(., k-1), held beyond T
+        self._previous = self._step_law.previous_batch(e, self.T)
+        if self._move is not None:
+            self._previous_all = self._step_law.previous_batch(e, self.T, every=True)
+            self._move.load(mem.prev, mem.pad)
+
     # -- hooks ------------------------------------------------------------------------
     def _law(self, t: int) -> float:
-        raise NotImplementedError
+        """``u(t, k)`` from the collapsed law (32), integrated by (34)."""
+        p = self._mem.pad + t
+        return self._integrate(t, self._step_law.move(self._previous[t], self._mem.dk, p))
 
     def _on_end_batch(self) -> None:
         """Roll any extra memory over to the next batch."""
@@ -386,7 +494,8 @@ class BatchController:
         """Apply the design's learning filter to the whole stored record (docs/analysis.md)."""
         q = getattr(self.design, "filter", None)
         if q is not None:
-            self._prev[:, self._pad :] = q.apply(self._prev[:, self._pad :], axis=1)
+            p = self._mem.pad
+            self._mem.prev[:, p:] = q.apply(self._mem.prev[:, p:], axis=1)
 
     def _on_learn_partial(self, samples: int) -> None:
         """Roll extra memory of samples ``0..samples-1`` over (a learned aborted batch)."""
@@ -396,27 +505,23 @@ class BatchController:
 
     def _integrate(self, t: int, v: float) -> float:
         """``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``, (34)."""
-        p, S = self._pad + t, self.stages
-        cur, prev = self._cur[S], self._prev[S]
-        return cur[p - 1] + prev[p] - prev[p - 1] + v
+        mem, S = self._mem, self.stages
+        p = mem.pad + t
+        prev = mem.pl[S]
+        return mem.cl[S][p - 1] + prev[p] - prev[p - 1] + v
 
-    # -- windows ----------------------------------------------------------------------
-    def _held(self, padded: np.ndarray) -> np.ndarray:
-        sig = padded[self._pad :]
-        return np.concatenate([sig, np.full(self.design.N, sig[-1])])
-
+    # -- windows of the matrix forms (the loop form, the reference) --------------------
     def _win(self, sig: np.ndarray, last: int, count: int) -> np.ndarray:
         """``sig(last-count+1 .. last)``, oldest first."""
-        stop = self._pad + last + 1
-        return sig[stop - count : stop]
+        return self._mem.win(sig, last, count)
 
     def _dk(self, row: int, last: int, count: int) -> np.ndarray:
         """Batch increment ``Δk f(last-count+1 .. last)`` of signal row ``row``."""
-        return self._win(self._cur[row], last, count) - self._win(self._prev[row], last, count)
+        return self._mem.dk_window(row, last, count)
 
     def _dkdt_u(self, last: int, count: int) -> np.ndarray:
         """``ΔkΔt u(last-count+1 .. last)``."""
-        return np.diff(self._dk(self.stages, last, count + 1))
+        return self._mem.dkdt(self.stages, last, count)
 
     @staticmethod
     def _past(pred: BandedPredictor, t: int) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -450,26 +555,18 @@ class BatchController:
 
     # -- the step-by-step interface ---------------------------------------------------
     @property
-    def t(self) -> int:
-        """Index of the last sample whose outputs were given (``-1`` before the first)."""
-        return self._t
-
-    @property
     def memory(self) -> BatchRecord:
         """The previous batch, from which the current batch learns."""
-        p, S = self._pad, self.stages
-        return BatchRecord(self._prev[:S, p:], self._prev[S, p:])
+        p, S = self._mem.pad, self.stages
+        return BatchRecord(self._mem.prev[:S, p:], self._mem.prev[S, p:])
 
     def start_batch(self) -> None:
         """Begin batch ``k``: every signal of the new batch starts from rest."""
-        if self._phase != "idle":
-            raise CallOrderError(f"batch {self.k} is in progress: call end_batch() first")
-        self._cur[:] = 0.0
-        self._t = -1
-        self._phase = "y0"
-        self._replaced[:] = False
+        self._order.begin(self.k)
+        self._mem.clear()
+        if self._screen is not None:
+            self._screen.clear()
         self._status[:] = ConstraintStatus.FREE
-        self._runs[:] = 0
 
     def _measured(self, y: Any, t: int) -> list[float]:
         """The outputs measured before ``u(t)``: ``y_0..y_{S-2}``, checked."""
@@ -487,6 +584,23 @@ class BatchController:
             )
         return [_scalar(f"y{i}", v, t, self.k, finite) for i, v in enumerate(values)]
 
+    def _screened(self, values: list[float], first: int, t: int) -> tuple[list[float], list]:
+        """``values`` after the fault policy (aborting the batch when it says so)."""
+        if self._screen is None:
+            return values, []
+        try:
+            return self._screen.screen(values, first, t, self.k, self._mem)
+        except PolicyAbort as stop:
+            k = self.k
+            kept = self.abort_batch(learn=self._faults.learn_aborted)
+            learned = "learned from" if self.k > k else "not learned from"
+            raise BatchAborted(
+                f"batch {k} aborted by the fault policy: {stop.why}; {kept} complete "
+                f"sample(s), {learned}",
+                samples=kept,
+                learned=self.k > k,
+            ) from None
+
     def step(self, y: Any) -> float:
         """Take the outputs measured at the current sample and return ``u(t, k)``.
 
@@ -501,36 +615,30 @@ class BatchController:
         float
             ``u(t, k)``.
         """
-        if self._phase == "idle":
-            raise CallOrderError("call start_batch() before step()")
-        if self._phase == "y1" and self.needs_inner:
-            raise CallOrderError(
-                f"observe_inner() for t={self._t} must be called before the next step()"
-            )
-        t = self._t + 1
-        if t > self.T:
-            raise CallOrderError(
-                f"batch {self.k} has T + 1 = {self.T + 1} samples: call end_batch()"
-            )
-        values, runs = self._screen(self._measured(y, t), 0, t)
-        col = self._pad + t
-        self._cur[: len(values), col] = values
-        with np.errstate(over="ignore", invalid="ignore"):
-            u = u_free = float(self._law(t))
-            if self._move is not None and np.isfinite(u):
-                u = self._constrained(t, u)
-        if not np.isfinite(u):
-            self._cur[: len(values), col] = 0.0  # as if this step had not been called
+        t = self._order.next_sample(self.T, self.k)
+        S, mem = self.stages, self._mem
+        if S == 2 and type(y) is float and self._screen is None and math.isfinite(y):
+            values, runs = (y,), ()  # the common case, checked
+        else:
+            values, runs = self._screened(self._measured(y, t), 0, t)
+        for i, x in enumerate(values):
+            mem.set(i, t, x)
+        u = u_free = self._law(t)
+        if self._move is not None and math.isfinite(u):
+            u = self._constrained(t, u)
+        if not math.isfinite(u):
+            for i in range(len(values)):
+                mem.unset(i, t)  # as if this step had not been called
             raise SimulationError(
                 f"u(t={t}, k={self.k}) is {u}: the measurements are too large for the law "
                 "(overflow); the controller's memory is unchanged"
             )
-        self._t = t
-        self._cur[self.stages, col] = u
+        mem.set(S, t, u)
         self._u_free[t] = u_free
         self._commit(t)
-        self._phase = "y1"
-        self._flag(runs, 0, t)
+        self._order.t, self._order.phase = t, "y1"
+        if runs:
+            self._screen.flag(runs, 0, t)
         return u
 
     def observe_inner(self, y: float, *, applied_u: float | None = None) -> None:
@@ -545,22 +653,26 @@ class BatchController:
             :meth:`report_applied` (given first, so that a model prediction of a bad
             ``y`` uses it).
         """
-        if self._phase != "y1":
+        order, mem = self._order, self._mem
+        if order.phase != "y1":
             raise CallOrderError("observe_inner() must follow step() within a sample")
-        S, t = self.stages, self._t
-        col = self._pad + t
-        commanded = self._cur[S, col]
+        S, t = self.stages, order.t
+        commanded = mem.cl[S][mem.pad + t]
         if applied_u is not None:
             self.report_applied(applied_u)
-        try:
-            value = _scalar(f"y{S - 1}", y, t, self.k, self._faults is None)
-            values, runs = self._screen([value], S - 1, t)
-        except SimulationError:
-            self._cur[S, col] = commanded  # the memory is as before the call
-            raise
-        self._cur[S - 1, col] = values[0]
-        self._phase = "y0"
-        self._flag(runs, S - 1, t)
+        if type(y) is float and self._screen is None and math.isfinite(y):
+            values, runs = (y,), ()
+        else:
+            try:
+                value = _scalar(f"y{S - 1}", y, t, self.k, self._faults is None)
+                values, runs = self._screened([value], S - 1, t)
+            except SimulationError:
+                mem.set(S, t, commanded)  # the memory is as before the call
+                raise
+        mem.set(S - 1, t, values[0])
+        order.phase = "y0"
+        if runs:
+            self._screen.flag(runs, S - 1, t)
 
     def report_applied(self, u: float) -> None:
         """Store the input the actuator really applied at the current sample.
@@ -575,73 +687,10 @@ class BatchController:
         u : float
             The applied input ``u(t, k)``, finite.
         """
-        if self._phase == "idle" or self._t < 0:
+        order = self._order
+        if order.phase == "idle" or order.t < 0:
             raise CallOrderError("report_applied() must follow step() within a sample")
-        x = _scalar("applied u", u, self._t, self.k)
-        self._cur[self.stages, self._pad + self._t] = x
-
-    # -- bad measurements (faults.py) -------------------------------------------------
-    def _screen(self, values: list[float], first: int, t: int) -> tuple[list[float], list]:
-        """Apply the fault policy to the outputs of stages ``first, first + 1, ...``.
-
-        Returns the values to store and the new run lengths of replaced samples.
-        Raises for ``"raise"``; aborts the batch (and raises) for ``"abort"``, or when a
-        run of replaced samples exceeds ``max_run``.
-        """
-        policy = self._faults
-        if policy is None:
-            return values, []
-        out, runs = [], []
-        for j, x in enumerate(values):
-            i = first + j
-            if policy.plausible(i, x):
-                out.append(x)
-                runs.append(0)
-                continue
-            what = "not finite" if not np.isfinite(x) else "outside its plausible range"
-            if policy.action == "raise":
-                raise SimulationError(
-                    f"y{i}(t={t}, k={self.k}) is {x}, {what}: the controller's memory is unchanged"
-                )
-            run = int(self._runs[i]) + 1
-            if policy.action == "abort" or (policy.max_run is not None and run > policy.max_run):
-                why = f"y{i}(t={t}) is {x}, {what}"
-                if policy.action != "abort":
-                    why += f" ({run} samples in a row, max_run = {policy.max_run})"
-                self._abort_by_policy(why)
-            out.append(self._replacement(i, t))
-            runs.append(run)
-        return out, runs
-
-    def _replacement(self, i: int, t: int) -> float:
-        """A stand-in for a bad ``y_i(t)``: the model's one-step prediction, or held."""
-        model = self._models[i] if self._faults.action == "predict" else None
-        p = self._pad + t
-        if model is not None:
-            w = self._dk(i, t - 1, model.a.size - 1)
-            m = model.b.size
-            x = self._dkdt_u(t, m) if model.integrated else self._dk(model.x_row, t, m)
-            with np.errstate(over="ignore", invalid="ignore"):
-                value = self._prev[i, p] + model.increment(w, x)
-            if np.isfinite(value):
-                return float(value)
-        return float(self._cur[i, p - 1] if t > 0 else self._prev[i, p])  # hold
-
-    def _flag(self, runs: list, first: int, t: int) -> None:
-        """Record the run lengths (and replaced-sample flags) once a call succeeded."""
-        for j, run in enumerate(runs):
-            self._runs[first + j] = run
-            self._replaced[first + j, t] = run > 0
-
-    def _abort_by_policy(self, why: str) -> None:
-        k = self.k
-        kept = self.abort_batch(learn=self._faults.learn_aborted)
-        learned = "learned from" if self.k > k else "not learned from"
-        raise BatchAborted(
-            f"batch {k} aborted by the fault policy: {why}; {kept} complete sample(s), {learned}",
-            samples=kept,
-            learned=self.k > k,
-        )
+        self._mem.set(self.stages, order.t, _scalar("applied u", u, order.t, self.k))
 
     @property
     def faults(self) -> FaultPolicy | None:
@@ -659,9 +708,9 @@ class BatchController:
 
         Shape ``(S, T + 1)``, a read-only copy; reset by :meth:`start_batch`.
         """
-        out = self._replaced.copy()
-        out.setflags(write=False)
-        return out
+        if self._screen is None:
+            return frozen(np.zeros((self.stages, self.T + 1), dtype=bool))
+        return frozen(self._screen.replaced.copy())
 
     @property
     def constraint_status(self) -> np.ndarray:
@@ -670,50 +719,25 @@ class BatchController:
         :class:`~cascade_ilc.constraints.ConstraintStatus` codes, ``(T + 1,)`` ``int8``,
         read-only; reset by :meth:`start_batch`.
         """
-        out = self._status.copy()
-        out.setflags(write=False)
-        return out
+        return frozen(self._status.copy())
 
     # -- constraints (constraints.py) -------------------------------------------------
-    def _law_moves(self, t: int) -> np.ndarray:
-        """The ``M`` unconstrained moves ``v*`` from the collapsed law's regressors."""
-        law = self.design.law
-        e = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
-        outs = tuple(
-            self._dk(self._rows[i], t + o, c.shape[1])
-            for i, (c, o) in enumerate(zip(law.outputs, law.output_last, strict=True))
-        )
-        return law.moves_at(e, outs, self._dkdt_u(t - 1, law.moves.shape[1]))
-
     def _constrained(self, t: int, u_free: float) -> float:
         """``u(t, k)`` that meets the constraints; ``u_free`` when it already does."""
-        p, S, move = self._pad + t, self.stages, self._move
-        cur, prev = self._cur[S], self._prev[S]
-        base = cur[p - 1] + prev[p] - prev[p - 1]  # (34) without the move
-        v_star = self._law_moves(t)
-        v_star[0] = u_free - base  # the controller's own closed form
-        h = move.horizon
-        idx = np.minimum(p + np.arange(h), prev.size - 1)
-        bases = {
-            "u": prev[idx] + (cur[p - 1] - prev[p - 1]),  # u(t+j, k-1) + Δk u(t-1)
-            "rate": prev[idx] - prev[idx - 1],  # Δt u(t+j, k-1)
-        }
-        if move.lowest_output is not None:
-            d, last = self.design, prev.size - 1
-            top = len(d.predictors) - 1
-            f = self._free(top, t, None)  # f_{S-1} = F_{S-1}
-            for j in range(top, move.lowest_output - 1, -1):  # design stages
-                if j < top:
-                    f = d.predictors[j].G @ f + self._free(j, t, None)  # f_j = G_j f_j+1 + F_j
-                cols = np.minimum(p + d.predictors[j].shift + np.arange(h), last)
-                row = self._rows[j]
-                bases[f"y{row}"] = self._prev[row, cols] + f[:h]  # y(., k-1) + Δk ŷ(v = 0)
-        v, status = move.solve(t, v_star, bases)
+        mem, move = self._mem, self._move
+        p = mem.pad + t
+        base = self._integrate(t, 0.0)  # (34) without the move
+        # the controller's own closed-form first move, the others from the collapsed law
+        v_star = move.check(t, u_free - base, self._previous_all[t], mem.dk, p)
+        if v_star is None:
+            return u_free  # every bound met: status FREE, as set by start_batch
+        v, status = move.project(t, np.array(v_star), mem.dk, p)
         self._status[t] = status
         if status == ConstraintStatus.CLIPPED:
             return move.clip(t, u_free)
         return u_free if v is None else float(base + v[0])
 
+    # -- the end of a batch -----------------------------------------------------------
     def end_batch(self) -> BatchRecord:
         """Close batch ``k`` and make it the memory of batch ``k + 1``.
 
@@ -725,23 +749,24 @@ class BatchController:
         BatchRecord
             The batch just closed, as measured (before any filter).
         """
-        if self._phase == "idle":
+        order = self._order
+        if order.phase == "idle":
             raise CallOrderError(
                 f"end_batch() closes a batch in progress; batch {self.k} has not been started "
                 "(call start_batch() first; end_batch() once per batch)"
             )
-        complete = self._t == self.T and not (self._phase == "y1" and self.needs_inner)
-        if not complete:
+        if order.t != self.T or order.samples() != self.T + 1:
             raise CallOrderError(
-                f"batch {self.k} is incomplete: {self._t + 1} of {self.T + 1} samples given"
+                f"batch {self.k} is incomplete: {order.t + 1} of {self.T + 1} samples given"
             )
-        self._prev, self._cur = self._cur, self._prev
+        self._mem.swap()
         closed = self.memory
         self._filter_memory()
-        self._y0p_ext = self._held(self._prev[0])
+        self._y0p_ext = self._mem.held(0, self.design.N)  # what the hooks read
         self._on_end_batch()
+        self._load_previous()
         self._k += 1
-        self._phase = "idle"
+        order.phase = "idle"
         return closed
 
     def abort_batch(self, *, learn: bool = False) -> int:
@@ -768,18 +793,19 @@ class BatchController:
             The number of complete samples of the batch (``0..T``): ``t = 0..samples-1``
             had every output, and the input, given.
         """
-        if self._phase == "idle":
+        order = self._order
+        if order.phase == "idle":
             raise CallOrderError("abort_batch() needs a batch in progress: call start_batch()")
         if not isinstance(learn, bool):
             raise SimulationError(f"learn must be True or False, got {learn!r}")
-        samples = self._t + (0 if self._phase == "y1" and self.needs_inner else 1)
-        self._phase = "idle"
+        samples = order.samples()
+        order.phase = "idle"
         if learn and samples > 0:
-            stop = self._pad + samples
-            self._prev[:, :stop] = self._cur[:, :stop]
+            self._mem.splice(samples)
             self._filter_memory()  # a spliced memory is filtered like any other
-            self._y0p_ext = self._held(self._prev[0])
+            self._y0p_ext = self._mem.held(0, self.design.N)
             self._on_learn_partial(samples)
+            self._load_previous()
             self._k += 1
         else:
             self._aborted += 1
@@ -798,9 +824,10 @@ class BatchController:
         aborted batch, until :meth:`start_batch`; after :meth:`end_batch`, read
         :attr:`memory` instead.
         """
-        p, S = self._pad, self.stages
-        return BatchRecord(self._cur[:S, p:], self._cur[S, p:])
+        p, S = self._mem.pad, self.stages
+        return BatchRecord(self._mem.cur[:S, p:], self._mem.cur[S, p:])
 
+    # -- persistence ------------------------------------------------------------------
     def state(self) -> LearningState:
         """What this controller has learned so far (between batches only).
 
@@ -810,8 +837,7 @@ class BatchController:
             The next batch's index, the last complete batch and, for the loop form, the
             outer ILC's reference.
         """
-        if self._phase != "idle":
-            raise CallOrderError(f"batch {self.k} is in progress: state() is taken between batches")
+        self._order.idle(self.k, "state() is taken")
         return LearningState(self.k, self.memory, **self._extra_state())
 
     def restore(self, state: LearningState) -> None:
@@ -826,8 +852,7 @@ class BatchController:
         state : LearningState
             From :meth:`state` of a controller of the same design and form.
         """
-        if self._phase != "idle":
-            raise CallOrderError(f"batch {self.k} is in progress: restore() between batches")
+        self._order.idle(self.k, "restore()")
         if not isinstance(state, LearningState):
             raise SimulationError(f"state must be a LearningState, got {type(state).__name__}")
         S = self.stages
@@ -845,9 +870,8 @@ class BatchController:
                 want = "none" if name not in extra else f"shape {extra[name].shape}"
                 got = "none" if value is None else f"shape {value.shape}"
                 raise SimulationError(f"state.{name}: {self.form} needs {want}, got {got}")
-        self._prev[:S, self._pad :] = state.memory.y
-        self._prev[S, self._pad :] = state.memory.u
-        self._y0p_ext = self._held(self._prev[0])
+        self._store_memory(state.memory)
+        self._load_previous()
         self._restore_extra(state)
         self._k = state.k
 
@@ -886,15 +910,6 @@ class IntegratedController(BatchController):
 
     design_kind: ClassVar[type] = CascadeDesign
     form: ClassVar[str] = "the integrated law (33)"
-
-    def _law(self, t: int) -> float:
-        d = self.design
-        e = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
-        # (33): Gamma (y_r - F0 - H0) - K10 F1, F0 + H0 = y0(t+1..t+N, k-1) + outer free response
-        v = d.Gamma @ e
-        for j, row in enumerate(d.C):
-            v -= row @ self._free(j, t, None)
-        return self._integrate(t, v)  # (34)
 
 
 class LoopController(BatchController):
@@ -996,8 +1011,9 @@ class LoopController(BatchController):
         return self._yr0_prev[t] + e_prev  # (41)
 
     def _law(self, t: int) -> float:
-        dtu = self._loops(t, self._outer_ilc(t), self._cur) + self._c[t]
-        return self._cur[self.stages, self._pad + t - 1] + dtu
+        with np.errstate(over="ignore", invalid="ignore"):  # step() refuses what overflows
+            dtu = self._loops(t, self._outer_ilc(t), self._cur) + self._c[t]
+            return float(self._cur[self.stages, self._pad + t - 1] + dtu)
 
     def _commit(self, t: int) -> None:
         self._yr0_cur[t] = self._outer_ilc(t)
@@ -1091,13 +1107,3 @@ class BaselineController(BatchController):
     def stages(self) -> int:
         """Number of stages ``S`` whose outputs are recorded."""
         return self._stages
-
-    def _law(self, t: int) -> float:
-        d = self.design
-        pred = d.predictor
-        (wl, wc), (xl, xc) = self._past(pred, t)
-        # Δk ŷ0(t+1..t+N) = G v + F, F the free response of Δt A Δk y0 = B ΔkΔt u (method.md)
-        free = pred._free_response(self._dk(0, wl, wc), self._dkdt_u(xl, xc))
-        # first move of the minimizer of (49): ŷ0 = y0(., k-1) + Δk ŷ0
-        v = d.K1 @ (self._future(self._yr_ext, t) - self._future(self._y0p_ext, t) - free)
-        return self._integrate(t, v)  # (34)

@@ -36,7 +36,15 @@ from .design import BaselineDesign, CascadeDesign
 from .exceptions import CascadeILCError, SimulationError
 from .prediction import delta_t
 
-__all__ = ["ACTIONS", "BatchAborted", "FaultPolicy", "OneStepModel", "one_step_models"]
+__all__ = [
+    "ACTIONS",
+    "BatchAborted",
+    "FaultPolicy",
+    "FaultScreen",
+    "OneStepModel",
+    "PolicyAbort",
+    "one_step_models",
+]
 
 #: The actions a policy may take on a bad measurement.
 ACTIONS = ("raise", "predict", "hold", "abort")
@@ -241,3 +249,144 @@ def one_step_models(
         m = design.model  # (48): Δt A Δk y0 = B ΔkΔt u
         return (OneStepModel(delta_t(m.A), m.B, stages, True),) + (None,) * (stages - 1)
     raise SimulationError(f"design must be a CascadeDesign or BaselineDesign, got {design!r}")
+
+
+class PolicyAbort(Exception):
+    """Raised by :meth:`FaultScreen.screen` when the policy aborts the batch.
+
+    The controller catches it, aborts the batch and raises :class:`BatchAborted`.
+
+    Parameters
+    ----------
+    why : str
+        The bad measurement, for the message.
+    """
+
+    def __init__(self, why: str):
+        super().__init__(why)
+        self.why = why
+
+
+class FaultScreen:
+    """A controller's part that applies a :class:`FaultPolicy` to measured outputs.
+
+    It keeps, for the current batch, which samples were replaced and the current
+    run of replaced samples of every output.
+
+    Parameters
+    ----------
+    policy : FaultPolicy
+        What to do with a bad measurement.
+    models : tuple of OneStepModel or None
+        One per stage, from :func:`one_step_models` (``"predict"``).
+    stages : int
+        Number of stages ``S``.
+    T : int
+        Last sample index.
+    """
+
+    def __init__(self, policy: FaultPolicy, models: tuple, stages: int, T: int):
+        policy.check_stages(stages)
+        self.policy, self.models = policy, models
+        self.replaced = np.zeros((stages, T + 1), dtype=bool)
+        self.runs = np.zeros(stages, dtype=int)
+
+    def clear(self) -> None:
+        """Start a new batch: nothing replaced."""
+        self.replaced[:] = False
+        self.runs[:] = 0
+
+    def screen(self, values: list[float], first: int, t: int, k: int, memory: Any) -> tuple:
+        """The values to store for the outputs of stages ``first, first + 1, ...``.
+
+        Parameters
+        ----------
+        values : list of float
+            The measured values.
+        first : int
+            Stage of ``values[0]``.
+        t, k : int
+            Sample and batch, for the messages.
+        memory : SignalMemory
+            The stored signals (for a replacement).
+
+        Returns
+        -------
+        tuple
+            ``(values, runs)``: the values to store and the new run lengths, to be
+            recorded by :meth:`flag` once the call succeeds.
+
+        Raises
+        ------
+        SimulationError
+            For ``"raise"``.
+        PolicyAbort
+            For ``"abort"``, or when a run exceeds ``max_run``.
+        """
+        policy, out, runs = self.policy, [], []
+        for j, x in enumerate(values):
+            i = first + j
+            if policy.plausible(i, x):
+                out.append(x)
+                runs.append(0)
+                continue
+            what = "not finite" if not np.isfinite(x) else "outside its plausible range"
+            if policy.action == "raise":
+                raise SimulationError(
+                    f"y{i}(t={t}, k={k}) is {x}, {what}: the controller's memory is unchanged"
+                )
+            run = int(self.runs[i]) + 1
+            if policy.action == "abort" or (policy.max_run is not None and run > policy.max_run):
+                why = f"y{i}(t={t}) is {x}, {what}"
+                if policy.action != "abort":
+                    why += f" ({run} samples in a row, max_run = {policy.max_run})"
+                raise PolicyAbort(why)
+            out.append(self.replacement(i, t, memory))
+            runs.append(run)
+        return out, runs
+
+    def replacement(self, i: int, t: int, memory: Any) -> float:
+        """A stand-in for a bad ``y_i(t)``: the model's one-step prediction, or held.
+
+        Parameters
+        ----------
+        i, t : int
+            Stage and sample.
+        memory : SignalMemory
+            The stored signals.
+
+        Returns
+        -------
+        float
+            The value to store.
+        """
+        model = self.models[i] if self.policy.action == "predict" else None
+        p = memory.pad + t
+        if model is not None:
+            w = memory.dk_window(i, t - 1, model.a.size - 1)
+            m = model.b.size
+            if model.integrated:
+                x = memory.dkdt(model.x_row, t, m)
+            else:
+                x = memory.dk_window(model.x_row, t, m)
+            with np.errstate(over="ignore", invalid="ignore"):
+                value = memory.prev[i, p] + model.increment(w, x)
+            if np.isfinite(value):
+                return float(value)
+        return float(memory.cur[i, p - 1] if t > 0 else memory.prev[i, p])  # hold
+
+    def flag(self, runs: list, first: int, t: int) -> None:
+        """Record the run lengths (and replaced-sample flags) once a call succeeded.
+
+        Parameters
+        ----------
+        runs : list of int
+            From :meth:`screen`.
+        first : int
+            Stage of ``runs[0]``.
+        t : int
+            Sample.
+        """
+        for j, run in enumerate(runs):
+            self.runs[first + j] = run
+            self.replaced[first + j, t] = run > 0

@@ -27,7 +27,7 @@ from ._arrays import finite_matrix, frozen
 from .exceptions import DesignError
 from .prediction import BandedPredictor
 
-__all__ = ["CollapsedLaw"]
+__all__ = ["CollapsedLaw", "StepLaw", "WindowForm"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,3 +187,283 @@ def collapse(
         moves=frozen(moves),
         hessian=frozen(hessian),
     )
+
+
+# -- one sample at a time ----------------------------------------------------------------
+
+#: One term of a :class:`WindowForm` row: ``(signal row, first offset from t, coefficients)``.
+Term = tuple[int, int, tuple[float, ...]]
+
+
+def _dot(terms: tuple[Term, ...], dk: list[list[float]], p: int) -> float:
+    """``sum c * Δk f(p + offset + i)`` over the terms of one row, in plain floats."""
+    v = 0.0
+    for row, offset, coefs in terms:
+        w, s = dk[row], p + offset
+        for c in coefs:
+            v += c * w[s]
+            s += 1
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class WindowForm:
+    """Linear forms over the batch increments of a few signals near ``t``.
+
+    Row ``m`` is ``sum_terms c' Δk f_row(t + offset .. t + offset + len(c) - 1)``:
+    one sample's regressors of the collapsed law, with ``ΔkΔt u`` written as the
+    difference of two ``Δk u`` (so every term reads one stored sequence).
+
+    Attributes
+    ----------
+    rows : tuple of tuple of Term
+        Per form, its terms ``(signal row, offset, coefficients)``, oldest first.
+    """
+
+    rows: tuple[tuple[Term, ...], ...]
+
+    @classmethod
+    def of(cls, count: int, blocks: list[tuple[int, int, np.ndarray]]) -> WindowForm:
+        """Merge blocks ``(signal row, last offset, C)`` into ``count`` forms.
+
+        Parameters
+        ----------
+        count : int
+            Number of forms (rows of every ``C``).
+        blocks : list of tuple
+            ``C`` (``count x p``) multiplies ``Δk f_row(t+last-p+1 .. t+last)``.
+
+        Returns
+        -------
+        WindowForm
+            The forms, zero terms dropped.
+        """
+        spans: dict[int, tuple[int, int]] = {}
+        for row, last, C in blocks:
+            if C.shape[1]:
+                lo, hi = spans.get(row, (last - C.shape[1] + 1, last))
+                spans[row] = (min(lo, last - C.shape[1] + 1), max(hi, last))
+        dense = {row: np.zeros((count, hi - lo + 1)) for row, (lo, hi) in spans.items()}
+        for row, last, C in blocks:
+            if C.shape[1]:
+                stop = last - spans[row][0] + 1
+                dense[row][:, stop - C.shape[1] : stop] += C
+        return cls(
+            tuple(
+                tuple(
+                    (row, spans[row][0], tuple(dense[row][m].tolist()))
+                    for row in sorted(dense)
+                    if np.any(dense[row][m])
+                )
+                for m in range(count)
+            )
+        )
+
+    def at(self, dk: list[list[float]], p: int) -> list[float]:
+        """Every form at column ``p`` of the stored increments.
+
+        Parameters
+        ----------
+        dk : list of list of float
+            ``Δk f`` of every signal row, indexed by column (``p`` is the column of ``t``).
+        p : int
+            Column of the current sample.
+
+        Returns
+        -------
+        list of float
+            One value per form.
+        """
+        return [_dot(terms, dk, p) for terms in self.rows]
+
+
+def _as_difference(C: np.ndarray) -> np.ndarray:
+    """``C`` over ``ΔkΔt u(t-q..t-1)`` rewritten over ``Δk u(t-q-1..t-1)`` (``q + 1`` columns).
+
+    Parameters
+    ----------
+    C : numpy.ndarray
+        Coefficients, shape ``(n, q)``.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape ``(n, q + 1)``: ``[0 C] - [C 0]``.
+    """
+    out = np.zeros((C.shape[0], C.shape[1] + 1))
+    out[:, 1:] += C
+    out[:, :-1] -= C
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class StepLaw:
+    """The collapsed law laid out for one sample at a time (and for the compiled kernel).
+
+    The previous batch's part ``E e(t+1..t+N, k-1)`` is computed for the whole batch
+    at once (:meth:`previous_batch`), when that batch closes; a sample then adds the
+    few terms of the current batch (:meth:`move`), and (34) integrates the move.
+
+    The arrays ``error``, ``rows``, ``last``, ``width``, ``coef`` and ``moves`` are the
+    law's first rows as the compiled kernel reads them.
+
+    Attributes
+    ----------
+    law : CollapsedLaw
+        The coefficients.
+    rows : numpy.ndarray
+        ``(L,)`` int64: the signal row (process stage) each output term reads.
+    error : numpy.ndarray
+        ``(N,)``: the first row of ``E``.
+    last : numpy.ndarray
+        ``(L,)`` int64: ``o_i``, the newest sample of each window relative to ``t``.
+    width : numpy.ndarray
+        ``(L,)`` int64: ``p_i``.
+    coef : numpy.ndarray
+        ``(L, max p_i)``: first rows of ``Y_i``, oldest first, zero-padded.
+    moves : numpy.ndarray
+        ``(q,)``: first row of ``U``.
+    form : WindowForm
+        The ``M`` rows of ``v* - E e`` over ``Δk`` of the stored signals (``u`` in row
+        ``u_row``).
+    blocks : tuple
+        The same as dense blocks ``(signal row, last offset, C)`` (``C`` is ``M x p``),
+        for forms built on the law (the constrained quantities).
+    """
+
+    law: CollapsedLaw
+    rows: np.ndarray
+    error: np.ndarray
+    last: np.ndarray
+    width: np.ndarray
+    coef: np.ndarray
+    moves: np.ndarray
+    form: WindowForm
+    blocks: tuple
+
+    @classmethod
+    def of(cls, law: CollapsedLaw, rows: tuple[int, ...], u_row: int) -> StepLaw:
+        """Lay ``law`` out for signal rows ``rows`` (one per output term) and ``u_row``.
+
+        Parameters
+        ----------
+        law : CollapsedLaw
+            The design's law.
+        rows : tuple of int
+            The signal row each of ``law.outputs`` reads (extra entries are ignored).
+        u_row : int
+            The signal row of ``u``.
+
+        Returns
+        -------
+        StepLaw
+            The layout.
+        """
+        rows = tuple(int(r) for r in rows[: len(law.outputs)])
+        widths = [c.shape[1] for c in law.outputs]
+        coef = np.zeros((len(widths), max([1, *widths])))
+        for i, c in enumerate(law.outputs):
+            coef[i, : c.shape[1]] = c[0]
+        blocks = [(r, o, c) for r, o, c in zip(rows, law.output_last, law.outputs, strict=True)]
+        blocks.append((u_row, -1, _as_difference(law.moves)))  # ΔkΔt u(t-q..t-1)
+        return cls(
+            law=law,
+            rows=frozen(np.array(rows, dtype=np.int64)),
+            error=frozen(np.array(law.error[0])),
+            last=frozen(np.array(law.output_last, dtype=np.int64)),
+            width=frozen(np.array(widths, dtype=np.int64)),
+            coef=frozen(coef),
+            moves=frozen(np.array(law.moves[0])),
+            form=WindowForm.of(law.M, blocks),
+            blocks=tuple(blocks),
+        )
+
+    @property
+    def depth(self) -> int:
+        """How far back (in samples before ``t``) the law reads."""
+        reach = [int(w - o) for w, o in zip(self.width, self.last, strict=True)]
+        return max([self.moves.size + 1, 1, *reach])
+
+    def previous_batch(self, error: np.ndarray, T: int, every: bool = False) -> list:
+        """``E e(t+1..t+N, k-1)`` for ``t = 0..T``: the part of (32) fixed by batch ``k - 1``.
+
+        Parameters
+        ----------
+        error : numpy.ndarray
+            ``e = y_r - y0(., k-1)`` over ``0..T + N`` (held beyond ``T``).
+        T : int
+            Last sample index.
+        every : bool, optional
+            All ``M`` moves (a list of lists) instead of the first (a list).
+
+        Returns
+        -------
+        list
+            One value (or ``M`` values) per sample.
+        """
+        windows = np.lib.stride_tricks.sliding_window_view(error[1:], self.law.N)[: T + 1]
+        with np.errstate(over="ignore", invalid="ignore"):  # a caller refuses what overflows
+            out = windows @ (self.law.error.T if every else self.error)
+        return out.tolist()
+
+    def move(self, previous: float, dk: list[list[float]], p: int) -> float:
+        """The first move ``ΔkΔt u(t, k)`` of (32) at column ``p``.
+
+        Parameters
+        ----------
+        previous : float
+            ``E e(t+1..t+N, k-1)`` (first row) from :meth:`previous_batch`.
+        dk : list of list of float
+            ``Δk`` of every stored signal row, by column.
+        p : int
+            Column of ``t``.
+
+        Returns
+        -------
+        float
+            The unconstrained move.
+        """
+        return previous + _dot(self.form.rows[0], dk, p)
+
+    def moves_at(self, previous: list[float], dk: list[list[float]], p: int) -> list[float]:
+        """All ``M`` moves ``v*`` of (32) at column ``p`` (the constrained step's start).
+
+        Parameters
+        ----------
+        previous : list of float
+            ``E e(t+1..t+N, k-1)``, every move, from :meth:`previous_batch`.
+        dk : list of list of float
+            ``Δk`` of every stored signal row, by column.
+        p : int
+            Column of ``t``.
+
+        Returns
+        -------
+        list of float
+            ``v*``.
+        """
+        return [e + _dot(terms, dk, p) for e, terms in zip(previous, self.form.rows, strict=True)]
+
+    def moves_after(
+        self, first: float, previous: list[float], dk: list[list[float]], p: int
+    ) -> list[float]:
+        """``v*`` given its first move (already computed): the others as :meth:`moves_at`.
+
+        Parameters
+        ----------
+        first : float
+            The first move.
+        previous : list of float
+            ``E e(t+1..t+N, k-1)``, every move, from :meth:`previous_batch`.
+        dk : list of list of float
+            ``Δk`` of every stored signal row, by column.
+        p : int
+            Column of ``t``.
+
+        Returns
+        -------
+        list of float
+            ``v*``.
+        """
+        rows = self.form.rows
+        return [first] + [previous[m] + _dot(rows[m], dk, p) for m in range(1, len(rows))]

@@ -1,0 +1,46 @@
+"""The matrix-form evaluation of the laws: the reference the fast controllers are tested against.
+
+The library's controllers evaluate the collapsed law (:class:`cascade_ilc.law.StepLaw`):
+``E e(t+1..t+N, k-1)`` once per batch, then a few float terms per sample. The classes
+here are the same controllers with ``_law`` replaced by the paper's matrix form,
+evaluated from the predictors' matrices at every sample (the code the controllers ran
+before the collapsed law replaced it):
+
+- Solution 2, (33): ``ΔkΔt u(t,k) = K1 [G0'Q (y_r - F0 - H0) - (G0'QG0 + R) F1]``, for
+  ``S`` stages ``Γ (y_r - y0(., k-1)) - sum_j C_j F_j`` (docs/multistage.md);
+- Solution 1: ``K1 (y_r - y0(., k-1) - F)``, ``F`` the free response of
+  ``Δt A Δk y0 = B ΔkΔt u`` (method.md);
+
+each integrated by (34). Memory, call order, fault screening and constraint
+projection are the library's own (what is compared is the law).
+"""
+
+import numpy as np
+
+from cascade_ilc.controllers import BaselineController, IntegratedController
+
+
+class MatrixIntegrated(IntegratedController):
+    """:class:`IntegratedController` evaluating (33) in matrix form at every sample."""
+
+    def _law(self, t: int) -> float:
+        d = self.design
+        with np.errstate(over="ignore", invalid="ignore"):
+            e = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
+            v = d.Gamma @ e  # (33): Γ (y_r - y0(., k-1)) ...
+            for j, row in enumerate(d.C):
+                v -= row @ self._free(j, t, None)  # ... - sum_j C_j F_j
+            return self._integrate(t, float(v))  # (34)
+
+
+class MatrixBaseline(BaselineController):
+    """:class:`BaselineController` evaluating Solution 1 in matrix form at every sample."""
+
+    def _law(self, t: int) -> float:
+        d = self.design
+        pred = d.predictor
+        (wl, wc), (xl, xc) = self._past(pred, t)
+        with np.errstate(over="ignore", invalid="ignore"):
+            free = pred._free_response(self._dk(0, wl, wc), self._dkdt_u(xl, xc))
+            e = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
+            return self._integrate(t, float(d.K1 @ (e - free)))  # (34)

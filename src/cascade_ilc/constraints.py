@@ -14,10 +14,13 @@ the control horizon is linear in ``v``:
 
 The cost (28) in ``v`` is ``½ v'Hv - v'H v*`` plus a constant, ``H`` the law's
 Hessian and ``v*`` its unconstrained minimizer (:class:`~cascade_ilc.law.CollapsedLaw`),
-so a constrained sample solves ``min ½ (v - v*)' H (v - v*)`` subject to ``A v <= b``:
-a dense QP of ``M`` variables, solved by an exact active-set solver (DAQP by default)
-through :mod:`qpsolvers`. When ``v*`` is feasible the solver is not called and the
-closed-form move is applied unchanged.
+so a constrained sample solves ``min ½ (v - v*)' H (v - v*)`` subject to
+``lo <= P v <= hi`` (one row per bounded quantity): a dense QP of ``M`` variables,
+solved by an exact active-set solver (DAQP by default, called directly; any other
+through :mod:`qpsolvers`). When ``v*`` is feasible the solver is not called and the
+closed-form move is applied unchanged. Everything that depends only on the design and
+horizon is built once (:class:`ConstrainedMove`), so that checking the bounds costs a
+sample a few float sums.
 
 When the bounds cannot all be met (an intermediate variable that no admissible input
 can keep in range, a rate limit that cannot bring ``u`` back inside its bounds),

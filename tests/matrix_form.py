@@ -23,6 +23,8 @@ from cascade_ilc.controllers import BaselineController, IntegratedController
 class MatrixIntegrated(IntegratedController):
     """:class:`IntegratedController` evaluating (33) in matrix form at every sample."""
 
+    eager_arrays = True  # it reads the memory as arrays at every sample
+
     def _law(self, t: int) -> float:
         d = self.design
         with np.errstate(over="ignore", invalid="ignore"):
@@ -35,6 +37,8 @@ class MatrixIntegrated(IntegratedController):
 
 class MatrixBaseline(BaselineController):
     """:class:`BaselineController` evaluating Solution 1 in matrix form at every sample."""
+
+    eager_arrays = True
 
     def _law(self, t: int) -> float:
         d = self.design

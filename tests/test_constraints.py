@@ -869,10 +869,10 @@ class TestQuantityForms:
                 # the bounded quantity, by (34): u(t) = u(t, k-1) + Δk u(t-1) + v
                 u = prev[2, p] + dk[2][p - 1] + v
                 assert move.feasible(t, [v], dk, p) == (-1.0 <= u <= 1.0)
-                got, status = move.project(t, np.array([v]), dk, p)
-                if -1.0 <= u <= 1.0:
-                    assert got is None and status == ConstraintStatus.FREE
-                else:  # one variable, H > 0: the QP's answer is the clip of u to [-1, 1]
+                assert (move.check(t, v, [], dk, p) is None) == (-1.0 <= u <= 1.0)
+                if not -1.0 <= u <= 1.0:
+                    # one variable, H > 0: the QP's answer is the clip of u to [-1, 1]
+                    got, status = move.project(t, [v], dk, p)
                     assert status == ConstraintStatus.SOLVED
                     clipped = min(max(u, -1.0), 1.0)
                     assert got[0] == pytest.approx(v + clipped - u, rel=1e-9, abs=1e-9)

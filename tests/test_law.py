@@ -361,6 +361,8 @@ class TestStepLaw:
             np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
             got0 = step.move(first[t], dk.tolist(), p)
             assert got0 == pytest.approx(want[0], rel=1e-12, abs=1e-12)
+            # the generated first row adds in the order of the loops: bit for bit
+            assert step.first(dk.tolist(), p) == step.form.at(dk.tolist(), p)[0]
 
     def test_kernel_arrays(self):
         # The first rows as the engine lays them out: zero-padded, oldest first.

@@ -46,3 +46,10 @@ class TestSignalMemory:
         np.testing.assert_array_equal(mem.prev[0, 2:], [7.0, 8.0, 9.0, 10.0])
         mem.clear()
         assert mem.dk[0][2:] == [-7.0, -8.0, -9.0, -10.0] and not mem.cur.any()
+
+    def test_lazy_arrays(self):
+        # eager=False: the lists are written at once, the array when it is read
+        mem = SignalMemory(2, 3, 2, eager=False)
+        mem.set(1, 2, 6.0)
+        assert mem.cl[1][4] == 6.0 and mem._cur[1, 4] == 0.0  # not yet written
+        assert mem.cur[1, 4] == 6.0  # brought up to date by reading it

@@ -33,6 +33,7 @@ the horizon are infeasible, the closed-form ``u(t)`` is clipped to its bounds at
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -41,7 +42,7 @@ import numpy as np
 
 from ._arrays import frozen, to_float_array
 from .exceptions import DesignError
-from .law import StepLaw, WindowForm, _as_difference, _dot
+from .law import StepLaw, WindowForm, _as_difference, _dot, _source, _term
 
 __all__ = ["Bounds", "ConstrainedMove", "ConstraintStatus", "Constraints"]
 
@@ -289,7 +290,20 @@ class ConstrainedMove:
         )
         self._tables(T)
         self._forms(design, rows)
-        self.check = self._compiled(StepLaw.of(law, rows, self._u_row))
+        self._step_law = StepLaw.of(law, rows, self._u_row)
+        self.check = self._compiled(self._step_law)
+
+    def __getstate__(self) -> dict:
+        """Pickled without the generated functions, which are made again when loaded."""
+        state = dict(self.__dict__)
+        for name in ("check", "_base", "check_source"):
+            state.pop(name)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        """Restore a pickled instance and generate its functions again."""
+        self.__dict__.update(state)
+        self.check = self._compiled(self._step_law)
 
     def _groups(self, constraints: Constraints, design: Any, rows: tuple, T: int) -> tuple:
         """One :class:`_Group` per bounded signal: its rows ``P v`` over the horizon."""
@@ -459,15 +473,15 @@ class ConstrainedMove:
         return True
 
     def project(
-        self, t: int, v_star: np.ndarray, dk: list[list[float]], p: int
+        self, t: int, v_star: list[float], dk: list[list[float]], p: int
     ) -> tuple[np.ndarray | None, ConstraintStatus]:
-        """The constrained moves at ``t``, from the closed-form ones.
+        """The constrained moves at ``t`` once :attr:`check` found a bound broken.
 
         Parameters
         ----------
         t : int
             Sample index.
-        v_star : numpy.ndarray
+        v_star : list of float
             The unconstrained optimum (closed-form moves), length ``M``.
         dk : list of list of float
             ``Δk`` of the stored signals by column.
@@ -477,19 +491,20 @@ class ConstrainedMove:
         Returns
         -------
         tuple
-            ``(v, status)``: ``v`` is ``None`` when the closed form is kept
-            (``FREE``, or feasible once bounds were dropped) or must be clipped
-            (``CLIPPED``); otherwise the QP's moves.
+            ``(v, status)``: ``v`` is ``None`` when the closed form is kept (feasible
+            once bounds were dropped) or must be clipped (``CLIPPED``); otherwise the
+            QP's moves.
         """
-        if not np.isfinite(v_star).all():
+        if not all(map(math.isfinite, v_star)):
             return None, ConstraintStatus.CLIPPED  # no QP on an overflowed optimum
-        base = np.array(self._base(t, dk, p))  # every quantity when v = 0
+        base = self._base(t, dk, p)  # every quantity when v = 0
+        finite = all(map(math.isfinite, base))
+        base = np.array(base)
         lo, hi = self._lo[t] - base, self._hi[t] - base  # lo <= P v <= hi
-        if not np.isfinite(base).all():  # a quantity that overflowed is not bounded
+        if not finite:  # a quantity that overflowed is not bounded
             lo[~np.isfinite(lo)], hi[~np.isfinite(hi)] = -np.inf, np.inf
-        at = self._Pq @ v_star
-        if ((lo <= at) & (at <= hi)).all():
-            return None, ConstraintStatus.FREE  # met after all (rounding)
+        # check() found a bound broken: the QP (whose answer is v* if that was rounding)
+        v_star = np.array(v_star)
         v = self._qp(v_star, lo, hi)
         if v is not None:
             return v, ConstraintStatus.SOLVED  # the common case: one QP
@@ -572,25 +587,6 @@ def _daqp(
     except (ValueError, ArithmeticError, TypeError):
         return None  # a solver's failure is an infeasible sample, never a crash
     return x if exitflag > 0 else None
-
-
-def _term(c: float, name: str) -> str:
-    """``c * name`` as Python source (``name`` alone for ``c = 1``)."""
-    return name if c == 1.0 else f"{c!r} * {name}"
-
-
-def _source(terms: tuple) -> list[str]:
-    """Python source of the terms of one :class:`~cascade_ilc.law.WindowForm` row.
-
-    The stored increments of signal row ``r`` are named ``d<r>``, the column of ``t``
-    is ``p``; zero coefficients are left out.
-    """
-    return [
-        _term(c, f"d{row}[p{offset + i:+d}]" if offset + i else f"d{row}[p]")
-        for row, offset, coefs in terms
-        for i, c in enumerate(coefs)
-        if c
-    ]
 
 
 def _meets(at: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:

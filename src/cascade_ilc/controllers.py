@@ -317,6 +317,9 @@ class BatchController:
     needs_inner: ClassVar[bool] = True
     design_kind: ClassVar[type] = object
     form: ClassVar[str] = "a batch controller"
+    #: Whether the law reads the memory as arrays at every sample (the matrix forms):
+    #: then every value is written to the arrays at once, not only when they are read.
+    eager_arrays: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -344,7 +347,8 @@ class BatchController:
             [("stages + 1", S + 1), ("samples (T + 1, padded)", pad + T + 1)],
             SimulationError,
         )
-        self._mem = SignalMemory(S + 1, T, pad)
+        self._S = S
+        self._mem = SignalMemory(S + 1, T, pad, eager=self.eager_arrays)
         self._step_law = StepLaw.of(design.law, self._rows, S)
         self._order = _CallOrder(self.needs_inner)
         self._k = 1
@@ -484,8 +488,10 @@ class BatchController:
     # -- hooks ------------------------------------------------------------------------
     def _law(self, t: int) -> float:
         """``u(t, k)`` from the collapsed law (32), integrated by (34)."""
-        p = self._mem.pad + t
-        return self._integrate(t, self._step_law.move(self._previous[t], self._mem.dk, p))
+        mem = self._mem
+        p = mem.pad + t
+        cu, pu = mem.cl[self._S], mem.pl[self._S]
+        return cu[p - 1] + pu[p] - pu[p - 1] + (self._previous[t] + self._step_law.first(mem.dk, p))
 
     def _on_end_batch(self) -> None:
         """Roll any extra memory over to the next batch."""
@@ -505,7 +511,7 @@ class BatchController:
 
     def _integrate(self, t: int, v: float) -> float:
         """``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``, (34)."""
-        mem, S = self._mem, self.stages
+        mem, S = self._mem, self._S
         p = mem.pad + t
         prev = mem.pl[S]
         return mem.cl[S][p - 1] + prev[p] - prev[p - 1] + v
@@ -615,8 +621,8 @@ class BatchController:
         float
             ``u(t, k)``.
         """
-        t = self._order.next_sample(self.T, self.k)
-        S, mem = self.stages, self._mem
+        t = self._order.next_sample(self.T, self._k)
+        S, mem = self._S, self._mem
         if S == 2 and type(y) is float and self._screen is None and math.isfinite(y):
             values, runs = (y,), ()  # the common case, checked
         else:
@@ -726,12 +732,13 @@ class BatchController:
         """``u(t, k)`` that meets the constraints; ``u_free`` when it already does."""
         mem, move = self._mem, self._move
         p = mem.pad + t
-        base = self._integrate(t, 0.0)  # (34) without the move
+        cu, pu = mem.cl[self._S], mem.pl[self._S]
+        base = cu[p - 1] + pu[p] - pu[p - 1]  # (34) without the move
         # the controller's own closed-form first move, the others from the collapsed law
         v_star = move.check(t, u_free - base, self._previous_all[t], mem.dk, p)
         if v_star is None:
             return u_free  # every bound met: status FREE, as set by start_batch
-        v, status = move.project(t, np.array(v_star), mem.dk, p)
+        v, status = move.project(t, v_star, mem.dk, p)
         self._status[t] = status
         if status == ConstraintStatus.CLIPPED:
             return move.clip(t, u_free)
@@ -952,6 +959,7 @@ class LoopController(BatchController):
 
     design_kind: ClassVar[type] = CascadeDesign
     form: ClassVar[str] = "the loop form (35)-(41)"
+    eager_arrays: ClassVar[bool] = True
 
     def __init__(
         self,

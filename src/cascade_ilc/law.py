@@ -19,7 +19,8 @@ paper, and every fast path (engine, analysis, constraints) reads them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -206,6 +207,25 @@ def _dot(terms: tuple[Term, ...], dk: list[list[float]], p: int) -> float:
     return v
 
 
+def _term(c: float, name: str) -> str:
+    """``c * name`` as Python source (``name`` alone for ``c = 1``)."""
+    return name if c == 1.0 else f"{c!r} * {name}"
+
+
+def _source(terms: tuple) -> list[str]:
+    """Python source of the terms of one :class:`~cascade_ilc.law.WindowForm` row.
+
+    The stored increments of signal row ``r`` are named ``d<r>``, the column of ``t``
+    is ``p``; zero coefficients are left out.
+    """
+    return [
+        _term(c, f"d{row}[p{offset + i:+d}]" if offset + i else f"d{row}[p]")
+        for row, offset, coefs in terms
+        for i, c in enumerate(coefs)
+        if c
+    ]
+
+
 @dataclass(frozen=True, eq=False)
 class WindowForm:
     """Linear forms over the batch increments of a few signals near ``t``.
@@ -329,6 +349,9 @@ class StepLaw:
     blocks : tuple
         The same as dense blocks ``(signal row, last offset, C)`` (``C`` is ``M x p``),
         for forms built on the law (the constrained quantities).
+    first : callable
+        ``first(dk, p)``: the first row of ``form`` at column ``p``, as generated Python
+        (the coefficients written as literals).
     """
 
     law: CollapsedLaw
@@ -340,6 +363,24 @@ class StepLaw:
     moves: np.ndarray
     form: WindowForm
     blocks: tuple
+    first: Any = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        # first(dk, p): the first row of the form, generated with its coefficients as
+        # literals (several times cheaper than the loops of WindowForm.at; tested equal)
+        used = sorted({r for r, _, _ in self.form.rows[0]})
+        src = ["def first(dk, p):", *(f"    d{r} = dk[{r}]" for r in used)]
+        src.append("    return " + " + ".join(["0.0", *_source(self.form.rows[0])]))
+        space: dict[str, Any] = {}
+        exec(compile("\n".join(src), "<StepLaw.first>", "exec"), space)
+        object.__setattr__(self, "first", space["first"])
+
+    def __reduce__(self) -> tuple:
+        """Pickled without the generated function, which is made again when loaded."""
+        return StepLaw, (
+            self.law, self.rows, self.error, self.last, self.width, self.coef, self.moves,
+            self.form, self.blocks,
+        )  # fmt: skip
 
     @classmethod
     def of(cls, law: CollapsedLaw, rows: tuple[int, ...], u_row: int) -> StepLaw:
@@ -423,7 +464,7 @@ class StepLaw:
         float
             The unconstrained move.
         """
-        return previous + _dot(self.form.rows[0], dk, p)
+        return previous + self.first(dk, p)
 
     def moves_at(self, previous: list[float], dk: list[list[float]], p: int) -> list[float]:
         """All ``M`` moves ``v*`` of (32) at column ``p`` (the constrained step's start).

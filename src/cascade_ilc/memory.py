@@ -5,7 +5,8 @@ Columns are samples, after ``pad`` zero columns for ``t < 0`` (every batch start
 rest, method.md). Each batch is kept twice: as numpy arrays (``cur``, ``prev``, for
 windows read by the matrix forms) and as lists of floats (``cl``, ``pl`` and the batch
 increments ``dk = cur - prev``, for the collapsed law's few float terms per sample).
-:meth:`SignalMemory.set` writes both.
+:meth:`SignalMemory.set` writes the lists, and the arrays too when ``eager``;
+otherwise the current batch's array is brought up to date when it is read.
 """
 
 from __future__ import annotations
@@ -26,18 +27,31 @@ class SignalMemory:
         Last sample index.
     pad : int
         Number of zero columns before ``t = 0`` (the longest window read, plus one).
+    eager : bool, optional
+        Write every value to the arrays at once (for a law that reads them at every
+        sample); by default :attr:`cur` is written from the lists when it is read.
     """
 
-    def __init__(self, rows: int, T: int, pad: int):
-        self.pad, self.T = pad, T
-        self.cur = np.zeros((rows, pad + T + 1))
+    def __init__(self, rows: int, T: int, pad: int, eager: bool = True):
+        self.pad, self.T, self.eager = pad, T, eager
+        self._cur = np.zeros((rows, pad + T + 1))
+        self._stale = False
         self.prev = np.zeros((rows, pad + T + 1))
         self.reload()
         self.clear()
 
+    @property
+    def cur(self) -> np.ndarray:
+        """The current batch as an array (brought up to date from the lists)."""
+        if self._stale:
+            self._cur[:] = self.cl
+            self._stale = False
+        return self._cur
+
     def clear(self) -> None:
         """Start a new batch: every current signal is zero (so ``Δk = -prev``)."""
-        self.cur[:] = 0.0
+        self._cur[:] = 0.0
+        self._stale = False
         size = self.cur.shape[1]
         self.cl = [[0.0] * size for _ in self.pl]
         self.dk = [[-x for x in row] for row in self.pl]
@@ -59,9 +73,12 @@ class SignalMemory:
             The value.
         """
         p = self.pad + t
-        self.cur[row, p] = x
         self.cl[row][p] = x
         self.dk[row][p] = x - self.pl[row][p]
+        if self.eager:
+            self._cur[row, p] = x
+        else:
+            self._stale = True
 
     def unset(self, row: int, t: int) -> None:
         """Forget signal ``row`` at sample ``t`` of the current batch (as after :meth:`clear`).
@@ -73,14 +90,12 @@ class SignalMemory:
         t : int
             Sample index.
         """
-        p = self.pad + t
-        self.cur[row, p] = 0.0
-        self.cl[row][p] = 0.0
-        self.dk[row][p] = -self.pl[row][p]
+        self.set(row, t, 0.0)
+        self.dk[row][self.pad + t] = -self.pl[row][self.pad + t]  # -prev, as after clear()
 
     def swap(self) -> None:
         """Make the current batch the previous one (at the end of a batch)."""
-        self.prev, self.cur = self.cur, self.prev
+        self.prev, self._cur = self.cur, self.prev
         self.pl = self.cl
 
     def splice(self, samples: int) -> None:

@@ -859,13 +859,13 @@ class TestQuantityForms:
         e = np.array([0.0, 1.0, 2.0, 3.0, 3.0])  # y_r - y0(., k-1), held beyond T
         move.load(prev, pad)
         step = StepLaw.of(d.law, (0, 1), 2)
-        first = step.previous_batch(e, T, every=True)
+        first = step.previous_batch(e, T)
         rng = np.random.default_rng(0)
         for scale in (0.01, 50.0):
             dk = (scale * rng.normal(size=prev.shape)).tolist()
             for t in range(T + 1):
                 p = pad + t
-                v = step.moves_at(first[t], dk, p)[0]
+                v = step.move(first[t], dk, p)
                 # the bounded quantity, by (34): u(t) = u(t, k-1) + Δk u(t-1) + v
                 u = prev[2, p] + dk[2][p - 1] + v
                 assert move.feasible(t, [v], dk, p) == (-1.0 <= u <= 1.0)

@@ -357,10 +357,10 @@ class TestStepLaw:
             q = law.moves.shape[1]
             moves = np.diff(dk[S, p - q - 1 : p])  # ΔkΔt u(t-q..t-1)
             want = law.moves_at(e[t + 1 : t + 1 + N], outs, moves)
-            got = step.moves_at(previous[t], dk.tolist(), p)
-            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
             got0 = step.move(first[t], dk.tolist(), p)
             assert got0 == pytest.approx(want[0], rel=1e-12, abs=1e-12)
+            got = step.moves_after(got0, previous[t], dk.tolist(), p)
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
             # the generated first row adds in the order of the loops: bit for bit
             assert step.first(dk.tolist(), p) == step.form.at(dk.tolist(), p)[0]
 

@@ -466,29 +466,10 @@ class StepLaw:
         """
         return previous + self.first(dk, p)
 
-    def moves_at(self, previous: list[float], dk: list[list[float]], p: int) -> list[float]:
-        """All ``M`` moves ``v*`` of (32) at column ``p`` (the constrained step's start).
-
-        Parameters
-        ----------
-        previous : list of float
-            ``E e(t+1..t+N, k-1)``, every move, from :meth:`previous_batch`.
-        dk : list of list of float
-            ``Δk`` of every stored signal row, by column.
-        p : int
-            Column of ``t``.
-
-        Returns
-        -------
-        list of float
-            ``v*``.
-        """
-        return [e + _dot(terms, dk, p) for e, terms in zip(previous, self.form.rows, strict=True)]
-
     def moves_after(
         self, first: float, previous: list[float], dk: list[list[float]], p: int
     ) -> list[float]:
-        """``v*`` given its first move (already computed): the others as :meth:`moves_at`.
+        """All ``M`` moves ``v*`` of (32) at column ``p``, given the first (already computed).
 
         Parameters
         ----------

@@ -26,6 +26,7 @@ from cascade_ilc.engine import (
     simulate_fast_ensemble,
 )
 from cascade_ilc.exceptions import CallOrderError, DesignError, SimulationError
+from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.scenarios import paper_scenario, run_scenario
 from cascade_ilc.simulation import (
@@ -511,6 +512,69 @@ class TestMemoryFilter:
             simulate_fast(
                 design, ref, PAPER.plant, Disturbances.zeros(2, 20), memory_filter=np.eye(20)
             )
+
+
+def filtered(design, cutoff, order):
+    return dataclasses.replace(design, filter=LearningFilter(cutoff, order))
+
+
+class TestLearningFilterInTheKernel:
+    """The kernels filter the memory through the recursive form: the matrix Q to 1e-12."""
+
+    @pytest.mark.parametrize("kind", ["general", "specialized", "lanes"])
+    @pytest.mark.parametrize(("cutoff", "order"), [(1.0, 2), (0.4, 1), (2.5, 5)])
+    def test_memory_is_q_of_the_batch(self, monkeypatch, kind, cutoff, order):
+        monkeypatch.setattr(engine, "SPECIALIZE_SAMPLES", 0)
+        design, ref, plant, dist = case("three stages, other plant orders")
+        design = filtered(design, cutoff, order)
+        E = 5 if kind == "lanes" else 1
+        plants = perturbed_plants(plant, E, 0.2, seed=3) if E > 1 else plant
+        spec = engine._spec(
+            design, ref, plants, dist, many=True, keep="all", initial_batch=None,
+            memory_filter=None, observed=None,
+        )  # fmt: skip
+        runner = engine._Compiled(spec)
+        assert runner.qrec.shape[0] == (order + 1) // 2  # the recursive form, not Q
+        assert runner.kernel is not engine._kernel()  # specialized (scalar or lanes)
+        if kind == "general":
+            runner.kernel = engine._kernel()
+        T, S = ref.size - 1, 3
+        run = engine._Run(
+            kept=np.arange(1, 2), slots=np.array([0] + [-1] * 4), y=np.empty((E, S + 1, 1, T + 1)),
+            d=dist.d, sae=np.full((E, 5), np.inf), ssq=np.full((E, 5), np.inf),
+            status=np.zeros((E, 3), dtype=np.int64),
+        )  # fmt: skip
+        runner.open(0, E)
+        d = np.ascontiguousarray(dist.d[None, :, :1])  # one batch, read-only as always
+        d.setflags(write=False)
+        runner.run(0, d, run)
+        rows = run.y[:, :, 0]  # the batch as run; the memory must be Q times it
+        expected = LearningFilter(cutoff, order).apply(rows)
+        got = runner.memory[:, :, runner.pad :]
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * np.max(np.abs(rows)))
+        assert not np.allclose(got, rows)  # the filter does act
+
+    @pytest.mark.parametrize("seed", [0, 1, 2])
+    def test_random_chains_and_ensembles(self, monkeypatch, seed):
+        # S = 2..4, several cut-offs and orders (one that keeps the banded Q), per-member
+        # plants in lanes: the step-by-step controllers (which filter with Q) to 1e-9
+        monkeypatch.setattr(engine, "SPECIALIZE_SAMPLES", 0)
+        rng = np.random.default_rng(300 + seed)
+        S = 2 + seed
+        model, plant = random_chain(rng, S), random_chain(rng, S)
+        N = int(rng.integers(S, 8))
+        design = design_cascade(model, N, int(rng.integers(1, N + 1)), 1.0, 1.0, 5.0)
+        T, K = int(rng.integers(10, 40)), 4
+        ref = rng.normal(size=T + 1) * 10
+        dist = Disturbances.draw([SignalSpec(noise=1.0)] * S, K, T, seed)
+        plants = perturbed_plants(plant, 5, 0.1, seed=seed)
+        for cutoff, order in ((0.6, 1), (1.2, 2), (2.0, 4), (0.01, 8)):
+            fd = filtered(design, cutoff, order)
+            single = simulate_fast(fd, ref, plant, dist)
+            assert_same_run(single, reference_run(fd, ref, plant, dist))
+            ens = simulate_fast_ensemble(fd, ref, plants, dist)
+            for e in (0, 4):
+                assert_same_run(ens[e], reference_run(fd, ref, plants[e], dist))
 
 
 class TestFallback:

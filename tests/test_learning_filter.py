@@ -109,6 +109,39 @@ class TestMatrix:
         assert LearningFilter(1.25, 3).to_dict() == {"cutoff": 1.25, "order": 3}
 
 
+class TestRecursion:
+    """The recursive form the compiled engine runs (_recursion, _apply_recursion) is Q."""
+
+    @pytest.mark.parametrize(
+        ("cutoff", "order"),
+        [(0.3, 1), (1.0, 2), (0.8, 2), (2.0, 4), (3.0, 3), (1.5, 5), (0.5, 8), (0.05, 8)],
+    )
+    @pytest.mark.parametrize("T", [1, 4, 37, 200])
+    def test_equals_the_matrix(self, cutoff, order, T):
+        q = LearningFilter(cutoff, order)
+        rec = learning_filter._recursion(cutoff, order)
+        assert rec is not None and rec[0].shape == ((order + 1) // 2, 4)  # pairs + real pole
+        x = np.random.default_rng(order).normal(50.0, 30.0, size=(3, T + 1))
+        got = learning_filter._apply_recursion(*rec, x)
+        # the matrix Q (mirror before t = 0, hold beyond T) is the reference, to 1e-12
+        np.testing.assert_allclose(got, q.apply(x), rtol=0, atol=1e-12 * np.max(np.abs(x)))
+
+    def test_impulse_response_is_the_kernel(self):
+        # away from both ends, Q of a unit impulse is h(t - s) itself
+        q = LearningFilter(0.7, 3)
+        h = q.kernel()
+        T = 4 * h.size
+        x = np.zeros(T + 1)
+        x[T // 2] = 1.0
+        got = learning_filter._apply_recursion(*learning_filter._recursion(0.7, 3), x)
+        np.testing.assert_allclose(got[T // 2 : T // 2 + h.size], h, atol=1e-15)
+
+    def test_clustered_poles_are_refused(self):
+        # a very low cut-off: the check against the kernel fails, the engine keeps Q
+        assert learning_filter._recursion(0.001, 1) is None
+        assert learning_filter._recursion(0.01, 8) is None
+
+
 def paper_design(filt):
     w = PAPER.design
     return design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=filt)

@@ -31,7 +31,7 @@ from typing import Any
 __all__: list[str] = []
 
 #: Changes whenever the generated source changes (part of every file name).
-VERSION = 1
+VERSION = 2
 
 #: Structures with more unrolled terms than this run the general kernel.
 MAX_TERMS = 400
@@ -73,7 +73,8 @@ def _prologue(put: Any) -> None:
     put(0, "")
     put(0, "")
     put(0, "def kernel(A, n, B, m, law_e, rows, last, width, coef, moves, yr, yr_ext, d, k0,")
-    put(0, "           memory, slots, y_out, sae, ssq, status, qmat, qlo, qhi, limit, pad):")
+    put(0, "           memory, slots, y_out, sae, ssq, status, qmat, qlo, qhi, qrec, qh0,")
+    put(0, "           limit, pad):")
     put(1, "E = memory.shape[0]")
     put(1, "T = yr.shape[0] - 1")
     put(1, "N = law_e.shape[0]")
@@ -206,7 +207,8 @@ def source(key: tuple) -> str:
     put(4, "break")
     put(3, "sae[e, k] = acc")
     put(3, "ssq[e, k] = acc2")
-    put(3, "if qmat.shape[0] == 0:")
+    _recursion_lines(put, S, "nxt[{r}, P + t]", "mem[{r}, P + t]")
+    put(3, "elif qmat.shape[0] == 0:")
     put(4, "mem[:, :] = nxt")
     put(3, "else:")
     put(4, f"for r in range({S + 1}):")
@@ -216,6 +218,45 @@ def source(key: tuple) -> str:
     put(7, "f += qmat[t, s] * nxt[r, P + s]")
     put(6, "mem[r, P + t] = f")
     return "\n".join(L) + "\n"
+
+
+def _recursion_lines(put: Any, S: int, src: str, dst: str, lanes: int = 0) -> None:
+    """The learning filter in recursive form on every row (the general kernel's branch).
+
+    ``src``/``dst`` name sample ``t`` of row ``{r}`` of the batch run and of the memory.
+    The rows' recursions are independent and unrolled side by side; with ``lanes``, each
+    statement runs over the lanes ``l`` (state in ``(S + 1, lanes)`` arrays ``fT``,
+    ``ar``, ``ai``). See ``learning_filter._apply_recursion``.
+    """
+
+    def v(name: str, r: int) -> str:
+        return f"{name}[{r}, l]" if lanes else f"{name}{r}"
+
+    def each(depth: int, lines: list[str]) -> None:
+        if lanes:
+            put(depth, f"for l in range({lanes}):")
+        for r in range(S + 1):
+            names = {k: v(k, r) for k in ("fT", "ar", "ai")}
+            for text in lines:
+                put(depth + bool(lanes), text.format(s=src.format(r=r), d=dst.format(r=r), **names))
+
+    put(3, "if qrec.shape[0] > 0:")
+    put(4, "t = T")
+    each(4, ["{fT} = {s}"])
+    put(4, "for t in range(T + 1):")
+    each(5, ["{d} = {fT} + qh0 * ({s} - {fT})"])
+    put(4, "for j in range(qrec.shape[0]):")
+    put(5, "zr, zi, rr, ri = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]")
+    each(5, ["{ar} = 0.0", "{ai} = 0.0"])
+    step = [
+        "{d} += rr * {ar} - ri * {ai}",
+        "sr = {ar} + ({s} - {fT})",
+        "{ar}, {ai} = zr * sr - zi * {ai}, zr * {ai} + zi * sr",
+    ]
+    put(5, "for t in range(T, -1, -1):")  # a(t) backwards, then c(0) = a(-1)
+    each(6, step)
+    put(5, "for t in range(T + 1):")  # c(t) forwards
+    each(6, step)
 
 
 def _directory() -> Path:
@@ -326,6 +367,8 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(1, f"code = np.zeros({W}, dtype=np.int64)")
     put(1, f"stop = np.zeros({W}, dtype=np.int64)")
     put(1, f"live = np.zeros({W}, dtype=np.bool_)")
+    for name in ("fT", "ar", "ai"):  # the learning filter's recursions, per row and lane
+        put(1, f"{name} = np.zeros(({S + 1}, {W}))")
     for i, (_, _, p) in enumerate(terms):
         for j in range(p):
             put(1, f"w{i}_{j} = coef[{i}, {j}]")
@@ -491,7 +534,8 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(5, "continue")
     put(4, "sae[e, k] = acc[l]")
     put(4, "ssq[e, k] = acc2[l]")
-    put(3, "if qmat.shape[0] == 0:")
+    _recursion_lines(put, S, "cur[{r}, P + t, l]", "mem[{r}, P + t, l]", W)
+    put(3, "elif qmat.shape[0] == 0:")
     put(4, f"for r in range({S + 1}):")
     put(5, "for c in range(P, Z):")
     put(6, f"for l in range({W}):")

@@ -67,6 +67,7 @@ from .controllers import (
 )
 from .design import BaselineDesign, CascadeDesign
 from .exceptions import DesignError, SimulationError
+from .learning_filter import LearningFilter, _recursion
 from .models import Cascade, SubProcess
 from .simulation import (
     DIVERGENCE_LIMIT,
@@ -199,23 +200,49 @@ def _new_plants(cascades: Sequence[Cascade]) -> _Plants:
 
 
 def _run_batches(
-    A, n, B, m, law_e, rows, last, width, coef, moves,
-    yr, yr_ext, d, k0, memory, slots, y_out, sae, ssq, status, qmat, qlo, qhi, limit, pad,
+    A, n, B, m,
+    law_e, rows, last, width, coef, moves,
+    yr, yr_ext, d,
+    k0, memory, slots,
+    y_out, sae, ssq, status,
+    qmat, qlo, qhi, qrec, qh0,
+    limit, pad,
 ):  # fmt: skip
     """Run batches ``k0 .. k0 + d.shape[2] - 1`` of every member, from ``memory``.
 
-    Per member ``e`` (plant ``A[e]``/``B[e]`` when one per member is given, disturbances
-    ``d[e]`` likewise) and batch, in the causal order of method.md: the stages
-    ``S-2..0`` are measured (1), the collapsed law gives ``u(t)`` through (34), and the
-    innermost stage (2) responds. ``memory[e]`` (signal rows ``y_0..y_{S-1}, u``,
-    ``pad`` zeros before ``t = 0``) is the previous batch on entry and the last batch
-    run (or ``qmat`` times it) on exit. A kept batch (``slots[k] >= 0``) is written to
-    ``y_out[e, :, slots[k]]`` (row ``S`` is ``u``); ``sae``/``ssq`` get the sums of
-    ``|e|`` and ``e^2`` over ``t = 1..T``; ``qmat[t, qlo[t]:qhi[t]]`` holds the
-    nonzero entries of row ``t``. ``status[e] = (code, k, t)``: code 1 when a
-    signal left ``(-limit, limit)`` (the member stops; the samples computed stay, the
-    rest of the batch is NaN), 2 when ``u`` was not finite. Members whose status is
-    already set are skipped.
+    Per member ``e`` and batch, in the causal order of method.md: the stages ``S-2..0``
+    are measured (1), the collapsed law gives ``u(t)`` through (34), and the innermost
+    stage (2) responds. ``E`` members, ``S`` stages, samples ``t = 0..T``; a per-member
+    array may have one row shared by every member (``A.shape[0] == 1``, likewise ``d``).
+
+    The plant (CARMA coefficients, zero-padded to the largest order):
+        ``A`` (Ep, S, max n + 1): ``A_i`` of every stage, ``A[., i, 0] = 1``;
+        ``n`` (S,) int: orders of ``A_i``; ``B`` (Ep, S, max m + 1): ``B_i``, and
+        ``m`` (S,) int their orders.
+    The law (first rows of the collapsed law, see ``_Law``):
+        ``law_e`` (N,): multiplies ``e(t+1..t+N, k-1)``; ``rows``, ``last``,
+        ``width`` (L,) int: signal row, newest lag ``o_i`` and width ``p_i`` of each
+        output window; ``coef`` (L, max p): its coefficients, oldest first;
+        ``moves`` (q,): multiplies ``ΔkΔt u(t-q..t-1)``.
+    The signals: ``yr`` (T+1,): ``y_r``; ``yr_ext`` (T+1+N,): ``y_r`` held beyond
+        ``T``; ``d`` (Ed, S, K', T+1), read-only: the equation errors of this call's
+        ``K'`` batches.
+    The state: ``k0``: index of the first batch; ``memory`` (E, S+1, pad+T+1): signal
+        rows ``y_0..y_{S-1}, u`` of the previous batch (``pad`` zeros before
+        ``t = 0``) on entry, the memory the next batch learns from on exit (the last
+        batch run, filtered when a filter is given); ``slots`` (K,) int: where batch
+        ``k`` is kept in ``y_out``, or -1.
+    The outputs: ``y_out`` (E, S+1, kept, T+1): the kept batches' rows (row ``S`` is
+        ``u``); ``sae``, ``ssq`` (E, K): sums of ``|e|`` and ``e^2`` over ``t = 1..T``;
+        ``status`` (E, 3) int: ``(code, k, t)``, code 1 when a signal left
+        ``(-limit, limit)`` (the member stops; the samples computed stay, the rest of the
+        batch is NaN), 2 when ``u`` was not finite. Members whose status is already set
+        are skipped.
+    The memory filter (none when ``qmat`` and ``qrec`` have no rows): ``qmat`` (T+1,
+        T+1) with the nonzero entries of row ``t`` in ``qlo[t]:qhi[t]`` (int), or the
+        learning filter in recursive form ``qrec`` (poles, 4) and ``qh0`` (see
+        ``learning_filter._recursion`` and ``_apply_recursion``).
+    The limits: ``limit``: the divergence bound; ``pad``: samples before ``t = 0``.
     """
     E = memory.shape[0]
     S = A.shape[1]
@@ -322,7 +349,23 @@ def _run_batches(
                 break
             sae[e, k] = acc
             ssq[e, k] = acc2
-            if qmat.shape[0] == 0:
+            if qrec.shape[0] > 0:  # learning_filter._apply_recursion on every row
+                for r in range(S + 1):
+                    fT = cur[r, P + T]
+                    for t in range(T + 1):
+                        mem[r, P + t] = fT + qh0 * (cur[r, P + t] - fT)
+                    for j in range(qrec.shape[0]):
+                        zr, zi, rr, ri = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]
+                        ar = ai = 0.0
+                        for t in range(T, -1, -1):  # a(t) backwards, then c(0) = a(-1)
+                            mem[r, P + t] += rr * ar - ri * ai
+                            sr = ar + (cur[r, P + t] - fT)
+                            ar, ai = zr * sr - zi * ai, zr * ai + zi * sr
+                        for t in range(T + 1):  # c(t) forwards
+                            mem[r, P + t] += rr * ar - ri * ai
+                            sr = ar + (cur[r, P + t] - fT)
+                            ar, ai = zr * sr - zi * ai, zr * ai + zi * sr
+            elif qmat.shape[0] == 0:
                 mem[:, :] = cur
             else:  # a linear operator along t on every signal row
                 for r in range(S + 1):
@@ -384,7 +427,7 @@ def _smoke_arguments() -> tuple:
         np.ones(1, dtype=i), np.zeros((1, 1)), np.zeros(0), np.ones(2), np.ones(3), d, 0,
         np.zeros((1, 3, 5)), np.zeros(1, dtype=i), np.zeros((1, 3, 1, 2)), np.zeros((1, 1)),
         np.zeros((1, 1)), np.zeros((1, 3), dtype=i), np.zeros((0, 0)), np.zeros(0, dtype=i),
-        np.zeros(0, dtype=i), DIVERGENCE_LIMIT, 3,
+        np.zeros(0, dtype=i), np.zeros((0, 4)), 1.0, DIVERGENCE_LIMIT, 3,
     )  # fmt: skip
 
 
@@ -700,6 +743,11 @@ class _Compiled:
             self.qmat, self.qlo, self.qhi = hit[1:]
         else:
             self.qmat, self.qlo, self.qhi = _NO_FILTER
+        lf = spec.learning_filter
+        rec = None if lf is None else _recursion(lf.cutoff, lf.order)
+        self.qrec, self.qh0 = _NO_RECURSION if rec is None else (np.array(rec[0]), rec[1])
+        if rec is not None:  # the recursive form replaces the banded matrix
+            self.qmat, self.qlo, self.qhi = _NO_FILTER
         self.between = None if isinstance(mf, np.ndarray) else mf  # a function, or None
         S = plants.stages
         self.memory0 = np.zeros((S + 1, self.pad + T + 1))
@@ -724,7 +772,7 @@ class _Compiled:
             law.error, law.rows, law.last, law.width, law.coef, law.moves,
             self.yr, self.yr_ext, d, k0, self.memory, run.slots,
             run.y[e0:e1], run.sae[e0:e1], run.ssq[e0:e1], run.status[e0:e1],
-            self.qmat, self.qlo, self.qhi, DIVERGENCE_LIMIT, self.pad,
+            self.qmat, self.qlo, self.qhi, self.qrec, self.qh0, DIVERGENCE_LIMIT, self.pad,
         )  # fmt: skip
         if self.between is not None:  # one batch per call (see _drive)
             for j in np.flatnonzero(run.status[e0:e1, 0] == 0):
@@ -733,6 +781,7 @@ class _Compiled:
 
 
 _NO_FILTER = (np.zeros((0, 0)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+_NO_RECURSION = (np.zeros((0, 4)), 1.0)
 
 
 def _band(qmat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -827,6 +876,7 @@ class _Spec:
     keep: Any
     initial_batch: BatchRecord | None
     memory_filter: Any  # None, a read-only (T+1) x (T+1) matrix, or a function
+    learning_filter: LearningFilter | None  # the design's filter (memory_filter is its Q)
     observed: tuple[int, ...]
     law: _Law
     plants: _Plants
@@ -1071,6 +1121,7 @@ def _spec(
         keep=keep,
         initial_batch=initial_batch,
         memory_filter=_memory_filter(memory_filter, T),
+        learning_filter=q,
         observed=rows,
         law=_law_of(design, rows),
         plants=_plants_of(cascades),

@@ -24,6 +24,14 @@ response ``H(ω) = 1 / (1 + (tan(ω/2) / tan(ω_c/2))^(2n))``: the magnitude of 
   above about ``1.2``, with the hold only above about ``1.85`` rad/sample.
 
 Constants pass unchanged (every row of ``Q`` sums to 1).
+
+The compiled engine applies ``Q`` in recursive form (:func:`_recursion`) instead of as a
+banded matrix: ``h(m) = sum_k R_k z_k^|m|`` for ``m != 0`` (``z_k`` the poles of the
+Butterworth filter inside the unit circle), so ``Q f`` is ``f(T)`` plus ``h(0) g(t)``
+plus, per pole, one backward and one forward first-order recursion over
+``g = f - f(T)``, the mirrored part of the extension entering as the forward
+recursion's initial state (see :func:`_apply_recursion`); ``O(n T)`` work instead of
+``O(L T)``.
 """
 
 from __future__ import annotations
@@ -89,6 +97,78 @@ def _matrix(cutoff: float, order: int, T: int) -> np.ndarray:
     left = tail[np.minimum(np.arange(n) + T + 2, L + 1)]
     Q[:, T] += right + left
     return frozen(Q)
+
+
+#: The recursive form is used only where its impulse response matches the kernel of ``Q``
+#: to this (summed over every lag: a bound on ``|Q_rec f - Q f| / max|f|``).
+RECURSION_TOLERANCE = 1e-13
+
+
+@lru_cache(maxsize=32)
+def _recursion(cutoff: float, order: int) -> tuple[np.ndarray, float] | None:
+    """``Q`` in recursive form: ``(rec, h0)``, or ``None`` where it is not exact enough.
+
+    ``rec[k] = (Re z_k, Im z_k, Re R_k, Im R_k)`` for one pole ``z_k`` of each conjugate
+    pair (its ``R_k`` doubled, so that ``Re(R_k x)`` counts both) and each real pole,
+    with ``h(m) = sum over all poles of R_k z_k^|m|`` for ``m != 0`` and
+    ``h(0) = h0 = 1 - 2 sum_{m >= 1} h(m)`` (rows of ``Q`` sum to 1). The poles are
+    those of the order-``n`` digital Butterworth filter ``H(z) = G (z + 1)^n /
+    prod_j (z - z_j)`` (analog poles ``tan(ω_c/2) exp(iπ(2k + n + 1)/(2n))`` through
+    the bilinear map, ``H(1) = 1``), and ``R_k = Res(H(z) H(1/z), z_k) / z_k``.
+    Checked against :func:`_kernel`: ``None`` when the two differ by more than
+    :data:`RECURSION_TOLERANCE` summed over every lag (clustered poles of a very low
+    cut-off and high order), and the banded matrix is used instead.
+    """
+    k = np.arange(order)
+    s = math.tan(cutoff / 2.0) * np.exp(1j * np.pi * (2 * k + order + 1) / (2 * order))
+    z = (1.0 + s) / (1.0 - s)
+    gain = np.prod(1.0 - z) / 2.0**order
+    res = np.empty(order, dtype=complex)
+    for i, zi in enumerate(z):
+        res_h = gain * (zi + 1.0) ** order / np.prod(np.delete(zi - z, i))
+        h_inv = gain * (1.0 / zi + 1.0) ** order / np.prod(1.0 / zi - z)
+        res[i] = res_h * h_inv / zi
+    h0 = float(1.0 - 2.0 * np.sum(res * z / (1.0 - z)).real)
+    h = _kernel(cutoff, order)
+    lags = np.arange(1, h.size)
+    rec_h = np.sum(res[:, None] * z[:, None] ** lags, axis=0).real
+    tail = np.sum(np.abs(res) * np.abs(z) ** h.size / (1.0 - np.abs(z)))
+    error = abs(h0 - h[0]) + 2.0 * (np.sum(np.abs(rec_h - h[1:])) + tail)
+    if not error <= RECURSION_TOLERANCE:
+        return None
+    real = np.abs(z.imag) <= 1e-12  # the real pole of an odd order
+    keep = real | (z.imag > 0)  # and one of each conjugate pair, its residue doubled
+    z_k = np.where(real, z.real, z)
+    r_k = np.where(real, res.real, 2.0 * res)
+    rec = np.stack([z_k.real, z_k.imag, r_k.real, r_k.imag], axis=1)[keep]
+    return frozen(rec), h0
+
+
+def _apply_recursion(rec: np.ndarray, h0: float, f: np.ndarray) -> np.ndarray:
+    """``Q f`` along the last axis through the recursive form of :func:`_recursion`.
+
+    With ``g = f - f(T)`` (zero on the held extension), per pole ``z`` the backward sum
+    ``a(t) = sum_{s > t} z^(s-t) g(s)`` (``a(T) = 0``, ``a(t) = z (a(t+1) + g(t+1))``)
+    and the forward sum over the batch and its mirror image ``c(t) = sum_{s < t}
+    z^(t-s) g(s)``, ``c(t) = z (c(t-1) + g(t-1))`` from ``c(0) = z (a(0) + g(0))``
+    (the mirror image before ``t = 0`` is the batch reversed); then ``Q f = f(T) +
+    h0 g + sum_k Re(R_k (c + a))``. The compiled engine runs the same recursions.
+    """
+    f = np.asarray(f, dtype=float)
+    T = f.shape[-1] - 1
+    g = f - f[..., T : T + 1]
+    out = f[..., T : T + 1] + h0 * g
+    for zr, zi, rr, ri in rec:
+        z, r = complex(zr, zi), complex(rr, ri)
+        a = np.zeros(f.shape, dtype=complex)
+        for t in range(T - 1, -1, -1):
+            a[..., t] = z * (a[..., t + 1] + g[..., t + 1])
+        c = np.empty(f.shape, dtype=complex)
+        c[..., 0] = z * (a[..., 0] + g[..., 0])
+        for t in range(1, T + 1):
+            c[..., t] = z * (c[..., t - 1] + g[..., t - 1])
+        out = out + (r * (c + a)).real
+    return out
 
 
 @dataclass(frozen=True)

@@ -1079,8 +1079,14 @@ class TestSpecializedKernels:
         key = _kernels.structure(2, (1, 1), (1, 0), (0, 1), (0, -1), (2, 1), 1)
         text = _kernels.source(key)
         compile(text, "<kernel>", "exec")  # valid Python
-        # y0(t) = -a0_1 y0(t-1) + b0_0 * 0 (y1(t) not yet measured) + b0_1 y1(t-1) + d0
-        assert "sb += b0_0 * 0.0" in text and "sb += b0_1 * x1_1" in text
-        # the law's windows: y0(t-1..t) and y1(t-1), in registers
-        assert "v += w0_0 * x0_1" in text and "v += w0_1 * x0_0" in text
-        assert "v += w1_0 * x1_1" in text
+        # y0(t) = d0 - a0_1 y0(t-1) + b0_1 y1(t-1) (b0_0 y1(t) left out: not measured yet)
+        stage0 = ["x0_0 = d[de, 0, kk, t]", "x0_0 -= a0_1 * x0_1", "x0_0 += b0_1 * x1_1"]
+        assert "b0_0 *" not in text
+        # the law's windows y0(t-1..t), y1(t-1) and the move, in registers, in the order of
+        # _kernels.rank: what was ready long before, then y1(t-1), then y0(t) (last)
+        law = ["u = ff[t] + x2_1", "u += w0_0 * x0_1", "u += g0 * (x2_1 - x2_2)"]
+        law += ["u += w1_0 * x1_1", "u += w0_1 * x0_0"]
+        lines = [line.strip() for line in text.splitlines()]
+        for block in (stage0, law):
+            at = lines.index(block[0])
+            assert lines[at : at + len(block)] == block

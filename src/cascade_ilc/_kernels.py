@@ -31,7 +31,7 @@ from typing import Any
 __all__: list[str] = []
 
 #: Changes whenever the generated source changes (part of every file name).
-VERSION = 2
+VERSION = 3
 
 #: Structures with more unrolled terms than this run the general kernel.
 MAX_TERMS = 400
@@ -64,6 +64,43 @@ def size(key: tuple) -> int:
     """Number of unrolled multiply-adds per sample."""
     _, S, n, m, terms, q = key
     return sum(n) + sum(m) + S + sum(p for _, _, p in terms) + q
+
+
+def rank(S: int, r: int, lag: int) -> int:
+    """When signal row ``r`` at ``t - lag`` is ready in sample ``t``: the order of the sums.
+
+    0: long before (summed first, off the critical path); 1: ``y_{S-1}(t-1)``, the last
+    value of the previous sample; 2: a value of this sample. Every sum of the kernels
+    (the general one included) adds its terms in increasing rank, so the chain from
+    ``y_{S-1}(t-1)`` through ``y_0(t)`` and ``u(t)`` to ``y_{S-1}(t)`` is one
+    multiply-add per link.
+    """
+    return 2 if lag == 0 else (1 if r == S - 1 and lag == 1 else 0)
+
+
+def _stage_terms(key: tuple, i: int, src: int, fresh: set[int]) -> list[tuple[str, str, int, int]]:
+    """``(op, coefficient, row, lag)`` of stage ``i``'s output (1)-(2), added to ``d_i(t)``.
+
+    ``-a_j y_i(t-j)`` then ``+b_j x(t-j)`` (``x`` row ``src``), in increasing
+    :func:`rank`; a value not computed yet in this sample (``x(t)`` of the innermost
+    stage, read by the stage outside it) is 0 and left out.
+    """
+    _, S, n, m, _, _ = key
+    terms = [("-", f"a{i}_{j}", i, j) for j in range(1, n[i] + 1)]
+    terms += [("+", f"b{i}_{j}", src, j) for j in range(m[i] + 1) if j or src in fresh]
+    return sorted(terms, key=lambda term: rank(S, term[2], term[3]))
+
+
+def _law_terms(key: tuple) -> list[tuple[str, int, int]]:
+    """``(coefficient, row, lag)`` of the law (33)-(34), added to ``ff(t) + u(t-1)``.
+
+    The windows' terms, then the moves ``g_j (u(t-q+j) - u(t-q+j-1))`` (row ``-1``,
+    lag ``q - j``), in increasing :func:`rank` (stable: the windows' order otherwise).
+    """
+    _, S, _, _, terms, q = key
+    out = [(f"w{i}_{j}", r, p - 1 - o - j) for i, (r, o, p) in enumerate(terms) for j in range(p)]
+    out += [(f"g{j}", -1, q - j) for j in range(q)]
+    return sorted(out, key=lambda term: 0 if term[1] < 0 else rank(S, term[1], term[2]))
 
 
 def _prologue(put: Any) -> None:
@@ -146,28 +183,27 @@ def source(key: tuple) -> str:
             put(4, f"x{r}_{lag} = x{r}_{lag - 1}")
     fresh: set[int] = set()
     put(4, "bad = False")
-    for i in range(S - 2, -1, -1):  # (1): the strictly proper stages, innermost first
-        put(4, "sa = 0.0")
-        for j in range(1, n[i] + 1):
-            put(4, f"sa += a{i}_{j} * x{i}_{j}")
-        put(4, "sb = 0.0")
-        for j in range(m[i] + 1):
-            put(4, f"sb += b{i}_{j} * {x(i + 1, j, fresh)}")
-        put(4, f"x{i}_0 = -sa + sb + d[de, {i}, kk, t]")
+
+    def output(i: int, src: int) -> None:
+        put(4, f"x{i}_0 = d[de, {i}, kk, t]")
+        for op, cf, r, lag in _stage_terms(key, i, src, fresh):
+            put(4, f"x{i}_0 {op}= {cf} * {x(r, lag, fresh)}")
         put(4, f"nxt[{i}, c] = x{i}_0")
+
+    for i in range(S - 2, -1, -1):  # (1): the strictly proper stages, innermost first
+        output(i, i + 1)
         put(4, f"if not abs(x{i}_0) < limit:")
         put(5, "bad = True")
         fresh.add(i)
     put(4, "if bad:")
     put(5, "code = 1")
     put(4, "if code == 0:")  # the collapsed law (33), (34)
-    put(5, "v = ff[t]")
-    for i, (r, o, p) in enumerate(terms):
-        for j in range(p):
-            put(5, f"v += w{i}_{j} * {x(r, p - 1 - o - j, fresh)}")
-    for j in range(q):
-        put(5, f"v += g{j} * ({x(S, q - j, fresh)} - {x(S, q - j + 1, fresh)})")
-    put(5, f"u = x{S}_1 + v")
+    put(5, f"u = ff[t] + x{S}_1")
+    for cf, r, lag in _law_terms(key):
+        if r < 0:
+            put(5, f"u += {cf} * ({x(S, lag, fresh)} - {x(S, lag + 1, fresh)})")
+        else:
+            put(5, f"u += {cf} * {x(r, lag, fresh)}")
     put(5, "if not math.isfinite(u):")
     put(6, "code = 2")
     put(4, "if code != 0:")
@@ -179,14 +215,7 @@ def source(key: tuple) -> str:
     put(4, f"nxt[{S}, c] = u")
     fresh.add(S)
     i = S - 1  # (2): the innermost stage responds to u(t)
-    put(4, "sa = 0.0")
-    for j in range(1, n[i] + 1):
-        put(4, f"sa += a{i}_{j} * x{i}_{j}")
-    put(4, "sb = 0.0")
-    for j in range(m[i] + 1):
-        put(4, f"sb += b{i}_{j} * x{S}_{j}")
-    put(4, f"x{i}_0 = -sa + sb + d[de, {i}, kk, t]")
-    put(4, f"nxt[{i}, c] = x{i}_0")
+    output(i, S)
     put(4, f"if not (abs(u) < limit and abs(x{i}_0) < limit):")
     put(5, "code = 1")
     put(5, "stop = t")
@@ -448,17 +477,10 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     def output(i: int, src: int) -> None:
         """Stage i's output (1)-(2): A_i y_i = B_i x + d_i, x the output of row ``src``."""
         for ln in lanes:
-            put(4, f"sa_{ln} = 0.0")
-        for j in range(1, n[i] + 1):
+            put(4, f"x{i}_0_{ln} = dl[{i}, t, {ln}]")
+        for op, cf, r, lag in _stage_terms(key, i, src, fresh):
             for ln in lanes:
-                put(4, f"sa_{ln} += a{i}_{j}_{ln} * x{i}_{j}_{ln}")
-        for ln in lanes:
-            put(4, f"sb_{ln} = 0.0")
-        for j in range(m[i] + 1):
-            for ln in lanes:
-                put(4, f"sb_{ln} += b{i}_{j}_{ln} * {xr(src, j, ln)}")
-        for ln in lanes:
-            put(4, f"x{i}_0_{ln} = -sa_{ln} + sb_{ln} + dl[{i}, t, {ln}]")
+                put(4, f"x{i}_0_{ln} {op}= {cf}_{ln} * {xr(r, lag, ln)}")
 
     fresh: set[int] = set()
     for ln in lanes:
@@ -470,16 +492,15 @@ def lane_source(key: tuple, W: int = LANES) -> str:
             put(4, f"ok_{ln} = ok_{ln} & (abs(x{i}_0_{ln}) < limit)")
         fresh.add(i)
     for ln in lanes:
-        put(4, f"v_{ln} = ff[t, {ln}]")
-    for i, (r, o, p) in enumerate(terms):
-        for j in range(p):
-            for ln in lanes:
-                put(4, f"v_{ln} += w{i}_{j} * {xr(r, p - 1 - o - j, ln)}")
-    for j in range(q):
+        put(4, f"v_{ln} = ff[t, {ln}] + x{S}_1_{ln}")
+    for cf, r, lag in _law_terms(key):
         for ln in lanes:
-            put(4, f"v_{ln} += g{j} * ({xr(S, q - j, ln)} - {xr(S, q - j + 1, ln)})")
+            if r < 0:
+                put(4, f"v_{ln} += {cf} * ({xr(S, lag, ln)} - {xr(S, lag + 1, ln)})")
+            else:
+                put(4, f"v_{ln} += {cf} * {xr(r, lag, ln)}")
     for ln in lanes:
-        put(4, f"x{S}_0_{ln} = x{S}_1_{ln} + v_{ln}")
+        put(4, f"x{S}_0_{ln} = v_{ln}")
         put(4, f"cur[{S}, c, {ln}] = x{S}_0_{ln}")
     fresh.add(S)
     i = S - 1

@@ -285,15 +285,20 @@ def _run_batches(
             for t in range(T + 1):
                 c = P + t
                 # 1. y_i(t) of the strictly proper stages, (1): A_i y_i = B_i y_{i+1} + d_i
+                # Every sum adds its terms in the order of _kernels.rank: first what was
+                # ready long before, then y_{S-1}(t-1), then this sample's values.
                 bad = False
                 for i in range(S - 2, -1, -1):
-                    sa = 0.0
-                    for j in range(1, n[i] + 1):
-                        sa += A[pe, i, j] * cur[i, c - j]
-                    sb = 0.0
-                    for j in range(m[i] + 1):
-                        sb += B[pe, i, j] * cur[i + 1, c - j]
-                    y = -sa + sb + d[de, i, kk, t]
+                    y = d[de, i, kk, t]
+                    for rk in range(3):
+                        for j in range(1, n[i] + 1):
+                            if (1 if i == S - 1 and j == 1 else 0) == rk:
+                                y -= A[pe, i, j] * cur[i, c - j]
+                        for j in range(m[i] + 1):  # y_{S-1}(t) is not computed yet
+                            if j == 0 and i + 1 == S - 1:
+                                continue
+                            if (2 if j == 0 else (1 if i + 1 == S - 1 and j == 1 else 0)) == rk:
+                                y += B[pe, i, j] * cur[i + 1, c - j]
                     cur[i, c] = y
                     if not abs(y) < limit:
                         bad = True
@@ -301,16 +306,19 @@ def _run_batches(
                     code = 1
                 # 2. the collapsed law (33) and (34)
                 if code == 0:
-                    v = ff[t]
-                    for i in range(rows.shape[0]):
-                        r = rows[i]
-                        s0 = c + last[i] - width[i] + 1
-                        for j in range(width[i]):
-                            v += coef[i, j] * cur[r, s0 + j]
-                    for j in range(q):
-                        s = c - q + j
-                        v += moves[j] * (cur[S, s] - cur[S, s - 1])
-                    u = cur[S, c - 1] + v
+                    u = ff[t] + cur[S, c - 1]
+                    for rk in range(3):
+                        for i in range(rows.shape[0]):
+                            r = rows[i]
+                            s0 = c + last[i] - width[i] + 1
+                            for j in range(width[i]):
+                                lag = c - s0 - j
+                                if (2 if lag == 0 else (1 if r == S - 1 and lag == 1 else 0)) == rk:
+                                    u += coef[i, j] * cur[r, s0 + j]
+                        if rk == 0:
+                            for j in range(q):
+                                s = c - q + j
+                                u += moves[j] * (cur[S, s] - cur[S, s - 1])
                     if not math.isfinite(u):
                         code = 2
                 if code != 0:
@@ -321,13 +329,14 @@ def _run_batches(
                 cur[S, c] = u
                 # 3. the innermost stage responds to u(t), (2)
                 i = S - 1
-                sa = 0.0
-                for j in range(1, n[i] + 1):
-                    sa += A[pe, i, j] * cur[i, c - j]
-                sb = 0.0
-                for j in range(m[i] + 1):
-                    sb += B[pe, i, j] * cur[S, c - j]
-                y = -sa + sb + d[de, i, kk, t]
+                y = d[de, i, kk, t]
+                for rk in range(3):
+                    for j in range(1, n[i] + 1):
+                        if (1 if j == 1 else 0) == rk:
+                            y -= A[pe, i, j] * cur[i, c - j]
+                    for j in range(m[i] + 1):
+                        if (2 if j == 0 else 0) == rk:
+                            y += B[pe, i, j] * cur[S, c - j]
                 cur[i, c] = y
                 if not (abs(u) < limit and abs(y) < limit):
                     code = 1

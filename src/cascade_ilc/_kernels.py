@@ -31,7 +31,7 @@ from typing import Any
 __all__: list[str] = []
 
 #: Changes whenever the generated source changes (part of every file name).
-VERSION = 3
+VERSION = 4
 
 #: Structures with more unrolled terms than this run the general kernel.
 MAX_TERMS = 400
@@ -254,38 +254,34 @@ def _recursion_lines(put: Any, S: int, src: str, dst: str, lanes: int = 0) -> No
 
     ``src``/``dst`` name sample ``t`` of row ``{r}`` of the batch run and of the memory.
     The rows' recursions are independent and unrolled side by side; with ``lanes``, each
-    statement runs over the lanes ``l`` (state in ``(S + 1, lanes)`` arrays ``fT``,
-    ``ar``, ``ai``). See ``learning_filter._apply_recursion``.
+    statement runs over the lanes ``l`` (state in ``(S + 1, lanes)`` arrays). The same
+    operations as ``learning_filter._apply_recursion``, in the same order.
     """
-
-    def v(name: str, r: int) -> str:
-        return f"{name}[{r}, l]" if lanes else f"{name}{r}"
+    state = ("fT", "qx1", "qx2", "qg1", "qg2")
 
     def each(depth: int, lines: list[str]) -> None:
         if lanes:
             put(depth, f"for l in range({lanes}):")
         for r in range(S + 1):
-            names = {k: v(k, r) for k in ("fT", "ar", "ai")}
+            names = {k: f"{k}[{r}, l]" if lanes else f"{k}_{r}" for k in state}
             for text in lines:
                 put(depth + bool(lanes), text.format(s=src.format(r=r), d=dst.format(r=r), **names))
 
+    step = "{qx1}, {qx2} = (b1 * {qg1} + b2 * {qg2} - c2 * {qx2}) + c1 * {qx1}, {qx1}"
     put(3, "if qrec.shape[0] > 0:")
     put(4, "t = T")
     each(4, ["{fT} = {s}"])
     put(4, "for t in range(T + 1):")
     each(5, ["{d} = {fT} + qh0 * ({s} - {fT})"])
     put(4, "for j in range(qrec.shape[0]):")
-    put(5, "zr, zi, rr, ri = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]")
-    each(5, ["{ar} = 0.0", "{ai} = 0.0"])
-    step = [
-        "{d} += rr * {ar} - ri * {ai}",
-        "sr = {ar} + ({s} - {fT})",
-        "{ar}, {ai} = zr * sr - zi * {ai}, zr * {ai} + zi * sr",
-    ]
-    put(5, "for t in range(T, -1, -1):")  # a(t) backwards, then c(0) = a(-1)
-    each(6, step)
-    put(5, "for t in range(T + 1):")  # c(t) forwards
-    each(6, step)
+    put(5, "c1, c2, b1, b2 = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]")
+    each(5, ["{qx1} = 0.0", "{qx2} = 0.0", "{qg1} = 0.0", "{qg2} = 0.0"])
+    put(5, "for t in range(T - 1, -1, -1):")  # X(T-1) .. X(0) backwards
+    each(6, [step, "{d} += {qx1}", "{qg1}, {qg2} = {s} - {fT}, {qg1}"])
+    put(5, "t = 0")
+    each(5, [step, "{qg1} = {s} - {fT}", "{qg2} = {qg1}", "{d} += {qx1}"])  # X(-1) = Y(0)
+    put(5, "for t in range(1, T + 1):")  # Y(t) forwards
+    each(6, [step, "{d} += {qx1}", "{qg1}, {qg2} = {s} - {fT}, {qg1}"])
 
 
 def _directory() -> Path:
@@ -396,7 +392,7 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(1, f"code = np.zeros({W}, dtype=np.int64)")
     put(1, f"stop = np.zeros({W}, dtype=np.int64)")
     put(1, f"live = np.zeros({W}, dtype=np.bool_)")
-    for name in ("fT", "ar", "ai"):  # the learning filter's recursions, per row and lane
+    for name in ("fT", "qx1", "qx2", "qg1", "qg2"):  # the learning filter, per row and lane
         put(1, f"{name} = np.zeros(({S + 1}, {W}))")
     for i, (_, _, p) in enumerate(terms):
         for j in range(p):

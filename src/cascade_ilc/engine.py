@@ -45,6 +45,7 @@ kernel then runs one batch per call, from the memory it is given).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 import weakref
@@ -116,11 +117,16 @@ class _Law:
     coef: np.ndarray  # (L, max p_i): the coefficients, oldest first
     moves: np.ndarray  # (q,): multiplies ΔkΔt u(t-q .. t-1)
 
-    @property
+    @functools.cached_property
     def depth(self) -> int:
         """How far back (in samples before ``t``) the law reads."""
         reach = [int(w - o) for w, o in zip(self.width, self.last, strict=True)]
         return max([self.moves.size + 1, 1, *reach])
+
+    @functools.cached_property
+    def shape(self) -> tuple:
+        """What a specialized kernel depends on (``_kernels.structure``'s law part)."""
+        return (self.rows.tolist(), self.last.tolist(), self.width.tolist(), self.moves.size)
 
 
 #: What depends only on the design (its law's first rows) or the plant, kept between
@@ -167,7 +173,7 @@ class _Plants:
     def stages(self) -> int:
         return self.A.shape[1]
 
-    @property
+    @functools.cached_property
     def depth(self) -> int:
         return int(max(self.n.max(), self.m.max()))
 
@@ -364,16 +370,19 @@ def _run_batches(
                     for t in range(T + 1):
                         mem[r, P + t] = fT + qh0 * (cur[r, P + t] - fT)
                     for j in range(qrec.shape[0]):
-                        zr, zi, rr, ri = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]
-                        ar = ai = 0.0
-                        for t in range(T, -1, -1):  # a(t) backwards, then c(0) = a(-1)
-                            mem[r, P + t] += rr * ar - ri * ai
-                            sr = ar + (cur[r, P + t] - fT)
-                            ar, ai = zr * sr - zi * ai, zr * ai + zi * sr
-                        for t in range(T + 1):  # c(t) forwards
-                            mem[r, P + t] += rr * ar - ri * ai
-                            sr = ar + (cur[r, P + t] - fT)
-                            ar, ai = zr * sr - zi * ai, zr * ai + zi * sr
+                        c1, c2, b1, b2 = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]
+                        x1 = x2 = g1 = g2 = 0.0
+                        for t in range(T - 1, -2, -1):  # X(T-1) .. X(-1) backwards
+                            x1, x2 = (b1 * g1 + b2 * g2 - c2 * x2) + c1 * x1, x1
+                            if t >= 0:
+                                mem[r, P + t] += x1
+                                g1, g2 = cur[r, P + t] - fT, g1
+                        g1 = g2 = cur[r, P] - fT
+                        mem[r, P] += x1  # Y(0) = X(-1), and Y(-1) = X(0) is x2
+                        for t in range(1, T + 1):  # Y(t) forwards
+                            x1, x2 = (b1 * g1 + b2 * g2 - c2 * x2) + c1 * x1, x1
+                            mem[r, P + t] += x1
+                            g1, g2 = cur[r, P + t] - fT, g1
             elif qmat.shape[0] == 0:
                 mem[:, :] = cur
             else:  # a linear operator along t on every signal row
@@ -741,22 +750,22 @@ class _Compiled:
         self.pad = max(law.depth, plants.depth) + 1
         T, N = spec.T, spec.design.N
         self.yr = np.array(spec.reference)
-        self.yr_ext = np.concatenate([self.yr, np.full(N, self.yr[-1])])
+        self.yr_ext = np.empty(T + 1 + N)
+        self.yr_ext[: T + 1] = self.yr
+        self.yr_ext[T + 1 :] = self.yr[-1]
         mf = spec.memory_filter
-        if isinstance(mf, np.ndarray):
+        lf = spec.learning_filter
+        rec = None if lf is None else _recursion(lf.cutoff, lf.order)
+        self.qrec, self.qh0 = _NO_RECURSION if rec is None else (np.array(rec[0]), rec[1])
+        if rec is not None or not isinstance(mf, np.ndarray):  # no matrix, or its recursion
+            self.qmat, self.qlo, self.qhi = _NO_FILTER
+        else:
             hit = _BANDS.get(id(mf))
             if hit is None or hit[0] is not mf:
                 if len(_BANDS) >= 8:
                     _BANDS.pop(next(iter(_BANDS)))
                 hit = _BANDS[id(mf)] = (mf, np.array(mf), *_band(mf))
             self.qmat, self.qlo, self.qhi = hit[1:]
-        else:
-            self.qmat, self.qlo, self.qhi = _NO_FILTER
-        lf = spec.learning_filter
-        rec = None if lf is None else _recursion(lf.cutoff, lf.order)
-        self.qrec, self.qh0 = _NO_RECURSION if rec is None else (np.array(rec[0]), rec[1])
-        if rec is not None:  # the recursive form replaces the banded matrix
-            self.qmat, self.qlo, self.qhi = _NO_FILTER
         self.between = None if isinstance(mf, np.ndarray) else mf  # a function, or None
         S = plants.stages
         self.memory0 = np.zeros((S + 1, self.pad + T + 1))
@@ -814,9 +823,7 @@ def _specialized(spec: _Spec) -> Any:
     from . import _kernels
 
     law, plants = spec.law, spec.plants
-    key = _kernels.structure(
-        plants.stages, plants.n, plants.m, law.rows, law.last, law.width, law.moves.size
-    )
+    key = _kernels.structure(plants.stages, plants.n.tolist(), plants.m.tolist(), *law.shape)
     lanes = _kernels.LANES if spec.members >= _kernels.LANES else 0  # members in SIMD lanes
     key = (*key, lanes)
     samples = spec.members * spec.source.batches * (spec.T + 1)
@@ -953,8 +960,8 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
             e0, e1, k0, k1 = plan[i]
             if k0 == 0:
                 runner.open(e0, e1)
-            active = not np.all(run.status[e0:e1, 0] != 0)
-            if not active and (whole is not None or not np.any(slots[k0:] >= 0)):
+            active = not run.status[e0:e1, 0].all()
+            if not active and (whole is not None or not (slots[k0:] >= 0).any()):
                 while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
                     i += 1
                 continue
@@ -962,14 +969,15 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
             if active:
                 runner.run(k0, block, run)
             inside = slots[k0:k1] >= 0
-            if whole is None and np.any(inside) and (e0 == 0 or not src.shared):
+            if whole is None and inside.any() and (e0 == 0 or not src.shared):
                 rows = run.d[0:1] if src.shared else run.d[e0:e1]
                 rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
             i += 1
-    for e in np.flatnonzero(run.status[:, 0]):  # batches after a divergence are NaN
-        later = slots[run.status[e, 1] + 1 :]
-        run.y[e][:, later[later >= 0]] = np.nan
-    _raise_overflow(run.status)
+    if run.status[:, 0].any():
+        for e in np.flatnonzero(run.status[:, 0]):  # batches after a divergence are NaN
+            later = slots[run.status[e, 1] + 1 :]
+            run.y[e][:, later[later >= 0]] = np.nan
+        _raise_overflow(run.status)
     for arr in (run.y, run.d, run.sae, run.ssq):  # handed over to the results: no copies
         if arr.base is None:
             arr.setflags(write=False)

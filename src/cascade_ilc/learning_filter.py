@@ -28,10 +28,10 @@ Constants pass unchanged (every row of ``Q`` sums to 1).
 The compiled engine applies ``Q`` in recursive form (:func:`_recursion`) instead of as a
 banded matrix: ``h(m) = sum_k R_k z_k^|m|`` for ``m != 0`` (``z_k`` the poles of the
 Butterworth filter inside the unit circle), so ``Q f`` is ``f(T)`` plus ``h(0) g(t)``
-plus, per pole, one backward and one forward first-order recursion over
-``g = f - f(T)``, the mirrored part of the extension entering as the forward
-recursion's initial state (see :func:`_apply_recursion`); ``O(n T)`` work instead of
-``O(L T)``.
+plus, per conjugate pair of poles, one backward and one forward second-order real
+recursion over ``g = f - f(T)``, the mirrored part of the extension entering as the
+forward recursion's initial state (see :func:`_apply_recursion`); ``O(n T)`` work
+instead of ``O(L T)``.
 """
 
 from __future__ import annotations
@@ -106,18 +106,21 @@ RECURSION_TOLERANCE = 1e-13
 
 @lru_cache(maxsize=32)
 def _recursion(cutoff: float, order: int) -> tuple[np.ndarray, float] | None:
-    """``Q`` in recursive form: ``(rec, h0)``, or ``None`` where it is not exact enough.
+    """``Q`` in recursive form: ``(sections, h0)``, or ``None`` where it is not exact enough.
 
-    ``rec[k] = (Re z_k, Im z_k, Re R_k, Im R_k)`` for one pole ``z_k`` of each conjugate
-    pair (its ``R_k`` doubled, so that ``Re(R_k x)`` counts both) and each real pole,
-    with ``h(m) = sum over all poles of R_k z_k^|m|`` for ``m != 0`` and
-    ``h(0) = h0 = 1 - 2 sum_{m >= 1} h(m)`` (rows of ``Q`` sum to 1). The poles are
-    those of the order-``n`` digital Butterworth filter ``H(z) = G (z + 1)^n /
-    prod_j (z - z_j)`` (analog poles ``tan(ω_c/2) exp(iπ(2k + n + 1)/(2n))`` through
-    the bilinear map, ``H(1) = 1``), and ``R_k = Res(H(z) H(1/z), z_k) / z_k``.
-    Checked against :func:`_kernel`: ``None`` when the two differ by more than
-    :data:`RECURSION_TOLERANCE` summed over every lag (clustered poles of a very low
-    cut-off and high order), and the banded matrix is used instead.
+    ``h(m) = sum_k R_k z_k^|m|`` for ``m != 0`` over the poles ``z_k`` of the order-``n``
+    digital Butterworth filter ``H(z) = G (z + 1)^n / prod_j (z - z_j)`` inside the unit
+    circle (analog poles ``tan(ω_c/2) exp(iπ(2k + n + 1)/(2n))`` through the bilinear
+    map, ``H(1) = 1``), ``R_k = Res(H(z) H(1/z), z_k) / z_k``, and ``h(0) = h0 = 1 - 2
+    sum_{m >= 1} h(m)`` (rows of ``Q`` sum to 1). One row of ``sections`` per real pole
+    and per conjugate pair, ``(c1, c2, b1, b2)``: the part ``X(t) = Re(R a(t))`` of the
+    pair (``R`` doubled) of the one-sided sum ``a(t) = sum_{s > t} z^(s-t) g(s)``
+    satisfies ``X(t) = c1 X(t+1) - c2 X(t+2) + b1 g(t+1) + b2 g(t+2)`` with
+    ``c1 = 2 Re z``, ``c2 = |z|^2``, ``b1 = Re(R z)``, ``b2 = -|z|^2 Re R`` (a real
+    pole: ``c1 = z``, ``b1 = R z``, ``c2 = b2 = 0``), and so does its mirror image
+    forwards in time. Checked against :func:`_kernel`: ``None`` when the two impulse
+    responses differ by more than :data:`RECURSION_TOLERANCE` summed over every lag
+    (clustered poles of a very low cut-off and high order): the banded matrix is used.
     """
     k = np.arange(order)
     s = math.tan(cutoff / 2.0) * np.exp(1j * np.pi * (2 * k + order + 1) / (2 * order))
@@ -136,38 +139,43 @@ def _recursion(cutoff: float, order: int) -> tuple[np.ndarray, float] | None:
     error = abs(h0 - h[0]) + 2.0 * (np.sum(np.abs(rec_h - h[1:])) + tail)
     if not error <= RECURSION_TOLERANCE:
         return None
-    real = np.abs(z.imag) <= 1e-12  # the real pole of an odd order
-    keep = real | (z.imag > 0)  # and one of each conjugate pair, its residue doubled
-    z_k = np.where(real, z.real, z)
-    r_k = np.where(real, res.real, 2.0 * res)
-    rec = np.stack([z_k.real, z_k.imag, r_k.real, r_k.imag], axis=1)[keep]
-    return frozen(rec), h0
+    rows = []
+    for zk, rk in zip(z, res, strict=True):
+        if abs(zk.imag) <= 1e-12:  # the real pole of an odd order
+            rows.append((zk.real, 0.0, (rk * zk).real, 0.0))
+        elif zk.imag > 0:  # one of each conjugate pair, its residue doubled
+            r2 = 2.0 * rk
+            rows.append((2.0 * zk.real, abs(zk) ** 2, (r2 * zk).real, -abs(zk) ** 2 * r2.real))
+    return frozen(np.array(rows)), h0
 
 
-def _apply_recursion(rec: np.ndarray, h0: float, f: np.ndarray) -> np.ndarray:
+def _apply_recursion(sections: np.ndarray, h0: float, f: np.ndarray) -> np.ndarray:
     """``Q f`` along the last axis through the recursive form of :func:`_recursion`.
 
-    With ``g = f - f(T)`` (zero on the held extension), per pole ``z`` the backward sum
-    ``a(t) = sum_{s > t} z^(s-t) g(s)`` (``a(T) = 0``, ``a(t) = z (a(t+1) + g(t+1))``)
-    and the forward sum over the batch and its mirror image ``c(t) = sum_{s < t}
-    z^(t-s) g(s)``, ``c(t) = z (c(t-1) + g(t-1))`` from ``c(0) = z (a(0) + g(0))``
-    (the mirror image before ``t = 0`` is the batch reversed); then ``Q f = f(T) +
-    h0 g + sum_k Re(R_k (c + a))``. The compiled engine runs the same recursions.
+    With ``g = f - f(T)`` (zero on the held extension), per section the backward part
+    ``X(t)`` from ``X(T) = X(T+1) = 0`` down to ``X(-1)``, then the forward part (the
+    mirror image before ``t = 0`` is the batch reversed, so its sum ``c(t) = sum_{s <
+    t} z^(t-s) g(s)`` starts from ``c(-1) = a(0)``, ``c(0) = a(-1)``) with
+    ``Y(t) = c1 Y(t-1) - c2 Y(t-2) + b1 g(t-1) + b2 g(t-2)``, ``g(-1) = g(0)``; then
+    ``Q f = f(T) + h0 g + sum (X + Y)``. The compiled engine runs the same recursions.
     """
     f = np.asarray(f, dtype=float)
     T = f.shape[-1] - 1
     g = f - f[..., T : T + 1]
     out = f[..., T : T + 1] + h0 * g
-    for zr, zi, rr, ri in rec:
-        z, r = complex(zr, zi), complex(rr, ri)
-        a = np.zeros(f.shape, dtype=complex)
-        for t in range(T - 1, -1, -1):
-            a[..., t] = z * (a[..., t + 1] + g[..., t + 1])
-        c = np.empty(f.shape, dtype=complex)
-        c[..., 0] = z * (a[..., 0] + g[..., 0])
+    for c1, c2, b1, b2 in sections:
+        x1 = x2 = g1 = g2 = np.zeros(f.shape[:-1])
+        for t in range(T - 1, -2, -1):  # X(T-1) .. X(-1)
+            x1, x2 = (b1 * g1 + b2 * g2 - c2 * x2) + c1 * x1, x1
+            if t >= 0:
+                out[..., t] += x1
+                g1, g2 = g[..., t], g1
+        g1 = g2 = g[..., 0]
+        out[..., 0] += x1  # Y(0) = X(-1), and Y(-1) = X(0) is x2
         for t in range(1, T + 1):
-            c[..., t] = z * (c[..., t - 1] + g[..., t - 1])
-        out = out + (r * (c + a)).real
+            x1, x2 = (b1 * g1 + b2 * g2 - c2 * x2) + c1 * x1, x1
+            out[..., t] += x1
+            g1, g2 = g[..., t], g1
     return out
 
 

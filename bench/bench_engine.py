@@ -663,7 +663,7 @@ def engine_targets(floor: Floor, full: bool) -> dict:
     """Every figure of the engine's targets (issue 10, item 2) beside its target."""
     T = PAPER.T
     rounds = 5 if full else 3
-    out = {}
+    out = {"load_before": os.getloadavg()[0]}
     print(f"{'figure':<58} {'value':>9}  (ratio = floor time / engine time)")
 
     def sae_only(design, dist, plants=PAPER.plant, ensemble=False):
@@ -714,6 +714,11 @@ def engine_targets(floor: Floor, full: bool) -> dict:
         sec, sec_base = paired(fn, base, 5 * rounds)
         out[name] = {"seconds": sec, "base_seconds": sec_base, "ratio": sec / sec_base}
         target(name, sec / sec_base, f"<= {goal}", sec / sec_base <= goal)
+    out["load_after"] = os.getloadavg()[0]
+    print(
+        f"(load average {out['load_before']:.1f} before these figures, {out['load_after']:.1f} "
+        f"after, on {os.cpu_count()} cores: every ratio is the best of interleaved repeats)"
+    )
     return out
 
 

@@ -8,8 +8,11 @@ arithmetic is written out as Python source for one structure (stages ``S``, orde
 the coefficients and the recent samples of every signal held in local variables (so
 the recursion runs in registers), the terms that read only batch ``k - 1`` summed once
 per batch before the recursion (``E e(t+1..t+N, k-1)`` and the memory's part of
-every window, as in the general kernel). The sums are formed in the general kernel's
-order, so both give the same numbers to the last bit.
+every window, as in the general kernel). Every sum adds its terms in the order of
+:func:`rank` (what was ready long before first, this sample's values last), as the
+general kernel does, so the chain from one sample to the next is one multiply-add per
+link and every kernel gives the same numbers to the last bit. The learning filter of a
+design runs in recursive form after each batch (``learning_filter._recursion``).
 
 The source is written once per structure into a cache directory
 (``$CASCADE_ILC_KERNELS``, else ``$XDG_CACHE_HOME/cascade_ilc/kernels`` or

@@ -145,7 +145,7 @@ def _recursion(cutoff: float, order: int) -> tuple[np.ndarray, float] | None:
             rows.append((zk.real, 0.0, (rk * zk).real, 0.0))
         elif zk.imag > 0:  # one of each conjugate pair, its residue doubled
             r2 = 2.0 * rk
-            rows.append((2.0 * zk.real, abs(zk) ** 2, (r2 * zk).real, -abs(zk) ** 2 * r2.real))
+            rows.append((2.0 * zk.real, abs(zk) ** 2, (r2 * zk).real, -(abs(zk) ** 2) * r2.real))
     return frozen(np.array(rows)), h0
 
 

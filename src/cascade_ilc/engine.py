@@ -923,8 +923,12 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
     E, src, T = spec.members, spec.source, spec.T
     S, K = spec.plants.stages, src.batches
     kept = _kept(spec.keep, K)
-    slots = np.full(K, -1, dtype=np.int64)
+    slots = np.empty(K, dtype=np.int64)  # (np.empty and fill: cheaper than np.full)
+    slots.fill(-1)
     slots[kept - 1] = np.arange(kept.size)
+    sae, ssq = np.empty((E, K)), np.empty((E, K))
+    sae.fill(np.inf)
+    ssq.fill(np.inf)
     whole = src.whole()
     if whole is None:
         d = np.empty((src.members, S, kept.size, T + 1))
@@ -935,8 +939,8 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
         slots=slots,
         y=np.empty((E, S + 1, kept.size, T + 1)),  # the kernel writes every kept sample
         d=d,
-        sae=np.full((E, K), np.inf),
-        ssq=np.full((E, K), np.inf),
+        sae=sae,
+        ssq=ssq,
         status=np.zeros((E, 3), dtype=np.int64),
     )
     per_batch = S * (T + 1) * 8
@@ -965,7 +969,10 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
                 while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
                     i += 1
                 continue
-            block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
+            if whole is not None and chunk == K:  # the caller's array, whole
+                block = whole
+            else:
+                block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
             if active:
                 runner.run(k0, block, run)
             inside = slots[k0:k1] >= 0

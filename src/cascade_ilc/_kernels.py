@@ -8,8 +8,11 @@ arithmetic is written out as Python source for one structure (stages ``S``, orde
 the coefficients and the recent samples of every signal held in local variables (so
 the recursion runs in registers), the terms that read only batch ``k - 1`` summed once
 per batch before the recursion (``E e(t+1..t+N, k-1)`` and the memory's part of
-every window, as in the general kernel). The sums are formed in the general kernel's
-order, so both give the same numbers to the last bit.
+every window, as in the general kernel). Every sum adds its terms in the order of
+:func:`rank` (what was ready long before first, this sample's values last), as the
+general kernel does, so the chain from one sample to the next is one multiply-add per
+link and every kernel gives the same numbers to the last bit. The learning filter of a
+design runs in recursive form after each batch (``learning_filter._recursion``).
 
 The source is written once per structure into a cache directory
 (``$CASCADE_ILC_KERNELS``, else ``$XDG_CACHE_HOME/cascade_ilc/kernels`` or
@@ -31,7 +34,7 @@ from typing import Any
 __all__: list[str] = []
 
 #: Changes whenever the generated source changes (part of every file name).
-VERSION = 1
+VERSION = 4
 
 #: Structures with more unrolled terms than this run the general kernel.
 MAX_TERMS = 400
@@ -66,6 +69,43 @@ def size(key: tuple) -> int:
     return sum(n) + sum(m) + S + sum(p for _, _, p in terms) + q
 
 
+def rank(S: int, r: int, lag: int) -> int:
+    """When signal row ``r`` at ``t - lag`` is ready in sample ``t``: the order of the sums.
+
+    0: long before (summed first, off the critical path); 1: ``y_{S-1}(t-1)``, the last
+    value of the previous sample; 2: a value of this sample. Every sum of the kernels
+    (the general one included) adds its terms in increasing rank, so the chain from
+    ``y_{S-1}(t-1)`` through ``y_0(t)`` and ``u(t)`` to ``y_{S-1}(t)`` is one
+    multiply-add per link.
+    """
+    return 2 if lag == 0 else (1 if r == S - 1 and lag == 1 else 0)
+
+
+def _stage_terms(key: tuple, i: int, src: int, fresh: set[int]) -> list[tuple[str, str, int, int]]:
+    """``(op, coefficient, row, lag)`` of stage ``i``'s output (1)-(2), added to ``d_i(t)``.
+
+    ``-a_j y_i(t-j)`` then ``+b_j x(t-j)`` (``x`` row ``src``), in increasing
+    :func:`rank`; a value not computed yet in this sample (``x(t)`` of the innermost
+    stage, read by the stage outside it) is 0 and left out.
+    """
+    _, S, n, m, _, _ = key
+    terms = [("-", f"a{i}_{j}", i, j) for j in range(1, n[i] + 1)]
+    terms += [("+", f"b{i}_{j}", src, j) for j in range(m[i] + 1) if j or src in fresh]
+    return sorted(terms, key=lambda term: rank(S, term[2], term[3]))
+
+
+def _law_terms(key: tuple) -> list[tuple[str, int, int]]:
+    """``(coefficient, row, lag)`` of the law (33)-(34), added to ``ff(t) + u(t-1)``.
+
+    The windows' terms, then the moves ``g_j (u(t-q+j) - u(t-q+j-1))`` (row ``-1``,
+    lag ``q - j``), in increasing :func:`rank` (stable: the windows' order otherwise).
+    """
+    _, S, _, _, terms, q = key
+    out = [(f"w{i}_{j}", r, p - 1 - o - j) for i, (r, o, p) in enumerate(terms) for j in range(p)]
+    out += [(f"g{j}", -1, q - j) for j in range(q)]
+    return sorted(out, key=lambda term: 0 if term[1] < 0 else rank(S, term[1], term[2]))
+
+
 def _prologue(put: Any) -> None:
     """The lines every generated kernel starts with: imports, the signature, the sizes."""
     put(0, "import math")
@@ -73,7 +113,8 @@ def _prologue(put: Any) -> None:
     put(0, "")
     put(0, "")
     put(0, "def kernel(A, n, B, m, law_e, rows, last, width, coef, moves, yr, yr_ext, d, k0,")
-    put(0, "           memory, slots, y_out, sae, ssq, status, qmat, qlo, qhi, limit, pad):")
+    put(0, "           memory, slots, y_out, sae, ssq, status, qmat, qlo, qhi, qrec, qh0,")
+    put(0, "           limit, pad):")
     put(1, "E = memory.shape[0]")
     put(1, "T = yr.shape[0] - 1")
     put(1, "N = law_e.shape[0]")
@@ -145,28 +186,27 @@ def source(key: tuple) -> str:
             put(4, f"x{r}_{lag} = x{r}_{lag - 1}")
     fresh: set[int] = set()
     put(4, "bad = False")
-    for i in range(S - 2, -1, -1):  # (1): the strictly proper stages, innermost first
-        put(4, "sa = 0.0")
-        for j in range(1, n[i] + 1):
-            put(4, f"sa += a{i}_{j} * x{i}_{j}")
-        put(4, "sb = 0.0")
-        for j in range(m[i] + 1):
-            put(4, f"sb += b{i}_{j} * {x(i + 1, j, fresh)}")
-        put(4, f"x{i}_0 = -sa + sb + d[de, {i}, kk, t]")
+
+    def output(i: int, src: int) -> None:
+        put(4, f"x{i}_0 = d[de, {i}, kk, t]")
+        for op, cf, r, lag in _stage_terms(key, i, src, fresh):
+            put(4, f"x{i}_0 {op}= {cf} * {x(r, lag, fresh)}")
         put(4, f"nxt[{i}, c] = x{i}_0")
+
+    for i in range(S - 2, -1, -1):  # (1): the strictly proper stages, innermost first
+        output(i, i + 1)
         put(4, f"if not abs(x{i}_0) < limit:")
         put(5, "bad = True")
         fresh.add(i)
     put(4, "if bad:")
     put(5, "code = 1")
     put(4, "if code == 0:")  # the collapsed law (33), (34)
-    put(5, "v = ff[t]")
-    for i, (r, o, p) in enumerate(terms):
-        for j in range(p):
-            put(5, f"v += w{i}_{j} * {x(r, p - 1 - o - j, fresh)}")
-    for j in range(q):
-        put(5, f"v += g{j} * ({x(S, q - j, fresh)} - {x(S, q - j + 1, fresh)})")
-    put(5, f"u = x{S}_1 + v")
+    put(5, f"u = ff[t] + x{S}_1")
+    for cf, r, lag in _law_terms(key):
+        if r < 0:
+            put(5, f"u += {cf} * ({x(S, lag, fresh)} - {x(S, lag + 1, fresh)})")
+        else:
+            put(5, f"u += {cf} * {x(r, lag, fresh)}")
     put(5, "if not math.isfinite(u):")
     put(6, "code = 2")
     put(4, "if code != 0:")
@@ -178,14 +218,7 @@ def source(key: tuple) -> str:
     put(4, f"nxt[{S}, c] = u")
     fresh.add(S)
     i = S - 1  # (2): the innermost stage responds to u(t)
-    put(4, "sa = 0.0")
-    for j in range(1, n[i] + 1):
-        put(4, f"sa += a{i}_{j} * x{i}_{j}")
-    put(4, "sb = 0.0")
-    for j in range(m[i] + 1):
-        put(4, f"sb += b{i}_{j} * x{S}_{j}")
-    put(4, f"x{i}_0 = -sa + sb + d[de, {i}, kk, t]")
-    put(4, f"nxt[{i}, c] = x{i}_0")
+    output(i, S)
     put(4, f"if not (abs(u) < limit and abs(x{i}_0) < limit):")
     put(5, "code = 1")
     put(5, "stop = t")
@@ -206,7 +239,8 @@ def source(key: tuple) -> str:
     put(4, "break")
     put(3, "sae[e, k] = acc")
     put(3, "ssq[e, k] = acc2")
-    put(3, "if qmat.shape[0] == 0:")
+    _recursion_lines(put, S, "nxt[{r}, P + t]", "mem[{r}, P + t]")
+    put(3, "elif qmat.shape[0] == 0:")
     put(4, "mem[:, :] = nxt")
     put(3, "else:")
     put(4, f"for r in range({S + 1}):")
@@ -216,6 +250,41 @@ def source(key: tuple) -> str:
     put(7, "f += qmat[t, s] * nxt[r, P + s]")
     put(6, "mem[r, P + t] = f")
     return "\n".join(L) + "\n"
+
+
+def _recursion_lines(put: Any, S: int, src: str, dst: str, lanes: int = 0) -> None:
+    """The learning filter in recursive form on every row (the general kernel's branch).
+
+    ``src``/``dst`` name sample ``t`` of row ``{r}`` of the batch run and of the memory.
+    The rows' recursions are independent and unrolled side by side; with ``lanes``, each
+    statement runs over the lanes ``l`` (state in ``(S + 1, lanes)`` arrays). The same
+    operations as ``learning_filter._apply_recursion``, in the same order.
+    """
+    state = ("fT", "qx1", "qx2", "qg1", "qg2")
+
+    def each(depth: int, lines: list[str]) -> None:
+        if lanes:
+            put(depth, f"for l in range({lanes}):")
+        for r in range(S + 1):
+            names = {k: f"{k}[{r}, l]" if lanes else f"{k}_{r}" for k in state}
+            for text in lines:
+                put(depth + bool(lanes), text.format(s=src.format(r=r), d=dst.format(r=r), **names))
+
+    step = "{qx1}, {qx2} = (b1 * {qg1} + b2 * {qg2} - c2 * {qx2}) + c1 * {qx1}, {qx1}"
+    put(3, "if qrec.shape[0] > 0:")
+    put(4, "t = T")
+    each(4, ["{fT} = {s}"])
+    put(4, "for t in range(T + 1):")
+    each(5, ["{d} = {fT} + qh0 * ({s} - {fT})"])
+    put(4, "for j in range(qrec.shape[0]):")
+    put(5, "c1, c2, b1, b2 = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]")
+    each(5, ["{qx1} = 0.0", "{qx2} = 0.0", "{qg1} = 0.0", "{qg2} = 0.0"])
+    put(5, "for t in range(T - 1, -1, -1):")  # X(T-1) .. X(0) backwards
+    each(6, [step, "{d} += {qx1}", "{qg1}, {qg2} = {s} - {fT}, {qg1}"])
+    put(5, "t = 0")
+    each(5, [step, "{qg1} = {s} - {fT}", "{qg2} = {qg1}", "{d} += {qx1}"])  # X(-1) = Y(0)
+    put(5, "for t in range(1, T + 1):")  # Y(t) forwards
+    each(6, [step, "{d} += {qx1}", "{qg1}, {qg2} = {s} - {fT}, {qg1}"])
 
 
 def _directory() -> Path:
@@ -326,6 +395,8 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(1, f"code = np.zeros({W}, dtype=np.int64)")
     put(1, f"stop = np.zeros({W}, dtype=np.int64)")
     put(1, f"live = np.zeros({W}, dtype=np.bool_)")
+    for name in ("fT", "qx1", "qx2", "qg1", "qg2"):  # the learning filter, per row and lane
+        put(1, f"{name} = np.zeros(({S + 1}, {W}))")
     for i, (_, _, p) in enumerate(terms):
         for j in range(p):
             put(1, f"w{i}_{j} = coef[{i}, {j}]")
@@ -405,17 +476,10 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     def output(i: int, src: int) -> None:
         """Stage i's output (1)-(2): A_i y_i = B_i x + d_i, x the output of row ``src``."""
         for ln in lanes:
-            put(4, f"sa_{ln} = 0.0")
-        for j in range(1, n[i] + 1):
+            put(4, f"x{i}_0_{ln} = dl[{i}, t, {ln}]")
+        for op, cf, r, lag in _stage_terms(key, i, src, fresh):
             for ln in lanes:
-                put(4, f"sa_{ln} += a{i}_{j}_{ln} * x{i}_{j}_{ln}")
-        for ln in lanes:
-            put(4, f"sb_{ln} = 0.0")
-        for j in range(m[i] + 1):
-            for ln in lanes:
-                put(4, f"sb_{ln} += b{i}_{j}_{ln} * {xr(src, j, ln)}")
-        for ln in lanes:
-            put(4, f"x{i}_0_{ln} = -sa_{ln} + sb_{ln} + dl[{i}, t, {ln}]")
+                put(4, f"x{i}_0_{ln} {op}= {cf}_{ln} * {xr(r, lag, ln)}")
 
     fresh: set[int] = set()
     for ln in lanes:
@@ -427,16 +491,15 @@ def lane_source(key: tuple, W: int = LANES) -> str:
             put(4, f"ok_{ln} = ok_{ln} & (abs(x{i}_0_{ln}) < limit)")
         fresh.add(i)
     for ln in lanes:
-        put(4, f"v_{ln} = ff[t, {ln}]")
-    for i, (r, o, p) in enumerate(terms):
-        for j in range(p):
-            for ln in lanes:
-                put(4, f"v_{ln} += w{i}_{j} * {xr(r, p - 1 - o - j, ln)}")
-    for j in range(q):
+        put(4, f"v_{ln} = ff[t, {ln}] + x{S}_1_{ln}")
+    for cf, r, lag in _law_terms(key):
         for ln in lanes:
-            put(4, f"v_{ln} += g{j} * ({xr(S, q - j, ln)} - {xr(S, q - j + 1, ln)})")
+            if r < 0:
+                put(4, f"v_{ln} += {cf} * ({xr(S, lag, ln)} - {xr(S, lag + 1, ln)})")
+            else:
+                put(4, f"v_{ln} += {cf} * {xr(r, lag, ln)}")
     for ln in lanes:
-        put(4, f"x{S}_0_{ln} = x{S}_1_{ln} + v_{ln}")
+        put(4, f"x{S}_0_{ln} = v_{ln}")
         put(4, f"cur[{S}, c, {ln}] = x{S}_0_{ln}")
     fresh.add(S)
     i = S - 1
@@ -491,7 +554,8 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(5, "continue")
     put(4, "sae[e, k] = acc[l]")
     put(4, "ssq[e, k] = acc2[l]")
-    put(3, "if qmat.shape[0] == 0:")
+    _recursion_lines(put, S, "cur[{r}, P + t, l]", "mem[{r}, P + t, l]", W)
+    put(3, "elif qmat.shape[0] == 0:")
     put(4, f"for r in range({S + 1}):")
     put(5, "for c in range(P, Z):")
     put(6, f"for l in range({W}):")

@@ -45,6 +45,7 @@ kernel then runs one batch per call, from the memory it is given).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 import weakref
@@ -67,6 +68,7 @@ from .controllers import (
 )
 from .design import BaselineDesign, CascadeDesign
 from .exceptions import DesignError, SimulationError
+from .learning_filter import LearningFilter, _recursion
 from .models import Cascade, SubProcess
 from .simulation import (
     DIVERGENCE_LIMIT,
@@ -115,11 +117,16 @@ class _Law:
     coef: np.ndarray  # (L, max p_i): the coefficients, oldest first
     moves: np.ndarray  # (q,): multiplies ΔkΔt u(t-q .. t-1)
 
-    @property
+    @functools.cached_property
     def depth(self) -> int:
         """How far back (in samples before ``t``) the law reads."""
         reach = [int(w - o) for w, o in zip(self.width, self.last, strict=True)]
         return max([self.moves.size + 1, 1, *reach])
+
+    @functools.cached_property
+    def shape(self) -> tuple:
+        """What a specialized kernel depends on (``_kernels.structure``'s law part)."""
+        return (self.rows.tolist(), self.last.tolist(), self.width.tolist(), self.moves.size)
 
 
 #: What depends only on the design (its law's first rows) or the plant, kept between
@@ -166,7 +173,7 @@ class _Plants:
     def stages(self) -> int:
         return self.A.shape[1]
 
-    @property
+    @functools.cached_property
     def depth(self) -> int:
         return int(max(self.n.max(), self.m.max()))
 
@@ -199,23 +206,49 @@ def _new_plants(cascades: Sequence[Cascade]) -> _Plants:
 
 
 def _run_batches(
-    A, n, B, m, law_e, rows, last, width, coef, moves,
-    yr, yr_ext, d, k0, memory, slots, y_out, sae, ssq, status, qmat, qlo, qhi, limit, pad,
+    A, n, B, m,
+    law_e, rows, last, width, coef, moves,
+    yr, yr_ext, d,
+    k0, memory, slots,
+    y_out, sae, ssq, status,
+    qmat, qlo, qhi, qrec, qh0,
+    limit, pad,
 ):  # fmt: skip
     """Run batches ``k0 .. k0 + d.shape[2] - 1`` of every member, from ``memory``.
 
-    Per member ``e`` (plant ``A[e]``/``B[e]`` when one per member is given, disturbances
-    ``d[e]`` likewise) and batch, in the causal order of docs/conventions.md: the stages
-    ``S-2..0`` are measured (1), the collapsed law gives ``u(t)`` through (34), and the
-    innermost stage (2) responds. ``memory[e]`` (signal rows ``y_0..y_{S-1}, u``,
-    ``pad`` zeros before ``t = 0``) is the previous batch on entry and the last batch
-    run (or ``qmat`` times it) on exit. A kept batch (``slots[k] >= 0``) is written to
-    ``y_out[e, :, slots[k]]`` (row ``S`` is ``u``); ``sae``/``ssq`` get the sums of
-    ``|e|`` and ``e^2`` over ``t = 1..T``; ``qmat[t, qlo[t]:qhi[t]]`` holds the
-    nonzero entries of row ``t``. ``status[e] = (code, k, t)``: code 1 when a
-    signal left ``(-limit, limit)`` (the member stops; the samples computed stay, the
-    rest of the batch is NaN), 2 when ``u`` was not finite. Members whose status is
-    already set are skipped.
+    Per member ``e`` and batch, in the causal order of docs/conventions.md: the stages ``S-2..0``
+    are measured (1), the collapsed law gives ``u(t)`` through (34), and the innermost
+    stage (2) responds. ``E`` members, ``S`` stages, samples ``t = 0..T``; a per-member
+    array may have one row shared by every member (``A.shape[0] == 1``, likewise ``d``).
+
+    The plant (CARMA coefficients, zero-padded to the largest order):
+        ``A`` (Ep, S, max n + 1): ``A_i`` of every stage, ``A[., i, 0] = 1``;
+        ``n`` (S,) int: orders of ``A_i``; ``B`` (Ep, S, max m + 1): ``B_i``, and
+        ``m`` (S,) int their orders.
+    The law (first rows of the collapsed law, see ``_Law``):
+        ``law_e`` (N,): multiplies ``e(t+1..t+N, k-1)``; ``rows``, ``last``,
+        ``width`` (L,) int: signal row, newest lag ``o_i`` and width ``p_i`` of each
+        output window; ``coef`` (L, max p): its coefficients, oldest first;
+        ``moves`` (q,): multiplies ``ΔkΔt u(t-q..t-1)``.
+    The signals: ``yr`` (T+1,): ``y_r``; ``yr_ext`` (T+1+N,): ``y_r`` held beyond
+        ``T``; ``d`` (Ed, S, K', T+1), read-only: the equation errors of this call's
+        ``K'`` batches.
+    The state: ``k0``: index of the first batch; ``memory`` (E, S+1, pad+T+1): signal
+        rows ``y_0..y_{S-1}, u`` of the previous batch (``pad`` zeros before
+        ``t = 0``) on entry, the memory the next batch learns from on exit (the last
+        batch run, filtered when a filter is given); ``slots`` (K,) int: where batch
+        ``k`` is kept in ``y_out``, or -1.
+    The outputs: ``y_out`` (E, S+1, kept, T+1): the kept batches' rows (row ``S`` is
+        ``u``); ``sae``, ``ssq`` (E, K): sums of ``|e|`` and ``e^2`` over ``t = 1..T``;
+        ``status`` (E, 3) int: ``(code, k, t)``, code 1 when a signal left
+        ``(-limit, limit)`` (the member stops; the samples computed stay, the rest of the
+        batch is NaN), 2 when ``u`` was not finite. Members whose status is already set
+        are skipped.
+    The memory filter (none when ``qmat`` and ``qrec`` have no rows): ``qmat`` (T+1,
+        T+1) with the nonzero entries of row ``t`` in ``qlo[t]:qhi[t]`` (int), or the
+        learning filter in recursive form ``qrec`` (poles, 4) and ``qh0`` (see
+        ``learning_filter._recursion`` and ``_apply_recursion``).
+    The limits: ``limit``: the divergence bound; ``pad``: samples before ``t = 0``.
     """
     E = memory.shape[0]
     S = A.shape[1]
@@ -258,15 +291,20 @@ def _run_batches(
             for t in range(T + 1):
                 c = P + t
                 # 1. y_i(t) of the strictly proper stages, (1): A_i y_i = B_i y_{i+1} + d_i
+                # Every sum adds its terms in the order of _kernels.rank: first what was
+                # ready long before, then y_{S-1}(t-1), then this sample's values.
                 bad = False
                 for i in range(S - 2, -1, -1):
-                    sa = 0.0
-                    for j in range(1, n[i] + 1):
-                        sa += A[pe, i, j] * cur[i, c - j]
-                    sb = 0.0
-                    for j in range(m[i] + 1):
-                        sb += B[pe, i, j] * cur[i + 1, c - j]
-                    y = -sa + sb + d[de, i, kk, t]
+                    y = d[de, i, kk, t]
+                    for rk in range(3):
+                        for j in range(1, n[i] + 1):
+                            if (1 if i == S - 1 and j == 1 else 0) == rk:
+                                y -= A[pe, i, j] * cur[i, c - j]
+                        for j in range(m[i] + 1):  # y_{S-1}(t) is not computed yet
+                            if j == 0 and i + 1 == S - 1:
+                                continue
+                            if (2 if j == 0 else (1 if i + 1 == S - 1 and j == 1 else 0)) == rk:
+                                y += B[pe, i, j] * cur[i + 1, c - j]
                     cur[i, c] = y
                     if not abs(y) < limit:
                         bad = True
@@ -274,16 +312,19 @@ def _run_batches(
                     code = 1
                 # 2. the collapsed law (33) and (34)
                 if code == 0:
-                    v = ff[t]
-                    for i in range(rows.shape[0]):
-                        r = rows[i]
-                        s0 = c + last[i] - width[i] + 1
-                        for j in range(width[i]):
-                            v += coef[i, j] * cur[r, s0 + j]
-                    for j in range(q):
-                        s = c - q + j
-                        v += moves[j] * (cur[S, s] - cur[S, s - 1])
-                    u = cur[S, c - 1] + v
+                    u = ff[t] + cur[S, c - 1]
+                    for rk in range(3):
+                        for i in range(rows.shape[0]):
+                            r = rows[i]
+                            s0 = c + last[i] - width[i] + 1
+                            for j in range(width[i]):
+                                lag = c - s0 - j
+                                if (2 if lag == 0 else (1 if r == S - 1 and lag == 1 else 0)) == rk:
+                                    u += coef[i, j] * cur[r, s0 + j]
+                        if rk == 0:
+                            for j in range(q):
+                                s = c - q + j
+                                u += moves[j] * (cur[S, s] - cur[S, s - 1])
                     if not math.isfinite(u):
                         code = 2
                 if code != 0:
@@ -294,13 +335,14 @@ def _run_batches(
                 cur[S, c] = u
                 # 3. the innermost stage responds to u(t), (2)
                 i = S - 1
-                sa = 0.0
-                for j in range(1, n[i] + 1):
-                    sa += A[pe, i, j] * cur[i, c - j]
-                sb = 0.0
-                for j in range(m[i] + 1):
-                    sb += B[pe, i, j] * cur[S, c - j]
-                y = -sa + sb + d[de, i, kk, t]
+                y = d[de, i, kk, t]
+                for rk in range(3):
+                    for j in range(1, n[i] + 1):
+                        if (1 if j == 1 else 0) == rk:
+                            y -= A[pe, i, j] * cur[i, c - j]
+                    for j in range(m[i] + 1):
+                        if (2 if j == 0 else 0) == rk:
+                            y += B[pe, i, j] * cur[S, c - j]
                 cur[i, c] = y
                 if not (abs(u) < limit and abs(y) < limit):
                     code = 1
@@ -322,7 +364,26 @@ def _run_batches(
                 break
             sae[e, k] = acc
             ssq[e, k] = acc2
-            if qmat.shape[0] == 0:
+            if qrec.shape[0] > 0:  # learning_filter._apply_recursion on every row
+                for r in range(S + 1):
+                    fT = cur[r, P + T]
+                    for t in range(T + 1):
+                        mem[r, P + t] = fT + qh0 * (cur[r, P + t] - fT)
+                    for j in range(qrec.shape[0]):
+                        c1, c2, b1, b2 = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]
+                        x1 = x2 = g1 = g2 = 0.0
+                        for t in range(T - 1, -2, -1):  # X(T-1) .. X(-1) backwards
+                            x1, x2 = (b1 * g1 + b2 * g2 - c2 * x2) + c1 * x1, x1
+                            if t >= 0:
+                                mem[r, P + t] += x1
+                                g1, g2 = cur[r, P + t] - fT, g1
+                        g1 = g2 = cur[r, P] - fT
+                        mem[r, P] += x1  # Y(0) = X(-1), and Y(-1) = X(0) is x2
+                        for t in range(1, T + 1):  # Y(t) forwards
+                            x1, x2 = (b1 * g1 + b2 * g2 - c2 * x2) + c1 * x1, x1
+                            mem[r, P + t] += x1
+                            g1, g2 = cur[r, P + t] - fT, g1
+            elif qmat.shape[0] == 0:
                 mem[:, :] = cur
             else:  # a linear operator along t on every signal row
                 for r in range(S + 1):
@@ -384,7 +445,7 @@ def _smoke_arguments() -> tuple:
         np.ones(1, dtype=i), np.zeros((1, 1)), np.zeros(0), np.ones(2), np.ones(3), d, 0,
         np.zeros((1, 3, 5)), np.zeros(1, dtype=i), np.zeros((1, 3, 1, 2)), np.zeros((1, 1)),
         np.zeros((1, 1)), np.zeros((1, 3), dtype=i), np.zeros((0, 0)), np.zeros(0, dtype=i),
-        np.zeros(0, dtype=i), DIVERGENCE_LIMIT, 3,
+        np.zeros(0, dtype=i), np.zeros((0, 4)), 1.0, DIVERGENCE_LIMIT, 3,
     )  # fmt: skip
 
 
@@ -689,17 +750,22 @@ class _Compiled:
         self.pad = max(law.depth, plants.depth) + 1
         T, N = spec.T, spec.design.N
         self.yr = np.array(spec.reference)
-        self.yr_ext = np.concatenate([self.yr, np.full(N, self.yr[-1])])
+        self.yr_ext = np.empty(T + 1 + N)
+        self.yr_ext[: T + 1] = self.yr
+        self.yr_ext[T + 1 :] = self.yr[-1]
         mf = spec.memory_filter
-        if isinstance(mf, np.ndarray):
+        lf = spec.learning_filter
+        rec = None if lf is None else _recursion(lf.cutoff, lf.order)
+        self.qrec, self.qh0 = _NO_RECURSION if rec is None else (np.array(rec[0]), rec[1])
+        if rec is not None or not isinstance(mf, np.ndarray):  # no matrix, or its recursion
+            self.qmat, self.qlo, self.qhi = _NO_FILTER
+        else:
             hit = _BANDS.get(id(mf))
             if hit is None or hit[0] is not mf:
                 if len(_BANDS) >= 8:
                     _BANDS.pop(next(iter(_BANDS)))
                 hit = _BANDS[id(mf)] = (mf, np.array(mf), *_band(mf))
             self.qmat, self.qlo, self.qhi = hit[1:]
-        else:
-            self.qmat, self.qlo, self.qhi = _NO_FILTER
         self.between = None if isinstance(mf, np.ndarray) else mf  # a function, or None
         S = plants.stages
         self.memory0 = np.zeros((S + 1, self.pad + T + 1))
@@ -724,7 +790,7 @@ class _Compiled:
             law.error, law.rows, law.last, law.width, law.coef, law.moves,
             self.yr, self.yr_ext, d, k0, self.memory, run.slots,
             run.y[e0:e1], run.sae[e0:e1], run.ssq[e0:e1], run.status[e0:e1],
-            self.qmat, self.qlo, self.qhi, DIVERGENCE_LIMIT, self.pad,
+            self.qmat, self.qlo, self.qhi, self.qrec, self.qh0, DIVERGENCE_LIMIT, self.pad,
         )  # fmt: skip
         if self.between is not None:  # one batch per call (see _drive)
             for j in np.flatnonzero(run.status[e0:e1, 0] == 0):
@@ -733,6 +799,7 @@ class _Compiled:
 
 
 _NO_FILTER = (np.zeros((0, 0)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+_NO_RECURSION = (np.zeros((0, 4)), 1.0)
 
 
 def _band(qmat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -756,9 +823,7 @@ def _specialized(spec: _Spec) -> Any:
     from . import _kernels
 
     law, plants = spec.law, spec.plants
-    key = _kernels.structure(
-        plants.stages, plants.n, plants.m, law.rows, law.last, law.width, law.moves.size
-    )
+    key = _kernels.structure(plants.stages, plants.n.tolist(), plants.m.tolist(), *law.shape)
     lanes = _kernels.LANES if spec.members >= _kernels.LANES else 0  # members in SIMD lanes
     key = (*key, lanes)
     samples = spec.members * spec.source.batches * (spec.T + 1)
@@ -827,6 +892,7 @@ class _Spec:
     keep: Any
     initial_batch: BatchRecord | None
     memory_filter: Any  # None, a read-only (T+1) x (T+1) matrix, or a function
+    learning_filter: LearningFilter | None  # the design's filter (memory_filter is its Q)
     observed: tuple[int, ...]
     law: _Law
     plants: _Plants
@@ -857,8 +923,12 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
     E, src, T = spec.members, spec.source, spec.T
     S, K = spec.plants.stages, src.batches
     kept = _kept(spec.keep, K)
-    slots = np.full(K, -1, dtype=np.int64)
+    slots = np.empty(K, dtype=np.int64)  # (np.empty and fill: cheaper than np.full)
+    slots.fill(-1)
     slots[kept - 1] = np.arange(kept.size)
+    sae, ssq = np.empty((E, K)), np.empty((E, K))
+    sae.fill(np.inf)
+    ssq.fill(np.inf)
     whole = src.whole()
     if whole is None:
         d = np.empty((src.members, S, kept.size, T + 1))
@@ -869,8 +939,8 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
         slots=slots,
         y=np.empty((E, S + 1, kept.size, T + 1)),  # the kernel writes every kept sample
         d=d,
-        sae=np.full((E, K), np.inf),
-        ssq=np.full((E, K), np.inf),
+        sae=sae,
+        ssq=ssq,
         status=np.zeros((E, 3), dtype=np.int64),
     )
     per_batch = S * (T + 1) * 8
@@ -894,23 +964,27 @@ def _drive(spec: _Spec, compiled: bool) -> _Run:
             e0, e1, k0, k1 = plan[i]
             if k0 == 0:
                 runner.open(e0, e1)
-            active = not np.all(run.status[e0:e1, 0] != 0)
-            if not active and (whole is not None or not np.any(slots[k0:] >= 0)):
+            active = not run.status[e0:e1, 0].all()
+            if not active and (whole is not None or not (slots[k0:] >= 0).any()):
                 while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
                     i += 1
                 continue
-            block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
+            if whole is not None and chunk == K:  # the caller's array, whole
+                block = whole
+            else:
+                block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
             if active:
                 runner.run(k0, block, run)
             inside = slots[k0:k1] >= 0
-            if whole is None and np.any(inside) and (e0 == 0 or not src.shared):
+            if whole is None and inside.any() and (e0 == 0 or not src.shared):
                 rows = run.d[0:1] if src.shared else run.d[e0:e1]
                 rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
             i += 1
-    for e in np.flatnonzero(run.status[:, 0]):  # batches after a divergence are NaN
-        later = slots[run.status[e, 1] + 1 :]
-        run.y[e][:, later[later >= 0]] = np.nan
-    _raise_overflow(run.status)
+    if run.status[:, 0].any():
+        for e in np.flatnonzero(run.status[:, 0]):  # batches after a divergence are NaN
+            later = slots[run.status[e, 1] + 1 :]
+            run.y[e][:, later[later >= 0]] = np.nan
+        _raise_overflow(run.status)
     for arr in (run.y, run.d, run.sae, run.ssq):  # handed over to the results: no copies
         if arr.base is None:
             arr.setflags(write=False)
@@ -1071,6 +1145,7 @@ def _spec(
         keep=keep,
         initial_batch=initial_batch,
         memory_filter=_memory_filter(memory_filter, T),
+        learning_filter=q,
         observed=rows,
         law=_law_of(design, rows),
         plants=_plants_of(cascades),

@@ -6,8 +6,8 @@ Prints, in one run on this machine, closed-loop samples per second of
 - the compiled engine on one run (paper scenario, T = 200, K = 50),
 - an ensemble of E = 1000 runs,
 - a long batch (T = 1e5, K = 5) and a long campaign (T = 200, K = 1e4, SAE only),
-- the step-by-step API's cost per call (``FastController`` against the naive
-  matrix-form ``IntegratedController.step``),
+- the step-by-step API's cost per call (``IntegratedController.step`` and
+  ``BaselineController.step``),
 
 each beside the reference kernel ``ref_kernel.c`` (the same arithmetic: the collapsed
 law plus the CARMA recursion, a plain C loop compiled here with gcc -O3
@@ -43,19 +43,38 @@ from cascade_ilc import (
     CascadePlant,
     DisturbanceDraw,
     Disturbances,
-    FastController,
     IntegratedController,
     design_cascade,
     paper_scenario,
     perturbed_plants,
     simulate,
-    simulate_fast,
-    simulate_fast_ensemble,
+    simulate_ensemble,
 )
+from cascade_ilc.design import CascadeDesign
 from cascade_ilc.scenarios import make_design
 from cascade_ilc.simulation import DIVERGENCE_LIMIT
 
 HERE = Path(__file__).resolve().parent
+
+
+def law(design, reference, stages=2):
+    """A fresh controller of ``design``: what simulate() compiles (it advances it)."""
+    if isinstance(design, CascadeDesign):
+        return IntegratedController(design, reference)
+    return BaselineController(design, reference, stages=stages)
+
+
+def engine_run(design, reference, plant, dist, keep="all"):
+    """One run of the compiled engine, from a fresh controller."""
+    return simulate(law(design, reference, len(plant.stages)), plant, dist, keep=keep)
+
+
+def engine_ensemble(design, reference, plants, dist, keep="all"):
+    """An ensemble of the compiled engine (the controller is not advanced)."""
+    S = len((plants[0] if isinstance(plants, list | tuple) else plants).stages)
+    return simulate_ensemble(law(design, reference, S), plants, dist, keep=keep)
+
+
 PAPER = paper_scenario()
 SPECS = PAPER.disturbances
 SOL2 = make_design(PAPER, "solution2")
@@ -268,13 +287,10 @@ def python_loop(ref_kernel):
     dist = Disturbances.draw(SPECS, K, T, 0)
     n = K * (T + 1)
     ref = kernel_on(ref_kernel, SOL2, PAPER.reference, (PAPER.plant,), dist.d[None], True)
-    for name, kind in (
-        ("IntegratedController", IntegratedController),
-        ("FastController", FastController),
-    ):
+    for name, kind in (("IntegratedController", IntegratedController),):
 
         def go(kind=kind):
-            simulate(kind(SOL2, PAPER.reference), CascadePlant(PAPER.plant), dist)
+            simulate(kind(SOL2, PAPER.reference), CascadePlant(PAPER.plant), dist, engine="python")
 
         measure(f"pure-Python loop: simulate() + {name}", n, go, ref, 1, "T=200, K=50")
 
@@ -286,7 +302,7 @@ def one_run(ref_kernel):
     d4 = dist.d[None]
     n = K * (T + 1)
     _, y_ref = ref_kernel.run(SOL2, PAPER.reference, (PAPER.plant,), d4, store=True)
-    res = simulate_fast(SOL2, PAPER.reference, PAPER.plant, dist)
+    res = engine_run(SOL2, PAPER.reference, PAPER.plant, dist)
     agree = float(np.max(np.abs(res.u - y_ref[0, 2]) / np.max(np.abs(res.u))))
     print(f"  (engine and reference kernel agree on u to {agree:.1e} relative)")
     out = {}
@@ -297,7 +313,7 @@ def one_run(ref_kernel):
     ):
 
         def go(design=design, keep=keep):
-            simulate_fast(design, PAPER.reference, PAPER.plant, dist, keep=keep)
+            engine_run(design, PAPER.reference, PAPER.plant, dist, keep=keep)
 
         ref = kernel_on(ref_kernel, design, PAPER.reference, (PAPER.plant,), d4, keep == "all")
         out[key] = measure(name, n, go, ref, 200)
@@ -325,11 +341,11 @@ def ensemble(ref_kernel):
         ens_plants = cascades if len(cascades) > 1 else cascades[0]
 
         def go(dist=dist, keep=keep, ens_plants=ens_plants):
-            simulate_fast_ensemble(SOL2, PAPER.reference, ens_plants, dist, keep=keep)
+            engine_ensemble(SOL2, PAPER.reference, ens_plants, dist, keep=keep)
 
         ref = kernel_on(ref_kernel, SOL2, PAPER.reference, cascades, d4, keep == "all")
         out[key] = measure(f"ensemble E=1000, {name}", n, go, ref, 2, note)
-    res = simulate_fast_ensemble(SOL2, PAPER.reference, PAPER.plant, draw, keep="sae")
+    res = engine_ensemble(SOL2, PAPER.reference, PAPER.plant, draw, keep="sae")
     s = res.summary()
     print(
         f"  (SAE over the 1000 seeds, batch 1 / 5 / 50: mean {s.mean[0]:.1f} / {s.mean[4]:.1f}"
@@ -347,7 +363,7 @@ def long_runs(ref_kernel):
     out["long_batch"] = measure(
         "long batch T=1e5, K=5, keep all",
         K * (T + 1),
-        lambda: simulate_fast(SOL2, ref, PAPER.plant, dist),
+        lambda: engine_run(SOL2, ref, PAPER.plant, dist),
         kernel_on(ref_kernel, SOL2, ref, (PAPER.plant,), dist.d[None], True),
         5,
     )
@@ -362,7 +378,7 @@ def long_runs(ref_kernel):
         out[key] = measure(
             f"long campaign T=200, K=1e4, SAE only, {name}",
             K * (T + 1),
-            lambda dist=dist: simulate_fast(SOL2, PAPER.reference, PAPER.plant, dist, keep="sae"),
+            lambda dist=dist: engine_run(SOL2, PAPER.reference, PAPER.plant, dist, keep="sae"),
             ref_fn,
             5,
             note,
@@ -397,9 +413,7 @@ def step_api(ref_ns):
     clock_cost = min(-(time.perf_counter() - time.perf_counter()) for _ in range(1000))
     cases = {
         "IntegratedController (matrix form)": IntegratedController(SOL2, PAPER.reference),
-        "FastController (collapsed law), Solution 2": FastController(SOL2, PAPER.reference),
         "BaselineController (matrix form)": BaselineController(SOL1, PAPER.reference),
-        "FastController (collapsed law), Solution 1": FastController(SOL1, PAPER.reference),
     }
     print(f"{'step-by-step API':<52} {'step() us':>10} {'+observe us':>11} {'kernel/step':>11}")
     for name, ctrl in cases.items():
@@ -413,15 +427,6 @@ def step_api(ref_ns):
             "ratio_to_ref_per_sample": ref_ns * 1e-9 / pair,
         }
         print(f"{name:<52} {step * 1e6:10.3f} {pair * 1e6:11.3f} {ref_ns * 1e-9 / pair:11.4f}")
-    for sol in ("Solution 2", "Solution 1"):
-        naive = (
-            "IntegratedController (matrix form)"
-            if sol == "Solution 2"
-            else ("BaselineController (matrix form)")
-        )
-        fast = f"FastController (collapsed law), {sol}"
-        out[f"speedup_{sol}"] = out[naive]["step_us"] / out[fast]["step_us"]
-        print(f"  {sol}: FastController.step is {out[f'speedup_{sol}']:.1f}x faster per call")
     return out
 
 
@@ -439,7 +444,7 @@ def scaling(ref_kernel):
         n = E * K * (T + 1)
 
         def go():
-            simulate_fast_ensemble(design, ref, PAPER.plant, draw, keep="sae")
+            engine_ensemble(design, ref, PAPER.plant, draw, keep="sae")
 
         ref_fn = kernel_on(ref_kernel, design, ref, (PAPER.plant,), draw4(K, T, range(E)), False)
         sec, ref_sec = paired(go, ref_fn, max(2, min(50, int(4e6 // n))))
@@ -474,8 +479,8 @@ def scaling(ref_kernel):
 
 CAMPAIGN_RSS = """
 import sys, time
-from cascade_ilc import DisturbanceDraw, paper_scenario, simulate_fast
-from cascade_ilc.scenarios import make_design
+from cascade_ilc import DisturbanceDraw, paper_scenario, simulate
+from cascade_ilc.scenarios import make_controller
 
 
 def peak_rss_mb():  # VmHWM: this process's peak resident set (reset at exec)
@@ -485,12 +490,12 @@ def peak_rss_mb():  # VmHWM: this process's peak resident set (reset at exec)
 
 
 p = paper_scenario()
-d = make_design(p, "solution2")
-simulate_fast(d, p.reference, p.plant, DisturbanceDraw(p.disturbances, 2, 0), keep="sae")
+simulate(make_controller(p, "solution2"), p.plant, DisturbanceDraw(p.disturbances, 2, 0))
 before = peak_rss_mb()
 K = int(sys.argv[1])
 t = time.perf_counter()
-simulate_fast(d, p.reference, p.plant, DisturbanceDraw(p.disturbances, K, 0), keep="sae")
+c = make_controller(p, "solution2")
+simulate(c, p.plant, DisturbanceDraw(p.disturbances, K, 0), keep="sae")
 t = time.perf_counter() - t
 print(before, peak_rss_mb(), t)
 """
@@ -668,8 +673,8 @@ def engine_targets(floor: Floor, full: bool) -> dict:
 
     def sae_only(design, dist, plants=PAPER.plant, ensemble=False):
         if ensemble:
-            return lambda: simulate_fast_ensemble(design, PAPER.reference, plants, dist, keep="sae")
-        return lambda: simulate_fast(design, PAPER.reference, plants, dist, keep="sae")
+            return lambda: engine_ensemble(design, PAPER.reference, plants, dist, keep="sae")
+        return lambda: engine_run(design, PAPER.reference, plants, dist, keep="sae")
 
     for K, goal, inner in ((1000, 1.0, 5), (50, 0.8, 50)):
         dist = Disturbances.draw(SPECS, K, T, 0)
@@ -807,7 +812,7 @@ def run(full: bool = False) -> dict:
     print(", ".join(f"{k} {v}" for k, v in info.items()))
     print(f"load average {os.getloadavg()[0]:.1f} (a shared machine: ratios are interleaved)")
     start = time.perf_counter()
-    simulate_fast(SOL2, PAPER.reference, PAPER.plant, Disturbances.zeros(1, PAPER.T))
+    engine_run(SOL2, PAPER.reference, PAPER.plant, Disturbances.zeros(1, PAPER.T))
     print(f"first engine call in this process: {time.perf_counter() - start:.2f} s\n")
     TARGETS.clear()
     floor = Floor()

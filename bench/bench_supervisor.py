@@ -1,8 +1,8 @@
 """The supervisor on long noisy runs (issue 13 targets).
 
 1. The paper's unfiltered Solution 2 (diverging: growth rate ~1.004 per batch) over 20,000
-   noisy batches (the paper's noise, seed 1), step by step (``FastController`` and
-   ``simulate``) with the default ``[supervisor]`` (freeze at 1.5x the best trend): the
+   noisy batches (the paper's noise, seed 1) through ``simulate`` (compiled, one batch at
+   a time for the supervisor) with the default ``[supervisor]`` (freeze at 1.5x the best trend): the
    batch it is frozen at, the largest trend before (target: below 2x the best) and after
    (target: within 1.5x of the best).
 2. False alarms: the same design with a learning filter at 1.47 rad/sample (converging)
@@ -21,10 +21,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from cascade_ilc.engine import DisturbanceDraw, FastController, simulate_fast_ensemble
+from cascade_ilc.controllers import IntegratedController
+from cascade_ilc.engine import DisturbanceDraw
 from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.scenarios import make_design, paper_scenario
-from cascade_ilc.simulation import CascadePlant, Disturbances, simulate
+from cascade_ilc.simulation import Disturbances, simulate, simulate_ensemble
 from cascade_ilc.supervisor import Supervisor, SupervisorSettings
 
 PAPER = paper_scenario()
@@ -46,8 +47,8 @@ def frozen_run(batches: int = BATCHES) -> dict:
     dist = Disturbances.draw(PAPER.disturbances, batches, PAPER.T, 1)
     start = time.perf_counter()
     res = simulate(
-        FastController(make_design(PAPER, "solution2"), PAPER.reference),
-        CascadePlant(PAPER.plant),
+        IntegratedController(make_design(PAPER, "solution2"), PAPER.reference),
+        PAPER.plant,
         dist,
         supervisor=sup,
     )
@@ -86,7 +87,9 @@ def false_alarms(seeds: tuple[int, ...] = SEEDS) -> dict:
     """Target 2: no action on a converging design."""
     design = replace(make_design(PAPER, "solution2"), filter=LearningFilter(1.47, 2))
     draw = DisturbanceDraw(PAPER.disturbances, FALSE_ALARM_BATCHES, seeds=seeds)
-    res = simulate_fast_ensemble(design, PAPER.reference, PAPER.plant, draw, keep="sae")
+    res = simulate_ensemble(
+        IntegratedController(design, PAPER.reference), PAPER.plant, draw, keep="sae"
+    )
 
     class Still:  # the SAE alone decides (drift not watched)
         class memory:

@@ -738,7 +738,8 @@ class TestSlowlyLearnedDirections:
         # where 2**30 batches lead (repeated squaring), not a projection: here 0, which a run of
         # 200000 batches approaches (SAE 2e3 at batch 1e4, 2.4e-7 at batch 2e5; acceptance
         # review of issue 4).
-        from cascade_ilc.engine import simulate_fast
+        from cascade_ilc.controllers import IntegratedController
+        from cascade_ilc.simulation import simulate
 
         T = 100
         ref = np.where(np.arange(T + 1) < 50, 1.0, 2.0)
@@ -752,7 +753,7 @@ class TestSlowlyLearnedDirections:
         assert a.batch.unlearned  # the nearly unlearned directions are still reported
         assert a.verdict.sae_limit < 1e-6
         dist = Disturbances([s.repeatable(T) for s in specs], batches=200_000)
-        sim = simulate_fast(design, ref, plant, dist, keep="sae")
+        sim = simulate(IntegratedController(design, ref), plant, dist, keep="sae")
         assert sim.sae[-1] < 1e-4 < sim.sae[10_000]
 
 

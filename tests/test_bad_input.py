@@ -482,7 +482,7 @@ CASES: list[Case] = [
     api("`simulate(disturbances=)`", "3 stages, plant 2", SE, r"the plant has 2 stages, the disturbances 3", lambda: sim(disturbances=Disturbances.zeros(2, T, 3))),
     api("`simulate(label=)`", "3", SE, r"label must be a string, got int", lambda: sim(label=3)),
     api("`simulate(progress=)`", "'yes'", SE, r"progress must be True or False, got 'yes'", lambda: sim(progress="yes")),
-    api("`simulate_ensemble(plants=)`", "2 plants, 3 disturbances", SE, r"plants must have 1 or 3 members, got 2", lambda: simulate_ensemble(ctrl, [CascadePlant(MODEL)] * 2, [Disturbances.zeros(1, T)] * 3)),
+    api("`simulate_ensemble(plants=)`", "2 plants, 3 disturbances", SE, r"plants must have 1 or 3 members, got 2", lambda: simulate_ensemble(ctrl(), [CascadePlant(MODEL)] * 2, [Disturbances.zeros(1, T)] * 3)),
     api("`SimulationResult(y=)`", "(2, 2, 4) for u (2, 3)", SE, r"y has shape \(2, 2, 4\), expected \(S, 2, 3\)", lambda: result(y=np.zeros((2, 2, 4)))),
     api("`SimulationResult(diverged_at=)`", "(0, 1)", SE, r"diverged_at must be None or \(k, t\) with integers k >= 1, t >= 0, got \(0, 1\)", lambda: result(diverged_at=(0, 1))),
     # metrics (50)

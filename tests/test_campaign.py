@@ -162,17 +162,25 @@ class TestBatchDisturbances:
 class TestCampaign:
     def test_same_as_simulate_on_the_same_disturbances(self, tmp_path):
         # The campaign's batches equal simulate() (an independent batch loop) run on the
-        # disturbances of batch_disturbances(seed, k) for k = 1..K.
+        # disturbances of batch_disturbances(seed, k) for k = 1..K: exactly step by step;
+        # through the compiled engine (batch by batch against all at once) to rounding.
         sc = small_paper()
         K = 4
-        run_campaign(sc, tmp_path / "c.db", K, seed=3)
         d = np.stack([batch_disturbances(sc.disturbances, sc.T, 3, k) for k in range(1, K + 1)])
         dist = Disturbances(list(d.transpose(1, 0, 2)))
-        snap = snapshot(tmp_path / "c.db")
-        for key in sc.solutions:
-            res = simulate(make_controller(sc, key), CascadePlant(sc.plant), dist)
-            assert snap[key][1] == res.sae.tolist()
-            assert snap[key][3] == res.y[:, -1].tobytes()
+        for engine in ("python", "auto"):
+            run_campaign(sc, tmp_path / f"{engine}.db", K, seed=3, engine=engine)
+            snap = snapshot(tmp_path / f"{engine}.db")
+            for key in sc.solutions:
+                res = simulate(
+                    make_controller(sc, key), CascadePlant(sc.plant), dist, engine=engine
+                )
+                if engine == "python":
+                    assert snap[key][1] == res.sae.tolist()
+                    assert snap[key][3] == res.y[:, -1].tobytes()
+                np.testing.assert_allclose(snap[key][1], res.sae, rtol=1e-12)
+                y = np.frombuffer(snap[key][3]).reshape(res.y[:, -1].shape)
+                np.testing.assert_allclose(y, res.y[:, -1], rtol=1e-12, atol=1e-12)
 
     @pytest.mark.parametrize("S", [2, 3])
     def test_split_run_equals_straight_run(self, tmp_path, three_toml, S):
@@ -329,11 +337,13 @@ def stored_batches(db, name):
 CHILD_BLOCKS_MID_BATCH = """
 import sys, time
 import cascade_ilc.campaign as campaign
+import cascade_ilc.engine._driver as driver
+import cascade_ilc.simulation as simulation
 from cascade_ilc.scenarios import load_scenario
 
 scenario_file, store, batches, stop_call, stop_t = sys.argv[1:]
 
-class Plant(campaign.CascadePlant):
+class Plant(simulation.CascadePlant):
     calls = 0
     def start_batch(self):
         Plant.calls += 1
@@ -346,8 +356,8 @@ class Plant(campaign.CascadePlant):
             time.sleep(600)
         return super().apply(u, d)
 
-campaign.CascadePlant = Plant
-campaign.run_campaign(load_scenario(scenario_file), store, int(batches))
+driver.CascadePlant = Plant  # what the step-by-step batches run against
+campaign.run_campaign(load_scenario(scenario_file), store, int(batches), engine="python")
 """
 
 K = 10
@@ -362,9 +372,10 @@ def uninterrupted(tmp_path_factory, three_toml):
     """Snapshot of an uninterrupted campaign of K batches, per number of stages."""
     out = {}
     for S in (2, 3):
-        db = tmp_path_factory.mktemp("ref") / f"ref{S}.db"
-        run_campaign(load_scenario(scenario_file(S, three_toml)), db, K)
-        out[S] = snapshot(db)
+        for engine in ("auto", "python"):
+            db = tmp_path_factory.mktemp("ref") / f"ref{S}{engine}.db"
+            run_campaign(load_scenario(scenario_file(S, three_toml)), db, K, engine=engine)
+            out[S] = out.get(S, {}) | {engine: snapshot(db)}
     return out
 
 
@@ -414,9 +425,9 @@ class TestKillAndResume:
         assert {v[0][-1] for v in before.values()} == {done}  # every solution at batch done
         r = resume_campaign(db)
         assert r.ran == K - done and set(r.completed.values()) == {K}
-        assert snapshot(db) == uninterrupted[S]
+        assert snapshot(db) == uninterrupted[S]["auto"]
         for key, value in before.items():  # the batches before the crash are those of the
-            assert value[1] == uninterrupted[S][key][1][:done]  # uninterrupted run
+            assert value[1] == uninterrupted[S]["auto"][key][1][:done]  # uninterrupted run
 
     @pytest.mark.parametrize("S", [2, 3])
     def test_sigkill_while_a_batch_is_half_done(self, tmp_path, three_toml, uninterrupted, S):
@@ -444,9 +455,9 @@ class TestKillAndResume:
         assert proc.returncode == -signal.SIGKILL
         before = snapshot(db)
         assert all(v[0] == [1, 2, 3, 4] for v in before.values())
-        r = resume_campaign(db)
+        r = resume_campaign(db, engine="python")  # as the child ran
         assert r.ran == K - 4
-        assert snapshot(db) == uninterrupted[S]
+        assert snapshot(db) == uninterrupted[S]["python"]
 
 
 def test_docstrings():

@@ -1,41 +1,42 @@
 """Tests of cascade_ilc.engine: the compiled closed loop against the step-by-step path.
 
-The reference is always :func:`cascade_ilc.simulation.simulate` with the step-by-step
-controllers of :mod:`cascade_ilc.controllers` and a :class:`CascadePlant`; the engine
-must give the same signals to 1e-9 relative, with the same divergence rule.
+The reference is always :func:`cascade_ilc.simulation.simulate` with
+``engine="python"``: the step-by-step controllers of :mod:`cascade_ilc.controllers` and
+a :class:`CascadePlant`. Every compiled path (whole runs, batch by batch with fault
+policies, aborts and supervisors, ensembles) must give the same signals to 1e-9
+relative, with the same divergence rule, and leave the controller in the same state.
 """
 
 import dataclasses
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
 
-import cascade_ilc.engine as engine
+import cascade_ilc.engine._compiled as compiled
+import cascade_ilc.engine._driver as driver
+from cascade_ilc.constraints import Bounds, Constraints
 from cascade_ilc.controllers import BaselineController, BatchRecord, IntegratedController
 from cascade_ilc.design import design_baseline, design_cascade
-from cascade_ilc.engine import (
-    CampaignResult,
-    DisturbanceDraw,
-    FastController,
-    FastEnsembleResult,
-    perturbed_plants,
-    sae_summary,
-    simulate_fast,
-    simulate_fast_ensemble,
-)
-from cascade_ilc.exceptions import CallOrderError, DesignError, SimulationError
+from cascade_ilc.engine import DisturbanceDraw, perturbed_plants, sae_summary
+from cascade_ilc.engine._flat import _law_of, _plants_of
+from cascade_ilc.exceptions import SimulationError
+from cascade_ilc.faults import FaultPolicy
+from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.scenarios import paper_scenario, run_scenario
 from cascade_ilc.simulation import (
     CascadePlant,
     Disturbances,
-    SaturatingPlant,
+    EnsembleResult,
     SignalSpec,
     SimulationResult,
     simulate,
+    simulate_ensemble,
 )
+from cascade_ilc.supervisor import Supervisor, SupervisorSettings
 
 PAPER = paper_scenario()
 MODEL3 = Cascade(
@@ -79,15 +80,27 @@ def unstable_plant(a):
     return Cascade.of(SubProcess([1, -a], [0, 1.2, -0.9]), SubProcess([1, -0.85], [1]))
 
 
-def reference_run(design, ref, plant, dist, initial_batch=None, observed=None, kind=None):
+def controller(design, ref, initial_batch=None, observed=None, stages=2, **machine):
+    """The step-by-step controller of a design (the form the engine compiles)."""
+    if hasattr(design, "C"):
+        return IntegratedController(design, ref, initial_batch, observed=observed, **machine)
+    return BaselineController(design, ref, initial_batch, stages=stages, **machine)
+
+
+def both(design, ref, plant, dist, *, initial_batch=None, observed=None, machine=None, **kw):
+    """One request through the compiled engine and step by step: ((result, controller), ...)."""
+    out = []
+    for eng in ("compiled", "python"):
+        S = len(plant.stages)
+        ctrl = controller(design, ref, initial_batch, observed, S, **(machine or {}))
+        out.append((simulate(ctrl, plant, dist, engine=eng, **kw), ctrl))
+    return out
+
+
+def reference_run(design, ref, plant, dist, initial_batch=None, observed=None):
     """The step-by-step path: what the engine must reproduce."""
-    if kind is None:
-        kind = IntegratedController if hasattr(design, "C") else BaselineController
-    if kind is BaselineController:
-        ctrl = kind(design, ref, initial_batch, stages=len(plant.stages))
-    else:
-        ctrl = kind(design, ref, initial_batch, observed=observed)
-    return simulate(ctrl, CascadePlant(plant), dist)
+    ctrl = controller(design, ref, initial_batch, observed, len(plant.stages))
+    return simulate(ctrl, CascadePlant(plant), dist, engine="python")
 
 
 def assert_same_signal(fast, ref, rel=1e-9):
@@ -104,10 +117,31 @@ def assert_same_signal(fast, ref, rel=1e-9):
 
 def assert_same_run(fast: SimulationResult, ref: SimulationResult, rel=1e-9):
     assert fast.diverged_at == ref.diverged_at
+    np.testing.assert_array_equal(fast.kept, ref.kept)
     assert_same_signal(fast.y, ref.y, rel)
     assert_same_signal(fast.u, ref.u, rel)
     np.testing.assert_array_equal(fast.d, ref.d)
     np.testing.assert_allclose(fast.sae, ref.sae, rtol=rel)
+    np.testing.assert_allclose(fast.rmse, ref.rmse, rtol=rel)
+    np.testing.assert_array_equal(fast.replaced, ref.replaced)
+    np.testing.assert_array_equal(fast.aborted, ref.aborted)
+    assert [(a.kind, a.k) for a in fast.supervisor_actions] == [
+        (a.kind, a.k) for a in ref.supervisor_actions
+    ]
+
+
+def assert_same_state(a, b, rel=1e-9):
+    """Two controllers left in the same state: the next batch, the memory it learns from."""
+    assert a.k == b.k and a.aborted == b.aborted
+    assert_same_signal(a.memory.y, b.memory.y, rel)
+    assert_same_signal(a.memory.u[None], b.memory.u[None], rel)
+
+
+def assert_both_agree(pairs, rel=1e-9):
+    (fast, c_fast), (slow, c_slow) = pairs
+    assert_same_run(fast, slow, rel)
+    assert_same_state(c_fast, c_slow, rel)
+    return fast, slow
 
 
 CASES = {
@@ -145,57 +179,81 @@ class TestEngineEqualsStepByStep:
     @pytest.mark.parametrize("name", list(CASES))
     def test_cases(self, name):
         design, ref, plant, dist = case(name)
-        fast = simulate_fast(design, ref, plant, dist, label="x")
+        fast, _ = assert_both_agree(both(design, ref, plant, dist, label="x"))
         assert isinstance(fast, SimulationResult) and fast.label == "x"
-        assert_same_run(fast, reference_run(design, ref, plant, dist))
 
     def test_divergence_cases_diverge(self):
         # the cases above do reach the limit (1e100) where they say they do
         for name, k in (("diverges in batch 6", 6), ("diverges in batch 1", 1)):
             design, ref, plant, dist = case(name)
-            res = simulate_fast(design, ref, plant, dist)
+            ctrl = controller(design, ref)
+            res = simulate(ctrl, plant, dist, engine="compiled")
             assert res.diverged_at[0] == k
             assert np.all(np.isnan(res.u[k:])) and np.all(np.isinf(res.sae[k - 1 :]))
             assert np.all(np.isfinite(res.sae[: k - 1]))
+            # the controller stopped inside batch k, as the step-by-step run leaves it
+            assert ctrl.k == k and ctrl.t >= 0
 
     def test_recorded_initial_batch(self):
         design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
         rng = np.random.default_rng(5)
         batch0 = BatchRecord(rng.normal(size=(2, ref.size)) * 50, rng.normal(size=ref.size))
-        fast = simulate_fast(design, ref, plant, dist, initial_batch=batch0)
-        assert_same_run(fast, reference_run(design, ref, plant, dist, initial_batch=batch0))
+        assert_both_agree(both(design, ref, plant, dist, initial_batch=batch0))
 
     def test_two_stage_design_on_a_three_stage_plant(self):
         # observed=(0, 2): y0 and the innermost output only (Cascade.observed)
         model = MODEL3.observed((0, 2))
         design = design_cascade(model, 6, 2, 1.0, 1.0, 10.0)
         ref, dist = step_ref(40), Disturbances.draw(NOISE3, 4, 40, 7)
-        fast = simulate_fast(design, ref, PLANT3, dist, observed=(0, 2))
-        assert_same_run(fast, reference_run(design, ref, PLANT3, dist, observed=(0, 2)))
+        assert_both_agree(both(design, ref, PLANT3, dist, observed=(0, 2)))
 
     def test_cascade_plant_accepted(self):
         design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
-        a = simulate_fast(design, ref, CascadePlant(plant), dist)
-        np.testing.assert_array_equal(a.u, simulate_fast(design, ref, plant, dist).u)
+        a = simulate(controller(design, ref), CascadePlant(plant), dist, engine="compiled")
+        b = simulate(controller(design, ref), plant, dist, engine="compiled")
+        np.testing.assert_array_equal(a.u, b.u)
+
+    def test_resumed_controller(self):
+        # a controller that has run batches goes on from its state on either path
+        design, ref, plant, _ = case("three stages, other plant orders")
+        first, second = (Disturbances.draw(NOISE3, 3, 50, s) for s in (4, 5))
+        (_, fast), (_, slow) = both(design, ref, plant, first)
+        runs = [
+            simulate(c, plant, second, engine=e) for c, e in ((fast, "compiled"), (slow, "python"))
+        ]
+        assert_same_run(*runs)
+        assert_same_state(fast, slow)
+        assert fast.k == 7
+
+    def test_resumed_divergence_is_numbered_from_the_controllers_batch(self):
+        design, ref, plant, dist = case("diverges in batch 6")
+        for eng in ("compiled", "python"):
+            ctrl = controller(design, ref)
+            simulate(ctrl, plant, Disturbances.draw(NOISE2, 2, 60, 9), engine=eng)
+            assert simulate(ctrl, plant, dist, engine=eng).diverged_at[0] >= 3
 
     def test_overflow_raises_like_the_controller(self):
         # y_r - y0(., 0) = 1e308 - (-1e308) overflows in the law at t = 0 (every signal
-        # measured so far is 0): the controller refuses to return u, and so does the engine
+        # measured so far is 0): the controller refuses to return u, on either path
         design, _, plant, dist = case("paper, Solution 2 (mismatch, noise)")
         ref = np.full(61, 1e308)
         y = np.zeros((2, 61))
         y[0] = -1e308
         batch0 = BatchRecord(y, np.zeros(61))
-        with pytest.raises(SimulationError, match=r"u\(t=0, k=1\) is (inf|nan)"):
-            reference_run(design, ref, plant, dist, initial_batch=batch0)
-        with pytest.raises(SimulationError, match=r"u\(t=0, k=1\) is not finite.*overflow"):
-            simulate_fast(design, ref, plant, dist, initial_batch=batch0)
+        for eng in ("compiled", "python"):
+            ctrl = controller(design, ref, batch0)
+            with pytest.raises(SimulationError, match=r"u\(t=0, k=1\) is (inf|nan)"):
+                simulate(ctrl, plant, dist, engine=eng)
 
     def test_paper_numbers(self):
-        # The paper scenario, seed 0 (the preamble's regression values of Solution 2).
+        # Regression values, not an independent source: the SAE of Solution 2 on the
+        # paper scenario, seed 0, as recorded from this code (step by step and compiled
+        # agreeing to 1e-13) at commit f3b76f3; the step path is checked against the
+        # independent oracle in tests/test_independent.py.
         dist = Disturbances.draw(PAPER.disturbances, 20, PAPER.T, 0)
-        res = simulate_fast(paper_cascade(), PAPER.reference, PAPER.plant, dist)
-        np.testing.assert_allclose(res.sae[[0, 4, 19]], [15255.38, 1054.75, 809.53], atol=0.01)
+        (fast, _), _ = pair = both(paper_cascade(), PAPER.reference, PAPER.plant, dist)
+        assert_both_agree(pair)
+        np.testing.assert_allclose(fast.sae[[0, 4, 19]], [15255.38, 1054.75, 809.53], atol=0.01)
 
 
 def random_chain(rng, S):
@@ -211,27 +269,114 @@ def random_chain(rng, S):
     return Cascade(tuple(stages))
 
 
+def random_request(seed):
+    """Random S = 2..4, orders, horizons, weights, T, K, learning filter, batch 0, keep."""
+    rng = np.random.default_rng(seed)
+    S = int(rng.integers(2, 5))
+    model, plant = random_chain(rng, S), random_chain(rng, S)
+    N = int(rng.integers(S, 8))
+    M = int(rng.integers(1, N + 1))
+    T, K = int(rng.integers(1, 30)), int(rng.integers(1, 5))
+    if seed % 3:
+        weights = (rng.uniform(0.5, 2), rng.uniform(0, 5), rng.uniform(0.1, 10))
+        filt = LearningFilter(float(rng.uniform(0.3, 2.5)), int(rng.integers(1, 4)))
+        design = design_cascade(model, N, M, *weights, filter=filt if seed % 2 else None)
+    else:
+        design = design_baseline(model, N, M, rng.uniform(0.5, 2), rng.uniform(0.1, 10))
+    ref = rng.normal(size=T + 1) * 10
+    specs = [SignalSpec(noise=float(rng.uniform(0, 2))) for _ in range(S)]
+    dist = Disturbances.draw(specs, K, T, seed)
+    batch0 = None
+    if seed % 4 == 1:
+        batch0 = BatchRecord(rng.normal(size=(S, T + 1)), rng.normal(size=T + 1))
+    keep = ("all", "sae", 2)[seed % 3]
+    return design, ref, plant, dist, batch0, keep
+
+
 class TestRandomChains:
     @pytest.mark.parametrize("seed", range(24))
     def test_engine_equals_step_by_step(self, seed):
-        # random S = 2..4, model and plant orders, horizons, weights, T (down to 1), K
-        rng = np.random.default_rng(seed)
-        S = int(rng.integers(2, 5))
-        model, plant = random_chain(rng, S), random_chain(rng, S)
-        N = int(rng.integers(S, 8))
-        M = int(rng.integers(1, N + 1))
-        T, K = int(rng.integers(1, 30)), int(rng.integers(1, 4))
-        if seed % 3:
-            weights = (rng.uniform(0.5, 2), rng.uniform(0, 5), rng.uniform(0.1, 10))
-            design = design_cascade(model, N, M, *weights)
-        else:
-            design = design_baseline(model, N, M, rng.uniform(0.5, 2), rng.uniform(0.1, 10))
-        ref = rng.normal(size=T + 1) * 10
-        specs = [SignalSpec(noise=float(rng.uniform(0, 2))) for _ in range(S)]
-        dist = Disturbances.draw(specs, K, T, seed)
-        assert_same_run(
-            simulate_fast(design, ref, plant, dist), reference_run(design, ref, plant, dist)
-        )
+        design, ref, plant, dist, batch0, keep = random_request(seed)
+        assert_both_agree(both(design, ref, plant, dist, initial_batch=batch0, keep=keep))
+
+    @pytest.mark.parametrize("seed", range(0, 24, 5))
+    def test_drawn_disturbances_on_both_paths(self, seed):
+        design, ref, plant, dist, batch0, keep = random_request(seed)
+        specs = [SignalSpec(noise=1.0)] * len(plant.stages)
+        draw = DisturbanceDraw(specs, dist.batches, seed)
+        pair = both(design, ref, plant, draw, initial_batch=batch0, keep=keep)
+        assert_both_agree(pair)
+        given = Disturbances.draw(specs, dist.batches, ref.size - 1, seed)
+        np.testing.assert_array_equal(pair[0][0].d, given.d[:, pair[0][0].kept - 1])
+
+
+# -- batch by batch: fault policies, aborts, supervisors ---------------------------------
+
+
+class TestFaultsAbortsSupervisor:
+    """The kernel runs one batch at a time; a batch the controller acts in runs step by step."""
+
+    @pytest.mark.parametrize(
+        "policy",
+        [
+            FaultPolicy("hold", ranges={0: (-1e6, 1e6)}),  # never acts: every batch compiled
+            FaultPolicy("hold", ranges={1: (-30.0, 30.0)}),  # acts in the first batches
+            FaultPolicy("predict", ranges={0: (-1e3, 260.0)}),
+            FaultPolicy("hold", ranges={1: (-30.0, 30.0)}, max_run=3),
+            FaultPolicy("abort", ranges={0: (-1e3, 280.0)}),
+            FaultPolicy("abort", ranges={0: (-1e3, 280.0)}, learn_aborted=True),
+        ],
+    )
+    def test_fault_policies(self, policy):
+        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
+        _, slow = assert_both_agree(both(design, ref, plant, dist, machine={"faults": policy}))
+        acts = policy.ranges[0][2] < 1e6
+        assert acts == bool(np.any(slow.replaced) or np.any(slow.aborted))  # the cases do act
+
+    def test_raise_policy_raises_on_both_paths(self):
+        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
+        for eng in ("compiled", "python"):
+            ctrl = controller(design, ref, faults=FaultPolicy("raise", ranges={0: (-1e3, 250.0)}))
+            with pytest.raises(SimulationError, match=r"y0\(t=\d+, k=\d\) is .* outside"):
+                simulate(ctrl, plant, dist, engine=eng)
+
+    @pytest.mark.parametrize("learn", [False, True])
+    @pytest.mark.parametrize(
+        "name", ["paper, Solution 2 (mismatch, noise)", "three stages, Solution 1"]
+    )
+    def test_aborts(self, name, learn):
+        design, ref, plant, dist = case(name)
+        pair = both(design, ref, plant, dist, aborts={1: 10, 3: 0}, learn_aborted=learn, keep=2)
+        fast, _ = assert_both_agree(pair)
+        assert np.isnan(fast.sae[1]) and np.isnan(fast.sae[3])  # aborted: no index
+
+    @pytest.mark.parametrize("policy", ["warn", "freeze", "revert", "stop"])
+    def test_supervisor(self, policy):
+        design, ref, plant, _ = case("paper, Solution 2 (mismatch, noise)")
+        dist = Disturbances.draw(NOISE2, 12, 60, 4)
+        sups = [
+            Supervisor(SupervisorSettings(policy=policy, window=1, warn=1.0001, act=1.001))
+            for _ in "ab"
+        ]
+        pairs = []
+        for eng, sup in zip(("compiled", "python"), sups, strict=True):
+            ctrl = controller(design, ref)
+            pairs.append((simulate(ctrl, plant, dist, engine=eng, supervisor=sup), ctrl))
+        fast, _ = assert_both_agree(pairs)
+        assert fast.supervisor_actions  # the thresholds are low enough to act
+
+    def test_constrained_and_subclassed_controllers_run_step_by_step(self):
+        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
+
+        class Mine(IntegratedController):
+            pass
+
+        bounds = {"constraints": Constraints(u=Bounds(-40.0, 40.0))}
+        for make in (lambda: controller(design, ref, **bounds), lambda: Mine(design, ref)):
+            auto = simulate(make(), plant, dist)
+            np.testing.assert_array_equal(auto.u, simulate(make(), plant, dist, engine="python").u)
+            with pytest.raises(SimulationError, match="engine='compiled' runs an Integrated"):
+                simulate(make(), plant, dist, engine="compiled")
 
 
 class TestRunScenario:
@@ -267,18 +412,22 @@ class TestEnsembles:
         ref = step_ref(T)
         plants = perturbed_plants(PAPER.plant, E, 0.05, seed=1)
         draw = DisturbanceDraw(NOISE2, K, seeds=(10, 11, 12))
-        ens = simulate_fast_ensemble(design, ref, plants, draw, label="mc")
-        assert isinstance(ens, FastEnsembleResult) and len(ens) == E and ens.label == "mc"
+        ctrl = controller(design, ref)
+        ens = simulate_ensemble(ctrl, plants, draw, label="mc", engine="compiled")
+        assert isinstance(ens, EnsembleResult) and len(ens) == E and ens.label == "mc"
         assert ens.y.shape == (E, 2, K, T + 1) and ens.u.shape == (E, K, T + 1)
         assert ens.sae.shape == ens.rmse.shape == (E, K)
+        assert ctrl.k == 1  # not advanced
+        slow = simulate_ensemble(ctrl, plants, draw, engine="python")
         for e in range(E):
             dist = Disturbances.draw(NOISE2, K, T, 10 + e)
             member = ens[e]
             assert isinstance(member, SimulationResult)
             np.testing.assert_array_equal(member.d, dist.d)
-            single = simulate_fast(design, ref, plants[e], dist)
+            single = simulate(controller(design, ref), plants[e], dist, engine="compiled")
             np.testing.assert_array_equal(member.u, single.u)  # the same arithmetic
             assert_same_run(member, reference_run(design, ref, plants[e], dist))
+            assert_same_run(member, slow[e])
         assert not np.array_equal(ens.u[0], ens.u[1])
 
     def test_shared_plant_or_shared_disturbances(self):
@@ -286,22 +435,39 @@ class TestEnsembles:
         ref = step_ref(T)
         dists = [Disturbances.draw(NOISE2, K, T, s) for s in range(3)]
         plants = perturbed_plants(PAPER.plant, 3, 0.02, seed=4)
-        by_noise = simulate_fast_ensemble(design, ref, PAPER.plant, dists)
-        by_plant = simulate_fast_ensemble(design, ref, plants, dists[0])
+        ctrl = controller(design, ref)
+        by_noise = simulate_ensemble(ctrl, PAPER.plant, dists)
+        by_plant = simulate_ensemble(ctrl, plants, dists[0])
         for e in range(3):
             np.testing.assert_array_equal(
-                by_noise.u[e], simulate_fast(design, ref, PAPER.plant, dists[e]).u
+                by_noise.u[e], simulate(controller(design, ref), PAPER.plant, dists[e]).u
             )
             np.testing.assert_array_equal(
-                by_plant.u[e], simulate_fast(design, ref, plants[e], dists[0]).u
+                by_plant.u[e], simulate(controller(design, ref), plants[e], dists[0]).u
             )
             np.testing.assert_array_equal(by_plant.d[e], dists[0].d)
+
+    def test_from_a_resumed_controller_with_a_filter_and_keep(self):
+        w = PAPER.design
+        design = design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma,
+                                filter=LearningFilter(0.9, 2))  # fmt: skip
+        ref = step_ref(40)
+        ctrl = controller(design, ref)
+        simulate(ctrl, PAPER.plant, Disturbances.draw(NOISE2, 2, 40, 0))
+        plants = perturbed_plants(PAPER.plant, 3, 0.05, seed=2)
+        draw = DisturbanceDraw(NOISE2, 5, seeds=(1, 2, 3))
+        fast = simulate_ensemble(ctrl, plants, draw, keep=2, engine="compiled")
+        slow = simulate_ensemble(ctrl, plants, draw, keep=2, engine="python")
+        assert ctrl.k == 3
+        for e in range(3):
+            assert_same_run(fast[e], slow[e])
+        assert fast.diverged_at == slow.diverged_at
 
     def test_divergent_members(self):
         design, ref = paper_cascade(), step_ref(60)
         plants = (PAPER.plant, unstable_plant(20.0), unstable_plant(60.0))
         dist = Disturbances.draw(NOISE2, 8, 60, 1)
-        ens = simulate_fast_ensemble(design, ref, plants, dist)
+        ens = simulate_ensemble(controller(design, ref), plants, dist)
         assert ens.diverged_at[0] is None
         assert ens.diverged_at[1][0] == 6 and ens.diverged_at[2][0] == 1
         for e in range(3):
@@ -317,26 +483,42 @@ class TestEnsembles:
         design, ref = paper_cascade(), step_ref(30)
         draw = DisturbanceDraw(NOISE2, 7, seeds=range(5))
         plants = perturbed_plants(PAPER.plant, 5, 0.03, seed=2)
-        whole = simulate_fast_ensemble(design, ref, plants, draw)
-        monkeypatch.setattr(engine, "BLOCK_BYTES", 2 * 31 * 8 * 3)  # 3 batches of one member
-        blocks = simulate_fast_ensemble(design, ref, plants, draw)
+        whole = simulate_ensemble(controller(design, ref), plants, draw)
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * 31 * 8 * 3)  # 3 batches of one member
+        blocks = simulate_ensemble(controller(design, ref), plants, draw)
         np.testing.assert_array_equal(blocks.y, whole.y)
         np.testing.assert_array_equal(blocks.d, whole.d)
         np.testing.assert_array_equal(blocks.sae, whole.sae)
 
+    def test_executor_gives_the_same_numbers(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        design, ref = paper_cascade(), step_ref(30)
+        draw = DisturbanceDraw(NOISE2, 4, seeds=range(5))
+        plants = perturbed_plants(PAPER.plant, 5, 0.03, seed=2)
+        for eng in ("auto", "python"):
+            alone = simulate_ensemble(controller(design, ref), plants, draw, keep=2, engine=eng)
+            with ThreadPoolExecutor(2) as ex:
+                split = simulate_ensemble(
+                    controller(design, ref), plants, draw, keep=2, engine=eng, executor=ex
+                )
+            np.testing.assert_array_equal(split.u, alone.u)
+            np.testing.assert_array_equal(split.sae, alone.sae)
+            np.testing.assert_array_equal(split.kept, alone.kept)
+
     def test_member_counts(self):
-        design, ref = paper_cascade(), step_ref(20)
+        ctrl = controller(paper_cascade(), step_ref(20))
         dists = [Disturbances.zeros(2, 20)] * 3
         with pytest.raises(SimulationError, match="plants must have 1 or 3 members, got 2"):
-            simulate_fast_ensemble(design, ref, [PAPER.plant] * 2, dists)
+            simulate_ensemble(ctrl, [PAPER.plant] * 2, dists)
         with pytest.raises(SimulationError, match="same shape"):
-            simulate_fast_ensemble(
-                design, ref, PAPER.plant, [Disturbances.zeros(2, 20), Disturbances.zeros(3, 20)]
+            simulate_ensemble(
+                ctrl, PAPER.plant, [Disturbances.zeros(2, 20), Disturbances.zeros(3, 20)]
             )
         with pytest.raises(SimulationError, match="same number of stages"):
-            simulate_fast_ensemble(design, ref, [PAPER.plant, PLANT3], dists[0])
+            simulate_ensemble(ctrl, [PAPER.plant, PLANT3], dists[0])
         with pytest.raises(SimulationError, match="member index"):
-            simulate_fast_ensemble(design, ref, PAPER.plant, dists)[3]
+            simulate_ensemble(ctrl, PAPER.plant, dists)[3]
 
 
 class TestSummary:
@@ -383,13 +565,13 @@ class TestSummary:
 
 
 class TestKeep:
-    def test_every_nth_and_sae_only(self):
+    @pytest.mark.parametrize("eng", ["compiled", "python"])
+    def test_every_nth_and_sae_only(self, eng):
         design, ref = paper_cascade(), step_ref(40)
         dist = Disturbances.draw(NOISE2, 10, 40, 3)
-        full = simulate_fast(design, ref, PAPER.plant, dist)
+        full = simulate(controller(design, ref), PAPER.plant, dist, engine=eng)
         for keep, kept in ((3, [3, 6, 9, 10]), ("sae", [10]), (1, list(range(1, 11)))):
-            part = simulate_fast(design, ref, PAPER.plant, dist, keep=keep)
-            assert isinstance(part, CampaignResult)
+            part = simulate(controller(design, ref), PAPER.plant, dist, keep=keep, engine=eng)
             np.testing.assert_array_equal(part.kept, kept)
             rows = np.array(kept) - 1
             np.testing.assert_array_equal(part.y, full.y[:, rows])
@@ -404,9 +586,10 @@ class TestKeep:
         # a campaign drawn batch by batch equals the one drawn at once, SAE kept only
         design, ref = paper_cascade(), step_ref(30)
         dist = Disturbances.draw(NOISE2, 9, 30, 8)
-        full = simulate_fast(design, ref, PAPER.plant, dist)
-        monkeypatch.setattr(engine, "BLOCK_BYTES", 2 * 31 * 8 * 2)  # two batches at a time
-        part = simulate_fast(design, ref, PAPER.plant, DisturbanceDraw(NOISE2, 9, 8), keep="sae")
+        full = simulate(controller(design, ref), PAPER.plant, dist)
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * 31 * 8 * 2)  # two batches at a time
+        draw = DisturbanceDraw(NOISE2, 9, 8)
+        part = simulate(controller(design, ref), PAPER.plant, draw, keep="sae")
         np.testing.assert_array_equal(part.d[:, 0], dist.d[:, -1])
         np.testing.assert_array_equal(part.u[0], full.u[-1])
         np.testing.assert_allclose(part.sae, full.sae, rtol=1e-12)
@@ -414,8 +597,9 @@ class TestKeep:
     def test_divergence_with_thinned_signals(self):
         design, ref = paper_cascade(), step_ref(60)
         dist = Disturbances.draw(NOISE2, 8, 60, 1)
-        full = simulate_fast(design, ref, unstable_plant(20.0), dist)
-        part = simulate_fast(design, ref, unstable_plant(20.0), dist, keep=3)
+        full = simulate(controller(design, ref), unstable_plant(20.0), dist)
+        pair = both(design, ref, unstable_plant(20.0), dist, keep=3)
+        part, _ = assert_both_agree(pair)
         assert part.diverged_at == full.diverged_at == (6, 59)
         np.testing.assert_array_equal(part.u, full.u[[2, 5, 7]])  # batch 6 partly NaN, 8 NaN
         np.testing.assert_array_equal(np.isinf(part.sae), np.isinf(full.sae))
@@ -423,66 +607,17 @@ class TestKeep:
 
     @pytest.mark.parametrize("keep", [0, -1, "some", 2.0, True])
     def test_bad_keep(self, keep):
-        design, ref = paper_cascade(), step_ref(20)
+        ctrl = controller(paper_cascade(), step_ref(20))
         with pytest.raises(SimulationError, match="keep must be"):
-            simulate_fast(design, ref, PAPER.plant, Disturbances.zeros(2, 20), keep=keep)
-
-    def test_python_engine_keeps_the_same(self):
-        design, ref = paper_baseline(), step_ref(30)
-        dist = DisturbanceDraw(NOISE2, 5, 2)
-        fast = simulate_fast(design, ref, PAPER.plant, dist, keep=2)
-        slow = simulate_fast(design, ref, PAPER.plant, dist, keep=2, engine="python")
-        np.testing.assert_array_equal(fast.kept, slow.kept)
-        assert_same_signal(fast.u, slow.u)
-        np.testing.assert_allclose(fast.sae, slow.sae, rtol=1e-9)
-        np.testing.assert_allclose(fast.rmse, slow.rmse, rtol=1e-9)
+            simulate(ctrl, PAPER.plant, Disturbances.zeros(2, 20), keep=keep)
 
 
-class FilteredController(IntegratedController):
-    """The next batch learns from Q times the batch just closed (test reference)."""
-
-    Q = None
-
-    def end_batch(self):
-        p, S = self._pad, self.stages
-        batch = BatchRecord(self._cur[:S, p:], self._cur[S, p:])  # record the batch as run
-        super().end_batch()
-        return batch
-
-    def _on_end_batch(self):
-        p = self._pad
-        for row in self._prev:
-            row[p:] = self.Q @ row[p:]
-        self._y0p_ext = self._held(self._prev[0])
-
-
-class TestMemoryFilter:
-    def test_identity_changes_nothing(self):
-        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
-        plain = simulate_fast(design, ref, plant, dist)
-        ident = simulate_fast(design, ref, plant, dist, memory_filter=np.eye(ref.size))
-        np.testing.assert_array_equal(plain.u, ident.u)
-
-    def test_filter_against_a_filtering_controller(self):
-        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
-        n = ref.size
-        # a symmetric three-tap smoother along t: (x(t-1) + 2 x(t) + x(t+1)) / 4
-        Q = (2 * np.eye(n) + np.eye(n, k=1) + np.eye(n, k=-1)) / 4
-        FilteredController.Q = Q
-        expected = simulate(FilteredController(design, ref), CascadePlant(plant), dist)
-        for eng in ("compiled", "python"):
-            got = simulate_fast(design, ref, plant, dist, memory_filter=Q, engine=eng)
-            assert_same_run(got, expected)
-        plain = simulate_fast(design, ref, plant, dist)
-        assert not np.allclose(plain.u[1:], expected.u[1:])  # the filter does act
-
+class TestLearningFilter:
     @pytest.mark.parametrize("recorded", [False, True])
     def test_design_with_a_learning_filter(self, recorded):
-        # design.filter (the learning filter of docs/analysis.md) is read by the engine
-        # itself: the same runs as the step-by-step controller that filters its memory,
-        # recorded batch 0 included.
-        from cascade_ilc.learning_filter import LearningFilter
-
+        # design.filter (the learning filter of docs/analysis.md) is applied by the kernel
+        # to the memory: the same runs as the step-by-step controller that filters its
+        # memory, recorded batch 0 (filtered like every memory) included.
         w = PAPER.design
         design = design_cascade(
             PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=LearningFilter(0.8, 2)
@@ -494,40 +629,26 @@ class TestMemoryFilter:
             BatchRecord(rng.normal(size=(2, T + 1)), rng.normal(size=T + 1)) if recorded else None
         )
         dist = Disturbances.draw([PAPER.d0, PAPER.d1], 6, T, seed=2)
-        expected = simulate(
-            IntegratedController(design, ref, batch0), CascadePlant(PAPER.plant), dist
-        )
-        for eng in ("compiled", "python"):
-            got = simulate_fast(design, ref, PAPER.plant, dist, initial_batch=batch0, engine=eng)
-            assert_same_run(got, expected)
-        with pytest.raises(SimulationError, match="memory_filter must not be given as well"):
-            simulate_fast(design, ref, PAPER.plant, dist, memory_filter=np.eye(T + 1))
-
-    def test_bad_filter(self):
-        design, ref = paper_cascade(), step_ref(20)
-        with pytest.raises(
-            SimulationError, match=r"memory_filter must be a function or a finite \(21, 21\)"
-        ):
-            simulate_fast(
-                design, ref, PAPER.plant, Disturbances.zeros(2, 20), memory_filter=np.eye(20)
-            )
+        fast, _ = assert_both_agree(both(design, ref, PAPER.plant, dist, initial_batch=batch0))
+        plain = reference_run(paper_cascade(), ref, PAPER.plant, dist, initial_batch=batch0)
+        assert not np.allclose(plain.u[1:], fast.u[1:])  # the filter does act
 
 
 class TestFallback:
     @pytest.fixture
     def no_numba(self, monkeypatch):
-        monkeypatch.setattr(engine, "_KERNEL", None)
-        monkeypatch.setattr(engine, "_KERNEL_ERROR", "numba is not installed (test)")
-        monkeypatch.setattr(engine, "_WARNED", False)
+        monkeypatch.setattr(compiled, "_KERNEL", None)
+        monkeypatch.setattr(compiled, "_KERNEL_ERROR", "numba is not installed (test)")
+        monkeypatch.setattr(compiled, "_WARNED", False)
 
     def test_auto_falls_back_with_a_message(self, no_numba):
         design, ref, plant, dist = case("three stages, other plant orders")
-        assert not engine.compiled_available()
+        assert not compiled.compiled_available()
         with pytest.warns(RuntimeWarning, match="numba is not installed.*pure-Python"):
-            slow = simulate_fast(design, ref, plant, dist)
-        assert_same_run(slow, reference_run(design, ref, plant, dist), rel=1e-15)
+            slow = simulate(controller(design, ref), plant, dist)
+        np.testing.assert_array_equal(slow.u, reference_run(design, ref, plant, dist).u)
         with pytest.raises(SimulationError, match="compiled engine is not available"):
-            simulate_fast(design, ref, plant, dist, engine="compiled")
+            simulate(controller(design, ref), plant, dist, engine="compiled")
 
     def test_scenario_falls_back(self, no_numba):
         with pytest.warns(RuntimeWarning, match="numba is not installed"):
@@ -538,46 +659,52 @@ class TestFallback:
 
     def test_python_engine_needs_no_numba(self, no_numba):
         design, ref, plant, dist = case("paper, Solution 1 (explodes)")
-        simulate_fast_ensemble(design, ref, plant, [dist, dist], engine="python")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # engine="python" does not even look for numba
+            ens = simulate_ensemble(controller(design, ref), plant, [dist, dist], engine="python")
+        assert len(ens) == 2
+        np.testing.assert_array_equal(ens.u[1], reference_run(design, ref, plant, dist).u)
 
     def test_compile_failure_falls_back(self, monkeypatch):
         # numba present but unable to compile: the same fall-back, with numba's reason
-        monkeypatch.setattr(engine, "_KERNEL", None)
-        monkeypatch.setattr(engine, "_KERNEL_ERROR", None)
-        monkeypatch.setattr(engine, "_WARNED", False)
-        monkeypatch.setattr(engine, "_smoke_arguments", lambda: ("not", "arrays"))
+        monkeypatch.setattr(compiled, "_KERNEL", None)
+        monkeypatch.setattr(compiled, "_KERNEL_ERROR", None)
+        monkeypatch.setattr(compiled, "_WARNED", False)
+        monkeypatch.setattr(compiled, "_smoke_arguments", lambda: ("not", "arrays"))
         design, ref, plant, dist = case("paper, Solution 1 (explodes)")
         with pytest.warns(RuntimeWarning, match="numba could not compile the engine"):
-            slow = simulate_fast(design, ref, plant, dist)
-        assert_same_run(slow, reference_run(design, ref, plant, dist), rel=1e-15)
+            slow = simulate(controller(design, ref), plant, dist)
+        np.testing.assert_array_equal(slow.u, reference_run(design, ref, plant, dist).u)
 
     def test_bad_engine(self):
+        ctrl = controller(paper_cascade(), step_ref(20))
         with pytest.raises(SimulationError, match="engine must be one of"):
-            simulate_fast(
-                paper_cascade(), step_ref(20), PAPER.plant, Disturbances.zeros(1, 20), engine="c"
-            )
+            simulate(ctrl, PAPER.plant, Disturbances.zeros(1, 20), engine="c")
 
 
 class TestCompiledOnce:
     def test_one_signature(self):
         # every call above and below uses the same argument types: compiled once
         design, ref, plant, dist = case("three stages, Solution 1")
-        simulate_fast(design, ref, plant, dist, memory_filter=np.eye(ref.size))
-        simulate_fast_ensemble(design, ref, perturbed_plants(plant, 2, 0.01, 0), dist)
-        simulate_fast_ensemble(design, ref, plant, DisturbanceDraw(NOISE3, 2, (1, 2)), keep="sae")
-        assert engine.compiled_available()
-        assert len(engine._kernel().signatures) == 1
+        simulate(controller(design, ref, stages=3), plant, dist)
+        simulate_ensemble(
+            controller(design, ref, stages=3), perturbed_plants(plant, 2, 0.01, 0), dist
+        )
+        draw = DisturbanceDraw(NOISE3, 2, (1, 2))
+        simulate_ensemble(controller(design, ref, stages=3), plant, draw, keep="sae")
+        assert compiled.compiled_available()
+        assert len(compiled._kernel().signatures) == 1
 
     def test_second_process_loads_the_cache(self):
-        simulate_fast(paper_cascade(), step_ref(20), PAPER.plant, Disturbances.zeros(1, 20))
+        simulate(controller(paper_cascade(), step_ref(20)), PAPER.plant, Disturbances.zeros(1, 20))
         code = (
-            "import numpy as np, cascade_ilc.engine as e;"
-            "from cascade_ilc.scenarios import paper_scenario, make_design;"
-            "from cascade_ilc.simulation import Disturbances;"
+            "import cascade_ilc.engine._compiled as c;"
+            "from cascade_ilc.scenarios import paper_scenario, make_controller;"
+            "from cascade_ilc.simulation import Disturbances, simulate;"
             "p = paper_scenario();"
-            "e.simulate_fast(make_design(p, 'solution2'), p.reference, p.plant,"
-            " Disturbances.zeros(1, p.T));"
-            "s = e._kernel().stats; print(sum(s.cache_hits.values()), sum(s.cache_misses.values()))"
+            "simulate(make_controller(p, 'solution2'), p.plant, Disturbances.zeros(1, p.T),"
+            " engine='compiled');"
+            "s = c._kernel().stats; print(sum(s.cache_hits.values()), sum(s.cache_misses.values()))"
         )
         out = subprocess.run(
             [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
@@ -588,45 +715,27 @@ class TestCompiledOnce:
 
 class TestValidation:
     @pytest.mark.parametrize(
-        ("change", "error", "match"),
+        ("change", "match"),
         [
-            ({"design": object()}, DesignError, "design must be a CascadeDesign"),
-            ({"reference": [1.0]}, SimulationError, "reference must hold"),
-            ({"plant": object()}, SimulationError, "run any other BatchPlant with simulate"),
-            ({"plant": PLANT3}, SimulationError, "the plant has 3 stages, the design reads 2"),
-            ({"disturbances": 3}, SimulationError, "disturbances must be Disturbances"),
-            ({"disturbances": Disturbances.zeros(2, 21)}, SimulationError, "cover t = 0..21"),
-            ({"disturbances": Disturbances.zeros(2, 20, 3)}, SimulationError, "disturbances 3"),
-            (
-                {"disturbances": [Disturbances.zeros(2, 20)] * 2},
-                SimulationError,
-                "describe one run",
-            ),
-            ({"initial_batch": "x"}, SimulationError, "initial_batch must be a BatchRecord"),
-            ({"observed": (0, 2)}, SimulationError, "the plant has 2 stages, the design reads 3"),
-            ({"observed": (1, 2)}, DesignError, "observed must give"),
+            ({"plant": object()}, "plant must have stages, start_batch"),
+            ({"plant": PLANT3}, "the plant has 3 stages, the controller 2"),
+            ({"disturbances": 3}, "disturbances must be Disturbances or a DisturbanceDraw"),
+            ({"disturbances": Disturbances.zeros(2, 21)}, "cover t = 0..21"),
+            ({"disturbances": Disturbances.zeros(2, 20, 3)}, "the disturbances 3"),
+            ({"disturbances": DisturbanceDraw(NOISE2, 2, (1, 2))}, "describe one run"),
+            ({"aborts": {5: 1}}, "aborts row must be an integer in 0..1"),
+            ({"learn_aborted": 1}, "learn_aborted must be True or False"),
         ],
     )
-    def test_bad_arguments(self, change, error, match):
+    def test_bad_arguments(self, change, match):
         args = {
-            "design": paper_cascade(),
-            "reference": step_ref(20),
             "plant": PAPER.plant,
             "disturbances": Disturbances.zeros(2, 20),
-        }
-        args.update(change)
-        with pytest.raises(error, match=match):
-            simulate_fast(**args)
-
-    def test_observed_with_a_baseline(self):
-        with pytest.raises(SimulationError, match="observed applies to a cascade design"):
-            simulate_fast(
-                paper_baseline(),
-                step_ref(20),
-                PAPER.plant,
-                Disturbances.zeros(1, 20),
-                observed=(0, 1),
-            )
+        } | change
+        extra = {k: v for k, v in args.items() if k not in ("plant", "disturbances")}
+        ctrl = controller(paper_cascade(), step_ref(20))
+        with pytest.raises(SimulationError, match=match):
+            simulate(ctrl, args["plant"], args["disturbances"], **extra)
 
     @pytest.mark.parametrize(
         ("kwargs", "match"),
@@ -652,34 +761,40 @@ class TestValidation:
         values = np.arange(6 * 21, dtype=float).reshape(6, 21)
         specs = (SignalSpec(values=values), SignalSpec(noise=1.0))
         design, ref = paper_cascade(), step_ref(20)
-        full = simulate_fast(design, ref, PAPER.plant, Disturbances.draw(specs, 6, 20, 0))
-        monkeypatch.setattr(engine, "BLOCK_BYTES", 2 * 21 * 8 * 2)
-        part = simulate_fast(design, ref, PAPER.plant, DisturbanceDraw(specs, 6, 0), keep=1)
+        full = simulate(controller(design, ref), PAPER.plant, Disturbances.draw(specs, 6, 20, 0))
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * 21 * 8 * 2)
+        part = simulate(controller(design, ref), PAPER.plant, DisturbanceDraw(specs, 6, 0), keep=1)
         np.testing.assert_array_equal(part.d, full.d)
         np.testing.assert_array_equal(part.u, full.u)
 
     def test_result_checks(self):
+        y, u = np.zeros((2, 1, 3)), np.zeros((1, 3))
         with pytest.raises(SimulationError, match="kept must be increasing"):
-            CampaignResult("", np.ones(3), [2, 1], np.zeros((2, 2, 3)), np.zeros((2, 3)),
-                           np.zeros((2, 2, 3)), np.zeros(2), np.zeros(2))  # fmt: skip
-        with pytest.raises(SimulationError, match="u has shape"):
-            CampaignResult("", np.ones(3), [1], np.zeros((2, 1, 3)), np.zeros((2, 3)),
-                           np.zeros((2, 1, 3)), np.zeros(2), np.zeros(2))  # fmt: skip
-        res = CampaignResult("", np.ones(3), [2], np.zeros((2, 1, 3)), np.zeros((1, 3)),
-                             np.zeros((2, 1, 3)), np.zeros(2), np.zeros(2))  # fmt: skip
-        assert not res.y.flags.writeable and res.kept.tolist() == [2]
+            SimulationResult("", np.ones(3), y, u, y, kept=[3], sae=np.zeros(2), rmse=np.zeros(2))
+        with pytest.raises(SimulationError, match="give both sae and rmse"):
+            SimulationResult("", np.ones(3), y, u, y, kept=[2], sae=np.zeros(2))
+        with pytest.raises(SimulationError, match="must be given when not every batch"):
+            SimulationResult("", np.ones(3), y, u, y, kept=[2])
+        res = SimulationResult("", np.ones(3), y, u, y, kept=[2], sae=np.zeros(2), rmse=np.ones(2))
+        assert not res.y.flags.writeable and res.kept.tolist() == [2] and res.batches == 2
 
 
 class TestPerturbedPlants:
-    def test_reproducible_and_structured(self):
+    def test_the_documented_draw(self):
+        # every coefficient times 1 + scale n, n standard normal from default_rng(seed)
+        # drawn stage by stage (A then B), member by member; A[0] = 1 and zeros kept
         a = perturbed_plants(PAPER.plant, 4, 0.1, seed=3)
-        b = perturbed_plants(PAPER.plant, 4, 0.1, seed=3)
-        assert a == b and len(a) == 4 and a[0] != a[1]
+        assert a == perturbed_plants(PAPER.plant, 4, 0.1, seed=3) and len(a) == 4
+        rng = np.random.default_rng(3)
         for c in a:
             for st, nominal in zip(c.stages, PAPER.plant.stages, strict=True):
+                A = nominal.A * (1.0 + 0.1 * rng.standard_normal(nominal.A.size))
+                B = nominal.B * (1.0 + 0.1 * rng.standard_normal(nominal.B.size))
+                np.testing.assert_array_equal(st.A[1:], A[1:])
+                np.testing.assert_array_equal(st.B, B)
                 assert st.A[0] == 1.0 and st.name == nominal.name
                 np.testing.assert_array_equal(st.B == 0, nominal.B == 0)  # b_0 = 0 kept
-                np.testing.assert_allclose(st.A, nominal.A, rtol=0.6)
+        assert a[0] != a[1]
 
     def test_zero_scale_is_nominal(self):
         assert perturbed_plants(PAPER.plant, 2, 0.0, seed=0) == (PAPER.plant, PAPER.plant)
@@ -698,205 +813,13 @@ class TestPerturbedPlants:
             perturbed_plants(*args)
 
 
-# -- the fast step-by-step controller -----------------------------------------------------
-
-
-def replay(ctrl, ref_run: SimulationResult, inner=True):
-    """Feed a recorded closed loop's measurements to ``ctrl``; return its inputs."""
-    S = ref_run.stages
-    u = np.empty_like(ref_run.u)
-    for j in range(ref_run.batches):
-        ctrl.start_batch()
-        for t in range(ref_run.T + 1):
-            y = ref_run.y[: S - 1, j, t]
-            u[j, t] = ctrl.step(y[0] if S == 2 else y)
-            if inner:
-                ctrl.observe_inner(ref_run.y[S - 1, j, t])
-        ctrl.end_batch()
-    return u
-
-
-class TestFastController:
-    @pytest.mark.parametrize(
-        "name",
-        [
-            "paper, Solution 2 (mismatch, noise)",
-            "paper, Solution 1 (explodes)",
-            "three stages, other plant orders",
-            "three stages, Solution 1",
-        ],
-    )
-    def test_same_inputs(self, name):
-        design, ref, plant, dist = case(name)
-        expected = reference_run(design, ref, plant, dist)
-        stages = len(plant.stages) if not hasattr(design, "C") else None
-        got = replay(FastController(design, ref, stages=stages), expected)
-        np.testing.assert_allclose(got, expected.u, rtol=0, atol=1e-12 * np.max(np.abs(expected.u)))
-
-    def test_in_simulate_with_a_recorded_batch_and_observed(self):
-        model = MODEL3.observed((0, 2))
-        design = design_cascade(model, 5, 2, 1.0, 2.0, 10.0)
-        ref, dist = step_ref(30), Disturbances.draw(NOISE3, 3, 30, 1)
-        rng = np.random.default_rng(0)
-        batch0 = BatchRecord(rng.normal(size=(3, 31)), rng.normal(size=31))
-        expected = reference_run(design, ref, PLANT3, dist, initial_batch=batch0, observed=(0, 2))
-        ctrl = FastController(design, ref, batch0, observed=(0, 2))
-        got = simulate(ctrl, CascadePlant(PLANT3), dist)
-        np.testing.assert_allclose(
-            got.u, expected.u, rtol=0, atol=1e-12 * np.max(np.abs(expected.u))
-        )
-        assert ctrl.stages == 3 and ctrl.observed == (0, 2) and ctrl.k == 4
-        ref_ctrl = IntegratedController(design, ref, batch0, observed=(0, 2))
-        simulate(ref_ctrl, CascadePlant(PLANT3), dist)
-        np.testing.assert_allclose(ctrl.memory.u, ref_ctrl.memory.u, rtol=1e-12)
-        np.testing.assert_allclose(ctrl.memory.y, ref_ctrl.memory.y, rtol=1e-12)
-
-    def test_nonlinear_plant(self):
-        class SaturatingValve:
-            """y1 = 3 tanh(u / 3) through a first-order lag: not a CARMA process."""
-
-            stages = 2
-
-            def start_batch(self):
-                self.y0 = self.y1 = 0.0
-
-            def measure(self, d):
-                self.y0 = 0.9 * self.y0 + 0.5 * self.y1 + d[0]
-                return self.y0
-
-            def apply(self, u, d):
-                self.y1 = 0.5 * self.y1 + 3 * np.tanh(u / 3) + d[1]
-                return self.y1
-
-        design, ref = paper_cascade(), np.full(31, 2.0)
-        dist = Disturbances.draw(NOISE2, 4, 30, 0)
-        a = simulate(IntegratedController(design, ref), SaturatingValve(), dist)
-        b = simulate(FastController(design, ref), SaturatingValve(), dist)
-        np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-12 * np.max(np.abs(a.u)))
-        with pytest.raises(SimulationError, match="simulate"):
-            simulate_fast(design, ref, SaturatingValve(), dist)
-
-    @pytest.mark.parametrize("learn", [False, True])
-    @pytest.mark.parametrize(
-        "name", ["paper, Solution 2 (mismatch, noise)", "three stages, Solution 1"]
-    )
-    def test_saturating_actuator_and_aborted_batches(self, name, learn):
-        # the applied input is reported back (observe_inner(applied_u=)), and an aborted
-        # batch is learned from or not: FastController follows the base class exactly
-        design, ref, plant, dist = case(name)
-        runs = []
-        S = len(plant.stages)
-        twins = (
-            IntegratedController(design, ref)
-            if hasattr(design, "C")
-            else BaselineController(design, ref, stages=S),
-            FastController(design, ref, stages=None if hasattr(design, "C") else S),
-        )
-        for ctrl in twins:
-            actuator = SaturatingPlant(CascadePlant(plant), lower=-50.0, upper=60.0, rate=8.0)
-            runs.append(simulate(ctrl, actuator, dist, aborts={2: 25}, learn_aborted=learn))
-        expected, got = runs
-        assert expected.aborted.tolist() == [False, False, True] + [False] * (dist.batches - 3)
-        np.testing.assert_array_equal(got.aborted, expected.aborted)
-        assert_same_signal(got.u, expected.u, rel=1e-12)
-        assert_same_signal(got.y, expected.y, rel=1e-12)
-
-    def test_report_applied_and_current(self):
-        design, ref = paper_cascade(), step_ref(4)
-        ctrl, twin = FastController(design, ref), IntegratedController(design, ref)
-        for c in (ctrl, twin):
-            c.start_batch()
-            c.step(1.0)
-            c.report_applied(0.25)
-            with pytest.raises(SimulationError, match="must be finite"):
-                c.observe_inner(np.nan, applied_u=0.5)  # refused: the memory is unchanged
-            c.observe_inner(2.0)
-            c.step(3.0)
-            c.observe_inner(1.0, applied_u=-0.5)
-        np.testing.assert_array_equal(ctrl.current.u, twin.current.u)
-        np.testing.assert_array_equal(ctrl.current.u[:2], [0.25, -0.5])
-        assert ctrl.abort_batch(learn=True) == twin.abort_batch(learn=True) == 2
-        np.testing.assert_array_equal(ctrl.memory.u, twin.memory.u)
-        ctrl.start_batch()
-        twin.start_batch()
-        assert ctrl.step(1.0) == pytest.approx(twin.step(1.0), rel=1e-12)
-
-    def test_call_order_and_bad_measurements(self):
-        design, ref = paper_cascade(), step_ref(3)
-        ctrl, twin = FastController(design, ref), IntegratedController(design, ref)
-        with pytest.raises(CallOrderError, match="start_batch"):
-            ctrl.step(1.0)
-        ctrl.start_batch()
-        twin.start_batch()
-        with pytest.raises(SimulationError, match="must be finite"):
-            ctrl.step(float("nan"))
-        with pytest.raises(SimulationError, match="must be a number"):
-            ctrl.step("1")
-        with pytest.raises(CallOrderError, match="observe_inner"):
-            ctrl.observe_inner(1.0)
-        assert ctrl.step(2.0) == pytest.approx(twin.step(2.0), rel=1e-12)  # memory unchanged
-        with pytest.raises(CallOrderError, match="observe_inner"):
-            ctrl.step(1.0)
-        with pytest.raises(SimulationError, match="must be finite"):
-            ctrl.observe_inner(np.inf)
-        ctrl.observe_inner(np.float64(0.5))
-        twin.observe_inner(0.5)
-        with pytest.raises(CallOrderError, match="incomplete"):
-            ctrl.end_batch()
-        for _ in range(3):
-            assert ctrl.step(1) == pytest.approx(twin.step(1), rel=1e-12)
-            ctrl.observe_inner(-1.0)
-            twin.observe_inner(-1.0)
-        with pytest.raises(CallOrderError, match="call end_batch"):
-            ctrl.step(1.0)
-        np.testing.assert_allclose(ctrl.end_batch().u, twin.end_batch().u, rtol=1e-12)
-
-    def test_three_stage_measurements_and_baseline_without_inner(self):
-        design = design_cascade(MODEL3, 4, 2, 1.0, 1.0, 1.0)
-        ctrl = FastController(design, step_ref(5))
-        ctrl.start_batch()
-        with pytest.raises(SimulationError, match="takes the 2 output"):
-            ctrl.step(1.0)
-        ctrl.step([1.0, 2.0])
-        base = FastController(paper_baseline(), step_ref(5), stages=3)
-        twin = BaselineController(paper_baseline(), step_ref(5), stages=3)
-        base.start_batch()
-        twin.start_batch()
-        for t in range(6):  # observe_inner is optional for the baseline
-            assert base.step([t, 1.0]) == pytest.approx(twin.step([t, 1.0]), rel=1e-12)
-        np.testing.assert_allclose(base.end_batch().u, twin.end_batch().u, rtol=1e-12)
-
-    def test_overflow(self):
-        ref = np.full(6, 1e308)
-        y = np.zeros((2, 6))
-        y[0] = -1e308
-        ctrl = FastController(paper_cascade(), ref, BatchRecord(y, np.zeros(6)))
-        ctrl.start_batch()
-        with pytest.raises(SimulationError, match="overflow"):
-            ctrl.step(0.0)
-        assert ctrl.t == -1
-
-    @pytest.mark.parametrize(
-        ("args", "kwargs", "error", "match"),
-        [
-            ((object(),), {}, DesignError, "needs a CascadeDesign or BaselineDesign"),
-            ((paper_cascade(),), {"stages": 3}, SimulationError, "stages must be 2"),
-            ((paper_baseline(),), {"stages": 1}, SimulationError, "stages must be an integer"),
-            ((paper_baseline(),), {"observed": (0, 1)}, SimulationError, "observed applies"),
-        ],
-    )
-    def test_bad_arguments(self, args, kwargs, error, match):
-        with pytest.raises(error, match=match):
-            FastController(*args, step_ref(5), **kwargs)
-
-
 class TestResultsShareNoWritableMemory:
     def test_engine_hands_over_read_only_arrays(self):
         design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
-        res = simulate_fast(design, ref, plant, dist)
+        res = simulate(controller(design, ref), plant, dist)
         assert not res.y.flags.writeable and not res.u.flags.writeable
         assert np.shares_memory(res.d, dist.d)  # the frozen disturbances, not a copy
-        part = simulate_fast(design, ref, plant, dist, keep="sae")
+        part = simulate(controller(design, ref), plant, dist, keep="sae")
         assert not part.sae.flags.writeable and not part.y.flags.writeable
 
     def test_writable_input_is_copied(self):
@@ -913,46 +836,18 @@ class TestResultsShareNoWritableMemory:
         assert SimulationResult("", np.ones(3), frozen_y, u, d).y is frozen_y
 
 
-class TestMemoryFilterFunction:
-    def test_function_equals_matrix(self):
-        design, ref, plant, dist = case("three stages, other plant orders")
-        n = ref.size
-        Q = (2 * np.eye(n) + np.eye(n, k=1) + np.eye(n, k=-1)) / 4
-        seen = []
-
-        def smooth(rows):
-            seen.append(rows.shape)
-            return rows @ Q.T
-
-        by_matrix = simulate_fast(design, ref, plant, dist, memory_filter=Q)
-        by_function = simulate_fast(design, ref, plant, dist, memory_filter=smooth)
-        assert_same_run(by_function, by_matrix, rel=1e-12)
-        assert seen == [(4, n)] * dist.batches  # every batch, rows y0, y1, y2, u
-        slow = simulate_fast(design, ref, plant, dist, memory_filter=smooth, engine="python")
-        assert_same_run(slow, by_matrix)
-        ens = simulate_fast_ensemble(design, ref, plant, [dist, dist], memory_filter=smooth)
-        np.testing.assert_allclose(ens.u[1], by_matrix.u, rtol=1e-12)
-
-    def test_bad_result(self):
-        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
-        with pytest.raises(SimulationError, match="memory_filter must return finite rows"):
-            simulate_fast(design, ref, plant, dist, memory_filter=lambda rows: rows[:1])
-        with pytest.raises(SimulationError, match="memory_filter's result must be"):
-            simulate_fast(design, ref, plant, dist, memory_filter=lambda rows: "x")
-
-
 class TestSpecializedKernels:
     """Kernels generated for one structure (cascade_ilc._kernels) give the same numbers."""
 
     @pytest.fixture(autouse=True)
     def always(self, monkeypatch):
-        monkeypatch.setattr(engine, "SPECIALIZE_SAMPLES", 0)  # every run specializes
+        monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)  # every run specializes
 
     def specialized(self, design, plant, observed=None):
         from cascade_ilc import _kernels
 
         rows = (0,) if not hasattr(design, "C") else (observed or tuple(range(design.stages)))
-        law, plants = engine._law_of(design, rows), engine._plants_of((plant,))
+        law, plants = _law_of(design, rows), _plants_of((plant,))
         key = _kernels.structure(
             plants.stages, plants.n, plants.m, law.rows, law.last, law.width, law.moves.size
         )
@@ -970,29 +865,28 @@ class TestSpecializedKernels:
     def test_cases(self, name):
         # the paper's two laws, three stages, and a divergence (every code path)
         design, ref, plant, dist = case(name)
-        fast = simulate_fast(design, ref, plant, dist)
+        assert_both_agree(both(design, ref, plant, dist))
         assert self.specialized(design, plant)
-        assert_same_run(fast, reference_run(design, ref, plant, dist))
 
     @pytest.mark.parametrize("seed", [0, 1, 2])
     def test_random_chains_with_filter_and_recorded_batch(self, seed):
-        # random S = 2..4, orders, horizons; a banded memory filter; a recorded batch 0
+        # random S = 2..4, orders, horizons; a learning filter; a recorded batch 0
         rng = np.random.default_rng(100 + seed)
         S = 2 + seed % 3
         model, plant = random_chain(rng, S), random_chain(rng, S)
         N = int(rng.integers(S, 8))
         M = int(rng.integers(1, N + 1))
         T, K = int(rng.integers(5, 30)), 3
-        design = design_cascade(model, N, M, 1.0, rng.uniform(0, 5), rng.uniform(1, 10))
+        filt = LearningFilter(1.2, 2)
+        design = design_cascade(
+            model, N, M, 1.0, rng.uniform(0, 5), rng.uniform(1, 10), filter=filt
+        )
         ref = rng.normal(size=T + 1) * 10
         dist = Disturbances.draw([SignalSpec(noise=1.0)] * S, K, T, seed)
         batch0 = BatchRecord(rng.normal(size=(S, T + 1)), rng.normal(size=T + 1))
-        Q = (2 * np.eye(T + 1) + np.eye(T + 1, k=1) + np.eye(T + 1, k=-1)) / 4
-        FilteredController.Q = Q
-        expected = simulate(FilteredController(design, ref, batch0), CascadePlant(plant), dist)
-        got = simulate_fast(design, ref, plant, dist, initial_batch=batch0, memory_filter=Q)
-        assert self.specialized(design, plant)
-        assert_same_run(got, expected)
+        assert_both_agree(both(design, ref, plant, dist, initial_batch=batch0))
+        unfiltered = dataclasses.replace(design, filter=None)
+        assert self.specialized(unfiltered, plant)
 
     @pytest.mark.parametrize("name", ["diverges in batch 6", "three stages, other plant orders"])
     def test_ensemble_in_lanes_with_divergent_members(self, name):
@@ -1001,7 +895,8 @@ class TestSpecializedKernels:
 
         design, ref, plant, dist = case(name)
         plants = perturbed_plants(plant, 6, 0.3, seed=1)
-        res = simulate_fast_ensemble(design, ref, plants, dist)
+        S = len(plant.stages)
+        res = simulate_ensemble(controller(design, ref, stages=S), plants, dist)
         assert any(k[-1] == _kernels.LANES for k in _kernels._LOADED)
         for e, p in enumerate(plants):
             assert_same_run(res[e], reference_run(design, ref, p, dist))

@@ -12,13 +12,14 @@ from scipy.signal import lfilter
 
 from cascade_ilc import (
     Cascade,
+    IntegratedController,
     SubProcess,
     design_cascade,
     load_scenario,
     paper_scenario,
     robustness,
     run_scenario,
-    simulate_fast,
+    simulate,
     uncertainty_set,
 )
 from cascade_ilc.cli import main
@@ -235,7 +236,7 @@ class TestDesignOnIdentifiedModel:
 
         def sae(model):
             d = design_cascade(model, w.N, w.M, w.alpha, w.beta, w.gamma)
-            return simulate_fast(d, sc.reference, sc.plant, dist).sae
+            return simulate(IntegratedController(d, sc.reference), sc.plant, dist).sae
 
         ident_sae, true_sae = sae(ident.model), sae(sc.plant)
         assert np.mean(ident_sae[9:]) <= 1.5 * np.mean(true_sae[9:])

@@ -1,6 +1,7 @@
 """Tests of cascade_ilc.long_run: verdicts over all batches, checked by long simulations.
 
-Every verdict is checked against the compiled engine (:func:`simulate_fast`) run noise-free
+Every verdict is checked against the compiled engine (:func:`~cascade_ilc.simulation.simulate`)
+run noise-free
 for as many batches as the verdict speaks of, never against the analysis itself.
 """
 
@@ -11,13 +12,13 @@ import numpy as np
 import pytest
 
 from cascade_ilc.analysis import analyze
-from cascade_ilc.design import design_baseline, design_cascade
-from cascade_ilc.engine import simulate_fast
+from cascade_ilc.controllers import BaselineController, IntegratedController
+from cascade_ilc.design import BaselineDesign, design_baseline, design_cascade
 from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.long_run import SETTLED, SETTLED_FLOOR, long_run
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.scenarios import paper_scenario
-from cascade_ilc.simulation import Disturbances
+from cascade_ilc.simulation import Disturbances, simulate
 
 PAPER = paper_scenario()
 # tests/test_analysis.py's three-stage process and its mismatched design model
@@ -91,7 +92,11 @@ def simulated(design, plant, ref, K):
     T = ref.size - 1
     S = len(plant.stages)
     d = Disturbances([np.zeros(T + 1)] * S, batches=K)
-    return np.asarray(simulate_fast(design, ref, plant, d, keep="sae").sae)
+    if isinstance(design, BaselineDesign):
+        ctrl = BaselineController(design, ref, stages=S)
+    else:
+        ctrl = IntegratedController(design, ref)
+    return np.asarray(simulate(ctrl, plant, d, keep="sae").sae)
 
 
 @pytest.fixture(scope="module", params=sorted(CASES))

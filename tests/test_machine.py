@@ -26,7 +26,6 @@ import pytest
 pytest.importorskip("asyncua")
 
 from cascade_ilc.campaign import batch_disturbances
-from cascade_ilc.engine import simulate_fast
 from cascade_ilc.machine import (
     MachineConfig,
     MachineError,
@@ -37,7 +36,7 @@ from cascade_ilc.machine import (
     make_certificate,
     run_control,
 )
-from cascade_ilc.scenarios import load_scenario, make_controller, make_design
+from cascade_ilc.scenarios import load_scenario, make_controller
 from cascade_ilc.simulation import CascadePlant, Disturbances, simulate
 from cascade_ilc.store import LearningStore
 from cascade_ilc.supervisor import Supervisor
@@ -206,11 +205,9 @@ class TestLockstep:
             timeout=BOUND,
         )  # fmt: skip
         assert [c["status"] for c in report.cycles] == ["learned"] * 10
-        # `cascade-ilc run` runs Solution 2 of this scenario with simulate_fast; handed the
-        # machine's disturbances it must give the same SAE (50) batch by batch
-        ref = simulate_fast(
-            make_design(sc, "solution2"), sc.reference, sc.plant, _disturbances(sc, range(1, 11))
-        )
+        # `cascade-ilc run` runs Solution 2 of this scenario with simulate (compiled); handed
+        # the machine's disturbances it must give the same SAE (50) batch by batch
+        ref = simulate(make_controller(sc, "solution2"), sc.plant, _disturbances(sc, range(1, 11)))
         np.testing.assert_allclose(_history(store, "solution2"), ref.sae, rtol=1e-9)
         np.testing.assert_allclose([c["sae"] for c in report.cycles], ref.sae, rtol=1e-9)
         data = json.loads((tmp_path / "r.json").read_text())

@@ -294,11 +294,17 @@ class TestSimulate:
         assert not res.y0.flags.writeable
 
     def test_same_as_step_by_step(self):
-        # simulate() is the documented loop of the step interface, nothing more.
+        # simulate(engine="python") is the documented loop of the step interface, nothing
+        # more (the compiled engine gives the same to rounding: tests/test_engine.py).
         T = 30
         ref = PAPER.reference[: T + 1]
         dist = Disturbances.draw([PAPER.d0, PAPER.d1], 2, T, seed=4)
-        res = simulate(IntegratedController(paper_design(), ref), CascadePlant(PAPER.plant), dist)
+        res = simulate(
+            IntegratedController(paper_design(), ref),
+            CascadePlant(PAPER.plant),
+            dist,
+            engine="python",
+        )
         ctrl, plant = IntegratedController(paper_design(), ref), CascadePlant(PAPER.plant)
         for j in range(2):
             ctrl.start_batch()
@@ -362,48 +368,59 @@ class TestEnsemble:
         ref = PAPER.reference[: T + 1]
         dists = [Disturbances.draw([PAPER.d0, PAPER.d1], K, T, seed=s) for s in range(3)]
         plants = [CascadePlant(PAPER.plant), CascadePlant(PAPER.model), CascadePlant(PAPER.plant)]
-        ens = simulate_ensemble(lambda: IntegratedController(paper_design(), ref), plants, dists)
-        assert len(ens) == 3
-        assert ens.y0.shape == (3, K, T + 1) and ens.sae.shape == (3, K)
-        for name in ("y1", "u", "error"):
-            np.testing.assert_array_equal(getattr(ens, name)[1], getattr(ens[1], name))
-        for e in range(3):
-            single = simulate(IntegratedController(paper_design(), ref), plants[e], dists[e])
-            np.testing.assert_array_equal(ens[e].u, single.u)
-        assert not np.array_equal(ens.u[0], ens.u[2])  # same plant, other noise
+        ctrl = IntegratedController(paper_design(), ref)
+        for engine in ("auto", "python"):
+            ens = simulate_ensemble(ctrl, plants, dists, engine=engine)
+            assert len(ens) == 3 and ctrl.k == 1  # the controller passed is not advanced
+            assert ens.y0.shape == (3, K, T + 1) and ens.sae.shape == (3, K)
+            for name in ("y1", "u", "error"):
+                np.testing.assert_array_equal(getattr(ens, name)[1], getattr(ens[1], name))
+            for e in range(3):
+                one = IntegratedController(paper_design(), ref)
+                single = simulate(one, plants[e], dists[e], engine=engine)
+                np.testing.assert_array_equal(ens[e].u, single.u)
+            assert not np.array_equal(ens.u[0], ens.u[2])  # same plant, other noise
+
+    def test_members_start_from_the_controllers_state(self):
+        T, K = 20, 2
+        ref = PAPER.reference[: T + 1]
+        dist = Disturbances.draw([PAPER.d0, PAPER.d1], K, T, seed=3)
+        ctrl = IntegratedController(paper_design(), ref)
+        simulate(ctrl, PAPER.plant, dist)  # ctrl is now at batch 3
+        ens = simulate_ensemble(ctrl, [PAPER.plant, QuadraticValvePlant()], dist)
+        assert ctrl.k == K + 1
+        for e, plant in enumerate([PAPER.plant, QuadraticValvePlant()]):
+            again = IntegratedController(paper_design(), ref)
+            again.restore(ctrl.state())
+            np.testing.assert_allclose(ens[e].u, simulate(again, plant, dist).u, rtol=1e-12)
 
     def test_broadcast_one_plant(self):
         dists = [
             Disturbances.draw([SignalSpec(), SignalSpec(noise=1)], 2, 10, seed=s) for s in range(4)
         ]
         ens = simulate_ensemble(
-            lambda: IntegratedController(paper_design(), np.ones(11)),
-            CascadePlant(PAPER.model),
-            dists,
+            IntegratedController(paper_design(), np.ones(11)), CascadePlant(PAPER.model), dists
         )
         assert ens.sae.shape == (4, 2)
 
-    def test_factory_must_be_callable(self):
-        with pytest.raises(SimulationError, match="make_controller must be a callable"):
+    def test_controller_checked(self):
+        with pytest.raises(SimulationError, match="controller must be a BatchController"):
             simulate_ensemble(None, CascadePlant(PAPER.model), Disturbances.zeros(2, 10))
 
     def test_members_share_shapes(self):
         dists = [Disturbances.zeros(2, 10), Disturbances.zeros(3, 10)]
-        with pytest.raises(SimulationError, match="members must share K and T"):
+        with pytest.raises(SimulationError, match="same shape"):
             simulate_ensemble(
-                lambda: IntegratedController(paper_design(), np.ones(11)),
-                CascadePlant(PAPER.model),
-                dists,
+                IntegratedController(paper_design(), np.ones(11)), CascadePlant(PAPER.model), dists
             )
 
     def test_member_counts(self):
         dists = [Disturbances.zeros(2, 10)] * 3
         plants = [CascadePlant(PAPER.model)] * 2
+        ctrl = IntegratedController(paper_design(), np.ones(11))
         with pytest.raises(SimulationError, match="plants must have 1 or 3 members, got 2"):
-            simulate_ensemble(
-                lambda: IntegratedController(paper_design(), np.ones(11)), plants, dists
-            )
+            simulate_ensemble(ctrl, plants, dists)
         with pytest.raises(SimulationError, match="non-empty sequence"):
-            simulate_ensemble(lambda: None, [], dists)
-        with pytest.raises(SimulationError, match="plants must be a BatchPlant or a non-empty"):
-            simulate_ensemble(lambda: None, 3, dists)
+            simulate_ensemble(ctrl, [], dists)
+        with pytest.raises(SimulationError, match="plants must be a BatchPlant or Cascade"):
+            simulate_ensemble(ctrl, 3, dists)

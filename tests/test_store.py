@@ -121,22 +121,6 @@ class TestStateRestore:
         for ra, rb in zip(rest_a, rest_b, strict=True):
             assert np.array_equal(ra.y, rb.y) and np.array_equal(ra.u, rb.u)
 
-    @pytest.mark.parametrize("S", [2, 3])
-    def test_fast_controller(self, S):
-        # The engine's FastController (the collapsed law) restores its memory too.
-        from cascade_ilc.engine import FastController
-
-        model = two_stage() if S == 2 else three_stage()
-        d = disturbances(S, 5)
-        a = FastController(design_cascade(model, 5, 2, 1.0, 1.0, 2.0), REF)
-        run(a, S, d, range(2))
-        state = a.state()
-        rest_a = run(a, S, d, range(2, 5))
-        b = FastController(design_cascade(model, 5, 2, 1.0, 1.0, 2.0), REF)
-        b.restore(state)
-        rest_b = run(b, S, d, range(2, 5))
-        assert all(np.array_equal(x.u, z.u) for x, z in zip(rest_a, rest_b, strict=True))
-
     def test_loop_form_state_carries_the_outer_ilc_reference(self):
         d = disturbances(2, 2)
         a = controller("loops")

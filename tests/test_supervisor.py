@@ -6,12 +6,11 @@ import pytest
 from cascade_ilc.campaign import resume_campaign, run_campaign
 from cascade_ilc.controllers import IntegratedController
 from cascade_ilc.design import design_cascade
-from cascade_ilc.engine import FastController, simulate_fast_ensemble
 from cascade_ilc.exceptions import ScenarioError
 from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.scenarios import make_design, paper_scenario, scenario_from_dict
-from cascade_ilc.simulation import CascadePlant, Disturbances, simulate
+from cascade_ilc.simulation import CascadePlant, Disturbances, simulate, simulate_ensemble
 from cascade_ilc.store import LearningStore
 from cascade_ilc.supervisor import Supervisor, SupervisorSettings
 
@@ -130,8 +129,8 @@ def test_paper_design_is_frozen_near_its_best():
     dist = Disturbances.draw(PAPER.disturbances, K, PAPER.T, 1)
     sup = Supervisor(SupervisorSettings())
     res = simulate(
-        FastController(make_design(PAPER, "solution2"), PAPER.reference),
-        CascadePlant(PAPER.plant),
+        IntegratedController(make_design(PAPER, "solution2"), PAPER.reference),
+        PAPER.plant,  # compiled, batch by batch (the supervisor acts between batches)
         dist,
         supervisor=sup,
     )
@@ -155,7 +154,8 @@ def test_no_false_alarm_on_a_converging_design():
 
     K = 10_000
     draw = DisturbanceDraw(PAPER.disturbances, K, seeds=(11, 12, 13, 14))
-    res = simulate_fast_ensemble(design, PAPER.reference, PAPER.plant, draw, keep="sae")
+    ctrl = IntegratedController(design, PAPER.reference)
+    res = simulate_ensemble(ctrl, PAPER.plant, draw, keep="sae")
 
     class Still:  # the SAE alone decides (drift not watched): a stand-in controller
         class memory:

@@ -26,10 +26,12 @@ from scipy.signal import lfilter
 
 from cascade_ilc import SweepError, load_sweep, run_sweep
 from cascade_ilc.analysis import choose_filter, robustness, tuning_map, uncertainty_set
-from cascade_ilc.engine import DisturbanceDraw, perturbed_plants, simulate_fast_ensemble
+from cascade_ilc.controllers import IntegratedController
+from cascade_ilc.engine import DisturbanceDraw, perturbed_plants
 from cascade_ilc.identification import BatchData, Identification, identify, plausible_plants
 from cascade_ilc.models import SubProcess
 from cascade_ilc.scenarios import load_scenario, make_design
+from cascade_ilc.simulation import simulate_ensemble
 from cascade_ilc.sweep import SweepResults, SweepTable, main_sweep, run_points, write_report
 from cascade_ilc.sweep._points import _design
 from cascade_ilc.sweep._run import _chunk_size
@@ -251,8 +253,8 @@ class TestIdentifiedPlants:
         # the point by hand on the drawn plants (plant-major members, one noise seed each)
         sc = sweep.scenario
         seeds = sweep.noise(0)
-        run = simulate_fast_ensemble(
-            _design(sweep, p.params), sc.reference, list(drawn),
+        run = simulate_ensemble(
+            IntegratedController(_design(sweep, p.params), sc.reference), list(drawn),
             DisturbanceDraw(sc.disturbances, 3, seeds * 3), keep="sae",
         )  # fmt: skip
         last = run.sae[:, -1]
@@ -304,8 +306,11 @@ class TestRun:
         des = _design(sweep, p.params)
         seeds = sweep.noise(0)
         plants = [q for q in sweep.plants for _ in seeds]
-        run = simulate_fast_ensemble(
-            des, sc.reference, plants, DisturbanceDraw(sc.disturbances, 4, seeds * 3), keep="sae"
+        run = simulate_ensemble(
+            IntegratedController(des, sc.reference),
+            plants,
+            DisturbanceDraw(sc.disturbances, 4, seeds * 3),
+            keep="sae",
         )
         last = run.sae[:, -1].reshape(3, 2).mean(axis=1)
         assert p.figures["nominal_sae"] == last[0] and p.figures["worst_sae"] == last.max()
@@ -375,8 +380,8 @@ class TestRun:
         (p,) = run_points(sweep, [0])
         # by hand: the last batch of both members, u > 10 and |Δt u| > 2 (u(-1) = 0)
         sc = sweep.scenario
-        run = simulate_fast_ensemble(
-            _design(sweep, p.params), sc.reference, sc.plant,
+        run = simulate_ensemble(
+            IntegratedController(_design(sweep, p.params), sc.reference), sc.plant,
             DisturbanceDraw(sc.disturbances, 4, sweep.noise(0)), keep="sae",
         )  # fmt: skip
         u = run.u[:, -1]
@@ -448,8 +453,9 @@ class TestDistributed:
         assert f0.learning_filter == f1.learning_filter
         members = perturbed_plants(sc.plant, 5, 0.02, 1)
         draw = DisturbanceDraw(sc.disturbances, 3, (1, 2, 3, 4, 5))
-        e0 = simulate_fast_ensemble(design, sc.reference, members, draw, keep=2)
-        e1 = simulate_fast_ensemble(design, sc.reference, members, draw, keep=2, executor=ex)
+        law = IntegratedController(design, sc.reference)
+        e0 = simulate_ensemble(law, members, draw, keep=2)
+        e1 = simulate_ensemble(law, members, draw, keep=2, executor=ex)
         for name in ("y", "u", "d", "sae", "rmse", "kept"):
             np.testing.assert_array_equal(getattr(e0, name), getattr(e1, name))
 
@@ -457,10 +463,10 @@ class TestDistributed:
         sc = _scenario(tmp_path)
         design = make_design(sc, "solution2")
         draw = DisturbanceDraw(sc.disturbances, 2, (1, 2, 3))
-        e0 = simulate_fast_ensemble(design, sc.reference, sc.plant, draw, keep="sae")
+        law = IntegratedController(design, sc.reference)
+        e0 = simulate_ensemble(law, sc.plant, draw, keep="sae")
         with ProcessPoolExecutor(2) as pool:
-            e1 = simulate_fast_ensemble(design, sc.reference, sc.plant, draw, keep="sae",
-                                        executor=pool)  # fmt: skip
+            e1 = simulate_ensemble(law, sc.plant, draw, keep="sae", executor=pool)
         np.testing.assert_array_equal(e0.sae, e1.sae)
         np.testing.assert_array_equal(e0.y, e1.y)
 

@@ -10,7 +10,7 @@ import pytest
 
 from cascade_ilc.analysis import analyze, robustness
 from cascade_ilc.cli import main
-from cascade_ilc.engine import simulate_fast_ensemble
+from cascade_ilc.controllers import IntegratedController
 from cascade_ilc.exceptions import DesignError
 from cascade_ilc.identification import BatchData, identify
 from cascade_ilc.learning_filter import LearningFilter
@@ -21,7 +21,7 @@ from cascade_ilc.scenarios import (
     run_scenario,
     scenario_from_dict,
 )
-from cascade_ilc.simulation import Disturbances
+from cascade_ilc.simulation import Disturbances, simulate_ensemble
 from cascade_ilc.tuning import _weights, candidates, scenario_toml, tune, uncertain_plants
 
 PAPER = paper_scenario()
@@ -127,7 +127,8 @@ def test_filter_only_grid_is_reanalysed_and_simulated():
     K = 6000
     d = np.stack([s.repeatable(sc.T) for s in sc.disturbances])
     dist = Disturbances(list(np.repeat(d[:, None, :], K, axis=1)))
-    sae = np.asarray(simulate_fast_ensemble(design, sc.reference, plants, dist, keep="sae").sae)
+    law = IntegratedController(design, sc.reference)
+    sae = np.asarray(simulate_ensemble(law, plants, dist, keep="sae").sae)
     assert np.all(sae[:, -1] <= 1.5 * sae.min(axis=1))
 
 

@@ -27,7 +27,13 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import lfilter
 
-from cascade_ilc import design_cascade, paper_scenario, run_scenario, simulate_fast
+from cascade_ilc import (
+    IntegratedController,
+    design_cascade,
+    paper_scenario,
+    run_scenario,
+    simulate,
+)
 from cascade_ilc.cli import main
 from cascade_ilc.identification import (
     HANDLINGS,
@@ -82,7 +88,7 @@ def sae_runs(models: dict, seed: int) -> dict[str, np.ndarray]:
     out = {}
     for label, model in models.items():
         d = design_cascade(model, w.N, w.M, w.alpha, w.beta, w.gamma)
-        out[label] = simulate_fast(d, sc.reference, sc.plant, dist).sae
+        out[label] = simulate(IntegratedController(d, sc.reference), sc.plant, dist).sae
     return out
 
 

@@ -40,16 +40,11 @@ from .controllers import (
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
 from .engine import (
-    CampaignResult,
     DisturbanceDraw,
-    FastController,
-    FastEnsembleResult,
     SaeSummary,
     compiled_available,
     perturbed_plants,
     sae_summary,
-    simulate_fast,
-    simulate_fast_ensemble,
 )
 from .exceptions import (
     CallOrderError,
@@ -105,7 +100,6 @@ __all__ = [
     "BatchRecord",
     "Bounds",
     "CallOrderError",
-    "CampaignResult",
     "CampaignStatus",
     "Cascade",
     "CascadeDesign",
@@ -118,8 +112,6 @@ __all__ = [
     "DisturbanceDraw",
     "Disturbances",
     "EnsembleResult",
-    "FastController",
-    "FastEnsembleResult",
     "FaultPolicy",
     "FaultyPlant",
     "Identification",
@@ -178,8 +170,6 @@ __all__ = [
     "sae_summary",
     "simulate",
     "simulate_ensemble",
-    "simulate_fast",
-    "simulate_fast_ensemble",
     "time_direction",
     "tuning_map",
     "uncertainty_set",

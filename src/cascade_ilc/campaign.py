@@ -38,9 +38,10 @@ from typing import Any
 import numpy as np
 
 from ._progress import Progress
+from .engine import batch_runner
 from .exceptions import CascadeILCError, ScenarioError, SimulationError, StoreError
 from .scenarios import SOLUTIONS, Scenario, make_controller, scenario_from_dict
-from .simulation import CascadePlant, SignalSpec, _Run
+from .simulation import SignalSpec
 from .store import LearningStore, fingerprint
 
 __all__ = ["CampaignStatus", "batch_disturbances", "resume_campaign", "run_campaign"]
@@ -161,6 +162,7 @@ def run_campaign(
     progress: bool = False,
     on_batch: Callable[[int, dict[str, float]], None] | None = None,
     synchronous: str = "FULL",
+    engine: str = "auto",
 ) -> CampaignStatus:
     """Run (or continue) a campaign of ``batches`` batches with its learning in ``store``.
 
@@ -187,6 +189,9 @@ def run_campaign(
         Called as ``on_batch(k, {solution: SAE})`` once batch ``k`` is committed.
     synchronous : {"FULL", "NORMAL"}, optional
         Durability of each commit (:class:`~cascade_ilc.store.LearningStore`).
+    engine : {"auto", "compiled", "python"}, optional
+        How each batch runs, as in :func:`~cascade_ilc.simulation.simulate`: through the
+        compiled engine where it applies (default), or step by step (``"python"``).
 
     Returns
     -------
@@ -210,7 +215,7 @@ def run_campaign(
         "batches": batches,
     }
     with LearningStore(store, synchronous=synchronous) as st:
-        return _run(st, scenario, settings, progress=progress, on_batch=on_batch)
+        return _run(st, scenario, settings, progress=progress, on_batch=on_batch, engine=engine)
 
 
 def resume_campaign(
@@ -220,6 +225,7 @@ def resume_campaign(
     progress: bool = False,
     on_batch: Callable[[int, dict[str, float]], None] | None = None,
     synchronous: str = "FULL",
+    engine: str = "auto",
 ) -> CampaignStatus:
     """Continue the campaign a store holds, from its last complete batch.
 
@@ -235,6 +241,9 @@ def resume_campaign(
         Called as ``on_batch(k, {solution: SAE})`` once batch ``k`` is committed.
     synchronous : {"FULL", "NORMAL"}, optional
         Durability of each commit (:class:`~cascade_ilc.store.LearningStore`).
+    engine : {"auto", "compiled", "python"}, optional
+        How each batch runs, as in :func:`~cascade_ilc.simulation.simulate`: through the
+        compiled engine where it applies (default), or step by step (``"python"``).
 
     Returns
     -------
@@ -275,7 +284,7 @@ def resume_campaign(
                     f"already run; got {total}"
                 )
             settings = {**settings, "batches": total}
-        return _run(st, scenario, settings, progress=progress, on_batch=on_batch)
+        return _run(st, scenario, settings, progress=progress, on_batch=on_batch, engine=engine)
 
 
 def _solutions(value: Any) -> tuple[str, ...]:
@@ -363,6 +372,7 @@ def _run(
     *,
     progress: bool,
     on_batch: Callable[[int, dict[str, float]], None] | None,
+    engine: str,
 ) -> CampaignStatus:
     keys, seed, target = settings["solutions"], settings["seed"], settings["batches"]
     _solutions(keys)
@@ -390,7 +400,10 @@ def _run(
     if len({done[key] for key in active}) > 1:
         raise StoreError(f"{st.path}: the solutions' batch counters differ: {done}")
     start = max(done.values(), default=0) if not active else done[next(iter(active))]
-    plant = CascadePlant(scenario.plant)
+    runners = {  # through the compiled engine where it applies, batch by batch
+        key: batch_runner(c, scenario.plant, True, False, batches=target - start, engine=engine)
+        for key, c in active.items()
+    }
     S, T = scenario.stages, scenario.T
     y, u = np.empty((S, T + 1)), np.empty(T + 1)
     ran = 0
@@ -403,7 +416,7 @@ def _run(
             stops, aborts = {}, {}
             for key, ctrl in active.items():
                 try:
-                    diverged, aborted = _Run(ctrl, plant, True, False).batch(d, y, u, None)
+                    diverged, aborted = runners[key].batch(d, y, u, None)
                 except SimulationError as exc:
                     stops[key] = f"batch {k}: {exc}"
                     continue

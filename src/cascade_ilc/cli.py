@@ -62,7 +62,6 @@ from ._progress import Progress
 from .analysis import Analysis, Verdict, analyze_scenario, largest_perturbation, tuning_map
 from .campaign import CampaignStatus, resume_campaign, run_campaign
 from .design import Weights
-from .engine import simulate_fast
 from .exceptions import CascadeILCError
 from .scenarios import (
     SOLUTIONS,
@@ -73,7 +72,7 @@ from .scenarios import (
     paper_scenario,
     run_scenario,
 )
-from .simulation import CascadePlant, Disturbances, SimulationResult, simulate
+from .simulation import Disturbances, SimulationResult, simulate
 from .store import LearningStore
 
 __all__ = ["main"]
@@ -723,15 +722,9 @@ def _verdict_lines(label: str, a: Analysis, run: SimulationResult, margin: float
 def _noise_free_run(scenario: Scenario, key: str, K: int) -> SimulationResult:
     """The solution against the plant with only the repeatable disturbances."""
     d = np.stack([_repeatable(spec, scenario.T) for spec in scenario.disturbances])
-    if scenario.constraints is None and scenario.faults is None and key != "solution2-loops":
-        observed = (0, scenario.stages - 1) if key == "solution2-two-stage" else None
-        return simulate_fast(  # the compiled engine: the same numbers as the controller's
-            make_design(scenario, key), scenario.reference, scenario.plant,
-            Disturbances(list(d), batches=K), observed=observed, label="simulation, no noise",
-        )  # fmt: skip
-    return simulate(
+    return simulate(  # compiled where the engine applies: the same numbers as the controller's
         make_controller(scenario, key),
-        CascadePlant(scenario.plant),
+        scenario.plant,
         Disturbances(list(d), batches=K),
         label="simulation, no noise",
     )

@@ -101,12 +101,11 @@ from .controllers import (
     as_reference,
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
-from .engine import simulate_fast
 from .exceptions import CascadeILCError, ScenarioError
 from .faults import FaultPolicy
 from .learning_filter import LearningFilter
 from .models import Cascade, SubProcess
-from .simulation import CascadePlant, Disturbances, SignalSpec, SimulationResult, simulate
+from .simulation import Disturbances, SignalSpec, SimulationResult, simulate
 
 __all__ = [
     "PAPER_NOTES",
@@ -492,11 +491,10 @@ def run_scenario(
 ) -> dict[str, SimulationResult]:
     """Run every solution of a scenario on the same disturbance realization.
 
-    Solution 1 and the integrated Solution 2 run on the compiled engine
-    (:func:`cascade_ilc.engine.simulate_fast`, the same results as their step-by-step
-    controllers to rounding) unless ``engine="python"``, or unless the scenario has
-    constraints or a fault policy for them (the engine runs the unconstrained law on
-    good measurements); the loop form ``"solution2-loops"`` always runs its own
+    Every solution runs through :func:`~cascade_ilc.simulation.simulate`: Solution 1
+    and the integrated Solution 2 on the compiled engine (the same results as their
+    step-by-step controllers to rounding) unless ``engine="python"`` or the scenario
+    constrains them; the loop form ``"solution2-loops"`` always runs its own
     step-by-step controller, which is what it is there to show.
 
     Parameters
@@ -534,29 +532,21 @@ def run_scenario(
     dist = Disturbances.draw(scenario.disturbances, K, scenario.T, s)
     results = {}
     for key in scenario.solutions:
-        label = SOLUTIONS[key]
-        plain = _constraints_for(scenario, key) is None and scenario.faults is None
-        plain = plain and scenario.supervisor is None  # it acts between batches: step by step
-        if engine != "python" and key != "solution2-loops" and plain:
-            two = key == "solution2-two-stage"
-            results[key] = simulate_fast(
-                make_design(scenario, key),
-                scenario.reference,
-                scenario.plant,
-                dist,
-                observed=(0, scenario.stages - 1) if two else None,
-                label=label,
-                engine=engine,
-            )
-            continue
         ctrl = make_controller(scenario, key)
-        plant = CascadePlant(scenario.plant)
         sup = None
         if scenario.supervisor is not None:
             from .supervisor import Supervisor
 
             sup = Supervisor(scenario.supervisor, name=key)
-        results[key] = simulate(ctrl, plant, dist, label=label, progress=progress, supervisor=sup)
+        results[key] = simulate(
+            ctrl,
+            scenario.plant,
+            dist,
+            label=SOLUTIONS[key],
+            progress=progress,
+            supervisor=sup,
+            engine="auto" if key == "solution2-loops" else engine,  # the loop form: its own
+        )
     return results
 
 

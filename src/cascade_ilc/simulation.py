@@ -9,7 +9,7 @@ the design model. Disturbances are equation errors, ``A0 y0 = B0 y1 + d0`` and
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -17,7 +17,7 @@ import numpy as np
 
 from ._arrays import check_size, finite_number, frozen, real_number, to_float_array
 from ._progress import Progress
-from .controllers import BatchController
+from .controllers import BatchController, as_reference
 from .exceptions import SimulationError
 from .faults import BatchAborted
 from .metrics import iae, rmse, sae
@@ -700,18 +700,66 @@ def _kept_or_copied(name: str, value: Any) -> np.ndarray:
     return to_float_array(name, value, SimulationError)
 
 
+def _read_only(arr: np.ndarray) -> np.ndarray:
+    """``arr`` made read-only in place (a fresh array nobody else writes)."""
+    if arr.flags.writeable:
+        arr.setflags(write=False)
+    return arr
+
+
+def _taken(name: str, value: Any) -> np.ndarray:
+    """``value`` as a float array that cannot be written (copied unless nothing can)."""
+    return _read_only(_kept_or_copied(name, value))
+
+
+def batch_indices(
+    reference: np.ndarray, y: np.ndarray, u: np.ndarray, aborted: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """SAE (50), RMSE and IAE of batches, with the rules of :class:`SimulationResult`.
+
+    A batch with a NaN in its error or a signal beyond :data:`DIVERGENCE_LIMIT` is
+    unfinished (``inf``); an aborted one gets NaN.
+
+    Parameters
+    ----------
+    reference : numpy.ndarray
+        ``y_r(0..T)``.
+    y : numpy.ndarray
+        ``(S, R, T + 1)``: outputs of ``R`` batches.
+    u : numpy.ndarray
+        ``(R, T + 1)``: their inputs.
+    aborted : numpy.ndarray, optional
+        ``(R,)`` booleans.
+
+    Returns
+    -------
+    dict
+        ``{"sae": ..., "rmse": ..., "iae": ...}``, each of shape ``(R,)``.
+    """
+    error = reference - y[0]
+    done = np.all(np.isfinite(error[..., 1:]), axis=-1)
+    done &= np.all(np.abs(y) < DIVERGENCE_LIMIT, axis=(0, 2))
+    done &= np.all(np.abs(u) < DIVERGENCE_LIMIT, axis=-1)
+    clean = np.where(np.isfinite(error), error, 0.0)
+    flags = np.zeros(u.shape[0], dtype=bool) if aborted is None else aborted
+    return {
+        name: np.where(flags, np.nan, np.where(done, index(clean), np.inf))
+        for name, index in (("sae", sae), ("rmse", rmse), ("iae", iae))
+    }
+
+
 @dataclass(frozen=True, eq=False)
 class SimulationResult:
-    """Signals of ``K`` closed-loop batches (batch x time, per stage).
+    """Signals of the kept batches of a closed-loop run, and the indices of every batch.
 
-    Row ``j`` of every ``(K, T + 1)`` array is the ``j``-th batch run: batch
-    ``k = j + 1`` unless an earlier batch was aborted without being learned from
-    (``aborted``; docs/real_machine.md). When a run
-    diverged, ``diverged_at`` holds ``(k, t)`` of the first sample beyond
-    :data:`DIVERGENCE_LIMIT`, later samples are NaN and the SAE (and RMSE, IAE) of the
-    unfinished batches, those with a NaN or a signal beyond the limit, is ``inf``. Arrays
-    that nothing can write (read-only, like the library's own) are kept as they are;
-    others are copied.
+    Row ``j`` of every ``(len(kept), T + 1)`` array is the ``kept[j]``-th batch run
+    (every batch by default: row ``j`` is then the ``j + 1``-th): batch
+    ``k = kept[j]`` unless an earlier batch was aborted without being learned from
+    (``aborted``; docs/real_machine.md). When a run diverged, ``diverged_at`` holds
+    ``(k, t)`` of the first sample beyond :data:`DIVERGENCE_LIMIT`, later samples are
+    NaN and the SAE (and RMSE, IAE) of the unfinished batches, those with a NaN or a
+    signal beyond the limit, is ``inf``. Arrays that nothing can write (read-only, like
+    the library's own) are kept as they are; others are copied.
 
     Attributes
     ----------
@@ -720,27 +768,37 @@ class SimulationResult:
     reference : numpy.ndarray
         ``y_r(0..T)``.
     y : numpy.ndarray
-        Outputs of every stage, ``(S, K, T + 1)``, outermost first.
+        Outputs of every stage of the kept batches, ``(S, len(kept), T + 1)``,
+        outermost first.
     u : numpy.ndarray
-        Input, ``(K, T + 1)``.
+        Input of the kept batches, ``(len(kept), T + 1)``.
     d : numpy.ndarray
-        The disturbances the run used, ``(S, K, T + 1)``.
+        The disturbances the kept batches used, ``(S, len(kept), T + 1)``.
     diverged_at : tuple of int or None
         ``(k, t)`` where the run was stopped, if it was.
     replaced : numpy.ndarray, optional
-        ``(S, K, T + 1)`` booleans: the samples a fault policy replaced (their value
-        in ``y`` is the replacement the controller stored). All ``False`` by default.
+        ``(S, len(kept), T + 1)`` booleans: the samples a fault policy replaced (their
+        value in ``y`` is the replacement the controller stored). All ``False`` by
+        default.
     aborted : numpy.ndarray, optional
-        ``(K,)`` booleans: the batches aborted before ``T``; their samples after the
-        abort are NaN and their SAE, RMSE and IAE NaN. All ``False`` by default.
+        ``(len(kept),)`` booleans: the kept batches aborted before ``T``; their samples
+        after the abort are NaN and their SAE, RMSE and IAE NaN. All ``False`` by
+        default.
     constraint_status : numpy.ndarray, optional
-        ``(K, T + 1)`` ``int8``: the
+        ``(len(kept), T + 1)`` ``int8``: the
         :class:`~cascade_ilc.constraints.ConstraintStatus` of every sample (0 by
         default).
     supervisor_actions : tuple of Action, optional
         What a :class:`~cascade_ilc.supervisor.Supervisor` did during the run.
-    error, sae, rmse, iae : numpy.ndarray
-        ``y_r - y0`` and the per-batch indices (50).
+    kept : numpy.ndarray, optional
+        Numbers (from 1, increasing) of the batches run whose signals are kept; every
+        batch by default.
+    sae, rmse : numpy.ndarray, optional
+        SAE (50) and RMSE over ``t = 1..T`` of every batch run, ``(K,)``, ``K >=
+        kept[-1]``; computed from the signals when not given (then every batch must be
+        kept).
+    error, iae : numpy.ndarray
+        ``y_r - y0`` and the IAE of the kept batches.
     y0, y1, d0, d1 : numpy.ndarray
         Properties: stages 0 and 1.
     """
@@ -755,9 +813,10 @@ class SimulationResult:
     aborted: np.ndarray | None = None
     constraint_status: np.ndarray | None = None
     supervisor_actions: tuple = ()
+    kept: np.ndarray | None = None
+    sae: np.ndarray | None = None
+    rmse: np.ndarray | None = None
     error: np.ndarray = field(init=False)
-    sae: np.ndarray = field(init=False)
-    rmse: np.ndarray = field(init=False)
     iae: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
@@ -788,17 +847,38 @@ class SimulationResult:
         error = self.reference - self.y[0]
         error.setflags(write=False)  # computed here: nobody else holds it
         object.__setattr__(self, "error", error)
-        # a batch with a signal beyond DIVERGENCE_LIMIT (or NaN: not reached) is unfinished
-        # (simulate stopped there) and gets an index of inf; an aborted batch gets NaN
-        # (undefined, docs/real_machine.md)
-        done = np.all(np.isfinite(error[..., 1:]), axis=-1)
-        done &= np.all(np.abs(self.y) < DIVERGENCE_LIMIT, axis=(0, 2))
-        done &= np.all(np.abs(self.u) < DIVERGENCE_LIMIT, axis=-1)
-        clean = np.where(np.isfinite(error), error, 0.0)
-        for name, index in (("sae", sae), ("rmse", rmse), ("iae", iae)):
-            value = np.where(self.aborted, np.nan, np.where(done, index(clean), np.inf))
-            value.setflags(write=False)
-            object.__setattr__(self, name, value)
+        values = batch_indices(self.reference, self.y, self.u, self.aborted)
+        object.__setattr__(self, "iae", _read_only(values["iae"]))
+        self._per_batch(shape[0], values)
+
+    def _per_batch(self, rows: int, values: dict[str, np.ndarray]) -> None:
+        """``kept``, ``sae`` and ``rmse``: checked, or from the signals of every batch."""
+        if self.kept is None:
+            kept = np.arange(1, rows + 1)
+        else:
+            kept = np.asarray(self.kept)
+            if kept.ndim != 1 or kept.dtype.kind not in "iu" or kept.size != rows:
+                raise SimulationError(
+                    f"kept must be {rows} batch numbers (one per row of u), got {self.kept!r}"
+                )
+        if (self.sae is None) != (self.rmse is None):
+            raise SimulationError("give both sae and rmse, or neither")
+        if self.sae is None:
+            if not np.array_equal(kept, np.arange(1, rows + 1)):
+                raise SimulationError("sae and rmse must be given when not every batch is kept")
+            per = {"sae": values["sae"], "rmse": values["rmse"]}
+        else:
+            per = {name: _taken(name, getattr(self, name)) for name in ("sae", "rmse")}
+            K = per["sae"].shape[0] if per["sae"].ndim == 1 else -1
+            for name, arr in per.items():
+                if arr.shape != (K,):
+                    raise SimulationError(f"{name} must have shape (K,), got {arr.shape}")
+        K = per["sae"].size
+        if rows and (np.any(np.diff(kept) <= 0) or kept[0] < 1 or kept[-1] > K):
+            raise SimulationError(f"kept must be increasing batch numbers in 1..{K}, got {kept!r}")
+        object.__setattr__(self, "kept", _read_only(kept.astype(np.int64)))
+        for name, arr in per.items():
+            object.__setattr__(self, name, _read_only(arr))
 
     def _flags(self, shape: tuple[int, ...]) -> None:
         """Check ``replaced``, ``aborted`` and ``constraint_status``; default them."""
@@ -847,8 +927,8 @@ class SimulationResult:
 
     @property
     def batches(self) -> int:
-        """Number of batches ``K``."""
-        return self.u.shape[-2]
+        """Number of batches ``K`` run (``sae`` has one value per batch)."""
+        return self.sae.shape[-1]
 
     @property
     def T(self) -> int:
@@ -858,26 +938,47 @@ class SimulationResult:
 
 def simulate(
     controller: BatchController,
-    plant: BatchPlant,
-    disturbances: Disturbances,
+    plant: BatchPlant | Cascade,
+    disturbances: Any,
     *,
+    keep: str | int = "all",
     label: str = "",
     progress: bool = False,
     feedback_applied: bool = True,
     aborts: Mapping[int, int] | None = None,
     learn_aborted: bool = False,
     supervisor: Any = None,
+    engine: str = "auto",
 ) -> SimulationResult:
     """Run ``K`` batches of a controller against a true process.
+
+    One entry point whatever runs the loop: when the controller is exactly an
+    :class:`~cascade_ilc.controllers.IntegratedController` or a
+    :class:`~cascade_ilc.controllers.BaselineController` without constraints and the
+    plant a :class:`~cascade_ilc.models.Cascade` or a plain :class:`CascadePlant`, the
+    batches run through the compiled engine (:mod:`cascade_ilc.engine`; with a fault
+    policy, ``aborts`` or a supervisor one batch at a time, a batch the controller
+    handles differently, e.g. a screened measurement, being run again step by step);
+    otherwise, or with ``engine="python"``, step by step through the controller's own
+    :meth:`~cascade_ilc.controllers.BatchController.step`. Both give the same numbers
+    to rounding and leave the controller in the same state: advanced in place, its
+    memory the last learned batch (after the design's learning filter), ``k`` the next
+    batch.
 
     Parameters
     ----------
     controller : BatchController
         A fresh (or resumed) step-by-step controller; it is advanced in place.
-    plant : BatchPlant
-        The true process, e.g. :class:`CascadePlant`.
-    disturbances : Disturbances
-        ``d0[k, t]``, ``d1[k, t]``; their shape sets ``K`` and must match ``T``.
+    plant : BatchPlant or Cascade
+        The true process, e.g. :class:`CascadePlant` (a :class:`~cascade_ilc.models.
+        Cascade` is run as one).
+    disturbances : Disturbances or DisturbanceDraw
+        ``d[i, k, t]``; their shape sets ``K`` and must match ``T``. A
+        :class:`~cascade_ilc.engine.DisturbanceDraw` (one seed) is drawn batch by
+        batch, the numbers of :meth:`Disturbances.draw`.
+    keep : {"all", "sae"} or int, optional
+        Signals to keep: every batch (default), every ``n``-th batch and the last, or
+        the last only; the SAE and RMSE of every batch are always kept.
     label : str, optional
         Stored in the result.
     progress : bool, optional
@@ -896,73 +997,162 @@ def simulate(
         Judges every complete batch and acts on the controller's memory
         (:mod:`cascade_ilc.supervisor`); a ``stop`` ends the run (later batches NaN).
         Its actions are in the result's ``supervisor_actions``.
+    engine : {"auto", "compiled", "python"}, optional
+        ``"auto"`` runs the compiled engine where it applies (warning once and running
+        step by step when numba is missing); ``"compiled"`` insists on it (an error
+        where it does not apply); ``"python"`` always runs step by step (the
+        reference).
 
     Returns
     -------
     SimulationResult
-        Every signal of every batch, as the controller stored it (replaced
-        measurements, applied inputs when reported).
+        Every signal of the kept batches, as the controller stored it (replaced
+        measurements, applied inputs when reported), and the indices of every batch.
     """
+    from . import engine as _engine  # the engine imports this module
+
     if not isinstance(controller, BatchController):
         raise SimulationError(
             f"controller must be a BatchController, got {type(controller).__name__}"
         )
     _label_progress(label, progress)
-    if not isinstance(plant, BatchPlant):
+    if not isinstance(plant, BatchPlant | Cascade):
         raise SimulationError(
             "plant must have stages, start_batch(), measure(d) and apply(u, d), "
             f"got {type(plant).__name__}"
         )
-    if not isinstance(disturbances, Disturbances):
-        raise SimulationError(
-            f"disturbances must be Disturbances, got {type(disturbances).__name__}"
-        )
     T = controller.T
-    if disturbances.T != T:
-        raise SimulationError(
-            f"disturbances cover t = 0..{disturbances.T}, the reference t = 0..{T}"
-        )
-    S = _plant_stages(plant)
-    for name, count in (("controller", controller.stages), ("disturbances", disturbances.stages)):
+    source = _one_source(disturbances, T)
+    S = len(plant.stages) if isinstance(plant, Cascade) else _plant_stages(plant)
+    for name, count in (("controller", controller.stages), ("disturbances", source.stages)):
         if count != S:
             raise SimulationError(f"the plant has {S} stages, the {name} {count}")
-    K = disturbances.batches
+    K = source.batches
+    kept = _engine.kept_batches(keep, K)
     stops = _aborts(aborts, K, T)
     for name, flag in (("feedback_applied", feedback_applied), ("learn_aborted", learn_aborted)):
         if not isinstance(flag, bool):
             raise SimulationError(f"{name} must be True or False, got {flag!r}")
-    y = np.full((S, K, T + 1), np.nan)
-    u = np.full((K, T + 1), np.nan)
-    replaced = np.zeros((S, K, T + 1), dtype=bool)
-    status = np.zeros((K, T + 1), dtype=np.int8)
-    aborted = np.zeros(K, dtype=bool)
-    diverged = None
-    run = _Run(controller, plant, feedback_applied, learn_aborted)
-    with Progress(K, label or "simulate", enabled=progress) as bar:
-        for j in range(K):
-            diverged, aborted[j] = run.batch(disturbances.d[:, j], y[:, j], u[j], stops.get(j))
-            replaced[:, j] = controller.replaced
-            status[j] = controller.constraint_status
-            bar.update()
-            if diverged is not None:
-                break
-            if supervisor is not None and not aborted[j]:
-                e = controller.reference - y[0, j]
-                act = supervisor.after_batch(controller, controller.k - 1, float(sae(e)))  # (50)
-                if act is not None and act.kind == "stop":
-                    break
-    return SimulationResult(
-        label=label,
-        reference=controller.reference,
-        y=y,
-        u=u,
-        d=disturbances.d,
-        diverged_at=diverged,
-        replaced=replaced,
-        aborted=aborted,
-        constraint_status=status,
-        supervisor_actions=tuple(supervisor.actions) if supervisor is not None else (),
+    compiled = _engine.resolve(engine, _engine.compiles(controller, plant))
+    if compiled and controller.faults is None and not stops and supervisor is None:
+        with Progress(K, label or "simulate", enabled=progress) as bar:
+            out = _engine.run_controller(controller, plant, source, kept, feedback_applied)
+            bar.update(K)
+        return SimulationResult(
+            label=label,
+            reference=controller.reference,
+            y=out.y,
+            u=out.u,
+            d=out.d,
+            diverged_at=out.diverged_at,
+            kept=kept,
+            sae=out.sae,
+            rmse=out.rmse,
+        )
+    runner = _engine.batch_runner(
+        controller, plant, feedback_applied, learn_aborted, batches=K, engine=engine
     )
+    record = _Record(controller, source, kept)
+    with Progress(K, label or "simulate", enabled=progress) as bar:
+        record.run(runner, stops, supervisor, bar)
+    return record.result(label, supervisor)
+
+
+def _one_source(disturbances: Any, T: int) -> Any:
+    """One run's disturbances (Disturbances or a one-seed DisturbanceDraw), checked."""
+    from .engine import DisturbanceDraw, disturbance_source
+
+    if not isinstance(disturbances, Disturbances | DisturbanceDraw):
+        raise SimulationError(
+            "disturbances must be Disturbances or a DisturbanceDraw, got "
+            f"{type(disturbances).__name__}"
+        )
+    source = disturbance_source(disturbances, T)
+    if source.members != 1:
+        raise SimulationError(
+            f"disturbances must describe one run, got {source.members} members "
+            "(use simulate_ensemble)"
+        )
+    return source
+
+
+class _Record:
+    """The batches of one run, one at a time: kept signals, indices of every batch."""
+
+    def __init__(self, controller: BatchController, source: Any, kept: np.ndarray):
+        self.ctrl, self.source, self.kept = controller, source, kept
+        S, T, K = controller.stages, controller.T, source.batches
+        n = kept.size
+        self.slots = np.full(K, -1, dtype=np.int64)
+        self.slots[kept - 1] = np.arange(n)
+        self.y = np.full((S, n, T + 1), np.nan)
+        self.u = np.full((n, T + 1), np.nan)
+        whole = source.whole()
+        self.whole = None if whole is None else whole[0]
+        if whole is None:
+            self.d = np.empty((S, n, T + 1))
+        else:  # the caller's array, no copy when every batch is kept
+            self.d = self.whole if n == K else self.whole[:, kept - 1]
+        self.replaced = np.zeros((S, n, T + 1), dtype=bool)
+        self.status = np.zeros((n, T + 1), dtype=np.int8)
+        self.aborted = np.zeros(n, dtype=bool)
+        self.sae = np.full(K, np.inf)
+        self.rmse = np.full(K, np.inf)
+        self.diverged: tuple[int, int] | None = None
+
+    def run(self, runner: Any, stops: dict[int, int], supervisor: Any, bar: Progress) -> None:
+        """Every batch through ``runner.batch`` (``simulation._Run`` or the engine's)."""
+        ctrl, T = self.ctrl, self.ctrl.T
+        reader = None if self.whole is not None else self.source.open(0, 1)
+        y, u = np.empty((ctrl.stages, T + 1)), np.empty(T + 1)
+        running = True
+        for j in range(self.slots.size):
+            slot = self.slots[j]
+            if reader is None:
+                d = self.whole[:, j]
+            else:  # drawn: every kept batch's disturbances, even after the run stopped
+                d = reader.block(j, j + 1)[0, :, 0]
+                if slot >= 0:
+                    self.d[:, slot] = d
+            if not running:
+                if reader is None or not np.any(self.slots[j:] >= 0):
+                    break
+                continue
+            y[:], u[:] = np.nan, np.nan
+            self.diverged, aborted = runner.batch(d, y, u, stops.get(j))
+            self._add(j, y, u, aborted, *runner.flags())
+            bar.update()
+            running = self.diverged is None
+            if running and supervisor is not None and not aborted:
+                act = supervisor.after_batch(ctrl, ctrl.k - 1, float(sae(ctrl.reference - y[0])))
+                running = act is None or act.kind != "stop"  # (50) above
+
+    def _add(self, j: int, y: np.ndarray, u: np.ndarray, aborted: bool, replaced, status) -> None:
+        values = batch_indices(self.ctrl.reference, y[:, None], u[None], np.array([aborted]))
+        self.sae[j], self.rmse[j] = values["sae"][0], values["rmse"][0]
+        slot = self.slots[j]
+        if slot >= 0:
+            self.y[:, slot], self.u[slot] = y, u
+            self.replaced[:, slot], self.status[slot] = replaced, status
+            self.aborted[slot] = aborted
+
+    def result(self, label: str, supervisor: Any) -> SimulationResult:
+        """The run as a :class:`SimulationResult`."""
+        return SimulationResult(
+            label=label,
+            reference=self.ctrl.reference,
+            y=self.y,
+            u=self.u,
+            d=self.d,
+            diverged_at=self.diverged,
+            replaced=self.replaced,
+            aborted=self.aborted,
+            constraint_status=self.status,
+            supervisor_actions=tuple(supervisor.actions) if supervisor is not None else (),
+            kept=self.kept,
+            sae=self.sae,
+            rmse=self.rmse,
+        )
 
 
 def _diverged_at(value: Any) -> None:
@@ -1068,6 +1258,10 @@ class _Run:
         y[:], u[:] = rec.y, rec.u  # what the controller stored and learns from
         return None, False
 
+    def flags(self) -> tuple[np.ndarray, np.ndarray]:
+        """The replaced samples and constraint status of the last batch."""
+        return self.ctrl.replaced, self.ctrl.constraint_status
+
     def _aborted(self, samples: int, y: np.ndarray, u: np.ndarray) -> bool:
         rec = self.ctrl.current
         y[:, :samples], u[:samples] = rec.y[:, :samples], rec.u[:samples]
@@ -1075,117 +1269,212 @@ class _Run:
         return True
 
 
+def _check_kept(
+    kept: Any, y: Any, u: Any, d: Any, sae: Any, rmse: Any, E: int
+) -> dict[str, np.ndarray]:
+    """Shapes of an ensemble's arrays (``E`` members), read-only."""
+    arrays = {
+        name: _taken(name, value)
+        for name, value in (("y", y), ("u", u), ("d", d), ("sae", sae), ("rmse", rmse))
+    }
+    raw = np.asarray(kept)
+    if raw.ndim != 1 or raw.size == 0 or raw.dtype.kind not in "iu":
+        raise SimulationError(f"kept must be a non-empty sequence of batch numbers, got {kept!r}")
+    sae_shape = arrays["sae"].shape
+    if len(sae_shape) != 2 or sae_shape[0] != E:
+        raise SimulationError(f"sae has shape {sae_shape}, expected ({E}, K)")
+    K = sae_shape[-1]
+    if np.any(np.diff(raw) <= 0) or raw[0] < 1 or raw[-1] > K:
+        raise SimulationError(f"kept must be increasing batch numbers in 1..{K}, got {kept!r}")
+    y = arrays["y"]
+    if y.ndim != 4 or y.shape[0] != E or y.shape[1] < 2 or y.shape[2] != raw.size:
+        raise SimulationError(f"y has shape {y.shape}, expected ({E}, S, {raw.size}, T+1)")
+    S, T1 = y.shape[1], y.shape[-1]
+    expected = {"u": (E, raw.size, T1), "d": (E, S, raw.size, T1), "rmse": sae_shape}
+    for name, shape in expected.items():
+        if arrays[name].shape != shape:
+            raise SimulationError(f"{name} has shape {arrays[name].shape}, expected {shape}")
+    arrays["kept"] = _read_only(np.array(raw, dtype=np.int64))
+    return arrays
+
+
 @dataclass(frozen=True, eq=False)
 class EnsembleResult:
-    """``E`` runs of one design, stacked on a leading ensemble axis.
+    """``E`` runs of one controller on a leading ensemble axis (read-only arrays).
 
-    Attributes
-    ----------
-    runs : tuple of SimulationResult
-        One per member.
-    y0, y1, u, error : numpy.ndarray
-        Shape ``(E, K, T + 1)``.
-    sae : numpy.ndarray
-        Shape ``(E, K)``.
-    """
-
-    runs: tuple[SimulationResult, ...]
-
-    def __len__(self) -> int:
-        return len(self.runs)
-
-    def __getitem__(self, i: int) -> SimulationResult:
-        return self.runs[i]
-
-    def _stack(self, name: str) -> np.ndarray:
-        return frozen(np.stack([getattr(r, name) for r in self.runs]))
-
-    @property
-    def y0(self) -> np.ndarray:
-        """Outer outputs, ``(E, K, T + 1)``."""
-        return self._stack("y0")
-
-    @property
-    def y1(self) -> np.ndarray:
-        """Intermediate variables, ``(E, K, T + 1)``."""
-        return self._stack("y1")
-
-    @property
-    def u(self) -> np.ndarray:
-        """Inputs, ``(E, K, T + 1)``."""
-        return self._stack("u")
-
-    @property
-    def error(self) -> np.ndarray:
-        """Tracking errors, ``(E, K, T + 1)``."""
-        return self._stack("error")
-
-    @property
-    def sae(self) -> np.ndarray:
-        """SAE (50) of every member and batch, ``(E, K)``."""
-        return self._stack("sae")
-
-
-def simulate_ensemble(
-    make_controller: Callable[[], BatchController],
-    plants: BatchPlant | Sequence[BatchPlant],
-    disturbances: Disturbances | Sequence[Disturbances],
-    *,
-    label: str = "",
-    progress: bool = False,
-) -> EnsembleResult:
-    """Run ``E`` closed loops of one design: different noise, different plants, or both.
+    Member ``e`` (``result[e]``, a :class:`SimulationResult`) is the run of
+    :func:`simulate` from the controller's state with plant ``e`` and disturbances
+    ``e``.
 
     Parameters
     ----------
-    make_controller : callable
-        Returns a fresh controller for each member.
-    plants : BatchPlant or sequence of BatchPlant
-        One plant for all members, or one per member.
-    disturbances : Disturbances or sequence of Disturbances
-        One realization for all members, or one per member.
+    label : str
+        Which controller produced it.
+    reference : array_like
+        ``y_r(0..T)``.
+    kept : array_like of int
+        Batch numbers ``k`` (from 1, increasing) whose signals are kept.
+    y : array_like
+        ``(E, S, len(kept), T + 1)``.
+    u : array_like
+        ``(E, len(kept), T + 1)``.
+    d : array_like
+        ``(E, S, len(kept), T + 1)``: the disturbances of the kept batches.
+    sae, rmse : array_like
+        ``(E, K)``: every batch of every member.
+    diverged_at : tuple
+        Per member, ``(k, t)`` where its run was stopped, or ``None``.
+    """
+
+    label: str
+    reference: np.ndarray
+    kept: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    d: np.ndarray
+    sae: np.ndarray
+    rmse: np.ndarray
+    diverged_at: tuple[tuple[int, int] | None, ...]
+
+    def __post_init__(self) -> None:
+        E = np.shape(self.sae)[0] if np.ndim(self.sae) == 2 else -1
+        arrays = _check_kept(self.kept, self.y, self.u, self.d, self.sae, self.rmse, E)
+        ref = as_reference(self.reference)
+        if ref.size != arrays["y"].shape[-1]:
+            raise SimulationError(
+                f"reference has {ref.size} samples, the signals {arrays['y'].shape[-1]}"
+            )
+        arrays["reference"] = ref
+        div = tuple(self.diverged_at)
+        if len(div) != E:
+            raise SimulationError(
+                f"diverged_at must have one entry per member ({E}), got {len(div)}"
+            )
+        for name, value in arrays.items():
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "diverged_at", div)
+
+    def __len__(self) -> int:
+        return self.sae.shape[0]
+
+    def __getitem__(self, e: int) -> SimulationResult:
+        if not isinstance(e, int | np.integer) or not -len(self) <= e < len(self):
+            raise SimulationError(
+                f"member index must be an integer in 0..{len(self) - 1}, got {e!r}"
+            )
+        return SimulationResult(
+            label=self.label,
+            reference=self.reference,
+            y=self.y[e],
+            u=self.u[e],
+            d=self.d[e],
+            diverged_at=self.diverged_at[e],
+            kept=self.kept,
+            sae=self.sae[e],
+            rmse=self.rmse[e],
+        )
+
+    @property
+    def batches(self) -> int:
+        """Number of batches ``K`` run."""
+        return self.sae.shape[-1]
+
+    @property
+    def T(self) -> int:
+        """Last sample index."""
+        return self.reference.size - 1
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return self.y.shape[1]
+
+    @property
+    def y0(self) -> np.ndarray:
+        """Outermost outputs of the kept batches, ``(E, len(kept), T + 1)``."""
+        return self.y[:, 0]
+
+    @property
+    def y1(self) -> np.ndarray:
+        """Outputs of stage 1 of the kept batches, ``(E, len(kept), T + 1)``."""
+        return self.y[:, 1]
+
+    @property
+    def error(self) -> np.ndarray:
+        """``y_r - y0`` of the kept batches, ``(E, len(kept), T + 1)``."""
+        return self.reference - self.y[:, 0]
+
+    def summary(self, levels: Sequence[float] = (0.05, 0.5, 0.95)) -> Any:
+        """SAE per batch over the members: mean, spread, quantiles, best and worst.
+
+        Parameters
+        ----------
+        levels : sequence of float, optional
+            Probability levels of the quantiles.
+
+        Returns
+        -------
+        SaeSummary
+            See :func:`cascade_ilc.engine.sae_summary`.
+        """
+        from .engine import sae_summary
+
+        return sae_summary(self.sae, levels)
+
+
+def simulate_ensemble(
+    controller: BatchController,
+    plants: Any,
+    disturbances: Any,
+    *,
+    keep: str | int = "all",
+    label: str = "",
+    progress: bool = False,
+    engine: str = "auto",
+    executor: Any = None,
+) -> EnsembleResult:
+    """Run ``E`` closed loops of one controller: other noise, other plants, or both.
+
+    Every member starts from a copy of the controller's state (its memory and ``k``):
+    the controller passed is not advanced. Member ``e`` is :func:`simulate` of that
+    copy with plant ``e`` and disturbances ``e`` (one plant or realization is shared
+    by every member); on a CARMA cascade the members run at once in the compiled
+    engine (as :func:`simulate` decides).
+
+    Parameters
+    ----------
+    controller : BatchController
+        The controller every member runs, from its current state.
+    plants : BatchPlant, Cascade, or sequence of them
+        One true process for every member, or one per member (e.g. from
+        :func:`~cascade_ilc.engine.perturbed_plants`).
+    disturbances : Disturbances, DisturbanceDraw, or sequence of Disturbances
+        One realization for every member, one per member, or a
+        :class:`~cascade_ilc.engine.DisturbanceDraw` with one seed per member.
+    keep : {"all", "sae"} or int, optional
+        Signals to keep, as in :func:`simulate`.
     label : str, optional
-        Stored in every result.
+        Stored in the result.
     progress : bool, optional
         Show a progress bar over members.
+    engine : {"auto", "compiled", "python"}, optional
+        As in :func:`simulate`.
+    executor : concurrent.futures.Executor, optional
+        Run the members on it, in chunks of consecutive members (each member's run is
+        independent of the others: the same numbers as without; the controller must
+        then be picklable for a process pool).
 
     Returns
     -------
     EnsembleResult
-        The runs, with a leading ensemble axis.
+        Signals of the kept batches and the SAE and RMSE of every batch, on a leading
+        ensemble axis; :meth:`EnsembleResult.summary` gives their statistics.
     """
-    _label_progress(label, progress)
-    if not callable(make_controller):
+    from .engine import ensemble
+
+    if not isinstance(controller, BatchController):
         raise SimulationError(
-            f"make_controller must be a callable returning a fresh controller, "
-            f"got {type(make_controller).__name__}"
+            f"controller must be a BatchController, got {type(controller).__name__}"
         )
-    plant_list = _members("plants", plants, BatchPlant)
-    dist_list = _members("disturbances", disturbances, Disturbances)
-    E = max(len(plant_list), len(dist_list))
-    for name, items in (("plants", plant_list), ("disturbances", dist_list)):
-        if len(items) not in (1, E):
-            raise SimulationError(f"{name} must have 1 or {E} members, got {len(items)}")
-    runs = []
-    with Progress(E, label or "ensemble", unit="run", enabled=progress) as bar:
-        for e in range(E):
-            plant = plant_list[e if len(plant_list) > 1 else 0]
-            dist = dist_list[e if len(dist_list) > 1 else 0]
-            runs.append(simulate(make_controller(), plant, dist, label=label))
-            bar.update()
-    shapes = {r.y0.shape for r in runs}
-    if len(shapes) != 1:
-        raise SimulationError(f"ensemble members must share K and T, got shapes {sorted(shapes)}")
-    return EnsembleResult(tuple(runs))
-
-
-def _members(name: str, value: Any, kind: type) -> list[Any]:
-    if isinstance(value, kind):
-        return [value]
-    try:
-        items = list(value)
-    except TypeError:
-        items = []
-    if not items or not all(isinstance(v, kind) for v in items):
-        raise SimulationError(f"{name} must be a {kind.__name__} or a non-empty sequence of them")
-    return items
+    _label_progress(label, progress)
+    return ensemble(controller, plants, disturbances, keep, label, progress, engine, executor)

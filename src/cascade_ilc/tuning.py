@@ -17,7 +17,7 @@ limit:
    smallest worst SAE limit is kept;
 3. the admissible candidates in increasing worst SAE limit are checked on the whole set over
    ``verify`` noise-free batches with the compiled engine
-   (:func:`~cascade_ilc.engine.simulate_fast_ensemble`): every plant's final SAE within
+   (:func:`~cascade_ilc.simulation.simulate_ensemble`): every plant's final SAE within
    ``tolerance`` (1.5) of its own best and no longer growing (the last tenth within 1 %);
    the first that passes is chosen.
 
@@ -376,9 +376,9 @@ def tune(
     TuneResult
         The tuned scenario and the figures.
     """
-    from .engine import simulate_fast_ensemble
+    from .controllers import IntegratedController
     from .scenarios import make_design
-    from .simulation import Disturbances
+    from .simulation import Disturbances, simulate_ensemble
 
     plants = tuple(plants)
     if not plants or not all(isinstance(p, Cascade) for p in plants):
@@ -402,9 +402,8 @@ def tune(
     verified: dict[str, Any] = {"converged": 0, "failed": list(range(len(plants)))}
     verdicts: dict[str, int] = {}
     for _, _, cand, kinds, trial in sorted(found, key=lambda f: f[:2]):
-        res = simulate_fast_ensemble(
-            make_design(trial, "solution2"), trial.reference, plants, dist, keep="sae"
-        )
+        law = IntegratedController(make_design(trial, "solution2"), trial.reference)  # no bounds
+        res = simulate_ensemble(law, plants, dist, keep="sae")
         ok, final, best = _judge(res.sae, tolerance)
         verified = {
             "batches": verify,

@@ -30,11 +30,10 @@ from typing import Any
 import numpy as np
 
 from ..controllers import BatchController
-from ..engine import FastController
 from ..exceptions import CascadeILCError
 from ..faults import BatchAborted
 from ..metrics import sae
-from ..scenarios import Scenario, make_controller, make_design
+from ..scenarios import Scenario, make_controller
 from ..store import LearningStore
 from ._opcua import Client, ua
 from .config import SIGNAL_NODES, MachineConfig, MachineError, is_loopback
@@ -102,34 +101,25 @@ class ControlReport:
 
 
 def live_controller(scenario: Scenario, solution: str) -> BatchController:
-    """The controller ``control`` runs: the fast one where it applies, else step by step.
+    """The controller ``control`` runs: :func:`~cascade_ilc.scenarios.make_controller`'s.
 
-    :class:`~cascade_ilc.engine.FastController` (the collapsed law, the same inputs as
-    the step-by-step controllers to rounding) for Solution 1, Solution 2 and its
-    two-stage form without constraints or fault policy; otherwise the scenario's
-    step-by-step controller (:func:`~cascade_ilc.scenarios.make_controller`).
+    Solution 1 and Solution 2 are the :class:`~cascade_ilc.controllers.BaselineController`
+    and :class:`~cascade_ilc.controllers.IntegratedController`, which evaluate the
+    collapsed law sample by sample; the loop form runs its own controller.
 
     Parameters
     ----------
     scenario : Scenario
         The scenario.
     solution : str
-        One of its solutions (``"solution2-loops"`` runs step by step).
+        One of its solutions.
 
     Returns
     -------
     BatchController
         A fresh controller.
     """
-    plain = scenario.constraints is None and scenario.faults is None
-    if not plain or solution == "solution2-loops":
-        return make_controller(scenario, solution)
-    design = make_design(scenario, solution)
-    S = scenario.stages
-    if solution == "solution1":
-        return FastController(design, scenario.reference, stages=S)
-    observed = (0, S - 1) if solution == "solution2-two-stage" else None
-    return FastController(design, scenario.reference, observed=observed)
+    return make_controller(scenario, solution)
 
 
 def _stats(latency: list[float], scale: float = 1e3) -> dict[str, float | None]:

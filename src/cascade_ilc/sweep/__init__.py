@@ -3,7 +3,7 @@
 A sweep is a search over design parameters, each point judged over a set of
 plausible true plants and noise seeds, over many batches: for every design point, an
 ensemble of ``len(plants) x noise_seeds`` closed loops runs on the compiled engine
-(:func:`~cascade_ilc.engine.simulate_fast_ensemble`), optionally with the analysis
+(:func:`~cascade_ilc.simulation.simulate_ensemble`), optionally with the analysis
 of every plant (:func:`~cascade_ilc.analysis.robustness`).
 
 The sweep file (TOML; :func:`load_sweep`, :class:`Sweep`)::

@@ -17,10 +17,12 @@ from typing import Any
 import numpy as np
 
 from ..analysis import VERDICTS, robustness
-from ..design import design_baseline, design_cascade
-from ..engine import DisturbanceDraw, sae_summary, simulate_fast_ensemble
+from ..controllers import BaselineController, IntegratedController
+from ..design import BaselineDesign, design_baseline, design_cascade
+from ..engine import DisturbanceDraw, sae_summary
 from ..exceptions import CascadeILCError, SweepError
 from ..learning_filter import LearningFilter
+from ..simulation import simulate_ensemble
 from ._description import Sweep
 
 __all__ = ["LEVELS", "PointResult", "run_points"]
@@ -176,7 +178,11 @@ def _point(sweep: Sweep, index: int, params: dict[str, float]) -> PointResult:
     plants = [p for p in sweep.plants for _ in seeds]  # member e = (plant e // Ns, seed e % Ns)
     draw = DisturbanceDraw(sc.disturbances, sweep.batches, seeds * P)
     try:
-        run = simulate_fast_ensemble(design, sc.reference, plants, draw, keep="sae")
+        if isinstance(design, BaselineDesign):  # the unconstrained law (docs/sweep.md)
+            law = BaselineController(design, sc.reference, stages=sc.stages)
+        else:
+            law = IntegratedController(design, sc.reference)
+        run = simulate_ensemble(law, plants, draw, keep="sae")
         figures = _figures(sweep, design, run.sae.reshape(P, Ns, -1))
     except (CascadeILCError, np.linalg.LinAlgError) as exc:  # e.g. an eigensolver that fails
         return result("error", str(exc), {})

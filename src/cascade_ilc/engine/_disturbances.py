@@ -1,0 +1,279 @@
+"""Disturbances of a run, given or drawn batch by batch, handed out in blocks of batches.
+
+Given: :class:`~cascade_ilc.simulation.Disturbances`; drawn: :class:`DisturbanceDraw`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..exceptions import SimulationError
+from ..simulation import Disturbances, SignalSpec
+
+
+def _seeds(value: Any) -> tuple[int, ...]:
+    items = [value] if isinstance(value, int | np.integer) else value
+    try:
+        items = list(items)
+    except TypeError:
+        items = []
+    ok = bool(items) and all(
+        isinstance(s, int | np.integer) and not isinstance(s, bool) and s >= 0 for s in items
+    )
+    if not ok:
+        raise SimulationError(
+            f"seeds must be an integer >= 0 or a non-empty sequence of them, got {value!r}"
+        )
+    return tuple(int(s) for s in items)
+
+
+@dataclass(frozen=True, eq=False)
+class DisturbanceDraw:
+    """Disturbances drawn batch by batch: the numbers of :meth:`Disturbances.draw`.
+
+    Member ``e`` of an ensemble gets ``Disturbances.draw(specs, batches, T,
+    seeds[e])``, drawn in blocks of batches as the run goes, so a long campaign never
+    holds every batch's disturbances.
+
+    Parameters
+    ----------
+    specs : sequence of SignalSpec
+        One per stage, outermost first (``d0``, ``d1``, ...).
+    batches : int
+        Number of batches ``K >= 1``.
+    seeds : int or sequence of int
+        Seed (``>= 0``) of each member; one for a single run.
+    """
+
+    specs: tuple[SignalSpec, ...]
+    batches: int
+    seeds: tuple[int, ...] = (0,)
+
+    def __post_init__(self) -> None:
+        specs = tuple(self.specs) if isinstance(self.specs, Sequence) else ()
+        if len(specs) < 2 or not all(isinstance(s, SignalSpec) for s in specs):
+            raise SimulationError(
+                f"specs must be a sequence of SignalSpec, one per stage (>= 2), got {self.specs!r}"
+            )
+        if isinstance(self.batches, bool) or not isinstance(self.batches, int | np.integer):
+            raise SimulationError(f"batches must be an integer >= 1, got {self.batches!r}")
+        if self.batches < 1:
+            raise SimulationError(f"batches must be an integer >= 1, got {self.batches!r}")
+        object.__setattr__(self, "specs", specs)
+        object.__setattr__(self, "batches", int(self.batches))
+        object.__setattr__(self, "seeds", _seeds(self.seeds))
+
+    @property
+    def stages(self) -> int:
+        """Number of stages ``S``."""
+        return len(self.specs)
+
+    def realize(self, T: int, member: int = 0) -> Disturbances:
+        """Every batch of one member at once (what :func:`simulate` needs).
+
+        Parameters
+        ----------
+        T : int
+            Last sample index.
+        member : int, optional
+            Index into :attr:`seeds`.
+
+        Returns
+        -------
+        Disturbances
+            ``Disturbances.draw(specs, batches, T, seeds[member])``.
+        """
+        ok = isinstance(member, int | np.integer) and not isinstance(member, bool)
+        if not ok or not 0 <= member < len(self.seeds):
+            raise SimulationError(
+                f"member must be an integer in 0..{len(self.seeds) - 1}, got {member!r}"
+            )
+        return Disturbances.draw(self.specs, self.batches, T, self.seeds[member])
+
+    def _streams(self, member: int) -> list[np.random.Generator]:
+        # as Disturbances.draw: one stream per stage spawned from the member's seed
+        spawned = np.random.SeedSequence(self.seeds[member]).spawn(self.stages)
+        return [np.random.default_rng(s) for s in spawned]
+
+
+class _Source:
+    """Disturbance blocks ``(1 or e1-e0, S, k1-k0, T+1)``, read-only, C-ordered."""
+
+    def __init__(self, value: Any, T: int):
+        self.T = T
+        self.draw = value if isinstance(value, DisturbanceDraw) else None
+        if self.draw is not None:
+            self.members = len(self.draw.seeds)
+            self.batches = self.draw.batches
+            self.stages = self.draw.stages
+            return
+        items = [value] if isinstance(value, Disturbances) else value
+        self.items = list(items)
+        self.members = len(self.items)
+        self.batches = self.items[0].batches
+        self.stages = self.items[0].stages
+        for x in self.items:
+            if x.T != T:
+                raise SimulationError(f"disturbances cover t = 0..{x.T}, the reference t = 0..{T}")
+            if (x.batches, x.stages) != (self.batches, self.stages):
+                raise SimulationError(
+                    "every member's disturbances must have the same shape "
+                    f"({self.stages}, {self.batches}, {T + 1}), got {x.d.shape}"
+                )
+
+    @property
+    def shared(self) -> bool:
+        return self.members == 1
+
+    def open(self, e0: int, e1: int) -> _Reader:
+        return _Reader(self, e0, e1)
+
+    def whole(self) -> np.ndarray | None:
+        """The one shared array (no copy), when there is one."""
+        return self.items[0].d[None] if self.draw is None and self.shared else None
+
+
+class _Reader:
+    """Consecutive blocks of batches for members ``e0 .. e1 - 1``."""
+
+    def __init__(self, source: _Source, e0: int, e1: int):
+        self.src = source
+        self.sel = range(0, 1) if source.shared else range(e0, e1)
+        draw = source.draw
+        self.rngs = [draw._streams(e) for e in self.sel] if draw is not None else None
+        self.repeatable: dict[int, np.ndarray] = {}
+
+    def fixed(self, i: int, spec: SignalSpec) -> np.ndarray:
+        if i not in self.repeatable:
+            self.repeatable[i] = spec.repeatable(self.src.T)
+        return self.repeatable[i]
+
+    def draw_into(self, out: np.ndarray, i: int, spec: SignalSpec, rng: Any) -> None:
+        """``spec.realize`` (without a values table) written into ``out``: the same numbers.
+
+        ``realize`` computes ``base + noise * n`` with ``n = uniform(-1, 1) = -1 + 2 r``
+        or ``standard_normal()``; here the draws go straight into ``out`` and the
+        arithmetic is done in place, in the same order. A stage without noise draws
+        nothing (``realize`` would multiply its draws by 0; every stage has its own
+        stream, so the others do not change).
+        """
+        base = self.fixed(i, spec)
+        if spec.noise == 0:
+            out[:] = base
+            return
+        bound = np.max(np.abs(base)) + spec.noise * (1.0 if spec.noise_kind == "uniform" else 40.0)
+        if not math.isfinite(bound):  # may overflow: realize checks and says so
+            out[:] = spec.realize(out.shape[0], self.src.T, rng)
+            return
+        if spec.noise_kind == "uniform":
+            rng.random(out=out)
+            out *= 2.0
+            out -= 1.0
+        else:
+            rng.standard_normal(out=out)
+        out *= spec.noise
+        out += base
+
+    def block(self, k0: int, k1: int) -> np.ndarray:
+        src = self.src
+        if self.rngs is None:
+            whole = src.whole()
+            if whole is not None and (k0, k1) == (0, src.batches):
+                return whole
+            out = np.stack([src.items[e].d[:, k0:k1] for e in self.sel])
+        else:
+            out = np.empty((len(self.sel), src.stages, k1 - k0, src.T + 1))
+            for j, rngs in enumerate(self.rngs):
+                for i, (spec, rng) in enumerate(zip(src.draw.specs, rngs, strict=True)):
+                    try:
+                        if spec.values is None:
+                            self.draw_into(out[j, i], i, spec, rng)
+                        else:
+                            out[j, i] = spec.realize(k1 - k0, src.T, rng, first=k0)
+                    except SimulationError as exc:
+                        raise SimulationError(f"d{i}: {exc}") from None
+        out.setflags(write=False)
+        return out
+
+
+class _Blocks:
+    """Disturbance blocks in the order of a plan, the next one drawn meanwhile.
+
+    With ``threaded``, one worker thread draws (numpy's generators release the GIL,
+    and so does the compiled kernel): while the kernel runs a block, the next is
+    drawn. Draws stay in plan order, so the numbers do not depend on it.
+    """
+
+    def __init__(self, source: _Source, *, threaded: bool):
+        self.src = source
+        self.reader: tuple[int, _Reader] | None = None
+        self.pool = ThreadPoolExecutor(max_workers=1) if threaded else None
+        self.pending: tuple[tuple[int, ...], Future] | None = None
+
+    def __enter__(self) -> _Blocks:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def _draw(self, item: tuple[int, int, int, int]) -> np.ndarray:
+        e0, e1, k0, k1 = item
+        if self.reader is None or self.reader[0] != e0:
+            self.reader = (e0, self.src.open(e0, e1))
+        return self.reader[1].block(k0, k1)
+
+    def get(self, item: tuple[int, ...], following: tuple[int, ...] | None) -> np.ndarray:
+        """The block of ``item``; starts drawing ``following`` before returning."""
+        if self.pool is None:
+            return self._draw(item)
+        ahead, self.pending = self.pending, None
+        if ahead is not None and ahead[0] == item:
+            block = ahead[1].result()
+        else:
+            if ahead is not None:
+                ahead[1].result()  # a guess that is not needed: let it finish first
+            block = self.pool.submit(self._draw, item).result()
+        if following is not None:
+            self.pending = (following, self.pool.submit(self._draw, following))
+        return block
+
+
+def disturbance_source(value: Any, T: int) -> _Source:
+    """``value`` (one or more members' disturbances) checked, as a :class:`_Source`."""
+    if isinstance(value, DisturbanceDraw | Disturbances):
+        return _Source(value, T)
+    try:
+        items = list(value)
+    except TypeError:
+        items = []
+    if not items or not all(isinstance(x, Disturbances) for x in items):
+        raise SimulationError(
+            "disturbances must be Disturbances, a DisturbanceDraw, or a non-empty sequence "
+            f"of Disturbances (one per member), got {type(value).__name__}"
+        )
+    return _Source(items, T)
+
+
+def batch_of(source: _Source, j: int) -> np.ndarray:
+    """The disturbances ``(S, T + 1)`` of batch row ``j`` of a one-member source.
+
+    Drawn ones are drawn again from the start (the streams are sequential), in blocks
+    of at most ``DRAW_BATCHES`` batches.
+    """
+    reader = source.open(0, 1)
+    if source.draw is None:
+        return reader.block(j, j + 1)[0, :, 0]
+    for k0 in range(0, j, DRAW_BATCHES):
+        reader.block(k0, min(j, k0 + DRAW_BATCHES))
+    return reader.block(j, j + 1)[0, :, 0]
+
+
+#: At most this many batches per drawn block (the next block is drawn meanwhile).
+DRAW_BATCHES = 128

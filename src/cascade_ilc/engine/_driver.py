@@ -1,0 +1,410 @@
+"""The compiled driver: a controller's request checked, run in blocks, its state handed back.
+
+:func:`run_controller` is what :func:`~cascade_ilc.simulation.simulate` calls when the
+controller is exactly an :class:`~cascade_ilc.controllers.IntegratedController` or a
+:class:`~cascade_ilc.controllers.BaselineController` without constraints and the plant
+a CARMA cascade. Without a fault policy, aborts or a supervisor every batch goes
+through the kernel in large blocks; with one of them the kernel runs one batch at a
+time and a batch the step-by-step controller would have handled differently (a
+measurement the policy screens, an abort, a divergence) is run again step by step
+from the same memory (:class:`_BatchByBatch`). Either way the controller is left as
+the step-by-step run leaves it: its memory the last learned batch (after the design's
+learning filter) and ``k`` advanced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import weakref
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ..controllers import BaselineController, BatchRecord, IntegratedController, LearningState
+from ..design import BaselineDesign, CascadeDesign
+from ..exceptions import SimulationError
+from ..models import Cascade
+from ..simulation import CascadePlant, _Run
+from ._compiled import _ENGINES, _Compiled, _use_compiled
+from ._compiled import _Run as _Fill
+from ._disturbances import DRAW_BATCHES, _Blocks, _Source, batch_of
+from ._flat import _Law, _law_of, _Plants, _plants_of
+
+#: Bytes of disturbance samples handed to the kernel at once (draws and copies are
+#: made in blocks of about this size, so memory does not grow with the campaign).
+BLOCK_BYTES = 4 << 20
+
+#: The controllers whose law the kernel evaluates (exactly these classes: a subclass
+#: may change the law, so it runs step by step).
+COMPILED_FORMS = (IntegratedController, BaselineController)
+
+_UNFILTERED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def compiles(controller: Any, plant: Any) -> bool:
+    """Whether the kernel can run this controller against this plant.
+
+    Parameters
+    ----------
+    controller : BatchController
+        The controller.
+    plant : Cascade, CascadePlant or BatchPlant
+        The true process (one, or a sequence of them for an ensemble).
+
+    Returns
+    -------
+    bool
+        The controller is exactly one of :data:`COMPILED_FORMS`, unconstrained, and
+        every plant is a :class:`~cascade_ilc.models.Cascade` or a plain
+        :class:`~cascade_ilc.simulation.CascadePlant`.
+    """
+    plants = plant if isinstance(plant, list | tuple) else [plant]
+    return (
+        type(controller) in COMPILED_FORMS
+        and controller.constraints is None
+        and all(isinstance(p, Cascade) or type(p) is CascadePlant for p in plants)
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Spec:
+    """A checked request: one controller's law and memory, one or ``E`` plants."""
+
+    design: CascadeDesign | BaselineDesign  # without its learning filter (see memory_filter)
+    reference: np.ndarray
+    cascades: tuple[Cascade, ...]
+    source: _Source
+    keep: np.ndarray  # batch numbers (1-based) whose signals are kept
+    initial_batch: BatchRecord  # the memory the first batch learns from (filtered)
+    memory_filter: np.ndarray | None  # the learning filter's (T+1) x (T+1) matrix
+    observed: tuple[int, ...]
+    law: _Law
+    plants: _Plants
+    members: int
+
+    @property
+    def T(self) -> int:
+        return self.reference.size - 1
+
+    @property
+    def per_plant(self) -> bool:
+        return len(self.cascades) > 1
+
+
+def kept_batches(keep: Any, K: int) -> np.ndarray:
+    """Batch numbers (1-based) whose signals are kept.
+
+    Parameters
+    ----------
+    keep : {"all", "sae"} or int
+        Every batch, the last only, or every ``n``-th batch and the last.
+    K : int
+        Number of batches.
+
+    Returns
+    -------
+    numpy.ndarray
+        Increasing batch numbers in ``1..K``.
+    """
+    if isinstance(keep, str) and keep in ("all", "sae"):
+        return np.arange(1, K + 1) if keep == "all" else np.array([K])
+    if isinstance(keep, bool) or not isinstance(keep, int | np.integer) or keep < 1:
+        raise SimulationError(
+            f"keep must be 'all', 'sae' or an integer n >= 1 (every n-th batch and the "
+            f"last), got {keep!r}"
+        )
+    return np.union1d(np.arange(int(keep), K + 1, int(keep)), [K])
+
+
+def cascades_of(plants: Any) -> tuple[Cascade, ...]:
+    """The cascades of a plant or a sequence of them (each a Cascade or CascadePlant)."""
+    items = list(plants) if isinstance(plants, list | tuple) else [plants]
+    out = tuple(p if isinstance(p, Cascade) else p.cascade for p in items)
+    S = {len(c.stages) for c in out}
+    if len(S) != 1:
+        raise SimulationError(f"every plant must have the same number of stages, got {sorted(S)}")
+    return out
+
+
+def spec_of(controller: Any, cascades: tuple[Cascade, ...], source: _Source, kept: Any) -> _Spec:
+    """The request of a controller (its design, reference, memory) on ``cascades``."""
+    design, T = controller.design, controller.T
+    q = getattr(design, "filter", None)
+    qmat = None
+    if q is not None:  # the kernel filters the memory itself, with the filter's matrix
+        qmat = q.matrix(T)
+        if design not in _UNFILTERED:  # the same design object every call: its law is kept
+            _UNFILTERED[design] = dataclasses.replace(design, filter=None)
+        design = _UNFILTERED[design]
+    rows = controller.observed if isinstance(design, CascadeDesign) else (0,)
+    E = max(len(cascades), source.members)
+    return _Spec(
+        design=design,
+        reference=controller.reference,
+        cascades=cascades,
+        source=source,
+        keep=kept,
+        initial_batch=controller.memory,
+        memory_filter=qmat,
+        observed=rows,
+        law=_law_of(design, rows),
+        plants=_plants_of(cascades),
+        members=E,
+    )
+
+
+def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
+    """Every member's batches through the kernel, in blocks; the runner with its memory."""
+    E, src, T = spec.members, spec.source, spec.T
+    S, K = spec.plants.stages, src.batches
+    kept = spec.keep
+    slots = np.full(K, -1, dtype=np.int64)
+    slots[kept - 1] = np.arange(kept.size)
+    whole = src.whole()
+    if whole is None:
+        d = np.empty((src.members, S, kept.size, T + 1))
+    else:  # the caller's array, no copy when every batch is kept
+        d = whole if kept.size == K else whole[:, :, kept - 1]
+    run = _Fill(
+        kept=kept,
+        slots=slots,
+        y=np.empty((E, S + 1, kept.size, T + 1)),  # the kernel writes every kept sample
+        d=d,
+        sae=np.full((E, K), np.inf),
+        ssq=np.full((E, K), np.inf),
+        status=np.zeros((E, 3), dtype=np.int64),
+    )
+    per_batch = S * (T + 1) * 8
+    if whole is not None:
+        chunk, group = K, E
+    else:
+        # blocks small enough that drawing the next overlaps running this one (_Blocks)
+        chunk = min(K, max(1, BLOCK_BYTES // per_batch), DRAW_BATCHES)
+        group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
+    runner = _Compiled(spec)
+    plan = [
+        (e0, min(E, e0 + group), k0, min(K, k0 + chunk))
+        for e0 in range(0, E, group)
+        for k0 in range(0, K, chunk)
+    ]
+    with _Blocks(src, threaded=whole is None and len(plan) > 1) as blocks:
+        i = 0
+        while i < len(plan):
+            e0, e1, k0, k1 = plan[i]
+            if k0 == 0:
+                runner.open(e0, e1)
+            active = not np.all(run.status[e0:e1, 0] != 0)
+            if not active and (whole is not None or not np.any(slots[k0:] >= 0)):
+                while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
+                    i += 1
+                continue
+            block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
+            if active:
+                runner.run(k0, block, run)
+            inside = slots[k0:k1] >= 0
+            if whole is None and np.any(inside) and (e0 == 0 or not src.shared):
+                rows = run.d[0:1] if src.shared else run.d[e0:e1]
+                rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
+            i += 1
+    for e in np.flatnonzero(run.status[:, 0]):  # batches after a divergence are NaN
+        later = slots[run.status[e, 1] + 1 :]
+        run.y[e][:, later[later >= 0]] = np.nan
+    return run, runner
+
+
+def raise_overflow(status: np.ndarray) -> None:
+    """Refuse a member whose ``u`` overflowed (status code 2)."""
+    for e in np.flatnonzero(status[:, 0] == 2):
+        member = f" (ensemble member {e})" if status.shape[0] > 1 else ""
+        raise SimulationError(
+            f"u(t={status[e, 2]}, k={status[e, 1] + 1}) is not finite{member}: the "
+            "measurements are too large for the law (overflow)"
+        )
+
+
+def diverged_of(status: np.ndarray, first: int = 1) -> tuple[tuple[int, int] | None, ...]:
+    """Per member, ``(k, t)`` of its divergence (``first``: the number of batch row 0)."""
+    return tuple((int(k) + first, int(t)) if code else None for code, k, t in status.tolist())
+
+
+def _hand_back(controller: Any, memory: np.ndarray, pad: int, k: int) -> None:
+    """Leave ``controller`` with ``memory`` (rows ``y_0..y_{S-1}, u``, padded) as batch ``k``."""
+    S = controller.stages
+    controller.restore(LearningState(k, BatchRecord(memory[:S, pad:], memory[S, pad:])))
+
+
+@dataclass
+class Outcome:
+    """What a compiled run of one controller gives :func:`~cascade_ilc.simulation.simulate`."""
+
+    y: np.ndarray  # (S, len(kept), T + 1)
+    u: np.ndarray  # (len(kept), T + 1)
+    d: np.ndarray  # (S, len(kept), T + 1)
+    sae: np.ndarray  # (K,)
+    rmse: np.ndarray  # (K,)
+    diverged_at: tuple[int, int] | None
+
+
+def run_controller(
+    controller: Any, plant: Any, source: _Source, kept: np.ndarray, feedback: bool
+) -> Outcome:
+    """All batches of one controller through the kernel in blocks (no faults, aborts).
+
+    On a divergence (or an overflow) the batch is run again step by step from the same
+    memory, so that the controller stops where the step-by-step run stops (and an
+    overflow raises the controller's own error).
+    """
+    k0 = controller.k
+    cascades = cascades_of(plant)
+    spec = spec_of(controller, cascades, source, kept)
+    run, runner = drive(spec)
+    code, row, _ = (int(x) for x in run.status[0])
+    memory = runner.memory[0]
+    if code == 0:
+        _hand_back(controller, memory, runner.pad, k0 + source.batches)
+    else:
+        _hand_back(controller, memory, runner.pad, k0 + row)
+        S, T = controller.stages, controller.T
+        y, u = np.full((S, T + 1), np.nan), np.full(T + 1, np.nan)
+        again = _Run(controller, CascadePlant(cascades[0]), feedback, False)
+        again.batch(batch_of(source, row), y, u, None)  # raises on an overflow, as step()
+    S = spec.plants.stages
+    return Outcome(
+        y=run.y[0, :S],
+        u=run.y[0, S],
+        d=run.d[0],
+        sae=run.sae[0],
+        rmse=np.sqrt(run.ssq[0] / spec.T),
+        diverged_at=diverged_of(run.status, k0)[0],
+    )
+
+
+class _Count(NamedTuple):
+    """The size of a run (a stand-in for its disturbance source)."""
+
+    members: int
+    batches: int
+
+
+class BatchByBatch:
+    """One batch at a time through the kernel; step by step where the controller acts.
+
+    :meth:`batch` has the signature of :meth:`cascade_ilc.simulation._Run.batch`. A
+    batch is run through the kernel from the controller's memory; if the fault policy
+    would have screened one of its measurements (not finite or out of its range), if it
+    diverged, or if it is to be aborted, it is run again step by step from the same
+    memory (the controller is not touched before). Otherwise the controller takes the
+    kernel's memory and ``k + 1``.
+    """
+
+    def __init__(self, controller: Any, plant: Any, batches: int, feedback: bool, learn: bool):
+        self.ctrl = controller
+        cascades = cascades_of(plant)
+        count = _Count(members=1, batches=batches)  # what the kernel's choice reads
+        self.runner = _Compiled(spec_of(controller, cascades, count, np.array([1])))
+        self.runner.open(0, 1)
+        self.step = _Run(controller, CascadePlant(cascades[0]), feedback, learn)
+        S, T = controller.stages, controller.T
+        self.fill = _Fill(
+            kept=np.array([1]),
+            slots=np.zeros(1, dtype=np.int64),
+            y=np.empty((1, S + 1, 1, T + 1)),
+            d=np.empty(0),
+            sae=np.zeros((1, 1)),
+            ssq=np.zeros((1, 1)),
+            status=np.zeros((1, 3), dtype=np.int64),
+        )
+        self.screen = self._screen(controller.faults)
+        self.stepped = False
+
+    @staticmethod
+    def _screen(policy: Any) -> Callable[[np.ndarray], bool]:
+        """Whether the policy leaves every measurement of a batch ``(S, T+1)`` alone."""
+        if policy is None:
+            return lambda y: True
+        ranges = [(i, lo, hi) for i, lo, hi in policy.ranges]
+
+        def plausible(y: np.ndarray) -> bool:
+            ok = bool(np.all(np.isfinite(y)))
+            return ok and all(np.all((y[i] >= lo) & (y[i] <= hi)) for i, lo, hi in ranges)
+
+        return plausible
+
+    def batch(
+        self, d: np.ndarray, y: np.ndarray, u: np.ndarray, stop: int | None
+    ) -> tuple[tuple[int, int] | None, bool]:
+        """One batch, as :meth:`cascade_ilc.simulation._Run.batch`."""
+        if stop is None:
+            ctrl, runner, fill = self.ctrl, self.runner, self.fill
+            S, pad = ctrl.stages, runner.pad
+            memory = runner.memory[0]
+            mem = ctrl.memory
+            memory[:S, pad:], memory[S, pad:] = mem.y, mem.u
+            memory[:, :pad] = 0.0
+            fill.status[:] = 0
+            block = np.ascontiguousarray(d[None, :, None, :])
+            block.setflags(write=False)
+            runner.run(0, block, fill)
+            rows = fill.y[0, :, 0]
+            if fill.status[0, 0] == 0 and self.screen(rows[:S]):
+                y[:], u[:] = rows[:S], rows[S]
+                _hand_back(ctrl, memory, pad, ctrl.k + 1)
+                self.stepped = False
+                return None, False
+        self.stepped = True
+        return self.step.batch(d, y, u, stop)
+
+    def flags(self) -> tuple[np.ndarray, np.ndarray]:
+        """The replaced samples and constraint status of the last batch (none if compiled)."""
+        if self.stepped:
+            return self.step.flags()
+        S, T = self.ctrl.stages, self.ctrl.T
+        return np.zeros((S, T + 1), dtype=bool), np.zeros(T + 1, dtype=np.int8)
+
+
+def resolve(engine: Any, applies: bool) -> bool:
+    """Whether to run compiled: ``engine`` checked against what the request allows."""
+    if engine not in _ENGINES:
+        raise SimulationError(
+            f"engine must be one of {', '.join(map(repr, _ENGINES))}, got {engine!r}"
+        )
+    if applies:
+        return _use_compiled(engine)
+    if engine == "compiled":
+        raise SimulationError(
+            "engine='compiled' runs an IntegratedController or BaselineController without "
+            "constraints against a Cascade or CascadePlant; this request runs step by step "
+            "(engine='auto')"
+        )
+    return False
+
+
+def batch_runner(
+    controller: Any, plant: Any, feedback: bool, learn: bool, *, batches: int, engine: str
+) -> Any:
+    """One batch at a time: :class:`BatchByBatch` where the kernel applies, else step by step.
+
+    Parameters
+    ----------
+    controller : BatchController
+        The controller, advanced in place by every batch.
+    plant : Cascade or BatchPlant
+        The true process.
+    feedback, learn : bool
+        ``feedback_applied`` and ``learn_aborted`` of :func:`~cascade_ilc.simulation.simulate`.
+    batches : int
+        How many batches will be run (chooses the kernel).
+    engine : {"auto", "compiled", "python"}
+        As in :func:`~cascade_ilc.simulation.simulate`.
+
+    Returns
+    -------
+    BatchByBatch or cascade_ilc.simulation._Run
+        Its ``batch(d, y, u, stop)`` runs one batch.
+    """
+    if resolve(engine, compiles(controller, plant)):
+        return BatchByBatch(controller, plant, batches, feedback, learn)
+    plant = CascadePlant(plant) if isinstance(plant, Cascade) else plant
+    return _Run(controller, plant, feedback, learn)

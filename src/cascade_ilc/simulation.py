@@ -713,7 +713,11 @@ def _taken(name: str, value: Any) -> np.ndarray:
 
 
 def batch_indices(
-    reference: np.ndarray, y: np.ndarray, u: np.ndarray, aborted: np.ndarray | None = None
+    reference: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
+    aborted: np.ndarray | None = None,
+    names: tuple[str, ...] = ("sae", "rmse", "iae"),
 ) -> dict[str, np.ndarray]:
     """SAE (50), RMSE and IAE of batches, with the rules of :class:`SimulationResult`.
 
@@ -730,11 +734,13 @@ def batch_indices(
         ``(R, T + 1)``: their inputs.
     aborted : numpy.ndarray, optional
         ``(R,)`` booleans.
+    names : tuple of str, optional
+        Which of ``"sae"``, ``"rmse"`` and ``"iae"`` to compute.
 
     Returns
     -------
     dict
-        ``{"sae": ..., "rmse": ..., "iae": ...}``, each of shape ``(R,)``.
+        ``{"sae": ..., "rmse": ..., "iae": ...}`` (those named), each of shape ``(R,)``.
     """
     error = reference - y[0]
     done = np.all(np.isfinite(error[..., 1:]), axis=-1)
@@ -745,6 +751,7 @@ def batch_indices(
     return {
         name: np.where(flags, np.nan, np.where(done, index(clean), np.inf))
         for name, index in (("sae", sae), ("rmse", rmse), ("iae", iae))
+        if name in names
     }
 
 
@@ -847,7 +854,8 @@ class SimulationResult:
         error = self.reference - self.y[0]
         error.setflags(write=False)  # computed here: nobody else holds it
         object.__setattr__(self, "error", error)
-        values = batch_indices(self.reference, self.y, self.u, self.aborted)
+        names = ("iae",) if self.sae is not None else ("sae", "rmse", "iae")
+        values = batch_indices(self.reference, self.y, self.u, self.aborted, names)
         object.__setattr__(self, "iae", _read_only(values["iae"]))
         self._per_batch(shape[0], values)
 
@@ -1128,7 +1136,8 @@ class _Record:
                 running = act is None or act.kind != "stop"  # (50) above
 
     def _add(self, j: int, y: np.ndarray, u: np.ndarray, aborted: bool, replaced, status) -> None:
-        values = batch_indices(self.ctrl.reference, y[:, None], u[None], np.array([aborted]))
+        flags = np.array([aborted])
+        values = batch_indices(self.ctrl.reference, y[:, None], u[None], flags, ("sae", "rmse"))
         self.sae[j], self.rmse[j] = values["sae"][0], values["rmse"][0]
         slot = self.slots[j]
         if slot >= 0:

@@ -308,7 +308,8 @@ class TestInactive:
         loose = Constraints(u=Bounds(-1e6, 1e6), rate=Bounds(-1e6, 1e6))
         if cls is not BaselineController:
             loose = Constraints(u=loose.u, rate=loose.rate, outputs={1: Bounds(-1e6, 1e6)})
-        free = simulate(cls(design, ref, **kw), plant, dist)
+        # the same step-by-step closed form (unconstrained, simulate would compile it)
+        free = simulate(cls(design, ref, **kw), plant, dist, engine="python")
         ctrl = cls(design, ref, constraints=loose, **kw)
         bounded = simulate(ctrl, plant, dist)
         assert np.array_equal(bounded.u, free.u)  # bit for bit
@@ -322,7 +323,7 @@ class TestInactive:
         ref = step_ref(T, 1.0, 2.0)
         dist = Disturbances.zeros(2, T, stages=3)
         plant = CascadePlant(chain3_plant())
-        free = simulate(IntegratedController(d, ref), plant, dist)
+        free = simulate(IntegratedController(d, ref), plant, dist, engine="python")  # bit for bit
         c = Constraints(u=Bounds(-1e3, 1e3), outputs={1: Bounds(-1e3, 1e3), 2: Bounds(upper=1e3)})
         bounded = simulate(IntegratedController(d, ref, constraints=c), plant, dist)
         assert np.array_equal(bounded.u, free.u)

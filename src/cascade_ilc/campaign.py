@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from ._progress import Progress
-from .engine import batch_runner
+from .engine._driver import batch_runner
 from .exceptions import CascadeILCError, ScenarioError, SimulationError, StoreError
 from .scenarios import SOLUTIONS, Scenario, make_controller, scenario_from_dict
 from .simulation import SignalSpec

@@ -1017,7 +1017,7 @@ def simulate(
         Every signal of the kept batches, as the controller stored it (replaced
         measurements, applied inputs when reported), and the indices of every batch.
     """
-    from . import engine as _engine  # the engine imports this module
+    from .engine import _driver as _engine  # the engine imports this module
 
     if not isinstance(controller, BatchController):
         raise SimulationError(
@@ -1068,7 +1068,7 @@ def simulate(
 
 def _one_source(disturbances: Any, T: int) -> Any:
     """One run's disturbances (Disturbances or a one-seed DisturbanceDraw), checked."""
-    from .engine import DisturbanceDraw, disturbance_source
+    from .engine._disturbances import DisturbanceDraw, disturbance_source
 
     if not isinstance(disturbances, Disturbances | DisturbanceDraw):
         raise SimulationError(
@@ -1479,7 +1479,7 @@ def simulate_ensemble(
         Signals of the kept batches and the SAE and RMSE of every batch, on a leading
         ensemble axis; :meth:`EnsembleResult.summary` gives their statistics.
     """
-    from .engine import ensemble
+    from .engine._ensemble import ensemble
 
     if not isinstance(controller, BatchController):
         raise SimulationError(

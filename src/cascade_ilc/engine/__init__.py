@@ -39,19 +39,9 @@ memory does not grow with the number of batches unless signals are kept.
 
 from __future__ import annotations
 
-from ._compiled import SPECIALIZE_SAMPLES, compiled_available
-from ._disturbances import DRAW_BATCHES, DisturbanceDraw, disturbance_source
-from ._driver import (
-    BLOCK_BYTES,
-    COMPILED_FORMS,
-    BatchByBatch,
-    batch_runner,
-    compiles,
-    kept_batches,
-    resolve,
-    run_controller,
-)
-from ._ensemble import ensemble, perturbed_plants
+from ._compiled import compiled_available
+from ._disturbances import DisturbanceDraw
+from ._ensemble import perturbed_plants
 from ._summary import SaeSummary, sae_summary
 
 __all__ = [
@@ -61,19 +51,3 @@ __all__ = [
     "perturbed_plants",
     "sae_summary",
 ]
-
-# the pieces simulation.simulate and simulate_ensemble call, and tunables of the blocks
-_INTERNAL = (
-    BLOCK_BYTES,
-    COMPILED_FORMS,
-    DRAW_BATCHES,
-    SPECIALIZE_SAMPLES,
-    BatchByBatch,
-    batch_runner,
-    compiles,
-    disturbance_source,
-    ensemble,
-    kept_batches,
-    resolve,
-    run_controller,
-)

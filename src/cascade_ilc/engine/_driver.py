@@ -7,7 +7,7 @@ a CARMA cascade. Without a fault policy, aborts or a supervisor every batch goes
 through the kernel in large blocks; with one of them the kernel runs one batch at a
 time and a batch the step-by-step controller would have handled differently (a
 measurement the policy screens, an abort, a divergence) is run again step by step
-from the same memory (:class:`_BatchByBatch`). Either way the controller is left as
+from the same memory (:class:`BatchByBatch`). Either way the controller is left as
 the step-by-step run leaves it: its memory the last learned batch (after the design's
 learning filter) and ``k`` advanced.
 """

@@ -28,16 +28,11 @@ from .controllers import (
 )
 from .design import BaselineDesign, CascadeDesign, Weights, design_baseline, design_cascade
 from .engine import (
-    CampaignResult,
     DisturbanceDraw,
-    FastController,
-    FastEnsembleResult,
     SaeSummary,
     compiled_available,
     perturbed_plants,
     sae_summary,
-    simulate_fast,
-    simulate_fast_ensemble,
 )
 from .exceptions import (
     CallOrderError,
@@ -131,7 +126,6 @@ __all__ = [
     "BatchRecord",
     "Bounds",
     "CallOrderError",
-    "CampaignResult",
     "CampaignStatus",
     "Cascade",
     "CascadeDesign",
@@ -144,8 +138,6 @@ __all__ = [
     "DisturbanceDraw",
     "Disturbances",
     "EnsembleResult",
-    "FastController",
-    "FastEnsembleResult",
     "FaultPolicy",
     "FaultyPlant",
     "Identification",
@@ -203,8 +195,6 @@ __all__ = [
     "sae_summary",
     "simulate",
     "simulate_ensemble",
-    "simulate_fast",
-    "simulate_fast_ensemble",
     "time_direction",
     "tuning_map",
     "uncertainty_set",

@@ -22,9 +22,10 @@ from cascade_ilc.controllers import BaselineController, BatchRecord, IntegratedC
 from cascade_ilc.design import design_baseline, design_cascade
 from cascade_ilc.engine import DisturbanceDraw, perturbed_plants, sae_summary
 from cascade_ilc.engine._disturbances import _Source
-from cascade_ilc.engine._flat import _law_of, _plants_of
+from cascade_ilc.engine._flat import _plants_of
 from cascade_ilc.exceptions import SimulationError
 from cascade_ilc.faults import FaultPolicy
+from cascade_ilc.law import StepLaw
 from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.scenarios import paper_scenario, run_scenario
@@ -911,10 +912,9 @@ class TestSpecializedKernels:
         from cascade_ilc import _kernels
 
         rows = (0,) if not hasattr(design, "C") else (observed or tuple(range(design.stages)))
-        law, plants = _law_of(design, rows), _plants_of((plant,))
-        key = _kernels.structure(
-            plants.stages, plants.n, plants.m, law.rows, law.last, law.width, law.moves.size
-        )
+        plants = _plants_of((plant,))
+        law = StepLaw.of(design.law, rows, plants.stages)
+        key = _kernels.structure(plants.stages, plants.n.tolist(), plants.m.tolist(), *law.shape)
         return (*key, 0) in _kernels._LOADED
 
     @pytest.mark.parametrize(

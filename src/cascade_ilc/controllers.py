@@ -402,6 +402,11 @@ class BatchController:
         return self._rows[-1] + 1
 
     @property
+    def step_law(self) -> StepLaw:
+        """The law this controller evaluates, laid out per sample (and for the engine)."""
+        return self._step_law
+
+    @property
     def observed(self) -> tuple[int, ...]:
         """The process stage each design stage reads."""
         return self._rows

@@ -20,6 +20,7 @@ paper, and every fast path (engine, analysis, constraints) reads them.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -126,6 +127,13 @@ class CollapsedLaw:
         for coef, window in zip(self.outputs, outputs, strict=True):
             v = v + coef @ window
         return v
+
+
+def _frozen_int(values: Any) -> np.ndarray:
+    """A read-only int64 array of ``values``."""
+    out = np.array(values, dtype=np.int64)
+    out.setflags(write=False)
+    return out
 
 
 def _embed(width: int, block: np.ndarray) -> np.ndarray:
@@ -410,21 +418,37 @@ class StepLaw:
         blocks.append((u_row, -1, _as_difference(law.moves)))  # ΔkΔt u(t-q..t-1)
         return cls(
             law=law,
-            rows=frozen(np.array(rows, dtype=np.int64)),
+            rows=_frozen_int(rows),
             error=frozen(np.array(law.error[0])),
-            last=frozen(np.array(law.output_last, dtype=np.int64)),
-            width=frozen(np.array(widths, dtype=np.int64)),
+            last=_frozen_int(law.output_last),
+            width=_frozen_int(widths),
             coef=frozen(coef),
             moves=frozen(np.array(law.moves[0])),
             form=WindowForm.of(law.M, blocks),
             blocks=tuple(blocks),
         )
 
-    @property
+    @functools.cached_property
     def depth(self) -> int:
         """How far back (in samples before ``t``) the law reads."""
         reach = [int(w - o) for w, o in zip(self.width, self.last, strict=True)]
         return max([self.moves.size + 1, 1, *reach])
+
+    @functools.cached_property
+    def kernel_arrays(self) -> tuple[np.ndarray, ...]:
+        """The arrays the compiled kernel reads, as its signature takes them (writable).
+
+        ``error, rows, last, width, coef, moves``; the kernel only reads them.
+        """
+        return tuple(
+            np.array(a)
+            for a in (self.error, self.rows, self.last, self.width, self.coef, self.moves)
+        )
+
+    @functools.cached_property
+    def shape(self) -> tuple:
+        """What a specialized kernel depends on (``_kernels.structure``'s law part)."""
+        return (self.rows.tolist(), self.last.tolist(), self.width.tolist(), self.moves.size)
 
     def previous_batch(self, error: np.ndarray, T: int, every: bool = False) -> list:
         """``E e(t+1..t+N, k-1)`` for ``t = 0..T``: the part of (32) fixed by batch ``k - 1``.

@@ -48,7 +48,7 @@ def _run_batches(
         ``A`` (Ep, S, max n + 1): ``A_i`` of every stage, ``A[., i, 0] = 1``;
         ``n`` (S,) int: orders of ``A_i``; ``B`` (Ep, S, max m + 1): ``B_i``, and
         ``m`` (S,) int their orders.
-    The law (first rows of the collapsed law, see ``_Law``):
+    The law (first rows of the collapsed law, see :class:`~cascade_ilc.law.StepLaw`):
         ``law_e`` (N,): multiplies ``e(t+1..t+N, k-1)``; ``rows``, ``last``,
         ``width`` (L,) int: signal row, newest lag ``o_i`` and width ``p_i`` of each
         output window; ``coef`` (L, max p): its coefficients, oldest first;
@@ -354,7 +354,7 @@ class _Compiled:
         e0, e1 = self.e0, self.e1
         self.kernel(
             self.A, plants.n, self.B, plants.m,
-            law.error, law.rows, law.last, law.width, law.coef, law.moves,
+            *law.kernel_arrays,
             self.yr, self.yr_ext, d, k0, self.memory, run.slots,
             run.y[e0:e1], run.sae[e0:e1], run.ssq[e0:e1], run.status[e0:e1],
             self.qmat, self.qlo, self.qhi, self.qrec, self.qh0, DIVERGENCE_LIMIT, self.pad,

@@ -25,13 +25,14 @@ import numpy as np
 from ..controllers import BaselineController, BatchRecord, IntegratedController, LearningState
 from ..design import BaselineDesign, CascadeDesign
 from ..exceptions import SimulationError
+from ..law import StepLaw
 from ..learning_filter import LearningFilter, _recursion
 from ..models import Cascade
 from ..simulation import CascadePlant, _Run
 from ._compiled import _ENGINES, _Compiled, _use_compiled
 from ._compiled import _Run as _Fill
 from ._disturbances import DRAW_BATCHES, _Blocks, _Source, batch_of
-from ._flat import _Law, _law_of, _Plants, _plants_of
+from ._flat import _Plants, _plants_of
 
 #: Bytes of disturbance samples handed to the kernel at once (draws and copies are
 #: made in blocks of about this size, so memory does not grow with the campaign).
@@ -82,7 +83,7 @@ class _Spec:
     memory_filter: np.ndarray | None  # Q, (T+1) x (T+1), where its recursion does not hold
     learning_filter: LearningFilter | None  # the design's filter, run in recursive form
     observed: tuple[int, ...]
-    law: _Law
+    law: StepLaw  # the controller's: the law's first rows as the kernel reads them
     plants: _Plants
     members: int
 
@@ -153,7 +154,7 @@ def spec_of(controller: Any, cascades: tuple[Cascade, ...], source: _Source, kep
         memory_filter=qmat,
         learning_filter=q,
         observed=rows,
-        law=_law_of(design, rows),
+        law=controller.step_law,
         plants=_plants_of(cascades),
         members=E,
     )

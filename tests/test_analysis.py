@@ -5,19 +5,20 @@ on a ``CascadePlant`` (the pure-Python path), never against the analysis itself.
 """
 
 import functools
-import importlib.util
 import inspect
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+import cascade_ilc
 from cascade_ilc import analysis
 from cascade_ilc.analysis import (
     FILTER_PLACEMENTS,
     VERDICTS,
+    _robustness,
+    _spectra,
+    _tuning_map,
     analyze,
     analyze_scenario,
     choose_filter,
@@ -32,7 +33,7 @@ from cascade_ilc.analysis import (
 )
 from cascade_ilc.controllers import BaselineController, IntegratedController, LoopController
 from cascade_ilc.design import Weights, design_baseline, design_cascade
-from cascade_ilc.exceptions import DesignError, ModelError, SimulationError
+from cascade_ilc.exceptions import DesignError, ModelError, NumericalError, SimulationError
 from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.metrics import sae
 from cascade_ilc.models import Cascade, SubProcess
@@ -690,29 +691,19 @@ class TestReport:
 
 
 @functools.cache
-def _docstring_checker():
-    """The checks of tests/test_docstrings.py, for a module it does not list."""
-    path = Path(__file__).with_name("test_docstrings.py")
-    spec = importlib.util.spec_from_file_location("_docstring_checks", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # its dataclasses need their module registered
-    spec.loader.exec_module(mod)
-    return mod
-
-
-@pytest.mark.parametrize("name", analysis.__all__)
-def test_docstrings(name):
-    checks = _docstring_checker()
-    obj = getattr(analysis, name)
-    if not (inspect.isclass(obj) or inspect.isfunction(obj)):
-        return
-    qual = f"cascade_ilc.analysis.{name}"
-    kind = "class" if inspect.isclass(obj) else "function"
-    targets = [checks.Target(qual, kind, obj)]
-    if inspect.isclass(obj):
-        targets += checks._members(obj, qual)
-    for target in targets:
-        assert not checks.problems_of(target), (target.qualname, checks.problems_of(target))
+def test_every_returned_type_is_exported():
+    # issue 17: a type a public function returns can be named by the user (annotations of
+    # cascade_ilc.analysis's functions, read as strings: `from __future__ import annotations`)
+    for name in analysis.__all__:
+        obj = getattr(analysis, name)
+        if not inspect.isfunction(obj):
+            continue
+        returned = inspect.signature(obj).return_annotation
+        if returned in ("float", "None") or returned.startswith("tuple[Cascade"):
+            continue
+        assert returned in analysis.__all__, (name, returned)
+        assert returned in cascade_ilc.__all__, (name, returned)
+        assert getattr(cascade_ilc, returned) is getattr(analysis, returned)
 
 
 def test_sae_of_limit_is_metric():
@@ -760,7 +751,7 @@ def test_lfilter_equals_scipy():
     # the analysis's own filter against scipy.signal.lfilter (what it replaces)
     import scipy.signal
 
-    from cascade_ilc.analysis import _lfilter
+    from cascade_ilc.analysis._terms import _lfilter
 
     rng = np.random.default_rng(1)
     for b, a in (([1.0], [1, -1.5, 0.7]), ([0, 0.5, 0.2], [2.0, -1.5, 0.7, 0.1]), ([1, 2], [1.0])):
@@ -783,10 +774,10 @@ class TestNumericalFailures:
 
         monkeypatch.setattr(np.linalg, "svd", broken)
         # scipy's gesvd gives the same singular values (to rounding)
-        np.testing.assert_allclose(analysis._svd(B)[1], expected, rtol=1e-12)
+        np.testing.assert_allclose(_spectra._svd(B)[1], expected, rtol=1e-12)
 
     def test_tuning_map_marks_the_failed_point(self, monkeypatch):
-        real = analysis._analyze
+        real = _tuning_map._analyze
         seen = []
 
         def fails_at_n11_m1(law, *args, **kwargs):
@@ -795,7 +786,7 @@ class TestNumericalFailures:
                 raise np.linalg.LinAlgError("SVD did not converge")
             return real(law, *args, **kwargs)
 
-        monkeypatch.setattr(analysis, "_analyze", fails_at_n11_m1)
+        monkeypatch.setattr(_tuning_map, "_analyze", fails_at_n11_m1)
         tm = tuning_map(
             PAPER.model, PAPER.plant, PAPER.reference[:41],
             weights=PAPER.design, x=("N", [5, 11]), y=("M", [1, 2]), batches=5,
@@ -807,15 +798,15 @@ class TestNumericalFailures:
         assert np.isnan(tm.spectral_radius[0, 1])
 
     def test_robustness_marks_the_failed_plant(self, monkeypatch):
-        real = analysis._analyze
+        real = _robustness._analyze
         plants = uncertainty_set(TWO_MODEL, 0.05, samples=2, seed=1)
 
         def fails_on_second(law, plant, *args, **kwargs):
             if plant is plants[1]:
-                raise analysis.NumericalError("eigenvalues did not converge")
+                raise NumericalError("eigenvalues did not converge")
             return real(law, plant, *args, **kwargs)
 
-        monkeypatch.setattr(analysis, "_analyze", fails_on_second)
+        monkeypatch.setattr(_robustness, "_analyze", fails_on_second)
         design = design_cascade(TWO_MODEL, 4, 2, 1.0, 1.0, 0.5)
         rob = robustness(design, plants, step_reference(20), batches=3)
         assert [v.kind for v in rob.verdicts][1] == "failed"

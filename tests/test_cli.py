@@ -346,7 +346,11 @@ class TestAnalyze:
         scen.write_text(SMALL)
         out = tmp_path / "out"
         assert main(["analyze", str(scen), "--out", str(out), "--batches", "30"]) == 0
-        text = capsys.readouterr().out
+        captured = capsys.readouterr()
+        text = captured.out
+        # one progress line per stage on stderr: 4 per solution (2 here) and the figures
+        stages = [ln for ln in captured.err.splitlines() if ln.startswith("analyze: step ")]
+        assert len(stages) == 9 and "step 3/9: solution1: tuning maps" in stages[2]
         assert "Solution 1 (non-cascade 2D-GPILC): CONVERGES" in text
         assert "Solution 2 (cascade 2D-MPC ILC): CONVERGES" in text
         report = json.loads((out / "analysis.json").read_text())

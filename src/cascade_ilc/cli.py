@@ -50,6 +50,7 @@ import math
 import os
 import sys
 import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -614,17 +615,20 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     keys = [k for k in scenario.solutions if k != "solution2-loops"]
     if "solution2-loops" in scenario.solutions and "solution2" not in keys:
         keys.append("solution2")
-    analyses, runs, maps, margins = {}, {}, {}, {}
-    with Progress(4 * len(keys), "analyze", unit="step") as bar:
-        for key in keys:
-            analyses[key] = analyze_scenario(scenario, key, batches=K)
-            bar.update()
-            runs[key] = _noise_free_run(scenario, key, K)
-            bar.update()
-            maps[key] = _tuning(scenario, key)
-            bar.update()
-            margins[key] = _margin(scenario, key)
-            bar.update()
+    work = {
+        "analysis": lambda key: analyze_scenario(scenario, key, batches=K),
+        "noise-free run": lambda key: _noise_free_run(scenario, key, K),
+        "tuning maps": lambda key: _tuning(scenario, key),
+        "largest perturbation": lambda key: _margin(scenario, key),
+    }
+    steps = [(key, what) for key in keys for what in work]
+    done: dict[str, dict[str, Any]] = {what: {} for what in work}
+    start = time.monotonic()
+    for i, (key, what) in enumerate(steps):
+        _stage(f"step {i + 1}/{len(steps) + 1}: {key}: {what}", start)
+        done[what][key] = work[what](key)
+    analyses, runs, maps, margins = (done[what] for what in work)
+    _stage(f"step {len(steps) + 1}/{len(steps) + 1}: figures and analysis.json", start)
     report = {
         "scenario": scenario.name,
         "description": scenario.description,
@@ -689,6 +693,14 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     for name in ["analysis.json", *files]:
         _say(f"wrote {out / name}")
     return 0
+
+
+def _stage(text: str, start: float) -> None:
+    """One progress line per stage of ``analyze``, on stderr, with the time since ``start``."""
+    try:
+        print(f"analyze: {text} ({time.monotonic() - start:.1f} s)", file=sys.stderr, flush=True)
+    except (OSError, ValueError):  # a closed stderr stops the lines, not the analysis
+        pass
 
 
 def _verdict_lines(label: str, a: Analysis, run: SimulationResult, margin: float | None) -> str:

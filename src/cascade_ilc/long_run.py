@@ -123,6 +123,56 @@ def _frobenius(X: np.ndarray) -> float:
     return float(scale * np.sqrt(np.sum(np.square(X / scale))))
 
 
+#: Below this size the long-double product is cheap enough as it is.
+_SPLIT_FROM = 16
+
+
+def _slices(X: np.ndarray, axis: int, bits: int, count: int) -> list[np.ndarray]:
+    """``X = sum(slices) + R`` with each slice exact in double on ``bits`` bits.
+
+    The entries of slice ``i`` are integer multiples of ``2^(ρ - i bits)``, ``ρ`` the
+    exponent of the largest entry of their row (``axis=1``) or column (``axis=0``): at most
+    ``2^bits`` units, so that a product of two slices summed over ``m <= 2^(53 - 2 bits)``
+    terms is exact in double. The remainder is at most ``2^(ρ - count bits - 1)``. (Rounded
+    to the nearest multiple with ``rint``: ``trunc`` is a hundred times slower in long
+    double.)
+    """
+    rho = np.frexp(np.max(np.abs(X), axis=axis, keepdims=True))[1]
+    one = np.ones(rho.shape, dtype=X.dtype)
+    out, R = [], X
+    for i in range(1, count + 1):
+        unit = rho - i * bits  # powers of 2: the scalings are exact
+        S = np.rint(R * np.ldexp(one, -unit)) * np.ldexp(one, unit)  # the nearest multiple
+        out.append(S.astype(np.float64))
+        R = R - S  # exact
+    return out
+
+
+def _square_product(X: np.ndarray) -> np.ndarray:
+    """``X X``; in long double (which has no BLAS) by exact double products of slices.
+
+    The Ozaki scheme: ``X`` is cut into slices of ``bits`` bits by rows (left factor) and
+    by columns (right factor); each product of two slices is computed exactly by BLAS in
+    double, and the products are summed in long double, smallest first. Error, with ``u``
+    the long-double unit round-off: the truncation leaves at most ``u/2`` of each row's
+    (column's) largest entry, so ``||ΔX X||_F <= (u/2) sqrt(m) ||X||_F²``, and the sum of
+    the ``count²`` exact products adds at most ``count² u || |X| |X| ||_F``: in all
+    ``(count² + sqrt(m)) u ||X||_F²``, within the ``m u ||X||_F²`` the chain's bound
+    assumes for ``m >= _SPLIT_FROM`` (``count = 3``, ``9 + 4 <= 16``).
+    """
+    m = X.shape[0]
+    if X.dtype == np.float64 or m < _SPLIT_FROM:
+        return X @ X
+    bits = (52 - m.bit_length()) // 2  # m 2^(2 bits) <= 2^52: exact sums
+    count = -(-(np.finfo(X.dtype).nmant + 2) // bits)  # the slices cover u/2 of the largest
+    left, right = _slices(X, 1, bits, count), _slices(X, 0, bits, count)
+    pairs = sorted(((i, j) for i in range(count) for j in range(count)), key=sum, reverse=True)
+    out = np.zeros(X.shape, dtype=X.dtype)
+    for i, j in pairs:
+        out += left[i] @ right[j]
+    return out
+
+
 class _Chain:
     """``A^(c 2^j) = 2^e[j] X[j]`` by repeated squaring, with rounding bounds ``eps[j]``."""
 
@@ -146,7 +196,7 @@ class _Chain:
         X, e, eps, n = self.X[-1], self.e[-1], self.eps[-1], self.norm[-1]
         if n == 0.0 or not math.isfinite(n):
             return False
-        Y, f = self._normal(X @ X, 2 * e)
+        Y, f = self._normal(_square_product(X), 2 * e)
         ny = _frobenius(Y)
         nx = n / (1.0 - eps) if eps < 1.0 else math.inf
         err = eps * (2.0 + eps) * nx * nx + self.gamma * n * n  # in units of 2^(2e)
@@ -158,23 +208,32 @@ class _Chain:
         self.norm.append(ny)
         return True
 
-    def learned(self, j: int, P: np.ndarray | None) -> tuple[float, float]:
-        """``||P X_j P||_F`` and ``|tr(P X_j P)|`` (in units of ``2^e[j]``), memoized."""
+    def learned(self, j: int, Z: np.ndarray | None) -> tuple[float, float]:
+        """``||P X_j P||_F``, ``|tr(P X_j P)|``, ``P = I - Z Z'`` (units of ``2^e[j]``), memoized.
+
+        ``P X P = X - Z (Z' X) - (X Z) Z' + Z (Z' X Z) Z'``: rank-``p`` corrections,
+        ``O(m² p)`` instead of two ``O(m³)`` products (which, in long double, have no BLAS).
+        """
         if j not in self._learned:
-            Xl = self.X[j] if P is None else P @ self.X[j] @ P
-            nrm = self.norm[j] if P is None else float(np.linalg.norm(Xl))
-            self._learned[j] = (nrm, abs(float(np.trace(Xl))))
+            X = self.X[j]
+            if Z is None:
+                self._learned[j] = (self.norm[j], abs(float(np.trace(X))))
+            else:
+                ZX, XZ = Z.T @ X, X @ Z
+                ZXZ = ZX @ Z
+                Xl = X - Z @ ZX - XZ @ Z.T + Z @ (ZXZ @ Z.T)
+                self._learned[j] = (_frobenius(Xl), abs(float(np.trace(X) - np.trace(ZXZ))))
         return self._learned[j]
 
     def log_norm(self, j: int) -> float:
         return math.log(self.norm[j]) + self.e[j] * math.log(2.0) if self.norm[j] > 0 else -math.inf
 
 
-def _bounds(chain: _Chain, P: np.ndarray | None, m: int) -> tuple[float, float]:
+def _bounds(chain: _Chain, Z: np.ndarray | None, m: int) -> tuple[float, float]:
     """Proven bounds on ``ρ`` from the last power ``A^K`` of the chain (module docstring)."""
     j = len(chain.X) - 1
     K = 2**j
-    nrm, tr = chain.learned(j, P)
+    nrm, tr = chain.learned(j, Z)
     err = chain.eps[j] * chain.norm[j] * (1.0 + 1e-12)  # on the whole X, in units of 2^e
     ln2e = chain.e[j] * math.log(2.0)
     hi = math.exp((math.log(nrm + err) + ln2e) / K) if nrm + err > 0 else 0.0
@@ -228,19 +287,15 @@ def long_run(
         Bounds, worst transient and the horizon batch.
     """
     m = A.shape[0]
-    P = (
-        None
-        if unlearned is None or unlearned.shape[1] == 0
-        else np.eye(m) - unlearned @ unlearned.T
-    )
-    m_eff = m - (0 if P is None else unlearned.shape[1])
+    Z = None if unlearned is None or unlearned.shape[1] == 0 else unlearned
+    m_eff = m - (0 if Z is None else Z.shape[1])
     double = _Chain(A, np.float64)
-    lo, hi, J = _square(double, P, m_eff, MAX_DOUBLINGS)
+    lo, hi, J = _square(double, Z, m_eff, MAX_DOUBLINGS)
     chain, precision, proven = double, "double", lo > 1.0 or hi < 1.0
     rate = _rate(double)
     if not proven and m_eff:
         wide = _Chain(A, np.longdouble)
-        lo2, hi2, _ = _square(wide, None if P is None else P.astype(np.longdouble), m_eff, J)
+        lo2, hi2, _ = _square(wide, None if Z is None else Z.astype(np.longdouble), m_eff, J)
         lo, hi = max(lo, lo2), min(hi, hi2)
         chain, precision, proven = wide, "longdouble", lo > 1.0 or hi < 1.0
         rate = _rate(wide)
@@ -322,7 +377,7 @@ def long_run(
     )
 
 
-def _square(chain: _Chain, P: np.ndarray | None, m: int, most: int) -> tuple[float, float, int]:
+def _square(chain: _Chain, Z: np.ndarray | None, m: int, most: int) -> tuple[float, float, int]:
     """Square until the bounds exclude 1 and later batches add nothing, or ``most`` times.
 
     Returns the tightest proven bounds met and the number of squarings.
@@ -331,19 +386,19 @@ def _square(chain: _Chain, P: np.ndarray | None, m: int, most: int) -> tuple[flo
     while True:
         j = len(chain.X) - 1
         if chain.eps[j] < 0.5:
-            a, b = _bounds(chain, P, max(m, 1))
+            a, b = _bounds(chain, Z, max(m, 1))
             lo, hi = max(lo, a), min(hi, b)
-        if j >= 4 and _settled(chain, P):
+        if j >= 4 and _settled(chain, Z):
             break
         if j >= most or not chain.grow():
             break
     return lo, hi, len(chain.X) - 1
 
 
-def _settled(chain: _Chain, P: np.ndarray | None) -> bool:
+def _settled(chain: _Chain, Z: np.ndarray | None) -> bool:
     """Far enough that later batches add nothing: decayed to 1e-12, or grown to 1e200."""
     j = len(chain.X) - 1
-    n = chain.learned(j, P)[0]
+    n = chain.learned(j, Z)[0]
     if n == 0.0:
         return True
     ln = math.log(n) + chain.e[j] * math.log(2.0)

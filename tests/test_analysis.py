@@ -356,10 +356,16 @@ class TestVerdictAgainstSimulation:
         assert relgap(a.batch.predicted_sae[finite], res.sae[finite]) < 1e-8
         if expected == "converges":
             last, before = res.sae[-1], res.sae[-2]
-            assert abs(last - before) < 1e-6 * last, "the run has not settled"
-            assert v.sae_limit == pytest.approx(last, rel=0.01)
+            step = abs(last - before) / last
+            assert step < 1e-6, "the run has not settled"
+            # Settled to `step` per batch at a rate rho <= 0.92 (these cases), the run is
+            # within about step * rho / (1 - rho) <= 12 step of its limit; 20 step allows
+            # for the transient (measured: gap <= 1.2 step), 1e-12 for rounding.
+            assert v.sae_limit == pytest.approx(last, rel=20 * step + 1e-12)
             assert v.spectral_radius < 1 and a.batch.error_limit is not None
-            assert np.allclose(a.batch.error_limit, res.error[-1], atol=1e-6 * np.max(last))
+            # the same bound on the error itself (its largest sample is below its SAE)
+            tol = (20 * step + 1e-12) * last
+            assert np.max(np.abs(a.batch.error_limit - res.error[-1])) <= tol
         elif expected == "diverges across batches":
             assert v.spectral_radius > 1 and v.time_radius < 1
             assert res.diverged_at is None  # no batch explodes within itself

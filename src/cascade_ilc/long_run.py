@@ -123,56 +123,6 @@ def _frobenius(X: np.ndarray) -> float:
     return float(scale * np.sqrt(np.sum(np.square(X / scale))))
 
 
-#: Below this size the long-double product is cheap enough as it is.
-_SPLIT_FROM = 16
-
-
-def _slices(X: np.ndarray, axis: int, bits: int, count: int) -> list[np.ndarray]:
-    """``X = sum(slices) + R`` with each slice exact in double on ``bits`` bits.
-
-    The entries of slice ``i`` are integer multiples of ``2^(ρ - i bits)``, ``ρ`` the
-    exponent of the largest entry of their row (``axis=1``) or column (``axis=0``): at most
-    ``2^bits`` units, so that a product of two slices summed over ``m <= 2^(53 - 2 bits)``
-    terms is exact in double. The remainder is at most ``2^(ρ - count bits - 1)``. (Rounded
-    to the nearest multiple with ``rint``: ``trunc`` is a hundred times slower in long
-    double.)
-    """
-    rho = np.frexp(np.max(np.abs(X), axis=axis, keepdims=True))[1]
-    one = np.ones(rho.shape, dtype=X.dtype)
-    out, R = [], X
-    for i in range(1, count + 1):
-        unit = rho - i * bits  # powers of 2: the scalings are exact
-        S = np.rint(R * np.ldexp(one, -unit)) * np.ldexp(one, unit)  # the nearest multiple
-        out.append(S.astype(np.float64))
-        R = R - S  # exact
-    return out
-
-
-def _square_product(X: np.ndarray) -> np.ndarray:
-    """``X X``; in long double (which has no BLAS) by exact double products of slices.
-
-    The Ozaki scheme: ``X`` is cut into slices of ``bits`` bits by rows (left factor) and
-    by columns (right factor); each product of two slices is computed exactly by BLAS in
-    double, and the products are summed in long double, smallest first. Error, with ``u``
-    the long-double unit round-off: the truncation leaves at most ``u/2`` of each row's
-    (column's) largest entry, so ``||ΔX X||_F <= (u/2) sqrt(m) ||X||_F²``, and the sum of
-    the ``count²`` exact products adds at most ``count² u || |X| |X| ||_F``: in all
-    ``(count² + sqrt(m)) u ||X||_F²``, within the ``m u ||X||_F²`` the chain's bound
-    assumes for ``m >= _SPLIT_FROM`` (``count = 3``, ``9 + 4 <= 16``).
-    """
-    m = X.shape[0]
-    if X.dtype == np.float64 or m < _SPLIT_FROM:
-        return X @ X
-    bits = (52 - m.bit_length()) // 2  # m 2^(2 bits) <= 2^52: exact sums
-    count = -(-(np.finfo(X.dtype).nmant + 2) // bits)  # the slices cover u/2 of the largest
-    left, right = _slices(X, 1, bits, count), _slices(X, 0, bits, count)
-    pairs = sorted(((i, j) for i in range(count) for j in range(count)), key=sum, reverse=True)
-    out = np.zeros(X.shape, dtype=X.dtype)
-    for i, j in pairs:
-        out += left[i] @ right[j]
-    return out
-
-
 class _Chain:
     """``A^(c 2^j) = 2^e[j] X[j]`` by repeated squaring, with rounding bounds ``eps[j]``."""
 
@@ -196,7 +146,7 @@ class _Chain:
         X, e, eps, n = self.X[-1], self.e[-1], self.eps[-1], self.norm[-1]
         if n == 0.0 or not math.isfinite(n):
             return False
-        Y, f = self._normal(_square_product(X), 2 * e)
+        Y, f = self._normal(X @ X, 2 * e)
         ny = _frobenius(Y)
         nx = n / (1.0 - eps) if eps < 1.0 else math.inf
         err = eps * (2.0 + eps) * nx * nx + self.gamma * n * n  # in units of 2^(2e)
@@ -254,6 +204,7 @@ def long_run(
     window_sae: np.ndarray,
     window_norms: np.ndarray,
     sae_limit: float | None,
+    beyond: bool = True,
 ) -> LongRun:
     """The long run of ``u_k = A u_{k-1} + f`` (see the module docstring).
 
@@ -280,6 +231,11 @@ def long_run(
         ``||Φ^k||`` for ``k = 1..K`` (NaN where not computed).
     sae_limit : float or None
         The SAE at the limit, when it converges.
+    beyond : bool, optional
+        Also search beyond the window (best SAE, horizon batch, worst transient over all
+        batches). Off: the growth rate and the decision only, the other figures from the
+        window (``horizon_batch`` ``None``), for callers that read nothing else (tuning
+        maps, bisections on the uncertainty).
 
     Returns
     -------
@@ -308,6 +264,8 @@ def long_run(
         lo, hi, rate, proven = 0.0, 0.0, 0.0, True
     decided = "converges" if hi < 1.0 else "diverges" if lo > 1.0 else "marginal"
     J = len(chain.X) - 1
+    if not beyond:
+        return _within_window(rate, lo, hi, proven, precision, J, decided, window_sae, window_norms)
     X = [np.asarray(x, dtype=float) for x in chain.X]
     e = chain.e
     # the vectors s_(2^j) = sum_{i < 2^j} A^i f, in true scale
@@ -374,6 +332,40 @@ def long_run(
         best_sae=best,
         best_batch=best_k,
         horizon_batch=horizon,
+    )
+
+
+def _within_window(
+    rate: float,
+    lo: float,
+    hi: float,
+    proven: bool,
+    precision: str,
+    J: int,
+    decided: str,
+    window_sae: np.ndarray,
+    window_norms: np.ndarray,
+) -> LongRun:
+    """The decision, with the best SAE and the worst transient of the window only."""
+    ws = np.where(np.isfinite(window_sae), window_sae, np.inf)
+    valid = ~np.isnan(window_norms)
+    worst, worst_k = math.nan, 0
+    if np.any(valid):
+        worst_k = int(np.argmax(np.where(valid, window_norms, -1.0))) + 1
+        worst = math.inf if decided == "diverges" else float(window_norms[worst_k - 1])
+    return LongRun(
+        rate=float(rate),
+        rate_low=float(lo),
+        rate_high=float(hi),
+        proven=proven,
+        precision=precision,
+        doublings=J,
+        decided=decided,
+        worst_transient=worst,
+        worst_transient_batch=worst_k,
+        best_sae=float(np.min(ws)),
+        best_batch=int(np.argmin(ws)) + 1,
+        horizon_batch=None,
     )
 
 

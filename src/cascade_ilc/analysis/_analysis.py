@@ -107,9 +107,6 @@ class Analysis:
         }
 
 
-#: Exceptions of a numerical method (not of the input): they mark one grid point or plant.
-
-
 def _analyze(
     law: _LawTerms,
     plant: Cascade,
@@ -119,11 +116,14 @@ def _analyze(
     batches: int,
     transient: bool,
     points: int = 1025,
+    beyond: bool = True,
 ) -> Analysis:
+    """:func:`analyze` on checked arguments; ``beyond=False``: the decision only (long_run)."""
     T = ref.size - 1
     b = _build(law, plant, T, filter_on)
     time = _time(b.plant, T)
-    batch = _batch(b, ref, _repeatable(d, plant, T), batches, transient, plant, time.stable)
+    d = _repeatable(d, plant, T)
+    batch = _batch(b, ref, d, batches, transient, plant, time.stable, beyond)
     freq = _freq(law, b.plant, filter_on, points)
     return Analysis(
         T=T,

@@ -230,6 +230,7 @@ def _batch(
     transient: bool,
     plant: Cascade,
     stable: bool,
+    beyond: bool = True,
 ) -> BatchDirection:
     n = b.T + 1
     filt_u, filt_y, _ = b.filtered
@@ -271,8 +272,9 @@ def _batch(
             norms = _powers_norms(R1, A, R2, K)
         limit = float(sae(lrn.e_star)) if lrn.e_star is not None else None
         lr = long_run(
-            A, f[:start], u1[:start], g, P0[:, :start], R1, R2, Zu, predicted, norms, limit
-        )
+            A, f[:start], u1[:start], g, P0[:, :start], R1, R2, Zu, predicted, norms, limit,
+            beyond,
+        )  # fmt: skip
     converging = lr is not None and lr.decided == "converges" and lrn.e_star is not None
     error_limit = frozen(lrn.e_star) if converging else None
     valid = ~np.isnan(norms)

@@ -167,12 +167,10 @@ def _filter_figures(
     """Worst spectral radius and SAE limit at one cut-off (``inf`` outside the margin)."""
     d = replace(design, filter=LearningFilter(float(c), order))
     law = _law_terms(d, observed, len(_check_plant(plants[0]).stages))
-    rob = _robust(law, plants, ref, disturbances, "record", 1, False, executor)
+    rob = _robust(law, plants, ref, disturbances, "record", 1, False, executor, beyond=False)
     rho = rob.worst["spectral_radius"]
     ok = rob.converges and rho <= 1.0 - margin
     return rho, rob.worst["sae_limit"] if ok else np.inf
 
 
 # --- tuning maps --------------------------------------------------------------------------
-
-#: Parameters a tuning map may vary.

@@ -152,9 +152,11 @@ def _robust(
     batches: int,
     transient: bool,
     executor: Any = None,
+    beyond: bool = True,
 ) -> Robustness:
+    """The verdict on every plant and the worst figures; ``beyond=False``: decisions only."""
     verdicts = map_chunked(
-        executor, _plant_verdict, plants, law, ref, d, filter_on, batches, transient
+        executor, _plant_verdict, plants, law, ref, d, filter_on, batches, transient, beyond
     )
     worst, where = {}, {}
     for name in _FIGURES:
@@ -177,6 +179,7 @@ def _plant_verdict(
     filter_on: str,
     batches: int,
     transient: bool,
+    beyond: bool = True,
 ) -> Verdict:
     """The verdict on one plant (a plain function: what an executor's worker runs).
 
@@ -184,7 +187,7 @@ def _plant_verdict(
     """
     plant = _check_plant(plant)
     try:
-        return _analyze(law, plant, ref, d, filter_on, batches, transient, 257).verdict
+        return _analyze(law, plant, ref, d, filter_on, batches, transient, 257, beyond).verdict
     except _NUMERICAL as exc:
         return _failed(exc)
 
@@ -301,7 +304,8 @@ def largest_perturbation(
     def ok(p: float) -> bool:
         plants = uncertainty_set(plant, p, samples=samples, seed=seed)
         try:
-            return _robust(law, plants, ref, disturbances, "record", 1, False).converges
+            rob = _robust(law, plants, ref, disturbances, "record", 1, False, beyond=False)
+            return rob.converges
         except CascadeILCError:
             return False  # e.g. a perturbed plant's delay beyond T
 

@@ -136,7 +136,8 @@ def _tuning_point(
     except CascadeILCError:
         return ("invalid", np.nan, np.nan, np.nan, np.nan, "")
     try:
-        v = _analyze(law, plant, ref, disturbances, "record", K, True, 257).verdict
+        # the decision only: the map reads no figure beyond the window
+        v = _analyze(law, plant, ref, disturbances, "record", K, True, 257, beyond=False).verdict
     except _NUMERICAL as exc:
         return ("failed", np.nan, np.nan, np.nan, np.nan, f"{type(exc).__name__}: {exc}")
     limit = v.sae_limit if v.sae_limit is not None else np.nan

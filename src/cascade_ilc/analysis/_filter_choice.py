@@ -124,25 +124,11 @@ def choose_filter(
     executor = check_executor(executor)
     fixed = (design, order, observed, plants, ref, disturbances, float(mg))
 
-    def evaluate(c: float) -> tuple[float, float]:
-        return _filter_figures(c, *fixed, executor)
+    def evaluate(c: float) -> float:
+        return _filter_figures(c, *fixed, executor)[1]
 
     rho, limit = np.array(map_chunked(executor, _filter_figures, grid, *fixed)).T.copy()
-    best_c, best_sae = None, np.inf
-    if np.any(np.isfinite(limit)):
-        j = int(np.argmin(limit))
-        best_c, best_sae = float(grid[j]), float(limit[j])
-        if j + 1 < grid.size and not np.isfinite(limit[j + 1]):
-            lo, hi = float(grid[j]), float(grid[j + 1])
-            for _ in range(8):  # the converging edge above the best grid point
-                mid = math.sqrt(lo * hi)
-                s = evaluate(mid)[1]
-                if np.isfinite(s):
-                    lo = mid
-                    if s < best_sae:
-                        best_c, best_sae = mid, s
-                else:
-                    hi = mid
+    best_c, _ = _best_cutoff(grid, limit, evaluate)
     chosen = LearningFilter(best_c, order) if best_c is not None else None
     return FilterChoice(
         learning_filter=chosen,
@@ -151,6 +137,29 @@ def choose_filter(
         sae_limit=frozen(limit),
         design=replace(design, filter=chosen) if chosen is not None else None,
     )
+
+
+def _best_cutoff(grid: np.ndarray, limit: np.ndarray, evaluate: Any) -> tuple[float | None, float]:
+    """The grid's best cut-off, moved by bisection towards the converging edge above it.
+
+    ``evaluate(c)`` is the worst SAE limit at ``c`` (``inf`` outside the margin).
+    """
+    if not np.any(np.isfinite(limit)):
+        return None, np.inf
+    j = int(np.argmin(limit))
+    best_c, best_sae = float(grid[j]), float(limit[j])
+    if j + 1 < grid.size and not np.isfinite(limit[j + 1]):
+        lo, hi = float(grid[j]), float(grid[j + 1])
+        for _ in range(8):  # the converging edge above the best grid point
+            mid = math.sqrt(lo * hi)
+            s = evaluate(mid)
+            if np.isfinite(s):
+                lo = mid
+                if s < best_sae:
+                    best_c, best_sae = mid, s
+            else:
+                hi = mid
+    return best_c, best_sae
 
 
 def _filter_figures(

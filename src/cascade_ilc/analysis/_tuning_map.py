@@ -198,6 +198,35 @@ def tuning_map(
         raise DesignError(f"weights must be a Weights, got {type(weights).__name__}")
     if solution not in ("solution1", "solution2"):
         raise DesignError(f"solution must be 'solution1' or 'solution2', got {solution!r}")
+    (xn, xv), (yn, yv) = _axes(x, y, solution)
+    ref = as_reference(reference)
+    plant = _check_plant(plant)
+    K = _count("batches", batches, 1)
+    grid = [((xn, xval), (yn, yval)) for yval in yv for xval in xv]
+    fixed = (model, plant, ref, disturbances, weights, solution, learning_filter, K, observed)
+    figures = map_chunked(executor, _tuning_point, grid, *fixed)
+    shape = (yv.size, xv.size)
+    kinds = np.array([f[0] for f in figures], dtype=object).reshape(shape)
+    rho, growth, limit, time = np.array([f[1:5] for f in figures], dtype=float).T.reshape(4, *shape)
+    failures = [  # each point on its own: a numerical failure marks it, the map goes on
+        (float(p[1][1]), float(p[0][1]), f[5]) for p, f in zip(grid, figures, strict=True) if f[5]
+    ]
+    return TuningMap(
+        x=xn,
+        y=yn,
+        x_values=frozen(xv),
+        y_values=frozen(yv),
+        verdict=kinds,
+        spectral_radius=frozen(rho),
+        transient_growth=frozen(growth),
+        sae_limit=frozen(limit),
+        time_radius=frozen(time),
+        failures=tuple(failures),
+    )
+
+
+def _axes(x: Any, y: Any, solution: str) -> list[tuple[str, np.ndarray]]:
+    """``[(name, values)]`` of the two axes of a tuning map, checked."""
     axes = []
     for what, arg in (("x", x), ("y", y)):
         if not (isinstance(arg, tuple) and len(arg) == 2 and arg[0] in _TUNABLE):
@@ -210,31 +239,6 @@ def tuning_map(
         if arg[0] == "cutoff" and solution != "solution2":
             raise DesignError("the learning filter (cutoff) is an option of Solution 2 only")
         axes.append((arg[0], vals))
-    (xn, xv), (yn, yv) = axes
-    if xn == yn:
-        raise DesignError(f"x and y must be different parameters, got {xn!r} twice")
-    shape = (yv.size, xv.size)
-    ref = as_reference(reference)
-    plant = _check_plant(plant)
-    K = _count("batches", batches, 1)
-    grid = [((xn, xval), (yn, yval)) for yval in yv for xval in xv]
-    fixed = (model, plant, ref, disturbances, weights, solution, learning_filter, K, observed)
-    figures = map_chunked(executor, _tuning_point, grid, *fixed)
-    kinds = np.array([f[0] for f in figures], dtype=object).reshape(shape)
-    values = np.array([f[1:5] for f in figures], dtype=float).T.reshape(4, *shape)
-    out = dict(zip(("rho", "growth", "sae", "time"), values, strict=True))
-    failures = [  # each point on its own: a numerical failure marks it, the map goes on
-        (float(p[1][1]), float(p[0][1]), f[5]) for p, f in zip(grid, figures, strict=True) if f[5]
-    ]
-    return TuningMap(
-        x=xn,
-        y=yn,
-        x_values=frozen(xv),
-        y_values=frozen(yv),
-        verdict=kinds,
-        spectral_radius=frozen(out["rho"]),
-        transient_growth=frozen(out["growth"]),
-        sae_limit=frozen(out["sae"]),
-        time_radius=frozen(out["time"]),
-        failures=tuple(failures),
-    )
+    if axes[0][0] == axes[1][0]:
+        raise DesignError(f"x and y must be different parameters, got {axes[0][0]!r} twice")
+    return axes

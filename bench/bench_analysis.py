@@ -9,17 +9,26 @@
    without the transient norms and with them over K = 10 batches; the exponents of a
    power law fitted to the last three points.
 
+3. The stages of ``cascade-ilc analyze examples/paper.toml`` (issue 10, item 3: within 6x
+   the time of importing numpy, scipy and matplotlib): wall and CPU seconds of each
+   stage the command runs, their sum beside 6x that baseline (measured in the same run,
+   interleaved with the stages, the minimum). CPU seconds are what the stages cost on a loaded
+   machine, where the wall time mostly measures the other processes.
+
 Quick mode (``make bench``): the growth table over T = 100, 150, 200 only; ``--full`` up
-to 2000. Run standalone with ``python bench/bench_analysis.py [--full]`` or through
-``make bench``. The
-times depend on the BLAS threads (``OPENBLAS_NUM_THREADS``) and on the load of the
+to 2000 and the stages of ``analyze`` (minutes; alone: ``--stages``). Run standalone with
+``python bench/bench_analysis.py [--full | --stages]`` or through ``make bench``. The times
+depend on the BLAS threads (``OPENBLAS_NUM_THREADS``) and on the load of the
 machine: a loaded 2-core machine runs dense linear algebra faster with one thread.
 """
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 
@@ -124,14 +133,59 @@ def growth_with_T(sizes: tuple[int, ...] = SIZES) -> dict:
     return {"rows": rows, "exponents": fits}
 
 
+def _import_baseline() -> float:
+    """Wall seconds of ``python -c "import numpy, scipy, matplotlib"``."""
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import numpy, scipy, matplotlib"], check=True)
+    return time.perf_counter() - start
+
+
+def analyze_stages() -> dict:
+    """Wall and CPU seconds of every stage of ``cascade-ilc analyze examples/paper.toml``."""
+    from threadpoolctl import threadpool_limits
+
+    from cascade_ilc import cli
+    from cascade_ilc.scenarios import load_scenario
+
+    sc = load_scenario(Path(__file__).parent.parent / "examples" / "paper.toml")
+    K = cli.ANALYZE_BATCHES
+    work = {
+        "analysis": lambda key: cli.analyze_scenario(sc, key, batches=K),
+        "noise-free run": lambda key: cli._noise_free_run(sc, key, K),
+        "tuning maps": lambda key: cli._tuning(sc, key),
+        "largest perturbation": lambda key: cli._margin(sc, key),
+    }
+    base, rows = _import_baseline(), {}
+    print("cascade-ilc analyze examples/paper.toml, by stage (one BLAS thread)")
+    print(f"{'stage':<34} {'wall s':>8} {'CPU s':>8}")
+    with threadpool_limits(limits=1, user_api="blas"):
+        for key in ("solution1", "solution2"):
+            for what, fn in work.items():
+                wall, cpu = time.perf_counter(), time.process_time()
+                fn(key)
+                rows[f"{key}: {what}"] = (time.perf_counter() - wall, time.process_time() - cpu)
+                print(f"{key + ': ' + what:<34} {rows[f'{key}: {what}'][0]:8.2f} "
+                      f"{rows[f'{key}: {what}'][1]:8.2f}")  # fmt: skip
+                base = min(base, _import_baseline())  # interleaved
+    wall = sum(r[0] for r in rows.values())
+    cpu = sum(r[1] for r in rows.values())
+    print(f"{'all stages (figures aside)':<34} {wall:8.2f} {cpu:8.2f}   target <= 6 x {base:.2f} s "
+          f"= {6 * base:.2f} s: {'met' if wall <= 6 * base else 'NOT met'}")  # fmt: skip
+    return {"stages": rows, "wall": wall, "cpu": cpu, "import_baseline": base}
+
+
 def run(full: bool = False) -> dict:
-    """Both benchmarks; returns their figures (``QUICK_SIZES`` only, unless ``full``)."""
+    """Every benchmark; returns their figures (``QUICK_SIZES`` only, unless ``full``)."""
     sizes = SIZES if full else QUICK_SIZES
     print(f"growth with T over T = {sizes} ({'full' if full else 'quick'} mode)")
-    return {"paper": paper_against_simulation(), "growth": growth_with_T(sizes)}
+    out = {"paper": paper_against_simulation(), "growth": growth_with_T(sizes)}
+    if full:
+        out["analyze_stages"] = analyze_stages()
+    return out
 
 
 if __name__ == "__main__":
-    import sys
-
-    run(full="--full" in sys.argv)
+    if "--stages" in sys.argv:
+        analyze_stages()
+    else:
+        run(full="--full" in sys.argv)

@@ -182,3 +182,38 @@ class TestLongRunDirect:
         assert lr.decided == "marginal"
         assert lr.rate_low <= 1.0 <= lr.rate_high
         assert lr.rate_high - lr.rate_low < 1e-12
+
+    def test_decision_only_matches_the_full_run(self):
+        """``beyond=False`` (tuning maps, bisections): the same decision, figures of the window."""
+        for name in ("rate 1+5e-5", "three stages"):
+            design, plant, ref, _ = CASES[name]
+            full = analyze(design, plant, ref, batches=10).batch
+            quick = analyze_fast(design, plant, ref)
+            assert quick.long_run.decided == full.long_run.decided, name
+            assert quick.spectral_radius == full.spectral_radius, name  # the same eigenvalues
+            assert quick.long_run.horizon_batch is None  # not searched
+            # the best SAE of the window (batches 1..10), the full run's is over all batches
+            assert quick.long_run.best_sae == pytest.approx(np.min(full.predicted_sae), rel=0)
+
+    def test_unlearned_projection_by_rank_p_corrections(self):
+        """``||P X P||_F`` and ``tr(P X P)``, ``P = I - Z Z'``, against the dense products."""
+        from cascade_ilc.long_run import _Chain
+
+        rng = np.random.default_rng(3)
+        X = rng.standard_normal((7, 7))
+        Z = np.linalg.qr(rng.standard_normal((7, 2)))[0]  # orthonormal, as long_run is given
+        P = np.eye(7) - Z @ Z.T
+        chain = _Chain(X, np.float64)
+        nrm, tr = chain.learned(0, Z)
+        dense = P @ chain.X[0] @ P  # the chain keeps X scaled by 2^-e: compare like for like
+        assert nrm == pytest.approx(np.linalg.norm(dense), rel=1e-13)
+        assert tr == pytest.approx(abs(np.trace(dense)), rel=1e-12)
+
+
+def analyze_fast(design, plant, ref):
+    """The batch direction with the decision only (what tuning maps and bisections run)."""
+    from cascade_ilc.analysis._analysis import _analyze
+    from cascade_ilc.analysis._terms import _law_terms
+
+    law = _law_terms(design, None, len(plant.stages))
+    return _analyze(law, plant, ref, None, "record", 10, True, 257, beyond=False).batch

@@ -235,7 +235,8 @@ def long_run(
         Also search beyond the window (best SAE, horizon batch, worst transient over all
         batches). Off: the growth rate and the decision only, the other figures from the
         window (``horizon_batch`` ``None``), for callers that read nothing else (tuning
-        maps, bisections on the uncertainty).
+        maps, bisections on the uncertainty); the squaring stops once the bounds exclude
+        1, so ``rate`` and ``doublings`` are those of that squaring.
 
     Returns
     -------
@@ -246,13 +247,13 @@ def long_run(
     Z = None if unlearned is None or unlearned.shape[1] == 0 else unlearned
     m_eff = m - (0 if Z is None else Z.shape[1])
     double = _Chain(A, np.float64)
-    lo, hi, J = _square(double, Z, m_eff, MAX_DOUBLINGS)
+    lo, hi, J = _square(double, Z, m_eff, MAX_DOUBLINGS, decided=not beyond)
     chain, precision, proven = double, "double", lo > 1.0 or hi < 1.0
     rate = _rate(double)
     if not proven and m_eff:
         wide = _Chain(A, np.longdouble)
-        lo2, hi2, _ = _square(wide, None if Z is None else Z.astype(np.longdouble), m_eff, J)
-        lo, hi = max(lo, lo2), min(hi, hi2)
+        Zw = None if Z is None else Z.astype(np.longdouble)
+        lo, hi, _ = _square(wide, Zw, m_eff, J, (lo, hi), decided=not beyond)
         chain, precision, proven = wide, "longdouble", lo > 1.0 or hi < 1.0
         rate = _rate(wide)
         if not proven:
@@ -369,17 +370,28 @@ def _within_window(
     )
 
 
-def _square(chain: _Chain, Z: np.ndarray | None, m: int, most: int) -> tuple[float, float, int]:
+def _square(
+    chain: _Chain,
+    Z: np.ndarray | None,
+    m: int,
+    most: int,
+    bounds: tuple[float, float] = (0.0, math.inf),
+    decided: bool = False,
+) -> tuple[float, float, int]:
     """Square until the bounds exclude 1 and later batches add nothing, or ``most`` times.
 
-    Returns the tightest proven bounds met and the number of squarings.
+    Returns the tightest proven bounds met (starting from ``bounds``) and the number of
+    squarings. ``decided``: stop as soon as the bounds exclude 1 (the decision cannot
+    change: later bounds only tighten proven ones).
     """
-    lo, hi = 0.0, math.inf
+    lo, hi = bounds
     while True:
         j = len(chain.X) - 1
         if chain.eps[j] < 0.5:
             a, b = _bounds(chain, Z, max(m, 1))
             lo, hi = max(lo, a), min(hi, b)
+        if decided and (lo > 1.0 or hi < 1.0):
+            break
         if j >= 4 and _settled(chain, Z):
             break
         if j >= most or not chain.grow():

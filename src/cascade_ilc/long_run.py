@@ -265,8 +265,58 @@ def long_run(
         lo, hi, rate, proven = 0.0, 0.0, 0.0, True
     decided = "converges" if hi < 1.0 else "diverges" if lo > 1.0 else "marginal"
     J = len(chain.X) - 1
-    if not beyond:
-        return _within_window(rate, lo, hi, proven, precision, J, decided, window_sae, window_norms)
+    if beyond:
+        found = _beyond(chain, f, u1, g, P0, R1, R2, window_sae, window_norms, sae_limit, decided)
+    else:
+        found = _window_only(decided, window_sae, window_norms)
+    best, best_k, horizon, worst, worst_k = found
+    return LongRun(
+        rate=float(rate),
+        rate_low=float(lo),
+        rate_high=float(hi),
+        proven=proven,
+        precision=precision,
+        doublings=J,
+        decided=decided,
+        worst_transient=worst,
+        worst_transient_batch=worst_k,
+        best_sae=best,
+        best_batch=best_k,
+        horizon_batch=horizon,
+    )
+
+
+def _window_only(
+    decided: str, window_sae: np.ndarray, window_norms: np.ndarray
+) -> tuple[float, int, None, float, int]:
+    """Best SAE, its batch, no horizon, worst transient and its batch: the window's only."""
+    ws = np.where(np.isfinite(window_sae), window_sae, np.inf)
+    valid = ~np.isnan(window_norms)
+    worst, worst_k = math.nan, 0
+    if np.any(valid):
+        worst_k = int(np.argmax(np.where(valid, window_norms, -1.0))) + 1
+        worst = math.inf if decided == "diverges" else float(window_norms[worst_k - 1])
+    return float(np.min(ws)), int(np.argmin(ws)) + 1, None, worst, worst_k
+
+
+def _beyond(
+    chain: _Chain,
+    f: np.ndarray,
+    u1: np.ndarray,
+    g: np.ndarray,
+    P0: np.ndarray,
+    R1: np.ndarray,
+    R2: np.ndarray,
+    window_sae: np.ndarray,
+    window_norms: np.ndarray,
+    sae_limit: float | None,
+    decided: str,
+) -> tuple[float, int, int | None, float, int]:
+    """Best SAE, its batch, the horizon batch, worst transient and its batch: all batches.
+
+    The arguments are :func:`long_run`'s; the module docstring says how.
+    """
+    J = len(chain.X) - 1
     X = [np.asarray(x, dtype=float) for x in chain.X]
     e = chain.e
     # the vectors s_(2^j) = sum_{i < 2^j} A^i f, in true scale
@@ -320,54 +370,7 @@ def long_run(
     worst, worst_k = _worst_transient(X, e, R1, R2, window_norms, chain)
     if decided == "diverges":
         worst = math.inf
-    return LongRun(
-        rate=float(rate),
-        rate_low=float(lo),
-        rate_high=float(hi),
-        proven=proven,
-        precision=precision,
-        doublings=J,
-        decided=decided,
-        worst_transient=worst,
-        worst_transient_batch=worst_k,
-        best_sae=best,
-        best_batch=best_k,
-        horizon_batch=horizon,
-    )
-
-
-def _within_window(
-    rate: float,
-    lo: float,
-    hi: float,
-    proven: bool,
-    precision: str,
-    J: int,
-    decided: str,
-    window_sae: np.ndarray,
-    window_norms: np.ndarray,
-) -> LongRun:
-    """The decision, with the best SAE and the worst transient of the window only."""
-    ws = np.where(np.isfinite(window_sae), window_sae, np.inf)
-    valid = ~np.isnan(window_norms)
-    worst, worst_k = math.nan, 0
-    if np.any(valid):
-        worst_k = int(np.argmax(np.where(valid, window_norms, -1.0))) + 1
-        worst = math.inf if decided == "diverges" else float(window_norms[worst_k - 1])
-    return LongRun(
-        rate=float(rate),
-        rate_low=float(lo),
-        rate_high=float(hi),
-        proven=proven,
-        precision=precision,
-        doublings=J,
-        decided=decided,
-        worst_transient=worst,
-        worst_transient_batch=worst_k,
-        best_sae=float(np.min(ws)),
-        best_batch=int(np.argmin(ws)) + 1,
-        horizon_batch=None,
-    )
+    return best, best_k, horizon, worst, worst_k
 
 
 def _square(

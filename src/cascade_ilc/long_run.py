@@ -158,23 +158,32 @@ class _Chain:
         self.norm.append(ny)
         return True
 
-    def learned(self, j: int, P: np.ndarray | None) -> tuple[float, float]:
-        """``||P X_j P||_F`` and ``|tr(P X_j P)|`` (in units of ``2^e[j]``), memoized."""
+    def learned(self, j: int, Z: np.ndarray | None) -> tuple[float, float]:
+        """``||P X_j P||_F``, ``|tr(P X_j P)|``, ``P = I - Z Z'`` (units of ``2^e[j]``), memoized.
+
+        ``P X P = X - Z (Z' X) - (X Z) Z' + Z (Z' X Z) Z'``: rank-``p`` corrections,
+        ``O(m² p)`` instead of two ``O(m³)`` products (which, in long double, have no BLAS).
+        """
         if j not in self._learned:
-            Xl = self.X[j] if P is None else P @ self.X[j] @ P
-            nrm = self.norm[j] if P is None else float(np.linalg.norm(Xl))
-            self._learned[j] = (nrm, abs(float(np.trace(Xl))))
+            X = self.X[j]
+            if Z is None:
+                self._learned[j] = (self.norm[j], abs(float(np.trace(X))))
+            else:
+                ZX, XZ = Z.T @ X, X @ Z
+                ZXZ = ZX @ Z
+                Xl = X - Z @ ZX - XZ @ Z.T + Z @ (ZXZ @ Z.T)
+                self._learned[j] = (_frobenius(Xl), abs(float(np.trace(X) - np.trace(ZXZ))))
         return self._learned[j]
 
     def log_norm(self, j: int) -> float:
         return math.log(self.norm[j]) + self.e[j] * math.log(2.0) if self.norm[j] > 0 else -math.inf
 
 
-def _bounds(chain: _Chain, P: np.ndarray | None, m: int) -> tuple[float, float]:
+def _bounds(chain: _Chain, Z: np.ndarray | None, m: int) -> tuple[float, float]:
     """Proven bounds on ``ρ`` from the last power ``A^K`` of the chain (module docstring)."""
     j = len(chain.X) - 1
     K = 2**j
-    nrm, tr = chain.learned(j, P)
+    nrm, tr = chain.learned(j, Z)
     err = chain.eps[j] * chain.norm[j] * (1.0 + 1e-12)  # on the whole X, in units of 2^e
     ln2e = chain.e[j] * math.log(2.0)
     hi = math.exp((math.log(nrm + err) + ln2e) / K) if nrm + err > 0 else 0.0
@@ -195,6 +204,7 @@ def long_run(
     window_sae: np.ndarray,
     window_norms: np.ndarray,
     sae_limit: float | None,
+    beyond: bool = True,
 ) -> LongRun:
     """The long run of ``u_k = A u_{k-1} + f`` (see the module docstring).
 
@@ -221,6 +231,12 @@ def long_run(
         ``||Φ^k||`` for ``k = 1..K`` (NaN where not computed).
     sae_limit : float or None
         The SAE at the limit, when it converges.
+    beyond : bool, optional
+        Also search beyond the window (best SAE, horizon batch, worst transient over all
+        batches). Off: the growth rate and the decision only, the other figures from the
+        window (``horizon_batch`` ``None``), for callers that read nothing else (tuning
+        maps, bisections on the uncertainty); the squaring stops once the bounds exclude
+        1, so ``rate`` and ``doublings`` are those of that squaring.
 
     Returns
     -------
@@ -228,20 +244,16 @@ def long_run(
         Bounds, worst transient and the horizon batch.
     """
     m = A.shape[0]
-    P = (
-        None
-        if unlearned is None or unlearned.shape[1] == 0
-        else np.eye(m) - unlearned @ unlearned.T
-    )
-    m_eff = m - (0 if P is None else unlearned.shape[1])
+    Z = None if unlearned is None or unlearned.shape[1] == 0 else unlearned
+    m_eff = m - (0 if Z is None else Z.shape[1])
     double = _Chain(A, np.float64)
-    lo, hi, J = _square(double, P, m_eff, MAX_DOUBLINGS)
+    lo, hi, J = _square(double, Z, m_eff, MAX_DOUBLINGS, decided=not beyond)
     chain, precision, proven = double, "double", lo > 1.0 or hi < 1.0
     rate = _rate(double)
     if not proven and m_eff:
         wide = _Chain(A, np.longdouble)
-        lo2, hi2, _ = _square(wide, None if P is None else P.astype(np.longdouble), m_eff, J)
-        lo, hi = max(lo, lo2), min(hi, hi2)
+        Zw = None if Z is None else Z.astype(np.longdouble)
+        lo, hi, _ = _square(wide, Zw, m_eff, J, (lo, hi), decided=not beyond)
         chain, precision, proven = wide, "longdouble", lo > 1.0 or hi < 1.0
         rate = _rate(wide)
         if not proven:
@@ -252,6 +264,58 @@ def long_run(
     if m_eff == 0:
         lo, hi, rate, proven = 0.0, 0.0, 0.0, True
     decided = "converges" if hi < 1.0 else "diverges" if lo > 1.0 else "marginal"
+    J = len(chain.X) - 1
+    if beyond:
+        found = _beyond(chain, f, u1, g, P0, R1, R2, window_sae, window_norms, sae_limit, decided)
+    else:
+        found = _window_only(decided, window_sae, window_norms)
+    best, best_k, horizon, worst, worst_k = found
+    return LongRun(
+        rate=float(rate),
+        rate_low=float(lo),
+        rate_high=float(hi),
+        proven=proven,
+        precision=precision,
+        doublings=J,
+        decided=decided,
+        worst_transient=worst,
+        worst_transient_batch=worst_k,
+        best_sae=best,
+        best_batch=best_k,
+        horizon_batch=horizon,
+    )
+
+
+def _window_only(
+    decided: str, window_sae: np.ndarray, window_norms: np.ndarray
+) -> tuple[float, int, None, float, int]:
+    """Best SAE, its batch, no horizon, worst transient and its batch: the window's only."""
+    ws = np.where(np.isfinite(window_sae), window_sae, np.inf)
+    valid = ~np.isnan(window_norms)
+    worst, worst_k = math.nan, 0
+    if np.any(valid):
+        worst_k = int(np.argmax(np.where(valid, window_norms, -1.0))) + 1
+        worst = math.inf if decided == "diverges" else float(window_norms[worst_k - 1])
+    return float(np.min(ws)), int(np.argmin(ws)) + 1, None, worst, worst_k
+
+
+def _beyond(
+    chain: _Chain,
+    f: np.ndarray,
+    u1: np.ndarray,
+    g: np.ndarray,
+    P0: np.ndarray,
+    R1: np.ndarray,
+    R2: np.ndarray,
+    window_sae: np.ndarray,
+    window_norms: np.ndarray,
+    sae_limit: float | None,
+    decided: str,
+) -> tuple[float, int, int | None, float, int]:
+    """Best SAE, its batch, the horizon batch, worst transient and its batch: all batches.
+
+    The arguments are :func:`long_run`'s; the module docstring says how.
+    """
     J = len(chain.X) - 1
     X = [np.asarray(x, dtype=float) for x in chain.X]
     e = chain.e
@@ -306,44 +370,42 @@ def long_run(
     worst, worst_k = _worst_transient(X, e, R1, R2, window_norms, chain)
     if decided == "diverges":
         worst = math.inf
-    return LongRun(
-        rate=float(rate),
-        rate_low=float(lo),
-        rate_high=float(hi),
-        proven=proven,
-        precision=precision,
-        doublings=J,
-        decided=decided,
-        worst_transient=worst,
-        worst_transient_batch=worst_k,
-        best_sae=best,
-        best_batch=best_k,
-        horizon_batch=horizon,
-    )
+    return best, best_k, horizon, worst, worst_k
 
 
-def _square(chain: _Chain, P: np.ndarray | None, m: int, most: int) -> tuple[float, float, int]:
+def _square(
+    chain: _Chain,
+    Z: np.ndarray | None,
+    m: int,
+    most: int,
+    bounds: tuple[float, float] = (0.0, math.inf),
+    decided: bool = False,
+) -> tuple[float, float, int]:
     """Square until the bounds exclude 1 and later batches add nothing, or ``most`` times.
 
-    Returns the tightest proven bounds met and the number of squarings.
+    Returns the tightest proven bounds met (starting from ``bounds``) and the number of
+    squarings. ``decided``: stop as soon as the bounds exclude 1 (the decision cannot
+    change: later bounds only tighten proven ones).
     """
-    lo, hi = 0.0, math.inf
+    lo, hi = bounds
     while True:
         j = len(chain.X) - 1
         if chain.eps[j] < 0.5:
-            a, b = _bounds(chain, P, max(m, 1))
+            a, b = _bounds(chain, Z, max(m, 1))
             lo, hi = max(lo, a), min(hi, b)
-        if j >= 4 and _settled(chain, P):
+        if decided and (lo > 1.0 or hi < 1.0):
+            break
+        if j >= 4 and _settled(chain, Z):
             break
         if j >= most or not chain.grow():
             break
     return lo, hi, len(chain.X) - 1
 
 
-def _settled(chain: _Chain, P: np.ndarray | None) -> bool:
+def _settled(chain: _Chain, Z: np.ndarray | None) -> bool:
     """Far enough that later batches add nothing: decayed to 1e-12, or grown to 1e200."""
     j = len(chain.X) - 1
-    n = chain.learned(j, P)[0]
+    n = chain.learned(j, Z)[0]
     if n == 0.0:
         return True
     ln = math.log(n) + chain.e[j] * math.log(2.0)

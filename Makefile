@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench venv clean chromium
+.PHONY: demo test lint bench numbers venv clean chromium
 
 demo: $(STAMP)
 	$(BIN)/cascade-ilc reproduce --out out/paper
@@ -24,6 +24,11 @@ chromium:
 # Benchmarks (not part of the tests): prints the tables, writes out/bench.json.
 bench: $(STAMP)
 	$(BIN)/python bench/run.py
+
+# The numbers README.md and docs/*.md quote, recomputed (slow groups too: a few minutes);
+# fails if one is stale. `python docs/make_numbers.py` rewrites them.
+numbers: $(STAMP)
+	$(BIN)/python docs/make_numbers.py --check
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests

@@ -10,11 +10,18 @@ writes them to ``docs/numbers.json`` and fills every marker of ``README.md`` and
 
     python docs/make_numbers.py          # compute every group, write numbers.json, fill markers
     python docs/make_numbers.py --check  # compute every group, exit 1 if a number is stale
+    python docs/make_numbers.py --only supervisor   # one group; the others as stored
 
 ``tests/test_docs_numbers.py`` checks that every marker holds the value of ``numbers.json``
 and recomputes the fast groups; the slow ones (a constrained three-stage campaign, the
-reactor's runs) are checked by ``--check``. The scenarios are the shipped ones
-(``paper_scenario()``, ``examples/*.toml``) with their own seeds.
+reactor's runs, 10^4-batch runs of the examples, the supervisor's runs: a few minutes) are
+checked by ``--check`` (``make numbers``). The scenarios are the shipped ones
+(``paper_scenario()``, ``examples/*.toml``) with their own seeds. Every closed loop run
+here goes through ``_simulate`` (``run_scenario`` and ``run_campaign`` apart).
+
+Timings are not here: they depend on the machine and its load. A document quoting one says
+which benchmark measured it (``bench/*.py``, ``make bench``, whose output is ``out/bench.json``)
+and on what machine.
 """
 
 from __future__ import annotations
@@ -27,9 +34,11 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 JSON = ROOT / "docs" / "numbers.json"
-MARKER = re.compile(r"<!-- number:([\w.-]+) -->(.*?)<!-- /number -->")
+MARKER = re.compile(r"<!-- number:([\w.-]+) -->(.*?)<!-- /number -->", re.DOTALL)
 _SUPER = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
 
 #: name -> (fast, function returning {key: quoted text}); keys are "<group>.<name>".
@@ -59,6 +68,37 @@ def sci(x: float, digits: int = 1) -> str:
 def near(x: float, step: float) -> str:
     """``x`` rounded to a multiple of ``step`` ("about 3400")."""
     return f"{round(x / step) * step:.0f}"
+
+
+# -- running closed loops --------------------------------------------------------------------
+
+
+def _simulate(design, scenario, batches: int, seeds, *, supervisor=None):
+    """The one place that runs closed loops here (SAE kept), on the scenario's plant.
+
+    ``seeds`` an int: one run (the compiled engine, or, with a ``supervisor``, step by step,
+    since the supervisor acts between batches); a tuple: an ensemble of those noise seeds.
+    """
+    from cascade_ilc.engine import DisturbanceDraw, simulate_fast, simulate_fast_ensemble
+
+    if supervisor is not None:
+        from cascade_ilc import CascadePlant, Disturbances, IntegratedController, simulate
+
+        dist = Disturbances.draw(scenario.disturbances, batches, scenario.T, seeds)
+        ctrl = IntegratedController(design, scenario.reference)
+        return simulate(ctrl, CascadePlant(scenario.plant), dist, supervisor=supervisor)
+    if isinstance(seeds, tuple):
+        draw = DisturbanceDraw(scenario.disturbances, batches=batches, seeds=seeds)
+        return simulate_fast_ensemble(design, scenario.reference, scenario.plant, draw, keep="sae")
+    draw = DisturbanceDraw(scenario.disturbances, batches=batches, seeds=(seeds,))
+    return simulate_fast(design, scenario.reference, scenario.plant, draw, keep="sae")
+
+
+def _example(name: str):
+    """``examples/<name>.toml``."""
+    from cascade_ilc.scenarios import load_scenario
+
+    return load_scenario(ROOT / "examples" / f"{name}.toml")
 
 
 # -- the groups ---------------------------------------------------------------------------
@@ -115,9 +155,9 @@ def _paper_analysis() -> dict[str, str]:
 def _three_stage() -> dict[str, str]:
     # README, "Chains of more than two stages": examples/three_stage.toml with its seed
     from cascade_ilc import analyze_scenario
-    from cascade_ilc.scenarios import load_scenario, run_scenario
+    from cascade_ilc.scenarios import run_scenario
 
-    sc = load_scenario(ROOT / "examples" / "three_stage.toml")
+    sc = _example("three_stage")
     r = run_scenario(sc)
     s1 = r["solution1"].sae
     out = {
@@ -142,9 +182,9 @@ def _three_stage() -> dict[str, str]:
 def _reactor() -> dict[str, str]:
     # README, "Your own process": examples/reactor.toml with seed 1
     from cascade_ilc import analyze_scenario
-    from cascade_ilc.scenarios import load_scenario, run_scenario
+    from cascade_ilc.scenarios import run_scenario
 
-    sc = load_scenario(ROOT / "examples" / "reactor.toml")
+    sc = _example("reactor")
     r = run_scenario(sc, batches=max(sc.batches, 5), seed=1)
     s1, s2 = r["solution1"].sae, r["solution2"].sae
     growth = {s: analyze_scenario(sc, s).verdict.growth_rate for s in ("solution1", "solution2")}
@@ -158,14 +198,177 @@ def _reactor() -> dict[str, str]:
     }
 
 
+@group("long_run", fast=False)
+def _long_run() -> dict[str, str]:
+    # README, "Your own process" and "Learning left running", docs/supervisor.md: 10^4 batches
+    # of the shipped examples with the noise and seed of their files (the compiled engine)
+    from dataclasses import replace
+
+    from cascade_ilc import SignalSpec
+    from cascade_ilc.scenarios import make_design
+
+    sae = {}
+    for name in ("paper", "reactor"):
+        sc = _example(name)
+        for solution in ("solution1", "solution2"):
+            res = _simulate(make_design(sc, solution), sc, 10_000, sc.seed)
+            sae[name, solution] = np.asarray(res.sae)
+    paper, r2 = sae["paper", "solution2"], sae["reactor", "solution2"]
+    # docs/store.md: the paper's Solution 2 with no disturbance at all (deterministic)
+    sc = _example("paper")
+    still = replace(sc, disturbances=tuple(SignalSpec() for _ in sc.disturbances))
+    free = np.asarray(_simulate(make_design(still, "solution2"), still, 800, 0).sae)
+    return {
+        "free_sae50": f"{free[49]:.0f}",
+        "free_sae200": sci(free[199], 2),
+        "free_sae400": sci(free[399], 2),
+        "free_sae800": sci(free[799], 2),
+        "paper_s2_best": f"{np.nanmin(paper):.0f}",
+        "paper_s2_best_batch": f"{int(np.nanargmin(paper)) + 1}",
+        "paper_s2_sae1000": sci(paper[999], 2),
+        "paper_s2_sae10000": sci(paper[-1], 2),
+        "reactor_s2_sae1000": f"{r2[999]:.0f}",
+        "reactor_s2_sae3000": near(r2[2999], 10),
+        "reactor_s2_sae10000": sci(r2[-1], 2),
+        "reactor_s1_sae10000": near(sae["reactor", "solution1"][-1], 100),
+    }
+
+
+def _trend(sae: np.ndarray, window: int) -> np.ndarray:
+    """The supervisor's trend: the median SAE of the last ``window`` batches at every batch."""
+    return np.array([np.median(sae[max(0, j - window + 1) : j + 1]) for j in range(sae.size)])
+
+
+class _Still:
+    """A controller stand-in for judging a recorded SAE alone (drift not watched)."""
+
+    class memory:
+        u = np.zeros(1)
+
+    def state(self):
+        return None
+
+
+@group("supervisor", fast=False)
+def _supervisor() -> dict[str, str]:
+    # README, "Learning left running", and docs/supervisor.md: the paper's unfiltered
+    # Solution 2 with its noise (seed 1) under the default settings, step by step (the
+    # freeze comes near batch 160: 300 batches suffice); then false alarms: the design with a
+    # learning filter at 1.47 rad/sample, 20 seeds x 10^4 noisy batches, judged by a supervisor
+    from dataclasses import replace
+
+    from cascade_ilc.learning_filter import LearningFilter
+    from cascade_ilc.scenarios import make_design, paper_scenario
+    from cascade_ilc.supervisor import Supervisor, SupervisorSettings
+
+    sc, settings = paper_scenario(), SupervisorSettings()
+    res = _simulate(make_design(sc, "solution2"), sc, 300, 1, supervisor=Supervisor(settings))
+    first = {a.kind: a for a in reversed(res.supervisor_actions)}
+    freeze = first["freeze"].detail
+    filtered = replace(make_design(sc, "solution2"), filter=LearningFilter(1.47, 2))
+    free = np.asarray(_simulate(make_design(sc, "solution2"), sc, 10_000, 1).sae)
+    actions, worst = 0, 0.0
+    for sae in np.asarray(_simulate(filtered, sc, 10_000, tuple(range(100, 120))).sae):
+        sup = Supervisor(settings)
+        actions += sum(sup.after_batch(_Still(), k, v) is not None for k, v in enumerate(sae, 1))
+        trend = _trend(sae, settings.window)[settings.window :]
+        worst = max(worst, float(trend.max() / trend.min()))
+    return {
+        "warn_at": f"{first['warn'].k}",
+        "frozen_at": f"{first['freeze'].k}",
+        "ratio": f"{freeze['trend'] / freeze['best']:.1f}",
+        "ratio2": f"{freeze['trend'] / freeze['best']:.2f}",
+        "best_trend": f"{freeze['best']:.1f}",
+        "best_trend_near": near(freeze["best"], 10),
+        "best_batch": f"{freeze['best_batch']}",
+        "false_alarm_actions": "no action" if actions == 0 else f"{actions} actions",
+        "false_alarm_worst": f"{worst:.2f}",
+        "unsupervised_sae10000": sci(free[-1], 2),
+    }
+
+
+@group("store", fast=True)
+def _store() -> dict[str, str]:
+    # docs/store.md: the campaign's own noise (drawn per batch) against run's (one stream),
+    # batch 1 of the paper's Solution 2 with seed 0; the error bins of a batch of 300 samples
+    import tempfile
+
+    from cascade_ilc import LearningStore
+    from cascade_ilc.campaign import run_campaign
+    from cascade_ilc.scenarios import paper_scenario, run_scenario
+    from cascade_ilc.store import error_bins
+
+    sc = paper_scenario()
+    with tempfile.TemporaryDirectory() as tmp:
+        run_campaign(sc, Path(tmp) / "learn.db", 1, seed=0, solutions=["solution2"])
+        with LearningStore(Path(tmp) / "learn.db", readonly=True) as store:
+            campaign = float(store.history("solution2").sae[0])
+    run = run_scenario(sc, batches=1, seed=0, engine="python")["solution2"].sae[0]
+    width = np.diff(error_bins(300))
+    return {
+        "campaign_sae1": f"{campaign:.2f}",
+        "run_sae1": f"{run:.2f}",
+        "bins_of_2": f"{np.sum(width == 2)}",
+        "bins_of_3": f"{np.sum(width == 3)}",
+    }
+
+
+def _identify_example():
+    """``examples/identify/identify_paper.py`` as a module (its recording, tables and runs)."""
+    import importlib.util
+
+    path = ROOT / "examples" / "identify" / "identify_paper.py"
+    spec = importlib.util.spec_from_file_location("identify_paper", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _table(lines: list[str]) -> str:
+    """A markdown table as a marker's value: blank lines around it, so that it renders."""
+    return "\n\n" + "\n".join(lines) + "\n\n"
+
+
+def _rounding(row: str) -> str:
+    """``row`` with every number below 1e-12 written ``< 1e-12`` (rounding differs by machine)."""
+    tiny = re.compile(r"(?<![\w.])[+-]?\d(?:\.\d+)?e-(?:1[3-9]|[2-9]\d|\d{3})(?![\w.])")
+    return tiny.sub("< 1e-12", row)
+
+
+@group("identification", fast=False)
+def _identification() -> dict[str, str]:
+    # docs/identification.md: the tables of examples/identify/identify_paper.py, from the
+    # recorded batches it wrote (examples/identify/recorded.csv) and its seeds
+    from cascade_ilc.identification import identify, read_batches
+    from cascade_ilc.scenarios import paper_scenario
+
+    ex, sc = _identify_example(), paper_scenario()
+    read = read_batches(ex.HERE / "recorded.csv", columns=ex._columns())
+    ident = identify(read, orders=[(2, 2, 1), (1, 1, 0)])  # the orders BIC picks
+    models = {"identified": ident.model, "paper": sc.model, "true": sc.plant}
+    sae = ex.sae_runs(models, seed=1)
+    rows = ["| batch | identified model | paper's models (46)-(47) | true model |"]
+    rows.append("|---|---|---|---|")
+    for k in (1, 2, 3, 5, 10, 15, 20, 25, 30):
+        rows.append(f"| {k} | " + " | ".join(f"{s[k - 1]:.1f}" for s in sae.values()) + " |")
+    rows.append("| mean 10..30 | " + " | ".join(f"{s[9:].mean():.1f}" for s in sae.values()) + " |")
+    return {
+        "closed_loop_bias": _table([_rounding(line) for line in ex.closed_loop_bias()]),
+        "handlings": _table(ex.handling_table(read)),
+        "sae": _table(rows),
+        "a1": f"{ident.stages[1].theta[0]:.4f} ± {ident.stages[1].stderr[0]:.4f}",
+        "b1": f"{ident.stages[1].theta[1]:.4f} ± {ident.stages[1].stderr[1]:.4f}",
+    }
+
+
 # -- computing, filling, checking -----------------------------------------------------------
 
 
-def compute(*, fast_only: bool = False) -> dict[str, str]:
-    """Every key of every group (or of the fast groups only)."""
+def compute(*, fast_only: bool = False, only: list[str] | None = None) -> dict[str, str]:
+    """Every key of every group (or of the fast groups, or of the groups named in ``only``)."""
     numbers: dict[str, str] = {}
-    for fast, f in GROUPS.values():
-        if fast or not fast_only:
+    for name, (fast, f) in GROUPS.items():
+        if (only is None and (fast or not fast_only)) or (only is not None and name in only):
             numbers |= f()
     return numbers
 
@@ -189,25 +392,43 @@ def quoted() -> dict[str, set[str]]:
     return found
 
 
+def stale(numbers: dict[str, str], stored: dict[str, str]) -> dict[str, tuple]:
+    """Key -> (stored, computed) for every key of ``numbers`` whose stored value differs."""
+    return {k: (stored.get(k), v) for k, v in numbers.items() if stored.get(k) != v}
+
+
+def write(numbers: dict[str, str]) -> None:
+    """Fill every marker of the documents and write ``numbers.json``; none if a key is unknown."""
+    texts = {path: path.read_text(encoding="utf-8") for path in documents()}
+    filled = {path: fill(text, numbers) for path, text in texts.items()}  # KeyError first
+    JSON.write_text(json.dumps(numbers, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
+    for path, text in filled.items():
+        if text != texts[path]:
+            path.write_text(text, encoding="utf-8")
+            print(f"filled {path.relative_to(ROOT)}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Compute the numbers; write and fill them, or (``--check``) compare."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="compare, write nothing")
+    parser.add_argument(
+        "--only", nargs="+", choices=sorted(GROUPS), help="these groups only (the rest as stored)"
+    )
     args = parser.parse_args(argv)
-    numbers = compute()
+    stored = json.loads(JSON.read_text(encoding="utf-8")) if JSON.exists() else {}
+    numbers = compute(only=args.only)
     if args.check:
-        stored = json.loads(JSON.read_text(encoding="utf-8"))
-        stale = {k: (stored.get(k), v) for k, v in numbers.items() if stored.get(k) != v}
-        stale |= {k: (v, None) for k, v in stored.items() if k not in numbers}
-        for k, (old, new) in sorted(stale.items()):
+        bad = stale(numbers, stored)
+        if args.only is None:
+            bad |= {k: (v, None) for k, v in stored.items() if k not in numbers}
+        for k, (old, new) in sorted(bad.items()):
             print(f"{k}: numbers.json has {old!r}, the code gives {new!r}", file=sys.stderr)
-        return 1 if stale else 0
-    JSON.write_text(json.dumps(numbers, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
-    for path in documents():
-        text = path.read_text(encoding="utf-8")
-        if (new := fill(text, numbers)) != text:
-            path.write_text(new, encoding="utf-8")
-            print(f"filled {path.relative_to(ROOT)}", file=sys.stderr)
+        return 1 if bad else 0
+    if args.only is not None:
+        groups = tuple(f"{name}." for name in args.only)
+        numbers = {k: v for k, v in stored.items() if not k.startswith(groups)} | numbers
+    write(numbers)
     return 0
 
 

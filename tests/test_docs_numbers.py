@@ -1,10 +1,12 @@
 """The numbers the README and docs quote are the code's (docs/make_numbers.py).
 
 Every marked number must hold the value of ``docs/numbers.json``, and the fast groups
-(the paper's 20-batch study and its analysis) are recomputed here; the slow groups are
-checked by ``python docs/make_numbers.py --check``.
+(the paper's 20-batch study and its analysis, the store's batch 1 and error bins) are
+recomputed here; the slow groups are checked by ``python docs/make_numbers.py --check``
+(``make numbers``).
 """
 
+import ast
 import importlib.util
 import json
 from pathlib import Path
@@ -50,6 +52,63 @@ class TestMarkers:
     def test_the_groups_cover_the_stored_keys(self):
         prefixes = {k.split(".", 1)[0] for k in STORED}
         assert prefixes == set(numbers.GROUPS)
+
+
+class TestWrite:
+    @pytest.fixture
+    def tmp_docs(self, tmp_path, monkeypatch):
+        doc = tmp_path / "doc.md"
+        monkeypatch.setattr(numbers, "ROOT", tmp_path)
+        monkeypatch.setattr(numbers, "JSON", tmp_path / "numbers.json")
+        monkeypatch.setattr(numbers, "documents", lambda: [doc])
+        return doc
+
+    def test_write_fills_and_stores(self, tmp_docs):
+        tmp_docs.write_text("a <!-- number:g.x -->1<!-- /number --> b", encoding="utf-8")
+        numbers.write({"g.x": "2"})
+        assert tmp_docs.read_text(encoding="utf-8") == "a <!-- number:g.x -->2<!-- /number --> b"
+        assert json.loads(numbers.JSON.read_text(encoding="utf-8")) == {"g.x": "2"}
+
+    def test_an_unknown_key_writes_nothing(self, tmp_docs):
+        # a marker no group computes: KeyError before numbers.json or any document changes
+        text = "<!-- number:g.x -->1<!-- /number --> <!-- number:g.y -->1<!-- /number -->"
+        tmp_docs.write_text(text, encoding="utf-8")
+        with pytest.raises(KeyError):
+            numbers.write({"g.x": "2"})
+        assert tmp_docs.read_text(encoding="utf-8") == text
+        assert not numbers.JSON.exists()
+
+    def test_stale(self):
+        # hand-made: one changed value, one new key; an equal value is not stale
+        assert numbers.stale({"a": "1", "b": "2", "c": "3"}, {"a": "1", "b": "9"}) == {
+            "b": ("9", "2"),
+            "c": (None, "3"),
+        }
+
+
+def test_every_closed_loop_goes_through_one_helper():
+    # the simulation API is being renamed: only _simulate may call it
+    tree = ast.parse((ROOT / "docs" / "make_numbers.py").read_text(encoding="utf-8"))
+    callers = {
+        f.name
+        for f in ast.walk(tree)
+        if isinstance(f, ast.FunctionDef)
+        for c in ast.walk(f)
+        if isinstance(c, ast.Call)
+        and isinstance(c.func, ast.Name)
+        and c.func.id.startswith("simulate")
+    }
+    assert callers == {"_simulate"}
+
+
+def test_no_function_over_80_lines():
+    tree = ast.parse((ROOT / "docs" / "make_numbers.py").read_text(encoding="utf-8"))
+    long = [
+        f.name
+        for f in ast.walk(tree)
+        if isinstance(f, ast.FunctionDef) and f.end_lineno - f.lineno + 1 > 80
+    ]
+    assert long == []
 
 
 class TestFormats:

@@ -335,16 +335,22 @@ def _rounding(row: str) -> str:
     return tiny.sub("< 1e-12", row)
 
 
+def _identified(example):
+    """The example's recorded batches and the model identified from them (its step 2)."""
+    from cascade_ilc.identification import identify, read_batches
+
+    read = read_batches(example.HERE / "recorded.csv", columns=example._columns())
+    return read, identify(read, orders=[(2, 2, 1), (1, 1, 0)])  # the orders BIC picks
+
+
 @group("identification", fast=False)
 def _identification() -> dict[str, str]:
     # docs/identification.md: the tables of examples/identify/identify_paper.py, from the
     # recorded batches it wrote (examples/identify/recorded.csv) and its seeds
-    from cascade_ilc.identification import identify, read_batches
     from cascade_ilc.scenarios import paper_scenario
 
     ex, sc = _identify_example(), paper_scenario()
-    read = read_batches(ex.HERE / "recorded.csv", columns=ex._columns())
-    ident = identify(read, orders=[(2, 2, 1), (1, 1, 0)])  # the orders BIC picks
+    read, ident = _identified(ex)
     models = {"identified": ident.model, "paper": sc.model, "true": sc.plant}
     sae = ex.sae_runs(models, seed=1)
     rows = ["| batch | identified model | paper's models (46)-(47) | true model |"]
@@ -358,6 +364,32 @@ def _identification() -> dict[str, str]:
         "sae": _table(rows),
         "a1": f"{ident.stages[1].theta[0]:.4f} ± {ident.stages[1].stderr[0]:.4f}",
         "b1": f"{ident.stages[1].theta[1]:.4f} ± {ident.stages[1].stderr[1]:.4f}",
+    }
+
+
+@group("uncertainty", fast=False)
+def _uncertainty() -> dict[str, str]:
+    # docs/identification.md, step 3 of the example: Solution 2 designed on the identified
+    # model over it and 10 plants drawn from its covariance (seed 0), and choose_filter's fix
+    from cascade_ilc import design_cascade
+    from cascade_ilc.identification import assess_uncertainty, plausible_plants
+    from cascade_ilc.scenarios import paper_scenario
+
+    ex, sc = _identify_example(), paper_scenario()
+    ident, w = _identified(ex)[1], sc.design
+    design = design_cascade(ident.model, w.N, w.M, w.alpha, w.beta, w.gamma)
+    plants = plausible_plants(ident, 10, seed=ex.SEED)
+    cutoffs = np.pi * np.array([0.05, 0.1, 0.2, 0.4, 0.8])  # the example's
+    rep = assess_uncertainty(design, plants, sc.reference, sc.disturbances, cutoffs=cutoffs)
+    return {
+        "draws": f"{rep.plants - 1}",
+        "rejected": "none" if rep.rejected == 0 else f"{rep.rejected}",
+        "share": f"{100 * rep.share:.0f} %",
+        "worst": f"{rep.worst_plant}",
+        "worst_radius": f"{rep.worst_spectral_radius:.5f}",
+        "cutoff": f"{rep.learning_filter.cutoff:.2f}" if rep.learning_filter else "none",
+        "order": f"{rep.learning_filter.order}" if rep.learning_filter else "none",
+        "filtered_share": f"{100 * rep.filtered_share:.0f} %",
     }
 
 

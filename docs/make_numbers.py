@@ -114,6 +114,7 @@ def _paper() -> dict[str, str]:
     floor = s2[5:]  # after batch 5: the noise floor, to the nearest hundred
     return {
         "s1_sae1": sci(s1[0]),
+        "s1_sae1_2": sci(s1[0], 2),
         "s2_sae1": f"{s2[0]:.0f}",
         "s2_sae5": f"{s2[4]:.0f}",
         "s2_floor": f"{near(floor.min(), 100)}-{near(floor.max(), 100)}",
@@ -200,25 +201,31 @@ def _reactor() -> dict[str, str]:
 
 @group("long_run", fast=False)
 def _long_run() -> dict[str, str]:
-    # README, "Your own process" and "Learning left running", docs/supervisor.md: 10^4 batches
-    # of the shipped examples with the noise and seed of their files (the compiled engine)
+    # README, "Your own process" and "Learning left running", docs/supervisor.md, analysis.md:
+    # 10^4 batches of the shipped examples (2·10^4 of the paper's) with the noise and seed of
+    # their files (the compiled engine)
     from dataclasses import replace
 
     from cascade_ilc import SignalSpec
     from cascade_ilc.scenarios import make_design
 
     sae = {}
-    for name in ("paper", "reactor"):
+    for name, batches in (("paper", 20_000), ("reactor", 10_000)):
         sc = _example(name)
         for solution in ("solution1", "solution2"):
-            res = _simulate(make_design(sc, solution), sc, 10_000, sc.seed)
+            res = _simulate(make_design(sc, solution), sc, batches, sc.seed)
             sae[name, solution] = np.asarray(res.sae)
     paper, r2 = sae["paper", "solution2"], sae["reactor", "solution2"]
+    after_best = paper.size - int(paper.argmin()) - 1  # batches from the best to the last
     # docs/store.md: the paper's Solution 2 with no disturbance at all (deterministic)
     sc = _example("paper")
     still = replace(sc, disturbances=tuple(SignalSpec() for _ in sc.disturbances))
     free = np.asarray(_simulate(make_design(still, "solution2"), still, 800, 0).sae)
+    best = int(free.argmin())
     return {
+        "free_best": f"{free.min():.1f}",
+        "free_best_batch": f"{best + 1}",
+        "free_doubled": f"{best + int(np.argmax(free[best:] > 2 * free[best])) + 1}",
         "free_sae50": f"{free[49]:.0f}",
         "free_sae200": sci(free[199], 2),
         "free_sae400": sci(free[399], 2),
@@ -226,7 +233,9 @@ def _long_run() -> dict[str, str]:
         "paper_s2_best": f"{np.nanmin(paper):.0f}",
         "paper_s2_best_batch": f"{int(np.nanargmin(paper)) + 1}",
         "paper_s2_sae1000": sci(paper[999], 2),
-        "paper_s2_sae10000": sci(paper[-1], 2),
+        "paper_s2_sae10000": sci(paper[9999], 2),
+        "paper_s2_sae20000": sci(paper[19999], 2),
+        "paper_s2_rate": f"{(paper[-1] / paper.min()) ** (1 / after_best):.3f}",
         "reactor_s2_sae1000": f"{r2[999]:.0f}",
         "reactor_s2_sae3000": near(r2[2999], 10),
         "reactor_s2_sae10000": sci(r2[-1], 2),
@@ -460,6 +469,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.only is not None:
         groups = tuple(f"{name}." for name in args.only)
         numbers = {k: v for k, v in stored.items() if not k.startswith(groups)} | numbers
+        order = list(GROUPS)  # numbers.json in the groups' order, as a full run writes it
+        numbers = dict(sorted(numbers.items(), key=lambda kv: order.index(kv[0].split(".")[0])))
     write(numbers)
     return 0
 

@@ -137,6 +137,7 @@ def _paper_analysis() -> dict[str, str]:
         "s1_pole4": f"{a1.time.radius:.4f}",
         "s1_pole_power": sci(a1.time.radius**sc.T),
         "s2_pole": f"{a2.time.radius:.4f}",
+        "s2_radius": f"{a2.batch.spectral_radius:.5f} ± {a2.batch.spectral_radius_error:.2g}",
         "s2_bands": " and ".join(f"{lo:.2f}-{hi:.2f}" for lo, hi in a2.frequency.growing),
         "s2_best": near(p[best], 10),
         "s2_best_batch": f"{best + 1}",

@@ -403,6 +403,61 @@ def _uncertainty() -> dict[str, str]:
     }
 
 
+def _placement_row(design, scenario, cutoff: float, on: str) -> tuple[str, str]:
+    """analysis.md's table row for the learning filter at ``cutoff`` on ``on``, and the verdict."""
+    from dataclasses import replace
+
+    from cascade_ilc import analyze
+    from cascade_ilc.learning_filter import LearningFilter
+
+    d = np.stack([spec.repeatable(scenario.T) for spec in scenario.disturbances])
+    filtered = replace(design, filter=LearningFilter(cutoff, 2))
+    a = analyze(filtered, scenario.plant, scenario.reference, d, batches=100, filter_on=on)
+    v, worst = a.verdict, a.batch.transient_growth
+    radius = f"{v.spectral_radius:.{6 if abs(v.spectral_radius - 1) < 1e-4 else 5}f}"
+    worst_text = f"{worst:.2f}" if worst < 1000 else f"{worst:.1e}".replace("e+", "e")
+    limit = "" if v.sae_limit is None else f"{v.sae_limit:.1f}"
+    cells = [f"{cutoff}", on, v.kind, radius, f"{v.learning_gain_peak:.4f}", worst_text, limit]
+    return "| " + " | ".join(cells) + " |", v.kind
+
+
+@group("filter", fast=False)
+def _filter() -> dict[str, str]:
+    # docs/analysis.md, section 5: where the learning filter is applied (the analysis of the
+    # paper's scenario, noise-free, 100 batches), and 1000 noisy batches (seed 0) with it
+    from dataclasses import replace
+
+    from cascade_ilc.learning_filter import LearningFilter
+    from cascade_ilc.scenarios import make_design, paper_scenario
+
+    sc = paper_scenario()
+    design = make_design(sc, "solution2")
+    rows = [
+        "| cut-off | filter on | verdict | spectral radius | peak `|G|` "
+        "| `max_k ||Φ^k||` (100 batches) | SAE limit |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    kinds = {}
+    for cutoff, places in (
+        (0.3, ("record", "input", "outputs", "error")),
+        (1.0, ("record", "input", "outputs")),
+        (1.5, ("record", "input")),
+    ):
+        for on in places:
+            row, kinds[cutoff, on] = _placement_row(design, sc, cutoff, on)
+            rows.append(row)
+    last = {}
+    for cutoff in (1.47, 1.0):
+        filtered = replace(design, filter=LearningFilter(cutoff, 2))
+        last[cutoff] = np.asarray(_simulate(filtered, sc, 1000, sc.seed).sae)[-100:].mean()
+    return {
+        "placement": _table(rows),
+        "error_0.3": kinds[0.3, "error"],
+        "noisy_1.47": near(last[1.47], 10),
+        "noisy_1.0": near(last[1.0], 10),
+    }
+
+
 # -- computing, filling, checking -----------------------------------------------------------
 
 

@@ -4,7 +4,10 @@ A quoted number stands in a markdown file between markers::
 
     Solution 2's SAE falls from <!-- number:paper.s2_sae1 -->15255<!-- /number --> ...
 
-(an HTML comment: invisible once rendered). Each group below computes its keys; this script
+(an HTML comment: invisible once rendered). A marker may hold a whole table: the opening
+and closing markers then stand on lines of their own, with blank lines around the table so
+that it renders (``_table``). A code block cannot hold a marker: its comments quote no
+number. Each group below computes its keys; this script
 writes them to ``docs/numbers.json`` and fills every marker of ``README.md`` and
 ``docs/*.md`` with them::
 
@@ -14,8 +17,9 @@ writes them to ``docs/numbers.json`` and fills every marker of ``README.md`` and
 
 ``tests/test_docs_numbers.py`` checks that every marker holds the value of ``numbers.json``
 and recomputes the fast groups; the slow ones (a constrained three-stage campaign, the
-reactor's runs, 10^4-batch runs of the examples, the supervisor's runs: a few minutes) are
-checked by ``--check`` (``make numbers``). The scenarios are the shipped ones
+reactor's runs, 10^4-batch runs of the examples, the supervisor's runs, the identification
+example, the learning filter's placements: a few minutes) are checked by ``--check``
+(``make numbers``). The scenarios are the shipped ones
 (``paper_scenario()``, ``examples/*.toml``) with their own seeds. Every closed loop run
 here goes through ``_simulate`` (``run_scenario`` and ``run_campaign`` apart).
 

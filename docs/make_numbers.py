@@ -357,6 +357,12 @@ def _identified(example):
     return read, identify(read, orders=[(2, 2, 1), (1, 1, 0)])  # the orders BIC picks
 
 
+def _relative_error(ident, true: dict[str, list[float]]) -> list[float]:
+    """Every identified parameter's relative error against the true process's (``theta``)."""
+    pairs = zip(ident.stages, true.values(), strict=True)
+    return [abs(e / t - 1) for stage, ts in pairs for e, t in zip(stage.theta, ts, strict=True)]
+
+
 @group("identification", fast=False)
 def _identification() -> dict[str, str]:
     # docs/identification.md: the tables of examples/identify/identify_paper.py, from the
@@ -367,6 +373,7 @@ def _identification() -> dict[str, str]:
     read, ident = _identified(ex)
     models = {"identified": ident.model, "paper": sc.model, "true": sc.plant}
     sae = ex.sae_runs(models, seed=1)
+    ide, paper, true = (np.asarray(sae[key]) for key in models)
     rows = ["| batch | identified model | paper's models (46)-(47) | true model |"]
     rows.append("|---|---|---|---|")
     for k in (1, 2, 3, 5, 10, 15, 20, 25, 30):
@@ -376,6 +383,12 @@ def _identification() -> dict[str, str]:
         "closed_loop_bias": _table([_rounding(line) for line in ex.closed_loop_bias()]),
         "handlings": _table(ex.handling_table(read)),
         "sae": _table(rows),
+        # the prose under the SAE table: identified against true, batch for batch; the
+        # paper's models against the true one over batches 1-3 and from batch 10 on
+        "sae_identified": f"{100 * np.max(np.abs(ide / true - 1)):.1f} %",
+        "params_identified": f"{100 * max(_relative_error(ident, ex.TRUE)):.1f} %",
+        "sae_paper_first3": f"{paper[:3].sum() / true[:3].sum():.1f}",
+        "sae_paper_from10": f"{100 * (paper[9:].mean() / true[9:].mean() - 1):.0f} %",
         "a1": f"{ident.stages[1].theta[0]:.4f} ± {ident.stages[1].stderr[0]:.4f}",
         "b1": f"{ident.stages[1].theta[1]:.4f} ± {ident.stages[1].stderr[1]:.4f}",
     }

@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench venv clean chromium
+.PHONY: demo test lint bench venv clean chromium mutate mutate-engine
 
 demo: $(STAMP)
 	$(BIN)/cascade-ilc reproduce --out out/paper
@@ -24,6 +24,36 @@ chromium:
 # Benchmarks (not part of the tests): prints the tables, writes out/bench.json.
 bench: $(STAMP)
 	$(BIN)/python bench/run.py
+
+# Mutation testing (docs/mutation.md): mutmut, one worker, in a copy under out/mutate/NAME.
+# `make mutate` mutates design, law and prediction; `make mutate-engine` the engine's Python
+# side and the kernel generator (test_engine.py). MUTANTS selects, e.g. 'cascade_ilc.law*'.
+# numba compiles engine._run_batches from its own source, which mutmut cannot wrap: the copy
+# marks it not to mutate. Kernels are cached in the copy, not in the user's cache.
+MUTANTS ?=
+MUTATE_ENGINE := 's|^only_mutate = .*|only_mutate = ["*cascade_ilc/engine.py", "*cascade_ilc/_kernels.py"]|; \
+	s|^pytest_add_cli_args_test_selection = .*|pytest_add_cli_args_test_selection = ["tests/test_engine.py"]|; \
+	s|^disable_mutation_types = .*|disable_mutation_types = []|'
+mutate: MUTATE_AS := core
+mutate: MUTATE_SED := ''
+mutate-engine: MUTATE_AS := engine
+mutate-engine: MUTATE_SED := $(MUTATE_ENGINE)
+mutate mutate-engine: $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[mutation]'
+	mkdir -p out/mutate/$(MUTATE_AS) && cd out/mutate/$(MUTATE_AS) && rm -rf src tests && \
+		cp -a ../../../src ../../../tests ../../../pyproject.toml . && \
+		sed -i -e $(MUTATE_SED) pyproject.toml && \
+		sed -i -e '/^def _run_batches(/i # pragma: no mutate start' \
+			-e '/^_KERNEL: Any = None/i # pragma: no mutate end' src/cascade_ilc/engine.py && \
+		{ CASCADE_ILC_KERNELS=$$PWD/kernels $(abspath $(BIN))/mutmut run --max-children 1 \
+			$(MUTANTS) > run.log 2>&1 || true; } && \
+		$(abspath $(BIN))/mutmut results --all true > results.txt
+	@awk -F': ' '{ split($$1, p, "."); m = p[2]; seen[m] = 1; n[m]++; c[m, $$2]++ } \
+		END { printf "%-12s %7s %8s %7s %8s %7s %6s\n", "module", "killed", "survived", \
+		"timeout", "no tests", "other", "total"; for (m in seen) printf \
+		"%-12s %7d %8d %7d %8d %7d %6d\n", m, c[m, "killed"], c[m, "survived"], \
+		c[m, "timeout"], c[m, "no tests"], n[m] - c[m, "killed"] - c[m, "survived"] - \
+		c[m, "timeout"] - c[m, "no tests"], n[m] }' out/mutate/$(MUTATE_AS)/results.txt
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests

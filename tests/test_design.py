@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import warnings
 
@@ -15,6 +16,7 @@ from cascade_ilc.design import (
     Weights,
     design_baseline,
     design_cascade,
+    stage_predictors,
 )
 from cascade_ilc.exceptions import DesignError
 from cascade_ilc.models import Cascade, SubProcess
@@ -576,8 +578,36 @@ class TestDesignGuards:
                 ),
                 "G is not finite",
             ),
+            # killers of `make mutate` survivors: G and P finite, the Hessian overflows
+            (lambda: design_baseline(MODEL, 5, 2, 1e308, 1.0), "design_baseline: H is not finite"),
+            (
+                lambda: design_cascade(
+                    Cascade.of(SubProcess([1, -0.995], [0, 0, 1]), SubProcess([1, -0.8], [1e200])),
+                    5, 2, 1.0, 10.0, 100.0,
+                ),  # G1 ~ 1e200: G1' P G1 ~ 1e400 while P = G0' Q G0 + R is finite
+                "design_cascade: H is not finite",
+            ),
         ],
     )  # fmt: skip
     def test_overflow_is_refused(self, make, match):
         with pytest.raises(DesignError, match=match):
             make()
+
+
+class TestMutationKillers:
+    # Each kills a mutant that survived `make mutate` (docs/mutation.md).
+    def test_default_weights_are_ones(self):
+        # the signatures' defaults alpha = beta = gamma = 1.0 (design_cascade, design_baseline)
+        default, ones = design_cascade(MODEL, 5, 2), design_cascade(MODEL, 5, 2, 1.0, 1.0, 1.0)
+        np.testing.assert_array_equal(default.K, ones.K)
+        np.testing.assert_array_equal(default.law.outputs[1], ones.law.outputs[1])
+        base = design_baseline(MODEL, 5, 2)
+        np.testing.assert_array_equal(base.K, design_baseline(MODEL, 5, 2, 1.0, 1.0).K)
+
+    def test_stage_predictors_names_a_non_cascade(self):
+        with pytest.raises(DesignError, match="model must be a Cascade, got SubProcess"):
+            stage_predictors(MODEL.inner, 5)
+
+    def test_filter_names_the_wrong_type(self):
+        with pytest.raises(DesignError, match="filter must be a LearningFilter or None, got int"):
+            dataclasses.replace(design_cascade(MODEL, 5, 2), filter=3)

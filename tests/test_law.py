@@ -13,6 +13,7 @@ import pytest
 
 from cascade_ilc.controllers import BaselineController, BatchRecord, IntegratedController
 from cascade_ilc.design import design_baseline, design_cascade
+from cascade_ilc.exceptions import DesignError
 from cascade_ilc.law import CollapsedLaw
 from cascade_ilc.models import Cascade, SubProcess
 
@@ -303,3 +304,71 @@ class TestHandComputed:
         np.testing.assert_allclose(law.error, [[0.4]], rtol=1e-14)
         np.testing.assert_allclose(law.outputs[0], [[0.2, -0.6]], rtol=1e-14)
         assert law.moves.shape == (1, 0) and law.output_last == (0,)
+
+
+def hand_law():
+    """The law of TestHandComputed.test_first_order_two_stage_N1 (values worked there)."""
+    model = Cascade.of(SubProcess([1, -0.9], [0, 0.5]), SubProcess([1, 0.7], [2.0]))
+    return design_cascade(model, 1, 1, 1.0, 3.0, 4.0).law
+
+
+class TestMovesAtByHand:
+    # Killers of mutants that survived `make mutate` (docs/mutation.md).
+    def test_value(self):
+        # v = E e + Y0 w0 + Y1 w1 (+ U: empty), with E = 1/17, Y0 = -0.9/17,
+        # Y1 = [-4.55, -1.95]/17 (hand-computed in TestHandComputed): e = 2, w0 = 1,
+        # w1 = [1, 2] give (2 - 0.9 - 4.55 - 3.9) / 17 = -7.35 / 17.
+        windows = (np.array([1.0]), np.array([1.0, 2.0]))
+        v = hand_law().moves_at(np.array([2.0]), windows, np.zeros(0))
+        np.testing.assert_allclose(v, [-7.35 / 17], rtol=1e-14)
+
+    def test_one_window_per_output_block(self):
+        # the law reads two stages: a missing window must not be dropped silently
+        with pytest.raises(ValueError, match="zip"):
+            hand_law().moves_at(np.array([2.0]), (np.array([1.0]),), np.zeros(0))
+
+
+class TestConstruction:
+    # Killers of mutants that survived `make mutate`: each check of __post_init__ names
+    # the argument and raises DesignError.
+    def parts(self, **change):
+        law = hand_law()
+        parts = {
+            "error": law.error,
+            "outputs": law.outputs,
+            "output_last": law.output_last,
+            "moves": law.moves,
+            "hessian": law.hessian,
+        }
+        return {**parts, **change}
+
+    def test_accepts_its_own_parts(self):
+        law = CollapsedLaw(**self.parts())
+        assert (law.M, law.N, law.output_last) == (1, 1, (0, -1))  # as designed
+
+    def test_error_must_be_finite(self):
+        with pytest.raises(DesignError, match="error must be finite"):
+            CollapsedLaw(**self.parts(error=np.array([[np.nan]])))
+
+    def test_output_blocks_have_M_rows(self):
+        # M = 1 (the rows of error): a two-row block does not fit
+        match = r"outputs\[1\] must be a matrix of shape \(1, 'any'\)"
+        with pytest.raises(DesignError, match=match):
+            CollapsedLaw(**self.parts(outputs=(np.ones((1, 1)), np.ones((2, 2)))))
+
+    def test_moves_have_M_rows(self):
+        with pytest.raises(DesignError, match=r"moves must be a matrix of shape \(1, 'any'\)"):
+            CollapsedLaw(**self.parts(moves=np.zeros((2, 0))))
+
+    def test_hessian_is_M_by_M(self):
+        with pytest.raises(DesignError, match=r"hessian must be a matrix of shape \(1, 1\)"):
+            CollapsedLaw(**self.parts(hessian=np.eye(2)))
+
+    @pytest.mark.parametrize("last", [(0, 1), (0,), (0, True), (0, -1.0)])
+    def test_output_last_is_0_or_minus_1_per_block(self, last):
+        with pytest.raises(DesignError, match="output_last must hold 0 or -1 for each of the 2"):
+            CollapsedLaw(**self.parts(output_last=last))
+
+    def test_outputs_must_be_a_tuple(self):
+        with pytest.raises(DesignError, match="outputs and output_last must be tuples"):
+            CollapsedLaw(**self.parts(outputs=np.ones((2, 1, 1))))

@@ -19,6 +19,7 @@ from cascade_ilc.design import (
     stage_predictors,
 )
 from cascade_ilc.exceptions import DesignError
+from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.prediction import banded_predictor, delta_t
 
@@ -611,3 +612,12 @@ class TestMutationKillers:
     def test_filter_names_the_wrong_type(self):
         with pytest.raises(DesignError, match="filter must be a LearningFilter or None, got int"):
             dataclasses.replace(design_cascade(MODEL, 5, 2), filter=3)
+
+    def test_filter_is_kept(self):
+        q = LearningFilter(0.7, 3)
+        assert design_cascade(MODEL, 5, 2, filter=q).filter is q
+
+    @pytest.mark.parametrize("count", [0, -1, 1.0, True])
+    def test_betas_count_is_a_positive_integer(self, count):
+        with pytest.raises(DesignError, match="count must be an integer >= 1"):
+            Weights(5, 2, 1.0, 1.0, 1.0).betas(count)

@@ -621,3 +621,20 @@ class TestMutationKillers:
     def test_betas_count_is_a_positive_integer(self, count):
         with pytest.raises(DesignError, match="count must be an integer >= 1"):
             Weights(5, 2, 1.0, 1.0, 1.0).betas(count)
+
+    @pytest.mark.parametrize(
+        ("change", "match"),
+        [
+            ({"model": 3}, "model must be a Cascade, got int"),
+            ({"weights": None}, "weights must be a Weights, got NoneType"),
+            ({"predictors": "outer"}, "the design needs 2 BandedPredictor of N = 5"),
+            ({"predictors": "first"}, "the design needs 2 BandedPredictor of N = 5"),
+        ],
+    )
+    def test_a_design_built_by_hand_is_checked(self, change, match):
+        # "outer": a list, not a tuple; "first": a tuple of one predictor for two stages
+        design = design_cascade(MODEL, 5, 2)
+        preds = {"outer": list(design.predictors), "first": design.predictors[:1]}
+        change = {k: preds.get(v, v) if k == "predictors" else v for k, v in change.items()}
+        with pytest.raises(DesignError, match=match):
+            dataclasses.replace(design, **change)

@@ -638,3 +638,12 @@ class TestMutationKillers:
         change = {k: preds.get(v, v) if k == "predictors" else v for k, v in change.items()}
         with pytest.raises(DesignError, match=match):
             dataclasses.replace(design, **change)
+
+    def test_beta_rows_of_N_numbers_are_kept_for_N_2(self):
+        # a row of N = 2 numbers per stage is taken as given (not its first entry repeated)
+        w = Weights(2, 1, 1.0, [[1.0, 2.0], [3.0, 4.0]], 1.0)
+        np.testing.assert_array_equal(w.betas(2), [[1.0, 2.0], [3.0, 4.0]])
+
+    def test_beta_of_three_dimensions_is_refused_as_such(self):
+        with pytest.raises(DesignError, match=r"beta must be .* got shape \(2, 2, 5\)$"):
+            Weights(5, 2, 1.0, np.ones((2, 2, 5)), 1.0)

@@ -647,3 +647,8 @@ class TestMutationKillers:
     def test_beta_of_three_dimensions_is_refused_as_such(self):
         with pytest.raises(DesignError, match=r"beta must be .* got shape \(2, 2, 5\)$"):
             Weights(5, 2, 1.0, np.ones((2, 2, 5)), 1.0)
+
+    @pytest.mark.parametrize(("beta", "name"), [("x", "beta"), ([[1.0], ["x"]], r"beta\[1\]")])
+    def test_non_numeric_beta_says_what_is_expected(self, beta, name):
+        with pytest.raises(DesignError, match=rf"^{name} must be a number, N numbers, or one row"):
+            Weights(5, 2, 1.0, beta, 1.0)

@@ -38,11 +38,18 @@ mutate: MUTATE_AS := core
 mutate: MUTATE_SED := ''
 mutate-engine: MUTATE_AS := engine
 mutate-engine: MUTATE_SED := $(MUTATE_ENGINE)
+# mutants fork from a process whose kernels were compiled unmutated: forget them per run
+mutate: MUTATE_EXTRA := true
+mutate-engine: MUTATE_EXTRA := printf '%s\n' 'import pytest' '' '' \
+	'@pytest.fixture(autouse=True, scope="session")' 'def _fresh_kernels():' \
+	'    from cascade_ilc import _kernels, engine' '' \
+	'    for cache in (_kernels._LOADED, _kernels._FAILED, engine._LAWS, engine._PLANTS):' \
+	'        cache.clear()' > tests/conftest.py
 mutate mutate-engine: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[mutation]'
 	mkdir -p out/mutate/$(MUTATE_AS) && cd out/mutate/$(MUTATE_AS) && rm -rf src tests && \
 		cp -a ../../../src ../../../tests ../../../pyproject.toml . && \
-		sed -i -e $(MUTATE_SED) pyproject.toml && \
+		sed -i -e $(MUTATE_SED) pyproject.toml && $(MUTATE_EXTRA) && \
 		sed -i -e '/^def _run_batches(/i # pragma: no mutate start' \
 			-e '/^_KERNEL: Any = None/i # pragma: no mutate end' src/cascade_ilc/engine.py && \
 		{ CASCADE_ILC_KERNELS=$$PWD/kernels $(abspath $(BIN))/mutmut run --max-children 1 \

@@ -691,11 +691,22 @@ class TestPerturbedPlants:
             ((PAPER.plant, 0, 0.1, 0), "count must be an integer >= 1"),
             ((PAPER.plant, 2, -0.1, 0), "scale must be a finite number >= 0"),
             ((PAPER.plant, 2, 0.1, -3), "seed must be an integer >= 0"),
+            ((PAPER.plant, 2, "x", 0), "scale must be a number"),  # a make mutate survivor
         ],
     )
     def test_bad_arguments(self, args, match):
         with pytest.raises(SimulationError, match=match):
             perturbed_plants(*args)
+
+    def test_every_coefficient_has_its_own_draw(self):
+        # the docstring: "n ... drawn afresh for every coefficient" (a make mutate survivor
+        # drew one n per polynomial): the relative changes of b_1, b_2 and of a_1, a_2 differ
+        nominal = Cascade.of(SubProcess([1, -1.2, 0.5], [0, 0.4, 0.3]), SubProcess([1, -0.6], [1]))
+        (plant,) = perturbed_plants(nominal, 1, 0.1, seed=5)
+        outer = plant.stages[0]
+        rb = outer.B[1:] / nominal.outer.B[1:]
+        ra = outer.A[1:] / nominal.outer.A[1:]
+        assert rb[0] != rb[1] and ra[0] != ra[1]
 
 
 # -- the fast step-by-step controller -----------------------------------------------------

@@ -282,8 +282,7 @@ class TestHandComputed:
         # [1, -0.3, -0.7] (10) gives F1 = 0.7 Δk y1(t-2) + 0.3 Δk y1(t-1).
         # H = g^2 b^2 alpha + g^2 beta + gamma = 1 + 12 + 4 = 17, K = g / H = 2/17, and
         # v = K [b alpha (e - F0) - (b^2 alpha + beta) F1], (32)-(33).
-        model = Cascade.of(SubProcess([1, -0.9], [0, 0.5]), SubProcess([1, 0.7], [2.0]))
-        law = design_cascade(model, 1, 1, 1.0, 3.0, 4.0).law
+        law = hand_law()
         np.testing.assert_allclose(law.hessian, [[17.0]], rtol=1e-14)
         np.testing.assert_allclose(law.error, [[1 / 17]], rtol=1e-14)  # K b alpha
         np.testing.assert_allclose(law.outputs[0], [[-0.9 / 17]], rtol=1e-14)  # K b alpha a
@@ -307,7 +306,7 @@ class TestHandComputed:
 
 
 def hand_law():
-    """The law of TestHandComputed.test_first_order_two_stage_N1 (values worked there)."""
+    """The law of TestHandComputed.test_first_order_two_stage_N1 (its values worked there)."""
     model = Cascade.of(SubProcess([1, -0.9], [0, 0.5]), SubProcess([1, 0.7], [2.0]))
     return design_cascade(model, 1, 1, 1.0, 3.0, 4.0).law
 

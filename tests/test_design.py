@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import warnings
 
@@ -15,8 +16,10 @@ from cascade_ilc.design import (
     Weights,
     design_baseline,
     design_cascade,
+    stage_predictors,
 )
 from cascade_ilc.exceptions import DesignError
+from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.prediction import banded_predictor, delta_t
 
@@ -573,8 +576,76 @@ class TestDesignGuards:
                 ),
                 "G is not finite",
             ),
+            # killers of `make mutate` survivors: G and P finite, the Hessian overflows
+            (lambda: design_baseline(MODEL, 5, 2, 1e308, 1.0), "design_baseline: H is not finite"),
+            (
+                lambda: design_cascade(
+                    Cascade.of(SubProcess([1, -0.995], [0, 0, 1]), SubProcess([1, -0.8], [1e200])),
+                    5, 2, 1.0, 10.0, 100.0,
+                ),  # G1 ~ 1e200: G1' P G1 ~ 1e400 while P = G0' Q G0 + R is finite
+                "design_cascade: H is not finite",
+            ),
         ],
     )  # fmt: skip
     def test_overflow_is_refused(self, make, match):
         with pytest.raises(DesignError, match=match):
             make()
+
+
+class TestMutationKillers:
+    # Each kills a mutant that survived `make mutate` (docs/mutation.md).
+    def test_default_weights_are_ones(self):
+        # the signatures' defaults alpha = beta = gamma = 1.0 (design_cascade, design_baseline)
+        default, ones = design_cascade(MODEL, 5, 2), design_cascade(MODEL, 5, 2, 1.0, 1.0, 1.0)
+        np.testing.assert_array_equal(default.K, ones.K)
+        np.testing.assert_array_equal(default.law.outputs[1], ones.law.outputs[1])
+        base = design_baseline(MODEL, 5, 2)
+        np.testing.assert_array_equal(base.K, design_baseline(MODEL, 5, 2, 1.0, 1.0).K)
+
+    def test_stage_predictors_names_a_non_cascade(self):
+        with pytest.raises(DesignError, match="model must be a Cascade, got SubProcess"):
+            stage_predictors(MODEL.inner, 5)
+
+    def test_filter_names_the_wrong_type(self):
+        with pytest.raises(DesignError, match="filter must be a LearningFilter or None, got int"):
+            dataclasses.replace(design_cascade(MODEL, 5, 2), filter=3)
+
+    def test_filter_is_kept(self):
+        q = LearningFilter(0.7, 3)
+        assert design_cascade(MODEL, 5, 2, filter=q).filter is q
+
+    @pytest.mark.parametrize("count", [0, -1, 1.0, True])
+    def test_betas_count_is_a_positive_integer(self, count):
+        with pytest.raises(DesignError, match="count must be an integer >= 1"):
+            Weights(5, 2, 1.0, 1.0, 1.0).betas(count)
+
+    @pytest.mark.parametrize(
+        ("change", "match"),
+        [
+            ({"model": 3}, "model must be a Cascade, got int"),
+            ({"weights": None}, "weights must be a Weights, got NoneType"),
+            ({"predictors": "outer"}, "the design needs 2 BandedPredictor of N = 5"),
+            ({"predictors": "first"}, "the design needs 2 BandedPredictor of N = 5"),
+        ],
+    )
+    def test_a_design_built_by_hand_is_checked(self, change, match):
+        # "outer": a list, not a tuple; "first": a tuple of one predictor for two stages
+        design = design_cascade(MODEL, 5, 2)
+        preds = {"outer": list(design.predictors), "first": design.predictors[:1]}
+        change = {k: preds.get(v, v) if k == "predictors" else v for k, v in change.items()}
+        with pytest.raises(DesignError, match=match):
+            dataclasses.replace(design, **change)
+
+    def test_beta_rows_of_N_numbers_are_kept_for_N_2(self):
+        # a row of N = 2 numbers per stage is taken as given (not its first entry repeated)
+        w = Weights(2, 1, 1.0, [[1.0, 2.0], [3.0, 4.0]], 1.0)
+        np.testing.assert_array_equal(w.betas(2), [[1.0, 2.0], [3.0, 4.0]])
+
+    def test_beta_of_three_dimensions_is_refused_as_such(self):
+        with pytest.raises(DesignError, match=r"beta must be .* got shape \(2, 2, 5\)$"):
+            Weights(5, 2, 1.0, np.ones((2, 2, 5)), 1.0)
+
+    @pytest.mark.parametrize(("beta", "name"), [("x", "beta"), ([[1.0], ["x"]], r"beta\[1\]")])
+    def test_non_numeric_beta_says_what_is_expected(self, beta, name):
+        with pytest.raises(DesignError, match=rf"^{name} must be a number, N numbers, or one row"):
+            Weights(5, 2, 1.0, beta, 1.0)

@@ -41,8 +41,9 @@ def _run_batches(
 
     Per member ``e`` and batch, in the causal order of docs/conventions.md ("Signals and
     time"): the stages ``S-2..0`` are measured (1), the collapsed law gives ``u(t)``
-    through (34), and the innermost stage (2) responds. ``E`` members, ``S`` stages, samples ``t = 0..T``; a per-member
-    array may have one row shared by every member (``A.shape[0] == 1``, likewise ``d``).
+    through (34), and the innermost stage (2) responds. ``E`` members, ``S`` stages,
+    samples ``t = 0..T``; a per-member array may have one row shared by every member
+    (``A.shape[0] == 1``, likewise ``d``).
 
     The plant (CARMA coefficients, zero-padded to the largest order):
         ``A`` (Ep, S, max n + 1): ``A_i`` of every stage, ``A[., i, 0] = 1``;

@@ -18,8 +18,11 @@ writes them to ``docs/numbers.json`` and fills every marker of ``README.md`` and
 ``tests/test_docs_numbers.py`` checks that every marker holds the value of ``numbers.json``
 and recomputes the fast groups; the slow ones (a constrained three-stage campaign, the
 reactor's runs, 10^4-batch runs of the examples, the supervisor's runs, the identification
-example, the learning filter's placements: a few minutes) are checked by ``--check``
-(``make numbers``). The scenarios are the shipped ones
+example, the learning filter's placements and choice, the long-run verdicts of the tests'
+cases, the analyses at ``T = 60 .. 1000``: several minutes) are checked by ``--check``
+(``make numbers``). A figure no code here can recompute (a simulation of 10^5 batches, a
+40-digit eigenvalue, a behaviour the code no longer has) stays unmarked and says where and
+when it was measured. The scenarios are the shipped ones
 (``paper_scenario()``, ``examples/*.toml``) with their own seeds. Every closed loop run
 here goes through ``_simulate`` (``run_scenario`` and ``run_campaign`` apart).
 
@@ -478,6 +481,186 @@ def _filter() -> dict[str, str]:
         "error_0.3": kinds[0.3, "error"],
         "noisy_1.47": near(last[1.47], 10),
         "noisy_1.0": near(last[1.0], 10),
+    }
+
+
+def _tests(name: str):
+    """``tests/<name>.py`` as a module: the cases the tests define, reused here."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tests" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _half(v) -> float:
+    """Half the width of a verdict's bounds on its growth rate."""
+    return 0.5 * (v.growth_rate_high - v.growth_rate_low)
+
+
+def _rate(v) -> tuple[str, str]:
+    """A verdict's growth rate to the digit its bounds resolve, and their half-width."""
+    half = _half(v)
+    digits = max(4, 1 - math.floor(math.log10(half)))
+    return f"{v.growth_rate:.{digits}f}", f"{half:.1e}".replace("e-0", "e-")
+
+
+#: docs/analysis.md's label of each case of tests/test_long_run.py (and of bench_verdicts')
+_LONG_CASES = {
+    "rate 1+5e-5": "paper plant exact, N = M = 3, T = 40, γ = 74.32",
+    "exact N=M=3 T=40": "same, γ = 100",
+    "exact N=M=3 T=60": "same, T = 60 (the issue's kind of edge)",
+    "paper T=40": "paper model, T = 40",
+    "three stages": "three stages, mismatched",
+    "baseline exact": "Solution 1, exact model",
+    "paper T=40 filter": "paper model + filter 1.47, T = 40",
+    "three stages filter": "three stages + filter 1.0",
+    "exact N=10 T=40": "paper plant exact, N = 10, T = 40",
+    "exact N=6 T=30": "paper plant exact, N = 6, T = 30",
+    "three stages exact": "three stages exact, T = 20",
+    "rate 1-5e-5": "paper plant exact, N = M = 3, T = 40, γ = 52.84",
+}
+
+
+@group("long_verdicts", fast=False)
+def _long_verdicts() -> dict[str, str]:
+    # docs/analysis.md, "Measured long runs": the verdicts of tests/test_long_run.py's cases
+    # and bench_verdicts' gamma = 52.84 one, from the batch map alone (window-independent:
+    # bench/bench_verdicts.py runs the same analysis, batches=50, beside its simulations)
+    from cascade_ilc import analyze
+
+    t = _tests("test_long_run")
+    cases = {**t.CASES, "rate 1-5e-5": (*t.paper_exact(40, 3, 3, 52.8446), 0)}
+    rows = ["| case | verdict | growth rate | ± | horizon | best SAE |", "|---" * 6 + "|"]
+    for name, label in _LONG_CASES.items():
+        design, plant, ref, _ = cases[name]
+        v = analyze(design, plant, ref, batches=50).verdict
+        if v.kind == "converges" and v.worst_transient > 10:  # a transient far beyond any window
+            peak = f"{v.worst_transient:.3g}".replace("e+0", "e")
+            label += f" (max ‖Φ^k‖ {peak} at batch {v.worst_transient_batch})"
+        kind = "diverges" if v.kind.startswith("diverges") else v.kind
+        best = "(limit 0)" if v.sae_limit == 0 else f"{v.best_sae:.4g}"
+        cells = [label, kind, *_rate(v), f"{v.horizon_batch}", best]
+        rows.append("| " + " | ".join(cells) + " |")
+    return {"table": _table(rows)}
+
+
+@group("far_from_normal", fast=False)
+def _far_from_normal() -> dict[str, str]:
+    # docs/analysis.md, "Eigenvalues alone do not predict transients": tests/test_analysis.py's
+    # delay-1 model of a delay-2 plant (T = 24, its repeatable disturbances), analysed over
+    # 200 batches and run noise-free for 600
+    from types import SimpleNamespace
+
+    from cascade_ilc import SignalSpec, analyze, design_cascade
+
+    t = _tests("test_analysis")
+    design, ref = design_cascade(t.ONE_MODEL, 3, 2, 1.0, 0.1, 0.1), t.step_reference(24)
+    a = analyze(design, t.TWO_PLANT, ref, t.repeatable(2, 24), batches=200)
+    v = a.verdict
+    # the same disturbances as SignalSpecs: 0.3 sin(0.2 t) outside, 0.1 inside
+    specs = (SignalSpec(sinusoids=((0.3, 0.2, 0.0),)), SignalSpec(offset=0.1))
+    sc = SimpleNamespace(reference=ref, plant=t.TWO_PLANT, disturbances=specs)
+    sae = np.asarray(_simulate(design, sc, 600, 0).sae)
+    return {
+        "radius": f"{v.spectral_radius:.4f}",
+        "limit": f"{v.sae_limit:.1f}",
+        "peak": f"{a.batch.transient_growth:.1e}".replace("e+0", "e"),
+        "peak_reason": f"{a.batch.transient_growth:.3e}",
+        "peak_batch": f"{a.batch.peak_batch}",
+        "sae1": f"{sae[0]:.0f}",
+        "sae100": f"{sae[99]:.1e}".replace("e+0", "e"),
+        "sae200": f"{sae[199]:.0f}",
+        "sae600": f"{sae[599]:.1f}",
+        "drift": f"{v.input_drift:.0f}",
+    }
+
+
+def _paper_at(T: int, design=None, *, batches: int = 300, transient: bool = True):
+    """The analysis of the paper's Solution 2 over a batch of ``T`` (step at ``T/2``, (44))."""
+    from cascade_ilc import analyze
+    from cascade_ilc.scenarios import make_design, paper_scenario
+
+    sc = paper_scenario()
+    t = np.arange(T + 1)
+    ref = np.where(t < (T + 1) // 2, 200.0, 300.0) if T != sc.T else sc.reference
+    d = np.stack([5.0 * np.sin(0.05 * t), np.zeros(T + 1)])
+    design = make_design(sc, "solution2") if design is None else design
+    return analyze(design, sc.plant, ref, d, batches=batches, transient=transient)
+
+
+def _radius(a, digits: int) -> str:
+    """The spectral radius of an analysis with ``digits`` decimals, ± its error."""
+    error = f"{a.verdict.spectral_radius_error:.0e}".replace("e-0", "e-")
+    return f"{a.verdict.spectral_radius:.{digits}f} ± {error}"
+
+
+@group("paper_batches", fast=False)
+def _paper_batches() -> dict[str, str]:
+    # docs/analysis.md, sections 3 and 4: the paper's Solution 2 over batches of T = 60, 100
+    # and 200 samples (norms over 300 batches), and on its own exact model (N = 5 and 10)
+    from cascade_ilc.scenarios import paper_scenario
+
+    T, exact = paper_scenario().T, _tests("test_long_run").paper_exact  # the plant as model
+    a200 = _paper_at(T)
+    ax = _paper_at(T, exact(T, 5, 2, 100.0)[0])
+    a10 = _paper_at(T, exact(T, 10, 2, 100.0)[0], transient=False)
+    v200, vx, v10 = a200.verdict, ax.verdict, a10.verdict
+    return {
+        "t60_radius": _radius(_paper_at(60, transient=False), 7),
+        "t100_radius": _radius(_paper_at(100, transient=False), 5),
+        "norm_growth": f"{v200.norm_growth:.4f}",
+        "norm300": f"{a200.batch.norms[-1]:.0f}",
+        "growth": f"{v200.growth_rate:.4f} ± {_half(v200):.1g}",
+        "exact_peak": f"{ax.frequency.peak:.3f}",
+        "exact_peak_w": f"{ax.frequency.peak_frequency:.2f}",
+        "exact_norm_growth": f"{vx.norm_growth:.4f}",
+        "exact_growth": f"{vx.growth_rate:.4f}",
+        "exact_kind": vx.kind,
+        "exact10_rate": f"{v10.growth_rate:.5f} ± {_half(v10):.0e}".replace("e-0", "e-"),
+        "exact10_kind": v10.kind,
+    }
+
+
+@group("choose_filter", fast=False)
+def _choose_filter() -> dict[str, str]:
+    # docs/analysis.md, section 5: choose_filter over the paper's plant and 8 draws within
+    # ±0.2 % (uncertainty_set(plant, 0.002, samples=8), seed 0), its default grid
+    from cascade_ilc import verdict
+    from cascade_ilc.analysis import choose_filter, uncertainty_set
+    from cascade_ilc.scenarios import make_design, paper_scenario
+
+    sc = paper_scenario()
+    d = np.stack([spec.repeatable(sc.T) for spec in sc.disturbances])
+    plants = list(uncertainty_set(sc.plant, 0.002, samples=8))
+    choice = choose_filter(make_design(sc, "solution2"), plants, sc.reference, d)
+    vs = [verdict(choice.design, p, sc.reference, d, batches=2) for p in plants]
+    return {
+        "cutoff": f"{choice.learning_filter.cutoff:.2f}",
+        "worst_radius": f"{max(v.spectral_radius for v in vs):.2f}",
+        "nominal_limit": f"{vs[0].sae_limit:.1f}",
+    }
+
+
+@group("hold_edge", fast=False)
+def _hold_edge() -> dict[str, str]:
+    # docs/analysis.md, section 5, "The ends of the batch": the filter on the record, the
+    # nominal plant, cut-offs 1.0-2.0 rad/sample in steps of 0.05 (choose_filter, margin 0)
+    from cascade_ilc.analysis import choose_filter
+    from cascade_ilc.scenarios import make_design, paper_scenario
+
+    sc = paper_scenario()
+    d = np.stack([spec.repeatable(sc.T) for spec in sc.disturbances])
+    grid = np.round(np.arange(1.0, 2.0001, 0.05), 2)
+    choice = choose_filter(make_design(sc, "solution2"), [sc.plant], sc.reference, d,
+                           cutoffs=grid, margin=0.0)  # fmt: skip
+    finite = np.isfinite(choice.sae_limit)
+    best = int(np.argmin(choice.sae_limit))
+    return {
+        "edge": f"{grid[finite].max():.2f}",
+        "best_limit": f"{choice.sae_limit[best]:.0f}",
+        "best_cutoff": f"{grid[best]:.2f}",
     }
 
 

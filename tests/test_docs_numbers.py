@@ -126,6 +126,19 @@ class TestFormats:
     def test_sci(self, x, digits, text):
         assert numbers.sci(x, digits) == text
 
+    def test_rate(self):
+        # hand-worked: bounds 1.000049927 ± 6.6e-7 resolve the 7th decimal, so the rate is
+        # shown to 8 (one digit past floor(log10(6.6e-7)) = -7); a wide interval to 4
+        from types import SimpleNamespace
+
+        v = SimpleNamespace(
+            growth_rate=1.000049927, growth_rate_low=1.000049927 - 6.6e-7,
+            growth_rate_high=1.000049927 + 6.6e-7,
+        )  # fmt: skip
+        assert numbers._rate(v) == ("1.00004993", "6.6e-7")
+        wide = SimpleNamespace(growth_rate=1.0039, growth_rate_low=1.0028, growth_rate_high=1.005)
+        assert numbers._rate(wide) == ("1.0039", "1.1e-3")
+
     def test_near(self):
         assert numbers.near(3387.6, 50) == "3400"  # 67.75 -> 68 multiples of 50
         assert numbers.near(794.0, 100) == "800"

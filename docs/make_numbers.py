@@ -19,7 +19,8 @@ writes them to ``docs/numbers.json`` and fills every marker of ``README.md`` and
 and recomputes the fast groups; the slow ones (a constrained three-stage campaign, the
 reactor's runs, 10^4-batch runs of the examples, the supervisor's runs, the identification
 example, the learning filter's placements and choice, the long-run verdicts of the tests'
-cases, the analyses at ``T = 60 .. 1000``: several minutes) are checked by ``--check``
+cases, the analyses at ``T = 60 .. 1000``: about 20 minutes on a loaded 2-core machine, 11
+of them the ``T = 1000`` analysis, ``long_batch``) are checked by ``--check``
 (``make numbers``). A figure no code here can recompute (a simulation of 10^5 batches, a
 40-digit eigenvalue, a behaviour the code no longer has) stays unmarked and says where and
 when it was measured. The scenarios are the shipped ones
@@ -620,6 +621,18 @@ def _paper_batches() -> dict[str, str]:
         "exact_kind": vx.kind,
         "exact10_rate": f"{v10.growth_rate:.5f} ± {_half(v10):.0e}".replace("e-0", "e-"),
         "exact10_kind": v10.kind,
+    }
+
+
+@group("long_batch", fast=False)
+def _long_batch() -> dict[str, str]:
+    # docs/analysis.md, section 4: the paper's Solution 2 over a batch of T = 1000 (norms
+    # over 300 batches): the eigenvalues cannot decide, the norms and the long run do
+    a = _paper_at(1000)
+    return {
+        "t1000_radius": _radius(a, 3),
+        "t1000_norm_growth": f"{a.verdict.norm_growth:.4f}",
+        "t1000_growth": f"{a.verdict.growth_rate:.4f}",
     }
 
 

@@ -139,10 +139,12 @@ def _paper() -> dict[str, str]:
 def _paper_analysis() -> dict[str, str]:
     # README, "Will it converge?" and docs/analysis.md: poles, learning-gain bands, and the
     # noise-free SAE over 300 batches that the analysis predicts (exact for a linear plant)
-    from cascade_ilc import analyze_scenario, paper_scenario
+    from cascade_ilc import analyze_scenario, design_cascade, paper_scenario, time_direction
 
     sc = paper_scenario()
     a1 = analyze_scenario(sc, "solution1", batches=20, transient=False)
+    # an exact model unstable in time: Solution 2, N = 2, M = 1, beta = 0, gamma = 10
+    exact = time_direction(design_cascade(sc.model, 2, 1, 1.0, 0.0, 10.0), sc.model)
     a2 = analyze_scenario(sc, "solution2", batches=300, transient=False)
     p = a2.batch.predicted_sae
     best = int(p.argmin())
@@ -150,6 +152,8 @@ def _paper_analysis() -> dict[str, str]:
         "s1_pole": f"{a1.time.radius:.3f}",
         "s1_pole4": f"{a1.time.radius:.4f}",
         "s1_pole_power": sci(a1.time.radius**sc.T),
+        "s1_sae1_noise_free": sci(a1.batch.predicted_sae[0], 2),
+        "exact_unstable_pole": f"{exact.radius:.3f}",
         "s2_pole": f"{a2.time.radius:.4f}",
         "s2_radius": f"{a2.batch.spectral_radius:.5f} ± {a2.batch.spectral_radius_error:.2g}",
         "s2_bands": " and ".join(f"{lo:.2f}-{hi:.2f}" for lo, hi in a2.frequency.growing),

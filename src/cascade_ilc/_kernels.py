@@ -123,6 +123,7 @@ def _prologue(put: Any) -> None:
 
 def source(key: tuple) -> str:
     """Python source of the kernel for ``key`` (same arguments as the general kernel)."""
+    # long: the generated kernel written top to bottom, in the order it runs
     _, S, n, m, terms, q = key
     need = _needs(key)
     L: list[str] = []
@@ -368,6 +369,7 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     chain. A member that leaves the limits is stopped as in the general kernel; its
     lane goes on computing (unused) until the block ends.
     """
+    # long: the generated lane kernel written top to bottom, in the order it runs
     _, S, n, m, terms, q = key
     L: list[str] = []
 

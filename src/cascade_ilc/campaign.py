@@ -413,36 +413,9 @@ def _run(
             if not active:
                 break
             d = batch_disturbances(scenario.disturbances, T, seed, k)
-            stops, aborts = {}, {}
-            for key, ctrl in active.items():
-                try:
-                    diverged, aborted = runners[key].batch(d, y, u, None)
-                except SimulationError as exc:
-                    stops[key] = f"batch {k}: {exc}"
-                    continue
-                if diverged is not None:
-                    stops[key] = (
-                        f"diverged at batch {diverged[0]}, t = {diverged[1]} "
-                        "(a signal beyond the divergence limit)"
-                    )
-                elif aborted:
-                    learned = ctrl.k != k
-                    aborts[key] = "aborted by the fault policy and " + (
-                        "learned from" if learned else "not learned from"
-                    )
-                    if not learned:  # it would repeat as is
-                        stops[key] = f"batch {k} {aborts[key]}"
+            stops, aborts = _one_batch(runners, active, d, y, u, k)
             saved = [key for key in active if key not in stops]
-            with st.transaction():  # the batch, its aborted events and the supervisor's action
-                st.save(saved, stopped=stops)
-                for key, reason in aborts.items():
-                    st.record_event(key, k, "aborted", {"reason": reason})
-                for key in saved:
-                    if key in sups:
-                        act = sups[key].after_batch(active[key], k, st.last_sae(key))
-                        if act is not None and act.kind == "stop":
-                            stops[key] = f"batch {k}: the supervisor stopped it: {act.reason}"
-                            st.save([], stopped={key: stops[key]})
+            _record(st, sups, active, k, saved, stops, aborts)
             for key in stops:
                 del active[key]
             ran += 1
@@ -451,6 +424,59 @@ def _run(
             if on_batch is not None:
                 on_batch(k, sae)
     return _result(st, target, ran)
+
+
+def _one_batch(
+    runners: dict[str, Any],
+    active: dict[str, Any],
+    d: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
+    k: int,
+) -> tuple[dict[str, str], dict[str, str]]:
+    """Run batch ``k`` of every active solution: why each one stops, and each abort."""
+    stops, aborts = {}, {}
+    for key, ctrl in active.items():
+        try:
+            diverged, aborted = runners[key].batch(d, y, u, None)
+        except SimulationError as exc:
+            stops[key] = f"batch {k}: {exc}"
+            continue
+        if diverged is not None:
+            stops[key] = (
+                f"diverged at batch {diverged[0]}, t = {diverged[1]} "
+                "(a signal beyond the divergence limit)"
+            )
+        elif aborted:
+            learned = ctrl.k != k
+            aborts[key] = "aborted by the fault policy and " + (
+                "learned from" if learned else "not learned from"
+            )
+            if not learned:  # it would repeat as is
+                stops[key] = f"batch {k} {aborts[key]}"
+    return stops, aborts
+
+
+def _record(
+    st: LearningStore,
+    sups: dict[str, Any],
+    active: dict[str, Any],
+    k: int,
+    saved: list[str],
+    stops: dict[str, str],
+    aborts: dict[str, str],
+) -> None:
+    """Store batch ``k``, its aborted events and the supervisors' actions (adds to ``stops``)."""
+    with st.transaction():  # the batch, its aborted events and the supervisor's action
+        st.save(saved, stopped=stops)
+        for key, reason in aborts.items():
+            st.record_event(key, k, "aborted", {"reason": reason})
+        for key in saved:
+            if key in sups:
+                act = sups[key].after_batch(active[key], k, st.last_sae(key))
+                if act is not None and act.kind == "stop":
+                    stops[key] = f"batch {k}: the supervisor stopped it: {act.reason}"
+                    st.save([], stopped={key: stops[key]})
 
 
 def _supervisors(st: LearningStore, scenario: Scenario, active: dict) -> dict[str, Any]:

@@ -89,6 +89,7 @@ PAPER_FIGURES = {
 
 
 def _parser() -> argparse.ArgumentParser:
+    # long: the declaration of every subcommand and option, in --help order; flat on purpose
     p = argparse.ArgumentParser(
         prog="cascade-ilc",
         description="Cascade 2D model predictive iterative learning control for batch processes.",
@@ -617,13 +618,6 @@ def _verdicts(scenario: Scenario, keys: list[str]) -> dict[str, Verdict]:
 def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     """``cascade-ilc analyze``: the report, the figures and the verdicts."""
     from .analysis import analyze_scenario
-    from .plotting import (  # matplotlib, only here
-        plot_learning_gain,
-        plot_poles,
-        plot_sae_prediction,
-        plot_tuning_map,
-        save_figure,
-    )
 
     out: Path = args.out
     if (failed := _out_ready(out)) is not None:
@@ -654,37 +648,15 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
         "method": "docs/analysis.md: the exact batch-to-batch map of the noise-free loop",
         "solutions": {},
     }
-    files = []
     try:
+        files = _analysis_figures(scenario, analyses, runs, maps, out)
         for key, a in analyses.items():
-            label = SOLUTIONS[key]
             entry = a.to_dict()
-            entry["name"] = label
+            entry["name"] = SOLUTIONS[key]
             entry["simulated_sae"] = _finite_list(runs[key].sae)
             entry["tuning_maps"] = {name: m.to_dict() for name, m in maps[key].items()}
             entry["largest_perturbation"] = margins[key]
             report["solutions"][key] = entry
-            figs = {
-                "poles": plot_poles(a, title=f"{scenario.name}: {label}: {a.verdict.kind}"),
-                "learning_gain": plot_learning_gain(
-                    a.frequency, title=f"{scenario.name}: {label}: learning gain per batch"
-                ),
-                "sae_prediction": plot_sae_prediction(
-                    a, runs[key], title=f"{scenario.name}: {label}: SAE, predicted and simulated"
-                ),
-                **{
-                    f"tuning_{name}": plot_tuning_map(m, title=f"{scenario.name}: {label}")
-                    for name, m in maps[key].items()
-                },
-            }
-            for kind, fig in figs.items():
-                files.append(save_figure(fig, out / f"{key}_{kind}.png").name)
-        if len(analyses) > 1:
-            fig = plot_learning_gain(
-                {SOLUTIONS[k]: a.frequency for k, a in analyses.items()},
-                title=f"{scenario.name}: learning gain per batch",
-            )
-            files.append(save_figure(fig, out / "learning_gain.png").name)
         report["figures"] = files
         if args.uncertainty is not None:
             report["uncertainty"] = _uncertainty(scenario, args.uncertainty, args.draws)
@@ -693,6 +665,57 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
         )
     except OSError as exc:
         return _error(f"cannot write to --out {out}: {exc}")
+    _say_analysis(scenario, analyses, runs, maps, margins)
+    if "uncertainty" in report:
+        _say(_uncertainty_lines(report["uncertainty"]))
+    for name in ["analysis.json", *files]:
+        _say(f"wrote {out / name}")
+    return 0
+
+
+def _analysis_figures(
+    scenario: Scenario, analyses: dict, runs: dict, maps: dict, out: Path
+) -> list[str]:
+    """``analyze``'s figures, saved in ``out``: their file names (OSError if not writable)."""
+    from .plotting import (  # matplotlib, only here
+        plot_learning_gain,
+        plot_poles,
+        plot_sae_prediction,
+        plot_tuning_map,
+        save_figure,
+    )
+
+    files = []
+    for key, a in analyses.items():
+        label = SOLUTIONS[key]
+        figs = {
+            "poles": plot_poles(a, title=f"{scenario.name}: {label}: {a.verdict.kind}"),
+            "learning_gain": plot_learning_gain(
+                a.frequency, title=f"{scenario.name}: {label}: learning gain per batch"
+            ),
+            "sae_prediction": plot_sae_prediction(
+                a, runs[key], title=f"{scenario.name}: {label}: SAE, predicted and simulated"
+            ),
+            **{
+                f"tuning_{name}": plot_tuning_map(m, title=f"{scenario.name}: {label}")
+                for name, m in maps[key].items()
+            },
+        }
+        for kind, fig in figs.items():
+            files.append(save_figure(fig, out / f"{key}_{kind}.png").name)
+    if len(analyses) > 1:
+        fig = plot_learning_gain(
+            {SOLUTIONS[k]: a.frequency for k, a in analyses.items()},
+            title=f"{scenario.name}: learning gain per batch",
+        )
+        files.append(save_figure(fig, out / "learning_gain.png").name)
+    return files
+
+
+def _say_analysis(
+    scenario: Scenario, analyses: dict, runs: dict, maps: dict, margins: dict
+) -> None:
+    """``analyze``'s lines on stdout: the notes, the caveat, the verdicts, failed map points."""
     for note in scenario.notes:
         _say(f"note: {note}")
     if (caveat := _caveat(scenario)) is not None:
@@ -705,11 +728,6 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
                     f"  note: tuning map {name}: the point {m.y} = {y:g}, {m.x} = {x:g} failed "
                     f"numerically and is marked 'failed' ({error})"
                 )
-    if "uncertainty" in report:
-        _say(_uncertainty_lines(report["uncertainty"]))
-    for name in ["analysis.json", *files]:
-        _say(f"wrote {out / name}")
-    return 0
 
 
 def _stage(text: str, start: float) -> None:

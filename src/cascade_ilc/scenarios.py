@@ -638,34 +638,12 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
     check_size("a reference", [("T + 1", T + 1)], ScenarioError)
     if base_dir is not None and not isinstance(base_dir, str | PathLike):
         raise ScenarioError(f"base_dir must be a folder name, got {base_dir!r}")
-    solutions = tuple(table.get("solutions", ["solution1", "solution2"], list))
-    for i, key in enumerate(solutions):
-        if not isinstance(key, str):
-            raise ScenarioError(f"solutions[{i}] must be a string, got {_kind(key)}")
-        if key in solutions[:i]:
-            raise ScenarioError(f"solutions[{i}] repeats {key!r}")
-        if key not in SOLUTIONS:
-            raise ScenarioError(
-                f"solutions[{i}] must be one of {', '.join(map(repr, SOLUTIONS))}, got {key!r}"
-            )
-    if not solutions:
-        raise ScenarioError("solutions must name at least one solution")
+    solutions = _solution_keys(table)
     weights = {"N", "M", "alpha", "beta", "gamma"}
     design_t = table.table("design", weights | {"learning_filter"}, required=weights)
     design = _weights(design_t, defaults={})  # every key is required
     learning = _learning_filter(design_t)
-    base_keys = {"N", "M", "alpha", "gamma"}
-    base_t = table.table("baseline", base_keys, optional=True)
-    base_N = base_t.integer("N", minimum=1, default=design.N)
-    base_M = base_t.integer("M", minimum=1, default=design.M)
-    defaults = {
-        "N": base_N,
-        "M": base_M,
-        "alpha": _inherited(design.alpha, base_N, "alpha", base_t),
-        "beta": 0.0,  # no intermediate variable in (49)
-        "gamma": _inherited(design.gamma, base_M, "gamma", base_t),
-    }
-    baseline = _weights(base_t, defaults=defaults)
+    baseline = _baseline(table, design)
     plant = _cascade(table, "plant")
     model = _cascade(table, "model")
     if len(model.stages) != len(plant.stages):
@@ -678,15 +656,7 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
     notes = table.get("notes", [], list)
     if not all(isinstance(n, str) for n in notes):
         raise ScenarioError("notes must be a list of strings")
-    specs = tuple(_signal(dist, key, Path(base_dir or ".")) for key in keys)
-    for key, spec in zip(keys, specs, strict=True):
-        width = T + 1 if spec.values is None else spec.values.shape[-1]
-        if width != T + 1:
-            raise ScenarioError(
-                f"disturbance.{key}: explicit values need T + 1 = {T + 1} samples per batch, "
-                f"got {width}"
-            )
-        _wrap(f"disturbance.{key}", lambda spec=spec: spec.repeatable(T))  # overflow?
+    specs = _disturbance_specs(dist, keys, T, Path(base_dir or "."))
     scenario = Scenario(
         name=_name(table, "name", "scenario"),
         description=table.get("description", "", str),
@@ -705,7 +675,61 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
         learning_filter=learning,
         supervisor=_supervisor(table),
     )
-    for key in solutions:  # design now, so that a bad setting is reported with its table
+    _check_solutions(scenario)
+    return scenario
+
+
+def _solution_keys(table: _Table) -> tuple[str, ...]:
+    """The ``solutions`` list: known keys, none repeated, at least one."""
+    solutions = tuple(table.get("solutions", ["solution1", "solution2"], list))
+    for i, key in enumerate(solutions):
+        if not isinstance(key, str):
+            raise ScenarioError(f"solutions[{i}] must be a string, got {_kind(key)}")
+        if key in solutions[:i]:
+            raise ScenarioError(f"solutions[{i}] repeats {key!r}")
+        if key not in SOLUTIONS:
+            raise ScenarioError(
+                f"solutions[{i}] must be one of {', '.join(map(repr, SOLUTIONS))}, got {key!r}"
+            )
+    if not solutions:
+        raise ScenarioError("solutions must name at least one solution")
+    return solutions
+
+
+def _baseline(table: _Table, design: Weights) -> Weights:
+    """The ``[baseline]`` weights of (49): what it leaves out is inherited from ``design``."""
+    base_t = table.table("baseline", {"N", "M", "alpha", "gamma"}, optional=True)
+    base_N = base_t.integer("N", minimum=1, default=design.N)
+    base_M = base_t.integer("M", minimum=1, default=design.M)
+    defaults = {
+        "N": base_N,
+        "M": base_M,
+        "alpha": _inherited(design.alpha, base_N, "alpha", base_t),
+        "beta": 0.0,  # no intermediate variable in (49)
+        "gamma": _inherited(design.gamma, base_M, "gamma", base_t),
+    }
+    return _weights(base_t, defaults=defaults)
+
+
+def _disturbance_specs(
+    dist: _Table, keys: list[str], T: int, base_dir: Path
+) -> tuple[SignalSpec, ...]:
+    """One signal spec per stage, explicit values checked to be ``T + 1`` samples wide."""
+    specs = tuple(_signal(dist, key, base_dir) for key in keys)
+    for key, spec in zip(keys, specs, strict=True):
+        width = T + 1 if spec.values is None else spec.values.shape[-1]
+        if width != T + 1:
+            raise ScenarioError(
+                f"disturbance.{key}: explicit values need T + 1 = {T + 1} samples per batch, "
+                f"got {width}"
+            )
+        _wrap(f"disturbance.{key}", lambda spec=spec: spec.repeatable(T))  # overflow?
+    return specs
+
+
+def _check_solutions(scenario: Scenario) -> None:
+    """Design every listed solution now, so that a bad setting is reported with its table."""
+    for key in scenario.solutions:
         design = _wrap(
             "baseline" if key == "solution1" else "design", lambda k=key: make_design(scenario, k)
         )
@@ -716,7 +740,6 @@ def scenario_from_dict(data: Mapping[str, Any], base_dir: str | Path | None = No
             )
         if scenario.constraints is not None:  # e.g. a horizon beyond this solution's N
             _wrap("constraints", lambda k=key: make_controller(scenario, k))
-    return scenario
 
 
 class _Table:

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from ._arrays import integer
 from ._progress import Progress
 from .engine._driver import batch_runner
 from .exceptions import CascadeILCError, ScenarioError, SimulationError, StoreError
@@ -65,12 +66,6 @@ def _stored(st: LearningStore) -> Any:
     return settings
 
 
-def _int(name: str, value: Any, minimum: int, error: type[Exception] = ScenarioError) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise error(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def batch_disturbances(specs: Sequence[SignalSpec], T: int, seed: int, k: int) -> np.ndarray:
     """The equation errors of batch ``k`` of a campaign, from ``(seed, k)`` alone.
 
@@ -97,26 +92,16 @@ def batch_disturbances(specs: Sequence[SignalSpec], T: int, seed: int, k: int) -
     specs = list(specs) if isinstance(specs, Sequence) else []
     if len(specs) < 2 or not all(isinstance(s, SignalSpec) for s in specs):
         raise SimulationError("specs must be a sequence of SignalSpec, one per stage (>= 2)")
-    T = _int("T", T, 1, SimulationError)
-    seed = _int("seed", seed, 0, SimulationError)
-    k = _int("k", k, 1, SimulationError)
+    T = integer("T", T, SimulationError, minimum=1)
+    seed = integer("seed", seed, SimulationError, minimum=0)
+    k = integer("k", k, SimulationError, minimum=1)
     out = np.empty((len(specs), T + 1))
     for i, spec in enumerate(specs):
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(k, i)))
-        if spec.noise_kind == "uniform":
-            n = rng.uniform(-1.0, 1.0, size=T + 1)
-        else:
-            n = rng.standard_normal(size=T + 1)
-        out[i] = spec.repeatable(T) + spec.noise * n
-        table = spec.values
-        if table is not None:
-            rows = table.shape[0] if table.ndim == 2 else k
-            if table.shape[-1] != T + 1 or rows < k:
-                raise SimulationError(
-                    f"d{i}: values has shape {table.shape}: expected ({T + 1},) or (K, {T + 1}) "
-                    f"with K >= {k} batches"
-                )
-            out[i] += table[k - 1] if table.ndim == 2 else table
+        try:  # batch k alone: the row k - 1 of a per-batch table
+            out[i] = spec.realize(1, T, rng, first=k - 1)[0]
+        except SimulationError as exc:
+            raise SimulationError(f"d{i}: {exc}") from None
     return out
 
 
@@ -200,8 +185,8 @@ def run_campaign(
     """
     if not isinstance(scenario, Scenario):
         raise ScenarioError(f"scenario must be a Scenario, got {type(scenario).__name__}")
-    batches = _int("batches", batches, 1)
-    seed = scenario.seed if seed is None else _int("seed", seed, 0)
+    batches = integer("batches", batches, ScenarioError, minimum=1)
+    seed = scenario.seed if seed is None else integer("seed", seed, ScenarioError, minimum=0)
     if solutions is not None:  # the scenario's own rules (e.g. solution2-two-stage: S > 2)
         try:
             scenario = dataclasses.replace(scenario, solutions=_solutions(solutions))
@@ -276,7 +261,7 @@ def resume_campaign(
                 "campaign again in a new store"
             ) from None
         if batches is not None:
-            total = _int("batches", batches, 1)
+            total = integer("batches", batches, ScenarioError, minimum=1)
             done = max((st.batches(name) for name in st.names), default=0)
             if total < done:
                 raise StoreError(
@@ -303,8 +288,8 @@ def _check_settings(settings: Any) -> None:
     """The campaign settings a store holds: seed, solutions and batches of the right kinds."""
     if not isinstance(settings, dict) or not isinstance(settings.get("scenario"), dict):
         raise TypeError
-    _int("seed", settings["seed"], 0)
-    _int("batches", settings["batches"], 1)
+    integer("seed", settings["seed"], ScenarioError, minimum=0)
+    integer("batches", settings["batches"], ScenarioError, minimum=1)
     _solutions(settings["solutions"])
 
 

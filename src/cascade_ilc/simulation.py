@@ -15,7 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ._arrays import check_size, finite_number, frozen, real_number, to_float_array
+from ._arrays import check_size, finite_number, frozen, integer, real_number, to_float_array
 from ._progress import Progress
 from .controllers import BatchController, as_reference
 from .exceptions import SimulationError
@@ -464,7 +464,7 @@ class SignalSpec:
         numpy.ndarray
             Shape ``(T + 1,)``.
         """
-        T = _count("T", T, 1)
+        T = integer("T", T, SimulationError, minimum=1)
         check_size("a disturbance", [("T + 1", T + 1)], SimulationError)
         t = np.arange(T + 1, dtype=float)
         d = np.full(T + 1, self.offset)
@@ -499,8 +499,11 @@ class SignalSpec:
         numpy.ndarray
             Shape ``(batches, T + 1)``.
         """
-        batches, T = _count("batches", batches, 1), _count("T", T, 1)
-        first = _count("first", first, 0)
+        batches, T = (
+            integer("batches", batches, SimulationError, minimum=1),
+            integer("T", T, SimulationError, minimum=1),
+        )
+        first = integer("first", first, SimulationError, minimum=0)
         if not isinstance(rng, np.random.Generator):
             raise SimulationError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         check_size("a disturbance", [("batches", batches), ("T + 1", T + 1)], SimulationError)
@@ -528,13 +531,6 @@ class SignalSpec:
                 "large to add up"
             )
         return d
-
-
-def _count(name: str, value: Any, minimum: int) -> int:
-    """An integer argument ``>= minimum``, or a SimulationError naming it."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise SimulationError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -583,7 +579,7 @@ class Disturbances:
                 )
             K = Ks.pop()
         else:
-            K = _count("batches", self.batches, 1)
+            K = integer("batches", self.batches, SimulationError, minimum=1)
         width = arrays[0].shape[-1]
         check_size(
             "the disturbances",
@@ -637,8 +633,11 @@ class Disturbances:
         Disturbances
             Zeros of shape ``(stages, batches, T + 1)``.
         """
-        T, S = _count("T", T, 1), _count("stages", stages, 2)
-        K = _count("batches", batches, 1)
+        T, S = (
+            integer("T", T, SimulationError, minimum=1),
+            integer("stages", stages, SimulationError, minimum=2),
+        )
+        K = integer("batches", batches, SimulationError, minimum=1)
         check_size(
             "the disturbances", [("stages", S), ("batches", K), ("T + 1", T + 1)], SimulationError
         )
@@ -673,8 +672,13 @@ class Disturbances:
         for i, spec in enumerate(specs):
             if not isinstance(spec, SignalSpec):
                 raise SimulationError(f"d{i} must be a SignalSpec, got {type(spec).__name__}")
-        batches, T = _count("batches", batches, 1), _count("T", T, 1)
-        streams = np.random.SeedSequence(_count("seed", seed, 0)).spawn(len(specs))
+        batches, T = (
+            integer("batches", batches, SimulationError, minimum=1),
+            integer("T", T, SimulationError, minimum=1),
+        )
+        streams = np.random.SeedSequence(integer("seed", seed, SimulationError, minimum=0)).spawn(
+            len(specs)
+        )
         out = []
         for i, (spec, stream) in enumerate(zip(specs, streams, strict=True)):
             try:
@@ -1203,10 +1207,7 @@ def _aborts(aborts: Any, K: int, T: int) -> dict[int, int]:
 
 
 def _plant_stages(plant: BatchPlant) -> int:
-    S = getattr(plant, "stages", None)
-    if isinstance(S, bool) or not isinstance(S, int | np.integer) or S < 2:
-        raise SimulationError(f"plant.stages must be an integer >= 2, got {S!r}")
-    return int(S)
+    return integer("plant.stages", getattr(plant, "stages", None), SimulationError, minimum=2)
 
 
 class _Run:

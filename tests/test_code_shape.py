@@ -14,17 +14,10 @@ import io
 import tokenize
 from pathlib import Path
 
-import pytest
-
 SRC = Path(__file__).resolve().parent.parent / "src" / "cascade_ilc"
 
 #: Most code lines a function may have without a ``# long:`` reason.
 MAX_LINES = 80
-
-#: Functions over the limit that another branch is splitting: ``module path:qualname``.
-ALLOWED = {
-    "engine/_compiled.py:_run_batches": "being split on branch engine (issue 17: kernel args)",
-}
 
 _SKIP = {
     tokenize.COMMENT,
@@ -104,18 +97,10 @@ def _too_long() -> list[str]:
     for path in sorted(SRC.rglob("*.py")):
         rel = path.relative_to(SRC).as_posix()
         for name, n, reason in functions(path.read_text(encoding="utf-8")):
-            if n > MAX_LINES and not reason and f"{rel}:{name}" not in ALLOWED:
+            if n > MAX_LINES and not reason:
                 out.append(f"{rel}:{name} has {n} code lines (at most {MAX_LINES})")
     return out
 
 
 def test_no_function_over_the_limit():
     assert _too_long() == []
-
-
-@pytest.mark.parametrize("key", sorted(ALLOWED))
-def test_allowed_ones_are_still_long(key):
-    # an entry that is no longer needed must go, so the list does not outlive the reason
-    rel, name = key.split(":")
-    lengths = {f: n for f, n, _ in functions((SRC / rel).read_text(encoding="utf-8"))}
-    assert lengths.get(name, 0) > MAX_LINES, f"{key} is short now: remove it from ALLOWED"

@@ -74,6 +74,8 @@ def _run_batches(
         ``learning_filter._recursion`` and ``_apply_recursion``).
     The limits: ``limit``: the divergence bound; ``pad``: samples before ``t = 0``.
     """
+    # long: the general numba kernel, one loop nest over members, batches and samples so
+    # that it compiles to one function with no calls on the sample path (docs above)
     E = memory.shape[0]
     S = A.shape[1]
     T = yr.shape[0] - 1

@@ -26,12 +26,11 @@ class MatrixIntegrated(IntegratedController):
     eager_arrays = True  # it reads the memory as arrays at every sample
 
     def _law(self, t: int) -> float:
-        d = self.design
+        d, w = self.design, self._windows
         with np.errstate(over="ignore", invalid="ignore"):
-            e = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
-            v = d.Gamma @ e  # (33): Γ (y_r - y0(., k-1)) ...
+            v = d.Gamma @ w.error(t)  # (33): Γ (y_r - y0(., k-1)) ...
             for j, row in enumerate(d.C):
-                v -= row @ self._free(j, t, None)  # ... - sum_j C_j F_j
+                v -= row @ w.free(j, t, None)  # ... - sum_j C_j F_j
             return self._integrate(t, float(v))  # (34)
 
 
@@ -41,10 +40,9 @@ class MatrixBaseline(BaselineController):
     eager_arrays = True
 
     def _law(self, t: int) -> float:
-        d = self.design
+        d, w = self.design, self._windows
         pred = d.predictor
-        (wl, wc), (xl, xc) = self._past(pred, t)
+        (wl, wc), (xl, xc) = w.past(pred, t)
         with np.errstate(over="ignore", invalid="ignore"):
-            free = pred._free_response(self._dk(0, wl, wc), self._dkdt_u(xl, xc))
-            e = self._future(self._yr_ext, t) - self._future(self._y0p_ext, t)
-            return self._integrate(t, float(d.K1 @ (e - free)))  # (34)
+            free = pred._free_response(w.dk(0, wl, wc), w.dkdt_u(xl, xc))
+            return self._integrate(t, float(d.K1 @ (w.error(t) - free)))  # (34)

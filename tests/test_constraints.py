@@ -870,14 +870,15 @@ class TestQuantityForms:
         outputs = {1: Bounds(-0.5, 0.5)} if S == 2 else {1: Bounds(upper=0.5), 2: Bounds(-0.5)}
         cons = Constraints(u=Bounds(-1.0, 1.0), rate=Bounds(-0.5, 0.5), outputs=outputs, horizon=3)
         ctrl = IntegratedController(d, np.ones(T + 1), constraints=cons)
-        move, step = ctrl._move, StepLaw.of(d.law, tuple(range(S)), S)
+        move, step = ctrl._bounded.move, StepLaw.of(d.law, tuple(range(S)), S)
         rng = np.random.default_rng(S)
-        prev = rng.normal(scale=0.3, size=ctrl._prev.shape)
-        move.load(prev, ctrl._pad)
+        mem = ctrl._mem
+        prev = rng.normal(scale=0.3, size=mem.prev.shape)
+        move.load(prev, mem.pad)
         previous = step.previous_batch(rng.normal(size=T + 1 + d.N), T, every=True)
         verdicts = set()
         for t in range(T + 1):
-            p = ctrl._pad + t
+            p = mem.pad + t
             dk = rng.normal(scale=0.2, size=prev.shape).tolist()
             first = float(rng.normal(scale=0.3))
             v_star = step.moves_after(first, previous[t], dk, p)

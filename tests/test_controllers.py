@@ -269,6 +269,41 @@ class TestStepInterface:
             us.append(u_clean)
         assert np.all(np.isfinite(us))
 
+    def test_pickled_controller_continues_identically(self, cls):
+        # A controller pickled between batches (with constraints, whose generated check
+        # is made again when loaded) makes bit-identical moves to the original.
+        cons = Constraints(u=Bounds(-3.0, 13.0), rate=Bounds(-0.5, 0.5))
+        ctrl = cls(paper_design(), PAPER.reference[:16], constraints=cons)
+
+        def batch(c, j):
+            c.start_batch()
+            us = []
+            for t in range(16):
+                us.append(c.step(5.0 * np.sin(0.4 * t + j)))
+                c.observe_inner(2.0 * np.sin(0.4 * t + j))
+            c.end_batch()
+            return us, c.constraint_status.tolist()
+
+        batch(ctrl, 0)
+        copy = pickle.loads(pickle.dumps(ctrl))
+        for j in (1, 2):
+            (u_copy, s_copy), (u_ctrl, s_ctrl) = batch(copy, j), batch(ctrl, j)
+            assert u_copy == u_ctrl and s_copy == s_ctrl
+            assert max(s_ctrl) > 0  # the bounds were active: the check was exercised
+
+    def test_public_names_of_the_package(self, cls):
+        # The package is split into modules; every public object keeps the package's
+        # name (pickles and documentation name cascade_ilc.controllers.X).
+        import cascade_ilc
+        import cascade_ilc.controllers as pkg
+
+        for name in pkg.__all__:
+            assert getattr(pkg, name).__module__ == "cascade_ilc.controllers", name
+        assert cascade_ilc.IntegratedController is pkg.IntegratedController
+        state = cls(paper_design(), np.ones(4)).state()
+        assert b"cascade_ilc.controllers" in pickle.dumps(state)
+        assert b"cascade_ilc.controllers._" not in pickle.dumps(state)
+
     def test_memory_is_bounded(self, cls):
         # A controller keeps the previous batch, not the history: everything it holds
         # (as pickle serializes it, lists and dicts included) keeps the same size.

@@ -56,14 +56,6 @@ __all__ = [
 
 # Every public object is named after this package (its pickles, its documentation),
 # as before the package was split into modules.
-for _obj in (
-    BaselineController,
-    BatchController,
-    BatchRecord,
-    IntegratedController,
-    LearningState,
-    LoopController,
-    as_reference,
-):
-    _obj.__module__ = __name__
-del _obj
+for _name in __all__:
+    globals()[_name].__module__ = __name__
+del _name

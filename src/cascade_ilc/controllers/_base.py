@@ -15,7 +15,7 @@ from ..faults import BatchAborted, FaultPolicy, PolicyAbort
 from ..law import StepLaw
 from ..memory import SignalMemory
 from ._bounded import BoundedMove
-from ._call_order import _CallOrder
+from ._call_order import CallOrder
 from ._measurements import fault_screen, measured_outputs, observed_rows, scalar
 from ._records import BatchRecord, LearningState, as_reference, check_record, check_state
 from ._windows import MatrixWindows
@@ -34,9 +34,12 @@ class BatchController:
       (:class:`~cascade_ilc.law.StepLaw`): ``E e(t+1..t+N, k-1)`` is computed for the
       whole batch when the previous one closes, a sample adds a few float terms and
       integrates the move by (34). Subclasses may override :meth:`_law`;
-    - the fault screening (:class:`~cascade_ilc.faults.FaultScreen`) and the
-      constraint projection (:class:`~cascade_ilc.constraints.ConstrainedMove`);
-    - the learning state (:meth:`state`, :meth:`restore`).
+    - the checks of every measurement and the fault screening
+      (:class:`~cascade_ilc.faults.FaultScreen`), the constraint projection
+      (``_bounded.BoundedMove`` around :class:`~cascade_ilc.constraints.ConstrainedMove`)
+      and the windows the matrix forms read (``_windows.MatrixWindows``);
+    - the learning state (:meth:`state`, :meth:`restore`, checked by
+      :class:`LearningState`).
 
     Signals before ``t = 0`` are zero in every batch; the previous batch's ``y0`` and
     the reference are held at their ``t = T`` value beyond ``T`` (docs/conventions.md,
@@ -100,7 +103,7 @@ class BatchController:
         self._S = S
         self._mem = SignalMemory(S + 1, T, pad, eager=self.eager_arrays)
         self._step_law = StepLaw.of(design.law, self._rows, S)
-        self._order = _CallOrder(self.needs_inner)
+        self._order = CallOrder(self.needs_inner)
         self._k = 1
         self._windows = MatrixWindows(self._mem, design, self._rows, S)
         self._machine_options(constraints, faults)

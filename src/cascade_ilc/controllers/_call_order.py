@@ -5,7 +5,7 @@ from __future__ import annotations
 from ..exceptions import CallOrderError
 
 
-class _CallOrder:
+class CallOrder:
     """The call order of one batch, which raises :class:`CallOrderError` when broken.
 
     ``start_batch``, then ``step`` / ``observe_inner`` per sample, then ``end_batch``

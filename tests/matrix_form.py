@@ -9,7 +9,7 @@ before the collapsed law replaced it):
 - Solution 2, (33): ``ΔkΔt u(t,k) = K1 [G0'Q (y_r - F0 - H0) - (G0'QG0 + R) F1]``, for
   ``S`` stages ``Γ (y_r - y0(., k-1)) - sum_j C_j F_j`` (docs/multistage.md);
 - Solution 1: ``K1 (y_r - y0(., k-1) - F)``, ``F`` the free response of
-  ``Δt A Δk y0 = B ΔkΔt u`` (method.md);
+  ``Δt A Δk y0 = B ΔkΔt u`` (docs/conventions.md, "The non-cascade baseline");
 
 each integrated by (34). Memory, call order, fault screening and constraint
 projection are the library's own (what is compared is the law).

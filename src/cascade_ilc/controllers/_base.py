@@ -189,8 +189,11 @@ class BatchController:
     # -- hooks ------------------------------------------------------------------------
     def _law(self, t: int) -> float:
         """``u(t, k)`` from the collapsed law (32), integrated by (34)."""
-        move = self._previous[t] + self._step_law.first(self._mem.dk, self._mem.pad + t)
-        return self._integrate(t, move)
+        mem = self._mem
+        p = mem.pad + t
+        cu, pu = mem.cl[self._S], mem.pl[self._S]
+        # (34) written out, not through _integrate: this is every sample's hot path
+        return cu[p - 1] + pu[p] - pu[p - 1] + (self._previous[t] + self._step_law.first(mem.dk, p))
 
     def _on_end_batch(self) -> None:
         """Roll any extra memory over to the next batch."""

@@ -320,7 +320,7 @@ class TestInactive:
         # the same step-by-step closed form (unconstrained, simulate would compile it)
         free = simulate(cls(design, ref, **kw), plant, dist, engine="python")
         ctrl = cls(design, ref, constraints=loose, **kw)
-        bounded = simulate(ctrl, plant, dist)
+        bounded = simulate(ctrl, plant, dist, engine="python")  # the step-by-step path
         assert np.array_equal(bounded.u, free.u)  # bit for bit
         assert np.array_equal(bounded.y, free.y)
         assert not calls  # the solver is skipped when the closed form is feasible
@@ -334,7 +334,9 @@ class TestInactive:
         plant = CascadePlant(chain3_plant())
         free = simulate(IntegratedController(d, ref), plant, dist, engine="python")  # bit for bit
         c = Constraints(u=Bounds(-1e3, 1e3), outputs={1: Bounds(-1e3, 1e3), 2: Bounds(upper=1e3)})
-        bounded = simulate(IntegratedController(d, ref, constraints=c), plant, dist)
+        bounded = simulate(
+            IntegratedController(d, ref, constraints=c), plant, dist, engine="python"
+        )
         assert np.array_equal(bounded.u, free.u)
 
     def test_empty_constraints_are_no_constraints(self):
@@ -887,3 +889,69 @@ class TestQuantityForms:
                 np.testing.assert_allclose(got, v_star, rtol=1e-12, atol=1e-14)
             verdicts.add(got is None)
         assert verdicts == {True, False}  # both outcomes were checked
+
+
+class TestWholeBatch:
+    """ConstrainedMove.acting: check() over a whole closed-form batch at once."""
+
+    def sample_by_sample(self, move, step, cur, prev, ref, pad):
+        """check() at every t, fed as the controller feeds it (the reference)."""
+        T, N, S = ref.size - 1, step.law.N, cur.shape[0] - 1
+        padded = np.zeros((2, cur.shape[0], pad + T + 1))
+        padded[0, :, pad:], padded[1, :, pad:] = cur, prev
+        dk = (padded[0] - padded[1]).tolist()
+        e = np.concatenate([ref - prev[0], np.full(N, ref[-1] - prev[0, -1])])
+        previous = step.previous_batch(e, T, every=True)
+        move.load(padded[1], pad)
+        out = []
+        for t in range(T + 1):
+            p = pad + t
+            first = dk[S][p] - dk[S][p - 1]  # ΔkΔt u(t, k): the applied closed-form move
+            out.append(move.check(t, first, previous[t], dk, p) is not None)
+        return np.array(out)
+
+    @pytest.mark.parametrize("S", [2, 3])
+    @pytest.mark.parametrize("scale", [0.05, 0.3, 3.0])
+    def test_equals_check_sample_by_sample(self, S, scale):
+        from cascade_ilc.constraints import ConstrainedMove
+        from cascade_ilc.law import StepLaw
+
+        d = design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0) if S == 2 else chain3_design()
+        T = 30
+        outputs = {1: Bounds(-0.5, 0.5)} if S == 2 else {1: Bounds(upper=0.5), 2: Bounds(-0.5)}
+        cons = Constraints(u=Bounds(-1.0, 1.0), rate=Bounds(-0.5, 0.5), outputs=outputs, horizon=3)
+        move = ConstrainedMove(cons, d, T, tuple(range(S)), u_row=S)
+        step = StepLaw.of(d.law, tuple(range(S)), S)
+        rng = np.random.default_rng(S)
+        prev = rng.normal(scale=0.2, size=(S + 1, T + 1))
+        cur = prev + rng.normal(scale=scale, size=prev.shape)
+        ref = rng.normal(size=T + 1)
+        want = self.sample_by_sample(move, step, cur, prev, ref, pad=12)
+        got = move.acting(cur, prev, ref)
+        np.testing.assert_array_equal(got, want)
+        if scale == 0.3:
+            assert want.any() and not want.all()  # both outcomes were checked
+        # a margin only adds samples; a huge one marks every sample with a finite bound
+        wide = move.acting(cur, prev, ref, margin=1e-3)
+        assert np.all(wide >= got)
+        assert move.acting(cur, prev, ref, margin=10.0).all()
+
+    def test_solution1_and_not_finite(self):
+        from cascade_ilc.constraints import ConstrainedMove
+        from cascade_ilc.law import StepLaw
+
+        b = PAPER.baseline
+        d = design_baseline(PAPER.model, b.N, b.M, b.alpha, b.gamma)
+        T = 20
+        cons = Constraints(u=Bounds(-1.0, 1.0), rate=Bounds(upper=0.3))
+        move = ConstrainedMove(cons, d, T, (0,), u_row=2)
+        step = StepLaw.of(d.law, (0,), 2)
+        rng = np.random.default_rng(7)
+        prev = rng.normal(scale=0.3, size=(3, T + 1))
+        cur = prev + rng.normal(scale=0.2, size=prev.shape)
+        ref = rng.normal(size=T + 1)
+        want = self.sample_by_sample(move, step, cur, prev, ref, pad=8)
+        np.testing.assert_array_equal(move.acting(cur, prev, ref), want)
+        assert want.any() and not want.all()
+        cur[2, 5] = np.nan  # u(5) not finite: its rate and level are, as in check(), broken
+        assert move.acting(cur, prev, ref)[5]

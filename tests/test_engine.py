@@ -17,6 +17,7 @@ import pytest
 
 import cascade_ilc.engine._compiled as compiled
 import cascade_ilc.engine._driver as driver
+import cascade_ilc.simulation as simulation
 from cascade_ilc.constraints import Bounds, Constraints
 from cascade_ilc.controllers import BaselineController, BatchRecord, IntegratedController
 from cascade_ilc.design import design_baseline, design_cascade
@@ -367,18 +368,139 @@ class TestFaultsAbortsSupervisor:
         fast, _ = assert_both_agree(pairs)
         assert fast.supervisor_actions  # the thresholds are low enough to act
 
-    def test_constrained_and_subclassed_controllers_run_step_by_step(self):
+    def test_subclassed_controllers_run_step_by_step(self):
         design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
 
         class Mine(IntegratedController):
             pass
 
-        bounds = {"constraints": Constraints(u=Bounds(-40.0, 40.0))}
-        for make in (lambda: controller(design, ref, **bounds), lambda: Mine(design, ref)):
-            auto = simulate(make(), plant, dist)
-            np.testing.assert_array_equal(auto.u, simulate(make(), plant, dist, engine="python").u)
-            with pytest.raises(SimulationError, match="engine='compiled' runs an Integrated"):
-                simulate(make(), plant, dist, engine="compiled")
+        auto = simulate(Mine(design, ref), plant, dist)
+        np.testing.assert_array_equal(
+            auto.u, simulate(Mine(design, ref), plant, dist, engine="python").u
+        )
+        with pytest.raises(SimulationError, match="engine='compiled' runs an Integrated"):
+            simulate(Mine(design, ref), plant, dist, engine="compiled")
+
+
+# -- constrained controllers: the kernel, and step by step where a bound acts ------------
+
+
+def random_bounds(rng, design, free, kind):
+    """Bounds on u, Δt u and (Solution 2) y1..y(S-1) from an unconstrained run ``free``.
+
+    ``kind``: "inactive" (10 times beyond what the run reaches), "sometimes" (just inside
+    the largest values: hit in a few samples), "always" (a third of them: hit in every
+    batch).
+    """
+    scale = {"inactive": 10.0, "sometimes": 0.97, "always": 0.3}[kind]
+    du = np.diff(free.u, axis=-1, prepend=0.0)  # u(-1) = 0
+
+    def around(x):
+        lo, hi = np.nanmin(x), np.nanmax(x)
+        mid, half = (lo + hi) / 2, (hi - lo) / 2 + 1e-3
+        return Bounds(mid - scale * half, mid + scale * half)
+
+    outputs = {}
+    if hasattr(design, "C"):  # Solution 2 models the intermediate variables
+        i = int(rng.integers(1, free.y.shape[0]))
+        outputs[i] = around(free.y[i])
+    return Constraints(u=around(free.u), rate=around(du), outputs=outputs)
+
+
+def counted_reruns(monkeypatch):
+    """A list that grows by one per batch run step by step (simulation._Run.batch)."""
+    calls = []
+    real = simulation._Run.batch
+    monkeypatch.setattr(
+        simulation._Run, "batch", lambda self, *a: calls.append(1) or real(self, *a)
+    )
+    return calls
+
+
+class TestConstrainedCompiled:
+    """Constrained controllers through the kernel: step by step only where a bound acts."""
+
+    @pytest.mark.parametrize("kind", ["inactive", "sometimes", "always"])
+    @pytest.mark.parametrize("seed", range(12))
+    def test_random_structures(self, seed, kind, monkeypatch):
+        # S = 2..4, both solutions, learning filters, recorded batch 0 (random_request)
+        design, ref, plant, dist, batch0, keep = random_request(seed)
+        rng = np.random.default_rng(seed)
+        free = simulate(controller(design, ref, batch0, None, len(plant.stages)), plant, dist)
+        if free.diverged_at is not None:
+            pytest.skip("the unconstrained run diverges: no bounds to derive")
+        cons = random_bounds(rng, design, free, kind)
+        reruns = counted_reruns(monkeypatch)
+        pair = both(
+            design, ref, plant, dist, initial_batch=batch0, keep=keep, machine={"constraints": cons}
+        )
+        fast, slow = assert_both_agree(pair)
+        np.testing.assert_array_equal(fast.constraint_status, slow.constraint_status)
+        K = dist.batches
+        stepped = len(reruns) - K  # the python run steps every batch
+        acted = np.any(slow.constraint_status != 0, axis=-1).sum()
+        if kind == "inactive":
+            assert stepped == 0 and acted == 0  # every batch through the kernel
+        else:
+            assert stepped >= acted  # a batch where a bound acted was run step by step
+        if keep == "all" and kind == "always":
+            assert acted >= 1  # the bounds do act
+
+    def test_mostly_inactive_run_goes_through_the_kernel(self, monkeypatch):
+        # the paper's loop, its input growing batch by batch (free.u's maxima increase):
+        # bounded between the largest input of batches 1..29 and that of batch 30, the
+        # bound acts in the last batch only, and only that batch is run step by step
+        design, ref, plant, _ = case("paper, Solution 2 (mismatch, noise)")
+        dist = Disturbances.draw(NOISE2, 30, ref.size - 1, 3)
+        free = simulate(controller(design, ref), plant, dist, engine="python")
+        top = free.u.max(axis=1)
+        cons = Constraints(u=Bounds(-1e3, (top[:-1].max() + top[-1]) / 2), rate=Bounds(-1e3, 1e3))
+        reruns = counted_reruns(monkeypatch)
+        pair = both(design, ref, plant, dist, machine={"constraints": cons})
+        fast, slow = assert_both_agree(pair)
+        np.testing.assert_array_equal(fast.constraint_status, slow.constraint_status)
+        acted = np.flatnonzero(np.any(slow.constraint_status != 0, axis=-1))
+        np.testing.assert_array_equal(acted, [29])  # the last batch only
+        assert len(reruns) - 30 == 1  # the python run steps all 30; the compiled one 1
+
+    @pytest.mark.parametrize(
+        "policy",
+        [
+            FaultPolicy("hold", ranges={1: (-30.0, 30.0)}),
+            FaultPolicy("predict", ranges={0: (-1e3, 260.0)}),
+            FaultPolicy("abort", ranges={0: (-1e3, 280.0)}, learn_aborted=True),
+        ],
+    )
+    def test_faults_with_constraints(self, policy):
+        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
+        cons = Constraints(u=Bounds(-1e3, 40.0), rate=Bounds(-15.0, 15.0))
+        machine = {"constraints": cons, "faults": policy}
+        fast, slow = assert_both_agree(both(design, ref, plant, dist, machine=machine))
+        np.testing.assert_array_equal(fast.constraint_status, slow.constraint_status)
+        assert np.any(slow.constraint_status != 0)  # the bounds act
+
+    def test_aborts_with_constraints(self):
+        design, ref, plant, dist = case("three stages, Solution 1")
+        free = simulate(controller(design, ref, stages=3), plant, dist, engine="python")
+        cons = Constraints(u=Bounds(-1e3, 0.9 * float(np.nanmax(free.u))))
+        pair = both(design, ref, plant, dist, aborts={1: 5}, machine={"constraints": cons})
+        fast, slow = assert_both_agree(pair)
+        np.testing.assert_array_equal(fast.constraint_status, slow.constraint_status)
+
+    def test_ensembles(self):
+        design, T, K, E = paper_cascade(), 40, 5, 3
+        ref = step_ref(T)
+        plants = perturbed_plants(PAPER.plant, E, 0.05, seed=1)
+        draw = DisturbanceDraw(NOISE2, K, seeds=(10, 11, 12))
+        cons = Constraints(u=Bounds(-1e3, 15.0), outputs={1: Bounds(-80.0, 80.0)})
+        ctrl = controller(design, ref, constraints=cons)
+        fast = simulate_ensemble(ctrl, plants, draw, engine="compiled")
+        slow = simulate_ensemble(ctrl, plants, draw, engine="python")
+        for e in range(E):
+            assert_same_run(fast[e], slow[e])
+        assert np.nanmax(slow.u) <= 15.0 + 1e-9  # the bound is met ...
+        free = simulate_ensemble(controller(design, ref), plants, draw, engine="python")
+        assert np.nanmax(free.u) > 15.0  # ... and the unconstrained law goes beyond it
 
 
 class TestRunScenario:

@@ -302,6 +302,10 @@ class ConstrainedMove:
         self._tables(T)
         self._forms(design, rows)
         self._step_law = StepLaw.of(law, rows, self._u_row)
+        forms = (self._form, self._step_law.form)
+        reach = [-offset for f in forms for terms in f.rows for _, offset, _ in terms]
+        self._reach = max([0, *reach]) + 1  # zero columns before t = 0 in acting()
+        self._dense = tuple(_dense(f) for f in forms)  # the same, for acting()
         self.check = self._compiled(self._step_law)
 
     def __getstate__(self) -> dict:
@@ -391,6 +395,11 @@ class ConstrainedMove:
         pad : int
             Zero columns before ``t = 0``.
         """
+        if self.groups:
+            self._fixed = self._fixed_part(prev, pad).tolist()
+
+    def _fixed_part(self, prev: np.ndarray, pad: int) -> np.ndarray:
+        """The part of every quantity fixed by ``prev`` (padded), ``(T + 1, count)``."""
         T, last, parts = self.T, prev.shape[1] - 1, []
         cols = pad + np.arange(T + 1)[:, None]
         u = prev[self._u_row]
@@ -403,8 +412,57 @@ class ConstrainedMove:
                 parts.append(u[idx] - u[idx - 1])  # Δt u(t+j, k-1)
             else:
                 parts.append(prev[int(g.name[1:]), idx])  # y_i(., k-1)
-        if parts:
-            self._fixed = np.hstack(parts).tolist()
+        return np.hstack(parts) if parts else np.zeros((T + 1, 0))
+
+    def acting(
+        self, cur: np.ndarray, prev: np.ndarray, reference: np.ndarray, margin: float = 0.0
+    ) -> np.ndarray:
+        """Where :attr:`check` would leave the closed form, for a whole batch at once.
+
+        ``cur`` is a batch run with the closed-form law from the memory ``prev``; at
+        every ``t`` the moves ``v*`` and every bounded quantity are evaluated from the
+        stored signals, as :attr:`check` evaluates them sample by sample (the same
+        forms, as matrix products over all ``t``: equal to rounding). Up to the first
+        sample marked, a step-by-step run from ``prev`` is this batch.
+
+        Parameters
+        ----------
+        cur, prev : numpy.ndarray
+            Signal rows ``y_0..y_{S-1}, u`` of the batch and of the memory it learned
+            from, ``(S + 1, T + 1)`` each.
+        reference : numpy.ndarray
+            ``y_r(0..T)``.
+        margin : float, optional
+            A sample also counts as acting when a quantity lies within ``margin (1 +
+            |bound|)`` of a finite bound (``0``: exactly the test of :attr:`check`).
+
+        Returns
+        -------
+        numpy.ndarray
+            ``(T + 1,)`` bool: the samples at which a bound is broken (or a quantity is
+            not finite).
+        """
+        T, pad = self.T, self._reach
+        law = self._step_law
+        memory = np.zeros((2, cur.shape[0], pad + T + 1))
+        memory[0, :, pad:], memory[1, :, pad:] = cur, prev
+        with np.errstate(over="ignore", invalid="ignore"):  # not finite: acting
+            dk = memory[0] - memory[1]
+            held = np.full(T + 1 + law.law.N, reference[-1] - prev[0, -1])
+            held[: T + 1] = reference - prev[0]  # e = y_r - y0(., k-1), held beyond T
+            v = np.array(law.previous_batch(held, T, every=True)).reshape(T + 1, -1)
+            v[:, 1:] += _over_batch(self._dense[1], v.shape[1], dk, pad, T)[:, 1:]
+            du = dk[self._u_row]
+            v[:, 0] = du[pad : pad + T + 1] - du[pad - 1 : pad + T]  # ΔkΔt u(t, k)
+            x = self._fixed_part(memory[1], pad)
+            x += _over_batch(self._dense[0], x.shape[1], dk, pad, T)
+            x += v @ self._Pq.T
+            lo, hi = self._lo, self._hi
+            if margin:
+                lo = np.where(np.isfinite(lo), lo + margin * (1.0 + np.abs(lo)), lo)
+                hi = np.where(np.isfinite(hi), hi - margin * (1.0 + np.abs(hi)), hi)
+            inside = (lo <= x) & (x <= hi)
+        return ~inside.all(axis=1)
 
     def _compiled(self, step_law: StepLaw) -> Any:
         """:meth:`feasible` and the moves ``v*_1..`` as one generated function of floats.
@@ -607,6 +665,28 @@ def _meets(at: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
         if not (x - hi_q <= tol * (1.0 + abs(hi_q)) and lo_q - x <= tol * (1.0 + abs(lo_q))):
             return False  # also for a NaN
     return True
+
+
+def _dense(form: WindowForm) -> tuple:
+    """``form`` as blocks ``(signal row, offset, C)``, ``C`` one row per form.
+
+    A form's terms on one signal row share their offset and width (:meth:`WindowForm.of`).
+    """
+    blocks: dict[tuple[int, int], np.ndarray] = {}
+    for m, terms in enumerate(form.rows):
+        for row, offset, coefs in terms:
+            C = blocks.setdefault((row, offset), np.zeros((len(form.rows), len(coefs))))
+            C[m] = coefs
+    return tuple((row, offset, C) for (row, offset), C in blocks.items())
+
+
+def _over_batch(blocks: tuple, count: int, dk: np.ndarray, pad: int, T: int) -> np.ndarray:
+    """``count`` forms (blocks of :func:`_dense`) at every ``t = 0..T`` of padded ``dk``."""
+    out = np.zeros((T + 1, count))
+    for row, offset, C in blocks:
+        windows = np.lib.stride_tricks.sliding_window_view(dk[row], C.shape[1])
+        out += windows[pad + offset : pad + offset + T + 1] @ C.T
+    return out
 
 
 def _free_blocks(design: Any, rows: tuple, j: int, move: ConstrainedMove) -> list:

@@ -962,11 +962,12 @@ def simulate(
 
     One entry point whatever runs the loop: when the controller is exactly an
     :class:`~cascade_ilc.controllers.IntegratedController` or a
-    :class:`~cascade_ilc.controllers.BaselineController` without constraints and the
-    plant a :class:`~cascade_ilc.models.Cascade` or a plain :class:`CascadePlant`, the
-    batches run through the compiled engine (:mod:`cascade_ilc.engine`; with a fault
-    policy, ``aborts`` or a supervisor one batch at a time, a batch the controller
-    handles differently, e.g. a screened measurement, being run again step by step);
+    :class:`~cascade_ilc.controllers.BaselineController` and the plant a
+    :class:`~cascade_ilc.models.Cascade` or a plain :class:`CascadePlant`, the batches
+    run through the compiled engine (:mod:`cascade_ilc.engine`; with constraints, a
+    fault policy, ``aborts`` or a supervisor one batch at a time, a batch the controller
+    handles differently, e.g. a screened measurement or a bound the closed-form move
+    breaks, being run again step by step);
     otherwise, or with ``engine="python"``, step by step through the controller's own
     :meth:`~cascade_ilc.controllers.BatchController.step`. Both give the same numbers
     to rounding and leave the controller in the same state: advanced in place, its
@@ -1042,7 +1043,8 @@ def simulate(
         if not isinstance(flag, bool):
             raise SimulationError(f"{name} must be True or False, got {flag!r}")
     compiled = _engine.resolve(engine, _engine.compiles(controller, plant))
-    if compiled and controller.faults is None and not stops and supervisor is None:
+    whole = controller.faults is None and controller.constraints is None
+    if compiled and whole and not stops and supervisor is None:
         with Progress(K, label or "simulate", enabled=progress) as bar:
             out = _engine.run_controller(controller, plant, source, kept, feedback_applied)
             bar.update(K)

@@ -8,9 +8,11 @@ multiply-adds. :func:`~cascade_ilc.simulation.simulate` and
 compiled by numba (``@njit(cache=True)``: the machine code is kept on disk, so a second
 process start does not compile again) whenever the controller is exactly an
 :class:`~cascade_ilc.controllers.IntegratedController` or a
-:class:`~cascade_ilc.controllers.BaselineController` without constraints and the plant
-a CARMA cascade: any number of stages ``S >= 2``, any orders of the true process, with
-or without the design's learning filter (applied to the memory inside the loop). The
+:class:`~cascade_ilc.controllers.BaselineController` and the plant a CARMA cascade:
+any number of stages ``S >= 2``, any orders of the true process, with or without the
+design's learning filter (applied to the memory inside the loop); with constraints or a
+fault policy one batch at a time, a batch in which the controller acts (a bound the
+closed-form move breaks, a screened measurement) being run again step by step. The
 results equal the step-by-step controllers' to rounding, with the same divergence rule
 (a run stops at the first sample beyond
 :data:`~cascade_ilc.simulation.DIVERGENCE_LIMIT`; later samples are NaN and the SAE of

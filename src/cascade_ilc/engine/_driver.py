@@ -2,14 +2,14 @@
 
 :func:`run_controller` is what :func:`~cascade_ilc.simulation.simulate` calls when the
 controller is exactly an :class:`~cascade_ilc.controllers.IntegratedController` or a
-:class:`~cascade_ilc.controllers.BaselineController` without constraints and the plant
-a CARMA cascade. Without a fault policy, aborts or a supervisor every batch goes
-through the kernel in large blocks; with one of them the kernel runs one batch at a
-time and a batch the step-by-step controller would have handled differently (a
-measurement the policy screens, an abort, a divergence) is run again step by step
-from the same memory (:class:`BatchByBatch`). Either way the controller is left as
-the step-by-step run leaves it: its memory the last learned batch (after the design's
-learning filter) and ``k`` advanced.
+:class:`~cascade_ilc.controllers.BaselineController` and the plant a CARMA cascade.
+Without constraints, a fault policy, aborts or a supervisor every batch goes through
+the kernel in large blocks; with one of them the kernel runs one batch at a time and a
+batch the step-by-step controller would have handled differently (a measurement the
+policy screens, a bound the closed-form move breaks, an abort, a divergence) is run
+again step by step from the same memory (:class:`BatchByBatch`). Either way the
+controller is left as the step-by-step run leaves it: its memory the last learned batch
+(after the design's learning filter) and ``k`` advanced.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ..constraints import ConstrainedMove
 from ..controllers import BaselineController, BatchRecord, IntegratedController, LearningState
 from ..design import BaselineDesign, CascadeDesign
 from ..exceptions import SimulationError
@@ -42,6 +43,12 @@ BLOCK_BYTES = 4 << 20
 #: may change the law, so it runs step by step).
 COMPILED_FORMS = (IntegratedController, BaselineController)
 
+#: A constrained batch run through the kernel is kept only when every bounded quantity
+#: lies inside its bounds by at least ``MARGIN (1 + |bound|)``: the kernel and the
+#: step-by-step controller add the same terms in different orders, so a quantity at a
+#: bound to rounding is left to the step-by-step run, which decides it as it always does.
+MARGIN = 1e-9
+
 _UNFILTERED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
@@ -58,15 +65,13 @@ def compiles(controller: Any, plant: Any) -> bool:
     Returns
     -------
     bool
-        The controller is exactly one of :data:`COMPILED_FORMS`, unconstrained, and
-        every plant is a :class:`~cascade_ilc.models.Cascade` or a plain
+        The controller is exactly one of :data:`COMPILED_FORMS` and every plant is a
+        :class:`~cascade_ilc.models.Cascade` or a plain
         :class:`~cascade_ilc.simulation.CascadePlant`.
     """
     plants = plant if isinstance(plant, list | tuple) else [plant]
-    return (
-        type(controller) in COMPILED_FORMS
-        and controller.constraints is None
-        and all(isinstance(p, Cascade) or type(p) is CascadePlant for p in plants)
+    return type(controller) in COMPILED_FORMS and all(
+        isinstance(p, Cascade) or type(p) is CascadePlant for p in plants
     )
 
 
@@ -306,10 +311,19 @@ class BatchByBatch:
 
     :meth:`batch` has the signature of :meth:`cascade_ilc.simulation._Run.batch`. A
     batch is run through the kernel from the controller's memory; if the fault policy
-    would have screened one of its measurements (not finite or out of its range), if it
-    diverged, or if it is to be aborted, it is run again step by step from the same
-    memory (the controller is not touched before). Otherwise the controller takes the
-    kernel's memory and ``k + 1``.
+    would have screened one of its measurements (not finite or out of its range), if the
+    closed-form move breaks a bound somewhere in it (or comes within :data:`MARGIN` of
+    one: :meth:`~cascade_ilc.constraints.ConstrainedMove.acting`), if it diverged, or if
+    it is to be aborted, it is run again step by step from the same memory (the
+    controller is not touched before): up to the first sample where the controller
+    acts, the step-by-step run is the kernel's, so the result is the step-by-step one.
+    Otherwise the controller takes the kernel's memory and ``k + 1`` (every sample's
+    constraint status ``FREE``).
+
+    Attributes
+    ----------
+    reruns : int
+        How many batches were run again step by step so far.
     """
 
     def __init__(self, controller: Any, plant: Any, batches: int, feedback: bool, learn: bool):
@@ -330,7 +344,12 @@ class BatchByBatch:
             status=np.zeros((1, 3), dtype=np.int64),
         )
         self.screen = self._screen(controller.faults)
+        cons = controller.constraints
+        self.move = None
+        if cons is not None:
+            self.move = ConstrainedMove(cons, controller.design, T, controller.observed, S)
         self.stepped = False
+        self.reruns = 0
 
     @staticmethod
     def _screen(policy: Any) -> Callable[[np.ndarray], bool]:
@@ -361,13 +380,21 @@ class BatchByBatch:
             block.setflags(write=False)
             runner.run(0, block, fill)
             rows = fill.y[0, :, 0]
-            if fill.status[0, 0] == 0 and self.screen(rows[:S]):
+            if fill.status[0, 0] == 0 and self.screen(rows[:S]) and self._free(rows, mem):
                 y[:], u[:] = rows[:S], rows[S]
                 _hand_back(ctrl, memory, pad, ctrl.k + 1)
                 self.stepped = False
                 return None, False
         self.stepped = True
+        self.reruns += 1
         return self.step.batch(d, y, u, stop)
+
+    def _free(self, rows: np.ndarray, memory: BatchRecord) -> bool:
+        """Whether the closed-form moves of a kernel batch meet every bound by the margin."""
+        if self.move is None:
+            return True
+        prev = np.vstack([memory.y, memory.u[None]])
+        return not self.move.acting(rows, prev, self.ctrl.reference, MARGIN).any()
 
     def flags(self) -> tuple[np.ndarray, np.ndarray]:
         """The replaced samples and constraint status of the last batch (none if compiled)."""
@@ -387,9 +414,8 @@ def resolve(engine: Any, applies: bool) -> bool:
         return _use_compiled(engine)
     if engine == "compiled":
         raise SimulationError(
-            "engine='compiled' runs an IntegratedController or BaselineController without "
-            "constraints against a Cascade or CascadePlant; this request runs step by step "
-            "(engine='auto')"
+            "engine='compiled' runs an IntegratedController or BaselineController against "
+            "a Cascade or CascadePlant; this request runs step by step (engine='auto')"
         )
     return False
 

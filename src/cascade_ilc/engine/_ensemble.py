@@ -71,7 +71,8 @@ def ensemble(
     if executor is not None and E > 1:
         options = (keep, label, engine)
         return _ensemble_on(executor, controller, items, disturbances, E, options)
-    if resolve(engine, compiles(controller, items) and controller.faults is None):
+    compiled = resolve(engine, compiles(controller, items))
+    if compiled and controller.faults is None and controller.constraints is None:
         return _compiled(controller, items, source, kept, label)
     runs = []
     with Progress(E, label or "ensemble", unit="run", enabled=progress) as bar:

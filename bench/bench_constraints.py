@@ -8,8 +8,12 @@ solver skipped) and ``SOLVED`` (a QP solved). The kinds of run are interleaved
 (A, B, C, A, B, C, ...) over ``ROUNDS`` rounds; each figure is the minimum over the
 rounds of the round's median (this machine is shared: the minimum is the least
 disturbed). ``engine.FastController``, while it exists, is timed beside the ordinary
-controller. Run standalone with ``python bench/bench_constraints.py`` or through
-``make bench``.
+controller.
+
+:func:`whole_run` times a 1000-batch constrained run through ``simulate``, its bounds
+rarely active, compiled (the kernel batch by batch, step by step where a bound acts)
+against step by step (``engine="python"``). Run standalone with ``python
+bench/bench_constraints.py`` or through ``make bench``.
 """
 
 from __future__ import annotations
@@ -21,12 +25,15 @@ import numpy as np
 from cascade_ilc.constraints import Bounds, Constraints, ConstraintStatus
 from cascade_ilc.controllers import IntegratedController
 from cascade_ilc.design import design_cascade
+from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.models import Cascade, SubProcess
 from cascade_ilc.scenarios import paper_scenario
-from cascade_ilc.simulation import CascadePlant, Disturbances
+from cascade_ilc.simulation import CascadePlant, Disturbances, simulate
 
 BATCHES = 10
 ROUNDS = 5
+#: Batches of :func:`whole_run`.
+WHOLE_BATCHES = 1000
 
 
 def _timed_campaign(ctrl, plant, dist):
@@ -192,7 +199,59 @@ def run() -> dict:
             f"{'met' if active <= 30 else 'NOT met'}), inactive {ratio:.2f}x the "
             f"unconstrained step (target <= 1.5: {'met' if ratio <= 1.5 else 'NOT met'})"
         )
+    out["whole run"] = whole_run()
     return out
+
+
+def whole_run() -> dict:
+    """A constrained run of the paper scenario, compiled against step by step.
+
+    The design has a learning filter (cutoff 1.0, order 2), which keeps the loop
+    stationary over the 1000 batches; ``u`` is bounded above by the 99.7th percentile
+    of the unconstrained run's largest input per batch (hit in a few batches), the rate
+    and ``y1`` loosely (every kind of bound is checked). Timed compiled, step by step,
+    compiled (the minimum of the compiled runs).
+
+    Returns
+    -------
+    dict
+        Seconds of each path, their ratio, the batches in which a bound acted and the
+        largest difference of the inputs.
+    """
+    sc = paper_scenario()
+    w = sc.design
+    design = design_cascade(
+        sc.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=LearningFilter(1.0, 2)
+    )
+    dist = Disturbances.draw(sc.disturbances, WHOLE_BATCHES, sc.T, seed=0)
+    free = simulate(IntegratedController(design, sc.reference), sc.plant, dist)
+    upper = float(np.quantile(free.u.max(axis=1), 0.997))
+    cons = Constraints(
+        u=Bounds(-1e3, upper), rate=Bounds(-1e3, 1e3), outputs={1: Bounds(upper=1e3)}
+    )
+    seconds: dict[str, list[float]] = {"compiled": [], "python": []}
+    runs = {}
+    for engine in ("compiled", "python", "compiled"):
+        ctrl = IntegratedController(design, sc.reference, constraints=cons)
+        start = time.perf_counter()
+        runs[engine] = simulate(ctrl, sc.plant, dist, engine=engine)
+        seconds[engine].append(time.perf_counter() - start)
+    fast, slow = runs["compiled"], runs["python"]
+    assert np.array_equal(fast.constraint_status, slow.constraint_status)
+    row = {
+        "batches": WHOLE_BATCHES,
+        "acted_batches": int(np.any(slow.constraint_status != 0, axis=1).sum()),
+        "compiled_s": min(seconds["compiled"]),
+        "python_s": seconds["python"][0],
+        "max_abs_du": float(np.max(np.abs(fast.u - slow.u))),
+    }
+    row["speedup"] = row["python_s"] / row["compiled_s"]
+    print(
+        f"  {WHOLE_BATCHES}-batch constrained run, a bound acting in {row['acted_batches']} "
+        f"batches: compiled {row['compiled_s']:.2f} s, step by step {row['python_s']:.2f} s "
+        f"({row['speedup']:.1f}x); max |u difference| {row['max_abs_du']:.1e}, statuses equal"
+    )
+    return row
 
 
 if __name__ == "__main__":

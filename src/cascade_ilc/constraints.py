@@ -306,18 +306,21 @@ class ConstrainedMove:
         reach = [-offset for f in forms for terms in f.rows for _, offset, _ in terms]
         self._reach = max([0, *reach]) + 1  # zero columns before t = 0 in acting()
         self._dense = tuple(_dense(f) for f in forms)  # the same, for acting()
+        self._gathers: dict = {}  # columns read by _fixed_part, per padding
+        self._margins: dict = {}  # bounds narrowed by a margin, for acting()
         self.check = self._compiled(self._step_law)
 
     def __getstate__(self) -> dict:
         """Pickled without the generated functions, which are made again when loaded."""
         state = dict(self.__dict__)
-        for name in ("check", "_base", "check_source"):
+        for name in ("check", "_base", "check_source", "_gathers", "_margins"):
             state.pop(name)
         return state
 
     def __setstate__(self, state: dict) -> None:
         """Restore a pickled instance and generate its functions again."""
         self.__dict__.update(state)
+        self._gathers, self._margins = {}, {}  # caches (absent from older pickles)
         self.check = self._compiled(self._step_law)
 
     def _groups(self, constraints: Constraints, design: Any, rows: tuple, T: int) -> tuple:
@@ -400,19 +403,22 @@ class ConstrainedMove:
 
     def _fixed_part(self, prev: np.ndarray, pad: int) -> np.ndarray:
         """The part of every quantity fixed by ``prev`` (padded), ``(T + 1, count)``."""
-        T, last, parts = self.T, prev.shape[1] - 1, []
-        cols = pad + np.arange(T + 1)[:, None]
-        u = prev[self._u_row]
-        for g in self.groups:
-            n = np.arange(g.P.shape[0])[None, :]
-            idx = np.minimum(cols + g.offset + n, last)
+        key = (pad, prev.shape[1])
+        if key not in self._gathers:  # the columns each group reads, held beyond T
+            cols = pad + np.arange(self.T + 1)[:, None]
+            self._gathers[key] = [
+                np.minimum(cols + g.offset + np.arange(g.P.shape[0])[None, :], key[1] - 1)
+                for g in self.groups
+            ]
+        parts, u = [], prev[self._u_row]
+        for g, idx in zip(self.groups, self._gathers[key], strict=True):
             if g.name == "u":
                 parts.append(u[idx])  # u(t+j, k-1)
             elif g.name == "rate":
                 parts.append(u[idx] - u[idx - 1])  # Δt u(t+j, k-1)
             else:
                 parts.append(prev[int(g.name[1:]), idx])  # y_i(., k-1)
-        return np.hstack(parts) if parts else np.zeros((T + 1, 0))
+        return np.hstack(parts) if parts else np.zeros((self.T + 1, 0))
 
     def acting(
         self, cur: np.ndarray, prev: np.ndarray, reference: np.ndarray, margin: float = 0.0
@@ -450,19 +456,27 @@ class ConstrainedMove:
             dk = memory[0] - memory[1]
             held = np.full(T + 1 + law.law.N, reference[-1] - prev[0, -1])
             held[: T + 1] = reference - prev[0]  # e = y_r - y0(., k-1), held beyond T
-            v = np.array(law.previous_batch(held, T, every=True)).reshape(T + 1, -1)
-            v[:, 1:] += _over_batch(self._dense[1], v.shape[1], dk, pad, T)[:, 1:]
+            M = law.law.M
+            v = _over_batch(((0, 1, law.law.error),), M, held[None], 0, T)  # E e(t+1..t+N)
+            v[:, 1:] += _over_batch(self._dense[1], M, dk, pad, T)[:, 1:]
             du = dk[self._u_row]
             v[:, 0] = du[pad : pad + T + 1] - du[pad - 1 : pad + T]  # ΔkΔt u(t, k)
             x = self._fixed_part(memory[1], pad)
             x += _over_batch(self._dense[0], x.shape[1], dk, pad, T)
             x += v @ self._Pq.T
-            lo, hi = self._lo, self._hi
-            if margin:
-                lo = np.where(np.isfinite(lo), lo + margin * (1.0 + np.abs(lo)), lo)
-                hi = np.where(np.isfinite(hi), hi - margin * (1.0 + np.abs(hi)), hi)
+            lo, hi = self._narrowed(margin)
             inside = (lo <= x) & (x <= hi)
         return ~inside.all(axis=1)
+
+    def _narrowed(self, margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """The bounds, every finite one moved inwards by ``margin (1 + |bound|)``."""
+        if margin not in self._margins:
+            lo, hi = self._lo, self._hi
+            with np.errstate(invalid="ignore"):
+                lo = np.where(np.isfinite(lo), lo + margin * (1.0 + np.abs(lo)), lo)
+                hi = np.where(np.isfinite(hi), hi - margin * (1.0 + np.abs(hi)), hi)
+            self._margins[margin] = (lo, hi)
+        return self._margins[margin]
 
     def _compiled(self, step_law: StepLaw) -> Any:
         """:meth:`feasible` and the moves ``v*_1..`` as one generated function of floats.
@@ -684,8 +698,9 @@ def _over_batch(blocks: tuple, count: int, dk: np.ndarray, pad: int, T: int) -> 
     """``count`` forms (blocks of :func:`_dense`) at every ``t = 0..T`` of padded ``dk``."""
     out = np.zeros((T + 1, count))
     for row, offset, C in blocks:
-        windows = np.lib.stride_tricks.sliding_window_view(dk[row], C.shape[1])
-        out += windows[pad + offset : pad + offset + T + 1] @ C.T
+        start = pad + offset
+        for j in range(C.shape[1]):  # a few columns: cheaper than a product of windows
+            out += np.outer(dk[row, start + j : start + j + T + 1], C[:, j])
     return out
 
 

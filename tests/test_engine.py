@@ -463,6 +463,25 @@ class TestConstrainedCompiled:
         np.testing.assert_array_equal(acted, [29])  # the last batch only
         assert len(reruns) - 30 == 1  # the python run steps all 30; the compiled one 1
 
+    def test_a_bound_met_exactly_is_left_to_the_step_path(self, monkeypatch):
+        # u bounded by exactly the largest input of batch 1 (from the same memory on both
+        # paths): whether step() sees it as broken is decided by rounding, so the kernel
+        # leaves batch 1 to the step-by-step run (MARGIN), which decides it as step() does
+        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
+        free = simulate(controller(design, ref), plant, dist, engine="python")
+        cons = Constraints(u=Bounds(-1e3, float(free.u[0].max())))
+        calls = counted_reruns(monkeypatch)
+        ctrl = controller(design, ref, constraints=cons)
+        batch = driver.batch_runner(ctrl, plant, True, False, batches=1, engine="compiled")
+        y, u = np.empty((2, ref.size)), np.empty(ref.size)
+        batch.batch(dist.d[:, 0], y, u, None)
+        assert batch.reruns == 1 and len(calls) == 1  # run again step by step
+        np.testing.assert_allclose(u, free.u[0], rtol=1e-12)  # the bound is met (at most)
+        assert u.max() <= float(cons.u.upper) + 1e-12
+        pair = both(design, ref, plant, dist, machine={"constraints": cons})
+        fast, slow = assert_both_agree(pair)
+        np.testing.assert_array_equal(fast.constraint_status, slow.constraint_status)
+
     @pytest.mark.parametrize(
         "policy",
         [

@@ -996,3 +996,135 @@ class TestSpecializedKernels:
         for block in (stage0, law):
             at = lines.index(block[0])
             assert lines[at : at + len(block)] == block
+
+
+class TestMutationKillers:
+    """Tests that fail on the engine's surviving mutants (docs/mutation.md, "The engine")."""
+
+    @pytest.fixture
+    def fresh_kernels(self, monkeypatch):
+        # no kernel loaded or failed yet in this process: what a test asserts was loaded
+        # was loaded by it (the files and numba's disk cache stay, so nothing recompiles)
+        from cascade_ilc import _kernels
+
+        monkeypatch.setattr(_kernels, "_LOADED", {})
+        monkeypatch.setattr(_kernels, "_FAILED", set())
+        monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)  # every run specializes
+        return _kernels
+
+    def key_of(self, spec, lanes):
+        from cascade_ilc import _kernels
+
+        law, plants = spec.law, spec.plants
+        shape = law.shape
+        key = _kernels.structure(plants.stages, plants.n.tolist(), plants.m.tolist(), *shape)
+        return (*key, lanes)
+
+    def test_drawn_blocks_are_the_documented_draw(self):
+        # DisturbanceDraw's docstring: member e gets Disturbances.draw(specs, K, T, seeds[e]);
+        # uniform and gaussian noise are drawn straight into the block (_Reader.draw_into)
+        specs = (
+            SignalSpec(offset=1.0, noise=0.5),
+            SignalSpec(sinusoids=((2.0, 0.1, 0.3),), noise=1.5, noise_kind="gaussian"),
+            SignalSpec(offset=-2.0),
+        )
+        T, K = 12, 3
+        reader = _Source(DisturbanceDraw(specs, K, seeds=(7, 8)), T).open(1, 2)
+        first, rest = reader.block(0, 1), reader.block(1, K)  # two blocks, one stream
+        expected = Disturbances.draw(specs, K, T, 8).d  # member 1: seed 8
+        np.testing.assert_array_equal(first[0], expected[:, :1])
+        np.testing.assert_array_equal(rest[0], expected[:, 1:])
+        assert np.all(expected[2] == -2.0)  # the noiseless stage is its offset alone
+
+    def test_band_of_an_all_zero_row(self):
+        # by hand: row 0 and row 3 are all zero, so their band is empty (lo = hi = 0);
+        # row 1 has nonzeros in columns 1..2 (hi = 3), row 2 in column 0 (hi = 1)
+        q = np.array([[0.0, 0, 0], [0, 2, 3], [1, 0, 0], [0, 0, 0]])
+        lo, hi = compiled._band(q)
+        assert lo.dtype == hi.dtype == np.int64
+        np.testing.assert_array_equal(lo, [0, 1, 0, 0])
+        np.testing.assert_array_equal(hi, [0, 3, 1, 0])
+
+    def test_scalar_kernel_with_three_past_moves(self, fresh_kernels):
+        # Solution 1 on the three-stage model has q = 3 past moves (law.shape[-1]): the
+        # generated moves' terms u(c-q+j) - u(c-q+j-1) differ from a wrong index only
+        # for q >= 2; the step-by-step controller is the reference
+        design, ref, plant, dist = case("three stages, Solution 1")
+        source = _Source(dist, ref.size - 1)
+        ctrl = controller(design, ref, stages=3)
+        spec = driver.spec_of(ctrl, (plant,), source, driver.kept_batches("all", dist.batches))
+        assert spec.law.shape[-1] == 3
+        key = self.key_of(spec, 0)
+        assert compiled._Compiled(spec).kernel is fresh_kernels._LOADED[key]  # this one runs
+        assert_both_agree(both(design, ref, plant, dist))
+        assert key not in fresh_kernels._FAILED
+
+    def test_lane_kernel_is_loaded_and_runs(self, fresh_kernels):
+        # 5 members: lanes (LANES = 4) for a block and a partial one. The kernel that runs
+        # must be the lane kernel (a source that does not compile would leave the general
+        # kernel running, with the same numbers); three stages whose middle stage reads
+        # y_2(t-1), y_2(t-2) (PLANT3: m_1 = 2), a row the sample has not computed yet
+        design, ref, plant, dist = case("three stages, other plant orders")
+        plants = perturbed_plants(plant, 5, 0.2, seed=1)
+        source = _Source(dist, ref.size - 1)
+        ctrl = controller(design, ref)
+        spec = driver.spec_of(ctrl, plants, source, driver.kept_batches("all", dist.batches))
+        key = self.key_of(spec, fresh_kernels.LANES)
+        assert compiled._Compiled(spec).kernel is fresh_kernels._LOADED[key]
+        assert key not in fresh_kernels._FAILED
+        ens = simulate_ensemble(ctrl, plants, dist, engine="compiled")
+        for e in (0, 4):  # a full lane block and the partial one
+            assert_same_run(ens[e], reference_run(design, ref, plants[e], dist))
+
+    def test_a_stale_kernel_file_is_rewritten(self, fresh_kernels, monkeypatch, tmp_path):
+        # load() writes source(key) whenever the cached file differs from it (a stale
+        # file from an older version or an edit); the signature call stops before numba
+        # compiles, so the test checks the file alone, fast
+        monkeypatch.setenv("CASCADE_ILC_KERNELS", str(tmp_path))
+        shape = fresh_kernels.structure(2, (1, 1), (1, 0), (0, 1), (0, -1), (2, 1), 1)
+        key = (*shape, 0)
+        path = fresh_kernels._path(key)
+        assert path.parent == tmp_path
+        path.write_text("kernel = None  # stale\n", encoding="utf-8")
+
+        def signature():
+            raise RuntimeError("stop before compiling")
+
+        try:
+            assert fresh_kernels.load(key, signature) is None  # it failed, as asked
+        finally:
+            sys.modules.pop(path.stem, None)
+        assert path.read_text(encoding="utf-8") == fresh_kernels.source(shape)
+        assert key in fresh_kernels._FAILED and not fresh_kernels.cached(key)
+
+    def test_executor_runs_chunks_and_joins_them_in_order(self):
+        from concurrent.futures import ThreadPoolExecutor
+
+        class Recording(ThreadPoolExecutor):
+            def __init__(self, workers):
+                super().__init__(workers)
+                self.parts = []
+
+            def submit(self, fn, *args, **kwargs):
+                self.parts.append(args[0])
+                return super().submit(fn, *args, **kwargs)
+
+        # members 1, 2, 4 diverge (batches 6, 1, 6: test_divergent_members' plants)
+        design, ref = paper_cascade(), step_ref(60)
+        plants = (PAPER.plant, unstable_plant(20.0), unstable_plant(60.0))
+        plants += (PAPER.plant, unstable_plant(20.0))
+        dist = Disturbances.draw(NOISE2, 8, 60, 1)
+        alone = simulate_ensemble(controller(design, ref), plants, dist, label="mc", keep=3)
+        with Recording(2) as ex:
+            split = simulate_ensemble(
+                controller(design, ref), plants, dist, label="mc", keep=3, executor=ex
+            )
+        # _ensemble_on: chunks of ceil(E / (4 workers)) = ceil(5 / 8) = 1 member, in order
+        assert ex.parts == [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5)]
+        assert split.label == "mc" and len(split) == 5
+        assert split.diverged_at == alone.diverged_at
+        assert [d is None for d in split.diverged_at] == [True, False, False, True, False]
+        np.testing.assert_array_equal(split.kept, alone.kept)
+        np.testing.assert_array_equal(split.reference, ref)
+        for name in ("y", "u", "d", "sae", "rmse"):
+            np.testing.assert_array_equal(getattr(split, name), getattr(alone, name))

@@ -1109,21 +1109,21 @@ class TestMutationKillers:
                 self.parts.append(args[0])
                 return super().submit(fn, *args, **kwargs)
 
-        # members 1, 2, 4 diverge (batches 6, 1, 6: test_divergent_members' plants)
+        # 9 members, three times test_divergent_members' plants: 1, 2 of every 3 diverge
         design, ref = paper_cascade(), step_ref(60)
-        plants = (PAPER.plant, unstable_plant(20.0), unstable_plant(60.0))
-        plants += (PAPER.plant, unstable_plant(20.0))
+        plants = (PAPER.plant, unstable_plant(20.0), unstable_plant(60.0)) * 3
         dist = Disturbances.draw(NOISE2, 8, 60, 1)
         alone = simulate_ensemble(controller(design, ref), plants, dist, label="mc", keep=3)
         with Recording(2) as ex:
             split = simulate_ensemble(
                 controller(design, ref), plants, dist, label="mc", keep=3, executor=ex
             )
-        # _ensemble_on: chunks of ceil(E / (4 workers)) = ceil(5 / 8) = 1 member, in order
-        assert ex.parts == [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5)]
-        assert split.label == "mc" and len(split) == 5
+        # _ensemble_on: chunks of ceil(E / (4 per worker x 2)) = ceil(9 / 8) = 2 members,
+        # consecutive, the last one shorter
+        assert ex.parts == [(0, 2), (2, 4), (4, 6), (6, 8), (8, 9)]
+        assert split.label == "mc" and len(split) == 9
         assert split.diverged_at == alone.diverged_at
-        assert [d is None for d in split.diverged_at] == [True, False, False, True, False]
+        assert [d is None for d in split.diverged_at] == [True, False, False] * 3
         np.testing.assert_array_equal(split.kept, alone.kept)
         np.testing.assert_array_equal(split.reference, ref)
         for name in ("y", "u", "d", "sae", "rmse"):

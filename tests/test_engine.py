@@ -1128,3 +1128,17 @@ class TestMutationKillers:
         np.testing.assert_array_equal(split.reference, ref)
         for name in ("y", "u", "d", "sae", "rmse"):
             np.testing.assert_array_equal(getattr(split, name), getattr(alone, name))
+
+    def test_shared_draw_in_blocks(self, monkeypatch):
+        # one DisturbanceDraw seed shared by 3 members, run in blocks of 3 batches of one
+        # member: every member reads the one stream (_Reader's shared selection)
+        design, ref = paper_cascade(), step_ref(30)
+        draw = DisturbanceDraw(NOISE2, 7, seeds=(3,))
+        plants = perturbed_plants(PAPER.plant, 3, 0.03, seed=2)
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * 31 * 8 * 3)  # 3 batches of one member
+        blocks = simulate_ensemble(controller(design, ref), plants, draw)
+        expected = Disturbances.draw(NOISE2, 7, 30, 3)  # DisturbanceDraw's docstring
+        for e in range(3):
+            np.testing.assert_array_equal(blocks.d[e], expected.d)
+            single = simulate(controller(design, ref), plants[e], expected)
+            np.testing.assert_array_equal(blocks.u[e], single.u)

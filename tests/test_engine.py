@@ -1142,3 +1142,23 @@ class TestMutationKillers:
             np.testing.assert_array_equal(blocks.d[e], expected.d)
             single = simulate(controller(design, ref), plants[e], expected)
             np.testing.assert_array_equal(blocks.u[e], single.u)
+
+    def test_a_long_run_specializes_before_any_kernel_is_on_disk(self, monkeypatch, tmp_path):
+        # _specialized: a run of >= SPECIALIZE_SAMPLES samples asks _kernels.load for its
+        # kernel even when none was written before (an empty cache directory); a shorter
+        # one does not. load is replaced by a recorder: nothing compiles
+        from cascade_ilc import _kernels
+
+        monkeypatch.setenv("CASCADE_ILC_KERNELS", str(tmp_path))
+        monkeypatch.setattr(_kernels, "_LOADED", {})
+        asked = []
+        monkeypatch.setattr(_kernels, "load", lambda key, signature: asked.append(key) or "k")
+        design, ref, plant, dist = case("three stages, Solution 1")
+        source = _Source(dist, ref.size - 1)
+        ctrl = controller(design, ref, stages=3)
+        spec = driver.spec_of(ctrl, (plant,), source, driver.kept_batches("all", dist.batches))
+        samples = dist.batches * ref.size  # one member: 4 batches of T + 1 = 51 samples
+        monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", samples)
+        assert compiled._specialized(spec) == "k" and asked == [self.key_of(spec, 0)]
+        monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", samples + 1)
+        assert compiled._specialized(spec) is None and len(asked) == 1

@@ -708,7 +708,7 @@ def engine_targets(floor: Floor, full: bool) -> dict:
 
     w = PAPER.design
     filtered = design_cascade(
-        PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=LearningFilter(1.0, 2)
+        PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, learning_filter=LearningFilter(1.0, 2)
     )
     pairs = {
         "learning filter / unfiltered (T=200, K=1000)": (sae_only(filtered, given), 1.3),

@@ -85,7 +85,7 @@ def frozen_run(batches: int = BATCHES) -> dict:
 
 def false_alarms(seeds: tuple[int, ...] = SEEDS) -> dict:
     """Target 2: no action on a converging design."""
-    design = replace(make_design(PAPER, "solution2"), filter=LearningFilter(1.47, 2))
+    design = replace(make_design(PAPER, "solution2"), learning_filter=LearningFilter(1.47, 2))
     draw = DisturbanceDraw(PAPER.disturbances, FALSE_ALARM_BATCHES, seeds=seeds)
     res = simulate_ensemble(
         IntegratedController(design, PAPER.reference), PAPER.plant, draw, keep="sae"

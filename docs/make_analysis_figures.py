@@ -51,12 +51,14 @@ def main() -> None:
     curves = {
         "Solution 1": a1.frequency,
         "Solution 2": a2.frequency,
-        "Solution 2, filter 1.0 rad/sample": learning_gain(replace(design, filter=q), sc.plant),
+        "Solution 2, filter 1.0 rad/sample": learning_gain(
+            replace(design, learning_filter=q), sc.plant
+        ),
     }
     save_figure(plot_learning_gain(curves, title="paper: learning gain per batch"),
                 OUT / "analysis_learning_gain.png", dpi=DPI)  # fmt: skip
     q = LearningFilter(0.3, 2)
-    filtered = replace(design, filter=q)
+    filtered = replace(design, learning_filter=q)
     curves = {on: learning_gain(filtered, sc.plant, filter_on=on) for on in FILTER_PLACEMENTS}
     fig = Figure(figsize=(10.0, 4.0), layout="constrained")
     left, right = fig.subplots(1, 2)

@@ -5,7 +5,10 @@ on a ``CascadePlant`` (the pure-Python path), never against the analysis itself.
 """
 
 import functools
+import importlib
 import inspect
+import pkgutil
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -132,14 +135,16 @@ MAP_CASES = [
     ),
     (
         "paper S2 with filter",
-        lambda: paper_design(filter=LearningFilter(0.9, 2)),
+        lambda: paper_design(learning_filter=LearningFilter(0.9, 2)),
         PAPER.plant,
         "integrated",
         None,
     ),
     (
         "filter, three stages, loops",
-        lambda: design_cascade(THREE_MODEL, 4, 2, 1.0, 1.0, 0.5, filter=LearningFilter(1.2, 1)),
+        lambda: design_cascade(
+            THREE_MODEL, 4, 2, 1.0, 1.0, 0.5, learning_filter=LearningFilter(1.2, 1)
+        ),
         THREE_PLANT,
         "loops",
         None,
@@ -300,7 +305,7 @@ VERDICT_CASES = [
     ),
     (
         "S2 with filter",
-        lambda: paper_design(filter=LearningFilter(1.0, 2)),
+        lambda: paper_design(learning_filter=LearningFilter(1.0, 2)),
         PAPER.plant,
         "integrated",
         None,
@@ -495,7 +500,7 @@ class TestFilterInTheAnalysis:
     """Filtering only some of the stored signals can be much worse (issue item 6)."""
 
     def test_partial_filtering_is_worse(self):
-        design = paper_design(filter=LearningFilter(0.3, 2))
+        design = paper_design(learning_filter=LearningFilter(0.3, 2))
         out = {
             on: analyze(
                 design,
@@ -521,12 +526,12 @@ class TestFilterInTheAnalysis:
     def test_filter_gain_multiplies_the_learning_gain(self):
         q = LearningFilter(0.8, 2)
         plain = learning_gain(paper_design(), PAPER.plant, points=257)
-        filt = learning_gain(paper_design(filter=q), PAPER.plant, points=257)
+        filt = learning_gain(paper_design(learning_filter=q), PAPER.plant, points=257)
         assert np.allclose(filt.response, q.gain(plain.omega) * plain.response)
 
     def test_filter_makes_the_paper_converge(self):
         a = analyze(
-            paper_design(filter=LearningFilter(1.0, 2)),
+            paper_design(learning_filter=LearningFilter(1.0, 2)),
             PAPER.plant,
             PAPER.reference,
             PAPER.disturbances,
@@ -698,18 +703,33 @@ class TestReport:
 
 @functools.cache
 def test_every_returned_type_is_exported():
-    # issue 17: a type a public function returns can be named by the user (annotations of
-    # cascade_ilc.analysis's functions, read as strings: `from __future__ import annotations`)
-    for name in analysis.__all__:
-        obj = getattr(analysis, name)
-        if not inspect.isfunction(obj):
-            continue
-        returned = inspect.signature(obj).return_annotation
-        if returned in ("float", "None") or returned.startswith("tuple[Cascade"):
-            continue
-        assert returned in analysis.__all__, (name, returned)
-        assert returned in cascade_ilc.__all__, (name, returned)
-        assert getattr(cascade_ilc, returned) is getattr(analysis, returned)
+    # issue 17: a type a public function returns can be named by the user. Every public
+    # function of every public module: each capitalised name in its return annotation (read
+    # as a string: `from __future__ import annotations`) is in the `__all__` of a public
+    # module (its own, or another's); for a function of cascade_ilc.__all__ in
+    # cascade_ilc.__all__ itself, the same object.
+    modules = [cascade_ilc] + [
+        importlib.import_module(m.name)
+        for m in pkgutil.walk_packages(cascade_ilc.__path__, "cascade_ilc.")
+        if not any(part.startswith("_") for part in m.name.split(".")[1:])
+        and m.name != "cascade_ilc.dashboard.app"  # the panel app: no __all__
+    ]
+    exported = {name: mod for mod in modules for name in getattr(mod, "__all__", ())}
+    foreign = {"Any", "Path", "Figure", "SubFigure", "Axes", "None"}  # not the library's
+    checked = 0
+    for mod in modules:
+        for name in mod.__all__:
+            obj = getattr(mod, name)
+            if not inspect.isfunction(obj):
+                continue
+            returned = inspect.signature(obj).return_annotation
+            for t in set(re.findall(r"\b[A-Z]\w*", str(returned))) - foreign:
+                checked += 1
+                assert t in exported, (mod.__name__, name, returned)
+                if name in cascade_ilc.__all__ and getattr(cascade_ilc, name) is obj:
+                    assert t in cascade_ilc.__all__, (name, returned)
+    assert checked > 40  # the loop saw the library (every function returning one of its types)
+    assert cascade_ilc.Robustness is analysis.Robustness  # the same object, not a copy
 
 
 def test_sae_of_limit_is_metric():
@@ -721,11 +741,11 @@ def test_sae_of_limit_is_metric():
 
 def test_filter_is_a_design_option():
     base = paper_design()
-    d = replace(base, filter=LearningFilter(1.0))
-    assert d.filter == LearningFilter(1.0) and base.filter is None
+    d = replace(base, learning_filter=LearningFilter(1.0))
+    assert d.learning_filter == LearningFilter(1.0) and base.learning_filter is None
     assert d.law is base.law  # the law is unchanged; only what it learns from is filtered
-    with pytest.raises(DesignError, match="filter must be a LearningFilter"):
-        replace(base, filter=1.0)
+    with pytest.raises(DesignError, match="learning_filter must be a LearningFilter"):
+        replace(base, learning_filter=1.0)
 
 
 class TestSlowlyLearnedDirections:

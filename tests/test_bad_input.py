@@ -664,7 +664,7 @@ CASES: list[Case] = [
     Case("`read_batches(path=)`", "npz, y0 (2, 5), u (2, 4)", IE, r"unequal shapes \(y0 \(2, 5\), u \(2, 4\)\)", lambda tmp: read_batches(npz(tmp, y0=np.zeros((2, 5)), u=np.zeros((2, 4))))),
     Case("`read_batches(path=)`", "'x.txt'", IE, r"x.txt: expected a .csv or .npz file, got .txt", lambda tmp: read_batches("x.txt")),
     Case("`read_batches(path=)`", "'x.csv' (missing)", IE, r"x.csv: cannot read the file of recorded batches \(No such file or directory\)", lambda tmp: read_batches("x.csv")),
-    api("`BatchData(batches=)`", "batch 2 with inf", IE, r"batch 2, sample t = 1: u is inf", lambda: BatchData(("y0", "u"), (np.zeros((2, 3)), np.array([[0, 0, 0], [0, math.inf, 0]])))),
+    api("`BatchData(records=)`", "batch 2 with inf", IE, r"batch 2, sample t = 1: u is inf", lambda: BatchData(("y0", "u"), (np.zeros((2, 3)), np.array([[0, 0, 0], [0, math.inf, 0]])))),
     api("`identify(orders=)`", "(3, 3, 0), 2 batches of 3", IE, r"stage y0: 1 batch\(es\) give 3 equations for the 6 parameters .* too few batches for these orders", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 3)), np.ones((2, 3)))), orders=[(3, 3, 0)], disturbance="none", validate="last")),
     api("`identify(orders=)`", "outer delay 0", IE, r"orders\[0\] \(stage y0\) must be \(na >= 0, nb >= 1, delay >= 1 \(the stage is strictly proper, \(4\)\)\)", lambda: identify(BatchData(("y0", "y1", "u"), (np.ones((3, 9)),) * 4), orders=[(1, 1, 0), (1, 1, 0)])),
     api("`identify(data=)`", "1 batch, 'profile'", IE, r"1 batch\(es\) are too few: the 'profile' disturbance handling needs 2", lambda: identify(BatchData(("y0", "u"), (np.ones((2, 9)),)))),

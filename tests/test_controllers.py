@@ -641,7 +641,7 @@ class TestCollapsedEqualsMatrixForm:
         model = random_chain(rng, S)
         N, M, T = 4 + S % 2, 2, 30
         q = LearningFilter(1.0) if extra == "filter" else None
-        design = design_cascade(model, N, M, beta=2.0, gamma=5.0, filter=q)
+        design = design_cascade(model, N, M, beta=2.0, gamma=5.0, learning_filter=q)
         ref = np.where(np.arange(T + 1) < 15, 1.0, 2.0)
         kw = {}
         b0 = None

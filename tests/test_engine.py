@@ -282,7 +282,7 @@ def random_request(seed):
     if seed % 3:
         weights = (rng.uniform(0.5, 2), rng.uniform(0, 5), rng.uniform(0.1, 10))
         filt = LearningFilter(float(rng.uniform(0.3, 2.5)), int(rng.integers(1, 4)))
-        design = design_cascade(model, N, M, *weights, filter=filt if seed % 2 else None)
+        design = design_cascade(model, N, M, *weights, learning_filter=filt if seed % 2 else None)
     else:
         design = design_baseline(model, N, M, rng.uniform(0.5, 2), rng.uniform(0.1, 10))
     ref = rng.normal(size=T + 1) * 10
@@ -452,7 +452,7 @@ class TestEnsembles:
     def test_from_a_resumed_controller_with_a_filter_and_keep(self):
         w = PAPER.design
         design = design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma,
-                                filter=LearningFilter(0.9, 2))  # fmt: skip
+                                learning_filter=LearningFilter(0.9, 2))  # fmt: skip
         ref = step_ref(40)
         ctrl = controller(design, ref)
         simulate(ctrl, PAPER.plant, Disturbances.draw(NOISE2, 2, 40, 0))
@@ -617,12 +617,12 @@ class TestKeep:
 class TestLearningFilter:
     @pytest.mark.parametrize("recorded", [False, True])
     def test_design_with_a_learning_filter(self, recorded):
-        # design.filter (the learning filter of docs/analysis.md) is applied by the kernel
+        # design.learning_filter (the learning filter of docs/analysis.md) is applied by the kernel
         # to the memory: the same runs as the step-by-step controller that filters its
         # memory, recorded batch 0 (filtered like every memory) included.
         w = PAPER.design
         design = design_cascade(
-            PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=LearningFilter(0.8, 2)
+            PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, learning_filter=LearningFilter(0.8, 2)
         )
         T = 60
         ref = step_ref(T)
@@ -637,7 +637,7 @@ class TestLearningFilter:
 
 
 def filtered(design, cutoff, order):
-    return dataclasses.replace(design, filter=LearningFilter(cutoff, order))
+    return dataclasses.replace(design, learning_filter=LearningFilter(cutoff, order))
 
 
 class TestLearningFilterInTheKernel:
@@ -943,13 +943,13 @@ class TestSpecializedKernels:
         T, K = int(rng.integers(5, 30)), 3
         filt = LearningFilter(1.2, 2)
         design = design_cascade(
-            model, N, M, 1.0, rng.uniform(0, 5), rng.uniform(1, 10), filter=filt
+            model, N, M, 1.0, rng.uniform(0, 5), rng.uniform(1, 10), learning_filter=filt
         )
         ref = rng.normal(size=T + 1) * 10
         dist = Disturbances.draw([SignalSpec(noise=1.0)] * S, K, T, seed)
         batch0 = BatchRecord(rng.normal(size=(S, T + 1)), rng.normal(size=T + 1))
         assert_both_agree(both(design, ref, plant, dist, initial_batch=batch0))
-        unfiltered = dataclasses.replace(design, filter=None)
+        unfiltered = dataclasses.replace(design, learning_filter=None)
         assert self.specialized(unfiltered, plant)
 
     @pytest.mark.parametrize("name", ["diverges in batch 6", "three stages, other plant orders"])

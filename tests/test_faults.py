@@ -332,7 +332,9 @@ class TestAbort:
 
         w = PAPER.design
         filt = LearningFilter(0.8, 2)
-        design = design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=filt)
+        design = design_cascade(
+            PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, learning_filter=filt
+        )
         plant = CascadePlant(PAPER.plant)
         runs = []
         for cls in (IntegratedController, LoopController):

@@ -94,7 +94,7 @@ class TestLeastSquares:
         np.testing.assert_allclose(s.theta, theta_of(A, B), atol=1e-10)
         # the same batches joined two by two are no longer exact
         joined = BatchData(
-            ("y0", "u"), tuple(np.hstack(data.batches[k : k + 2]) for k in range(0, 20, 2))
+            ("y0", "u"), tuple(np.hstack(data.records[k : k + 2]) for k in range(0, 20, 2))
         )
         j = identify(joined, orders=[(2, 2, 1)], disturbance="none", validate="last")
         assert np.max(np.abs(j.stages[0].theta - theta_of(A, B))) > 1e-3
@@ -315,13 +315,13 @@ class TestReaders:
     def test_csv_with_column_mapping(self, tmp_path):
         data = two_stage_open_loop(0, K=3, T=20)
         rows = ["cycle,sample,cavity,hydraulic,valve"]
-        for k, b in enumerate(data.batches):
+        for k, b in enumerate(data.records):
             rows += [f"{k + 7},{t},{b[0, t]:.17g},{b[1, t]:.17g},{b[2, t]:.17g}" for t in range(21)]
         (tmp_path / "d.csv").write_text("\n".join(rows) + "\n", encoding="utf-8")
         cols = {"batch": "cycle", "t": "sample", "y0": "cavity", "y1": "hydraulic", "u": "valve"}
         back = read_batches(tmp_path / "d.csv", columns=cols)
         assert back.labels == ("7", "8", "9")
-        for a, b in zip(back.batches, data.batches, strict=True):
+        for a, b in zip(back.records, data.records, strict=True):
             np.testing.assert_array_equal(a, b)
 
     def test_column_map_file(self):
@@ -350,10 +350,10 @@ class TestReaders:
 
     def test_npz_wide_and_long(self, tmp_path):
         data = two_stage_open_loop(0, K=3, T=20)
-        y0, y1, u = (np.array([b[i] for b in data.batches]) for i in range(3))
+        y0, y1, u = (np.array([b[i] for b in data.records]) for i in range(3))
         np.savez(tmp_path / "w.npz", y0=y0, y1=y1, u=u)
         wide = read_batches(tmp_path / "w.npz")
-        np.testing.assert_array_equal(wide.batches[2], data.batches[2])
+        np.testing.assert_array_equal(wide.records[2], data.records[2])
         long = {
             "batch": np.repeat([1, 2], [5, 3]),
             "t": np.r_[0:5, 0:3],
@@ -375,7 +375,7 @@ class TestReaders:
             read_batches(tmp_path / "signals.npz")
         data = read_batches(tmp_path / "signals.npz", solution="solution2")
         assert data.signals == ("y0", "y1", "u") and data.lengths == (11,) * 3
-        assert np.all(data.batches[0] == 2.0)
+        assert np.all(data.records[0] == 2.0)
 
 
 # -- bad data: one test each (also rows of tests/test_bad_input.py) ------------------------
@@ -436,7 +436,7 @@ class TestBadData:
 class TestCli:
     def test_identify_writes_model_and_scenario(self, tmp_path):
         data = two_stage_open_loop(0, K=6)
-        y0, y1, u = (np.array([b[i] for b in data.batches]) for i in range(3))
+        y0, y1, u = (np.array([b[i] for b in data.records]) for i in range(3))
         np.savez(tmp_path / "rec.npz", y0=y0, y1=y1, u=u)
         out = tmp_path / "id"
         code = main([
@@ -515,7 +515,7 @@ def test_cli_identify_then_analyze_with_the_uncertainty(tmp_path, capsys, monkey
     monkeypatch.setattr(cli, "_margin", lambda scenario, key: None)
     (tmp_path / "small.toml").write_text(SMALL, encoding="utf-8")
     data = two_stage_open_loop(0, K=6)
-    y0, y1, u = (np.array([b[i] for b in data.batches]) for i in range(3))
+    y0, y1, u = (np.array([b[i] for b in data.records]) for i in range(3))
     np.savez(tmp_path / "rec.npz", y0=y0, y1=y1, u=u)
     out = tmp_path / "id"
     args = ["identify", str(tmp_path / "rec.npz"), "--out", str(out), "--orders", "2,2,1", "1,1,0"]

@@ -139,7 +139,7 @@ class TestRecursion:
 
 def paper_design(filt):
     w = PAPER.design
-    return design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=filt)
+    return design_cascade(PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, learning_filter=filt)
 
 
 def stable(rng, n):
@@ -174,7 +174,9 @@ class TestControllersWithFilter:
         ]
         stages.append(SubProcess(stable(rng, 1), rng.uniform(0.3, 1.0, 2)))
         model = Cascade(tuple(stages))
-        d = design_cascade(model, 5, 2, 1.0, 1.0, 0.5, filter=LearningFilter(cutoff, order))
+        d = design_cascade(
+            model, 5, 2, 1.0, 1.0, 0.5, learning_filter=LearningFilter(cutoff, order)
+        )
         T, K = 25, 4
         ref = np.where(np.arange(T + 1) < 12, 1.0, 2.0)
         batch0 = None
@@ -209,8 +211,8 @@ class TestControllersWithFilter:
 
     def test_no_filter_is_the_paper_law(self):
         d = paper_design(None)
-        assert d.filter is None
-        assert replace(d, filter=LearningFilter(1.0)).law is d.law
+        assert d.learning_filter is None
+        assert replace(d, learning_filter=LearningFilter(1.0)).law is d.law
 
 
 class TestScenarioFilter:
@@ -258,7 +260,7 @@ noise = 0.1
         path.write_text(self.TOML)
         sc = load_scenario(path)
         assert sc.learning_filter == LearningFilter(0.8, 3)
-        assert make_design(sc, "solution2").filter == LearningFilter(0.8, 3)
+        assert make_design(sc, "solution2").learning_filter == LearningFilter(0.8, 3)
         again = scenario_from_dict(sc.to_dict())
         assert again.learning_filter == sc.learning_filter
         fast = run_scenario(sc)  # the compiled engine, given the filter's matrix

@@ -71,11 +71,11 @@ CASES = {
                        PAPER.reference[:41], 8_000),
     # the paper's design with a learning filter at 1.47 rad/sample: rate 0.980
     "paper T=40 filter": (replace(design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0),
-                                  filter=LearningFilter(1.47, 2)),
+                                  learning_filter=LearningFilter(1.47, 2)),
                           PAPER.plant, PAPER.reference[:41], 2_000),
     # S = 3 with a learning filter: rate 0.917
     "three stages filter": (replace(design_cascade(THREE_MODEL, 4, 2, 1.0, [[5.0], [5.0]], 10.0),
-                                    filter=LearningFilter(1.0, 2)),
+                                    learning_filter=LearningFilter(1.0, 2)),
                             THREE_PLANT, step(40), 1_000),
     # exact model, N = 10: rate 0.99961, settles after ~3.7e4 batches
     "exact N=10 T=40": (*paper_exact(40, 10, 2, 100.0), 45_000),

@@ -647,7 +647,7 @@ OTHER_DESIGNS = [
     ({"cls": LoopController}, "form: 'IntegratedController' in the store, 'LoopController' here"),
     ({"constraints": Constraints(u=Bounds(0, 5))}, "constraints: None in the store, "),
     ({"faults": FaultPolicy()}, "faults: None in the store, "),
-    ({"filter": LearningFilter(1.0, 2)}, "learning_filter: None in the store, "),
+    ({"learning_filter": LearningFilter(1.0, 2)}, "learning_filter: None in the store, "),
 ]  # fmt: skip
 
 

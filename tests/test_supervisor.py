@@ -149,7 +149,7 @@ def test_no_false_alarm_on_a_converging_design():
     design = make_design(PAPER, "solution2")
     from dataclasses import replace
 
-    design = replace(design, filter=LearningFilter(1.47, 2))
+    design = replace(design, learning_filter=LearningFilter(1.47, 2))
     from cascade_ilc.engine import DisturbanceDraw
 
     K = 10_000

@@ -175,7 +175,7 @@ class TestDescription:
         des = _design(sweep, sweep.points()[1])  # beta1 = 5, beta2 = 7
         N = sweep.scenario.design.N
         np.testing.assert_array_equal(des.weights.betas(2), [[5.0] * N, [7.0] * N])
-        assert (des.filter.cutoff, des.filter.order) == (0.5, 3)
+        assert (des.learning_filter.cutoff, des.learning_filter.order) == (0.5, 3)
 
 
 class TestUncertainty:
@@ -406,7 +406,7 @@ class TestDistributed:
                 if done == 1:  # the pool's only worker, with 7 points queued
                     os.kill(next(iter(pool._processes)), signal.SIGKILL)
 
-            first = run_sweep(sweep, results, executor=pool, progress=kill_it)
+            first = run_sweep(sweep, results, executor=pool, on_chunk=kill_it)
         assert first.missing > 0 and "BrokenProcessPool" in first.error
         second = run_sweep(sweep, results)  # what --workers does next, with a new pool
         assert second.computed == first.missing and second.missing == 0
@@ -482,7 +482,7 @@ class TestDistributed:
                 killed.append(pid)
 
         rep = run_sweep(sweep, tmp_path / "k.sqlite", executor=client.get_executor(),
-                        progress=kill_one)  # fmt: skip
+                        on_chunk=kill_one)  # fmt: skip
         assert killed and rep.missing == 0 and rep.computed == 8
         assert _rows(tmp_path / "k.sqlite") == _rows(path)
         assert killed[0] not in client.run(os.getpid).values()  # really gone (nanny restarts)

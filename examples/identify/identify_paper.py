@@ -74,7 +74,7 @@ def record(seed: int) -> BatchData:
 
 def write_csv(data: BatchData, path: Path) -> None:
     rows = ["cycle,sample,cavity,hydraulic,valve"]
-    for k, b in enumerate(data.batches):
+    for k, b in enumerate(data.records):
         rows += [
             f"{k + 1},{t}," + ",".join(repr(float(v)) for v in b[:, t]) for t in range(b.shape[1])
         ]

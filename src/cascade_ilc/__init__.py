@@ -50,6 +50,7 @@ from .identification import (
     BatchData,
     Identification,
     IdentificationError,
+    PlantSet,
     identify,
     plausible_plants,
     read_batches,
@@ -104,7 +105,7 @@ _LAZY = {
         ),
         "analysis",
     ),
-    **dict.fromkeys(("Sweep", "load_sweep", "run_sweep"), "sweep"),
+    **dict.fromkeys(("Sweep", "SweepRun", "load_sweep", "run_sweep"), "sweep"),
 }
 
 
@@ -158,6 +159,7 @@ __all__ = [
     "LiftedMap",
     "LoopController",
     "ModelError",
+    "PlantSet",
     "PlottingError",
     "Robustness",
     "SaeSummary",
@@ -173,6 +175,7 @@ __all__ = [
     "SupervisorSettings",
     "Sweep",
     "SweepError",
+    "SweepRun",
     "TimeDirection",
     "TuningMap",
     "Verdict",

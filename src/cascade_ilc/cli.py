@@ -876,7 +876,7 @@ def _identify(args: argparse.Namespace) -> int:
         return 2
     from .identification import fit_table
 
-    _say(f"{len(data.batches)} batches from {args.data}; disturbance handling {args.disturbance}")
+    _say(f"{len(data.records)} batches from {args.data}; disturbance handling {args.disturbance}")
     _say(fit_table(ident))
     for name in written:
         _say(f"wrote {args.out / name}")

@@ -503,7 +503,7 @@ class BatchController:
 
     def _filter_memory(self) -> None:
         """Apply the design's learning filter to the whole stored record (docs/analysis.md)."""
-        q = getattr(self.design, "filter", None)
+        q = getattr(self.design, "learning_filter", None)
         if q is not None:
             p = self._mem.pad
             self._mem.prev[:, p:] = q.apply(self._mem.prev[:, p:], axis=1)
@@ -753,7 +753,7 @@ class BatchController:
     def end_batch(self) -> BatchRecord:
         """Close batch ``k`` and make it the memory of batch ``k + 1``.
 
-        With a learning filter in the design (``CascadeDesign.filter``), the memory is
+        With a learning filter in the design (``CascadeDesign.learning_filter``), the memory is
         the filtered record: every stored signal ``f`` is replaced by ``Q f``.
 
         Returns
@@ -1034,7 +1034,7 @@ class LoopController(BatchController):
 
     def _on_end_batch(self) -> None:
         self._yr0_prev, self._yr0_cur = self._yr0_cur, self._yr0_prev
-        q = self.design.filter
+        q = self.design.learning_filter
         if q is not None:
             # the outer ILC's memory (41) is filtered like the record, and c(t) is derived
             # afresh from the filtered record (which also accounts for the applied inputs)

@@ -269,12 +269,12 @@ class CascadeDesign:
         case the loop form does not exist (the integrated law still does).
     law : CollapsedLaw
         The law's coefficients over its regressors, computed once.
-    filter : LearningFilter or None
+    learning_filter : LearningFilter or None
         Optional learning filter (Q-filter): at the end of every batch the whole stored
         record (every stage's output and the input) is replaced by its zero-phase
         low-pass ``Q f`` before the next batch learns from it (docs/analysis.md).
         ``None`` (the paper's law) by default; set it with ``design_cascade(...,
-        filter=...)`` or ``dataclasses.replace(design, filter=...)``.
+        learning_filter=...)`` or ``dataclasses.replace(design, learning_filter=...)``.
     G0, G1, G1M, K1, K01, K02, K11, K12, Pi : numpy.ndarray
         Properties, see below.
     """
@@ -290,15 +290,18 @@ class CascadeDesign:
     K10: np.ndarray
     L: tuple[np.ndarray, ...] | None
     law: CollapsedLaw
-    filter: LearningFilter | None = None
+    learning_filter: LearningFilter | None = None
 
     def __post_init__(self) -> None:
         _check_parts(
             self, Cascade, len(self.model.stages) if isinstance(self.model, Cascade) else 0
         )
-        if self.filter is not None and not isinstance(self.filter, LearningFilter):
+        if self.learning_filter is not None and not isinstance(
+            self.learning_filter, LearningFilter
+        ):
             raise DesignError(
-                f"filter must be a LearningFilter or None, got {type(self.filter).__name__}"
+                "learning_filter must be a LearningFilter or None, got "
+                f"{type(self.learning_filter).__name__}"
             )
 
     @property
@@ -413,7 +416,7 @@ def design_cascade(
     alpha: Any = 1.0,
     beta: Any = 1.0,
     gamma: Any = 1.0,
-    filter: LearningFilter | None = None,
+    learning_filter: LearningFilter | None = None,
 ) -> CascadeDesign:
     r"""Design Solution 2, the cascade 2D model predictive ILC, (12)-(41).
 
@@ -437,7 +440,7 @@ def design_cascade(
     alpha, beta, gamma : float or array_like
         Weights of (29)-(31); scalars are repeated. ``beta`` may give one row per
         stage below the outermost (see :class:`Weights`).
-    filter : LearningFilter, optional
+    learning_filter : LearningFilter, optional
         A learning filter applied to the stored record between batches (not in the
         paper; see :class:`CascadeDesign`).
 
@@ -490,7 +493,7 @@ def design_cascade(
         K10=C[-1],
         L=_loop_gains(preds, P),
         law=law,
-        filter=filter,
+        learning_filter=learning_filter,
     )
 
 

@@ -474,10 +474,10 @@ def make_design(scenario: Scenario, solution: str) -> CascadeDesign | BaselineDe
         model = scenario.model.observed((0, scenario.stages - 1))
         beta = w.betas(scenario.stages - 1)[-1]
         return design_cascade(
-            model, w.N, w.M, w.alpha, beta, w.gamma, filter=scenario.learning_filter
+            model, w.N, w.M, w.alpha, beta, w.gamma, learning_filter=scenario.learning_filter
         )
     return design_cascade(
-        scenario.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=scenario.learning_filter
+        scenario.model, w.N, w.M, w.alpha, w.beta, w.gamma, learning_filter=scenario.learning_filter
     )
 
 

@@ -311,7 +311,7 @@ def describe_design(controller: BatchController) -> dict[str, Any]:
     if not isinstance(controller, BaselineController):
         desc["beta"] = w.beta.tolist()
         desc["observed"] = list(controller.observed)
-        desc["learning_filter"] = _plain(getattr(design, "filter", None))
+        desc["learning_filter"] = _plain(getattr(design, "learning_filter", None))
     desc["constraints"] = _plain(controller.constraints)
     desc["faults"] = _plain(controller.faults)
     return desc

@@ -128,7 +128,7 @@ def _analyze(
     return Analysis(
         T=T,
         filter_on=filter_on,
-        learning_filter=law.filter,
+        learning_filter=law.learning_filter,
         time=time,
         batch=batch,
         frequency=freq,

@@ -135,7 +135,7 @@ def choose_filter(
         cutoffs=frozen(grid),
         spectral_radius=frozen(rho),
         sae_limit=frozen(limit),
-        design=replace(design, filter=chosen) if chosen is not None else None,
+        design=replace(design, learning_filter=chosen) if chosen is not None else None,
     )
 
 
@@ -174,7 +174,7 @@ def _filter_figures(
     executor: Any = None,
 ) -> tuple[float, float]:
     """Worst spectral radius and SAE limit at one cut-off (``inf`` outside the margin)."""
-    d = replace(design, filter=LearningFilter(float(c), order))
+    d = replace(design, learning_filter=LearningFilter(float(c), order))
     law = _law_terms(d, observed, len(_check_plant(plants[0]).stages))
     rob = _robust(law, plants, ref, disturbances, "record", 1, False, executor, beyond=False)
     rho = rob.worst["spectral_radius"]

@@ -73,7 +73,7 @@ def _freq(law: _LawTerms, pt: _PlantTerms, filter_on: str, points: int) -> Learn
         fb = sum(ev(poly) * P[row] for row, poly in law.Y)
         D = dt - fb
         filt_u, filt_y, filt_e = _placement(law, filter_on)
-        H = law.filter.gain(w) if law.filter is not None else np.ones_like(w)
+        H = law.learning_filter.gain(w) if law.learning_filter is not None else np.ones_like(w)
         qu, qe = (H if filt_u else 1.0), (H if filt_e else 1.0)
         qfb = sum(ev(poly) * P[row] * (H if filt_y else 1.0) for row, poly in law.Y)
         G = (dt * qu - qfb - E * qe * P[0]) / D

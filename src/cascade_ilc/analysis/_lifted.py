@@ -194,7 +194,7 @@ def _build(law: _LawTerms, plant: Cascade, T: int, filter_on: str) -> _Built:
 
     Ew = _window(law.E0, T)
     filt_u, filt_y, filt_e = _placement(law, filter_on)
-    Q = law.filter.matrix(T) if law.filter is not None else None
+    Q = law.learning_filter.matrix(T) if law.learning_filter is not None else None
     eye = np.eye(n)
 
     def q(M: np.ndarray, on: bool) -> np.ndarray:

@@ -49,7 +49,7 @@ class _LawTerms:
     Y: tuple[tuple[int, np.ndarray], ...]  # (process stage, polynomial by lag) of Δk y_i
     U: np.ndarray  # polynomial by lag (lag 0 is 0) of ΔkΔt u
     stages: int  # S of the process
-    filter: LearningFilter | None
+    learning_filter: LearningFilter | None
 
     @property
     def N(self) -> int:
@@ -93,8 +93,8 @@ def _law_terms(design: Any, observed: Sequence[int] | None, stages: int) -> _Law
         Y.append((row, _lag_poly(coef[0], [p - 1 - col - last for col in range(p)])))
     q = law.moves.shape[1]
     U = _lag_poly(law.moves[0], [q - col for col in range(q)]) if q else np.zeros(1)
-    filt = getattr(design, "filter", None)
-    return _LawTerms(E0=law.error[0].copy(), Y=tuple(Y), U=U, stages=stages, filter=filt)
+    filt = getattr(design, "learning_filter", None)
+    return _LawTerms(E0=law.error[0].copy(), Y=tuple(Y), U=U, stages=stages, learning_filter=filt)
 
 
 def _check_plant(plant: Any) -> Cascade:
@@ -205,7 +205,7 @@ def _placement(law: _LawTerms, filter_on: str) -> tuple[bool, bool, bool]:
         raise DesignError(
             f"filter_on must be one of {', '.join(map(repr, FILTER_PLACEMENTS))}, got {filter_on!r}"
         )
-    if law.filter is None:
+    if law.learning_filter is None:
         return False, False, False
     return (
         filter_on in ("record", "input"),

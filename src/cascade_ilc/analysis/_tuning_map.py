@@ -131,7 +131,7 @@ def _tuning_point(
             )
             if cutoff is not None:
                 order = learning_filter.order if learning_filter is not None else 2
-                des = replace(des, filter=LearningFilter(cutoff, order))
+                des = replace(des, learning_filter=LearningFilter(cutoff, order))
         law = _law_terms(des, observed, len(plant.stages))
     except CascadeILCError:
         return ("invalid", np.nan, np.nan, np.nan, np.nan, "")

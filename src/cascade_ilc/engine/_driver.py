@@ -134,13 +134,13 @@ def cascades_of(plants: Any) -> tuple[Cascade, ...]:
 def spec_of(controller: Any, cascades: tuple[Cascade, ...], source: _Source, kept: Any) -> _Spec:
     """The request of a controller (its design, reference, memory) on ``cascades``."""
     design, T = controller.design, controller.T
-    q = getattr(design, "filter", None)
+    q = getattr(design, "learning_filter", None)
     qmat = None
     if q is not None:  # the kernel filters the memory itself (recursive form, else Q)
         if _recursion(q.cutoff, q.order) is None:
             qmat = q.matrix(T)
         if design not in _UNFILTERED:  # the same design object every call: its law is kept
-            _UNFILTERED[design] = dataclasses.replace(design, filter=None)
+            _UNFILTERED[design] = dataclasses.replace(design, learning_filter=None)
         design = _UNFILTERED[design]
     rows = controller.observed if isinstance(design, CascadeDesign) else (0,)
     E = max(len(cascades), source.members)

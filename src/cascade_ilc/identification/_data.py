@@ -51,7 +51,7 @@ class BatchData:
     ----------
     signals : tuple of str
         ``("y0", ..., "y{S-1}", "u")``: the stage outputs, outermost first, then ``u``.
-    batches : tuple of numpy.ndarray
+    records : tuple of numpy.ndarray
         One ``(S + 1, L_k)`` array per batch (rows as ``signals``, ``L_k >= 1``
         samples from ``t = 0``); lengths may differ.
     labels : tuple of str, optional
@@ -67,15 +67,15 @@ class BatchData:
     """
 
     signals: tuple[str, ...]
-    batches: tuple[np.ndarray, ...]
+    records: tuple[np.ndarray, ...]
     labels: tuple[str, ...] = ()
     source: str = ""
 
     def __post_init__(self) -> None:
         names = _signal_names(self.signals)
-        raw = self.batches if isinstance(self.batches, Sequence) else None
+        raw = self.records if isinstance(self.records, Sequence) else None
         if not raw:
-            raise IdentificationError("batches must be a non-empty sequence of arrays")
+            raise IdentificationError("records must be a non-empty sequence of arrays")
         labels = tuple(str(x) for x in self.labels) or tuple(str(k + 1) for k in range(len(raw)))
         if len(labels) != len(raw):
             raise IdentificationError(
@@ -101,7 +101,7 @@ class BatchData:
                 )
             out.append(frozen(arr))
         object.__setattr__(self, "signals", names)
-        object.__setattr__(self, "batches", tuple(out))
+        object.__setattr__(self, "records", tuple(out))
         object.__setattr__(self, "labels", labels)
 
     @property
@@ -112,7 +112,7 @@ class BatchData:
     @property
     def lengths(self) -> tuple[int, ...]:
         """Samples of each batch."""
-        return tuple(b.shape[1] for b in self.batches)
+        return tuple(b.shape[1] for b in self.records)
 
     @classmethod
     def from_arrays(cls, y: Sequence[Any], u: Any, *, source: str = "") -> BatchData:

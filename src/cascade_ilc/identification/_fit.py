@@ -305,6 +305,6 @@ def _padded(data: BatchData, i: int) -> tuple[np.ndarray, np.ndarray, tuple[int,
     """Output ``i`` and its input as batch x time arrays, zero-padded to the longest batch."""
     L = data.lengths
     Y, X = np.zeros((2, len(L), max(L)))
-    for k, b in enumerate(data.batches):
+    for k, b in enumerate(data.records):
         Y[k, : L[k]], X[k, : L[k]] = b[i], b[i + 1]
     return Y, X, L

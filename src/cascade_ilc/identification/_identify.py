@@ -106,7 +106,7 @@ def identify(
         integer(name, v, IdentificationError, minimum=lo)
     if not (isinstance(confidence, float | int) and 0 < confidence < 1):
         raise IdentificationError(f"confidence must be a number in (0, 1), got {confidence!r}")
-    K = len(data.batches)
+    K = len(data.records)
     need = 2 if handling in ("difference", "profile") else 1
     held = list(range(K - max(1, K // 5), K)) if val == "last" else []
     train = [k for k in range(K) if k not in held]

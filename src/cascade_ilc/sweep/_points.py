@@ -94,7 +94,7 @@ def _design(sweep: Sweep, params: Mapping[str, float]) -> Any:
     if cutoff is None and "order" in params:
         raise SweepError("order is varied but there is no learning filter: vary cutoff too")
     filt = LearningFilter(float(cutoff), order) if cutoff is not None else None
-    return design_cascade(sc.model, N, M, alpha, beta, gamma, filter=filt)
+    return design_cascade(sc.model, N, M, alpha, beta, gamma, learning_filter=filt)
 
 
 def _activity(sweep: Sweep, run: Any) -> dict[str, float]:

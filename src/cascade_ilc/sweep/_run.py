@@ -100,7 +100,7 @@ def run_sweep(
     results: str | Path,
     *,
     executor: Executor | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    on_chunk: Callable[[int, int], None] | None = None,
     retries: int = 2,
 ) -> SweepRun:
     """Compute the points of a sweep missing from its results file.
@@ -114,8 +114,10 @@ def run_sweep(
         computed again.
     executor : concurrent.futures.Executor, optional
         Where the chunks of points run (in this process when omitted).
-    progress : callable, optional
-        Called as ``progress(done, total)`` after every chunk written.
+    on_chunk : callable, optional
+        Called as ``on_chunk(done, total)`` after every chunk written (``on_batch`` of
+        :func:`~cascade_ilc.run_campaign` is its twin; ``progress`` is a bar on/off flag
+        elsewhere, docs/api.md).
     retries : int, optional
         How many times a chunk whose task failed (e.g. its worker died) is submitted
         again.
@@ -150,8 +152,8 @@ def run_sweep(
                 store.write(outcome, run)
                 computed += len(outcome)
                 busy += sum(r.seconds for r in outcome)
-                if progress is not None:
-                    progress(reused + computed, total)
+                if on_chunk is not None:
+                    on_chunk(reused + computed, total)
             chunks = failed
         seconds = time.perf_counter() - start
         store.end_run(run, computed, seconds)
@@ -222,7 +224,7 @@ def _execute(
     results: Path,
     workers: int | None,
     scheduler: str | None,
-    progress: Callable[[int, int], None],
+    on_chunk: Callable[[int, int], None],
 ) -> SweepRun:
     """Run on a Dask scheduler, on ``workers`` local processes, or in this process.
 
@@ -234,14 +236,14 @@ def _execute(
         try:
             caches = client.run(_worker_setup)  # worker address -> its numba cache
             print(f"Dask: {len(caches)} workers; numba cache: {sorted(set(caches.values()))}")
-            return run_sweep(sweep, results, executor=client.get_executor(), progress=progress)
+            return run_sweep(sweep, results, executor=client.get_executor(), on_chunk=on_chunk)
         finally:
             client.close()
     if workers is None:
-        return run_sweep(sweep, results, progress=progress)
+        return run_sweep(sweep, results, on_chunk=on_chunk)
     for _ in range(POOL_ATTEMPTS):  # a pool whose worker died cannot be used again
         with _pool(workers) as pool:
-            rep = run_sweep(sweep, results, executor=pool, progress=progress)
+            rep = run_sweep(sweep, results, executor=pool, on_chunk=on_chunk)
         if rep.missing == 0:
             break
     return rep

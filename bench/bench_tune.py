@@ -24,7 +24,7 @@ def run(full: bool = False) -> dict:
     """The chosen filter and its check on the whole set (``full``) or the corners."""
     sc = paper_scenario()
     draws = 200 if full else 0
-    plants = uncertain_plants(sc.plant, 0.2, 0.5, draws=draws, seed=0)
+    plants = uncertain_plants(sc.plant, 0.2, 0.5, count=draws, seed=0)
     start = time.perf_counter()
     # quick: where tune searches horizons and weights too, only the scenario's (filter only)
     quick_grid = not full and "grid" in inspect.signature(tune).parameters

@@ -16,7 +16,7 @@ API = Path(__file__).resolve().parents[1] / "docs" / "api.md"
 TEXT = API.read_text(encoding="utf-8")
 #: Every span in backticks, and the dotted name a span starts with (``cascade_ilc.x.y(`` or
 #: ``simulate(``): the names api.md tells the user to call or read.
-SPANS = re.findall(r"`([^`\n]+)`", TEXT)
+SPANS = [" ".join(s.split()) for s in re.findall(r"`([^`]+)`", TEXT)]  # may break a line
 DOTTED = re.compile(r"^([A-Za-z_][\w]*(?:\.[A-Za-z_]\w*)*)(\(|$)")
 CALL = re.compile(r"(?<![\w.])([A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*)\(")
 

@@ -47,7 +47,7 @@ def dominant_tau(st):
 
 class TestUncertainPlants:
     def test_counts_and_corners(self):
-        plants = uncertain_plants(PAPER.plant, 0.2, 0.5, draws=7, seed=3)
+        plants = uncertain_plants(PAPER.plant, 0.2, 0.5, count=7, seed=3)
         assert len(plants) == 1 + 16 + 7  # nominal, 2^(2 stages x 2 ranges) corners, draws
         nominal, low = plants[0], plants[1]  # the first corner: every factor at its low end
         for st0, st in zip(nominal.stages, low.stages, strict=True):
@@ -59,8 +59,8 @@ class TestUncertainPlants:
             assert dominant_tau(st) == pytest.approx(1.5 * dominant_tau(st0), rel=1e-9)
 
     def test_draws_are_seeded_and_inside(self):
-        a = uncertain_plants(PAPER.plant, 0.2, 0.5, draws=5, seed=1)
-        b = uncertain_plants(PAPER.plant, 0.2, 0.5, draws=5, seed=1)
+        a = uncertain_plants(PAPER.plant, 0.2, 0.5, count=5, seed=1)
+        b = uncertain_plants(PAPER.plant, 0.2, 0.5, count=5, seed=1)
         for p, q in zip(a, b, strict=True):
             for s, t in zip(p.stages, q.stages, strict=True):
                 np.testing.assert_array_equal(s.A, t.A)
@@ -85,7 +85,7 @@ def reanalyse(sc, cand, plants):
 
 def test_search_picks_the_smallest_worst_limit_among_converging_candidates():
     sc = short_paper(30)
-    plants = uncertain_plants(sc.plant, 0.2, 0.5, draws=3, seed=0)
+    plants = uncertain_plants(sc.plant, 0.2, 0.5, count=3, seed=0)
     grid = {"N": (0, 2), "M": (1, 0), "gamma": (1.0, 4.0)}
     res = tune(sc, plants, grid=grid, cutoffs=[0.8, 1.47, 2.5], margin=0.01, verify=1500)
     assert len(res.candidates) == len(candidates(5, 2, grid)) == 8  # N in {5, 7} x M x gamma
@@ -114,7 +114,7 @@ def test_search_picks_the_smallest_worst_limit_among_converging_candidates():
 
 def test_filter_only_grid_is_reanalysed_and_simulated():
     sc = short_paper()
-    plants = uncertain_plants(sc.plant, 0.2, 0.5, draws=4, seed=0)
+    plants = uncertain_plants(sc.plant, 0.2, 0.5, count=4, seed=0)
     res = tune(sc, plants, grid={}, cutoffs=[0.3, 0.8, 1.47, 2.5], verify=3000)
     assert len(res.candidates) == 1 and res.learning_filter is not None
     assert res.scenario.design.N == sc.design.N  # the scenario's horizons and weights

@@ -416,6 +416,7 @@ def design_cascade(
     alpha: Any = 1.0,
     beta: Any = 1.0,
     gamma: Any = 1.0,
+    *,
     learning_filter: LearningFilter | None = None,
 ) -> CascadeDesign:
     r"""Design Solution 2, the cascade 2D model predictive ILC, (12)-(41).

@@ -71,9 +71,9 @@ def _stage(st: SubProcess, gain: float, tau: float) -> SubProcess:
 
 
 def uncertain_plants(
-    plant: Cascade, gain: float, tau: float, *, draws: int = 200, seed: int = 0
+    plant: Cascade, gain: float, tau: float, *, count: int = 200, seed: int = 0
 ) -> tuple[Cascade, ...]:
-    """The nominal plant, every corner and ``draws`` seeded draws of the uncertainty box.
+    """The nominal plant, every corner and ``count`` seeded draws of the uncertainty box.
 
     Parameters
     ----------
@@ -83,7 +83,7 @@ def uncertain_plants(
         Relative range of every stage's static gain: factors in ``[1 - gain, 1 + gain]``.
     tau : float
         Relative range of every stage's dominant time constant, ``[1 - tau, 1 + tau]``.
-    draws : int, optional
+    count : int, optional
         Uniform draws inside the box (after the ``2^(2S)`` corners).
     seed : int, optional
         Seed of the draws.
@@ -98,7 +98,7 @@ def uncertain_plants(
     for name, v in (("gain", gain), ("tau", tau)):
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v < 1.0:
             raise DesignError(f"{name} must be a relative range in [0, 1), got {v!r}")
-    integer("draws", draws, DesignError, minimum=0)
+    integer("count", count, DesignError, minimum=0)
     S = len(plant.stages)
 
     def make(f: np.ndarray) -> Cascade:  # f: (S, 2) factors (gain, tau)
@@ -111,7 +111,7 @@ def uncertain_plants(
         for c in itertools.product((False, True), repeat=2 * S)
     ]
     rng = np.random.default_rng(seed)
-    inside = [lo + (hi - lo) * rng.uniform(size=(S, 2)) for _ in range(draws)]
+    inside = [lo + (hi - lo) * rng.uniform(size=(S, 2)) for _ in range(count)]
     return (plant, *(make(f) for f in corners), *(make(f) for f in inside))
 
 
@@ -518,7 +518,7 @@ def _plant_set(scenario: Any, args: Any) -> tuple[tuple[Cascade, ...], dict[str,
                   "rejected_unstable_draws": drawn.rejected, "seed": args.seed}  # fmt: skip
         return tuple(drawn), source
     gain, tau = _ranges(text)
-    plants = uncertain_plants(scenario.plant, gain, tau, draws=args.draws, seed=args.seed)
+    plants = uncertain_plants(scenario.plant, gain, tau, count=args.draws, seed=args.seed)
     source = {"source": "ranges", "gain": gain, "tau": tau, "draws": args.draws, "seed": args.seed}
     return plants, source
 

@@ -107,7 +107,7 @@ def serve(
         ) from exc
 
     def page() -> Any:
-        return app(str(path), interval, max_points)
+        return app(str(path), interval=interval, max_points=max_points)
 
     pn.serve(
         {"/": page},

@@ -140,7 +140,7 @@ class Dashboard:
         series = []
         for name, view in self.watcher.entries.items():
             src = self._source(name)
-            s = sae_series(name, view.k, view.sae, self.watcher.marks, self.max_points)
+            s = sae_series(name, view.k, view.sae, self.watcher.marks, max_points=self.max_points)
             series.append(s)
             sent = self.sent[name]
             whole = s.batches == s.k.size  # not downsampled
@@ -277,7 +277,7 @@ class Dashboard:
         self.design.object = "<h3>Design in force</h3>" + _table(rows, ("", name), "design")
         if view.last is not None:
             _, y, u = view.last
-            lb = last_batch(view.design, y, u, self.max_points)
+            lb = last_batch(view.design, y, u, max_points=self.max_points)
             data = {"t": lb.t, "ref": lb.reference}
             data.update({f"y{i}": lb.outputs[i] for i in range(figs["S"])})
             figs["y"].data = data
@@ -310,7 +310,7 @@ class Dashboard:
                 "dw": [width],
                 "dh": [hm.image.shape[0] * hm.dk],
             }
-        tm = timing_series(name, self.watcher.timing.get(name, ()), self.max_points)
+        tm = timing_series(name, self.watcher.timing.get(name, ()), max_points=self.max_points)
         figs["timing"].data = {
             "k": tm.k,
             "p50": tm.p50,
@@ -342,14 +342,14 @@ class Dashboard:
                 self.select.value = names[-1]
         self._update_status(series)
         self.events.object = _table(
-            event_rows(list(self.watcher.recent), 30),
+            event_rows(list(self.watcher.recent), limit=30),
             ("id", "entry", "batch", "kind", "detail"),
             "events",
         )
         self.refresh_entry()
 
 
-def app(path: str, interval: int = 1000, max_points: int = 2000) -> pn.Column:
+def app(path: str, *, interval: int = 1000, max_points: int = 2000) -> pn.Column:
     """A new session's page.
 
     Parameters

@@ -123,7 +123,7 @@ class SAESeries:
 
 
 def sae_series(
-    name: str, k: Any, sae: Any, events: Iterable[Event] = (), max_points: int = 2000
+    name: str, k: Any, sae: Any, events: Iterable[Event] = (), *, max_points: int = 2000
 ) -> SAESeries:
     """The SAE plot data of one entry from its history and events.
 
@@ -205,7 +205,7 @@ class LastBatch:
     bounds: dict[str, tuple[np.ndarray, np.ndarray]]
 
 
-def last_batch(design: Mapping[str, Any], y: Any, u: Any, max_points: int = 2000) -> LastBatch:
+def last_batch(design: Mapping[str, Any], y: Any, u: Any, *, max_points: int = 2000) -> LastBatch:
     """The last batch's signals with the reference and bounds of the design in force.
 
     Parameters
@@ -270,7 +270,7 @@ class Heatmap:
 
 
 def error_heatmap(
-    k: Sequence[int], errors: Sequence[Any], max_rows: int = 200, max_cols: int = 400
+    k: Sequence[int], errors: Sequence[Any], *, max_rows: int = 200, max_cols: int = 400
 ) -> Heatmap:
     """The heat map of the batches seen: their error signals on a bounded grid.
 
@@ -347,7 +347,7 @@ def _number(detail: Mapping[str, Any], *keys: str, default: float = float("nan")
     return default
 
 
-def timing_series(name: str, events: Iterable[Event], max_points: int = 2000) -> Timing:
+def timing_series(name: str, events: Iterable[Event], *, max_points: int = 2000) -> Timing:
     """The ``timing`` events of one entry as series (the latest ``max_points``).
 
     Parameters
@@ -418,7 +418,7 @@ def design_rows(design: Mapping[str, Any]) -> list[tuple[str, str]]:
     return rows
 
 
-def event_rows(events: Sequence[Event], limit: int = 50) -> list[tuple[int, str, int, str, str]]:
+def event_rows(events: Sequence[Event], *, limit: int = 50) -> list[tuple[int, str, int, str, str]]:
     """The latest events, newest first, as ``(id, entry, batch, kind, text)`` rows.
 
     ``timing`` events are left out (they are plotted, one per batch).

@@ -12,7 +12,7 @@ from cascade_ilc.analysis import analyze, robustness
 from cascade_ilc.cli import main
 from cascade_ilc.controllers import IntegratedController
 from cascade_ilc.exceptions import DesignError
-from cascade_ilc.identification import BatchData, identify
+from cascade_ilc.identification import BatchData, identify, scenario_toml
 from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.scenarios import (
     load_scenario,
@@ -22,7 +22,7 @@ from cascade_ilc.scenarios import (
     scenario_from_dict,
 )
 from cascade_ilc.simulation import Disturbances, simulate_ensemble
-from cascade_ilc.tuning import _weights, candidates, scenario_toml, tune, uncertain_plants
+from cascade_ilc.tuning import _weights, candidates, tune, uncertain_plants
 
 PAPER = paper_scenario()
 
@@ -140,16 +140,17 @@ def test_candidates_grid():
 
 
 def test_scenario_toml_reads_back():
-    data = PAPER.to_dict()
-    data["design"]["learning_filter"] = {"cutoff": 1.2, "order": 2}
-    sc = scenario_from_dict(tomllib.loads(scenario_toml(data)))
+    # the tuned scenario is written by the identification's writer (one TOML writer)
+    tuned = replace(PAPER, learning_filter=LearningFilter(1.2, 2))
+    sc = scenario_from_dict(tomllib.loads(scenario_toml(tuned, tuned.model)))
     assert sc.learning_filter.cutoff == 1.2
     np.testing.assert_array_equal(sc.reference, PAPER.reference)
 
 
 def test_cli_tune_writes_a_scenario_that_loads(tmp_path, capsys):
     path = tmp_path / "short.toml"
-    path.write_text(scenario_toml(short_paper().to_dict()), encoding="utf-8")
+    short = short_paper()
+    path.write_text(scenario_toml(short, short.model), encoding="utf-8")
     out = tmp_path / "tuned"
     code = main(["tune", str(path), "--uncertainty", "gain=0.2,tau=0.5", "--draws", "2",
                  "--grid", "N=0,1;M=0;gamma=1", "--batches", "1000",
@@ -177,7 +178,7 @@ def test_cli_tune_from_an_identification_report(tmp_path, capsys):
     path = tmp_path / "identification.json"
     path.write_text(json.dumps(ident.to_dict()), encoding="utf-8")
     spath = tmp_path / "short.toml"
-    spath.write_text(scenario_toml(sc.to_dict()), encoding="utf-8")
+    spath.write_text(scenario_toml(sc, sc.model), encoding="utf-8")
     out = tmp_path / "tuned"
     code = main(["tune", str(spath), "--uncertainty", str(path), "--draws", "3",
                  "--grid", "scenario", "--batches", "800", "--out", str(out)])  # fmt: skip
@@ -194,10 +195,10 @@ def test_cli_tune_from_an_identification_report(tmp_path, capsys):
 
 
 def test_run_recommends_tune_beside_a_divergent_verdict(tmp_path, capsys):
-    data = short_paper(30).to_dict()
-    data["design"]["gamma"] = [25.0, 25.0]  # gamma/4, unfiltered: diverges across batches
-    path = tmp_path / "fast.toml"
-    path.write_text(scenario_toml(data), encoding="utf-8")
+    short = short_paper(30)
+    fast = replace(short, design=replace(short.design, gamma=np.array([25.0, 25.0])))
+    path = tmp_path / "fast.toml"  # gamma/4, unfiltered: diverges across batches
+    path.write_text(scenario_toml(fast, fast.model), encoding="utf-8")
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--batches", "2"]) == 0
     out = capsys.readouterr().out
     assert "diverges across batches" in out

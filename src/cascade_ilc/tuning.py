@@ -44,7 +44,6 @@ __all__ = [
     "Candidate",
     "TuneResult",
     "candidates",
-    "scenario_toml",
     "tune",
     "tune_command",
     "uncertain_plants",
@@ -429,40 +428,6 @@ def tune(
     )
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(float(v)) if isinstance(v, float) else str(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-
-
-def scenario_toml(data: dict[str, Any]) -> str:
-    """A scenario dictionary (:meth:`Scenario.to_dict`) as TOML (tables of inline values).
-
-    Parameters
-    ----------
-    data : dict
-        The dictionary.
-
-    Returns
-    -------
-    str
-        TOML text that :func:`~cascade_ilc.scenarios.load_scenario` reads back.
-    """
-    top = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    tables = [
-        f"\n[{k}]\n" + "\n".join(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
-        for k, v in data.items()
-        if isinstance(v, dict)
-    ]
-    return "\n".join(top) + "\n" + "\n".join(tables) + "\n"
-
-
 def _ranges(text: str) -> tuple[float, float]:
     out = {"gain": 0.0, "tau": 0.0}
     for part in text.split(","):
@@ -539,10 +504,12 @@ def tune_command(args: Any) -> int:
     """
     import json
     import sys
+    import tomllib
     from concurrent.futures import ProcessPoolExecutor
     from contextlib import nullcontext
 
     from .exceptions import CascadeILCError
+    from .identification import scenario_toml
     from .scenarios import load_scenario, scenario_from_dict
 
     try:
@@ -562,9 +529,8 @@ def tune_command(args: Any) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "tune.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
         if result.scenario is not None:
-            data = result.scenario.to_dict()
-            text = scenario_toml(data)
-            scenario_from_dict(data)  # what is written reads back
+            text = scenario_toml(result.scenario, result.scenario.model)
+            scenario_from_dict(tomllib.loads(text))  # what is written reads back
             (out / "tuned.toml").write_text(text, encoding="utf-8")
     except OSError as exc:
         print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)

@@ -354,7 +354,7 @@ class TestRun:
 
     def test_report_files_best_and_pareto(self, serial, tmp_path):
         sweep, path, _ = serial
-        files = write_report(path, sweep, tmp_path / "out")
+        files = write_report(sweep, path, tmp_path / "out")
         names = {f.name for f in files}
         assert {"points.csv", "best.json", "pareto.png", "map_N_M.png"} <= names
         store = SweepResults(path, sweep)

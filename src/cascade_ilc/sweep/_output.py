@@ -230,7 +230,7 @@ def plot_pareto(table: SweepTable) -> Any:
     return fig
 
 
-def write_report(results: str | Path, sweep: Sweep, out: str | Path) -> list[Path]:
+def write_report(sweep: Sweep, results: str | Path, out: str | Path) -> list[Path]:
     """Write the table, the best points and the figures of a sweep's results.
 
     ``points.csv`` (every point: parameters, status, message and figures),
@@ -239,10 +239,10 @@ def write_report(results: str | Path, sweep: Sweep, out: str | Path) -> list[Pat
 
     Parameters
     ----------
-    results : str or pathlib.Path
-        The results file.
     sweep : Sweep
-        Its sweep.
+        The sweep.
+    results : str or pathlib.Path
+        Its results file (the order of :func:`~cascade_ilc.sweep.run_sweep`).
     out : str or pathlib.Path
         Directory for the files.
 

@@ -14,6 +14,8 @@ from cascade_ilc import cli
 
 API = Path(__file__).resolve().parents[1] / "docs" / "api.md"
 TEXT = API.read_text(encoding="utf-8")
+#: The section of old names is left out of the checks: those names are gone on purpose.
+TEXT = TEXT[: TEXT.index("## Renamed")]
 #: Every span in backticks, and the dotted name a span starts with (``cascade_ilc.x.y(`` or
 #: ``simulate(``): the names api.md tells the user to call or read.
 SPANS = [" ".join(s.split()) for s in re.findall(r"`([^`]+)`", TEXT)]  # may break a line

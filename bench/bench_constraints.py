@@ -221,7 +221,7 @@ def whole_run() -> dict:
     sc = paper_scenario()
     w = sc.design
     design = design_cascade(
-        sc.model, w.N, w.M, w.alpha, w.beta, w.gamma, filter=LearningFilter(1.0, 2)
+        sc.model, w.N, w.M, w.alpha, w.beta, w.gamma, learning_filter=LearningFilter(1.0, 2)
     )
     dist = Disturbances.draw(sc.disturbances, WHOLE_BATCHES, sc.T, seed=0)
     free = simulate(IntegratedController(design, sc.reference), sc.plant, dist)

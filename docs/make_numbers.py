@@ -293,7 +293,7 @@ def _supervisor() -> dict[str, str]:
     res = _simulate(make_design(sc, "solution2"), sc, 300, 1, supervisor=Supervisor(settings))
     first = {a.kind: a for a in reversed(res.supervisor_actions)}
     freeze = first["freeze"].detail
-    filtered = replace(make_design(sc, "solution2"), filter=LearningFilter(1.47, 2))
+    filtered = replace(make_design(sc, "solution2"), learning_filter=LearningFilter(1.47, 2))
     free = np.asarray(_simulate(make_design(sc, "solution2"), sc, 10_000, 1).sae)
     actions, worst = 0, 0.0
     for sae in np.asarray(_simulate(filtered, sc, 10_000, tuple(range(100, 120))).sae):
@@ -442,7 +442,7 @@ def _placement_row(design, scenario, cutoff: float, on: str) -> tuple[str, str]:
     from cascade_ilc.learning_filter import LearningFilter
 
     d = np.stack([spec.repeatable(scenario.T) for spec in scenario.disturbances])
-    filtered = replace(design, filter=LearningFilter(cutoff, 2))
+    filtered = replace(design, learning_filter=LearningFilter(cutoff, 2))
     a = analyze(filtered, scenario.plant, scenario.reference, d, batches=100, filter_on=on)
     v, worst = a.verdict, a.batch.transient_growth
     radius = f"{v.spectral_radius:.{6 if abs(v.spectral_radius - 1) < 1e-4 else 5}f}"
@@ -479,7 +479,7 @@ def _filter() -> dict[str, str]:
             rows.append(row)
     last = {}
     for cutoff in (1.47, 1.0):
-        filtered = replace(design, filter=LearningFilter(cutoff, 2))
+        filtered = replace(design, learning_filter=LearningFilter(cutoff, 2))
         last[cutoff] = np.asarray(_simulate(filtered, sc, 1000, sc.seed).sae)[-100:].mean()
     return {
         "placement": _table(rows),

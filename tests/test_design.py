@@ -607,12 +607,14 @@ class TestMutationKillers:
             stage_predictors(MODEL.inner, 5)
 
     def test_filter_names_the_wrong_type(self):
-        with pytest.raises(DesignError, match="filter must be a LearningFilter or None, got int"):
-            dataclasses.replace(design_cascade(MODEL, 5, 2), filter=3)
+        with pytest.raises(
+            DesignError, match="learning_filter must be a LearningFilter or None, got int"
+        ):
+            dataclasses.replace(design_cascade(MODEL, 5, 2), learning_filter=3)
 
     def test_filter_is_kept(self):
         q = LearningFilter(0.7, 3)
-        assert design_cascade(MODEL, 5, 2, filter=q).filter is q
+        assert design_cascade(MODEL, 5, 2, learning_filter=q).learning_filter is q
 
     @pytest.mark.parametrize("count", [0, -1, 1.0, True])
     def test_betas_count_is_a_positive_integer(self, count):

@@ -12,7 +12,7 @@ from cascade_ilc.analysis import analyze, robustness
 from cascade_ilc.cli import main
 from cascade_ilc.controllers import IntegratedController
 from cascade_ilc.exceptions import DesignError
-from cascade_ilc.identification import BatchData, identify
+from cascade_ilc.identification import BatchData, identify, scenario_toml
 from cascade_ilc.learning_filter import LearningFilter
 from cascade_ilc.scenarios import (
     load_scenario,
@@ -22,7 +22,7 @@ from cascade_ilc.scenarios import (
     scenario_from_dict,
 )
 from cascade_ilc.simulation import Disturbances, simulate_ensemble
-from cascade_ilc.tuning import _weights, candidates, scenario_toml, tune, uncertain_plants
+from cascade_ilc.tuning import _weights, candidates, tune, uncertain_plants
 
 PAPER = paper_scenario()
 
@@ -47,7 +47,7 @@ def dominant_tau(st):
 
 class TestUncertainPlants:
     def test_counts_and_corners(self):
-        plants = uncertain_plants(PAPER.plant, 0.2, 0.5, draws=7, seed=3)
+        plants = uncertain_plants(PAPER.plant, 0.2, 0.5, count=7, seed=3)
         assert len(plants) == 1 + 16 + 7  # nominal, 2^(2 stages x 2 ranges) corners, draws
         nominal, low = plants[0], plants[1]  # the first corner: every factor at its low end
         for st0, st in zip(nominal.stages, low.stages, strict=True):
@@ -59,8 +59,8 @@ class TestUncertainPlants:
             assert dominant_tau(st) == pytest.approx(1.5 * dominant_tau(st0), rel=1e-9)
 
     def test_draws_are_seeded_and_inside(self):
-        a = uncertain_plants(PAPER.plant, 0.2, 0.5, draws=5, seed=1)
-        b = uncertain_plants(PAPER.plant, 0.2, 0.5, draws=5, seed=1)
+        a = uncertain_plants(PAPER.plant, 0.2, 0.5, count=5, seed=1)
+        b = uncertain_plants(PAPER.plant, 0.2, 0.5, count=5, seed=1)
         for p, q in zip(a, b, strict=True):
             for s, t in zip(p.stages, q.stages, strict=True):
                 np.testing.assert_array_equal(s.A, t.A)
@@ -85,7 +85,7 @@ def reanalyse(sc, cand, plants):
 
 def test_search_picks_the_smallest_worst_limit_among_converging_candidates():
     sc = short_paper(30)
-    plants = uncertain_plants(sc.plant, 0.2, 0.5, draws=3, seed=0)
+    plants = uncertain_plants(sc.plant, 0.2, 0.5, count=3, seed=0)
     grid = {"N": (0, 2), "M": (1, 0), "gamma": (1.0, 4.0)}
     res = tune(sc, plants, grid=grid, cutoffs=[0.8, 1.47, 2.5], margin=0.01, verify=1500)
     assert len(res.candidates) == len(candidates(5, 2, grid)) == 8  # N in {5, 7} x M x gamma
@@ -114,7 +114,7 @@ def test_search_picks_the_smallest_worst_limit_among_converging_candidates():
 
 def test_filter_only_grid_is_reanalysed_and_simulated():
     sc = short_paper()
-    plants = uncertain_plants(sc.plant, 0.2, 0.5, draws=4, seed=0)
+    plants = uncertain_plants(sc.plant, 0.2, 0.5, count=4, seed=0)
     res = tune(sc, plants, grid={}, cutoffs=[0.3, 0.8, 1.47, 2.5], verify=3000)
     assert len(res.candidates) == 1 and res.learning_filter is not None
     assert res.scenario.design.N == sc.design.N  # the scenario's horizons and weights
@@ -140,16 +140,17 @@ def test_candidates_grid():
 
 
 def test_scenario_toml_reads_back():
-    data = PAPER.to_dict()
-    data["design"]["learning_filter"] = {"cutoff": 1.2, "order": 2}
-    sc = scenario_from_dict(tomllib.loads(scenario_toml(data)))
+    # the tuned scenario is written by the identification's writer (one TOML writer)
+    tuned = replace(PAPER, learning_filter=LearningFilter(1.2, 2))
+    sc = scenario_from_dict(tomllib.loads(scenario_toml(tuned, tuned.model)))
     assert sc.learning_filter.cutoff == 1.2
     np.testing.assert_array_equal(sc.reference, PAPER.reference)
 
 
 def test_cli_tune_writes_a_scenario_that_loads(tmp_path, capsys):
     path = tmp_path / "short.toml"
-    path.write_text(scenario_toml(short_paper().to_dict()), encoding="utf-8")
+    short = short_paper()
+    path.write_text(scenario_toml(short, short.model), encoding="utf-8")
     out = tmp_path / "tuned"
     code = main(["tune", str(path), "--uncertainty", "gain=0.2,tau=0.5", "--draws", "2",
                  "--grid", "N=0,1;M=0;gamma=1", "--batches", "1000",
@@ -177,7 +178,7 @@ def test_cli_tune_from_an_identification_report(tmp_path, capsys):
     path = tmp_path / "identification.json"
     path.write_text(json.dumps(ident.to_dict()), encoding="utf-8")
     spath = tmp_path / "short.toml"
-    spath.write_text(scenario_toml(sc.to_dict()), encoding="utf-8")
+    spath.write_text(scenario_toml(sc, sc.model), encoding="utf-8")
     out = tmp_path / "tuned"
     code = main(["tune", str(spath), "--uncertainty", str(path), "--draws", "3",
                  "--grid", "scenario", "--batches", "800", "--out", str(out)])  # fmt: skip
@@ -194,10 +195,10 @@ def test_cli_tune_from_an_identification_report(tmp_path, capsys):
 
 
 def test_run_recommends_tune_beside_a_divergent_verdict(tmp_path, capsys):
-    data = short_paper(30).to_dict()
-    data["design"]["gamma"] = [25.0, 25.0]  # gamma/4, unfiltered: diverges across batches
-    path = tmp_path / "fast.toml"
-    path.write_text(scenario_toml(data), encoding="utf-8")
+    short = short_paper(30)
+    fast = replace(short, design=replace(short.design, gamma=np.array([25.0, 25.0])))
+    path = tmp_path / "fast.toml"  # gamma/4, unfiltered: diverges across batches
+    path.write_text(scenario_toml(fast, fast.model), encoding="utf-8")
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--batches", "2"]) == 0
     out = capsys.readouterr().out
     assert "diverges across batches" in out

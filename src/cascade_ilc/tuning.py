@@ -44,7 +44,6 @@ __all__ = [
     "Candidate",
     "TuneResult",
     "candidates",
-    "scenario_toml",
     "tune",
     "tune_command",
     "uncertain_plants",
@@ -71,9 +70,9 @@ def _stage(st: SubProcess, gain: float, tau: float) -> SubProcess:
 
 
 def uncertain_plants(
-    plant: Cascade, gain: float, tau: float, *, draws: int = 200, seed: int = 0
+    plant: Cascade, gain: float, tau: float, *, count: int = 200, seed: int = 0
 ) -> tuple[Cascade, ...]:
-    """The nominal plant, every corner and ``draws`` seeded draws of the uncertainty box.
+    """The nominal plant, every corner and ``count`` seeded draws of the uncertainty box.
 
     Parameters
     ----------
@@ -83,7 +82,7 @@ def uncertain_plants(
         Relative range of every stage's static gain: factors in ``[1 - gain, 1 + gain]``.
     tau : float
         Relative range of every stage's dominant time constant, ``[1 - tau, 1 + tau]``.
-    draws : int, optional
+    count : int, optional
         Uniform draws inside the box (after the ``2^(2S)`` corners).
     seed : int, optional
         Seed of the draws.
@@ -98,7 +97,7 @@ def uncertain_plants(
     for name, v in (("gain", gain), ("tau", tau)):
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v < 1.0:
             raise DesignError(f"{name} must be a relative range in [0, 1), got {v!r}")
-    integer("draws", draws, DesignError, minimum=0)
+    integer("count", count, DesignError, minimum=0)
     S = len(plant.stages)
 
     def make(f: np.ndarray) -> Cascade:  # f: (S, 2) factors (gain, tau)
@@ -111,7 +110,7 @@ def uncertain_plants(
         for c in itertools.product((False, True), repeat=2 * S)
     ]
     rng = np.random.default_rng(seed)
-    inside = [lo + (hi - lo) * rng.uniform(size=(S, 2)) for _ in range(draws)]
+    inside = [lo + (hi - lo) * rng.uniform(size=(S, 2)) for _ in range(count)]
     return (plant, *(make(f) for f in corners), *(make(f) for f in inside))
 
 
@@ -429,40 +428,6 @@ def tune(
     )
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(float(v)) if isinstance(v, float) else str(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-
-
-def scenario_toml(data: dict[str, Any]) -> str:
-    """A scenario dictionary (:meth:`Scenario.to_dict`) as TOML (tables of inline values).
-
-    Parameters
-    ----------
-    data : dict
-        The dictionary.
-
-    Returns
-    -------
-    str
-        TOML text that :func:`~cascade_ilc.scenarios.load_scenario` reads back.
-    """
-    top = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    tables = [
-        f"\n[{k}]\n" + "\n".join(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items())
-        for k, v in data.items()
-        if isinstance(v, dict)
-    ]
-    return "\n".join(top) + "\n" + "\n".join(tables) + "\n"
-
-
 def _ranges(text: str) -> tuple[float, float]:
     out = {"gain": 0.0, "tau": 0.0}
     for part in text.split(","):
@@ -518,7 +483,7 @@ def _plant_set(scenario: Any, args: Any) -> tuple[tuple[Cascade, ...], dict[str,
                   "rejected_unstable_draws": drawn.rejected, "seed": args.seed}  # fmt: skip
         return tuple(drawn), source
     gain, tau = _ranges(text)
-    plants = uncertain_plants(scenario.plant, gain, tau, draws=args.draws, seed=args.seed)
+    plants = uncertain_plants(scenario.plant, gain, tau, count=args.draws, seed=args.seed)
     source = {"source": "ranges", "gain": gain, "tau": tau, "draws": args.draws, "seed": args.seed}
     return plants, source
 
@@ -539,10 +504,12 @@ def tune_command(args: Any) -> int:
     """
     import json
     import sys
+    import tomllib
     from concurrent.futures import ProcessPoolExecutor
     from contextlib import nullcontext
 
     from .exceptions import CascadeILCError
+    from .identification import scenario_toml
     from .scenarios import load_scenario, scenario_from_dict
 
     try:
@@ -562,9 +529,8 @@ def tune_command(args: Any) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "tune.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
         if result.scenario is not None:
-            data = result.scenario.to_dict()
-            text = scenario_toml(data)
-            scenario_from_dict(data)  # what is written reads back
+            text = scenario_toml(result.scenario, result.scenario.model)
+            scenario_from_dict(tomllib.loads(text))  # what is written reads back
             (out / "tuned.toml").write_text(text, encoding="utf-8")
     except OSError as exc:
         print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)

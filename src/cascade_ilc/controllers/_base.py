@@ -200,7 +200,7 @@ class BatchController:
 
     def _filter_memory(self) -> None:
         """Apply the design's learning filter to the whole stored record (docs/analysis.md)."""
-        q = getattr(self.design, "filter", None)
+        q = getattr(self.design, "learning_filter", None)
         if q is not None:
             p = self._mem.pad
             self._mem.prev[:, p:] = q.apply(self._mem.prev[:, p:], axis=1)
@@ -373,7 +373,7 @@ class BatchController:
     def end_batch(self) -> BatchRecord:
         """Close batch ``k`` and make it the memory of batch ``k + 1``.
 
-        With a learning filter in the design (``CascadeDesign.filter``), the memory is
+        With a learning filter in the design (``CascadeDesign.learning_filter``), the memory is
         the filtered record: every stored signal ``f`` is replaced by ``Q f``.
 
         Returns

@@ -128,7 +128,7 @@ class LoopController(BatchController):
 
     def _on_end_batch(self) -> None:
         self._yr0_prev, self._yr0_cur = self._yr0_cur, self._yr0_prev
-        q = self.design.filter
+        q = self.design.learning_filter
         if q is not None:
             # the outer ILC's memory (41) is filtered like the record, and c(t) is derived
             # afresh from the filtered record (which also accounts for the applied inputs)

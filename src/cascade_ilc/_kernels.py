@@ -121,10 +121,34 @@ def _prologue(put: Any) -> None:
     put(1, "P = pad")
 
 
+def _coefficient_lines(put: Any, key: tuple) -> None:
+    """The law's window and move coefficients read into locals ``w{i}_{j}``, ``g{j}``."""
+    _, _, _, _, terms, q = key
+    for i, (_, _, p) in enumerate(terms):
+        for j in range(p):
+            put(1, f"w{i}_{j} = coef[{i}, {j}]")
+    for j in range(q):
+        put(1, f"g{j} = moves[{j}]")
+
+
+def _batch_terms_lines(put: Any, key: tuple, depth: int, lane: str = "") -> None:
+    """``f -=`` the window terms and the moves on batch ``k - 1`` (the law's part read once).
+
+    ``lane`` ends every memory index (``", l"`` in the lane kernel).
+    """
+    _, S, _, _, terms, q = key
+    for i, (r, o, p) in enumerate(terms):
+        for j in range(p):
+            put(depth, f"f -= w{i}_{j} * mem[{r}, c + {o - p + 1 + j}{lane}]")
+    for j in range(q):
+        old, older = f"mem[{S}, c - {q - j}{lane}]", f"mem[{S}, c - {q - j + 1}{lane}]"
+        put(depth, f"f -= g{j} * ({old} - {older})")
+
+
 def source(key: tuple) -> str:
     """Python source of the kernel for ``key`` (same arguments as the general kernel)."""
     # long: the generated kernel written top to bottom, in the order it runs
-    _, S, n, m, terms, q = key
+    _, S, n, m, _, _ = key
     need = _needs(key)
     L: list[str] = []
 
@@ -141,11 +165,7 @@ def source(key: tuple) -> str:
     put(1, f"nxt = np.zeros(({S + 1}, P + T + 1))")
     put(1, "ff = np.empty(T + 1)")
     put(1, "err = np.empty(T + 1 + N)")
-    for i, (_, _, p) in enumerate(terms):
-        for j in range(p):
-            put(1, f"w{i}_{j} = coef[{i}, {j}]")
-    for j in range(q):
-        put(1, f"g{j} = moves[{j}]")
+    _coefficient_lines(put, key)
     put(1, "for e in range(E):")
     put(2, "if status[e, 0] != 0:")
     put(3, "continue")
@@ -167,11 +187,7 @@ def source(key: tuple) -> str:
     put(4, f"f = mem[{S}, c] - mem[{S}, c - 1]")
     put(4, "for j in range(N):")
     put(5, "f += law_e[j] * err[t + 1 + j]")
-    for i, (r, o, p) in enumerate(terms):
-        for j in range(p):
-            put(4, f"f -= w{i}_{j} * mem[{r}, c + {o - p + 1 + j}]")
-    for j in range(q):
-        put(4, f"f -= g{j} * (mem[{S}, c - {q - j}] - mem[{S}, c - {q - j + 1}])")
+    _batch_terms_lines(put, key, 4)
     put(4, "ff[t] = f")
     for r in range(S + 1):
         for lag in range(need[r] + 1):
@@ -370,7 +386,7 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     lane goes on computing (unused) until the block ends.
     """
     # long: the generated lane kernel written top to bottom, in the order it runs
-    _, S, n, m, terms, q = key
+    _, S, n, m, _, _ = key
     L: list[str] = []
 
     def put(depth: int, text: str) -> None:
@@ -399,11 +415,7 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(1, f"live = np.zeros({W}, dtype=np.bool_)")
     for name in ("fT", "qx1", "qx2", "qg1", "qg2"):  # the learning filter, per row and lane
         put(1, f"{name} = np.zeros(({S + 1}, {W}))")
-    for i, (_, _, p) in enumerate(terms):
-        for j in range(p):
-            put(1, f"w{i}_{j} = coef[{i}, {j}]")
-    for j in range(q):
-        put(1, f"g{j} = moves[{j}]")
+    _coefficient_lines(put, key)
     put(1, f"for e0 in range(0, E, {W}):")
     put(2, "alive = 0")
     put(2, f"for l in range({W}):")
@@ -449,11 +461,7 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(6, "ff[t, l] += lj * err[t + 1 + j, l]")
     put(4, f"for l in range({W}):")
     put(5, "f = ff[t, l]")
-    for i, (r, o, p) in enumerate(terms):
-        for j in range(p):
-            put(5, f"f -= w{i}_{j} * mem[{r}, c + {o - p + 1 + j}, l]")
-    for j in range(q):
-        put(5, f"f -= g{j} * (mem[{S}, c - {q - j}, l] - mem[{S}, c - {q - j + 1}, l])")
+    _batch_terms_lines(put, key, 5, ", l")
     put(5, "ff[t, l] = f")
     need = _needs(key)
     lanes = range(W)

@@ -145,10 +145,23 @@ def _batch_terms_lines(put: Any, key: tuple, depth: int, lane: str = "") -> None
         put(depth, f"f -= g{j} * ({old} - {older})")
 
 
+def _plant_lines(put: Any, key: tuple, depth: int, target: str) -> None:
+    """Every stage's ``A``/``B`` coefficients of plant ``pe`` read into ``target``.
+
+    ``target`` names coefficient ``j`` of stage ``i`` of ``{c}`` (``a`` or ``b``).
+    """
+    _, S, n, m, _, _ = key
+    for i in range(S):
+        for j in range(1, n[i] + 1):
+            put(depth, f"{target.format(c='a', i=i, j=j)} = A[pe, {i}, {j}]")
+        for j in range(m[i] + 1):
+            put(depth, f"{target.format(c='b', i=i, j=j)} = B[pe, {i}, {j}]")
+
+
 def source(key: tuple) -> str:
     """Python source of the kernel for ``key`` (same arguments as the general kernel)."""
     # long: the generated kernel written top to bottom, in the order it runs
-    _, S, n, m, _, _ = key
+    S = key[1]
     need = _needs(key)
     L: list[str] = []
 
@@ -171,11 +184,7 @@ def source(key: tuple) -> str:
     put(3, "continue")
     put(2, "pe = e if A.shape[0] > 1 else 0")
     put(2, "de = e if d.shape[0] > 1 else 0")
-    for i in range(S):
-        for j in range(1, n[i] + 1):
-            put(2, f"a{i}_{j} = A[pe, {i}, {j}]")
-        for j in range(m[i] + 1):
-            put(2, f"b{i}_{j} = B[pe, {i}, {j}]")
+    _plant_lines(put, key, 2, "{c}{i}_{j}")
     put(2, "mem = memory[e]")
     put(2, "for kk in range(d.shape[2]):")
     put(3, "k = k0 + kk")
@@ -423,11 +432,7 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     put(3, "live[l] = e0 + l < E and status[e, 0] == 0")
     put(3, "alive += live[l]")
     put(3, "pe = e if A.shape[0] > 1 else 0")
-    for i in range(S):
-        for j in range(1, n[i] + 1):
-            put(3, f"aa[{i}, {j}, l] = A[pe, {i}, {j}]")
-        for j in range(m[i] + 1):
-            put(3, f"bb[{i}, {j}, l] = B[pe, {i}, {j}]")
+    _plant_lines(put, key, 3, "{c}{c}[{i}, {j}, l]")
     put(3, f"for r in range({S + 1}):")
     put(4, "for c in range(Z):")
     put(5, "mem[r, c, l] = memory[e, r, c]")

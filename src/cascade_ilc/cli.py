@@ -377,12 +377,8 @@ def _dashboard(args: argparse.Namespace) -> int:
 
     try:
         serve(args.store, port=args.port, bind=args.bind, interval=args.interval)
-    except CascadeILCError as exc:
-        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
-        return 2
-    except ImportError as exc:
-        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
-        return 2
+    except (CascadeILCError, ImportError) as exc:
+        return _error(exc)
     except KeyboardInterrupt:
         return 0
     return 0
@@ -887,11 +883,9 @@ def _identify(args: argparse.Namespace) -> int:
             (args.out / "scenario.toml").write_text(scenario_text, encoding="utf-8")
             written.append("scenario.toml")
     except CascadeILCError as exc:
-        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
-        return 2
+        return _error(exc)
     except OSError as exc:
-        print(f"cascade-ilc: error: cannot write to --out {args.out}: {exc}", file=sys.stderr)
-        return 2
+        return _error(f"cannot write to --out {args.out}: {exc}")
     from .identification import fit_table
 
     _say(f"{len(data.batches)} batches from {args.data}; disturbance handling {args.disturbance}")

@@ -538,10 +538,10 @@ def tune_command(args: Any) -> int:
         0 when a design was found and written, 1 when none was, 2 on bad input.
     """
     import json
-    import sys
     from concurrent.futures import ProcessPoolExecutor
     from contextlib import nullcontext
 
+    from .cli import _error
     from .exceptions import CascadeILCError
     from .scenarios import load_scenario, scenario_from_dict
 
@@ -554,8 +554,7 @@ def tune_command(args: Any) -> int:
                           margin=getattr(args, "margin", 0.01), verify=args.batches,
                           executor=pool)  # fmt: skip
     except CascadeILCError as exc:
-        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
-        return 2
+        return _error(exc)
     out = args.out
     report = {"scenario": scenario.name, "uncertainty": source, **result.to_dict()}
     try:
@@ -567,8 +566,7 @@ def tune_command(args: Any) -> int:
             scenario_from_dict(data)  # what is written reads back
             (out / "tuned.toml").write_text(text, encoding="utf-8")
     except OSError as exc:
-        print(f"cascade-ilc: error: cannot write to --out {out}: {exc}", file=sys.stderr)
-        return 2
+        return _error(f"cannot write to --out {out}: {exc}")
     v, c = result.verified, result.chosen
     print(
         f"screened {len(result.candidates)} candidate designs on {result.screened} plants "

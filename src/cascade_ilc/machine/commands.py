@@ -103,6 +103,8 @@ def run_command(args: argparse.Namespace) -> int:
     """
     import logging
 
+    from ..cli import _error
+
     logging.getLogger("asyncua").setLevel(logging.CRITICAL)  # connection events are ours to say
     try:
         if args.command == "machine-cert":
@@ -143,8 +145,7 @@ def run_command(args: argparse.Namespace) -> int:
         print(f"{result.name}: {result.batches} batch(es) in {args.store}; wrote {report}")
         return 0
     except CascadeILCError as exc:
-        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
-        return 2
+        return _error(exc)
     except KeyboardInterrupt:
         print("cascade-ilc: interrupted", file=sys.stderr)
         return 130

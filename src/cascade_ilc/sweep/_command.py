@@ -35,6 +35,8 @@ def main_sweep(
     """
     import sys
 
+    from ..cli import _error
+
     try:
         sweep = load_sweep(path)
         results = Path(out) / "results.sqlite"
@@ -60,8 +62,7 @@ def main_sweep(
         _print_best(table)
         print("wrote " + ", ".join(str(f) for f in files))
     except CascadeILCError as exc:
-        print(f"cascade-ilc: error: {exc}", file=sys.stderr)
-        return 2
+        return _error(exc)
     if rep.missing:
         print(
             f"cascade-ilc: {rep.missing} points could not be computed: {rep.error}", file=sys.stderr

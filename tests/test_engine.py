@@ -1303,3 +1303,72 @@ class TestMutationKillers:
         assert compiled._specialized(spec) == "k" and asked == [self.key_of(spec, 0)]
         monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", samples + 1)
         assert compiled._specialized(spec) is None and len(asked) == 1
+
+
+class TestMoreMutationKillers:
+    """Tests that fail on the engine's last real survivors (docs/mutation.md, "The engine")."""
+
+    @pytest.mark.parametrize("per_block", [128, 2])
+    def test_batch_of_a_draw_is_its_row_of_the_draw(self, monkeypatch, per_block):
+        # batch_of's docstring: batch j of a drawn source is drawn again from the start,
+        # so it is row j of Disturbances.draw(specs, K, T, seed) (DisturbanceDraw's
+        # docstring); per_block = 2 draws the batches before j in several blocks
+        from cascade_ilc.engine import _disturbances
+
+        monkeypatch.setattr(_disturbances, "DRAW_BATCHES", per_block)
+        T, K = 10, 5
+        source = _Source(DisturbanceDraw(NOISE3, K, seeds=(5,)), T)
+        expected = Disturbances.draw(NOISE3, K, T, 5).d
+        assert not np.allclose(expected[:, 0], expected[:, 1])  # the streams matter
+        for j in range(K):
+            np.testing.assert_array_equal(_disturbances.batch_of(source, j), expected[:, j])
+
+    def test_a_list_with_a_non_disturbances_item_is_refused(self):
+        # disturbance_source: a sequence must hold Disturbances only, else the library's
+        # error naming the argument (not an AttributeError from _Source)
+        from cascade_ilc.engine._disturbances import disturbance_source
+
+        dist = Disturbances.draw(NOISE2, 2, 10, 0)
+        for bad in ([dist, "noise"], [dist, dist.d], ["noise"]):
+            with pytest.raises(SimulationError, match="disturbances must be Disturbances"):
+                disturbance_source(bad, 10)
+
+    def test_overflow_path_draws_from_the_stream(self):
+        # _Reader.draw_into: when max|base| + 40 noise is not finite (gaussian noise 1e307:
+        # 4e308 > float max) the block comes from spec.realize with the stage's stream;
+        # 1e307 n itself stays finite, so the numbers are Disturbances.draw's, block by block
+        specs = (SignalSpec(noise=1.0), SignalSpec(noise=1e307, noise_kind="gaussian"))
+        T, K = 8, 3
+        reader = _Source(DisturbanceDraw(specs, K, seeds=(4,)), T).open(0, 1)
+        first, rest = reader.block(0, 1), reader.block(1, K)
+        expected = Disturbances.draw(specs, K, T, 4).d  # DisturbanceDraw's docstring
+        assert np.all(np.isfinite(expected)) and np.max(np.abs(expected[1])) > 1e306
+        np.testing.assert_array_equal(first[0], expected[:, :1])
+        np.testing.assert_array_equal(rest[0], expected[:, 1:])
+        # a sum that does overflow (offset 1e308 + noise 1e308): the error of realize, d1's
+        huge = (SignalSpec(noise=1.0), SignalSpec(offset=1e308, noise=1e308))
+        with pytest.raises(SimulationError, match="overflows"):
+            Disturbances.draw(huge, K, T, 4)
+        reader = _Source(DisturbanceDraw(huge, K, seeds=(4,)), T).open(0, 1)
+        # (draw_into's own bound 1e308 + 1e308 warns of the overflow it tests for)
+        with np.errstate(over="ignore"):
+            with pytest.raises(SimulationError, match=r"^d1: the disturbance overflows"):
+                reader.block(0, K)
+
+    def test_nine_banded_filters_one_after_another(self, monkeypatch):
+        # _Compiled keeps the bands of at most 8 filter matrices (_BANDS) and evicts the
+        # oldest for a ninth: nine filters whose recursion does not hold (_recursion is
+        # None: very low cut-off, high order, found by evaluating it) must each give the
+        # step-by-step numbers to 1e-9
+        from cascade_ilc.learning_filter import _recursion
+
+        monkeypatch.setattr(compiled, "_BANDS", {})
+        filters = [(0.005, order) for order in range(3, 9)] + [(0.008, o) for o in (5, 6, 7)]
+        assert all(_recursion(c, o) is None for c, o in filters)
+        ref = step_ref(30)
+        dist = Disturbances.draw(NOISE2, 3, 30, 6)
+        for cutoff, order in filters:
+            design = filtered(paper_cascade(), cutoff, order)
+            assert_both_agree(both(design, ref, PAPER.plant, dist))
+            assert len(compiled._BANDS) <= 8  # the cache's size
+        assert len(compiled._BANDS) == 8

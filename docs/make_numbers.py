@@ -81,11 +81,12 @@ def near(x: float, step: float) -> str:
 # -- running closed loops --------------------------------------------------------------------
 
 
-def _simulate(design, scenario, batches: int, seeds, *, supervisor=None):
+def _simulate(design, scenario, batches: int, seeds, *, supervisor=None, keep=None):
     """The one place that runs closed loops here (SAE kept), on the scenario's plant.
 
-    ``seeds`` an int: one run (with a ``supervisor``, which acts between batches); a tuple:
-    an ensemble of those noise seeds. The compiled engine runs both.
+    ``seeds`` an int: one run (with a ``supervisor``, which acts between batches; ``keep``
+    "all" keeps every batch); a tuple: an ensemble of those noise seeds. The compiled engine
+    runs both.
     """
     from cascade_ilc import (
         BaselineController,
@@ -104,7 +105,7 @@ def _simulate(design, scenario, batches: int, seeds, *, supervisor=None):
         draw = DisturbanceDraw(scenario.disturbances, batches=batches, seeds=seeds)
         return simulate_ensemble(ctrl, scenario.plant, draw, keep="sae")
     draw = DisturbanceDraw(scenario.disturbances, batches=batches, seeds=(seeds,))
-    keep = "all" if supervisor is not None else "sae"
+    keep = keep or ("all" if supervisor is not None else "sae")
     return simulate(ctrl, scenario.plant, draw, keep=keep, supervisor=supervisor)
 
 
@@ -315,6 +316,33 @@ def _supervisor() -> dict[str, str]:
     }
 
 
+@group("paper_law", fast=True)
+def _paper_law() -> dict[str, str]:
+    # docs/analysis.md, sections 3 and 6: the blind spots of the paper's horizon (roots of the
+    # first row of E, as a polynomial in q^-1), what they leave of the noise-free error at
+    # batch 40 (the repeatable disturbances, noise removed), and the outer stage's slow pole
+    from dataclasses import replace
+
+    from cascade_ilc.scenarios import make_design, paper_scenario
+
+    sc = paper_scenario()
+    design = make_design(sc, "solution2")
+    roots = np.abs(np.roots(np.trim_zeros(design.law.error[0][::-1], "f")))
+    moduli = sorted({round(float(r), 3) for r in roots if r > 1e-12})
+    twice = [m for m in moduli if np.sum(np.isclose(roots, m, atol=5e-4)) > 1]
+    still = replace(sc, disturbances=tuple(replace(d, noise=0.0) for d in sc.disturbances))
+    res = _simulate(design, still, 40, 0, keep="all")
+    e = res.reference - np.asarray(res.y)[0, -1]  # e(0) is uncontrollable, outside the SAE
+    a = sc.plant.stages[0].A  # A(1) = 0 puts a pole at 1: a_1 moved by A(1) / |a_1|
+    return {
+        "e0_roots": " and ".join(f"{m:.3f}" + (" (twice)" if m in twice else "") for m in moduli),
+        "head_of_sae40": f"{np.abs(e[1:6]).sum():.0f}",
+        "sae40": f"{np.asarray(res.sae)[-1]:.0f}",
+        "outer_pole": f"{np.abs(np.roots(a)).max():.4f}",
+        "outer_pole_margin": f"{100 * a.sum() / abs(a[1]):.1f} %",
+    }
+
+
 @group("store", fast=True)
 def _store() -> dict[str, str]:
     # docs/store.md: the campaign's own noise (drawn per batch) against run's (one stream),
@@ -434,7 +462,7 @@ def _uncertainty() -> dict[str, str]:
     }
 
 
-def _placement_row(design, scenario, cutoff: float, on: str) -> tuple[str, str]:
+def _placement_row(design, scenario, cutoff: float, on: str) -> tuple[str, object]:
     """analysis.md's table row for the learning filter at ``cutoff`` on ``on``, and the verdict."""
     from dataclasses import replace
 
@@ -449,7 +477,7 @@ def _placement_row(design, scenario, cutoff: float, on: str) -> tuple[str, str]:
     worst_text = f"{worst:.2f}" if worst < 1000 else f"{worst:.1e}".replace("e+", "e")
     limit = "" if v.sae_limit is None else f"{v.sae_limit:.1f}"
     cells = [f"{cutoff}", on, v.kind, radius, f"{v.learning_gain_peak:.4f}", worst_text, limit]
-    return "| " + " | ".join(cells) + " |", v.kind
+    return "| " + " | ".join(cells) + " |", v
 
 
 @group("filter", fast=False)
@@ -468,22 +496,26 @@ def _filter() -> dict[str, str]:
         "| `max_k ||Φ^k||` (100 batches) | SAE limit |",
         "|---|---|---|---|---|---|---|",
     ]
-    kinds = {}
+    vs = {}
     for cutoff, places in (
         (0.3, ("record", "input", "outputs", "error")),
         (1.0, ("record", "input", "outputs")),
         (1.5, ("record", "input")),
     ):
         for on in places:
-            row, kinds[cutoff, on] = _placement_row(design, sc, cutoff, on)
+            row, vs[cutoff, on] = _placement_row(design, sc, cutoff, on)
             rows.append(row)
     last = {}
     for cutoff in (1.47, 1.0):
         filtered = replace(design, learning_filter=LearningFilter(cutoff, 2))
         last[cutoff] = np.asarray(_simulate(filtered, sc, 1000, sc.seed).sae)[-100:].mean()
+    # the prose under the table: growth per batch, spectral radius - 1, in per cent
+    outputs = [100 * (v.spectral_radius - 1) for (_, on), v in vs.items() if on == "outputs"]
     return {
         "placement": _table(rows),
-        "error_0.3": kinds[0.3, "error"],
+        "error_0.3": vs[0.3, "error"].kind,
+        "outputs_growth": f"{min(outputs):.0f}-{max(outputs):.0f} %",
+        "input_growth_0.3": f"{100 * (vs[0.3, 'input'].spectral_radius - 1):.0f} %",
         "noisy_1.47": near(last[1.47], 10),
         "noisy_1.0": near(last[1.0], 10),
     }

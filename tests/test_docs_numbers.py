@@ -1,9 +1,9 @@
 """The numbers the README and docs quote are the code's (docs/make_numbers.py).
 
 Every marked number must hold the value of ``docs/numbers.json``, and the fast groups
-(the paper's 20-batch study and its analysis, the store's batch 1 and error bins) are
-recomputed here; the slow groups are checked by ``python docs/make_numbers.py --check``
-(``make numbers``).
+(the paper's 20-batch study and its analysis, its law's blind spots and outer pole, the
+store's batch 1 and error bins) are recomputed here; the slow groups are checked by
+``python docs/make_numbers.py --check`` (``make numbers``).
 """
 
 import ast

@@ -320,7 +320,8 @@ def _supervisor() -> dict[str, str]:
 def _paper_law() -> dict[str, str]:
     # docs/analysis.md, sections 3 and 6: the blind spots of the paper's horizon (roots of the
     # first row of E, as a polynomial in q^-1), what they leave of the noise-free error at
-    # batch 40 (the repeatable disturbances, noise removed), and the outer stage's slow pole
+    # batch 40 (the repeatable disturbances, noise removed), and the outer stage's poles (also
+    # docs/identification.md)
     from dataclasses import replace
 
     from cascade_ilc.scenarios import make_design, paper_scenario
@@ -339,6 +340,7 @@ def _paper_law() -> dict[str, str]:
         "head_of_sae40": f"{np.abs(e[1:6]).sum():.0f}",
         "sae40": f"{np.asarray(res.sae)[-1]:.0f}",
         "outer_pole": f"{np.abs(np.roots(a)).max():.4f}",
+        "outer_poles": " and ".join(f"{p:.3f}" for p in sorted(np.abs(np.roots(a)))[::-1]),
         "outer_pole_margin": f"{100 * a.sum() / abs(a[1]):.1f} %",
     }
 

@@ -1350,10 +1350,9 @@ class TestMoreMutationKillers:
         with pytest.raises(SimulationError, match="overflows"):
             Disturbances.draw(huge, K, T, 4)
         reader = _Source(DisturbanceDraw(huge, K, seeds=(4,)), T).open(0, 1)
-        # (draw_into's own bound 1e308 + 1e308 warns of the overflow it tests for)
-        with np.errstate(over="ignore"):
-            with pytest.raises(SimulationError, match=r"^d1: the disturbance overflows"):
-                reader.block(0, K)
+        # (no numpy warning from draw_into's own bound 1e308 + 1e308: warnings are errors)
+        with pytest.raises(SimulationError, match=r"^d1: the disturbance overflows"):
+            reader.block(0, K)
 
     def test_nine_banded_filters_one_after_another(self, monkeypatch):
         # _Compiled keeps the bands of at most 8 filter matrices (_BANDS) and evicts the

@@ -167,7 +167,9 @@ class _Reader:
         if spec.noise == 0:
             out[:] = base
             return
-        bound = np.max(np.abs(base)) + spec.noise * (1.0 if spec.noise_kind == "uniform" else 40.0)
+        with np.errstate(over="ignore"):  # an overflowing bound is the case handled below
+            reach = spec.noise * (1.0 if spec.noise_kind == "uniform" else 40.0)
+            bound = float(np.max(np.abs(base))) + reach
         if not math.isfinite(bound):  # may overflow: realize checks and says so
             out[:] = spec.realize(out.shape[0], self.src.T, rng)
             return

@@ -276,12 +276,8 @@ def _smoke_arguments() -> tuple:
 
 
 def _use_compiled(engine: str) -> bool:
-    """Resolve ``engine``; warn once when ``"auto"`` has to fall back."""
+    """Resolve a checked ``engine``; warn once when ``"auto"`` has to fall back."""
     global _WARNED
-    if engine not in _ENGINES:
-        raise SimulationError(
-            f"engine must be one of {', '.join(map(repr, _ENGINES))}, got {engine!r}"
-        )
     if engine == "python":
         return False
     if _kernel() is not None:

@@ -14,8 +14,6 @@ controller is left as the step-by-step run leaves it: its memory the last learne
 
 from __future__ import annotations
 
-import dataclasses
-import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -49,8 +47,6 @@ COMPILED_FORMS = (IntegratedController, BaselineController)
 #: bound to rounding is left to the step-by-step run, which decides it as it always does.
 MARGIN = 1e-9
 
-_UNFILTERED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
 
 def compiles(controller: Any, plant: Any) -> bool:
     """Whether the kernel can run this controller against this plant.
@@ -79,15 +75,13 @@ def compiles(controller: Any, plant: Any) -> bool:
 class _Spec:
     """A checked request: one controller's law and memory, one or ``E`` plants."""
 
-    design: CascadeDesign | BaselineDesign  # without its learning filter (see memory_filter)
+    design: CascadeDesign | BaselineDesign
     reference: np.ndarray
-    cascades: tuple[Cascade, ...]
     source: _Source
     keep: np.ndarray  # batch numbers (1-based) whose signals are kept
     initial_batch: BatchRecord  # the memory the first batch learns from (filtered)
     memory_filter: np.ndarray | None  # Q, (T+1) x (T+1), where its recursion does not hold
     learning_filter: LearningFilter | None  # the design's filter, run in recursive form
-    observed: tuple[int, ...]
     law: StepLaw  # the controller's: the law's first rows as the kernel reads them
     plants: _Plants
     members: int
@@ -95,10 +89,6 @@ class _Spec:
     @property
     def T(self) -> int:
         return self.reference.size - 1
-
-    @property
-    def per_plant(self) -> bool:
-        return len(self.cascades) > 1
 
 
 def kept_batches(keep: Any, K: int) -> np.ndarray:
@@ -144,21 +134,15 @@ def spec_of(controller: Any, cascades: tuple[Cascade, ...], source: _Source, kep
     if q is not None:  # the kernel filters the memory itself (recursive form, else Q)
         if _recursion(q.cutoff, q.order) is None:
             qmat = q.matrix(T)
-        if design not in _UNFILTERED:  # the same design object every call: its law is kept
-            _UNFILTERED[design] = dataclasses.replace(design, learning_filter=None)
-        design = _UNFILTERED[design]
-    rows = controller.observed if isinstance(design, CascadeDesign) else (0,)
     E = max(len(cascades), source.members)
     return _Spec(
         design=design,
         reference=controller.reference,
-        cascades=cascades,
         source=source,
         keep=kept,
         initial_batch=controller.memory,
         memory_filter=qmat,
         learning_filter=q,
-        observed=rows,
         law=controller.step_law,
         plants=_plants_of(cascades),
         members=E,

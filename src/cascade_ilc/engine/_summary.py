@@ -82,6 +82,8 @@ def sae_summary(sae: Any, levels: Sequence[float] = (0.05, 0.5, 0.95)) -> SaeSum
     std = np.sqrt(np.divide(dev2, count - 1, out=np.full(count.shape, np.nan), where=count > 1))
     ranked = np.sort(x, axis=0)
     ranks = np.maximum(np.ceil(q * E).astype(int) - 1, 0)  # nearest rank
+    diverged = (E - count).astype(np.int64)  # read-only like every other field
+    diverged.setflags(write=False)
     return SaeSummary(
         members=E,
         levels=frozen(q),
@@ -90,5 +92,5 @@ def sae_summary(sae: Any, levels: Sequence[float] = (0.05, 0.5, 0.95)) -> SaeSum
         quantiles=frozen(ranked[ranks]),
         best=frozen(ranked[0]),
         worst=frozen(ranked[-1]),
-        diverged=frozen(E - count).astype(np.int64),
+        diverged=diverged,
     )

@@ -645,10 +645,11 @@ class TestCollapsedEqualsMatrixForm:
     def run_pair(fast, slow, plant_model, dist, bad=None):
         """Both controllers, each on its own copy of the plant.
 
-        Returns the largest relative gap of u and the highest constraint status seen.
+        Returns the largest relative gap of u, the highest constraint status seen and the
+        number of replaced measurements of every batch.
         """
         worst, pa, pb = 0.0, CascadePlant(plant_model), CascadePlant(plant_model)
-        statuses = []
+        statuses, replaced = [], []
         for j in range(dist.batches):
             for c, p in ((fast, pa), (slow, pb)):
                 c.start_batch()
@@ -659,6 +660,7 @@ class TestCollapsedEqualsMatrixForm:
                 if bad is not None and (j, t) in bad:  # a sensor fault, given to both
                     ya = yb = np.nan if np.ndim(ya) == 0 else [np.nan, *np.atleast_1d(ya)[1:]]
                 ua, ub = fast.step(ya), slow.step(yb)
+                assert np.isfinite(ua) and np.isfinite(ub), (j, t)  # max() would drop a NaN
                 worst = max(worst, abs(ua - ub) / (1.0 + abs(ub)))
                 fast.observe_inner(pa.apply(ua, d))
                 slow.observe_inner(pb.apply(ub, d))
@@ -667,7 +669,8 @@ class TestCollapsedEqualsMatrixForm:
             assert np.array_equal(fast.constraint_status, slow.constraint_status)
             assert np.array_equal(fast.replaced, slow.replaced)
             statuses.append(fast.constraint_status.max())
-        return worst, max(statuses)
+            replaced.append(int(fast.replaced.sum()))
+        return worst, max(statuses), replaced
 
     @pytest.mark.parametrize("S", [2, 3, 4])
     @pytest.mark.parametrize("extra", ["plain", "filter", "constraints", "faults", "batch0"])
@@ -692,12 +695,12 @@ class TestCollapsedEqualsMatrixForm:
         fast = IntegratedController(design, ref, b0, **kw)
         slow = MatrixIntegrated(design, ref, b0, **kw)
         bad = {(1, 5), (2, 11)} if extra == "faults" else None  # (batch, sample) of a NaN y0
-        worst, status = self.run_pair(fast, slow, plant, dist, bad)
+        worst, status, replaced = self.run_pair(fast, slow, plant, dist, bad)
         assert worst < 1e-9
         if extra == "constraints":
             assert status >= 1  # some samples solved the QP (the projection was exercised)
-        if extra == "faults":
-            assert fast.replaced.sum() == 0 and slow.k == 5  # the flags of the last batch
+        if extra == "faults":  # one NaN y0 in batches 2 and 3 (bad), each replaced by "predict"
+            assert replaced == [0, 1, 1, 0] and slow.k == 5
 
     @pytest.mark.parametrize("extra", ["plain", "constraints", "batch0"])
     def test_baseline(self, extra):
@@ -716,6 +719,6 @@ class TestCollapsedEqualsMatrixForm:
             kw["constraints"] = self.binding(free.u)
         fast = BaselineController(design, ref, b0, **kw)
         slow = MatrixBaseline(design, ref, b0, **kw)
-        worst, status = self.run_pair(fast, slow, plant, dist)
+        worst, status, _ = self.run_pair(fast, slow, plant, dist)
         assert worst < 1e-9
         assert status >= 1 or extra != "constraints"

@@ -427,8 +427,7 @@ class TestConstrainedCompiled:
         design, ref, plant, dist, batch0, keep = random_request(seed)
         rng = np.random.default_rng(seed)
         free = simulate(controller(design, ref, batch0, None, len(plant.stages)), plant, dist)
-        if free.diverged_at is not None:
-            pytest.skip("the unconstrained run diverges: no bounds to derive")
+        assert free.diverged_at is None  # every seed's unconstrained run gives bounds to derive
         cons = random_bounds(rng, design, free, kind)
         reruns = counted_reruns(monkeypatch)
         pair = both(
@@ -443,8 +442,8 @@ class TestConstrainedCompiled:
             assert stepped == 0 and acted == 0  # every batch through the kernel
         else:
             assert stepped >= acted  # a batch where a bound acted was run step by step
-        if keep == "all" and kind == "always":
-            assert acted >= 1  # the bounds do act
+        if keep == "all" and kind != "inactive":
+            assert acted >= 1  # the bounds do act (sometimes: in some batches)
 
     def test_mostly_inactive_run_goes_through_the_kernel(self, monkeypatch):
         # the paper's loop, its input growing batch by batch (free.u's maxima increase):

@@ -326,6 +326,18 @@ class TestInactive:
         assert not calls  # the solver is skipped when the closed form is feasible
         assert np.all(bounded.constraint_status == ConstraintStatus.FREE)
 
+    def test_flags_keep_their_types(self):
+        # replaced is a bool mask and constraint_status int8 codes (their docstrings), with
+        # and without constraints, read-only
+        design, T = paper_design(), 20
+        ref = PAPER.reference[70 : 70 + T + 1]
+        dist = Disturbances.draw(PAPER.disturbances, 1, T, seed=4)
+        for cons in (None, Constraints(u=Bounds(-1e6, 1e6))):
+            ctrl = IntegratedController(design, ref, constraints=cons)
+            simulate(ctrl, CascadePlant(PAPER.model), dist, engine="python")
+            assert ctrl.replaced.dtype == bool and ctrl.constraint_status.dtype == np.int8
+            assert not ctrl.replaced.flags.writeable and not ctrl.constraint_status.flags.writeable
+
     def test_three_stages_inactive(self):
         d = chain3_design()
         T = 40

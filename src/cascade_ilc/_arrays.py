@@ -16,7 +16,9 @@ __all__ = [
     "finite_matrix",
     "finite_number",
     "frozen",
+    "integer",
     "one_blas_thread",
+    "read_only",
     "real_number",
     "to_float_array",
 ]
@@ -169,6 +171,12 @@ def real_number(name: str, value: Any, error: type[Exception], *, finite: bool =
     ):
         raise error(f"{name} must be a number, got {reprlib.repr(value)}")
     return _as_float(name, value, error)
+
+
+def read_only(arr: np.ndarray) -> np.ndarray:
+    """``arr`` itself, made read-only (its dtype kept; the caller hands it over)."""
+    arr.setflags(write=False)
+    return arr
 
 
 def frozen(arr: Any) -> np.ndarray:

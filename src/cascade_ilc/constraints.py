@@ -296,9 +296,6 @@ class ConstrainedMove:
         rows = tuple(range(max(len(preds), 2))) if observed is None else tuple(observed)
         self._u_row = rows[-1] + 1 if u_row is None else u_row
         self.groups = self._groups(constraints, design, rows, T)
-        self.lowest_output = min(
-            (rows.index(int(g.name[1:])) for g in self.groups if g.level == 0), default=None
-        )
         self._tables(T)
         self._forms(design, rows)
         self._step_law = StepLaw.of(law, rows, self._u_row)
@@ -586,9 +583,10 @@ class ConstrainedMove:
         lo, hi = self._lo[t] - base, self._hi[t] - base  # lo <= P v <= hi
         if not finite:  # a quantity that overflowed is not bounded
             lo[~np.isfinite(lo)], hi[~np.isfinite(hi)] = -np.inf, np.inf
-        # check() found a bound broken: the QP (whose answer is v* if that was rounding)
         v_star = np.array(v_star)
-        v = self._qp(v_star, lo, hi)
+        if _meets(self._Pq @ v_star, lo, hi):  # check() saw a bound broken by rounding only
+            return None, ConstraintStatus.FREE
+        v = self._qp(v_star, lo, hi)  # a bound broken: one QP
         if v is not None:
             return v, ConstraintStatus.SOLVED  # the common case: one QP
         return self._dropping(v_star, lo, hi)

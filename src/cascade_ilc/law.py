@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ._arrays import finite_matrix, frozen
+from ._arrays import finite_matrix, frozen, read_only
 from .exceptions import DesignError
 from .prediction import BandedPredictor
 
@@ -127,13 +127,6 @@ class CollapsedLaw:
         for coef, window in zip(self.outputs, outputs, strict=True):
             v = v + coef @ window
         return v
-
-
-def _frozen_int(values: Any) -> np.ndarray:
-    """A read-only int64 array of ``values``."""
-    out = np.array(values, dtype=np.int64)
-    out.setflags(write=False)
-    return out
 
 
 def _embed(width: int, block: np.ndarray) -> np.ndarray:
@@ -418,10 +411,10 @@ class StepLaw:
         blocks.append((u_row, -1, _as_difference(law.moves)))  # ΔkΔt u(t-q..t-1)
         return cls(
             law=law,
-            rows=_frozen_int(rows),
+            rows=read_only(np.array(rows, dtype=np.int64)),
             error=frozen(np.array(law.error[0])),
-            last=_frozen_int(law.output_last),
-            width=_frozen_int(widths),
+            last=read_only(np.array(law.output_last, dtype=np.int64)),
+            width=read_only(np.array(widths, dtype=np.int64)),
             coef=frozen(coef),
             moves=frozen(np.array(law.moves[0])),
             form=WindowForm.of(law.M, blocks),

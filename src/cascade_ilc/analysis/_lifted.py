@@ -251,7 +251,7 @@ def lifted_map(
     Parameters
     ----------
     design : CascadeDesign or BaselineDesign
-        Solution 2 (its ``filter`` included) or Solution 1.
+        Solution 2 (its ``learning_filter`` included) or Solution 1.
     plant : Cascade
         The true plant (any orders; may differ from the design model).
     reference : array_like

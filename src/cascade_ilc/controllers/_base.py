@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .._arrays import check_size, frozen
+from .._arrays import check_size, read_only
 from ..constraints import Constraints, ConstraintStatus
 from ..exceptions import DesignError, SimulationError
 from ..faults import BatchAborted, FaultPolicy, PolicyAbort
@@ -355,8 +355,8 @@ class BatchController:
         Shape ``(S, T + 1)``, a read-only copy; reset by :meth:`start_batch`.
         """
         if self._screen is None:
-            return frozen(np.zeros((self.stages, self.T + 1), dtype=bool))
-        return frozen(self._screen.replaced.copy())
+            return read_only(np.zeros((self.stages, self.T + 1), dtype=bool))
+        return read_only(self._screen.replaced.copy())
 
     @property
     def constraint_status(self) -> np.ndarray:
@@ -366,8 +366,8 @@ class BatchController:
         read-only; reset by :meth:`start_batch`.
         """
         if self._bounded is None:
-            return frozen(np.zeros(self.T + 1, dtype=np.int8))
-        return frozen(self._bounded.status.copy())
+            return read_only(np.zeros(self.T + 1, dtype=np.int8))
+        return read_only(self._bounded.status.copy())
 
     # -- the end of a batch -----------------------------------------------------------
     def end_batch(self) -> BatchRecord:

@@ -81,7 +81,9 @@ def run() -> dict[str, float]:
         step = _time(one_more, 20)
         con.close()
         view = w.entries["solution2"]
-        series = _time(lambda: sae_series("solution2", view.k, view.sae, w.marks, max_points=2000), 10)
+        series = _time(
+            lambda: sae_series("solution2", view.k, view.sae, w.marks, max_points=2000), 10
+        )
         s = sae_series("solution2", view.k, view.sae, w.marks, max_points=2000)
         heat = _time(lambda: error_heatmap(view.profile_k, view.profiles), 10)
         hm = error_heatmap(view.profile_k, view.profiles)

@@ -61,6 +61,10 @@ class CollapsedLaw:
     moves: np.ndarray
     hessian: np.ndarray
 
+    def __getstate__(self) -> dict:
+        """Pickled without the step laws laid out from it (made again on demand)."""
+        return {k: v for k, v in self.__dict__.items() if k != "_step_laws"}
+
     def __post_init__(self) -> None:
         error = finite_matrix("error", self.error, None, None, DesignError)
         M = error.shape[0]
@@ -400,9 +404,20 @@ class StepLaw:
         Returns
         -------
         StepLaw
-            The layout.
+            The layout; the same object for the same law and rows while the law lives
+            (a step law is immutable, so controllers of one design share it).
         """
-        rows = tuple(int(r) for r in rows[: len(law.outputs)])
+        key = (tuple(int(r) for r in rows[: len(law.outputs)]), int(u_row))
+        per_law = law.__dict__.get("_step_laws")
+        if per_law is None:  # kept on the law itself: it lives and dies with the law
+            per_law = {}
+            object.__setattr__(law, "_step_laws", per_law)
+        if key not in per_law:
+            per_law[key] = cls._new(law, *key)
+        return per_law[key]
+
+    @classmethod
+    def _new(cls, law: CollapsedLaw, rows: tuple[int, ...], u_row: int) -> StepLaw:
         widths = [c.shape[1] for c in law.outputs]
         coef = np.zeros((len(widths), max([1, *widths])))
         for i, c in enumerate(law.outputs):

@@ -1057,7 +1057,13 @@ class TestSpecializedKernels:
 
     @pytest.fixture(autouse=True)
     def always(self, monkeypatch):
+        from cascade_ilc import _kernels
+
         monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)  # every run specializes
+        # no kernel loaded yet in this process: a kernel the test finds loaded, it loaded
+        # (the files and numba's disk cache stay, so nothing recompiles)
+        monkeypatch.setattr(_kernels, "_LOADED", {})
+        monkeypatch.setattr(_kernels, "_FAILED", set())
 
     def specialized(self, design, plant, observed=None):
         from cascade_ilc import _kernels

@@ -198,7 +198,7 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
                 while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
                     i += 1
                 continue
-            if whole is not None and chunk == K:  # the caller's array, whole
+            if whole is not None:  # the caller's array, whole (one block: chunk == K)
                 block = whole
             else:
                 block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)

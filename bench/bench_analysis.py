@@ -150,7 +150,7 @@ def analyze_stages() -> dict:
     sc = load_scenario(Path(__file__).parent.parent / "examples" / "paper.toml")
     K = cli.ANALYZE_BATCHES
     work = {
-        "analysis": lambda key: cli.analyze_scenario(sc, key, batches=K),
+        "analysis": lambda key: analyze_scenario(sc, key, batches=K),
         "noise-free run": lambda key: cli._noise_free_run(sc, key, K),
         "tuning maps": lambda key: cli._tuning(sc, key),
         "largest perturbation": lambda key: cli._margin(sc, key),

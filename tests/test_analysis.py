@@ -574,6 +574,29 @@ class TestRobustness:
         assert rob.converges == all(v.kind == "converges" for v in each)
         assert rob.to_dict()["plants"] == len(plants)
 
+    def test_plants_of_equal_coefficients_are_analysed_once(self, monkeypatch):
+        real, seen = _robustness._analyze, []
+
+        def counted(law, plant, *args, **kwargs):
+            seen.append(plant)
+            return real(law, plant, *args, **kwargs)
+
+        monkeypatch.setattr(_robustness, "_analyze", counted)
+        design = design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001)
+        ref = step_reference(20)
+        # p = 0: every draw is the centre, with its own arrays (only the coefficients agree)
+        same = uncertainty_set(TWO_MODEL, 0.0, samples=3, seed=1)
+        other = uncertainty_set(TWO_MODEL, 0.15, samples=1, seed=1)[1]
+        plants = [*same, other, same[0]]
+        rob = robustness(design, plants, ref, batches=5)
+        assert len(seen) == 2  # the centre and the perturbed plant
+        assert same[1] is not same[0] and same[1].stages[0].A is not same[0].stages[0].A
+        monkeypatch.setattr(_robustness, "_analyze", real)
+        for v, p in zip(rob.verdicts, plants, strict=True):  # as each on its own
+            alone = verdict(design, p, ref, batches=5)
+            assert v.kind == alone.kind and v.spectral_radius == alone.spectral_radius
+        assert rob.worst_plant["spectral_radius"] in (0, 4)  # the first of equal plants
+
     def test_largest_perturbation_brackets_the_boundary(self):
         design = design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001)
         ref = step_reference(16)

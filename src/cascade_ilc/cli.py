@@ -622,18 +622,23 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     keys = [k for k in scenario.solutions if k != "solution2-loops"]
     if "solution2-loops" in scenario.solutions and "solution2" not in keys:
         keys.append("solution2")
+    pool = _analysis_pool()
     work = {
         "analysis": lambda key: analyze_scenario(scenario, key, batches=K),
         "noise-free run": lambda key: _noise_free_run(scenario, key, K),
-        "tuning maps": lambda key: _tuning(scenario, key),
+        "tuning maps": lambda key: _tuning(scenario, key, pool),
         "largest perturbation": lambda key: _margin(scenario, key),
     }
     steps = [(key, what) for key in keys for what in work]
     done: dict[str, dict[str, Any]] = {what: {} for what in work}
     start = time.monotonic()
-    for i, (key, what) in enumerate(steps):
-        _stage(f"step {i + 1}/{len(steps) + 1}: {key}: {what}", start)
-        done[what][key] = work[what](key)
+    try:
+        for i, (key, what) in enumerate(steps):
+            _stage(f"step {i + 1}/{len(steps) + 1}: {key}: {what}", start)
+            done[what][key] = work[what](key)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     analyses, runs, maps, margins = (done[what] for what in work)
     _stage(f"step {len(steps) + 1}/{len(steps) + 1}: figures and analysis.json", start)
     report = {
@@ -781,7 +786,27 @@ def _repeatable(spec: Any, T: int) -> np.ndarray:
     return row
 
 
-def _tuning(scenario: Scenario, key: str) -> dict[str, Any]:
+def _analysis_pool() -> Any:
+    """A process per core for the grid points of ``analyze``'s tuning maps (None: one core).
+
+    Forked (the analysis is loaded already; nothing threaded runs yet), one BLAS thread each.
+    The points are independent: the same numbers as in this process.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from threadpoolctl import threadpool_limits
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if (cores or 1) < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        return None
+    ctx = multiprocessing.get_context("fork")
+    return ProcessPoolExecutor(
+        min(cores, 4), mp_context=ctx, initializer=threadpool_limits, initargs=(1, "blas")
+    )
+
+
+def _tuning(scenario: Scenario, key: str, executor: Any = None) -> dict[str, Any]:
     """Tuning maps around the scenario's design: (N, M), and for Solution 2 (cut-off, γ)."""
     from .analysis import tuning_map
 
@@ -811,6 +836,7 @@ def _tuning(scenario: Scenario, key: str) -> dict[str, Any]:
             learning_filter=lf,
             batches=20,
             observed=observed,
+            executor=executor,
         )
         for name, (x, y) in grids.items()
     }

@@ -154,10 +154,16 @@ def _robust(
     executor: Any = None,
     beyond: bool = True,
 ) -> Robustness:
-    """The verdict on every plant and the worst figures; ``beyond=False``: decisions only."""
-    verdicts = map_chunked(
-        executor, _plant_verdict, plants, law, ref, d, filter_on, batches, transient, beyond
+    """The verdict on every plant and the worst figures; ``beyond=False``: decisions only.
+
+    Plants with the same coefficients (e.g. every draw of ``uncertainty_set`` at ``p = 0``)
+    are analysed once: the analysis reads nothing else of a plant.
+    """
+    unique, twin = _distinct(plants)
+    found = map_chunked(
+        executor, _plant_verdict, unique, law, ref, d, filter_on, batches, transient, beyond
     )
+    verdicts = [found[i] for i in twin]
     worst, where = {}, {}
     for name in _FIGURES:
         vals = np.array([getattr(v, name) for v in verdicts], dtype=float)
@@ -169,6 +175,24 @@ def _robust(
     worst["sae_limit"], where["sae_limit"] = float(saes[i]), i
     ok = all(v.kind == "converges" for v in verdicts)
     return Robustness(verdicts=tuple(verdicts), worst=worst, worst_plant=where, converges=ok)
+
+
+def _distinct(plants: Sequence[Cascade]) -> tuple[list[Cascade], list[int]]:
+    """The plants of distinct coefficients, and the index among them of every plant."""
+    unique: list[Cascade] = []
+    index: dict[tuple, int] = {}
+    twin = []
+    for plant in plants:
+        stages = getattr(plant, "stages", None)
+        try:
+            key = tuple((st.A.tobytes(), st.B.tobytes(), st.A.size) for st in stages)
+        except (AttributeError, TypeError):  # not a Cascade: _plant_verdict says so
+            key = ("object", id(plant))
+        if key not in index:
+            index[key] = len(unique)
+            unique.append(plant)
+        twin.append(index[key])
+    return unique, twin
 
 
 def _plant_verdict(

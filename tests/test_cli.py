@@ -370,9 +370,12 @@ class TestAnalyze:
         assert main(["analyze", str(scen), "--out", str(out), "--batches", "30"]) == 0
         captured = capsys.readouterr()
         text = captured.out
-        # one progress line per stage on stderr: 4 per solution (2 here) and the figures
+        # one progress line per stage on stderr: 4 per solution (2 here) and 2 of figures;
+        # the tuning maps (started first, in the background) last, when they are awaited
         stages = [ln for ln in captured.err.splitlines() if ln.startswith("analyze: step ")]
-        assert len(stages) == 9 and "step 3/9: solution1: tuning maps" in stages[2]
+        assert len(stages) == 10 and "step 3/10: solution1: largest perturbation" in stages[2]
+        assert "step 7/10: figures of the analyses" in stages[6]
+        assert "step 8/10: solution1: tuning maps" in stages[7]
         assert "Solution 1 (non-cascade 2D-GPILC): CONVERGES" in text
         assert "Solution 2 (cascade 2D-MPC ILC): CONVERGES" in text
         report = json.loads((out / "analysis.json").read_text())

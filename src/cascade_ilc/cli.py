@@ -622,25 +622,20 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     keys = [k for k in scenario.solutions if k != "solution2-loops"]
     if "solution2-loops" in scenario.solutions and "solution2" not in keys:
         keys.append("solution2")
-    pool = _analysis_pool()
     work = {
         "analysis": lambda key: analyze_scenario(scenario, key, batches=K),
         "noise-free run": lambda key: _noise_free_run(scenario, key, K),
-        "tuning maps": lambda key: _tuning(scenario, key, pool),
         "largest perturbation": lambda key: _margin(scenario, key),
     }
-    steps = [(key, what) for key in keys for what in work]
-    done: dict[str, dict[str, Any]] = {what: {} for what in work}
     start = time.monotonic()
     try:
-        for i, (key, what) in enumerate(steps):
-            _stage(f"step {i + 1}/{len(steps) + 1}: {key}: {what}", start)
-            done[what][key] = work[what](key)
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
-    analyses, runs, maps, margins = (done[what] for what in work)
-    _stage(f"step {len(steps) + 1}/{len(steps) + 1}: figures and analysis.json", start)
+        done, names, count = _analysis_steps(scenario, keys, work, out, start)
+        analyses, runs, margins, maps = (done[what] for what in done)
+        _stage(f"step {count}/{count}: figures of the tuning maps and analysis.json", start)
+        names.update(_map_figures(scenario, maps, out))
+    except OSError as exc:
+        return _error(f"cannot write to --out {out}: {exc}")
+    files = _figure_order(analyses, maps, names)
     report = {
         "scenario": scenario.name,
         "description": scenario.description,
@@ -650,7 +645,6 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
         "solutions": {},
     }
     try:
-        files = _analysis_figures(scenario, analyses, runs, maps, out)
         for key, a in analyses.items():
             entry = a.to_dict()
             entry["name"] = SOLUTIONS[key]
@@ -674,43 +668,53 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     return 0
 
 
-def _analysis_figures(
-    scenario: Scenario, analyses: dict, runs: dict, maps: dict, out: Path
-) -> list[str]:
-    """``analyze``'s figures, saved in ``out``: their file names (OSError if not writable)."""
-    from .plotting import (  # matplotlib, only here
-        plot_learning_gain,
-        plot_poles,
-        plot_sae_prediction,
-        plot_tuning_map,
-        save_figure,
-    )
+def _analysis_figures(scenario: Scenario, analyses: dict, runs: dict, out: Path) -> dict:
+    """The analyses' figures, saved in ``out``: ``{stem: file name}`` (OSError if not writable)."""
+    from .plotting import plot_learning_gain, plot_poles, plot_sae_prediction  # matplotlib
 
-    files = []
+    figs = {}
     for key, a in analyses.items():
         label = SOLUTIONS[key]
-        figs = {
-            "poles": plot_poles(a, title=f"{scenario.name}: {label}: {a.verdict.kind}"),
-            "learning_gain": plot_learning_gain(
-                a.frequency, title=f"{scenario.name}: {label}: learning gain per batch"
-            ),
-            "sae_prediction": plot_sae_prediction(
-                a, runs[key], title=f"{scenario.name}: {label}: SAE, predicted and simulated"
-            ),
-            **{
-                f"tuning_{name}": plot_tuning_map(m, title=f"{scenario.name}: {label}")
-                for name, m in maps[key].items()
-            },
-        }
-        for kind, fig in figs.items():
-            files.append(save_figure(fig, out / f"{key}_{kind}.png").name)
+        figs[f"{key}_poles"] = plot_poles(a, title=f"{scenario.name}: {label}: {a.verdict.kind}")
+        figs[f"{key}_learning_gain"] = plot_learning_gain(
+            a.frequency, title=f"{scenario.name}: {label}: learning gain per batch"
+        )
+        figs[f"{key}_sae_prediction"] = plot_sae_prediction(
+            a, runs[key], title=f"{scenario.name}: {label}: SAE, predicted and simulated"
+        )
     if len(analyses) > 1:
-        fig = plot_learning_gain(
+        figs["learning_gain"] = plot_learning_gain(
             {SOLUTIONS[k]: a.frequency for k, a in analyses.items()},
             title=f"{scenario.name}: learning gain per batch",
         )
-        files.append(save_figure(fig, out / "learning_gain.png").name)
-    return files
+    return _saved(figs, out)
+
+
+def _map_figures(scenario: Scenario, maps: dict, out: Path) -> dict:
+    """The tuning maps' figures, saved in ``out``: ``{stem: file name}``."""
+    from .plotting import plot_tuning_map
+
+    figs = {
+        f"{key}_tuning_{name}": plot_tuning_map(m, title=f"{scenario.name}: {SOLUTIONS[key]}")
+        for key, ms in maps.items()
+        for name, m in ms.items()
+    }
+    return _saved(figs, out)
+
+
+def _saved(figs: dict, out: Path) -> dict:
+    from .plotting import save_figure
+
+    return {stem: save_figure(fig, out / f"{stem}.png").name for stem, fig in figs.items()}
+
+
+def _figure_order(analyses: dict, maps: dict, names: dict) -> list[str]:
+    """``analyze``'s figure files in their order: per solution, then the joint one."""
+    kinds = ["poles", "learning_gain", "sae_prediction"]
+    stems = [
+        f"{k}_{kind}" for k in analyses for kind in [*kinds, *(f"tuning_{n}" for n in maps[k])]
+    ]
+    return [names[s] for s in [*stems, "learning_gain"] if s in names]
 
 
 def _say_analysis(
@@ -786,6 +790,43 @@ def _repeatable(spec: Any, T: int) -> np.ndarray:
     return row
 
 
+def _analysis_steps(
+    scenario: Scenario, keys: list[str], work: dict, out: Path, start: float
+) -> tuple[dict[str, dict[str, Any]], dict, int]:
+    """``work`` for every solution, the analyses' figures, then the tuning maps.
+
+    Returns ``{what: {key: result}}``, the figures' ``{stem: file name}`` and the count of
+    steps (with the last one, left to the caller). The tuning maps (most of the time)
+    start first, in the background on a process per core (:func:`_analysis_pool`), and the
+    other steps run here meanwhile; each step prints its line when it starts here (a
+    map's when its result is awaited).
+    """
+    from ._executor import workers_of
+
+    pool = _analysis_pool()
+    background = ThreadPoolExecutor(1) if pool is not None else None
+    if pool is not None:
+        _stage(f"tuning maps on {workers_of(pool)} processes, beside the steps below", start)
+    maps = {key: background.submit(_tuning, scenario, key, pool) for key in keys} if pool else {}
+    steps = [(key, what) for key in keys for what in work]
+    steps += [("", "figures of the analyses"), *((k, "tuning maps") for k in keys)]
+    done: dict[str, dict[str, Any]] = {what: {} for what in [*work, "tuning maps"]}
+    try:
+        for i, (key, what) in enumerate(steps):
+            _stage(f"step {i + 1}/{len(steps) + 1}: {key + ': ' if key else ''}{what}", start)
+            if what in work:
+                done[what][key] = work[what](key)
+            elif key:
+                done[what][key] = maps[key].result() if maps else _tuning(scenario, key)
+            else:  # while the maps finish
+                names = _analysis_figures(scenario, done["analysis"], done["noise-free run"], out)
+    finally:
+        if pool is not None:  # on an error here, the maps' pending points are dropped
+            pool.shutdown(cancel_futures=True)
+            background.shutdown(cancel_futures=True)
+    return done, names, len(steps) + 1
+
+
 def _analysis_pool() -> Any:
     """A process per core for the grid points of ``analyze``'s tuning maps (None: one core).
 
@@ -801,9 +842,11 @@ def _analysis_pool() -> Any:
     if (cores or 1) < 2 or "fork" not in multiprocessing.get_all_start_methods():
         return None
     ctx = multiprocessing.get_context("fork")
-    return ProcessPoolExecutor(
+    pool = ProcessPoolExecutor(
         min(cores, 4), mp_context=ctx, initializer=threadpool_limits, initargs=(1, "blas")
     )
+    pool.submit(int).result()  # every worker is forked now, before any thread starts here
+    return pool
 
 
 def _tuning(scenario: Scenario, key: str, executor: Any = None) -> dict[str, Any]:

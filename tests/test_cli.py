@@ -363,6 +363,27 @@ noise = 0.5
 
 
 class TestAnalyze:
+    def test_tuning_maps_on_the_pool_are_those_of_one_process(self):
+        import tomllib
+
+        from cascade_ilc import cli
+        from cascade_ilc.scenarios import scenario_from_dict
+
+        sc = scenario_from_dict(tomllib.loads(SMALL))
+        pool = cli._analysis_pool()
+        if pool is None:
+            pytest.skip("one core: analyze runs the maps in its own process")
+        try:
+            on_pool = cli._tuning(sc, "solution2", pool)
+        finally:
+            pool.shutdown()
+        alone = cli._tuning(sc, "solution2")
+        for name, m in alone.items():  # every figure equal, to the bit
+            other = on_pool[name]
+            assert m.verdict.tolist() == other.verdict.tolist()
+            for fig in ("spectral_radius", "transient_growth", "sae_limit", "time_radius"):
+                np.testing.assert_array_equal(getattr(m, fig), getattr(other, fig))
+
     def test_report_figures_and_verdicts(self, tmp_path, capsys):
         scen = tmp_path / "small.toml"
         scen.write_text(SMALL)

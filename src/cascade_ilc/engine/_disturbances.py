@@ -147,69 +147,92 @@ class _Reader:
         self.sel = range(0, 1) if source.shared else range(e0, e1)
         draw = source.draw
         self.rngs = [draw._streams(e) for e in self.sel] if draw is not None else None
-        self.repeatable: dict[int, np.ndarray] = {}
+        self.repeatable: dict[int, tuple[np.ndarray, float]] = {}
 
-    def fixed(self, i: int, spec: SignalSpec) -> np.ndarray:
+    def fixed(self, i: int, spec: SignalSpec) -> tuple[np.ndarray, float]:
+        """Stage ``i``'s repeatable part and the factor of its draws (``nan``: see below).
+
+        The factor is ``2 noise`` (uniform) or ``noise`` (gaussian); it is ``nan`` when
+        ``max |base|`` plus the reach of the noise (``noise``, or 40 standard deviations)
+        may overflow, and the block is then left to ``realize``, which checks.
+        """
         if i not in self.repeatable:
-            self.repeatable[i] = spec.repeatable(self.src.T)
+            base = spec.repeatable(self.src.T)
+            uniform = spec.noise_kind == "uniform"
+            with np.errstate(over="ignore"):  # an overflowing bound is the case handled
+                scale = 2.0 * spec.noise if uniform else spec.noise
+                bound = float(np.max(np.abs(base))) + scale * (1.0 if uniform else 40.0)
+            self.repeatable[i] = (base, scale if math.isfinite(bound) else math.nan)
         return self.repeatable[i]
 
     def draw_into(self, out: np.ndarray, i: int, spec: SignalSpec, rng: Any) -> None:
         """``spec.realize`` (without a values table) written into ``out``: the same numbers.
 
         ``realize`` computes ``base + noise * n`` with ``n = uniform(-1, 1) = -1 + 2 r``
-        or ``standard_normal()``; here the draws go straight into ``out`` and the
-        arithmetic is done in place, in the same order. A stage without noise draws
-        nothing (``realize`` would multiply its draws by 0; every stage has its own
-        stream, so the others do not change).
+        (``r = rng.random()``) or ``n = standard_normal()``. Here the draws go straight
+        into ``out`` and the arithmetic is done in place; uniform noise as ``base +
+        (2 noise) (r - 0.5)``, one pass fewer and the same number to the bit (``r`` is a
+        multiple of ``2**-53`` in ``[0, 1)``, so ``r - 0.5`` and ``-1 + 2 r`` are exact,
+        and ``noise (2 r - 1)`` and ``(2 noise) (r - 0.5)`` are one exact product
+        rounded once). A stage without noise draws nothing (``realize`` would multiply
+        its draws by 0; every stage has its own stream, so the others do not change).
         """
-        base = self.fixed(i, spec)
+        base, scale = self.fixed(i, spec)
         if spec.noise == 0:
             out[:] = base
-            return
-        with np.errstate(over="ignore"):  # an overflowing bound is the case handled below
-            reach = spec.noise * (1.0 if spec.noise_kind == "uniform" else 40.0)
-            bound = float(np.max(np.abs(base))) + reach
-        if not math.isfinite(bound):  # may overflow: realize checks and says so
+        elif math.isnan(scale):  # may overflow: realize checks and says so
             out[:] = spec.realize(out.shape[0], self.src.T, rng)
-            return
-        if spec.noise_kind == "uniform":
-            rng.random(out=out)
-            out *= 2.0
-            out -= 1.0
         else:
-            rng.standard_normal(out=out)
-        out *= spec.noise
-        out += base
+            if spec.noise_kind == "uniform":
+                rng.random(out=out)
+                out -= 0.5
+            else:
+                rng.standard_normal(out=out)
+            out *= scale
+            out += base
 
-    def block(self, k0: int, k1: int) -> np.ndarray:
+    def block(
+        self, k0: int, k1: int, out: np.ndarray | None = None, whole: bool = True
+    ) -> np.ndarray:
+        """Batches ``k0 .. k1 - 1``, read-only; drawn ones written into ``out`` if given.
+
+        ``out`` is a writable C-ordered array of the block's shape. With ``whole=False``
+        it holds a block this reader drew before, and the rows of a stage that is its
+        repeatable part alone (no noise, no values table) are left as they are.
+        """
         src = self.src
         if self.rngs is None:
-            whole = src.whole()
-            if whole is not None and (k0, k1) == (0, src.batches):
-                return whole
-            out = np.stack([src.items[e].d[:, k0:k1] for e in self.sel])
-        else:
-            out = np.empty((len(self.sel), src.stages, k1 - k0, src.T + 1))
-            for j, rngs in enumerate(self.rngs):
-                for i, (spec, rng) in enumerate(zip(src.draw.specs, rngs, strict=True)):
-                    try:
-                        if spec.values is None:
-                            self.draw_into(out[j, i], i, spec, rng)
-                        else:
-                            out[j, i] = spec.realize(k1 - k0, src.T, rng, first=k0)
-                    except SimulationError as exc:
-                        raise SimulationError(f"d{i}: {exc}") from None
-        out.setflags(write=False)
-        return out
+            given = src.whole()
+            if given is not None and (k0, k1) == (0, src.batches):
+                return given
+            block = np.stack([src.items[e].d[:, k0:k1] for e in self.sel])
+            block.setflags(write=False)
+            return block
+        block = np.empty((len(self.sel), src.stages, k1 - k0, src.T + 1)) if out is None else out
+        for j, rngs in enumerate(self.rngs):
+            for i, (spec, rng) in enumerate(zip(src.draw.specs, rngs, strict=True)):
+                try:
+                    if spec.values is not None:
+                        block[j, i] = spec.realize(k1 - k0, src.T, rng, first=k0)
+                    elif whole or spec.noise != 0:
+                        self.draw_into(block[j, i], i, spec, rng)
+                except SimulationError as exc:
+                    raise SimulationError(f"d{i}: {exc}") from None
+        view = block.view()
+        view.setflags(write=False)
+        return view
 
 
 class _Blocks:
     """Disturbance blocks in the order of a plan, the next one drawn meanwhile.
 
-    With ``threaded``, one worker thread draws (numpy's generators release the GIL,
-    and so does the compiled kernel): while the kernel runs a block, the next is
-    drawn. Draws stay in plan order, so the numbers do not depend on it.
+    Drawn blocks are written into one buffer allocated once (two halves in turn when
+    threaded: a block is not read any more once the next one is asked for), so a
+    repeatable-only stage is written once per half, and memory is not taken and given
+    back block after block. With ``threaded``, one worker thread draws the next block
+    while the kernel runs this one (numpy's generators and arithmetic release the GIL,
+    and so does the compiled kernel); the first block is drawn on the calling thread.
+    Draws stay in plan order, so the numbers do not depend on it.
     """
 
     def __init__(self, source: _Source, *, threaded: bool):
@@ -217,6 +240,9 @@ class _Blocks:
         self.reader: tuple[int, _Reader] | None = None
         self.pool = ThreadPoolExecutor(max_workers=1) if threaded else None
         self.pending: tuple[tuple[int, ...], Future] | None = None
+        self.space: np.ndarray | None = None  # (halves, size of the first block)
+        self.held: list[tuple[Any, ...]] = [(), ()]  # (reader, shape) drawn in each half
+        self.turn = 0
 
     def __enter__(self) -> _Blocks:
         return self
@@ -225,23 +251,45 @@ class _Blocks:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
+    def _buffer(self, reader: _Reader, shape: tuple[int, ...]) -> tuple[np.ndarray, bool]:
+        """Space for a block of ``shape``; whether it holds ``reader``'s last one there."""
+        size = math.prod(shape)
+        if self.space is None:  # the first block is the largest of the plan
+            self.space = np.empty((1 if self.pool is None else 2, size))
+        if size > self.space.shape[1]:
+            return np.empty(shape), False
+        half, self.turn = self.turn, (self.turn + 1) % self.space.shape[0]
+        again = self.held[half] == (reader, shape)
+        self.held[half] = (reader, shape)
+        return self.space[half, :size].reshape(shape), again
+
     def _draw(self, item: tuple[int, int, int, int]) -> np.ndarray:
         e0, e1, k0, k1 = item
         if self.reader is None or self.reader[0] != e0:
             self.reader = (e0, self.src.open(e0, e1))
-        return self.reader[1].block(k0, k1)
+        reader = self.reader[1]
+        if reader.rngs is None:
+            return reader.block(k0, k1)
+        shape = (len(reader.sel), self.src.stages, k1 - k0, self.src.T + 1)
+        out, again = self._buffer(reader, shape)
+        return reader.block(k0, k1, out, whole=not again)
 
     def get(self, item: tuple[int, ...], following: tuple[int, ...] | None) -> np.ndarray:
-        """The block of ``item``; starts drawing ``following`` before returning."""
+        """The block of ``item``; starts drawing ``following`` before returning.
+
+        A block the worker has not started yet (on a busy machine it may have had no
+        core) is taken back and drawn here: the caller never waits for an idle thread.
+        """
         if self.pool is None:
             return self._draw(item)
         ahead, self.pending = self.pending, None
-        if ahead is not None and ahead[0] == item:
-            block = ahead[1].result()
-        else:
-            if ahead is not None:
-                ahead[1].result()  # a guess that is not needed: let it finish first
-            block = self.pool.submit(self._draw, item).result()
+        block = None
+        if ahead is not None and not ahead[1].cancel():
+            block = ahead[1].result()  # the worker started it: let it finish
+            if ahead[0] != item:  # a guess that is not needed
+                block = None
+        if block is None:
+            block = self._draw(item)  # nothing else is drawing now
         if following is not None:
             self.pending = (following, self.pool.submit(self._draw, following))
         return block

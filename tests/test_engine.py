@@ -10,6 +10,8 @@ relative, with the same divergence rule, and leave the controller in the same st
 import dataclasses
 import subprocess
 import sys
+import threading
+import typing
 import warnings
 
 import numpy as np
@@ -22,7 +24,7 @@ from cascade_ilc.constraints import Bounds, Constraints
 from cascade_ilc.controllers import BaselineController, BatchRecord, IntegratedController
 from cascade_ilc.design import design_baseline, design_cascade
 from cascade_ilc.engine import DisturbanceDraw, perturbed_plants, sae_summary
-from cascade_ilc.engine._disturbances import _Source
+from cascade_ilc.engine._disturbances import _Blocks, _Source
 from cascade_ilc.engine._flat import _plants_of
 from cascade_ilc.exceptions import SimulationError
 from cascade_ilc.faults import FaultPolicy
@@ -1376,3 +1378,221 @@ class TestMoreMutationKillers:
             assert_both_agree(both(design, ref, PAPER.plant, dist))
             assert len(compiled._BANDS) <= 8  # the cache's size
         assert len(compiled._BANDS) == 8
+
+
+class TestDrawnBlocks:
+    """DisturbanceDraw through the kernel: the numbers of Disturbances.draw, block by block.
+
+    Drawn blocks are written into one buffer of two halves (engine._disturbances._Blocks),
+    the next one drawn on a worker thread while the kernel runs this one.
+    """
+
+    T = 20
+    # one of each kind of stage (SignalSpec's docstring), beside a noisy d1
+    KINDS: typing.ClassVar = {
+        "uniform with offset": SignalSpec(offset=0.5, noise=2.0),
+        "gaussian with sinusoid": SignalSpec(
+            sinusoids=((1.0, 0.3, 0.2),), noise=0.7, noise_kind="gaussian"
+        ),
+        "no noise: sinusoid alone": SignalSpec(sinusoids=((5.0, 0.05, 0.0),)),
+        "no noise at all": SignalSpec(),
+        "values repeated + noise": SignalSpec(values=np.linspace(-1.0, 1.0, 21), noise=0.3),
+        "values per batch": SignalSpec(values=np.arange(9 * 21.0).reshape(9, 21) / 50),
+        "large gaussian (realize's path)": SignalSpec(noise=1e307, noise_kind="gaussian"),
+        "uniform with an awkward amplitude": SignalSpec(offset=-1e-7, noise=1.0 / 3.0),
+    }
+
+    def test_the_numbers_recorded_before_the_change(self):
+        # Disturbances.draw(specs, 2, 2, 11) printed by main at 90e7e26 (float.hex), before
+        # drawing went into buffers: a run drawn batch by batch gives the same numbers
+        specs = (
+            SignalSpec(offset=0.5, noise=2.0),
+            SignalSpec(sinusoids=((1.0, 0.3, 0.2),), noise=0.7, noise_kind="gaussian"),
+        )
+        recorded = [
+            "0x1.07eb1175711bdp+1", "0x1.dc053ceae2592p+0", "0x1.2acf97f243e3cp+0",
+            "-0x1.29b8f842c1cd0p-1", "0x1.4d7bc24a53848p+0", "-0x1.29856a09ed828p-2",
+            "0x1.3124b385309bap-1", "-0x1.87f4e8453bb98p-4", "0x1.211279b2ead48p+0",
+            "-0x1.1300ecf27d1b0p-2", "0x1.0a2460e536988p-1", "-0x1.e593285186132p-2",
+        ]  # fmt: skip
+        expected = np.array([float.fromhex(x) for x in recorded]).reshape(2, 2, 3)
+        np.testing.assert_array_equal(Disturbances.draw(specs, 2, 2, 11).d, expected)
+        reader = _Source(DisturbanceDraw(specs, 2, 11), 2).open(0, 1)
+        drawn = np.concatenate([reader.block(0, 1)[0], reader.block(1, 2)[0]], axis=1)
+        np.testing.assert_array_equal(drawn, expected)
+
+    @pytest.mark.parametrize("kind", list(KINDS))
+    @pytest.mark.parametrize("K, per_block", [(1, 1), (7, 3), (9, 2), (9, 9)])
+    def test_drawn_equals_given(self, monkeypatch, kind, K, per_block):
+        # simulate with DisturbanceDraw(specs, K, seed) is simulate with
+        # Disturbances.draw(specs, K, T, seed) (DisturbanceDraw's docstring), to the bit:
+        # the kernel reads the same d; K = 7 in blocks of 3 leaves a shorter last block
+        specs = (self.KINDS[kind], SignalSpec(noise=1.5))
+        T, ref = self.T, step_ref(self.T)
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * (T + 1) * 8 * per_block)
+        given = simulate(
+            controller(paper_cascade(), ref), PAPER.plant, Disturbances.draw(specs, K, T, 5)
+        )
+        drawn = simulate(
+            controller(paper_cascade(), ref), PAPER.plant, DisturbanceDraw(specs, K, 5)
+        )
+        for name in ("d", "y", "u", "sae"):
+            np.testing.assert_array_equal(getattr(drawn, name), getattr(given, name))
+
+    @pytest.mark.parametrize("threaded", [False, True])
+    def test_blocks_of_a_plan_are_the_draw(self, threaded):
+        # _Blocks hands out the plan's blocks in order, from one buffer reused: copies of
+        # them are Disturbances.draw's, every kind of stage, several members (seeds)
+        specs = (*tuple(self.KINDS.values())[:4], self.KINDS["values per batch"])
+        T, K, seeds = self.T, 9, (3, 4, 5)
+        source = _Source(DisturbanceDraw(specs, K, seeds), T)
+        plan = [
+            (e0, e0 + 2 if e0 == 0 else 3, k0, min(K, k0 + 4)) for e0 in (0, 2) for k0 in (0, 4, 8)
+        ]
+        got = np.empty((3, len(specs), K, T + 1))
+        with _Blocks(source, threaded=threaded) as blocks:
+            for i, (e0, e1, k0, k1) in enumerate(plan):
+                block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
+                assert not block.flags.writeable
+                got[e0:e1, :, k0:k1] = block
+        for e, seed in enumerate(seeds):
+            np.testing.assert_array_equal(got[e], Disturbances.draw(specs, K, T, seed).d)
+
+    def test_a_block_the_worker_has_not_started_is_drawn_here(self, monkeypatch):
+        # _Blocks.get: a pending block that has not started (the worker is held busy here,
+        # as a loaded machine may hold it) is taken back and drawn on the calling thread;
+        # one the worker has finished is used as it is. Same numbers either way
+        specs, T, K = NOISE3, self.T, 6
+        plan = [(0, 1, k, k + 1) for k in range(K)]
+        expected = Disturbances.draw(specs, K, T, 2).d
+        where = []
+        real = _Blocks._draw
+        monkeypatch.setattr(
+            _Blocks,
+            "_draw",
+            lambda self, item: where.append(threading.current_thread()) or real(self, item),
+        )
+        for busy in (True, False):
+            where.clear()
+            gate = threading.Event()
+            with _Blocks(_Source(DisturbanceDraw(specs, K, 2), T), threaded=True) as blocks:
+                if busy:
+                    blocks.pool.submit(gate.wait, 10)  # bounded, should get() ever wait
+                try:
+                    for i, item in enumerate(plan):
+                        if not busy and blocks.pending is not None:
+                            blocks.pending[1].result()  # let the worker finish it first
+                        block = blocks.get(item, plan[i + 1] if i + 1 < K else None)
+                        np.testing.assert_array_equal(block[0], expected[:, i : i + 1])
+                finally:
+                    gate.set()
+            here = [t is threading.current_thread() for t in where]
+            assert here == ([True] * K if busy else [True] + [False] * (K - 1))
+
+    @pytest.mark.parametrize("wait", [False, True])
+    def test_a_guess_not_needed_is_dropped(self, wait):
+        # the driver skips the rest of a group whose members all diverged: the block drawn
+        # ahead for it is dropped, and the next group (its own streams) draws its own
+        T, K = self.T, 4
+        source = _Source(DisturbanceDraw(NOISE2, K, (6, 8)), T)
+        with _Blocks(source, threaded=True) as blocks:
+            blocks.get((0, 1, 0, 2), (0, 1, 2, 4))
+            if wait:
+                blocks.pending[1].result()  # drawn ahead already, or taken back
+            block = blocks.get((1, 2, 0, 2), (1, 2, 2, 4))
+            np.testing.assert_array_equal(block[0], Disturbances.draw(NOISE2, K, T, 8).d[:, :2])
+
+    def test_a_stage_without_noise_is_not_drawn(self, monkeypatch):
+        # a zero-amplitude stage takes nothing from its stream (its generator's state is
+        # the fresh one after the run), its rows are written once per half of the buffer
+        # (and once more for the shorter last block), and a run with two such stages is
+        # the run with Disturbances.zeros, to the bit
+        from cascade_ilc.engine import _disturbances
+
+        T, K = self.T, 7
+        specs = (SignalSpec(offset=2.0), SignalSpec(noise=1.0))
+        source = _Source(DisturbanceDraw(specs, K, 0), T)
+        writes = []
+        real = _disturbances._Reader.draw_into
+        monkeypatch.setattr(
+            _disturbances._Reader,
+            "draw_into",
+            lambda self, out, i, spec, rng: writes.append(i) or real(self, out, i, spec, rng),
+        )
+        plan = [(0, 1, k0, min(K, k0 + 2)) for k0 in range(0, K, 2)]  # 2, 2, 2, 1 batches
+        with _Blocks(source, threaded=True) as blocks:
+            for i, item in enumerate(plan):
+                blocks.get(item, plan[i + 1] if i + 1 < len(plan) else None)
+            fresh = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[0])
+            assert blocks.reader[1].rngs[0][0].bit_generator.state == fresh.bit_generator.state
+        assert writes.count(0) == 3 and writes.count(1) == 4
+        monkeypatch.undo()
+        ref = step_ref(T)
+        zeros = simulate(controller(paper_cascade(), ref), PAPER.plant, Disturbances.zeros(K, T))
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * (T + 1) * 8 * 3)
+        draw = DisturbanceDraw((SignalSpec(), SignalSpec()), K, 0)
+        quiet = simulate(controller(paper_cascade(), ref), PAPER.plant, draw)
+        for name in ("d", "y", "u", "sae"):
+            np.testing.assert_array_equal(getattr(quiet, name), getattr(zeros, name))
+
+    def test_ensembles(self, monkeypatch):
+        # simulate_ensemble with a DisturbanceDraw in blocks of 3 batches of 2 members:
+        # member e is the single run with Disturbances.draw(specs, K, T, seeds[e])
+        T, K, ref = self.T, 7, step_ref(self.T)
+        specs = (SignalSpec(offset=1.0), SignalSpec(noise=2.0, noise_kind="gaussian"))
+        seeds = (9, 1, 4, 7, 2)
+        plants = perturbed_plants(PAPER.plant, len(seeds), 0.03, seed=2)
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * (T + 1) * 8 * 6)
+        monkeypatch.setattr(driver, "DRAW_BATCHES", 3)
+        ens = simulate_ensemble(
+            controller(paper_cascade(), ref), plants, DisturbanceDraw(specs, K, seeds)
+        )
+        for e, seed in enumerate(seeds):
+            given = Disturbances.draw(specs, K, T, seed)
+            single = simulate(controller(paper_cascade(), ref), plants[e], given)
+            np.testing.assert_array_equal(ens.d[e], given.d)
+            np.testing.assert_array_equal(ens.u[e], single.u)
+            np.testing.assert_array_equal(ens.sae[e], single.sae)
+
+    def test_no_thread_is_left_running(self, monkeypatch):
+        # a run stopped by an error, in the drawing (a per-batch values row that overflows
+        # in the third block, drawn ahead by the worker) or in the kernel, or cut short
+        # by an abort, leaves no worker thread behind: _Blocks joins it
+        T, K, ref = self.T, 6, step_ref(self.T)
+        values = np.zeros((K, T + 1))
+        values[5, 3] = 1e308
+        late = (SignalSpec(offset=1e308, values=values), SignalSpec(noise=1.0))
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * (T + 1) * 8 * 2)  # 3 blocks of 2
+        before = threading.active_count()
+        with pytest.raises(SimulationError, match=r"^d0: the disturbance overflows"):
+            simulate(controller(paper_cascade(), ref), PAPER.plant, DisturbanceDraw(late, K, 0))
+        assert threading.active_count() == before
+        calls = []
+
+        def failing(self, k0, d, run):
+            calls.append(k0)
+            if len(calls) == 2:
+                raise RuntimeError("stopped")
+            return real(self, k0, d, run)
+
+        real = compiled._Compiled.run
+        monkeypatch.setattr(compiled._Compiled, "run", failing)
+        with pytest.raises(RuntimeError, match="stopped"):
+            simulate(controller(paper_cascade(), ref), PAPER.plant, DisturbanceDraw(NOISE2, K, 0))
+        assert calls == [0, 2] and threading.active_count() == before
+        monkeypatch.setattr(compiled._Compiled, "run", real)
+        cut = simulate(
+            controller(paper_cascade(), ref),
+            PAPER.plant,
+            DisturbanceDraw(NOISE2, K, 0),
+            aborts={2: 7},
+        )
+        given = simulate(
+            controller(paper_cascade(), ref),
+            PAPER.plant,
+            Disturbances.draw(NOISE2, K, T, 0),
+            aborts={2: 7},
+        )
+        assert threading.active_count() == before
+        np.testing.assert_array_equal(cut.u, given.u)
+        np.testing.assert_array_equal(cut.d, given.d)

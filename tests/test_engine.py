@@ -1399,6 +1399,7 @@ class TestDrawnBlocks:
         "values repeated + noise": SignalSpec(values=np.linspace(-1.0, 1.0, 21), noise=0.3),
         "values per batch": SignalSpec(values=np.arange(9 * 21.0).reshape(9, 21) / 50),
         "large gaussian (realize's path)": SignalSpec(noise=1e307, noise_kind="gaussian"),
+        "large uniform (realize's path: 2 noise overflows)": SignalSpec(noise=1e308),
         "uniform with an awkward amplitude": SignalSpec(offset=-1e-7, noise=1.0 / 3.0),
     }
 

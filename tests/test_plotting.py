@@ -14,6 +14,7 @@ matplotlib.use("Agg")  # no display in the tests; plotting itself never touches 
 import numpy as np
 import pytest
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.image import imread
 
@@ -355,6 +356,7 @@ class TestOneDraw:
 
     def test_png_draws_once_and_leaves_the_figure_as_it_was(self, converging, tmp_path):
         fig = plot_sae(converging)
+        fig.set_layout_engine("constrained")  # as the analysis figures have
         canvas, dpi = fig.canvas, fig.dpi
         draws = []
         fig.canvas.mpl_connect("draw_event", draws.append)  # one event per full draw
@@ -386,6 +388,43 @@ class TestOneDraw:
         labels = [t.get_text() for t in fig.axes[0].get_yticklabels() if t.get_text()]
         # SAE of `diverged` spans decades: every major label is a power of ten, no mathtext
         assert labels and all(re.fullmatch("10[⁰¹²³⁴⁵⁶⁷⁸⁹⁻]+", t) for t in labels), labels
+
+
+class TestFixedLayout:
+    """Issue 10: the run's figures place their axes once (no layout engine), text inside."""
+
+    @staticmethod
+    def _texts_inside(fig) -> None:
+        fig.dpi = plotting.DPI  # as save_figure renders it
+        renderer = FigureCanvasAgg(fig).get_renderer()
+        fig.draw(renderer)
+        # the box of everything drawn (labels, titles, tick labels, legends), inches, lies
+        # within the figure (a hundredth of an inch of rounding)
+        box = fig.get_tightbbox(renderer)
+        w, h = fig.get_size_inches()
+        assert box.x0 >= -0.01 and box.y0 >= -0.01, box
+        assert box.x1 <= w + 0.01 and box.y1 <= h + 0.01, (box, w, h)
+
+    def test_outputs_with_inner_panel(self, diverged):
+        fig = plot_outputs(diverged, show_inner=True, title="a long title " * 8)
+        assert fig.get_layout_engine() is None
+        self._texts_inside(fig)
+
+    @pytest.mark.parametrize("log", [False, True])
+    def test_sae_and_comparison(self, converging, diverged, log):
+        fig = plot_sae(converging, log=log, title="two\nlines")
+        assert fig.get_layout_engine() is None
+        self._texts_inside(fig)
+        self._texts_inside(plot_sae_comparison([converging, diverged]))
+
+    def test_at_most_max_markers_on_a_long_run(self):
+        # 2000 batches: the line joins all of them, markers at every second one (1000)
+        y0 = np.full((2000, 3), 90.0)
+        res = _synthetic("long", y0, None)
+        (line,) = _data_lines(plot_sae(res).axes[0])
+        assert line.get_xdata().size == 2000 and line.get_markevery() == 2
+        (line,) = _data_lines(plot_sae(_synthetic("short", y0[:1000], None)).axes[0])
+        assert line.get_markevery() == 1  # up to MAX_MARKERS batches: a marker each
 
 
 def test_pyplot_is_never_imported(tmp_path):

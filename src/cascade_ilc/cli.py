@@ -47,12 +47,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import os
 import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -420,11 +421,15 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     seed = scenario.seed if args.seed is None else args.seed
     if (failed := _out_ready(out)) is not None:
         return failed
-    results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
-    try:
-        verdicts, written = _write(scenario, results, out, batches=batches, seed=seed, paper=paper)
-    except OSError as exc:
-        return _error(f"cannot write to --out {out}: {exc}")
+    with _worker() as pool:  # the verdicts beside the runs, the figures and the signals
+        pending = pool.submit(_verdicts, scenario, list(scenario.solutions))
+        results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
+        try:
+            verdicts, written = _write(
+                scenario, results, out, pending, batches=batches, seed=seed, paper=paper
+            )
+        except OSError as exc:
+            return _error(f"cannot write to --out {out}: {exc}")
     for note in scenario.notes:
         _say(f"note: {note}")
     _say(_table(results))
@@ -447,10 +452,23 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     return 0
 
 
+def _worker() -> Executor:
+    """Where :func:`_execute` computes the verdicts while it runs and draws.
+
+    A forked process where the platform forks (the verdicts are about 2 s of CPU for the
+    paper's Solution 2: on a second core they cost no wall time, issue 10), else a
+    thread (numpy's products release the GIL). Forked before numba is loaded.
+    """
+    if "fork" in multiprocessing.get_all_start_methods():
+        return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"))
+    return ThreadPoolExecutor(max_workers=1)
+
+
 def _write(
     scenario: Scenario,
     results: dict[str, SimulationResult],
     out: Path,
+    pending: Future,
     *,
     batches: int,
     seed: int,
@@ -458,14 +476,11 @@ def _write(
 ) -> tuple[dict[str, Verdict], list[str]]:
     """Write the figures, the signals and the report; return the verdicts and the file names.
 
-    The verdicts (:func:`_verdicts`, mostly numpy products that release the GIL) are computed
-    in a second thread while the figures are drawn and the signals written.
+    ``pending`` gives the verdicts (:func:`_verdicts`, started before the runs).
     """
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(_verdicts, scenario, list(results))
-        figures = _figures(results, out, paper=paper, name=scenario.name)
-        _write_signals(scenario, results, out)
-        verdicts = pending.result()
+    figures = _figures(results, out, paper=paper, name=scenario.name)
+    _write_signals(scenario, results, out)
+    verdicts = pending.result()
     report = _report(scenario, results, batches=batches, seed=seed, figures=figures)
     for key, v in verdicts.items():
         report["solutions"][key]["verdict"] = v.to_dict()

@@ -48,6 +48,8 @@ FIGSIZE = (7.0, 4.0)
 LOG_RANGE = 1e3
 #: Resolution of saved PNG files.
 DPI = 150
+#: zlib level of saved PNG files (1: fastest; matplotlib's default is 6).
+PNG_COMPRESSION = 1
 #: Highest resolution accepted (a 7 x 4 inch figure is then 70000 x 40000 pixels).
 MAX_DPI = 10_000
 _SUFFIXES = (".png", ".svg")
@@ -119,13 +121,14 @@ def _heading(text: str, width: int = TITLE_WIDTH) -> str:
 
 
 def _new_axes(
-    ax: Axes | Sequence[Axes] | None, nrows: int = 1
+    ax: Axes | Sequence[Axes] | None, nrows: int = 1, layout: str | None = "constrained"
 ) -> tuple[Figure | SubFigure, list[Axes]]:
-    """Make a figure with ``nrows`` stacked axes sharing x, or check the caller's axes."""
+    """Make a figure with ``nrows`` stacked axes sharing x, or check the caller's axes.
+
+    ``layout=None``: no layout engine; the plot places its axes with :func:`_place`.
+    """
     if ax is None:
-        fig = Figure(
-            figsize=(FIGSIZE[0], FIGSIZE[1] * (1 + 0.5 * (nrows - 1))), layout="constrained"
-        )
+        fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * (1 + 0.5 * (nrows - 1))), layout=layout)
         axes = fig.subplots(nrows, 1, sharex=True, squeeze=False)[:, 0]
         return fig, list(axes)
     given = [ax] if isinstance(ax, Axes) else list(ax) if isinstance(ax, Sequence) else [ax]
@@ -135,6 +138,35 @@ def _new_axes(
         what = "one Axes" if nrows == 1 else f"a sequence of {nrows} Axes"
         raise PlottingError(f"ax must be {what} for this plot, got {len(given)}")
     return given[0].figure, given
+
+
+#: Margins of the figures :func:`_place` lays out, inches: room for the tick labels and
+#: axis label on the left (and on the right of a twin axis), the x axis below, each title
+#: line above, and between stacked axes.
+_MARGINS = {"left": 0.85, "right": 0.2, "twin": 0.75, "bottom": 0.55, "top": 0.12, "line": 0.23}
+_GAP = 0.3
+
+
+def _place(fig: Figure, axes: Sequence[Axes], *, twin: bool = False) -> None:
+    """Fixed margins around the stacked ``axes`` of a figure made by :func:`_new_axes`.
+
+    Set once from what the figure holds (title lines, a twin axis on the right) instead of
+    measuring every text as a layout engine does: the engine was most of the drawing time of
+    the run's figures (issue 10: the user's wait).
+    """
+    title = axes[0].get_title()
+    lines = title.count("\n") + 1 if title else 0
+    w, h = fig.get_size_inches()
+    m = _MARGINS
+    top = m["top"] + m["line"] * lines
+    height = (h - top - m["bottom"] - _GAP * (len(axes) - 1)) / len(axes)
+    fig.subplots_adjust(
+        left=m["left"] / w,
+        right=1.0 - (m["twin"] if twin else m["right"]) / w,
+        bottom=m["bottom"] / h,
+        top=1.0 - top / h,
+        hspace=_GAP / height,
+    )
 
 
 # --- SAE per batch: Figs. 4 and 6 --------------------------------------------------
@@ -217,6 +249,10 @@ def _mark_divergence(
         )
 
 
+#: At most this many markers on an SAE curve (about one per pixel column of a saved
+#: figure: more only overlap); the line still joins every batch.
+MAX_MARKERS = 1000
+
 #: Marker and line style of the i-th curve of a comparison, so that curves that coincide
 #: (e.g. the two realizations of Solution 2) stay visible on top of each other.
 _STYLES = (("o", "-", 4), ("x", "--", 7), ("s", ":", 3), ("^", "-.", 5))
@@ -232,6 +268,7 @@ def _draw_sae(
         k,
         _finite(result.sae),
         marker=marker,
+        markevery=-(-result.batches // MAX_MARKERS),  # ceil: at most MAX_MARKERS
         linestyle=linestyle,
         markersize=size,
         label=_plain_text(label) or None,
@@ -293,7 +330,7 @@ def plot_sae(
     result = _check_result("result", result)
     _check_flag("log", log, optional=True)
     _title(title, "", "")
-    fig, (axes,) = _new_axes(ax)
+    fig, (axes,) = _new_axes(ax, layout=None)
     if log is None:
         log = _wants_log(result.sae)
     _draw_sae(axes, result, result.label)
@@ -304,6 +341,8 @@ def plot_sae(
         _mark_divergence(axes, k, result.batches, color=_DIVERGED_COLOR, text=text, shade=True)
     if result.label:
         axes.legend(loc="best")
+    if ax is None:
+        _place(fig, [axes])
     return fig
 
 
@@ -361,7 +400,7 @@ def plot_sae_comparison(
     _check_flag("log", log)
     _title(title, "", "")
     pairs = _labelled(results)
-    fig, (axes,) = _new_axes(ax)
+    fig, (axes,) = _new_axes(ax, layout=None)
     K = max(r.batches for _, r in pairs)
     marks = []
     for i, (name, r) in enumerate(pairs):
@@ -374,6 +413,8 @@ def plot_sae_comparison(
     for k, color in marks:
         _mark_divergence(axes, k, K, color=color)
     axes.legend(loc="best")
+    if ax is None:
+        _place(fig, [axes])
     return fig
 
 
@@ -435,7 +476,7 @@ def plot_outputs(
     ks = _check_which(which, result.batches)
     _check_flag("show_inner", show_inner)
     _title(title, "", "")
-    fig, axes = _new_axes(ax, 2 if show_inner else 1)
+    fig, axes = _new_axes(ax, 2 if show_inner else 1, layout=None)
     t = np.arange(result.T + 1)
     top = axes[0]
     top.plot(
@@ -484,6 +525,8 @@ def plot_outputs(
         a.grid(True, alpha=0.4)
         a.set_xlim(0, result.T)
     axes[-1].set_xlabel("t (samples)")
+    if ax is None:
+        _place(fig, axes, twin=show_inner)
     return fig
 
 
@@ -565,6 +608,8 @@ def _save_png(fig: Figure, path: Path, dpi: float) -> None:
     rendering) to lay it out, then again with the engine off. Here the one Agg draw lays
     the figure out (the engine runs at the start of ``Figure.draw``) and renders it: the
     same positions and pixels, for about two thirds of the work (issue 10: the user's wait).
+    The pixels are compressed at zlib level :data:`PNG_COMPRESSION` (a third of the time of
+    matplotlib's level 6, for a file about a fifth larger).
     The figure keeps its own canvas and resolution; ``savefig.*`` settings of matplotlib's
     rcParams (a tight bounding box, another face colour) do not apply.
     """
@@ -573,7 +618,7 @@ def _save_png(fig: Figure, path: Path, dpi: float) -> None:
     canvas, own_dpi = fig.canvas, fig.dpi
     try:
         fig.dpi = dpi
-        FigureCanvasAgg(fig).print_png(path)
+        FigureCanvasAgg(fig).print_png(path, pil_kwargs={"compress_level": PNG_COMPRESSION})
     finally:
         fig.dpi = own_dpi
         fig.set_canvas(canvas)

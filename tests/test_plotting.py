@@ -417,14 +417,16 @@ class TestFixedLayout:
         self._texts_inside(fig)
         self._texts_inside(plot_sae_comparison([converging, diverged]))
 
-    def test_at_most_max_markers_on_a_long_run(self):
-        # 2000 batches: the line joins all of them, markers at every second one (1000)
+    def test_markers_about_a_pixel_apart_on_a_long_run(self, tmp_path):
+        # 2000 batches: the line joins all of them, markers about a pixel apart along it
         y0 = np.full((2000, 3), 90.0)
-        res = _synthetic("long", y0, None)
-        (line,) = _data_lines(plot_sae(res).axes[0])
-        assert line.get_xdata().size == 2000 and line.get_markevery() == 2
+        fig = plot_sae(_synthetic("long", y0, None))
+        (line,) = _data_lines(fig.axes[0])
+        assert line.get_xdata().size == 2000
+        assert line.get_markevery() == plotting.MARKER_SPACING
+        save_figure(fig, tmp_path / "long.png")  # draws
         (line,) = _data_lines(plot_sae(_synthetic("short", y0[:1000], None)).axes[0])
-        assert line.get_markevery() == 1  # up to MAX_MARKERS batches: a marker each
+        assert line.get_markevery() is None  # up to MAX_MARKERS batches: a marker each
 
 
 def test_pyplot_is_never_imported(tmp_path):

@@ -421,12 +421,14 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     seed = scenario.seed if args.seed is None else args.seed
     if (failed := _out_ready(out)) is not None:
         return failed
-    with _worker() as pool:  # the verdicts beside the runs, the figures and the signals
+    with _workers() as pool:  # the verdicts and the figures beside the runs and the signals
         pending = pool.submit(_verdicts, scenario, list(scenario.solutions))
+        pool.submit(_import_plotting)  # while the runs load their kernels
         results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
+        drawn = pool.submit(_figures, results, out, paper=paper, name=scenario.name)
         try:
             verdicts, written = _write(
-                scenario, results, out, pending, batches=batches, seed=seed, paper=paper
+                scenario, results, out, pending, drawn, batches=batches, seed=seed
             )
         except OSError as exc:
             return _error(f"cannot write to --out {out}: {exc}")
@@ -452,42 +454,49 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     return 0
 
 
-def _worker() -> Executor:
-    """Where :func:`_execute` computes the verdicts while it runs and draws.
+def _workers() -> Executor:
+    """Where :func:`_execute` computes the verdicts and draws the figures while it runs.
 
-    A forked process where the platform forks (the verdicts are about 2 s of CPU for the
-    paper's Solution 2: on a second core they cost no wall time, issue 10), else a
-    thread (numpy's products release the GIL). Forked before numba is loaded.
+    Two forked processes where the platform forks, else two threads. The verdicts are
+    about 2 s of CPU for the paper's Solution 2, the figures about 1 s and numba's start
+    about 1 s: in processes they run on both cores at once (issue 10: the user's wait).
+    Forked at the first task, before numba is loaded in this process.
     """
     if "fork" in multiprocessing.get_all_start_methods():
-        return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"))
-    return ThreadPoolExecutor(max_workers=1)
+        return ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("fork"))
+    return ThreadPoolExecutor(max_workers=2)
+
+
+def _import_plotting() -> None:
+    """Import matplotlib's parts for :func:`_figures` (in a worker, ahead of the figures)."""
+    from . import plotting  # noqa: F401
 
 
 def _write(
     scenario: Scenario,
     results: dict[str, SimulationResult],
     out: Path,
-    pending: Future,
+    verdicts: Future,
+    figures: Future,
     *,
     batches: int,
     seed: int,
-    paper: bool,
 ) -> tuple[dict[str, Verdict], list[str]]:
-    """Write the figures, the signals and the report; return the verdicts and the file names.
+    """Write the signals and the report; return the verdicts and the file names.
 
-    ``pending`` gives the verdicts (:func:`_verdicts`, started before the runs).
+    ``verdicts`` and ``figures`` give :func:`_verdicts` and :func:`_figures` (started in
+    the workers of :func:`_workers`).
     """
-    figures = _figures(results, out, paper=paper, name=scenario.name)
     _write_signals(scenario, results, out)
-    verdicts = pending.result()
-    report = _report(scenario, results, batches=batches, seed=seed, figures=figures)
-    for key, v in verdicts.items():
+    files = figures.result()
+    found = verdicts.result()
+    report = _report(scenario, results, batches=batches, seed=seed, figures=files)
+    for key, v in found.items():
         report["solutions"][key]["verdict"] = v.to_dict()
     (out / "results.json").write_text(
         json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
     )
-    return verdicts, ["results.json", "signals.npz", *figures]
+    return found, ["results.json", "signals.npz", *files]
 
 
 def _write_signals(scenario: Scenario, results: dict[str, SimulationResult], out: Path) -> None:

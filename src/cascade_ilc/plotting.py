@@ -145,6 +145,10 @@ def _new_axes(
 #: line above, and between stacked axes.
 _MARGINS = {"left": 0.85, "right": 0.2, "twin": 0.75, "bottom": 0.55, "top": 0.12, "line": 0.23}
 _GAP = 0.3
+#: Title height over its axes, in axes fraction: given, so that matplotlib does not
+#: measure every tick label to move the title above them (the run's axes have none on
+#: top; this was a fifth of the drawing time).
+_TITLE_Y = 1.0
 
 
 def _place(fig: Figure, axes: Sequence[Axes], *, twin: bool = False) -> None:
@@ -249,9 +253,12 @@ def _mark_divergence(
         )
 
 
-#: At most this many markers on an SAE curve (about one per pixel column of a saved
-#: figure: more only overlap); the line still joins every batch.
+#: Beyond this many batches, the markers of an SAE curve are spaced along the curve by
+#: :data:`MARKER_SPACING` of the axes' diagonal (about a pixel of a saved figure: closer
+#: ones only overlap; where the curve is steep, as over the first batches, each batch
+#: keeps its marker); the line still joins every batch.
 MAX_MARKERS = 1000
+MARKER_SPACING = 0.001
 
 #: Marker and line style of the i-th curve of a comparison, so that curves that coincide
 #: (e.g. the two realizations of Solution 2) stay visible on top of each other.
@@ -268,7 +275,7 @@ def _draw_sae(
         k,
         _finite(result.sae),
         marker=marker,
-        markevery=-(-result.batches // MAX_MARKERS),  # ceil: at most MAX_MARKERS
+        markevery=None if result.batches <= MAX_MARKERS else MARKER_SPACING,
         linestyle=linestyle,
         markersize=size,
         label=_plain_text(label) or None,
@@ -292,7 +299,7 @@ def _style_sae_axes(ax: Axes, K: int, log: bool, title: str) -> None:
     if log:
         ax.grid(True, which="minor", alpha=0.15)
     if title:
-        ax.set_title(_heading(title))
+        ax.set_title(_heading(title), y=_TITLE_Y)
 
 
 def plot_sae(
@@ -493,7 +500,7 @@ def plot_outputs(
     if heading and exploded:  # the scale is no longer linear: say so where it is read
         heading += f"\n(y0 explodes: log scale beyond ±{ref_scale:.4g}, linear within)"
     if heading:
-        top.set_title(_heading(heading))
+        top.set_title(_heading(heading), y=_TITLE_Y)
     top.legend(loc="best")
     if show_inner:
         bottom = axes[1]

@@ -252,6 +252,28 @@ class TestPlotOutputs:
         with pytest.raises(PlottingError, match="which must"):
             plot_outputs(converging, bad)
 
+    def test_run_that_kept_some_batches(self, converging):
+        # batches 2 and 5 of the 5 kept: each drawn from its own row, the same lines
+        # as the full run's; a batch not kept is refused by name
+        j = [1, 4]
+        part = SimulationResult(
+            label=converging.label,
+            reference=converging.reference,
+            y=converging.y[:, j],
+            u=converging.u[j],
+            d=converging.d[:, j],
+            kept=np.array([2, 5]),
+            sae=converging.sae,
+            rmse=converging.rmse,
+        )
+        fig = plot_outputs(part, [2, 5], show_inner=True)
+        full = plot_outputs(converging, [2, 5], show_inner=True)
+        for a, b in zip(fig.axes, full.axes, strict=True):
+            for la, lb in zip(_data_lines(a), _data_lines(b), strict=True):
+                np.testing.assert_array_equal(la.get_ydata(), lb.get_ydata())
+        with pytest.raises(PlottingError, match=r"which: batch 1 was not kept by the run"):
+            plot_outputs(part)  # the default asks for batch 1
+
     def test_divergent_run_does_not_raise(self, diverged, tmp_path):
         fig = plot_outputs(diverged, show_inner=True)  # batch 5 is all NaN
         assert len(_data_lines(fig.axes[0])) == 1 + 4

@@ -425,7 +425,8 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
         pending = pool.submit(_verdicts, scenario, list(scenario.solutions))
         pool.submit(_import_plotting)  # while the runs load their kernels
         results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
-        drawn = pool.submit(_figures, results, out, paper=paper, name=scenario.name)
+        thin = {key: _drawn_part(res) for key, res in results.items()}
+        drawn = pool.submit(_figures, thin, out, paper=paper, name=scenario.name)
         try:
             verdicts, written = _write(
                 scenario, results, out, pending, drawn, batches=batches, seed=seed
@@ -465,6 +466,28 @@ def _workers() -> Executor:
     if "fork" in multiprocessing.get_all_start_methods():
         return ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("fork"))
     return ThreadPoolExecutor(max_workers=2)
+
+
+def _drawn_part(res: SimulationResult) -> SimulationResult:
+    """What :func:`_figures` reads of ``res``, a few kilobytes to hand to a worker.
+
+    Every index, and the signals of batches 1, 2, 3 and the last (``plot_outputs``'
+    default) instead of 32 MB of signals for 2000 batches of the paper's scenario.
+    """
+    K = res.batches
+    rows = sorted({k for k in (1, 2, 3, K) if k <= K})
+    j = np.searchsorted(res.kept, rows)  # run_scenario keeps every batch: j = k - 1
+    return SimulationResult(
+        label=res.label,
+        reference=res.reference,
+        y=res.y[:, j],
+        u=res.u[j],
+        d=res.d[:, j],
+        diverged_at=res.diverged_at,
+        kept=np.array(rows),
+        sae=res.sae,
+        rmse=res.rmse,
+    )
 
 
 def _import_plotting() -> None:

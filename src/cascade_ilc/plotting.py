@@ -100,6 +100,17 @@ def _check_which(which: Any, K: int) -> list[int]:
     return out
 
 
+def _kept_rows(result: SimulationResult, ks: list[int]) -> dict[int, int]:
+    """Row of each batch number ``k`` in ``result``'s signals (a run may keep only some)."""
+    kept = result.kept.tolist()
+    where = {k: j for j, k in enumerate(kept)}
+    for k in ks:
+        if k not in where:
+            shown = kept if len(kept) <= 8 else [*kept[:4], "...", *kept[-3:]]
+            raise PlottingError(f"which: batch {k} was not kept by the run (kept: {shown})")
+    return {k: where[k] for k in ks}
+
+
 def _plain_text(text: str) -> str:
     """A user's string (a scenario, stage or run name) as text, never as mathtext.
 
@@ -481,6 +492,7 @@ def plot_outputs(
     """
     result = _check_result("result", result)
     ks = _check_which(which, result.batches)
+    row = _kept_rows(result, ks)
     _check_flag("show_inner", show_inner)
     _title(title, "", "")
     fig, axes = _new_axes(ax, 2 if show_inner else 1, layout=None)
@@ -491,11 +503,11 @@ def plot_outputs(
     )
     colors = []
     for k in ks:
-        (line,) = top.plot(t, _finite(result.y0[k - 1]), label=f"batch {k}")
+        (line,) = top.plot(t, _finite(result.y0[row[k]]), label=f"batch {k}")
         colors.append(line.get_color())
     top.set_ylabel("y0 (outer output)")
     ref_scale = max(float(np.max(np.abs(result.reference))), 1.0)
-    exploded = _symlog_if_exploded(top, ref_scale, result.y0[[k - 1 for k in ks]])
+    exploded = _symlog_if_exploded(top, ref_scale, result.y0[[row[k] for k in ks]])
     heading = _title(title, result.label, "output responses")
     if heading and exploded:  # the scale is no longer linear: say so where it is read
         heading += f"\n(y0 explodes: log scale beyond ±{ref_scale:.4g}, linear within)"
@@ -510,9 +522,9 @@ def plot_outputs(
         for k, color in zip(ks, colors, strict=True):
             for i in range(1, S):
                 bottom.plot(
-                    t, _finite(result.y[i, k - 1]), color=color, linestyle=styles[(i - 1) % 4]
+                    t, _finite(result.y[i, row[k]]), color=color, linestyle=styles[(i - 1) % 4]
                 )
-            right.plot(t, _finite(result.u[k - 1]), color=color, linestyle="--")
+            right.plot(t, _finite(result.u[row[k]]), color=color, linestyle="--")
         proxies = [
             Line2D([], [], color="gray", linestyle=styles[(i - 1) % 4],
                    label=f"y{i} ({'inner' if i == S - 1 else 'intermediate'} output)")
@@ -520,7 +532,7 @@ def plot_outputs(
         ]  # fmt: skip
         proxies.append(Line2D([], [], color="gray", linestyle="--", label="u (input)"))
         bottom.legend(handles=proxies, loc="best")
-        idx = [k - 1 for k in ks]
+        idx = [row[k] for k in ks]
         for ax_, sig in ((bottom, result.y[1:, idx]), (right, result.u[idx])):
             sig = sig.reshape(-1, result.T + 1)
             early = _finite(sig[:, : max(2, (result.T + 1) // 10)])  # scale of the first tenth

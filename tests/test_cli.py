@@ -398,8 +398,8 @@ class TestAnalyze:
         assert s2["verdict"]["kind"] == "diverges across batches"
 
     def test_verdicts_of_reproduce_are_those_of_the_analysis(self, reproduced):
-        # run and reproduce compute the verdicts in a second thread while the figures are
-        # drawn (issue 10): the report holds exactly what the analysis gives on its own
+        # run and reproduce compute the verdicts in a forked worker while the runs go on
+        # (issue 10): the report holds exactly what the analysis gives on its own
         from cascade_ilc.analysis import analyze_scenario
         from cascade_ilc.cli import VERDICT_BATCHES
         from cascade_ilc.scenarios import paper_scenario
@@ -419,3 +419,21 @@ class TestAnalyze:
     def test_bad_scenario(self, tmp_path, capsys):
         assert main(["analyze", str(tmp_path / "missing.toml"), "--out", str(tmp_path)]) == 2
         assert "cannot read the scenario file" in capsys.readouterr().err
+
+
+def test_figures_of_the_drawn_part_are_those_of_the_whole_run(tmp_path):
+    # the figure worker gets only the indices and the four drawn batches (issue 10): the
+    # same pixels as figures drawn from every signal of the run
+    from matplotlib.image import imread
+
+    from cascade_ilc import cli
+    from cascade_ilc.scenarios import paper_scenario, run_scenario
+
+    results = run_scenario(paper_scenario(), batches=6, seed=1)
+    thin = {key: cli._drawn_part(res) for key, res in results.items()}
+    assert all(res.u.shape[0] == 4 for res in thin.values())  # batches 1, 2, 3 and 6
+    whole = cli._figures(results, tmp_path / "whole", paper=True, name="paper")
+    part = cli._figures(thin, tmp_path / "part", paper=True, name="paper")
+    assert part == whole and len(whole) == 5
+    for name in whole:
+        assert np.array_equal(imread(tmp_path / "whole" / name), imread(tmp_path / "part" / name))

@@ -47,13 +47,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing
 import os
 import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -463,6 +462,9 @@ def _workers() -> Executor:
     about 1 s: in processes they run on both cores at once (issue 10: the user's wait).
     Forked at the first task, before numba is loaded in this process.
     """
+    import multiprocessing  # here: importing the CLI stays light
+    from concurrent.futures import ProcessPoolExecutor
+
     if "fork" in multiprocessing.get_all_start_methods():
         return ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("fork"))
     return ThreadPoolExecutor(max_workers=2)

@@ -699,6 +699,8 @@ CASES: list[Case] = [
     # -- tuning --
     api("`tune(margin=)`", "1.5", DesignError, r"margin must be a number in \[0, 1\), got 1.5", lambda: tune(PAPER, (PAPER.plant,), margin=1.5)),
     api("`tune(plants=)`", "()", DesignError, r"plants must be a non-empty tuple of Cascade", lambda: tune(PAPER, ())),
+    # -- run --
+    api("`plot_outputs(which=)` of a run that kept batches 2, 3", "1", P, r"which: batch 1 was not kept by the run \(kept: \[2, 3\]\)", lambda: plot_outputs(result(kept=np.array([2, 3]), sae=np.zeros(3), rmse=np.zeros(3)), 1)),
 ]  # fmt: skip
 
 

@@ -470,7 +470,8 @@ def plot_outputs(
         One run.
     which : int or iterable of int, optional
         Which batches to draw, as batch numbers ``1..K`` (a selection, not a count:
-        ``which=[1, 5]``); by default 1, 2, 3 and the last ``K``.
+        ``which=[1, 5]``); by default 1, 2, 3 and the last ``K``. Of a run that kept only
+        some batches (``result.kept``), only those can be drawn.
     ax : matplotlib.axes.Axes or sequence of two Axes, optional
         Axes to draw into (two, top and bottom, with ``show_inner``); a new figure
         when omitted.
@@ -488,7 +489,8 @@ def plot_outputs(
     Raises
     ------
     PlottingError
-        If a batch number is outside ``1..K`` or ``ax`` has the wrong length.
+        If a batch number is outside ``1..K`` or was not kept, or ``ax`` has the wrong
+        length.
     """
     result = _check_result("result", result)
     ks = _check_which(which, result.batches)

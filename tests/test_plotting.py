@@ -14,6 +14,7 @@ matplotlib.use("Agg")  # no display in the tests; plotting itself never touches 
 import numpy as np
 import pytest
 from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.image import imread
 
@@ -251,6 +252,28 @@ class TestPlotOutputs:
         with pytest.raises(PlottingError, match="which must"):
             plot_outputs(converging, bad)
 
+    def test_run_that_kept_some_batches(self, converging):
+        # batches 2 and 5 of the 5 kept: each drawn from its own row, the same lines
+        # as the full run's; a batch not kept is refused by name
+        j = [1, 4]
+        part = SimulationResult(
+            label=converging.label,
+            reference=converging.reference,
+            y=converging.y[:, j],
+            u=converging.u[j],
+            d=converging.d[:, j],
+            kept=np.array([2, 5]),
+            sae=converging.sae,
+            rmse=converging.rmse,
+        )
+        fig = plot_outputs(part, [2, 5], show_inner=True)
+        full = plot_outputs(converging, [2, 5], show_inner=True)
+        for a, b in zip(fig.axes, full.axes, strict=True):
+            for la, lb in zip(_data_lines(a), _data_lines(b), strict=True):
+                np.testing.assert_array_equal(la.get_ydata(), lb.get_ydata())
+        with pytest.raises(PlottingError, match=r"which: batch 1 was not kept by the run"):
+            plot_outputs(part)  # the default asks for batch 1
+
     def test_divergent_run_does_not_raise(self, diverged, tmp_path):
         fig = plot_outputs(diverged, show_inner=True)  # batch 5 is all NaN
         assert len(_data_lines(fig.axes[0])) == 1 + 4
@@ -355,6 +378,7 @@ class TestOneDraw:
 
     def test_png_draws_once_and_leaves_the_figure_as_it_was(self, converging, tmp_path):
         fig = plot_sae(converging)
+        fig.set_layout_engine("constrained")  # as the analysis figures have
         canvas, dpi = fig.canvas, fig.dpi
         draws = []
         fig.canvas.mpl_connect("draw_event", draws.append)  # one event per full draw
@@ -386,6 +410,45 @@ class TestOneDraw:
         labels = [t.get_text() for t in fig.axes[0].get_yticklabels() if t.get_text()]
         # SAE of `diverged` spans decades: every major label is a power of ten, no mathtext
         assert labels and all(re.fullmatch("10[⁰¹²³⁴⁵⁶⁷⁸⁹⁻]+", t) for t in labels), labels
+
+
+class TestFixedLayout:
+    """Issue 10: the run's figures place their axes once (no layout engine), text inside."""
+
+    @staticmethod
+    def _texts_inside(fig) -> None:
+        fig.dpi = plotting.DPI  # as save_figure renders it
+        renderer = FigureCanvasAgg(fig).get_renderer()
+        fig.draw(renderer)
+        # the box of everything drawn (labels, titles, tick labels, legends), inches, lies
+        # within the figure (a hundredth of an inch of rounding)
+        box = fig.get_tightbbox(renderer)
+        w, h = fig.get_size_inches()
+        assert box.x0 >= -0.01 and box.y0 >= -0.01, box
+        assert box.x1 <= w + 0.01 and box.y1 <= h + 0.01, (box, w, h)
+
+    def test_outputs_with_inner_panel(self, diverged):
+        fig = plot_outputs(diverged, show_inner=True, title="a long title " * 8)
+        assert fig.get_layout_engine() is None
+        self._texts_inside(fig)
+
+    @pytest.mark.parametrize("log", [False, True])
+    def test_sae_and_comparison(self, converging, diverged, log):
+        fig = plot_sae(converging, log=log, title="two\nlines")
+        assert fig.get_layout_engine() is None
+        self._texts_inside(fig)
+        self._texts_inside(plot_sae_comparison([converging, diverged]))
+
+    def test_markers_about_a_pixel_apart_on_a_long_run(self, tmp_path):
+        # 2000 batches: the line joins all of them, markers about a pixel apart along it
+        y0 = np.full((2000, 3), 90.0)
+        fig = plot_sae(_synthetic("long", y0, None))
+        (line,) = _data_lines(fig.axes[0])
+        assert line.get_xdata().size == 2000
+        assert line.get_markevery() == plotting.MARKER_SPACING
+        save_figure(fig, tmp_path / "long.png")  # draws
+        (line,) = _data_lines(plot_sae(_synthetic("short", y0[:1000], None)).axes[0])
+        assert line.get_markevery() is None  # up to MAX_MARKERS batches: a marker each
 
 
 def test_pyplot_is_never_imported(tmp_path):

@@ -52,7 +52,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -420,11 +420,18 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     seed = scenario.seed if args.seed is None else args.seed
     if (failed := _out_ready(out)) is not None:
         return failed
-    results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
-    try:
-        verdicts, written = _write(scenario, results, out, batches=batches, seed=seed, paper=paper)
-    except OSError as exc:
-        return _error(f"cannot write to --out {out}: {exc}")
+    with _workers() as pool:  # the verdicts and the figures beside the runs and the signals
+        pending = pool.submit(_verdicts, scenario, list(scenario.solutions))
+        pool.submit(_import_plotting)  # while the runs load their kernels
+        results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
+        thin = {key: _drawn_part(res) for key, res in results.items()}
+        drawn = pool.submit(_figures, thin, out, paper=paper, name=scenario.name)
+        try:
+            verdicts, written = _write(
+                scenario, results, out, pending, drawn, batches=batches, seed=seed
+            )
+        except OSError as exc:
+            return _error(f"cannot write to --out {out}: {exc}")
     for note in scenario.notes:
         _say(f"note: {note}")
     _say(_table(results))
@@ -447,32 +454,74 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     return 0
 
 
+def _workers() -> Executor:
+    """Where :func:`_execute` computes the verdicts and draws the figures while it runs.
+
+    Two forked processes where the platform forks, else two threads. The verdicts are
+    about 2 s of CPU for the paper's Solution 2, the figures about 1 s and numba's start
+    about 1 s: in processes they run on both cores at once (issue 10: the user's wait).
+    Forked at the first task, before numba is loaded in this process.
+    """
+    import multiprocessing  # here: importing the CLI stays light
+    from concurrent.futures import ProcessPoolExecutor
+
+    if "fork" in multiprocessing.get_all_start_methods():
+        return ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("fork"))
+    return ThreadPoolExecutor(max_workers=2)
+
+
+def _drawn_part(res: SimulationResult) -> SimulationResult:
+    """What :func:`_figures` reads of ``res``, a few kilobytes to hand to a worker.
+
+    Every index, and the signals of batches 1, 2, 3 and the last (``plot_outputs``'
+    default) instead of 32 MB of signals for 2000 batches of the paper's scenario.
+    """
+    K = res.batches
+    rows = sorted({k for k in (1, 2, 3, K) if k <= K})
+    j = np.searchsorted(res.kept, rows)  # run_scenario keeps every batch: j = k - 1
+    return SimulationResult(
+        label=res.label,
+        reference=res.reference,
+        y=res.y[:, j],
+        u=res.u[j],
+        d=res.d[:, j],
+        diverged_at=res.diverged_at,
+        kept=np.array(rows),
+        sae=res.sae,
+        rmse=res.rmse,
+    )
+
+
+def _import_plotting() -> None:
+    """Import matplotlib's parts for :func:`_figures` (in a worker, ahead of the figures)."""
+    from . import plotting  # noqa: F401
+
+
 def _write(
     scenario: Scenario,
     results: dict[str, SimulationResult],
     out: Path,
+    verdicts: Future,
+    figures: Future,
     *,
     batches: int,
     seed: int,
-    paper: bool,
 ) -> tuple[dict[str, Verdict], list[str]]:
-    """Write the figures, the signals and the report; return the verdicts and the file names.
+    """Write the signals and the report; return the verdicts and the file names.
 
-    The verdicts (:func:`_verdicts`, mostly numpy products that release the GIL) are computed
-    in a second thread while the figures are drawn and the signals written.
+    ``verdicts`` and ``figures`` give :func:`_verdicts` and :func:`_figures` (started in
+    the workers of :func:`_workers`).
     """
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(_verdicts, scenario, list(results))
-        figures = _figures(results, out, paper=paper, name=scenario.name)
-        _write_signals(scenario, results, out)
-        verdicts = pending.result()
-    report = _report(scenario, results, batches=batches, seed=seed, figures=figures)
-    for key, v in verdicts.items():
+    _write_signals(scenario, results, out)
+    files = figures.result()
+    found = verdicts.result()
+    report = _report(scenario, results, batches=batches, seed=seed, figures=files)
+    for key, v in found.items():
         report["solutions"][key]["verdict"] = v.to_dict()
     (out / "results.json").write_text(
         json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8"
     )
-    return verdicts, ["results.json", "signals.npz", *figures]
+    return found, ["results.json", "signals.npz", *files]
 
 
 def _write_signals(scenario: Scenario, results: dict[str, SimulationResult], out: Path) -> None:

@@ -48,6 +48,8 @@ FIGSIZE = (7.0, 4.0)
 LOG_RANGE = 1e3
 #: Resolution of saved PNG files.
 DPI = 150
+#: zlib level of saved PNG files (1: fastest; matplotlib's default is 6).
+PNG_COMPRESSION = 1
 #: Highest resolution accepted (a 7 x 4 inch figure is then 70000 x 40000 pixels).
 MAX_DPI = 10_000
 _SUFFIXES = (".png", ".svg")
@@ -98,6 +100,17 @@ def _check_which(which: Any, K: int) -> list[int]:
     return out
 
 
+def _kept_rows(result: SimulationResult, ks: list[int]) -> dict[int, int]:
+    """Row of each batch number ``k`` in ``result``'s signals (a run may keep only some)."""
+    kept = result.kept.tolist()
+    where = {k: j for j, k in enumerate(kept)}
+    for k in ks:
+        if k not in where:
+            shown = kept if len(kept) <= 8 else [*kept[:4], "...", *kept[-3:]]
+            raise PlottingError(f"which: batch {k} was not kept by the run (kept: {shown})")
+    return {k: where[k] for k in ks}
+
+
 def _plain_text(text: str) -> str:
     """A user's string (a scenario, stage or run name) as text, never as mathtext.
 
@@ -119,13 +132,14 @@ def _heading(text: str, width: int = TITLE_WIDTH) -> str:
 
 
 def _new_axes(
-    ax: Axes | Sequence[Axes] | None, nrows: int = 1
+    ax: Axes | Sequence[Axes] | None, nrows: int = 1, layout: str | None = "constrained"
 ) -> tuple[Figure | SubFigure, list[Axes]]:
-    """Make a figure with ``nrows`` stacked axes sharing x, or check the caller's axes."""
+    """Make a figure with ``nrows`` stacked axes sharing x, or check the caller's axes.
+
+    ``layout=None``: no layout engine; the plot places its axes with :func:`_place`.
+    """
     if ax is None:
-        fig = Figure(
-            figsize=(FIGSIZE[0], FIGSIZE[1] * (1 + 0.5 * (nrows - 1))), layout="constrained"
-        )
+        fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * (1 + 0.5 * (nrows - 1))), layout=layout)
         axes = fig.subplots(nrows, 1, sharex=True, squeeze=False)[:, 0]
         return fig, list(axes)
     given = [ax] if isinstance(ax, Axes) else list(ax) if isinstance(ax, Sequence) else [ax]
@@ -135,6 +149,39 @@ def _new_axes(
         what = "one Axes" if nrows == 1 else f"a sequence of {nrows} Axes"
         raise PlottingError(f"ax must be {what} for this plot, got {len(given)}")
     return given[0].figure, given
+
+
+#: Margins of the figures :func:`_place` lays out, inches: room for the tick labels and
+#: axis label on the left (and on the right of a twin axis), the x axis below, each title
+#: line above, and between stacked axes.
+_MARGINS = {"left": 0.85, "right": 0.2, "twin": 0.75, "bottom": 0.55, "top": 0.12, "line": 0.23}
+_GAP = 0.3
+#: Title height over its axes, in axes fraction: given, so that matplotlib does not
+#: measure every tick label to move the title above them (the run's axes have none on
+#: top; this was a fifth of the drawing time).
+_TITLE_Y = 1.0
+
+
+def _place(fig: Figure, axes: Sequence[Axes], *, twin: bool = False) -> None:
+    """Fixed margins around the stacked ``axes`` of a figure made by :func:`_new_axes`.
+
+    Set once from what the figure holds (title lines, a twin axis on the right) instead of
+    measuring every text as a layout engine does: the engine was most of the drawing time of
+    the run's figures (issue 10: the user's wait).
+    """
+    title = axes[0].get_title()
+    lines = title.count("\n") + 1 if title else 0
+    w, h = fig.get_size_inches()
+    m = _MARGINS
+    top = m["top"] + m["line"] * lines
+    height = (h - top - m["bottom"] - _GAP * (len(axes) - 1)) / len(axes)
+    fig.subplots_adjust(
+        left=m["left"] / w,
+        right=1.0 - (m["twin"] if twin else m["right"]) / w,
+        bottom=m["bottom"] / h,
+        top=1.0 - top / h,
+        hspace=_GAP / height,
+    )
 
 
 # --- SAE per batch: Figs. 4 and 6 --------------------------------------------------
@@ -217,6 +264,13 @@ def _mark_divergence(
         )
 
 
+#: Beyond this many batches, the markers of an SAE curve are spaced along the curve by
+#: :data:`MARKER_SPACING` of the axes' diagonal (about a pixel of a saved figure: closer
+#: ones only overlap; where the curve is steep, as over the first batches, each batch
+#: keeps its marker); the line still joins every batch.
+MAX_MARKERS = 1000
+MARKER_SPACING = 0.001
+
 #: Marker and line style of the i-th curve of a comparison, so that curves that coincide
 #: (e.g. the two realizations of Solution 2) stay visible on top of each other.
 _STYLES = (("o", "-", 4), ("x", "--", 7), ("s", ":", 3), ("^", "-.", 5))
@@ -232,6 +286,7 @@ def _draw_sae(
         k,
         _finite(result.sae),
         marker=marker,
+        markevery=None if result.batches <= MAX_MARKERS else MARKER_SPACING,
         linestyle=linestyle,
         markersize=size,
         label=_plain_text(label) or None,
@@ -255,7 +310,7 @@ def _style_sae_axes(ax: Axes, K: int, log: bool, title: str) -> None:
     if log:
         ax.grid(True, which="minor", alpha=0.15)
     if title:
-        ax.set_title(_heading(title))
+        ax.set_title(_heading(title), y=_TITLE_Y)
 
 
 def plot_sae(
@@ -293,7 +348,7 @@ def plot_sae(
     result = _check_result("result", result)
     _check_flag("log", log, optional=True)
     _title(title, "", "")
-    fig, (axes,) = _new_axes(ax)
+    fig, (axes,) = _new_axes(ax, layout=None)
     if log is None:
         log = _wants_log(result.sae)
     _draw_sae(axes, result, result.label)
@@ -304,6 +359,8 @@ def plot_sae(
         _mark_divergence(axes, k, result.batches, color=_DIVERGED_COLOR, text=text, shade=True)
     if result.label:
         axes.legend(loc="best")
+    if ax is None:
+        _place(fig, [axes])
     return fig
 
 
@@ -361,7 +418,7 @@ def plot_sae_comparison(
     _check_flag("log", log)
     _title(title, "", "")
     pairs = _labelled(results)
-    fig, (axes,) = _new_axes(ax)
+    fig, (axes,) = _new_axes(ax, layout=None)
     K = max(r.batches for _, r in pairs)
     marks = []
     for i, (name, r) in enumerate(pairs):
@@ -374,6 +431,8 @@ def plot_sae_comparison(
     for k, color in marks:
         _mark_divergence(axes, k, K, color=color)
     axes.legend(loc="best")
+    if ax is None:
+        _place(fig, [axes])
     return fig
 
 
@@ -411,7 +470,8 @@ def plot_outputs(
         One run.
     which : int or iterable of int, optional
         Which batches to draw, as batch numbers ``1..K`` (a selection, not a count:
-        ``which=[1, 5]``); by default 1, 2, 3 and the last ``K``.
+        ``which=[1, 5]``); by default 1, 2, 3 and the last ``K``. Of a run that kept only
+        some batches (``result.kept``), only those can be drawn.
     ax : matplotlib.axes.Axes or sequence of two Axes, optional
         Axes to draw into (two, top and bottom, with ``show_inner``); a new figure
         when omitted.
@@ -429,13 +489,15 @@ def plot_outputs(
     Raises
     ------
     PlottingError
-        If a batch number is outside ``1..K`` or ``ax`` has the wrong length.
+        If a batch number is outside ``1..K`` or was not kept, or ``ax`` has the wrong
+        length.
     """
     result = _check_result("result", result)
     ks = _check_which(which, result.batches)
+    row = _kept_rows(result, ks)
     _check_flag("show_inner", show_inner)
     _title(title, "", "")
-    fig, axes = _new_axes(ax, 2 if show_inner else 1)
+    fig, axes = _new_axes(ax, 2 if show_inner else 1, layout=None)
     t = np.arange(result.T + 1)
     top = axes[0]
     top.plot(
@@ -443,16 +505,16 @@ def plot_outputs(
     )
     colors = []
     for k in ks:
-        (line,) = top.plot(t, _finite(result.y0[k - 1]), label=f"batch {k}")
+        (line,) = top.plot(t, _finite(result.y0[row[k]]), label=f"batch {k}")
         colors.append(line.get_color())
     top.set_ylabel("y0 (outer output)")
     ref_scale = max(float(np.max(np.abs(result.reference))), 1.0)
-    exploded = _symlog_if_exploded(top, ref_scale, result.y0[[k - 1 for k in ks]])
+    exploded = _symlog_if_exploded(top, ref_scale, result.y0[[row[k] for k in ks]])
     heading = _title(title, result.label, "output responses")
     if heading and exploded:  # the scale is no longer linear: say so where it is read
         heading += f"\n(y0 explodes: log scale beyond ±{ref_scale:.4g}, linear within)"
     if heading:
-        top.set_title(_heading(heading))
+        top.set_title(_heading(heading), y=_TITLE_Y)
     top.legend(loc="best")
     if show_inner:
         bottom = axes[1]
@@ -462,9 +524,9 @@ def plot_outputs(
         for k, color in zip(ks, colors, strict=True):
             for i in range(1, S):
                 bottom.plot(
-                    t, _finite(result.y[i, k - 1]), color=color, linestyle=styles[(i - 1) % 4]
+                    t, _finite(result.y[i, row[k]]), color=color, linestyle=styles[(i - 1) % 4]
                 )
-            right.plot(t, _finite(result.u[k - 1]), color=color, linestyle="--")
+            right.plot(t, _finite(result.u[row[k]]), color=color, linestyle="--")
         proxies = [
             Line2D([], [], color="gray", linestyle=styles[(i - 1) % 4],
                    label=f"y{i} ({'inner' if i == S - 1 else 'intermediate'} output)")
@@ -472,7 +534,7 @@ def plot_outputs(
         ]  # fmt: skip
         proxies.append(Line2D([], [], color="gray", linestyle="--", label="u (input)"))
         bottom.legend(handles=proxies, loc="best")
-        idx = [k - 1 for k in ks]
+        idx = [row[k] for k in ks]
         for ax_, sig in ((bottom, result.y[1:, idx]), (right, result.u[idx])):
             sig = sig.reshape(-1, result.T + 1)
             early = _finite(sig[:, : max(2, (result.T + 1) // 10)])  # scale of the first tenth
@@ -484,6 +546,8 @@ def plot_outputs(
         a.grid(True, alpha=0.4)
         a.set_xlim(0, result.T)
     axes[-1].set_xlabel("t (samples)")
+    if ax is None:
+        _place(fig, axes, twin=show_inner)
     return fig
 
 
@@ -565,6 +629,8 @@ def _save_png(fig: Figure, path: Path, dpi: float) -> None:
     rendering) to lay it out, then again with the engine off. Here the one Agg draw lays
     the figure out (the engine runs at the start of ``Figure.draw``) and renders it: the
     same positions and pixels, for about two thirds of the work (issue 10: the user's wait).
+    The pixels are compressed at zlib level :data:`PNG_COMPRESSION` (a third of the time of
+    matplotlib's level 6, for a file about a fifth larger).
     The figure keeps its own canvas and resolution; ``savefig.*`` settings of matplotlib's
     rcParams (a tight bounding box, another face colour) do not apply.
     """
@@ -573,7 +639,7 @@ def _save_png(fig: Figure, path: Path, dpi: float) -> None:
     canvas, own_dpi = fig.canvas, fig.dpi
     try:
         fig.dpi = dpi
-        FigureCanvasAgg(fig).print_png(path)
+        FigureCanvasAgg(fig).print_png(path, pil_kwargs={"compress_level": PNG_COMPRESSION})
     finally:
         fig.dpi = own_dpi
         fig.set_canvas(canvas)

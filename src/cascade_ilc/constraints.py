@@ -305,20 +305,27 @@ class ConstrainedMove:
         self._dense = tuple(_dense(f) for f in forms)  # the same, for acting()
         self._gathers: dict = {}  # columns read by _fixed_part, per padding
         self._margins: dict = {}  # bounds narrowed by a margin, for acting()
-        self.check = self._compiled(self._step_law)
+        self.status = np.zeros(T + 1, dtype=np.int8)  # of every sample run by step()
+        self._workspace: _Workspace | None = None  # the solver's, set up at the first QP
+        self._compiled(self._step_law)
+        self._set_fixed(np.zeros((T + 1, self._Pq.shape[0])))
 
     def __getstate__(self) -> dict:
-        """Pickled without the generated functions, which are made again when loaded."""
+        """Pickled without the generated functions and the solver's workspace."""
         state = dict(self.__dict__)
-        for name in ("check", "_base", "check_source", "_gathers", "_margins"):
-            state.pop(name)
+        generated = ("check", "step", "_base", "_times_P", "_minus_Hv", "check_source", "_space")
+        for name in (*generated, "_gathers", "_margins", "_workspace"):
+            state.pop(name, None)
         return state
 
     def __setstate__(self, state: dict) -> None:
         """Restore a pickled instance and generate its functions again."""
         self.__dict__.update(state)
         self._gathers, self._margins = {}, {}  # caches (absent from older pickles)
-        self.check = self._compiled(self._step_law)
+        self._workspace = None
+        self.__dict__.setdefault("status", np.zeros(self.T + 1, dtype=np.int8))
+        self._compiled(self._step_law)
+        self._set_fixed(np.array(self._fixed).reshape(self.T + 1, -1), self.__dict__.get("_moves"))
 
     def _groups(self, constraints: Constraints, design: Any, rows: tuple, T: int) -> tuple:
         """One :class:`_Group` per bounded signal: its rows ``P v`` over the horizon."""
@@ -352,6 +359,7 @@ class ConstrainedMove:
         groups, M = self.groups, self.hessian.shape[0]
         self._Pq = np.vstack([g.P for g in groups] or [np.zeros((0, M))])
         self._P_rows = [tuple(row) for row in self._Pq.tolist()]
+        self._H_rows = [tuple(row) for row in self.hessian.tolist()]
         self._level = np.concatenate([np.full(g.P.shape[0], g.level) for g in groups] or [[]])
         # Quantity q of group g is the signal at t + offset + l; lo/hi[t, q] its bounds
         # at sample t (infinite where there is none or the time is beyond T).
@@ -383,9 +391,8 @@ class ConstrainedMove:
                 blocks.append((r, last, full))
             first += n
         self._form = WindowForm.of(count, blocks)
-        self._fixed: list[list[float]] = [[0.0] * count for _ in range(self.T + 1)]
 
-    def load(self, prev: np.ndarray, pad: int) -> None:
+    def load(self, prev: np.ndarray, pad: int, previous: list | None = None) -> None:
         """The part of every quantity fixed by the previous batch, for ``t = 0..T``.
 
         Parameters
@@ -394,9 +401,28 @@ class ConstrainedMove:
             The previous batch's signal rows, padded with ``pad`` zero columns.
         pad : int
             Zero columns before ``t = 0``.
+        previous : list, optional
+            Per ``t``, the ``M`` moves of ``E e(t+1..t+N, k-1)``
+            (:meth:`~cascade_ilc.law.StepLaw.previous_batch` with ``every=True``): what
+            :attr:`step` adds to the current batch's terms (zero when omitted).
         """
-        if self.groups:
-            self._fixed = self._fixed_part(prev, pad).tolist()
+        self._set_fixed(self._fixed_part(prev, pad), previous)
+
+    def _set_fixed(self, fixed: np.ndarray, previous: Any = None) -> None:
+        """Keep the fixed part ``(T + 1, count)``, and the table the generated functions read.
+
+        Row ``t`` of the table: the moves ``1..M-1`` of ``E e(t+1..t+N, k-1)``, then every
+        side of a bound that :meth:`_compiled` compares, less the fixed part (so that a
+        sample adds only the current batch's terms).
+        """
+        self._fixed = fixed.tolist()
+        M = self.hessian.shape[0]
+        self._moves = previous
+        moves = np.zeros((self.T + 1, M - 1)) if previous is None else np.array(previous)[:, 1:]
+        with np.errstate(over="ignore", invalid="ignore"):  # not finite: check() fails it
+            lo, hi = self._lo - fixed, self._hi - fixed
+        table = np.hstack([moves, lo[:, self._sides[0]], hi[:, self._sides[1]]])
+        self._space["room"] = table.tolist()
 
     def _fixed_part(self, prev: np.ndarray, pad: int) -> np.ndarray:
         """The part of every quantity fixed by ``prev`` (padded), ``(T + 1, count)``."""
@@ -475,52 +501,93 @@ class ConstrainedMove:
             self._margins[margin] = (lo, hi)
         return self._margins[margin]
 
-    def _compiled(self, step_law: StepLaw) -> Any:
-        """:meth:`feasible` and the moves ``v*_1..`` as one generated function of floats.
+    def _compiled(self, step_law: StepLaw) -> None:
+        """:meth:`feasible` as generated functions of floats: :attr:`check` and :attr:`step`.
 
         ``check(t, first, previous, dk, p)`` returns ``None`` when the closed-form moves
         meet every bound at ``t`` and ``v*`` (a list) otherwise; ``first`` is ``v*_0``,
-        ``previous`` the row of ``E e(t+1..t+N, k-1)``. Written out term by term with
-        the coefficients as literals, it costs a fraction of the loops of
-        :meth:`feasible` (which it equals up to the order of the additions; tested).
-        ``base(t, dk, p)``, generated beside it, gives every quantity at ``v = 0``.
+        ``previous`` the row of ``E e(t+1..t+N, k-1)``. ``step(t, u_free, mem, S)`` is the
+        same test on a controller's sample: ``v*_0 = u_free`` less (34) without the move,
+        the other moves from :meth:`load`'s ``previous``; it returns ``u_free`` when every
+        bound is met, else the move of :meth:`_broken`. Written out term by term with the
+        coefficients as literals, every stored increment read once, each bound less the
+        part the previous batch fixes (:meth:`_set_fixed`) and only the sides of a bound
+        that are finite somewhere compared, they cost a fraction of the loops of
+        :meth:`feasible` (which they equal up to the order of the additions; tested). A
+        quantity that is not finite still breaks its bound (``not x <= hi`` holds for a
+        NaN). ``_base(t, dk, p)``, generated beside them, gives every quantity at ``v = 0``.
         """
-        M = self.hessian.shape[0]
-        used = {
-            r
-            for rows in (step_law.form.rows, self._form.rows)
-            for terms in rows
-            for r, _, _ in terms
-        }
+        M, U = self.hessian.shape[0], self._u_row
+        # the quantities with a finite lower (upper) bound at some sample: the sides compared
+        self._sides = tuple(
+            [q for q in range(side.shape[1]) if np.isfinite(side[:, q]).any()]
+            for side in (self._lo, self._hi)
+        )
+        later = step_law.form.rows[1:]  # the moves v_1.. (v_0 is the controller's own)
+        used = sorted({r for terms in (*later, *self._form.rows) for r, _, _ in terms})
+        reads = sorted(
+            {(r, o + i) for terms in (*later, *self._form.rows) for r, o, cs in terms
+             for i, c in enumerate(cs) if c}
+        )  # fmt: skip
         moves = ", ".join(f"v{m}" for m in range(M))
-        src = ["def check(t, first, previous, dk, p):"]
-        src += [f"    d{r} = dk[{r}]" for r in sorted(used)]
-        src += ["    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]", "    v0 = first"]
-        for m in range(1, M):
-            src.append(
-                f"    v{m} = " + " + ".join([f"previous[{m}]", *_source(step_law.form.rows[m])])
-            )
+        body = [f"    d{r} = dk[{r}]" for r in used]
+        body += [
+            f"    {_read(r, o)} = d{r}[p{o:+d}]" if o else f"    {_read(r, o)} = d{r}[p]"
+            for r, o in reads
+        ]
+        body.append("    b = room[t]")
+        check = ["def check(t, first, previous, dk, p):", *body, "    v0 = first"]
+        step = ["def step(t, u_free, mem, S):", "    p = mem.pad + t", "    dk = mem.dk", *body]
+        step += [f"    cu, pu = mem.cl[{U}], mem.pl[{U}]", "    u0 = cu[p-1] + pu[p] - pu[p-1]"]
+        step.append("    v0 = u_free - u0  # (34): the controller's own first move")
+        for m, terms in enumerate(later, start=1):
+            check.append(f"    v{m} = " + " + ".join([f"previous[{m}]", *_read_terms(terms)]))
+            step.append(f"    v{m} = " + " + ".join([f"b[{m - 1}]", *_read_terms(terms)]))
+        lower, upper = self._sides
         for q, (row, terms) in enumerate(zip(self._P_rows, self._form.rows, strict=True)):
-            pv = [_term(a, f"v{m}") for m, a in enumerate(row) if a]
-            src += [
-                "    x = " + " + ".join([f"fixed[{q}]", *_source(terms), *pv]),
-                f"    if not lo[{q}] <= x <= hi[{q}]:",
-                f"        return [{moves}]",
+            x = " + ".join(
+                [*_read_terms(terms), *(_term(a, f"v{m}") for m, a in enumerate(row) if a)]
+            )
+            x = x or "0.0"
+            sides = []
+            if q in lower:
+                sides.append(f"b[{M - 1 + lower.index(q)}]")
+            sides.append(x)
+            if q in upper:
+                sides.append(f"b[{M - 1 + len(lower) + upper.index(q)}]")
+            test = " <= ".join(sides) if len(sides) > 1 else f"{x} == {x}"  # no bound: NaN
+            check += [f"    if not {test}:", f"        return [{moves}]"]
+            step += [
+                f"    if not {test}:",
+                f"        return broken(t, u_free, u0, [{moves}], dk, p)",
             ]
-        src.append("    return None")
+        check.append("    return None")
+        step.append("    return u_free")
         # base(t, dk, p): every quantity when v = 0 (the right-hand sides of the QP)
-        src += ["def base(t, dk, p):", *(f"    d{r} = dk[{r}]" for r in sorted(used))]
+        src = [*check, *step, "def base(t, dk, p):", *(f"    d{r} = dk[{r}]" for r in used)]
         src += ["    fixed = move._fixed[t]", "    return ["]
         src += [
             "        " + " + ".join([f"fixed[{q}]", *_source(terms)]) + ","
             for q, terms in enumerate(self._form.rows)
         ]
         src.append("    ]")
+        # P v and -H v (the QP's linear term), for the few moves of one sample
+        for name, rows, sign in (("times_P", self._P_rows, ""), ("minus_Hv", self._H_rows, "-")):
+            src += [f"def {name}(v):", f"    {moves}, = v", "    return ["]
+            src += [
+                f"        {sign}("
+                + (" + ".join(_term(a, f"v{m}") for m, a in enumerate(row) if a) or "0.0")
+                + "),"
+                for row in rows
+            ]
+            src.append("    ]")
         self.check_source = "\n".join(src)
-        space = {"move": self, "lo_list": self._lo_list, "hi_list": self._hi_list}
+        space = {"move": self, "broken": self._broken, "room": []}
         exec(compile(self.check_source, "<ConstrainedMove.check>", "exec"), space)
-        self._base = space["base"]
-        return space["check"]
+        self.check, self.step, self._base, self._space = (
+            space["check"], space["step"], space["base"], space
+        )  # fmt: skip
+        self._times_P, self._minus_Hv = space["times_P"], space["minus_Hv"]
 
     def feasible(self, t: int, v_star: list[float], dk: list[list[float]], p: int) -> bool:
         """Whether the closed-form moves meet every bound at ``t`` (no QP needed).
@@ -554,7 +621,7 @@ class ConstrainedMove:
 
     def project(
         self, t: int, v_star: list[float], dk: list[list[float]], p: int
-    ) -> tuple[np.ndarray | None, ConstraintStatus]:
+    ) -> tuple[list[float] | None, ConstraintStatus]:
         """The constrained moves at ``t`` once :attr:`check` found a bound broken.
 
         Parameters
@@ -577,25 +644,32 @@ class ConstrainedMove:
         """
         if not all(map(math.isfinite, v_star)):
             return None, ConstraintStatus.CLIPPED  # no QP on an overflowed optimum
-        base = self._base(t, dk, p)  # every quantity when v = 0
-        finite = all(map(math.isfinite, base))
-        base = np.array(base)
-        lo, hi = self._lo[t] - base, self._hi[t] - base  # lo <= P v <= hi
-        if not finite:  # a quantity that overflowed is not bounded
-            lo[~np.isfinite(lo)], hi[~np.isfinite(hi)] = -np.inf, np.inf
-        v_star = np.array(v_star)
-        if _meets(self._Pq @ v_star, lo, hi):  # check() saw a bound broken by rounding only
-            return None, ConstraintStatus.FREE
+        base = self._base(t, dk, p)  # every quantity when v = 0: lo <= P v <= hi
+        lo = [b - x for b, x in zip(self._lo_list[t], base, strict=True)]
+        hi = [b - x for b, x in zip(self._hi_list[t], base, strict=True)]
+        if not all(map(math.isfinite, base)):  # a quantity that overflowed is not bounded
+            lo = [b if math.isfinite(b) else -math.inf for b in lo]
+            hi = [b if math.isfinite(b) else math.inf for b in hi]
+        if _meets(self._times_P(v_star), lo, hi):
+            return None, ConstraintStatus.FREE  # check() saw a bound broken by rounding only
         v = self._qp(v_star, lo, hi)  # a bound broken: one QP
         if v is not None:
             return v, ConstraintStatus.SOLVED  # the common case: one QP
         return self._dropping(v_star, lo, hi)
 
+    def _broken(self, t: int, u_free: float, u0: float, v_star: list, dk: list, p: int) -> float:
+        """``u(t, k)`` of :attr:`step` once a bound is broken (``u0``: (34) without the move)."""
+        v, status = self.project(t, v_star, dk, p)
+        self.status[t] = status
+        if status == ConstraintStatus.CLIPPED:
+            return self.clip(t, u_free)
+        return u_free if v is None else u0 + v[0]
+
     def _dropping(
-        self, v_star: np.ndarray, lo: np.ndarray, hi: np.ndarray
-    ) -> tuple[np.ndarray | None, ConstraintStatus]:
+        self, v_star: list[float], lo: list[float], hi: list[float]
+    ) -> tuple[list[float] | None, ConstraintStatus]:
         """Infeasible with every bound: drop outputs, then rates (module docstring)."""
-        at = self._Pq @ v_star
+        at, lo, hi = np.array(self._times_P(v_star)), np.array(lo), np.array(hi)
         drops = ((1, ConstraintStatus.OUTPUTS_DROPPED), (2, ConstraintStatus.RATE_DROPPED))
         for level, status in drops:
             dropped = self._level == level - 1
@@ -604,30 +678,23 @@ class ConstrainedMove:
             lo, hi = np.where(dropped, -np.inf, lo), np.where(dropped, np.inf, hi)
             if np.all((lo <= at) & (at <= hi)):
                 return None, status  # the closed form meets what is left
-            v = self._qp(v_star, lo, hi)
+            v = self._qp(v_star, lo.tolist(), hi.tolist())
             if v is not None:
                 return v, status
         return None, ConstraintStatus.CLIPPED
 
-    def _qp(self, v_star: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    def _qp(self, v_star: list[float], lo: list[float], hi: list[float]) -> list[float] | None:
         """``min ½ v'Hv - v'H v*`` s.t. ``lo <= P v <= hi``; ``None`` if infeasible."""
-        H, P = self.hessian, self._Pq
+        f = self._minus_Hv(v_star)
         if self.constraints.solver == "daqp":
-            v = _daqp(H, -(H @ v_star), P, hi, lo)
+            if self._workspace is None:
+                self._workspace = _Workspace(self.hessian, self._Pq)
+            v = self._workspace.solve(f, hi, lo)
         else:
-            import qpsolvers
-
-            A, b = np.vstack([P, -P]), np.concatenate([hi, -lo])
-            keep = np.isfinite(b)
-            try:
-                v = qpsolvers.solve_qp(
-                    H, -(H @ v_star), A[keep], b[keep], solver=self.constraints.solver
-                )
-            except (qpsolvers.QPError, ValueError, ArithmeticError):
-                return None  # a solver's failure is an infeasible sample, never a crash
+            v = _qpsolvers(self.constraints.solver, self.hessian, f, self._Pq, hi, lo)
         if v is None:
             return None
-        return v if _meets(P @ v, lo, hi) else None
+        return v if _meets(self._times_P(v), lo, hi) else None
 
     def clip(self, t: int, u: float) -> float:
         """``u(t)`` clipped to its bounds at ``t`` (the last resort, ``CLIPPED``).
@@ -650,30 +717,88 @@ class ConstrainedMove:
         return u
 
 
-def _daqp(
-    H: np.ndarray, f: np.ndarray, A: np.ndarray, upper: np.ndarray, lower: np.ndarray
-) -> np.ndarray | None:
-    """``min ½ v'Hv + f'v`` s.t. ``lower <= A v <= upper`` by DAQP (``None`` if it finds none).
+class _Workspace:
+    """DAQP for one controller's QP: ``H`` and the rows ``A`` set up once, cold solves.
 
-    DAQP is called directly, two-sided rows and infinite bounds as they are: the call
-    :mod:`qpsolvers` would make adds problem checks and copies that cost several times
-    the solve of these few-variable problems.
+    :class:`daqp.Model` (DAQP's documented workspace) factors ``H`` and forms the rows
+    once; a solve then writes the linear term and the bounds into the arrays the model
+    holds, updates it and solves. Every solve starts from an empty active set (the sense
+    is reset), as a fresh :func:`daqp.solve` does: a move depends on its own sample only,
+    never on the samples solved before it. Without ``daqp.Model`` (an older DAQP),
+    every solve is a fresh :func:`daqp.solve`.
     """
-    import daqp
 
+    def __init__(self, H: np.ndarray, A: np.ndarray):
+        import daqp
+
+        n, m = A.shape[1], A.shape[0]
+        self.H, self.A = H, A
+        self.f, self.upper, self.lower = np.zeros(n), np.full(m, np.inf), np.full(m, -np.inf)
+        self.sense = np.zeros(m, dtype=np.intc)
+        self.model = daqp.Model() if hasattr(daqp, "Model") else None
+        if self.model is not None:
+            flag, _ = self.model.setup(H, self.f, A, self.upper, self.lower, self.sense)
+            if flag < 0:
+                self.model = None  # H not positive definite to DAQP: every solve says so
+            else:
+                self.model.settings = {"primal_tol": TOLERANCE}
+
+    def solve(self, f: list[float], upper: list[float], lower: list[float]) -> list | None:
+        """``min ½ v'Hv + f'v`` s.t. ``lower <= A v <= upper`` (``None`` if none is found)."""
+        self.f[:], self.upper[:], self.lower[:] = f, upper, lower
+        try:
+            if self.model is None:
+                import daqp
+
+                x, _, exitflag, _ = daqp.solve(
+                    self.H, self.f, self.A, self.upper, self.lower, self.sense.copy(),
+                    primal_tol=TOLERANCE,
+                )  # fmt: skip
+            else:
+                model = self.model
+                model.update(f=self.f, bupper=self.upper, blower=self.lower, sense=self.sense)
+                x, _, exitflag, _ = model.solve()
+        except (ValueError, ArithmeticError, TypeError):
+            return None  # a solver's failure is an infeasible sample, never a crash
+        return x.tolist() if exitflag > 0 else None
+
+
+def _qpsolvers(
+    solver: str, H: np.ndarray, f: list, P: np.ndarray, hi: list, lo: list
+) -> list | None:
+    """The QP of :meth:`ConstrainedMove._qp` through :mod:`qpsolvers` (one-sided rows)."""
+    import qpsolvers
+
+    A, b = np.vstack([P, -P]), np.concatenate([hi, np.negative(lo)])
+    keep = np.isfinite(b)
     try:
-        x, _, exitflag, _ = daqp.solve(
-            H, f, A, upper, lower, np.zeros(upper.size, dtype=np.intc), primal_tol=TOLERANCE
-        )
-    except (ValueError, ArithmeticError, TypeError):
+        v = qpsolvers.solve_qp(H, np.array(f), A[keep], b[keep], solver=solver)
+    except (qpsolvers.QPError, ValueError, ArithmeticError):
         return None  # a solver's failure is an infeasible sample, never a crash
-    return x if exitflag > 0 else None
+    return None if v is None else v.tolist()
 
 
-def _meets(at: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+def _read(row: int, offset: int) -> str:
+    """The name of the local holding ``Δk f_row`` at column ``p + offset`` (generated code)."""
+    return f"z{row}_{'m' if offset < 0 else ''}{abs(offset)}"
+
+
+def _read_terms(terms: tuple) -> list[str]:
+    """:func:`~cascade_ilc.law._source` of one form row, over the locals of :func:`_read`."""
+    return [
+        _term(c, _read(row, offset + i))
+        for row, offset, coefs in terms
+        for i, c in enumerate(coefs)
+        if c
+    ]
+
+
+def _meets(at: list[float], lo: list[float], hi: list[float]) -> bool:
     """``lo <= at <= hi`` to the solver's tolerance (relative to ``1 + |bound|``)."""
     tol = 10 * TOLERANCE
-    for x, lo_q, hi_q in zip(at.tolist(), lo.tolist(), hi.tolist(), strict=True):
+    for x, lo_q, hi_q in zip(at, lo, hi, strict=True):
+        if lo_q <= x <= hi_q:
+            continue  # inside without the tolerance: the common case
         if not (x - hi_q <= tol * (1.0 + abs(hi_q)) and lo_q - x <= tol * (1.0 + abs(lo_q))):
             return False  # also for a NaN
     return True

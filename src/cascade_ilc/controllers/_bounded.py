@@ -4,7 +4,7 @@ The QP itself, its rows and right-hand sides are :class:`~cascade_ilc.constraint
 this part holds what a controller adds to it: the previous batch's part of every move
 of the horizon (``E e(t+1..t+N, k-1)`` of every row of the collapsed law), the status of
 every sample of the current batch, and how ``u(t, k)`` follows from the projected move
-by (34).
+by (34). The sample itself is the move's generated :attr:`ConstrainedMove.step`.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..constraints import ConstrainedMove, Constraints, ConstraintStatus
+from ..constraints import ConstrainedMove, Constraints
 from ..exceptions import DesignError
 from ..law import StepLaw
 from ..memory import SignalMemory
@@ -28,12 +28,34 @@ class BoundedMove:
         The design's QP over the horizon.
     T : int
         Last sample index of a batch.
+
+    Attributes
+    ----------
+    apply : callable
+        ``apply(t, u_free, mem, S)``: ``u(t, k)`` that meets the constraints, ``u_free``
+        (the closed form) itself when it already does (:attr:`ConstrainedMove.step`).
+    status : numpy.ndarray
+        The :class:`~cascade_ilc.constraints.ConstraintStatus` of every sample of the
+        batch (the move's own array).
     """
 
     def __init__(self, move: ConstrainedMove, T: int):
         self.move = move
-        self.status = np.zeros(T + 1, dtype=np.int8)
+        self.status = move.status
         self.previous: list = []  # per t, every row of E e(t+1..t+N, k-1)
+        self.apply = move.step
+
+    def __getstate__(self) -> dict:
+        """Pickled without :attr:`apply` (the move's generated function)."""
+        state = dict(self.__dict__)
+        state.pop("apply")
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        """Restore a pickled instance; :attr:`apply` is the restored move's."""
+        self.__dict__.update(state)
+        self.move.status = self.status
+        self.apply = self.move.step
 
     @classmethod
     def of(cls, constraints: Any, design: Any, T: int, rows: tuple, S: int) -> BoundedMove | None:
@@ -50,20 +72,4 @@ class BoundedMove:
     def load(self, step_law: StepLaw, error: np.ndarray, T: int, mem: SignalMemory) -> None:
         """Everything fixed by the previous batch (now in ``mem.prev``), for every ``t``."""
         self.previous = step_law.previous_batch(error, T, every=True)
-        self.move.load(mem.prev, mem.pad)
-
-    def apply(self, t: int, u_free: float, mem: SignalMemory, S: int) -> float:
-        """``u(t, k)`` that meets the constraints; ``u_free`` when it already does."""
-        move = self.move
-        p = mem.pad + t
-        cu, pu = mem.cl[S], mem.pl[S]
-        base = cu[p - 1] + pu[p] - pu[p - 1]  # (34) without the move
-        # the controller's own closed-form first move, the others from the collapsed law
-        v_star = move.check(t, u_free - base, self.previous[t], mem.dk, p)
-        if v_star is None:
-            return u_free  # every bound met: status FREE, as set by start_batch
-        v, status = move.project(t, v_star, mem.dk, p)
-        self.status[t] = status
-        if status == ConstraintStatus.CLIPPED:
-            return move.clip(t, u_free)
-        return u_free if v is None else float(base + v[0])
+        self.move.load(mem.prev, mem.pad, self.previous)

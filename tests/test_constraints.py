@@ -351,6 +351,30 @@ class TestInactive:
         )
         assert np.array_equal(bounded.u, free.u)
 
+    def test_one_sided_and_per_sample_bounds_inactive(self, monkeypatch):
+        # sides that are infinite at every sample are not compared, sides infinite at some
+        # samples are: loose bounds of both kinds leave the closed form bit for bit, with
+        # no solve
+        calls = []
+        real = constraints_module.ConstrainedMove._qp
+        monkeypatch.setattr(
+            constraints_module.ConstrainedMove, "_qp", lambda s, *a: calls.append(1) or real(s, *a)
+        )
+        T = 40
+        ref = PAPER.reference[70 : 70 + T + 1]
+        dist = Disturbances.draw(PAPER.disturbances, 3, T, seed=5)
+        plant = CascadePlant(PAPER.model)
+        free = simulate(IntegratedController(paper_design(), ref), plant, dist, engine="python")
+        lower = np.where(np.arange(T + 1) % 3 == 0, -np.inf, -1e4)  # -inf at some samples
+        cons = Constraints(
+            u=Bounds(upper=1e4), rate=Bounds(lower=-1e4), outputs={1: Bounds(lower, 1e4)}
+        )
+        ctrl = IntegratedController(paper_design(), ref, constraints=cons)
+        assert "b[" in ctrl._bounded.move.check_source  # the generated test is in use
+        bounded = simulate(ctrl, plant, dist, engine="python")
+        assert np.array_equal(bounded.u, free.u) and not calls
+        assert np.all(bounded.constraint_status == ConstraintStatus.FREE)
+
     def test_empty_constraints_are_no_constraints(self):
         ctrl = IntegratedController(paper_design(), PAPER.reference, constraints=Constraints())
         assert ctrl.constraints is None
@@ -968,3 +992,175 @@ class TestWholeBatch:
         assert want.any() and not want.all()
         cur[2, 5] = np.nan  # u(5) not finite: its rate and level are, as in check(), broken
         assert move.acting(cur, prev, ref)[5]
+
+
+class TestWorkspace:
+    """The persistent DAQP workspace (``constraints._Workspace``) against a fresh solve.
+
+    The reference is :func:`daqp.solve` called afresh with an empty active set (``sense``
+    all zeros): the call every QP of a constrained step made before the workspace.
+    """
+
+    @staticmethod
+    def problems(seed, count=25):
+        """Random small QPs as the constrained step poses them: ``H`` and ``A`` fixed."""
+        rng = np.random.default_rng(seed)
+        n, m = int(rng.integers(1, 5)), int(rng.integers(1, 9))
+        B = rng.normal(size=(n, n))
+        H = B @ B.T + 0.1 * np.eye(n)  # positive definite
+        A = rng.normal(size=(m, n))
+        out = []
+        for _ in range(count):
+            at = A @ rng.normal(size=n)  # a feasible point's rows
+            lo = at - rng.uniform(0.0, 1.0, size=m)
+            hi = at + rng.uniform(0.0, 1.0, size=m)
+            lo[rng.random(m) < 0.3] = -np.inf  # one-sided and free rows
+            hi[rng.random(m) < 0.3] = np.inf
+            if m > n and rng.random() < 0.3:  # narrow ranges, each around its own point:
+                lo = rng.normal(size=m)  # more rows than moves, so mostly infeasible
+                hi = lo + 0.01
+            out.append((10 * rng.normal(size=n), lo, hi))
+        return H, A, out
+
+    @staticmethod
+    def cold(H, A, f, lo, hi):
+        import daqp
+
+        sense = np.zeros(A.shape[0], dtype=np.intc)
+        x, _, flag, _ = daqp.solve(
+            H, np.array(f), A, hi, lo, sense, primal_tol=constraints_module.TOLERANCE
+        )
+        return x if flag > 0 else None
+
+    @pytest.mark.parametrize("seed", range(12))
+    def test_same_as_a_cold_solve_on_random_qps(self, seed):
+        H, A, problems = self.problems(seed)
+        ws = constraints_module._Workspace(H, A)
+        assert ws.model is not None  # the installed DAQP has its workspace
+        fallback = constraints_module._Workspace(H, A)
+        fallback.model = None  # the older-DAQP path: a fresh daqp.solve per call
+        outcomes = set()
+        for f, lo, hi in problems:  # lower <= upper (a ConstrainedMove's rows always are)
+            want = self.cold(H, A, f, lo, hi)
+            for got in (ws.solve(f.tolist(), hi.tolist(), lo.tolist()),
+                        fallback.solve(f.tolist(), hi.tolist(), lo.tolist())):  # fmt: skip
+                assert (got is None) == (want is None)
+                if want is not None:
+                    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+            outcomes.add(want is None)
+        assert outcomes == {True, False} or A.shape[0] <= A.shape[1]  # m > n: both seen
+
+    def test_a_solve_does_not_depend_on_the_ones_before(self):
+        # cold starts: the same problems solved in reverse order give the same moves, bit
+        # for bit, whatever the workspace solved before (a warm start would carry its
+        # active set over)
+        H, A, problems = self.problems(4, count=40)  # 8 rows, 3 moves: both outcomes
+        forward = constraints_module._Workspace(H, A)
+        backward = constraints_module._Workspace(H, A)
+        one = [forward.solve(f.tolist(), hi.tolist(), lo.tolist()) for f, lo, hi in problems]
+        other = [
+            backward.solve(f.tolist(), hi.tolist(), lo.tolist()) for f, lo, hi in problems[::-1]
+        ][::-1]
+        assert one == other
+        assert any(v is None for v in one) and any(v is not None for v in one)
+
+    def test_infeasible_and_degenerate_bounds(self):
+        # lower == upper on every row (an equality): the QP's answer is A^-1 b exactly
+        H, A = np.array([[2.0, 0.5], [0.5, 1.0]]), np.array([[1.0, 0.0], [1.0, 1.0]])
+        ws = constraints_module._Workspace(H, A)
+        v = ws.solve([1.0, -3.0], [0.5, 2.0], [0.5, 2.0])
+        np.testing.assert_allclose(v, [0.5, 1.5], rtol=1e-12)  # v0 = 0.5, v0 + v1 = 2
+        # lower > upper: None (an updated daqp.Model would answer with a point, even a NaN)
+        assert ws.solve([1.0, -3.0], [0.5, 2.0], [0.6, 2.0]) is None
+        # rows that contradict each other: v0 >= 1 and v0 + v1 <= -5 with... v1 free: feasible
+        assert ws.solve([0.0, 0.0], [np.inf, -5.0], [1.0, -np.inf]) is not None
+        # the same rows twice with disjoint ranges: infeasible, reported, no exception
+        twice = constraints_module._Workspace(H, np.vstack([A[:1], A[:1]]))
+        assert twice.solve([0.0, 0.0], [1.0, 3.0], [0.0, 2.0]) is None
+
+    def test_equal_input_bounds_pin_u(self):
+        # Bounds(c, c) on u (a degenerate box): with horizon M, u(t..t+M-1) = c fixes every
+        # move, so u(t) = c at every sample (the QP's equality rows, solved)
+        T = 30
+        ref = step_ref(T, 100.0, 150.0)
+        cons = Constraints(u=Bounds(4.0, 4.0))
+        res = simulate(
+            IntegratedController(paper_design(), ref, constraints=cons),
+            CascadePlant(PAPER.plant),
+            Disturbances.zeros(3, T),
+            engine="python",
+        )
+        np.testing.assert_allclose(res.u, 4.0, rtol=TOL)
+        assert np.all(res.constraint_status <= ConstraintStatus.SOLVED)
+        assert np.any(res.constraint_status == ConstraintStatus.SOLVED)
+
+
+class TestGeneratedStep:
+    """ConstrainedMove.step (a controller's sample) against check() and project()."""
+
+    @pytest.mark.parametrize("S", [2, 3])
+    def test_step_equals_check_then_project(self, S):
+        from types import SimpleNamespace
+
+        from cascade_ilc.law import StepLaw
+
+        d = design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0) if S == 2 else chain3_design()
+        T, pad = 12, 12
+        outputs = {1: Bounds(-0.5, 0.5)} if S == 2 else {1: Bounds(upper=0.5), 2: Bounds(-0.5)}
+        cons = Constraints(u=Bounds(-1.0, 1.0), rate=Bounds(upper=0.5), outputs=outputs)
+        move = constraints_module.ConstrainedMove(cons, d, T, tuple(range(S)), u_row=S)
+        step = StepLaw.of(d.law, tuple(range(S)), S)
+        rng = np.random.default_rng(S)
+        prev = rng.normal(scale=0.3, size=(S + 1, pad + T + 1))
+        previous = step.previous_batch(rng.normal(size=T + 1 + d.N), T, every=True)
+        move.load(prev, pad, previous)
+        statuses = set()
+        for t in range(T + 1):
+            p = pad + t
+            cur = prev + rng.normal(scale=0.05, size=prev.shape)
+            mem = SimpleNamespace(
+                pad=pad, dk=(cur - prev).tolist(), cl=cur.tolist(), pl=prev.tolist()
+            )
+            u0 = cur[S, p - 1] + prev[S, p] - prev[S, p - 1]  # (34) without the move
+            u_free = u0 + float(rng.normal(scale=0.3))
+            move.status[t] = -1
+            got = move.step(t, u_free, mem, S)
+            v_star = move.check(t, u_free - u0, previous[t], mem.dk, p)
+            if v_star is None:  # every bound met: the closed form, bit for bit
+                assert got == u_free and move.status[t] == -1
+                statuses.add(ConstraintStatus.FREE)
+                continue
+            v, status = move.project(t, v_star, mem.dk, p)
+            assert move.status[t] == status
+            statuses.add(status)
+            if status == ConstraintStatus.CLIPPED:
+                assert got == move.clip(t, u_free)
+            else:
+                assert got == (u_free if v is None else u0 + v[0])
+        assert {ConstraintStatus.FREE, ConstraintStatus.SOLVED} <= statuses
+
+    def test_copies_run_on_their_own(self):
+        # deepcopy (ensembles) and pickle give a controller whose generated step and
+        # solver workspace are its own: the same inputs, statuses kept apart
+        import copy
+        import pickle
+
+        T = 40
+        ref = step_ref(T, 100.0, 150.0)
+        cons = Constraints(
+            u=Bounds(-3.0, 13.0), rate=Bounds(-2.5, 2.5), outputs={1: Bounds(upper=35.0)}
+        )
+        dist = Disturbances.zeros(3, T)
+        plant = CascadePlant(PAPER.plant)
+        first = IntegratedController(paper_design(), ref, constraints=cons)
+        simulate(first, plant, dist, engine="python")  # a workspace set up, statuses set
+        copies = [copy.deepcopy(first), pickle.loads(pickle.dumps(first))]
+        want = simulate(first, plant, dist, engine="python")
+        assert np.any(want.constraint_status == ConstraintStatus.SOLVED)
+        for other in copies:
+            assert other._bounded.apply is not first._bounded.apply
+            got = simulate(other, plant, dist, engine="python")
+            np.testing.assert_array_equal(got.u, want.u)
+            np.testing.assert_array_equal(got.constraint_status, want.constraint_status)
+        first.start_batch()  # resets the original's statuses only
+        assert np.any(copies[0].constraint_status != 0)

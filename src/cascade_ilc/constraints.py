@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import enum
 import math
+import operator
+import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,7 +44,7 @@ import numpy as np
 
 from ._arrays import frozen, integer, to_float_array
 from .exceptions import DesignError
-from .law import StepLaw, WindowForm, _as_difference, _dot, _source, _term
+from .law import StepLaw, WindowForm, _as_difference, _dot, _term
 
 __all__ = ["Bounds", "ConstrainedMove", "ConstraintStatus", "Constraints"]
 
@@ -313,7 +315,7 @@ class ConstrainedMove:
     def __getstate__(self) -> dict:
         """Pickled without the generated functions and the solver's workspace."""
         state = dict(self.__dict__)
-        generated = ("check", "step", "_base", "_times_P", "_minus_Hv", "check_source", "_space")
+        generated = ("check", "step", "_rhs", "_times_P", "_minus_Hv", "check_source", "_space")
         for name in (*generated, "_gathers", "_margins", "_workspace"):
             state.pop(name, None)
         return state
@@ -502,7 +504,7 @@ class ConstrainedMove:
         return self._margins[margin]
 
     def _compiled(self, step_law: StepLaw) -> None:
-        """:meth:`feasible` as generated functions of floats: :attr:`check` and :attr:`step`.
+        """:meth:`feasible` and the QP's data as generated functions of floats.
 
         ``check(t, first, previous, dk, p)`` returns ``None`` when the closed-form moves
         meet every bound at ``t`` and ``v*`` (a list) otherwise; ``first`` is ``v*_0``,
@@ -515,26 +517,26 @@ class ConstrainedMove:
         that are finite somewhere compared, they cost a fraction of the loops of
         :meth:`feasible` (which they equal up to the order of the additions; tested). A
         quantity that is not finite still breaks its bound (``not x <= hi`` holds for a
-        NaN). ``_base(t, dk, p)``, generated beside them, gives every quantity at ``v = 0``.
+        NaN). Beside them: ``rhs(t, dk, p)``, the QP's bounds on ``P v``, ``P v`` and
+        ``-H v`` (:meth:`_qp_source`).
         """
-        M, U = self.hessian.shape[0], self._u_row
         # the quantities with a finite lower (upper) bound at some sample: the sides compared
         self._sides = tuple(
             [q for q in range(side.shape[1]) if np.isfinite(side[:, q]).any()]
             for side in (self._lo, self._hi)
         )
+        self.check_source = "\n".join([*self._sample_source(step_law), *self._qp_source()])
+        space = {"move": self, "broken": self._broken, "room": []}
+        space |= {"lo_list": self._lo_list, "hi_list": self._hi_list}
+        exec(compile(self.check_source, "<ConstrainedMove.check>", "exec"), space)
+        self.check, self.step, self._space = space["check"], space["step"], space
+        self._rhs, self._times_P, self._minus_Hv = space["rhs"], space["times_P"], space["minus_Hv"]
+
+    def _sample_source(self, step_law: StepLaw) -> list[str]:
+        """Source of ``check`` and ``step`` (:meth:`_compiled`)."""
+        M, U = self.hessian.shape[0], self._u_row
         later = step_law.form.rows[1:]  # the moves v_1.. (v_0 is the controller's own)
-        used = sorted({r for terms in (*later, *self._form.rows) for r, _, _ in terms})
-        reads = sorted(
-            {(r, o + i) for terms in (*later, *self._form.rows) for r, o, cs in terms
-             for i, c in enumerate(cs) if c}
-        )  # fmt: skip
-        moves = ", ".join(f"v{m}" for m in range(M))
-        body = [f"    d{r} = dk[{r}]" for r in used]
-        body += [
-            f"    {_read(r, o)} = d{r}[p{o:+d}]" if o else f"    {_read(r, o)} = d{r}[p]"
-            for r, o in reads
-        ]
+        body = _reads((*later, *self._form.rows))
         body.append("    b = room[t]")
         check = ["def check(t, first, previous, dk, p):", *body, "    v0 = first"]
         step = ["def step(t, u_free, mem, S):", "    p = mem.pad + t", "    dk = mem.dk", *body]
@@ -543,16 +545,13 @@ class ConstrainedMove:
         for m, terms in enumerate(later, start=1):
             check.append(f"    v{m} = " + " + ".join([f"previous[{m}]", *_read_terms(terms)]))
             step.append(f"    v{m} = " + " + ".join([f"b[{m - 1}]", *_read_terms(terms)]))
+        moves = ", ".join(f"v{m}" for m in range(M))
         lower, upper = self._sides
         for q, (row, terms) in enumerate(zip(self._P_rows, self._form.rows, strict=True)):
-            x = " + ".join(
-                [*_read_terms(terms), *(_term(a, f"v{m}") for m, a in enumerate(row) if a)]
-            )
-            x = x or "0.0"
-            sides = []
+            x = " + ".join([*_read_terms(terms), *_moves_terms(row)]) or "0.0"
+            sides = [x]
             if q in lower:
-                sides.append(f"b[{M - 1 + lower.index(q)}]")
-            sides.append(x)
+                sides.insert(0, f"b[{M - 1 + lower.index(q)}]")
             if q in upper:
                 sides.append(f"b[{M - 1 + len(lower) + upper.index(q)}]")
             test = " <= ".join(sides) if len(sides) > 1 else f"{x} == {x}"  # no bound: NaN
@@ -561,33 +560,37 @@ class ConstrainedMove:
                 f"    if not {test}:",
                 f"        return broken(t, u_free, u0, [{moves}], dk, p)",
             ]
-        check.append("    return None")
-        step.append("    return u_free")
-        # base(t, dk, p): every quantity when v = 0 (the right-hand sides of the QP)
-        src = [*check, *step, "def base(t, dk, p):", *(f"    d{r} = dk[{r}]" for r in used)]
-        src += ["    fixed = move._fixed[t]", "    return ["]
+        return [*check, "    return None", *step, "    return u_free"]
+
+    def _qp_source(self) -> list[str]:
+        """Source of ``rhs``, ``times_P`` and ``minus_Hv`` (:meth:`_compiled`).
+
+        ``rhs(t, dk, p)`` gives ``lo - x`` and ``hi - x``, ``x`` every quantity when
+        ``v = 0``, and whether every ``x`` is finite.
+        """
+        rows = self._form.rows
+        src = ["def rhs(t, dk, p):", *_reads(rows)]
+        src.append("    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]")
         src += [
-            "        " + " + ".join([f"fixed[{q}]", *_source(terms)]) + ","
-            for q, terms in enumerate(self._form.rows)
+            f"    x{q} = " + " + ".join([f"fixed[{q}]", *_read_terms(terms)])
+            for q, terms in enumerate(rows)
         ]
-        src.append("    ]")
-        # P v and -H v (the QP's linear term), for the few moves of one sample
-        for name, rows, sign in (("times_P", self._P_rows, ""), ("minus_Hv", self._H_rows, "-")):
+        total = " + ".join(f"x{q}" for q in range(len(rows))) or "0.0"
+        src.append(f"    finite = ({total}) * 0.0 == 0.0  # False if one is inf or NaN")
+        for side in ("lo", "hi"):
+            src.append(
+                f"    {side} = [" + ", ".join(f"{side}[{q}] - x{q}" for q in range(len(rows))) + "]"
+            )
+        src.append("    return lo, hi, finite")
+        moves = ", ".join(f"v{m}" for m in range(self.hessian.shape[0]))
+        for name, matrix, sign in (("times_P", self._P_rows, ""), ("minus_Hv", self._H_rows, "-")):
             src += [f"def {name}(v):", f"    {moves}, = v", "    return ["]
             src += [
-                f"        {sign}("
-                + (" + ".join(_term(a, f"v{m}") for m, a in enumerate(row) if a) or "0.0")
-                + "),"
-                for row in rows
+                f"        {sign}(" + (" + ".join(_moves_terms(row)) or "0.0") + "),"
+                for row in matrix
             ]
             src.append("    ]")
-        self.check_source = "\n".join(src)
-        space = {"move": self, "broken": self._broken, "room": []}
-        exec(compile(self.check_source, "<ConstrainedMove.check>", "exec"), space)
-        self.check, self.step, self._base, self._space = (
-            space["check"], space["step"], space["base"], space
-        )  # fmt: skip
-        self._times_P, self._minus_Hv = space["times_P"], space["minus_Hv"]
+        return src
 
     def feasible(self, t: int, v_star: list[float], dk: list[list[float]], p: int) -> bool:
         """Whether the closed-form moves meet every bound at ``t`` (no QP needed).
@@ -644,10 +647,8 @@ class ConstrainedMove:
         """
         if not all(map(math.isfinite, v_star)):
             return None, ConstraintStatus.CLIPPED  # no QP on an overflowed optimum
-        base = self._base(t, dk, p)  # every quantity when v = 0: lo <= P v <= hi
-        lo = [b - x for b, x in zip(self._lo_list[t], base, strict=True)]
-        hi = [b - x for b, x in zip(self._hi_list[t], base, strict=True)]
-        if not all(map(math.isfinite, base)):  # a quantity that overflowed is not bounded
+        lo, hi, finite = self._rhs(t, dk, p)  # lo <= P v <= hi
+        if not finite:  # a quantity that overflowed is not bounded
             lo = [b if math.isfinite(b) else -math.inf for b in lo]
             hi = [b if math.isfinite(b) else math.inf for b in hi]
         if _meets(self._times_P(v_star), lo, hi):
@@ -722,10 +723,11 @@ class _Workspace:
 
     :class:`daqp.Model` (DAQP's documented workspace) factors ``H`` and forms the rows
     once; a solve then writes the linear term and the bounds into the arrays the model
-    holds, updates it and solves. Every solve starts from an empty active set (the sense
-    is reset), as a fresh :func:`daqp.solve` does: a move depends on its own sample only,
-    never on the samples solved before it. Without ``daqp.Model`` (an older DAQP),
-    every solve is a fresh :func:`daqp.solve`.
+    holds (packed in place: no array is made per solve), updates it and solves. Every
+    solve starts from an empty active set (the sense is reset), as a fresh
+    :func:`daqp.solve` does: a move depends on its own sample only, never on the samples
+    solved before it. Without ``daqp.Model`` (an older DAQP), every solve is a fresh
+    :func:`daqp.solve`.
     """
 
     def __init__(self, H: np.ndarray, A: np.ndarray):
@@ -735,6 +737,7 @@ class _Workspace:
         self.H, self.A = H, A
         self.f, self.upper, self.lower = np.zeros(n), np.full(m, np.inf), np.full(m, -np.inf)
         self.sense = np.zeros(m, dtype=np.intc)
+        self._pack = (struct.Struct(f"{n}d").pack_into, struct.Struct(f"{m}d").pack_into)
         self.model = daqp.Model() if hasattr(daqp, "Model") else None
         if self.model is not None:
             flag, _ = self.model.setup(H, self.f, A, self.upper, self.lower, self.sense)
@@ -745,7 +748,12 @@ class _Workspace:
 
     def solve(self, f: list[float], upper: list[float], lower: list[float]) -> list | None:
         """``min ½ v'Hv + f'v`` s.t. ``lower <= A v <= upper`` (``None`` if none is found)."""
-        self.f[:], self.upper[:], self.lower[:] = f, upper, lower
+        if any(map(operator.gt, lower, upper)):
+            return None  # empty rows: an updated model would not see it (a fresh solve does)
+        pack_n, pack_m = self._pack  # in place, into the arrays the model reads
+        pack_n(self.f, 0, *f)
+        pack_m(self.upper, 0, *upper)
+        pack_m(self.lower, 0, *lower)
         try:
             if self.model is None:
                 import daqp
@@ -776,6 +784,24 @@ def _qpsolvers(
     except (qpsolvers.QPError, ValueError, ArithmeticError):
         return None  # a solver's failure is an infeasible sample, never a crash
     return None if v is None else v.tolist()
+
+
+def _reads(forms: tuple) -> list[str]:
+    """Source reading every stored increment the terms of ``forms`` use, once (:func:`_read`)."""
+    used = sorted({r for terms in forms for r, _, _ in terms})
+    reads = sorted(
+        {(r, o + i) for terms in forms for r, o, cs in terms for i, c in enumerate(cs) if c}
+    )
+    src = [f"    d{r} = dk[{r}]" for r in used]
+    return src + [
+        f"    {_read(r, o)} = d{r}[p{o:+d}]" if o else f"    {_read(r, o)} = d{r}[p]"
+        for r, o in reads
+    ]
+
+
+def _moves_terms(row: tuple) -> list[str]:
+    """Source of ``a_0 v0 + a_1 v1 + ...`` (zero coefficients left out)."""
+    return [_term(a, f"v{m}") for m, a in enumerate(row) if a]
 
 
 def _read(row: int, offset: int) -> str:

@@ -16,11 +16,12 @@ The cost (28) in ``v`` is ``½ v'Hv - v'H v*`` plus a constant, ``H`` the law's
 Hessian and ``v*`` its unconstrained minimizer (:class:`~cascade_ilc.law.CollapsedLaw`),
 so a constrained sample solves ``min ½ (v - v*)' H (v - v*)`` subject to
 ``lo <= P v <= hi`` (one row per bounded quantity): a dense QP of ``M`` variables,
-solved by an exact active-set solver (DAQP by default, called directly; any other
-through :mod:`qpsolvers`). When ``v*`` is feasible the solver is not called and the
-closed-form move is applied unchanged. Everything that depends only on the design and
-horizon is built once (:class:`ConstrainedMove`), so that checking the bounds costs a
-sample a few float sums.
+solved by an exact active-set solver (DAQP by default, called directly through a
+workspace that holds ``H`` factored and ``P`` formed; any other through :mod:`qpsolvers`).
+When ``v*`` is feasible the solver is not called and the closed-form move is applied
+unchanged. Everything that depends only on the design and horizon is built once
+(:class:`ConstrainedMove`), so that checking the bounds costs a sample a few float sums
+and a solve writes only the linear term ``-H v*`` and the bounds.
 
 When the bounds cannot all be met (an intermediate variable that no admissible input
 can keep in range, a rate limit that cannot bring ``u`` back inside its bounds),
@@ -261,7 +262,8 @@ class ConstrainedMove:
     increments plus a part fixed by the previous batch. The forms are built here from
     the design; the fixed part for every sample when a batch closes (:meth:`load`).
     A sample then costs a few float sums on the closed-form moves (:meth:`feasible`);
-    only when a bound is broken is the QP set up and solved (:meth:`project`).
+    only when a bound is broken is the QP set up and solved (:meth:`project`), by DAQP
+    in a workspace set up once (``_Workspace``).
 
     Parameters
     ----------
@@ -277,6 +279,19 @@ class ConstrainedMove:
     u_row : int, optional
         The signal row of ``u`` in the controller's memory (``S``; one past the last
         observed stage by default).
+
+    Attributes
+    ----------
+    check : callable
+        ``check(t, first, previous, dk, p)``: ``None`` when the closed-form moves meet
+        every bound at ``t``, else ``v*`` (generated: :meth:`_compiled`).
+    step : callable
+        ``step(t, u_free, mem, S)``: a controller's ``u(t, k)`` from its closed form
+        ``u_free`` and its :class:`~cascade_ilc.memory.SignalMemory` (``u_free`` itself
+        when every bound is met, else the QP's move by (34)); sets :attr:`status`.
+    status : numpy.ndarray
+        ``(T + 1,)`` ``int8``: the :class:`ConstraintStatus` of every sample run by
+        :attr:`step` (a sample whose bounds are met is left as it was).
     """
 
     def __init__(

@@ -803,15 +803,15 @@ def _qpsolvers(
 
 def _reads(forms: tuple) -> list[str]:
     """Source reading every stored increment the terms of ``forms`` use, once (:func:`_read`)."""
-    used = sorted({r for terms in forms for r, _, _ in terms})
     reads = sorted(
         {(r, o + i) for terms in forms for r, o, cs in terms for i, c in enumerate(cs) if c}
     )
-    src = [f"    d{r} = dk[{r}]" for r in used]
-    return src + [
-        f"    {_read(r, o)} = d{r}[p{o:+d}]" if o else f"    {_read(r, o)} = d{r}[p]"
-        for r, o in reads
-    ]
+    rows = [r for r, _ in reads]
+    src = [f"    d{r} = dk[{r}]" for r in sorted(set(rows)) if rows.count(r) > 1]
+    for r, o in reads:  # a row read once is not named
+        column = f"p{o:+d}" if o else "p"
+        src.append(f"    {_read(r, o)} = {f'd{r}' if rows.count(r) > 1 else f'dk[{r}]'}[{column}]")
+    return src
 
 
 def _moves_terms(row: tuple) -> list[str]:

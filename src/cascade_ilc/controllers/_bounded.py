@@ -54,8 +54,11 @@ class BoundedMove:
     def __setstate__(self, state: dict) -> None:
         """Restore a pickled instance; :attr:`apply` is the restored move's."""
         self.__dict__.update(state)
-        self.move.status = self.status
-        self.apply = self.move.step
+        move = self.move
+        move.status = self.status
+        fixed = np.array(move._fixed).reshape(self.status.size, -1)  # with E e (older pickles)
+        move._set_fixed(fixed, self.previous or None)
+        self.apply = move.step
 
     @classmethod
     def of(cls, constraints: Any, design: Any, T: int, rows: tuple, S: int) -> BoundedMove | None:

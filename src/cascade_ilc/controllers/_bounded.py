@@ -2,9 +2,10 @@
 
 The QP itself, its rows and right-hand sides are :class:`~cascade_ilc.constraints.ConstrainedMove`;
 this part holds what a controller adds to it: the previous batch's part of every move
-of the horizon (``E e(t+1..t+N, k-1)`` of every row of the collapsed law), the status of
-every sample of the current batch, and how ``u(t, k)`` follows from the projected move
-by (34). The sample itself is the move's generated :attr:`ConstrainedMove.step`.
+of the horizon (``E e(t+1..t+N, k-1)`` of every row of the collapsed law), handed to
+the move when a batch closes. The sample itself (the bounds checked, the QP when one
+is broken, ``u(t, k)`` from the projected move by (34) and the sample's status) is the
+move's generated :attr:`ConstrainedMove.step`, called directly as :attr:`BoundedMove.apply`.
 """
 
 from __future__ import annotations

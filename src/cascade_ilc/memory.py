@@ -34,11 +34,14 @@ class SignalMemory:
 
     def __init__(self, rows: int, T: int, pad: int, eager: bool = True):
         self.pad, self.T, self.eager = pad, T, eager
-        self._cur = np.zeros((rows, pad + T + 1))
+        size = pad + T + 1
+        self._cur = np.zeros((rows, size))
         self._stale = False
-        self.prev = np.zeros((rows, pad + T + 1))
-        self.reload()
-        self.clear()
+        self.prev = np.zeros((rows, size))
+        # what reload() and clear() make of these zeros, written out (much cheaper)
+        self.pl = [[0.0] * size for _ in range(rows)]
+        self.cl = [[0.0] * size for _ in range(rows)]
+        self.dk = [[-0.0] * size for _ in range(rows)]
 
     @property
     def cur(self) -> np.ndarray:

@@ -172,11 +172,21 @@ class BatchController:
         self._mem.prev[S, p:] = record.u
 
     def _load_previous(self) -> None:
+        """The previous batch is in ``prev``: what it fixes is due when the next batch starts.
+
+        Computed by :meth:`start_batch` (:meth:`_fixed_by_previous`), not here: a
+        controller built or restored only to hand its memory to the compiled engine
+        never needs it.
+        """
+        self._loaded = False
+
+    def _fixed_by_previous(self) -> None:
         """Everything fixed by the previous batch, once it is in ``prev``.
 
         ``E e(t+1..t+N, k-1)`` of the law (and of the bounded quantities) for every
         ``t`` of the next batch.
         """
+        self._loaded = True
         mem = self._mem
         mem.reload()
         with np.errstate(over="ignore", invalid="ignore"):  # step() refuses what overflows
@@ -227,6 +237,8 @@ class BatchController:
     def start_batch(self) -> None:
         """Begin batch ``k``: every signal of the new batch starts from rest."""
         self._order.begin(self.k)
+        if not self._loaded:
+            self._fixed_by_previous()
         self._mem.clear()
         if self._screen is not None:
             self._screen.clear()
@@ -478,6 +490,25 @@ class BatchController:
         self._load_previous()
         self._restore_extra(state)
         self._k = state.k
+
+    def _memory_rows(self) -> np.ndarray:
+        """The previous batch's rows ``y_0..y_{S-1}, u`` over ``t = 0..T`` (a read-only copy).
+
+        What :attr:`memory` holds, without checking it again (the engine's hand-off).
+        """
+        return read_only(self._mem.prev[:, self._mem.pad :].copy())
+
+    def _take_memory(self, k: int, rows: np.ndarray) -> None:
+        """Continue as batch ``k`` from ``rows`` (``y_0..y_{S-1}, u``, ``(S + 1, T + 1)``).
+
+        :meth:`restore` for the compiled engine's hand-back, which built ``rows`` itself:
+        nothing is checked again. Only for a controller without memory beyond the last
+        batch (:meth:`_extra_state` empty, as the engine's controllers).
+        """
+        self._order.idle(self.k, "restore()")
+        self._mem.prev[:, self._mem.pad :] = rows
+        self._load_previous()
+        self._k = k
 
     def _extra_state(self) -> dict[str, np.ndarray]:
         """Memory beyond the last batch that a subclass learns (none here)."""

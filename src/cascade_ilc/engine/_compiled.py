@@ -335,9 +335,7 @@ class _Compiled:
             self.qmat, self.qlo, self.qhi = _NO_FILTER
         S = plants.stages
         self.memory0 = np.zeros((S + 1, self.pad + T + 1))
-        if spec.initial_batch is not None:
-            self.memory0[:S, self.pad :] = spec.initial_batch.y
-            self.memory0[S, self.pad :] = spec.initial_batch.u
+        self.memory0[:, self.pad :] = spec.memory
 
         self.kernel = _specialized(spec) or self.kernel
 

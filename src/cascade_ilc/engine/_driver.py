@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..constraints import ConstrainedMove
-from ..controllers import BaselineController, BatchRecord, IntegratedController, LearningState
+from ..controllers import BaselineController, IntegratedController
 from ..design import BaselineDesign, CascadeDesign
 from ..exceptions import SimulationError
 from ..law import StepLaw
@@ -79,7 +79,7 @@ class _Spec:
     reference: np.ndarray
     source: _Source
     keep: np.ndarray  # batch numbers (1-based) whose signals are kept
-    initial_batch: BatchRecord  # the memory the first batch learns from (filtered)
+    memory: np.ndarray  # (S + 1, T + 1): rows y_0..y_{S-1}, u the first batch learns from
     memory_filter: np.ndarray | None  # Q, (T+1) x (T+1), where its recursion does not hold
     learning_filter: LearningFilter | None  # the design's filter, run in recursive form
     law: StepLaw  # the controller's: the law's first rows as the kernel reads them
@@ -140,7 +140,7 @@ def spec_of(controller: Any, cascades: tuple[Cascade, ...], source: _Source, kep
         reference=controller.reference,
         source=source,
         keep=kept,
-        initial_batch=controller.memory,
+        memory=controller._memory_rows(),
         memory_filter=qmat,
         learning_filter=q,
         law=controller.step_law,
@@ -213,6 +213,8 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
         for e in np.flatnonzero(run.status[:, 0]):  # batches after a divergence are NaN
             later = slots[run.status[e, 1] + 1 :]
             run.y[e][:, later[later >= 0]] = np.nan
+    for arr in (run.y, run.d, run.sae, run.ssq):  # done: read-only, so results keep them
+        arr.setflags(write=False)
     return run, runner
 
 
@@ -233,8 +235,7 @@ def diverged_of(status: np.ndarray, first: int = 1) -> tuple[tuple[int, int] | N
 
 def _hand_back(controller: Any, memory: np.ndarray, pad: int, k: int) -> None:
     """Leave ``controller`` with ``memory`` (rows ``y_0..y_{S-1}, u``, padded) as batch ``k``."""
-    S = controller.stages
-    controller.restore(LearningState(k, BatchRecord(memory[:S, pad:], memory[S, pad:])))
+    controller._take_memory(k, memory[:, pad:])
 
 
 @dataclass
@@ -262,7 +263,7 @@ def run_controller(
     cascades = cascades_of(plant)
     spec = spec_of(controller, cascades, source, kept)
     run, runner = drive(spec)
-    code, row, _ = (int(x) for x in run.status[0])
+    code, row, _ = run.status[0].tolist()
     memory = runner.memory[0]
     if code == 0:
         _hand_back(controller, memory, runner.pad, k0 + source.batches)
@@ -273,12 +274,14 @@ def run_controller(
         again = _Run(controller, CascadePlant(cascades[0]), feedback, False)
         again.batch(batch_of(source, row), y, u, None)  # raises on an overflow, as step()
     S = spec.plants.stages
+    rmse = np.sqrt(run.ssq[0] / spec.T)
+    rmse.setflags(write=False)  # made here: the result keeps it (and run's) uncopied
     return Outcome(
         y=run.y[0, :S],
         u=run.y[0, S],
         d=run.d[0],
         sae=run.sae[0],
-        rmse=np.sqrt(run.ssq[0] / spec.T),
+        rmse=rmse,
         diverged_at=diverged_of(run.status, k0)[0],
     )
 
@@ -356,8 +359,8 @@ class BatchByBatch:
             ctrl, runner, fill = self.ctrl, self.runner, self.fill
             S, pad = ctrl.stages, runner.pad
             memory = runner.memory[0]
-            mem = ctrl.memory
-            memory[:S, pad:], memory[S, pad:] = mem.y, mem.u
+            mem = ctrl._memory_rows()
+            memory[:, pad:] = mem
             memory[:, :pad] = 0.0
             fill.status[:] = 0
             block = np.ascontiguousarray(d[None, :, None, :])
@@ -373,12 +376,14 @@ class BatchByBatch:
         self.reruns += 1
         return self.step.batch(d, y, u, stop)
 
-    def _free(self, rows: np.ndarray, memory: BatchRecord) -> bool:
-        """Whether the closed-form moves of a kernel batch meet every bound by the margin."""
+    def _free(self, rows: np.ndarray, memory: np.ndarray) -> bool:
+        """Whether the closed-form moves of a kernel batch meet every bound by the margin.
+
+        ``memory``: the rows ``y_0..y_{S-1}, u`` the batch learned from.
+        """
         if self.move is None:
             return True
-        prev = np.vstack([memory.y, memory.u[None]])
-        return not self.move.acting(rows, prev, self.ctrl.reference, MARGIN).any()
+        return not self.move.acting(rows, memory, self.ctrl.reference, MARGIN).any()
 
     def flags(self) -> tuple[np.ndarray, np.ndarray]:
         """The replaced samples and constraint status of the last batch (none if compiled)."""

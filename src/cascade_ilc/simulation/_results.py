@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -97,7 +98,8 @@ class SimulationResult:
     ``(k, t)`` of the first sample beyond :data:`DIVERGENCE_LIMIT`, later samples are
     NaN and the SAE (and RMSE, IAE) of the unfinished batches, those with a NaN or a
     signal beyond the limit, is ``inf``. Arrays that nothing can write (read-only, like
-    the library's own) are kept as they are; others are copied.
+    the library's own) are kept as they are; others are copied. ``error`` and ``iae``
+    are computed when first read.
 
     Attributes
     ----------
@@ -136,7 +138,7 @@ class SimulationResult:
         kept[-1]``; computed from the signals when not given (then every batch must be
         kept).
     error, iae : numpy.ndarray
-        ``y_r - y0`` and the IAE of the kept batches.
+        Properties: ``y_r - y0`` and the IAE of the kept batches (read-only).
     y0, y1, d0, d1 : numpy.ndarray
         Properties: stages 0 and 1.
     """
@@ -154,8 +156,6 @@ class SimulationResult:
     kept: np.ndarray | None = None
     sae: np.ndarray | None = None
     rmse: np.ndarray | None = None
-    error: np.ndarray = field(init=False)
-    iae: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.label, str):
@@ -182,15 +182,20 @@ class SimulationResult:
                 arr.setflags(write=False)  # a fresh copy already: no second one
             object.__setattr__(self, name, arr)
         self._flags(y.shape)
-        error = self.reference - self.y[0]
-        error.setflags(write=False)  # computed here: nobody else holds it
-        object.__setattr__(self, "error", error)
-        names = ("iae",) if self.sae is not None else ("sae", "rmse", "iae")
-        values = batch_indices(self.reference, self.y, self.u, self.aborted, names)
-        object.__setattr__(self, "iae", _read_only(values["iae"]))
-        self._per_batch(shape[0], values)
+        self._per_batch(shape[0])
 
-    def _per_batch(self, rows: int, values: dict[str, np.ndarray]) -> None:
+    @functools.cached_property
+    def error(self) -> np.ndarray:
+        """``y_r - y0`` of the kept batches, ``(len(kept), T + 1)`` (read-only)."""
+        return _read_only(self.reference - self.y[0])
+
+    @functools.cached_property
+    def iae(self) -> np.ndarray:
+        """IAE of the kept batches, ``(len(kept),)``, by the rules of the SAE (read-only)."""
+        values = batch_indices(self.reference, self.y, self.u, self.aborted, ("iae",))
+        return _read_only(values["iae"])
+
+    def _per_batch(self, rows: int) -> None:
         """``kept``, ``sae`` and ``rmse``: checked, or from the signals of every batch."""
         if self.kept is None:
             kept = np.arange(1, rows + 1)
@@ -205,6 +210,7 @@ class SimulationResult:
         if self.sae is None:
             if not np.array_equal(kept, np.arange(1, rows + 1)):
                 raise SimulationError("sae and rmse must be given when not every batch is kept")
+            values = batch_indices(self.reference, self.y, self.u, self.aborted, ("sae", "rmse"))
             per = {"sae": values["sae"], "rmse": values["rmse"]}
         else:
             per = {name: _taken(name, getattr(self, name)) for name in ("sae", "rmse")}
@@ -228,14 +234,17 @@ class SimulationResult:
         }
         for name, (want, dtype) in specs.items():
             value = getattr(self, name)
-            arr = np.zeros(want, dtype=dtype) if value is None else np.asarray(value)
-            kind = "b" if dtype is bool else "iu"
-            if arr.shape != want or arr.dtype.kind not in kind:
-                raise SimulationError(
-                    f"{name} must be an array of {np.dtype(dtype).name} of shape {want}, got "
-                    f"{arr.dtype} of shape {arr.shape}"
-                )
-            arr = arr.astype(dtype, copy=True)
+            if value is None:  # the default: all zero, made here (nobody else holds it)
+                arr = np.zeros(want, dtype=dtype)
+            else:
+                arr = np.asarray(value)
+                kind = "b" if dtype is bool else "iu"
+                if arr.shape != want or arr.dtype.kind not in kind:
+                    raise SimulationError(
+                        f"{name} must be an array of {np.dtype(dtype).name} of shape {want}, "
+                        f"got {arr.dtype} of shape {arr.shape}"
+                    )
+                arr = arr.astype(dtype, copy=True)
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
 

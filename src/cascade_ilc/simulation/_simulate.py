@@ -18,6 +18,7 @@ from ..models import Cascade
 from ._plants import (
     DIVERGENCE_LIMIT,
     BatchPlant,
+    CascadePlant,
     _plant_stages,
 )
 from ._results import (
@@ -109,7 +110,8 @@ def simulate(
             f"controller must be a BatchController, got {type(controller).__name__}"
         )
     _label_progress(label, progress)
-    if not isinstance(plant, BatchPlant | Cascade):
+    # the library's own plants first: a Protocol's isinstance is slow
+    if not isinstance(plant, Cascade | CascadePlant) and not isinstance(plant, BatchPlant):
         raise SimulationError(
             "plant must have stages, start_batch(), measure(d) and apply(u, d), "
             f"got {type(plant).__name__}"

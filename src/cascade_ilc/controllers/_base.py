@@ -91,8 +91,7 @@ class BatchController:
         self._rows = observed_rows(observed, len(design.predictors))
         self._design = design
         self._reference = as_reference(reference)
-        N, S, T = design.N, self.stages, self.T
-        self._yr_ext = np.concatenate([self.reference, np.full(N, self.reference[-1])])
+        S, T = self.stages, self.T
         # Longest past window any predictor reads, plus one for a Δt.
         pad = max(max(p.n_w_past, p.n_x_past) for p in design.predictors) + 3
         check_size(
@@ -189,8 +188,9 @@ class BatchController:
         self._loaded = True
         mem = self._mem
         mem.reload()
+        N, yr = self.design.N, self.reference
         with np.errstate(over="ignore", invalid="ignore"):  # step() refuses what overflows
-            e = self._yr_ext - mem.held(0, self.design.N)  # y_r - y0(., k-1), held beyond T
+            e = np.concatenate([yr, np.full(N, yr[-1])]) - mem.held(0, N)  # both held beyond T
         self._windows.error_ext = e
         self._previous = self._step_law.previous_batch(e, self.T)
         if self._bounded is not None:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .._arrays import frozen, to_float_array
+from .._arrays import frozen, read_only, to_float_array
 from ..exceptions import SimulationError
 
 __all__ = ["BatchRecord", "LearningState", "as_reference"]
@@ -37,9 +37,9 @@ def as_reference(reference: Any) -> np.ndarray:
         raise SimulationError(
             f"reference must hold y_r(0..T) with T >= 1 (at least 2 values), got shape {arr.shape}"
         )
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise SimulationError("reference must be finite, got a NaN or an infinity")
-    return frozen(arr)
+    return read_only(arr)  # a new array already (to_float_array): no second copy
 
 
 def _signal(name: str, value: Any, length: int | None) -> np.ndarray:

@@ -317,10 +317,10 @@ class _Compiled:
         law, plants = spec.law, spec.plants
         self.pad = max(law.depth, plants.depth) + 1
         T, N = spec.T, spec.design.N
-        self.yr = np.array(spec.reference)
         self.yr_ext = np.empty(T + 1 + N)
-        self.yr_ext[: T + 1] = self.yr
-        self.yr_ext[T + 1 :] = self.yr[-1]
+        self.yr_ext[: T + 1] = spec.reference
+        self.yr_ext[T + 1 :] = spec.reference[-1]
+        self.yr = self.yr_ext[: T + 1]  # a view (writable, as the kernel's signature takes it)
         mf, lf = spec.memory_filter, spec.learning_filter
         rec = None if lf is None else _recursion(lf.cutoff, lf.order)
         self.qrec, self.qh0 = _NO_RECURSION if rec is None else (np.array(rec[0]), rec[1])

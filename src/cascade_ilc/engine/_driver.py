@@ -163,8 +163,10 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
     whole = src.whole()
     if whole is None:
         d = np.empty((src.members, S, kept.size, T + 1))
-    else:  # the caller's array, no copy when every batch is kept
-        d = whole if kept.size == K else whole[:, :, kept - 1]
+    elif kept[-1] - kept[0] + 1 == kept.size:  # every batch, or the last: the caller's, a view
+        d = whole[:, :, kept[0] - 1 : kept[-1]]
+    else:
+        d = whole[:, :, kept - 1]
     run = _Fill(
         kept=kept,
         slots=slots,
@@ -193,7 +195,7 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
             e0, e1, k0, k1 = plan[i]
             if k0 == 0:
                 runner.open(e0, e1)
-            active = not run.status[e0:e1, 0].all()
+            active = k0 == 0 or not run.status[e0:e1, 0].all()  # no member stopped yet at 0
             if not active and (whole is not None or not (slots[k0:] >= 0).any()):
                 while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
                     i += 1
@@ -204,15 +206,14 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
                 block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
             if active:
                 runner.run(k0, block, run)
-            inside = slots[k0:k1] >= 0
-            if whole is None and inside.any() and (e0 == 0 or not src.shared):
+            if whole is None and (e0 == 0 or not src.shared):  # the drawn kept batches
+                inside = slots[k0:k1] >= 0
                 rows = run.d[0:1] if src.shared else run.d[e0:e1]
                 rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
             i += 1
-    if run.status[:, 0].any():
-        for e in np.flatnonzero(run.status[:, 0]):  # batches after a divergence are NaN
-            later = slots[run.status[e, 1] + 1 :]
-            run.y[e][:, later[later >= 0]] = np.nan
+    for e in run.status[:, 0].nonzero()[0]:  # batches after a divergence are NaN
+        later = slots[run.status[e, 1] + 1 :]
+        run.y[e][:, later[later >= 0]] = np.nan
     for arr in (run.y, run.d, run.sae, run.ssq):  # done: read-only, so results keep them
         arr.setflags(write=False)
     return run, runner

@@ -41,9 +41,10 @@ class _Plants:
 def _plants_of(cascades: Sequence[Cascade]) -> _Plants:
     if len(cascades) > 1:
         return _new_plants(cascades)
-    if cascades[0] not in _PLANTS:
-        _PLANTS[cascades[0]] = _new_plants(cascades)
-    return _PLANTS[cascades[0]]
+    plants = _PLANTS.get(cascades[0])  # one look-up: a cascade's hash reads its coefficients
+    if plants is None:
+        plants = _PLANTS[cascades[0]] = _new_plants(cascades)
+    return plants
 
 
 def _new_plants(cascades: Sequence[Cascade]) -> _Plants:

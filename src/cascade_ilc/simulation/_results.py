@@ -219,7 +219,7 @@ class SimulationResult:
                 if arr.shape != (K,):
                     raise SimulationError(f"{name} must have shape (K,), got {arr.shape}")
         K = per["sae"].size
-        if rows and (np.any(np.diff(kept) <= 0) or kept[0] < 1 or kept[-1] > K):
+        if rows and (kept[0] < 1 or kept[-1] > K or (kept[1:] <= kept[:-1]).any()):
             raise SimulationError(f"kept must be increasing batch numbers in 1..{K}, got {kept!r}")
         object.__setattr__(self, "kept", _read_only(kept.astype(np.int64)))
         for name, arr in per.items():
@@ -227,12 +227,12 @@ class SimulationResult:
 
     def _flags(self, shape: tuple[int, ...]) -> None:
         """Check ``replaced``, ``aborted`` and ``constraint_status``; default them."""
-        specs = {
-            "replaced": (shape, bool),
-            "aborted": (shape[1:2], bool),
-            "constraint_status": (shape[1:], np.int8),
-        }
-        for name, (want, dtype) in specs.items():
+        specs = (
+            ("replaced", shape, bool),
+            ("aborted", shape[1:2], bool),
+            ("constraint_status", shape[1:], np.int8),
+        )
+        for name, want, dtype in specs:
             value = getattr(self, name)
             if value is None:  # the default: all zero, made here (nobody else holds it)
                 arr = np.zeros(want, dtype=dtype)

@@ -291,6 +291,39 @@ class TestStepInterface:
             assert u_copy == u_ctrl and s_copy == s_ctrl
             assert max(s_ctrl) > 0  # the bounds were active: the check was exercised
 
+    def test_the_last_restore_is_what_the_next_batch_learns_from(self, cls):
+        # What a memory fixes is computed when the next batch starts: a controller that
+        # started a batch from one state and is then restored to another learns from the
+        # other, as a controller only ever given that one; restoring a controller's own
+        # state continues it as if nothing happened.
+        ref = PAPER.reference[:16]
+
+        def batch(c, j, abort=False):
+            c.start_batch()
+            us = []
+            for t in range(16):
+                us.append(c.step(5.0 * np.sin(0.4 * t + j)))
+                c.observe_inner(2.0 * np.sin(0.4 * t + j))
+                if abort and t == 3:
+                    c.abort_batch()
+                    return us
+            c.end_batch()
+            return us
+
+        ran = cls(paper_design(), ref)
+        batch(ran, 0)
+        first = ran.state()
+        batch(ran, 1)
+        second = ran.state()
+        switched, once, resumed = (cls(paper_design(), ref) for _ in range(3))
+        switched.restore(second)
+        batch(switched, 7, abort=True)  # a batch started (and aborted) from `second`
+        switched.restore(first)
+        once.restore(first)
+        resumed.restore(second)
+        assert batch(switched, 2) == batch(once, 2)
+        assert batch(resumed, 2) == batch(ran, 2) != batch(cls(paper_design(), ref), 2)
+
     def test_public_names_of_the_package(self, cls):
         # The package is split into modules; every public object keeps the package's
         # name (pickles and documentation name cascade_ilc.controllers.X).

@@ -1052,6 +1052,57 @@ class TestResultsShareNoWritableMemory:
         assert SimulationResult("", np.ones(3), frozen_y, u, d).y is frozen_y
 
 
+class TestWhatIsKeptBetweenRuns:
+    """A plant's arrays (kept on the cascade) and a law's layout (on the law) serve many
+    runs: each design and plant still gets its own numbers, and no controller's state."""
+
+    def test_two_designs_on_two_plants_interleaved(self):
+        ref, dist = step_ref(60), Disturbances.draw(NOISE2, 4, 60, 3)
+        designs = (paper_cascade(), paper_baseline())
+        plants = (PAPER.plant, Cascade.of(SubProcess([1, -0.5], [0, 0.8]), SubProcess([1], [1])))
+        first = {}
+        for i, design in enumerate(designs):
+            for j, plant in enumerate(plants):
+                first[i, j] = simulate(controller(design, ref), plant, dist, engine="compiled")
+                assert_same_run(first[i, j], reference_run(design, ref, plant, dist))
+        advanced = controller(designs[0], ref)  # a controller advanced in between ...
+        simulate(advanced, plants[0], dist, engine="compiled")
+        for (i, j), res in first.items():  # ... and every run again, in the other order
+            again = simulate(controller(designs[i], ref), plants[j], dist, engine="compiled")
+            np.testing.assert_array_equal(again.u, res.u)  # bit for bit: nothing leaked
+            np.testing.assert_array_equal(again.sae, res.sae)
+        # the four runs do differ (a cache shared between them would show)
+        us = [res.u for res in first.values()]
+        assert all(not np.allclose(a, b) for k, a in enumerate(us) for b in us[k + 1 :])
+
+    def test_plant_arrays_are_kept_on_each_cascade(self):
+        pa, pb = _plants_of((PAPER.plant,)), _plants_of((PLANT3,))
+        assert _plants_of((PAPER.plant,)) is pa  # found again, not rebuilt
+        for plants, cascade in ((pa, PAPER.plant), (pb, PLANT3)):  # each its own, zero-padded
+            for i, st in enumerate(cascade.stages):
+                np.testing.assert_array_equal(plants.A[0, i, : st.A.size], st.A)
+                np.testing.assert_array_equal(plants.B[0, i, : st.B.size], st.B)
+                assert not plants.A[0, i, st.A.size :].any()
+                assert not plants.B[0, i, st.B.size :].any()
+
+    def test_handed_back_controller_steps_on_as_step_by_step(self):
+        # the compiled run hands its memory back unchecked, and the controller computes
+        # what that memory fixes only when its next batch starts: batches run step by step
+        # before and after a compiled run are those of a controller that ran every batch
+        # step by step (here after a batch started, and aborted, from the older memory)
+        design, ref, plant, _ = case("three stages, other plant orders")
+        before, during, after = (Disturbances.draw(NOISE3, 2, 50, s) for s in (4, 5, 6))
+        mixed, slow = controller(design, ref), controller(design, ref)
+        for c, middle in ((mixed, "compiled"), (slow, "python")):
+            simulate(c, plant, before, engine="python")
+            c.start_batch()
+            c.step([1.0, 2.0])
+            c.abort_batch()  # not learned from: the memory is still the last batch of before
+            simulate(c, plant, during, engine=middle)
+        assert_same_state(mixed, slow)
+        assert_same_run(*(simulate(c, plant, after, engine="python") for c in (mixed, slow)))
+
+
 class TestSpecializedKernels:
     """Kernels generated for one structure (cascade_ilc._kernels) give the same numbers."""
 

@@ -237,6 +237,20 @@ class TestSimulationResult:
         np.testing.assert_allclose(res.rmse, [np.sqrt(2.5), 0.0])
         np.testing.assert_array_equal(res.iae, res.sae)
 
+    def test_error_and_iae_are_computed_once_when_read(self):
+        ref = np.array([5.0, 5.0, 5.0])
+        y0 = np.array([[0.0, 4.0, 7.0], [9.0, 5.0, 5.0]])
+        z = np.zeros_like(y0)
+        res = SimulationResult(
+            "x", ref, np.stack([y0, z]), z, np.stack([z, z]), aborted=np.array([False, True])
+        )
+        assert "error" not in vars(res) and "iae" not in vars(res)  # not computed yet
+        # IAE = SAE at sample time 1: |1| + |-2| = 3 (t = 0 not counted); aborted: NaN
+        np.testing.assert_array_equal(res.iae, [3.0, np.nan])
+        np.testing.assert_array_equal(res.error, [[5, 1, -2], [-4, 0, 0]])
+        assert res.error is res.error and res.iae is res.iae  # computed once, then kept
+        assert not res.error.flags.writeable and not res.iae.flags.writeable
+
     def test_types_checked(self):
         zz = np.zeros((2, 2, 3))
         with pytest.raises(SimulationError, match=r"u must have shape \(K, T\+1\), got \(3,\)"):

@@ -176,47 +176,55 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
         ssq=ssq,
         status=np.zeros((E, 3), dtype=np.int64),
     )
-    per_batch = S * (T + 1) * 8
-    if whole is not None:
-        chunk, group = K, E
-    else:
-        # blocks small enough that drawing the next overlaps running this one (_Blocks)
-        chunk = min(K, max(1, BLOCK_BYTES // per_batch), DRAW_BATCHES)
-        group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
     runner = _Compiled(spec)
-    plan = [
-        (e0, min(E, e0 + group), k0, min(K, k0 + chunk))
-        for e0 in range(0, E, group)
-        for k0 in range(0, K, chunk)
-    ]
-    with _Blocks(src, threaded=whole is None and len(plan) > 1) as blocks:
-        i = 0
-        while i < len(plan):
-            e0, e1, k0, k1 = plan[i]
-            if k0 == 0:
-                runner.open(e0, e1)
-            active = k0 == 0 or not run.status[e0:e1, 0].all()  # no member stopped yet at 0
-            if not active and (whole is not None or not (slots[k0:] >= 0).any()):
-                while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
-                    i += 1
-                continue
-            if whole is not None:  # the caller's array, whole (one block: chunk == K)
-                block = whole
-            else:
-                block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
-            if active:
-                runner.run(k0, block, run)
-            if whole is None and (e0 == 0 or not src.shared):  # the drawn kept batches
-                inside = slots[k0:k1] >= 0
-                rows = run.d[0:1] if src.shared else run.d[e0:e1]
-                rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
-            i += 1
+    if whole is None:
+        _drawn(spec, runner, run)
+    else:  # the caller's array, whole: one block
+        runner.open(0, E)
+        runner.run(0, whole, run)
     for e in run.status[:, 0].nonzero()[0]:  # batches after a divergence are NaN
         later = slots[run.status[e, 1] + 1 :]
         run.y[e][:, later[later >= 0]] = np.nan
     for arr in (run.y, run.d, run.sae, run.ssq):  # done: read-only, so results keep them
         arr.setflags(write=False)
     return run, runner
+
+
+def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
+    """:func:`drive` on drawn disturbances, block by block; the kept batches' copied.
+
+    Blocks are small enough that drawing the next overlaps running this one
+    (:class:`_Blocks`); the disturbances of the kept batches go into ``run.d``.
+    """
+    E, src, T = spec.members, spec.source, spec.T
+    S, K, slots = spec.plants.stages, src.batches, run.slots
+    per_batch = S * (T + 1) * 8
+    chunk = min(K, max(1, BLOCK_BYTES // per_batch), DRAW_BATCHES)
+    group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
+    plan = [
+        (e0, min(E, e0 + group), k0, min(K, k0 + chunk))
+        for e0 in range(0, E, group)
+        for k0 in range(0, K, chunk)
+    ]
+    with _Blocks(src, threaded=len(plan) > 1) as blocks:
+        i = 0
+        while i < len(plan):
+            e0, e1, k0, k1 = plan[i]
+            if k0 == 0:
+                runner.open(e0, e1)
+            active = k0 == 0 or not run.status[e0:e1, 0].all()  # no member stopped yet at 0
+            if not active and not (slots[k0:] >= 0).any():
+                while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
+                    i += 1
+                continue
+            block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
+            if active:
+                runner.run(k0, block, run)
+            if e0 == 0 or not src.shared:
+                inside = slots[k0:k1] >= 0
+                rows = run.d[0:1] if src.shared else run.d[e0:e1]
+                rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
+            i += 1
 
 
 def raise_overflow(status: np.ndarray) -> None:

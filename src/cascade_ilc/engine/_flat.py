@@ -1,23 +1,19 @@
 """CARMA plants as flat arrays, laid out for the compiled kernel.
 
 The law's arrays are the controller's :class:`~cascade_ilc.law.StepLaw` (one law object
-for the step-by-step controllers and the engine).
+for the step-by-step controllers and the engine); a single cascade's are kept on the
+cascade, for as long as it lives.
 """
 
 from __future__ import annotations
 
 import functools
-import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..models import Cascade
-
-#: What depends only on the plant, kept between calls for as long as the plant lives
-#: (what depends only on the design is the controller's :class:`~cascade_ilc.law.StepLaw`).
-_PLANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,9 +37,12 @@ class _Plants:
 def _plants_of(cascades: Sequence[Cascade]) -> _Plants:
     if len(cascades) > 1:
         return _new_plants(cascades)
-    plants = _PLANTS.get(cascades[0])  # one look-up: a cascade's hash reads its coefficients
+    # kept on the (immutable) cascade itself: it lives and dies with it, and is found
+    # without hashing the coefficients
+    plants = cascades[0].__dict__.get("_flat")
     if plants is None:
-        plants = _PLANTS[cascades[0]] = _new_plants(cascades)
+        plants = _new_plants(cascades)
+        object.__setattr__(cascades[0], "_flat", plants)
     return plants
 
 

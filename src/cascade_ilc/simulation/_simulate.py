@@ -156,14 +156,14 @@ def simulate(
 
 def _one_source(disturbances: Any, T: int) -> Any:
     """One run's disturbances (Disturbances or a one-seed DisturbanceDraw), checked."""
-    from ..engine._disturbances import DisturbanceDraw, disturbance_source
+    from ..engine import _disturbances as drawn  # (a submodule's names: a slower import)
 
-    if not isinstance(disturbances, Disturbances | DisturbanceDraw):
+    if not isinstance(disturbances, Disturbances | drawn.DisturbanceDraw):
         raise SimulationError(
             "disturbances must be Disturbances or a DisturbanceDraw, got "
             f"{type(disturbances).__name__}"
         )
-    source = disturbance_source(disturbances, T)
+    source = drawn.disturbance_source(disturbances, T)
     if source.members != 1:
         raise SimulationError(
             f"disturbances must describe one run, got {source.members} members "

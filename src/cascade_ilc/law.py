@@ -407,7 +407,7 @@ class StepLaw:
             The layout; the same object for the same law and rows while the law lives
             (a step law is immutable, so controllers of one design share it).
         """
-        key = (tuple(int(r) for r in rows[: len(law.outputs)]), int(u_row))
+        key = (tuple(map(int, rows[: len(law.outputs)])), int(u_row))
         per_law = law.__dict__.get("_step_laws")
         if per_law is None:  # kept on the law itself: it lives and dies with the law
             per_law = {}

@@ -341,7 +341,7 @@ class _Compiled:
 
     def open(self, e0: int, e1: int) -> None:
         self.e0, self.e1 = e0, e1
-        self.memory = np.repeat(self.memory0[None], e1 - e0, axis=0)
+        self.memory = self.memory0[None].repeat(e1 - e0, axis=0)
         A, B = self.spec.plants.A, self.spec.plants.B
         self.A = A if A.shape[0] == 1 else np.ascontiguousarray(A[e0:e1])
         self.B = B if B.shape[0] == 1 else np.ascontiguousarray(B[e0:e1])

@@ -219,7 +219,7 @@ class SimulationResult:
                 if arr.shape != (K,):
                     raise SimulationError(f"{name} must have shape (K,), got {arr.shape}")
         K = per["sae"].size
-        if rows and (kept[0] < 1 or kept[-1] > K or (kept[1:] <= kept[:-1]).any()):
+        if rows and (kept[0] < 1 or kept[-1] > K or (rows > 1 and (kept[1:] <= kept[:-1]).any())):
             raise SimulationError(f"kept must be increasing batch numbers in 1..{K}, got {kept!r}")
         object.__setattr__(self, "kept", _read_only(kept.astype(np.int64)))
         for name, arr in per.items():

@@ -317,10 +317,10 @@ class _Compiled:
         law, plants = spec.law, spec.plants
         self.pad = max(law.depth, plants.depth) + 1
         T, N = spec.T, spec.design.N
-        self.yr = np.array(spec.reference)
         self.yr_ext = np.empty(T + 1 + N)
-        self.yr_ext[: T + 1] = self.yr
-        self.yr_ext[T + 1 :] = self.yr[-1]
+        self.yr_ext[: T + 1] = spec.reference
+        self.yr_ext[T + 1 :] = spec.reference[-1]
+        self.yr = self.yr_ext[: T + 1]  # a view (writable, as the kernel's signature takes it)
         mf, lf = spec.memory_filter, spec.learning_filter
         rec = None if lf is None else _recursion(lf.cutoff, lf.order)
         self.qrec, self.qh0 = _NO_RECURSION if rec is None else (np.array(rec[0]), rec[1])
@@ -335,15 +335,13 @@ class _Compiled:
             self.qmat, self.qlo, self.qhi = _NO_FILTER
         S = plants.stages
         self.memory0 = np.zeros((S + 1, self.pad + T + 1))
-        if spec.initial_batch is not None:
-            self.memory0[:S, self.pad :] = spec.initial_batch.y
-            self.memory0[S, self.pad :] = spec.initial_batch.u
+        self.memory0[:, self.pad :] = spec.memory
 
         self.kernel = _specialized(spec) or self.kernel
 
     def open(self, e0: int, e1: int) -> None:
         self.e0, self.e1 = e0, e1
-        self.memory = np.repeat(self.memory0[None], e1 - e0, axis=0)
+        self.memory = self.memory0[None].repeat(e1 - e0, axis=0)
         A, B = self.spec.plants.A, self.spec.plants.B
         self.A = A if A.shape[0] == 1 else np.ascontiguousarray(A[e0:e1])
         self.B = B if B.shape[0] == 1 else np.ascontiguousarray(B[e0:e1])

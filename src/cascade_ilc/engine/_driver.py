@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..constraints import ConstrainedMove
-from ..controllers import BaselineController, BatchRecord, IntegratedController, LearningState
+from ..controllers import BaselineController, IntegratedController
 from ..design import BaselineDesign, CascadeDesign
 from ..exceptions import SimulationError
 from ..law import StepLaw
@@ -79,7 +79,7 @@ class _Spec:
     reference: np.ndarray
     source: _Source
     keep: np.ndarray  # batch numbers (1-based) whose signals are kept
-    initial_batch: BatchRecord  # the memory the first batch learns from (filtered)
+    memory: np.ndarray  # (S + 1, T + 1): rows y_0..y_{S-1}, u the first batch learns from
     memory_filter: np.ndarray | None  # Q, (T+1) x (T+1), where its recursion does not hold
     learning_filter: LearningFilter | None  # the design's filter, run in recursive form
     law: StepLaw  # the controller's: the law's first rows as the kernel reads them
@@ -140,7 +140,7 @@ def spec_of(controller: Any, cascades: tuple[Cascade, ...], source: _Source, kep
         reference=controller.reference,
         source=source,
         keep=kept,
-        initial_batch=controller.memory,
+        memory=controller._memory_rows(),
         memory_filter=qmat,
         learning_filter=q,
         law=controller.step_law,
@@ -163,8 +163,10 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
     whole = src.whole()
     if whole is None:
         d = np.empty((src.members, S, kept.size, T + 1))
-    else:  # the caller's array, no copy when every batch is kept
-        d = whole if kept.size == K else whole[:, :, kept - 1]
+    elif kept[-1] - kept[0] + 1 == kept.size:  # every batch, or the last: the caller's, a view
+        d = whole[:, :, kept[0] - 1 : kept[-1]]
+    else:
+        d = whole[:, :, kept - 1]
     run = _Fill(
         kept=kept,
         slots=slots,
@@ -174,46 +176,55 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
         ssq=ssq,
         status=np.zeros((E, 3), dtype=np.int64),
     )
-    per_batch = S * (T + 1) * 8
-    if whole is not None:
-        chunk, group = K, E
-    else:
-        # blocks small enough that drawing the next overlaps running this one (_Blocks)
-        chunk = min(K, max(1, BLOCK_BYTES // per_batch), DRAW_BATCHES)
-        group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
     runner = _Compiled(spec)
+    if whole is None:
+        _drawn(spec, runner, run)
+    else:  # the caller's array, whole: one block
+        runner.open(0, E)
+        runner.run(0, whole, run)
+    for e in run.status[:, 0].nonzero()[0]:  # batches after a divergence are NaN
+        later = slots[run.status[e, 1] + 1 :]
+        run.y[e][:, later[later >= 0]] = np.nan
+    for arr in (run.y, run.d, run.sae, run.ssq):  # done: read-only, so results keep them
+        arr.setflags(write=False)
+    return run, runner
+
+
+def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
+    """:func:`drive` on drawn disturbances, block by block; the kept batches' copied.
+
+    Blocks are small enough that drawing the next overlaps running this one
+    (:class:`_Blocks`); the disturbances of the kept batches go into ``run.d``.
+    """
+    E, src, T = spec.members, spec.source, spec.T
+    S, K, slots = spec.plants.stages, src.batches, run.slots
+    per_batch = S * (T + 1) * 8
+    chunk = min(K, max(1, BLOCK_BYTES // per_batch), DRAW_BATCHES)
+    group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
     plan = [
         (e0, min(E, e0 + group), k0, min(K, k0 + chunk))
         for e0 in range(0, E, group)
         for k0 in range(0, K, chunk)
     ]
-    with _Blocks(src, threaded=whole is None and len(plan) > 1) as blocks:
+    with _Blocks(src, threaded=len(plan) > 1) as blocks:
         i = 0
         while i < len(plan):
             e0, e1, k0, k1 = plan[i]
             if k0 == 0:
                 runner.open(e0, e1)
-            active = not run.status[e0:e1, 0].all()
-            if not active and (whole is not None or not (slots[k0:] >= 0).any()):
+            active = k0 == 0 or not run.status[e0:e1, 0].all()  # no member stopped yet at 0
+            if not active and not (slots[k0:] >= 0).any():
                 while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
                     i += 1
                 continue
-            if whole is not None:  # the caller's array, whole (one block: chunk == K)
-                block = whole
-            else:
-                block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
+            block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
             if active:
                 runner.run(k0, block, run)
-            inside = slots[k0:k1] >= 0
-            if whole is None and inside.any() and (e0 == 0 or not src.shared):
+            if e0 == 0 or not src.shared:
+                inside = slots[k0:k1] >= 0
                 rows = run.d[0:1] if src.shared else run.d[e0:e1]
                 rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
             i += 1
-    if run.status[:, 0].any():
-        for e in np.flatnonzero(run.status[:, 0]):  # batches after a divergence are NaN
-            later = slots[run.status[e, 1] + 1 :]
-            run.y[e][:, later[later >= 0]] = np.nan
-    return run, runner
 
 
 def raise_overflow(status: np.ndarray) -> None:
@@ -233,8 +244,7 @@ def diverged_of(status: np.ndarray, first: int = 1) -> tuple[tuple[int, int] | N
 
 def _hand_back(controller: Any, memory: np.ndarray, pad: int, k: int) -> None:
     """Leave ``controller`` with ``memory`` (rows ``y_0..y_{S-1}, u``, padded) as batch ``k``."""
-    S = controller.stages
-    controller.restore(LearningState(k, BatchRecord(memory[:S, pad:], memory[S, pad:])))
+    controller._take_memory(k, memory[:, pad:])
 
 
 @dataclass
@@ -262,7 +272,7 @@ def run_controller(
     cascades = cascades_of(plant)
     spec = spec_of(controller, cascades, source, kept)
     run, runner = drive(spec)
-    code, row, _ = (int(x) for x in run.status[0])
+    code, row, _ = run.status[0].tolist()
     memory = runner.memory[0]
     if code == 0:
         _hand_back(controller, memory, runner.pad, k0 + source.batches)
@@ -273,12 +283,14 @@ def run_controller(
         again = _Run(controller, CascadePlant(cascades[0]), feedback, False)
         again.batch(batch_of(source, row), y, u, None)  # raises on an overflow, as step()
     S = spec.plants.stages
+    rmse = np.sqrt(run.ssq[0] / spec.T)
+    rmse.setflags(write=False)  # made here: the result keeps it (and run's) uncopied
     return Outcome(
         y=run.y[0, :S],
         u=run.y[0, S],
         d=run.d[0],
         sae=run.sae[0],
-        rmse=np.sqrt(run.ssq[0] / spec.T),
+        rmse=rmse,
         diverged_at=diverged_of(run.status, k0)[0],
     )
 
@@ -356,8 +368,8 @@ class BatchByBatch:
             ctrl, runner, fill = self.ctrl, self.runner, self.fill
             S, pad = ctrl.stages, runner.pad
             memory = runner.memory[0]
-            mem = ctrl.memory
-            memory[:S, pad:], memory[S, pad:] = mem.y, mem.u
+            mem = ctrl._memory_rows()
+            memory[:, pad:] = mem
             memory[:, :pad] = 0.0
             fill.status[:] = 0
             block = np.ascontiguousarray(d[None, :, None, :])
@@ -373,12 +385,14 @@ class BatchByBatch:
         self.reruns += 1
         return self.step.batch(d, y, u, stop)
 
-    def _free(self, rows: np.ndarray, memory: BatchRecord) -> bool:
-        """Whether the closed-form moves of a kernel batch meet every bound by the margin."""
+    def _free(self, rows: np.ndarray, memory: np.ndarray) -> bool:
+        """Whether the closed-form moves of a kernel batch meet every bound by the margin.
+
+        ``memory``: the rows ``y_0..y_{S-1}, u`` the batch learned from.
+        """
         if self.move is None:
             return True
-        prev = np.vstack([memory.y, memory.u[None]])
-        return not self.move.acting(rows, prev, self.ctrl.reference, MARGIN).any()
+        return not self.move.acting(rows, memory, self.ctrl.reference, MARGIN).any()
 
     def flags(self) -> tuple[np.ndarray, np.ndarray]:
         """The replaced samples and constraint status of the last batch (none if compiled)."""

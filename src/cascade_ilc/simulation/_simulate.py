@@ -18,6 +18,7 @@ from ..models import Cascade
 from ._plants import (
     DIVERGENCE_LIMIT,
     BatchPlant,
+    CascadePlant,
     _plant_stages,
 )
 from ._results import (
@@ -109,7 +110,8 @@ def simulate(
             f"controller must be a BatchController, got {type(controller).__name__}"
         )
     _label_progress(label, progress)
-    if not isinstance(plant, BatchPlant | Cascade):
+    # the library's own plants first: a Protocol's isinstance is slow
+    if not isinstance(plant, Cascade | CascadePlant) and not isinstance(plant, BatchPlant):
         raise SimulationError(
             "plant must have stages, start_batch(), measure(d) and apply(u, d), "
             f"got {type(plant).__name__}"
@@ -154,14 +156,14 @@ def simulate(
 
 def _one_source(disturbances: Any, T: int) -> Any:
     """One run's disturbances (Disturbances or a one-seed DisturbanceDraw), checked."""
-    from ..engine._disturbances import DisturbanceDraw, disturbance_source
+    from ..engine import _disturbances as drawn  # (a submodule's names: a slower import)
 
-    if not isinstance(disturbances, Disturbances | DisturbanceDraw):
+    if not isinstance(disturbances, Disturbances | drawn.DisturbanceDraw):
         raise SimulationError(
             "disturbances must be Disturbances or a DisturbanceDraw, got "
             f"{type(disturbances).__name__}"
         )
-    source = disturbance_source(disturbances, T)
+    source = drawn.disturbance_source(disturbances, T)
     if source.members != 1:
         raise SimulationError(
             f"disturbances must describe one run, got {source.members} members "

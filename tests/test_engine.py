@@ -1376,3 +1376,63 @@ class TestMoreMutationKillers:
             assert_both_agree(both(design, ref, PAPER.plant, dist))
             assert len(compiled._BANDS) <= 8  # the cache's size
         assert len(compiled._BANDS) == 8
+
+
+class TestLaneKernel:
+    """The ensemble kernel with members in SIMD lanes (``_kernels.lane_source``)."""
+
+    @pytest.fixture
+    def lanes_always(self, monkeypatch):
+        # every ensemble runs the lane kernel, even one of fewer members than a block
+        from cascade_ilc import _kernels
+
+        monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)
+        monkeypatch.setattr(compiled, "lanes_for", lambda members: _kernels.LANES)
+        return _kernels
+
+    def loaded_lane_kernel(self, kernels):
+        return any(key[-1] == kernels.LANES for key in kernels._LOADED)
+
+    @pytest.mark.parametrize(("E", "cutoff"), [(1, None), (3, None), (6, None), (9, 1.0)])
+    def test_any_member_count(self, lanes_always, E, cutoff):
+        # E = 1 (three lanes idle), E < a block, E not a multiple of it, two blocks and a
+        # member (with a learning filter): per-member plants and disturbances; each member
+        # is its own step-by-step run, to 1e-9
+        design, ref, plant, _ = case("paper, Solution 2 (mismatch, noise)")
+        design = design if cutoff is None else filtered(design, cutoff, 2)
+        # with a filter, plants closer to the nominal one: the recursive form and Q differ
+        # by rounding, which a member whose signals grow batch by batch amplifies
+        plants = perturbed_plants(plant, E, 0.2 if cutoff is None else 0.03, seed=E)
+        dists = [Disturbances.draw(NOISE2, 4, ref.size - 1, seed=10 + e) for e in range(E)]
+        ens = simulate_ensemble(controller(design, ref), list(plants), dists)
+        assert self.loaded_lane_kernel(lanes_always)
+        for e in range(E):
+            assert_same_run(ens[e], reference_run(design, ref, plants[e], dists[e]))
+
+    def test_a_lane_gone_to_inf_and_nan_leaves_the_others_alone(self, lanes_always):
+        # member 1's outer pole at -1e60: y0 passes the divergence limit (1e100) at t = 2
+        # of batch 1, and its lane, which runs on to the block's end, reaches inf and
+        # then NaN (inf - inf); member 2 diverges in a later batch (pole at -20, the
+        # "diverges in batch 6" case). Members 0 and 3 (a full block of 4) and 4 (the
+        # next block) are their own step-by-step runs, to 1e-9, as are the stopped ones
+        design, ref, _, dist = case("diverges in batch 6")
+        ok = perturbed_plants(PAPER.plant, 5, 0.1, seed=4)
+        plants = [ok[0], unstable_plant(1e60), unstable_plant(20.0), ok[3], ok[4]]
+        ens = simulate_ensemble(controller(design, ref), plants, dist)
+        assert self.loaded_lane_kernel(lanes_always)
+        for e, p in enumerate(plants):
+            assert_same_run(ens[e], reference_run(design, ref, p, dist))
+        assert ens.diverged_at[1][0] == 1 and ens.diverged_at[2][0] > 1
+        for e in (0, 3, 4):
+            assert ens.diverged_at[e] is None
+            assert np.all(np.isfinite(ens.y[e])) and np.all(np.isfinite(ens.sae[e]))
+
+    def test_every_member_stops_in_one_block(self, lanes_always):
+        # all four lanes of the block diverge in batch 1: no memory is handed on, every
+        # member's later batches are NaN, as in four step-by-step runs
+        design, ref, _, dist = case("diverges in batch 1")
+        plants = [unstable_plant(a) for a in (60.0, 80.0, 1e60, 1e200)]
+        ens = simulate_ensemble(controller(design, ref), plants, dist)
+        for e, p in enumerate(plants):
+            assert_same_run(ens[e], reference_run(design, ref, p, dist))
+        assert all(d is not None and d[0] == 1 for d in ens.diverged_at)

@@ -380,14 +380,20 @@ def _band(qmat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 SPECIALIZE_SAMPLES = 100_000
 
 
+def lanes_for(members: int) -> int:
+    """Members per block of the lane kernel for an ensemble of ``members`` (0: none)."""
+    from .. import _kernels
+
+    return _kernels.LANES if members >= _kernels.LANES else 0
+
+
 def _specialized(spec: _Spec) -> Any:
     """The kernel specialized to ``spec``'s structure, when worth it; else ``None``."""
     from .. import _kernels
 
     law, plants = spec.law, spec.plants
     key = _kernels.structure(plants.stages, plants.n.tolist(), plants.m.tolist(), *law.shape)
-    lanes = _kernels.LANES if spec.members >= _kernels.LANES else 0  # members in SIMD lanes
-    key = (*key, lanes)
+    key = (*key, lanes_for(spec.members))
     samples = spec.members * spec.source.batches * (spec.T + 1)
     if samples < SPECIALIZE_SAMPLES and not _kernels.cached(key):
         return None

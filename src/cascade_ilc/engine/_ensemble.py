@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .._arrays import to_float_array
+from .._arrays import read_only, to_float_array
 from .._executor import check_executor, chunked, workers_of
 from .._progress import Progress
 from ..exceptions import SimulationError
@@ -100,15 +100,17 @@ def _compiled(controller: Any, items: list, source: Any, kept: np.ndarray, label
     run, _ = drive(spec)
     raise_overflow(run.status)
     S, E = spec.plants.stages, spec.members
+    # the run's arrays are handed over read-only, so the result keeps them uncopied
+    y, d = read_only(run.y), read_only(run.d) if run.d.flags.writeable else run.d
     return EnsembleResult(
         label=label,
         reference=spec.reference,
         kept=run.kept,
-        y=run.y[:, :S],
-        u=run.y[:, S],
-        d=np.broadcast_to(run.d, (E, *run.d.shape[1:])),
-        sae=run.sae,
-        rmse=np.sqrt(run.ssq / spec.T),
+        y=y[:, :S],
+        u=y[:, S],
+        d=np.broadcast_to(d, (E, *d.shape[1:])),
+        sae=read_only(run.sae),
+        rmse=read_only(np.sqrt(run.ssq / spec.T)),
         diverged_at=diverged_of(run.status, controller.k),
     )
 

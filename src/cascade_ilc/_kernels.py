@@ -34,7 +34,7 @@ from typing import Any
 __all__: list[str] = []
 
 #: Changes whenever the generated source changes (part of every file name).
-VERSION = 5
+VERSION = 6
 
 #: Structures with more unrolled terms than this run the general kernel.
 MAX_TERMS = 400
@@ -281,20 +281,21 @@ def source(key: tuple) -> str:
 def _recursion_lines(put: Any, S: int, src: str, dst: str, lanes: int = 0) -> None:
     """The learning filter in recursive form on every row (the general kernel's branch).
 
-    ``src``/``dst`` name sample ``t`` of row ``{r}`` of the batch run and of the memory.
-    The rows' recursions are independent and unrolled side by side; with ``lanes``, each
-    statement runs over the lanes ``l`` (state in ``(S + 1, lanes)`` arrays). The same
-    operations as ``learning_filter._apply_recursion``, in the same order.
+    ``src``/``dst`` name sample ``t`` of row ``{r}`` (and lane ``{l}``) of the batch run
+    and of the memory. The rows' recursions are independent and unrolled side by side;
+    with ``lanes``, every statement is written once per lane, lane after lane (state in
+    locals ``{name}_{r}_{l}``), for the SLP vectorizer to pack. The same operations as
+    ``learning_filter._apply_recursion``, in the same order.
     """
     state = ("fT", "qx1", "qx2", "qg1", "qg2")
 
     def each(depth: int, lines: list[str]) -> None:
-        if lanes:
-            put(depth, f"for l in range({lanes}):")
         for r in range(S + 1):
-            names = {k: f"{k}[{r}, l]" if lanes else f"{k}_{r}" for k in state}
             for text in lines:
-                put(depth + bool(lanes), text.format(s=src.format(r=r), d=dst.format(r=r), **names))
+                for ln in range(max(lanes, 1)):
+                    names = {k: f"{k}_{r}_{ln}" if lanes else f"{k}_{r}" for k in state}
+                    at = {"s": src.format(r=r, l=ln), "d": dst.format(r=r, l=ln)}
+                    put(depth, text.format(**at, **names))
 
     step = "{qx1}, {qx2} = (b1 * {qg1} + b2 * {qg2} - c2 * {qx2}) + c1 * {qx1}, {qx1}"
     put(3, "if qrec.shape[0] > 0:")
@@ -392,11 +393,12 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     side, lane by lane, in one straight line without a branch per lane: LLVM's SLP
     vectorizer packs the ``W`` copies of every statement into vector instructions, so
     one sample of ``W`` members costs about one pass of one member. Signals and inputs
-    are laid out ``[signal, sample, lane]`` (the lanes contiguous). Whether a member left
-    the limits is tested for the whole block at once (a sum of absolute values, which is
-    not finite or not below the limit whenever one of its terms is); only then does a
-    branch find which member stopped and why, exactly as :func:`source` decides. A
-    stopped member's lane (and a lane past ``E``) runs on zeros, which stay zero.
+    are laid out ``[signal, sample, lane]`` (the lanes contiguous). The sample loop has
+    no per-lane branch and no early exit: each lane sums its signals' absolute values
+    over the batch, and only a lane whose sum is not below the limit is searched, after
+    the batch, for the sample where :func:`source` stops (what it computed after that is
+    not used; lanes never mix). A stopped member's lane (and a lane past ``E``) runs on
+    zeros in the batches after, which stay zero.
     """
     L: list[str] = []
 
@@ -436,8 +438,6 @@ def _lane_setup_lines(put: Any, each: Any, key: tuple, W: int) -> None:
     put(1, f"code = np.zeros({W}, dtype=np.int64)")
     put(1, f"stop = np.zeros({W}, dtype=np.int64)")
     put(1, f"run = np.zeros({W}, dtype=np.bool_)")
-    for name in ("fT", "qx1", "qx2", "qg1", "qg2"):  # the learning filter, per row and lane
-        put(1, f"{name} = np.zeros(({S + 1}, {W}))")
     _coefficient_lines(put, key)
     put(1, f"for e0 in range(0, E, {W}):")
     put(2, "alive = 0")
@@ -596,7 +596,7 @@ def _lane_end_lines(put: Any, each: Any, key: tuple, W: int) -> None:
     put(4, "if run[l]:")
     put(5, "sae[e0 + l, k] = acc[l]")
     put(5, "ssq[e0 + l, k] = acc2[l]")
-    _recursion_lines(put, S, "cur[{r}, P + t, l]", "mem[{r}, P + t, l]", W)
+    _recursion_lines(put, S, "cur[{r}, P + t, {l}]", "mem[{r}, P + t, {l}]", W)
     put(3, "elif qmat.shape[0] == 0:")
     put(4, f"for r in range({S + 1}):")
     put(5, "for c in range(P, Z):")

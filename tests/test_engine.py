@@ -1436,3 +1436,16 @@ class TestLaneKernel:
         for e, p in enumerate(plants):
             assert_same_run(ens[e], reference_run(design, ref, p, dist))
         assert all(d is not None and d[0] == 1 for d in ens.diverged_at)
+
+    def test_sums_skip_t_0_even_where_its_square_overflows(self, lanes_always):
+        # (50) and the RMSE sum t = 1..T: y_r(0) = 1e200 (never read by the law, whose
+        # windows start at t + 1) squares to inf, which must not reach the sums (0 * inf
+        # would be NaN); both paths skip it
+        design, ref, plant, dist = case("paper, Solution 2 (mismatch, noise)")
+        ref = ref.copy()
+        ref[0] = 1e200
+        plants = perturbed_plants(plant, 5, 0.1, seed=2)
+        ens = simulate_ensemble(controller(design, ref), plants, dist)
+        for e in (0, 4):
+            assert np.all(np.isfinite(ens.rmse[e]))
+            assert_same_run(ens[e], reference_run(design, ref, plants[e], dist))

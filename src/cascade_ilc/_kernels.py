@@ -34,7 +34,7 @@ from typing import Any
 __all__: list[str] = []
 
 #: Changes whenever the generated source changes (part of every file name).
-VERSION = 6
+VERSION = 7
 
 #: Structures with more unrolled terms than this run the general kernel.
 MAX_TERMS = 400
@@ -532,7 +532,7 @@ def _lane_sample_lines(put: Any, each: Any, key: tuple, W: int) -> None:
     put(4, "wt = 0.0 if t == 0 else 1.0")  # (50) sums t = 1..T; 1.0 * x is x exactly
     each(4, "dev_{l} = yt - x0_0_{l}")
     each(4, "acc_{l} += wt * abs(dev_{l})")
-    each(4, "acc2_{l} += wt * (dev_{l} * dev_{l})")
+    each(4, "acc2_{l} += (wt * dev_{l}) * dev_{l}")  # 0.0, not 0.0 * inf, at t = 0
     checked = " + ".join(f"abs(x{r}_0_{{l}})" for r in range(S + 1))
     each(4, f"chk_{{l}} += {checked}")
     each(3, "chk[{l}] = chk_{l}")

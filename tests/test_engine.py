@@ -1449,3 +1449,23 @@ class TestLaneKernel:
         for e in (0, 4):
             assert np.all(np.isfinite(ens.rmse[e]))
             assert_same_run(ens[e], reference_run(design, ref, plants[e], dist))
+
+    @pytest.mark.parametrize("cutoff", [None, 1.0])
+    def test_bit_equal_to_the_scalar_kernel(self, monkeypatch, cutoff):
+        # the same operations in the same order (_kernels.lane_source's docstring): every
+        # member of a lane block (E = 6 >= LANES) gives the numbers of the scalar
+        # specialized kernel (E = 1) exactly
+        from cascade_ilc import _kernels
+
+        monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)
+        monkeypatch.setattr(_kernels, "_LOADED", {})
+        design, ref, plant, _ = case("paper, Solution 2 (mismatch, noise)")
+        design = design if cutoff is None else filtered(design, cutoff, 2)
+        plants = perturbed_plants(plant, 6, 0.05, seed=3)
+        dists = [Disturbances.draw(NOISE2, 5, ref.size - 1, seed=10 + e) for e in range(6)]
+        ens = simulate_ensemble(controller(design, ref), list(plants), dists)
+        for e in range(6):
+            one = simulate(controller(design, ref), plants[e], dists[e], engine="compiled")
+            for name in ("y", "u", "sae", "rmse"):
+                np.testing.assert_array_equal(getattr(ens, name)[e], getattr(one, name))
+        assert sorted(key[-1] for key in _kernels._LOADED) == [0, _kernels.LANES]

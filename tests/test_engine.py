@@ -783,6 +783,33 @@ def filtered(design, cutoff, order):
 class TestLearningFilterInTheKernel:
     """The kernels filter the memory through the recursive form: the matrix Q to 1e-12."""
 
+    @staticmethod
+    def one_batch(design, ref, plants, dist, kind, initial_batch=None):
+        """Batch 1 through one kernel: the rows as run, and the memory it leaves."""
+        source = _Source(dist, ref.size - 1)
+        ctrl = IntegratedController(design, ref, initial_batch=initial_batch)
+        K = dist.d.shape[1]
+        spec = driver.spec_of(ctrl, tuple(plants), source, driver.kept_batches("all", K))
+        assert spec.memory_filter is None  # the recursion holds: no (T+1) x (T+1) matrix
+        runner = compiled._Compiled(spec)
+        order = design.learning_filter.order
+        assert runner.qrec.shape[0] == (order + 1) // 2  # the recursive form, not Q
+        assert runner.kernel is not compiled._kernel()  # specialized (scalar or lanes)
+        if kind == "general":
+            runner.kernel = compiled._kernel()
+        T, S, E = ref.size - 1, len(plants[0].stages), len(plants)
+        run = compiled._Run(
+            kept=np.arange(1, 2), slots=np.array([0] + [-1] * (K - 1)),
+            y=np.empty((E, S + 1, 1, T + 1)), d=dist.d, sae=np.full((E, K), np.inf),
+            ssq=np.full((E, K), np.inf), status=np.zeros((E, 3), dtype=np.int64),
+        )  # fmt: skip
+        runner.open(0, E)
+        d = np.ascontiguousarray(dist.d[None, :, :1])  # one batch, read-only as always
+        d.setflags(write=False)
+        runner.run(0, d, run)
+        assert not run.status.any()
+        return run.y[:, :, 0], runner.memory[:, :, runner.pad :]
+
     @pytest.mark.parametrize("kind", ["general", "specialized", "lanes"])
     @pytest.mark.parametrize(("cutoff", "order"), [(1.0, 2), (0.4, 1), (2.5, 5)])
     def test_memory_is_q_of_the_batch(self, monkeypatch, kind, cutoff, order):
@@ -791,30 +818,42 @@ class TestLearningFilterInTheKernel:
         design = filtered(design, cutoff, order)
         E = 5 if kind == "lanes" else 1
         plants = perturbed_plants(plant, E, 0.2, seed=3) if E > 1 else (plant,)
-        source = _Source(dist, ref.size - 1)
-        ctrl = IntegratedController(design, ref)
-        spec = driver.spec_of(ctrl, tuple(plants), source, driver.kept_batches("all", 5))
-        assert spec.memory_filter is None  # the recursion holds: no (T+1) x (T+1) matrix
-        runner = compiled._Compiled(spec)
-        assert runner.qrec.shape[0] == (order + 1) // 2  # the recursive form, not Q
-        assert runner.kernel is not compiled._kernel()  # specialized (scalar or lanes)
-        if kind == "general":
-            runner.kernel = compiled._kernel()
-        T, S = ref.size - 1, 3
-        run = compiled._Run(
-            kept=np.arange(1, 2), slots=np.array([0] + [-1] * 4), y=np.empty((E, S + 1, 1, T + 1)),
-            d=dist.d, sae=np.full((E, 5), np.inf), ssq=np.full((E, 5), np.inf),
-            status=np.zeros((E, 3), dtype=np.int64),
-        )  # fmt: skip
-        runner.open(0, E)
-        d = np.ascontiguousarray(dist.d[None, :, :1])  # one batch, read-only as always
-        d.setflags(write=False)
-        runner.run(0, d, run)
-        rows = run.y[:, :, 0]  # the batch as run; the memory must be Q times it
+        rows, got = self.one_batch(design, ref, plants, dist, kind)
+        # the batch as run; the memory must be Q times it
         expected = LearningFilter(cutoff, order).apply(rows)
-        got = runner.memory[:, :, runner.pad :]
         np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * np.max(np.abs(rows)))
         assert not np.allclose(got, rows)  # the filter does act
+
+    @pytest.mark.parametrize("S", [2, 3, 4])
+    def test_blocks_of_four_and_single_steps(self, monkeypatch, S):
+        # the scalar kernel runs the rows side by side and each recursion four samples at a
+        # time after T mod 4 single steps (_kernels._filter_lines): every T mod 4 and
+        # T < 4, orders 1..4 (one and two sections, a real pole), cut-offs near 0, at 1
+        # and near π, from a recorded batch 0: Q times the batch (LearningFilter.apply,
+        # the banded matrix) to 1e-12 of the batch's size
+        monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)
+        rng = np.random.default_rng(400 + S)
+        model, plant = random_chain(rng, S), random_chain(rng, S)
+        design = design_cascade(model, S + 2, 2, 1.0, 1.0, 5.0)
+        filters = [(0.05, 1), (0.05, 4), (1.0, 1), (1.0, 2), (1.0, 3), (1.0, 4), (3.1, 2)]
+        for T in (1, 2, 3, 4, 5, 6, 7, 12, 33):
+            ref = rng.normal(size=T + 1) * 10
+            dist = Disturbances.draw([SignalSpec(noise=1.0)] * S, 1, T, T)
+            batch0 = BatchRecord(rng.normal(size=(S, T + 1)) * 5, rng.normal(size=T + 1))
+            for cutoff, order in filters:
+                fd = filtered(design, cutoff, order)
+                rows, got = self.one_batch(fd, ref, (plant,), dist, "specialized", batch0)
+                expected = LearningFilter(cutoff, order).apply(rows)
+                scale = np.max(np.abs(rows))
+                np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * scale)
+        # whole runs from the recorded batch: the step-by-step controller (Q) to 1e-9
+        T, K = 29, 4
+        ref = rng.normal(size=T + 1) * 10
+        dist = Disturbances.draw([SignalSpec(noise=1.0)] * S, K, T, 7)
+        batch0 = BatchRecord(rng.normal(size=(S, T + 1)) * 5, rng.normal(size=T + 1))
+        for cutoff, order in filters:
+            fd = filtered(design, cutoff, order)
+            assert_both_agree(both(fd, ref, plant, dist, initial_batch=batch0))
 
     @pytest.mark.parametrize("seed", [0, 1, 2])
     def test_random_chains_and_ensembles(self, monkeypatch, seed):

@@ -331,10 +331,16 @@ def _filter_lines(put: Any, R: int) -> None:
         """``T`` samples of one part at depth ``d``, sample ``i`` at ``c``.
 
         ``sign``: its direction in time; ``first``: the first section's backward part,
-        which also writes ``f(T) + h0 g`` (what the other parts add to).
+        which also writes ``f(T) + h0 g`` (what the other parts add to) and turns
+        ``nxt`` into ``g = f - f(T)`` (what the other parts read).
         """
         at = ["c", f"c {sign} qo1", f"c {sign} qo2", f"c {sign} qo3"]
         g = ["qg0_{r}", "qg1_{r}", "qg2_{r}", "qu1_{r}"]  # g at at[k], once loaded
+
+        def load(where: str, name: str) -> list[str]:  # g at sample ``where``
+            if first:
+                return [f"{name} = nxt[{where}, {{r}}] - fT_{{r}}", f"nxt[{where}, {{r}}] = {name}"]
+            return [f"{name} = nxt[{where}, {{r}}]"]
 
         def add(k: int, z: str) -> str:  # Z(i + k) into mem; g[k] is g there
             if first:
@@ -344,19 +350,19 @@ def _filter_lines(put: Any, R: int) -> None:
         put(d, "for i in range(T % 4):")  # single steps
         put(d + 1, f"c = np.uint64({c})")  # unsigned: indexed without a wrap-around test
         each(d + 1, "qz_{r} = (b1 * qu1_{r} + b2 * qu2_{r} - c2 * qp2_{r}) + c1 * qp1_{r}")
-        each(d + 1, "qu2_{r} = qu1_{r}", "qu1_{r} = nxt[c, {r}] - fT_{r}")
+        each(d + 1, "qu2_{r} = qu1_{r}", *load("c", "qu1_{r}"))
         at[3] = "c"  # a single step: the sample just loaded into qu1
         single = add(3, "qz_{r}")
         at[3] = f"c {sign} qo3"
         each(d + 1, single, "qp2_{r} = qp1_{r}", "qp1_{r} = qz_{r}")
         put(d, "for i in range(T % 4, T, 4):")  # blocks of four
         put(d + 1, f"c = np.uint64({c})")
-        each(d + 1, "qv0_{r} = b1 * qu1_{r} + b2 * qu2_{r}", "qg0_{r} = nxt[c, {r}] - fT_{r}")
+        each(d + 1, "qv0_{r} = b1 * qu1_{r} + b2 * qu2_{r}", *load("c", "qg0_{r}"))
         for k in (1, 2, 3):
             new = f"qg{k}_{{r}}" if k < 3 else "qu1_{r}"
             older = "qu1_{r}" if k == 1 else f"qg{k - 2}_{{r}}"
             each(d + 1, f"qv{k}_{{r}} = b1 * qg{k - 1}_{{r}} + b2 * {older}")
-            each(d + 1, f"{new} = nxt[{at[k]}, {{r}}] - fT_{{r}}")
+            each(d + 1, *load(at[k], new))
         each(d + 1, "qu2_{r} = qg2_{r}", "qw1_{r} = qv1_{r} + c1 * qv0_{r}")
         each(d + 1, "qw2_{r} = (qv2_{r} - c2 * qv0_{r}) + c1 * qw1_{r}")
         each(d + 1, "qw3_{r} = (qv3_{r} - c2 * qw1_{r}) + c1 * qw2_{r}")
@@ -369,6 +375,7 @@ def _filter_lines(put: Any, R: int) -> None:
 
     put(3, "if qrec.shape[0] > 0:")
     each(4, "fT_{r} = nxt[P + T, {r}]", "mem[P + T, {r}] = fT_{r}")  # g(T) = 0, X(T) = 0
+    each(4, "nxt[P + T, {r}] = 0.0")  # g(T); the first part makes the rest of nxt g
     put(4, "qo1, qo2, qo3 = np.uint64(1), np.uint64(2), np.uint64(3)")
     put(4, "for j in range(qrec.shape[0]):")
     put(5, "c1, c2, b1, b2 = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]")

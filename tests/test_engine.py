@@ -1765,7 +1765,9 @@ class TestLaneKernel:
     def test_bit_equal_to_the_scalar_kernel(self, monkeypatch, cutoff):
         # the same operations in the same order (_kernels.lane_source's docstring): every
         # member of a lane block (E = 6 >= LANES) gives the numbers of the scalar
-        # specialized kernel (E = 1) exactly
+        # specialized kernel (E = 1) exactly. With a learning filter the scalar kernel
+        # advances its recursions four samples a step (_kernels._filter_lines) and the lane
+        # kernel one: the same filter to rounding, 1e-12 relative
         from cascade_ilc import _kernels
 
         monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)
@@ -1778,5 +1780,11 @@ class TestLaneKernel:
         for e in range(6):
             one = simulate(controller(design, ref), plants[e], dists[e], engine="compiled")
             for name in ("y", "u", "sae", "rmse"):
-                np.testing.assert_array_equal(getattr(ens, name)[e], getattr(one, name))
+                got, want = getattr(ens, name)[e], getattr(one, name)
+                if cutoff is None:
+                    np.testing.assert_array_equal(got, want)
+                else:
+                    np.testing.assert_allclose(
+                        got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max()
+                    )
         assert sorted(key[-1] for key in _kernels._LOADED) == [0, _kernels.LANES]

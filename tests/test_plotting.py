@@ -538,3 +538,44 @@ class TestAnalysisFigures:
         save_figure(fig, tmp_path / "t.svg")
         with pytest.raises(TypeError, match="TuningMap"):
             plotting.plot_tuning_map(None)
+
+
+class TestAnalysisFiguresFixedLayout:
+    """Issue 10: the analysis figures too place their axes once, nothing overlapping."""
+
+    @staticmethod
+    def _apart(fig) -> None:
+        """Every text inside the figure; no axes (with its labels) over another or the title."""
+        TestFixedLayout._texts_inside(fig)
+        assert fig.get_layout_engine() is None
+        renderer = fig.canvas.get_renderer()
+        boxes = [ax.get_tightbbox(renderer) for ax in fig.axes]  # colour bars included
+        if fig._suptitle is not None:
+            boxes.append(fig._suptitle.get_window_extent(renderer))
+        for i, a in enumerate(boxes):
+            for b in boxes[i + 1 :]:
+                # overlap of the two boxes, pixels: at most one of rounding
+                dx = min(a.x1, b.x1) - max(a.x0, b.x0)
+                dy = min(a.y1, b.y1) - max(a.y0, b.y0)
+                assert dx <= 1 or dy <= 1, (a, b)
+
+    def test_poles(self, analysed):
+        title = "a title that runs on " * 8  # wraps: two lines of the figure's title
+        self._apart(plotting.plot_poles(analysed[0], title=title))
+
+    def test_learning_gain_and_prediction(self, analysed, converging):
+        a = analysed[0]
+        self._apart(plotting.plot_learning_gain({"S2": a.frequency}, title="two\nlines"))
+        self._apart(plotting.plot_sae_prediction(a, converging))
+
+    def test_tuning_map(self, analysed):
+        from cascade_ilc.analysis import tuning_map
+        from cascade_ilc.design import Weights
+
+        _, sc, _, ref = analysed
+        tm = tuning_map(sc.model, sc.plant, ref, weights=Weights(5, 2, 1.0, 10.0, 100.0),
+                        x=("N", [3, 5]), y=("gamma", [1e-4, 100.0, 1e5]), batches=2)  # fmt: skip
+        fig = plotting.plot_tuning_map(tm, title="a map")
+        self._apart(fig)
+        # the four panels and a colour bar beside each panel of numbers that has some
+        assert len(fig.axes) >= 4 + 2 and fig.axes[-1].get_label() == "<colorbar>"

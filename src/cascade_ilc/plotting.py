@@ -132,14 +132,14 @@ def _heading(text: str, width: int = TITLE_WIDTH) -> str:
 
 
 def _new_axes(
-    ax: Axes | Sequence[Axes] | None, nrows: int = 1, layout: str | None = "constrained"
+    ax: Axes | Sequence[Axes] | None, nrows: int = 1
 ) -> tuple[Figure | SubFigure, list[Axes]]:
     """Make a figure with ``nrows`` stacked axes sharing x, or check the caller's axes.
 
-    ``layout=None``: no layout engine; the plot places its axes with :func:`_place`.
+    A new figure has no layout engine: the plot places its axes with :func:`_place`.
     """
     if ax is None:
-        fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * (1 + 0.5 * (nrows - 1))), layout=layout)
+        fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * (1 + 0.5 * (nrows - 1))))
         axes = fig.subplots(nrows, 1, sharex=True, squeeze=False)[:, 0]
         return fig, list(axes)
     given = [ax] if isinstance(ax, Axes) else list(ax) if isinstance(ax, Sequence) else [ax]
@@ -152,9 +152,19 @@ def _new_axes(
 
 
 #: Margins of the figures :func:`_place` lays out, inches: room for the tick labels and
-#: axis label on the left (and on the right of a twin axis), the x axis below, each title
-#: line above, and between stacked axes.
-_MARGINS = {"left": 0.85, "right": 0.2, "twin": 0.75, "bottom": 0.55, "top": 0.12, "line": 0.23}
+#: axis label on the left (and on the right of a twin axis or a colour bar), the x axis
+#: below, each title line above (a figure title's lines are taller), and between stacked
+#: axes.
+_MARGINS = {
+    "left": 0.85,
+    "right": 0.2,
+    "twin": 0.75,
+    "colorbar": 0.6,
+    "bottom": 0.55,
+    "top": 0.12,
+    "line": 0.23,
+    "heading": 0.28,
+}
 _GAP = 0.3
 #: Title height over its axes, in axes fraction: given, so that matplotlib does not
 #: measure every tick label to move the title above them (the run's axes have none on
@@ -162,26 +172,48 @@ _GAP = 0.3
 _TITLE_Y = 1.0
 
 
-def _place(fig: Figure, axes: Sequence[Axes], *, twin: bool = False) -> None:
-    """Fixed margins around the stacked ``axes`` of a figure made by :func:`_new_axes`.
+def _lines(text: str) -> int:
+    return text.count("\n") + 1 if text else 0
 
-    Set once from what the figure holds (title lines, a twin axis on the right) instead of
-    measuring every text as a layout engine does: the engine was most of the drawing time of
-    the run's figures (issue 10: the user's wait).
+
+def _place(
+    fig: Figure,
+    axes: Sequence[Axes],
+    *,
+    twin: bool = False,
+    columns: int = 1,
+    heading: str = "",
+    colorbar: bool = False,
+) -> None:
+    """Fixed margins around the ``axes`` (row by row, ``columns`` a row) of a new figure.
+
+    Set once from what the figure holds (title lines, a twin axis or colour bar on the
+    right, a figure title ``heading``, written here) instead of measuring every text as a
+    layout engine does: the engine was most of the drawing time of the run's figures and
+    the analysis figures (issue 10: the user's wait). Stacked axes sharing x have only a
+    small gap between them; other rows are apart by the x axis below and the titles above.
     """
-    title = axes[0].get_title()
-    lines = title.count("\n") + 1 if title else 0
     w, h = fig.get_size_inches()
     m = _MARGINS
-    top = m["top"] + m["line"] * lines
-    height = (h - top - m["bottom"] - _GAP * (len(axes) - 1)) / len(axes)
+    rows = len(axes) // columns
+    above = m["line"] * max(_lines(ax.get_title()) for ax in axes)
+    top = m["top"] + above + m["heading"] * _lines(heading)
+    shared = rows > 1 and columns == 1 and axes[0].get_shared_x_axes().joined(*axes[:2])
+    gap = _GAP if shared else m["bottom"] + m["top"] + above
+    side = m["colorbar"] if colorbar else 0.0
+    right = m["twin"] if twin else m["right"] + side
+    height = (h - top - m["bottom"] - gap * (rows - 1)) / rows
+    width = (w - m["left"] - right - (m["left"] + side) * (columns - 1)) / columns
     fig.subplots_adjust(
         left=m["left"] / w,
-        right=1.0 - (m["twin"] if twin else m["right"]) / w,
+        right=1.0 - right / w,
         bottom=m["bottom"] / h,
         top=1.0 - top / h,
-        hspace=_GAP / height,
+        hspace=gap / height,
+        wspace=(m["left"] + side) / width,
     )
+    if heading:
+        fig.suptitle(heading, y=1.0 - m["top"] / h, va="top")
 
 
 # --- SAE per batch: Figs. 4 and 6 --------------------------------------------------
@@ -348,7 +380,7 @@ def plot_sae(
     result = _check_result("result", result)
     _check_flag("log", log, optional=True)
     _title(title, "", "")
-    fig, (axes,) = _new_axes(ax, layout=None)
+    fig, (axes,) = _new_axes(ax)
     if log is None:
         log = _wants_log(result.sae)
     _draw_sae(axes, result, result.label)
@@ -418,7 +450,7 @@ def plot_sae_comparison(
     _check_flag("log", log)
     _title(title, "", "")
     pairs = _labelled(results)
-    fig, (axes,) = _new_axes(ax, layout=None)
+    fig, (axes,) = _new_axes(ax)
     K = max(r.batches for _, r in pairs)
     marks = []
     for i, (name, r) in enumerate(pairs):
@@ -497,7 +529,7 @@ def plot_outputs(
     row = _kept_rows(result, ks)
     _check_flag("show_inner", show_inner)
     _title(title, "", "")
-    fig, axes = _new_axes(ax, 2 if show_inner else 1, layout=None)
+    fig, axes = _new_axes(ax, 2 if show_inner else 1)
     t = np.arange(result.T + 1)
     top = axes[0]
     top.plot(
@@ -705,7 +737,7 @@ def plot_poles(
 
     a = _check_kind("analysis", analysis, Analysis)
     if ax is None:
-        fig = Figure(figsize=(FIGSIZE[0] * 1.5, FIGSIZE[1] * 1.2), layout="constrained")
+        fig = Figure(figsize=(FIGSIZE[0] * 1.5, FIGSIZE[1] * 1.2))
         axes = list(fig.subplots(1, 2))
     else:
         fig, axes = _new_axes(ax, 2)
@@ -713,7 +745,9 @@ def plot_poles(
     poles = a.time.poles
     _unit_circle(left)
     left.scatter(poles.real, poles.imag, marker="x", color="tab:blue", zorder=3)
-    left.set_title(_heading(f"within a batch (t): max |pole| = {a.time.radius:.4g}", 40))
+    left.set_title(
+        _heading(f"within a batch (t): max |pole| = {a.time.radius:.4g}", 40), y=_TITLE_Y
+    )
     _unit_circle(right)
     ev = a.batch.eigenvalues
     finite = np.isfinite(ev)
@@ -730,7 +764,8 @@ def plot_poles(
             label=f"invisible / unlearned ({hidden})",
         )
     right.set_title(
-        _heading(f"across batches (k): spectral radius {a.batch.spectral_radius:.6g}", 40)
+        _heading(f"across batches (k): spectral radius {a.batch.spectral_radius:.6g}", 40),
+        y=_TITLE_Y,
     )
     right.legend(loc="lower left", fontsize="small")
     rho = a.batch.spectral_radius
@@ -749,8 +784,11 @@ def plot_poles(
         zoom.text(0.03, 0.9, f"|λ| > {threshold:.4g}", transform=zoom.transAxes,
                   fontsize="x-small")  # fmt: skip
     heading = f"verdict: {a.verdict.kind}" if title is None else title
-    if heading:
-        fig.suptitle(_heading(heading, 2 * TITLE_WIDTH))
+    heading = _heading(heading, 2 * TITLE_WIDTH) if heading else ""
+    if ax is None:
+        _place(fig, axes, columns=2, heading=heading)
+    elif heading:
+        fig.suptitle(heading)
     return fig
 
 
@@ -799,9 +837,11 @@ def plot_learning_gain(
     axes.set_xlabel("ω (rad/sample)")
     axes.set_ylabel("|G(ω)| (per batch)")
     axes.grid(True, alpha=0.4)
-    axes.set_title(_heading("learning gain per batch" if title is None else title))
+    axes.set_title(_heading("learning gain per batch" if title is None else title), y=_TITLE_Y)
     handles, _ = axes.get_legend_handles_labels()
     axes.legend(handles=handles + bands, loc="best", fontsize="small")
+    if ax is None:
+        _place(fig, [axes])
     return fig
 
 
@@ -874,7 +914,9 @@ def plot_sae_prediction(
     axes.set_ylabel("SAE(k)")
     axes.grid(True, alpha=0.4)
     axes.legend(loc="best")
-    axes.set_title(_heading(f"verdict: {a.verdict.kind}" if title is None else title))
+    axes.set_title(_heading(f"verdict: {a.verdict.kind}" if title is None else title), y=_TITLE_Y)
+    if ax is None:
+        _place(fig, [axes])
     return fig
 
 
@@ -903,7 +945,7 @@ def plot_tuning_map(tuning: Any, *, title: str | None = None) -> Figure:
     from .analysis import TuningMap
 
     tm = _check_kind("tuning", tuning, TuningMap)
-    fig = Figure(figsize=(FIGSIZE[0] * 1.6, FIGSIZE[1] * 1.9), layout="constrained")
+    fig = Figure(figsize=(FIGSIZE[0] * 1.6, FIGSIZE[1] * 1.9))
     axes = fig.subplots(2, 2).ravel()
     nx, ny = tm.x_values.size, tm.y_values.size
     kinds = list(VERDICT_COLORS)
@@ -922,7 +964,7 @@ def plot_tuning_map(tuning: Any, *, title: str | None = None) -> Figure:
         fontsize="x-small",
         loc="upper right",
     )
-    axes[0].set_title("verdict")
+    axes[0].set_title("verdict", y=_TITLE_Y)
     panels = (
         (axes[1], tm.spectral_radius, "spectral radius of Φ (1 white, ≥ 2 dark red)", "around 1"),
         (axes[2], tm.transient_growth, "max_k ||Φ^k||", "log"),
@@ -940,20 +982,23 @@ def plot_tuning_map(tuning: Any, *, title: str | None = None) -> Figure:
             lo, hi = np.nanmin(data), np.nanmax(data)
             top = min(max(hi, 1 + 1e-3), 2.0)
             norm, cmap = TwoSlopeNorm(1.0, min(lo, 1 - 1e-3), top), "RdBu_r"
-        ax.set_title(name)
+        ax.set_title(name, y=_TITLE_Y)
         if not np.any(np.isfinite(data)):
             ax.text(0.5, 0.5, "none", transform=ax.transAxes, ha="center", va="center")
             ax.imshow(np.zeros_like(data), origin="lower", aspect="auto", cmap="Greys", vmin=0,
                       vmax=1)  # fmt: skip
             continue
         image = ax.imshow(data, origin="lower", aspect="auto", cmap=cmap, norm=norm)
-        fig.colorbar(image, ax=ax, shrink=0.85)
+        bar = fig.colorbar(image, ax=ax, shrink=0.85)
+        if isinstance(norm, LogNorm):  # the same labels, without mathtext
+            bar.ax.yaxis.set_major_formatter(_PlainLogFormatter())
+            bar.ax.yaxis.set_minor_formatter(_PlainLogFormatter(labelOnlyBase=False))
     for ax in axes:
         ax.set_xticks(range(nx), [f"{v:.3g}" for v in tm.x_values], fontsize="small")
         ax.set_yticks(range(ny), [f"{v:.3g}" for v in tm.y_values], fontsize="small")
         ax.set_xlabel(tm.x)
         ax.set_ylabel(tm.y)
     heading = f"tuning map over ({tm.x}, {tm.y})" if title is None else title
-    if heading:
-        fig.suptitle(_heading(heading, 2 * TITLE_WIDTH))
+    _place(fig, axes, columns=2, heading=_heading(heading, 2 * TITLE_WIDTH) if heading else "",
+           colorbar=True)  # fmt: skip
     return fig

@@ -396,7 +396,7 @@ class TestAnalyze:
         stages = [ln for ln in captured.err.splitlines() if ln.startswith("analyze: step ")]
         assert len(stages) == 10 and "step 3/10: solution1: largest perturbation" in stages[2]
         assert "step 7/10: figures of the analyses" in stages[6]
-        assert "step 8/10: solution1: tuning maps" in stages[7]
+        assert "step 8/10: solution1: tuning maps and figures" in stages[7]
         assert "Solution 1 (non-cascade 2D-GPILC): CONVERGES" in text
         assert "Solution 2 (cascade 2D-MPC ILC): CONVERGES" in text
         report = json.loads((out / "analysis.json").read_text())

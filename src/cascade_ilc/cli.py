@@ -680,8 +680,7 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
     try:
         done, names, count = _analysis_steps(scenario, keys, work, out, start)
         analyses, runs, margins, maps = (done[what] for what in done)
-        _stage(f"step {count}/{count}: figures of the tuning maps and analysis.json", start)
-        names.update(_map_figures(scenario, maps, out))
+        _stage(f"step {count}/{count}: analysis.json", start)
     except OSError as exc:
         return _error(f"cannot write to --out {out}: {exc}")
     files = _figure_order(analyses, maps, names)
@@ -848,7 +847,8 @@ def _analysis_steps(
     steps (with the last one, left to the caller). The tuning maps (most of the time)
     start first, in the background on a process per core (:func:`_analysis_pool`), and the
     other steps run here meanwhile; each step prints its line when it starts here (a
-    map's when its result is awaited).
+    map's when its result is awaited). A solution's map figures are drawn here once its
+    maps are in, while the pool computes the next solution's.
     """
     from ._executor import workers_of
 
@@ -858,17 +858,20 @@ def _analysis_steps(
         _stage(f"tuning maps on {workers_of(pool)} processes, beside the steps below", start)
     maps = {key: background.submit(_tuning, scenario, key, pool) for key in keys} if pool else {}
     steps = [(key, what) for key in keys for what in work]
-    steps += [("", "figures of the analyses"), *((k, "tuning maps") for k in keys)]
+    steps += [("", "figures of the analyses"), *((k, "tuning maps and figures") for k in keys)]
     done: dict[str, dict[str, Any]] = {what: {} for what in [*work, "tuning maps"]}
+    names: dict[str, str] = {}
     try:
         for i, (key, what) in enumerate(steps):
             _stage(f"step {i + 1}/{len(steps) + 1}: {key + ': ' if key else ''}{what}", start)
             if what in work:
                 done[what][key] = work[what](key)
             elif key:
-                done[what][key] = maps[key].result() if maps else _tuning(scenario, key)
+                done["tuning maps"][key] = maps[key].result() if maps else _tuning(scenario, key)
+                names.update(_map_figures(scenario, {key: done["tuning maps"][key]}, out))
             else:  # while the maps finish
-                names = _analysis_figures(scenario, done["analysis"], done["noise-free run"], out)
+                figs = _analysis_figures(scenario, done["analysis"], done["noise-free run"], out)
+                names.update(figs)
     finally:
         if pool is not None:  # on an error here, the maps' pending points are dropped
             pool.shutdown(cancel_futures=True)

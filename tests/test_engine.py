@@ -1434,8 +1434,8 @@ class TestMoreMutationKillers:
 class TestDrawnBlocks:
     """DisturbanceDraw through the kernel: the numbers of Disturbances.draw, block by block.
 
-    Drawn blocks are written into one buffer of two halves (engine._disturbances._Blocks),
-    the next one drawn on a worker thread while the kernel runs this one.
+    Drawn blocks are written into one buffer (engine._disturbances._Blocks) on the calling
+    thread, just before the kernel runs them.
     """
 
     T = 20
@@ -1491,74 +1491,38 @@ class TestDrawnBlocks:
         for name in ("d", "y", "u", "sae"):
             np.testing.assert_array_equal(getattr(drawn, name), getattr(given, name))
 
-    @pytest.mark.parametrize("threaded", [False, True])
-    def test_blocks_of_a_plan_are_the_draw(self, threaded):
+    @pytest.mark.parametrize("groups", [((0, 2), (2, 3)), ((0, 1), (1, 2), (2, 3))])
+    def test_blocks_of_a_plan_are_the_draw(self, groups):
         # _Blocks hands out the plan's blocks in order, from one buffer reused: copies of
-        # them are Disturbances.draw's, every kind of stage, several members (seeds)
+        # them are Disturbances.draw's, every kind of stage, several members (seeds);
+        # groups of one member each reuse the repeatable rows the one before wrote
         specs = (*tuple(self.KINDS.values())[:4], self.KINDS["values per batch"])
         T, K, seeds = self.T, 9, (3, 4, 5)
         source = _Source(DisturbanceDraw(specs, K, seeds), T)
-        plan = [
-            (e0, e0 + 2 if e0 == 0 else 3, k0, min(K, k0 + 4)) for e0 in (0, 2) for k0 in (0, 4, 8)
-        ]
+        plan = [(e0, e1, k0, min(K, k0 + 4)) for e0, e1 in groups for k0 in (0, 4, 8)]
         got = np.empty((3, len(specs), K, T + 1))
-        with _Blocks(source, threaded=threaded) as blocks:
-            for i, (e0, e1, k0, k1) in enumerate(plan):
-                block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
-                assert not block.flags.writeable
-                got[e0:e1, :, k0:k1] = block
+        blocks = _Blocks(source)
+        for e0, e1, k0, k1 in plan:
+            block = blocks.get((e0, e1, k0, k1))
+            assert not block.flags.writeable
+            got[e0:e1, :, k0:k1] = block
         for e, seed in enumerate(seeds):
             np.testing.assert_array_equal(got[e], Disturbances.draw(specs, K, T, seed).d)
 
-    def test_a_block_the_worker_has_not_started_is_drawn_here(self, monkeypatch):
-        # _Blocks.get: a pending block that has not started (the worker is held busy here,
-        # as a loaded machine may hold it) is taken back and drawn on the calling thread;
-        # one the worker has finished is used as it is. Same numbers either way
-        specs, T, K = NOISE3, self.T, 6
-        plan = [(0, 1, k, k + 1) for k in range(K)]
-        expected = Disturbances.draw(specs, K, T, 2).d
-        where = []
-        real = _Blocks._draw
-        monkeypatch.setattr(
-            _Blocks,
-            "_draw",
-            lambda self, item: where.append(threading.current_thread()) or real(self, item),
-        )
-        for busy in (True, False):
-            where.clear()
-            gate = threading.Event()
-            with _Blocks(_Source(DisturbanceDraw(specs, K, 2), T), threaded=True) as blocks:
-                if busy:
-                    blocks.pool.submit(gate.wait, 10)  # bounded, should get() ever wait
-                try:
-                    for i, item in enumerate(plan):
-                        if not busy and blocks.pending is not None:
-                            blocks.pending[1].result()  # let the worker finish it first
-                        block = blocks.get(item, plan[i + 1] if i + 1 < K else None)
-                        np.testing.assert_array_equal(block[0], expected[:, i : i + 1])
-                finally:
-                    gate.set()
-            here = [t is threading.current_thread() for t in where]
-            assert here == ([True] * K if busy else [True] + [False] * (K - 1))
-
-    @pytest.mark.parametrize("wait", [False, True])
-    def test_a_guess_not_needed_is_dropped(self, wait):
-        # the driver skips the rest of a group whose members all diverged: the block drawn
-        # ahead for it is dropped, and the next group (its own streams) draws its own
+    def test_a_group_stopped_early_leaves_the_next_its_own_streams(self):
+        # the driver skips the rest of a group whose members all diverged: the next group
+        # (its own streams) draws from its first batch, whatever the last one drew
         T, K = self.T, 4
-        source = _Source(DisturbanceDraw(NOISE2, K, (6, 8)), T)
-        with _Blocks(source, threaded=True) as blocks:
-            blocks.get((0, 1, 0, 2), (0, 1, 2, 4))
-            if wait:
-                blocks.pending[1].result()  # drawn ahead already, or taken back
-            block = blocks.get((1, 2, 0, 2), (1, 2, 2, 4))
-            np.testing.assert_array_equal(block[0], Disturbances.draw(NOISE2, K, T, 8).d[:, :2])
+        blocks = _Blocks(_Source(DisturbanceDraw(NOISE2, K, (6, 8)), T))
+        blocks.get((0, 1, 0, 2))
+        block = blocks.get((1, 2, 0, 2))
+        np.testing.assert_array_equal(block[0], Disturbances.draw(NOISE2, K, T, 8).d[:, :2])
 
     def test_a_stage_without_noise_is_not_drawn(self, monkeypatch):
         # a zero-amplitude stage takes nothing from its stream (its generator's state is
-        # the fresh one after the run), its rows are written once per half of the buffer
-        # (and once more for the shorter last block), and a run with two such stages is
-        # the run with Disturbances.zeros, to the bit
+        # the fresh one after the run), its rows are written once into the buffer (and
+        # once more for the shorter last block), and a run with two such stages is the
+        # run with Disturbances.zeros, to the bit
         from cascade_ilc.engine import _disturbances
 
         T, K = self.T, 7
@@ -1572,12 +1536,12 @@ class TestDrawnBlocks:
             lambda self, out, i, spec, rng: writes.append(i) or real(self, out, i, spec, rng),
         )
         plan = [(0, 1, k0, min(K, k0 + 2)) for k0 in range(0, K, 2)]  # 2, 2, 2, 1 batches
-        with _Blocks(source, threaded=True) as blocks:
-            for i, item in enumerate(plan):
-                blocks.get(item, plan[i + 1] if i + 1 < len(plan) else None)
-            fresh = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[0])
-            assert blocks.reader[1].rngs[0][0].bit_generator.state == fresh.bit_generator.state
-        assert writes.count(0) == 3 and writes.count(1) == 4
+        blocks = _Blocks(source)
+        for item in plan:
+            blocks.get(item)
+        fresh = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[0])
+        assert blocks.reader[1].rngs[0][0].bit_generator.state == fresh.bit_generator.state
+        assert writes.count(0) == 2 and writes.count(1) == 4
         monkeypatch.undo()
         ref = step_ref(T)
         zeros = simulate(controller(paper_cascade(), ref), PAPER.plant, Disturbances.zeros(K, T))
@@ -1587,15 +1551,16 @@ class TestDrawnBlocks:
         for name in ("d", "y", "u", "sae"):
             np.testing.assert_array_equal(getattr(quiet, name), getattr(zeros, name))
 
-    def test_ensembles(self, monkeypatch):
-        # simulate_ensemble with a DisturbanceDraw in blocks of 3 batches of 2 members:
-        # member e is the single run with Disturbances.draw(specs, K, T, seeds[e])
+    @pytest.mark.parametrize("per_block", [3, 14])
+    def test_ensembles(self, monkeypatch, per_block):
+        # simulate_ensemble with a DisturbanceDraw in blocks of 3 batches of one member,
+        # or of all 7 batches of 2 members (_drawn's plan from BLOCK_BYTES): member e is
+        # the single run with Disturbances.draw(specs, K, T, seeds[e])
         T, K, ref = self.T, 7, step_ref(self.T)
         specs = (SignalSpec(offset=1.0), SignalSpec(noise=2.0, noise_kind="gaussian"))
         seeds = (9, 1, 4, 7, 2)
         plants = perturbed_plants(PAPER.plant, len(seeds), 0.03, seed=2)
-        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * (T + 1) * 8 * 6)
-        monkeypatch.setattr(driver, "DRAW_BATCHES", 3)
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * (T + 1) * 8 * per_block)
         ens = simulate_ensemble(
             controller(paper_cascade(), ref), plants, DisturbanceDraw(specs, K, seeds)
         )
@@ -1608,8 +1573,9 @@ class TestDrawnBlocks:
 
     def test_no_thread_is_left_running(self, monkeypatch):
         # a run stopped by an error, in the drawing (a per-batch values row that overflows
-        # in the third block, drawn ahead by the worker) or in the kernel, or cut short
-        # by an abort, leaves no worker thread behind: _Blocks joins it
+        # in the third block) or in the kernel, or cut short by an abort, leaves no
+        # thread behind (blocks are drawn on the calling thread), and the abort's run is
+        # the given one
         T, K, ref = self.T, 6, step_ref(self.T)
         values = np.zeros((K, T + 1))
         values[5, 3] = 1e308

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -97,9 +96,10 @@ class DisturbanceDraw:
         return Disturbances.draw(self.specs, self.batches, T, self.seeds[member])
 
     def _streams(self, member: int) -> list[np.random.Generator]:
-        # as Disturbances.draw: one stream per stage spawned from the member's seed
-        spawned = np.random.SeedSequence(self.seeds[member]).spawn(self.stages)
-        return [np.random.default_rng(s) for s in spawned]
+        # as Disturbances.draw: stream i is child i of the member's SeedSequence
+        # (SeedSequence(seed).spawn(S)[i], default_rng's PCG64), made directly (cheaper)
+        seed, seq, gen = self.seeds[member], np.random.SeedSequence, np.random.PCG64
+        return [np.random.Generator(gen(seq(seed, spawn_key=(i,)))) for i in range(self.stages)]
 
 
 class _Source:
@@ -147,14 +147,18 @@ class _Reader:
         self.sel = range(0, 1) if source.shared else range(e0, e1)
         draw = source.draw
         self.rngs = [draw._streams(e) for e in self.sel] if draw is not None else None
-        self.repeatable: dict[int, tuple[np.ndarray, float]] = {}
+        self.repeatable: dict[int, tuple[np.ndarray | None, float]] = {}
 
-    def fixed(self, i: int, spec: SignalSpec) -> tuple[np.ndarray, float]:
+    def fixed(self, i: int, spec: SignalSpec) -> tuple[np.ndarray | None, float]:
         """Stage ``i``'s repeatable part and the factor of its draws (``nan``: see below).
 
         The factor is ``2 noise`` (uniform) or ``noise`` (gaussian); it is ``nan`` when
         ``max |base|`` plus the reach of the noise (``noise``, or 40 standard deviations)
-        may overflow, and the block is then left to ``realize``, which checks.
+        may overflow, and the block is then left to ``realize``, which checks. The base
+        is ``None`` when adding it changes no draw: a zero base under uniform noise of
+        at least ``2**-1000`` (``x + 0`` is ``x`` for every ``x`` but ``-0.0``, and
+        ``(2 noise) (r - 0.5)`` is never ``-0.0``: ``r - 0.5`` is ``0`` or at least
+        ``2**-53`` in size, so the product does not underflow).
         """
         if i not in self.repeatable:
             base = spec.repeatable(self.src.T)
@@ -162,7 +166,9 @@ class _Reader:
             with np.errstate(over="ignore"):  # an overflowing bound is the case handled
                 scale = 2.0 * spec.noise if uniform else spec.noise
                 bound = float(np.max(np.abs(base))) + scale * (1.0 if uniform else 40.0)
-            self.repeatable[i] = (base, scale if math.isfinite(bound) else math.nan)
+            skip = uniform and scale >= 2.0**-1000 and not base.any()
+            scale = scale if math.isfinite(bound) else math.nan
+            self.repeatable[i] = (None if skip else base, scale)
         return self.repeatable[i]
 
     def draw_into(self, out: np.ndarray, i: int, spec: SignalSpec, rng: Any) -> None:
@@ -179,7 +185,7 @@ class _Reader:
         """
         base, scale = self.fixed(i, spec)
         if spec.noise == 0:
-            out[:] = base
+            out[:] = base  # (never None: no noise)
         elif math.isnan(scale):  # may overflow: realize checks and says so
             out[:] = spec.realize(out.shape[0], self.src.T, rng)
         else:
@@ -189,7 +195,8 @@ class _Reader:
             else:
                 rng.standard_normal(out=out)
             out *= scale
-            out += base
+            if base is not None:
+                out += base
 
     def block(
         self, k0: int, k1: int, out: np.ndarray | None = None, whole: bool = True
@@ -197,8 +204,8 @@ class _Reader:
         """Batches ``k0 .. k1 - 1``, read-only; drawn ones written into ``out`` if given.
 
         ``out`` is a writable C-ordered array of the block's shape. With ``whole=False``
-        it holds a block this reader drew before, and the rows of a stage that is its
-        repeatable part alone (no noise, no values table) are left as they are.
+        it holds a block of this source drawn before, and the rows of a stage that is
+        its repeatable part alone (no noise, no values table) are left as they are.
         """
         src = self.src
         if self.rngs is None:
@@ -224,46 +231,27 @@ class _Reader:
 
 
 class _Blocks:
-    """Disturbance blocks in the order of a plan, the next one drawn meanwhile.
+    """Disturbance blocks in the order of a plan, drawn on the calling thread.
 
-    Drawn blocks are written into one buffer allocated once (two halves in turn when
-    threaded: a block is not read any more once the next one is asked for), so a
-    repeatable-only stage is written once per half, and memory is not taken and given
-    back block after block. With ``threaded``, one worker thread draws the next block
-    while the kernel runs this one (numpy's generators and arithmetic release the GIL,
-    and so does the compiled kernel); the first block is drawn on the calling thread.
-    Draws stay in plan order, so the numbers do not depend on it.
+    Drawn blocks are written into one buffer allocated once (the size of the plan's
+    first block, its largest), so memory is not taken and given back block after
+    block, and the rows of a stage that is its repeatable part alone (the same for
+    every member and batch) are written once per shape of block. Draws go in plan
+    order: the numbers are those of the whole draw.
     """
 
-    def __init__(self, source: _Source, *, threaded: bool):
+    def __init__(self, source: _Source):
         self.src = source
         self.reader: tuple[int, _Reader] | None = None
-        self.pool = ThreadPoolExecutor(max_workers=1) if threaded else None
-        self.pending: tuple[tuple[int, ...], Future] | None = None
-        self.space: np.ndarray | None = None  # (halves, size of the first block)
-        self.held: list[tuple[Any, ...]] = [(), ()]  # (reader, shape) drawn in each half
-        self.turn = 0
+        self.space: np.ndarray | None = None
+        self.held: tuple[int, ...] = ()  # the shape of the block in the buffer
 
-    def __enter__(self) -> _Blocks:
-        return self
+    def get(self, item: tuple[int, int, int, int]) -> np.ndarray:
+        """The block of ``item = (e0, e1, k0, k1)``, read-only, valid until the next call.
 
-    def __exit__(self, *exc: object) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-
-    def _buffer(self, reader: _Reader, shape: tuple[int, ...]) -> tuple[np.ndarray, bool]:
-        """Space for a block of ``shape``; whether it holds ``reader``'s last one there."""
-        size = math.prod(shape)
-        if self.space is None:  # the first block is the largest of the plan
-            self.space = np.empty((1 if self.pool is None else 2, size))
-        if size > self.space.shape[1]:
-            return np.empty(shape), False
-        half, self.turn = self.turn, (self.turn + 1) % self.space.shape[0]
-        again = self.held[half] == (reader, shape)
-        self.held[half] = (reader, shape)
-        return self.space[half, :size].reshape(shape), again
-
-    def _draw(self, item: tuple[int, int, int, int]) -> np.ndarray:
+        Batches ``k0 .. k1 - 1`` of members ``e0 .. e1 - 1`` (of every member for a
+        shared source); a group of members is drawn from its first batch on.
+        """
         e0, e1, k0, k1 = item
         if self.reader is None or self.reader[0] != e0:
             self.reader = (e0, self.src.open(e0, e1))
@@ -271,28 +259,13 @@ class _Blocks:
         if reader.rngs is None:
             return reader.block(k0, k1)
         shape = (len(reader.sel), self.src.stages, k1 - k0, self.src.T + 1)
-        out, again = self._buffer(reader, shape)
-        return reader.block(k0, k1, out, whole=not again)
-
-    def get(self, item: tuple[int, ...], following: tuple[int, ...] | None) -> np.ndarray:
-        """The block of ``item``; starts drawing ``following`` before returning.
-
-        A block the worker has not started yet (on a busy machine it may have had no
-        core) is taken back and drawn here: the caller never waits for an idle thread.
-        """
-        if self.pool is None:
-            return self._draw(item)
-        ahead, self.pending = self.pending, None
-        block = None
-        if ahead is not None and not ahead[1].cancel():
-            block = ahead[1].result()  # the worker started it: let it finish
-            if ahead[0] != item:  # a guess that is not needed
-                block = None
-        if block is None:
-            block = self._draw(item)  # nothing else is drawing now
-        if following is not None:
-            self.pending = (following, self.pool.submit(self._draw, following))
-        return block
+        size = math.prod(shape)
+        if self.space is None:
+            self.space = np.empty(size)
+        if size > self.space.size:  # larger than the plan's first: a block of its own
+            return reader.block(k0, k1)
+        again, self.held = self.held == shape, shape
+        return reader.block(k0, k1, self.space[:size].reshape(shape), whole=not again)
 
 
 def disturbance_source(value: Any, T: int) -> _Source:
@@ -325,5 +298,5 @@ def batch_of(source: _Source, j: int) -> np.ndarray:
     return reader.block(j, j + 1)[0, :, 0]
 
 
-#: At most this many batches per drawn block (the next block is drawn meanwhile).
+#: :func:`batch_of` draws the batches before the one asked for in blocks of this many.
 DRAW_BATCHES = 128

@@ -14,6 +14,7 @@ controller is left as the step-by-step run leaves it: its memory the last learne
 
 from __future__ import annotations
 
+from bisect import bisect_left
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -30,12 +31,13 @@ from ..models import Cascade
 from ..simulation import CascadePlant, _Run
 from ._compiled import _ENGINES, _Compiled, _use_compiled
 from ._compiled import _Run as _Fill
-from ._disturbances import DRAW_BATCHES, _Blocks, _Source, batch_of
+from ._disturbances import _Blocks, _Source, batch_of
 from ._flat import _Plants, _plants_of
 
 #: Bytes of disturbance samples handed to the kernel at once (draws and copies are
-#: made in blocks of about this size, so memory does not grow with the campaign).
-BLOCK_BYTES = 4 << 20
+#: made in blocks of about this size, so memory does not grow with the campaign; from
+#: 256 kB to 4 MB the cost of a drawn run is the same to the noise of a loaded machine).
+BLOCK_BYTES = 1 << 20
 
 #: The controllers whose law the kernel evaluates (exactly these classes: a subclass
 #: may change the law, so it runs step by step).
@@ -193,38 +195,34 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
 def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
     """:func:`drive` on drawn disturbances, block by block; the kept batches' copied.
 
-    Blocks are small enough that drawing the next overlaps running this one
-    (:class:`_Blocks`); the disturbances of the kept batches go into ``run.d``.
+    A block is whole batches of a group of members, about :data:`BLOCK_BYTES` of
+    disturbances (at least one batch of one member), drawn on this thread into one
+    buffer (:class:`_Blocks`) just before the kernel runs it; the disturbances of the
+    kept batches go into ``run.d``. A group whose members all stopped draws on only
+    while kept batches remain (a result holds the disturbances of every kept batch).
     """
     E, src, T = spec.members, spec.source, spec.T
-    S, K, slots = spec.plants.stages, src.batches, run.slots
-    per_batch = S * (T + 1) * 8
-    chunk = min(K, max(1, BLOCK_BYTES // per_batch), DRAW_BATCHES)
+    K = src.batches
+    per_batch = spec.plants.stages * (T + 1) * 8
+    chunk = min(K, max(1, BLOCK_BYTES // per_batch))
     group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
-    plan = [
-        (e0, min(E, e0 + group), k0, min(K, k0 + chunk))
-        for e0 in range(0, E, group)
-        for k0 in range(0, K, chunk)
-    ]
-    with _Blocks(src, threaded=len(plan) > 1) as blocks:
-        i = 0
-        while i < len(plan):
-            e0, e1, k0, k1 = plan[i]
-            if k0 == 0:
-                runner.open(e0, e1)
-            active = k0 == 0 or not run.status[e0:e1, 0].all()  # no member stopped yet at 0
-            if not active and not (slots[k0:] >= 0).any():
-                while i < len(plan) and plan[i][0] == e0:  # nothing left in this group
-                    i += 1
-                continue
-            block = blocks.get(plan[i], plan[i + 1] if i + 1 < len(plan) else None)
+    kept = (spec.keep - 1).tolist()  # the kept batch rows, increasing: slots 0, 1, ...
+    blocks = _Blocks(src)
+    for e0 in range(0, E, group):  # (a shared source: one group, every member)
+        e1 = min(E, e0 + group)
+        runner.open(e0, e1)
+        for k0 in range(0, K, chunk):
+            k1 = min(K, k0 + chunk)
+            active = not run.status[e0:e1, 0].all()
+            if not active and kept[-1] < k0:
+                break
+            block = blocks.get((e0, e1, k0, k1))
             if active:
                 runner.run(k0, block, run)
-            if e0 == 0 or not src.shared:
-                inside = slots[k0:k1] >= 0
+            lo, hi = bisect_left(kept, k0), bisect_left(kept, k1)
+            if lo < hi:  # slots lo..hi-1
                 rows = run.d[0:1] if src.shared else run.d[e0:e1]
-                rows[:, :, slots[k0:k1][inside]] = block[:, :, inside]
-            i += 1
+                rows[:, :, lo:hi] = block[:, :, np.array(kept[lo:hi]) - k0]
 
 
 def raise_overflow(status: np.ndarray) -> None:

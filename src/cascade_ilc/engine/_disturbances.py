@@ -201,7 +201,7 @@ class _Reader:
     def block(
         self, k0: int, k1: int, out: np.ndarray | None = None, whole: bool = True
     ) -> np.ndarray:
-        """Batches ``k0 .. k1 - 1``, read-only; drawn ones written into ``out`` if given.
+        """Batches ``k0 .. k1 - 1``, read-only; written into ``out`` if given.
 
         ``out`` is a writable C-ordered array of the block's shape. With ``whole=False``
         it holds a block of this source drawn before, and the rows of a stage that is
@@ -212,9 +212,11 @@ class _Reader:
             given = src.whole()
             if given is not None and (k0, k1) == (0, src.batches):
                 return given
-            block = np.stack([src.items[e].d[:, k0:k1] for e in self.sel])
-            block.setflags(write=False)
-            return block
+            parts = [src.items[e].d[:, k0:k1] for e in self.sel]
+            block = np.stack(parts) if out is None else np.stack(parts, out=out)
+            view = block.view()
+            view.setflags(write=False)
+            return view
         block = np.empty((len(self.sel), src.stages, k1 - k0, src.T + 1)) if out is None else out
         for j, rngs in enumerate(self.rngs):
             for i, (spec, rng) in enumerate(zip(src.draw.specs, rngs, strict=True)):
@@ -231,9 +233,9 @@ class _Reader:
 
 
 class _Blocks:
-    """Disturbance blocks in the order of a plan, drawn on the calling thread.
+    """Disturbance blocks in the order of a plan, drawn (or copied) on the calling thread.
 
-    Drawn blocks are written into one buffer allocated once (the size of the plan's
+    Blocks are written into one buffer allocated once (the size of the plan's
     first block, its largest), so memory is not taken and given back block after
     block, and the rows of a stage that is its repeatable part alone (the same for
     every member and batch) are written once per shape of block. Draws go in plan
@@ -256,8 +258,6 @@ class _Blocks:
         if self.reader is None or self.reader[0] != e0:
             self.reader = (e0, self.src.open(e0, e1))
         reader = self.reader[1]
-        if reader.rngs is None:
-            return reader.block(k0, k1)
         shape = (len(reader.sel), self.src.stages, k1 - k0, self.src.T + 1)
         size = math.prod(shape)
         if self.space is None:

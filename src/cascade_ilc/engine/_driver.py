@@ -35,9 +35,14 @@ from ._disturbances import _Blocks, _Source, batch_of
 from ._flat import _Plants, _plants_of
 
 #: Bytes of disturbance samples handed to the kernel at once (draws and copies are
-#: made in blocks of about this size, so memory does not grow with the campaign; from
-#: 256 kB to 4 MB the cost of a drawn run is the same to the noise of a loaded machine).
-BLOCK_BYTES = 1 << 20
+#: made in blocks of at most this size, so memory does not grow with the campaign): a
+#: block is whole batches of a group of members (large groups: an ensemble's kernel
+#: runs members side by side), at least one batch of one member.
+BLOCK_BYTES = 4 << 20
+
+#: Of one member, a block holds at most this many bytes (a single run costs the same
+#: in blocks of 256 kB to 4 MB, so it takes the least memory of the two).
+MEMBER_BYTES = 1 << 20
 
 #: The controllers whose law the kernel evaluates (exactly these classes: a subclass
 #: may change the law, so it runs step by step).
@@ -195,16 +200,16 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
 def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
     """:func:`drive` on drawn disturbances, block by block; the kept batches' copied.
 
-    A block is whole batches of a group of members, about :data:`BLOCK_BYTES` of
-    disturbances (at least one batch of one member), drawn on this thread into one
-    buffer (:class:`_Blocks`) just before the kernel runs it; the disturbances of the
-    kept batches go into ``run.d``. A group whose members all stopped draws on only
-    while kept batches remain (a result holds the disturbances of every kept batch).
+    A block is whole batches of a group of members (:data:`BLOCK_BYTES`,
+    :data:`MEMBER_BYTES`), drawn on this thread into one buffer (:class:`_Blocks`) just
+    before the kernel runs it; the disturbances of the kept batches go into ``run.d``.
+    A group whose members all stopped draws on only while kept batches remain (a
+    result holds the disturbances of every kept batch).
     """
     E, src, T = spec.members, spec.source, spec.T
     K = src.batches
     per_batch = spec.plants.stages * (T + 1) * 8
-    chunk = min(K, max(1, BLOCK_BYTES // per_batch))
+    chunk = min(K, max(1, min(BLOCK_BYTES, MEMBER_BYTES) // per_batch))
     group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
     kept = (spec.keep - 1).tolist()  # the kept batch rows, increasing: slots 0, 1, ...
     blocks = _Blocks(src)

@@ -1509,6 +1509,22 @@ class TestDrawnBlocks:
         for e, seed in enumerate(seeds):
             np.testing.assert_array_equal(got[e], Disturbances.draw(specs, K, T, seed).d)
 
+    @pytest.mark.parametrize("noise, added", [(2.0, False), (5e-324, True)])
+    def test_a_zero_base_is_added_only_where_it_may_change_a_sign(self, noise, added):
+        # _Reader.fixed: a zero base under uniform noise is not added (x + 0 is x), unless
+        # the noise is so small that (2 noise)(r - 0.5) underflows to -0.0 (noise = the
+        # least subnormal: |r - 0.5| < 1/4 does), which + 0.0 turns into +0.0 as realize
+        # does: the draws equal Disturbances.draw's, sign bits too
+        T, K = self.T, 3
+        specs = (SignalSpec(noise=noise), SignalSpec(noise=noise))
+        reader = _Source(DisturbanceDraw(specs, K, 3), T).open(0, 1)
+        got = reader.block(0, K)[0]
+        assert (reader.fixed(0, specs[0])[0] is not None) == added
+        expected = Disturbances.draw(specs, K, T, 3).d
+        np.testing.assert_array_equal(got, expected)
+        np.testing.assert_array_equal(np.signbit(got), np.signbit(expected))
+        assert (got == 0).any() == added  # the zeros whose sign is at stake
+
     def test_a_group_stopped_early_leaves_the_next_its_own_streams(self):
         # the driver skips the rest of a group whose members all diverged: the next group
         # (its own streams) draws from its first batch, whatever the last one drew

@@ -36,9 +36,9 @@ Memory. ``keep="all"`` keeps every batch; ``keep=n`` every ``n``-th batch and th
 last; ``keep="sae"`` the SAE and RMSE of every batch and the signals of the last one.
 With :class:`DisturbanceDraw` the disturbances are drawn batch by batch (the same
 numbers as :meth:`Disturbances.draw <cascade_ilc.simulation.Disturbances.draw>`), so
-memory does not grow with the number of batches unless signals are kept; a worker thread
-draws the next block of batches while the kernel runs this one, and a stage without
-noise is not drawn at all.
+memory does not grow with the number of batches unless signals are kept: blocks of
+whole batches (a few MB) are drawn on the calling thread just before the kernel runs
+them, and a stage without noise is not drawn at all.
 """
 
 from __future__ import annotations

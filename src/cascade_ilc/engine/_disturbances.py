@@ -163,9 +163,9 @@ class _Reader:
         if i not in self.repeatable:
             base = spec.repeatable(self.src.T)
             uniform = spec.noise_kind == "uniform"
-            with np.errstate(over="ignore"):  # an overflowing bound is the case handled
-                scale = 2.0 * spec.noise if uniform else spec.noise
-                bound = float(np.max(np.abs(base))) + scale * (1.0 if uniform else 40.0)
+            # Python floats: an overflow is inf (the case handled), without a warning
+            scale = 2.0 * spec.noise if uniform else spec.noise
+            bound = float(np.max(np.abs(base))) + scale * (1.0 if uniform else 40.0)
             skip = uniform and scale >= 2.0**-1000 and not base.any()
             scale = scale if math.isfinite(bound) else math.nan
             self.repeatable[i] = (None if skip else base, scale)

@@ -108,6 +108,7 @@ class _Source:
     def __init__(self, value: Any, T: int):
         self.T = T
         self.draw = value if isinstance(value, DisturbanceDraw) else None
+        self.fixed: dict[int, tuple[np.ndarray | None, float]] = {}  # see _Reader.fixed
         if self.draw is not None:
             self.members = len(self.draw.seeds)
             self.batches = self.draw.batches
@@ -147,7 +148,6 @@ class _Reader:
         self.sel = range(0, 1) if source.shared else range(e0, e1)
         draw = source.draw
         self.rngs = [draw._streams(e) for e in self.sel] if draw is not None else None
-        self.repeatable: dict[int, tuple[np.ndarray | None, float]] = {}
 
     def fixed(self, i: int, spec: SignalSpec) -> tuple[np.ndarray | None, float]:
         """Stage ``i``'s repeatable part and the factor of its draws (``nan``: see below).
@@ -160,7 +160,8 @@ class _Reader:
         ``(2 noise) (r - 0.5)`` is never ``-0.0``: ``r - 0.5`` is ``0`` or at least
         ``2**-53`` in size, so the product does not underflow).
         """
-        if i not in self.repeatable:
+        known = self.src.fixed  # one per source: the same for every member
+        if i not in known:
             base = spec.repeatable(self.src.T)
             uniform = spec.noise_kind == "uniform"
             # Python floats: an overflow is inf (the case handled), without a warning
@@ -168,8 +169,8 @@ class _Reader:
             bound = float(np.max(np.abs(base))) + scale * (1.0 if uniform else 40.0)
             skip = uniform and scale >= 2.0**-1000 and not base.any()
             scale = scale if math.isfinite(bound) else math.nan
-            self.repeatable[i] = (None if skip else base, scale)
-        return self.repeatable[i]
+            known[i] = (None if skip else base, scale)
+        return known[i]
 
     def draw_into(self, out: np.ndarray, i: int, spec: SignalSpec, rng: Any) -> None:
         """``spec.realize`` (without a values table) written into ``out``: the same numbers.

@@ -29,7 +29,7 @@ from ..law import StepLaw
 from ..learning_filter import LearningFilter, _recursion
 from ..models import Cascade
 from ..simulation import CascadePlant, _Run
-from ._compiled import _ENGINES, _Compiled, _use_compiled
+from ._compiled import _ENGINES, _Compiled, _use_compiled, lanes_for
 from ._compiled import _Run as _Fill
 from ._disturbances import _Blocks, _Source, batch_of
 from ._flat import _Plants, _plants_of
@@ -211,6 +211,8 @@ def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
     per_batch = spec.plants.stages * (T + 1) * 8
     chunk = min(K, max(1, min(BLOCK_BYTES, MEMBER_BYTES) // per_batch))
     group = E if src.shared else min(E, max(1, BLOCK_BYTES // (chunk * per_batch)))
+    lanes = lanes_for(group)
+    group -= group % lanes if lanes and group < E else 0  # whole lane blocks (_kernels)
     kept = (spec.keep - 1).tolist()  # the kept batch rows, increasing: slots 0, 1, ...
     blocks = _Blocks(src)
     for e0 in range(0, E, group):  # (a shared source: one group, every member)

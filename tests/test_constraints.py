@@ -370,7 +370,8 @@ class TestInactive:
             u=Bounds(upper=1e4), rate=Bounds(lower=-1e4), outputs={1: Bounds(lower, 1e4)}
         )
         ctrl = IntegratedController(paper_design(), ref, constraints=cons)
-        assert "b[" in ctrl._bounded.move.check_source  # the generated test is in use
+        assert " <= b" in ctrl._bounded.move.check_source  # the generated test is in use
+        assert ctrl._bounded.sample is ctrl._bounded.move.sample  # law and check in one
         bounded = simulate(ctrl, plant, dist, engine="python")
         assert np.array_equal(bounded.u, free.u) and not calls
         assert np.all(bounded.constraint_status == ConstraintStatus.FREE)
@@ -1164,3 +1165,117 @@ class TestGeneratedStep:
             np.testing.assert_array_equal(got.constraint_status, want.constraint_status)
         first.start_batch()  # resets the original's statuses only
         assert np.any(copies[0].constraint_status != 0)
+
+
+class TestOneCall:
+    """ConstrainedMove.sample: BatchController._law and ConstrainedMove.step in one call."""
+
+    @pytest.mark.parametrize("S", [2, 3])
+    def test_sample_equals_law_then_step(self, S):
+        from types import SimpleNamespace
+
+        from cascade_ilc.law import StepLaw
+
+        d = design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0) if S == 2 else chain3_design()
+        T, pad = 12, 12
+        outputs = {1: Bounds(-0.5, 0.5)} if S == 2 else {1: Bounds(upper=0.5), 2: Bounds(-0.5)}
+        cons = Constraints(u=Bounds(-1.0, 1.0), rate=Bounds(upper=0.5), outputs=outputs)
+        move = constraints_module.ConstrainedMove(cons, d, T, tuple(range(S)), u_row=S)
+        twin = constraints_module.ConstrainedMove(cons, d, T, tuple(range(S)), u_row=S)
+        step = StepLaw.of(d.law, tuple(range(S)), S)
+        rng = np.random.default_rng(S)
+        prev = rng.normal(scale=0.3, size=(S + 1, pad + T + 1))
+        e = rng.normal(size=T + 1 + d.N)
+        first = step.previous_batch(e, T)  # what the controller adds (BatchController._law)
+        for m in (move, twin):
+            m.load(prev, pad, step.previous_batch(e, T, every=True))
+        statuses, free = set(), [0.0] * (T + 1)
+        for t in range(T + 1):
+            p = pad + t
+            cur = prev + rng.normal(scale=0.05, size=prev.shape)
+            mem = SimpleNamespace(
+                pad=pad, dk=(cur - prev).tolist(), cl=cur.tolist(), pl=prev.tolist()
+            )
+            cu, pu = mem.cl[S], mem.pl[S]
+            # BatchController._law, term for term: the closed form the controller applies
+            u_free = cu[p - 1] + pu[p] - pu[p - 1] + (first[t] + step.first(mem.dk, p))
+            move.status[t] = twin.status[t] = -1
+            got = move.sample(t, mem, first, free)
+            want = twin.step(t, u_free, mem, S)  # the two calls of a controller with its own law
+            assert free[t] == u_free  # bit for bit
+            assert move.status[t] == twin.status[t]
+            if move.status[t] == -1:  # every bound met: the closed form, bit for bit
+                assert got == u_free
+            else:  # v*_0 = u_free - u0 (step) or the law's own (sample): equal to rounding
+                assert got == pytest.approx(want, rel=1e-12, abs=1e-12)
+            statuses.add(int(move.status[t]))
+        assert {-1, ConstraintStatus.SOLVED} <= statuses  # both outcomes were checked
+
+    @pytest.mark.parametrize("S", [2, 3])
+    def test_controller_one_call_equals_two(self, S):
+        # the bench's active bounds (bench/bench_constraints.py), run with the fused call
+        # and with the two calls a controller of its own law makes (sample switched off)
+        T = 60
+        if S == 2:
+            d, plant, ref = paper_design(), CascadePlant(PAPER.plant), step_ref(T, 200.0, 300.0)
+            dist = Disturbances.draw(PAPER.disturbances, 4, T, seed=3)
+            cons = Constraints(
+                u=Bounds(-3.0, 13.0), rate=Bounds(-2.5, 2.5), outputs={1: Bounds(upper=35.0)}
+            )
+        else:
+            d, plant, ref = chain3_design(), CascadePlant(chain3_plant()), step_ref(T, 1.0, 2.5)
+            dist = Disturbances.zeros(4, T, stages=3)
+            cons = Constraints(
+                u=Bounds(-0.005, 0.12),
+                rate=Bounds(-0.03, 0.03),
+                outputs={1: Bounds(upper=0.7), 2: Bounds(0.0, 0.3)},
+            )
+        one = IntegratedController(d, ref, constraints=cons)
+        two = IntegratedController(d, ref, constraints=cons)
+        assert one._bounded.sample is not None
+        two._bounded.sample = None
+        a = simulate(one, plant, dist, engine="python")
+        b = simulate(two, plant, dist, engine="python")
+        assert np.any(a.constraint_status == ConstraintStatus.SOLVED)
+        assert np.any(a.constraint_status == ConstraintStatus.FREE)
+        np.testing.assert_array_equal(a.constraint_status, b.constraint_status)
+        np.testing.assert_allclose(a.u, b.u, rtol=TOL, atol=TOL)
+
+    def test_own_law_keeps_two_calls(self):
+        # LoopController computes its law itself (the three loops): the move cannot
+        cons = Constraints(u=Bounds(-3.0, 13.0))
+        assert LoopController(paper_design(), np.ones(5), constraints=cons)._bounded.sample is None
+        assert IntegratedController(paper_design(), np.ones(5), constraints=cons)._bounded.sample
+
+    def test_copies_keep_the_one_call(self):
+        import copy
+        import pickle
+
+        cons = Constraints(u=Bounds(-3.0, 13.0))
+        ctrl = IntegratedController(paper_design(), np.ones(5), constraints=cons)
+        for other in (copy.deepcopy(ctrl), pickle.loads(pickle.dumps(ctrl))):
+            assert other._bounded.sample is other._bounded.move.sample
+            assert other._bounded.sample is not ctrl._bounded.sample
+
+    def test_overflowing_input_is_refused(self):
+        # as test_controllers.py's unconstrained case: huge measurements make the fused
+        # closed form overflow; the step is refused, the controller as if never given y(t)
+        import pickle
+
+        ref, cons = PAPER.reference[:6], Constraints(u=Bounds(-1e300, 1e300))
+        clean = IntegratedController(paper_design(), ref, constraints=cons)
+        faulty = IntegratedController(paper_design(), ref, constraints=cons)
+        clean.start_batch()
+        faulty.start_batch()
+        for t, y in enumerate([1.7e308, -1.7e308, 1.7e308, -1.7e308]):
+            try:
+                u = faulty.step(y)
+            except SimulationError as exc:
+                assert f"u(t={t}, k=1)" in str(exc) and "overflow" in str(exc)
+                break
+            assert u == clean.step(y)
+            clean.observe_inner(y)
+            faulty.observe_inner(y)
+        else:
+            pytest.fail("the law did not overflow")
+        assert pickle.dumps(faulty) == pickle.dumps(clean)

@@ -289,6 +289,11 @@ class ConstrainedMove:
         ``step(t, u_free, mem, S)``: a controller's ``u(t, k)`` from its closed form
         ``u_free`` and its :class:`~cascade_ilc.memory.SignalMemory` (``u_free`` itself
         when every bound is met, else the QP's move by (34)); sets :attr:`status`.
+    sample : callable
+        ``sample(t, mem, previous, free)``: :attr:`step` of the controller's own closed
+        form (``BatchController._law``, computed here term by term: the same floats),
+        given ``previous``, the first move of ``E e(t+1..t+N, k-1)`` per ``t``; writes
+        that closed form, when finite, to ``free[t]``. One call per sample instead of two.
     status : numpy.ndarray
         ``(T + 1,)`` ``int8``: the :class:`ConstraintStatus` of every sample run by
         :attr:`step` (a sample whose bounds are met is left as it was).
@@ -330,7 +335,16 @@ class ConstrainedMove:
     def __getstate__(self) -> dict:
         """Pickled without the generated functions and the solver's workspace."""
         state = dict(self.__dict__)
-        generated = ("check", "step", "_rhs", "_times_P", "_minus_Hv", "check_source", "_space")
+        generated = (
+            "check",
+            "step",
+            "sample",
+            "_rhs",
+            "_times_P",
+            "_minus_Hv",
+            "check_source",
+            "_space",
+        )
         for name in (*generated, "_gathers", "_margins", "_workspace"):
             state.pop(name, None)
         return state
@@ -526,7 +540,10 @@ class ConstrainedMove:
         ``previous`` the row of ``E e(t+1..t+N, k-1)``. ``step(t, u_free, mem, S)`` is the
         same test on a controller's sample: ``v*_0 = u_free`` less (34) without the move,
         the other moves from :meth:`load`'s ``previous``; it returns ``u_free`` when every
-        bound is met, else the move of :meth:`_broken`. Written out term by term with the
+        bound is met, else the move of :meth:`_broken`; ``sample(t, mem, previous, free)``
+        the same with ``u_free`` computed inside, as ``BatchController._law`` computes it
+        (the first row of the law's form, its literals in the order of
+        :attr:`~cascade_ilc.law.StepLaw.first`, then (34)). Written out term by term with the
         coefficients as literals, every stored increment read once, each bound less the
         part the previous batch fixes (:meth:`_set_fixed`) and only the sides of a bound
         that are finite somewhere compared, they cost a fraction of the loops of
@@ -545,37 +562,53 @@ class ConstrainedMove:
         space |= {"lo_list": self._lo_list, "hi_list": self._hi_list}
         exec(compile(self.check_source, "<ConstrainedMove.check>", "exec"), space)
         self.check, self.step, self._space = space["check"], space["step"], space
+        self.sample = space["sample"]
         self._rhs, self._times_P, self._minus_Hv = space["rhs"], space["times_P"], space["minus_Hv"]
 
     def _sample_source(self, step_law: StepLaw) -> list[str]:
-        """Source of ``check`` and ``step`` (:meth:`_compiled`)."""
+        """Source of ``check``, ``step`` and ``sample`` (:meth:`_compiled`)."""
         M, U = self.hessian.shape[0], self._u_row
-        later = step_law.form.rows[1:]  # the moves v_1.. (v_0 is the controller's own)
-        body = _reads((*later, *self._form.rows))
-        body.append("    b = room[t]")
-        check = ["def check(t, first, previous, dk, p):", *body, "    v0 = first"]
-        step = ["def step(t, u_free, mem, S):", "    p = mem.pad + t", "    dk = mem.dk", *body]
-        step += [f"    cu, pu = mem.cl[{U}], mem.pl[{U}]", "    u0 = cu[p-1] + pu[p] - pu[p-1]"]
-        step.append("    v0 = u_free - u0  # (34): the controller's own first move")
-        for m, terms in enumerate(later, start=1):
-            check.append(f"    v{m} = " + " + ".join([f"previous[{m}]", *_read_terms(terms)]))
-            step.append(f"    v{m} = " + " + ".join([f"b[{m - 1}]", *_read_terms(terms)]))
+        rows = step_law.form.rows  # v_0 is the law's own first move, v_1.. are checked
         moves = ", ".join(f"v{m}" for m in range(M))
-        lower, upper = self._sides
+        room = [f"b{i}" for i in range(M - 1 + sum(map(len, self._sides)))]
+        head = [f"    {', '.join(room)}{',' * (len(room) == 1)} = room[t]"] if room else []
+        mem = ["    p = mem.pad + t", "    dk = mem.dk"]
+        integrate = [f"    cu, pu = mem.cl[{U}], mem.pl[{U}]", "    u0 = cu[p-1] + pu[p] - pu[p-1]"]
+        reads = _reads((*rows[1:], *self._form.rows))
+        check = ["def check(t, first, previous, dk, p):", *reads, *head, "    v0 = first"]
+        step = ["def step(t, u_free, mem, S):", *mem, *reads, *head, *integrate]
+        step.append("    v0 = u_free - u0  # (34): the controller's own first move")
+        # sample: BatchController._law and step in one: v0 as StepLaw.first and _law add
+        # it up (the same floats), so that checking its bounds needs no second call
+        sample = ["def sample(t, mem, previous, free):", *mem, *_reads((*rows, *self._form.rows))]
+        first = " + ".join(["0.0", *_read_terms(rows[0])])
+        sample += [*head, *integrate, f"    v0 = previous[t] + ({first})", "    u_free = u0 + v0"]
+        for m, terms in enumerate(rows[1:], start=1):
+            check.append(f"    v{m} = " + " + ".join([f"previous[{m}]", *_read_terms(terms)]))
+            later = f"    v{m} = " + " + ".join([f"b{m - 1}", *_read_terms(terms)])
+            step.append(later)
+            sample.append(later)
+        broken = f"broken(t, u_free, u0, [{moves}], dk, p"
+        for test in self._tests():
+            check += [f"    if not {test}:", f"        return [{moves}]"]
+            step += [f"    if not {test}:", f"        return {broken})"]
+            sample += [f"    if not {test}:", f"        return {broken}, free)"]
+        step.append("    return u_free")
+        sample += ["    free[t] = u_free", "    return u_free"]
+        return [*check, "    return None", *step, *sample]
+
+    def _tests(self) -> list[str]:
+        """Per bounded quantity, the source of ``lo <= x <= hi`` over the locals of ``check``."""
+        M, (lower, upper), out = self.hessian.shape[0], self._sides, []
         for q, (row, terms) in enumerate(zip(self._P_rows, self._form.rows, strict=True)):
             x = " + ".join([*_read_terms(terms), *_moves_terms(row)]) or "0.0"
             sides = [x]
             if q in lower:
-                sides.insert(0, f"b[{M - 1 + lower.index(q)}]")
+                sides.insert(0, f"b{M - 1 + lower.index(q)}")
             if q in upper:
-                sides.append(f"b[{M - 1 + len(lower) + upper.index(q)}]")
-            test = " <= ".join(sides) if len(sides) > 1 else f"{x} == {x}"  # no bound: NaN
-            check += [f"    if not {test}:", f"        return [{moves}]"]
-            step += [
-                f"    if not {test}:",
-                f"        return broken(t, u_free, u0, [{moves}], dk, p)",
-            ]
-        return [*check, "    return None", *step, "    return u_free"]
+                sides.append(f"b{M - 1 + len(lower) + upper.index(q)}")
+            out.append(" <= ".join(sides) if len(sides) > 1 else f"{x} == {x}")  # no bound: NaN
+        return out
 
     def _qp_source(self) -> list[str]:
         """Source of ``rhs``, ``times_P`` and ``minus_Hv`` (:meth:`_compiled`).
@@ -673,8 +706,19 @@ class ConstrainedMove:
             return v, ConstraintStatus.SOLVED  # the common case: one QP
         return self._dropping(v_star, lo, hi)
 
-    def _broken(self, t: int, u_free: float, u0: float, v_star: list, dk: list, p: int) -> float:
-        """``u(t, k)`` of :attr:`step` once a bound is broken (``u0``: (34) without the move)."""
+    def _broken(
+        self, t: int, u_free: float, u0: float, v_star: list, dk: list, p: int, free: Any = None
+    ) -> float:
+        """``u(t, k)`` of :attr:`step` once a bound is broken (``u0``: (34) without the move).
+
+        A closed form that is not finite (:attr:`sample` computes it, and it breaks the
+        bounds it enters) is returned as it is: the controller refuses it. ``free``: where
+        :attr:`sample` keeps the closed form, written when it is finite.
+        """
+        if not math.isfinite(u_free):
+            return u_free
+        if free is not None:
+            free[t] = u_free
         v, status = self.project(t, v_star, dk, p)
         self.status[t] = status
         if status == ConstraintStatus.CLIPPED:

@@ -115,7 +115,8 @@ class BatchController:
     def _machine_options(self, constraints: Any, faults: Any) -> None:
         """Constraints, fault policy and their per-sample flags (docs/real_machine.md)."""
         S, T, d = self.stages, self.T, self.design
-        self._bounded = BoundedMove.of(constraints, d, T, self._rows, S)
+        fused = type(self)._law is BatchController._law  # the law the move can compute
+        self._bounded = BoundedMove.of(constraints, d, T, self._rows, S, fused)
         self._faults, self._screen = faults, fault_screen(faults, d, S, T, self._rows)
         self._aborted = 0
         self._u_free = [0.0] * (T + 1)  # the law's u(t, k) before constraints and actuator
@@ -286,9 +287,13 @@ class BatchController:
             )
         for i, x in enumerate(values):
             mem.set(i, t, x)
-        u = u_free = self._law(t)
-        if self._bounded is not None and math.isfinite(u):
-            u = self._bounded.apply(t, u, mem, S)
+        bounded = self._bounded
+        if bounded is None or bounded.sample is None:
+            u = u_free = self._law(t)
+            if bounded is not None and math.isfinite(u):
+                u = bounded.apply(t, u, mem, S)
+        else:  # _law and apply in one generated function (ConstrainedMove.sample)
+            u = bounded.sample(t, mem, self._previous, self._u_free)
         if not math.isfinite(u):
             for i in range(len(values)):
                 mem.unset(i, t)  # as if this step had not been called
@@ -297,7 +302,8 @@ class BatchController:
                 "(overflow); the controller's memory is unchanged"
             )
         mem.set(S, t, u)
-        self._u_free[t] = u_free
+        if bounded is None or bounded.sample is None:
+            self._u_free[t] = u_free
         self._commit(t)
         self._order.t, self._order.phase = t, "y1"
         if runs:

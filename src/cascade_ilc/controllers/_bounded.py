@@ -5,7 +5,9 @@ this part holds what a controller adds to it: the previous batch's part of every
 of the horizon (``E e(t+1..t+N, k-1)`` of every row of the collapsed law), handed to
 the move when a batch closes. The sample itself (the bounds checked, the QP when one
 is broken, ``u(t, k)`` from the projected move by (34) and the sample's status) is the
-move's generated :attr:`ConstrainedMove.step`, called directly as :attr:`BoundedMove.apply`.
+move's generated :attr:`ConstrainedMove.step`, called directly as :attr:`BoundedMove.apply`;
+for a controller whose law is the collapsed one (``BatchController._law``), the law and the
+check in one generated function, :attr:`ConstrainedMove.sample`, as :attr:`BoundedMove.sample`.
 """
 
 from __future__ import annotations
@@ -29,27 +31,35 @@ class BoundedMove:
         The design's QP over the horizon.
     T : int
         Last sample index of a batch.
+    fused : bool, optional
+        Whether the controller's law is ``BatchController._law``, which
+        :attr:`ConstrainedMove.sample` computes itself (then :attr:`sample` is set).
 
     Attributes
     ----------
     apply : callable
         ``apply(t, u_free, mem, S)``: ``u(t, k)`` that meets the constraints, ``u_free``
         (the closed form) itself when it already does (:attr:`ConstrainedMove.step`).
+    sample : callable or None
+        ``sample(t, mem, previous, free)``: the same ``u(t, k)``, the closed form computed
+        inside (:attr:`ConstrainedMove.sample`); ``None`` unless ``fused``.
     status : numpy.ndarray
         The :class:`~cascade_ilc.constraints.ConstraintStatus` of every sample of the
         batch (the move's own array).
     """
 
-    def __init__(self, move: ConstrainedMove, T: int):
-        self.move = move
+    def __init__(self, move: ConstrainedMove, T: int, fused: bool = False):
+        self.move, self.fused = move, fused
         self.status = move.status
         self.previous: list = []  # per t, every row of E e(t+1..t+N, k-1)
         self.apply = move.step
+        self.sample = move.sample if fused else None
 
     def __getstate__(self) -> dict:
-        """Pickled without :attr:`apply` (the move's generated function)."""
+        """Pickled without :attr:`apply` and :attr:`sample` (the move's generated functions)."""
         state = dict(self.__dict__)
         state.pop("apply")
+        state.pop("sample", None)
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -60,9 +70,13 @@ class BoundedMove:
         fixed = np.array(move._fixed).reshape(self.status.size, -1)  # with E e (older pickles)
         move._set_fixed(fixed, self.previous or None)
         self.apply = move.step
+        self.fused = state.get("fused", False)  # older pickles: the two calls
+        self.sample = move.sample if self.fused else None
 
     @classmethod
-    def of(cls, constraints: Any, design: Any, T: int, rows: tuple, S: int) -> BoundedMove | None:
+    def of(
+        cls, constraints: Any, design: Any, T: int, rows: tuple, S: int, fused: bool = False
+    ) -> BoundedMove | None:
         """The part for ``constraints`` (checked), or ``None`` when nothing is bounded."""
         if constraints is not None and not isinstance(constraints, Constraints):
             raise DesignError(
@@ -71,7 +85,7 @@ class BoundedMove:
         if constraints is None:
             return None
         move = ConstrainedMove(constraints, design, T, observed=rows, u_row=S)
-        return None if constraints.empty else cls(move, T)
+        return None if constraints.empty else cls(move, T, fused)
 
     def load(self, step_law: StepLaw, error: np.ndarray, T: int, mem: SignalMemory) -> None:
         """Everything fixed by the previous batch (now in ``mem.prev``), for every ``t``."""

@@ -1188,7 +1188,7 @@ class TestOneCall:
         e = rng.normal(size=T + 1 + d.N)
         first = step.previous_batch(e, T)  # what the controller adds (BatchController._law)
         for m in (move, twin):
-            m.load(prev, pad, step.previous_batch(e, T, every=True))
+            m.load(prev, pad, step.previous_batch(e, T, every=True), first)
         statuses, free = set(), [0.0] * (T + 1)
         for t in range(T + 1):
             p = pad + t
@@ -1200,7 +1200,7 @@ class TestOneCall:
             # BatchController._law, term for term: the closed form the controller applies
             u_free = cu[p - 1] + pu[p] - pu[p - 1] + (first[t] + step.first(mem.dk, p))
             move.status[t] = twin.status[t] = -1
-            got = move.sample(t, mem, first, free)
+            got = move.sample(t, mem, free)
             want = twin.step(t, u_free, mem, S)  # the two calls of a controller with its own law
             assert free[t] == u_free  # bit for bit
             assert move.status[t] == twin.status[t]

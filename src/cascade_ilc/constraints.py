@@ -290,10 +290,10 @@ class ConstrainedMove:
         ``u_free`` and its :class:`~cascade_ilc.memory.SignalMemory` (``u_free`` itself
         when every bound is met, else the QP's move by (34)); sets :attr:`status`.
     sample : callable
-        ``sample(t, mem, previous, free)``: :attr:`step` of the controller's own closed
-        form (``BatchController._law``, computed here term by term: the same floats),
-        given ``previous``, the first move of ``E e(t+1..t+N, k-1)`` per ``t``; writes
-        that closed form, when finite, to ``free[t]``. One call per sample instead of two.
+        ``sample(t, mem, free)``: :attr:`step` of the controller's own closed form
+        (``BatchController._law``, computed here term by term: the same floats, with the
+        ``first`` moves of :meth:`load`); writes that closed form, when finite, to
+        ``free[t]``. One call per sample instead of two.
     status : numpy.ndarray
         ``(T + 1,)`` ``int8``: the :class:`ConstraintStatus` of every sample run by
         :attr:`step` (a sample whose bounds are met is left as it was).
@@ -356,7 +356,8 @@ class ConstrainedMove:
         self._workspace = None
         self.__dict__.setdefault("status", np.zeros(self.T + 1, dtype=np.int8))
         self._compiled(self._step_law)
-        self._set_fixed(np.array(self._fixed).reshape(self.T + 1, -1), self.__dict__.get("_moves"))
+        fixed = np.array(self._fixed).reshape(self.T + 1, -1)
+        self._set_fixed(fixed, self.__dict__.get("_moves"), self.__dict__.get("_first"))
 
     def _groups(self, constraints: Constraints, design: Any, rows: tuple, T: int) -> tuple:
         """One :class:`_Group` per bounded signal: its rows ``P v`` over the horizon."""
@@ -423,7 +424,9 @@ class ConstrainedMove:
             first += n
         self._form = WindowForm.of(count, blocks)
 
-    def load(self, prev: np.ndarray, pad: int, previous: list | None = None) -> None:
+    def load(
+        self, prev: np.ndarray, pad: int, previous: list | None = None, first: Any = None
+    ) -> None:
         """The part of every quantity fixed by the previous batch, for ``t = 0..T``.
 
         Parameters
@@ -436,23 +439,28 @@ class ConstrainedMove:
             Per ``t``, the ``M`` moves of ``E e(t+1..t+N, k-1)``
             (:meth:`~cascade_ilc.law.StepLaw.previous_batch` with ``every=True``): what
             :attr:`step` adds to the current batch's terms (zero when omitted).
+        first : list, optional
+            Per ``t``, the controller's own first move of ``E e(t+1..t+N, k-1)``
+            (:meth:`~cascade_ilc.law.StepLaw.previous_batch`): what :attr:`sample` adds
+            to the law's terms (zero when omitted).
         """
-        self._set_fixed(self._fixed_part(prev, pad), previous)
+        self._set_fixed(self._fixed_part(prev, pad), previous, first)
 
-    def _set_fixed(self, fixed: np.ndarray, previous: Any = None) -> None:
+    def _set_fixed(self, fixed: np.ndarray, previous: Any = None, first: Any = None) -> None:
         """Keep the fixed part ``(T + 1, count)``, and the table the generated functions read.
 
-        Row ``t`` of the table: the moves ``1..M-1`` of ``E e(t+1..t+N, k-1)``, then every
-        side of a bound that :meth:`_compiled` compares, less the fixed part (so that a
-        sample adds only the current batch's terms).
+        Row ``t`` of the table: ``first[t]``, the moves ``1..M-1`` of ``E e(t+1..t+N,
+        k-1)``, then every side of a bound that :meth:`_compiled` compares, less the fixed
+        part (so that a sample adds only the current batch's terms).
         """
         self._fixed = fixed.tolist()
-        M = self.hessian.shape[0]
-        self._moves = previous
-        moves = np.zeros((self.T + 1, M - 1)) if previous is None else np.array(previous)[:, 1:]
+        M, T = self.hessian.shape[0], self.T
+        self._moves, self._first = previous, first
+        moves = np.zeros((T + 1, M - 1)) if previous is None else np.array(previous)[:, 1:]
+        own = np.zeros((T + 1, 1)) if first is None else np.array(first)[:, None]
         with np.errstate(over="ignore", invalid="ignore"):  # not finite: check() fails it
             lo, hi = self._lo - fixed, self._hi - fixed
-        table = np.hstack([moves, lo[:, self._sides[0]], hi[:, self._sides[1]]])
+        table = np.hstack([own, moves, lo[:, self._sides[0]], hi[:, self._sides[1]]])
         self._space["room"] = table.tolist()
 
     def _fixed_part(self, prev: np.ndarray, pad: int) -> np.ndarray:
@@ -540,7 +548,7 @@ class ConstrainedMove:
         ``previous`` the row of ``E e(t+1..t+N, k-1)``. ``step(t, u_free, mem, S)`` is the
         same test on a controller's sample: ``v*_0 = u_free`` less (34) without the move,
         the other moves from :meth:`load`'s ``previous``; it returns ``u_free`` when every
-        bound is met, else the move of :meth:`_broken`; ``sample(t, mem, previous, free)``
+        bound is met, else the move of :meth:`_broken`; ``sample(t, mem, free)``
         the same with ``u_free`` computed inside, as ``BatchController._law`` computes it
         (the first row of the law's form, its literals in the order of
         :attr:`~cascade_ilc.law.StepLaw.first`, then (34)). Written out term by term with the
@@ -570,8 +578,8 @@ class ConstrainedMove:
         M, U = self.hessian.shape[0], self._u_row
         rows = step_law.form.rows  # v_0 is the law's own first move, v_1.. are checked
         moves = ", ".join(f"v{m}" for m in range(M))
-        room = [f"b{i}" for i in range(M - 1 + sum(map(len, self._sides)))]
-        head = [f"    {', '.join(room)}{',' * (len(room) == 1)} = room[t]"] if room else []
+        room = ", ".join(f"b{i}" for i in range(M + sum(map(len, self._sides))))
+        head = [f"    {room} = room[t]"]  # b0: the law's own E e (sample), b1..: the others
         mem = ["    p = mem.pad + t", "    dk = mem.dk"]
         integrate = [f"    cu, pu = mem.cl[{U}], mem.pl[{U}]", "    u0 = cu[p-1] + pu[p] - pu[p-1]"]
         reads = _reads((*rows[1:], *self._form.rows))
@@ -580,12 +588,17 @@ class ConstrainedMove:
         step.append("    v0 = u_free - u0  # (34): the controller's own first move")
         # sample: BatchController._law and step in one: v0 as StepLaw.first and _law add
         # it up (the same floats), so that checking its bounds needs no second call
-        sample = ["def sample(t, mem, previous, free):", *mem, *_reads((*rows, *self._form.rows))]
+        sample = ["def sample(t, mem, free):", *mem, *_reads((*rows, *self._form.rows))]
         first = " + ".join(["0.0", *_read_terms(rows[0])])
-        sample += [*head, *integrate, f"    v0 = previous[t] + ({first})", "    u_free = u0 + v0"]
+        sample += [
+            *head,
+            *integrate,
+            f"    v0 = b0 + ({first})",
+            "    u_free = u0 + v0  # (34), as _law",
+        ]
         for m, terms in enumerate(rows[1:], start=1):
             check.append(f"    v{m} = " + " + ".join([f"previous[{m}]", *_read_terms(terms)]))
-            later = f"    v{m} = " + " + ".join([f"b{m - 1}", *_read_terms(terms)])
+            later = f"    v{m} = " + " + ".join([f"b{m}", *_read_terms(terms)])
             step.append(later)
             sample.append(later)
         broken = f"broken(t, u_free, u0, [{moves}], dk, p"
@@ -604,9 +617,9 @@ class ConstrainedMove:
             x = " + ".join([*_read_terms(terms), *_moves_terms(row)]) or "0.0"
             sides = [x]
             if q in lower:
-                sides.insert(0, f"b{M - 1 + lower.index(q)}")
+                sides.insert(0, f"b{M + lower.index(q)}")
             if q in upper:
-                sides.append(f"b{M - 1 + len(lower) + upper.index(q)}")
+                sides.append(f"b{M + len(lower) + upper.index(q)}")
             out.append(" <= ".join(sides) if len(sides) > 1 else f"{x} == {x}")  # no bound: NaN
         return out
 

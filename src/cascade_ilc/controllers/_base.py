@@ -195,7 +195,7 @@ class BatchController:
         self._windows.error_ext = e
         self._previous = self._step_law.previous_batch(e, self.T)
         if self._bounded is not None:
-            self._bounded.load(self._step_law, e, self.T, mem)
+            self._bounded.load(self._step_law, e, self.T, mem, self._previous)
 
     # -- hooks ------------------------------------------------------------------------
     def _law(self, t: int) -> float:
@@ -293,7 +293,7 @@ class BatchController:
             if bounded is not None and math.isfinite(u):
                 u = bounded.apply(t, u, mem, S)
         else:  # _law and apply in one generated function (ConstrainedMove.sample)
-            u = bounded.sample(t, mem, self._previous, self._u_free)
+            u = bounded.sample(t, mem, self._u_free)
         if not math.isfinite(u):
             for i in range(len(values)):
                 mem.unset(i, t)  # as if this step had not been called

@@ -41,8 +41,8 @@ class BoundedMove:
         ``apply(t, u_free, mem, S)``: ``u(t, k)`` that meets the constraints, ``u_free``
         (the closed form) itself when it already does (:attr:`ConstrainedMove.step`).
     sample : callable or None
-        ``sample(t, mem, previous, free)``: the same ``u(t, k)``, the closed form computed
-        inside (:attr:`ConstrainedMove.sample`); ``None`` unless ``fused``.
+        ``sample(t, mem, free)``: the same ``u(t, k)``, the closed form computed inside
+        (:attr:`ConstrainedMove.sample`); ``None`` unless ``fused``.
     status : numpy.ndarray
         The :class:`~cascade_ilc.constraints.ConstraintStatus` of every sample of the
         batch (the move's own array).
@@ -52,6 +52,7 @@ class BoundedMove:
         self.move, self.fused = move, fused
         self.status = move.status
         self.previous: list = []  # per t, every row of E e(t+1..t+N, k-1)
+        self.first = None  # per t, the controller's own first row of it
         self.apply = move.step
         self.sample = move.sample if fused else None
 
@@ -68,7 +69,7 @@ class BoundedMove:
         move = self.move
         move.status = self.status
         fixed = np.array(move._fixed).reshape(self.status.size, -1)  # with E e (older pickles)
-        move._set_fixed(fixed, self.previous or None)
+        move._set_fixed(fixed, self.previous or None, state.get("first"))
         self.apply = move.step
         self.fused = state.get("fused", False)  # older pickles: the two calls
         self.sample = move.sample if self.fused else None
@@ -87,7 +88,13 @@ class BoundedMove:
         move = ConstrainedMove(constraints, design, T, observed=rows, u_row=S)
         return None if constraints.empty else cls(move, T, fused)
 
-    def load(self, step_law: StepLaw, error: np.ndarray, T: int, mem: SignalMemory) -> None:
-        """Everything fixed by the previous batch (now in ``mem.prev``), for every ``t``."""
+    def load(
+        self, step_law: StepLaw, error: np.ndarray, T: int, mem: SignalMemory, first: list
+    ) -> None:
+        """Everything fixed by the previous batch (now in ``mem.prev``), for every ``t``.
+
+        ``first``: the controller's ``E e(t+1..t+N, k-1)`` (first row), for :attr:`sample`.
+        """
         self.previous = step_law.previous_batch(error, T, every=True)
-        self.move.load(mem.prev, mem.pad, self.previous)
+        self.first = first
+        self.move.load(mem.prev, mem.pad, self.previous, first)

@@ -288,12 +288,13 @@ class BatchController:
         for i, x in enumerate(values):
             mem.set(i, t, x)
         bounded = self._bounded
-        if bounded is None or bounded.sample is None:
+        sample = None if bounded is None else bounded.sample
+        if sample is None:
             u = u_free = self._law(t)
             if bounded is not None and math.isfinite(u):
                 u = bounded.apply(t, u, mem, S)
         else:  # _law and apply in one generated function (ConstrainedMove.sample)
-            u = bounded.sample(t, mem, self._u_free)
+            u = sample(t, mem, self._u_free)
         if not math.isfinite(u):
             for i in range(len(values)):
                 mem.unset(i, t)  # as if this step had not been called
@@ -302,8 +303,8 @@ class BatchController:
                 "(overflow); the controller's memory is unchanged"
             )
         mem.set(S, t, u)
-        if bounded is None or bounded.sample is None:
-            self._u_free[t] = u_free
+        if sample is None:
+            self._u_free[t] = u_free  # (sample wrote it)
         self._commit(t)
         self._order.t, self._order.phase = t, "y1"
         if runs:

@@ -335,17 +335,8 @@ class ConstrainedMove:
     def __getstate__(self) -> dict:
         """Pickled without the generated functions and the solver's workspace."""
         state = dict(self.__dict__)
-        generated = (
-            "check",
-            "step",
-            "sample",
-            "_rhs",
-            "_times_P",
-            "_minus_Hv",
-            "check_source",
-            "_space",
-        )
-        for name in (*generated, "_gathers", "_margins", "_workspace"):
+        generated = ("check", "step", "sample", "_rhs", "_times_P", "_minus_Hv", "check_source")
+        for name in (*generated, "_space", "_gathers", "_margins", "_workspace"):
             state.pop(name, None)
         return state
 
@@ -590,12 +581,7 @@ class ConstrainedMove:
         # it up (the same floats), so that checking its bounds needs no second call
         sample = ["def sample(t, mem, free):", *mem, *_reads((*rows, *self._form.rows))]
         first = " + ".join(["0.0", *_read_terms(rows[0])])
-        sample += [
-            *head,
-            *integrate,
-            f"    v0 = b0 + ({first})",
-            "    u_free = u0 + v0  # (34), as _law",
-        ]
+        sample += [*head, *integrate, f"    v0 = b0 + ({first})", "    u_free = u0 + v0  # (34)"]
         for m, terms in enumerate(rows[1:], start=1):
             check.append(f"    v{m} = " + " + ".join([f"previous[{m}]", *_read_terms(terms)]))
             later = f"    v{m} = " + " + ".join([f"b{m}", *_read_terms(terms)])

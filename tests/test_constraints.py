@@ -1279,3 +1279,17 @@ class TestOneCall:
         else:
             pytest.fail("the law did not overflow")
         assert pickle.dumps(faulty) == pickle.dumps(clean)
+
+
+def test_one_move_and_no_finite_bound_steps_as_unconstrained():
+    # M = 1 and Bounds() (no finite side, the documented "no bound"): the generated
+    # sample unpacks a one-element row of the bound table (a review found it took the
+    # whole row); the moves are those of the unconstrained controller, bit for bit
+    design = design_cascade(PAPER.model, 5, 1, 1.0, 10.0, 100.0)
+    ref = PAPER.reference
+    dist = Disturbances.draw(PAPER.disturbances, 2, ref.size - 1, 3)
+    free = simulate(IntegratedController(design, ref), PAPER.plant, dist, engine="python")
+    ctrl = IntegratedController(design, ref, constraints=Constraints(u=Bounds()))
+    bounded = simulate(ctrl, PAPER.plant, dist, engine="python")
+    np.testing.assert_array_equal(bounded.u, free.u)
+    assert np.all(bounded.constraint_status == ConstraintStatus.FREE)

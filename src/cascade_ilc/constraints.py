@@ -346,6 +346,7 @@ class ConstrainedMove:
         self._gathers, self._margins = {}, {}  # caches (absent from older pickles)
         self._workspace = None
         self.__dict__.setdefault("status", np.zeros(self.T + 1, dtype=np.int8))
+        self.__dict__.setdefault("_H_rows", [tuple(r) for r in self.hessian.tolist()])
         self._compiled(self._step_law)
         fixed = np.array(self._fixed).reshape(self.T + 1, -1)
         self._set_fixed(fixed, self.__dict__.get("_moves"), self.__dict__.get("_first"))
@@ -570,7 +571,7 @@ class ConstrainedMove:
         rows = step_law.form.rows  # v_0 is the law's own first move, v_1.. are checked
         moves = ", ".join(f"v{m}" for m in range(M))
         room = ", ".join(f"b{i}" for i in range(M + sum(map(len, self._sides))))
-        head = [f"    {room} = room[t]"]  # b0: the law's own E e (sample), b1..: the others
+        head = [f"    {room}, = room[t]"]  # b0: the law's own E e (sample), b1..: the others
         mem = ["    p = mem.pad + t", "    dk = mem.dk"]
         integrate = [f"    cu, pu = mem.cl[{U}], mem.pl[{U}]", "    u0 = cu[p-1] + pu[p] - pu[p-1]"]
         reads = _reads((*rows[1:], *self._form.rows))
@@ -798,7 +799,10 @@ class _Workspace:
         self._pack = (struct.Struct(f"{n}d").pack_into, struct.Struct(f"{m}d").pack_into)
         self.model = daqp.Model() if hasattr(daqp, "Model") else None
         if self.model is not None:
-            flag, _ = self.model.setup(H, self.f, A, self.upper, self.lower, self.sense)
+            try:
+                flag, _ = self.model.setup(H, self.f, A, self.upper, self.lower, self.sense)
+            except (ValueError, ArithmeticError, TypeError):
+                flag = -1  # as a failed solve: every QP goes through a fresh daqp.solve
             if flag < 0:
                 self.model = None  # H not positive definite to DAQP: every solve says so
             else:

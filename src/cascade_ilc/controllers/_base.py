@@ -186,7 +186,6 @@ class BatchController:
         ``E e(t+1..t+N, k-1)`` of the law (and of the bounded quantities) for every
         ``t`` of the next batch.
         """
-        self._loaded = True
         mem = self._mem
         mem.reload()
         N, yr = self.design.N, self.reference
@@ -196,6 +195,7 @@ class BatchController:
         self._previous = self._step_law.previous_batch(e, self.T)
         if self._bounded is not None:
             self._bounded.load(self._step_law, e, self.T, mem, self._previous)
+        self._loaded = True  # last: a step that raised above computes it all again
 
     # -- hooks ------------------------------------------------------------------------
     def _law(self, t: int) -> float:

@@ -363,13 +363,15 @@ noise = 0.5
 
 
 class TestAnalyze:
-    def test_tuning_maps_on_the_pool_are_those_of_one_process(self):
+    def test_tuning_maps_on_the_pool_are_those_of_one_process(self, monkeypatch):
         import tomllib
 
         from cascade_ilc import cli
         from cascade_ilc.scenarios import scenario_from_dict
 
         sc = scenario_from_dict(tomllib.loads(SMALL))
+        # forked even if an earlier test left a thread running (the CLI itself would not)
+        monkeypatch.setattr(cli, "_may_fork", lambda: sys.platform.startswith("linux"))
         pool = cli._analysis_pool()
         if pool is None:
             pytest.skip("one core: analyze runs the maps in its own process")

@@ -506,7 +506,9 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     """Python source of the ensemble kernel for ``key``: ``W`` members in SIMD lanes.
 
     Every sample of every member is the arithmetic of :func:`source`, in the same order
-    (so the same numbers), but the ``W`` members of a block are written out side by
+    (so the same numbers; with a learning filter the recursion steps one sample at a time,
+    as the general kernel's, where :func:`source` steps four: equal to rounding), but the
+    ``W`` members of a block are written out side by
     side, lane by lane, in one straight line without a branch per lane: LLVM's SLP
     vectorizer packs the ``W`` copies of every statement into vector instructions, so
     one sample of ``W`` members costs about one pass of one member. Signals and inputs

@@ -457,17 +457,35 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
 def _workers() -> Executor:
     """Where :func:`_execute` computes the verdicts and draws the figures while it runs.
 
-    Two forked processes where the platform forks, else two threads. The verdicts are
-    about 2 s of CPU for the paper's Solution 2, the figures about 1 s and numba's start
-    about 1 s: in processes they run on both cores at once (issue 10: the user's wait).
-    Forked at the first task, before numba is loaded in this process.
+    Two forked processes where forking is safe (:func:`_forked_pool`), else two threads.
+    The verdicts are about 2 s of CPU for the paper's Solution 2, the figures about 1 s
+    and numba's start about 1 s: in processes they run on both cores at once (issue 10:
+    the user's wait). Forked at the first task, before numba is loaded in this process.
     """
+    return _forked_pool(2) or ThreadPoolExecutor(max_workers=2)
+
+
+def _may_fork() -> bool:
+    """Whether forking this process is safe: Linux, and no thread but this one.
+
+    A fork copies locks that other threads may hold (and macOS's system libraries refuse
+    work after a fork), so a ``cli.main`` called from a threaded program (a notebook, an
+    application embedding it) gets threads or one process instead.
+    """
+    import threading
+
+    return sys.platform.startswith("linux") and threading.active_count() == 1
+
+
+def _forked_pool(workers: int, **kwargs: Any) -> Executor | None:
+    """``workers`` forked processes (:func:`_may_fork`), or ``None`` where forking is not safe."""
+    if not _may_fork():
+        return None
     import multiprocessing  # here: importing the CLI stays light
     from concurrent.futures import ProcessPoolExecutor
 
-    if "fork" in multiprocessing.get_all_start_methods():
-        return ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("fork"))
-    return ThreadPoolExecutor(max_workers=2)
+    ctx = multiprocessing.get_context("fork")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, **kwargs)
 
 
 def _drawn_part(res: SimulationResult) -> SimulationResult:
@@ -477,8 +495,8 @@ def _drawn_part(res: SimulationResult) -> SimulationResult:
     default) instead of 32 MB of signals for 2000 batches of the paper's scenario.
     """
     K = res.batches
-    rows = sorted({k for k in (1, 2, 3, K) if k <= K})
-    j = np.searchsorted(res.kept, rows)  # run_scenario keeps every batch: j = k - 1
+    rows = sorted({1, 2, 3, K} & set(res.kept.tolist()))  # run_scenario keeps every batch
+    j = np.searchsorted(res.kept, rows)
     return SimulationResult(
         label=res.label,
         reference=res.reference,
@@ -879,25 +897,20 @@ def _analysis_steps(
     return done, names, len(steps) + 1
 
 
-def _analysis_pool() -> Any:
-    """A process per core for the grid points of ``analyze``'s tuning maps (None: one core).
+def _analysis_pool() -> Executor | None:
+    """A process per core, at most 4, for ``analyze``'s tuning maps (None: one core).
 
-    Forked (the analysis is loaded already; nothing threaded runs yet), one BLAS thread each.
-    The points are independent: the same numbers as in this process.
+    Forked where that is safe (:func:`_forked_pool`; the analysis is loaded already),
+    one BLAS thread each. The points are independent: the same numbers as in this process.
     """
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
     from threadpoolctl import threadpool_limits
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    if (cores or 1) < 2 or "fork" not in multiprocessing.get_all_start_methods():
+    if (cores or 1) < 2:
         return None
-    ctx = multiprocessing.get_context("fork")
-    pool = ProcessPoolExecutor(
-        min(cores, 4), mp_context=ctx, initializer=threadpool_limits, initargs=(1, "blas")
-    )
-    pool.submit(int).result()  # every worker is forked now, before any thread starts here
+    pool = _forked_pool(min(cores, 4), initializer=threadpool_limits, initargs=(1, "blas"))
+    if pool is not None:
+        pool.submit(int).result()  # every worker is forked now, before any thread starts here
     return pool
 
 

@@ -153,7 +153,7 @@ class _Reader:
         """Stage ``i``'s repeatable part and the factor of its draws (``nan``: see below).
 
         The factor is ``2 noise`` (uniform) or ``noise`` (gaussian); it is ``nan`` when
-        ``max |base|`` plus the reach of the noise (``noise``, or 40 standard deviations)
+        ``max |base|`` plus the reach of the noise (``2 noise``, or 40 standard deviations)
         may overflow, and the block is then left to ``realize``, which checks. The base
         is ``None`` when adding it changes no draw: a zero base under uniform noise of
         at least ``2**-1000`` (``x + 0`` is ``x`` for every ``x`` but ``-0.0``, and

@@ -595,7 +595,9 @@ class TestRobustness:
         for v, p in zip(rob.verdicts, plants, strict=True):  # as each on its own
             alone = verdict(design, p, ref, batches=5)
             assert v.kind == alone.kind and v.spectral_radius == alone.spectral_radius
-        assert rob.worst_plant["spectral_radius"] in (0, 4)  # the first of equal plants
+        # plants 0-3 and 5 are the centre (uncertainty_set: the centre and 3 draws at
+        # p = 0); the worst is the one perturbed plant, index 4
+        assert rob.worst_plant["spectral_radius"] == 4
 
     def test_largest_perturbation_brackets_the_boundary(self):
         design = design_cascade(TWO_MODEL, 4, 3, 1.0, 0.1, 0.001)

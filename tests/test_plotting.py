@@ -378,7 +378,7 @@ class TestOneDraw:
 
     def test_png_draws_once_and_leaves_the_figure_as_it_was(self, converging, tmp_path):
         fig = plot_sae(converging)
-        fig.set_layout_engine("constrained")  # as the analysis figures have
+        fig.set_layout_engine("constrained")  # a layout engine (the library's own use none)
         canvas, dpi = fig.canvas, fig.dpi
         draws = []
         fig.canvas.mpl_connect("draw_event", draws.append)  # one event per full draw

@@ -394,22 +394,23 @@ def _filter_lines(put: Any, R: int) -> None:
     part(5, "P + 1 + i", "+")  # Y(1) .. Y(T) forwards
 
 
-def _recursion_lines(put: Any, S: int, src: str, dst: str, lanes: int = 0) -> None:
-    """The learning filter in recursive form on every row (the general kernel's branch).
+def _recursion_lines(put: Any, S: int, src: str, dst: str, lanes: int) -> None:
+    """The learning filter in recursive form on every row of the lane kernel.
 
-    ``src``/``dst`` name sample ``t`` of row ``{r}`` (and lane ``{l}``) of the batch run
+    ``src``/``dst`` name sample ``t`` of row ``{r}`` and lane ``{l}`` of the batch run
     and of the memory. The rows' recursions are independent and unrolled side by side;
-    with ``lanes``, every statement is written once per lane, lane after lane (state in
-    locals ``{name}_{r}_{l}``), for the SLP vectorizer to pack. The same operations as
-    ``learning_filter._apply_recursion``, in the same order.
+    every statement is written once per lane, lane after lane (state in locals
+    ``{name}_{r}_{l}``), for the SLP vectorizer to pack. The same operations as
+    ``learning_filter._apply_recursion``, in the same order (the scalar kernel's
+    :func:`_filter_lines` steps four samples at a time instead).
     """
     state = ("fT", "qx1", "qx2", "qg1", "qg2")
 
     def each(depth: int, lines: list[str]) -> None:
         for r in range(S + 1):
             for text in lines:
-                for ln in range(max(lanes, 1)):
-                    names = {k: f"{k}_{r}_{ln}" if lanes else f"{k}_{r}" for k in state}
+                for ln in range(lanes):
+                    names = {k: f"{k}_{r}_{ln}" for k in state}
                     at = {"s": src.format(r=r, l=ln), "d": dst.format(r=r, l=ln)}
                     put(depth, text.format(**at, **names))
 

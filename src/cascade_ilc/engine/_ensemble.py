@@ -100,8 +100,8 @@ def _compiled(controller: Any, items: list, source: Any, kept: np.ndarray, label
     run, _ = drive(spec)
     raise_overflow(run.status)
     S, E = spec.plants.stages, spec.members
-    # the run's arrays are handed over read-only, so the result keeps them uncopied
-    y, d = read_only(run.y), read_only(run.d) if run.d.flags.writeable else run.d
+    # drive() hands its arrays over read-only, so the result keeps them uncopied
+    y, d = run.y, run.d
     return EnsembleResult(
         label=label,
         reference=spec.reference,
@@ -109,7 +109,7 @@ def _compiled(controller: Any, items: list, source: Any, kept: np.ndarray, label
         y=y[:, :S],
         u=y[:, S],
         d=np.broadcast_to(d, (E, *d.shape[1:])),
-        sae=read_only(run.sae),
+        sae=run.sae,
         rmse=read_only(np.sqrt(run.ssq / spec.T)),
         diverged_at=diverged_of(run.status, controller.k),
     )

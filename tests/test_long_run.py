@@ -7,6 +7,7 @@ for as many batches as the verdict speaks of, never against the analysis itself.
 
 import math
 from dataclasses import replace
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -200,7 +201,8 @@ class TestLongRunDirect:
             # the best SAE of the window (batches 1..10), the full run's is over all batches
             assert quick.long_run.best_sae == pytest.approx(np.min(full.predicted_sae), rel=0)
 
-    def test_unlearned_projection_by_rank_p_corrections(self):
+    @pytest.mark.parametrize("dd", [False, True])
+    def test_unlearned_projection_by_rank_p_corrections(self, dd):
         """``||P X P||_F`` and ``tr(P X P)``, ``P = I - Z Z'``, against the dense products."""
         from cascade_ilc.long_run import _Chain
 
@@ -208,11 +210,81 @@ class TestLongRunDirect:
         X = rng.standard_normal((7, 7))
         Z = np.linalg.qr(rng.standard_normal((7, 2)))[0]  # orthonormal, as long_run is given
         P = np.eye(7) - Z @ Z.T
-        chain = _Chain(X, np.float64)
-        nrm, tr = chain.learned(0, Z)
+        chain = _Chain(X, dd=dd)
+        nrm, nrm_up, tr, tr_err = chain.learned(0, Z)
         dense = P @ chain.X[0] @ P  # the chain keeps X scaled by 2^-e: compare like for like
         assert nrm == pytest.approx(np.linalg.norm(dense), rel=1e-13)
-        assert tr == pytest.approx(abs(np.trace(dense)), rel=1e-12)
+        assert nrm <= nrm_up <= nrm * (1.0 + 1e-12)  # the bound adds rounding only
+        assert tr == pytest.approx(np.trace(dense), rel=1e-12, abs=0)
+        assert abs(tr - np.trace(dense)) <= tr_err + 1e-14  # 1e-14: the dense products' own
+        assert tr_err < 1e-13
+
+
+class TestDoubleDouble:
+    """The double-double product (cascade_ilc._double_double) and the chain built on it."""
+
+    @staticmethod
+    def exact_square(H, L):
+        X = [[Fraction(H[i, j]) + Fraction(L[i, j]) for j in range(len(H))] for i in range(len(H))]
+        n = len(H)
+        return [[sum(X[i][k] * X[k][j] for k in range(n)) for j in range(n)] for i in range(n)]
+
+    @pytest.mark.parametrize("seed", [0, 1, 2])
+    def test_product_within_its_bound(self, seed):
+        """Against exact rational arithmetic: within ``gamma(n) |H| |H|``, entry by entry."""
+        from cascade_ilc._double_double import U, gamma, matmul
+
+        rng = np.random.default_rng(seed)
+        n = 8
+        # entries over 8 decades and of both signs (cancellation), low parts |L| <= u |H|
+        H = rng.standard_normal((n, n)) * 10.0 ** rng.uniform(-4, 4, (n, n))
+        L = H * rng.uniform(-1.0, 1.0, (n, n)) * U
+        Ch, Cl = matmul((H, L), (H, L))
+        exact = self.exact_square(H, L)
+        S = np.abs(H) @ np.abs(H)
+        g = gamma(n)
+        assert g < 100 * n * n * U * U  # not vacuous: about n² u² = 7.8e-31, not n u
+        dd_err = np.array([[abs(Fraction(Ch[i, j]) + Fraction(Cl[i, j]) - exact[i][j])
+                            for j in range(n)] for i in range(n)], dtype=float)  # fmt: skip
+        assert np.all(dd_err <= g * S)
+        assert np.all(np.abs(Cl) <= U * np.abs(Ch))  # renormalized
+        # the bound can fail: the double product alone (Ch without Cl) is outside it
+        hi_err = np.array([[abs(Fraction(Ch[i, j]) - exact[i][j]) for j in range(n)]
+                           for i in range(n)], dtype=float)  # fmt: skip
+        assert np.any(hi_err > g * S)
+
+    def test_hand_checked_product(self):
+        """``(1 + 2^-60)² = 1 + 2^-59 + 2^-120``: hi 1, lo 2^-59 (2^-120 within the bound)."""
+        from cascade_ilc._double_double import gamma, matmul
+
+        Ch, Cl = matmul((np.ones((1, 1)), np.full((1, 1), 2.0**-60)), (np.ones((1, 1)),
+                        np.full((1, 1), 2.0**-60)))  # fmt: skip
+        assert Ch[0, 0] == 1.0 and Cl[0, 0] == 2.0**-59
+        # 2x2 with cancellation: [[1, 1], [1, -1]]^2 = 2 I exactly, no low part
+        A = np.array([[1.0, 1.0], [1.0, -1.0]])
+        Ch, Cl = matmul((A, np.zeros_like(A)), (A, np.zeros_like(A)))
+        assert np.array_equal(Ch, 2.0 * np.eye(2)) and not np.any(Cl)
+        # gamma(n) ~ n² u²: u² + γ_(n+2) u (n (1 + γ_(n+1)) + 3 + u) = (1 + 202·203) u²
+        # for n = 200 (γ_k = k u to 1e-13), 5.05e-28
+        assert gamma(200) == pytest.approx((1 + 202 * 203) * 2.0**-106, rel=1e-9, abs=0)
+
+    def test_non_normal_map_proven_in_double_double(self):
+        """``A = [[1.001, 4, 0], [0, 0.5, 4], [0, 0, 0.5]]``: rate 1.001 (its eigenvalues).
+
+        Far from normal: ``||A^K||`` stays near 50 while ``1.001^K`` is near 1, which
+        multiplies the rounding bound by about 100 at every squaring. Double and the former
+        long-double chain (``u = 5.4e-20``) could not prove it: ``proven=False``, the
+        estimate ``[1.001, 1.001]`` after 19 squarings (measured, 2026-12-17);
+        double-double proves it diverges after 11.
+        """
+        A = np.array([[1.001, 4.0, 0.0], [0.0, 0.5, 4.0], [0.0, 0.0, 0.5]])
+        z = np.zeros(3)
+        lr = long_run(A, z, z, np.zeros(3), np.zeros((3, 3)), np.eye(3), np.eye(3), None,
+                      np.zeros(4), np.full(4, np.nan), None, beyond=False)  # fmt: skip
+        assert lr.proven and lr.precision == "double-double"
+        assert lr.decided == "diverges"
+        assert 1.0 < lr.rate_low <= 1.001 <= lr.rate_high
+        assert lr.rate == pytest.approx(1.001, rel=1e-9)
 
 
 def analyze_fast(design, plant, ref):

@@ -12,16 +12,55 @@ batch ``2^40`` costs forty products, and reads from them, independently of any w
 
   (``|tr A^K| = |Σ λ_i^K| <= m ρ^K`` and ``ρ^K <= ||A^K||_2 <= ||A^K||_F``), both widened by
   the rounding error of the computed power. That error is bounded a posteriori: with
-  ``||X̃_j - X_j||_F <= ε_j ||X_j||_F`` and ``|fl(X X) - X X| <= γ_m |X| |X|``
-  (``γ_m = m u / (1 - m u)``, ``u`` the unit round-off), ::
+  ``||X̃_j - X_j||_F <= ε_j ||X_j||_F`` and a product bound ``|fl(X X) - X X| <= γ |X| |X|``
+  (elementwise), ::
 
-      ε_{j+1} ||X_{j+1}||_F <= ε_j (2 + ε_j) ||X_j||_F² + γ_m ||X̃_j||_F²
+      ε_{j+1} ||X_{j+1}||_F <= ε_j (2 + ε_j) ||X_j||_F² + γ ||X̃_j||_F²
 
-  with the computed norms in place of the exact ones (corrected for ``ε``). Scaling by
-  powers of 2 is exact. The upper bound stays tight however far ``K`` goes; the lower bound
-  needs ``ε_j`` well below ``1/m``: when double precision (``u = 1.1e-16``) cannot separate
-  ``ρ`` from 1, the squaring is redone in ``numpy.longdouble`` (``u = 5.4e-20`` on x86).
-  The verdict is "marginal" only when ``1`` lies in the final interval, which is stated.
+  with the computed norms in place of the exact ones: a Frobenius norm computed in double
+  of ``n`` entries is within ``γ_n`` (``γ_k = k u / (1 - k u)``) of the exact one, so
+  ``||X̃_j||`` is bounded above by ``norm (1 + γ_(m²))`` and ``||X̃_(j+1)||`` below by
+  ``norm (1 - γ_(m²))``; the bound's own arithmetic (a few dozen roundings) is covered by
+  a factor ``1 + 2^-40``. Scaling by powers of 2 is exact; underflow below ``2^-1022``
+  adds at most ``m² 2^-1070`` absolute, far inside that factor (the powers are scaled to
+  ``||X|| ~ 1`` and the error bound is never below ``1e-33``).
+
+  **Double** (``u = 2^-53``): ``γ = γ_m`` (any summation order, FMA or not).
+  **Double-double**, when double cannot separate ``ρ`` from 1: every power is a pair
+  ``X = H + L`` with ``|L| <= u |H|``, squared by :func:`cascade_ilc._double_double.matmul`
+  (Ogita-Rump-Oishi Dot2: TwoProduct by FMA, TwoSum, errors summed apart with the cross
+  terms ``H L + L H``, ``L L`` dropped, then renormalized by an exact TwoSum). For one entry,
+  with ``a_k = H_ik``, ``b_k = H_kj``, ``S = Σ |a_k| |b_k|``: the exact product is
+  ``p_m + Σ (q_k + r_k) + Σ (a_k β_k + α_k b_k) + Σ α_k β_k`` (``p`` the running sum,
+  ``q_k``, ``r_k`` the TwoSum and TwoProduct errors, ``α``, ``β`` the low parts), and
+  the computed one ``p_m + s_m``, ``s_m`` the recursive sum of the terms
+  ``t_k = fl((q_k + r_k) + fma(a_k, β_k, α_k b_k))``. With ``|q_k| <= u |p_k| <= u (1 +
+  γ_(m+1)) S``, ``|r_k| <= u (1 + u) |a_k b_k|``, ``|a_k β_k| + |α_k b_k| <= 2 u |a_k b_k|``,
+  ``|Σ α_k β_k| <= u² S``, three roundings in each ``t_k`` and ``m - 1`` in the sum::
+
+      |C̃_ij - (X̃ X̃)_ij| <= (u² + γ_(m+2) u (m (1 + γ_(m+1)) + 3 + u)) S  =: γ S
+
+  about ``m² u²`` (``5e-28`` for ``m = 200``, against ``m u = 1.1e-17`` in long double), and
+  ``|| |H| |H| ||_F <= ||H||_F²``. The final TwoSum is exact, so is the scaling.
+
+  With unlearned directions ``Z`` (orthonormal, ``A Z = Z``), the bounds are those of the
+  learned part ``P A^K P``, ``P = I - Z Z'``, taking the computed ``Z`` as exact (its
+  rounding, like that of ``A``, is not included): ``||P X̃ P||_F`` from rank-``p``
+  corrections in double, bounded above by its computed value times ``1 + γ_(m²)`` plus
+  ``(2 (p + 1)² γ_(2m+2p) + u) ||H||_F`` (the corrections' rounding and the low part);
+  ``tr(P X̃ P) = tr X̃ - tr(Z' X̃ Z)``, with ``Z' X̃ Z`` in the chain's arithmetic (its
+  error bounded by ``γ`` times the products of absolute values, computed with it) and
+  all the diagonal terms summed by ``math.fsum`` (correctly rounded). The lower bound
+  subtracts ``sqrt(m) ε_K ||X_K||`` and that trace error; both bounds are moved outward by
+  ``2^-40`` for the rounding of their ``log`` and ``exp``.
+
+  The upper bound stays tight however far ``K`` goes; the lower bound needs
+  ``ε_K ||X_K|| << |tr A^K| / sqrt(m)``. The recursion multiplies ``ε`` by about
+  ``2 ||X_j||² / ||X_(j+1)||`` at every squaring: for a map far from normal (a plateau
+  where ``||A^K||`` stays large while ``ρ^K`` is still near 1) that is 10 to 10^4 per
+  squaring, which even ``u²`` cannot absorb over fifteen squarings. The verdict is then
+  the estimate (below), and says so; it is "marginal" only when ``1`` lies in the final
+  interval, which is stated.
 - **The worst transient over all batches**, ``max_k ||Φ^k||``, ``Φ^k = G A^(k-1) Ψ``:
   sampled at every ``k - 1 = 2^j`` and ``3·2^j`` and refined around the largest. Once
   ``||Φ^K|| <= 1``, sub-multiplicativity (``||Φ^(qK+r)|| <= ||Φ^K||^q ||Φ^r||``) proves that
@@ -55,6 +94,12 @@ SETTLED = 0.01
 SETTLED_FLOOR = 1e-4
 #: Norms and SAE beyond this are infinite.
 _HUGE = 1e200
+#: Unit round-off of double.
+_U = 2.0**-53
+#: Covers the rounding of the bound arithmetic itself (a few dozen operations).
+_MARGIN = 1.0 + 2.0**-40
+#: Moves the bounds on ``ρ`` outward for the rounding of their ``log`` and ``exp``.
+_MARGIN_LOG = 2.0**-40
 
 
 @dataclass(frozen=True)
@@ -68,12 +113,12 @@ class LongRun:
         last ``K``).
     rate_low, rate_high : float
         Bounds on ``ρ`` for the computed map (rounding included): proven ones when
-        ``proven``, otherwise the estimate ``rate ± 2 (|double - longdouble| + |last
-        doubling's change|)``.
+        ``proven``, otherwise the estimate ``rate ± 2 (|double - double-double| + |last
+        doubling's change|)`` (within the widest proven bounds).
     proven : bool
         The bounds are the rigorous ones (see the module docstring).
     precision : str
-        ``"double"`` or ``"longdouble"``: the arithmetic the bounds come from.
+        ``"double"`` or ``"double-double"``: the arithmetic the bounds come from.
     doublings : int
         Squarings done: the powers reach batch ``2^doublings``.
     decided : str
@@ -113,66 +158,121 @@ class LongRun:
         return 0.5 * (self.rate_high - self.rate_low)
 
 
+def _gamma(n: int) -> float:
+    """``γ_n = n u / (1 - n u)``, ``u = 2^-53``."""
+    return n * _U / (1.0 - n * _U)
+
+
 def _frobenius(X: np.ndarray) -> float:
-    """``||X||_F`` as a float (``X`` double or long double)."""
-    if X.dtype == np.float64:
-        return float(np.linalg.norm(X))
-    scale = np.max(np.abs(X)) if X.size else 0.0
-    if not scale > 0:
-        return float(scale)
-    return float(scale * np.sqrt(np.sum(np.square(X / scale))))
+    """``||X||_F`` computed in double: within ``γ_(X.size)`` of the exact one (relative).
+
+    A plain loop (``einsum``), not BLAS' ``ddot``: as fast on one thread, and the BLAS
+    threads of a busy machine make a 200x200 norm cost milliseconds.
+    """
+    return math.sqrt(float(np.einsum("ij,ij->", X, X)))
 
 
 class _Chain:
-    """``A^(c 2^j) = 2^e[j] X[j]`` by repeated squaring, with rounding bounds ``eps[j]``."""
+    """``A^(2^j) = 2^e[j] (X[j] + L[j])`` by repeated squaring, with rounding bounds ``eps[j]``.
 
-    def __init__(self, start: np.ndarray, dtype: type):
+    ``L[j]`` is the low part of a double-double power (``dd``), zero in double.
+    ``norm[j]`` is the computed ``||X[j]||_F``; ``eps[j]`` bounds ``||X̃_j - X_j||_F /
+    ||X_j||_F`` for the exact ``X_j`` (module docstring).
+    """
+
+    def __init__(self, start: np.ndarray, dd: bool):
         m = start.shape[0]
-        u = float(np.finfo(dtype).eps) / 2.0
-        self.gamma = m * u / (1.0 - m * u) * 1.01  # + the norms' own rounding
-        X, e = self._normal(np.asarray(start, dtype=dtype), 0)
-        self.X, self.e, self.eps, self.norm = [X], [e], [0.0], [_frobenius(X)]
-        self._learned: dict[int, tuple[float, float]] = {}
+        self.dd = dd
+        if dd:
+            from . import _double_double  # imports numba: only for a chain that needs it
+
+            self._matmul = _double_double.matmul
+            self.gamma = _double_double.gamma(m)  # on |X_hi| |X_hi|
+        else:
+            self.gamma = _gamma(m)  # on |X̃| |X̃|
+        self.gnorm = _gamma(m * m)  # the computed Frobenius norms
+        self.low = _U if dd else 0.0  # ||X̃|| within ||X_hi|| (1 ± low)
+        X, e = self._normal(np.asarray(start, dtype=np.float64), 0)
+        self.X, self.L, self.e, self.eps, self.norm = [X], [np.zeros_like(X)], [e], [0.0], []
+        self.norm.append(_frobenius(X))
+        self._learned: dict[int, tuple[float, float, float, float]] = {}
 
     @staticmethod
-    def _normal(X: np.ndarray, e: int) -> tuple[np.ndarray, int]:
+    def _normal(X: np.ndarray, e: int, L: np.ndarray | None = None) -> tuple:
         n = _frobenius(X)
         if not (n > 0 and math.isfinite(n)):
-            return X, e
+            return (X, e) if L is None else (X, L, e)
         k = math.frexp(n)[1]
-        return np.ldexp(X, -k), e + k
+        if L is None:
+            return np.ldexp(X, -k), e + k
+        return np.ldexp(X, -k), np.ldexp(L, -k), e + k
+
+    def upper(self, j: int) -> float:
+        """Upper bound on ``||X̃_j||_F`` (the computed power, both parts)."""
+        return self.norm[j] * (1.0 + self.gnorm) * (1.0 + self.low)
+
+    def exact_upper(self, j: int) -> float:
+        """Upper bound on ``||X_j||_F`` (the exact power), ``inf`` once ``eps >= 1``."""
+        eps = self.eps[j]
+        return self.upper(j) / (1.0 - eps) if eps < 1.0 else math.inf
 
     def grow(self) -> bool:
-        X, e, eps, n = self.X[-1], self.e[-1], self.eps[-1], self.norm[-1]
+        X, L, e, eps, n = self.X[-1], self.L[-1], self.e[-1], self.eps[-1], self.norm[-1]
         if n == 0.0 or not math.isfinite(n):
             return False
-        Y, f = self._normal(X @ X, 2 * e)
+        if self.dd:
+            Y, Yl = self._matmul((X, L), (X, L))
+            Y, Yl, f = self._normal(Y, 2 * e, Yl)
+        else:
+            (Y, f), Yl = self._normal(X @ X, 2 * e), np.zeros_like(X)
         ny = _frobenius(Y)
-        nx = n / (1.0 - eps) if eps < 1.0 else math.inf
-        err = eps * (2.0 + eps) * nx * nx + self.gamma * n * n  # in units of 2^(2e)
+        nx, nh = self.exact_upper(len(self.X) - 1), n * (1.0 + self.gnorm)
+        err = (eps * (2.0 + eps) * nx * nx + self.gamma * nh * nh) * _MARGIN  # units 2^(2e)
         err *= 2.0 ** (2 * e - f)
-        eps_new = err / (ny - err) if ny > err and math.isfinite(err) else math.inf
+        ny_low = ny * (1.0 - self.gnorm) * (1.0 - self.low)  # <= ||X̃_(j+1)||
+        eps_new = err / (ny_low - err) if ny_low > err and math.isfinite(err) else math.inf
         self.X.append(Y)
+        self.L.append(Yl)
         self.e.append(f)
         self.eps.append(eps_new)
         self.norm.append(ny)
         return True
 
-    def learned(self, j: int, Z: np.ndarray | None) -> tuple[float, float]:
-        """``||P X_j P||_F``, ``|tr(P X_j P)|``, ``P = I - Z Z'`` (units of ``2^e[j]``), memoized.
+    def learned(self, j: int, Z: np.ndarray | None) -> tuple[float, float, float, float]:
+        """The learned part ``P X̃_j P``, ``P = I - Z Z'`` (units of ``2^e[j]``), memoized.
 
-        ``P X P = X - Z (Z' X) - (X Z) Z' + Z (Z' X Z) Z'``: rank-``p`` corrections,
-        ``O(m² p)`` instead of two ``O(m³)`` products (which, in long double, have no BLAS).
+        Returns ``||P X̃_j P||_F`` as computed, an upper bound on it, ``tr(P X̃_j P)`` and a
+        bound on that trace's rounding (module docstring). ``P X P = X - Z (Z' X) - (X Z)
+        Z' + Z (Z' X Z) Z'``: rank-``p`` corrections, ``O(m² p)`` instead of two ``O(m³)``
+        products; ``tr(P X P) = tr X - tr(Z' X Z)``, in double-double for a ``dd`` chain.
         """
-        if j not in self._learned:
-            X = self.X[j]
-            if Z is None:
-                self._learned[j] = (self.norm[j], abs(float(np.trace(X))))
-            else:
-                ZX, XZ = Z.T @ X, X @ Z
-                ZXZ = ZX @ Z
-                Xl = X - Z @ ZX - XZ @ Z.T + Z @ (ZXZ @ Z.T)
-                self._learned[j] = (_frobenius(Xl), abs(float(np.trace(X) - np.trace(ZXZ))))
+        if j in self._learned:
+            return self._learned[j]
+        X, L = self.X[j], self.L[j]
+        m = X.shape[0]
+        terms = [*np.diag(X), *np.diag(L)]
+        if Z is None:
+            nrm, nrm_up, bound = self.norm[j], self.upper(j), 0.0
+        else:
+            p = Z.shape[1]
+            ZX, XZ = Z.T @ X, X @ Z
+            ZXZ = ZX @ Z
+            nrm = _frobenius(X - Z @ ZX - XZ @ Z.T + Z @ (ZXZ @ Z.T))
+            c = 2.0 * (p + 1) ** 2 * _gamma(2 * m + 2 * p)  # the corrections' rounding
+            nrm_up = nrm * (1.0 + self.gnorm) + (c + self.low) * self.upper(j)
+            aZ = np.abs(Z)
+            if self.dd:
+                V = self._matmul((X, L), (Z, np.zeros_like(Z)))
+                M = self._matmul((np.ascontiguousarray(Z.T), np.zeros_like(Z.T)), V)
+                terms += [*(-np.diag(M[0])), *(-np.diag(M[1]))]
+                bound = self.gamma * (np.sum(aZ * (np.abs(X) @ aZ)) + np.sum(aZ * np.abs(V[0])))
+            else:  # products of Z with V = X Z, each rounded once, summed exactly
+                V = XZ
+                terms += list(-(Z * V).ravel())
+                bound = _gamma(m) * np.sum(aZ * (np.abs(X) @ aZ)) + _U * np.sum(aZ * np.abs(V))
+            bound *= 1.0 + _gamma(m * (p + 1) + 2)  # the bound's own rounding
+        tr = math.fsum(terms)  # correctly rounded
+        self._learned[j] = (nrm, nrm_up, tr, float(bound) * _MARGIN + 2.0 * _U * abs(tr))
         return self._learned[j]
 
     def log_norm(self, j: int) -> float:
@@ -183,12 +283,13 @@ def _bounds(chain: _Chain, Z: np.ndarray | None, m: int) -> tuple[float, float]:
     """Proven bounds on ``ρ`` from the last power ``A^K`` of the chain (module docstring)."""
     j = len(chain.X) - 1
     K = 2**j
-    nrm, tr = chain.learned(j, Z)
-    err = chain.eps[j] * chain.norm[j] * (1.0 + 1e-12)  # on the whole X, in units of 2^e
+    _, nrm_up, tr, tr_err = chain.learned(j, Z)
+    err = chain.eps[j] * chain.exact_upper(j)  # >= ||X_J - X̃_J||_F, units of 2^e
     ln2e = chain.e[j] * math.log(2.0)
-    hi = math.exp((math.log(nrm + err) + ln2e) / K) if nrm + err > 0 else 0.0
-    low = tr - math.sqrt(m) * err
-    lo = math.exp((math.log(low / m) + ln2e) / K) if low > 0 else 0.0
+    top = nrm_up + err
+    hi = math.exp((math.log(top) + ln2e) / K) * (1.0 + _MARGIN_LOG) if top > 0 else 0.0
+    low = (abs(tr) - tr_err - math.sqrt(m) * err) / m
+    lo = math.exp((math.log(low) + ln2e) / K) * (1.0 - _MARGIN_LOG) if low > 0 else 0.0
     return lo, hi
 
 
@@ -246,15 +347,14 @@ def long_run(
     m = A.shape[0]
     Z = None if unlearned is None or unlearned.shape[1] == 0 else unlearned
     m_eff = m - (0 if Z is None else Z.shape[1])
-    double = _Chain(A, np.float64)
+    double = _Chain(A, dd=False)
     lo, hi, J = _square(double, Z, m_eff, MAX_DOUBLINGS, decided=not beyond)
     chain, precision, proven = double, "double", lo > 1.0 or hi < 1.0
     rate = _rate(double)
     if not proven and m_eff:
-        wide = _Chain(A, np.longdouble)
-        Zw = None if Z is None else Z.astype(np.longdouble)
-        lo, hi, _ = _square(wide, Zw, m_eff, J, (lo, hi), decided=not beyond)
-        chain, precision, proven = wide, "longdouble", lo > 1.0 or hi < 1.0
+        wide = _Chain(A, dd=True)
+        lo, hi, _ = _square(wide, Z, m_eff, J, (lo, hi), decided=not beyond)
+        chain, precision, proven = wide, "double-double", lo > 1.0 or hi < 1.0
         rate = _rate(wide)
         if not proven:
             # the rounding bounds are too wide for this non-normal map: estimate the error

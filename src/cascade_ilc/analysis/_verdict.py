@@ -67,7 +67,7 @@ class Verdict:
     growth_rate_low, growth_rate_high : float
         Proven bounds on it (rounding included); "marginal" only when 1 lies between.
     precision : str
-        Arithmetic of those bounds (``"double"``, ``"longdouble"``, ``""`` if none).
+        Arithmetic of those bounds (``"double"``, ``"double-double"``, ``""`` if none).
     worst_transient : float
         ``max_k ||Φ^k||_2`` over all batches (NaN without the norms).
     worst_transient_batch : int

@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from test_long_run import CASES, PAPER, paper_exact, simulated
 
+import cascade_ilc.analysis._batch as _batch
 from cascade_ilc.analysis import analyze
 from cascade_ilc.design import design_cascade
 
@@ -58,6 +59,23 @@ def _measured(s: np.ndarray, v) -> dict:
     return out
 
 
+def _timed_analyze(design, plant, ref) -> tuple:
+    """:func:`analyze` (50 batches) and the seconds of its long-run squaring chain."""
+    inner, spent = _batch.long_run, []
+
+    def timed(*args, **kwargs):
+        t = time.perf_counter()
+        out = inner(*args, **kwargs)
+        spent.append(time.perf_counter() - t)
+        return out
+
+    _batch.long_run = timed
+    try:
+        return analyze(design, plant, ref, batches=50).verdict, sum(spent)
+    finally:
+        _batch.long_run = inner
+
+
 def run(full: bool = False) -> dict:
     """Every case: the verdict and its figures beside the simulation's.
 
@@ -67,7 +85,10 @@ def run(full: bool = False) -> dict:
         The batches of ``LONG``; otherwise at most ``QUICK``.
     """
     figures = {"mode": "full" if full else "quick"}
-    print(f"mode: {figures['mode']} (batches in the column after 'sim growth')")
+    print(
+        f"mode: {figures['mode']} (after 'sim growth': batches, analysis s, simulation s, "
+        "and the long run's squaring chain s, inside the analysis)"
+    )
     head = ["case", "verdict", "rate", "±", "horizon", "sim", "best", "sim best", "sim growth"]
     widths = [-26, -12, 14, 9, 9, 9, 11, 11, 13]
     print(
@@ -76,7 +97,7 @@ def run(full: bool = False) -> dict:
     for name, (design, plant, ref, K) in LONG.items():
         K = K if full else min(K, QUICK)
         t0 = time.perf_counter()
-        v = analyze(design, plant, ref, batches=50).verdict
+        v, chain_s = _timed_analyze(design, plant, ref)
         t1 = time.perf_counter()
         s = simulated(design, plant, ref, K)
         t2 = time.perf_counter()
@@ -94,6 +115,7 @@ def run(full: bool = False) -> dict:
             "simulated": m,
             "batches": K,
             "analysis_s": t1 - t0,
+            "long_run_s": chain_s,
             "simulation_s": t2 - t1,
         }
         kind = "diverges" if v.kind.startswith("diverges") else v.kind
@@ -102,7 +124,7 @@ def run(full: bool = False) -> dict:
             f"{name:<26}{kind:<12}{v.growth_rate:>14.9f}{bound:>9.1e}"
             f"{v.horizon_batch or '-':>9}{m.get('horizon_batch') or '-':>9}"
             f"{v.best_sae:>11.4g}{m['best_sae']:>11.4g}{m.get('growth', math.nan):>13.9f}"
-            f"{K:>9}{t1 - t0:>7.1f}{t2 - t1:>7.1f}",
+            f"{K:>9}{t1 - t0:>7.1f}{t2 - t1:>7.1f}{chain_s:>7.2f} {v.precision}",
             flush=True,
         )
     return figures

@@ -271,8 +271,9 @@ class TestDoubleDouble:
     def test_non_normal_map_proven_in_double_double(self):
         """``A = [[1.001, 4, 0], [0, 0.5, 4], [0, 0, 0.5]]``: rate 1.001 (its eigenvalues).
 
-        Far from normal: ``||A^K||`` stays near 50 while ``1.001^K`` is near 1, which
-        multiplies the rounding bound by about 100 at every squaring. Double and the former
+        Far from normal: ``||A^K||_F`` stays at 60-80 for ``K = 2^3 .. 2^8`` while ``1.001^K``
+        is near 1, which multiplies the rounding bound by about 130 at every squaring
+        (``2 ||A^K||² / ||A^2K||``; measured on the chain, 2026-12-17). Double and the former
         long-double chain (``u = 5.4e-20``) could not prove it: ``proven=False``, the
         estimate ``[1.001, 1.001]`` after 19 squarings (measured, 2026-12-17);
         double-double proves it diverges after 11.

@@ -58,9 +58,10 @@ batch ``2^40`` costs forty products, and reads from them, independently of any w
   ``ε_K ||X_K|| << |tr A^K| / sqrt(m)``. The recursion multiplies ``ε`` by about
   ``2 ||X_j||² / ||X_(j+1)||`` at every squaring: for a map far from normal (a plateau
   where ``||A^K||`` stays large while ``ρ^K`` is still near 1) that is 10 to 10^4 per
-  squaring, which even ``u²`` cannot absorb over fifteen squarings. The verdict is then
-  the estimate (below), and says so; it is "marginal" only when ``1`` lies in the final
-  interval, which is stated.
+  squaring, which even ``u²`` cannot absorb over fifteen squarings. The interval is then
+  the estimate of :attr:`LongRun.rate_low` (``proven`` false; the verdict's reason says
+  "estimated"); the verdict is "marginal" only when ``1`` lies in the final interval,
+  which is stated.
 - **The worst transient over all batches**, ``max_k ||Φ^k||``, ``Φ^k = G A^(k-1) Ψ``:
   sampled at every ``k - 1 = 2^j`` and ``3·2^j`` and refined around the largest. Once
   ``||Φ^K|| <= 1``, sub-multiplicativity (``||Φ^(qK+r)|| <= ||Φ^K||^q ||Φ^r||``) proves that

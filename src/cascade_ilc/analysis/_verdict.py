@@ -124,7 +124,7 @@ def _json(v: Any) -> Any:
 def _rate_text(lr: LongRun) -> str:
     return (
         f"growth rate {lr.rate:.10g} per batch, in [{lr.rate_low:.10g}, {lr.rate_high:.10g}] "
-        f"({lr.precision}, powers to batch 2^{lr.doublings})"
+        f"({lr.precision}{'' if lr.proven else ', estimated'}, powers to batch 2^{lr.doublings})"
     )
 
 

@@ -320,8 +320,13 @@ class TestRun:
         # 1.00015 +- 0.0003, 1 within its rounding error; ||Φ^k|| grows x1.015 per batch
         # over 50 batches (measured). Before the window-independent verdicts (long_run:
         # the growth rate from repeated squaring of the batch map) the eigenvalues alone
-        # said "marginal" here; now both paths say "diverges across batches", and the
-        # sweep records what the full analysis says (it re-analyses any "marginal")
+        # said "marginal" here. The long run cannot prove it either way (a map far from
+        # normal): its estimate was "diverges across batches" with the long-double chain
+        # and is "marginal" with the double-double one, growth rate 1.00048 in [0.99989,
+        # 1.00107] (measured, 2026-12-17; the estimate's half-width is twice the
+        # difference of the two arithmetics' rates plus the last squaring's change). Both
+        # paths say the same, and the sweep records what the full analysis says (it
+        # re-analyses any "marginal")
         path = tmp_path / "s.toml"
         body = "batches = 2\nrecord = ['verdict']\n[grid]\nN = [8]\nM = [4]\ngamma = [300]\n"
         path.write_text(f"scenario = {str(EXAMPLES / 'paper.toml')!r}\n{body}", encoding="utf-8")
@@ -331,7 +336,7 @@ class TestRun:
         args = (des, sweep.plants, sc.reference, sc.disturbances)
         fast = robustness(*args, transient=False).verdicts[0]
         full = robustness(*args, transient=True).verdicts[0]
-        assert (fast.kind, full.kind) == ("diverges across batches",) * 2
+        assert (fast.kind, full.kind) == ("marginal",) * 2
         assert p.figures["verdict"] == p.figures["worst_verdict"] == full.kind
         assert p.figures["growth"] == full.spectral_radius == fast.spectral_radius
 

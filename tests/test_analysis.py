@@ -496,6 +496,52 @@ class TestBatchFigures:
         assert np.max(np.abs(out[mid] - pred[mid])) < 0.02
 
 
+class TestPeakOnlyNorms:
+    """``_powers_norms(..., peak_only=True)``: what the tuning maps read, exactly."""
+
+    @staticmethod
+    def sandwich():
+        # the paper's Solution 2 with T = 60: norms that grow, then decay (R1, A, R2 as
+        # _batch hands them to _powers_norms)
+        from cascade_ilc.analysis._batch import _sandwich, _tail
+        from cascade_ilc.analysis._lifted import _build, _prepare
+
+        law, plant, _ = _prepare(paper_design(), PAPER.plant, step_reference(60), None)
+        b = _build(law, plant, 60, "record")
+        start = _tail(b)
+        R1, R2, _ = _sandwich(b, start, 0)
+        return R1, b.phi_u[:start, :start], R2
+
+    @pytest.mark.parametrize("K", [1, 2, 7, 40])
+    def test_the_largest_first_and_last_are_those_of_every_norm(self, K):
+        R1, A, R2 = self.sandwich()
+        full = _spectra._powers_norms(R1, A, R2, K)
+        peak = _spectra._powers_norms(R1, A, R2, K, peak_only=True)
+        q = max(1, K // 4)
+        computed = ~np.isnan(peak)
+        # the entries computed are the full sequence's to the bit (the same SVD), the
+        # largest is among them, and so are k = 1, K - q and K (norm, norm_growth)
+        np.testing.assert_array_equal(peak[computed], full[computed])
+        assert np.nanmax(peak) == np.max(full)
+        assert np.nanargmax(peak) == np.argmax(full)
+        assert computed[0] and computed[-1] and (K <= q or computed[K - 1 - q])
+        if K == 40:  # the bound leaves some out (else the option would save nothing)
+            assert not computed.all()
+        # a batch is left out only when its norm is below the largest before it
+        for k in np.flatnonzero(~computed):
+            assert full[k] < np.max(full[:k])
+
+    def test_tuning_map_figures_are_those_of_the_full_analysis(self):
+        # the tuning map analyses with beyond=False (peak only): the same transient
+        # growth and peak as the analysis with every norm
+        ref = step_reference(60)
+        tm = tuning_map(PAPER.model, PAPER.plant, ref, weights=PAPER.design,
+                        x=("N", [5]), y=("M", [2]), batches=12)  # fmt: skip
+        a = analyze(paper_design(), PAPER.plant, ref, batches=12)
+        assert tm.transient_growth[0, 0] == a.batch.transient_growth
+        assert tm.spectral_radius[0, 0] == a.batch.spectral_radius
+
+
 class TestFilterInTheAnalysis:
     """Filtering only some of the stored signals can be much worse (issue item 6)."""
 

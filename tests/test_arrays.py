@@ -36,3 +36,62 @@ class TestInteger:
         with pytest.raises(DesignError) as info:
             integer("n", "x" * 10_000, DesignError)
         assert len(str(info.value)) < 100
+
+
+class TestSingleBlasThread:
+    @staticmethod
+    def blas_threads():
+        from threadpoolctl import threadpool_info
+
+        return {lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"}
+
+    def test_set_once_for_every_thread(self, monkeypatch):
+        # analyze's main thread and its tuning-map thread both run the library: the limit
+        # (process state) is set once, by the first, and kept until the last leaves
+        import threading
+
+        import threadpoolctl
+
+        from cascade_ilc._arrays import single_blas_thread
+
+        made = []
+        real = threadpoolctl.threadpool_limits
+
+        def counted(*args, **kwargs):
+            made.append(kwargs)
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(threadpoolctl, "threadpool_limits", counted)
+        entered, left, seen = threading.Event(), threading.Event(), []
+
+        def other():
+            with single_blas_thread:
+                entered.set()
+                left.wait(10)
+                seen.append(self.blas_threads())  # after the first thread left
+
+        with single_blas_thread:
+            worker = threading.Thread(target=other)
+            worker.start()
+            assert entered.wait(10)
+            assert self.blas_threads() == {1}
+        left.set()  # the first user has left, the other is still in
+        worker.join(10)
+        assert made == [{"limits": 1, "user_api": "blas"}]  # one limit for both threads
+        assert seen == [{1}]
+
+    def test_nested(self):
+        import scipy.linalg  # noqa: F401
+        from threadpoolctl import threadpool_limits
+
+        from cascade_ilc._arrays import one_blas_thread, single_blas_thread
+
+        @one_blas_thread
+        def inner():
+            return self.blas_threads()
+
+        with threadpool_limits(limits=2, user_api="blas"):
+            with single_blas_thread:
+                assert inner() == {1}
+                assert self.blas_threads() == {1}  # the inner call did not lift it
+            assert inner() == {1} and self.blas_threads() == {2}

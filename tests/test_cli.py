@@ -362,6 +362,13 @@ noise = 0.5
 """
 
 
+def _dying_point(*args):
+    """A tuning map point whose worker process dies (module level: it is pickled by name)."""
+    import os
+
+    os._exit(3)
+
+
 class TestAnalyze:
     def test_tuning_maps_on_the_pool_are_those_of_one_process(self, monkeypatch):
         import tomllib
@@ -375,16 +382,69 @@ class TestAnalyze:
         pool = cli._analysis_pool()
         if pool is None:
             pytest.skip("one core: analyze runs the maps in its own process")
+        jobs = cli._tuning_jobs(sc, "solution2")
         try:
-            on_pool = cli._tuning(sc, "solution2", pool)
+            on_pool = {name: cli._tuning_map(job, pool) for name, job in jobs.items()}
         finally:
             pool.shutdown()
-        alone = cli._tuning(sc, "solution2")
-        for name, m in alone.items():  # every figure equal, to the bit
-            other = on_pool[name]
+        for name, job in jobs.items():  # every figure equal, to the bit
+            m, other = cli._tuning_map(job), on_pool[name]
             assert m.verdict.tolist() == other.verdict.tolist()
             for fig in ("spectral_radius", "transient_growth", "sae_limit", "time_radius"):
                 np.testing.assert_array_equal(getattr(m, fig), getattr(other, fig))
+
+    def test_a_worker_that_dies_gives_a_clear_error(self, tmp_path, monkeypatch, capsys):
+        from cascade_ilc import cli
+        from cascade_ilc.analysis import _tuning_map
+
+        monkeypatch.setattr(cli, "_may_fork", lambda: sys.platform.startswith("linux"))
+        if cli._analysis_pool() is None:
+            pytest.skip("no forked pool here: the maps run in this process")
+        # every map point kills its worker (as the kernel's out-of-memory killer would)
+        monkeypatch.setattr(_tuning_map, "_tuning_point", _dying_point)
+        scen = tmp_path / "small.toml"
+        scen.write_text(SMALL)
+        assert main(["analyze", str(scen), "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err
+        assert "cascade-ilc: error: a worker process stopped abruptly" in err
+        assert "analysis.json was not written" in err and "Traceback" not in err
+        assert not (tmp_path / "out" / "analysis.json").exists()
+
+    def test_interrupt_is_one_line(self, monkeypatch, capsys):
+        from cascade_ilc import cli
+
+        def interrupted(args):
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(cli, "_command", interrupted)
+        assert main(["analyze", "x.toml", "--out", "out"]) == 130  # 128 + SIGINT, as a shell
+        assert capsys.readouterr().err == "cascade-ilc: interrupted\n"
+
+    def test_pool_workers_end_quietly_on_ctrl_c(self, monkeypatch, capfd):
+        # Ctrl-C reaches the whole process group: each worker ends at once and silently
+        # (not a KeyboardInterrupt traceback per worker, nor a result that is one)
+        import os
+        import signal
+        import time
+        from concurrent.futures.process import BrokenProcessPool
+
+        from cascade_ilc import cli
+
+        monkeypatch.setattr(cli, "_may_fork", lambda: sys.platform.startswith("linux"))
+        pool = cli._forked_pool(1)
+        if pool is None:
+            pytest.skip("no forked pool here")
+        try:
+            pid = pool.submit(os.getpid).result()
+            busy = pool.submit(time.sleep, 30)
+            time.sleep(0.2)  # the worker is in the task
+            os.kill(pid, signal.SIGINT)
+            with pytest.raises(BrokenProcessPool):
+                busy.result(timeout=20)
+        finally:
+            pool.shutdown()
+        err = capfd.readouterr().err
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err
 
     def test_report_figures_and_verdicts(self, tmp_path, capsys):
         scen = tmp_path / "small.toml"

@@ -20,6 +20,7 @@ __all__ = [
     "one_blas_thread",
     "read_only",
     "real_number",
+    "single_blas_thread",
     "to_float_array",
 ]
 
@@ -255,15 +256,48 @@ def finite_matrix(
     return frozen(arr)
 
 
-_BLAS = threading.local()
+class _OneBlasThread:
+    """The process's one-BLAS-thread limit, set by the outermost user and lifted by the last.
+
+    threadpoolctl's limit is process-wide state (the BLAS library's thread count), not a
+    thread's: a flag per thread would let two threads (``analyze``'s main thread and its
+    tuning-map thread) each set it and each restore it under the other. A count under a
+    lock sets it once, whatever the threads.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._users = 0
+        self._limit: Any = None
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._users == 0:
+                import scipy.linalg  # noqa: F401  (loaded before the limit: its own BLAS)
+                from threadpoolctl import threadpool_limits
+
+                self._limit = threadpool_limits(limits=1, user_api="blas")
+            self._users += 1
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            self._users -= 1
+            if self._users == 0:
+                self._limit.restore_original_limits()
+                self._limit = None
+
+
+#: ``with single_blas_thread:`` runs the block with one BLAS thread (nested: no cost).
+single_blas_thread = _OneBlasThread()
 
 
 def one_blas_thread(fn: Callable) -> Callable:
-    """Run ``fn`` with one BLAS thread (threadpoolctl), once at the outermost call.
+    """Run ``fn`` with one BLAS thread (:data:`single_blas_thread`), set once at the outermost call.
 
     The library's dense algebra is many small problems: one thread is faster than
     several competing for the cores, and much faster on a loaded machine. Nested calls
-    (an analysis inside a tuning map) do not pay for the limit again.
+    (an analysis inside a tuning map), and calls from other threads while the limit is
+    on, do not set it again.
 
     Parameters
     ----------
@@ -278,16 +312,7 @@ def one_blas_thread(fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        if getattr(_BLAS, "on", False):
+        with single_blas_thread:
             return fn(*args, **kwargs)
-        import scipy.linalg  # noqa: F401  (loaded before the limit: it brings its own BLAS)
-        from threadpoolctl import threadpool_limits
-
-        _BLAS.on = True
-        try:
-            with threadpool_limits(limits=1, user_api="blas"):
-                return fn(*args, **kwargs)
-        finally:
-            _BLAS.on = False
 
     return wrapper

@@ -266,15 +266,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         written.
     """
     args = _parser().parse_args(argv)
-    # Imported here (importing the CLI stays light), scipy before the limit: threadpoolctl
-    # limits only the BLAS libraries already loaded, and scipy brings its own.
-    import scipy.linalg  # noqa: F401
-    from threadpoolctl import threadpool_limits
+    from ._arrays import single_blas_thread
 
     # The analyses behind every command are many small dense problems: one BLAS thread is
     # faster than several that compete for two cores (and much faster on a loaded machine).
-    with threadpool_limits(limits=1, user_api="blas"):
-        return _command(args)
+    # Set once for the process: the library's own calls, in any thread, find it on.
+    try:
+        with single_blas_thread:
+            return _command(args)
+    except KeyboardInterrupt:  # one line, not a traceback (the workers exit quietly)
+        print("cascade-ilc: interrupted", file=sys.stderr)
+        return 130
 
 
 def _command(args: argparse.Namespace) -> int:
@@ -477,15 +479,35 @@ def _may_fork() -> bool:
     return sys.platform.startswith("linux") and threading.active_count() == 1
 
 
-def _forked_pool(workers: int, **kwargs: Any) -> Executor | None:
-    """``workers`` forked processes (:func:`_may_fork`), or ``None`` where forking is not safe."""
+def _forked_pool(workers: int) -> Executor | None:
+    """``workers`` forked processes (:func:`_may_fork`), or ``None`` where forking is not safe.
+
+    A fork inherits this process's BLAS thread limit (:func:`main` sets it first). On
+    Ctrl-C each worker exits at once and silently (:func:`_worker_start`): the command
+    prints one line.
+    """
     if not _may_fork():
         return None
     import multiprocessing  # here: importing the CLI stays light
     from concurrent.futures import ProcessPoolExecutor
 
     ctx = multiprocessing.get_context("fork")
-    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, **kwargs)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_start)
+
+
+def _worker_start() -> None:
+    """A pool worker's start: Ctrl-C (SIGINT, sent to the whole process group) ends it quietly."""
+    import signal
+
+    signal.signal(signal.SIGINT, lambda *_: os._exit(130))
+
+
+def _broken_pool(exc: BaseException) -> int:
+    """The error of a pool whose worker died (killed, out of memory, a crash)."""
+    return _error(
+        f"a worker process stopped abruptly (killed, out of memory, or crashed): {exc} "
+        "analysis.json was not written; run the command again"
+    )
 
 
 def _drawn_part(res: SimulationResult) -> SimulationResult:
@@ -695,12 +717,16 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
         "largest perturbation": lambda key: _margin(scenario, key),
     }
     start = time.monotonic()
+    from concurrent.futures.process import BrokenProcessPool
+
     try:
         done, names, count = _analysis_steps(scenario, keys, work, out, start)
         analyses, runs, margins, maps = (done[what] for what in done)
         _stage(f"step {count}/{count}: analysis.json", start)
     except OSError as exc:
         return _error(f"cannot write to --out {out}: {exc}")
+    except BrokenProcessPool as exc:
+        return _broken_pool(exc)
     files = _figure_order(analyses, maps, names)
     report = {
         "scenario": scenario.name,
@@ -871,10 +897,21 @@ def _analysis_steps(
     from ._executor import workers_of
 
     pool = _analysis_pool()
-    background = ThreadPoolExecutor(1) if pool is not None else None
+    jobs = {key: _tuning_jobs(scenario, key) for key in keys}
+    # a thread per map hands all its points to the pool at once: every map's points are
+    # queued from the start, no worker waits for the last point of another map
+    count = sum(len(j) for j in jobs.values())
+    background = ThreadPoolExecutor(count) if pool is not None else None
     if pool is not None:
         _stage(f"tuning maps on {workers_of(pool)} processes, beside the steps below", start)
-    maps = {key: background.submit(_tuning, scenario, key, pool) for key in keys} if pool else {}
+    maps = (
+        {
+            key: {name: background.submit(_tuning_map, job, pool) for name, job in j.items()}
+            for key, j in jobs.items()
+        }
+        if pool
+        else {}
+    )
     steps = [(key, what) for key in keys for what in work]
     steps += [("", "figures of the analyses"), *((k, "tuning maps and figures") for k in keys)]
     done: dict[str, dict[str, Any]] = {what: {} for what in [*work, "tuning maps"]}
@@ -885,7 +922,10 @@ def _analysis_steps(
             if what in work:
                 done[what][key] = work[what](key)
             elif key:
-                done["tuning maps"][key] = maps[key].result() if maps else _tuning(scenario, key)
+                done["tuning maps"][key] = {
+                    name: maps[key][name].result() if maps else _tuning_map(job)
+                    for name, job in jobs[key].items()
+                }
                 names.update(_map_figures(scenario, {key: done["tuning maps"][key]}, out))
             else:  # while the maps finish
                 figs = _analysis_figures(scenario, done["analysis"], done["noise-free run"], out)
@@ -903,21 +943,20 @@ def _analysis_pool() -> Executor | None:
     Forked where that is safe (:func:`_forked_pool`; the analysis is loaded already),
     one BLAS thread each. The points are independent: the same numbers as in this process.
     """
-    from threadpoolctl import threadpool_limits
-
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if (cores or 1) < 2:
         return None
-    pool = _forked_pool(min(cores, 4), initializer=threadpool_limits, initargs=(1, "blas"))
+    pool = _forked_pool(min(cores, 4))
     if pool is not None:
         pool.submit(int).result()  # every worker is forked now, before any thread starts here
     return pool
 
 
-def _tuning(scenario: Scenario, key: str, executor: Any = None) -> dict[str, Any]:
-    """Tuning maps around the scenario's design: (N, M), and for Solution 2 (cut-off, γ)."""
-    from .analysis import tuning_map
+def _tuning_jobs(scenario: Scenario, key: str) -> dict[str, dict[str, Any]]:
+    """Tuning maps around the scenario's design: (N, M), and for Solution 2 (cut-off, γ).
 
+    ``{name: the arguments of tuning_map}``, for :func:`_tuning_map`.
+    """
     w = scenario.baseline if key == "solution1" else scenario.design
     solution = "solution1" if key == "solution1" else "solution2"
     model, observed = scenario.model, None
@@ -932,22 +971,28 @@ def _tuning(scenario: Scenario, key: str, executor: Any = None) -> dict[str, Any
         grids["cutoff_gamma"] = (("cutoff", [0.3, 0.6, 1.0, 1.5, 2.0, 2.5]), ("gamma", gamma))
     lf = scenario.learning_filter if solution == "solution2" else None
     return {
-        name: tuning_map(
-            model,
-            scenario.plant,
-            scenario.reference,
-            scenario.disturbances,
-            weights=w,
-            x=x,
-            y=y,
-            solution=solution,
-            learning_filter=lf,
-            batches=20,
-            observed=observed,
-            executor=executor,
-        )
+        name: {
+            "model": model,
+            "plant": scenario.plant,
+            "reference": scenario.reference,
+            "disturbances": scenario.disturbances,
+            "weights": w,
+            "x": x,
+            "y": y,
+            "solution": solution,
+            "learning_filter": lf,
+            "batches": 20,
+            "observed": observed,
+        }
         for name, (x, y) in grids.items()
     }
+
+
+def _tuning_map(job: dict[str, Any], executor: Any = None) -> Any:
+    """One map of :func:`_tuning_jobs`, its points on ``executor`` when one is given."""
+    from .analysis import tuning_map
+
+    return tuning_map(**job, executor=executor)
 
 
 def _margin(scenario: Scenario, key: str) -> float | None:

@@ -42,7 +42,10 @@ class BatchDirection:
         Induced 2-norm of ``Φ`` on that part: below 1, the record converges
         monotonically in the 2-norm.
     norms : numpy.ndarray
-        ``||Φ^k||_2`` for ``k = 1..K`` on that part (exact; ``inf`` past ``1e200``).
+        ``||Φ^k||_2`` for ``k = 1..K`` on that part (exact; ``inf`` past ``1e200``). For
+        the decision only (``beyond=False``, the tuning maps), NaN at the batches that
+        cannot hold the largest (:func:`_powers_norms`): ``transient_growth``,
+        ``peak_batch``, ``norm`` and ``norm_growth`` are the same.
     transient_growth : float
         ``max_k ||Φ^k||_2`` over ``k <= K``.
     peak_batch : int
@@ -269,7 +272,7 @@ def _batch(
     if finite:
         R1, R2, Zu = _sandwich(b, start, len(lrn.unlearned))
         if transient:
-            norms = _powers_norms(R1, A, R2, K)
+            norms = _powers_norms(R1, A, R2, K, peak_only=not beyond)
         limit = float(sae(lrn.e_star)) if lrn.e_star is not None else None
         lr = long_run(
             A, f[:start], u1[:start], g, P0[:, :start], R1, R2, Zu, predicted, norms, limit,

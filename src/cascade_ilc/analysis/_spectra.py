@@ -90,25 +90,46 @@ def _spectrum(A: np.ndarray, skip: int = 0) -> tuple[np.ndarray, float, float]:
     return w[np.argsort(-np.abs(w), kind="stable")], rho, bound
 
 
-def _powers_norms(R1: np.ndarray, A: np.ndarray, R2: np.ndarray, K: int) -> np.ndarray:
+def _powers_norms(
+    R1: np.ndarray, A: np.ndarray, R2: np.ndarray, K: int, peak_only: bool = False
+) -> np.ndarray:
     """``||R1 A^(k-1) R2'||_2`` for ``k = 1..K``, by a singular value decomposition each.
 
     (Iterative estimates converge badly: the top singular values of these near-Toeplitz
-    matrices cluster.)
+    matrices cluster.) ``peak_only``: only the norms the largest, the first and the
+    growth over the last quarter need (``k = 1``, ``K - q``, ``K``, ``q = max(1, K // 4)``),
+    NaN at the batches that cannot hold the largest: those whose upper bound
+    ``min(||B||_F, ||(B'B)^2||_F^(1/4)) >= ||B||_2`` is below the largest norm before them.
+    The values computed, the largest and where it is are those of the full sequence.
     """
     M = R2.T.copy()
     out = np.full(K, math.inf)
+    always = {0, K - 1, K - 1 - max(1, K // 4)}
+    best = -math.inf
     with np.errstate(all="ignore"):
         for k in range(K):
             B = R1 @ M
             if not np.all(np.isfinite(B)):
                 break
-            out[k] = _norm2(B)
-            if not out[k] < HUGE:
+            if peak_only and k not in always and _below(B, best):
+                out[k] = math.nan
+            else:
+                out[k] = _norm2(B)
+                best = max(best, out[k])
+            if not out[k] < HUGE and not math.isnan(out[k]):
                 out[k:] = math.inf
                 break
             M = A @ M
     return out
+
+
+def _below(B: np.ndarray, value: float) -> bool:
+    """Whether ``||B||_2`` is surely below ``value`` (a bound well clear of its rounding)."""
+    margin = 1.0 + 1e-8
+    if np.linalg.norm(B) * margin < value:
+        return True
+    G = B.T @ B
+    return bool(np.linalg.norm(G @ G) ** 0.25 * margin < value)
 
 
 def _svd(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

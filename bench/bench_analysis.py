@@ -152,7 +152,7 @@ def analyze_stages() -> dict:
     work = {
         "analysis": lambda key: analyze_scenario(sc, key, batches=K),
         "noise-free run": lambda key: cli._noise_free_run(sc, key, K),
-        "tuning maps": lambda key: cli._tuning(sc, key),
+        "tuning maps": lambda key: [cli._tuning_map(j) for j in cli._tuning_jobs(sc, key).values()],
         "largest perturbation": lambda key: cli._margin(sc, key),
     }
     base, rows = _import_baseline(), {}

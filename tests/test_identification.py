@@ -511,7 +511,7 @@ def test_cli_identify_then_analyze_with_the_uncertainty(tmp_path, capsys, monkey
 
     # the tuning maps and the perturbation margin of `analyze` are tested in test_cli.py
     # and take most of its time: left out here
-    monkeypatch.setattr(cli, "_tuning", lambda scenario, key, executor=None: {})
+    monkeypatch.setattr(cli, "_tuning_jobs", lambda scenario, key: {})
     monkeypatch.setattr(cli, "_margin", lambda scenario, key: None)
     (tmp_path / "small.toml").write_text(SMALL, encoding="utf-8")
     data = two_stage_open_loop(0, K=6)

@@ -901,7 +901,7 @@ def _analysis_steps(
     # a thread per map hands all its points to the pool at once: every map's points are
     # queued from the start, no worker waits for the last point of another map
     count = sum(len(j) for j in jobs.values())
-    background = ThreadPoolExecutor(count) if pool is not None else None
+    background = ThreadPoolExecutor(max(count, 1)) if pool is not None else None
     if pool is not None:
         _stage(f"tuning maps on {workers_of(pool)} processes, beside the steps below", start)
     maps = (

@@ -716,9 +716,9 @@ def _analyze(scenario: Scenario, args: argparse.Namespace) -> int:
         "noise-free run": lambda key: _noise_free_run(scenario, key, K),
         "largest perturbation": lambda key: _margin(scenario, key),
     }
-    start = time.monotonic()
     from concurrent.futures.process import BrokenProcessPool
 
+    start = time.monotonic()
     try:
         done, names, count = _analysis_steps(scenario, keys, work, out, start)
         analyses, runs, margins, maps = (done[what] for what in done)

@@ -996,11 +996,15 @@ class TestWholeBatch:
 
 
 class TestWorkspace:
-    """The persistent DAQP workspace (``constraints._Workspace``) against a fresh solve.
+    """DAQP behind a controller's QP (``constraints._Workspace``) against a fresh solve.
 
     The reference is :func:`daqp.solve` called afresh with an empty active set (``sense``
-    all zeros): the call every QP of a constrained step made before the workspace.
+    all zeros): the call every QP of a constrained step made before the workspace. Each
+    way of reaching DAQP is checked: ``"c"`` (its C API through ctypes, DAQP 0.11),
+    ``"model"`` (``daqp.Model``) and ``"solve"`` (a fresh ``daqp.solve``, older DAQP).
     """
+
+    PATHS = ("c", "model", "solve")
 
     @staticmethod
     def problems(seed, count=25):
@@ -1033,31 +1037,37 @@ class TestWorkspace:
         )
         return x if flag > 0 else None
 
+    def test_the_installed_daqp_is_called_directly(self):
+        # DAQP 0.11 is what pyproject.toml's dev environment installs: its C API is used
+        from importlib import metadata
+
+        assert metadata.version("daqp").startswith("0.11.")
+        ws = constraints_module._Workspace(np.eye(2), np.eye(2))
+        assert ws.path == "c"
+
+    @pytest.mark.parametrize("path", PATHS)
     @pytest.mark.parametrize("seed", range(12))
-    def test_same_as_a_cold_solve_on_random_qps(self, seed):
+    def test_same_as_a_cold_solve_on_random_qps(self, seed, path):
         H, A, problems = self.problems(seed)
-        ws = constraints_module._Workspace(H, A)
-        assert ws.model is not None  # the installed DAQP has its workspace
-        fallback = constraints_module._Workspace(H, A)
-        fallback.model = None  # the older-DAQP path: a fresh daqp.solve per call
+        ws = constraints_module._Workspace(H, A, path)
         outcomes = set()
         for f, lo, hi in problems:  # lower <= upper (a ConstrainedMove's rows always are)
             want = self.cold(H, A, f, lo, hi)
-            for got in (ws.solve(f.tolist(), hi.tolist(), lo.tolist()),
-                        fallback.solve(f.tolist(), hi.tolist(), lo.tolist())):  # fmt: skip
-                assert (got is None) == (want is None)
-                if want is not None:
-                    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+            got = ws.solve(f.tolist(), hi.tolist(), lo.tolist())
+            assert (got is None) == (want is None)
+            if want is not None:
+                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
             outcomes.add(want is None)
         assert outcomes == {True, False} or A.shape[0] <= A.shape[1]  # m > n: both seen
 
-    def test_a_solve_does_not_depend_on_the_ones_before(self):
+    @pytest.mark.parametrize("path", PATHS)
+    def test_a_solve_does_not_depend_on_the_ones_before(self, path):
         # cold starts: the same problems solved in reverse order give the same moves, bit
         # for bit, whatever the workspace solved before (a warm start would carry its
         # active set over)
         H, A, problems = self.problems(4, count=40)  # 8 rows, 3 moves: both outcomes
-        forward = constraints_module._Workspace(H, A)
-        backward = constraints_module._Workspace(H, A)
+        forward = constraints_module._Workspace(H, A, path)
+        backward = constraints_module._Workspace(H, A, path)
         one = [forward.solve(f.tolist(), hi.tolist(), lo.tolist()) for f, lo, hi in problems]
         other = [
             backward.solve(f.tolist(), hi.tolist(), lo.tolist()) for f, lo, hi in problems[::-1]
@@ -1065,19 +1075,79 @@ class TestWorkspace:
         assert one == other
         assert any(v is None for v in one) and any(v is not None for v in one)
 
-    def test_infeasible_and_degenerate_bounds(self):
+    @pytest.mark.parametrize("path", PATHS)
+    def test_infeasible_and_degenerate_bounds(self, path):
         # lower == upper on every row (an equality): the QP's answer is A^-1 b exactly
         H, A = np.array([[2.0, 0.5], [0.5, 1.0]]), np.array([[1.0, 0.0], [1.0, 1.0]])
-        ws = constraints_module._Workspace(H, A)
+        ws = constraints_module._Workspace(H, A, path)
         v = ws.solve([1.0, -3.0], [0.5, 2.0], [0.5, 2.0])
         np.testing.assert_allclose(v, [0.5, 1.5], rtol=1e-12)  # v0 = 0.5, v0 + v1 = 2
-        # lower > upper: None (an updated daqp.Model would answer with a point, even a NaN)
+        # lower > upper: None (DAQP itself answers [0.5, 1.5] here, as if the row were
+        # an equality at its upper bound)
         assert ws.solve([1.0, -3.0], [0.5, 2.0], [0.6, 2.0]) is None
-        # rows that contradict each other: v0 >= 1 and v0 + v1 <= -5 with... v1 free: feasible
+        # v0 >= 1 and v0 + v1 <= -5: feasible (v1 <= -6)
         assert ws.solve([0.0, 0.0], [np.inf, -5.0], [1.0, -np.inf]) is not None
-        # the same rows twice with disjoint ranges: infeasible, reported, no exception
-        twice = constraints_module._Workspace(H, np.vstack([A[:1], A[:1]]))
+        # the same row twice with disjoint ranges: infeasible, reported, no exception
+        twice = constraints_module._Workspace(H, np.vstack([A[:1], A[:1]]), path)
         assert twice.solve([0.0, 0.0], [1.0, 3.0], [0.0, 2.0]) is None
+
+    @pytest.mark.parametrize("path", PATHS)
+    def test_hessian_not_positive_definite_is_no_solution(self, path):
+        # H indefinite: DAQP's setup fails (its Cholesky factor), every solve says None
+        ws = constraints_module._Workspace(np.diag([1.0, -1.0]), np.eye(2), path)
+        assert ws.solve([0.0, 0.0], [1.0, 1.0], [-1.0, -1.0]) is None
+
+    def test_other_daqp_versions_fall_back(self, monkeypatch):
+        # the C structs mirrored are DAQP 0.11's: another version goes through
+        # daqp.Model, and a DAQP without it (before 0.11) through daqp.solve
+        from importlib import metadata
+
+        import daqp
+
+        constraints_module._daqp_c.cache_clear()
+        monkeypatch.setattr(metadata, "version", lambda name: "0.12.0")
+        try:
+            assert constraints_module._daqp_c() is None
+            assert constraints_module._Workspace(np.eye(2), np.eye(2)).path == "model"
+            monkeypatch.delattr(daqp, "Model")
+            assert constraints_module._Workspace(np.eye(2), np.eye(2)).path == "solve"
+        finally:
+            monkeypatch.undo()
+            constraints_module._daqp_c.cache_clear()
+        assert constraints_module._daqp_c() is not None
+
+    @pytest.mark.parametrize("path", ["model", "solve"])
+    def test_controllers_equal_on_every_path(self, path, monkeypatch):
+        # a constrained run whose QPs go through the fallback equals the one through
+        # the C API to 1e-9, status for status: active u, rate and y1 bounds (SOLVED),
+        # and an unreachable y1 bound in later samples (OUTPUTS_DROPPED)
+        import daqp
+
+        T = 60
+        ref = PAPER.reference[60 : 60 + T + 1]
+        upper = np.where(np.arange(T + 1) < 45, 35.0, -1e3)  # unreachable from t = 45
+        cons = Constraints(
+            u=Bounds(-3.0, 13.0), rate=Bounds(-2.5, 2.5), outputs={1: Bounds(upper=upper)}
+        )
+        dist = Disturbances.draw(PAPER.disturbances, 3, T, seed=2)
+
+        def run():
+            ctrl = IntegratedController(paper_design(), ref, constraints=cons)
+            res = simulate(ctrl, CascadePlant(PAPER.plant), dist, engine="python")
+            return res, ctrl._bounded.move._workspace.path
+
+        direct, used = run()
+        assert used == "c"
+        monkeypatch.setattr(constraints_module, "_daqp_c", lambda: None)
+        if path == "solve":
+            monkeypatch.delattr(daqp, "Model")
+        other, used = run()
+        assert used == path
+        status = direct.constraint_status
+        assert np.any(status == ConstraintStatus.SOLVED)
+        assert np.any(status == ConstraintStatus.OUTPUTS_DROPPED)
+        np.testing.assert_array_equal(other.constraint_status, status)
+        assert np.max(np.abs(other.u - direct.u)) <= 1e-9 * np.max(np.abs(direct.u))
 
     def test_equal_input_bounds_pin_u(self):
         # Bounds(c, c) on u (a degenerate box): with horizon M, u(t..t+M-1) = c fixes every

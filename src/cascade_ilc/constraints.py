@@ -34,6 +34,7 @@ the horizon are infeasible, the closed-form ``u(t)`` is clipped to its bounds at
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import operator
 import struct
@@ -778,26 +779,52 @@ class ConstrainedMove:
 
 
 class _Workspace:
-    """DAQP for one controller's QP: ``H`` and the rows ``A`` set up once, cold solves.
+    """DAQP for one controller's QP: ``H`` and the rows ``A`` held, cold solves.
 
-    :class:`daqp.Model` (DAQP's documented workspace) factors ``H`` and forms the rows
-    once; a solve then writes the linear term and the bounds into the arrays the model
-    holds (packed in place: no array is made per solve), updates it and solves. Every
-    solve starts from an empty active set (the sense is reset), as a fresh
+    Every solve starts from an empty active set (``sense`` all zeros), as a fresh
     :func:`daqp.solve` does: a move depends on its own sample only, never on the samples
-    solved before it. Without ``daqp.Model`` (an older DAQP), every solve is a fresh
-    :func:`daqp.solve`.
+    solved before it. How DAQP is reached depends on its version:
+
+    - DAQP 0.11 (whose C structs :func:`_daqp_c` mirrors): its C function
+      ``daqp_quadprog`` (what :func:`daqp.solve` calls) through :mod:`ctypes`, on one
+      buffer that holds ``H``, ``A``, the linear term, the bounds, ``sense`` and the
+      solution; a solve packs the linear term and the bounds into it (one
+      :func:`struct.pack_into`), calls the solver and unpacks the solution. No array is
+      made per solve and no wrapper converts arguments.
+    - another DAQP with :class:`daqp.Model` (its documented workspace): ``H`` factored
+      and ``A`` formed once; a solve writes the linear term and the bounds into the
+      arrays the model holds, updates it and solves.
+    - an older DAQP: a fresh :func:`daqp.solve` per solve.
+
+    Parameters
+    ----------
+    H, A : numpy.ndarray
+        The Hessian ``(n, n)`` and the rows ``(m, n)``.
+    path : str, optional
+        ``"c"``, ``"model"`` or ``"solve"``: which of the three (the first the installed
+        DAQP allows when omitted; the tests choose the others).
+
+    Attributes
+    ----------
+    path : str
+        Which of the three.
     """
 
-    def __init__(self, H: np.ndarray, A: np.ndarray):
+    def __init__(self, H: np.ndarray, A: np.ndarray, path: str | None = None):
         import daqp
 
         n, m = A.shape[1], A.shape[0]
         self.H, self.A = H, A
+        if path is None:
+            path = "c" if _daqp_c() is not None else "model" if hasattr(daqp, "Model") else "solve"
+        self.path = path
+        if path == "c":
+            self._setup_c(n, m)
+            return
         self.f, self.upper, self.lower = np.zeros(n), np.full(m, np.inf), np.full(m, -np.inf)
         self.sense = np.zeros(m, dtype=np.intc)
         self._pack = (struct.Struct(f"{n}d").pack_into, struct.Struct(f"{m}d").pack_into)
-        self.model = daqp.Model() if hasattr(daqp, "Model") else None
+        self.model = daqp.Model() if path == "model" else None
         if self.model is not None:
             try:
                 flag, _ = self.model.setup(H, self.f, A, self.upper, self.lower, self.sense)
@@ -808,10 +835,48 @@ class _Workspace:
             else:
                 self.model.settings = {"primal_tol": TOLERANCE}
 
+    def _setup_c(self, n: int, m: int) -> None:
+        """The buffer, problem, settings and result of ``daqp_quadprog`` (:func:`_daqp_c`).
+
+        The buffer: ``H`` (``n²`` doubles, row major), ``A`` (``m n``), ``x`` (``n``), ``f``
+        (``n``), ``bupper`` and ``blower`` (``m`` each), then ``sense`` (``m`` ints): what a
+        solve writes (``f`` to ``sense``) is contiguous.
+        """
+        import ctypes
+
+        quadprog, defaults, problem, result = _daqp_c()
+        at = {"H": 0, "A": n * n, "x": n * n + m * n}
+        at |= {"f": at["x"] + n, "bupper": at["x"] + 2 * n, "blower": at["x"] + 2 * n + m}
+        at["sense"] = doubles = at["blower"] + m
+        buffer = ctypes.create_string_buffer(8 * doubles + 4 * m)  # zeroed
+        address = ctypes.addressof(buffer)
+        data = np.ndarray((at["x"],), np.float64, buffer=buffer)
+        data[: at["A"]] = np.ravel(self.H)
+        data[at["A"] :] = np.ravel(self.A)
+        pointer = {k: address + 8 * i for k, i in at.items()}
+        settings = (ctypes.c_double * 32)()  # 17 doubles' room in 0.11: more than enough
+        defaults(ctypes.addressof(settings))
+        settings[0] = TOLERANCE  # primal_tol, the first field
+        fields = ("H", "f", "A", "bupper", "blower", "sense")
+        self._problem = problem(n, m, 0, *[pointer[k] for k in fields], None, 0, 0)
+        self._result = result(pointer["x"], None)  # no multipliers
+        self._buffer, self._settings = buffer, settings
+        self._quadprog = quadprog
+        self._args = tuple(map(ctypes.addressof, (self._result, self._problem, settings)))
+        self._pack_c = struct.Struct(f"{n + 2 * m}d{m}i").pack_into
+        self._at, self._zeros = 8 * at["f"], (0,) * m  # where f starts; an empty active set
+        self._x_at, self._unpack = 8 * at["x"], struct.Struct(f"{n}d").unpack_from
+
     def solve(self, f: list[float], upper: list[float], lower: list[float]) -> list | None:
         """``min ½ v'Hv + f'v`` s.t. ``lower <= A v <= upper`` (``None`` if none is found)."""
         if any(map(operator.gt, lower, upper)):
-            return None  # empty rows: an updated model would not see it (a fresh solve does)
+            return None  # empty rows: DAQP would answer with a point (even a NaN)
+        if self.path == "c":
+            self._pack_c(self._buffer, self._at, *f, *upper, *lower, *self._zeros)
+            self._quadprog(*self._args)
+            if self._result.exitflag <= 0:
+                return None  # infeasible (or H not positive definite to DAQP)
+            return list(self._unpack(self._buffer, self._x_at))
         pack_n, pack_m = self._pack  # in place, into the arrays the model reads
         pack_n(self.f, 0, *f)
         pack_m(self.upper, 0, *upper)
@@ -831,6 +896,58 @@ class _Workspace:
         except (ValueError, ArithmeticError, TypeError):
             return None  # a solver's failure is an infeasible sample, never a crash
         return x.tolist() if exitflag > 0 else None
+
+
+#: DAQP versions (``major.minor``) whose C structs :func:`_daqp_c` mirrors.
+DAQP_C_VERSIONS = ("0.11",)
+
+
+@functools.cache
+def _daqp_c() -> tuple | None:
+    """``daqp_quadprog``, ``daqp_default_settings`` and the structs of the installed DAQP.
+
+    ``None`` unless the installed DAQP's version is in :data:`DAQP_C_VERSIONS`: the
+    structs below are those of its ``include/types.h`` and ``include/api.h`` (0.11),
+    which its extension module exports. ``daqp_quadprog(result, problem, settings)``
+    sets up a workspace from ``problem``, solves and frees it: :func:`daqp.solve`.
+    """
+    import ctypes
+    from importlib import metadata
+
+    import daqp
+
+    try:
+        version = metadata.version("daqp")
+    except metadata.PackageNotFoundError:
+        return None
+    if ".".join(version.split(".")[:2]) not in DAQP_C_VERSIONS:
+        return None
+    try:
+        lib = ctypes.PyDLL(daqp.__file__)  # the GIL held: a call of a microsecond
+        quadprog, defaults = lib.daqp_quadprog, lib.daqp_default_settings
+    except (OSError, AttributeError):
+        return None
+    pointer, integer_ = ctypes.c_void_p, ctypes.c_int
+
+    class Problem(ctypes.Structure):  # DAQPProblem
+        _fields_ = [
+            ("n", integer_), ("m", integer_), ("ms", integer_),
+            ("H", pointer), ("f", pointer), ("A", pointer),
+            ("bupper", pointer), ("blower", pointer), ("sense", pointer),
+            ("break_points", pointer), ("nh", integer_), ("problem_type", integer_),
+        ]  # fmt: skip
+
+    class Result(ctypes.Structure):  # DAQPResult
+        _fields_ = [
+            ("x", pointer), ("lam", pointer), ("fval", ctypes.c_double),
+            ("soft_slack", ctypes.c_double), ("exitflag", integer_), ("iter", integer_),
+            ("nodes", integer_), ("solve_time", ctypes.c_double),
+            ("setup_time", ctypes.c_double),
+        ]  # fmt: skip
+
+    quadprog.argtypes, quadprog.restype = (pointer,) * 3, None
+    defaults.argtypes, defaults.restype = (pointer,), None
+    return quadprog, defaults, Problem, Result
 
 
 def _qpsolvers(

@@ -115,25 +115,27 @@ def _kinds(design, ref, loose, tight):
 def _round(kinds, plant_model, dist):
     """One round: every kind once; per kind the step times and statuses.
 
-    ``"qp"`` holds the time of every call of the solver (``ConstrainedMove._qp``)
-    in the tight run: the part of an active step the solver itself takes.
+    ``"qp"`` holds the time of every QP of the tight run (``ConstrainedMove._solve``:
+    the bounds on the moves, the test of the closed form, the solver and the test of its
+    moves): the part of an active step that the constraints add beyond the check.
     """
-    from cascade_ilc.constraints import ConstrainedMove
+    out, qp = {}, []
 
-    out, qp, real = {}, [], ConstrainedMove._qp
+    def timed(solve):
+        def wrapper(*args):
+            start = time.perf_counter()
+            v = solve(*args)
+            qp.append(time.perf_counter() - start)
+            return v
 
-    def timed(self, *args):
-        start = time.perf_counter()
-        v = real(self, *args)
-        qp.append(time.perf_counter() - start)
-        return v
+        return wrapper
 
     for name, make in kinds.items():
-        ConstrainedMove._qp = timed if name == "tight" else real
-        try:
-            out[name] = _timed_campaign(make(), CascadePlant(plant_model), dist)
-        finally:
-            ConstrainedMove._qp = real
+        ctrl = make()
+        if name == "tight":
+            move = ctrl._bounded.move
+            move._solve = timed(move._solve)
+        out[name] = _timed_campaign(ctrl, CascadePlant(plant_model), dist)
     out["qp"] = (np.array(qp), None)
     return out
 

@@ -329,14 +329,15 @@ class ConstrainedMove:
         self._gathers: dict = {}  # columns read by _fixed_part, per padding
         self._margins: dict = {}  # bounds narrowed by a margin, for acting()
         self.status = np.zeros(T + 1, dtype=np.int8)  # of every sample run by step()
-        self._workspace: _Workspace | None = None  # the solver's, set up at the first QP
+        self._workspace: _Workspace | None = None  # DAQP's, set up with the generated code
         self._compiled(self._step_law)
         self._set_fixed(np.zeros((T + 1, self._Pq.shape[0])))
 
     def __getstate__(self) -> dict:
         """Pickled without the generated functions and the solver's workspace."""
         state = dict(self.__dict__)
-        generated = ("check", "step", "sample", "_rhs", "_times_P", "_minus_Hv", "check_source")
+        generated = ("check", "step", "sample", "_solve", "_rhs", "_times_P", "_minus_Hv")
+        generated += ("check_source",)
         for name in (*generated, "_space", "_gathers", "_margins", "_workspace"):
             state.pop(name, None)
         return state
@@ -558,13 +559,74 @@ class ConstrainedMove:
             [q for q in range(side.shape[1]) if np.isfinite(side[:, q]).any()]
             for side in (self._lo, self._hi)
         )
-        self.check_source = "\n".join([*self._sample_source(step_law), *self._qp_source()])
+        source = [*self._sample_source(step_law), *self._qp_source()]
         space = {"move": self, "broken": self._broken, "room": []}
         space |= {"lo_list": self._lo_list, "hi_list": self._hi_list}
+        if self.constraints.solver == "daqp":
+            self._workspace = _Workspace(self.hessian, self._Pq)
+            if self._workspace.path == "c":  # the QP of project() written out (solve)
+                source += self._solve_source(self._workspace)
+                space |= self._workspace.c_names()
+                space |= {s.name: s for s in ConstraintStatus}
+        self.check_source = "\n".join(source)
         exec(compile(self.check_source, "<ConstrainedMove.check>", "exec"), space)
         self.check, self.step, self._space = space["check"], space["step"], space
         self.sample = space["sample"]
         self._rhs, self._times_P, self._minus_Hv = space["rhs"], space["times_P"], space["minus_Hv"]
+        self._solve = space.get("solve", self.project)
+
+    def _solve_source(self, ws: _Workspace) -> list[str]:
+        """Source of ``solve(t, v, dk, p)``: :meth:`project` on DAQP's C API, written out.
+
+        The same steps on locals, without a list or a call but DAQP's: the bounds on
+        ``P v`` (as ``rhs``), the test of the closed form ``v`` against them (as
+        :func:`_meets`, the sides that are infinite at every sample left out), ``-H v`` and
+        the bounds packed into the workspace's buffer, ``daqp_quadprog``, the test of its
+        moves. Rows never have ``lo > hi`` here (both bounds less the same ``x``, rounded
+        monotonically; ``x`` finite), so the check of :meth:`_Workspace.solve` is left out.
+        A quantity or move that is not finite goes to :meth:`project`, an infeasible QP to
+        :meth:`_dropping`, as in :meth:`project`.
+        """
+        rows, M, count = self._form.rows, self.hessian.shape[0], self._Pq.shape[0]
+        moves = ", ".join(f"v{m}" for m in range(M))
+        src = ["def solve(t, v, dk, p):", f"    {moves}, = v", *_reads(rows)]
+        src.append("    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]")
+        src += [
+            f"    x{q} = " + " + ".join([f"fixed[{q}]", *_read_terms(terms)])
+            for q, terms in enumerate(rows)
+        ]
+        total = " + ".join([*(f"x{q}" for q in range(count)), moves.replace(",", " +")])
+        src += [f"    if not ({total}) * 0.0 == 0.0:", "        return move.project(t, v, dk, p)"]
+        src += [f"    l{q} = lo[{q}] - x{q}" for q in range(count)]
+        src += [f"    h{q} = hi[{q}] - x{q}" for q in range(count)]
+        meets = self._meets_source()
+        src += [f"    a{q} = {_row_source(row)}" for q, row in enumerate(self._P_rows)]
+        src += [f"    if {meets}:", "        return None, FREE  # broken by rounding only"]
+        f = [f"-({_row_source(row)})" for row in self._H_rows]
+        his, los = [f"h{q}" for q in range(count)], [f"l{q}" for q in range(count)]
+        packed = ", ".join([*f, *his, *los, *["0"] * count])  # sense 0: an empty active set
+        src += [f"    pack(buffer, {ws._at}, {packed})", "    quadprog(*arguments)"]
+        src.append("    if result.exitflag > 0:")
+        src.append(f"        {moves}, = unpack(buffer, {ws._x_at})")
+        src += [f"        a{q} = {_row_source(row)}" for q, row in enumerate(self._P_rows)]
+        src += [f"        if {meets}:", f"            return [{moves}], SOLVED"]
+        src.append(f"    return move._dropping(v, [{', '.join(los)}], [{', '.join(his)}])")
+        return src
+
+    def _meets_source(self) -> str:
+        """:func:`_meets` of ``a_q`` against ``l_q``, ``h_q`` as one expression (source).
+
+        Per side ``x <= hi or x - hi <= tol (1 + |hi|)``: with ``lo <= x`` implying the
+        tolerance test, the same as :func:`_meets`; sides infinite at every sample always
+        hold and are left out.
+        """
+        tol, (lower, upper), tests = repr(10 * TOLERANCE), self._sides, []
+        for q in range(self._Pq.shape[0]):
+            if q in lower:
+                tests.append(f"(l{q} <= a{q} or l{q} - a{q} <= {tol} * (1.0 + abs(l{q})))")
+            if q in upper:
+                tests.append(f"(a{q} <= h{q} or a{q} - h{q} <= {tol} * (1.0 + abs(h{q})))")
+        return " and ".join(tests) or "True"
 
     def _sample_source(self, step_law: StepLaw) -> list[str]:
         """Source of ``check``, ``step`` and ``sample`` (:meth:`_compiled`)."""
@@ -614,30 +676,27 @@ class ConstrainedMove:
     def _qp_source(self) -> list[str]:
         """Source of ``rhs``, ``times_P`` and ``minus_Hv`` (:meth:`_compiled`).
 
-        ``rhs(t, dk, p)`` gives ``lo - x`` and ``hi - x``, ``x`` every quantity when
-        ``v = 0``, and whether every ``x`` is finite.
+        ``rhs(t, v, dk, p)`` gives ``lo - x`` and ``hi - x``, ``x`` every quantity when
+        ``v = 0``, then ``P v`` and whether every ``x`` and ``v`` is finite.
         """
-        rows = self._form.rows
-        src = ["def rhs(t, dk, p):", *_reads(rows)]
+        rows, M = self._form.rows, self.hessian.shape[0]
+        moves = ", ".join(f"v{m}" for m in range(M))
+        src = ["def rhs(t, v, dk, p):", f"    {moves}, = v", *_reads(rows)]
         src.append("    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]")
         src += [
             f"    x{q} = " + " + ".join([f"fixed[{q}]", *_read_terms(terms)])
             for q, terms in enumerate(rows)
         ]
-        total = " + ".join(f"x{q}" for q in range(len(rows))) or "0.0"
+        total = " + ".join([*(f"x{q}" for q in range(len(rows))), moves.replace(",", " +")])
         src.append(f"    finite = ({total}) * 0.0 == 0.0  # False if one is inf or NaN")
         for side in ("lo", "hi"):
             src.append(
                 f"    {side} = [" + ", ".join(f"{side}[{q}] - x{q}" for q in range(len(rows))) + "]"
             )
-        src.append("    return lo, hi, finite")
-        moves = ", ".join(f"v{m}" for m in range(self.hessian.shape[0]))
+        src.append("    return lo, hi, [" + ", ".join(map(_row_source, self._P_rows)) + "], finite")
         for name, matrix, sign in (("times_P", self._P_rows, ""), ("minus_Hv", self._H_rows, "-")):
             src += [f"def {name}(v):", f"    {moves}, = v", "    return ["]
-            src += [
-                f"        {sign}(" + (" + ".join(_moves_terms(row)) or "0.0") + "),"
-                for row in matrix
-            ]
+            src += [f"        {sign}({_row_source(row)})," for row in matrix]
             src.append("    ]")
         return src
 
@@ -694,13 +753,13 @@ class ConstrainedMove:
             once bounds were dropped) or must be clipped (``CLIPPED``); otherwise the
             QP's moves.
         """
-        if not all(map(math.isfinite, v_star)):
-            return None, ConstraintStatus.CLIPPED  # no QP on an overflowed optimum
-        lo, hi, finite = self._rhs(t, dk, p)  # lo <= P v <= hi
-        if not finite:  # a quantity that overflowed is not bounded
-            lo = [b if math.isfinite(b) else -math.inf for b in lo]
-            hi = [b if math.isfinite(b) else math.inf for b in hi]
-        if _meets(self._times_P(v_star), lo, hi):
+        lo, hi, at, finite = self._rhs(t, v_star, dk, p)  # lo <= P v <= hi, at = P v*
+        if not finite:
+            if not all(map(math.isfinite, v_star)):
+                return None, ConstraintStatus.CLIPPED  # no QP on an overflowed optimum
+            lo = [b if math.isfinite(b) else -math.inf for b in lo]  # a quantity that
+            hi = [b if math.isfinite(b) else math.inf for b in hi]  # overflowed: unbounded
+        if _meets(at, lo, hi):
             return None, ConstraintStatus.FREE  # check() saw a bound broken by rounding only
         v = self._qp(v_star, lo, hi)  # a bound broken: one QP
         if v is not None:
@@ -720,7 +779,7 @@ class ConstrainedMove:
             return u_free
         if free is not None:
             free[t] = u_free
-        v, status = self.project(t, v_star, dk, p)
+        v, status = self._solve(t, v_star, dk, p)  # project(), written out where it can be
         self.status[t] = status
         if status == ConstraintStatus.CLIPPED:
             return self.clip(t, u_free)
@@ -748,8 +807,6 @@ class ConstrainedMove:
         """``min ½ v'Hv - v'H v*`` s.t. ``lo <= P v <= hi``; ``None`` if infeasible."""
         f = self._minus_Hv(v_star)
         if self.constraints.solver == "daqp":
-            if self._workspace is None:
-                self._workspace = _Workspace(self.hessian, self._Pq)
             v = self._workspace.solve(f, hi, lo)
         else:
             v = _qpsolvers(self.constraints.solver, self.hessian, f, self._Pq, hi, lo)
@@ -867,6 +924,11 @@ class _Workspace:
         self._at, self._zeros = 8 * at["f"], (0,) * m  # where f starts; an empty active set
         self._x_at, self._unpack = 8 * at["x"], struct.Struct(f"{n}d").unpack_from
 
+    def c_names(self) -> dict:
+        """What :meth:`ConstrainedMove._solve_source` reads of the ``"c"`` path, by name."""
+        names = {"buffer": self._buffer, "pack": self._pack_c, "unpack": self._unpack}
+        return names | {"quadprog": self._quadprog, "arguments": self._args, "result": self._result}
+
     def solve(self, f: list[float], upper: list[float], lower: list[float]) -> list | None:
         """``min ½ v'Hv + f'v`` s.t. ``lower <= A v <= upper`` (``None`` if none is found)."""
         if any(map(operator.gt, lower, upper)):
@@ -981,6 +1043,11 @@ def _reads(forms: tuple) -> list[str]:
 def _moves_terms(row: tuple) -> list[str]:
     """Source of ``a_0 v0 + a_1 v1 + ...`` (zero coefficients left out)."""
     return [_term(a, f"v{m}") for m, a in enumerate(row) if a]
+
+
+def _row_source(row: tuple) -> str:
+    """Source of one row of a matrix times the moves, ``0.0`` for a zero row."""
+    return " + ".join(_moves_terms(row)) or "0.0"
 
 
 def _read(row: int, offset: int) -> str:

@@ -7,6 +7,8 @@ controller's input must match it. Saturation and anti-windup (applied-input feed
 are tested here too: they are the actuator's side of the same limits.
 """
 
+import math
+
 import numpy as np
 import pytest
 import quadprog
@@ -1000,11 +1002,14 @@ class TestWorkspace:
 
     The reference is :func:`daqp.solve` called afresh with an empty active set (``sense``
     all zeros): the call every QP of a constrained step made before the workspace. Each
-    way of reaching DAQP is checked: ``"c"`` (its C API through ctypes, DAQP 0.11),
+    way of reaching DAQP is checked: ``"c"`` (its C API through ctypes, DAQP 0.11.0),
     ``"model"`` (``daqp.Model``) and ``"solve"`` (a fresh ``daqp.solve``, older DAQP).
     """
 
-    PATHS = ("c", "model", "solve")
+    C_API = pytest.mark.skipif(
+        constraints_module._daqp_c() is None, reason="not a DAQP whose C structs are mirrored"
+    )
+    PATHS = (pytest.param("c", marks=C_API), "model", "solve")
 
     @staticmethod
     def problems(seed, count=25):
@@ -1037,13 +1042,13 @@ class TestWorkspace:
         )
         return x if flag > 0 else None
 
+    @C_API
     def test_the_installed_daqp_is_called_directly(self):
-        # DAQP 0.11 is what pyproject.toml's dev environment installs: its C API is used
-        from importlib import metadata
-
-        assert metadata.version("daqp").startswith("0.11.")
+        # a DAQP whose structs are mirrored (0.11.0, this repository's environment) is
+        # called through its C API, unasked
         ws = constraints_module._Workspace(np.eye(2), np.eye(2))
         assert ws.path == "c"
+        np.testing.assert_allclose(ws.solve([-2.0, 0.0], [1.0, 1.0], [-1.0, -1.0]), [1.0, 0.0])
 
     @pytest.mark.parametrize("path", PATHS)
     @pytest.mark.parametrize("seed", range(12))
@@ -1098,7 +1103,7 @@ class TestWorkspace:
         assert ws.solve([0.0, 0.0], [1.0, 1.0], [-1.0, -1.0]) is None
 
     def test_other_daqp_versions_fall_back(self, monkeypatch):
-        # the C structs mirrored are DAQP 0.11's: another version goes through
+        # the C structs mirrored are DAQP 0.11.0's: another version goes through
         # daqp.Model, and a DAQP without it (before 0.11) through daqp.solve
         from importlib import metadata
 
@@ -1114,8 +1119,10 @@ class TestWorkspace:
         finally:
             monkeypatch.undo()
             constraints_module._daqp_c.cache_clear()
-        assert constraints_module._daqp_c() is not None
+        installed = metadata.version("daqp") in constraints_module.DAQP_C_VERSIONS
+        assert (constraints_module._daqp_c() is not None) == installed  # as before
 
+    @C_API
     @pytest.mark.parametrize("path", ["model", "solve"])
     def test_controllers_equal_on_every_path(self, path, monkeypatch):
         # a constrained run whose QPs go through the fallback equals the one through
@@ -1209,6 +1216,56 @@ class TestGeneratedStep:
             else:
                 assert got == (u_free if v is None else u0 + v[0])
         assert {ConstraintStatus.FREE, ConstraintStatus.SOLVED} <= statuses
+
+    @pytest.mark.parametrize("S", [2, 3])
+    def test_generated_solve_equals_project(self, S):
+        # ConstrainedMove._solve (project() on DAQP's C API, generated) against project()
+        # itself, bit for bit: random moves and increments around tight and unreachable
+        # bounds give every status, the closed form rounding-only broken included
+
+        d = design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0) if S == 2 else chain3_design()
+        T, pad = 30, 12
+        t = np.arange(T + 1)
+        far = np.where(t % 7 == 3, -50.0, 0.4)  # unreachable at some samples: dropped
+        outputs = {1: Bounds(upper=far)} if S == 2 else {1: Bounds(upper=far), 2: Bounds(-0.5)}
+        lower = np.select([t % 9 == 4, t % 9 == 5], [-3.0, 2.0], -1.0)  # u from <= -2 to
+        upper = np.select([t % 9 == 4, t % 9 == 5], [-2.0, 3.0], 1.0)  # >= 2 in one sample:
+        cons = Constraints(  # the rate bound dropped, or u clipped
+            u=Bounds(lower, upper), rate=Bounds(-0.5, 0.5), outputs=outputs, horizon=3
+        )
+        move = constraints_module.ConstrainedMove(cons, d, T, tuple(range(S)), u_row=S)
+        if constraints_module._daqp_c() is not None:  # the generated one, else project()
+            assert move._solve.__name__ == "solve" and "def solve(" in move.check_source
+        rng = np.random.default_rng(S)
+        prev = rng.normal(scale=0.3, size=(S + 1, pad + T + 1))
+        move.load(prev, pad)
+        statuses = set()
+        for t in range(T + 1):
+            for scale in (0.05, 1.0, 5.0):
+                cur = prev + rng.normal(scale=0.05, size=prev.shape)
+                dk = (cur - prev).tolist()
+                v_star = rng.normal(scale=scale, size=d.law.M).tolist()
+                want = move.project(t, v_star, dk, pad + t)
+                assert move._solve(t, v_star, dk, pad + t) == want
+                statuses.add(want[1])
+                x = move._rhs(t, v_star, dk, pad + t)
+                if want[1] == ConstraintStatus.SOLVED:  # and at the bound found
+                    v_star = [a + 1e-12 for a in want[0]]  # broken by rounding at most
+                    want = move.project(t, v_star, dk, pad + t)
+                    assert move._solve(t, v_star, dk, pad + t) == want
+                    statuses.add(want[1])
+                assert x[3]  # every quantity finite
+        assert statuses == set(ConstraintStatus), statuses
+        inf = [math.inf] + [0.0] * (d.law.M - 1)  # not finite: project() decides (CLIPPED)
+        got = move._solve(0, inf, dk, pad)
+        assert got == move.project(0, inf, dk, pad) == (None, ConstraintStatus.CLIPPED)
+
+    def test_generated_solve_only_for_daqp(self):
+        # another solver (qpsolvers) keeps project() itself, and no DAQP workspace
+        cons = Constraints(u=Bounds(-1.0, 1.0), solver="quadprog")
+        move = constraints_module.ConstrainedMove(cons, paper_design(), 10)
+        assert move._solve == move.project and move._workspace is None
+        assert "def solve(" not in move.check_source
 
     def test_copies_run_on_their_own(self):
         # deepcopy (ensembles) and pickle give a controller whose generated step and

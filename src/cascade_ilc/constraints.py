@@ -16,8 +16,9 @@ The cost (28) in ``v`` is ``½ v'Hv - v'H v*`` plus a constant, ``H`` the law's
 Hessian and ``v*`` its unconstrained minimizer (:class:`~cascade_ilc.law.CollapsedLaw`),
 so a constrained sample solves ``min ½ (v - v*)' H (v - v*)`` subject to
 ``lo <= P v <= hi`` (one row per bounded quantity): a dense QP of ``M`` variables,
-solved by an exact active-set solver (DAQP by default, called directly through a
-workspace that holds ``H`` factored and ``P`` formed; any other through :mod:`qpsolvers`).
+solved by an exact active-set solver (DAQP by default, called directly: through its C
+API on a buffer that holds ``H`` and ``P``, or its own workspace, ``_Workspace``; any
+other through :mod:`qpsolvers`).
 When ``v*`` is feasible the solver is not called and the closed-form move is applied
 unchanged. Everything that depends only on the design and horizon is built once
 (:class:`ConstrainedMove`), so that checking the bounds costs a sample a few float sums
@@ -77,6 +78,9 @@ class ConstraintStatus(enum.IntEnum):
     OUTPUTS_DROPPED = 2
     RATE_DROPPED = 3
     CLIPPED = 4
+
+
+_CLIPPED = ConstraintStatus.CLIPPED  # read per active sample: a global, not the enum's lookup
 
 
 def _bound(name: str, value: Any, default: float) -> np.ndarray:
@@ -551,8 +555,10 @@ class ConstrainedMove:
         that are finite somewhere compared, they cost a fraction of the loops of
         :meth:`feasible` (which they equal up to the order of the additions; tested). A
         quantity that is not finite still breaks its bound (``not x <= hi`` holds for a
-        NaN). Beside them: ``rhs(t, dk, p)``, the QP's bounds on ``P v``, ``P v`` and
-        ``-H v`` (:meth:`_qp_source`).
+        NaN). Beside them: ``rhs(t, v, dk, p)``, the QP's bounds on ``P v`` (and ``P v``),
+        ``P v`` and ``-H v`` (:meth:`_qp_source`); with DAQP's C API, ``solve(t, v, dk,
+        p)``, :meth:`project` written out (:meth:`_solve_source`), else :meth:`project`
+        itself, as ``_solve``.
         """
         # the quantities with a finite lower (upper) bound at some sample: the sides compared
         self._sides = tuple(
@@ -781,7 +787,7 @@ class ConstrainedMove:
             free[t] = u_free
         v, status = self._solve(t, v_star, dk, p)  # project(), written out where it can be
         self.status[t] = status
-        if status == ConstraintStatus.CLIPPED:
+        if status == _CLIPPED:
             return self.clip(t, u_free)
         return u_free if v is None else u0 + v[0]
 
@@ -842,7 +848,7 @@ class _Workspace:
     :func:`daqp.solve` does: a move depends on its own sample only, never on the samples
     solved before it. How DAQP is reached depends on its version:
 
-    - DAQP 0.11 (whose C structs :func:`_daqp_c` mirrors): its C function
+    - DAQP 0.11.0 (whose C structs :func:`_daqp_c` mirrors): its C function
       ``daqp_quadprog`` (what :func:`daqp.solve` calls) through :mod:`ctypes`, on one
       buffer that holds ``H``, ``A``, the linear term, the bounds, ``sense`` and the
       solution; a solve packs the linear term and the bounds into it (one
@@ -911,7 +917,7 @@ class _Workspace:
         data[: at["A"]] = np.ravel(self.H)
         data[at["A"] :] = np.ravel(self.A)
         pointer = {k: address + 8 * i for k, i in at.items()}
-        settings = (ctypes.c_double * 32)()  # 17 doubles' room in 0.11: more than enough
+        settings = (ctypes.c_double * 32)()  # 0.11.0's take 17 doubles (136 bytes)
         defaults(ctypes.addressof(settings))
         settings[0] = TOLERANCE  # primal_tol, the first field
         fields = ("H", "f", "A", "bupper", "blower", "sense")
@@ -926,7 +932,8 @@ class _Workspace:
 
     def c_names(self) -> dict:
         """What :meth:`ConstrainedMove._solve_source` reads of the ``"c"`` path, by name."""
-        names = {"buffer": self._buffer, "pack": self._pack_c, "unpack": self._unpack}
+        names = {"workspace": self, "buffer": self._buffer, "pack": self._pack_c}  # kept alive
+        names["unpack"] = self._unpack
         return names | {"quadprog": self._quadprog, "arguments": self._args, "result": self._result}
 
     def solve(self, f: list[float], upper: list[float], lower: list[float]) -> list | None:
@@ -960,8 +967,9 @@ class _Workspace:
         return x.tolist() if exitflag > 0 else None
 
 
-#: DAQP versions (``major.minor``) whose C structs :func:`_daqp_c` mirrors.
-DAQP_C_VERSIONS = ("0.11",)
+#: DAQP versions whose C structs :func:`_daqp_c` mirrors (checked against the headers and
+#: the compiled extension of each: a struct that grew would be written past its end).
+DAQP_C_VERSIONS = ("0.11.0",)
 
 
 @functools.cache
@@ -969,9 +977,13 @@ def _daqp_c() -> tuple | None:
     """``daqp_quadprog``, ``daqp_default_settings`` and the structs of the installed DAQP.
 
     ``None`` unless the installed DAQP's version is in :data:`DAQP_C_VERSIONS`: the
-    structs below are those of its ``include/types.h`` and ``include/api.h`` (0.11),
-    which its extension module exports. ``daqp_quadprog(result, problem, settings)``
-    sets up a workspace from ``problem``, solves and frees it: :func:`daqp.solve`.
+    structs below are ``DAQPProblem`` of its ``include/types.h`` and ``DAQPResult`` of
+    its ``include/api.h``, and the offsets agree with the compiled extension (which
+    exports the C API): ``daqp_quadprog`` writes the exit flag at byte 32 of the
+    result and the setup time at 56, ``daqp_avi`` sets ``problem_type`` at byte 76 of
+    the problem, ``allocate_daqp_settings`` allocates 136 bytes of settings, whose
+    first field is ``primal_tol``. ``daqp_quadprog(result, problem, settings)`` sets a
+    workspace up from ``problem``, solves and frees it: what :func:`daqp.solve` calls.
     """
     import ctypes
     from importlib import metadata
@@ -982,7 +994,7 @@ def _daqp_c() -> tuple | None:
         version = metadata.version("daqp")
     except metadata.PackageNotFoundError:
         return None
-    if ".".join(version.split(".")[:2]) not in DAQP_C_VERSIONS:
+    if version not in DAQP_C_VERSIONS:
         return None
     try:
         lib = ctypes.PyDLL(daqp.__file__)  # the GIL held: a call of a microsecond

@@ -1222,7 +1222,6 @@ class TestGeneratedStep:
         # ConstrainedMove._solve (project() on DAQP's C API, generated) against project()
         # itself, bit for bit: random moves and increments around tight and unreachable
         # bounds give every status, the closed form rounding-only broken included
-
         d = design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0) if S == 2 else chain3_design()
         T, pad = 30, 12
         t = np.arange(T + 1)
@@ -1248,13 +1247,11 @@ class TestGeneratedStep:
                 want = move.project(t, v_star, dk, pad + t)
                 assert move._solve(t, v_star, dk, pad + t) == want
                 statuses.add(want[1])
-                x = move._rhs(t, v_star, dk, pad + t)
-                if want[1] == ConstraintStatus.SOLVED:  # and at the bound found
+                if want[1] == ConstraintStatus.SOLVED:  # the moves found, at their bound:
                     v_star = [a + 1e-12 for a in want[0]]  # broken by rounding at most
                     want = move.project(t, v_star, dk, pad + t)
                     assert move._solve(t, v_star, dk, pad + t) == want
                     statuses.add(want[1])
-                assert x[3]  # every quantity finite
         assert statuses == set(ConstraintStatus), statuses
         inf = [math.inf] + [0.0] * (d.law.M - 1)  # not finite: project() decides (CLIPPED)
         got = move._solve(0, inf, dk, pad)

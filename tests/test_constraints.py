@@ -7,6 +7,8 @@ controller's input must match it. Saturation and anti-windup (applied-input feed
 are tested here too: they are the actuator's side of the same limits.
 """
 
+import math
+
 import numpy as np
 import pytest
 import quadprog
@@ -996,11 +998,18 @@ class TestWholeBatch:
 
 
 class TestWorkspace:
-    """The persistent DAQP workspace (``constraints._Workspace``) against a fresh solve.
+    """DAQP behind a controller's QP (``constraints._Workspace``) against a fresh solve.
 
     The reference is :func:`daqp.solve` called afresh with an empty active set (``sense``
-    all zeros): the call every QP of a constrained step made before the workspace.
+    all zeros): the call every QP of a constrained step made before the workspace. Each
+    way of reaching DAQP is checked: ``"c"`` (its C API through ctypes, DAQP 0.11.0),
+    ``"model"`` (``daqp.Model``) and ``"solve"`` (a fresh ``daqp.solve``, older DAQP).
     """
+
+    C_API = pytest.mark.skipif(
+        constraints_module._daqp_c() is None, reason="not a DAQP whose C structs are mirrored"
+    )
+    PATHS = (pytest.param("c", marks=C_API), "model", "solve")
 
     @staticmethod
     def problems(seed, count=25):
@@ -1033,31 +1042,37 @@ class TestWorkspace:
         )
         return x if flag > 0 else None
 
+    @C_API
+    def test_the_installed_daqp_is_called_directly(self):
+        # a DAQP whose structs are mirrored (0.11.0, this repository's environment) is
+        # called through its C API, unasked
+        ws = constraints_module._Workspace(np.eye(2), np.eye(2))
+        assert ws.path == "c"
+        np.testing.assert_allclose(ws.solve([-2.0, 0.0], [1.0, 1.0], [-1.0, -1.0]), [1.0, 0.0])
+
+    @pytest.mark.parametrize("path", PATHS)
     @pytest.mark.parametrize("seed", range(12))
-    def test_same_as_a_cold_solve_on_random_qps(self, seed):
+    def test_same_as_a_cold_solve_on_random_qps(self, seed, path):
         H, A, problems = self.problems(seed)
-        ws = constraints_module._Workspace(H, A)
-        assert ws.model is not None  # the installed DAQP has its workspace
-        fallback = constraints_module._Workspace(H, A)
-        fallback.model = None  # the older-DAQP path: a fresh daqp.solve per call
+        ws = constraints_module._Workspace(H, A, path)
         outcomes = set()
         for f, lo, hi in problems:  # lower <= upper (a ConstrainedMove's rows always are)
             want = self.cold(H, A, f, lo, hi)
-            for got in (ws.solve(f.tolist(), hi.tolist(), lo.tolist()),
-                        fallback.solve(f.tolist(), hi.tolist(), lo.tolist())):  # fmt: skip
-                assert (got is None) == (want is None)
-                if want is not None:
-                    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+            got = ws.solve(f.tolist(), hi.tolist(), lo.tolist())
+            assert (got is None) == (want is None)
+            if want is not None:
+                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
             outcomes.add(want is None)
         assert outcomes == {True, False} or A.shape[0] <= A.shape[1]  # m > n: both seen
 
-    def test_a_solve_does_not_depend_on_the_ones_before(self):
+    @pytest.mark.parametrize("path", PATHS)
+    def test_a_solve_does_not_depend_on_the_ones_before(self, path):
         # cold starts: the same problems solved in reverse order give the same moves, bit
         # for bit, whatever the workspace solved before (a warm start would carry its
         # active set over)
         H, A, problems = self.problems(4, count=40)  # 8 rows, 3 moves: both outcomes
-        forward = constraints_module._Workspace(H, A)
-        backward = constraints_module._Workspace(H, A)
+        forward = constraints_module._Workspace(H, A, path)
+        backward = constraints_module._Workspace(H, A, path)
         one = [forward.solve(f.tolist(), hi.tolist(), lo.tolist()) for f, lo, hi in problems]
         other = [
             backward.solve(f.tolist(), hi.tolist(), lo.tolist()) for f, lo, hi in problems[::-1]
@@ -1065,19 +1080,81 @@ class TestWorkspace:
         assert one == other
         assert any(v is None for v in one) and any(v is not None for v in one)
 
-    def test_infeasible_and_degenerate_bounds(self):
+    @pytest.mark.parametrize("path", PATHS)
+    def test_infeasible_and_degenerate_bounds(self, path):
         # lower == upper on every row (an equality): the QP's answer is A^-1 b exactly
         H, A = np.array([[2.0, 0.5], [0.5, 1.0]]), np.array([[1.0, 0.0], [1.0, 1.0]])
-        ws = constraints_module._Workspace(H, A)
+        ws = constraints_module._Workspace(H, A, path)
         v = ws.solve([1.0, -3.0], [0.5, 2.0], [0.5, 2.0])
         np.testing.assert_allclose(v, [0.5, 1.5], rtol=1e-12)  # v0 = 0.5, v0 + v1 = 2
-        # lower > upper: None (an updated daqp.Model would answer with a point, even a NaN)
+        # lower > upper: None (DAQP itself answers [0.5, 1.5] here, as if the row were
+        # an equality at its upper bound)
         assert ws.solve([1.0, -3.0], [0.5, 2.0], [0.6, 2.0]) is None
-        # rows that contradict each other: v0 >= 1 and v0 + v1 <= -5 with... v1 free: feasible
+        # v0 >= 1 and v0 + v1 <= -5: feasible (v1 <= -6)
         assert ws.solve([0.0, 0.0], [np.inf, -5.0], [1.0, -np.inf]) is not None
-        # the same rows twice with disjoint ranges: infeasible, reported, no exception
-        twice = constraints_module._Workspace(H, np.vstack([A[:1], A[:1]]))
+        # the same row twice with disjoint ranges: infeasible, reported, no exception
+        twice = constraints_module._Workspace(H, np.vstack([A[:1], A[:1]]), path)
         assert twice.solve([0.0, 0.0], [1.0, 3.0], [0.0, 2.0]) is None
+
+    @pytest.mark.parametrize("path", PATHS)
+    def test_hessian_not_positive_definite_is_no_solution(self, path):
+        # H indefinite: DAQP's setup fails (its Cholesky factor), every solve says None
+        ws = constraints_module._Workspace(np.diag([1.0, -1.0]), np.eye(2), path)
+        assert ws.solve([0.0, 0.0], [1.0, 1.0], [-1.0, -1.0]) is None
+
+    def test_other_daqp_versions_fall_back(self, monkeypatch):
+        # the C structs mirrored are DAQP 0.11.0's: another version goes through
+        # daqp.Model, and a DAQP without it (before 0.11) through daqp.solve
+        from importlib import metadata
+
+        import daqp
+
+        constraints_module._daqp_c.cache_clear()
+        monkeypatch.setattr(metadata, "version", lambda name: "0.12.0")
+        try:
+            assert constraints_module._daqp_c() is None
+            assert constraints_module._Workspace(np.eye(2), np.eye(2)).path == "model"
+            monkeypatch.delattr(daqp, "Model")
+            assert constraints_module._Workspace(np.eye(2), np.eye(2)).path == "solve"
+        finally:
+            monkeypatch.undo()
+            constraints_module._daqp_c.cache_clear()
+        installed = metadata.version("daqp") in constraints_module.DAQP_C_VERSIONS
+        assert (constraints_module._daqp_c() is not None) == installed  # as before
+
+    @C_API
+    @pytest.mark.parametrize("path", ["model", "solve"])
+    def test_controllers_equal_on_every_path(self, path, monkeypatch):
+        # a constrained run whose QPs go through the fallback equals the one through
+        # the C API to 1e-9, status for status: active u, rate and y1 bounds (SOLVED),
+        # and an unreachable y1 bound in later samples (OUTPUTS_DROPPED)
+        import daqp
+
+        T = 60
+        ref = PAPER.reference[60 : 60 + T + 1]
+        upper = np.where(np.arange(T + 1) < 45, 35.0, -1e3)  # unreachable from t = 45
+        cons = Constraints(
+            u=Bounds(-3.0, 13.0), rate=Bounds(-2.5, 2.5), outputs={1: Bounds(upper=upper)}
+        )
+        dist = Disturbances.draw(PAPER.disturbances, 3, T, seed=2)
+
+        def run():
+            ctrl = IntegratedController(paper_design(), ref, constraints=cons)
+            res = simulate(ctrl, CascadePlant(PAPER.plant), dist, engine="python")
+            return res, ctrl._bounded.move._workspace.path
+
+        direct, used = run()
+        assert used == "c"
+        monkeypatch.setattr(constraints_module, "_daqp_c", lambda: None)
+        if path == "solve":
+            monkeypatch.delattr(daqp, "Model")
+        other, used = run()
+        assert used == path
+        status = direct.constraint_status
+        assert np.any(status == ConstraintStatus.SOLVED)
+        assert np.any(status == ConstraintStatus.OUTPUTS_DROPPED)
+        np.testing.assert_array_equal(other.constraint_status, status)
+        assert np.max(np.abs(other.u - direct.u)) <= 1e-9 * np.max(np.abs(direct.u))
 
     def test_equal_input_bounds_pin_u(self):
         # Bounds(c, c) on u (a degenerate box): with horizon M, u(t..t+M-1) = c fixes every
@@ -1139,6 +1216,53 @@ class TestGeneratedStep:
             else:
                 assert got == (u_free if v is None else u0 + v[0])
         assert {ConstraintStatus.FREE, ConstraintStatus.SOLVED} <= statuses
+
+    @pytest.mark.parametrize("S", [2, 3])
+    def test_generated_solve_equals_project(self, S):
+        # ConstrainedMove._solve (project() on DAQP's C API, generated) against project()
+        # itself, bit for bit: random moves and increments around tight and unreachable
+        # bounds give every status, the closed form rounding-only broken included
+        d = design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0) if S == 2 else chain3_design()
+        T, pad = 30, 12
+        t = np.arange(T + 1)
+        far = np.where(t % 7 == 3, -50.0, 0.4)  # unreachable at some samples: dropped
+        outputs = {1: Bounds(upper=far)} if S == 2 else {1: Bounds(upper=far), 2: Bounds(-0.5)}
+        lower = np.select([t % 9 == 4, t % 9 == 5], [-3.0, 2.0], -1.0)  # u from <= -2 to
+        upper = np.select([t % 9 == 4, t % 9 == 5], [-2.0, 3.0], 1.0)  # >= 2 in one sample:
+        cons = Constraints(  # the rate bound dropped, or u clipped
+            u=Bounds(lower, upper), rate=Bounds(-0.5, 0.5), outputs=outputs, horizon=3
+        )
+        move = constraints_module.ConstrainedMove(cons, d, T, tuple(range(S)), u_row=S)
+        if constraints_module._daqp_c() is not None:  # the generated one, else project()
+            assert move._solve.__name__ == "solve" and "def solve(" in move.check_source
+        rng = np.random.default_rng(S)
+        prev = rng.normal(scale=0.3, size=(S + 1, pad + T + 1))
+        move.load(prev, pad)
+        statuses = set()
+        for t in range(T + 1):
+            for scale in (0.05, 1.0, 5.0):
+                cur = prev + rng.normal(scale=0.05, size=prev.shape)
+                dk = (cur - prev).tolist()
+                v_star = rng.normal(scale=scale, size=d.law.M).tolist()
+                want = move.project(t, v_star, dk, pad + t)
+                assert move._solve(t, v_star, dk, pad + t) == want
+                statuses.add(want[1])
+                if want[1] == ConstraintStatus.SOLVED:  # the moves found, at their bound:
+                    v_star = [a + 1e-12 for a in want[0]]  # broken by rounding at most
+                    want = move.project(t, v_star, dk, pad + t)
+                    assert move._solve(t, v_star, dk, pad + t) == want
+                    statuses.add(want[1])
+        assert statuses == set(ConstraintStatus), statuses
+        inf = [math.inf] + [0.0] * (d.law.M - 1)  # not finite: project() decides (CLIPPED)
+        got = move._solve(0, inf, dk, pad)
+        assert got == move.project(0, inf, dk, pad) == (None, ConstraintStatus.CLIPPED)
+
+    def test_generated_solve_only_for_daqp(self):
+        # another solver (qpsolvers) keeps project() itself, and no DAQP workspace
+        cons = Constraints(u=Bounds(-1.0, 1.0), solver="quadprog")
+        move = constraints_module.ConstrainedMove(cons, paper_design(), 10)
+        assert move._solve == move.project and move._workspace is None
+        assert "def solve(" not in move.check_source
 
     def test_copies_run_on_their_own(self):
         # deepcopy (ensembles) and pickle give a controller whose generated step and

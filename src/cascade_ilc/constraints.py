@@ -16,8 +16,9 @@ The cost (28) in ``v`` is ``½ v'Hv - v'H v*`` plus a constant, ``H`` the law's
 Hessian and ``v*`` its unconstrained minimizer (:class:`~cascade_ilc.law.CollapsedLaw`),
 so a constrained sample solves ``min ½ (v - v*)' H (v - v*)`` subject to
 ``lo <= P v <= hi`` (one row per bounded quantity): a dense QP of ``M`` variables,
-solved by an exact active-set solver (DAQP by default, called directly through a
-workspace that holds ``H`` factored and ``P`` formed; any other through :mod:`qpsolvers`).
+solved by an exact active-set solver (DAQP by default, called directly: through its C
+API on a buffer that holds ``H`` and ``P``, or its own workspace, ``_Workspace``; any
+other through :mod:`qpsolvers`).
 When ``v*`` is feasible the solver is not called and the closed-form move is applied
 unchanged. Everything that depends only on the design and horizon is built once
 (:class:`ConstrainedMove`), so that checking the bounds costs a sample a few float sums
@@ -34,6 +35,7 @@ the horizon are infeasible, the closed-form ``u(t)`` is clipped to its bounds at
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import operator
 import struct
@@ -76,6 +78,9 @@ class ConstraintStatus(enum.IntEnum):
     OUTPUTS_DROPPED = 2
     RATE_DROPPED = 3
     CLIPPED = 4
+
+
+_CLIPPED = ConstraintStatus.CLIPPED  # read per active sample: a global, not the enum's lookup
 
 
 def _bound(name: str, value: Any, default: float) -> np.ndarray:
@@ -328,14 +333,15 @@ class ConstrainedMove:
         self._gathers: dict = {}  # columns read by _fixed_part, per padding
         self._margins: dict = {}  # bounds narrowed by a margin, for acting()
         self.status = np.zeros(T + 1, dtype=np.int8)  # of every sample run by step()
-        self._workspace: _Workspace | None = None  # the solver's, set up at the first QP
+        self._workspace: _Workspace | None = None  # DAQP's, set up with the generated code
         self._compiled(self._step_law)
         self._set_fixed(np.zeros((T + 1, self._Pq.shape[0])))
 
     def __getstate__(self) -> dict:
         """Pickled without the generated functions and the solver's workspace."""
         state = dict(self.__dict__)
-        generated = ("check", "step", "sample", "_rhs", "_times_P", "_minus_Hv", "check_source")
+        generated = ("check", "step", "sample", "_solve", "_rhs", "_times_P", "_minus_Hv")
+        generated += ("check_source",)
         for name in (*generated, "_space", "_gathers", "_margins", "_workspace"):
             state.pop(name, None)
         return state
@@ -549,21 +555,84 @@ class ConstrainedMove:
         that are finite somewhere compared, they cost a fraction of the loops of
         :meth:`feasible` (which they equal up to the order of the additions; tested). A
         quantity that is not finite still breaks its bound (``not x <= hi`` holds for a
-        NaN). Beside them: ``rhs(t, dk, p)``, the QP's bounds on ``P v``, ``P v`` and
-        ``-H v`` (:meth:`_qp_source`).
+        NaN). Beside them: ``rhs(t, v, dk, p)``, the QP's bounds on ``P v`` (and ``P v``),
+        ``P v`` and ``-H v`` (:meth:`_qp_source`); with DAQP's C API, ``solve(t, v, dk,
+        p)``, :meth:`project` written out (:meth:`_solve_source`), else :meth:`project`
+        itself, as ``_solve``.
         """
         # the quantities with a finite lower (upper) bound at some sample: the sides compared
         self._sides = tuple(
             [q for q in range(side.shape[1]) if np.isfinite(side[:, q]).any()]
             for side in (self._lo, self._hi)
         )
-        self.check_source = "\n".join([*self._sample_source(step_law), *self._qp_source()])
+        source = [*self._sample_source(step_law), *self._qp_source()]
         space = {"move": self, "broken": self._broken, "room": []}
         space |= {"lo_list": self._lo_list, "hi_list": self._hi_list}
+        if self.constraints.solver == "daqp":
+            self._workspace = _Workspace(self.hessian, self._Pq)
+            if self._workspace.path == "c":  # the QP of project() written out (solve)
+                source += self._solve_source(self._workspace)
+                space |= self._workspace.c_names()
+                space |= {s.name: s for s in ConstraintStatus}
+        self.check_source = "\n".join(source)
         exec(compile(self.check_source, "<ConstrainedMove.check>", "exec"), space)
         self.check, self.step, self._space = space["check"], space["step"], space
         self.sample = space["sample"]
         self._rhs, self._times_P, self._minus_Hv = space["rhs"], space["times_P"], space["minus_Hv"]
+        self._solve = space.get("solve", self.project)
+
+    def _solve_source(self, ws: _Workspace) -> list[str]:
+        """Source of ``solve(t, v, dk, p)``: :meth:`project` on DAQP's C API, written out.
+
+        The same steps on locals, without a list or a call but DAQP's: the bounds on
+        ``P v`` (as ``rhs``), the test of the closed form ``v`` against them (as
+        :func:`_meets`, the sides that are infinite at every sample left out), ``-H v`` and
+        the bounds packed into the workspace's buffer, ``daqp_quadprog``, the test of its
+        moves. Rows never have ``lo > hi`` here (both bounds less the same ``x``, rounded
+        monotonically; ``x`` finite), so the check of :meth:`_Workspace.solve` is left out.
+        A quantity or move that is not finite goes to :meth:`project`, an infeasible QP to
+        :meth:`_dropping`, as in :meth:`project`.
+        """
+        rows, M, count = self._form.rows, self.hessian.shape[0], self._Pq.shape[0]
+        moves = ", ".join(f"v{m}" for m in range(M))
+        src = ["def solve(t, v, dk, p):", f"    {moves}, = v", *_reads(rows)]
+        src.append("    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]")
+        src += [
+            f"    x{q} = " + " + ".join([f"fixed[{q}]", *_read_terms(terms)])
+            for q, terms in enumerate(rows)
+        ]
+        total = " + ".join([*(f"x{q}" for q in range(count)), moves.replace(",", " +")])
+        src += [f"    if not ({total}) * 0.0 == 0.0:", "        return move.project(t, v, dk, p)"]
+        src += [f"    l{q} = lo[{q}] - x{q}" for q in range(count)]
+        src += [f"    h{q} = hi[{q}] - x{q}" for q in range(count)]
+        meets = self._meets_source()
+        src += [f"    a{q} = {_row_source(row)}" for q, row in enumerate(self._P_rows)]
+        src += [f"    if {meets}:", "        return None, FREE  # broken by rounding only"]
+        f = [f"-({_row_source(row)})" for row in self._H_rows]
+        his, los = [f"h{q}" for q in range(count)], [f"l{q}" for q in range(count)]
+        packed = ", ".join([*f, *his, *los, *["0"] * count])  # sense 0: an empty active set
+        src += [f"    pack(buffer, {ws._at}, {packed})", "    quadprog(*arguments)"]
+        src.append("    if result.exitflag > 0:")
+        src.append(f"        {moves}, = unpack(buffer, {ws._x_at})")
+        src += [f"        a{q} = {_row_source(row)}" for q, row in enumerate(self._P_rows)]
+        src += [f"        if {meets}:", f"            return [{moves}], SOLVED"]
+        src.append(f"    return move._dropping(v, [{', '.join(los)}], [{', '.join(his)}])")
+        return src
+
+    def _meets_source(self) -> str:
+        """:func:`_meets` of ``a_q`` against ``l_q``, ``h_q`` as one expression (source).
+
+        Per side ``x <= hi or x - hi <= tol (1 + |hi|)``: with ``lo <= x`` implying the
+        tolerance test, the same as :func:`_meets`; sides infinite at every sample always
+        hold and are left out.
+        """
+        tol, (lower, upper), tests = repr(10 * TOLERANCE), self._sides, []
+        for q in range(self._Pq.shape[0]):
+            if q in lower:
+                tests.append(f"(l{q} <= a{q} or l{q} - a{q} <= {tol} * (1.0 + abs(l{q})))")
+            if q in upper:
+                tests.append(f"(a{q} <= h{q} or a{q} - h{q} <= {tol} * (1.0 + abs(h{q})))")
+        return " and ".join(tests) or "True"
 
     def _sample_source(self, step_law: StepLaw) -> list[str]:
         """Source of ``check``, ``step`` and ``sample`` (:meth:`_compiled`)."""
@@ -613,30 +682,27 @@ class ConstrainedMove:
     def _qp_source(self) -> list[str]:
         """Source of ``rhs``, ``times_P`` and ``minus_Hv`` (:meth:`_compiled`).
 
-        ``rhs(t, dk, p)`` gives ``lo - x`` and ``hi - x``, ``x`` every quantity when
-        ``v = 0``, and whether every ``x`` is finite.
+        ``rhs(t, v, dk, p)`` gives ``lo - x`` and ``hi - x``, ``x`` every quantity when
+        ``v = 0``, then ``P v`` and whether every ``x`` and ``v`` is finite.
         """
-        rows = self._form.rows
-        src = ["def rhs(t, dk, p):", *_reads(rows)]
+        rows, M = self._form.rows, self.hessian.shape[0]
+        moves = ", ".join(f"v{m}" for m in range(M))
+        src = ["def rhs(t, v, dk, p):", f"    {moves}, = v", *_reads(rows)]
         src.append("    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]")
         src += [
             f"    x{q} = " + " + ".join([f"fixed[{q}]", *_read_terms(terms)])
             for q, terms in enumerate(rows)
         ]
-        total = " + ".join(f"x{q}" for q in range(len(rows))) or "0.0"
+        total = " + ".join([*(f"x{q}" for q in range(len(rows))), moves.replace(",", " +")])
         src.append(f"    finite = ({total}) * 0.0 == 0.0  # False if one is inf or NaN")
         for side in ("lo", "hi"):
             src.append(
                 f"    {side} = [" + ", ".join(f"{side}[{q}] - x{q}" for q in range(len(rows))) + "]"
             )
-        src.append("    return lo, hi, finite")
-        moves = ", ".join(f"v{m}" for m in range(self.hessian.shape[0]))
+        src.append("    return lo, hi, [" + ", ".join(map(_row_source, self._P_rows)) + "], finite")
         for name, matrix, sign in (("times_P", self._P_rows, ""), ("minus_Hv", self._H_rows, "-")):
             src += [f"def {name}(v):", f"    {moves}, = v", "    return ["]
-            src += [
-                f"        {sign}(" + (" + ".join(_moves_terms(row)) or "0.0") + "),"
-                for row in matrix
-            ]
+            src += [f"        {sign}({_row_source(row)})," for row in matrix]
             src.append("    ]")
         return src
 
@@ -693,13 +759,13 @@ class ConstrainedMove:
             once bounds were dropped) or must be clipped (``CLIPPED``); otherwise the
             QP's moves.
         """
-        if not all(map(math.isfinite, v_star)):
-            return None, ConstraintStatus.CLIPPED  # no QP on an overflowed optimum
-        lo, hi, finite = self._rhs(t, dk, p)  # lo <= P v <= hi
-        if not finite:  # a quantity that overflowed is not bounded
-            lo = [b if math.isfinite(b) else -math.inf for b in lo]
-            hi = [b if math.isfinite(b) else math.inf for b in hi]
-        if _meets(self._times_P(v_star), lo, hi):
+        lo, hi, at, finite = self._rhs(t, v_star, dk, p)  # lo <= P v <= hi, at = P v*
+        if not finite:
+            if not all(map(math.isfinite, v_star)):
+                return None, ConstraintStatus.CLIPPED  # no QP on an overflowed optimum
+            lo = [b if math.isfinite(b) else -math.inf for b in lo]  # a quantity that
+            hi = [b if math.isfinite(b) else math.inf for b in hi]  # overflowed: unbounded
+        if _meets(at, lo, hi):
             return None, ConstraintStatus.FREE  # check() saw a bound broken by rounding only
         v = self._qp(v_star, lo, hi)  # a bound broken: one QP
         if v is not None:
@@ -719,9 +785,9 @@ class ConstrainedMove:
             return u_free
         if free is not None:
             free[t] = u_free
-        v, status = self.project(t, v_star, dk, p)
+        v, status = self._solve(t, v_star, dk, p)  # project(), written out where it can be
         self.status[t] = status
-        if status == ConstraintStatus.CLIPPED:
+        if status == _CLIPPED:
             return self.clip(t, u_free)
         return u_free if v is None else u0 + v[0]
 
@@ -747,8 +813,6 @@ class ConstrainedMove:
         """``min ½ v'Hv - v'H v*`` s.t. ``lo <= P v <= hi``; ``None`` if infeasible."""
         f = self._minus_Hv(v_star)
         if self.constraints.solver == "daqp":
-            if self._workspace is None:
-                self._workspace = _Workspace(self.hessian, self._Pq)
             v = self._workspace.solve(f, hi, lo)
         else:
             v = _qpsolvers(self.constraints.solver, self.hessian, f, self._Pq, hi, lo)
@@ -778,26 +842,52 @@ class ConstrainedMove:
 
 
 class _Workspace:
-    """DAQP for one controller's QP: ``H`` and the rows ``A`` set up once, cold solves.
+    """DAQP for one controller's QP: ``H`` and the rows ``A`` held, cold solves.
 
-    :class:`daqp.Model` (DAQP's documented workspace) factors ``H`` and forms the rows
-    once; a solve then writes the linear term and the bounds into the arrays the model
-    holds (packed in place: no array is made per solve), updates it and solves. Every
-    solve starts from an empty active set (the sense is reset), as a fresh
+    Every solve starts from an empty active set (``sense`` all zeros), as a fresh
     :func:`daqp.solve` does: a move depends on its own sample only, never on the samples
-    solved before it. Without ``daqp.Model`` (an older DAQP), every solve is a fresh
-    :func:`daqp.solve`.
+    solved before it. How DAQP is reached depends on its version:
+
+    - DAQP 0.11.0 (whose C structs :func:`_daqp_c` mirrors): its C function
+      ``daqp_quadprog`` (what :func:`daqp.solve` calls) through :mod:`ctypes`, on one
+      buffer that holds ``H``, ``A``, the linear term, the bounds, ``sense`` and the
+      solution; a solve packs the linear term and the bounds into it (one
+      :func:`struct.pack_into`), calls the solver and unpacks the solution. No array is
+      made per solve and no wrapper converts arguments.
+    - another DAQP with :class:`daqp.Model` (its documented workspace): ``H`` factored
+      and ``A`` formed once; a solve writes the linear term and the bounds into the
+      arrays the model holds, updates it and solves.
+    - an older DAQP: a fresh :func:`daqp.solve` per solve.
+
+    Parameters
+    ----------
+    H, A : numpy.ndarray
+        The Hessian ``(n, n)`` and the rows ``(m, n)``.
+    path : str, optional
+        ``"c"``, ``"model"`` or ``"solve"``: which of the three (the first the installed
+        DAQP allows when omitted; the tests choose the others).
+
+    Attributes
+    ----------
+    path : str
+        Which of the three.
     """
 
-    def __init__(self, H: np.ndarray, A: np.ndarray):
+    def __init__(self, H: np.ndarray, A: np.ndarray, path: str | None = None):
         import daqp
 
         n, m = A.shape[1], A.shape[0]
         self.H, self.A = H, A
+        if path is None:
+            path = "c" if _daqp_c() is not None else "model" if hasattr(daqp, "Model") else "solve"
+        self.path = path
+        if path == "c":
+            self._setup_c(n, m)
+            return
         self.f, self.upper, self.lower = np.zeros(n), np.full(m, np.inf), np.full(m, -np.inf)
         self.sense = np.zeros(m, dtype=np.intc)
         self._pack = (struct.Struct(f"{n}d").pack_into, struct.Struct(f"{m}d").pack_into)
-        self.model = daqp.Model() if hasattr(daqp, "Model") else None
+        self.model = daqp.Model() if path == "model" else None
         if self.model is not None:
             try:
                 flag, _ = self.model.setup(H, self.f, A, self.upper, self.lower, self.sense)
@@ -808,10 +898,54 @@ class _Workspace:
             else:
                 self.model.settings = {"primal_tol": TOLERANCE}
 
+    def _setup_c(self, n: int, m: int) -> None:
+        """The buffer, problem, settings and result of ``daqp_quadprog`` (:func:`_daqp_c`).
+
+        The buffer: ``H`` (``n²`` doubles, row major), ``A`` (``m n``), ``x`` (``n``), ``f``
+        (``n``), ``bupper`` and ``blower`` (``m`` each), then ``sense`` (``m`` ints): what a
+        solve writes (``f`` to ``sense``) is contiguous.
+        """
+        import ctypes
+
+        quadprog, defaults, problem, result = _daqp_c()
+        at = {"H": 0, "A": n * n, "x": n * n + m * n}
+        at |= {"f": at["x"] + n, "bupper": at["x"] + 2 * n, "blower": at["x"] + 2 * n + m}
+        at["sense"] = doubles = at["blower"] + m
+        buffer = ctypes.create_string_buffer(8 * doubles + 4 * m)  # zeroed
+        address = ctypes.addressof(buffer)
+        data = np.ndarray((at["x"],), np.float64, buffer=buffer)
+        data[: at["A"]] = np.ravel(self.H)
+        data[at["A"] :] = np.ravel(self.A)
+        pointer = {k: address + 8 * i for k, i in at.items()}
+        settings = (ctypes.c_double * 32)()  # 0.11.0's take 17 doubles (136 bytes)
+        defaults(ctypes.addressof(settings))
+        settings[0] = TOLERANCE  # primal_tol, the first field
+        fields = ("H", "f", "A", "bupper", "blower", "sense")
+        self._problem = problem(n, m, 0, *[pointer[k] for k in fields], None, 0, 0)
+        self._result = result(pointer["x"], None)  # no multipliers
+        self._buffer, self._settings = buffer, settings
+        self._quadprog = quadprog
+        self._args = tuple(map(ctypes.addressof, (self._result, self._problem, settings)))
+        self._pack_c = struct.Struct(f"{n + 2 * m}d{m}i").pack_into
+        self._at, self._zeros = 8 * at["f"], (0,) * m  # where f starts; an empty active set
+        self._x_at, self._unpack = 8 * at["x"], struct.Struct(f"{n}d").unpack_from
+
+    def c_names(self) -> dict:
+        """What :meth:`ConstrainedMove._solve_source` reads of the ``"c"`` path, by name."""
+        names = {"workspace": self, "buffer": self._buffer, "pack": self._pack_c}  # kept alive
+        names["unpack"] = self._unpack
+        return names | {"quadprog": self._quadprog, "arguments": self._args, "result": self._result}
+
     def solve(self, f: list[float], upper: list[float], lower: list[float]) -> list | None:
         """``min ½ v'Hv + f'v`` s.t. ``lower <= A v <= upper`` (``None`` if none is found)."""
         if any(map(operator.gt, lower, upper)):
-            return None  # empty rows: an updated model would not see it (a fresh solve does)
+            return None  # empty rows: DAQP would answer with a point (even a NaN)
+        if self.path == "c":
+            self._pack_c(self._buffer, self._at, *f, *upper, *lower, *self._zeros)
+            self._quadprog(*self._args)
+            if self._result.exitflag <= 0:
+                return None  # infeasible (or H not positive definite to DAQP)
+            return list(self._unpack(self._buffer, self._x_at))
         pack_n, pack_m = self._pack  # in place, into the arrays the model reads
         pack_n(self.f, 0, *f)
         pack_m(self.upper, 0, *upper)
@@ -831,6 +965,63 @@ class _Workspace:
         except (ValueError, ArithmeticError, TypeError):
             return None  # a solver's failure is an infeasible sample, never a crash
         return x.tolist() if exitflag > 0 else None
+
+
+#: DAQP versions whose C structs :func:`_daqp_c` mirrors (checked against the headers and
+#: the compiled extension of each: a struct that grew would be written past its end).
+DAQP_C_VERSIONS = ("0.11.0",)
+
+
+@functools.cache
+def _daqp_c() -> tuple | None:
+    """``daqp_quadprog``, ``daqp_default_settings`` and the structs of the installed DAQP.
+
+    ``None`` unless the installed DAQP's version is in :data:`DAQP_C_VERSIONS`: the
+    structs below are ``DAQPProblem`` of its ``include/types.h`` and ``DAQPResult`` of
+    its ``include/api.h``, and the offsets agree with the compiled extension (which
+    exports the C API): ``daqp_quadprog`` writes the exit flag at byte 32 of the
+    result and the setup time at 56, ``daqp_avi`` sets ``problem_type`` at byte 76 of
+    the problem, ``allocate_daqp_settings`` allocates 136 bytes of settings, whose
+    first field is ``primal_tol``. ``daqp_quadprog(result, problem, settings)`` sets a
+    workspace up from ``problem``, solves and frees it: what :func:`daqp.solve` calls.
+    """
+    import ctypes
+    from importlib import metadata
+
+    import daqp
+
+    try:
+        version = metadata.version("daqp")
+    except metadata.PackageNotFoundError:
+        return None
+    if version not in DAQP_C_VERSIONS:
+        return None
+    try:
+        lib = ctypes.PyDLL(daqp.__file__)  # the GIL held: a call of a microsecond
+        quadprog, defaults = lib.daqp_quadprog, lib.daqp_default_settings
+    except (OSError, AttributeError):
+        return None
+    pointer, integer_ = ctypes.c_void_p, ctypes.c_int
+
+    class Problem(ctypes.Structure):  # DAQPProblem
+        _fields_ = [
+            ("n", integer_), ("m", integer_), ("ms", integer_),
+            ("H", pointer), ("f", pointer), ("A", pointer),
+            ("bupper", pointer), ("blower", pointer), ("sense", pointer),
+            ("break_points", pointer), ("nh", integer_), ("problem_type", integer_),
+        ]  # fmt: skip
+
+    class Result(ctypes.Structure):  # DAQPResult
+        _fields_ = [
+            ("x", pointer), ("lam", pointer), ("fval", ctypes.c_double),
+            ("soft_slack", ctypes.c_double), ("exitflag", integer_), ("iter", integer_),
+            ("nodes", integer_), ("solve_time", ctypes.c_double),
+            ("setup_time", ctypes.c_double),
+        ]  # fmt: skip
+
+    quadprog.argtypes, quadprog.restype = (pointer,) * 3, None
+    defaults.argtypes, defaults.restype = (pointer,), None
+    return quadprog, defaults, Problem, Result
 
 
 def _qpsolvers(
@@ -864,6 +1055,11 @@ def _reads(forms: tuple) -> list[str]:
 def _moves_terms(row: tuple) -> list[str]:
     """Source of ``a_0 v0 + a_1 v1 + ...`` (zero coefficients left out)."""
     return [_term(a, f"v{m}") for m, a in enumerate(row) if a]
+
+
+def _row_source(row: tuple) -> str:
+    """Source of one row of a matrix times the moves, ``0.0`` for a zero row."""
+    return " + ".join(_moves_terms(row)) or "0.0"
 
 
 def _read(row: int, offset: int) -> str:

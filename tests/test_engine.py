@@ -1770,3 +1770,158 @@ class TestLaneKernel:
                         got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max()
                     )
         assert sorted(key[-1] for key in _kernels._LOADED) == [0, _kernels.LANES]
+
+
+class TestCompiledDraws:
+    """Drawn disturbances by compiled code (engine._pcg): NumPy's numbers, to the bit.
+
+    ``_pcg.fill`` draws the blocks of ``_Blocks``; a run of one member whose kernel is
+    specialized draws inside the kernel (``_kernels._Draws``), one batch ahead.
+    """
+
+    # one of each kind of stage for the kernel: uniform on an offset, gaussian on a
+    # sinusoid, no noise at all, a sinusoid alone (SignalSpec's docstring)
+    KINDS = (
+        SignalSpec(offset=0.5, noise=2.0),
+        SignalSpec(sinusoids=((1.0, 0.3, 0.2),), noise=0.7, noise_kind="gaussian"),
+        SignalSpec(),
+        SignalSpec(sinusoids=((5.0, 0.05, 0.0),)),
+    )
+
+    @pytest.fixture
+    def kernel_calls(self, monkeypatch):
+        # every run specializes; records, per kernel call, whether the kernel drew
+        monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)
+        calls = []
+        real = compiled._Compiled.run
+
+        def run(self, k0, d, fill, reader=None):
+            calls.append(reader is not None)
+            return real(self, k0, d, fill, reader)
+
+        monkeypatch.setattr(compiled._Compiled, "run", run)
+        return calls
+
+    @staticmethod
+    def generator(seed, i):
+        # stream i of a seed: SeedSequence(seed).spawn(S)[i] (Disturbances.draw)
+        return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(i,))))
+
+    @pytest.mark.parametrize("seed", [0, 1, 12345, 2**40 + 3])
+    @pytest.mark.parametrize("kind", ["uniform", "gaussian"])
+    def test_fill_is_numpys_generator(self, seed, kind):
+        # _pcg.fill on rows of 7, then 3 x 201 samples: NumPy's random() (or
+        # standard_normal()) with _Reader.draw_into's arithmetic, and the generator's state
+        # after them is NumPy's (put back, it goes on with the same numbers)
+        from cascade_ilc.engine import _pcg
+
+        mine, numpy_rng = self.generator(seed, 1), self.generator(seed, 1)
+        states = _pcg.state_of(mine)[None, None].copy()
+        code = _pcg.UNIFORM if kind == "uniform" else _pcg.NORMAL
+        for shape in ((1, 7), (3, 201)):
+            base = np.linspace(-1.0, 1.0, shape[1])
+            out = np.empty((1, 1, *shape))
+            _pcg.fill(out, states, np.array([code]), np.array([3.0]), base[None])
+            expected = np.empty(shape)
+            if kind == "uniform":
+                numpy_rng.random(out=expected)
+                expected -= 0.5
+            else:
+                numpy_rng.standard_normal(out=expected)
+            expected *= 3.0
+            expected += base
+            np.testing.assert_array_equal(out[0, 0], expected)
+        _pcg.put_state(mine, states[0, 0])
+        assert mine.bit_generator.state == numpy_rng.bit_generator.state
+        assert mine.random() == numpy_rng.random()
+
+    def test_the_ziggurats_rare_paths(self):
+        # 2e5 normal draws: NumPy's ziggurat leaves its fast path in about 1 draw of 80
+        # (the wedges) and beyond r = 3.654 (the tail, here some 50 draws): all equal
+        from numba.np.random._constants import ziggurat_nor_r
+
+        from cascade_ilc.engine import _pcg
+
+        states = _pcg.state_of(self.generator(3, 0))[None, None].copy()
+        out = np.empty((1, 1, 1000, 200))
+        _pcg.fill(out, states, np.array([_pcg.NORMAL]), np.ones(1), np.zeros((1, 200)))
+        expected = self.generator(3, 0).standard_normal((1000, 200))
+        assert np.sum(np.abs(expected) > ziggurat_nor_r) > 10  # the tail was drawn
+        np.testing.assert_array_equal(out[0, 0], expected)
+
+    def test_the_numbers_recorded_before_the_change(self, kernel_calls):
+        # TestDrawnBlocks' recorded Disturbances.draw(specs, 2, 2, 11): the same through
+        # _Blocks (compiled fill) and through a kernel that draws them (one batch a call)
+        specs = (
+            SignalSpec(offset=0.5, noise=2.0),
+            SignalSpec(sinusoids=((1.0, 0.3, 0.2),), noise=0.7, noise_kind="gaussian"),
+        )
+        recorded = [
+            "0x1.07eb1175711bdp+1", "0x1.dc053ceae2592p+0", "0x1.2acf97f243e3cp+0",
+            "-0x1.29b8f842c1cd0p-1", "0x1.4d7bc24a53848p+0", "-0x1.29856a09ed828p-2",
+            "0x1.3124b385309bap-1", "-0x1.87f4e8453bb98p-4", "0x1.211279b2ead48p+0",
+            "-0x1.1300ecf27d1b0p-2", "0x1.0a2460e536988p-1", "-0x1.e593285186132p-2",
+        ]  # fmt: skip
+        expected = np.array([float.fromhex(x) for x in recorded]).reshape(2, 2, 3)
+        blocks = _Blocks(_Source(DisturbanceDraw(specs, 2, 11), 2))
+        first = blocks.get((0, 1, 0, 1))[0].copy()  # (valid until the next get)
+        drawn = np.concatenate([first, blocks.get((0, 1, 1, 2))[0]], axis=1)
+        np.testing.assert_array_equal(drawn, expected)
+        assert blocks.reader[1].drawn == {0, 1}  # both stages by _pcg.fill
+        run = simulate(controller(paper_cascade(), step_ref(2)), PAPER.plant,
+                       DisturbanceDraw(specs, 2, 11))  # fmt: skip
+        np.testing.assert_array_equal(run.d, expected)
+        assert kernel_calls == [True]
+
+    @pytest.mark.parametrize("seed", [0, 2, 4, 7, 9, 10])
+    @pytest.mark.parametrize("per_call", [1, 2])
+    def test_a_drawn_run_is_the_given_run(self, monkeypatch, kernel_calls, seed, per_call):
+        # random S = 2..4 (TestRandomChains), every kind of stage, one or two batches per
+        # kernel call: the kernel's draws are Disturbances.draw's to the bit (d, and y,
+        # u, SAE equal to the given run's), the step-by-step run's to 1e-9
+        design, ref, plant, dist, batch0, keep = random_request(seed)
+        S, T, K = len(plant.stages), ref.size - 1, dist.batches + 2
+        specs = [self.KINDS[(seed + i) % 4] for i in range(S)]
+        specs[seed % S] = SignalSpec(noise=1.0, noise_kind="gaussian")  # one noisy at least
+        monkeypatch.setattr(driver, "MEMBER_BYTES", per_call * S * (T + 1) * 8)
+        drawn = simulate(controller(design, ref, batch0, stages=S), plant,
+                         DisturbanceDraw(specs, K, seed), keep=keep)  # fmt: skip
+        assert kernel_calls == [True] * -(-K // per_call)  # every batch drawn in the kernel
+        given_d = Disturbances.draw(specs, K, T, seed)
+        given = simulate(controller(design, ref, batch0, stages=S), plant, given_d, keep=keep)
+        for name in ("d", "y", "u", "sae"):
+            np.testing.assert_array_equal(getattr(drawn, name), getattr(given, name))
+        slow = simulate(controller(design, ref, batch0, stages=S), CascadePlant(plant),
+                        given_d, keep=keep, engine="python")  # fmt: skip
+        assert_same_run(drawn, slow)
+
+    @pytest.mark.parametrize(
+        "name", ["diverges in batch 6", "Solution 1 diverges in batch 6", "diverges in batch 1"]
+    )
+    def test_a_run_that_stops_draws_on(self, monkeypatch, kernel_calls, name):
+        # three batches per call: the kernel stops mid-call, draws the rest of the call's
+        # batches, and the blocks after (drawn by _pcg.fill) go on with the same stream:
+        # every kept batch's d is Disturbances.draw's, the run the step-by-step one
+        make, plant, T, K, specs, seed = CASES[name]
+        monkeypatch.setattr(driver, "MEMBER_BYTES", 3 * 2 * (T + 1) * 8)
+        pair = both(make(), step_ref(T), plant, DisturbanceDraw(specs, K, seed))
+        fast, _ = assert_both_agree(pair)
+        assert fast.diverged_at is not None and kernel_calls[0]
+        np.testing.assert_array_equal(fast.d, Disturbances.draw(specs, K, T, seed).d)
+
+    @pytest.mark.parametrize("E", [2, 3, 5, 6, 9])
+    def test_ensembles_draw_in_blocks(self, monkeypatch, kernel_calls, E):
+        # an ensemble (scalar kernel below 4 members, lanes of 4 and a part-filled block
+        # above) is drawn by _pcg.fill into blocks, not by the kernel: its members are the
+        # given runs, to the bit
+        T, K = 30, 5
+        specs = (self.KINDS[1], self.KINDS[0])
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 2 * 2 * (T + 1) * 8 * 3)  # blocks of 2 x 3
+        plants = perturbed_plants(PAPER.plant, E, 0.05, seed=2)
+        ctrl = controller(paper_cascade(), step_ref(T))
+        seeds = tuple(range(20, 20 + E))
+        ens = simulate_ensemble(ctrl, plants, DisturbanceDraw(specs, K, seeds))
+        assert kernel_calls and not any(kernel_calls)
+        given = simulate_ensemble(ctrl, plants, [Disturbances.draw(specs, K, T, s) for s in seeds])
+        for name in ("d", "y", "u", "sae"):
+            np.testing.assert_array_equal(getattr(ens, name), getattr(given, name))

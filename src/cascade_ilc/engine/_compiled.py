@@ -338,6 +338,7 @@ class _Compiled:
         self.memory0[:, self.pad :] = spec.memory
 
         self.kernel = _specialized(spec) or self.kernel
+        self.drawn: tuple | None = None  # (a reader, its drawer)
 
     def open(self, e0: int, e1: int) -> None:
         self.e0, self.e1 = e0, e1
@@ -346,15 +347,43 @@ class _Compiled:
         self.A = A if A.shape[0] == 1 else np.ascontiguousarray(A[e0:e1])
         self.B = B if B.shape[0] == 1 else np.ascontiguousarray(B[e0:e1])
 
-    def run(self, k0: int, d: np.ndarray, run: _Run) -> None:
+    def drawer(self, reader: Any) -> Any:
+        """The kernel that draws ``reader``'s disturbances itself, or ``None``.
+
+        One that is worth it (:func:`_specialized`), for a run of one member whose every
+        stage is drawn by ``_pcg`` (:meth:`~._disturbances._Reader.plan`: no values
+        table, no noise that may overflow) and one at least with noise.
+        """
+        from . import _pcg
+
+        if self.spec.members != 1 or reader.pcg is None:
+            return None
+        if self.drawn is None or self.drawn[0] is not reader:
+            kinds = reader.plan()[0]
+            ok = not (kinds == _pcg.SKIP).any()
+            self.drawn = (reader, _specialized(self.spec, tuple(kinds.tolist())) if ok else None)
+        return self.drawn[1]
+
+    def run(self, k0: int, d: np.ndarray, run: _Run, reader: Any = None) -> None:
+        """Batches ``k0 ..`` of ``d`` (read-only, ``(1 or e1-e0, S, K', T+1)``).
+
+        With ``reader``, :meth:`drawer`'s kernel draws them itself from the reader's
+        streams (``d`` is empty, ``(1, S, K', 0)``) and writes the kept ones into
+        ``run.d``.
+        """
         law, plants = self.spec.law, self.spec.plants
         e0, e1 = self.e0, self.e1
-        self.kernel(
+        kernel, draws = self.kernel, ()
+        if reader is not None:
+            _, scales, bases = reader.plan()
+            kernel, draws = self.drawer(reader), (scales, bases, reader.pcg[1], run.d[e0:e1])
+        kernel(
             self.A, plants.n, self.B, plants.m,
             *law.kernel_arrays,
             self.yr, self.yr_ext, d, k0, self.memory, run.slots,
             run.y[e0:e1], run.sae[e0:e1], run.ssq[e0:e1], run.status[e0:e1],
             self.qmat, self.qlo, self.qhi, self.qrec, self.qh0, DIVERGENCE_LIMIT, self.pad,
+            *draws,
         )  # fmt: skip
 
 
@@ -385,13 +414,16 @@ def lanes_for(members: int) -> int:
     return _kernels.LANES if members >= _kernels.LANES else 0
 
 
-def _specialized(spec: _Spec) -> Any:
-    """The kernel specialized to ``spec``'s structure, when worth it; else ``None``."""
+def _specialized(spec: _Spec, draws: tuple = ()) -> Any:
+    """The kernel specialized to ``spec``'s structure, when worth it; else ``None``.
+
+    ``draws``: the kinds of the stages (``_pcg``) of the scalar kernel that draws them.
+    """
     from .. import _kernels
 
     law, plants = spec.law, spec.plants
     key = _kernels.structure(plants.stages, plants.n.tolist(), plants.m.tolist(), *law.shape)
-    key = (*key, lanes_for(spec.members))
+    key = (*key, lanes_for(spec.members), *((draws,) if draws else ()))
     samples = spec.members * spec.source.batches * (spec.T + 1)
     if samples < SPECIALIZE_SAMPLES and not _kernels.cached(key):
         return None

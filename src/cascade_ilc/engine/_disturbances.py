@@ -109,6 +109,7 @@ class _Source:
         self.T = T
         self.draw = value if isinstance(value, DisturbanceDraw) else None
         self.fixed: dict[int, tuple[np.ndarray | None, float]] = {}  # see _Reader.fixed
+        self.plan: tuple | None = None  # see _Reader.plan
         if self.draw is not None:
             self.members = len(self.draw.seeds)
             self.batches = self.draw.batches
@@ -132,8 +133,9 @@ class _Source:
     def shared(self) -> bool:
         return self.members == 1
 
-    def open(self, e0: int, e1: int) -> _Reader:
-        return _Reader(self, e0, e1)
+    def open(self, e0: int, e1: int, compiled: bool = False) -> _Reader:
+        """A reader of members ``e0 .. e1 - 1``; ``compiled``: draws by :mod:`._pcg`."""
+        return _Reader(self, e0, e1, compiled)
 
     def whole(self) -> np.ndarray | None:
         """The one shared array (no copy), when there is one."""
@@ -143,11 +145,58 @@ class _Source:
 class _Reader:
     """Consecutive blocks of batches for members ``e0 .. e1 - 1``."""
 
-    def __init__(self, source: _Source, e0: int, e1: int):
+    def __init__(self, source: _Source, e0: int, e1: int, compiled: bool = False):
         self.src = source
         self.sel = range(0, 1) if source.shared else range(e0, e1)
         draw = source.draw
         self.rngs = [draw._streams(e) for e in self.sel] if draw is not None else None
+        self.pcg: tuple | None = None  # (fill, states, kinds, scales, bases), see _compiled
+        self.drawn: set[int] = set()  # the stages drawn by compiled code
+        if compiled and self.rngs is not None:
+            self.pcg = self._compiled()
+
+    def plan(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per stage, how compiled code draws it: kinds, factors, repeatable parts.
+
+        ``kinds[i]`` is one of :mod:`._pcg`'s: ``BASE`` without noise (and values
+        table), ``UNIFORM`` or ``NORMAL`` where :meth:`draw_into` draws with ``rng``
+        (noise, no values table, a finite factor), else ``SKIP``; ``scales[i]`` and
+        ``bases[i]`` (``(T + 1,)``, zeros for a ``None`` base: ``x + 0`` is ``x`` there,
+        see :meth:`fixed`) as :meth:`fixed` gives them. The same for every member.
+        """
+        from . import _pcg  # (imports numba: only the compiled engine asks for this)
+
+        src = self.src
+        if src.plan is None:
+            S, T = src.stages, src.T
+            kinds, scales, bases = np.zeros(S, dtype=np.int64), np.zeros(S), np.zeros((S, T + 1))
+            for i, spec in enumerate(src.draw.specs):
+                if spec.values is not None:
+                    continue
+                base, scale = self.fixed(i, spec)
+                if spec.noise == 0:
+                    kinds[i], bases[i] = _pcg.BASE, base
+                elif not math.isnan(scale):
+                    kinds[i] = _pcg.UNIFORM if spec.noise_kind == "uniform" else _pcg.NORMAL
+                    scales[i] = scale
+                    bases[i] = 0.0 if base is None else base
+            src.plan = (kinds, scales, bases)
+        return src.plan
+
+    def _compiled(self) -> tuple | None:
+        """What :func:`._pcg.fill` needs to draw this reader's noise (``None``: none).
+
+        The streams' states ``(members, S, 4)`` are advanced by every draw of compiled
+        code (:func:`._pcg.fill`, or a kernel that draws, :mod:`cascade_ilc._kernels`).
+        """
+        from . import _pcg
+
+        kinds, scales, bases = self.plan()
+        self.drawn = set(np.flatnonzero(np.isin(kinds, (_pcg.UNIFORM, _pcg.NORMAL))).tolist())
+        if not self.drawn:
+            return None
+        states = np.array([[_pcg.state_of(rng) for rng in rngs] for rngs in self.rngs])
+        return _pcg.fill, states, kinds, scales, bases
 
     def fixed(self, i: int, spec: SignalSpec) -> tuple[np.ndarray | None, float]:
         """Stage ``i``'s repeatable part and the factor of its draws (``nan``: see below).
@@ -219,9 +268,15 @@ class _Reader:
             view.setflags(write=False)
             return view
         block = np.empty((len(self.sel), src.stages, k1 - k0, src.T + 1)) if out is None else out
+        pcg = self.pcg
+        if pcg is not None:
+            fill, states, kinds, scales, bases = pcg
+            fill(block, states, kinds, scales, bases)
         for j, rngs in enumerate(self.rngs):
             for i, (spec, rng) in enumerate(zip(src.draw.specs, rngs, strict=True)):
                 try:
+                    if i in self.drawn:
+                        continue  # drawn above
                     if spec.values is not None:
                         block[j, i] = spec.realize(k1 - k0, src.T, rng, first=k0)
                     elif whole or spec.noise != 0:
@@ -249,6 +304,12 @@ class _Blocks:
         self.space: np.ndarray | None = None
         self.held: tuple[int, ...] = ()  # the shape of the block in the buffer
 
+    def reader_of(self, e0: int, e1: int) -> _Reader:
+        """The reader of members ``e0 .. e1 - 1`` (opened when the group changes)."""
+        if self.reader is None or self.reader[0] != e0:
+            self.reader = (e0, self.src.open(e0, e1, compiled=True))
+        return self.reader[1]
+
     def get(self, item: tuple[int, int, int, int]) -> np.ndarray:
         """The block of ``item = (e0, e1, k0, k1)``, read-only, valid until the next call.
 
@@ -256,9 +317,7 @@ class _Blocks:
         shared source); a group of members is drawn from its first batch on.
         """
         e0, e1, k0, k1 = item
-        if self.reader is None or self.reader[0] != e0:
-            self.reader = (e0, self.src.open(e0, e1))
-        reader = self.reader[1]
+        reader = self.reader_of(e0, e1)
         shape = (len(reader.sel), self.src.stages, k1 - k0, self.src.T + 1)
         size = math.prod(shape)
         if self.space is None:
@@ -291,7 +350,7 @@ def batch_of(source: _Source, j: int) -> np.ndarray:
     Drawn ones are drawn again from the start (the streams are sequential), in blocks
     of at most ``DRAW_BATCHES`` batches.
     """
-    reader = source.open(0, 1)
+    reader = source.open(0, 1, compiled=True)
     if source.draw is None:
         return reader.block(j, j + 1)[0, :, 0]
     for k0 in range(0, j, DRAW_BATCHES):

@@ -203,6 +203,8 @@ def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
     A block is whole batches of a group of members (:data:`BLOCK_BYTES`,
     :data:`MEMBER_BYTES`), drawn on this thread into one buffer (:class:`_Blocks`) just
     before the kernel runs it; the disturbances of the kept batches go into ``run.d``.
+    A run of one member whose kernel draws its disturbances itself
+    (:meth:`~._compiled._Compiled.drawer`) hands it no block until the member stops.
     A group whose members all stopped draws on only while kept batches remain (a
     result holds the disturbances of every kept batch).
     """
@@ -218,11 +220,16 @@ def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
     for e0 in range(0, E, group):  # (a shared source: one group, every member)
         e1 = min(E, e0 + group)
         runner.open(e0, e1)
+        reader = blocks.reader_of(e0, e1)
+        drawer = runner.drawer(reader) is not None
         for k0 in range(0, K, chunk):
             k1 = min(K, k0 + chunk)
             active = not run.status[e0:e1, 0].all()
             if not active and kept[-1] < k0:
                 break
+            if active and drawer:  # the kernel draws, and keeps the kept batches' d
+                runner.run(k0, _empty(src.stages, k1 - k0), run, reader)
+                continue
             block = blocks.get((e0, e1, k0, k1))
             if active:
                 runner.run(k0, block, run)
@@ -230,6 +237,13 @@ def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
             if lo < hi:  # slots lo..hi-1
                 rows = run.d[0:1] if src.shared else run.d[e0:e1]
                 rows[:, :, lo:hi] = block[:, :, np.array(kept[lo:hi]) - k0]
+
+
+def _empty(S: int, batches: int) -> np.ndarray:
+    """The ``d`` of a kernel that draws: read-only, ``(1, S, batches, 0)``."""
+    d = np.empty((1, S, batches, 0))
+    d.setflags(write=False)
+    return d
 
 
 def raise_overflow(status: np.ndarray) -> None:

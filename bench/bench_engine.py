@@ -710,12 +710,18 @@ def engine_targets(floor: Floor, full: bool) -> dict:
     filtered = design_cascade(
         PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, learning_filter=LearningFilter(1.0, 2)
     )
+    seeds = range(250)
     pairs = {
-        "learning filter / unfiltered (T=200, K=1000)": (sae_only(filtered, given), 1.3),
-        "drawn / given disturbances (T=200, K=1000)": (sae_only(SOL2, draw), 1.2),
+        "learning filter / unfiltered (T=200, K=1000)": (sae_only(filtered, given), 1.3, None),
+        "drawn / given disturbances (T=200, K=1000)": (sae_only(SOL2, draw), 1.2, None),
+        "drawn / given disturbances, ensemble (E=250, K=50)": (
+            sae_only(SOL2, DisturbanceDraw(SPECS, 50, tuple(seeds)), ensemble=True),
+            1.2,
+            sae_only(SOL2, [Disturbances.draw(SPECS, 50, T, s) for s in seeds], ensemble=True),
+        ),
     }
-    base = sae_only(SOL2, given)
-    for name, (fn, goal) in pairs.items():
+    for name, (fn, goal, base) in pairs.items():
+        base = base or sae_only(SOL2, given)
         sec, sec_base = paired(fn, base, 5 * rounds)
         out[name] = {"seconds": sec, "base_seconds": sec_base, "ratio": sec / sec_base}
         target(name, sec / sec_base, f"<= {goal}", sec / sec_base <= goal)

@@ -1596,7 +1596,14 @@ class TestDrawnBlocks:
             blocks.get(item)
         fresh = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[0])
         assert blocks.reader[1].rngs[0][0].bit_generator.state == fresh.bit_generator.state
-        assert writes.count(0) == 2 and writes.count(1) == 4
+        # the noisy stage is drawn by engine._pcg.fill (not draw_into), its stream left
+        # after K (T + 1) draws
+        assert writes.count(0) == 2 and writes.count(1) == 0 and blocks.reader[1].drawn == {1}
+        from cascade_ilc.engine import _pcg
+
+        noisy = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[1])
+        noisy.random(K * (T + 1))
+        np.testing.assert_array_equal(blocks.reader[1].pcg[1][0, 1], _pcg.state_of(noisy))
         monkeypatch.undo()
         ref = step_ref(T)
         zeros = simulate(controller(paper_cascade(), ref), PAPER.plant, Disturbances.zeros(K, T))

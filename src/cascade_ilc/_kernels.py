@@ -343,6 +343,7 @@ class _Draws:
         self.noisy = [i for i, k in enumerate(self.kinds) if k != _pcg.BASE]
 
     def setup(self, put: Any) -> None:
+        """The two rows ``(S, T+1)`` of batch ``k`` and ``k + 1``."""
         if self.kinds:
             put(1, f"dcur = np.empty(({len(self.kinds)}, T + 1))")
             put(1, f"dnxt = np.empty(({len(self.kinds)}, T + 1))")
@@ -357,6 +358,7 @@ class _Draws:
         put(depth, f"h{i}, l{i} = _row({args})")
 
     def member(self, put: Any) -> None:
+        """Per member: its streams' states into locals, and batch ``k0`` drawn."""
         for i in self.noisy:
             put(2, f"{self._state(i)} = dstate[e, {i}, 0], dstate[e, {i}, 1], "
                    f"dstate[e, {i}, 2], dstate[e, {i}, 3]")  # fmt: skip
@@ -368,6 +370,7 @@ class _Draws:
             put(3, "more = kk + 1 < nb")
 
     def sample(self, put: Any) -> None:
+        """Per sample ``t`` of batch ``k``: sample ``t`` of batch ``k + 1`` drawn."""
         if self.noisy:
             put(4, "if more:")  # batch k + 1's sample t
             for i in self.noisy:
@@ -382,19 +385,22 @@ class _Draws:
         return f"dcur[{i}, t]" if i in self.noisy else f"dbase[{i}, t]"
 
     def drain(self, put: Any) -> None:
+        """After the sample loop: the samples of batch ``k + 1`` a stop left undrawn."""
         if self.noisy:
             put(3, "if more:")  # what a stop left of batch k + 1
             for i in self.noisy:
                 self._row(put, 4, i, "dnxt", "stop + 1")
 
     def keep(self, put: Any, depth: int, rows: str, slot: str) -> None:
+        """A kept batch's disturbances (``rows``, or ``dbase``) into ``d_out``."""
         for i in range(len(self.kinds)):
             src = f"{rows}[{i}, t]" if i in self.noisy else f"dbase[{i}, t]"
             put(depth, "for t in range(T + 1):")
             put(depth + 1, f"d_out[e, {i}, {slot}, t] = {src}")
 
     def rest(self, put: Any) -> None:
-        if self.kinds:  # the member stops: the call's later batches, drawn (kept ones out)
+        """A stop: the call's later batches drawn, the kept ones into ``d_out``."""
+        if self.kinds:
             put(4, "for kr in range(kk + 1, nb):")
             put(5, "if kr > kk + 1:")
             for i in self.noisy:
@@ -407,6 +413,7 @@ class _Draws:
             put(3, "dcur, dnxt = dnxt, dcur")
 
     def member_end(self, put: Any) -> None:
+        """The streams' states back into ``dstate``."""
         for i in self.noisy:
             put(2, f"dstate[e, {i}, 0] = h{i}")
             put(2, f"dstate[e, {i}, 1] = l{i}")

@@ -173,7 +173,10 @@ class _Reader:
             for i, spec in enumerate(src.draw.specs):
                 if spec.values is not None:
                     continue
-                base, scale = self.fixed(i, spec)
+                try:
+                    base, scale = self.fixed(i, spec)
+                except SimulationError as exc:  # as block() says it
+                    raise SimulationError(f"d{i}: {exc}") from None
                 if spec.noise == 0:
                     kinds[i], bases[i] = _pcg.BASE, base
                 elif not math.isnan(scale):

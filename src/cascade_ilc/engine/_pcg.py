@@ -13,7 +13,10 @@ its own ``np.random.Generator`` support). The state is read from and written bac
 generator's public ``bit_generator.state``, so a generator continues exactly where the
 compiled draws left it.
 
-This module imports numba: it is imported only by the compiled engine.
+This module imports numba: it is imported only by the compiled engine. The kernels
+that draw their disturbances (:mod:`cascade_ilc._kernels`) compile :func:`draw` and
+:func:`row` into their machine code, which numba's disk cache does not tie to this file:
+a change here must bump ``_kernels.VERSION``.
 """
 
 from __future__ import annotations

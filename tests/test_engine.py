@@ -1594,16 +1594,17 @@ class TestDrawnBlocks:
         blocks = _Blocks(source)
         for item in plan:
             blocks.get(item)
-        fresh = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[0])
-        assert blocks.reader[1].rngs[0][0].bit_generator.state == fresh.bit_generator.state
         # the noisy stage is drawn by engine._pcg.fill (not draw_into), its stream left
-        # after K (T + 1) draws
-        assert writes.count(0) == 2 and writes.count(1) == 0 and blocks.reader[1].drawn == {1}
+        # after K (T + 1) draws; the quiet one's stream is the fresh one
         from cascade_ilc.engine import _pcg
 
+        states = blocks.reader[1].pcg[1][0]
+        fresh = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[0])
+        np.testing.assert_array_equal(states[0], _pcg.state_of(fresh))
+        assert writes.count(0) == 2 and writes.count(1) == 0 and blocks.reader[1].drawn == {1}
         noisy = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[1])
         noisy.random(K * (T + 1))
-        np.testing.assert_array_equal(blocks.reader[1].pcg[1][0, 1], _pcg.state_of(noisy))
+        np.testing.assert_array_equal(states[1], _pcg.state_of(noisy))
         monkeypatch.undo()
         ref = step_ref(T)
         zeros = simulate(controller(paper_cascade(), ref), PAPER.plant, Disturbances.zeros(K, T))
@@ -1842,6 +1843,18 @@ class TestCompiledDraws:
         assert mine.bit_generator.state == numpy_rng.bit_generator.state
         assert mine.random() == numpy_rng.random()
 
+    def test_seeded_states_are_seedsequences(self):
+        # _pcg.seeded: the PCG64 state and increment of SeedSequence(seed, spawn_key=(i,))
+        # (DisturbanceDraw._streams), seeds of 1 to 4 words of entropy; none at 2**128
+        from cascade_ilc.engine import _pcg
+
+        seeds = [0, 1, 7, 2**32 - 1, 2**32, 2**40 + 3, 2**64 + 7, 2**128 - 1, *range(50, 60)]
+        got = _pcg.seeded(seeds, 3)
+        for e, seed in enumerate(seeds):
+            for i in range(3):
+                np.testing.assert_array_equal(got[e, i], _pcg.state_of(self.generator(seed, i)))
+        assert _pcg.seeded([2**128], 2) is None
+
     def test_the_ziggurats_rare_paths(self):
         # 2e5 normal draws: NumPy's ziggurat leaves its fast path in about 1 draw of 80
         # (the wedges) and beyond r = 3.654 (the tail, here some 50 draws): all equal
@@ -1880,7 +1893,7 @@ class TestCompiledDraws:
         np.testing.assert_array_equal(run.d, expected)
         assert kernel_calls == [True]
 
-    @pytest.mark.parametrize("seed", [0, 2, 4, 7, 9, 10])
+    @pytest.mark.parametrize("seed", [0, 4, 9, 11, 14])  # S = 4, 4, 3, 2, 2
     @pytest.mark.parametrize("per_call", [1, 2])
     def test_a_drawn_run_is_the_given_run(self, monkeypatch, kernel_calls, seed, per_call):
         # random S = 2..4 (TestRandomChains), every kind of stage, one or two batches per

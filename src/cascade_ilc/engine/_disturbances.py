@@ -149,11 +149,17 @@ class _Reader:
         self.src = source
         self.sel = range(0, 1) if source.shared else range(e0, e1)
         draw = source.draw
-        self.rngs = [draw._streams(e) for e in self.sel] if draw is not None else None
         self.pcg: tuple | None = None  # (fill, states, kinds, scales, bases), see _compiled
         self.drawn: set[int] = set()  # the stages drawn by compiled code
-        if compiled and self.rngs is not None:
+        self.rngs: list | None = None  # per member, per stage its Generator (None: unused)
+        if draw is None:
+            return
+        if compiled:
             self.pcg = self._compiled()
+        if self.pcg is None or (self.plan()[0] == 0).any():  # (0: _pcg.SKIP) rngs draw
+            self.rngs = [draw._streams(e) for e in self.sel]
+        else:  # every stage drawn by compiled code or without noise: no Generator needed
+            self.rngs = [[None] * source.stages for _ in self.sel]
 
     def plan(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per stage, how compiled code draws it: kinds, factors, repeatable parts.
@@ -189,7 +195,8 @@ class _Reader:
     def _compiled(self) -> tuple | None:
         """What :func:`._pcg.fill` needs to draw this reader's noise (``None``: none).
 
-        The streams' states ``(members, S, 4)`` are advanced by every draw of compiled
+        The streams' states ``(members, S, 4)`` (those of ``DisturbanceDraw._streams``,
+        made at once by :func:`._pcg.seeded`) are advanced by every draw of compiled
         code (:func:`._pcg.fill`, or a kernel that draws, :mod:`cascade_ilc._kernels`).
         """
         from . import _pcg
@@ -198,7 +205,11 @@ class _Reader:
         self.drawn = set(np.flatnonzero(np.isin(kinds, (_pcg.UNIFORM, _pcg.NORMAL))).tolist())
         if not self.drawn:
             return None
-        states = np.array([[_pcg.state_of(rng) for rng in rngs] for rngs in self.rngs])
+        draw = self.src.draw
+        states = _pcg.seeded([draw.seeds[e] for e in self.sel], self.src.stages)
+        if states is None:  # (a seed of 2**128 or more) from the Generators themselves
+            streams = [draw._streams(e) for e in self.sel]
+            states = np.array([[_pcg.state_of(rng) for rng in rngs] for rngs in streams])
         return _pcg.fill, states, kinds, scales, bases
 
     def fixed(self, i: int, spec: SignalSpec) -> tuple[np.ndarray | None, float]:

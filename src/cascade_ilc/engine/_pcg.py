@@ -42,7 +42,7 @@ from numba.np.random._constants import (
 #: repeatable part alone (no noise: nothing drawn). :func:`fill` draws UNIFORM and NORMAL.
 SKIP, UNIFORM, NORMAL, BASE = 0, 1, 2, 3
 
-_MASK = (1 << 64) - 1
+_MASK, _MASK128 = (1 << 64) - 1, (1 << 128) - 1
 _MULT = 0x2360ED051FC65DA44385DF649FCCF645  # PCG_DEFAULT_MULTIPLIER_128
 _MH, _ML = np.uint64(_MULT >> 64), np.uint64(_MULT & _MASK)
 _U0, _U1, _U8, _U11 = np.uint64(0), np.uint64(1), np.uint64(8), np.uint64(11)
@@ -63,6 +63,63 @@ def put_state(rng: np.random.Generator, words: np.ndarray) -> None:
     hi, lo = (int(w) for w in words[:2])
     state["state"]["state"] = (hi << 64) | lo
     rng.bit_generator.state = state
+
+
+# numpy.random.SeedSequence's constants (numpy/random/bit_generator.pyx)
+_INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
+_MIX_L, _MIX_R, _M32 = 0xCA01F9DD, 0x4973F715, 0xFFFFFFFF
+
+
+def seeded(seeds: list[int], stages: int) -> np.ndarray:
+    """The states (:func:`state_of`) of ``PCG64(SeedSequence(seed, spawn_key=(i,)))``.
+
+    For every seed and stream ``i < stages`` at once, ``(len(seeds), stages, 4)``: what
+    ``DisturbanceDraw._streams`` makes one generator at a time (SeedSequence's
+    ``mix_entropy`` and ``generate_state(4, uint64)``, then PCG64's seeding), in uint32
+    arrays (their products wrap as SeedSequence's do). Seeds below ``2**128`` (four
+    words of entropy); ``None`` for a larger one.
+    """
+    if not seeds or max(seeds) >= 1 << 128:
+        return None
+    words = [np.array([(s >> (32 * w)) & _M32 for s in seeds], dtype=np.uint32) for w in range(4)]
+    hc = [_INIT_A]
+
+    def hashmix(value: np.ndarray) -> np.ndarray:
+        value = value ^ np.uint32(hc[0])
+        hc[0] = (hc[0] * _MULT_A) & _M32
+        value = value * np.uint32(hc[0])
+        return value ^ (value >> np.uint32(16))
+
+    def mix(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        r = np.uint32(_MIX_L) * x - np.uint32(_MIX_R) * y
+        return r ^ (r >> np.uint32(16))
+
+    E = len(seeds)
+    out = np.empty((E, stages, 4), dtype=np.uint64)
+    for i in range(stages):  # entropy: the seed's four words, then the spawn key i
+        hc[0] = _INIT_A
+        pool = [hashmix(w) for w in words]
+        for src in range(4):
+            for dst in range(4):
+                if src != dst:
+                    pool[dst] = mix(pool[dst], hashmix(pool[src]))
+        key = np.full(E, i, dtype=np.uint32)
+        for dst in range(4):
+            pool[dst] = mix(pool[dst], hashmix(key))
+        h, state = _INIT_B, []
+        for w in range(8):  # generate_state: 8 uint32, little-endian pairs
+            h_new = (h * _MULT_B) & _M32
+            v = (pool[w % 4] ^ np.uint32(h)) * np.uint32(h_new)
+            state.append((v ^ (v >> np.uint32(16))).astype(np.uint64))
+            h = h_new
+        u64 = [(state[2 * j] | (state[2 * j + 1] << np.uint64(32))).tolist() for j in range(4)]
+        rows = []
+        for sh, sl, ih, il in zip(*u64, strict=True):  # pcg_setseq_128_srandom_r
+            inc = (((ih << 64) | il) << 1 | 1) & _MASK128
+            st = ((inc + ((sh << 64) | sl)) * _MULT + inc) & _MASK128
+            rows.append((st >> 64, st & _MASK, inc >> 64, inc & _MASK))
+        out[:, i] = rows
+    return out
 
 
 @intrinsic

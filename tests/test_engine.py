@@ -1650,11 +1650,11 @@ class TestDrawnBlocks:
         assert threading.active_count() == before
         calls = []
 
-        def failing(self, k0, d, run):
+        def failing(self, k0, d, run, reader=None):  # (reader: a kernel that draws)
             calls.append(k0)
             if len(calls) == 2:
                 raise RuntimeError("stopped")
-            return real(self, k0, d, run)
+            return real(self, k0, d, run, reader)
 
         real = compiled._Compiled.run
         monkeypatch.setattr(compiled._Compiled, "run", failing)
@@ -1903,7 +1903,7 @@ class TestCompiledDraws:
         S, T, K = len(plant.stages), ref.size - 1, dist.batches + 2
         specs = [self.KINDS[(seed + i) % 4] for i in range(S)]
         specs[seed % S] = SignalSpec(noise=1.0, noise_kind="gaussian")  # one noisy at least
-        monkeypatch.setattr(driver, "MEMBER_BYTES", per_call * S * (T + 1) * 8)
+        monkeypatch.setattr(driver, "BLOCK_BYTES", per_call * S * (T + 1) * 8)
         drawn = simulate(controller(design, ref, batch0, stages=S), plant,
                          DisturbanceDraw(specs, K, seed), keep=keep)  # fmt: skip
         assert kernel_calls == [True] * -(-K // per_call)  # every batch drawn in the kernel
@@ -1923,7 +1923,7 @@ class TestCompiledDraws:
         # batches, and the blocks after (drawn by _pcg.fill) go on with the same stream:
         # every kept batch's d is Disturbances.draw's, the run the step-by-step one
         make, plant, T, K, specs, seed = CASES[name]
-        monkeypatch.setattr(driver, "MEMBER_BYTES", 3 * 2 * (T + 1) * 8)
+        monkeypatch.setattr(driver, "BLOCK_BYTES", 3 * 2 * (T + 1) * 8)
         pair = both(make(), step_ref(T), plant, DisturbanceDraw(specs, K, seed))
         fast, _ = assert_both_agree(pair)
         assert fast.diverged_at is not None and kernel_calls[0]

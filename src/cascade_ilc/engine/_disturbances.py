@@ -202,12 +202,13 @@ class _Reader:
         from . import _pcg
 
         kinds, scales, bases = self.plan()
-        self.drawn = set(np.flatnonzero(np.isin(kinds, (_pcg.UNIFORM, _pcg.NORMAL))).tolist())
+        self.drawn = {i for i, k in enumerate(kinds.tolist()) if k in (_pcg.UNIFORM, _pcg.NORMAL)}
         if not self.drawn:
             return None
-        draw = self.src.draw
-        states = _pcg.seeded([draw.seeds[e] for e in self.sel], self.src.stages)
-        if states is None:  # (a seed of 2**128 or more) from the Generators themselves
+        draw, states = self.src.draw, None
+        if len(self.sel) >= 8:  # (numpy's per-call cost: a Generator is cheaper for a few)
+            states = _pcg.seeded([draw.seeds[e] for e in self.sel], self.src.stages)
+        if states is None:  # (or a seed of 2**128 or more) from the Generators themselves
             streams = [draw._streams(e) for e in self.sel]
             states = np.array([[_pcg.state_of(rng) for rng in rngs] for rngs in streams])
         return _pcg.fill, states, kinds, scales, bases

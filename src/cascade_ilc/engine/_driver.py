@@ -204,7 +204,9 @@ def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
     :data:`MEMBER_BYTES`), drawn on this thread into one buffer (:class:`_Blocks`) just
     before the kernel runs it; the disturbances of the kept batches go into ``run.d``.
     A run of one member whose kernel draws its disturbances itself
-    (:meth:`~._compiled._Compiled.drawer`) hands it no block until the member stops.
+    (:meth:`~._compiled._Compiled.drawer`) hands it no block until the member stops,
+    in calls of as many batches as a block of :data:`BLOCK_BYTES` would hold (it
+    holds none: :data:`MEMBER_BYTES` bounds a block's memory).
     A group whose members all stopped draws on only while kept batches remain (a
     result holds the disturbances of every kept batch).
     """
@@ -222,8 +224,9 @@ def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
         runner.open(e0, e1)
         reader = blocks.reader_of(e0, e1)
         drawer = runner.drawer(reader) is not None
-        for k0 in range(0, K, chunk):
-            k1 = min(K, k0 + chunk)
+        step = min(K, max(1, BLOCK_BYTES // per_batch)) if drawer else chunk  # (no block held)
+        for k0 in range(0, K, step):
+            k1 = min(K, k0 + step)
             active = not run.status[e0:e1, 0].all()
             if not active and kept[-1] < k0:
                 break

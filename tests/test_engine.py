@@ -792,8 +792,8 @@ class TestLearningFilterInTheKernel:
         ctrl = IntegratedController(design, ref, initial_batch=initial_batch)
         K = dist.d.shape[1]
         spec = driver.spec_of(ctrl, tuple(plants), source, driver.kept_batches("all", K))
-        assert spec.memory_filter is None  # the recursion holds: no (T+1) x (T+1) matrix
         runner = compiled._Compiled(spec)
+        assert runner.qmat.size == 0  # the recursion holds: no (T+1) x (T+1) matrix
         order = design.learning_filter.order
         assert runner.qrec.shape[0] == (order + 1) // 2  # the recursive form, not Q
         assert runner.kernel is not compiled._kernel()  # specialized (scalar or lanes)

@@ -321,10 +321,11 @@ class _Compiled:
         self.yr_ext[: T + 1] = spec.reference
         self.yr_ext[T + 1 :] = spec.reference[-1]
         self.yr = self.yr_ext[: T + 1]  # a view (writable, as the kernel's signature takes it)
-        mf, lf = spec.memory_filter, spec.learning_filter
+        lf = spec.learning_filter
         rec = None if lf is None else _recursion(lf.cutoff, lf.order)
         self.qrec, self.qh0 = _NO_RECURSION if rec is None else (np.array(rec[0]), rec[1])
-        if rec is None and mf is not None:  # the banded Q where the recursion does not hold
+        if rec is None and lf is not None:  # the banded Q where the recursion does not hold
+            mf = lf.matrix(T)
             hit = _BANDS.get(id(mf))
             if hit is None or hit[0] is not mf:
                 if len(_BANDS) >= 8:

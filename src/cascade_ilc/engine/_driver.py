@@ -26,7 +26,7 @@ from ..controllers import BaselineController, IntegratedController
 from ..design import BaselineDesign, CascadeDesign
 from ..exceptions import SimulationError
 from ..law import StepLaw
-from ..learning_filter import LearningFilter, _recursion
+from ..learning_filter import LearningFilter
 from ..models import Cascade
 from ..simulation import CascadePlant, _Run
 from ._compiled import _ENGINES, _Compiled, _use_compiled, lanes_for
@@ -87,8 +87,6 @@ class _Spec:
     source: _Source
     keep: np.ndarray  # batch numbers (1-based) whose signals are kept
     memory: np.ndarray  # (S + 1, T + 1): rows y_0..y_{S-1}, u the first batch learns from
-    memory_filter: np.ndarray | None  # Q, (T+1) x (T+1), where its recursion does not hold
-    learning_filter: LearningFilter | None  # the design's filter, run in recursive form
     law: StepLaw  # the controller's: the law's first rows as the kernel reads them
     plants: _Plants
     members: int
@@ -96,6 +94,11 @@ class _Spec:
     @property
     def T(self) -> int:
         return self.reference.size - 1
+
+    @property
+    def learning_filter(self) -> LearningFilter | None:
+        """The design's filter, which the kernel runs on the memory (recursive form, else Q)."""
+        return getattr(self.design, "learning_filter", None)
 
 
 def kept_batches(keep: Any, K: int) -> np.ndarray:
@@ -135,21 +138,13 @@ def cascades_of(plants: Any) -> tuple[Cascade, ...]:
 
 def spec_of(controller: Any, cascades: tuple[Cascade, ...], source: _Source, kept: Any) -> _Spec:
     """The request of a controller (its design, reference, memory) on ``cascades``."""
-    design, T = controller.design, controller.T
-    q = getattr(design, "learning_filter", None)
-    qmat = None
-    if q is not None:  # the kernel filters the memory itself (recursive form, else Q)
-        if _recursion(q.cutoff, q.order) is None:
-            qmat = q.matrix(T)
     E = max(len(cascades), source.members)
     return _Spec(
-        design=design,
+        design=controller.design,
         reference=controller.reference,
         source=source,
         keep=kept,
         memory=controller._memory_rows(),
-        memory_filter=qmat,
-        learning_filter=q,
         law=controller.step_law,
         plants=_plants_of(cascades),
         members=E,

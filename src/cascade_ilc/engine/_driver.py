@@ -126,6 +126,27 @@ def kept_batches(keep: Any, K: int) -> np.ndarray:
     return np.union1d(np.arange(int(keep), K + 1, int(keep)), [K])
 
 
+def slots_of(kept: np.ndarray, K: int) -> np.ndarray:
+    """Where each of ``K`` batches is kept: its row in the kept signals, or -1.
+
+    Parameters
+    ----------
+    kept : numpy.ndarray
+        Increasing batch numbers in ``1..K`` (:func:`kept_batches`).
+    K : int
+        Number of batches.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(K,)`` int64: ``slots[k - 1]`` is the row of batch ``k``.
+    """
+    slots = np.empty(K, dtype=np.int64)  # (np.empty and fill: cheaper than np.full)
+    slots.fill(-1)
+    slots[kept - 1] = np.arange(kept.size)
+    return slots
+
+
 def cascades_of(plants: Any) -> tuple[Cascade, ...]:
     """The cascades of a plant or a sequence of them (each a Cascade or CascadePlant)."""
     items = list(plants) if isinstance(plants, list | tuple) else [plants]
@@ -156,9 +177,7 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
     E, src, T = spec.members, spec.source, spec.T
     S, K = spec.plants.stages, src.batches
     kept = spec.keep
-    slots = np.empty(K, dtype=np.int64)  # (np.empty and fill: cheaper than np.full)
-    slots.fill(-1)
-    slots[kept - 1] = np.arange(kept.size)
+    slots = slots_of(kept, K)
     sae, ssq = np.empty((E, K)), np.empty((E, K))
     sae.fill(np.inf)
     ssq.fill(np.inf)
@@ -326,13 +345,14 @@ class BatchByBatch:
         self.ctrl = controller
         cascades = cascades_of(plant)
         count = _Count(members=1, batches=batches)  # what the kernel's choice reads
-        self.runner = _Compiled(spec_of(controller, cascades, count, np.array([1])))
+        one = np.array([1])  # the batch run, kept in row 0
+        self.runner = _Compiled(spec_of(controller, cascades, count, one))
         self.runner.open(0, 1)
         self.step = _Run(controller, CascadePlant(cascades[0]), feedback, learn)
         S, T = controller.stages, controller.T
         self.fill = _Fill(
-            kept=np.array([1]),
-            slots=np.zeros(1, dtype=np.int64),
+            kept=one,
+            slots=slots_of(one, 1),
             y=np.empty((1, S + 1, 1, T + 1)),
             d=np.empty(0),
             sae=np.zeros((1, 1)),

@@ -176,11 +176,12 @@ class _Record:
     """The batches of one run, one at a time: kept signals, indices of every batch."""
 
     def __init__(self, controller: BatchController, source: Any, kept: np.ndarray):
+        from ..engine._driver import slots_of  # the engine imports this module
+
         self.ctrl, self.source, self.kept = controller, source, kept
         S, T, K = controller.stages, controller.T, source.batches
         n = kept.size
-        self.slots = np.full(K, -1, dtype=np.int64)
-        self.slots[kept - 1] = np.arange(n)
+        self.slots = slots_of(kept, K)
         self.y = np.full((S, n, T + 1), np.nan)
         self.u = np.full((n, T + 1), np.nan)
         whole = source.whole()

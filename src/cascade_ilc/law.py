@@ -352,9 +352,6 @@ class StepLaw:
     form : WindowForm
         The ``M`` rows of ``v* - E e`` over ``Δk`` of the stored signals (``u`` in row
         ``u_row``).
-    blocks : tuple
-        The same as dense blocks ``(signal row, last offset, C)`` (``C`` is ``M x p``),
-        for forms built on the law (the constrained quantities).
     first : callable
         ``first(dk, p)``: the first row of ``form`` at column ``p``, as generated Python
         (the coefficients written as literals).
@@ -368,7 +365,6 @@ class StepLaw:
     coef: np.ndarray
     moves: np.ndarray
     form: WindowForm
-    blocks: tuple
     first: Any = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -384,8 +380,7 @@ class StepLaw:
     def __reduce__(self) -> tuple:
         """Pickled without the generated function, which is made again when loaded."""
         return StepLaw, (
-            self.law, self.rows, self.error, self.last, self.width, self.coef, self.moves,
-            self.form, self.blocks,
+            self.law, self.rows, self.error, self.last, self.width, self.coef, self.moves, self.form
         )  # fmt: skip
 
     @classmethod
@@ -433,7 +428,6 @@ class StepLaw:
             coef=frozen(coef),
             moves=frozen(np.array(law.moves[0])),
             form=WindowForm.of(law.M, blocks),
-            blocks=tuple(blocks),
         )
 
     @functools.cached_property

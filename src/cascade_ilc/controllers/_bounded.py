@@ -29,8 +29,6 @@ class BoundedMove:
     ----------
     move : ConstrainedMove
         The design's QP over the horizon.
-    T : int
-        Last sample index of a batch.
     fused : bool, optional
         Whether the controller's law is ``BatchController._law``, which
         :attr:`ConstrainedMove.sample` computes itself (then :attr:`sample` is set).
@@ -48,11 +46,9 @@ class BoundedMove:
         batch (the move's own array).
     """
 
-    def __init__(self, move: ConstrainedMove, T: int, fused: bool = False):
+    def __init__(self, move: ConstrainedMove, fused: bool = False):
         self.move, self.fused = move, fused
         self.status = move.status
-        self.previous: list = []  # per t, every row of E e(t+1..t+N, k-1)
-        self.first = None  # per t, the controller's own first row of it
         self.apply = move.step
         self.sample = move.sample if fused else None
 
@@ -60,19 +56,18 @@ class BoundedMove:
         """Pickled without :attr:`apply` and :attr:`sample` (the move's generated functions)."""
         state = dict(self.__dict__)
         state.pop("apply")
-        state.pop("sample", None)
+        state.pop("sample")
         return state
 
     def __setstate__(self, state: dict) -> None:
-        """Restore a pickled instance; :attr:`apply` is the restored move's."""
+        """Restore a pickled instance; :attr:`apply` and :attr:`sample` are the move's.
+
+        The move restores its own table of what the loaded batch fixes, and its status
+        array is :attr:`status` (one object in the pickle).
+        """
         self.__dict__.update(state)
-        move = self.move
-        move.status = self.status
-        fixed = np.array(move._fixed).reshape(self.status.size, -1)  # with E e (older pickles)
-        move._set_fixed(fixed, self.previous or None, state.get("first"))
-        self.apply = move.step
-        self.fused = state.get("fused", False)  # older pickles: the two calls
-        self.sample = move.sample if self.fused else None
+        self.apply = self.move.step
+        self.sample = self.move.sample if self.fused else None
 
     @classmethod
     def of(
@@ -86,15 +81,15 @@ class BoundedMove:
         if constraints is None:
             return None
         move = ConstrainedMove(constraints, design, T, observed=rows, u_row=S)
-        return None if constraints.empty else cls(move, T, fused)
+        return None if constraints.empty else cls(move, fused)
 
     def load(
         self, step_law: StepLaw, error: np.ndarray, T: int, mem: SignalMemory, first: list
     ) -> None:
         """Everything fixed by the previous batch (now in ``mem.prev``), for every ``t``.
 
-        ``first``: the controller's ``E e(t+1..t+N, k-1)`` (first row), for :attr:`sample`.
+        ``error``: ``e = y_r - y0(., k-1)`` held beyond ``T``; ``first``: the
+        controller's ``E e(t+1..t+N, k-1)`` (first row), for :attr:`sample`.
         """
-        self.previous = step_law.previous_batch(error, T, every=True)
-        self.first = first
-        self.move.load(mem.prev, mem.pad, self.previous, first)
+        every = step_law.previous_batch(error, T, every=True)  # E e(t+1..t+N, k-1), every row
+        self.move.load(mem.prev, mem.pad, every, first)

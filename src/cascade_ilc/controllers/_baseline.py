@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
-import numpy as np
-
+from .._arrays import integer
 from ..constraints import Constraints
 from ..design import BaselineDesign
 from ..exceptions import SimulationError
@@ -57,9 +56,7 @@ class BaselineController(BatchController):
         constraints: Constraints | None = None,
         faults: FaultPolicy | None = None,
     ):
-        if isinstance(stages, bool) or not isinstance(stages, int | np.integer) or stages < 2:
-            raise SimulationError(f"stages must be an integer >= 2, got {stages!r}")
-        self._stages = int(stages)
+        self._stages = integer("stages", stages, SimulationError, minimum=2)
         super().__init__(design, reference, initial_batch, constraints=constraints, faults=faults)
 
     @property

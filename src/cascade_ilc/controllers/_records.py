@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .._arrays import frozen, read_only, to_float_array
+from .._arrays import frozen, integer, read_only, to_float_array
 from ..exceptions import SimulationError
 
 __all__ = ["BatchRecord", "LearningState", "as_reference"]
@@ -148,12 +148,10 @@ class LearningState:
     feedforward: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        k = self.k
-        if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
-            raise SimulationError(f"k must be an integer >= 1 (the next batch), got {k!r}")
+        k = integer("k", self.k, SimulationError, minimum=1, what="(the next batch)")
         if not isinstance(self.memory, BatchRecord):
             raise SimulationError(f"memory must be a BatchRecord, got {type(self.memory).__name__}")
-        object.__setattr__(self, "k", int(k))
+        object.__setattr__(self, "k", k)
         T = self.memory.T
         if self.outer_ilc_reference is not None:
             yr0 = to_float_array(

@@ -194,6 +194,24 @@ class TestReplace:
         assert ctrl.current.y0[3] == pytest.approx(expected, rel=1e-14)
         assert ctrl.replaced[0, 3] and ctrl.replaced.sum() == 1
 
+    @pytest.mark.parametrize("action", ["predict", "hold"])
+    def test_a_replacement_reads_a_few_stored_values(self, action, monkeypatch):
+        # O(1) a replaced sample: not the current batch's array, which SignalMemory.cur
+        # brings up to date from the lists as a whole (all T + 1 samples) when read
+        from cascade_ilc.memory import SignalMemory
+
+        ctrl = IntegratedController(paper_design(), REF, faults=FaultPolicy(action))
+        ctrl.start_batch()
+        for t in range(5):
+            ctrl.step(float(t))
+            ctrl.observe_inner(0.5 * t)
+        reads = []
+        whole = property(lambda mem: reads.append(1) or mem._cur)
+        monkeypatch.setattr(SignalMemory, "cur", whole)
+        ctrl.step(np.nan)
+        monkeypatch.undo()
+        assert reads == [] and ctrl.replaced[0, 5]
+
     def test_hold(self):
         ctrl = IntegratedController(paper_design(), REF, faults=FaultPolicy("hold"))
         ctrl.start_batch()

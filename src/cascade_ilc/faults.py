@@ -362,18 +362,20 @@ class FaultScreen:
         """
         model = self.models[i] if self.policy.action == "predict" else None
         p = memory.pad + t
+        # the current batch read from the memory's lists (a few values, O(1) a sample):
+        # its array is brought up to date only as a whole
         if model is not None:
-            w = memory.dk_window(i, t - 1, model.a.size - 1)
-            m = model.b.size
+            dk, n, m = memory.dk, model.a.size - 1, model.b.size
+            w = np.array(dk[i][p - n : p])  # Δk y_i(t-n .. t-1)
             if model.integrated:
-                x = memory.dkdt(model.x_row, t, m)
+                x = np.diff(dk[model.x_row][p - m : p + 1])  # ΔkΔt x(t-m+1 .. t)
             else:
-                x = memory.dk_window(model.x_row, t, m)
+                x = np.array(dk[model.x_row][p - m + 1 : p + 1])  # Δk x(t-m+1 .. t)
             with np.errstate(over="ignore", invalid="ignore"):
                 value = memory.prev[i, p] + model.increment(w, x)
             if np.isfinite(value):
                 return float(value)
-        return float(memory.cur[i, p - 1] if t > 0 else memory.prev[i, p])  # hold
+        return float(memory.cl[i][p - 1] if t > 0 else memory.prev[i, p])  # hold
 
     def flag(self, runs: list, first: int, t: int) -> None:
         """Record the run lengths (and replaced-sample flags) once a call succeeded.

@@ -364,6 +364,24 @@ class TestCascade:
         outer, inner = SubProcess(MODEL_A0, MODEL_B0), SubProcess(MODEL_A1, MODEL_B1)
         assert Cascade.of(outer, inner).stages == Cascade((outer, inner)).stages
 
+    def test_pickled_without_the_engines_arrays(self):
+        # the flat arrays the engine keeps on a cascade (engine._flat) stay out of its
+        # pickle: as large as a fresh cascade's, and the loaded one makes its own
+        import pickle
+
+        from cascade_ilc.engine._flat import _plants_of
+
+        cascade = paper_model()
+        fresh = len(pickle.dumps(cascade))
+        kept = _plants_of((cascade,))
+        assert cascade.__dict__["_flat"] is kept
+        data = pickle.dumps(cascade)
+        assert len(data) == fresh
+        back = pickle.loads(data)
+        assert back == cascade and "_flat" not in back.__dict__
+        np.testing.assert_array_equal(_plants_of((back,)).A, kept.A)
+        np.testing.assert_array_equal(_plants_of((back,)).B, kept.B)
+
     def test_list_of_stages_becomes_a_tuple(self):
         outer, inner = SubProcess(MODEL_A0, MODEL_B0), SubProcess(MODEL_A1, MODEL_B1)
         cascade = Cascade([outer, inner])

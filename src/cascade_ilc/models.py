@@ -334,6 +334,10 @@ class Cascade:
                 )
         object.__setattr__(self, "stages", stages)
 
+    def __getstate__(self) -> dict:
+        """Pickled without the engine's arrays kept on it (``engine._flat``, made on demand)."""
+        return {k: v for k, v in self.__dict__.items() if k != "_flat"}
+
     @classmethod
     def of(cls, outer: SubProcess, inner: SubProcess) -> Cascade:
         """Two-stage cascade, the paper's case: outer (1) driven by inner (2).

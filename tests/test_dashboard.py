@@ -1,6 +1,7 @@
 """Tests of cascade_ilc.dashboard: plot data, the read-only watcher, and the page in Chromium."""
 
 import contextlib
+import html
 import os
 import shutil
 import socket
@@ -401,7 +402,13 @@ class TestApp:
             st.record_event(
                 "solution2", 3, "timing", {"p50": 1e-3, "p99": 2e-3, "max": 4e-3, "misses": 1}
             )
+            st.set_meta({"analysis": "a writer's own key"})  # not the page's to show
+            rows = design_rows(st.design("solution2"))
         page = Dashboard(str(db), interval=1000, max_points=10)
+        # the design in force: the rows of the store's design description, nothing else
+        table = page.design.object
+        assert table.count("<tr>") == len(rows) + 1 and "a writer" not in table
+        assert all(f"<td>{html.escape(label)}</td>" in table for label, _ in rows)
         src = page.sources["solution2"]
         assert list(src.data["k"]) == [1, 2, 3] and page.sent["solution2"] == 3
         figs = page.figs["solution2"]  # the last entry is shown in detail

@@ -272,8 +272,6 @@ class Dashboard:
         if self.detail.objects != [figs["layout"]]:
             self.detail.objects = [figs["layout"]]
         rows = design_rows(view.design)
-        if self.watcher.analysis is not None:
-            rows.append(("analysis", str(self.watcher.analysis)))
         self.design.object = "<h3>Design in force</h3>" + _table(rows, ("", name), "design")
         if view.last is not None:
             _, y, u = view.last

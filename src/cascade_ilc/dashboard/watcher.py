@@ -141,8 +141,6 @@ class StoreWatcher:
         The latest events of any kind.
     campaign : dict or None
         The campaign settings the store's meta holds (scenario, seed, batches).
-    analysis : object or None
-        The store's ``meta`` value ``"analysis"``, if a writer keeps a verdict there.
     error : str or None
         Why the store could not be read at the last poll.
     polls, reads : int
@@ -171,7 +169,6 @@ class StoreWatcher:
         self.timing: dict[str, deque[Event]] = {}
         self.recent: deque[Event] = deque(maxlen=max_events)
         self.campaign: dict[str, Any] | None = None
-        self.analysis: Any = None
         self.error: str | None = None
         self.polls = self.reads = 0
         self._max_events = max_events
@@ -208,7 +205,6 @@ class StoreWatcher:
     def _read(self, st: LearningStore) -> None:
         campaign = st.meta("campaign")
         self.campaign = campaign if isinstance(campaign, dict) else None
-        self.analysis = st.meta("analysis")
         for name in st.names:
             view = self.entries.get(name)
             if view is None:

@@ -59,6 +59,26 @@ def step_ref(T, low, high):
     return np.where(np.arange(T + 1) < T // 2, low, high)
 
 
+def feasible(move, t, v_star, dk, p):
+    """Whether the moves ``v_star`` meet every bound of ``move`` at ``t``: plain loops.
+
+    The reference of the generated ``ConstrainedMove.step``: every bounded quantity is its
+    part fixed by the previous batch, its form over the stored ``dk`` and ``P v*``.
+    """
+    from cascade_ilc.law import _dot
+
+    for row, terms, c, lo, hi in zip(
+        move._P_rows, move._form.rows, move._fixed[t], move._lo_list[t], move._hi_list[t],
+        strict=True,
+    ):  # fmt: skip
+        x = c + _dot(terms, dk, p)  # the quantity when v = 0 ...
+        for a, v in zip(row, v_star, strict=True):
+            x += a * v  # ... plus (P v*)_q
+        if not lo <= x <= hi:
+            return False  # also for a NaN
+    return True
+
+
 # -- an independent build of the per-sample QP ----------------------------------------
 
 
@@ -889,8 +909,7 @@ class TestQuantityForms:
                 v = step.move(first[t], dk, p)
                 # the bounded quantity, by (34): u(t) = u(t, k-1) + Δk u(t-1) + v
                 u = prev[2, p] + dk[2][p - 1] + v
-                assert move.feasible(t, [v], dk, p) == (-1.0 <= u <= 1.0)
-                assert (move.check(t, v, [], dk, p) is None) == (-1.0 <= u <= 1.0)
+                assert feasible(move, t, [v], dk, p) == (-1.0 <= u <= 1.0)
                 if not -1.0 <= u <= 1.0:
                     # one variable, H > 0: the QP's answer is the clip of u to [-1, 1]
                     got, status = move.project(t, [v], dk, p)
@@ -898,42 +917,12 @@ class TestQuantityForms:
                     clipped = min(max(u, -1.0), 1.0)
                     assert got[0] == pytest.approx(v + clipped - u, rel=1e-9, abs=1e-9)
 
-    @pytest.mark.parametrize("S", [2, 3])
-    def test_generated_check_equals_the_loops(self, S):
-        # ConstrainedMove.check (generated source) against feasible() and
-        # StepLaw.moves_after (plain loops), on random increments, at every t.
-        from cascade_ilc.law import StepLaw
-
-        d = design_cascade(PAPER.model, 5, 2, 1.0, 10.0, 100.0) if S == 2 else chain3_design()
-        T = 12
-        outputs = {1: Bounds(-0.5, 0.5)} if S == 2 else {1: Bounds(upper=0.5), 2: Bounds(-0.5)}
-        cons = Constraints(u=Bounds(-1.0, 1.0), rate=Bounds(-0.5, 0.5), outputs=outputs, horizon=3)
-        ctrl = IntegratedController(d, np.ones(T + 1), constraints=cons)
-        move, step = ctrl._bounded.move, StepLaw.of(d.law, tuple(range(S)), S)
-        rng = np.random.default_rng(S)
-        mem = ctrl._mem
-        prev = rng.normal(scale=0.3, size=mem.prev.shape)
-        move.load(prev, mem.pad)
-        previous = step.previous_batch(rng.normal(size=T + 1 + d.N), T, every=True)
-        verdicts = set()
-        for t in range(T + 1):
-            p = mem.pad + t
-            dk = rng.normal(scale=0.2, size=prev.shape).tolist()
-            first = float(rng.normal(scale=0.3))
-            v_star = step.moves_after(first, previous[t], dk, p)
-            got = move.check(t, first, previous[t], dk, p)
-            assert (got is None) == move.feasible(t, v_star, dk, p)
-            if got is not None:
-                np.testing.assert_allclose(got, v_star, rtol=1e-12, atol=1e-14)
-            verdicts.add(got is None)
-        assert verdicts == {True, False}  # both outcomes were checked
-
 
 class TestWholeBatch:
-    """ConstrainedMove.acting: check() over a whole closed-form batch at once."""
+    """ConstrainedMove.acting: the bound checks over a whole closed-form batch at once."""
 
     def sample_by_sample(self, move, step, cur, prev, ref, pad):
-        """check() at every t, fed as the controller feeds it (the reference)."""
+        """The loops of feasible() at every t, fed as the controller feeds the step."""
         T, N, S = ref.size - 1, step.law.N, cur.shape[0] - 1
         padded = np.zeros((2, cur.shape[0], pad + T + 1))
         padded[0, :, pad:], padded[1, :, pad:] = cur, prev
@@ -945,12 +934,13 @@ class TestWholeBatch:
         for t in range(T + 1):
             p = pad + t
             first = dk[S][p] - dk[S][p - 1]  # ΔkΔt u(t, k): the applied closed-form move
-            out.append(move.check(t, first, previous[t], dk, p) is not None)
+            v_star = step.moves_after(first, previous[t], dk, p)
+            out.append(not feasible(move, t, v_star, dk, p))
         return np.array(out)
 
     @pytest.mark.parametrize("S", [2, 3])
     @pytest.mark.parametrize("scale", [0.05, 0.3, 3.0])
-    def test_equals_check_sample_by_sample(self, S, scale):
+    def test_equals_the_loops_sample_by_sample(self, S, scale):
         from cascade_ilc.constraints import ConstrainedMove
         from cascade_ilc.law import StepLaw
 
@@ -991,7 +981,7 @@ class TestWholeBatch:
         want = self.sample_by_sample(move, step, cur, prev, ref, pad=8)
         np.testing.assert_array_equal(move.acting(cur, prev, ref), want)
         assert want.any() and not want.all()
-        cur[2, 5] = np.nan  # u(5) not finite: its rate and level are, as in check(), broken
+        cur[2, 5] = np.nan  # u(5) not finite: its rate and level are, as in step(), broken
         assert move.acting(cur, prev, ref)[5]
 
 
@@ -1097,10 +1087,11 @@ class TestWorkspace:
 
 
 class TestGeneratedStep:
-    """ConstrainedMove.step (a controller's sample) against check() and project()."""
+    """ConstrainedMove.step (a controller's sample) against plain loops and project()."""
 
     @pytest.mark.parametrize("S", [2, 3])
-    def test_step_equals_check_then_project(self, S):
+    def test_step_equals_the_loops_then_project(self, S):
+        # the generated step against feasible() above and v* of StepLaw.moves_after
         from types import SimpleNamespace
 
         from cascade_ilc.law import StepLaw
@@ -1126,8 +1117,8 @@ class TestGeneratedStep:
             u_free = u0 + float(rng.normal(scale=0.3))
             move.status[t] = -1
             got = move.step(t, u_free, mem, S)
-            v_star = move.check(t, u_free - u0, previous[t], mem.dk, p)
-            if v_star is None:  # every bound met: the closed form, bit for bit
+            v_star = step.moves_after(u_free - u0, previous[t], mem.dk, p)
+            if feasible(move, t, v_star, mem.dk, p):  # the closed form, bit for bit
                 assert got == u_free and move.status[t] == -1
                 statuses.add(ConstraintStatus.FREE)
                 continue
@@ -1136,8 +1127,9 @@ class TestGeneratedStep:
             statuses.add(status)
             if status == ConstraintStatus.CLIPPED:
                 assert got == move.clip(t, u_free)
-            else:
-                assert got == (u_free if v is None else u0 + v[0])
+            else:  # v* added up in another order than the step's: equal to rounding
+                want = u_free if v is None else u0 + v[0]
+                assert got == pytest.approx(want, rel=1e-12, abs=1e-12)
         assert {ConstraintStatus.FREE, ConstraintStatus.SOLVED} <= statuses
 
     def test_copies_run_on_their_own(self):
@@ -1189,7 +1181,7 @@ class TestOneCall:
         first = step.previous_batch(e, T)  # what the controller adds (BatchController._law)
         for m in (move, twin):
             m.load(prev, pad, step.previous_batch(e, T, every=True), first)
-        statuses, free = set(), [0.0] * (T + 1)
+        statuses = set()
         for t in range(T + 1):
             p = pad + t
             cur = prev + rng.normal(scale=0.05, size=prev.shape)
@@ -1200,9 +1192,8 @@ class TestOneCall:
             # BatchController._law, term for term: the closed form the controller applies
             u_free = cu[p - 1] + pu[p] - pu[p - 1] + (first[t] + step.first(mem.dk, p))
             move.status[t] = twin.status[t] = -1
-            got = move.sample(t, mem, free)
+            got = move.sample(t, mem)
             want = twin.step(t, u_free, mem, S)  # the two calls of a controller with its own law
-            assert free[t] == u_free  # bit for bit
             assert move.status[t] == twin.status[t]
             if move.status[t] == -1:  # every bound met: the closed form, bit for bit
                 assert got == u_free

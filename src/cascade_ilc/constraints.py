@@ -45,7 +45,7 @@ import numpy as np
 
 from ._arrays import frozen, integer, to_float_array
 from .exceptions import DesignError
-from .law import StepLaw, WindowForm, _as_difference, _dot, _term
+from .law import StepLaw, WindowForm, _as_difference, _term
 
 __all__ = ["Bounds", "ConstrainedMove", "ConstraintStatus", "Constraints"]
 
@@ -261,7 +261,7 @@ class ConstrainedMove:
     ``P v`` plus its value at ``v = 0``: a fixed linear form in the current batch's
     increments plus a part fixed by the previous batch. The forms are built here from
     the design; the fixed part for every sample when a batch closes (:meth:`load`).
-    A sample then costs a few float sums on the closed-form moves (:meth:`feasible`);
+    A sample then costs a few float sums on the closed-form moves (:attr:`step`);
     only when a bound is broken is the QP set up and solved (:meth:`project`), by DAQP
     in a workspace set up once (``_Workspace``).
 
@@ -282,18 +282,15 @@ class ConstrainedMove:
 
     Attributes
     ----------
-    check : callable
-        ``check(t, first, previous, dk, p)``: ``None`` when the closed-form moves meet
-        every bound at ``t``, else ``v*`` (generated: :meth:`_compiled`).
     step : callable
         ``step(t, u_free, mem, S)``: a controller's ``u(t, k)`` from its closed form
         ``u_free`` and its :class:`~cascade_ilc.memory.SignalMemory` (``u_free`` itself
-        when every bound is met, else the QP's move by (34)); sets :attr:`status`.
+        when every bound is met, else the QP's move by (34)); sets :attr:`status`
+        (generated: :meth:`_compiled`).
     sample : callable
-        ``sample(t, mem, free)``: :attr:`step` of the controller's own closed form
+        ``sample(t, mem)``: :attr:`step` of the controller's own closed form
         (``BatchController._law``, computed here term by term: the same floats, with the
-        ``first`` moves of :meth:`load`); writes that closed form, when finite, to
-        ``free[t]``. One call per sample instead of two.
+        ``first`` moves of :meth:`load`). One call per sample instead of two.
     status : numpy.ndarray
         ``(T + 1,)`` ``int8``: the :class:`ConstraintStatus` of every sample run by
         :attr:`step` (a sample whose bounds are met is left as it was).
@@ -335,7 +332,7 @@ class ConstrainedMove:
     def __getstate__(self) -> dict:
         """Pickled without the generated functions and the solver's workspace."""
         state = dict(self.__dict__)
-        generated = ("check", "step", "sample", "_rhs", "_times_P", "_minus_Hv", "check_source")
+        generated = ("step", "sample", "_rhs", "_times_P", "_minus_Hv", "check_source")
         for name in (*generated, "_space", "_gathers", "_margins", "_workspace"):
             state.pop(name, None)
         return state
@@ -450,7 +447,7 @@ class ConstrainedMove:
         self._moves, self._first = previous, first
         moves = np.zeros((T + 1, M - 1)) if previous is None else np.array(previous)[:, 1:]
         own = np.zeros((T + 1, 1)) if first is None else np.array(first)[:, None]
-        with np.errstate(over="ignore", invalid="ignore"):  # not finite: check() fails it
+        with np.errstate(over="ignore", invalid="ignore"):  # not finite: step() fails it
             lo, hi = self._lo - fixed, self._hi - fixed
         table = np.hstack([own, moves, lo[:, self._sides[0]], hi[:, self._sides[1]]])
         self._space["room"] = table.tolist()
@@ -477,11 +474,11 @@ class ConstrainedMove:
     def acting(
         self, cur: np.ndarray, prev: np.ndarray, reference: np.ndarray, margin: float = 0.0
     ) -> np.ndarray:
-        """Where :attr:`check` would leave the closed form, for a whole batch at once.
+        """Where :attr:`step` would leave the closed form, for a whole batch at once.
 
         ``cur`` is a batch run with the closed-form law from the memory ``prev``; at
         every ``t`` the moves ``v*`` and every bounded quantity are evaluated from the
-        stored signals, as :attr:`check` evaluates them sample by sample (the same
+        stored signals, as :attr:`step` evaluates them sample by sample (the same
         forms, as matrix products over all ``t``: equal to rounding). Up to the first
         sample marked, a step-by-step run from ``prev`` is this batch.
 
@@ -494,7 +491,7 @@ class ConstrainedMove:
             ``y_r(0..T)``.
         margin : float, optional
             A sample also counts as acting when a quantity lies within ``margin (1 +
-            |bound|)`` of a finite bound (``0``: exactly the test of :attr:`check`).
+            |bound|)`` of a finite bound (``0``: exactly the test of :attr:`step`).
 
         Returns
         -------
@@ -533,24 +530,21 @@ class ConstrainedMove:
         return self._margins[margin]
 
     def _compiled(self, step_law: StepLaw) -> None:
-        """:meth:`feasible` and the QP's data as generated functions of floats.
+        """The bound checks of a sample and the QP's data as generated functions of floats.
 
-        ``check(t, first, previous, dk, p)`` returns ``None`` when the closed-form moves
-        meet every bound at ``t`` and ``v*`` (a list) otherwise; ``first`` is ``v*_0``,
-        ``previous`` the row of ``E e(t+1..t+N, k-1)``. ``step(t, u_free, mem, S)`` is the
-        same test on a controller's sample: ``v*_0 = u_free`` less (34) without the move,
-        the other moves from :meth:`load`'s ``previous``; it returns ``u_free`` when every
-        bound is met, else the move of :meth:`_broken`; ``sample(t, mem, free)``
-        the same with ``u_free`` computed inside, as ``BatchController._law`` computes it
-        (the first row of the law's form, its literals in the order of
-        :attr:`~cascade_ilc.law.StepLaw.first`, then (34)). Written out term by term with the
-        coefficients as literals, every stored increment read once, each bound less the
-        part the previous batch fixes (:meth:`_set_fixed`) and only the sides of a bound
-        that are finite somewhere compared, they cost a fraction of the loops of
-        :meth:`feasible` (which they equal up to the order of the additions; tested). A
-        quantity that is not finite still breaks its bound (``not x <= hi`` holds for a
-        NaN). Beside them: ``rhs(t, dk, p)``, the QP's bounds on ``P v``, ``P v`` and
-        ``-H v`` (:meth:`_qp_source`).
+        ``step(t, u_free, mem, S)`` tests a controller's sample: ``v*_0 = u_free`` less
+        (34) without the move, the other moves from :meth:`load`'s ``previous``; it
+        returns ``u_free`` when every bound is met, else the move of :meth:`_broken`;
+        ``sample(t, mem)`` the same with ``u_free`` computed inside, as
+        ``BatchController._law`` computes it (the first row of the law's form, its
+        literals in the order of :attr:`~cascade_ilc.law.StepLaw.first`, then (34)).
+        Written out term by term with the coefficients as literals, every stored
+        increment read once, each bound less the part the previous batch fixes
+        (:meth:`_set_fixed`) and only the sides of a bound that are finite somewhere
+        compared, they cost a fraction of loops over the forms (which they equal up to
+        the order of the additions; tested). A quantity that is not finite still breaks
+        its bound (``not x <= hi`` holds for a NaN). Beside them: ``rhs(t, dk, p)``, the
+        QP's bounds on ``P v``, ``P v`` and ``-H v`` (:meth:`_qp_source`).
         """
         # the quantities with a finite lower (upper) bound at some sample: the sides compared
         self._sides = tuple(
@@ -560,13 +554,12 @@ class ConstrainedMove:
         self.check_source = "\n".join([*self._sample_source(step_law), *self._qp_source()])
         space = {"move": self, "broken": self._broken, "room": []}
         space |= {"lo_list": self._lo_list, "hi_list": self._hi_list}
-        exec(compile(self.check_source, "<ConstrainedMove.check>", "exec"), space)
-        self.check, self.step, self._space = space["check"], space["step"], space
-        self.sample = space["sample"]
+        exec(compile(self.check_source, "<ConstrainedMove.step>", "exec"), space)
+        self.step, self.sample, self._space = space["step"], space["sample"], space
         self._rhs, self._times_P, self._minus_Hv = space["rhs"], space["times_P"], space["minus_Hv"]
 
     def _sample_source(self, step_law: StepLaw) -> list[str]:
-        """Source of ``check``, ``step`` and ``sample`` (:meth:`_compiled`)."""
+        """Source of ``step`` and ``sample`` (:meth:`_compiled`)."""
         M, U = self.hessian.shape[0], self._u_row
         rows = step_law.form.rows  # v_0 is the law's own first move, v_1.. are checked
         moves = ", ".join(f"v{m}" for m in range(M))
@@ -574,31 +567,27 @@ class ConstrainedMove:
         head = [f"    {room}, = room[t]"]  # b0: the law's own E e (sample), b1..: the others
         mem = ["    p = mem.pad + t", "    dk = mem.dk"]
         integrate = [f"    cu, pu = mem.cl[{U}], mem.pl[{U}]", "    u0 = cu[p-1] + pu[p] - pu[p-1]"]
-        reads = _reads((*rows[1:], *self._form.rows))
-        check = ["def check(t, first, previous, dk, p):", *reads, *head, "    v0 = first"]
-        step = ["def step(t, u_free, mem, S):", *mem, *reads, *head, *integrate]
-        step.append("    v0 = u_free - u0  # (34): the controller's own first move")
+        step = ["def step(t, u_free, mem, S):", *mem, *_reads((*rows[1:], *self._form.rows))]
+        step += [*head, *integrate, "    v0 = u_free - u0  # (34): the controller's own first move"]
         # sample: BatchController._law and step in one: v0 as StepLaw.first and _law add
         # it up (the same floats), so that checking its bounds needs no second call
-        sample = ["def sample(t, mem, free):", *mem, *_reads((*rows, *self._form.rows))]
+        sample = ["def sample(t, mem):", *mem, *_reads((*rows, *self._form.rows))]
         first = " + ".join(["0.0", *_read_terms(rows[0])])
         sample += [*head, *integrate, f"    v0 = b0 + ({first})", "    u_free = u0 + v0  # (34)"]
-        for m, terms in enumerate(rows[1:], start=1):
-            check.append(f"    v{m} = " + " + ".join([f"previous[{m}]", *_read_terms(terms)]))
-            later = f"    v{m} = " + " + ".join([f"b{m}", *_read_terms(terms)])
-            step.append(later)
-            sample.append(later)
-        broken = f"broken(t, u_free, u0, [{moves}], dk, p"
+        tail = [
+            f"    v{m} = " + " + ".join([f"b{m}", *_read_terms(terms)])
+            for m, terms in enumerate(rows[1:], start=1)
+        ]
         for test in self._tests():
-            check += [f"    if not {test}:", f"        return [{moves}]"]
-            step += [f"    if not {test}:", f"        return {broken})"]
-            sample += [f"    if not {test}:", f"        return {broken}, free)"]
-        step.append("    return u_free")
-        sample += ["    free[t] = u_free", "    return u_free"]
-        return [*check, "    return None", *step, *sample]
+            tail += [
+                f"    if not {test}:",
+                f"        return broken(t, u_free, u0, [{moves}], dk, p)",
+            ]
+        tail.append("    return u_free")
+        return [*step, *tail, *sample, *tail]
 
     def _tests(self) -> list[str]:
-        """Per bounded quantity, the source of ``lo <= x <= hi`` over the locals of ``check``."""
+        """Per bounded quantity, the source of ``lo <= x <= hi`` over the locals of ``step``."""
         M, (lower, upper), out = self.hessian.shape[0], self._sides, []
         for q, (row, terms) in enumerate(zip(self._P_rows, self._form.rows, strict=True)):
             x = " + ".join([*_read_terms(terms), *_moves_terms(row)]) or "0.0"
@@ -640,40 +629,10 @@ class ConstrainedMove:
             src.append("    ]")
         return src
 
-    def feasible(self, t: int, v_star: list[float], dk: list[list[float]], p: int) -> bool:
-        """Whether the closed-form moves meet every bound at ``t`` (no QP needed).
-
-        Parameters
-        ----------
-        t : int
-            Sample index.
-        v_star : list of float
-            The closed-form moves.
-        dk : list of list of float
-            ``Δk`` of the stored signals by column (:class:`~cascade_ilc.memory.SignalMemory`).
-        p : int
-            Column of ``t``.
-
-        Returns
-        -------
-        bool
-            ``False`` also when a quantity is not finite (the QP path decides).
-        """
-        for row, terms, c, lo, hi in zip(
-            self._P_rows, self._form.rows, self._fixed[t], self._lo_list[t], self._hi_list[t],
-            strict=True,
-        ):  # fmt: skip
-            at = c + _dot(terms, dk, p)  # the quantity when v = 0 ...
-            for a, v in zip(row, v_star, strict=True):
-                at += a * v  # ... plus (P v*)_q
-            if not lo <= at <= hi:
-                return False
-        return True
-
     def project(
         self, t: int, v_star: list[float], dk: list[list[float]], p: int
     ) -> tuple[list[float] | None, ConstraintStatus]:
-        """The constrained moves at ``t`` once :attr:`check` found a bound broken.
+        """The constrained moves at ``t`` once :attr:`step` found a bound broken.
 
         Parameters
         ----------
@@ -700,25 +659,20 @@ class ConstrainedMove:
             lo = [b if math.isfinite(b) else -math.inf for b in lo]
             hi = [b if math.isfinite(b) else math.inf for b in hi]
         if _meets(self._times_P(v_star), lo, hi):
-            return None, ConstraintStatus.FREE  # check() saw a bound broken by rounding only
+            return None, ConstraintStatus.FREE  # step() saw a bound broken by rounding only
         v = self._qp(v_star, lo, hi)  # a bound broken: one QP
         if v is not None:
             return v, ConstraintStatus.SOLVED  # the common case: one QP
         return self._dropping(v_star, lo, hi)
 
-    def _broken(
-        self, t: int, u_free: float, u0: float, v_star: list, dk: list, p: int, free: Any = None
-    ) -> float:
+    def _broken(self, t: int, u_free: float, u0: float, v_star: list, dk: list, p: int) -> float:
         """``u(t, k)`` of :attr:`step` once a bound is broken (``u0``: (34) without the move).
 
         A closed form that is not finite (:attr:`sample` computes it, and it breaks the
-        bounds it enters) is returned as it is: the controller refuses it. ``free``: where
-        :attr:`sample` keeps the closed form, written when it is finite.
+        bounds it enters) is returned as it is: the controller refuses it.
         """
         if not math.isfinite(u_free):
             return u_free
-        if free is not None:
-            free[t] = u_free
         v, status = self.project(t, v_star, dk, p)
         self.status[t] = status
         if status == ConstraintStatus.CLIPPED:

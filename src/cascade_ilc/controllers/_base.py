@@ -294,7 +294,7 @@ class BatchController:
             if bounded is not None and math.isfinite(u):
                 u = bounded.apply(t, u, mem, S)
         else:  # _law and apply in one generated function (ConstrainedMove.sample)
-            u = sample(t, mem, self._u_free)
+            u = sample(t, mem)
         if not math.isfinite(u):
             for i in range(len(values)):
                 mem.unset(i, t)  # as if this step had not been called
@@ -304,7 +304,7 @@ class BatchController:
             )
         mem.set(S, t, u)
         if sample is None:
-            self._u_free[t] = u_free  # (sample wrote it)
+            self._u_free[t] = u_free  # (read by the loop form, never fused)
         self._commit(t)
         self._order.t, self._order.phase = t, "y1"
         if runs:

@@ -39,7 +39,7 @@ class BoundedMove:
         ``apply(t, u_free, mem, S)``: ``u(t, k)`` that meets the constraints, ``u_free``
         (the closed form) itself when it already does (:attr:`ConstrainedMove.step`).
     sample : callable or None
-        ``sample(t, mem, free)``: the same ``u(t, k)``, the closed form computed inside
+        ``sample(t, mem)``: the same ``u(t, k)``, the closed form computed inside
         (:attr:`ConstrainedMove.sample`); ``None`` unless ``fused``.
     status : numpy.ndarray
         The :class:`~cascade_ilc.constraints.ConstraintStatus` of every sample of the

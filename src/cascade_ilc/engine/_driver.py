@@ -127,20 +127,7 @@ def kept_batches(keep: Any, K: int) -> np.ndarray:
 
 
 def slots_of(kept: np.ndarray, K: int) -> np.ndarray:
-    """Where each of ``K`` batches is kept: its row in the kept signals, or -1.
-
-    Parameters
-    ----------
-    kept : numpy.ndarray
-        Increasing batch numbers in ``1..K`` (:func:`kept_batches`).
-    K : int
-        Number of batches.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(K,)`` int64: ``slots[k - 1]`` is the row of batch ``k``.
-    """
+    """Per batch ``k`` (at ``k - 1``), its row in the signals kept, or -1 (``(K,)`` int64)."""
     slots = np.empty(K, dtype=np.int64)  # (np.empty and fill: cheaper than np.full)
     slots.fill(-1)
     slots[kept - 1] = np.arange(kept.size)

@@ -46,3 +46,30 @@ class MatrixBaseline(BaselineController):
         with np.errstate(over="ignore", invalid="ignore"):
             free = pred._free_response(w.dk(0, wl, wc), w.dkdt_u(xl, xc))
             return self._integrate(t, float(d.K1 @ (w.error(t) - free)))  # (34)
+
+
+# -- the collapsed law's forms by plain loops (the reference of the generated sums) ----
+
+
+def form_row(terms, dk, p):
+    """One row of a :class:`~cascade_ilc.law.WindowForm` at column ``p``, in plain floats.
+
+    ``sum c * Δk f(p + offset + i)`` over the row's terms ``(signal row, offset, c)``.
+    """
+    v = 0.0
+    for row, offset, coefs in terms:
+        w, s = dk[row], p + offset
+        for c in coefs:
+            v += c * w[s]
+            s += 1
+    return v
+
+
+def all_moves(step, first, previous, dk, p):
+    """Every move ``v*`` of (32) at column ``p``, given the first: ``E e`` plus the form.
+
+    ``previous``: ``E e(t+1..t+N, k-1)`` of every move
+    (:meth:`~cascade_ilc.law.StepLaw.previous_batch` with ``every=True``).
+    """
+    rows = step.form.rows
+    return [first] + [previous[m] + form_row(rows[m], dk, p) for m in range(1, len(rows))]

@@ -10,6 +10,7 @@ are tested here too: they are the actuator's side of the same limits.
 import numpy as np
 import pytest
 import quadprog
+from matrix_form import all_moves, form_row
 from scipy.optimize import minimize
 
 import cascade_ilc.constraints as constraints_module
@@ -65,13 +66,11 @@ def feasible(move, t, v_star, dk, p):
     The reference of the generated ``ConstrainedMove.step``: every bounded quantity is its
     part fixed by the previous batch, its form over the stored ``dk`` and ``P v*``.
     """
-    from cascade_ilc.law import _dot
-
     for row, terms, c, lo, hi in zip(
         move._P_rows, move._form.rows, move._fixed[t], move._lo_list[t], move._hi_list[t],
         strict=True,
     ):  # fmt: skip
-        x = c + _dot(terms, dk, p)  # the quantity when v = 0 ...
+        x = c + form_row(terms, dk, p)  # the quantity when v = 0 ...
         for a, v in zip(row, v_star, strict=True):
             x += a * v  # ... plus (P v*)_q
         if not lo <= x <= hi:
@@ -906,7 +905,7 @@ class TestQuantityForms:
             dk = (scale * rng.normal(size=prev.shape)).tolist()
             for t in range(T + 1):
                 p = pad + t
-                v = step.move(first[t], dk, p)
+                v = first[t] + step.first(dk, p)  # the closed-form move
                 # the bounded quantity, by (34): u(t) = u(t, k-1) + Δk u(t-1) + v
                 u = prev[2, p] + dk[2][p - 1] + v
                 assert feasible(move, t, [v], dk, p) == (-1.0 <= u <= 1.0)
@@ -934,7 +933,7 @@ class TestWholeBatch:
         for t in range(T + 1):
             p = pad + t
             first = dk[S][p] - dk[S][p - 1]  # ΔkΔt u(t, k): the applied closed-form move
-            v_star = step.moves_after(first, previous[t], dk, p)
+            v_star = all_moves(step, first, previous[t], dk, p)
             out.append(not feasible(move, t, v_star, dk, p))
         return np.array(out)
 
@@ -1091,7 +1090,7 @@ class TestGeneratedStep:
 
     @pytest.mark.parametrize("S", [2, 3])
     def test_step_equals_the_loops_then_project(self, S):
-        # the generated step against feasible() above and v* of StepLaw.moves_after
+        # the generated step against feasible() above and v* of matrix_form.all_moves
         from types import SimpleNamespace
 
         from cascade_ilc.law import StepLaw
@@ -1117,7 +1116,7 @@ class TestGeneratedStep:
             u_free = u0 + float(rng.normal(scale=0.3))
             move.status[t] = -1
             got = move.step(t, u_free, mem, S)
-            v_star = step.moves_after(u_free - u0, previous[t], mem.dk, p)
+            v_star = all_moves(step, u_free - u0, previous[t], mem.dk, p)
             if feasible(move, t, v_star, mem.dk, p):  # the closed form, bit for bit
                 assert got == u_free and move.status[t] == -1
                 statuses.add(ConstraintStatus.FREE)

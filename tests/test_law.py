@@ -10,6 +10,7 @@ driven with arbitrary measurements, give the applied input (34).
 
 import numpy as np
 import pytest
+from matrix_form import all_moves, form_row
 
 from cascade_ilc.controllers import BaselineController, BatchRecord, IntegratedController
 from cascade_ilc.design import design_baseline, design_cascade
@@ -322,7 +323,7 @@ class TestWindowForm:
         # row 0: 1*dk0[p-1] + 2*dk0[p] + 3*dk2[p-2] + 4*dk2[p-1]; row 1: 5*dk2[p-2] + 1*dk2[p-1]
         dk = [[0.0, 10.0, 20.0], [0.0] * 3, [7.0, 8.0, 9.0]]
         p = 2
-        assert form.at(dk, p) == [10 + 40 + 21 + 32, 35 + 8]
+        assert [form_row(r, dk, p) for r in form.rows] == [10 + 40 + 21 + 32, 35 + 8]
         assert form.rows[1] == ((2, -2, (5.0, 1.0)),)  # the zero y0 term is dropped
 
     def test_difference(self):
@@ -357,12 +358,12 @@ class TestStepLaw:
             q = law.moves.shape[1]
             moves = np.diff(dk[S, p - q - 1 : p])  # ΔkΔt u(t-q..t-1)
             want = law.moves_at(e[t + 1 : t + 1 + N], outs, moves)
-            got0 = step.move(first[t], dk.tolist(), p)
+            got0 = first[t] + step.first(dk.tolist(), p)  # as BatchController._law adds it
             assert got0 == pytest.approx(want[0], rel=1e-12, abs=1e-12)
-            got = step.moves_after(got0, previous[t], dk.tolist(), p)
+            got = all_moves(step, got0, previous[t], dk.tolist(), p)
             np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
             # the generated first row adds in the order of the loops: bit for bit
-            assert step.first(dk.tolist(), p) == step.form.at(dk.tolist(), p)[0]
+            assert step.first(dk.tolist(), p) == form_row(step.form.rows[0], dk.tolist(), p)
 
     def test_kernel_arrays(self):
         # The first rows as the engine lays them out: zero-padded, oldest first.

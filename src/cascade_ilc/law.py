@@ -202,17 +202,6 @@ def collapse(
 Term = tuple[int, int, tuple[float, ...]]
 
 
-def _dot(terms: tuple[Term, ...], dk: list[list[float]], p: int) -> float:
-    """``sum c * Δk f(p + offset + i)`` over the terms of one row, in plain floats."""
-    v = 0.0
-    for row, offset, coefs in terms:
-        w, s = dk[row], p + offset
-        for c in coefs:
-            v += c * w[s]
-            s += 1
-    return v
-
-
 def _term(c: float, name: str) -> str:
     """``c * name`` as Python source (``name`` alone for ``c = 1``)."""
     return name if c == 1.0 else f"{c!r} * {name}"
@@ -285,23 +274,6 @@ class WindowForm:
             )
         )
 
-    def at(self, dk: list[list[float]], p: int) -> list[float]:
-        """Every form at column ``p`` of the stored increments.
-
-        Parameters
-        ----------
-        dk : list of list of float
-            ``Δk f`` of every signal row, indexed by column (``p`` is the column of ``t``).
-        p : int
-            Column of the current sample.
-
-        Returns
-        -------
-        list of float
-            One value per form.
-        """
-        return [_dot(terms, dk, p) for terms in self.rows]
-
 
 def _as_difference(C: np.ndarray) -> np.ndarray:
     """``C`` over ``ΔkΔt u(t-q..t-1)`` rewritten over ``Δk u(t-q-1..t-1)`` (``q + 1`` columns).
@@ -328,7 +300,7 @@ class StepLaw:
 
     The previous batch's part ``E e(t+1..t+N, k-1)`` is computed for the whole batch
     at once (:meth:`previous_batch`), when that batch closes; a sample then adds the
-    few terms of the current batch (:meth:`move`), and (34) integrates the move.
+    few terms of the current batch (:attr:`first`), and (34) integrates the move.
 
     The arrays ``error``, ``rows``, ``last``, ``width``, ``coef`` and ``moves`` are the
     law's first rows as the compiled kernel reads them.
@@ -369,7 +341,7 @@ class StepLaw:
 
     def __post_init__(self) -> None:
         # first(dk, p): the first row of the form, generated with its coefficients as
-        # literals (several times cheaper than the loops of WindowForm.at; tested equal)
+        # literals (several times cheaper than loops over the terms; tested equal)
         used = sorted({r for r, _, _ in self.form.rows[0]})
         src = ["def first(dk, p):", *(f"    d{r} = dk[{r}]" for r in used)]
         src.append("    return " + " + ".join(["0.0", *_source(self.form.rows[0])]))
@@ -473,46 +445,3 @@ class StepLaw:
         with np.errstate(over="ignore", invalid="ignore"):  # a caller refuses what overflows
             out = windows @ (self.law.error.T if every else self.error)
         return out.tolist()
-
-    def move(self, previous: float, dk: list[list[float]], p: int) -> float:
-        """The first move ``ΔkΔt u(t, k)`` of (32) at column ``p``.
-
-        Parameters
-        ----------
-        previous : float
-            ``E e(t+1..t+N, k-1)`` (first row) from :meth:`previous_batch`.
-        dk : list of list of float
-            ``Δk`` of every stored signal row, by column.
-        p : int
-            Column of ``t``.
-
-        Returns
-        -------
-        float
-            The unconstrained move.
-        """
-        return previous + self.first(dk, p)
-
-    def moves_after(
-        self, first: float, previous: list[float], dk: list[list[float]], p: int
-    ) -> list[float]:
-        """All ``M`` moves ``v*`` of (32) at column ``p``, given the first (already computed).
-
-        Parameters
-        ----------
-        first : float
-            The first move.
-        previous : list of float
-            ``E e(t+1..t+N, k-1)``, every move, from :meth:`previous_batch`.
-        dk : list of list of float
-            ``Δk`` of every stored signal row, by column.
-        p : int
-            Column of ``t``.
-
-        Returns
-        -------
-        list of float
-            ``v*``.
-        """
-        rows = self.form.rows
-        return [first] + [previous[m] + _dot(rows[m], dk, p) for m in range(1, len(rows))]

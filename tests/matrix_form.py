@@ -20,6 +20,14 @@ import numpy as np
 from cascade_ilc.controllers import BaselineController, IntegratedController
 
 
+def integrate(ctrl, t, v):
+    """``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``, (34), ``v`` the move."""
+    mem, S = ctrl._mem, ctrl.stages
+    p = mem.pad + t
+    prev = mem.pl[S]
+    return mem.cl[S][p - 1] + prev[p] - prev[p - 1] + v
+
+
 class MatrixIntegrated(IntegratedController):
     """:class:`IntegratedController` evaluating (33) in matrix form at every sample."""
 
@@ -31,7 +39,7 @@ class MatrixIntegrated(IntegratedController):
             v = d.Gamma @ w.error(t)  # (33): Γ (y_r - y0(., k-1)) ...
             for j, row in enumerate(d.C):
                 v -= row @ w.free(j, t, None)  # ... - sum_j C_j F_j
-            return self._integrate(t, float(v))  # (34)
+            return integrate(self, t, float(v))
 
 
 class MatrixBaseline(BaselineController):
@@ -45,7 +53,7 @@ class MatrixBaseline(BaselineController):
         (wl, wc), (xl, xc) = w.past(pred, t)
         with np.errstate(over="ignore", invalid="ignore"):
             free = pred._free_response(w.dk(0, wl, wc), w.dkdt_u(xl, xc))
-            return self._integrate(t, float(d.K1 @ (w.error(t) - free)))  # (34)
+            return integrate(self, t, float(d.K1 @ (w.error(t) - free)))
 
 
 # -- the collapsed law's forms by plain loops (the reference of the generated sums) ----

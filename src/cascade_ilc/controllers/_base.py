@@ -203,7 +203,7 @@ class BatchController:
         mem = self._mem
         p = mem.pad + t
         cu, pu = mem.cl[self._S], mem.pl[self._S]
-        # (34) written out, not through _integrate: this is every sample's hot path
+        # (34): u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)
         return cu[p - 1] + pu[p] - pu[p - 1] + (self._previous[t] + self._step_law.first(mem.dk, p))
 
     def _on_end_batch(self) -> None:
@@ -221,13 +221,6 @@ class BatchController:
 
     def _commit(self, t: int) -> None:
         """Store what the law needs to remember of sample ``t`` once ``u(t)`` is accepted."""
-
-    def _integrate(self, t: int, v: float) -> float:
-        """``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``, (34)."""
-        mem, S = self._mem, self._S
-        p = mem.pad + t
-        prev = mem.pl[S]
-        return mem.cl[S][p - 1] + prev[p] - prev[p - 1] + v
 
     # -- the step-by-step interface ---------------------------------------------------
     @property

@@ -203,7 +203,7 @@ class BatchController:
         mem = self._mem
         p = mem.pad + t
         cu, pu = mem.cl[self._S], mem.pl[self._S]
-        # (34) written out, not through _integrate: this is every sample's hot path
+        # (34): u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)
         return cu[p - 1] + pu[p] - pu[p - 1] + (self._previous[t] + self._step_law.first(mem.dk, p))
 
     def _on_end_batch(self) -> None:
@@ -221,13 +221,6 @@ class BatchController:
 
     def _commit(self, t: int) -> None:
         """Store what the law needs to remember of sample ``t`` once ``u(t)`` is accepted."""
-
-    def _integrate(self, t: int, v: float) -> float:
-        """``u(t,k) = u(t-1,k) + u(t,k-1) - u(t-1,k-1) + ΔkΔt u(t,k)``, (34)."""
-        mem, S = self._mem, self._S
-        p = mem.pad + t
-        prev = mem.pl[S]
-        return mem.cl[S][p - 1] + prev[p] - prev[p - 1] + v
 
     # -- the step-by-step interface ---------------------------------------------------
     @property
@@ -294,7 +287,7 @@ class BatchController:
             if bounded is not None and math.isfinite(u):
                 u = bounded.apply(t, u, mem, S)
         else:  # _law and apply in one generated function (ConstrainedMove.sample)
-            u = sample(t, mem, self._u_free)
+            u = sample(t, mem)
         if not math.isfinite(u):
             for i in range(len(values)):
                 mem.unset(i, t)  # as if this step had not been called
@@ -304,7 +297,7 @@ class BatchController:
             )
         mem.set(S, t, u)
         if sample is None:
-            self._u_free[t] = u_free  # (sample wrote it)
+            self._u_free[t] = u_free  # (read by the loop form, never fused)
         self._commit(t)
         self._order.t, self._order.phase = t, "y1"
         if runs:

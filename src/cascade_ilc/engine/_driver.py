@@ -26,7 +26,7 @@ from ..controllers import BaselineController, IntegratedController
 from ..design import BaselineDesign, CascadeDesign
 from ..exceptions import SimulationError
 from ..law import StepLaw
-from ..learning_filter import LearningFilter, _recursion
+from ..learning_filter import LearningFilter
 from ..models import Cascade
 from ..simulation import CascadePlant, _Run
 from ._compiled import _ENGINES, _Compiled, _use_compiled, lanes_for
@@ -87,8 +87,6 @@ class _Spec:
     source: _Source
     keep: np.ndarray  # batch numbers (1-based) whose signals are kept
     memory: np.ndarray  # (S + 1, T + 1): rows y_0..y_{S-1}, u the first batch learns from
-    memory_filter: np.ndarray | None  # Q, (T+1) x (T+1), where its recursion does not hold
-    learning_filter: LearningFilter | None  # the design's filter, run in recursive form
     law: StepLaw  # the controller's: the law's first rows as the kernel reads them
     plants: _Plants
     members: int
@@ -96,6 +94,11 @@ class _Spec:
     @property
     def T(self) -> int:
         return self.reference.size - 1
+
+    @property
+    def learning_filter(self) -> LearningFilter | None:
+        """The design's filter, which the kernel runs on the memory (recursive form, else Q)."""
+        return getattr(self.design, "learning_filter", None)
 
 
 def kept_batches(keep: Any, K: int) -> np.ndarray:
@@ -123,6 +126,14 @@ def kept_batches(keep: Any, K: int) -> np.ndarray:
     return np.union1d(np.arange(int(keep), K + 1, int(keep)), [K])
 
 
+def slots_of(kept: np.ndarray, K: int) -> np.ndarray:
+    """Per batch ``k`` (at ``k - 1``), its row in the signals kept, or -1 (``(K,)`` int64)."""
+    slots = np.empty(K, dtype=np.int64)  # (np.empty and fill: cheaper than np.full)
+    slots.fill(-1)
+    slots[kept - 1] = np.arange(kept.size)
+    return slots
+
+
 def cascades_of(plants: Any) -> tuple[Cascade, ...]:
     """The cascades of a plant or a sequence of them (each a Cascade or CascadePlant)."""
     items = list(plants) if isinstance(plants, list | tuple) else [plants]
@@ -135,21 +146,13 @@ def cascades_of(plants: Any) -> tuple[Cascade, ...]:
 
 def spec_of(controller: Any, cascades: tuple[Cascade, ...], source: _Source, kept: Any) -> _Spec:
     """The request of a controller (its design, reference, memory) on ``cascades``."""
-    design, T = controller.design, controller.T
-    q = getattr(design, "learning_filter", None)
-    qmat = None
-    if q is not None:  # the kernel filters the memory itself (recursive form, else Q)
-        if _recursion(q.cutoff, q.order) is None:
-            qmat = q.matrix(T)
     E = max(len(cascades), source.members)
     return _Spec(
-        design=design,
+        design=controller.design,
         reference=controller.reference,
         source=source,
         keep=kept,
         memory=controller._memory_rows(),
-        memory_filter=qmat,
-        learning_filter=q,
         law=controller.step_law,
         plants=_plants_of(cascades),
         members=E,
@@ -161,9 +164,7 @@ def drive(spec: _Spec) -> tuple[_Fill, _Compiled]:
     E, src, T = spec.members, spec.source, spec.T
     S, K = spec.plants.stages, src.batches
     kept = spec.keep
-    slots = np.empty(K, dtype=np.int64)  # (np.empty and fill: cheaper than np.full)
-    slots.fill(-1)
-    slots[kept - 1] = np.arange(kept.size)
+    slots = slots_of(kept, K)
     sae, ssq = np.empty((E, K)), np.empty((E, K))
     sae.fill(np.inf)
     ssq.fill(np.inf)
@@ -348,13 +349,14 @@ class BatchByBatch:
         self.ctrl = controller
         cascades = cascades_of(plant)
         count = _Count(members=1, batches=batches)  # what the kernel's choice reads
-        self.runner = _Compiled(spec_of(controller, cascades, count, np.array([1])))
+        one = np.array([1])  # the batch run, kept in row 0
+        self.runner = _Compiled(spec_of(controller, cascades, count, one))
         self.runner.open(0, 1)
         self.step = _Run(controller, CascadePlant(cascades[0]), feedback, learn)
         S, T = controller.stages, controller.T
         self.fill = _Fill(
-            kept=np.array([1]),
-            slots=np.zeros(1, dtype=np.int64),
+            kept=one,
+            slots=slots_of(one, 1),
             y=np.empty((1, S + 1, 1, T + 1)),
             d=np.empty(0),
             sae=np.zeros((1, 1)),

@@ -12,10 +12,10 @@ every window, as in the general kernel). Every sum adds its terms in the order o
 :func:`rank` (what was ready long before first, this sample's values last), as the
 general kernel does, so the chain from one sample to the next is one multiply-add per
 link and every kernel gives the same numbers to the last bit. The learning filter of a
-design runs in recursive form after each batch (``learning_filter._recursion``); the
-scalar kernel runs it on all signal rows at once, four samples per step
-(:func:`_filter_lines`), which changes its rounding only (the memory agrees with ``Q``
-times the batch to about 1e-14 of the batch's size).
+design runs in recursive form after each batch (``learning_filter._recursion``), four
+samples per step (:func:`_filter_lines`; the scalar kernel on all signal rows at once,
+the lane kernel row by row on the lanes), which changes its rounding only (the memory
+agrees with ``Q`` times the batch to about 1e-14 of the batch's size).
 
 The source is written once per structure into a cache directory
 (``$CASCADE_ILC_KERNELS``, else ``$XDG_CACHE_HOME/cascade_ilc/kernels`` or
@@ -37,7 +37,7 @@ from typing import Any
 __all__: list[str] = []
 
 #: Changes whenever the generated source changes (part of every file name).
-VERSION = 8
+VERSION = 9
 
 #: Structures with more unrolled terms than this run the general kernel.
 MAX_TERMS = 400
@@ -281,7 +281,8 @@ def source(key: tuple) -> str:
     put(4, "break")
     put(3, "sae[e, k] = acc")
     put(3, "ssq[e, k] = acc2")
-    _filter_lines(put, R)
+    put(3, "if qrec.shape[0] > 0:")
+    _filter_lines(put, 4, "nxt[{c}, {v}]", "mem[{c}, {v}]", range(R))
     put(3, "elif qmat.shape[0] == 0:")  # the batch is the memory: swap, not copy
     put(4, "mem, nxt = nxt, mem")
     put(3, "else:")
@@ -306,129 +307,100 @@ def _row_lanes(S: int) -> int:
     return -(-(S + 1) // VECTOR) * VECTOR
 
 
-def _filter_lines(put: Any, R: int) -> None:
-    """The learning filter in recursive form on the ``R`` rows of ``nxt`` into ``mem``.
+def _filter_lines(put: Any, depth: int, src: str, dst: str, vector: range) -> None:
+    """The learning filter in recursive form on one vector of signal rows (or lanes).
 
-    The arithmetic of ``learning_filter._apply_recursion``, laid out for speed: the rows
-    are the lanes of one vector (every statement written once per row, which LLVM's SLP
-    vectorizer packs: ``nxt`` and ``mem`` are ``[sample, row]``), and each second-order
-    recursion ``Z(i) = c1 Z(i-1) - c2 Z(i-2) + v(i)``, ``v(i) = b1 g(i-1) + b2 g(i-2)``
-    (the backward part ``X`` and the forward part ``Y``, in the order they run) is
-    advanced four samples at a time from ``Z(i-1), Z(i-2)``: ``Z(i+k) = h_{k+1} Z(i-1)
-    - c2 h_k Z(i-2) + w_k``, ``h`` its impulse response (``h_0 = 1``, ``h_1 = c1``) and
-    ``w_k = c1 w_{k-1} - c2 w_{k-2} + v(i+k)`` (zero state), so the chain from one block
-    to the next is one multiply and two adds for four samples instead of a multiply and
-    an add per sample. The first ``T mod 4`` samples of each part are single steps
-    (bit for bit the general kernel's); a block adds in another order (rounding only).
+    The arithmetic of ``learning_filter._apply_recursion`` at ``depth``: ``src``/``dst``
+    name sample ``{c}`` of element ``{v}`` of the batch run and of the memory, the
+    elements (``vector``) of one SIMD vector: the scalar kernel's rows, ``[sample,
+    row]``, or one row's lanes, ``[row, sample, lane]``, in the lane kernel. Every
+    statement is written once per element, for LLVM's SLP vectorizer to pack. The
+    first section's backward part also writes ``f(T) + h0 g`` (what the other parts
+    add to) and turns the batch run into ``g = f - f(T)`` (what the other parts read).
+    Each second-order recursion ``Z(i) = c1 Z(i-1) - c2 Z(i-2) + v(i)``, ``v(i) = b1
+    g(i-1) + b2 g(i-2)`` (the backward part ``X`` and the forward part ``Y``, in the
+    order they run) is advanced four samples at a time from ``Z(i-1), Z(i-2)``:
+    ``Z(i+k) = h_{k+1} Z(i-1) - c2 h_k Z(i-2) + w_k``, ``h`` its impulse response
+    (``h_0 = 1``, ``h_1 = c1``) and ``w_k = c1 w_{k-1} - c2 w_{k-2} + v(i+k)`` (zero
+    state), so the chain from one block to the next is one multiply and two adds for
+    four samples instead of a multiply and an add per sample. The first ``T mod 4``
+    samples of each part are single steps (bit for bit the general kernel's); a block
+    adds in another order (rounding only). Each element's numbers depend on nothing
+    else, so the scalar and the lane kernel filter alike to the last bit.
     """
+
+    def at(where: str, memory: str = src) -> str:
+        return memory.replace("{c}", where)
 
     def each(depth: int, *lines: str) -> None:
         for text in lines:
-            for r in range(R):
-                put(depth, text.format(r=r))
+            for v in vector:
+                put(depth, text.format(v=v))
 
     def part(d: int, c: str, sign: str, first: bool = False) -> None:
         """``T`` samples of one part at depth ``d``, sample ``i`` at ``c``.
 
-        ``sign``: its direction in time; ``first``: the first section's backward part,
-        which also writes ``f(T) + h0 g`` (what the other parts add to) and turns
-        ``nxt`` into ``g = f - f(T)`` (what the other parts read).
+        ``sign``: its direction in time; ``first``: the first section's backward part.
         """
-        at = ["c", f"c {sign} qo1", f"c {sign} qo2", f"c {sign} qo3"]
-        g = ["qg0_{r}", "qg1_{r}", "qg2_{r}", "qu1_{r}"]  # g at at[k], once loaded
+        ats = ["c", f"c {sign} qo1", f"c {sign} qo2", f"c {sign} qo3"]
+        g = ["qg0_{v}", "qg1_{v}", "qg2_{v}", "qu1_{v}"]  # g at ats[k], once loaded
 
         def load(where: str, name: str) -> list[str]:  # g at sample ``where``
             if first:
-                return [f"{name} = nxt[{where}, {{r}}] - fT_{{r}}", f"nxt[{where}, {{r}}] = {name}"]
-            return [f"{name} = nxt[{where}, {{r}}]"]
+                return [f"{name} = {at(where)} - fT_{{v}}", f"{at(where)} = {name}"]
+            return [f"{name} = {at(where)}"]
 
-        def add(k: int, z: str) -> str:  # Z(i + k) into mem; g[k] is g there
+        def add(k: int, z: str) -> str:  # Z(i + k) into the memory; g[k] is g there
             if first:
-                return f"mem[{at[k]}, {{r}}] = (fT_{{r}} + qh0 * {g[k]}) + {z}"
-            return f"mem[{at[k]}, {{r}}] += {z}"
+                return f"{at(ats[k], dst)} = (fT_{{v}} + qh0 * {g[k]}) + {z}"
+            return f"{at(ats[k], dst)} += {z}"
 
         put(d, "for i in range(T % 4):")  # single steps
         put(d + 1, f"c = np.uint64({c})")  # unsigned: indexed without a wrap-around test
-        each(d + 1, "qz_{r} = (b1 * qu1_{r} + b2 * qu2_{r} - c2 * qp2_{r}) + c1 * qp1_{r}")
-        each(d + 1, "qu2_{r} = qu1_{r}", *load("c", "qu1_{r}"))
-        at[3] = "c"  # a single step: the sample just loaded into qu1
-        single = add(3, "qz_{r}")
-        at[3] = f"c {sign} qo3"
-        each(d + 1, single, "qp2_{r} = qp1_{r}", "qp1_{r} = qz_{r}")
+        each(d + 1, "qz_{v} = (b1 * qu1_{v} + b2 * qu2_{v} - c2 * qp2_{v}) + c1 * qp1_{v}")
+        each(d + 1, "qu2_{v} = qu1_{v}", *load("c", "qu1_{v}"))
+        ats[3] = "c"  # a single step: the sample just loaded into qu1
+        single = add(3, "qz_{v}")
+        ats[3] = f"c {sign} qo3"
+        each(d + 1, single, "qp2_{v} = qp1_{v}", "qp1_{v} = qz_{v}")
         put(d, "for i in range(T % 4, T, 4):")  # blocks of four
         put(d + 1, f"c = np.uint64({c})")
-        each(d + 1, "qv0_{r} = b1 * qu1_{r} + b2 * qu2_{r}", *load("c", "qg0_{r}"))
+        each(d + 1, "qv0_{v} = b1 * qu1_{v} + b2 * qu2_{v}", *load("c", "qg0_{v}"))
         for k in (1, 2, 3):
-            new = f"qg{k}_{{r}}" if k < 3 else "qu1_{r}"
-            older = "qu1_{r}" if k == 1 else f"qg{k - 2}_{{r}}"
-            each(d + 1, f"qv{k}_{{r}} = b1 * qg{k - 1}_{{r}} + b2 * {older}")
-            each(d + 1, *load(at[k], new))
-        each(d + 1, "qu2_{r} = qg2_{r}", "qw1_{r} = qv1_{r} + c1 * qv0_{r}")
-        each(d + 1, "qw2_{r} = (qv2_{r} - c2 * qv0_{r}) + c1 * qw1_{r}")
-        each(d + 1, "qw3_{r} = (qv3_{r} - c2 * qw1_{r}) + c1 * qw2_{r}")
-        each(d + 1, "qz0_{r} = (qv0_{r} - c2 * qp2_{r}) + c1 * qp1_{r}")
+            new = f"qg{k}_{{v}}" if k < 3 else "qu1_{v}"
+            older = "qu1_{v}" if k == 1 else f"qg{k - 2}_{{v}}"
+            each(d + 1, f"qv{k}_{{v}} = b1 * qg{k - 1}_{{v}} + b2 * {older}")
+            each(d + 1, *load(ats[k], new))
+        each(d + 1, "qu2_{v} = qg2_{v}", "qw1_{v} = qv1_{v} + c1 * qv0_{v}")
+        each(d + 1, "qw2_{v} = (qv2_{v} - c2 * qv0_{v}) + c1 * qw1_{v}")
+        each(d + 1, "qw3_{v} = (qv3_{v} - c2 * qw1_{v}) + c1 * qw2_{v}")
+        each(d + 1, "qz0_{v} = (qv0_{v} - c2 * qp2_{v}) + c1 * qp1_{v}")
         for k in (1, 2, 3):
-            each(d + 1, f"qz{k}_{{r}} = (qw{k}_{{r}} + qe{k} * qp2_{{r}}) + qh{k + 1} * qp1_{{r}}")
+            each(d + 1, f"qz{k}_{{v}} = (qw{k}_{{v}} + qe{k} * qp2_{{v}}) + qh{k + 1} * qp1_{{v}}")
         for k in range(4):
-            each(d + 1, add(k, f"qz{k}_{{r}}"))
-        each(d + 1, "qp1_{r} = qz3_{r}", "qp2_{r} = qz2_{r}")
+            each(d + 1, add(k, f"qz{k}_{{v}}"))
+        each(d + 1, "qp1_{v} = qz3_{v}", "qp2_{v} = qz2_{v}")
 
-    put(3, "if qrec.shape[0] > 0:")
-    each(4, "fT_{r} = nxt[P + T, {r}]", "mem[P + T, {r}] = fT_{r}")  # g(T) = 0, X(T) = 0
-    each(4, "nxt[P + T, {r}] = 0.0")  # g(T); the first part makes the rest of nxt g
-    put(4, "qo1, qo2, qo3 = np.uint64(1), np.uint64(2), np.uint64(3)")
-    put(4, "for j in range(qrec.shape[0]):")
-    put(5, "c1, c2, b1, b2 = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]")
-    put(5, "qh2 = c1 * c1 - c2")
-    put(5, "qh3 = c1 * qh2 - c2 * c1")
-    put(5, "qh4 = c1 * qh3 - c2 * qh2")
-    put(5, "qe1, qe2, qe3 = -c2 * c1, -c2 * qh2, -c2 * qh3")
-    each(5, "qp1_{r} = 0.0", "qp2_{r} = 0.0", "qu1_{r} = 0.0", "qu2_{r} = 0.0")
-    put(5, "if j == 0:")  # X(T-1) .. X(0) backwards
-    part(6, "P + T - 1 - i", "-", first=True)
-    put(5, "else:")
-    part(6, "P + T - 1 - i", "-")
+    d = depth
+    each(d, f"fT_{{v}} = {at('P + T')}", f"{at('P + T', dst)} = fT_{{v}}")  # g(T) = X(T) = 0
+    each(d, f"{at('P + T')} = 0.0")  # g(T); the first part makes the rest g
+    put(d, "qo1, qo2, qo3 = np.uint64(1), np.uint64(2), np.uint64(3)")
+    put(d, "for j in range(qrec.shape[0]):")
+    put(d + 1, "c1, c2, b1, b2 = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]")
+    put(d + 1, "qh2 = c1 * c1 - c2")
+    put(d + 1, "qh3 = c1 * qh2 - c2 * c1")
+    put(d + 1, "qh4 = c1 * qh3 - c2 * qh2")
+    put(d + 1, "qe1, qe2, qe3 = -c2 * c1, -c2 * qh2, -c2 * qh3")
+    each(d + 1, "qp1_{v} = 0.0", "qp2_{v} = 0.0", "qu1_{v} = 0.0", "qu2_{v} = 0.0")
+    put(d + 1, "if j == 0:")  # X(T-1) .. X(0) backwards
+    part(d + 2, "P + T - 1 - i", "-", first=True)
+    put(d + 1, "else:")
+    part(d + 2, "P + T - 1 - i", "-")
     # X(-1) = Y(0); the forward part starts from Y(-1) = X(0) and g(-1) = g(0)
-    each(5, "qz_{r} = (b1 * qu1_{r} + b2 * qu2_{r} - c2 * qp2_{r}) + c1 * qp1_{r}")
-    each(5, "mem[P, {r}] += qz_{r}", "qp2_{r} = qp1_{r}", "qp1_{r} = qz_{r}", "qu2_{r} = qu1_{r}")
-    part(5, "P + 1 + i", "+")  # Y(1) .. Y(T) forwards
-
-
-def _recursion_lines(put: Any, S: int, src: str, dst: str, lanes: int) -> None:
-    """The learning filter in recursive form on every row of the lane kernel.
-
-    ``src``/``dst`` name sample ``t`` of row ``{r}`` and lane ``{l}`` of the batch run
-    and of the memory. The rows' recursions are independent and unrolled side by side;
-    every statement is written once per lane, lane after lane (state in locals
-    ``{name}_{r}_{l}``), for the SLP vectorizer to pack. The same operations as
-    ``learning_filter._apply_recursion``, in the same order (the scalar kernel's
-    :func:`_filter_lines` steps four samples at a time instead).
-    """
-    state = ("fT", "qx1", "qx2", "qg1", "qg2")
-
-    def each(depth: int, lines: list[str]) -> None:
-        for r in range(S + 1):
-            for text in lines:
-                for ln in range(lanes):
-                    names = {k: f"{k}_{r}_{ln}" for k in state}
-                    at = {"s": src.format(r=r, l=ln), "d": dst.format(r=r, l=ln)}
-                    put(depth, text.format(**at, **names))
-
-    step = "{qx1}, {qx2} = (b1 * {qg1} + b2 * {qg2} - c2 * {qx2}) + c1 * {qx1}, {qx1}"
-    put(3, "if qrec.shape[0] > 0:")
-    put(4, "t = T")
-    each(4, ["{fT} = {s}"])
-    put(4, "for t in range(T + 1):")
-    each(5, ["{d} = {fT} + qh0 * ({s} - {fT})"])
-    put(4, "for j in range(qrec.shape[0]):")
-    put(5, "c1, c2, b1, b2 = qrec[j, 0], qrec[j, 1], qrec[j, 2], qrec[j, 3]")
-    each(5, ["{qx1} = 0.0", "{qx2} = 0.0", "{qg1} = 0.0", "{qg2} = 0.0"])
-    put(5, "for t in range(T - 1, -1, -1):")  # X(T-1) .. X(0) backwards
-    each(6, [step, "{d} += {qx1}", "{qg1}, {qg2} = {s} - {fT}, {qg1}"])
-    put(5, "t = 0")
-    each(5, [step, "{qg1} = {s} - {fT}", "{qg2} = {qg1}", "{d} += {qx1}"])  # X(-1) = Y(0)
-    put(5, "for t in range(1, T + 1):")  # Y(t) forwards
-    each(6, [step, "{d} += {qx1}", "{qg1}, {qg2} = {s} - {fT}, {qg1}"])
+    each(d + 1, "qz_{v} = (b1 * qu1_{v} + b2 * qu2_{v} - c2 * qp2_{v}) + c1 * qp1_{v}")
+    each(d + 1, f"{at('P', dst)} += qz_{{v}}", "qp2_{v} = qp1_{v}", "qp1_{v} = qz_{v}")
+    each(d + 1, "qu2_{v} = qu1_{v}")
+    part(d + 1, "P + 1 + i", "+")  # Y(1) .. Y(T) forwards
 
 
 def _directory() -> Path:
@@ -507,8 +479,7 @@ def lane_source(key: tuple, W: int = LANES) -> str:
     """Python source of the ensemble kernel for ``key``: ``W`` members in SIMD lanes.
 
     Every sample of every member is the arithmetic of :func:`source`, in the same order
-    (so the same numbers; with a learning filter the recursion steps one sample at a time,
-    as the general kernel's, where :func:`source` steps four: equal to rounding), but the
+    (so the same numbers, the learning filter's included: :func:`_filter_lines`), but the
     ``W`` members of a block are written out side by
     side, lane by lane, in one straight line without a branch per lane: LLVM's SLP
     vectorizer packs the ``W`` copies of every statement into vector instructions, so
@@ -716,7 +687,9 @@ def _lane_end_lines(put: Any, each: Any, key: tuple, W: int) -> None:
     put(4, "if run[l]:")
     put(5, "sae[e0 + l, k] = acc[l]")
     put(5, "ssq[e0 + l, k] = acc2[l]")
-    _recursion_lines(put, S, "cur[{r}, P + t, {l}]", "mem[{r}, P + t, {l}]", W)
+    put(3, "if qrec.shape[0] > 0:")  # row by row, the lanes one vector
+    put(4, f"for r in range({S + 1}):")
+    _filter_lines(put, 5, "cur[r, {c}, {v}]", "mem[r, {c}, {v}]", range(W))
     put(3, "elif qmat.shape[0] == 0:")
     put(4, f"for r in range({S + 1}):")
     put(5, "for c in range(P, Z):")

@@ -159,8 +159,8 @@ def _apply_recursion(sections: np.ndarray, h0: float, f: np.ndarray) -> np.ndarr
     t} z^(t-s) g(s)`` starts from ``c(-1) = a(0)``, ``c(0) = a(-1)``) with
     ``Y(t) = c1 Y(t-1) - c2 Y(t-2) + b1 g(t-1) + b2 g(t-2)``, ``g(-1) = g(0)``; then
     ``Q f = f(T) + h0 g + sum (X + Y)``. The compiled engine runs the same recursions
-    (the specialized scalar kernel advances each of them four samples at a time from the
-    same states: the same numbers to rounding, ``_kernels._filter_lines``).
+    (the specialized kernels advance each of them four samples at a time from the same
+    states: the same numbers to rounding, ``_kernels._filter_lines``).
     """
     f = np.asarray(f, dtype=float)
     T = f.shape[-1] - 1

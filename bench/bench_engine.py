@@ -710,13 +710,19 @@ def engine_targets(floor: Floor, full: bool) -> dict:
     filtered = design_cascade(
         PAPER.model, w.N, w.M, w.alpha, w.beta, w.gamma, learning_filter=LearningFilter(1.0, 2)
     )
-    pairs = {
-        "learning filter / unfiltered (T=200, K=1000)": (sae_only(filtered, given), 1.3),
-        "drawn / given disturbances (T=200, K=1000)": (sae_only(SOL2, draw), 1.2),
-    }
     base = sae_only(SOL2, given)
-    for name, (fn, goal) in pairs.items():
-        sec, sec_base = paired(fn, base, 5 * rounds)
+    ens_base = sae_only(SOL2, dists, ensemble=True)  # the lane kernel
+    pairs = {
+        "learning filter / unfiltered (T=200, K=1000)": (sae_only(filtered, given), base, 1.3),
+        "learning filter / unfiltered, ensemble E=1000, K=50": (
+            sae_only(filtered, dists, ensemble=True),
+            ens_base,
+            1.3,
+        ),
+        "drawn / given disturbances (T=200, K=1000)": (sae_only(SOL2, draw), base, 1.2),
+    }
+    for name, (fn, ref_fn, goal) in pairs.items():
+        sec, sec_base = paired(fn, ref_fn, (2 if ref_fn is ens_base else 5) * rounds)
         out[name] = {"seconds": sec, "base_seconds": sec_base, "ratio": sec / sec_base}
         target(name, sec / sec_base, f"<= {goal}", sec / sec_base <= goal)
     out["load_after"] = os.getloadavg()[0]

@@ -1747,9 +1747,8 @@ class TestLaneKernel:
     def test_bit_equal_to_the_scalar_kernel(self, monkeypatch, cutoff):
         # the same operations in the same order (_kernels.lane_source's docstring): every
         # member of a lane block (E = 6 >= LANES) gives the numbers of the scalar
-        # specialized kernel (E = 1) exactly. With a learning filter the scalar kernel
-        # advances its recursions four samples a step (_kernels._filter_lines) and the lane
-        # kernel one: the same filter to rounding, 1e-12 relative
+        # specialized kernel (E = 1) exactly, with a learning filter too (both kernels run
+        # _kernels._filter_lines, each element of a vector on its own)
         from cascade_ilc import _kernels
 
         monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)
@@ -1762,11 +1761,43 @@ class TestLaneKernel:
         for e in range(6):
             one = simulate(controller(design, ref), plants[e], dists[e], engine="compiled")
             for name in ("y", "u", "sae", "rmse"):
-                got, want = getattr(ens, name)[e], getattr(one, name)
-                if cutoff is None:
-                    np.testing.assert_array_equal(got, want)
-                else:
-                    np.testing.assert_allclose(
-                        got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max()
+                np.testing.assert_array_equal(getattr(ens, name)[e], getattr(one, name))
+        assert sorted(key[-1] for key in _kernels._LOADED) == [0, _kernels.LANES]
+
+    @pytest.mark.parametrize("S", [2, 3, 4])
+    def test_filter_of_every_order_on_short_batches(self, monkeypatch, S):
+        # the learning filter in the lane kernel (_kernels._filter_lines, row by row on the
+        # lanes): orders 1..8 (one to four sections, a real pole for odd orders), cut-offs
+        # from 0.05 to 3.0, T = 1..10 (T mod 4 single steps only, then blocks of four),
+        # three filters per T (every order on three or four T), E = 5 (a block of LANES = 4
+        # and one member), from a recorded batch 0 on every other T. The first and last
+        # member of each block equal the scalar kernel (E = 1) exactly (each element of a
+        # vector is filtered on its own), and the step-by-step controller, which filters
+        # with the matrix Q, to 1e-9
+        from cascade_ilc import _kernels
+
+        monkeypatch.setattr(compiled, "SPECIALIZE_SAMPLES", 0)
+        monkeypatch.setattr(_kernels, "_LOADED", {})
+        rng = np.random.default_rng(700 + S)
+        model, plant = random_chain(rng, S), random_chain(rng, S)
+        design = design_cascade(model, S + 2, 2, 1.0, 1.0, 5.0)
+        plants = perturbed_plants(plant, 5, 0.05, seed=S)
+        filters = [(0.05, 1), (0.3, 2), (1.0, 3), (0.7, 4), (2.0, 5), (2.5, 6), (3.0, 7), (1.5, 8)]
+        for T in range(1, 11):
+            ref = rng.normal(size=T + 1) * 10
+            dists = [Disturbances.draw([SignalSpec(noise=1.0)] * S, 3, T, e) for e in range(5)]
+            batch0 = None
+            if T % 2:
+                batch0 = BatchRecord(rng.normal(size=(S, T + 1)) * 5, rng.normal(size=T + 1))
+            for cutoff, order in (filters[(T + i) % 8] for i in range(3)):
+                fd = filtered(design, cutoff, order)
+                ens = simulate_ensemble(controller(fd, ref, batch0), list(plants), dists)
+                for e in (0, 3, 4):
+                    one = simulate(
+                        controller(fd, ref, batch0), plants[e], dists[e], engine="compiled"
                     )
+                    for name in ("y", "u", "sae", "rmse"):
+                        np.testing.assert_array_equal(getattr(ens, name)[e], getattr(one, name))
+                    expected = reference_run(fd, ref, plants[e], dists[e], initial_batch=batch0)
+                    assert_same_run(ens[e], expected)
         assert sorted(key[-1] for key in _kernels._LOADED) == [0, _kernels.LANES]

@@ -463,3 +463,37 @@ def test_figures_of_the_drawn_part_are_those_of_the_whole_run(tmp_path):
     assert part == whole and len(whole) == 5
     for name in whole:
         assert np.array_equal(imread(tmp_path / "whole" / name), imread(tmp_path / "part" / name))
+
+
+class TestRunInWorkers:
+    """How ``run`` starts its work (issue 10: the user's wait)."""
+
+    @pytest.mark.parametrize("enabled", [True, False])
+    def test_collector_paused_restores_the_state(self, enabled):
+        import gc
+
+        from cascade_ilc import cli
+
+        was = gc.isenabled()
+        (gc.enable if enabled else gc.disable)()
+        try:
+            with pytest.raises(KeyError), cli._collector_paused():
+                assert not gc.isenabled()
+                raise KeyError("inside")  # restored on an error too
+            assert gc.isenabled() is enabled
+        finally:
+            (gc.enable if was else gc.disable)()
+
+    def test_heap_frozen_once_at_exit(self, monkeypatch):
+        import gc
+
+        from cascade_ilc import cli
+
+        registered = []
+        monkeypatch.setattr(cli.atexit, "register", registered.append)
+        monkeypatch.setattr(
+            cli.atexit, "unregister", lambda f: registered.remove(f) if f in registered else None
+        )
+        cli._lighter_exit()
+        cli._lighter_exit()  # a second run in the same process
+        assert registered == [gc.freeze]

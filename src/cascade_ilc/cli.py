@@ -45,13 +45,16 @@ per solution, the batches complete and the SAE of the first, best and last of th
 from __future__ import annotations
 
 import argparse
+import atexit
+import contextlib
+import gc
 import json
 import math
 import os
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -420,12 +423,15 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     seed = scenario.seed if args.seed is None else args.seed
     if (failed := _out_ready(out)) is not None:
         return failed
+    _lighter_exit()
     with _workers() as pool:  # the verdicts and the figures beside the runs and the signals
         pending = pool.submit(_verdicts, scenario, list(scenario.solutions))
-        pool.submit(_import_plotting)  # while the runs load their kernels
-        results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
+        pool.submit(_import_plotting)  # while the runs go on
+        with _collector_paused():
+            results = run_scenario(scenario, batches=batches, seed=seed, progress=True)
         thin = {key: _drawn_part(res) for key, res in results.items()}
         drawn = pool.submit(_figures, thin, out, paper=paper, name=scenario.name)
+        table = _table(results)
         try:
             verdicts, written = _write(
                 scenario, results, out, pending, drawn, batches=batches, seed=seed
@@ -434,7 +440,7 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
             return _error(f"cannot write to --out {out}: {exc}")
     for note in scenario.notes:
         _say(f"note: {note}")
-    _say(_table(results))
+    _say(table)
     for key, res in results.items():
         for act in res.supervisor_actions:  # cascade_ilc.supervisor
             _say(f"{SOLUTIONS[key]}: supervisor {act.kind} after batch {act.k}: {act.reason}")
@@ -452,6 +458,39 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     for name in written:
         _say(f"wrote {out / name}")
     return 0
+
+
+@contextlib.contextmanager
+def _collector_paused() -> Iterator[None]:
+    """No cyclic garbage collection inside (as it was after): for numba's start.
+
+    Loading numba and the cached kernels makes about a million objects and no garbage;
+    the collections they set off scan them again and again (about 0.2 s of CPU of
+    ``run``, issue 10).
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _lighter_exit() -> None:
+    """At this process's exit, freeze the heap before the interpreter's last collections.
+
+    The interpreter's teardown collects garbage several times; with numba loaded each
+    collection scans its million objects (about 0.5 s of CPU, and more than a second of
+    waiting on a loaded machine, issue 10). :func:`gc.freeze` at exit (an :mod:`atexit`
+    handler: after the command has written and closed every file, before the teardown)
+    hides them from those collections; the modules are still cleared and their objects
+    freed as usual. Only objects in reference cycles are then left to the operating
+    system, their finalizers not run, which Python does not promise at exit anyway
+    (every file of the command is closed before). Registered once, however many calls.
+    """
+    atexit.unregister(gc.freeze)
+    atexit.register(gc.freeze)
 
 
 def _workers() -> Executor:
@@ -528,12 +567,13 @@ def _write(
     """Write the signals and the report; return the verdicts and the file names.
 
     ``verdicts`` and ``figures`` give :func:`_verdicts` and :func:`_figures` (started in
-    the workers of :func:`_workers`).
+    the workers of :func:`_workers`); all but what they give is ready before they are
+    awaited.
     """
     _write_signals(scenario, results, out)
-    files = figures.result()
+    report = _report(scenario, results, batches=batches, seed=seed, figures=[])
+    report["figures"] = files = figures.result()
     found = verdicts.result()
-    report = _report(scenario, results, batches=batches, seed=seed, figures=files)
     for key, v in found.items():
         report["solutions"][key]["verdict"] = v.to_dict()
     (out / "results.json").write_text(

@@ -497,3 +497,14 @@ class TestRunInWorkers:
         cli._lighter_exit()
         cli._lighter_exit()  # a second run in the same process
         assert registered == [gc.freeze]
+
+    def test_numba_started_before_the_fork(self, tmp_path, monkeypatch):
+        from cascade_ilc import cli
+
+        calls = []
+        started, workers = cli.compiled_available, cli._workers
+        monkeypatch.setattr(cli, "compiled_available", lambda: calls.append("numba") or started())
+        monkeypatch.setattr(cli, "_workers", lambda: calls.append("fork") or workers())
+        monkeypatch.setattr(cli, "_lighter_exit", lambda: None)  # pytest's exit as it was
+        assert main(["reproduce", "--out", str(tmp_path), "--batches", "2"]) == 0
+        assert calls == ["numba", "fork"]  # the workers inherit numba, started once

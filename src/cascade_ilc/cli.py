@@ -65,6 +65,7 @@ from . import __version__
 from ._progress import Progress
 from .campaign import CampaignStatus, resume_campaign, run_campaign
 from .design import Weights
+from .engine import compiled_available
 from .exceptions import CascadeILCError
 from .scenarios import (
     SOLUTIONS,
@@ -424,6 +425,8 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     if (failed := _out_ready(out)) is not None:
         return failed
     _lighter_exit()
+    with _collector_paused():
+        compiled_available()  # numba's start, before the fork (see _workers)
     with _workers() as pool:  # the verdicts and the figures beside the runs and the signals
         pending = pool.submit(_verdicts, scenario, list(scenario.solutions))
         pool.submit(_import_plotting)  # while the runs go on
@@ -497,9 +500,11 @@ def _workers() -> Executor:
     """Where :func:`_execute` computes the verdicts and draws the figures while it runs.
 
     Two forked processes where forking is safe (:func:`_forked_pool`), else two threads.
-    The verdicts are about 2 s of CPU for the paper's Solution 2, the figures about 1 s
-    and numba's start about 1 s: in processes they run on both cores at once (issue 10:
-    the user's wait). Forked at the first task, before numba is loaded in this process.
+    The verdicts are 1.5-3 s of CPU for the paper's Solution 2, the figures about 1 s of
+    matplotlib's import and 2 s of drawing: in processes they run on both cores beside
+    the runs (issue 10: the user's wait). Forked at the first task, after numba's start
+    in this process (:func:`_execute`): a worker that uses numba (the verdicts'
+    long-run chain) inherits it instead of starting it again (about 1 s of CPU).
     """
     return _forked_pool(2) or ThreadPoolExecutor(max_workers=2)
 

@@ -410,6 +410,22 @@ class TestAnalyze:
         assert "analysis.json was not written" in err and "Traceback" not in err
         assert not (tmp_path / "out" / "analysis.json").exists()
 
+    def test_a_run_whose_worker_dies_gives_a_clear_error(self, tmp_path, monkeypatch, capsys):
+        from cascade_ilc import cli
+
+        monkeypatch.setattr(cli, "_may_fork", lambda: sys.platform.startswith("linux"))
+        pool = cli._forked_pool(1)
+        if pool is None:
+            pytest.skip("no forked pool here: run's verdicts go on a thread")
+        pool.shutdown()
+        monkeypatch.setattr(cli, "_verdicts", _dying_point)  # the verdicts' worker dies
+        scen = tmp_path / "small.toml"
+        scen.write_text(SMALL)
+        assert main(["run", str(scen), "--batches", "3", "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err
+        assert "cascade-ilc: error: a worker process stopped abruptly" in err
+        assert "results.json were not all written" in err and "Traceback" not in err
+
     def test_interrupt_is_one_line(self, monkeypatch, capsys):
         from cascade_ilc import cli
 

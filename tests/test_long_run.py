@@ -295,3 +295,19 @@ def analyze_fast(design, plant, ref):
 
     law = _law_terms(design, None, len(plant.stages))
     return _analyze(law, plant, ref, None, "record", 10, True, 257, beyond=False).batch
+
+
+class TestHugeMaps:
+    """Norms whose squares overflow a double (a review found them "proven converges")."""
+
+    @pytest.mark.parametrize(
+        ("A", "rho"),
+        [(2e154 * np.eye(4), 2e154), (np.array([[1e300]]), 1e300), (0.5 * np.eye(3), 0.5)],
+    )
+    def test_bounds_hold_the_spectral_radius(self, A, rho):
+        m = A.shape[0]  # A = rho I: its spectral radius is rho (by hand)
+        z = np.zeros(m)
+        r = long_run(A, z, z, z, np.eye(m), np.eye(m), np.eye(m), None, np.ones(3),
+                     np.full(3, np.nan), None, beyond=False)  # fmt: skip
+        assert r.rate_low <= rho <= r.rate_high
+        assert r.decided == ("diverges" if rho > 1 else "converges") and r.proven

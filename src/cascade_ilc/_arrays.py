@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import reprlib
 import threading
 from collections.abc import Callable, Sequence
@@ -270,6 +271,10 @@ class _OneBlasThread:
         self._users = 0
         self._limit: Any = None
 
+    def _forked(self) -> None:
+        """In a forked child: a fresh lock (the parent's may have been held by another thread)."""
+        self._lock = threading.Lock()
+
     def __enter__(self) -> None:
         with self._lock:
             if self._users == 0:
@@ -289,6 +294,7 @@ class _OneBlasThread:
 
 #: ``with single_blas_thread:`` runs the block with one BLAS thread (nested: no cost).
 single_blas_thread = _OneBlasThread()
+os.register_at_fork(after_in_child=single_blas_thread._forked)
 
 
 def one_blas_thread(fn: Callable) -> Callable:

@@ -429,6 +429,18 @@ def _execute(scenario: Scenario, args: argparse.Namespace, *, paper: bool) -> in
     _lighter_exit()
     with _collector_paused():
         compiled_available()  # numba's start, before the fork (see _workers)
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        return _execute_with_workers(scenario, out, batches, seed, paper=paper)
+    except BrokenProcessPool as exc:
+        return _broken_pool(exc, "the figures and results.json were not all written")
+
+
+def _execute_with_workers(
+    scenario: Scenario, out: Path, batches: int, seed: int, *, paper: bool
+) -> int:
+    """:func:`_execute` once ``--out`` is ready: the runs, verdicts and figures in workers."""
     with _workers() as pool:  # the verdicts and the figures beside the runs and the signals
         pending = pool.submit(_verdicts, scenario, list(scenario.solutions))
         pool.submit(_import_plotting)  # while the runs go on
@@ -546,11 +558,11 @@ def _worker_start() -> None:
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
 
 
-def _broken_pool(exc: BaseException) -> int:
+def _broken_pool(exc: BaseException, lost: str = "analysis.json was not written") -> int:
     """The error of a pool whose worker died (killed, out of memory, a crash)."""
     return _error(
         f"a worker process stopped abruptly (killed, out of memory, or crashed): {exc} "
-        "analysis.json was not written; run the command again"
+        f"{lost}; run the command again"
     )
 
 

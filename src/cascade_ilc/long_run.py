@@ -170,7 +170,12 @@ def _frobenius(X: np.ndarray) -> float:
     A plain loop (``einsum``), not BLAS' ``ddot``: as fast on one thread, and the BLAS
     threads of a busy machine make a 200x200 norm cost milliseconds.
     """
-    return math.sqrt(float(np.einsum("ij,ij->", X, X)))
+    big = float(np.max(np.abs(X))) if X.size else 0.0
+    if not (big > 0 and math.isfinite(big)):
+        return big
+    k = math.frexp(big)[1]  # scaled by a power of 2 (exact): the squares neither overflow
+    Y = np.ldexp(X, -k)  # nor vanish (an entry below 2^-1022 big adds below u to the norm)
+    return math.ldexp(math.sqrt(float(np.einsum("ij,ij->", Y, Y))), k)
 
 
 class _Chain:
@@ -288,8 +293,12 @@ def _bounds(chain: _Chain, Z: np.ndarray | None, m: int) -> tuple[float, float]:
     err = chain.eps[j] * chain.exact_upper(j)  # >= ||X_J - X̃_J||_F, units of 2^e
     ln2e = chain.e[j] * math.log(2.0)
     top = nrm_up + err
+    # |tr| - tr_err - sqrt(m) err, correctly rounded (fsum), less its last rounding
+    low = math.fsum([abs(tr), -tr_err, -math.sqrt(m) * err * (1.0 + 4.0 * _U)]) / m
+    low *= 1.0 - 2.0 * _U
+    if not (math.isfinite(top) and math.isfinite(low)):
+        return 0.0, math.inf  # an overflowed norm or bound proves nothing
     hi = math.exp((math.log(top) + ln2e) / K) * (1.0 + _MARGIN_LOG) if top > 0 else 0.0
-    low = (abs(tr) - tr_err - math.sqrt(m) * err) / m
     lo = math.exp((math.log(low) + ln2e) / K) * (1.0 - _MARGIN_LOG) if low > 0 else 0.0
     return lo, hi
 
@@ -521,6 +530,8 @@ def _rate(chain: _Chain, back: int = 0) -> float:
     exactly; with two powers only, ``ln ρ ≈ D_j / 2^(j-1)``.
     """
     j = len(chain.X) - 1 - back
+    if j < 0:
+        return math.nan
     L = [chain.log_norm(i) for i in range(max(j - 2, 0), j + 1)]
     if j < 1 or not all(map(math.isfinite, L)):
         return math.exp(L[-1]) if math.isfinite(L[-1]) else math.nan

@@ -207,7 +207,8 @@ def _drawn(spec: _Spec, runner: _Compiled, run: _Fill) -> None:
     A run of one member whose kernel draws its disturbances itself
     (:meth:`~._compiled._Compiled.drawer`) hands it no block until the member stops,
     in calls of as many batches as a block of :data:`BLOCK_BYTES` would hold (it
-    holds none: :data:`MEMBER_BYTES` bounds a block's memory).
+    holds none; once the member stopped, the blocks drawn on for its kept batches are of
+    that size, not of :data:`MEMBER_BYTES`).
     A group whose members all stopped draws on only while kept batches remain (a
     result holds the disturbances of every kept batch).
     """

@@ -9,9 +9,10 @@ generator is NumPy's ``PCG64``: a 128-bit linear congruential state ``s <- a s +
 ``rotr64(hi(s) ^ lo(s), s >> 122)`` of the state after each step; ``random()`` is
 ``(x >> 11) 2**-53`` of one output ``x``, ``standard_normal()`` NumPy's ziggurat
 (``random_standard_normal`` of its distributions library, whose tables numba ships for
-its own ``np.random.Generator`` support). The state is read from and written back to the
-generator's public ``bit_generator.state``, so a generator continues exactly where the
-compiled draws left it.
+its own ``np.random.Generator`` support). The state is read from the generator's public
+``bit_generator.state`` (:func:`state_of`) and advanced in a ``uint64`` array that later
+draws of the same stream continue from; :func:`put_state` writes such a state back into a
+generator (the engine does not: the generators of compiled-drawn stages are not read again).
 
 This module imports numba: it is imported only by the compiled engine. The kernels
 that draw their disturbances (:mod:`cascade_ilc._kernels`) compile :func:`draw` and

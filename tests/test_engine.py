@@ -1470,6 +1470,25 @@ class TestMoreMutationKillers:
         assert len(compiled._BANDS) == 8
 
 
+# Disturbances.draw(_RECORDED_SPECS, 2, 2, 11), printed by main at 90e7e26 (float.hex)
+# before drawing went into buffers and into the kernels: every later path must give them
+_RECORDED_SPECS = (
+    SignalSpec(offset=0.5, noise=2.0),
+    SignalSpec(sinusoids=((1.0, 0.3, 0.2),), noise=0.7, noise_kind="gaussian"),
+)
+_RECORDED = [
+    "0x1.07eb1175711bdp+1", "0x1.dc053ceae2592p+0", "0x1.2acf97f243e3cp+0",
+    "-0x1.29b8f842c1cd0p-1", "0x1.4d7bc24a53848p+0", "-0x1.29856a09ed828p-2",
+    "0x1.3124b385309bap-1", "-0x1.87f4e8453bb98p-4", "0x1.211279b2ead48p+0",
+    "-0x1.1300ecf27d1b0p-2", "0x1.0a2460e536988p-1", "-0x1.e593285186132p-2",
+]  # fmt: skip
+
+
+def _recorded_draw() -> np.ndarray:
+    """``_RECORDED`` as the ``(stages, batches, T + 1)`` array of the draw."""
+    return np.array([float.fromhex(x) for x in _RECORDED]).reshape(2, 2, 3)
+
+
 class TestDrawnBlocks:
     """DisturbanceDraw through the kernel: the numbers of Disturbances.draw, block by block.
 
@@ -1496,17 +1515,7 @@ class TestDrawnBlocks:
     def test_the_numbers_recorded_before_the_change(self):
         # Disturbances.draw(specs, 2, 2, 11) printed by main at 90e7e26 (float.hex), before
         # drawing went into buffers: a run drawn batch by batch gives the same numbers
-        specs = (
-            SignalSpec(offset=0.5, noise=2.0),
-            SignalSpec(sinusoids=((1.0, 0.3, 0.2),), noise=0.7, noise_kind="gaussian"),
-        )
-        recorded = [
-            "0x1.07eb1175711bdp+1", "0x1.dc053ceae2592p+0", "0x1.2acf97f243e3cp+0",
-            "-0x1.29b8f842c1cd0p-1", "0x1.4d7bc24a53848p+0", "-0x1.29856a09ed828p-2",
-            "0x1.3124b385309bap-1", "-0x1.87f4e8453bb98p-4", "0x1.211279b2ead48p+0",
-            "-0x1.1300ecf27d1b0p-2", "0x1.0a2460e536988p-1", "-0x1.e593285186132p-2",
-        ]  # fmt: skip
-        expected = np.array([float.fromhex(x) for x in recorded]).reshape(2, 2, 3)
+        specs, expected = _RECORDED_SPECS, _recorded_draw()
         np.testing.assert_array_equal(Disturbances.draw(specs, 2, 2, 11).d, expected)
         reader = _Source(DisturbanceDraw(specs, 2, 11), 2).open(0, 1)
         drawn = np.concatenate([reader.block(0, 1)[0], reader.block(1, 2)[0]], axis=1)
@@ -1903,17 +1912,7 @@ class TestCompiledDraws:
     def test_the_numbers_recorded_before_the_change(self, kernel_calls):
         # TestDrawnBlocks' recorded Disturbances.draw(specs, 2, 2, 11): the same through
         # _Blocks (compiled fill) and through a kernel that draws them (one batch a call)
-        specs = (
-            SignalSpec(offset=0.5, noise=2.0),
-            SignalSpec(sinusoids=((1.0, 0.3, 0.2),), noise=0.7, noise_kind="gaussian"),
-        )
-        recorded = [
-            "0x1.07eb1175711bdp+1", "0x1.dc053ceae2592p+0", "0x1.2acf97f243e3cp+0",
-            "-0x1.29b8f842c1cd0p-1", "0x1.4d7bc24a53848p+0", "-0x1.29856a09ed828p-2",
-            "0x1.3124b385309bap-1", "-0x1.87f4e8453bb98p-4", "0x1.211279b2ead48p+0",
-            "-0x1.1300ecf27d1b0p-2", "0x1.0a2460e536988p-1", "-0x1.e593285186132p-2",
-        ]  # fmt: skip
-        expected = np.array([float.fromhex(x) for x in recorded]).reshape(2, 2, 3)
+        specs, expected = _RECORDED_SPECS, _recorded_draw()
         blocks = _Blocks(_Source(DisturbanceDraw(specs, 2, 11), 2))
         first = blocks.get((0, 1, 0, 1))[0].copy()  # (valid until the next get)
         drawn = np.concatenate([first, blocks.get((0, 1, 1, 2))[0]], axis=1)

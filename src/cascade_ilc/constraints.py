@@ -574,6 +574,17 @@ class ConstrainedMove:
         self._rhs, self._times_P, self._minus_Hv = space["rhs"], space["times_P"], space["minus_Hv"]
         self._solve = space.get("solve", self.project)
 
+    def _quantities_head(self, name: str, moves: str) -> list[str]:
+        """``def name(t, v, dk, p):`` up to the bounded quantities ``x_q`` at ``v = 0``."""
+        rows = self._form.rows
+        src = [f"def {name}(t, v, dk, p):", f"    {moves}, = v", *_reads(rows)]
+        src.append("    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]")
+        src += [
+            f"    x{q} = " + " + ".join([f"fixed[{q}]", *_read_terms(terms)])
+            for q, terms in enumerate(rows)
+        ]
+        return src
+
     def _solve_source(self, ws: _Workspace) -> list[str]:
         """Source of ``solve(t, v, dk, p)``: :meth:`project` on DAQP's C API, written out.
 
@@ -586,14 +597,9 @@ class ConstrainedMove:
         A quantity or move that is not finite goes to :meth:`project`, an infeasible QP to
         :meth:`_dropping`, as in :meth:`project`.
         """
-        rows, M, count = self._form.rows, self.hessian.shape[0], self._Pq.shape[0]
+        M, count = self.hessian.shape[0], self._Pq.shape[0]
         moves = ", ".join(f"v{m}" for m in range(M))
-        src = ["def solve(t, v, dk, p):", f"    {moves}, = v", *_reads(rows)]
-        src.append("    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]")
-        src += [
-            f"    x{q} = " + " + ".join([f"fixed[{q}]", *_read_terms(terms)])
-            for q, terms in enumerate(rows)
-        ]
+        src = self._quantities_head("solve", moves)
         total = " + ".join([*(f"x{q}" for q in range(count)), moves.replace(",", " +")])
         src += [f"    if not ({total}) * 0.0 == 0.0:", "        return move.project(t, v, dk, p)"]
         src += [f"    l{q} = lo[{q}] - x{q}" for q in range(count)]
@@ -676,12 +682,7 @@ class ConstrainedMove:
         """
         rows, M = self._form.rows, self.hessian.shape[0]
         moves = ", ".join(f"v{m}" for m in range(M))
-        src = ["def rhs(t, v, dk, p):", f"    {moves}, = v", *_reads(rows)]
-        src.append("    fixed, lo, hi = move._fixed[t], lo_list[t], hi_list[t]")
-        src += [
-            f"    x{q} = " + " + ".join([f"fixed[{q}]", *_read_terms(terms)])
-            for q, terms in enumerate(rows)
-        ]
+        src = self._quantities_head("rhs", moves)
         total = " + ".join([*(f"x{q}" for q in range(len(rows))), moves.replace(",", " +")])
         src.append(f"    finite = ({total}) * 0.0 == 0.0  # False if one is inf or NaN")
         for side in ("lo", "hi"):

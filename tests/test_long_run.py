@@ -311,3 +311,16 @@ class TestHugeMaps:
                      np.full(3, np.nan), None, beyond=False)  # fmt: skip
         assert r.rate_low <= rho <= r.rate_high
         assert r.decided == ("diverges" if rho > 1 else "converges") and r.proven
+
+
+def test_rate_is_that_of_the_learned_part():
+    # A = [[1, .3, 0], [0, .9, 0], [0, 0, .5]] with the unlearned direction e1 (A e1 = e1):
+    # the learned part's eigenvalues are .9 and .5 (by hand), so the rate is 0.9; the
+    # whole power's rate is 1 (a review found the estimate read it: 0.99999999)
+    A = np.diag([1.0, 0.9, 0.5])
+    A[0, 1] = 0.3
+    Z, z = np.array([[1.0], [0.0], [0.0]]), np.zeros(3)
+    r = long_run(A, z, z, z, np.eye(3), np.eye(3), np.eye(3), Z, np.ones(3),
+                 np.full(3, np.nan), None)  # fmt: skip
+    assert r.rate == pytest.approx(0.9, rel=1e-9)
+    assert r.rate_low <= r.rate <= r.rate_high and r.decided == "converges"

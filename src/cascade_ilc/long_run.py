@@ -281,8 +281,10 @@ class _Chain:
         self._learned[j] = (nrm, nrm_up, tr, float(bound) * _MARGIN + 2.0 * _U * abs(tr))
         return self._learned[j]
 
-    def log_norm(self, j: int) -> float:
-        return math.log(self.norm[j]) + self.e[j] * math.log(2.0) if self.norm[j] > 0 else -math.inf
+    def log_norm(self, j: int, Z: np.ndarray | None) -> float:
+        """``log ||P A^(2^j) P||_F`` (``P = I - Z Z'``: the learned part, as the bounds)."""
+        n = self.learned(j, Z)[0]
+        return math.log(n) + self.e[j] * math.log(2.0) if n > 0 else -math.inf
 
 
 def _bounds(chain: _Chain, Z: np.ndarray | None, m: int) -> tuple[float, float]:
@@ -360,16 +362,16 @@ def long_run(
     double = _Chain(A, dd=False)
     lo, hi, J = _square(double, Z, m_eff, MAX_DOUBLINGS, decided=not beyond)
     chain, precision, proven = double, "double", lo > 1.0 or hi < 1.0
-    rate = _rate(double)
+    rate = _rate(double, Z)
     if not proven and m_eff:
         wide = _Chain(A, dd=True)
         lo, hi, _ = _square(wide, Z, m_eff, J, (lo, hi), decided=not beyond)
         chain, precision, proven = wide, "double-double", lo > 1.0 or hi < 1.0
-        rate = _rate(wide)
+        rate = _rate(wide, Z)
         if not proven:
             # the rounding bounds are too wide for this non-normal map: estimate the error
             # of the rate by the disagreement of the two precisions and the last doubling
-            est = abs(rate - _rate(double)) + abs(rate - _rate(wide, 1))
+            est = abs(rate - _rate(double, Z)) + abs(rate - _rate(wide, Z, 1))
             lo, hi = max(lo, rate - 2.0 * est), min(hi, rate + 2.0 * est)
     if m_eff == 0:
         lo, hi, rate, proven = 0.0, 0.0, 0.0, True
@@ -522,8 +524,11 @@ def _settled(chain: _Chain, Z: np.ndarray | None) -> bool:
     return ln < math.log(1e-12) or ln > math.log(_HUGE)
 
 
-def _rate(chain: _Chain, back: int = 0) -> float:
+def _rate(chain: _Chain, Z: np.ndarray | None, back: int = 0) -> float:
     """The growth rate from the last three powers (``back`` squarings earlier).
+
+    Of the learned part (``Z`` the unlearned directions, as in :func:`_bounds`): the
+    whole power tends to the unit eigenvalues of ``Z``, whose rate is 1.
 
     With ``L_j = log ||A^(2^j)||`` of the form ``K ln ρ + p ln K + c`` (a Jordan block of
     size ``p + 1``), ``D_j = L_j - L_{j-1}`` gives ``ln ρ = (D_j - D_{j-1}) / 2^(j-2)``
@@ -532,7 +537,7 @@ def _rate(chain: _Chain, back: int = 0) -> float:
     j = len(chain.X) - 1 - back
     if j < 0:
         return math.nan
-    L = [chain.log_norm(i) for i in range(max(j - 2, 0), j + 1)]
+    L = [chain.log_norm(i, Z) for i in range(max(j - 2, 0), j + 1)]
     if j < 1 or not all(map(math.isfinite, L)):
         return math.exp(L[-1]) if math.isfinite(L[-1]) else math.nan
     if j < 2:

@@ -65,7 +65,8 @@ class Verdict:
         Growth rate of the error per batch in the long run (repeated squaring of the
         batch map, :mod:`cascade_ilc.long_run`), NaN when the batch is not finite.
     growth_rate_low, growth_rate_high : float
-        Proven bounds on it (rounding included); "marginal" only when 1 lies between.
+        Bounds on it: proven (rounding included), or estimated where the reason says so
+        (:attr:`cascade_ilc.long_run.LongRun.proven`); "marginal" only when 1 lies between.
     precision : str
         Arithmetic of those bounds (``"double"``, ``"double-double"``, ``""`` if none).
     worst_transient : float
